@@ -1,0 +1,230 @@
+"""Hand parameters of the planar Model T42: presets and user YAML files.
+
+Units inside the simulator are mm, kg and s, so forces are in mN and torques in
+mN·mm. The YAML files use the same units; every field is documented in
+`handplan/presets/blue.yaml`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import yaml
+
+from handplan.errors import InputError
+
+PRESETS = ("blue", "red")
+
+
+@dataclass(frozen=True)
+class FingerParams:
+    """One finger: two links, two spring joints, one tendon."""
+
+    proximal_length: float = 62.5  # mm
+    distal_length: float = 48.0  # mm
+    link_width: float = 14.0  # mm
+    link_mass: tuple[float, float] = (0.015, 0.010)  # kg
+    stiffness: tuple[float, float] = (15000.0, 30000.0)  # mN·mm/rad, proximal and distal joint
+    damping: tuple[float, float] = (1500.0, 1000.0)  # mN·mm·s/rad
+    rest_angles: tuple[float, float] = (-0.15, 0.0)  # rad; negative proximal = splayed outward
+    joint_limits: tuple[tuple[float, float], tuple[float, float]] = ((-0.4, 1.7), (-0.05, 1.6))  # rad
+    tendon_radii: tuple[float, float] = (10.0, 5.0)  # mm: the tendon's moment arm at each joint (R)
+    tendon_gain: float = 2000.0  # mN per mm of tendon stretch (Q)
+    pad_friction: float = 1.2
+
+
+@dataclass(frozen=True)
+class HandParams:
+    name: str = "blue"
+    base_separation: float = 62.0  # mm between the proximal joint axes
+    palm_center: tuple[float, float] = (27.0, 25.0)  # hand-frame position of the palm centre (mm)
+    fingers: tuple[FingerParams, FingerParams] = (FingerParams(), FingerParams())  # (-x finger, +x finger)
+    actuator_travel: float = 40.0  # mm of tendon pulled over the normalized actuator range [0, 1]
+    unit_angle: float = 3.5e-4  # λ: normalized actuator move per unit action per step
+    open_angle: float = 0.3  # normalized actuator angle of the open hand (tendons just taut)
+    actuator_limits: tuple[float, float] = (0.02, 0.9)  # normalized angle; outside it the hand stops
+    load_scale: float = 0.025  # servo load units per mN of tendon force
+    max_load: float = 280.0  # a move above this load is a failure
+    grasp_load: float = 100.0  # the grasp routine closes each actuator until |load| reaches this
+    grasp_height: float = 75.0  # mm above the palm centre where the object is offered for a grasp
+    object_density: float = 4.0e-5  # kg per mm² of profile area
+    object_friction: float = 0.9
+    gravity: tuple[float, float] = (0.0, 9810.0)  # mm/s² in the hand frame (+y: out of the hand)
+    substeps: int = 20  # physics steps per 10 Hz control step
+    solver_iterations: int = 15
+    drop_no_contact_steps: int = 3  # control steps without contact on a finger before "dropped"
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+_FINGER_FIELDS = {f.name for f in dataclasses.fields(FingerParams)}
+_HAND_FIELDS = {f.name for f in dataclasses.fields(HandParams)}
+
+
+def _as_tuple(value, source, key, shape):
+    """Coerce nested lists to tuples of floats with a shape check (shape: tuple of lengths)."""
+    try:
+        if len(shape) == 1:
+            if len(value) != shape[0]:
+                raise ValueError
+            return tuple(float(v) for v in value)
+        if len(value) != shape[0]:
+            raise ValueError
+        return tuple(_as_tuple(v, source, key, shape[1:]) for v in value)
+    except (TypeError, ValueError):
+        dims = "x".join(str(n) for n in shape)
+        raise InputError(source, key, f"expected a {dims} list of numbers, got {value!r}") from None
+
+
+def _finger_from_dict(data: dict, source: str, prefix: str, base: FingerParams) -> FingerParams:
+    if not isinstance(data, dict):
+        raise InputError(source, prefix, f"expected a mapping, got {type(data).__name__}")
+    unknown = set(data) - _FINGER_FIELDS
+    if unknown:
+        raise InputError(source, f"{prefix}.{sorted(unknown)[0]}",
+                         f"unknown key; expected one of {', '.join(sorted(_FINGER_FIELDS))}")
+    values = {}
+    for key, value in data.items():
+        path = f"{prefix}.{key}"
+        default = getattr(base, key)
+        if key == "joint_limits":
+            values[key] = _as_tuple(value, source, path, (2, 2))
+        elif isinstance(default, tuple):
+            values[key] = _as_tuple(value, source, path, (len(default),))
+        else:
+            values[key] = _number(value, source, path)
+    finger = dataclasses.replace(base, **values)
+    _check_finger(finger, source, prefix)
+    return finger
+
+
+def _number(value, source, path) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(source, path, f"expected a number, got {value!r}")
+    return float(value)
+
+
+def _check_finger(f: FingerParams, source: str, prefix: str) -> None:
+    positive = {
+        "proximal_length": f.proximal_length, "distal_length": f.distal_length,
+        "link_width": f.link_width, "tendon_gain": f.tendon_gain, "pad_friction": f.pad_friction,
+    }
+    for key, v in positive.items():
+        if not v > 0:
+            raise InputError(source, f"{prefix}.{key}", f"expected a positive number, got {v}")
+    for key in ("link_mass", "stiffness", "tendon_radii"):
+        if min(getattr(f, key)) <= 0:
+            raise InputError(source, f"{prefix}.{key}", "expected positive numbers")
+    if min(f.damping) < 0:
+        raise InputError(source, f"{prefix}.damping", "expected non-negative numbers")
+    for (lo, hi), name in zip(f.joint_limits, ("proximal", "distal")):
+        if not lo < hi:
+            raise InputError(source, f"{prefix}.joint_limits", f"{name} limits must be [low, high] with low < high")
+
+
+def hand_from_dict(data: dict, source: str = "<hand>") -> HandParams:
+    """Build HandParams from a mapping; missing keys take the blue preset's values.
+
+    `finger` applies to both fingers, `fingers: [{...}, {...}]` sets them one by one
+    (the -x finger first).
+    """
+    if not isinstance(data, dict):
+        raise InputError(source, None, "expected a YAML mapping of hand parameters")
+    base = HandParams()
+    allowed = _HAND_FIELDS | {"finger"}
+    unknown = set(data) - allowed
+    if unknown:
+        raise InputError(source, sorted(unknown)[0], f"unknown key; expected one of {', '.join(sorted(allowed))}")
+    values: dict = {}
+    fingers = list(base.fingers)
+    if "finger" in data:
+        common = _finger_from_dict(data["finger"], source, "finger", base.fingers[0])
+        fingers = [common, common]
+    if "fingers" in data:
+        raw = data["fingers"]
+        if not isinstance(raw, list) or len(raw) != 2:
+            raise InputError(source, "fingers", "expected a list of two finger mappings (-x finger, +x finger)")
+        fingers = [_finger_from_dict(r, source, f"fingers[{i}]", fingers[i]) for i, r in enumerate(raw)]
+    values["fingers"] = tuple(fingers)
+    for key, value in data.items():
+        if key in ("finger", "fingers"):
+            continue
+        default = getattr(base, key)
+        if key == "name":
+            if not isinstance(value, str) or not value:
+                raise InputError(source, key, "expected a non-empty string")
+            values[key] = value
+        elif isinstance(default, tuple):
+            values[key] = _as_tuple(value, source, key, (len(default),))
+        elif isinstance(default, int):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise InputError(source, key, f"expected a positive integer, got {value!r}")
+            values[key] = value
+        else:
+            values[key] = _number(value, source, key)
+    hand = dataclasses.replace(base, **values)
+    _check_hand(hand, source)
+    return hand
+
+
+def _check_hand(h: HandParams, source: str) -> None:
+    lo, hi = h.actuator_limits
+    if not 0.0 <= lo < hi <= 1.0:
+        raise InputError(source, "actuator_limits", "expected [low, high] with 0 <= low < high <= 1")
+    for key in ("base_separation", "actuator_travel", "unit_angle", "load_scale", "max_load",
+                "grasp_load", "grasp_height", "object_density"):
+        if not getattr(h, key) > 0:
+            raise InputError(source, key, f"expected a positive number, got {getattr(h, key)}")
+    if not lo < h.open_angle < hi:
+        raise InputError(source, "open_angle", f"expected a value inside actuator_limits {list(h.actuator_limits)}")
+    if h.grasp_load >= h.max_load:
+        raise InputError(source, "grasp_load", f"must be below max_load ({h.max_load})")
+
+
+def load_hand(spec: str | Path | dict | HandParams | None = None) -> HandParams:
+    """A preset name (`blue`, `red`), a YAML file path, a mapping, or HandParams (None: blue)."""
+    if spec is None:
+        spec = "blue"
+    if isinstance(spec, HandParams):
+        return spec
+    if isinstance(spec, dict):
+        return hand_from_dict(spec)
+    text_spec = str(spec)
+    if text_spec in PRESETS:
+        text = resources.files("handplan").joinpath("presets", f"{text_spec}.yaml").read_text()
+        return hand_from_dict(yaml.safe_load(text), f"preset {text_spec}")
+    path = Path(text_spec)
+    if not path.suffix and not path.exists():
+        raise InputError("--hand", None, f"unknown hand {text_spec!r}; expected a preset ({', '.join(PRESETS)}) or a YAML file")
+    if not path.is_file():
+        raise InputError(path, None, "hand file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}" if mark else None
+        raise InputError(path, where, "not valid YAML") from None
+    return hand_from_dict(data, str(path))
+
+
+def save_hand(hand: HandParams, path: str | Path) -> None:
+    data = hand.to_dict()
+
+    def plain(v):
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    data = plain(data)
+    data.pop("fingers")
+    data["fingers"] = [plain(dataclasses.asdict(f)) for f in hand.fingers]
+    Path(path).write_text(yaml.safe_dump(data, sort_keys=False))
+
+
+__all__ = ["FingerParams", "HandParams", "PRESETS", "hand_from_dict", "load_hand", "save_hand"]

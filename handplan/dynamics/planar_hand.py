@@ -1,0 +1,366 @@
+"""The planar Model T42: two tendon-driven, spring-jointed fingers in pymunk.
+
+Frame and units: the hand frame of the RUM data (x to the right, y out of the
+palm), millimetres, kilograms, seconds; forces in mN. The object is held
+between the fingers' distal links.
+
+Underactuation follows the reference model: each tendon carries a force
+f = Q·φ, φ the tendon's stretch (actuator pull minus the length the finger's
+joints take up, R·(q - q_rest)), and drives its two joints with torques
+τ = R·f - K·(q - q_rest) - D·q̇, R the tendon's moment arms at the two joints
+(the 4x2 distribution matrix, one column per tendon). The springs and
+dampers are pymunk constraints; the tendon torques are applied every
+physics substep.
+
+Actuator 1 drives the +x finger and actuator 2 the -x finger, as on the
+real hand: action (-1, 1) moves the object towards +x. Loads are signed like
+the real servos' (load1 positive, load2 negative when pulling). Markers
+f1..f4 are the -x proximal, +x proximal, -x distal and +x distal links.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pymunk
+
+from handplan.dynamics.hand_params import HandParams, load_hand
+from handplan.layout import STATE_DIM
+
+# collision categories
+_PALM, _LINK, _OBJECT = 0b001, 0b010, 0b100
+#: actuator k drives finger ACTUATOR_FINGER[k] (finger 0 is the -x finger)
+ACTUATOR_FINGER = (1, 0)
+_LOAD_SIGN = (1.0, -1.0)
+#: flexion is clockwise for the -x finger, counter-clockwise for the +x finger
+_FLEX_SIGN = (-1.0, 1.0)
+#: marker positions as fractions along (proximal, distal) link length
+_MARKER_FRACTION = (0.7, 0.25)
+_GRASP_RATE = 0.004  # normalized closing per control step during the grasp
+_GRASP_MAX_STEPS = 400
+_SETTLE_STEPS = 10
+
+
+@dataclass
+class StepResult:
+    ok: bool
+    reason: str | None = None  # why the episode ended: "dropped", "actuator_limit", "overload"
+
+
+class PlanarHand:
+    """A pymunk Model T42 holding one object.
+
+    Typical use::
+
+        hand = PlanarHand("cyl35", "blue", seed=0)
+        hand.grasp()
+        ok = hand.step((-1, 1))
+        row = hand.observe()          # (13,) RUM layout
+        snap = hand.get_state(); ...; hand.set_state(snap)
+    """
+
+    def __init__(self, obj="cyl35", hand: str | HandParams | dict | None = None, seed: int | None = None,
+                 control_period: float = 0.1):
+        from handplan.objects import get_object
+
+        self.object = obj if hasattr(obj, "convex_parts") else get_object(str(obj))
+        self.params = load_hand(hand)
+        self.control_period = control_period
+        self.rng = np.random.default_rng(seed)
+        self._build()
+
+    # --- construction -------------------------------------------------------
+
+    def _build(self) -> None:
+        p = self.params
+        space = pymunk.Space()
+        space.gravity = p.gravity
+        space.iterations = p.solver_iterations
+        space.damping = 1.0
+        self.space = space
+        cx, cy = p.palm_center
+        self._palm_shape = pymunk.Segment(space.static_body, (cx - p.base_separation, cy - 2.0),
+                                          (cx + p.base_separation, cy - 2.0), 2.0)
+        self._palm_shape.friction = 0.5
+        self._palm_shape.filter = pymunk.ShapeFilter(categories=_PALM, mask=_OBJECT)
+        space.add(self._palm_shape)
+
+        self.links: list[tuple[pymunk.Body, pymunk.Body]] = []
+        self._link_shapes: list[list[pymunk.Shape]] = []
+        self._rest = []
+        for i, (side, fp) in enumerate(zip((-1.0, 1.0), p.fingers)):
+            base = (cx + side * p.base_separation / 2.0, cy)
+            sign = _FLEX_SIGN[i]
+            a_prox = sign * fp.rest_angles[0]
+            a_dist = a_prox + sign * fp.rest_angles[1]
+            prox = self._make_link(fp.proximal_length, fp.link_width, fp.link_mass[0], fp.pad_friction, i + 1)
+            prox.position = base
+            prox.angle = a_prox
+            tip = prox.local_to_world((0.0, fp.proximal_length))
+            dist = self._make_link(fp.distal_length, fp.link_width, fp.link_mass[1], fp.pad_friction, i + 1)
+            dist.position = tip
+            dist.angle = a_dist
+            space.add(prox, *prox.shapes, dist, *dist.shapes)
+            space.add(pymunk.PivotJoint(space.static_body, prox, base))
+            space.add(pymunk.PivotJoint(prox, dist, tip))
+            self._add_joint(space.static_body, prox, fp, 0, sign)
+            self._add_joint(prox, dist, fp, 1, sign)
+            self.links.append((prox, dist))
+            self._link_shapes.append(list(prox.shapes) + list(dist.shapes))
+            self._rest.append(fp.rest_angles)
+
+        self.body = self._make_object()
+        space.add(self.body, *self.body.shapes)
+        self.phi = np.full(2, self.params.open_angle)  # normalized actuator angles, actuator order
+        self._no_contact = np.zeros(2, dtype=int)
+        self.steps = 0
+        self.failure: str | None = None
+        # the tendons are just taut at the grasp routine's open position
+        self._pull0 = self.params.open_angle * self.params.actuator_travel
+
+    @staticmethod
+    def _make_link(length, width, mass, friction, group) -> pymunk.Body:
+        body = pymunk.Body(mass, pymunk.moment_for_box(mass, (width, length)))
+        # a box from the joint (local origin) along +y; the body's centre of gravity at mid-length
+        body.center_of_gravity = (0.0, length / 2.0)
+        hw = width / 2.0
+        shape = pymunk.Poly(body, [(-hw, 0.0), (hw, 0.0), (hw, length), (-hw, length)], radius=1.0)
+        shape.friction = friction
+        shape.filter = pymunk.ShapeFilter(group=group, categories=_LINK, mask=_LINK | _OBJECT)
+        return body
+
+    def _add_joint(self, parent, child, fp, j, sign) -> None:
+        lo, hi = fp.joint_limits[j]
+        rest = sign * fp.rest_angles[j]
+        self.space.add(pymunk.DampedRotarySpring(parent, child, rest, fp.stiffness[j], fp.damping[j]))
+        limits = (sign * lo, sign * hi)
+        self.space.add(pymunk.RotaryLimitJoint(parent, child, min(limits), max(limits)))
+
+    def _make_object(self) -> pymunk.Body:
+        p, obj = self.params, self.object
+        mass = p.object_density * obj.area
+        if obj.radius is not None:
+            moment = pymunk.moment_for_circle(mass, 0.0, obj.radius)
+        else:
+            moment = sum(
+                pymunk.moment_for_poly(mass * _area(part) / obj.area, [tuple(v) for v in part])
+                for part in obj.convex_parts
+            )
+        body = pymunk.Body(mass, moment)
+        if obj.radius is not None:
+            shapes = [pymunk.Circle(body, obj.radius)]
+        else:
+            shapes = [pymunk.Poly(body, [tuple(v) for v in part]) for part in obj.convex_parts]
+        for s in shapes:
+            s.friction = p.object_friction
+            s.filter = pymunk.ShapeFilter(categories=_OBJECT)
+        cx, cy = p.palm_center
+        body.position = (cx, cy + p.grasp_height)
+        self._object_shapes = shapes
+        self._object_mass, self._object_moment = mass, moment
+        return body
+
+    # --- tendon mechanics ---------------------------------------------------
+
+    def joint_angles(self) -> np.ndarray:
+        """(2, 2) joint flexion angles q: rows the -x and +x fingers, columns proximal, distal."""
+        q = np.empty((2, 2))
+        for i, (prox, dist) in enumerate(self.links):
+            s = _FLEX_SIGN[i]
+            q[i, 0] = s * prox.angle
+            q[i, 1] = s * (dist.angle - prox.angle)
+        return q
+
+    def _taken_up(self, finger: int) -> float:
+        """Tendon length (mm) finger `finger`'s joints take up relative to the rest pose."""
+        fp = self.params.fingers[finger]
+        prox, dist = self.links[finger]
+        s = _FLEX_SIGN[finger]
+        q1 = s * prox.angle - fp.rest_angles[0]
+        q2 = s * (dist.angle - prox.angle) - fp.rest_angles[1]
+        return fp.tendon_radii[0] * q1 + fp.tendon_radii[1] * q2
+
+    def tendon_forces(self) -> np.ndarray:
+        """(2,) tendon forces (mN) in finger order (-x finger, +x finger)."""
+        p = self.params
+        out = np.empty(2)
+        for k, finger in enumerate(ACTUATOR_FINGER):
+            pull = self.phi[k] * p.actuator_travel
+            stretch = pull - self._taken_up(finger) - self._pull0
+            out[finger] = p.fingers[finger].tendon_gain * max(stretch, 0.0)
+        return out
+
+    def _apply_tendons(self) -> None:
+        forces = self.tendon_forces()
+        for i, (prox, dist) in enumerate(self.links):
+            fp = self.params.fingers[i]
+            s = _FLEX_SIGN[i] * forces[i]
+            tau_p = s * fp.tendon_radii[0]
+            tau_d = s * fp.tendon_radii[1]
+            prox.torque = tau_p - tau_d  # the distal joint's reaction acts on the proximal link
+            dist.torque = tau_d
+
+    def _physics(self, duration: float) -> None:
+        n = self.params.substeps
+        dt = duration / n
+        for _ in range(n):
+            self._apply_tendons()
+            self.space.step(dt)
+
+    # --- observation --------------------------------------------------------
+
+    def loads(self) -> np.ndarray:
+        """(2,) signed servo loads in actuator order (load1, load2)."""
+        f = self.tendon_forces()
+        return np.array([_LOAD_SIGN[k] * self.params.load_scale * f[ACTUATOR_FINGER[k]] for k in range(2)])
+
+    def markers(self) -> np.ndarray:
+        """(4, 2) finger marker positions in m: -x proximal, +x proximal, -x distal, +x distal."""
+        out = np.empty((4, 2))
+        for i, (prox, dist) in enumerate(self.links):
+            fp = self.params.fingers[i]
+            out[i] = prox.local_to_world((0.0, _MARKER_FRACTION[0] * fp.proximal_length))
+            out[2 + i] = dist.local_to_world((0.0, _MARKER_FRACTION[1] * fp.distal_length))
+        return out / 1000.0
+
+    def observe(self) -> np.ndarray:
+        """(13,) the RUM-layout state row."""
+        row = np.empty(STATE_DIM)
+        pos = self.body.position
+        row[0], row[1] = pos.x, pos.y
+        row[2] = math.atan2(math.sin(self.body.angle), math.cos(self.body.angle))
+        row[3:11] = self.markers().ravel()
+        row[11:13] = self.loads()
+        return row
+
+    def contacts(self) -> np.ndarray:
+        """(2,) bool: is the object touching finger i's links (-x, +x)."""
+        touching = [False, False]
+
+        def visit(arbiter):
+            for shape in arbiter.shapes:
+                for i in range(2):
+                    if shape in self._link_shapes[i]:
+                        touching[i] = True
+
+        self.body.each_arbiter(visit)
+        return np.array(touching)
+
+    # --- control --------------------------------------------------------------
+
+    def grasp(self, max_steps: int = _GRASP_MAX_STEPS) -> bool:
+        """Close both actuators until each reaches the grasp load, as the real hand does.
+
+        The object is held in place (kinematic) while the fingers close, then
+        released and left to settle. Returns True when the hand holds it.
+        """
+        p = self.params
+        jitter = self.rng.uniform(-1.5, 1.5, size=2) if self.rng is not None else np.zeros(2)
+        cx, cy = p.palm_center
+        self.body.body_type = pymunk.Body.KINEMATIC
+        self.body.position = (cx + jitter[0], cy + p.grasp_height + jitter[1])
+        self.body.velocity = (0.0, 0.0)
+        self.body.angle = 0.0
+        self.body.angular_velocity = 0.0
+        self.phi[:] = p.open_angle
+        for _ in range(max_steps):
+            closing = np.abs(self.loads()) < p.grasp_load
+            if not closing.any():
+                break
+            self.phi = self.phi + _GRASP_RATE * closing
+            if self.phi.max() > p.actuator_limits[1]:
+                break
+            self._physics(self.control_period)
+        self.body.body_type = pymunk.Body.DYNAMIC
+        self.body.mass = self._object_mass
+        self.body.moment = self._object_moment
+        for _ in range(_SETTLE_STEPS):
+            self._physics(self.control_period)
+        self.steps = 0
+        self.failure = None
+        self._no_contact[:] = 0
+        self._check_failure()
+        return self.failure is None
+
+    def step(self, action) -> StepResult:
+        """Apply action γ = (γ1, γ2) for one 10 Hz step: each actuator moves by λ·γi."""
+        if self.failure is not None:
+            return StepResult(False, self.failure)
+        a = np.asarray(action, dtype=float).reshape(2)
+        self.phi = self.phi + self.params.unit_angle * a
+        self._physics(self.control_period)
+        self.steps += 1
+        self._check_failure()
+        return StepResult(self.failure is None, self.failure)
+
+    def _check_failure(self) -> None:
+        p = self.params
+        lo, hi = p.actuator_limits
+        if np.any(self.phi < lo) or np.any(self.phi > hi):
+            self.failure = "actuator_limit"
+            return
+        if np.any(np.abs(self.loads()) > p.max_load):
+            self.failure = "overload"
+            return
+        touching = self.contacts()
+        self._no_contact = np.where(touching, 0, self._no_contact + 1)
+        cx, cy = p.palm_center
+        far = math.hypot(self.body.position.x - cx, self.body.position.y - cy) > 250.0
+        if far or np.any(self._no_contact >= p.drop_no_contact_steps):
+            self.failure = "dropped"
+
+    @property
+    def dropped(self) -> bool:
+        return self.failure is not None
+
+    # --- state save/restore ---------------------------------------------------
+
+    def _bodies(self) -> list[pymunk.Body]:
+        return [b for pair in self.links for b in pair] + [self.body]
+
+    def get_state(self) -> np.ndarray:
+        """The full simulator state as a flat float vector (bodies, actuators, counters)."""
+        parts = []
+        for b in self._bodies():
+            parts += [b.position.x, b.position.y, b.angle, b.velocity.x, b.velocity.y, b.angular_velocity]
+        parts += list(self.phi) + list(self._no_contact) + [self.steps, _FAILURES.index(self.failure)]
+        return np.array(parts, dtype=float)
+
+    def set_state(self, state: np.ndarray) -> None:
+        """Restore a `get_state()` vector; contact caches are cleared so the next step
+        depends on the state alone."""
+        s = np.asarray(state, dtype=float)
+        if s.shape != (self.state_size,):
+            raise ValueError(f"simulator state must have shape ({self.state_size},), got {s.shape}")
+        if self.body.body_type != pymunk.Body.DYNAMIC:
+            self.body.body_type = pymunk.Body.DYNAMIC
+            self.body.mass, self.body.moment = self._object_mass, self._object_moment
+        for k, b in enumerate(self._bodies()):
+            x, y, a, vx, vy, w = s[6 * k: 6 * k + 6]
+            b.position = (x, y)
+            b.angle = a
+            b.velocity = (vx, vy)
+            b.angular_velocity = w
+        n = 6 * len(self._bodies())
+        self.phi = s[n:n + 2].copy()
+        self._no_contact = s[n + 2:n + 4].astype(int)
+        self.steps = int(s[n + 4])
+        self.failure = _FAILURES[int(s[n + 5])]
+        for shape in self._object_shapes:
+            self.space.remove(shape)
+            self.space.add(shape)
+        self.space.reindex_shapes_for_body(self.body)
+
+    @property
+    def state_size(self) -> int:
+        return 6 * 5 + 6
+
+
+_FAILURES = (None, "dropped", "actuator_limit", "overload")
+
+
+def _area(poly: np.ndarray) -> float:
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
