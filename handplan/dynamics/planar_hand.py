@@ -89,7 +89,7 @@ class PlanarHand:
 
         self.links: list[tuple[pymunk.Body, pymunk.Body]] = []
         self._link_shapes: list[list[pymunk.Shape]] = []
-        self._rest = []
+        self._bases: list[tuple[float, float]] = []
         for i, (side, fp) in enumerate(zip((-1.0, 1.0), p.fingers)):
             base = (cx + side * p.base_separation / 2.0, cy)
             sign = _FLEX_SIGN[i]
@@ -103,14 +103,12 @@ class PlanarHand:
             dist.position = tip
             dist.angle = a_dist
             space.add(prox, *prox.shapes, dist, *dist.shapes)
-            space.add(pymunk.PivotJoint(space.static_body, prox, base))
-            space.add(pymunk.PivotJoint(prox, dist, tip))
-            self._add_joint(space.static_body, prox, fp, 0, sign)
-            self._add_joint(prox, dist, fp, 1, sign)
+            self._bases.append(base)
             self.links.append((prox, dist))
             self._link_shapes.append(list(prox.shapes) + list(dist.shapes))
-            self._rest.append(fp.rest_angles)
 
+        self._constraints: list[pymunk.Constraint] = []
+        self._add_constraints()
         self.body = self._make_object()
         space.add(self.body, *self.body.shapes)
         self.phi = np.full(2, self.params.open_angle)  # normalized actuator angles, actuator order
@@ -131,12 +129,22 @@ class PlanarHand:
         shape.filter = pymunk.ShapeFilter(group=group, categories=_LINK, mask=_LINK | _OBJECT)
         return body
 
-    def _add_joint(self, parent, child, fp, j, sign) -> None:
-        lo, hi = fp.joint_limits[j]
-        rest = sign * fp.rest_angles[j]
-        self.space.add(pymunk.DampedRotarySpring(parent, child, rest, fp.stiffness[j], fp.damping[j]))
-        limits = (sign * lo, sign * hi)
-        self.space.add(pymunk.RotaryLimitJoint(parent, child, min(limits), max(limits)))
+    def _add_constraints(self) -> None:
+        """Joints, springs and limits, anchored in local coordinates."""
+        static = self.space.static_body
+        made = []
+        for i, ((prox, dist), fp, base) in enumerate(zip(self.links, self.params.fingers, self._bases)):
+            sign = _FLEX_SIGN[i]
+            made.append(pymunk.PivotJoint(static, prox, base, (0.0, 0.0)))
+            made.append(pymunk.PivotJoint(prox, dist, (0.0, fp.proximal_length), (0.0, 0.0)))
+            for j, (parent, child) in enumerate(((static, prox), (prox, dist))):
+                lo, hi = fp.joint_limits[j]
+                made.append(pymunk.DampedRotarySpring(parent, child, sign * fp.rest_angles[j],
+                                                      fp.stiffness[j], fp.damping[j]))
+                made.append(pymunk.RotaryLimitJoint(parent, child, min(sign * lo, sign * hi),
+                                                    max(sign * lo, sign * hi)))
+        self._constraints = made
+        self.space.add(*made)
 
     def _make_object(self) -> pymunk.Body:
         p, obj = self.params, self.object
@@ -329,14 +337,13 @@ class PlanarHand:
         return np.array(parts, dtype=float)
 
     def set_state(self, state: np.ndarray) -> None:
-        """Restore a `get_state()` vector; contact caches are cleared so the next step
-        depends on the state alone."""
+        """Restore a `get_state()` vector exactly."""
         s = np.asarray(state, dtype=float)
         if s.shape != (self.state_size,):
             raise ValueError(f"simulator state must have shape ({self.state_size},), got {s.shape}")
-        if self.body.body_type != pymunk.Body.DYNAMIC:
-            self.body.body_type = pymunk.Body.DYNAMIC
-            self.body.mass, self.body.moment = self._object_mass, self._object_moment
+        # a fresh space: no cached contacts, constraint impulses or index history, so
+        # the next step depends on `state` alone
+        self._build()
         for k, b in enumerate(self._bodies()):
             x, y, a, vx, vy, w = s[6 * k: 6 * k + 6]
             b.position = (x, y)
@@ -348,10 +355,6 @@ class PlanarHand:
         self._no_contact = s[n + 2:n + 4].astype(int)
         self.steps = int(s[n + 4])
         self.failure = _FAILURES[int(s[n + 5])]
-        for shape in self._object_shapes:
-            self.space.remove(shape)
-            self.space.add(shape)
-        self.space.reindex_shapes_for_body(self.body)
 
     @property
     def state_size(self) -> int:

@@ -1,0 +1,22 @@
+"""Progress bars on stderr (tqdm), quiet when stderr is not a terminal unless asked."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from tqdm import tqdm
+
+
+class _Bar(tqdm):
+    def update_to(self, done: int, total: int | None = None) -> None:
+        """Set the absolute position (callers report totals, not increments)."""
+        if total is not None:
+            self.total = total
+        self.update(done - self.n)
+
+
+def progress_bar(total: int | None = None, desc: str = "", unit: str = "it") -> _Bar:
+    disable = not sys.stderr.isatty() and not os.environ.get("HANDPLAN_PROGRESS")
+    return _Bar(total=total, desc=desc, unit=unit, unit_scale=True, file=sys.stderr, disable=disable,
+                dynamic_ncols=True, smoothing=0.1)

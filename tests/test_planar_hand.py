@@ -1,0 +1,120 @@
+"""The pymunk planar hand: grasps, holds, moves the way the real hand does."""
+
+import numpy as np
+import pytest
+
+from handplan.dynamics.hand_params import load_hand
+from handplan.dynamics.planar_hand import PlanarHand
+from handplan.layout import STATE_DIM
+from handplan.objects import OBJECT_NAMES
+
+
+@pytest.mark.parametrize("name", OBJECT_NAMES)
+def test_every_object_is_grasped_and_held_for_30_s(name):
+    hand = PlanarHand(name, "blue", seed=1)
+    assert hand.grasp(), f"{name}: grasp failed ({hand.failure})"
+    positions = []
+    for step in range(300):  # 30 s at 10 Hz, actuators still
+        result = hand.step((0.0, 0.0))
+        assert result.ok, f"{name}: dropped after {step} stall steps ({result.reason})"
+        positions.append(hand.observe()[:2])
+    assert np.all(hand.contacts())
+    # a thin object may tip into a steadier pose after release; after 10 s it stays put
+    creep = np.hypot(*(positions[-1] - positions[100]))
+    assert creep < 1.0, f"{name} crept {creep:.2f} mm in the last 20 s"
+
+
+def _held(hand, action, steps):
+    rows = [hand.observe()]
+    for _ in range(steps):
+        assert hand.step(action).ok
+        rows.append(hand.observe())
+    return np.array(rows)
+
+
+def test_lateral_actions_move_the_object_in_opposite_directions():
+    hand = PlanarHand("cyl35", "blue", seed=0)
+    assert hand.grasp()
+    start = hand.get_state()
+    right = _held(hand, (-1, 1), 100)
+    hand.set_state(start)
+    left = _held(hand, (1, -1), 100)
+    assert right[-1, 0] - right[0, 0] > 3.0
+    assert left[-1, 0] - left[0, 0] < -3.0
+
+
+def test_loads_rise_when_closing_and_fall_when_opening():
+    hand = PlanarHand("poly10", "blue", seed=0)
+    assert hand.grasp()
+    start = hand.get_state()
+    closing = _held(hand, (1, 1), 50)
+    assert closing[-1, 11] > closing[0, 11] + 5  # load1 is positive, grows in magnitude
+    assert closing[-1, 12] < closing[0, 12] - 5  # load2 is negative, grows in magnitude
+    hand.set_state(start)
+    opening = _held(hand, (-1, -1), 30)
+    assert abs(opening[-1, 11]) < abs(opening[0, 11])
+    assert abs(opening[-1, 12]) < abs(opening[0, 12])
+
+
+def test_observation_layout_and_units():
+    hand = PlanarHand("sqr30", "blue", seed=0)
+    assert hand.grasp()
+    row = hand.observe()
+    assert row.shape == (STATE_DIM,)
+    assert 0 < row[1] < 200  # object centre in mm
+    assert np.all(np.abs(row[3:11]) < 0.3)  # finger markers in metres
+    assert -np.pi <= row[2] <= np.pi
+    assert row[11] > 0 > row[12]  # signed loads like the real servos'
+
+
+def test_failure_rules_end_the_episode():
+    hand = PlanarHand("cyl35", "blue", seed=0)
+    assert hand.grasp()
+    start = hand.get_state()
+    reasons = set()
+    for action in ((1, 1), (-1, -1)):
+        hand.set_state(start)
+        for _ in range(2000):
+            result = hand.step(action)
+            if not result.ok:
+                reasons.add(result.reason)
+                break
+        assert hand.dropped
+        assert not hand.step((0, 0)).ok  # an ended episode stays ended
+    assert reasons == {"overload", "dropped"}
+
+
+def test_same_seed_same_trajectory_and_state_restore_is_exact():
+    rng = np.random.default_rng(5)
+    actions = rng.choice([-1.0, 0.0, 1.0], size=(60, 2))
+
+    def run(seed):
+        hand = PlanarHand("tri50", "blue", seed=seed)
+        hand.grasp()
+        return hand, np.array([hand.observe()] + [(hand.step(a), hand.observe())[1] for a in actions])
+
+    h1, a = run(3)
+    _, b = run(3)
+    np.testing.assert_array_equal(a, b)
+    _, c = run(4)
+    assert not np.allclose(a[0, :2], c[0, :2])  # the seed changes where the object is offered
+
+    snapshot = h1.get_state()
+    outs = []
+    for _ in range(2):
+        h1.set_state(snapshot)
+        outs.append(np.array([(h1.step(a), h1.observe())[1] for a in actions[:20]]))
+    np.testing.assert_array_equal(outs[0], outs[1])
+
+
+def test_presets_differ_like_two_prints_of_one_design():
+    blue, red = load_hand("blue"), load_hand("red")
+    for fb, fr in zip(blue.fingers, red.fingers):
+        for key in ("proximal_length", "distal_length"):
+            rel = abs(getattr(fr, key) / getattr(fb, key) - 1)
+            assert 0 < rel <= 0.03
+        assert fr.stiffness != fb.stiffness
+    hb, hr = PlanarHand("cyl35", "blue", seed=0), PlanarHand("cyl35", "red", seed=0)
+    assert hb.grasp() and hr.grasp()
+    assert not np.allclose(hb.observe(), hr.observe())
+
