@@ -40,7 +40,7 @@ class FingerParams:
 class HandParams:
     name: str = "blue"
     base_separation: float = 62.0  # mm between the proximal joint axes
-    palm_center: tuple[float, float] = (27.0, 25.0)  # hand-frame position of the palm centre (mm)
+    palm_center: tuple[float, float] = (30.0, 25.0)  # hand-frame position of the palm centre (mm)
     fingers: tuple[FingerParams, FingerParams] = (FingerParams(), FingerParams())  # (-x finger, +x finger)
     actuator_travel: float = 40.0  # mm of tendon pulled over the normalized actuator range [0, 1]
     unit_angle: float = 3.5e-4  # λ: normalized actuator move per unit action per step
@@ -49,7 +49,7 @@ class HandParams:
     load_scale: float = 0.025  # servo load units per mN of tendon force
     max_load: float = 280.0  # a move above this load is a failure
     grasp_load: float = 100.0  # the grasp routine closes each actuator until |load| reaches this
-    grasp_height: float = 75.0  # mm above the palm centre where the object is offered for a grasp
+    grasp_height: float = 81.0  # mm above the palm centre where the object is offered for a grasp
     object_density: float = 4.0e-5  # kg per mm² of profile area
     object_friction: float = 0.9
     gravity: tuple[float, float] = (0.0, 9810.0)  # mm/s² in the hand frame (+y: out of the hand)

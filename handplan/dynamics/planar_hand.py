@@ -41,6 +41,7 @@ _MARKER_FRACTION = (0.7, 0.25)
 _GRASP_RATE = 0.004  # normalized closing per control step during the grasp
 _GRASP_MAX_STEPS = 400
 _SETTLE_STEPS = 10
+_TALL_HALF_HEIGHT = 22.0  # mm: objects taller than twice this are offered lower
 
 
 @dataclass
@@ -165,10 +166,19 @@ class PlanarHand:
             s.friction = p.object_friction
             s.filter = pymunk.ShapeFilter(categories=_OBJECT)
         cx, cy = p.palm_center
-        body.position = (cx, cy + p.grasp_height)
+        body.position = (cx, cy + self._offer_height())
         self._object_shapes = shapes
         self._object_mass, self._object_moment = mass, moment
         return body
+
+    def _offer_height(self) -> float:
+        """Height above the palm centre where the grasp routine offers the object.
+
+        Tall objects are offered lower so that the fingertips close around their
+        middle, not their lower end (from which they would squeeze out).
+        """
+        half_height = 0.5 * float(np.ptp(self.object.outline[:, 1]))
+        return self.params.grasp_height - max(0.0, half_height - _TALL_HALF_HEIGHT)
 
     # --- tendon mechanics ---------------------------------------------------
 
@@ -268,7 +278,7 @@ class PlanarHand:
         jitter = self.rng.uniform(-1.5, 1.5, size=2) if self.rng is not None else np.zeros(2)
         cx, cy = p.palm_center
         self.body.body_type = pymunk.Body.KINEMATIC
-        self.body.position = (cx + jitter[0], cy + p.grasp_height + jitter[1])
+        self.body.position = (cx + jitter[0], cy + self._offer_height() + jitter[1])
         self.body.velocity = (0.0, 0.0)
         self.body.angle = 0.0
         self.body.angular_velocity = 0.0

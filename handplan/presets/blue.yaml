@@ -3,7 +3,7 @@
 # (driven by actuator 2), finger 1 the +x finger (actuator 1).
 name: blue
 base_separation: 62.0        # mm between the two proximal joint axes
-palm_center: [27.0, 25.0]    # hand-frame position (mm) of the point between the base joints
+palm_center: [30.0, 25.0]    # hand-frame position (mm) of the point between the base joints
 actuator_travel: 40.0        # mm of tendon pulled over the normalized actuator range [0, 1]
 unit_angle: 0.00035          # λ: normalized actuator move per unit action per 10 Hz step
 open_angle: 0.3              # normalized actuator angle of the open hand (tendons just taut)
@@ -11,7 +11,7 @@ actuator_limits: [0.02, 0.9] # normalized; leaving this range ends the episode, 
 load_scale: 0.025            # servo load units per mN of tendon force
 max_load: 280.0              # a move above this |load| is a failure
 grasp_load: 100.0            # grasp: close each actuator until |load| reaches this
-grasp_height: 75.0           # mm above the palm centre where the object is offered
+grasp_height: 81.0           # mm above the palm centre where the object is offered
 object_density: 0.00004      # kg per mm² of profile area (a ~30 mm thick PLA part)
 object_friction: 0.9
 gravity: [0.0, 9810.0]       # mm/s², hand frame; +y points out of the hand (hand facing down)

@@ -4,7 +4,7 @@
 # tendon path. Same units and fields as blue.yaml.
 name: red
 base_separation: 62.6
-palm_center: [27.0, 25.0]
+palm_center: [30.0, 25.0]
 actuator_travel: 41.5
 unit_angle: 0.00035
 open_angle: 0.3              # normalized actuator angle of the open hand (tendons just taut)
@@ -12,7 +12,7 @@ actuator_limits: [0.02, 0.9]
 load_scale: 0.026
 max_load: 280.0
 grasp_load: 100.0
-grasp_height: 75.0
+grasp_height: 81.0
 object_density: 0.00004
 object_friction: 0.9
 gravity: [0.0, 9810.0]

@@ -1,0 +1,73 @@
+"""Collect transitions autonomously on the simulated hand.
+
+Episodes grasp the object, act until it drops (or a step cap), regrasp and
+repeat. The dataset is written atomically to --out; an interrupted run keeps
+its finished chunks beside it and `--resume` continues it.
+
+examples:
+  handplan collect --object cyl35 --transitions 20000 --out data/cyl35.npz
+  handplan collect --object sqr30 --hand red --strategy shoot --workers 2 \\
+      --transitions 300000 --out data/sqr30_red.npz
+  handplan collect --object cyl35 --transitions 300000 --out data/cyl35.npz --resume
+  handplan collect --object my_peg.yaml --actions continuous --transitions 5000 --out data/peg.npz --json
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+NAME = "collect"
+HELP = "collect transitions on the simulated hand (naive or shooting exploration)"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--object", required=True, help="object name (cyl35, sqr30, ...) or a YAML profile file")
+    p.add_argument("--hand", default="blue", help="hand preset (blue, red) or a hand YAML file (default: blue)")
+    p.add_argument("--transitions", type=int, required=True, metavar="N", help="number of transitions to collect")
+    p.add_argument("--strategy", default="naive", choices=("naive", "shoot"), help="exploration strategy")
+    p.add_argument("--actions", default="discrete", choices=("discrete", "continuous"), help="action set")
+    p.add_argument("--workers", type=int, default=1, metavar="K", help="worker processes (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="run seed: same seed, same data (default 0)")
+    p.add_argument("--max-episode-steps", type=int, default=1500, metavar="N", help="step cap per episode")
+    p.add_argument("--out", required=True, help="output dataset (.npz)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run writing to --out")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from handplan.data.collection import CollectionConfig, collect
+    from handplan.dynamics.hand_params import load_hand
+    from handplan.errors import InputError
+    from handplan.objects import get_object
+    from handplan.progress import progress_bar
+
+    if not args.out.endswith(".npz"):
+        raise InputError("--out", None, f"expected a .npz path, got {args.out!r}")
+    obj = get_object(args.object)  # fail fast on a bad object or hand, before any worker starts
+    load_hand(args.hand)
+    hand_spec = args.hand if args.hand in ("blue", "red") else str(Path(args.hand).resolve())
+    object_spec = obj.name if Path(args.object).suffix == "" else str(Path(args.object).resolve())
+    config = CollectionConfig(
+        object=object_spec, hand=hand_spec, transitions=args.transitions, strategy=args.strategy,
+        actions=args.actions, seed=args.seed, max_episode_steps=args.max_episode_steps,
+    )
+    config.validate()
+    t0 = time.perf_counter()
+    with progress_bar(total=args.transitions, unit="tr", desc=f"collect {obj.name}") as bar:
+        dataset = collect(config, args.out, workers=args.workers, resume=args.resume, progress=bar.update_to)
+    seconds = time.perf_counter() - t0
+    summary = dataset.summary()
+    summary.update(out=args.out, seconds=round(seconds, 2),
+                   transitions_per_second=round(summary["transitions"] / max(seconds, 1e-9), 1))
+    if args.json:
+        json.dump(summary, sys.stdout, default=float)
+        print()
+    else:
+        print(f"wrote {args.out}: {summary['transitions']} transitions, {summary['episodes']} episodes, "
+              f"failure rate {summary['failure_rate']:.4f}, {summary['transitions_per_second']:.0f} transitions/s "
+              f"({summary['transitions_per_second'] / 10:.0f}x real time)")
+    return 0

@@ -1,0 +1,269 @@
+"""Autonomous data collection on the simulated hand.
+
+Each episode grasps the object, acts until the object drops or a step cap,
+and the hand regrasps for the next one. Exploration strategies:
+
+- `naive`: a random action held for a random number of steps, repeated;
+- `shoot`: with probability 0.5 an episode first pushes far to one side
+  (a lateral action held for 100-500 steps), then continues as `naive`,
+  which reaches the edges of the workspace that random walks rarely visit.
+
+Episode i is generated from its own seed (the run seed and i), so a run is
+the same whatever the number of worker processes. Finished episodes are
+written in chunks (`OUT.partial/chunk_NNNNN.npz`, each atomic); an
+interrupted run loses at most the episodes not yet in a chunk, and
+`resume=True` continues from the chunks on disk. The final dataset is
+written atomically to `OUT` and the chunks removed.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from handplan.data.dataset import Dataset
+from handplan.data.transitions import Episode
+from handplan.errors import InputError
+from handplan.layout import ACTION_LIMIT, CONTROL_PERIOD, DISCRETE_ACTIONS
+
+STRATEGIES = ("naive", "shoot")
+ACTION_MODES = ("discrete", "continuous")
+_LATERAL = np.array([(-1.0, 1.0), (1.0, -1.0)])
+
+
+@dataclass(frozen=True)
+class CollectionConfig:
+    object: str = "cyl35"
+    hand: str | dict = "blue"  # preset name, YAML path, or parameters
+    transitions: int = 10_000
+    strategy: str = "naive"
+    actions: str = "discrete"
+    seed: int = 0
+    max_episode_steps: int = 1500
+    hold_steps: tuple[int, int] = (1, 30)  # naive: an action is held for this many steps (inclusive)
+    shoot_steps: tuple[int, int] = (100, 500)
+    shoot_probability: float = 0.5
+
+    def validate(self) -> None:
+        if self.strategy not in STRATEGIES:
+            raise InputError("--strategy", None, f"expected one of {', '.join(STRATEGIES)}, got {self.strategy!r}")
+        if self.actions not in ACTION_MODES:
+            raise InputError("--actions", None, f"expected one of {', '.join(ACTION_MODES)}, got {self.actions!r}")
+        if self.transitions <= 0:
+            raise InputError("--transitions", None, f"expected a positive count, got {self.transitions}")
+        if self.max_episode_steps <= 0:
+            raise InputError("max_episode_steps", None, "expected a positive count")
+
+    def metadata(self, hand_params: dict) -> dict:
+        meta = asdict(self)
+        meta["hand_spec"] = meta.pop("hand")
+        meta.update(object=self.object, hand=hand_params, action_mode=self.actions, strategy=self.strategy)
+        return meta
+
+
+class ActionPolicy:
+    """The exploration policy of one episode: yields an action per step."""
+
+    def __init__(self, config: CollectionConfig, rng: np.random.Generator):
+        self.cfg, self.rng = config, rng
+        self._queue: list[np.ndarray] = []
+        if config.strategy == "shoot" and rng.random() < config.shoot_probability:
+            side = _LATERAL[rng.integers(2)]
+            self._queue = [side] * int(rng.integers(config.shoot_steps[0], config.shoot_steps[1] + 1))
+        self._queue.reverse()  # pop() from the end
+
+    def _random_action(self) -> np.ndarray:
+        if self.cfg.actions == "discrete":
+            return DISCRETE_ACTIONS[self.rng.integers(len(DISCRETE_ACTIONS))]
+        return self.rng.uniform(-ACTION_LIMIT, ACTION_LIMIT, size=2)
+
+    def __call__(self) -> np.ndarray:
+        if not self._queue:
+            action = self._random_action()
+            hold = int(self.rng.integers(self.cfg.hold_steps[0], self.cfg.hold_steps[1] + 1))
+            self._queue = [action] * hold
+        return self._queue.pop()
+
+
+def episode_seed(seed: int, index: int) -> np.random.SeedSequence:
+    return np.random.SeedSequence([int(seed), int(index)])
+
+
+def run_episode(config: CollectionConfig, index: int) -> Episode | None:
+    """Collect episode `index` of a run: grasp, act until drop or the step cap.
+
+    Returns None when the grasp itself fails (nothing to record).
+    """
+    from handplan.hardware.sim_hand import SimHand
+
+    hand_seed, policy_seed = episode_seed(config.seed, index).spawn(2)
+    hand = SimHand(config.object, config.hand, seed=np.random.default_rng(hand_seed).integers(2**31))
+    policy = ActionPolicy(config, np.random.default_rng(policy_seed))
+    if not hand.grasp():
+        return None
+    states, actions, nexts = [], [], []
+    state = hand.observe()
+    for _ in range(config.max_episode_steps):
+        action = policy()
+        ok = hand.apply(action)
+        nxt = hand.observe()
+        states.append(state)
+        actions.append(action)
+        nexts.append(nxt)
+        state = nxt
+        if not ok:
+            break
+    n = len(states)
+    return Episode(
+        states=np.array(states), actions=np.array(actions, dtype=float), next_states=np.array(nexts),
+        time_stamps=np.arange(n) * CONTROL_PERIOD, episode_number=index, failed=hand.dropped(),
+    )
+
+
+def _episode_worker(job):
+    config, index = job
+    return index, run_episode(config, index)
+
+
+class _Chunks:
+    """The chunk folder beside the output: what an interrupted run keeps."""
+
+    def __init__(self, out: Path, metadata: dict, chunk_transitions: int):
+        self.dir = out.with_name(out.name + ".partial")
+        self.metadata = metadata
+        self.chunk_transitions = chunk_transitions
+        self.pending: list[Episode] = []
+
+    def _key(self) -> dict:
+        return {k: self.metadata[k] for k in ("object", "hand", "strategy", "action_mode", "seed",
+                                              "max_episode_steps", "hold_steps", "shoot_steps")}
+
+    def existing(self, resume: bool) -> tuple[list[Episode], int]:
+        """Episodes already on disk and the next episode index to run."""
+        if not self.dir.exists():
+            return [], 0
+        if not resume:
+            raise InputError(self.dir, None, "an interrupted collection is here: pass --resume to continue it, "
+                                             "or delete the folder to start over")
+        key_file = self.dir / "run.json"
+        if not key_file.exists() or json.loads(key_file.read_text()) != json.loads(json.dumps(self._key())):
+            raise InputError(self.dir, "run.json", "the interrupted run used other settings (object, hand, "
+                                                   "strategy, actions or seed); resume it with the same ones")
+        episodes, next_index = [], 0
+        for chunk in sorted(self.dir.glob("chunk_*.npz")):
+            data = Dataset.load(chunk)
+            episodes.extend(data.episodes())
+            next_index = max(next_index, int(data.metadata.get("next_index", 0)))
+        return episodes, next_index
+
+    def start(self) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        (self.dir / "run.json").write_text(json.dumps(self._key()))
+
+    def add(self, episode: Episode, next_index: int, force: bool = False) -> None:
+        self.pending.append(episode)
+        if force or sum(len(e) for e in self.pending) >= self.chunk_transitions:
+            self.flush(next_index)
+
+    def flush(self, next_index: int) -> None:
+        if not self.pending:
+            return
+        number = len(list(self.dir.glob("chunk_*.npz")))
+        meta = dict(self.metadata, next_index=next_index)
+        Dataset.from_episodes(self.pending, meta).save(self.dir / f"chunk_{number:05d}.npz")
+        self.pending = []
+
+    def remove(self) -> None:
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+def _episode_stream(config: CollectionConfig, start: int, workers: int) -> Iterator[tuple[int, Episode | None]]:
+    """Episodes start, start+1, ... in index order, from a process pool when workers > 1."""
+    if workers <= 1:
+        index = start
+        while True:
+            yield index, run_episode(config, index)
+            index += 1
+    ctx = mp.get_context("spawn")  # no state inherited from the parent: same episodes as one worker
+    with ctx.Pool(workers) as pool:
+        index = start
+        batch = 4 * workers
+        while True:
+            jobs = [(config, i) for i in range(index, index + batch)]
+            yield from pool.imap(_episode_worker, jobs)
+            index += batch
+
+
+def collect(config: CollectionConfig, out: str | Path, workers: int = 1, resume: bool = False,
+            chunk_transitions: int = 20_000, progress: Callable[[int, int], None] | None = None) -> Dataset:
+    """Run a collection and write the dataset to `out` (atomically). Returns it.
+
+    `progress(done, total)` is called after every episode.
+    """
+    from handplan.dynamics.hand_params import load_hand
+
+    config.validate()
+    if workers < 1:
+        raise InputError("--workers", None, f"expected a positive count, got {workers}")
+    out = Path(out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(out, None, f"cannot create folder {out.parent}: {exc.strerror}") from None
+    hand = load_hand(config.hand)
+    metadata = config.metadata(hand.to_dict())
+    chunks = _Chunks(out, json.loads(json.dumps(metadata)), chunk_transitions)
+    episodes, next_index = chunks.existing(resume)
+    chunks.start()
+    done = sum(len(e) for e in episodes)
+    if progress:
+        progress(min(done, config.transitions), config.transitions)
+    stream = _episode_stream(config, next_index, workers)
+    index = next_index - 1
+    try:
+        while done < config.transitions:
+            index, episode = next(stream)
+            if episode is None or len(episode) == 0:
+                continue
+            remaining = config.transitions - done
+            if len(episode) > remaining:  # the run ends inside this episode: keep its first part
+                episode = _truncate(episode, remaining)
+            episodes.append(episode)
+            done += len(episode)
+            chunks.add(episode, index + 1)
+            if progress:
+                progress(done, config.transitions)
+    except KeyboardInterrupt:
+        chunks.flush(index + 1)  # finished episodes are kept for --resume
+        raise
+    finally:
+        stream.close()
+    chunks.flush(next_index=episodes[-1].episode_number + 1 if episodes else 0)
+    dataset = Dataset.from_episodes(episodes, metadata)
+    dataset.save(out)
+    chunks.remove()
+    return dataset
+
+
+def _truncate(episode: Episode, n: int) -> Episode:
+    return Episode(
+        states=episode.states[:n], actions=episode.actions[:n], next_states=episode.next_states[:n],
+        time_stamps=episode.time_stamps[:n], episode_number=episode.episode_number, failed=False,
+    )
+
+
+def collection_rate(config: CollectionConfig, seconds: float = 5.0) -> float:
+    """Simulated transitions per second on this process (a quick benchmark)."""
+    t0, n, index = time.perf_counter(), 0, 0
+    while time.perf_counter() - t0 < seconds:
+        ep = run_episode(config, index)
+        n += 0 if ep is None else len(ep)
+        index += 1
+    return n / (time.perf_counter() - t0)
