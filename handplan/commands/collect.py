@@ -33,6 +33,9 @@ def add_arguments(p) -> None:
     p.add_argument("--max-episode-steps", type=int, default=1500, metavar="N", help="step cap per episode")
     p.add_argument("--out", required=True, help="output dataset (.npz)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run writing to --out")
+    p.add_argument("--chunk", type=int, default=20_000, metavar="N",
+                   help="transitions per chunk written while collecting (default 20000); "
+                        "an interrupted run loses at most one chunk")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 
@@ -58,7 +61,8 @@ def run(args) -> int:
     config.validate()
     t0 = time.perf_counter()
     with progress_bar(total=args.transitions, unit="tr", desc=f"collect {obj.name}") as bar:
-        dataset = collect(config, args.out, workers=args.workers, resume=args.resume, progress=bar.update_to)
+        dataset = collect(config, args.out, workers=args.workers, resume=args.resume,
+                          chunk_transitions=args.chunk, progress=bar.update_to)
     seconds = time.perf_counter() - t0
     summary = dataset.summary()
     summary.update(out=args.out, seconds=round(seconds, 2),

@@ -212,6 +212,8 @@ def collect(config: CollectionConfig, out: str | Path, workers: int = 1, resume:
     config.validate()
     if workers < 1:
         raise InputError("--workers", None, f"expected a positive count, got {workers}")
+    if chunk_transitions < 1:
+        raise InputError("--chunk", None, f"expected a positive count, got {chunk_transitions}")
     out = Path(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,72 @@
+"""The `handplan` command: one subcommand per module in `handplan.commands`.
+
+Every subcommand module defines `NAME`, `HELP`, a module docstring with shell
+examples (shown by `--help`), `add_arguments(parser)` and `run(args) -> int`.
+`HandplanError`s become one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from handplan.errors import HandplanError
+
+#: subcommand modules, in the order `--help` lists them
+COMMANDS = ("collect", "data")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but usage errors are one line and exit 2 (as argparse does)."""
+
+    def error(self, message):  # noqa: D401 - argparse API
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="handplan",
+        description="Planning and control for underactuated adaptive hands (Yale OpenHand Model T42).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Run `handplan COMMAND --help` for a command's options and examples.",
+    )
+    parser.add_argument("--version", action="version", version=_version())
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name in COMMANDS:
+        module = importlib.import_module(f"handplan.commands.{name}")
+        p = sub.add_parser(
+            module.NAME,
+            help=module.HELP,
+            description=module.__doc__,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def _version() -> str:
+    from handplan import __version__
+
+    return f"handplan {__version__}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except HandplanError as exc:
+        print(f"handplan {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"handplan {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

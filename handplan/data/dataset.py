@@ -1,0 +1,391 @@
+"""handplan's own dataset: transitions in one `.npz` file, no pickled objects.
+
+Arrays (N transitions, rows grouped by episode in contiguous blocks):
+
+    states       (N, 13) float64   RUM layout (`handplan.layout`)
+    actions      (N, 2)  float64
+    next_states  (N, 13) float64
+    failed       (N,)    bool      True on the transition where the object dropped
+                                   (always the last of its episode)
+    episode      (N,)    int64     episode id of each row
+    metadata     ()      unicode   JSON: object, hand (dict), action_mode
+                                   ("discrete" | "continuous"), strategy, seed,
+                                   version (format version), created, extras
+
+Files are read with `allow_pickle=False` and written atomically.
+`load_any` also reads RUM raw-episode and validation-path files.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Sequence
+
+import numpy as np
+
+from handplan.data import rum
+from handplan.data.transitions import Episode, episode_to_transitions, new_episode_mask
+from handplan.errors import InputError
+from handplan.layout import ACTION_DIM, CONTROL_PERIOD, DISCRETE_ACTIONS, STATE_DIM
+
+__all__ = ["Dataset", "load_any", "FORMAT_VERSION", "ACTION_MODES", "ARRAYS"]
+
+#: version of the .npz layout this module writes and the newest it reads
+FORMAT_VERSION = 1
+ACTION_MODES = ("discrete", "continuous")
+ARRAYS = ("states", "actions", "next_states", "failed", "episode")
+_METADATA_DEFAULTS = {
+    "object": None, "hand": {}, "action_mode": None, "strategy": None,
+    "seed": None, "version": FORMAT_VERSION, "created": None,
+}
+
+
+def _shape_text(shape) -> str:
+    return "(" + ", ".join(str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+
+
+def _checked_arrays(source: str, arrays: dict[str, Any]) -> dict[str, np.ndarray]:
+    """Coerce and check the five arrays; InputError(source, name, ...) on the
+    first problem. Returns them with canonical dtypes."""
+    out: dict[str, np.ndarray] = {}
+    states = np.asarray(arrays["states"])
+    if states.ndim != 2 or states.shape[1] != STATE_DIM:
+        raise InputError(source, "states", f"expected shape (N, {STATE_DIM}), got {_shape_text(states.shape)}")
+    n = len(states)
+    want = {
+        "states": ((n, STATE_DIM), "f"), "actions": ((n, ACTION_DIM), "f"),
+        "next_states": ((n, STATE_DIM), "f"), "failed": ((n,), "b"), "episode": ((n,), "i"),
+    }
+    for name, (shape, kind) in want.items():
+        arr = np.asarray(arrays[name])
+        if arr.shape != shape:
+            rows = " (one row per transition)" if name != "states" else ""
+            raise InputError(source, name, f"expected shape {_shape_text(shape)}{rows}, got {_shape_text(arr.shape)}")
+        out[name] = _coerce(arr, kind, source, name)
+    _check_episode_blocks(source, out["episode"], out["failed"])
+    return out
+
+
+def _coerce(arr: np.ndarray, kind: str, source: str, name: str) -> np.ndarray:
+    k = arr.dtype.kind
+    if kind == "f" and k in "fiu":
+        return arr.astype(np.float64, copy=False)
+    if kind == "b":
+        if k == "b":
+            return arr
+        # integer 0/1 flags are as good as booleans
+        if k in "iu" and np.isin(arr, (0, 1)).all():
+            return arr.astype(bool)
+        raise InputError(source, name, f"expected booleans, got dtype {arr.dtype}")
+    if kind == "i" and k in "iu":
+        return arr.astype(np.int64, copy=False)
+    expected = {"f": "numbers", "i": "integers"}[kind]
+    raise InputError(source, name, f"expected {expected}, got dtype {arr.dtype}")
+
+
+def _run_starts(episode: np.ndarray) -> np.ndarray:
+    """Indices of the first row of each episode block."""
+    return np.flatnonzero(new_episode_mask(episode))
+
+
+def _check_episode_blocks(source: str, episode: np.ndarray, failed: np.ndarray) -> None:
+    new = new_episode_mask(episode)
+    if new.sum() != len(np.unique(episode)):
+        raise InputError(source, "episode", "each episode id must label one contiguous block of rows")
+    last = np.r_[new[1:], True] if len(episode) else new
+    stray = np.flatnonzero(failed & ~last)
+    if len(stray):
+        raise InputError(source, "failed",
+                         f"row {stray[0]} is marked failed but is not the last of episode {episode[stray[0]]}; "
+                         "a drop ends its episode")
+
+
+def _normalised_metadata(source: str, metadata: dict | None) -> dict:
+    meta = dict(_METADATA_DEFAULTS)
+    meta["hand"] = {}
+    meta.update(metadata or {})
+    if meta["action_mode"] not in (None, *ACTION_MODES):
+        raise InputError(source, "metadata.action_mode",
+                         f"expected one of {', '.join(ACTION_MODES)}, got {meta['action_mode']!r}")
+    if not isinstance(meta["hand"], dict):
+        raise InputError(source, "metadata.hand", f"expected a dict of hand parameters, got {type(meta['hand']).__name__}")
+    return meta
+
+
+def _json_default(value):
+    # numpy scalars and arrays sneak into metadata (seeds, hand parameters)
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
+@dataclass
+class Dataset:
+    """N transitions grouped into episodes (see the module docstring for
+    shapes). Construct from arrays, `from_episodes`, `load` or `load_any`."""
+
+    states: np.ndarray
+    actions: np.ndarray
+    next_states: np.ndarray
+    failed: np.ndarray
+    episode: np.ndarray
+    metadata: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        checked = _checked_arrays("dataset", {name: getattr(self, name) for name in ARRAYS})
+        for name, arr in checked.items():
+            setattr(self, name, arr)
+        self.metadata = _normalised_metadata("dataset", self.metadata)
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+    @property
+    def n_episodes(self) -> int:
+        return len(_run_starts(self.episode))
+
+    # ------------------------------------------------------------------ building
+
+    @classmethod
+    def from_episodes(cls, episodes: Iterable[Episode], metadata: dict | None = None) -> "Dataset":
+        """Flatten episodes (columns past the 13 RUM ones are dropped). Episode
+        numbers are kept when unique, else renumbered 0, 1, ..."""
+        episodes = list(episodes)
+        numbers = [ep.episode_number for ep in episodes]
+        arrays = episode_to_transitions(episodes, columns=STATE_DIM)
+        if len(set(numbers)) != len(numbers):
+            arrays["episode"] = np.repeat(np.arange(len(episodes), dtype=np.int64), [len(ep) for ep in episodes])
+        return cls(metadata=dict(metadata or {}), **arrays)
+
+    @classmethod
+    def concatenate(cls, datasets: Sequence["Dataset"]) -> "Dataset":
+        """One dataset of all rows, in order. Episode ids are renumbered
+        0, 1, ... so they stay unique; metadata fields the parts disagree on
+        become None, and `parts` lists each part's object/strategy/size."""
+        datasets = list(datasets)
+        if not datasets:
+            raise InputError("concatenate", None, "expected at least one dataset")
+        episode_ids, offset = [], 0
+        for ds in datasets:
+            # the k-th episode block of this part becomes episode offset + k
+            episode_ids.append(np.cumsum(new_episode_mask(ds.episode), dtype=np.int64) - 1 + offset)
+            offset += ds.n_episodes
+        meta = dict(datasets[0].metadata)
+        for key in ("object", "hand", "action_mode", "strategy", "seed"):
+            if any(ds.metadata.get(key) != meta.get(key) for ds in datasets[1:]):
+                meta[key] = {} if key == "hand" else None
+        meta["created"] = None
+        meta["parts"] = [
+            {k: ds.metadata.get(k) for k in ("object", "strategy", "action_mode", "seed")} | {"transitions": len(ds)}
+            for ds in datasets
+        ]
+        return cls(
+            states=np.concatenate([ds.states for ds in datasets]),
+            actions=np.concatenate([ds.actions for ds in datasets]),
+            next_states=np.concatenate([ds.next_states for ds in datasets]),
+            failed=np.concatenate([ds.failed for ds in datasets]),
+            episode=np.concatenate(episode_ids),
+            metadata=meta,
+        )
+
+    def subset(self, rows) -> "Dataset":
+        """The rows picked by a boolean mask (N,) or increasing indices; same metadata."""
+        rows = np.asarray(rows)
+        return Dataset(
+            states=self.states[rows], actions=self.actions[rows], next_states=self.next_states[rows],
+            failed=self.failed[rows], episode=self.episode[rows], metadata=dict(self.metadata),
+        )
+
+    def episodes(self) -> Iterator[Episode]:
+        """The episodes, in file order; time stamps are synthesised at 10 Hz
+        (the dataset does not store them)."""
+        starts = _run_starts(self.episode)
+        ends = np.r_[starts[1:], len(self)]
+        for a, b in zip(starts, ends):
+            yield Episode(
+                states=self.states[a:b], actions=self.actions[a:b], next_states=self.next_states[a:b],
+                time_stamps=np.arange(b - a) * CONTROL_PERIOD,
+                episode_number=int(self.episode[a]), failed=bool(self.failed[b - 1]),
+            )
+
+    # ------------------------------------------------------------------ files
+
+    def save(self, path) -> None:
+        """Write the .npz atomically (nothing is left at `path` if writing fails).
+        Fills `version` and, when unset, `created`."""
+        meta = dict(self.metadata)
+        meta["version"] = FORMAT_VERSION
+        if not meta.get("created"):
+            meta["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        try:
+            text = json.dumps(meta, default=_json_default, sort_keys=True)
+        except (TypeError, ValueError) as exc:
+            raise InputError(path, "metadata", f"cannot be stored as JSON ({exc})") from None
+        arrays = {name: getattr(self, name) for name in ARRAYS}
+        rum.atomic_write(path, lambda f: np.savez(f, metadata=np.array(text), **arrays))
+        self.metadata = meta
+
+    @classmethod
+    def load(cls, path) -> "Dataset":
+        """Read and check a handplan .npz; InputError naming the file and the
+        array on any problem."""
+        path = Path(path)
+        source = str(path)
+        if not path.exists():
+            raise InputError(source, None, "no such file")
+        if path.is_dir():
+            raise InputError(source, None, "is a directory, expected a file")
+        try:
+            npz = np.load(path, allow_pickle=False)
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+            raise InputError(source, None, f"not a handplan dataset (not a readable .npz: {exc})") from None
+        if not isinstance(npz, np.lib.npyio.NpzFile):
+            raise InputError(source, None, "not a handplan dataset (a single .npy array, expected an .npz archive)")
+        with npz:
+            files = set(npz.files)
+            if "metadata" not in files:
+                found = ", ".join(sorted(files)) or "none"
+                raise InputError(source, None, f"not a handplan dataset (no 'metadata' array; arrays found: {found})")
+            meta = _read_metadata(source, _read_member(npz, source, "metadata"))
+            missing = [name for name in ARRAYS if name not in files]
+            if missing:
+                raise InputError(source, missing[0], "missing array")
+            arrays = {name: _read_member(npz, source, name) for name in ARRAYS}
+        checked = _checked_arrays(source, arrays)
+        return cls(metadata=_normalised_metadata(source, meta), **checked)
+
+    # ------------------------------------------------------------------ summary
+
+    def summary(self) -> dict[str, Any]:
+        """Headline numbers: sizes, failures (`failure_rate` = failed
+        transitions / transitions), object workspace (mm) and load ranges
+        over states and next states (NaN ignored; None when there is no data)."""
+        n, n_ep, n_fail = len(self), self.n_episodes, int(self.failed.sum())
+        both = np.concatenate([self.states, self.next_states])
+        hand = self.metadata.get("hand") or {}
+        out: dict[str, Any] = {
+            "object": self.metadata.get("object"),
+            "hand": hand.get("name") if isinstance(hand, dict) else None,
+            "action_mode": self.metadata.get("action_mode"),
+            "strategy": self.metadata.get("strategy"),
+            "transitions": n,
+            "episodes": n_ep,
+            "failures": n_fail,
+            "failure_rate": n_fail / n if n else None,
+            "mean_episode_length": n / n_ep if n_ep else None,
+        }
+        for name, col in (("x", 0), ("y", 1), ("load1", 11), ("load2", 12)):
+            values = both[:, col]
+            values = values[~np.isnan(values)]
+            out[f"{name}_min"] = float(values.min()) if len(values) else None
+            out[f"{name}_max"] = float(values.max()) if len(values) else None
+        out["nan_rows"] = int(np.isnan(self.states).any(axis=1).sum())
+        return out
+
+
+def _read_member(npz, source: str, name: str) -> np.ndarray:
+    try:
+        return npz[name]
+    except ValueError as exc:
+        if "pickle" in str(exc):
+            raise InputError(source, name, "holds pickled objects; handplan datasets hold plain arrays only") from None
+        raise InputError(source, name, f"cannot be read ({exc})") from None
+    except (OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise InputError(source, name, f"cannot be read ({exc})") from None
+
+
+def _read_metadata(source: str, arr: np.ndarray) -> dict:
+    if arr.ndim != 0 or arr.dtype.kind != "U":
+        raise InputError(source, "metadata",
+                         f"expected a JSON string (0-d unicode array), got dtype {arr.dtype} shape {arr.shape}")
+    try:
+        meta = json.loads(str(arr))
+    except json.JSONDecodeError as exc:
+        raise InputError(source, "metadata", f"not valid JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise InputError(source, "metadata", f"expected a JSON object, got {type(meta).__name__}")
+    version = meta.get("version")
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+        raise InputError(source, "metadata.version", f"expected a format version (integer >= 1), got {version!r}")
+    if version > FORMAT_VERSION:
+        raise InputError(source, "metadata.version",
+                         f"format version {version} is newer than this handplan reads ({FORMAT_VERSION}); upgrade handplan")
+    return meta
+
+
+# ---------------------------------------------------------------------- any file
+
+_ZIP_MAGIC = b"PK\x03\x04"
+_EMPTY_ZIP_MAGIC = b"PK\x05\x06"
+_NPY_MAGIC = b"\x93NUMPY"
+
+
+def load_any(path) -> Dataset:
+    """A Dataset from a handplan .npz, a RUM raw-episodes file or a RUM
+    validation-paths file, told apart by content.
+
+    Validation path i becomes episode i: transitions (state_paths[i][k],
+    action_seqs[i][k]) -> state_paths[i][k+1]; an unsuccessful path's last
+    transition is marked failed. RUM states are cut to the 13 layout columns.
+    """
+    path = Path(path)
+    source = str(path)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+    except FileNotFoundError:
+        raise InputError(source, None, "no such file") from None
+    except IsADirectoryError:
+        raise InputError(source, None, "is a directory, expected a file") from None
+    except OSError as exc:
+        raise InputError(source, None, f"cannot read ({exc.strerror or exc})") from None
+    if head.startswith((_ZIP_MAGIC, _EMPTY_ZIP_MAGIC)):
+        return Dataset.load(path)
+    if head.startswith(_NPY_MAGIC):
+        raise InputError(source, None, "not a handplan dataset (a single .npy array, expected an .npz archive)")
+    if path.suffix == ".npz":
+        raise InputError(source, None, "not a handplan dataset (not a zip/.npz archive)")
+
+    obj = rum.load_pickle(path)
+    kind = rum.rum_kind(obj)
+    name = rum.parse_rum_name(path)
+    if kind == "testpaths":
+        paths = rum.parse_validation_paths(obj, source)
+        obj_name, hand = paths.object, paths.hand
+        episodes = paths.to_episodes()
+    elif kind == "raw":
+        episodes = rum.parse_raw_episodes(obj, source)
+        obj_name, hand = (name.object, name.hand) if name else (None, None)
+    elif kind == "classifier":
+        raise InputError(source, None, "is a RUM failure-classifier file (train/test feature arrays), not transitions")
+    else:
+        raise InputError(source, None, "unrecognised content: expected a handplan .npz, RUM raw episodes "
+                                       "(list of dicts) or RUM validation paths ([actions, states, name, success])")
+    action_mode = name.action_mode if name else _guess_action_mode(episodes)
+    metadata = {
+        "object": obj_name,
+        "hand": {"name": hand} if hand else {},
+        "action_mode": action_mode,
+        "strategy": "rum",
+        "source": path.name,
+        "rum_kind": kind,
+    }
+    return Dataset.from_episodes(episodes, metadata)
+
+
+def _guess_action_mode(episodes: Sequence[Episode]) -> str | None:
+    actions = np.concatenate([ep.actions for ep in episodes]) if episodes else np.zeros((0, 2))
+    if not len(actions):
+        return None
+    # every action one of the eight discrete ones (or zero, "hold") -> discrete
+    known = np.vstack([DISCRETE_ACTIONS, [0.0, 0.0]])
+    close = np.isclose(actions[:, None, :], known[None, :, :]).all(axis=2).any(axis=1)
+    return "discrete" if close.all() else "continuous"

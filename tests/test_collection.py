@@ -1,0 +1,134 @@
+"""Autonomous collection: valid datasets, determinism, strategies, interrupted runs."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from handplan.cli import main
+from handplan.data.collection import CollectionConfig, collect, run_episode
+from handplan.data.dataset import Dataset
+from handplan.layout import DISCRETE_ACTIONS
+
+
+def small(**kw):
+    base = dict(object="cyl35", transitions=600, seed=7, max_episode_steps=150)
+    base.update(kw)
+    return CollectionConfig(**base)
+
+
+def test_collection_writes_a_valid_dataset(tmp_path):
+    out = tmp_path / "d" / "cyl35.npz"
+    data = collect(small(), out)
+    loaded = Dataset.load(out)
+    assert len(loaded.states) == 600 and loaded.states.shape == (600, 13)
+    np.testing.assert_array_equal(loaded.next_states, data.next_states)
+    assert loaded.metadata["object"] == "cyl35" and loaded.metadata["strategy"] == "naive"
+    assert loaded.metadata["hand"]["name"] == "blue"
+    # consecutive rows of an episode chain: next state of k is the state of k+1
+    same = loaded.episode[1:] == loaded.episode[:-1]
+    np.testing.assert_allclose(loaded.next_states[:-1][same], loaded.states[1:][same])
+    assert set(map(tuple, loaded.actions)) <= set(map(tuple, DISCRETE_ACTIONS))
+    assert not (out.parent / "cyl35.npz.partial").exists()
+
+
+def test_same_seed_same_data_whatever_the_workers(tmp_path):
+    a = collect(small(), tmp_path / "a.npz")
+    b = collect(small(), tmp_path / "b.npz", workers=2)
+    c = collect(small(seed=8), tmp_path / "c.npz")
+    np.testing.assert_array_equal(a.states, b.states)
+    np.testing.assert_array_equal(a.actions, b.actions)
+    assert not np.array_equal(a.actions[:50], c.actions[:50])
+
+
+def test_continuous_actions_and_shooting():
+    cont = run_episode(small(actions="continuous"), 0)
+    assert np.all(np.abs(cont.actions) <= 1.5) and len(np.unique(cont.actions, axis=0)) > 5
+    config = small(strategy="shoot", max_episode_steps=600)
+    pushes = 0
+    for index in range(6):
+        ep = run_episode(config, index)
+        first = ep.actions[0]
+        held = np.argmax(np.any(ep.actions != first, axis=1)) or len(ep)
+        if tuple(first) in {(-1.0, 1.0), (1.0, -1.0)} and held >= min(100, len(ep)):
+            pushes += 1
+            assert abs(ep.next_states[min(held, len(ep)) - 1, 0] - ep.states[0, 0]) > 5  # it went far
+    assert 1 <= pushes <= 5  # about half the episodes start with a push
+
+
+def test_episodes_end_on_failure_and_are_labelled(tmp_path):
+    data = collect(small(transitions=3000, max_episode_steps=1500), tmp_path / "f.npz")
+    assert data.failed.sum() >= 1
+    for e in np.unique(data.episode):
+        rows = np.flatnonzero(data.episode == e)
+        assert not data.failed[rows[:-1]].any()  # only the last transition of an episode fails
+
+
+def _cli(args):
+    return subprocess.run([sys.executable, "-m", "handplan.cli", *args], capture_output=True, text=True)
+
+
+def test_resume_after_a_killed_run_gives_the_uninterrupted_data(tmp_path):
+    args = ["collect", "--object", "cyl35", "--transitions", "4000", "--seed", "3",
+            "--max-episode-steps", "200", "--chunk", "400"]
+    whole = tmp_path / "whole.npz"
+    assert main(args + ["--out", str(whole)]) == 0
+
+    out = tmp_path / "cut.npz"
+    proc = subprocess.Popen([sys.executable, "-m", "handplan.cli", *args, "--out", str(out)])
+    partial = tmp_path / "cut.npz.partial"
+    deadline = time.time() + 60
+    while time.time() < deadline and len(list(partial.glob("chunk_*.npz"))) < 2:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not out.exists()
+    assert len(list(partial.glob("chunk_*.npz"))) >= 2
+
+    refused = _cli(args + ["--out", str(out)])
+    assert refused.returncode == 2 and "--resume" in refused.stderr
+    assert main(args + ["--out", str(out), "--resume"]) == 0
+    a, b = Dataset.load(whole), Dataset.load(out)
+    np.testing.assert_array_equal(a.states, b.states)
+    np.testing.assert_array_equal(a.episode, b.episode)
+    assert not partial.exists()
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--object", "cyl99"], "unknown object 'cyl99'"),
+        (["--transitions", "-5"], "--transitions"),
+        (["--hand", "green"], "unknown hand 'green'"),
+        (["--workers", "0"], "--workers"),
+    ],
+)
+def test_bad_collect_input_exits_2_with_one_line(tmp_path, capsys, args, needle):
+    base = {"--object": "cyl35", "--transitions": "100", "--out": str(tmp_path / "x.npz")}
+    for flag, value in zip(args[::2], args[1::2]):
+        base[flag] = value
+    argv = ["collect"] + [t for kv in base.items() for t in kv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "x.npz").exists()
+
+
+def test_malformed_hand_file_exits_2(tmp_path, capsys):
+    hand = tmp_path / "hand.yaml"
+    hand.write_text("finger: {stiffness: soft}\n")
+    assert main(["collect", "--object", "cyl35", "--hand", str(hand), "--transitions", "10",
+                 "--out", str(tmp_path / "x.npz")]) == 2
+    err = capsys.readouterr().err
+    assert str(hand) in err and "finger.stiffness" in err
+
+
+def test_collect_json_summary(tmp_path, capsys):
+    assert main(["collect", "--object", "tri50", "--transitions", "200", "--json",
+                 "--out", str(tmp_path / "t.npz")]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["transitions"] == 200 and summary["object"] == "tri50"
