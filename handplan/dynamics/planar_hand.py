@@ -97,12 +97,12 @@ class PlanarHand:
             a_prox = sign * fp.rest_angles[0]
             a_dist = a_prox + sign * fp.rest_angles[1]
             prox = self._make_link(fp.proximal_length, fp.link_width, fp.link_mass[0], fp.pad_friction, i + 1)
+            prox.angle = a_prox  # angle first: pymunk rotates a body about its centre of gravity
             prox.position = base
-            prox.angle = a_prox
             tip = prox.local_to_world((0.0, fp.proximal_length))
             dist = self._make_link(fp.distal_length, fp.link_width, fp.link_mass[1], fp.pad_friction, i + 1)
-            dist.position = tip
             dist.angle = a_dist
+            dist.position = tip
             space.add(prox, *prox.shapes, dist, *dist.shapes)
             self._bases.append(base)
             self.links.append((prox, dist))
@@ -356,8 +356,8 @@ class PlanarHand:
         self._build()
         for k, b in enumerate(self._bodies()):
             x, y, a, vx, vy, w = s[6 * k: 6 * k + 6]
+            b.angle = a  # angle first: pymunk rotates a body about its centre of gravity
             b.position = (x, y)
-            b.angle = a
             b.velocity = (vx, vy)
             b.angular_velocity = w
         n = 6 * len(self._bodies())
@@ -365,6 +365,38 @@ class PlanarHand:
         self._no_contact = s[n + 2:n + 4].astype(int)
         self.steps = int(s[n + 4])
         self.failure = _FAILURES[int(s[n + 5])]
+
+    def set_from_observation(self, row: np.ndarray) -> None:
+        """Rebuild a resting simulator state from a RUM row.
+
+        Link angles come from the finger markers (each lies on its link's centre
+        line), the object pose from x, y, angle, the actuator angles from the
+        loads (tendon force -> stretch -> pull). Velocities are zero. Exact for
+        rows this hand produced at rest, an approximation for any other row.
+        """
+        p = self.params
+        self._build()
+        marks = np.asarray(row[3:11], dtype=float).reshape(4, 2) * 1000.0
+        loads = np.asarray(row[11:13], dtype=float)
+        for i, ((prox, dist), fp, base) in enumerate(zip(self.links, p.fingers, self._bases)):
+            if np.all(np.isfinite(marks[[i, 2 + i]])):
+                d = marks[i] - np.asarray(base)
+                prox.angle = math.atan2(-d[0], d[1])  # angle first, see set_state
+                prox.position = base
+                tip = prox.local_to_world((0.0, fp.proximal_length))
+                e = marks[2 + i] - np.asarray(tip)
+                dist.angle = math.atan2(-e[0], e[1])
+                dist.position = tip
+        self.body.angle = float(row[2]) if np.isfinite(row[2]) else 0.0
+        self.body.position = (float(row[0]), float(row[1]))
+        for k, finger in enumerate(ACTUATOR_FINGER):
+            force = abs(loads[k]) / p.load_scale if np.isfinite(loads[k]) else 0.0
+            stretch = force / p.fingers[finger].tendon_gain
+            self.phi[k] = (stretch + self._taken_up(finger) + self._pull0) / p.actuator_travel
+        self.space.reindex_shapes_for_body(self.body)
+        for prox, dist in self.links:
+            self.space.reindex_shapes_for_body(prox)
+            self.space.reindex_shapes_for_body(dist)
 
     @property
     def state_size(self) -> int:
