@@ -14,7 +14,7 @@ import sys
 from handplan.errors import HandplanError
 
 #: subcommand modules, in the order `--help` lists them
-COMMANDS = ("collect", "data")
+COMMANDS = ("collect", "data", "train", "evaluate")
 
 
 class _Parser(argparse.ArgumentParser):

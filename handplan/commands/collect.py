@@ -10,6 +10,13 @@ examples:
       --transitions 300000 --out data/sqr30_red.npz
   handplan collect --object cyl35 --transitions 300000 --out data/cyl35.npz --resume
   handplan collect --object my_peg.yaml --actions continuous --transitions 5000 --out data/peg.npz --json
+  handplan collect --object cyl35 --validation-paths 10 --out data/cyl35_val.npz
+  handplan collect --object cyl35 --replay ../shared/data/rum/validation/testpaths_cyl35_d_v0.pkl \
+      --out data/cyl35_replayed.npz
+
+Validation paths (`--validation-paths K` fixed action sequences, or `--replay`
+the action sequences of a RUM validation file) are replayed from fresh grasps,
+one episode per sequence, as the reference made its test paths.
 """
 
 from __future__ import annotations
@@ -25,7 +32,11 @@ HELP = "collect transitions on the simulated hand (naive or shooting exploration
 def add_arguments(p) -> None:
     p.add_argument("--object", required=True, help="object name (cyl35, sqr30, ...) or a YAML profile file")
     p.add_argument("--hand", default="blue", help="hand preset (blue, red) or a hand YAML file (default: blue)")
-    p.add_argument("--transitions", type=int, required=True, metavar="N", help="number of transitions to collect")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--transitions", type=int, metavar="N", help="number of transitions to collect")
+    what.add_argument("--validation-paths", type=int, metavar="K",
+                      help="instead: replay K fixed action sequences (validation paths)")
+    what.add_argument("--replay", metavar="FILE", help="instead: replay the action sequences of a RUM validation file")
     p.add_argument("--strategy", default="naive", choices=("naive", "shoot"), help="exploration strategy")
     p.add_argument("--actions", default="discrete", choices=("discrete", "continuous"), help="action set")
     p.add_argument("--workers", type=int, default=1, metavar="K", help="worker processes (default 1)")
@@ -54,6 +65,8 @@ def run(args) -> int:
     load_hand(args.hand)
     hand_spec = args.hand if args.hand in ("blue", "red") else str(Path(args.hand).resolve())
     object_spec = obj.name if Path(args.object).suffix == "" else str(Path(args.object).resolve())
+    if args.transitions is None:
+        return _validation_paths(args, object_spec, hand_spec)
     config = CollectionConfig(
         object=object_spec, hand=hand_spec, transitions=args.transitions, strategy=args.strategy,
         actions=args.actions, seed=args.seed, max_episode_steps=args.max_episode_steps,
@@ -74,4 +87,38 @@ def run(args) -> int:
         print(f"wrote {args.out}: {summary['transitions']} transitions, {summary['episodes']} episodes, "
               f"failure rate {summary['failure_rate']:.4f}, {summary['transitions_per_second']:.0f} transitions/s "
               f"({summary['transitions_per_second'] / 10:.0f}x real time)")
+    return 0
+
+
+def _validation_paths(args, object_spec, hand_spec) -> int:
+    from handplan.data.collection import replay_paths, validation_action_sequences
+    from handplan.data.dataset import Dataset
+    from handplan.data.rum import read_validation_paths
+    from handplan.errors import InputError
+
+    if args.replay:
+        seqs = read_validation_paths(args.replay).action_seqs
+        source = args.replay
+    else:
+        if args.validation_paths < 1:
+            raise InputError("--validation-paths", None, f"expected a positive count, got {args.validation_paths}")
+        seqs = validation_action_sequences(args.validation_paths, args.seed)
+        source = f"{args.validation_paths} fixed sequences, seed {args.seed}"
+    episodes = replay_paths(object_spec, hand_spec, seqs, args.seed)
+    if not episodes:
+        raise InputError("--object", None, f"the hand could not grasp {object_spec}")
+    from handplan.dynamics.hand_params import load_hand
+
+    meta = {"object": object_spec, "hand": load_hand(hand_spec).to_dict(), "strategy": "validation", "seed": args.seed,
+            "action_mode": "discrete", "replayed": source}
+    data = Dataset.from_episodes(episodes, meta)
+    data.save(args.out)
+    summary = data.summary()
+    summary["out"] = args.out
+    if args.json:
+        json.dump(summary, sys.stdout, default=float)
+        print()
+    else:
+        print(f"wrote {args.out}: {len(episodes)} validation paths, {summary['transitions']} transitions, "
+              f"{int(summary['failures'])} dropped")
     return 0

@@ -261,6 +261,52 @@ def _truncate(episode: Episode, n: int) -> Episode:
     )
 
 
+def validation_action_sequences(count: int, seed: int = 0, segments: tuple[int, int] = (2, 5)) -> list[np.ndarray]:
+    """Fixed action sequences for sim validation paths, shaped like the real ones:
+    a few segments, mostly lateral moves held for hundreds of steps, with
+    shorter closing/opening moves between them (long ones would drop the object)."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 7919]))
+    lateral = np.array([tuple(a) in {(-1.0, 1.0), (1.0, -1.0)} for a in DISCRETE_ACTIONS])
+    weights = np.where(lateral, 4.0, 1.0)
+    weights /= weights.sum()
+    out = []
+    for _ in range(count):
+        parts = []
+        for _ in range(int(rng.integers(segments[0], segments[1] + 1))):
+            k = rng.choice(len(DISCRETE_ACTIONS), p=weights)
+            steps = rng.integers(100, 401) if lateral[k] else rng.integers(20, 101)
+            parts.append(np.repeat(DISCRETE_ACTIONS[k][None], int(steps), axis=0))
+        out.append(np.vstack(parts))
+    return out
+
+
+def replay_paths(obj: str, hand, action_seqs, seed: int = 0) -> list[Episode]:
+    """Validation paths in the sim: each action sequence replayed from a fresh grasp
+    until it ends or the object drops (episode i uses grasp seed (seed, i))."""
+    from handplan.hardware.sim_hand import SimHand
+
+    episodes = []
+    for i, actions in enumerate(action_seqs):
+        hand_seed = np.random.default_rng(episode_seed(seed, i)).integers(2**31)
+        sim = SimHand(obj, hand, seed=hand_seed)
+        if not sim.grasp():
+            continue
+        states, nexts = [], []
+        state = sim.observe()
+        for a in actions:
+            ok = sim.apply(a)
+            nxt = sim.observe()
+            states.append(state)
+            nexts.append(nxt)
+            state = nxt
+            if not ok:
+                break
+        n = len(states)
+        episodes.append(Episode(np.array(states), np.asarray(actions[:n], float), np.array(nexts),
+                                np.arange(n) * CONTROL_PERIOD, episode_number=i, failed=sim.dropped()))
+    return episodes
+
+
 def collection_rate(config: CollectionConfig, seconds: float = 5.0) -> float:
     """Simulated transitions per second on this process (a quick benchmark)."""
     t0, n, index = time.perf_counter(), 0, 0

@@ -1,0 +1,196 @@
+"""Multi-step prediction error, measured the way the reference work measured it.
+
+Start at a real state of a validation path, roll the model out under that
+path's recorded actions for H steps, and take the RMSE (mm) of the predicted
+object position against the real path, the real path smoothed by a moving
+median then mean of about 2 s. Reported per horizon (median over start
+points) and per length of real path covered in the window.
+Leave-one-path-out trains on the other paths of a file and tests on the
+held-out one; the figure that matters is the median over all start points of
+all held-out paths.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+from scipy.ndimage import median_filter, uniform_filter1d
+
+DEFAULT_HORIZONS = (10, 50, 100, 200, 400)
+SMOOTH_WINDOW = 21  # steps: about 2 s at 10 Hz
+LENGTH_BINS = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0, np.inf)  # mm of real path covered in the window
+
+
+@dataclass
+class EvalPath:
+    """One validation path: states (M, 13), actions (N >= M - 1, 2)."""
+
+    states: np.ndarray
+    actions: np.ndarray
+    name: str = ""
+
+    @property
+    def start(self) -> np.ndarray:
+        return self.states[0]
+
+
+def paths_from_file(path, only: Sequence[int] | None = None) -> list[EvalPath]:
+    """Validation paths of a RUM file (or the episodes of any file `load_any` reads)."""
+    from pathlib import Path
+
+    from handplan.data.rum import parse_rum_name, read_validation_paths
+
+    name = Path(path).name
+    parsed = parse_rum_name(path)
+    if parsed is not None and parsed.kind == "validation":
+        vp = read_validation_paths(path)
+        out = [EvalPath(np.asarray(s, float), np.asarray(a, float), f"{name}[{i}]")
+               for i, (a, s) in enumerate(zip(vp.action_seqs, vp.state_paths))]
+    else:
+        from handplan.data.dataset import load_any
+
+        out = []
+        for i, ep in enumerate(load_any(path).episodes()):
+            states = np.vstack([ep.states[:, :13], ep.next_states[-1:, :13]])
+            out.append(EvalPath(states, ep.actions, f"{name}[{i}]"))
+    if only is not None:
+        out = [out[i] for i in only]
+    return out
+
+
+def smooth_positions(xy: np.ndarray, window: int = SMOOTH_WINDOW) -> np.ndarray:
+    """(M, 2) positions smoothed by a centred moving median, then a moving mean."""
+    if window <= 1 or len(xy) < 3:
+        return xy.copy()
+    med = median_filter(xy, size=(window, 1), mode="nearest")
+    return uniform_filter1d(med, size=window, axis=0, mode="nearest")
+
+
+@dataclass
+class RolloutErrors:
+    """Per-horizon arrays of RMSE (mm) and real path length (mm), one entry per start point."""
+
+    rmse: dict[int, np.ndarray] = field(default_factory=dict)
+    length: dict[int, np.ndarray] = field(default_factory=dict)
+
+    def extend(self, other: "RolloutErrors") -> None:
+        for h in other.rmse:
+            self.rmse[h] = np.concatenate([self.rmse.get(h, np.empty(0)), other.rmse[h]])
+            self.length[h] = np.concatenate([self.length.get(h, np.empty(0)), other.length[h]])
+
+    def median(self) -> dict[int, float]:
+        return {h: float(np.median(v)) if len(v) else float("nan") for h, v in sorted(self.rmse.items())}
+
+    def summary(self) -> dict:
+        rows = {}
+        for h, v in sorted(self.rmse.items()):
+            if not len(v):
+                continue
+            rows[str(h)] = {"median": float(np.median(v)), "mean": float(np.mean(v)),
+                            "p90": float(np.percentile(v, 90)), "samples": int(len(v))}
+        by_length = {}
+        all_r = np.concatenate([v for v in self.rmse.values()]) if self.rmse else np.empty(0)
+        all_l = np.concatenate([v for v in self.length.values()]) if self.length else np.empty(0)
+        for lo, hi in zip(LENGTH_BINS[:-1], LENGTH_BINS[1:]):
+            sel = (all_l >= lo) & (all_l < hi)
+            if sel.any():
+                label = f"{lo:g}-{hi:g}" if np.isfinite(hi) else f">{lo:g}"
+                by_length[label] = {"median": float(np.median(all_r[sel])), "samples": int(sel.sum())}
+        return {"by_horizon": rows, "by_length_mm": by_length}
+
+
+def _rollouts(model, starts, actions, episode_start) -> np.ndarray:
+    if hasattr(model, "rollout_batch"):
+        return model.rollout_batch(starts, actions, episode_start)
+    return np.stack([model.rollout(starts[i], actions[i], episode_start[i:i + 1]) for i in range(len(starts))])
+
+
+def model_positions(model) -> Callable[[EvalPath, np.ndarray, int], np.ndarray]:
+    """Predicted positions (B, H, 2) of `model` rolled out from path states `idx` for H steps."""
+
+    def predict(path: EvalPath, idx: np.ndarray, h: int) -> np.ndarray:
+        acts = np.stack([path.actions[i:i + h] for i in idx])
+        ep_start = np.repeat(path.start[None], len(idx), axis=0)
+        return _rollouts(model, path.states[idx], acts, ep_start)[:, 1:, :2]
+
+    return predict
+
+
+def constant_velocity_positions(path: EvalPath, idx: np.ndarray, h: int) -> np.ndarray:
+    """The baseline a model must beat: the last observed velocity, kept for H steps."""
+    prev = np.maximum(idx - 1, 0)
+    v = path.states[idx, :2] - path.states[prev, :2]
+    return path.states[idx, None, :2] + v[:, None, :] * np.arange(1, h + 1)[None, :, None]
+
+
+def rollout_errors(model, paths: Sequence[EvalPath], horizons=DEFAULT_HORIZONS, starts_per_path: int = 50,
+                   seed: int = 0, smooth_window: int = SMOOTH_WINDOW,
+                   positions: Callable[[EvalPath, np.ndarray, int], np.ndarray] | None = None) -> RolloutErrors:
+    """Errors of `model` rolled out from random start points of every path.
+
+    `positions(path, idx, h)` replaces the model's rollouts (for baselines).
+    """
+    predict = positions or model_positions(model)
+    rng = np.random.default_rng(seed)
+    out = RolloutErrors()
+    for path in paths:
+        ref = smooth_positions(path.states[:, :2], smooth_window)
+        m = len(path.states)
+        for h in horizons:
+            last = min(m - 1, len(path.actions)) - h  # the last start with H actions and H real states after it
+            if last < 0:
+                continue
+            idx = np.arange(last + 1) if last + 1 <= starts_per_path else \
+                np.sort(rng.choice(last + 1, size=starts_per_path, replace=False))
+            pred = predict(path, idx, h)
+            real = np.stack([ref[i + 1:i + h + 1] for i in idx])
+            err = np.sqrt(np.nanmean(np.sum((pred - real) ** 2, axis=2), axis=1))
+            covered = np.array([np.linalg.norm(np.diff(ref[i:i + h + 1], axis=0), axis=1).sum() for i in idx])
+            out.rmse[h] = np.concatenate([out.rmse.get(h, np.empty(0)), err])
+            out.length[h] = np.concatenate([out.length.get(h, np.empty(0)), covered])
+    return out
+
+
+def leave_one_path_out(train: Callable[[list[EvalPath]], object], paths: Sequence[EvalPath],
+                       horizons=DEFAULT_HORIZONS, starts_per_path: int = 50, seed: int = 0,
+                       progress: Callable[[int, int], None] | None = None) -> tuple[RolloutErrors, list[dict]]:
+    """Train on all paths but one (`train(paths) -> model`), test on that one; every path in turn."""
+    total = RolloutErrors()
+    per_path = []
+    for j, held in enumerate(paths):
+        model = train([p for i, p in enumerate(paths) if i != j])
+        errs = rollout_errors(model, [held], horizons, starts_per_path, seed + j)
+        total.extend(errs)
+        per_path.append({"path": held.name, "median": {str(h): v for h, v in errs.median().items()}})
+        if progress:
+            progress(j + 1, len(paths))
+    return total, per_path
+
+
+def plot_rmse(results: dict[str, RolloutErrors], out_png, title: str = "") -> None:
+    """RMSE vs horizon, one line per model (the reference's Figure 5)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from handplan.data.rum import atomic_write
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, errs in results.items():
+        med = errs.median()
+        hs = list(med)
+        ax.plot(hs, [med[h] for h in hs], marker="o", label=name)
+        q1 = [np.percentile(errs.rmse[h], 25) for h in hs]
+        q3 = [np.percentile(errs.rmse[h], 75) for h in hs]
+        ax.fill_between(hs, q1, q3, alpha=0.15)
+    ax.set_xlabel("horizon (steps at 10 Hz)")
+    ax.set_ylabel("position RMSE (mm), median")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    atomic_write(out_png, lambda f: fig.savefig(f, format="png", dpi=120))
+    plt.close(fig)

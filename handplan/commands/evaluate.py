@@ -1,0 +1,179 @@
+"""Multi-step prediction error, with the reference work's protocol.
+
+From random start points of validation paths, the model is rolled out under
+the recorded actions for H steps; the RMSE (mm) of the object position
+against the real path (smoothed by a 2 s moving median and mean) is
+reported by horizon and by length of real path covered, with the reference
+GP's figure for the object beside it. `--cv leave-one-path-out` trains a
+model per held-out path of the file; `--datasize` trains on growing subsets.
+
+examples:
+  handplan evaluate --model models/cyl35_nn.pt --paths ../shared/data/rum/validation/testpaths_cyl35_d_v0.pkl
+  handplan evaluate --cv leave-one-path-out --kind nn --paths testpaths_cyl35_d_v0.pkl --json
+  handplan evaluate --model models/sim_nn.npz --paths data/cyl35_val.npz --horizons 10,50,100 --plot rmse.png
+  handplan evaluate --datasize 1000,3000,10000 --kind nn --data data/cyl35.npz --paths data/cyl35_val.npz
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+NAME = "evaluate"
+HELP = "prediction RMSE vs horizon on validation paths (reference protocol)"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--model", help="a saved model (any kind)")
+    p.add_argument("--paths", nargs="+", required=True, metavar="FILE",
+                   help="validation paths: RUM testpaths_*.pkl or any dataset file (episodes as paths)")
+    p.add_argument("--cv", choices=("leave-one-path-out",), help="cross-validate over the paths of each file")
+    p.add_argument("--kind", choices=("nn", "gp", "local-gp", "knn"), help="model kind for --cv / --datasize")
+    p.add_argument("--data", nargs="+", metavar="FILE", help="training data for --datasize")
+    p.add_argument("--datasize", metavar="N,N,...", help="RMSE vs number of training transitions")
+    p.add_argument("--horizons", default="10,50,100,200,400", help="horizons in steps (default 10,50,100,200,400)")
+    p.add_argument("--starts", type=int, default=50, help="random start points per path and horizon (default 50)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--epochs", type=int, help="nn: maximum epochs when training (--cv, --datasize)")
+    p.add_argument("--ensemble", type=int, help="nn: ensemble members when training")
+    p.add_argument("--no-context", action="store_true", help="when training: no episode-start context")
+    p.add_argument("--plot", metavar="F.png", help="draw RMSE vs horizon")
+    p.add_argument("--json", action="store_true", help="print the numbers as JSON on stdout")
+
+
+def _horizons(text: str) -> list[int]:
+    from handplan.commands.train import parse_index_list
+    from handplan.errors import InputError
+
+    hs = parse_index_list(text, "--horizons")
+    if not hs or min(hs) < 1:
+        raise InputError("--horizons", None, "expected positive step counts, e.g. 10,50,100")
+    return hs
+
+
+def _object_of(path: str) -> str | None:
+    from handplan.data.rum import parse_rum_name
+
+    parsed = parse_rum_name(path)
+    if parsed is None:
+        return None
+    return parsed.object if parsed.hand == "blue" else f"{parsed.object}_{parsed.hand}"
+
+
+def _train_options(args) -> dict:
+    return {"epochs": args.epochs, "ensemble": args.ensemble} if args.kind == "nn" else {}
+
+
+def run(args) -> int:
+    from handplan.bench import evaluate as ev
+    from handplan.errors import InputError
+    from handplan.progress import progress_bar
+
+    horizons = _horizons(args.horizons)
+    modes = [bool(args.model), bool(args.cv), bool(args.datasize)]
+    if sum(modes) != 1:
+        raise InputError("evaluate", None, "give exactly one of --model, --cv or --datasize")
+    if (args.cv or args.datasize) and not args.kind:
+        raise InputError("--kind", None, "--cv and --datasize train models: say which kind (nn, gp, local-gp, knn)")
+    if args.starts < 1:
+        raise InputError("--starts", None, "expected a positive count")
+    report = {"horizons": horizons, "files": {}}
+    curves = {}
+    if args.model:
+        from handplan.dynamics.model import load_model
+
+        model = load_model(args.model)
+        for f in args.paths:
+            errs = ev.rollout_errors(model, ev.paths_from_file(f), horizons, args.starts, args.seed)
+            report["files"][f] = _file_report(errs, _object_of(f))
+            curves[_label(f)] = errs
+    elif args.cv:
+        from handplan.dynamics.training import dataset_from_paths, train_model
+
+        for f in args.paths:
+            paths = ev.paths_from_file(f)
+            obj = _object_of(f)
+
+            def train(subset, obj=obj):
+                data = dataset_from_paths(subset, {"object": obj})
+                return train_model(args.kind, data, context=not args.no_context, seed=args.seed,
+                                   **_train_options(args))
+
+            with progress_bar(total=len(paths), desc=f"cv {_label(f)}", unit="path") as bar:
+                errs, per_path = ev.leave_one_path_out(train, paths, horizons, args.starts, args.seed,
+                                                       progress=bar.update_to)
+            report["files"][f] = dict(_file_report(errs, obj), per_path=per_path)
+            curves[f"{args.kind} {_label(f)}"] = errs
+    else:
+        report["datasize"] = _datasize(args, horizons)
+    if args.plot and curves:
+        ev.plot_rmse(curves, args.plot, title="position RMSE vs horizon")
+    if args.json:
+        json.dump(report, sys.stdout, indent=1)
+        print()
+    else:
+        _print_report(report)
+    return 0
+
+
+def _datasize(args, horizons) -> dict:
+    import numpy as np
+
+    from handplan.bench import evaluate as ev
+    from handplan.commands.train import load_training_data, parse_index_list
+    from handplan.dynamics.training import train_model
+    from handplan.errors import InputError
+
+    if not args.data:
+        raise InputError("--data", None, "--datasize needs training data (--data FILE...)")
+    sizes = parse_index_list(args.datasize, "--datasize")
+    data = load_training_data(args.data)
+    paths = [p for f in args.paths for p in ev.paths_from_file(f)]
+    out = {}
+    n_episodes = data.n_episodes
+    rng = np.random.default_rng(args.seed)
+    order = rng.permutation(n_episodes)
+    for n in sizes:
+        # whole episodes, in a fixed random order, until n transitions (contexts stay meaningful)
+        lengths = np.bincount(data.episode, minlength=n_episodes)
+        take = order[: int(np.searchsorted(np.cumsum(lengths[order]), n) + 1)]
+        rows = np.flatnonzero(np.isin(data.episode, take))[:n]
+        model = train_model(args.kind, data.subset(rows), context=not args.no_context, seed=args.seed,
+                            **_train_options(args))
+        errs = ev.rollout_errors(model, paths, horizons, args.starts, args.seed)
+        out[str(len(rows))] = {str(h): v for h, v in errs.median().items()}
+    return out
+
+
+def _label(path: str) -> str:
+    from pathlib import Path
+
+    return Path(path).stem
+
+
+def _file_report(errs, obj) -> dict:
+    from handplan.bench.anchors import reference_gp
+
+    summary = errs.summary()
+    for h, row in summary["by_horizon"].items():
+        row["reference_gp"] = reference_gp(obj, int(h))
+    summary["object"] = obj
+    return summary
+
+
+def _print_report(report: dict) -> None:
+    if "datasize" in report:
+        hs = report["horizons"]
+        print("training transitions | " + " | ".join(f"H={h}" for h in hs))
+        for n, row in report["datasize"].items():
+            print(f"{n:>20} | " + " | ".join(f"{row.get(str(h), float('nan')):.2f}" for h in hs))
+        return
+    for f, rep in report["files"].items():
+        print(f"{f}  (object {rep['object'] or '?'})")
+        print(f"  {'H':>5} {'median':>8} {'mean':>8} {'p90':>8} {'samples':>8} {'ref GP':>8}")
+        for h, row in rep["by_horizon"].items():
+            ref = "-" if row["reference_gp"] is None else f"{row['reference_gp']:.2f}"
+            print(f"  {h:>5} {row['median']:8.2f} {row['mean']:8.2f} {row['p90']:8.2f} {row['samples']:8d} {ref:>8}")
+        if rep.get("by_length_mm"):
+            print("  by real path length in the window (mm): " + ", ".join(
+                f"{k}: {v['median']:.2f} (n={v['samples']})" for k, v in rep["by_length_mm"].items()))

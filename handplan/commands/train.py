@@ -1,0 +1,133 @@
+"""Train a transition model on any data handplan reads.
+
+Data: handplan datasets (.npz), RUM raw episodes (raw_t42_*.obj), RUM
+validation paths (testpaths_*.pkl; `--holdout-paths` keeps some out), several
+files at once. The model predicts state deltas of the chosen features from
+[features, action, the episode's first state]; the file records its kind,
+features and normalisation, so `load_model` needs nothing else.
+
+kinds: nn (2 x 200 ReLU, `--ensemble M` for uncertainty), gp (local GP on a
+diffusion-map manifold, as the reference), local-gp (no manifold), knn.
+
+examples:
+  handplan train nn --data data/cyl35.npz --out models/cyl35_nn.pt
+  handplan train nn --data ../shared/data/rum/validation/testpaths_cyl35_d_v0.pkl \\
+      --holdout-paths 2 --ensemble 5 --out models/cyl35_real_nn.npz
+  handplan train gp --data data/cyl35.npz --out models/cyl35_gp.npz --json
+  handplan train knn --data data/sqr30.npz --features x,y,angle,load1,load2 --out models/sqr30_knn.npz
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+NAME = "train"
+HELP = "train a transition model (nn, gp, local-gp, knn)"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("kind", choices=("nn", "gp", "local-gp", "knn"), help="model kind")
+    p.add_argument("--data", nargs="+", required=True, metavar="FILE", help="training data file(s)")
+    p.add_argument("--out", required=True, help="model file to write (any extension)")
+    p.add_argument("--features", help="comma-separated state columns (default: x,y,load1,load2 [+angle])")
+    p.add_argument("--no-context", action="store_true", help="do not append the episode's first state")
+    p.add_argument("--holdout-paths", metavar="I,J", help="validation-path indices to keep out of training")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--epochs", type=int, help="nn: maximum epochs")
+    p.add_argument("--ensemble", type=int, help="nn: ensemble members (uncertainty from their spread)")
+    p.add_argument("--hidden", help="nn: hidden layer sizes, e.g. 200,200")
+    p.add_argument("--k1", type=int, help="gp: nearest neighbours for the manifold (default 1000)")
+    p.add_argument("--k2", type=int, help="gp/local-gp: GP neighbourhood size (default 100)")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+
+
+def parse_index_list(text: str | None, flag: str) -> list[int] | None:
+    from handplan.errors import InputError
+
+    if not text:
+        return None
+    try:
+        values = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise InputError(flag, None, f"expected comma-separated integers, got {text!r}") from None
+    if any(v < 0 for v in values):
+        raise InputError(flag, None, "indices must be non-negative")
+    return values
+
+
+def model_options(args) -> dict:
+    from handplan.errors import InputError
+
+    opts = {}
+    if args.kind == "nn":
+        if args.hidden:
+            try:
+                opts["hidden"] = tuple(int(t) for t in args.hidden.split(","))
+            except ValueError:
+                raise InputError("--hidden", None, f"expected sizes like 200,200, got {args.hidden!r}") from None
+        opts.update(epochs=args.epochs, ensemble=args.ensemble)
+    elif args.kind == "gp":
+        opts.update(k1=args.k1, k2=args.k2)
+    elif args.kind == "local-gp":
+        opts.update(k2=args.k2)
+    return opts
+
+
+def load_training_data(files, holdout=None):
+    """One Dataset from several files; `holdout` indices are removed from validation files."""
+    from handplan.bench.evaluate import paths_from_file
+    from handplan.data.dataset import Dataset, load_any
+    from handplan.data.rum import parse_rum_name
+    from handplan.dynamics.training import dataset_from_paths
+    from handplan.errors import InputError
+
+    parts = []
+    for f in files:
+        parsed = parse_rum_name(f)
+        if holdout and parsed is not None and parsed.kind == "validation":
+            paths = paths_from_file(f)
+            bad = [i for i in holdout if i >= len(paths)]
+            if bad:
+                raise InputError("--holdout-paths", None, f"{f} has {len(paths)} paths; no path {bad[0]}")
+            keep = [p for i, p in enumerate(paths) if i not in holdout]
+            parts.append(dataset_from_paths(keep, {"object": parsed.object if parsed.hand == "blue"
+                                                   else f"{parsed.object}_{parsed.hand}"}))
+        else:
+            parts.append(load_any(f))
+    return parts[0] if len(parts) == 1 else Dataset.concatenate(parts)
+
+
+def run(args) -> int:
+    from handplan.dynamics.training import train_model
+    from handplan.errors import InputError
+    from handplan.progress import progress_bar
+
+    holdout = parse_index_list(args.holdout_paths, "--holdout-paths")
+    data = load_training_data(args.data, holdout)
+    features = [f.strip() for f in args.features.split(",")] if args.features else None
+    if features:
+        from handplan.layout import COLUMN_INDEX
+
+        unknown = [f for f in features if f not in COLUMN_INDEX]
+        if unknown:
+            raise InputError("--features", None, f"unknown column {unknown[0]!r}; expected names like x,y,angle,load1,load2")
+    t0 = time.perf_counter()
+    with progress_bar(desc=f"train {args.kind}", unit="epoch") as bar:
+        model = train_model(args.kind, data, features, context=not args.no_context, seed=args.seed,
+                            progress=bar.update_to, source=", ".join(args.data), **model_options(args))
+    seconds = time.perf_counter() - t0
+    model.info["data"] = list(args.data)
+    model.save(args.out)
+    summary = {"out": args.out, "kind": args.kind, "features": model.features, "context": model.context,
+               "transitions": model.info["transitions"], "dropped_nan": model.info["dropped_nan"],
+               "seconds": round(seconds, 2)}
+    if args.json:
+        json.dump(summary, sys.stdout)
+        print()
+    else:
+        print(f"wrote {args.out}: {args.kind} on {summary['transitions']} transitions "
+              f"({summary['dropped_nan']} with NaN dropped), features {','.join(model.features)}"
+              f"{' + context' if model.context else ''}, {seconds:.1f} s")
+    return 0

@@ -1,0 +1,380 @@
+"""Transition models: the one protocol every propagator meets.
+
+`TransitionModel` is what planners, MPC and trackers use: batched one-step
+`predict` and `rollout` on RUM-layout rows (columns a model does not model
+come back NaN). Two kinds implement it here:
+
+- `LearnedModel`: a regressor (NN, GP, k-NN; `handplan.dynamics.regressor`)
+  on normalised inputs [state features, action, episode-start features]
+  predicting normalised state deltas. Features, context and normalisation are
+  saved with it, so a loaded model needs no flags.
+- `SimModel`: the pymunk hand itself, a propagator that needs no training.
+
+Model files are `.npz` archives (whatever their extension) with a JSON
+header naming their kind and format version; `load_model` reads any of them
+without pickle.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from handplan.errors import InputError
+from handplan.layout import ACTION_DIM, COLUMN_INDEX, STATE_COLUMNS, STATE_DIM
+
+MODEL_FORMAT = "handplan-model"
+MODEL_VERSION = 1
+_ANGLE = COLUMN_INDEX["angle"]
+
+
+@runtime_checkable
+class TransitionModel(Protocol):
+    kind: str
+    features: list[str]
+
+    def predict(self, states: np.ndarray, actions: np.ndarray,
+                episode_start: np.ndarray | None = None) -> np.ndarray:
+        """(B, 13) states, (B, 2) actions [, (B, 13) episode starts] -> (B, 13) next states."""
+
+    def rollout(self, start_state: np.ndarray, actions: np.ndarray,
+                episode_start: np.ndarray | None = None) -> np.ndarray:
+        """(13,) start, (H, 2) actions -> (H + 1, 13) states, the start first."""
+
+    def save(self, path: str | Path) -> None: ...
+
+
+def wrap_angle(a):
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def _rows(states, source="states") -> np.ndarray:
+    s = np.asarray(states, dtype=float)
+    if s.ndim == 1:
+        s = s[None]
+    if s.ndim != 2 or s.shape[1] < STATE_DIM:
+        raise InputError(source, None, f"expected rows of at least {STATE_DIM} RUM columns, got shape {s.shape}")
+    return s
+
+
+def _actions(actions, n: int | None = None) -> np.ndarray:
+    a = np.asarray(actions, dtype=float)
+    if a.ndim == 1:
+        a = a[None]
+    if a.ndim != 2 or a.shape[1] != ACTION_DIM or (n is not None and len(a) != n):
+        raise InputError("actions", None, f"expected shape ({n if n is not None else 'B'}, 2), got {a.shape}")
+    return a
+
+
+# --------------------------------------------------------------------------- learned models
+
+class LearnedModel:
+    """A regressor over [features, action, context] predicting feature deltas.
+
+    features: state columns modelled (inputs and outputs), e.g. x, y, load1, load2
+    context:  state columns of the episode's first state appended to the input
+              (the initial grasp state), or () for none
+    """
+
+    kind = "learned"
+
+    def __init__(self, regressor, features: Sequence[str], context: Sequence[str] = (),
+                 norm: dict[str, np.ndarray] | None = None, info: dict | None = None):
+        self.regressor = regressor
+        self.features = list(features)
+        self.context = list(context)
+        self._fidx = np.array([COLUMN_INDEX[f] for f in self.features])
+        self._cidx = np.array([COLUMN_INDEX[f] for f in self.context], dtype=int)
+        self._angle_out = [i for i, f in enumerate(self.features) if f == "angle"]
+        self.norm = norm or {}
+        self.info = dict(info or {})
+
+    # ---- inputs and targets
+
+    def _inputs(self, states, actions, starts) -> np.ndarray:
+        """Training inputs: (N, 13) states, (N, 2) actions, (N, 13) episode starts."""
+        parts = [states[:, self._fidx], actions]
+        if len(self._cidx):
+            parts.append(starts[:, self._cidx])
+        return np.concatenate(parts, axis=1)
+
+    def _deltas(self, states, next_states) -> np.ndarray:
+        d = next_states[:, self._fidx] - states[:, self._fidx]
+        for j in self._angle_out:
+            d[:, j] = wrap_angle(d[:, j])
+        return d
+
+    @classmethod
+    def fit(cls, regressor, dataset, features: Sequence[str], context: Sequence[str] = (), *,
+            seed: int = 0, progress=None, source: str = "dataset") -> "LearnedModel":
+        """Train `regressor` on a `handplan.data.dataset.Dataset`."""
+        from handplan.data.transitions import initial_state_context
+
+        model = cls(regressor, features, context)
+        states, actions, nexts = dataset.states, dataset.actions, dataset.next_states
+        starts = initial_state_context(dataset) if model.context else None
+        X = model._inputs(states, actions, starts)
+        Y = model._deltas(states, nexts)
+        keep = np.isfinite(X).all(axis=1) & np.isfinite(Y).all(axis=1)
+        dropped = int((~keep).sum())
+        X, Y = X[keep], Y[keep]
+        if len(X) < 10:
+            raise InputError(source, None, f"too few usable transitions to train on ({len(X)} after dropping "
+                                           f"{dropped} with NaN)")
+        std_x, std_y = X.std(axis=0), Y.std(axis=0)
+        if np.any(std_y == 0):
+            const = [model.features[i] for i in np.flatnonzero(std_y == 0)]
+            raise InputError(source, None, f"the change of {', '.join(const)} is constant in the data: nothing to learn")
+        model.norm = {
+            "x_mean": X.mean(axis=0), "x_std": np.where(std_x > 0, std_x, 1.0),
+            "y_mean": Y.mean(axis=0), "y_std": std_y,
+        }
+        regressor.fit((X - model.norm["x_mean"]) / model.norm["x_std"],
+                      (Y - model.norm["y_mean"]) / model.norm["y_std"], seed=seed, progress=progress)
+        model.info = {"transitions": int(len(X)), "dropped_nan": dropped, "seed": seed,
+                      "object": dataset.metadata.get("object")}
+        return model
+
+    # ---- prediction
+
+    def predict_features(self, feats: np.ndarray, actions: np.ndarray, ctx: np.ndarray | None = None,
+                         with_std: bool = False):
+        """The inner-loop step in feature space: (B, k) features -> (B, k) next features.
+
+        `ctx` is the (B, c) or (1, c) episode-start context features. No
+        validation: callers (planners, MPC) hand well-formed arrays.
+        """
+        n = self.norm
+        parts = [feats, actions] if ctx is None else [feats, actions, np.broadcast_to(ctx, (len(feats), ctx.shape[-1]))]
+        x = (np.concatenate(parts, axis=1) - n["x_mean"]) / n["x_std"]
+        if with_std:
+            mu, sd = self.regressor.predict_dist(x)
+            return feats + mu * n["y_std"] + n["y_mean"], sd * n["y_std"]
+        return feats + self.regressor.predict(x) * n["y_std"] + n["y_mean"]
+
+    def _context_features(self, episode_start, batch: int) -> np.ndarray | None:
+        if not len(self._cidx):
+            return None
+        if episode_start is None:
+            raise InputError("episode_start", None,
+                             f"this model uses the episode's first state as context ({', '.join(self.context)}); "
+                             "pass episode_start")
+        es = _rows(episode_start, "episode_start")
+        return es[:, self._cidx]
+
+    def _to_rows(self, feats, like_rows: np.ndarray) -> np.ndarray:
+        out = np.full((len(feats), max(STATE_DIM, like_rows.shape[1])), np.nan)
+        out[:, self._fidx] = feats
+        for j in self._angle_out:
+            out[:, self._fidx[j]] = wrap_angle(out[:, self._fidx[j]])
+        return out
+
+    def predict(self, states, actions, episode_start=None) -> np.ndarray:
+        s = _rows(states)
+        a = _actions(actions, len(s))
+        nxt = self.predict_features(s[:, self._fidx], a, self._context_features(episode_start, len(s)))
+        return self._to_rows(nxt, s)
+
+    def predict_dist(self, states, actions, episode_start=None) -> tuple[np.ndarray, np.ndarray]:
+        """Mean rows and std rows (NaN where unmodelled); needs a regressor with uncertainty."""
+        if not hasattr(self.regressor, "predict_dist"):
+            raise InputError("model", None, f"a {self.regressor.name} model has no predictive uncertainty")
+        s = _rows(states)
+        a = _actions(actions, len(s))
+        mu, sd = self.predict_features(s[:, self._fidx], a, self._context_features(episode_start, len(s)),
+                                       with_std=True)
+        std_rows = np.full_like(self._to_rows(mu, s), np.nan)
+        std_rows[:, self._fidx] = sd
+        return self._to_rows(mu, s), std_rows
+
+    def rollout_batch(self, starts, actions, episode_start=None) -> np.ndarray:
+        """(B, 13) starts, (B, H, 2) actions -> (B, H + 1, 13) rolled-out states."""
+        s = _rows(starts)
+        a = np.asarray(actions, dtype=float)
+        if a.ndim != 3 or a.shape[0] != len(s) or a.shape[2] != ACTION_DIM:
+            raise InputError("actions", None, f"expected shape ({len(s)}, H, 2), got {a.shape}")
+        ctx = self._context_features(episode_start, len(s))
+        feats = s[:, self._fidx]
+        out = np.full((len(s), a.shape[1] + 1, STATE_DIM), np.nan)
+        out[:, 0, :STATE_DIM] = s[:, :STATE_DIM]
+        for t in range(a.shape[1]):
+            feats = self.predict_features(feats, a[:, t], ctx)
+            out[:, t + 1, self._fidx] = feats
+        for j in self._angle_out:
+            out[:, 1:, self._fidx[j]] = wrap_angle(out[:, 1:, self._fidx[j]])
+        return out
+
+    def rollout(self, start_state, actions, episode_start=None) -> np.ndarray:
+        a = _actions(actions)
+        es = None if episode_start is None else _rows(episode_start, "episode_start")
+        return self.rollout_batch(_rows(start_state)[:1], a[None], es)[0]
+
+    def to_casadi(self):
+        """A CasADi Function of one step in feature space: (features, action[, context]) -> next features."""
+        if not hasattr(self.regressor, "to_casadi"):
+            raise InputError("model", None, f"a {self.regressor.name} model is not differentiable in CasADi; "
+                                            "use an NN model (or the sampling MPC)")
+        import casadi as ca
+
+        k, c = len(self.features), len(self.context)
+        net = self.regressor.to_casadi()
+        f = ca.SX.sym("features", k)
+        u = ca.SX.sym("action", ACTION_DIM)
+        ctx = ca.SX.sym("context", c)
+        n = self.norm
+        x = ca.vertcat(f, u, ctx) if c else ca.vertcat(f, u)
+        xn = (x - ca.DM(n["x_mean"])) / ca.DM(n["x_std"])
+        nxt = f + net(xn) * ca.DM(n["y_std"]) + ca.DM(n["y_mean"])
+        inputs, names = ([f, u, ctx], ["features", "action", "context"]) if c else ([f, u], ["features", "action"])
+        return ca.Function("step", inputs, [nxt], names, ["next_features"])
+
+    # ---- persistence
+
+    def header(self) -> dict:
+        return {
+            "kind": self.kind, "regressor": self.regressor.name, "features": self.features,
+            "context": self.context, "regressor_config": self.regressor.config(), "info": self.info,
+        }
+
+    def save(self, path) -> None:
+        arrays = {f"norm/{k}": v for k, v in self.norm.items()}
+        arrays.update({f"reg/{k}": v for k, v in self.regressor.arrays().items()})
+        _write_model(path, self.header(), arrays)
+
+    @classmethod
+    def from_saved(cls, header: dict, arrays: dict, source: str) -> "LearnedModel":
+        from handplan.dynamics.regressor import get_regressor_class
+
+        try:
+            reg_cls = get_regressor_class(header["regressor"])
+        except KeyError:
+            raise InputError(source, "regressor", f"unknown regressor {header.get('regressor')!r}") from None
+        reg = reg_cls.from_saved(header["regressor_config"],
+                                 {k[4:]: v for k, v in arrays.items() if k.startswith("reg/")})
+        norm = {k[5:]: v for k, v in arrays.items() if k.startswith("norm/")}
+        return cls(reg, header["features"], header["context"], norm, header.get("info"))
+
+
+# --------------------------------------------------------------------------- the simulator as a model
+
+class SimModel:
+    """The pymunk hand as a transition model (no training).
+
+    A RUM row does not hold the whole simulator state (velocities, contact
+    history): `predict` rebuilds a resting simulator state from each row (joint
+    angles from the finger markers, actuator angles from the loads), which is
+    exact for rows the sim produced at rest and approximate otherwise.
+    `rollout` rebuilds once and then keeps the full state along the way.
+    `predict_sim_states` steps full simulator states, as a planner does.
+    """
+
+    kind = "sim"
+
+    def __init__(self, obj="cyl35", hand="blue"):
+        from handplan.dynamics.planar_hand import PlanarHand
+
+        self.hand = PlanarHand(obj, hand, seed=0)
+        self.object_name = self.hand.object.name
+        self.features = list(STATE_COLUMNS)
+        self._hand_spec = hand if isinstance(hand, str) else None
+
+    def predict(self, states, actions, episode_start=None) -> np.ndarray:
+        s = _rows(states)
+        a = _actions(actions, len(s))
+        out = np.empty((len(s), STATE_DIM))
+        for i in range(len(s)):
+            self.hand.set_from_observation(s[i])
+            self.hand.step(a[i])
+            out[i] = self.hand.observe()
+        return out
+
+    def predict_sim_states(self, sim_states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(B, S) full simulator states, (B, 2) actions -> next full states (B, S), ok flags (B,)."""
+        nxt = np.empty_like(sim_states)
+        ok = np.empty(len(sim_states), dtype=bool)
+        for i in range(len(sim_states)):
+            self.hand.set_state(sim_states[i])
+            ok[i] = self.hand.step(actions[i]).ok
+            nxt[i] = self.hand.get_state()
+        return nxt, ok
+
+    def rollout(self, start_state, actions, episode_start=None) -> np.ndarray:
+        a = _actions(actions)
+        self.hand.set_from_observation(_rows(start_state)[0])
+        out = np.empty((len(a) + 1, STATE_DIM))
+        out[0] = self.hand.observe()
+        for t in range(len(a)):
+            self.hand.step(a[t])
+            out[t + 1] = self.hand.observe()
+        return out
+
+    def rollout_batch(self, starts, actions, episode_start=None) -> np.ndarray:
+        s = _rows(starts)
+        return np.stack([self.rollout(s[i], actions[i]) for i in range(len(s))])
+
+    def save(self, path) -> None:
+        header = {"kind": self.kind, "object": self.object_name, "hand": self.hand.params.to_dict(),
+                  "features": self.features}
+        _write_model(path, header, {})
+
+    @classmethod
+    def from_saved(cls, header: dict, arrays: dict, source: str) -> "SimModel":
+        return cls(header["object"], header["hand"])
+
+
+MODEL_KINDS = {"learned": LearnedModel, "sim": SimModel}
+
+
+# --------------------------------------------------------------------------- files
+
+def _write_model(path, header: dict, arrays: dict[str, np.ndarray]) -> None:
+    from handplan.data.rum import atomic_write
+
+    meta = dict(header, format=MODEL_FORMAT, version=MODEL_VERSION)
+    payload = {"__header__": np.array(json.dumps(meta, default=_json_default))}
+    payload.update({k: np.asarray(v) for k, v in arrays.items()})
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, lambda f: np.savez(f, **payload))
+
+
+def _json_default(v):
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    raise TypeError(f"cannot store {type(v).__name__} in a model header")
+
+
+def load_model(path) -> TransitionModel:
+    """Load any saved model kind; a clear one-line error for anything else."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, None, "model file not found")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            names = set(npz.files)
+            if "__header__" not in names:
+                what = "a handplan dataset" if {"states", "actions"} <= names else "an .npz of unknown content"
+                raise InputError(path, None, f"not a handplan model ({what})")
+            header = json.loads(str(npz["__header__"]))
+            arrays = {k: npz[k] for k in names if k != "__header__"}
+    except InputError:
+        raise
+    except (OSError, ValueError, EOFError) as exc:
+        raise InputError(path, None, f"not a handplan model file ({type(exc).__name__})") from None
+    if header.get("format") != MODEL_FORMAT:
+        raise InputError(path, "format", f"expected {MODEL_FORMAT!r}, got {header.get('format')!r}")
+    if header.get("version") != MODEL_VERSION:
+        raise InputError(path, "version", f"this handplan reads model format version {MODEL_VERSION}, "
+                                          f"the file has {header.get('version')!r}")
+    kind = header.get("kind")
+    if kind not in MODEL_KINDS:
+        raise InputError(path, "kind", f"unknown model kind {kind!r}; expected one of {', '.join(MODEL_KINDS)}")
+    return MODEL_KINDS[kind].from_saved(header, arrays, str(path))
