@@ -119,8 +119,10 @@ class LearnedModel:
         starts = initial_state_context(dataset) if model.context else None
         X = model._inputs(states, actions, starts)
         Y = model._deltas(states, nexts)
-        keep = np.isfinite(X).all(axis=1) & np.isfinite(Y).all(axis=1)
-        dropped = int((~keep).sum())
+        finite = np.isfinite(X).all(axis=1) & np.isfinite(Y).all(axis=1)
+        dropped = int((~finite).sum())
+        # the transition on which the object dropped says nothing about in-hand motion
+        keep = finite & ~np.asarray(dataset.failed, dtype=bool)
         X, Y = X[keep], Y[keep]
         if len(X) < 10:
             raise InputError(source, None, f"too few usable transitions to train on ({len(X)} after dropping "
@@ -135,7 +137,8 @@ class LearnedModel:
         }
         regressor.fit((X - model.norm["x_mean"]) / model.norm["x_std"],
                       (Y - model.norm["y_mean"]) / model.norm["y_std"], seed=seed, progress=progress)
-        model.info = {"transitions": int(len(X)), "dropped_nan": dropped, "seed": seed,
+        model.info = {"transitions": int(len(X)), "dropped_nan": dropped,
+                      "dropped_failures": int(np.sum(finite & ~keep)), "seed": seed,
                       "object": dataset.metadata.get("object")}
         return model
 
