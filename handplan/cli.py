@@ -1,7 +1,8 @@
 """The `handplan` command: one subcommand per module in `handplan.commands`.
 
 Every subcommand module defines `NAME`, `HELP`, a module docstring with shell
-examples (shown by `--help`), `add_arguments(parser)` and `run(args) -> int`.
+examples (shown by `--help`), `add_arguments(parser)` and `run(args) -> int`;
+modules are found by name, listed in the order of `COMMANDS` first.
 `HandplanError`s become one line on stderr and exit code 2.
 """
 
@@ -13,8 +14,18 @@ import sys
 
 from handplan.errors import HandplanError
 
-#: subcommand modules, in the order `--help` lists them
-COMMANDS = ("collect", "data", "train", "evaluate")
+#: the order `--help` lists subcommands in; other modules of handplan.commands follow
+COMMANDS = ("collect", "data", "train", "evaluate", "classify", "plan", "track", "compare", "view",
+            "hand", "calibrate", "transfer")
+
+
+def command_modules() -> list[str]:
+    import pkgutil
+
+    import handplan.commands
+
+    found = {m.name for m in pkgutil.iter_modules(handplan.commands.__path__) if not m.name.startswith("_")}
+    return [c for c in COMMANDS if c in found] + sorted(found - set(COMMANDS))
 
 
 class _Parser(argparse.ArgumentParser):
@@ -33,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for name in COMMANDS:
+    for name in command_modules():
         module = importlib.import_module(f"handplan.commands.{name}")
         p = sub.add_parser(
             module.NAME,

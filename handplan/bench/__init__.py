@@ -1,0 +1,1 @@
+"""Evaluation harness behind `evaluate`, `compare` and the benchmarks."""

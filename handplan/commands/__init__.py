@@ -1,0 +1,1 @@
+"""One module per `handplan` subcommand (see `handplan.cli`)."""
