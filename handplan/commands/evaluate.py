@@ -36,7 +36,11 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--epochs", type=int, help="nn: maximum epochs when training (--cv, --datasize)")
     p.add_argument("--ensemble", type=int, help="nn: ensemble members when training")
-    p.add_argument("--no-context", action="store_true", help="when training: no episode-start context")
+    ctx = p.add_mutually_exclusive_group()
+    ctx.add_argument("--context", dest="context", action="store_const", const=True,
+                     help="when training: append the episode's first state (default: with >= 30 episodes)")
+    ctx.add_argument("--no-context", dest="context", action="store_const", const=False,
+                     help="when training: no episode-start context")
     p.add_argument("--plot", metavar="F.png", help="draw RMSE vs horizon")
     p.add_argument("--json", action="store_true", help="print the numbers as JSON on stdout")
 
@@ -96,7 +100,7 @@ def run(args) -> int:
 
             def train(subset, obj=obj):
                 data = dataset_from_paths(subset, {"object": obj})
-                return train_model(args.kind, data, context=not args.no_context, seed=args.seed,
+                return train_model(args.kind, data, context=args.context, seed=args.seed,
                                    **_train_options(args))
 
             with progress_bar(total=len(paths), desc=f"cv {_label(f)}", unit="path") as bar:
@@ -138,7 +142,7 @@ def _datasize(args, horizons) -> dict:
         lengths = np.bincount(data.episode, minlength=n_episodes)
         take = order[: int(np.searchsorted(np.cumsum(lengths[order]), n) + 1)]
         rows = np.flatnonzero(np.isin(data.episode, take))[:n]
-        model = train_model(args.kind, data.subset(rows), context=not args.no_context, seed=args.seed,
+        model = train_model(args.kind, data.subset(rows), context=args.context, seed=args.seed,
                             **_train_options(args))
         errs = ev.rollout_errors(model, paths, horizons, args.starts, args.seed)
         out[str(len(rows))] = {str(h): v for h, v in errs.median().items()}

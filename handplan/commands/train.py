@@ -32,7 +32,11 @@ def add_arguments(p) -> None:
     p.add_argument("--data", nargs="+", required=True, metavar="FILE", help="training data file(s)")
     p.add_argument("--out", required=True, help="model file to write (any extension)")
     p.add_argument("--features", help="comma-separated state columns (default: x,y,load1,load2 [+angle])")
-    p.add_argument("--no-context", action="store_true", help="do not append the episode's first state")
+    ctx = p.add_mutually_exclusive_group()
+    ctx.add_argument("--context", dest="context", action="store_const", const=True,
+                     help="append the episode's first state to the input (default: when the data has >= 30 episodes)")
+    ctx.add_argument("--no-context", dest="context", action="store_const", const=False,
+                     help="do not append the episode's first state")
     p.add_argument("--holdout-paths", metavar="I,J", help="validation-path indices to keep out of training")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--epochs", type=int, help="nn: maximum epochs")
@@ -115,7 +119,7 @@ def run(args) -> int:
             raise InputError("--features", None, f"unknown column {unknown[0]!r}; expected names like x,y,angle,load1,load2")
     t0 = time.perf_counter()
     with progress_bar(desc=f"train {args.kind}", unit="epoch") as bar:
-        model = train_model(args.kind, data, features, context=not args.no_context, seed=args.seed,
+        model = train_model(args.kind, data, features, context=args.context, seed=args.seed,
                             progress=bar.update_to, source=", ".join(args.data), **model_options(args))
     seconds = time.perf_counter() - t0
     model.info["data"] = list(args.data)

@@ -29,6 +29,9 @@ from handplan.layout import ACTION_DIM, COLUMN_INDEX, STATE_COLUMNS, STATE_DIM
 
 MODEL_FORMAT = "handplan-model"
 MODEL_VERSION = 1
+#: transitions before a drop left out of model training (the object is already leaving)
+DROP_MARGIN_STEPS = 5
+BOX_MARGIN = 0.1
 _ANGLE = COLUMN_INDEX["angle"]
 
 
@@ -112,7 +115,7 @@ class LearnedModel:
     def fit(cls, regressor, dataset, features: Sequence[str], context: Sequence[str] = (), *,
             seed: int = 0, progress=None, source: str = "dataset") -> "LearnedModel":
         """Train `regressor` on a `handplan.data.dataset.Dataset`."""
-        from handplan.data.transitions import initial_state_context
+        from handplan.data.transitions import fail_labels, initial_state_context
 
         model = cls(regressor, features, context)
         states, actions, nexts = dataset.states, dataset.actions, dataset.next_states
@@ -121,8 +124,9 @@ class LearnedModel:
         Y = model._deltas(states, nexts)
         finite = np.isfinite(X).all(axis=1) & np.isfinite(Y).all(axis=1)
         dropped = int((~finite).sum())
-        # the transition on which the object dropped says nothing about in-hand motion
-        keep = finite & ~np.asarray(dataset.failed, dtype=bool)
+        # the drop, and the steps just before it while the object was already slipping out,
+        # say nothing about in-hand motion (and their huge deltas would swamp the rest)
+        keep = finite & ~fail_labels(dataset, k_before=DROP_MARGIN_STEPS)
         X, Y = X[keep], Y[keep]
         if len(X) < 10:
             raise InputError(source, None, f"too few usable transitions to train on ({len(X)} after dropping "
@@ -131,9 +135,13 @@ class LearnedModel:
         if np.any(std_y == 0):
             const = [model.features[i] for i in np.flatnonzero(std_y == 0)]
             raise InputError(source, None, f"the change of {', '.join(const)} is constant in the data: nothing to learn")
+        k = len(model.features)
+        span = X[:, :k].max(axis=0) - X[:, :k].min(axis=0)
         model.norm = {
             "x_mean": X.mean(axis=0), "x_std": np.where(std_x > 0, std_x, 1.0),
             "y_mean": Y.mean(axis=0), "y_std": std_y,
+            # rollouts are kept inside the training data's feature box (plus a margin)
+            "f_low": X[:, :k].min(axis=0) - BOX_MARGIN * span, "f_high": X[:, :k].max(axis=0) + BOX_MARGIN * span,
         }
         regressor.fit((X - model.norm["x_mean"]) / model.norm["x_std"],
                       (Y - model.norm["y_mean"]) / model.norm["y_std"], seed=seed, progress=progress)
@@ -156,8 +164,8 @@ class LearnedModel:
         x = (np.concatenate(parts, axis=1) - n["x_mean"]) / n["x_std"]
         if with_std:
             mu, sd = self.regressor.predict_dist(x)
-            return feats + mu * n["y_std"] + n["y_mean"], sd * n["y_std"]
-        return feats + self.regressor.predict(x) * n["y_std"] + n["y_mean"]
+            return np.clip(feats + mu * n["y_std"] + n["y_mean"], n["f_low"], n["f_high"]), sd * n["y_std"]
+        return np.clip(feats + self.regressor.predict(x) * n["y_std"] + n["y_mean"], n["f_low"], n["f_high"])
 
     def _context_features(self, episode_start, batch: int) -> np.ndarray | None:
         if not len(self._cidx):

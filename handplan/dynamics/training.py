@@ -44,11 +44,22 @@ def build_regressor(kind: str, **options):
         raise InputError(kind, None, f"bad option for a {kind} model: {exc}") from None
 
 
-def train_model(kind: str, dataset, features: Sequence[str] | None = None, context: bool = True, *,
+#: below this many training episodes the episode-start context is left out by default: with few
+#: episodes it identifies the episode and a model overfits to it (measured on sim data)
+CONTEXT_MIN_EPISODES = 30
+
+
+def train_model(kind: str, dataset, features: Sequence[str] | None = None, context: bool | None = None, *,
                 seed: int = 0, progress=None, source: str = "dataset", **options):
-    """Fit a `LearnedModel` of `kind` on a Dataset."""
+    """Fit a `LearnedModel` of `kind` on a Dataset.
+
+    context: append the episode's first state to the input; None decides by the
+    number of training episodes (`CONTEXT_MIN_EPISODES`).
+    """
     from handplan.dynamics.model import LearnedModel
 
+    if context is None:
+        context = dataset.n_episodes >= CONTEXT_MIN_EPISODES
     feats = list(features) if features else default_features(dataset.metadata.get("object"))
     reg = build_regressor(kind, **options)
     model = LearnedModel.fit(reg, dataset, feats, feats if context else (), seed=seed, progress=progress,
