@@ -1,0 +1,630 @@
+"""Neural-network regressor: an MLP (optionally a deep ensemble) trained with
+torch on CPU and evaluated with numpy.
+
+Architecture (the reference's): ``d_in -> 200 -> ReLU -> 200 -> ReLU -> d_out``,
+linear output; ``hidden`` changes the hidden sizes. With ``ensemble = M > 1``,
+M such networks are trained side by side (one stacked torch module, each
+member with its own initialisation and its own shuffling of the training
+split; with ``bootstrap=True`` each member also trains on a bootstrap
+resample of it). ``predict`` is the member mean; ``predict_dist`` adds the
+standard deviation across members as the uncertainty.
+
+A single network (``ensemble=1``) claims no uncertainty: ``predict_dist``
+is then not available at all (``hasattr(reg, "predict_dist")`` is False and
+accessing it raises AttributeError), so callers that duck-type on the
+optional method fall back to the mean cleanly. ``has_uncertainty`` says the
+same thing explicitly.
+
+Training (``fit``):
+  * float32 torch on CPU, Adam (decoupled weight decay, i.e. AdamW, when
+    ``weight_decay > 0``), mean-squared error on the normalised targets;
+  * a seeded hold-out split (``val_fraction``) for early stopping: each
+    member keeps its best-validation weights and training ends once no member
+    has improved for ``patience`` epochs (or at ``epochs``);
+  * ReduceLROnPlateau on the ensemble-mean validation loss;
+  * parallel over the cores by batch shards, not by torch's intra-op
+    threads: each minibatch is cut into 2 fixed shards whose gradients are
+    computed on separate Python threads (torch releases the GIL; one intra-op
+    thread during fit) and summed in a fixed order. Intra-op threading
+    synchronises its threads inside every op, and one descheduled thread
+    stalls them all: on the 2-core development machine, with another process
+    busy, 2-thread intra-op training ran 50-100x slower than 1 thread, while
+    the sharded fit slows down to about one core's speed; on idle cores
+    both take about 0.7 s per epoch of 270,000 samples;
+  * deterministic for a seed, whatever the number of threads: numpy
+    generators seeded from ``(seed, member)`` drive initialisation and
+    shuffling, the shards depend on the batch sizes only, torch runs with
+    deterministic algorithms.
+
+Inference (``predict``) never touches torch: the weights live as float64
+numpy arrays with the biases folded into the matrices (activations carry a
+constant-one row), evaluated column-wise with preallocated per-thread
+buffers. torch is imported only inside ``fit`` and ``torch_forward``, casadi
+only inside ``to_casadi``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+
+from handplan.dynamics.regressor import ProgressFn, register_regressor
+
+_FORMAT = 1
+# Every training batch (and the validation set) is cut into this many shards
+# whose gradients are computed on separate threads and summed in a fixed
+# order; the number of threads actually used does not change the result.
+_SHARDS = 2
+_MIN_SHARD = 64  # rows: smaller batches are not split
+# Columns evaluated per chunk in `predict` for large batches: keeps the
+# activation buffers at a few MB.
+_CHUNK = 4096
+# Per-thread buffer sets kept for distinct chunk sizes.
+_MAX_BUFFER_SETS = 4
+
+
+def _n_cores() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _shards(start: int, stop: int) -> list[tuple[int, int]]:
+    """Row ranges [a, b) of the shards of rows start..stop (depends on the
+    sizes only, never on the threads available)."""
+    n = stop - start
+    k = max(1, min(_SHARDS, n // _MIN_SHARD))
+    edges = [start + (n * i) // k for i in range(k + 1)]
+    return list(zip(edges[:-1], edges[1:]))
+
+
+def _as_2d(X: np.ndarray, width: int, what: str) -> np.ndarray:
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != width:
+        raise ValueError(f"{what} must have shape (N, {width}), got {X.shape}")
+    return X
+
+
+_TORCH_MODULE_CLASS = None
+
+
+def _torch_module_class():
+    """The stacked-ensemble MLP as a torch module (defined on first use so
+    that importing this file does not import torch)."""
+    global _TORCH_MODULE_CLASS
+    if _TORCH_MODULE_CLASS is not None:
+        return _TORCH_MODULE_CLASS
+    import torch
+
+    class StackedMLP(torch.nn.Module):
+        """M independent MLPs evaluated as one: weights (M, fan_in, fan_out),
+        biases (M, 1, fan_out); input (B, d_in) or (M, B, d_in), output
+        (M, B, d_out)."""
+
+        def __init__(self, weights: list[np.ndarray], biases: list[np.ndarray], dtype):
+            super().__init__()
+            self.weights = torch.nn.ParameterList(
+                torch.nn.Parameter(torch.tensor(W, dtype=dtype)) for W in weights)
+            self.biases = torch.nn.ParameterList(
+                torch.nn.Parameter(torch.tensor(b[:, None, :], dtype=dtype)) for b in biases)
+
+        def forward(self, x):
+            M = self.weights[0].shape[0]
+            h = x.expand(M, *x.shape) if x.dim() == 2 else x
+            last = len(self.weights) - 1
+            for i, (W, b) in enumerate(zip(self.weights, self.biases)):
+                h = torch.baddbmm(b, h, W)
+                if i < last:
+                    h = torch.relu(h)
+            return h
+
+    _TORCH_MODULE_CLASS = StackedMLP
+    return StackedMLP
+
+
+@register_regressor("nn")
+class NNRegressor:
+    """MLP / deep-ensemble regressor on normalised arrays (see module doc).
+
+    Parameters
+    ----------
+    hidden : hidden layer widths, default the reference's (200, 200).
+    ensemble : number of members M (1 = a single network, no uncertainty).
+    epochs : maximum training epochs (early stopping usually ends sooner on
+        real, noisy data). 100 keeps 300,000 samples at about 70 s on 2 idle
+        cores; on a smooth synthetic target epochs 100-150 only took the
+        validation MSE from 7.1e-5 to 6.9e-5.
+    batch_size, lr : Adam minibatch size and initial learning rate. The
+        defaults (1024, 2e-3) rather than the reference's (512, 1e-3): the
+        same fit quality from 5,000 to 300,000 samples, and about 30 % less
+        time per epoch on 2 cores.
+    weight_decay : decoupled (AdamW) weight decay; 0 disables it.
+    val_fraction : share of the data held out for early stopping / the
+        learning-rate schedule; 0 trains on everything for `epochs` epochs
+        and keeps the final weights.
+    patience : epochs without validation improvement before a member stops.
+    lr_patience, lr_factor, min_lr : ReduceLROnPlateau on the mean
+        validation loss.
+    bootstrap : members train on bootstrap resamples of the training split
+        (otherwise all see the whole split, differing in initialisation and
+        shuffling only).
+    seed : default seed of `fit` (its `seed` argument overrides it).
+    max_seconds : optional wall-clock budget for training; reaching it ends
+        training like early stopping (best weights kept). Off by default
+        because it makes the result depend on machine speed.
+    threads : threads computing the batch shards during fit (at most 2);
+        default all available cores. The result does not depend on it.
+    """
+
+    name = "nn"  # set again by register_regressor
+
+    def __init__(self, hidden: tuple[int, ...] | list[int] = (200, 200), *,
+                 ensemble: int = 1, epochs: int = 100, batch_size: int = 1024,
+                 lr: float = 2e-3, weight_decay: float = 0.0,
+                 val_fraction: float = 0.1, patience: int = 10,
+                 lr_patience: int = 4, lr_factor: float = 0.5, min_lr: float = 1e-5,
+                 bootstrap: bool = False, seed: int = 0,
+                 max_seconds: float | None = None, threads: int | None = None):
+        hidden = tuple(int(h) for h in hidden)
+        if not hidden or min(hidden) < 1:
+            raise ValueError(f"hidden must be a non-empty tuple of positive widths, got {hidden}")
+        if ensemble < 1:
+            raise ValueError("ensemble must be >= 1")
+        if not 0.0 <= val_fraction < 1.0:
+            raise ValueError("val_fraction must be in [0, 1)")
+        if epochs < 1 or batch_size < 1:
+            raise ValueError("epochs and batch_size must be >= 1")
+        self.hidden = hidden
+        self.ensemble = int(ensemble)
+        self.epochs = int(epochs)
+        self.batch_size = int(batch_size)
+        self.lr = float(lr)
+        self.weight_decay = float(weight_decay)
+        self.val_fraction = float(val_fraction)
+        self.patience = int(patience)
+        self.lr_patience = int(lr_patience)
+        self.lr_factor = float(lr_factor)
+        self.min_lr = float(min_lr)
+        self.bootstrap = bool(bootstrap)
+        self.seed = int(seed)
+        self.max_seconds = None if max_seconds is None else float(max_seconds)
+        self.threads = None if threads is None else max(1, int(threads))
+
+        self.d_in: int | None = None
+        self.d_out: int | None = None
+        self.history: dict[str, Any] = {}
+        self._W: list[np.ndarray] = []  # (M, fan_in, fan_out) float64
+        self._b: list[np.ndarray] = []  # (M, fan_out) float64
+        self._tls = threading.local()
+        self._torch_cache = None
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def fitted(self) -> bool:
+        return bool(self._W)
+
+    @property
+    def has_uncertainty(self) -> bool:
+        """True when `predict_dist` is available (an ensemble of >= 2)."""
+        return self.ensemble >= 2
+
+    def _settings(self) -> dict[str, Any]:
+        return {
+            "hidden": list(self.hidden), "ensemble": self.ensemble, "epochs": self.epochs,
+            "batch_size": self.batch_size, "lr": self.lr, "weight_decay": self.weight_decay,
+            "val_fraction": self.val_fraction, "patience": self.patience,
+            "lr_patience": self.lr_patience, "lr_factor": self.lr_factor, "min_lr": self.min_lr,
+            "bootstrap": self.bootstrap, "seed": self.seed, "max_seconds": self.max_seconds,
+            "threads": self.threads,
+        }
+
+    def config(self) -> dict:
+        return {"format": _FORMAT, **self._settings(), "d_in": self.d_in, "d_out": self.d_out,
+                "history": self.history}
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        self._require_fitted()
+        out = {}
+        for i, (W, b) in enumerate(zip(self._W, self._b), start=1):
+            out[f"W{i}"] = W.copy()
+            out[f"b{i}"] = b.copy()
+        return out
+
+    @classmethod
+    def from_saved(cls, config: dict, arrays: dict[str, np.ndarray]) -> "NNRegressor":
+        if config.get("format", _FORMAT) != _FORMAT:
+            raise ValueError(f"unsupported nn regressor format {config.get('format')}")
+        settings = {k: config[k] for k in (
+            "hidden", "ensemble", "epochs", "batch_size", "lr", "weight_decay", "val_fraction",
+            "patience", "lr_patience", "lr_factor", "min_lr", "bootstrap", "seed", "max_seconds",
+            "threads")
+            if k in config}
+        reg = cls(**settings)
+        n_layers = len(reg.hidden) + 1
+        weights = [np.asarray(arrays[f"W{i}"], dtype=np.float64) for i in range(1, n_layers + 1)]
+        biases = [np.asarray(arrays[f"b{i}"], dtype=np.float64) for i in range(1, n_layers + 1)]
+        reg._set_weights(weights, biases)
+        for key, val in (("d_in", reg.d_in), ("d_out", reg.d_out)):
+            if config.get(key) is not None and config[key] != val:
+                raise ValueError(f"config {key}={config[key]} does not match the arrays ({val})")
+        reg.history = dict(config.get("history") or {})
+        return reg
+
+    def _set_weights(self, weights: list[np.ndarray], biases: list[np.ndarray]) -> None:
+        M = self.ensemble
+        sizes_in = [weights[0].shape[1]] + list(self.hidden)
+        if len(weights) != len(self.hidden) + 1 or len(biases) != len(weights):
+            raise ValueError("number of weight arrays does not match hidden")
+        for i, (W, b) in enumerate(zip(weights, biases)):
+            fan_out = self.hidden[i] if i < len(self.hidden) else W.shape[2]
+            if W.shape != (M, sizes_in[i], fan_out) or b.shape != (M, fan_out):
+                raise ValueError(f"layer {i + 1}: weights {W.shape} / bias {b.shape} do not match "
+                                 f"ensemble={M}, sizes {sizes_in[i]}->{fan_out}")
+        self._W = [np.ascontiguousarray(W, dtype=np.float64) for W in weights]
+        self._b = [np.ascontiguousarray(b, dtype=np.float64) for b in biases]
+        self.d_in = int(self._W[0].shape[1])
+        self.d_out = int(self._W[-1].shape[2])
+        self._build_fast_path()
+
+    def _require_fitted(self) -> None:
+        if not self.fitted:
+            raise RuntimeError("NNRegressor is not fitted")
+
+    # -------------------------------------------------------------- inference
+
+    def _build_fast_path(self) -> None:
+        """Fold biases into the matrices for column-major evaluation.
+
+        Activations are kept as (width + 1, B) with a constant-one last row,
+        so every layer of a member is a single matmul:
+          hidden layers: (h_out, h_in + 1) @ (h_in + 1, B), then ReLU in place
+          output layer:  (B, h_last + 1) @ (h_last + 1, d_out), pre-divided by
+                         M so that the member outputs sum to the mean.
+        Members run one after another through the same buffers, which keeps
+        the working set in cache (a stacked (M, ·, B) evaluation is several
+        times slower here once its activations outgrow the caches).
+        """
+        M = self.ensemble
+        self._fold = []  # per member: list of hidden-layer matrices
+        self._fold_out = []  # per member: output matrix
+        for m in range(M):
+            layers = []
+            for W, b in zip(self._W[:-1], self._b[:-1]):
+                layers.append(np.ascontiguousarray(np.c_[W[m].T, b[m]]))  # (out, in+1)
+            self._fold.append(layers)
+            W, b = self._W[-1][m], self._b[-1][m]
+            self._fold_out.append(np.ascontiguousarray(np.r_[W, b[None, :]] / M))  # (h+1, d_out)
+        self._fold_out_t = [np.ascontiguousarray(W.T) for W in self._fold_out]
+        self._chunk = _CHUNK
+        self._tls = threading.local()
+        self._torch_cache = None
+
+    def _buffers(self, n: int):
+        """Per-thread activation buffers for a chunk of n columns."""
+        cache = getattr(self._tls, "bufs", None)
+        if cache is None:
+            cache = self._tls.bufs = {}
+        bufs = cache.get(n)
+        if bufs is None:
+            if len(cache) >= _MAX_BUFFER_SETS:
+                cache.pop(next(iter(cache)))
+            xa = np.ones((self.d_in + 1, n))
+            acts = [np.ones((h + 1, n)) for h in self.hidden]
+            zero = np.zeros(n)  # broadcast row: faster than a scalar in np.maximum
+            tmp = np.empty((n, self.d_out)) if self.ensemble > 1 else None
+            bufs = cache[n] = (xa, acts, zero, tmp)
+        return bufs
+
+    def _forward_one(self, x: np.ndarray) -> np.ndarray:
+        """One sample x (d_in,) -> (d_out,): the same folded evaluation on
+        1-d buffers (matrix-vector products, fewest numpy calls)."""
+        bufs = getattr(self._tls, "one", None)
+        if bufs is None:
+            bufs = self._tls.one = (np.ones(self.d_in + 1), [np.ones(h + 1) for h in self.hidden])
+        xa, acts = bufs
+        xa[:-1] = x
+        y = None
+        for layers, WoutT in zip(self._fold, self._fold_out_t):
+            h = xa
+            for Wa, a in zip(layers, acts):
+                np.dot(Wa, h, out=a[:-1])
+                np.maximum(a, 0.0, out=a)
+                h = a
+            if y is None:
+                y = np.dot(WoutT, h)
+            else:
+                y += np.dot(WoutT, h)
+        return y
+
+    def _forward_chunk(self, X: np.ndarray, out: np.ndarray) -> None:
+        """X (n, d_in) -> out (n, d_out) (mean over members), via the folded weights."""
+        n = X.shape[0]
+        xa, acts, zero, tmp = self._buffers(n)
+        xa[:-1] = X.T
+        for m, (layers, Wout) in enumerate(zip(self._fold, self._fold_out)):
+            h = xa
+            for Wa, a in zip(layers, acts):
+                np.matmul(Wa, h, out=a[:-1])
+                np.maximum(a, zero, out=a)  # the ones row stays one
+                h = a
+            if m == 0:
+                np.matmul(h.T, Wout, out=out)
+            else:
+                np.matmul(h.T, Wout, out=tmp)
+                out += tmp
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        """(B, d_in) -> (B, d_out) ensemble-mean prediction; a (d_in,) vector
+        gives a (d_out,) vector. Pure numpy (float64)."""
+        self._require_fitted()
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim == 1 and X.shape[0] == self.d_in:
+            return self._forward_one(X)
+        if X.ndim != 2 or X.shape[1] != self.d_in:
+            raise ValueError(f"X must have shape (B, {self.d_in}), got {X.shape}")
+        B = X.shape[0]
+        if B == 1:
+            return self._forward_one(X[0])[None]
+        out = np.empty((B, self.d_out))
+        chunk = self._chunk
+        if B <= chunk:
+            self._forward_chunk(X, out)
+        else:
+            for s in range(0, B, chunk):
+                self._forward_chunk(X[s:s + chunk], out[s:s + chunk])
+        return out
+
+    def predict_members(self, X: np.ndarray) -> np.ndarray:
+        """(B, d_in) -> (M, B, d_out): every member's prediction (numpy)."""
+        self._require_fitted()
+        X = _as_2d(X, self.d_in, "X")
+        h = X[None]
+        last = len(self._W) - 1
+        for i, (W, b) in enumerate(zip(self._W, self._b)):
+            h = np.matmul(h, W) + b[:, None, :]
+            if i < last:
+                np.maximum(h, 0.0, out=h)
+        return h
+
+    def _predict_dist(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(B, d_in) -> mean (B, d_out), std across members (B, d_out), in
+        normalised units (population std, ddof=0)."""
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim == 1:
+            mean, std = self._predict_dist(X[None, :])
+            return mean[0], std[0]
+        members = self.predict_members(X)
+        return members.mean(axis=0), members.std(axis=0)
+
+    @property
+    def predict_dist(self):
+        """Available only for ensembles (see module doc); a single network
+        raises AttributeError, so `hasattr(reg, "predict_dist")` is False."""
+        if self.ensemble < 2:
+            raise AttributeError(
+                "predict_dist needs ensemble >= 2: a single network gives no uncertainty")
+        return self._predict_dist
+
+    def torch_forward(self, X: np.ndarray) -> np.ndarray:
+        """The same computation as `predict` through the torch module, in
+        float64 (for checking the numpy path)."""
+        self._require_fitted()
+        import torch
+
+        X = _as_2d(X, self.d_in, "X")
+        module = self._torch_cache
+        if module is None:
+            module = self._torch_cache = _torch_module_class()(self._W, self._b, torch.float64)
+        with torch.no_grad():
+            return module(torch.from_numpy(X)).mean(dim=0).numpy()
+
+    def to_casadi(self, kind: str = "SX"):
+        """A casadi.Function "nn": x (d_in, 1) -> y (d_out, 1), the member
+        mean, built from the numpy weights. `kind` is the symbolic type of
+        the graph: "SX" (scalar graph, default) or "MX" (matrix graph,
+        cheaper to build for wide or large ensembles). The function accepts
+        numeric, SX and MX arguments either way."""
+        self._require_fitted()
+        import casadi as ca
+
+        sym = {"SX": ca.SX, "MX": ca.MX}[kind]
+        x = sym.sym("x", self.d_in)
+        M = self.ensemble
+        total = 0
+        last = len(self._W) - 1
+        for m in range(M):
+            h = x
+            for i, (W, b) in enumerate(zip(self._W, self._b)):
+                h = ca.mtimes(ca.DM(W[m].T), h) + ca.DM(b[m])
+                if i < last:
+                    h = ca.fmax(0, h)
+            total = h if m == 0 else total + h
+        y = total / M if M > 1 else total
+        return ca.Function("nn", [x], [y], ["x"], ["y"])
+
+    # --------------------------------------------------------------- training
+
+    def _init_weights(self, d_in: int, d_out: int, seed: int):
+        """PyTorch nn.Linear default init, U(-1/sqrt(fan_in), 1/sqrt(fan_in))
+        for weights and biases, drawn per member from numpy generators."""
+        sizes = [d_in, *self.hidden, d_out]
+        M = self.ensemble
+        weights = [np.empty((M, a, b)) for a, b in zip(sizes[:-1], sizes[1:])]
+        biases = [np.empty((M, b)) for b in sizes[1:]]
+        for m in range(M):
+            rng = np.random.default_rng([seed, 1, m])
+            for W, b in zip(weights, biases):
+                bound = 1.0 / math.sqrt(W.shape[1])
+                W[m] = rng.uniform(-bound, bound, size=W.shape[1:])
+                b[m] = rng.uniform(-bound, bound, size=b.shape[1:])
+        return weights, biases
+
+    def split(self, n: int, seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The (train, validation) row indices `fit` uses for n samples."""
+        seed = self.seed if seed is None else int(seed)
+        n_val = 0
+        if self.val_fraction > 0:
+            if n < 2:
+                raise ValueError(f"need at least 2 samples to fit with a validation split, got {n}")
+            n_val = min(max(int(round(n * self.val_fraction)), 1), n - 1)
+        elif n < 1:
+            raise ValueError("no samples to fit")
+        order = np.random.default_rng([seed, 0]).permutation(n)
+        return order[n_val:], order[:n_val]
+
+    def fit(self, X: np.ndarray, Y: np.ndarray, *, seed: int | None = None,
+            progress: ProgressFn | None = None) -> "NNRegressor":
+        """Train on (N, d_in) -> (N, d_out) normalised arrays; returns self.
+        `progress(epoch, max_epochs)` is called after every epoch."""
+        import torch
+
+        X = np.asarray(X, dtype=np.float64)
+        Y = np.asarray(Y, dtype=np.float64)
+        if X.ndim != 2 or Y.ndim != 2 or X.shape[0] != Y.shape[0]:
+            raise ValueError(f"X (N, d_in) and Y (N, d_out) expected, got {X.shape}, {Y.shape}")
+        if not (np.isfinite(X).all() and np.isfinite(Y).all()):
+            raise ValueError("X and Y must be finite")
+        N, d_in = X.shape
+        d_out = Y.shape[1]
+        seed = self.seed if seed is None else int(seed)
+        M = self.ensemble
+
+        tr_idx, va_idx = self.split(N, seed)
+        n_tr, n_val = tr_idx.size, va_idx.size
+        member_rngs = [np.random.default_rng([seed, 2, m]) for m in range(M)]
+        if self.bootstrap:
+            member_sets = [rng.integers(0, n_tr, n_tr) for rng in member_rngs]
+        else:
+            member_sets = [np.arange(n_tr) for _ in range(M)]
+
+        workers = min(self.threads or _n_cores(), _SHARDS)
+        prev_threads = torch.get_num_threads()
+        prev_det = torch.are_deterministic_algorithms_enabled()
+        prev_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+        pool = ThreadPoolExecutor(workers - 1, thread_name_prefix="nn-fit") if workers > 1 else None
+
+        def run(fn, jobs):
+            """fn(*job) for every job, in order; shard 0 on this thread, the
+            rest on the pool (or all here with one worker)."""
+            if pool is None or len(jobs) == 1:
+                return [fn(*job) for job in jobs]
+            futures = [pool.submit(fn, *job) for job in jobs[1:]]
+            return [fn(*jobs[0])] + [f.result() for f in futures]
+
+        t0 = time.perf_counter()
+        try:
+            # one intra-op thread: cores are used by running batch shards in
+            # parallel instead (see the module doc)
+            torch.set_num_threads(1)
+            torch.use_deterministic_algorithms(True, warn_only=True)
+            f32 = torch.float32
+            Xtr = torch.from_numpy(X[tr_idx].astype(np.float32))
+            Ytr = torch.from_numpy(Y[tr_idx].astype(np.float32))
+            Xva = torch.from_numpy(X[va_idx].astype(np.float32))
+            Yva = torch.from_numpy(Y[va_idx].astype(np.float32))
+
+            weights, biases = self._init_weights(d_in, d_out, seed)
+            module = _torch_module_class()(weights, biases, f32)
+            params = list(module.parameters())
+            opt = (torch.optim.AdamW(params, lr=self.lr, weight_decay=self.weight_decay)
+                   if self.weight_decay > 0 else torch.optim.Adam(params, lr=self.lr))
+            sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
+                opt, mode="min", factor=self.lr_factor, patience=self.lr_patience,
+                min_lr=self.min_lr)
+
+            def shard_grad(xb, yb, scale):
+                sse = (module(xb) - yb).square().sum(dim=(1, 2))  # (M,)
+                grads = torch.autograd.grad(sse.sum() * scale, params)
+                return grads, sse.detach()
+
+            def shard_sse(xb, yb):
+                with torch.no_grad():  # grad mode is per thread
+                    return (module(xb) - yb).square().sum(dim=(1, 2)).double()
+
+            best = [p.detach().clone() for p in params]
+            best_val = np.full(M, np.inf)
+            best_epoch = np.zeros(M, dtype=int)
+            hist_train: list[float] = []
+            hist_val: list[float] = []
+            hist_lr: list[float] = []
+            stopped_early = False
+            timed_out = False
+            bs = self.batch_size
+            epoch = 0
+            for epoch in range(1, self.epochs + 1):
+                perms = np.stack([s[rng.permutation(n_tr)] for s, rng in zip(member_sets, member_rngs)])
+                pt = torch.from_numpy(perms)
+                Xe, Ye = Xtr[pt], Ytr[pt]  # (M, n_tr, ·), each member in its own order
+                run_sse = torch.zeros(M, dtype=torch.float64)
+                for s in range(0, n_tr, bs):
+                    e = min(s + bs, n_tr)
+                    scale = 1.0 / ((e - s) * d_out)  # shard losses sum to the batch mean
+                    res = run(shard_grad, [(Xe[:, a:b], Ye[:, a:b], scale)
+                                           for a, b in _shards(s, e)])
+                    for i, p in enumerate(params):
+                        g = res[0][0][i]
+                        for other in res[1:]:
+                            g = g + other[0][i]
+                        p.grad = g
+                    opt.step()
+                    for _, sse in res:
+                        run_sse += sse
+                hist_train.append(float(run_sse.sum()) / (n_tr * d_out * M))
+                hist_lr.append(float(opt.param_groups[0]["lr"]))
+
+                if n_val:
+                    sses = run(shard_sse, [(Xva[a:b], Yva[a:b]) for a, b in _shards(0, n_val)])
+                    val = (sum(sses[1:], sses[0]) / (n_val * d_out)).numpy()
+                    hist_val.append(float(val.mean()))
+                    improved = val < best_val * (1.0 - 1e-4)
+                    for m in np.flatnonzero(improved):
+                        for b, p in zip(best, params):
+                            b[m].copy_(p.detach()[m])
+                    best_val = np.where(improved, val, best_val)
+                    best_epoch = np.where(improved, epoch, best_epoch)
+                    sched.step(float(val.mean()))
+                if progress is not None:
+                    progress(epoch, self.epochs)
+                if n_val and (epoch - best_epoch).min() >= self.patience:
+                    stopped_early = epoch < self.epochs
+                    break
+                if self.max_seconds is not None and time.perf_counter() - t0 > self.max_seconds:
+                    timed_out = epoch < self.epochs
+                    break
+
+            final = best if n_val else [p.detach() for p in params]
+            n_layers = len(self.hidden) + 1
+            W_np = [final[i].double().numpy().copy() for i in range(n_layers)]
+            b_np = [final[n_layers + i].double().numpy()[:, 0, :].copy() for i in range(n_layers)]
+        finally:
+            if pool is not None:
+                pool.shutdown()
+            torch.set_num_threads(prev_threads)
+            torch.use_deterministic_algorithms(prev_det, warn_only=prev_warn)
+
+        self._set_weights(W_np, b_np)
+        self.history = {
+            "epochs_run": epoch,
+            "stopped_early": bool(stopped_early),
+            "timed_out": bool(timed_out),
+            "best_val_loss": float(best_val.mean()) if n_val else None,
+            "member_best_val_loss": [float(v) for v in best_val] if n_val else None,
+            "best_epoch": [int(e) for e in best_epoch] if n_val else None,
+            "final_train_loss": hist_train[-1] if hist_train else None,
+            "train_loss": hist_train,
+            "val_loss": hist_val,
+            "lr": hist_lr,
+            "n_train": int(n_tr),
+            "n_val": int(n_val),
+            "seed": seed,
+            "fit_seconds": time.perf_counter() - t0,
+        }
+        return self

@@ -1,0 +1,229 @@
+"""NNRegressor: fitting, the numpy fast path against torch and casadi,
+determinism, save/load, ensemble uncertainty and early stopping."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from handplan.dynamics.nn import NNRegressor
+from handplan.dynamics.regressor import Regressor, get_regressor_class
+
+
+def smooth_data(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-2.0, 2.0, size=(n, 4))
+    Y = np.c_[np.sin(X[:, 0]) + 0.5 * X[:, 1] ** 2, X[:, 2] * X[:, 3]]
+    return X, Y
+
+
+@pytest.fixture(scope="module")
+def smooth_fit() -> NNRegressor:
+    X, Y = smooth_data(4000)
+    return NNRegressor(epochs=30, batch_size=256, lr=3e-3).fit(X, Y, seed=0)
+
+
+@pytest.fixture(scope="module")
+def ensemble_fit() -> NNRegressor:
+    # one informative input on [-1, 1]; the rest is what the members disagree on
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-1.0, 1.0, size=(1500, 3))
+    Y = np.c_[np.sin(2 * X[:, 0]), X[:, 1] * X[:, 2]]
+    return NNRegressor(hidden=(64, 64), ensemble=4, epochs=25, batch_size=128,
+                       lr=3e-3).fit(X, Y, seed=1)
+
+
+def test_registered_and_protocol():
+    assert get_regressor_class("nn") is NNRegressor
+    assert isinstance(NNRegressor(), Regressor)
+
+
+def test_learns_smooth_function(smooth_fit):
+    hist = smooth_fit.history
+    assert hist["best_val_loss"] < 1e-2
+    X, Y = smooth_data(2000, seed=99)  # fresh points from the same range
+    assert np.mean((smooth_fit.predict(X) - Y) ** 2) < 1e-2
+    assert 1 <= hist["epochs_run"] <= 30
+    assert len(hist["val_loss"]) == hist["epochs_run"]
+
+
+def test_predict_shapes(smooth_fit):
+    rng = np.random.default_rng(5)
+    X = rng.standard_normal((7, 4))
+    assert smooth_fit.predict(X).shape == (7, 2)
+    assert smooth_fit.predict(X[0]).shape == (2,)
+    np.testing.assert_array_equal(smooth_fit.predict(X[0]), smooth_fit.predict(X[:1])[0])
+    with pytest.raises(ValueError):
+        smooth_fit.predict(rng.standard_normal((3, 5)))
+    with pytest.raises(RuntimeError):
+        NNRegressor().predict(X)
+
+
+@pytest.mark.parametrize("B", [1, 2, 1000, 9000])  # 9000 spans several evaluation chunks
+def test_numpy_path_equals_torch(smooth_fit, B):
+    X = np.random.default_rng(B).standard_normal((B, 4)) * 2
+    np.testing.assert_allclose(smooth_fit.predict(X), smooth_fit.torch_forward(X),
+                               rtol=1e-6, atol=1e-12)
+
+
+def test_numpy_path_equals_torch_ensemble_and_depths(ensemble_fit):
+    X = np.random.default_rng(0).standard_normal((300, 3))
+    np.testing.assert_allclose(ensemble_fit.predict(X), ensemble_fit.torch_forward(X),
+                               rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(ensemble_fit.predict(X[:1]), ensemble_fit.torch_forward(X[:1]),
+                               rtol=1e-6, atol=1e-12)
+    Xs, Ys = X[:200], np.c_[X[:200, 0], X[:200, 1] ** 2]
+    for hidden in [(16,), (16, 8, 12)]:
+        reg = NNRegressor(hidden=hidden, ensemble=2, epochs=2).fit(Xs, Ys)
+        np.testing.assert_allclose(reg.predict(X), reg.torch_forward(X), rtol=1e-6, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["SX", "MX"])
+def test_casadi_equals_predict(smooth_fit, ensemble_fit, kind):
+    import casadi as ca
+
+    for reg in (smooth_fit, ensemble_fit):
+        f = reg.to_casadi(kind)
+        assert f.name() == "nn"
+        assert f.size_in(0) == (reg.d_in, 1) and f.size_out(0) == (reg.d_out, 1)
+        X = np.random.default_rng(1).standard_normal((25, reg.d_in)) * 2
+        got = np.array([np.asarray(f(x)).ravel() for x in X])
+        np.testing.assert_allclose(got, reg.predict(X), rtol=0, atol=1e-9)
+        # symbolic use: a Jacobian through the ReLUs exists and is finite
+        x = ca.SX.sym("x", reg.d_in)
+        jac = ca.Function("j", [x], [ca.jacobian(f(x), x)])
+        assert np.isfinite(np.asarray(jac(X[0]))).all()
+
+
+def test_same_seed_identical_different_seed_differs():
+    X, Y = smooth_data(800, seed=4)
+    kw = dict(hidden=(32, 32), epochs=3, batch_size=64)
+    a = NNRegressor(**kw).fit(X, Y, seed=7)
+    b = NNRegressor(**kw).fit(X, Y, seed=7)
+    c = NNRegressor(**kw).fit(X, Y, seed=8)
+    d = NNRegressor(seed=7, **kw).fit(X, Y)  # the constructor seed is the default
+    for name, arr in a.arrays().items():
+        np.testing.assert_array_equal(arr, b.arrays()[name])
+        np.testing.assert_array_equal(arr, d.arrays()[name])
+    np.testing.assert_array_equal(a.predict(X), b.predict(X))
+    assert not np.array_equal(a.arrays()["W1"], c.arrays()["W1"])
+    assert not np.allclose(a.predict(X), c.predict(X))
+
+
+def test_result_does_not_depend_on_threads():
+    X, Y = smooth_data(1500, seed=8)
+    kw = dict(hidden=(32, 32), ensemble=2, epochs=3, batch_size=256)  # batches of 2 shards
+    one = NNRegressor(threads=1, **kw).fit(X, Y, seed=3)
+    two = NNRegressor(threads=2, **kw).fit(X, Y, seed=3)
+    for name, arr in one.arrays().items():
+        np.testing.assert_array_equal(arr, two.arrays()[name])
+    assert one.history["val_loss"] == two.history["val_loss"]
+
+
+def test_fit_restores_torch_settings_and_reports_progress():
+    import torch
+
+    threads = torch.get_num_threads()
+    det = torch.are_deterministic_algorithms_enabled()
+    calls = []
+    X, Y = smooth_data(300)
+
+    def progress(done, total):
+        # inside fit: one intra-op thread, deterministic algorithms on
+        calls.append((done, total, torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()))
+
+    NNRegressor(hidden=(8,), epochs=4, val_fraction=0.0).fit(X, Y, progress=progress)
+    assert calls == [(1, 4, 1, True), (2, 4, 1, True), (3, 4, 1, True), (4, 4, 1, True)]
+    assert torch.get_num_threads() == threads
+    assert torch.are_deterministic_algorithms_enabled() == det
+
+
+def test_arrays_from_saved_round_trip(tmp_path, ensemble_fit):
+    cfg = json.loads(json.dumps(ensemble_fit.config()))  # JSON-able
+    assert cfg["hidden"] == [64, 64] and cfg["ensemble"] == 4
+    assert cfg["d_in"] == 3 and cfg["d_out"] == 2
+    assert cfg["history"]["best_val_loss"] > 0 and cfg["history"]["epochs_run"] >= 1
+    arrs = ensemble_fit.arrays()
+    assert arrs["W1"].shape == (4, 3, 64) and arrs["b3"].shape == (4, 2)
+    assert all(a.dtype == np.float64 for a in arrs.values())
+    back = NNRegressor.from_saved(cfg, arrs)
+    X = np.random.default_rng(2).standard_normal((50, 3))
+    np.testing.assert_array_equal(back.predict(X), ensemble_fit.predict(X))
+    np.testing.assert_array_equal(back.predict_dist(X)[1], ensemble_fit.predict_dist(X)[1])
+    assert back.history == cfg["history"]
+
+    # a fresh interpreter predicts from the saved arrays without importing torch
+    np.savez(tmp_path / "nn.npz", **arrs)
+    (tmp_path / "nn.json").write_text(json.dumps(cfg))
+    np.save(tmp_path / "x.npy", X)
+    code = textwrap.dedent(f"""
+        import json, sys
+        import numpy as np
+        from handplan.dynamics.nn import NNRegressor
+        d = {str(tmp_path)!r}
+        reg = NNRegressor.from_saved(json.load(open(d + "/nn.json")), dict(np.load(d + "/nn.npz")))
+        np.save(d + "/y.npy", reg.predict(np.load(d + "/x.npy")))
+        assert "torch" not in sys.modules, "predict imported torch"
+    """)
+    subprocess.run([sys.executable, "-c", code], check=True)
+    np.testing.assert_array_equal(np.load(tmp_path / "y.npy"), ensemble_fit.predict(X))
+
+
+def test_from_saved_rejects_mismatched_arrays(ensemble_fit):
+    cfg = ensemble_fit.config()
+    arrs = ensemble_fit.arrays()
+    arrs["W2"] = arrs["W2"][:, :10]
+    with pytest.raises(ValueError):
+        NNRegressor.from_saved(cfg, arrs)
+
+
+def test_ensemble_uncertainty(ensemble_fit, smooth_fit):
+    assert ensemble_fit.has_uncertainty
+    rng = np.random.default_rng(4)
+    inside = rng.uniform(-1.0, 1.0, size=(200, 3))
+    outside = rng.uniform(-1.0, 1.0, size=(200, 3))
+    outside[:, 0] = rng.choice([-8.0, 8.0], size=200)  # far outside the training range
+    mean_in, std_in = ensemble_fit.predict_dist(inside)
+    mean_out, std_out = ensemble_fit.predict_dist(outside)
+    np.testing.assert_allclose(mean_in, ensemble_fit.predict(inside), rtol=1e-12, atol=1e-12)
+    assert std_in.shape == (200, 2) and (std_in > 0).all() and (std_out > 0).all()
+    assert std_out.mean() > 3 * std_in.mean()
+    members = ensemble_fit.predict_members(inside)
+    assert members.shape == (4, 200, 2)
+    np.testing.assert_allclose(members.std(axis=0), std_in)
+
+    # a single network claims no uncertainty
+    assert not smooth_fit.has_uncertainty
+    assert not hasattr(smooth_fit, "predict_dist")
+    with pytest.raises(AttributeError):
+        smooth_fit.predict_dist(inside[:, :1].repeat(4, axis=1))
+
+
+def test_bootstrap_members_differ():
+    X, Y = smooth_data(600, seed=6)
+    reg = NNRegressor(hidden=(16,), ensemble=3, epochs=3, bootstrap=True).fit(X, Y)
+    W1 = reg.arrays()["W1"]
+    assert not np.allclose(W1[0], W1[1])
+    assert reg.config()["bootstrap"] is True
+
+
+def test_early_stopping_on_tiny_noisy_data():
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((120, 5))
+    Y = rng.standard_normal((120, 2))  # pure noise: validation loss only gets worse
+    reg = NNRegressor(hidden=(64, 64), epochs=300, batch_size=16, lr=3e-3,
+                      val_fraction=0.25, patience=8)
+    reg.fit(X, Y, seed=0)
+    hist = reg.history
+    assert hist["stopped_early"] and hist["epochs_run"] < 300
+    assert hist["epochs_run"] - hist["best_epoch"][0] == 8
+    # the restored weights are the best-validation ones, not the last epoch's
+    _, val = reg.split(len(X), seed=0)
+    val_mse = np.mean((reg.predict(X[val]) - Y[val]) ** 2)
+    assert val_mse == pytest.approx(hist["best_val_loss"], rel=1e-4)
+    assert val_mse < hist["val_loss"][-1]
