@@ -1,0 +1,190 @@
+"""The action gate: planners and controllers ask it before risky actions.
+
+    gate = FailureGate.load("models/cyl35_gate.npz")          # or FailureGate(classifier, 0.3)
+    gate.p_fail(states, actions)      # (B,) P(fail), states (B, 13) RUM rows, actions (B, 2)
+    gate.allows(state, action)        # one query -> bool (also gate(state, action))
+    gate.allowed(states, actions)     # (B,) bool
+
+An action is allowed when P(fail) < threshold, so raising the threshold
+never allows fewer actions; threshold 1 allows everything but NaN states,
+0 allows nothing.
+
+Plugging in:
+
+- planners: `gate.valid_transition(state, action)` as a state/transition
+  validity check, `gate.sample(state, sampler, rng)` for control sampling
+  (draws candidates until one is allowed);
+- controllers: `gate.filter(state, candidates)` keeps the allowed candidate
+  actions, `gate.penalty(states, actions, weight)` adds weight·P(fail) (and
+  +inf where refused when `hard=True`) to candidate costs.
+
+Queries run on the classifier's numpy form (`handplan.failure.compiled`),
+well under 0.1 ms per state-action in batches of 8 for the default choices.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from handplan.errors import InputError
+from handplan.failure.classifier import FailureClassifier
+
+__all__ = ["FailureGate"]
+
+
+class FailureGate:
+    """Refuses actions whose P(fail) reaches `threshold` (default the one
+    stored with the classifier, 0.5 unless chosen at training)."""
+
+    def __init__(self, classifier: FailureClassifier, threshold: float | None = None):
+        if not isinstance(classifier, FailureClassifier):
+            raise TypeError(f"expected a FailureClassifier, got {type(classifier).__name__}")
+        self.classifier = classifier
+        t = classifier.threshold if threshold is None else threshold
+        try:
+            t = float(t)
+        except (TypeError, ValueError):
+            raise InputError("threshold", None, f"expected a probability in [0, 1], got {threshold!r}") from None
+        if not 0.0 <= t <= 1.0:
+            raise InputError("threshold", None, f"expected a probability in [0, 1], got {t}")
+        self.threshold = t
+
+    def __repr__(self) -> str:
+        obj = f" for {self.classifier.object}" if self.classifier.object else ""
+        return f"FailureGate({self.classifier.name}{obj}, threshold={self.threshold:g})"
+
+    @property
+    def features(self) -> list[str]:
+        return self.classifier.features
+
+    # ------------------------------------------------------------------ queries
+
+    def p_fail(self, states, actions) -> np.ndarray:
+        """(B,) P(fail) of applying actions (B, 2) in RUM-layout states (B, 13+);
+        one state or one action is broadcast against the other's batch."""
+        return self.classifier.p_fail(states, actions)
+
+    def allowed(self, states, actions) -> np.ndarray:
+        """(B,) bool: P(fail) < threshold."""
+        return self.p_fail(states, actions) < self.threshold
+
+    def allows(self, state, action) -> bool:
+        return bool(self.allowed(state, action)[0])
+
+    __call__ = allows
+
+    def valid_transition(self, state, action) -> bool:
+        """Planner validity check: applying `action` in `state` is allowed."""
+        return self.allows(state, action)
+
+    def filter(self, state, candidates) -> np.ndarray:
+        """The allowed rows of candidate actions (K, 2) for one state (possibly none)."""
+        c = np.asarray(candidates, dtype=float).reshape(-1, 2)
+        return c[self.allowed(state, c)]
+
+    def penalty(self, states, actions, weight: float = 1.0, hard: bool = False) -> np.ndarray:
+        """(B,) cost to add to candidates: weight·P(fail), +inf where refused if `hard`."""
+        p = self.p_fail(states, actions)
+        cost = weight * p
+        if hard:
+            cost = np.where(p < self.threshold, cost, np.inf)
+        return cost
+
+    def sample(self, state, sampler: Callable[[np.random.Generator], Any], rng: np.random.Generator,
+               tries: int = 20, batch: int = 8):
+        """An allowed action drawn from `sampler(rng) -> (2,)`, or None when
+        `tries` draws (queried `batch` at a time) were all refused."""
+        left = tries
+        while left > 0:
+            k = min(batch, left)
+            c = np.array([sampler(rng) for _ in range(k)], dtype=float).reshape(k, 2)
+            ok = np.flatnonzero(self.allowed(state, c))
+            if len(ok):
+                return c[ok[0]]
+            left -= k
+        return None
+
+    def with_threshold(self, threshold: float) -> "FailureGate":
+        return FailureGate(self.classifier, threshold)
+
+    # ------------------------------------------------------------------ loading
+
+    @classmethod
+    def load(cls, path, threshold: float | None = None) -> "FailureGate":
+        """A gate from a classifier file (`handplan classify --out`)."""
+        return cls(FailureClassifier.load(path), threshold)
+
+    @classmethod
+    def from_scenario(cls, scenario, base_dir=None) -> "FailureGate | None":
+        """The gate a scenario asks for, or None when it has no gate.
+
+        `scenario` is a scenario YAML path, its parsed mapping, or an object
+        with a `gate` (or `failure_gate`) attribute. The entry is a
+        classifier file path or a mapping `{classifier: PATH, threshold: P}`
+        (`file`, `path` or `model` also name the file); relative paths are
+        resolved against `base_dir`, else the scenario file's folder.
+        """
+        source = "scenario"
+        if isinstance(scenario, (str, Path)):
+            path = Path(scenario)
+            source = str(path)
+            scenario = _read_yaml(path)
+            base_dir = base_dir if base_dir is not None else path.parent
+        entry, key = _gate_entry(scenario)
+        if entry is None:
+            return None
+        if base_dir is None:
+            where = getattr(scenario, "path", None) or getattr(scenario, "source", None)
+            if isinstance(where, (str, Path)) and Path(where).suffix in (".yaml", ".yml"):
+                base_dir = Path(where).parent
+        threshold = None
+        if isinstance(entry, (str, Path)):
+            file = entry
+        elif isinstance(entry, Mapping):
+            unknown = sorted(set(entry) - {"classifier", "file", "path", "model", "threshold"})
+            if unknown:
+                raise InputError(source, f"{key}.{unknown[0]}", "unknown key; expected classifier and threshold")
+            names = [k for k in ("classifier", "file", "path", "model") if k in entry]
+            if len(names) != 1:
+                raise InputError(source, key, "expected exactly one of classifier (the file) and an optional threshold")
+            file = entry[names[0]]
+            threshold = entry.get("threshold")
+            if threshold is not None and (isinstance(threshold, bool) or not isinstance(threshold, (int, float))):
+                raise InputError(source, f"{key}.threshold", f"expected a probability in [0, 1], got {threshold!r}")
+            if not isinstance(file, (str, Path)):
+                raise InputError(source, f"{key}.{names[0]}", f"expected a classifier file path, got {file!r}")
+        else:
+            raise InputError(source, key, f"expected a classifier file path or a mapping, got {type(entry).__name__}")
+        file = Path(file)
+        if not file.is_absolute() and base_dir is not None:
+            file = Path(base_dir) / file
+        try:
+            return cls.load(file, threshold)
+        except InputError as exc:
+            if exc.field is None and exc.problem == "no such file":
+                raise InputError(source, key, f"classifier file {file} not found") from None
+            raise
+
+
+def _read_yaml(path: Path) -> Any:
+    import yaml
+
+    try:
+        return yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise InputError(path, None, "no such file") from None
+    except yaml.YAMLError as exc:
+        raise InputError(path, None, f"not valid YAML ({exc})") from None
+
+
+def _gate_entry(scenario) -> tuple[Any, str]:
+    for key in ("gate", "failure_gate"):
+        if isinstance(scenario, Mapping):
+            if scenario.get(key) is not None:
+                return scenario[key], key
+        elif getattr(scenario, key, None) is not None:
+            return getattr(scenario, key), key
+    return None, "gate"
