@@ -16,7 +16,7 @@ from handplan.failure import (CLASSIFIER_NAMES, FailureClassifier, FailureGate, 
                               from_dataset, load_labelled, prepare_splits, select, train_classifier)
 from handplan.failure.classifier import evaluate, parse_classifier_names, query_time
 from handplan.failure.compare import compare_classifiers
-from handplan.failure.labels import FailureData, check_contrast
+from handplan.failure.labels import check_contrast
 from handplan.failure.probe import probe_actions
 from handplan.layout import DISCRETE_ACTIONS
 
@@ -292,18 +292,41 @@ def test_gate_query_is_fast(trained):
 
 
 def test_gate_from_file_and_scenario(trained, tmp_path):
+    from types import SimpleNamespace
+
     path = trained["nn"].save(tmp_path / "models" / "gate.npz")
     assert FailureGate.load(path).threshold == 0.5
     assert FailureGate.load(path, threshold=0.2).threshold == 0.2
-    g = FailureGate.from_scenario({"gate": {"classifier": "models/gate.npz", "threshold": 0.3}}, base_dir=tmp_path)
+    g = FailureGate.from_scenario({"gate": {"file": "models/gate.npz", "threshold": 0.3}}, base_dir=tmp_path)
     assert g.threshold == 0.3 and g.classifier.name == "nn"
-    (tmp_path / "scene.yaml").write_text("name: peg\ngate: models/gate.npz\n")
-    assert FailureGate.from_scenario(tmp_path / "scene.yaml").threshold == 0.5
+    assert FailureGate.from_scenario({"gate": str(path)}).threshold == 0.5
+    # a validated scenario's gate spec: a resolved file and an optional threshold
+    spec = SimpleNamespace(gate=SimpleNamespace(file=path, threshold=0.25), source="s.yaml")
+    assert FailureGate.from_scenario(spec).threshold == 0.25
     assert FailureGate.from_scenario({"name": "no gate"}) is None
+    assert FailureGate.from_scenario(SimpleNamespace(gate=None)) is None
     with pytest.raises(InputError, match="unknown key"):
-        FailureGate.from_scenario({"gate": {"classifier": str(path), "thresold": 0.3}})
+        FailureGate.from_scenario({"gate": {"file": str(path), "thresold": 0.3}})
     with pytest.raises(InputError, match="not found"):
         FailureGate.from_scenario({"gate": "nope.npz"}, base_dir=tmp_path)
+
+
+def test_gate_from_a_scenario_file(trained, tmp_path):
+    scenario = pytest.importorskip("handplan.scenario")
+    import yaml
+
+    shipped = scenario.shipped_scenarios()
+    if not shipped:
+        pytest.skip("no shipped scenarios")
+    trained["rbf-svm"].save(tmp_path / "gate.npz")
+    data = yaml.safe_load(shipped[0].read_text())
+    data["gate"] = {"file": "gate.npz", "threshold": 0.35}
+    (tmp_path / "scene.yaml").write_text(yaml.safe_dump(data))
+    gate = FailureGate.from_scenario(tmp_path / "scene.yaml")
+    assert gate.threshold == 0.35 and gate.classifier.name == "rbf-svm"
+    del data["gate"]
+    (tmp_path / "plain.yaml").write_text(yaml.safe_dump(data))
+    assert FailureGate.from_scenario(tmp_path / "plain.yaml") is None
 
 
 def test_gate_refuses_the_actions_that_drop_the_object(trained):

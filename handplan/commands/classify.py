@@ -52,6 +52,8 @@ def add_arguments(p) -> None:
                    help="P(fail) at or above which an action is refused (stored as the gate default; default 0.5)")
     p.add_argument("--test-fraction", type=float, default=0.25, metavar="F",
                    help="share of episodes held out for scoring (default 0.25)")
+    p.add_argument("--gp-points", type=int, metavar="N",
+                   help="gp: fit on a random subset of at most N training rows (default 1000; cost grows as N^3)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
@@ -67,7 +69,7 @@ def _out_path(out: str, obj: str, several: bool) -> Path:
 
 def run(args) -> int:
     from handplan.errors import InputError
-    from handplan.failure.classifier import DEFAULT_THRESHOLD, parse_classifier_names
+    from handplan.failure.classifier import DEFAULT_THRESHOLD, GP_MAX_POINTS, parse_classifier_names
     from handplan.failure.compare import compare_classifiers, format_table, prepare_splits, select
     from handplan.failure.labels import DEFAULT_K_BEFORE, load_labelled
     from handplan.progress import progress_bar
@@ -85,6 +87,9 @@ def run(args) -> int:
     if args.select != "best" and args.select not in names:
         raise InputError("--select", None, f"expected best or one of the trained classifiers "
                                            f"({', '.join(names)}), got {args.select!r}")
+    gp_points = GP_MAX_POINTS if args.gp_points is None else args.gp_points
+    if gp_points < 2:
+        raise InputError("--gp-points", None, f"expected a count >= 2, got {gp_points}")
     if not 0.0 < args.test_fraction < 1.0:
         raise InputError("--test-fraction", None, f"expected a fraction in (0, 1), got {args.test_fraction}")
 
@@ -98,7 +103,8 @@ def run(args) -> int:
                 _bar.set_postfix_str(f"{_obj}: {name}")
                 _bar.update(1)
 
-            res = compare_classifiers(split, names, seed=args.seed, threshold=threshold, progress=tick)
+            res = compare_classifiers(split, names, seed=args.seed, threshold=threshold, progress=tick,
+                                      gp_max_points=gp_points)
             results[split.object] = res
             best = select(res, args.select)
             chosen[split.object] = best
@@ -111,6 +117,7 @@ def run(args) -> int:
     if args.json:
         summary = {
             "k_before": k_before, "threshold": threshold, "seed": args.seed, "classifiers": names,
+            "gp_points": gp_points,
             "objects": {
                 obj: {
                     "sources": next(s.sources for s in splits if s.object == obj),

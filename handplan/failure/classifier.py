@@ -221,7 +221,6 @@ class FailureClassifier:
         if not np.all(self.scale > 0):
             raise ModelFormatError(f"{name}: scaler has non-positive scales")
         self._idx = np.asarray(column_indices(self.features))
-        self._inv_scale = 1.0 / self.scale
 
     @property
     def inputs(self) -> list[str]:
@@ -259,7 +258,7 @@ class FailureClassifier:
         """(B,) P(fail) for an input matrix X (B, D) (features then actions).
         A row with NaN gets P(fail) = 1: a state the tracker lost is not safe."""
         X = np.asarray(X, dtype=float)
-        Z = (X - self.mean) * self._inv_scale
+        Z = (X - self.mean) / self.scale  # as StandardScaler does (trees compare in float32)
         bad = ~np.isfinite(Z).all(axis=1)
         if bad.any():
             Z = np.where(bad[:, None], 0.0, Z)

@@ -9,7 +9,8 @@ from typing import Callable, Sequence
 import numpy as np
 
 from handplan.errors import InputError
-from handplan.failure.classifier import CLASSIFIERS, FailureClassifier, evaluate, query_time, train_classifier
+from handplan.failure.classifier import (CLASSIFIERS, GP_MAX_POINTS, FailureClassifier, evaluate, query_time,
+                                         train_classifier)
 from handplan.failure.labels import FailureData, LabelledFile, balance, balanced_split, check_contrast, merge
 
 __all__ = ["Split", "prepare_splits", "compare_classifiers", "select", "format_table", "GATE_BUDGET"]
@@ -72,18 +73,21 @@ def prepare_splits(files: Sequence[LabelledFile], seed: int = 0, test_fraction: 
 
 
 def compare_classifiers(split: Split, names: Sequence[str], seed: int = 0, threshold: float = 0.5,
-                        progress: Callable[[str], None] | None = None, timing: bool = True) -> list[FailureClassifier]:
+                        progress: Callable[[str], None] | None = None, timing: bool = True,
+                        gp_max_points: int = GP_MAX_POINTS) -> list[FailureClassifier]:
     """Train each named classifier on `split.train`, score it on `split.test`;
     the scores go into each classifier's `.metrics` (with `query_us`, the
     gate query time per state-action at batches of 8, when `timing`)."""
     out = []
     for name in names:
-        clf = train_classifier(name, split.train, seed=seed, threshold=threshold)
+        clf = train_classifier(name, split.train, seed=seed, threshold=threshold, gp_max_points=gp_max_points)
         m = evaluate(clf, split.test)
         if timing:
             m["query_us"] = query_time(clf) * 1e6
         m["train_seconds"] = clf.info["train_seconds"]
         m["train_rows"] = clf.info["train_rows"]
+        if "gp_subset" in clf.info:
+            m["gp_subset"] = clf.info["gp_subset"]
         clf.metrics = m
         clf.info["sources"] = list(split.sources)
         clf.info["calibration_note"] = CLASSIFIERS[name].calibration_note

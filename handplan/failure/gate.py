@@ -119,54 +119,60 @@ class FailureGate:
 
     @classmethod
     def from_scenario(cls, scenario, base_dir=None) -> "FailureGate | None":
-        """The gate a scenario asks for, or None when it has no gate.
+        """The gate a scenario asks for, or None when it has none.
 
-        `scenario` is a scenario YAML path, its parsed mapping, or an object
-        with a `gate` (or `failure_gate`) attribute. The entry is a
-        classifier file path or a mapping `{classifier: PATH, threshold: P}`
-        (`file`, `path` or `model` also name the file); relative paths are
-        resolved against `base_dir`, else the scenario file's folder.
+        `scenario` is a scenario YAML path (read with
+        `handplan.scenario.load_scenario`), a `Scenario` (its `gate` has `file`
+        and `threshold`), or a plain mapping holding a `gate` entry: a
+        classifier file path or `{file: PATH, threshold: P}`. Relative paths
+        in a mapping are resolved against `base_dir`.
         """
         source = "scenario"
         if isinstance(scenario, (str, Path)):
-            path = Path(scenario)
-            source = str(path)
-            scenario = _read_yaml(path)
-            base_dir = base_dir if base_dir is not None else path.parent
-        entry, key = _gate_entry(scenario)
+            source = str(scenario)
+            scenario, base_dir = _read_scenario(Path(scenario), base_dir)
+        if isinstance(scenario, Mapping):
+            entry = scenario.get("gate")
+            source = str(scenario.get("source") or source)
+        else:
+            entry = getattr(scenario, "gate", None)
+            source = str(getattr(scenario, "source", None) or source)
         if entry is None:
             return None
-        if base_dir is None:
-            where = getattr(scenario, "path", None) or getattr(scenario, "source", None)
-            if isinstance(where, (str, Path)) and Path(where).suffix in (".yaml", ".yml"):
-                base_dir = Path(where).parent
         threshold = None
         if isinstance(entry, (str, Path)):
             file = entry
         elif isinstance(entry, Mapping):
-            unknown = sorted(set(entry) - {"classifier", "file", "path", "model", "threshold"})
+            unknown = sorted(set(entry) - {"file", "threshold"})
             if unknown:
-                raise InputError(source, f"{key}.{unknown[0]}", "unknown key; expected classifier and threshold")
-            names = [k for k in ("classifier", "file", "path", "model") if k in entry]
-            if len(names) != 1:
-                raise InputError(source, key, "expected exactly one of classifier (the file) and an optional threshold")
-            file = entry[names[0]]
-            threshold = entry.get("threshold")
-            if threshold is not None and (isinstance(threshold, bool) or not isinstance(threshold, (int, float))):
-                raise InputError(source, f"{key}.threshold", f"expected a probability in [0, 1], got {threshold!r}")
-            if not isinstance(file, (str, Path)):
-                raise InputError(source, f"{key}.{names[0]}", f"expected a classifier file path, got {file!r}")
+                raise InputError(source, f"gate.{unknown[0]}", "unknown key; expected file and threshold")
+            if "file" not in entry:
+                raise InputError(source, "gate.file", "missing: the classifier file (handplan classify --out)")
+            file, threshold = entry["file"], entry.get("threshold")
+        elif hasattr(entry, "file"):
+            file, threshold = entry.file, getattr(entry, "threshold", None)
         else:
-            raise InputError(source, key, f"expected a classifier file path or a mapping, got {type(entry).__name__}")
+            raise InputError(source, "gate", f"expected a classifier file path or a mapping, got {type(entry).__name__}")
+        if threshold is not None and (isinstance(threshold, bool) or not isinstance(threshold, (int, float))):
+            raise InputError(source, "gate.threshold", f"expected a probability in [0, 1], got {threshold!r}")
+        if not isinstance(file, (str, Path)):
+            raise InputError(source, "gate.file", f"expected a classifier file path, got {file!r}")
         file = Path(file)
         if not file.is_absolute() and base_dir is not None:
             file = Path(base_dir) / file
-        try:
-            return cls.load(file, threshold)
-        except InputError as exc:
-            if exc.field is None and exc.problem == "no such file":
-                raise InputError(source, key, f"classifier file {file} not found") from None
-            raise
+        if not file.exists():
+            raise InputError(source, "gate.file", f"classifier file {file} not found")
+        return cls.load(file, threshold)
+
+
+def _read_scenario(path: Path, base_dir):
+    """A scenario file as the project's validated `Scenario` when that module is
+    present, else as a plain mapping (only its `gate` entry is used)."""
+    try:
+        from handplan.scenario import load_scenario
+    except ImportError:
+        return _read_yaml(path), (base_dir if base_dir is not None else path.parent)
+    return load_scenario(path), base_dir
 
 
 def _read_yaml(path: Path) -> Any:
@@ -180,11 +186,3 @@ def _read_yaml(path: Path) -> Any:
         raise InputError(path, None, f"not valid YAML ({exc})") from None
 
 
-def _gate_entry(scenario) -> tuple[Any, str]:
-    for key in ("gate", "failure_gate"):
-        if isinstance(scenario, Mapping):
-            if scenario.get(key) is not None:
-                return scenario[key], key
-        elif getattr(scenario, key, None) is not None:
-            return getattr(scenario, key), key
-    return None, "gate"

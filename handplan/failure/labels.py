@@ -10,7 +10,7 @@ Two sources:
   label a state where the object is already gone. Rows are grouped by
   episode, so train/test splits never share an episode;
 - a RUM failure-classifier file (`classifier_data_t42_<obj>_d.obj`):
-  feature rows and labels (non-zero = fail) with its own train/test split.
+  feature rows and labels (positive = fail) with its own train/test split.
   Its columns are taken as [state features..., action 1, action 2]: 6
   columns are x, y, load1, load2, 7 add the angle (x, y, angle, load1,
   load2); other widths need explicit `features`.
@@ -150,7 +150,7 @@ def from_dataset(dataset, features: Sequence[str] | None = None, k_before: int =
 
 def from_classifier_data(data, features: Sequence[str] | None = None, object_name: str | None = None
                          ) -> tuple[FailureData, FailureData]:
-    """(train, test) from a RUM `ClassifierData`; labels non-zero = fail.
+    """(train, test) from a RUM `ClassifierData`; labels > 0 mean fail.
     Rows have no episode information, so each row is its own group."""
     source = data.source
     d = data.train_data.shape[1]
@@ -173,7 +173,7 @@ def from_classifier_data(data, features: Sequence[str] | None = None, object_nam
     offset = 0
     for split in ("train", "test"):
         X = np.asarray(getattr(data, f"{split}_data"), dtype=float)
-        y = np.asarray(getattr(data, f"{split}_labels"), dtype=float) != 0
+        y = np.asarray(getattr(data, f"{split}_labels"), dtype=float) > 0
         keep = np.isfinite(X).all(axis=1)
         groups = np.arange(len(X)) + offset
         offset += len(X)
