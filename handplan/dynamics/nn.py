@@ -303,6 +303,10 @@ class NNRegressor:
             W, b = self._W[-1][m], self._b[-1][m]
             self._fold_out.append(np.ascontiguousarray(np.r_[W, b[None, :]] / M))  # (h+1, d_out)
         self._fold_out_t = [np.ascontiguousarray(W.T) for W in self._fold_out]
+        # undivided, for per-member outputs (predict_members / predict_dist)
+        self._fold_member_t = [np.ascontiguousarray(W.T * M) for W in self._fold_out]
+        for WT, W, b in zip(self._fold_member_t, self._W[-1], self._b[-1]):
+            WT[:, :-1], WT[:, -1] = W.T, b  # exact values, not W / M * M
         self._chunk = _CHUNK
         self._tls = threading.local()
         self._torch_cache = None
@@ -323,43 +327,55 @@ class NNRegressor:
             bufs = cache[n] = (xa, acts, zero, tmp)
         return bufs
 
-    def _forward_one(self, x: np.ndarray) -> np.ndarray:
-        """One sample x (d_in,) -> (d_out,): the same folded evaluation on
-        1-d buffers (matrix-vector products, fewest numpy calls)."""
+    def _hidden_one(self, x: np.ndarray, m: int) -> np.ndarray:
+        """Last hidden activation (with its ones entry) of member m for one
+        sample, in this thread's 1-d buffers."""
         bufs = getattr(self._tls, "one", None)
         if bufs is None:
             bufs = self._tls.one = (np.ones(self.d_in + 1), [np.ones(h + 1) for h in self.hidden])
         xa, acts = bufs
-        xa[:-1] = x
-        y = None
-        for layers, WoutT in zip(self._fold, self._fold_out_t):
-            h = xa
-            for Wa, a in zip(layers, acts):
-                np.dot(Wa, h, out=a[:-1])
-                np.maximum(a, 0.0, out=a)
-                h = a
-            if y is None:
-                y = np.dot(WoutT, h)
-            else:
-                y += np.dot(WoutT, h)
+        if m == 0:
+            xa[:-1] = x
+        h = xa
+        for Wa, a in zip(self._fold[m], acts):
+            np.dot(Wa, h, out=a[:-1])
+            np.maximum(a, 0.0, out=a)
+            h = a
+        return h
+
+    def _forward_one(self, x: np.ndarray) -> np.ndarray:
+        """One sample x (d_in,) -> (d_out,) member mean: the folded evaluation
+        on 1-d buffers (matrix-vector products, fewest numpy calls)."""
+        y = np.dot(self._fold_out_t[0], self._hidden_one(x, 0))
+        for m in range(1, self.ensemble):
+            y += np.dot(self._fold_out_t[m], self._hidden_one(x, m))
         return y
 
-    def _forward_chunk(self, X: np.ndarray, out: np.ndarray) -> None:
-        """X (n, d_in) -> out (n, d_out) (mean over members), via the folded weights."""
-        n = X.shape[0]
-        xa, acts, zero, tmp = self._buffers(n)
-        xa[:-1] = X.T
-        for m, (layers, Wout) in enumerate(zip(self._fold, self._fold_out)):
-            h = xa
-            for Wa, a in zip(layers, acts):
-                np.matmul(Wa, h, out=a[:-1])
-                np.maximum(a, zero, out=a)  # the ones row stays one
-                h = a
-            if m == 0:
-                np.matmul(h.T, Wout, out=out)
+    def _hidden_chunk(self, X: np.ndarray, m: int, bufs) -> np.ndarray:
+        """Last hidden activations (h + 1, n) of member m for a chunk."""
+        xa, acts, zero, _ = bufs
+        if m == 0:
+            xa[:-1] = X.T
+        h = xa
+        for Wa, a in zip(self._fold[m], acts):
+            np.matmul(Wa, h, out=a[:-1])
+            np.maximum(a, zero, out=a)  # the ones row stays one
+            h = a
+        return h
+
+    def _forward_chunk(self, X: np.ndarray, out: np.ndarray, members: np.ndarray | None = None) -> None:
+        """X (n, d_in) -> out (n, d_out) member mean, or with `members`
+        (M, n, d_out) every member's output (`out` unused)."""
+        bufs = self._buffers(X.shape[0])
+        for m in range(self.ensemble):
+            h = self._hidden_chunk(X, m, bufs)
+            if members is not None:
+                np.matmul(h.T, self._fold_member_t[m].T, out=members[m])
+            elif m == 0:
+                np.matmul(h.T, self._fold_out[m], out=out)
             else:
-                np.matmul(h.T, Wout, out=tmp)
-                out += tmp
+                np.matmul(h.T, self._fold_out[m], out=bufs[3])
+                out += bufs[3]
 
     def predict(self, X: np.ndarray) -> np.ndarray:
         """(B, d_in) -> (B, d_out) ensemble-mean prediction; a (d_in,) vector
@@ -383,24 +399,23 @@ class NNRegressor:
         return out
 
     def predict_members(self, X: np.ndarray) -> np.ndarray:
-        """(B, d_in) -> (M, B, d_out): every member's prediction (numpy)."""
+        """(B, d_in) -> (M, B, d_out): every member's prediction (numpy);
+        a (d_in,) vector gives (M, d_out)."""
         self._require_fitted()
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim == 1 and X.shape[0] == self.d_in:
+            return np.stack([np.dot(self._fold_member_t[m], self._hidden_one(X, m))
+                             for m in range(self.ensemble)])
         X = _as_2d(X, self.d_in, "X")
-        h = X[None]
-        last = len(self._W) - 1
-        for i, (W, b) in enumerate(zip(self._W, self._b)):
-            h = np.matmul(h, W) + b[:, None, :]
-            if i < last:
-                np.maximum(h, 0.0, out=h)
-        return h
+        B = X.shape[0]
+        members = np.empty((self.ensemble, B, self.d_out))
+        for s in range(0, B, self._chunk):
+            self._forward_chunk(X[s:s + self._chunk], None, members[:, s:s + self._chunk])
+        return members
 
     def _predict_dist(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(B, d_in) -> mean (B, d_out), std across members (B, d_out), in
-        normalised units (population std, ddof=0)."""
-        X = np.asarray(X, dtype=np.float64)
-        if X.ndim == 1:
-            mean, std = self._predict_dist(X[None, :])
-            return mean[0], std[0]
+        normalised units (population std, ddof=0); (d_in,) -> (d_out,) each."""
         members = self.predict_members(X)
         return members.mean(axis=0), members.std(axis=0)
 
