@@ -1,0 +1,189 @@
+"""Plan a within-hand manipulation scenario with OMPL (kinodynamic planning).
+
+The planning state is the object's pose in the hand; the propagator is the
+scenario's model (the simulated hand when it names none, so this works on a
+fresh install), or --model. Planners: rrt, kpiece, est (OMPL's control-based
+RRT, KPIECE1, EST) and sst (Stable Sparse RRT, handplan's own OMPL planner:
+OMPL 2.0.1's Python bindings cannot construct theirs). The plan file
+(--out) is what `handplan track` replays.
+
+examples:
+  handplan plan scenarios/cyl35_slot_left.yaml
+  handplan plan scenarios/cyl35_slot_left.yaml --out plan.json --verify
+  handplan plan cyl30_slot_right --planner sst --time 20 --seed 3 --json
+  handplan plan scenarios/tri50_hole_right.yaml --model models/cyl35_nn.npz --out plan.json
+  handplan plan scenarios/poly6_slot_right.yaml --time 2 --approximate --out best.json
+  handplan plan scenarios/cyl35_pocket.yaml --benchmark --runs 10 --planners rrt,sst --log cyl35_pocket.log
+
+Exit status: 0 when the plan reaches the goal, 1 when no solution was found
+within the budget (with --approximate the closest plan is still written),
+2 on bad input, 130 when interrupted (Ctrl-C stops planning and writes the
+best plan so far to --out). A bare scenario name is looked up in the shipped
+scenarios/ folder.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+NAME = "plan"
+HELP = "plan a scenario with OMPL (rrt, kpiece, est, sst) on the sim or a learned model"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("scenario", metavar="SCENARIO.yaml", help="scenario file (or the name of a shipped scenario)")
+    p.add_argument("--planner", choices=("rrt", "kpiece", "est", "sst"),
+                   help="planner (default: the scenario's, else rrt)")
+    p.add_argument("--model", metavar="sim|MODEL", help="propagator: sim (the simulated hand) or a model file "
+                                                        "(default: the scenario's model, else sim)")
+    p.add_argument("--time", type=float, metavar="S", help="time budget in seconds (default: the scenario's)")
+    p.add_argument("--seed", type=int, metavar="N", help="random seed (default: the scenario's)")
+    p.add_argument("--controls", choices=("discrete", "continuous"),
+                   help="control set: the 8 discrete actions or continuous [-1.5, 1.5]^2 (default: the scenario's)")
+    p.add_argument("--out", metavar="plan.json", help="write the plan here")
+    p.add_argument("--approximate", action="store_true",
+                   help="when no plan reaches the goal, still write the closest one (exit status stays 1)")
+    p.add_argument("--verify", action="store_true",
+                   help="replay the plan open-loop in the sim and report predicted-vs-simulated error")
+    p.add_argument("--rerun", metavar="FILE.rrd", help="log the scenario and the plan for rerun")
+    p.add_argument("--benchmark", action="store_true", help="benchmark planners instead of planning once")
+    p.add_argument("--runs", type=int, default=10, metavar="N", help="--benchmark: runs per planner (default 10)")
+    p.add_argument("--planners", metavar="LIST", help="--benchmark: comma-separated planners "
+                                                      "(default rrt,kpiece,est,sst)")
+    p.add_argument("--log", metavar="FILE.log", help="--benchmark: OMPL benchmark log to write "
+                                                     "(default SCENARIO_benchmark.log)")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+
+
+def run(args) -> int:
+    from handplan.errors import InputError
+    from handplan.scenario import load_scenario
+
+    if args.time is not None and not args.time > 0:
+        raise InputError("--time", None, f"expected a positive number of seconds, got {args.time:g}")
+    if args.out is not None and not args.out.strip():
+        raise InputError("--out", None, "expected a file path")
+    scenario = load_scenario(args.scenario)
+    if args.benchmark:
+        return _benchmark(args, scenario)
+    if args.runs != 10 or args.planners or args.log:
+        raise InputError("--runs/--planners/--log", None, "only apply with --benchmark")
+    return _plan(args, scenario)
+
+
+def _plan(args, scenario) -> int:
+    from handplan.planners import plan, verify_plan
+    from handplan.progress import progress_bar
+
+    budget = args.time if args.time is not None else scenario.planner.time
+    with progress_bar(total=round(budget, 1), unit="s", desc=f"plan {scenario.name}") as bar:
+        result = plan(scenario, model=args.model, planner=args.planner, time=args.time, seed=args.seed,
+                      controls=args.controls, progress=lambda t, b: bar.update_to(round(min(t, b), 1)))
+    summary = result.summary()
+    summary["stats"] = result.stats
+    wrote = None
+    if args.out and (result.exact or args.approximate or result.status == "interrupted"):
+        result.save(args.out)
+        wrote = args.out
+    summary["out"] = wrote
+    verification = None
+    if args.verify:
+        verification = verify_plan(result, scenario)
+        summary["verify"] = verification
+    rerun = None
+    if args.rerun:
+        rerun = _rerun(args.rerun, result, scenario)
+        summary["rerun"] = rerun
+    if args.json:
+        json.dump(summary, sys.stdout, default=_json_default)
+        print()
+    else:
+        _print_summary(result, scenario, wrote, verification, rerun, args)
+    if result.exact:
+        return 0
+    return 130 if result.status == "interrupted" else 1
+
+
+def _print_summary(result, scenario, wrote, verification, rerun, args) -> None:
+    s = result.summary()
+    kind = {"exact": "exact solution", "approximate": "approximate (no solution within budget)",
+            "interrupted": "interrupted (best plan so far)"}[result.status]
+    pf = "n/a (no failure gate)" if s["p_fail_total"] is None else \
+        f"{s['p_fail_total']:.3f} total, {s['p_fail_max']:.3f} max per step"
+    print(f"plan {scenario.name}: {kind}")
+    print(f"  planner {result.planner}, model {result.model}, solve time {result.solve_time:.2f} s "
+          f"(budget {result.time_budget:g} s)")
+    print(f"  {result.steps} steps ({result.duration:.1f} s of motion), path length {result.path_length_mm:.1f} mm, "
+          f"predicted goal error {result.predicted_goal_error_mm:.2f} mm (tolerance {scenario.goal.tolerance:g})")
+    if s["predicted_goal_angle_error"] is not None:
+        print(f"  predicted orientation error {s['predicted_goal_angle_error']:.3f} rad "
+              f"(tolerance {scenario.goal.angle_tolerance:g})")
+    print(f"  predicted failure probability: {pf}")
+    if verification is not None:
+        v = verification
+        end = "reached the goal" if v["sim_reached_goal"] else (
+            f"failed ({v['sim_failure']})" if v["sim_failure"] else f"missed the goal by {v['sim_goal_error_mm']:.1f} mm")
+        print(f"  open-loop replay in the sim: {v['steps_replayed']}/{v['steps_planned']} steps, "
+              f"predicted-vs-simulated error max {v['max_error_mm']:.2f} mm, final {v['final_error_mm']:.2f} mm; "
+              f"the sim {end}" + (f", touching obstacles on {v['sim_collision_steps']} steps"
+                                  if v["sim_collision_steps"] else ""))
+    if wrote:
+        note = "" if result.exact else " (the closest plan found, not a solution)"
+        print(f"  wrote {wrote}{note}")
+    elif args.out:
+        print(f"  no solution within budget: {args.out} not written (pass --approximate to keep the closest plan)")
+    if rerun:
+        print(f"  rerun: {rerun}")
+
+
+def _rerun(path: str, result, scenario) -> str:
+    """Log to rerun through handplan.viz when it exists; otherwise say so (the flag is accepted)."""
+    import importlib
+    import importlib.util
+
+    if importlib.util.find_spec("handplan.viz") is None:
+        msg = "not yet available: rerun logging (handplan.viz) is not part of this version; --rerun ignored"
+        print(f"handplan plan: {msg}", file=sys.stderr)
+        return msg
+    viz = importlib.import_module("handplan.viz")
+    log_plan = getattr(viz, "log_plan", None)
+    if log_plan is None:
+        msg = "not yet available: handplan.viz has no log_plan yet; --rerun ignored"
+        print(f"handplan plan: {msg}", file=sys.stderr)
+        return msg
+    log_plan(result, scenario, path)
+    return f"wrote {path}"
+
+
+def _benchmark(args, scenario) -> int:
+    from handplan.errors import InputError
+    from handplan.planners.benchmark import format_table, parse_planners, run_benchmark
+    from handplan.progress import progress_bar
+
+    if args.runs < 1:
+        raise InputError("--runs", None, f"expected a positive count, got {args.runs}")
+    if args.out or args.verify or args.approximate or args.planner or args.rerun:
+        raise InputError("--benchmark", None, "does not combine with --out, --verify, --approximate, --planner "
+                                              "or --rerun (use --planners)")
+    planners = parse_planners(args.planners)
+    log = args.log or f"{scenario.name}_benchmark.log"
+    with progress_bar(total=args.runs * len(planners), unit="run", desc=f"benchmark {scenario.name}") as bar:
+        summary = run_benchmark(scenario, model=args.model, planners=planners, runs=args.runs, time=args.time,
+                                log=log, seed=args.seed, progress=bar.update_to)
+    if args.json:
+        json.dump(summary, sys.stdout, default=_json_default)
+        print()
+    else:
+        print(format_table(summary))
+    return 0
+
+
+def _json_default(v):
+    import numpy as np
+
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return str(v)

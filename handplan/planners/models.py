@@ -1,0 +1,267 @@
+"""What the planner needs from a transition model, for each kind of model.
+
+The planner's state is the object's pose (x, y, angle); what it propagates
+is the model's own state, a flat vector:
+
+- the pymunk hand (`SimModel`): the full simulator state (`get_state()`:
+  bodies, velocities, actuators, counters), stepped exactly;
+- a learned model (`LearnedModel`: NN, GP, ...): its feature vector, stepped
+  with `predict_features` and the start state's context.
+
+Each adapter offers `step` (one 0.1 s step of one state), `lookahead` (hold
+each of C candidate actions for a few steps, batched where the model
+allows: the steering heuristic's one call), `pose` and `rows` (RUM rows
+for the plan file).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from handplan.errors import InputError
+from handplan.layout import COLUMN_INDEX, STATE_DIM
+
+_OBJECT_BODY = 4  # the object is the fifth body of PlanarHand.get_state()
+
+
+# ---------------------------------------------------------------------------- the start of a scenario
+
+def scenario_start(scenario):
+    """Run the scenario's start on a fresh simulated hand.
+
+    Returns (hand, episode_start_row, start_row): the hand holding the start
+    state, the RUM row of the episode's first state (the grasp, before any
+    start moves; the context of learned models) and the RUM row of the start.
+    """
+    from handplan.dynamics.planar_hand import PlanarHand
+
+    sc = scenario
+    hand = PlanarHand(sc.profile(), sc.hand, seed=sc.start.seed)
+    if sc.start.kind == "state":
+        hand.set_from_observation(np.asarray(sc.start.state, dtype=float))
+        row = hand.observe()
+        return hand, row, row
+    if not hand.grasp():
+        raise InputError(sc.source, "start", f"the grasp routine did not hold {hand.object.name} "
+                                             f"({hand.failure}); try another start.grasp.seed")
+    first = hand.observe()
+    for i, (g1, g2, n) in enumerate(sc.start.moves):
+        for _ in range(n):
+            r = hand.step((g1, g2))
+            if not r.ok:
+                raise InputError(sc.source, f"start.moves[{i}]",
+                                 f"the hand failed ({r.reason}) during the start moves")
+    return hand, first, hand.observe()
+
+
+# ---------------------------------------------------------------------------- adapters
+
+class SimAdapter:
+    """The pymunk hand: the model state is the full simulator state."""
+
+    kind = "sim"
+    has_angle = True
+    has_hidden = True
+
+    def __init__(self, model):
+        self.model = model
+        self.hand = model.hand
+        self.size = self.hand.state_size
+        #: the table key of the state the hand holds right now (no restore needed), or None
+        self.held = None
+        self.calls = 0  # one-step predictions made (steps and look-ahead steps)
+        self.restores = 0  # exact restores (set_state) before a step
+        self.lookahead_steps = 0
+
+    def initial(self, hand, episode_row, start_row) -> np.ndarray:
+        self.held = None
+        return hand.get_state()
+
+    @staticmethod
+    def pose(ms) -> tuple[float, float, float]:
+        k = 6 * _OBJECT_BODY
+        a = float(ms[k + 2])
+        return float(ms[k]), float(ms[k + 1]), math.atan2(math.sin(a), math.cos(a))
+
+    def step(self, ms: np.ndarray, action: np.ndarray, key: int | None = None) -> tuple[np.ndarray, bool]:
+        """One step of `ms` (the state stored under table key `key`); the caller sets `held` afterwards."""
+        hand = self.hand
+        if key is None or key != self.held:
+            hand.set_state(ms)
+            self.restores += 1
+        ok = hand.step(action).ok
+        self.held = None
+        self.calls += 1
+        return hand.get_state(), ok
+
+    def hidden(self, ms: np.ndarray) -> tuple[float, float]:
+        """(load1, load2) of `ms`, which the hand must hold (right after `step`)."""
+        l1, l2 = self.hand.loads()
+        return float(l1), float(l2)
+
+    def lookahead(self, ms: np.ndarray, actions: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """(C, 2) positions after holding each action `steps` steps, (C,) ok flags.
+
+        A heuristic, so the candidates start from a quick restore (bodies and
+        actuators set in the existing space) instead of `set_state`'s exact
+        rebuild, which costs as much as a step; the real step that follows
+        always restores exactly.
+        """
+        hand = self.hand
+        pos = np.empty((len(actions), 2))
+        ok = np.ones(len(actions), dtype=bool)
+        for i, a in enumerate(actions):
+            self._quick_restore(ms)
+            for _ in range(steps):
+                if not hand.step(a).ok:
+                    ok[i] = False
+                    break
+            p = hand.body.position
+            pos[i] = (p.x, p.y)
+        self.calls += len(actions) * steps
+        self.lookahead_steps += len(actions) * steps
+        self.held = None
+        return pos, ok
+
+    def _quick_restore(self, ms: np.ndarray) -> None:
+        hand = self.hand
+        try:
+            bodies = hand._bodies()
+            n = 6 * len(bodies)
+            for k, b in enumerate(bodies):
+                x, y, a, vx, vy, w = ms[6 * k: 6 * k + 6]
+                b.angle = a
+                b.position = (x, y)
+                b.velocity = (vx, vy)
+                b.angular_velocity = w
+            hand.phi = np.array(ms[n:n + 2], dtype=float)
+            hand._no_contact = ms[n + 2:n + 4].astype(int)
+            hand.steps = int(ms[n + 4])
+            hand.failure = None
+            space = hand.space
+            for b in bodies:
+                space.reindex_shapes_for_body(b)
+        except AttributeError:  # a hand without these internals: restore exactly
+            hand.set_state(ms)
+
+    def row(self, ms: np.ndarray, key: int | None = None) -> np.ndarray:
+        if key is None or key != self.held:
+            self.hand.set_state(ms)
+            self.held = key
+        return self.hand.observe()
+
+    def rows(self, mstates: np.ndarray) -> np.ndarray:
+        out = np.empty((len(mstates), STATE_DIM))
+        for i, ms in enumerate(mstates):
+            self.hand.set_state(ms)
+            out[i] = self.hand.observe()
+        self.held = None
+        return out
+
+
+class LearnedAdapter:
+    """A learned model: the model state is its feature vector."""
+
+    kind = "learned"
+
+    def __init__(self, model):
+        self.model = model
+        feats = list(model.features)
+        for need in ("x", "y"):
+            if need not in feats:
+                raise InputError("model", None, f"a planning model must predict the object position; its features "
+                                                f"({', '.join(feats)}) lack {need!r}")
+        self.features = feats
+        self.size = len(feats)
+        self._fidx = np.array([COLUMN_INDEX[f] for f in feats])
+        self._cidx = np.array([COLUMN_INDEX[f] for f in model.context], dtype=int)
+        self.ix, self.iy = feats.index("x"), feats.index("y")
+        self.ia = feats.index("angle") if "angle" in feats else None
+        self.has_angle = self.ia is not None
+        self.il = (feats.index("load1"), feats.index("load2")) if {"load1", "load2"} <= set(feats) else None
+        self.has_hidden = self.il is not None
+        self.ctx = None
+        self._angle0 = 0.0
+        self._predict = model.predict_features
+        self.calls = 0  # one-step predictions (a batched look-ahead counts each candidate)
+        self.lookahead_steps = 0
+        self.restores = 0
+
+    def initial(self, hand, episode_row, start_row) -> np.ndarray:
+        if len(self._cidx):
+            self.ctx = np.asarray(episode_row, dtype=float)[self._cidx][None, :].copy()
+        a = float(start_row[COLUMN_INDEX["angle"]])
+        self._angle0 = a if math.isfinite(a) else 0.0
+        return np.asarray(start_row, dtype=float)[self._fidx].copy()
+
+    def pose(self, ms) -> tuple[float, float, float]:
+        a = float(ms[self.ia]) if self.ia is not None else self._angle0
+        return float(ms[self.ix]), float(ms[self.iy]), a
+
+    held = None
+
+    def hidden(self, ms: np.ndarray) -> tuple[float, float]:
+        if self.il is None:
+            return 0.0, 0.0
+        return float(ms[self.il[0]]), float(ms[self.il[1]])
+
+    def step(self, ms: np.ndarray, action: np.ndarray, key: int | None = None) -> tuple[np.ndarray, bool]:
+        nxt = self._predict(ms[None, :], action[None, :], self.ctx)[0]
+        self.calls += 1
+        return nxt, bool(np.isfinite(nxt).all())
+
+    def lookahead(self, ms: np.ndarray, actions: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        f = np.repeat(ms[None, :], len(actions), axis=0)
+        for _ in range(steps):
+            f = self._predict(f, actions, self.ctx)
+        self.calls += len(actions) * steps
+        self.lookahead_steps += len(actions) * steps
+        pos = f[:, [self.ix, self.iy]]
+        return pos, np.isfinite(pos).all(axis=1)
+
+    def row(self, ms: np.ndarray, key: int | None = None) -> np.ndarray:
+        out = np.full(STATE_DIM, np.nan)
+        out[self._fidx] = ms
+        if self.ia is None:
+            out[COLUMN_INDEX["angle"]] = self._angle0
+        return out
+
+    def rows(self, mstates: np.ndarray) -> np.ndarray:
+        out = np.full((len(mstates), STATE_DIM), np.nan)
+        out[:, self._fidx] = mstates
+        if self.ia is None:
+            out[:, COLUMN_INDEX["angle"]] = self._angle0
+        return out
+
+
+# ---------------------------------------------------------------------------- resolving a model
+
+def resolve_model(spec, scenario):
+    """(adapter, model label) for `spec`: None (the scenario's), "sim", a model path or a model object."""
+    from handplan.dynamics.model import LearnedModel, SimModel, load_model
+
+    if spec is None:
+        spec = scenario.model
+    label = None
+    if isinstance(spec, (str, Path)):
+        s = str(spec)
+        if s == "sim":
+            model = SimModel(scenario.profile(), scenario.hand)
+            label = "sim"
+        else:
+            model = load_model(s)
+            label = str(s)
+    else:
+        model = spec
+        label = getattr(spec, "kind", type(spec).__name__)
+    if isinstance(model, SimModel) or getattr(model, "kind", None) == "sim":
+        if model.hand.object.name != scenario.profile().name:
+            raise InputError(label, None, f"this is the simulator of {model.hand.object.name}, but the scenario's "
+                                          f"object is {scenario.profile().name}")
+        return SimAdapter(model), label
+    if isinstance(model, LearnedModel) or hasattr(model, "predict_features"):
+        return LearnedAdapter(model), label
+    raise InputError(label, None, "the planner needs a SimModel or a learned model (with predict_features)")

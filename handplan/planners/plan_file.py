@@ -1,0 +1,220 @@
+"""The plan: what `handplan plan` writes and `handplan track` reads.
+
+A plan file is JSON::
+
+    {"format": "handplan-plan", "version": 1,
+     "scenario": "cyl35_side_slot", "scenario_file": "scenarios/cyl35_side_slot.yaml",
+     "object": "cyl35", "hand": "blue", "model": "sim", "model_kind": "sim",
+     "planner": "rrt", "controls": "discrete", "seed": 0, "time_budget": 10.0,
+     "status": "exact" | "approximate" | "interrupted",
+     "exact": true, "solve_time": 1.23,
+     "goal": {"position": [x, y], "tolerance": t, ...},
+     "states":  [[13 RUM columns], ...],   # N + 1 rows, the start first; null where the model
+                                           # does not predict a column (learned models)
+     "actions": [[g1, g2], ...],           # N, one per 0.1 s step
+     "durations": [0.1, ...],              # N, seconds per step
+     "segments": [{"first": i, "steps": k, "mode": "action" | "goal" | "explore"}, ...],
+     "predicted_goal_error_mm": e, "predicted_goal_angle_error": a | null,
+     "p_fail": [p, ...] | null,            # N, the gate's failure probability of each step
+     "p_fail_total": P | null,             # 1 - prod(1 - p)
+     "path_length_mm": L,
+     "stats": {...}}                       # tree size, propagations, timings
+
+`states[i]` is the model's prediction after `actions[:i]`; track replays
+`actions` and follows the (x, y) of `states`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from handplan.errors import InputError
+from handplan.layout import CONTROL_PERIOD, STATE_DIM
+
+PLAN_FORMAT = "handplan-plan"
+PLAN_VERSION = 1
+
+
+@dataclass
+class Plan:
+    scenario: str
+    object: str
+    hand: str | dict
+    model: str
+    planner: str
+    states: np.ndarray  # (N + 1, 13) RUM rows, NaN where not modelled
+    actions: np.ndarray  # (N, 2), one per 0.1 s step
+    durations: np.ndarray  # (N,) seconds
+    exact: bool
+    solve_time: float
+    predicted_goal_error_mm: float
+    path_length_mm: float
+    p_fail: np.ndarray | None = None  # (N,) or None without a gate
+    status: str = "exact"
+    scenario_file: str | None = None
+    model_kind: str | None = None
+    controls: str = "discrete"
+    seed: int = 0
+    time_budget: float | None = None
+    goal: dict = field(default_factory=dict)
+    segments: list = field(default_factory=list)
+    predicted_goal_angle_error: float | None = None
+    stats: dict = field(default_factory=dict)
+
+    # ---- derived
+
+    @property
+    def steps(self) -> int:
+        return int(len(self.actions))
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(N + 1, 2) object centre along the plan, mm."""
+        return self.states[:, :2]
+
+    @property
+    def duration(self) -> float:
+        return float(np.sum(self.durations))
+
+    @property
+    def p_fail_total(self) -> float | None:
+        if self.p_fail is None:
+            return None
+        return float(1.0 - np.prod(1.0 - np.clip(self.p_fail, 0.0, 1.0)))
+
+    def summary(self) -> dict:
+        return {
+            "scenario": self.scenario, "planner": self.planner, "model": self.model, "status": self.status,
+            "exact": self.exact, "solve_time": round(self.solve_time, 4), "steps": self.steps,
+            "duration_s": round(self.duration, 3), "path_length_mm": round(self.path_length_mm, 3),
+            "predicted_goal_error_mm": round(self.predicted_goal_error_mm, 4),
+            "predicted_goal_angle_error": self.predicted_goal_angle_error,
+            "p_fail_total": None if self.p_fail is None else round(self.p_fail_total, 6),
+            "p_fail_max": None if self.p_fail is None or not len(self.p_fail) else float(np.max(self.p_fail)),
+        }
+
+    # ---- files
+
+    def to_dict(self) -> dict:
+        return {
+            "format": PLAN_FORMAT, "version": PLAN_VERSION,
+            "scenario": self.scenario, "scenario_file": self.scenario_file, "object": self.object,
+            "hand": self.hand, "model": self.model, "model_kind": self.model_kind, "planner": self.planner,
+            "controls": self.controls, "seed": self.seed, "time_budget": self.time_budget,
+            "status": self.status, "exact": bool(self.exact), "solve_time": float(self.solve_time),
+            "goal": self.goal,
+            "states": _nan_to_none(self.states), "actions": _nan_to_none(self.actions),
+            "durations": [float(d) for d in self.durations], "segments": self.segments,
+            "predicted_goal_error_mm": float(self.predicted_goal_error_mm),
+            "predicted_goal_angle_error": self.predicted_goal_angle_error,
+            "p_fail": None if self.p_fail is None else [float(p) for p in self.p_fail],
+            "p_fail_total": self.p_fail_total,
+            "path_length_mm": float(self.path_length_mm),
+            "stats": self.stats,
+        }
+
+    def save(self, path) -> None:
+        from handplan.data.rum import atomic_write
+
+        path = Path(path)
+        if path.parent and not path.parent.exists():
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise InputError(str(path), None, f"cannot create folder {path.parent}: {exc.strerror}") from None
+        text = json.dumps(self.to_dict(), indent=1, default=_json_default, allow_nan=False)
+        atomic_write(path, lambda f: f.write(text.encode("utf-8")))
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "<plan>") -> "Plan":
+        def need(key, kind=None):
+            if key not in d:
+                raise InputError(source, key, "missing")
+            v = d[key]
+            if kind is not None and not isinstance(v, kind):
+                raise InputError(source, key, f"expected {kind.__name__ if isinstance(kind, type) else 'a value'}, "
+                                              f"got {type(v).__name__}")
+            return v
+
+        states = _array(need("states", list), source, "states", STATE_DIM, allow_nan=True)
+        actions = _array(need("actions", list), source, "actions", 2)
+        if len(states) != len(actions) + 1:
+            raise InputError(source, "states", f"expected one more state than actions ({len(actions) + 1}), "
+                                               f"got {len(states)}")
+        durations = d.get("durations")
+        if durations is None:
+            durations = [CONTROL_PERIOD] * len(actions)
+        durations = np.asarray(durations, dtype=float)
+        if durations.shape != (len(actions),):
+            raise InputError(source, "durations", f"expected {len(actions)} numbers, got shape {durations.shape}")
+        pf = d.get("p_fail")
+        if pf is not None:
+            pf = np.asarray(pf, dtype=float)
+            if pf.shape != (len(actions),):
+                raise InputError(source, "p_fail", f"expected {len(actions)} numbers or null")
+        return cls(
+            scenario=str(need("scenario")), object=str(need("object")), hand=d.get("hand", "blue"),
+            model=str(need("model")), planner=str(need("planner")), states=states, actions=actions,
+            durations=durations, exact=bool(need("exact")), solve_time=float(d.get("solve_time", 0.0)),
+            predicted_goal_error_mm=float(d.get("predicted_goal_error_mm", math.nan)),
+            path_length_mm=float(d.get("path_length_mm", math.nan)), p_fail=pf,
+            status=str(d.get("status", "exact" if d.get("exact") else "approximate")),
+            scenario_file=d.get("scenario_file"), model_kind=d.get("model_kind"),
+            controls=str(d.get("controls", "discrete")), seed=int(d.get("seed", 0)),
+            time_budget=d.get("time_budget"), goal=dict(d.get("goal") or {}), segments=list(d.get("segments") or []),
+            predicted_goal_angle_error=d.get("predicted_goal_angle_error"), stats=dict(d.get("stats") or {}),
+        )
+
+
+def load_plan(path) -> Plan:
+    """Read a plan file; one-line InputErrors for anything that is not a version-1 handplan plan."""
+    p = Path(path)
+    src = str(path)
+    if not p.is_file():
+        raise InputError(src, None, "plan file not found")
+    try:
+        d = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(src, None, f"cannot read the plan: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(src, None, f"not a JSON file (line {exc.lineno}: {exc.msg})") from None
+    if not isinstance(d, dict) or d.get("format") != PLAN_FORMAT:
+        got = d.get("format") if isinstance(d, dict) else type(d).__name__
+        raise InputError(src, "format", f"not a handplan plan: expected format {PLAN_FORMAT!r}, got {got!r}")
+    if d.get("version") != PLAN_VERSION:
+        raise InputError(src, "version", f"this handplan reads plan version {PLAN_VERSION}, the file has "
+                                         f"{d.get('version')!r}")
+    return Plan.from_dict(d, src)
+
+
+def _nan_to_none(a: np.ndarray) -> list:
+    return [[None if not math.isfinite(v) else float(v) for v in row] for row in np.asarray(a, dtype=float)]
+
+
+def _array(rows, source, key, width, allow_nan=False) -> np.ndarray:
+    try:
+        a = np.array([[np.nan if v is None else float(v) for v in r] for r in rows], dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(source, key, f"expected a list of rows of {width} numbers") from None
+    if len(rows) == 0:
+        a = np.empty((0, width))
+    if a.ndim != 2 or a.shape[1] != width:
+        raise InputError(source, key, f"expected rows of {width} numbers, got shape {a.shape}")
+    if not allow_nan and not np.all(np.isfinite(a)):
+        raise InputError(source, key, "expected finite numbers")
+    return a
+
+
+def _json_default(v):
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, Path):
+        return str(v)
+    raise TypeError(f"cannot store {type(v).__name__} in a plan file")

@@ -1,0 +1,470 @@
+"""The planning problem in OMPL's terms: spaces, propagator, validity, goal.
+
+OMPL state (a 6-D real vector)::
+
+    [x, y, angle * angle_scale, load1 * load_scale, load2 * load_scale, key * KEY_SCALE]
+
+x, y (mm), the scaled angle (mm of arc at half the object's bounding
+radius; 0 for circles or models without an angle) and the scaled actuator
+loads are what distances and nearest-neighbour searches see; projections
+(KPIECE1, EST) x, y and the grip, the goal x, y and the angle. The loads stand
+for the hand's hidden configuration (how far it has closed): the same
+object position reached at another closing level moves differently next,
+and a little weight on them (LOAD_SCALE mm per load unit) lets RRT-like
+planners tell such states apart. The last coordinate is an index into the
+`NodeTable`, which holds the model's full state for every propagated step
+(the simulator's state vector or the learned model's features), its
+parent, the action taken, validity and failure probability. KEY_SCALE keeps
+that coordinate's share of any distance below 0.1 mm.
+
+Control (a real vector; OMPL's uniform control sampler draws it)::
+
+    discrete:    [mode, tx, ty]
+    continuous:  [mode, g1, g2, tx, ty]
+
+`mode` in [0, 1) picks what the control does for its whole duration:
+below `steer` it steers toward the goal, below `steer + explore` toward the
+target (tx, ty), otherwise it applies a plain action (one of the eight
+discrete actions by sub-interval, or (g1, g2)). Steering is the heuristic
+that makes narrow goals reachable: every few steps it predicts, with one
+batched model call, where each candidate action (the eight, plus (g1, g2)
+for continuous controls) moves the object in a short look-ahead and takes
+the one ending closest to the target without hitting an obstacle or
+exceeding the failure gate. Because the propagator records the action
+actually applied at every step, the plan never needs to re-derive it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from handplan.errors import InputError
+from handplan.layout import ACTION_LIMIT, CONTROL_PERIOD, DISCRETE_ACTIONS
+
+KEY_SCALE = 1e-9
+KEY_MAX = 100_000_000
+KEY = 5  # index of the key coordinate in the OMPL state
+LOAD_SCALE = 0.2  # mm of planning distance per servo load unit
+LOAD_BOUND = 400.0  # |load| bound of the state space
+GRIP_CELL = 10.0  # load units per projection cell along the grip
+TYPICAL_SPEED = 0.1  # mm per 0.1 s step: how fast the fingers roll an object sideways
+MODE_ACTION, MODE_GOAL, MODE_EXPLORE = 0, 1, 2
+
+
+_OMPL_SEEDED = [False]
+
+
+def seed_ompl(seed: int) -> bool:
+    """Seed OMPL's random generators; only possible once per process, before OMPL draws any number.
+
+    Returns whether the seed took effect (later calls leave OMPL's generators as they are).
+    """
+    from ompl import util as ou
+
+    if _OMPL_SEEDED[0]:
+        return False
+    ou.RNG.setSeed(int(seed) + 1)  # OMPL treats seed 0 as "pick one"
+    _OMPL_SEEDED[0] = True
+    return True
+
+
+class NodeTable:
+    """Every propagated step: model state, parent, pose, action, validity, p_fail."""
+
+    def __init__(self, size: int, capacity: int = 16384):
+        self.size = size
+        self._cap = capacity
+        self.mstate = np.empty((capacity, size))
+        self.aux = np.empty((capacity, 7))  # x, y, angle, load1, load2, g1, g2
+        self.parent: list[int] = []
+        self.valid: list[bool] = []
+        self.pfail: list[float] = []
+        self.seg: list[bool] = []  # first step of a control
+        self.mode: list[int] = []
+        self.rows: dict[int, np.ndarray] = {}  # RUM rows, kept only when a gate needs them
+        self.n = 0
+
+    def add(self, parent, ms, x, y, a, l1, l2, action, valid, pfail, seg, mode) -> int:
+        n = self.n
+        if n == self._cap:
+            self._grow()
+        self.mstate[n] = ms
+        self.aux[n] = (x, y, a, l1, l2, action[0], action[1])
+        self.parent.append(parent)
+        self.valid.append(valid)
+        self.pfail.append(pfail)
+        self.seg.append(seg)
+        self.mode.append(mode)
+        self.n = n + 1
+        return n
+
+    def _grow(self) -> None:
+        if self._cap >= KEY_MAX:
+            raise MemoryError("the planner's node table is full")
+        cap = self._cap * 2
+        for name in ("mstate", "aux"):
+            old = getattr(self, name)
+            new = np.empty((cap, old.shape[1]))
+            new[: self._cap] = old
+            setattr(self, name, new)
+        self._cap = cap
+
+    def truncate(self, n: int) -> None:
+        self.n = n
+        for lst in (self.parent, self.valid, self.pfail, self.seg, self.mode):
+            del lst[n:]
+        for k in [k for k in self.rows if k >= n]:
+            del self.rows[k]
+
+    def chain(self, key: int) -> list[int]:
+        """Keys from the root to `key`."""
+        out = []
+        while key >= 0:
+            out.append(key)
+            key = self.parent[key]
+        out.reverse()
+        return out
+
+
+class PlanningProblem:
+    """Scenario + model adapter + gate, wired as OMPL callbacks."""
+
+    def __init__(self, scenario, adapter, *, gate=None, threshold: float | None = None, spec=None,
+                 lookahead: int | None = None, steer_every: int | None = None, cell_size: float | None = None,
+                 load_scale: float = LOAD_SCALE):
+        from handplan.planners.geometry import CollisionChecker
+
+        self.scenario = scenario
+        self.spec = spec or scenario.planner
+        self.adapter = adapter
+        self.profile = scenario.profile()
+        self.checker = CollisionChecker(self.profile, scenario.obstacles)
+        self.goal = scenario.goal
+        self.gate = gate
+        self.threshold = (threshold if threshold is not None else getattr(gate, "threshold", 0.5)) if gate else 1.0
+        self.oriented = (not self.profile.circular) and adapter.has_angle
+        self.angle_scale = 0.5 * self.profile.bounding_radius if self.oriented else 0.0
+        self.load_scale = float(load_scale) if adapter.has_hidden else 0.0
+        ws = scenario.workspace
+        self.wx, self.wy = ws.x, ws.y
+        self.continuous = self.spec.controls == "continuous"
+        self.steer_goal = float(self.spec.steer)
+        self.steer_all = float(self.spec.steer + self.spec.explore)
+        sim = adapter.kind == "sim"
+        # the simulator pays a full step per candidate and look-ahead step: decide less often
+        self.lookahead = lookahead or 2
+        self.steer_every = steer_every or (8 if sim else 3)
+        # KPIECE1/EST grid cells: a quarter of what one control typically moves the object, so that
+        # most expansions leave their cell (in-hand motion is slow: ~0.1 mm per step)
+        lo, hi = self.spec.steps
+        self.typical_motion = TYPICAL_SPEED * 0.5 * (lo + hi)
+        self.cell_size = float(cell_size) if cell_size is not None else 0.25 * self.typical_motion
+        self._actions = [np.array(a, dtype=float) for a in DISCRETE_ACTIONS]
+        self._cands = np.array(DISCRETE_ACTIONS, dtype=float)
+        self._inv_plain = 8.0 / (1.0 - self.steer_all) if self.steer_all < 1.0 else 0.0
+        self.table = NodeTable(adapter.size)
+        self.rng = np.random.default_rng(self.spec.seed)
+        self.interrupted = False
+        self.propagations = 0
+        self.propagate_seconds = 0.0
+        self._reset_cache()
+
+    # ------------------------------------------------------------------ start
+
+    def set_start(self, hand, episode_row, start_row) -> None:
+        sc = self.scenario
+        ms = self.adapter.initial(hand, episode_row, start_row)
+        x, y, a = self.adapter.pose(ms)
+        l1, l2 = float(start_row[11]), float(start_row[12])
+        if not sc.workspace.contains(x, y):
+            raise InputError(sc.source, "start", f"the start ({x:.1f}, {y:.1f}) mm lies outside the workspace "
+                                                 f"x {list(sc.workspace.x)}, y {list(sc.workspace.y)}")
+        hit = self.checker.first_hit(x, y, a)
+        if hit is not None:
+            raise InputError(sc.source, "start", f"the object's profile at the start ({x:.1f}, {y:.1f}) overlaps "
+                                                 f"obstacle {sc.obstacles[hit].name!r}")
+        self.table.truncate(0)
+        self.table.add(-1, ms, x, y, a, l1, l2, (0.0, 0.0), True, 0.0, True, MODE_ACTION)
+        if self.gate is not None:
+            self.table.rows[0] = np.asarray(start_row, dtype=float)
+        self.start_row = np.asarray(start_row, dtype=float)
+
+    def reset(self) -> None:
+        """Forget everything but the start (between benchmark runs)."""
+        self.table.truncate(1)
+        self.adapter.held = None
+        self.interrupted = False
+        self._reset_cache()
+
+    def _reset_cache(self) -> None:
+        self._last_key = -1
+        self._last_c0 = -1.0
+        self._last_action = self._actions[0]
+        self._since = 0
+
+    # ------------------------------------------------------------------ geometry and goal
+
+    def goal_distance(self, x: float, y: float, a: float) -> float:
+        """Goal distance in mm: position error, or the angle error scaled to the position tolerance."""
+        g = self.goal
+        d = math.hypot(x - g.position[0], y - g.position[1])
+        if g.angle is not None and self.oriented:
+            e = abs((a - g.angle + math.pi) % (2 * math.pi) - math.pi)
+            d = max(d, e * g.tolerance / g.angle_tolerance)
+        return d
+
+    def pose_valid(self, x: float, y: float, a: float) -> bool:
+        return (self.wx[0] <= x <= self.wx[1] and self.wy[0] <= y <= self.wy[1]
+                and (self.checker.empty or not self.checker.collides(x, y, a)))
+
+    # ------------------------------------------------------------------ OMPL callbacks
+
+    def propagate(self, start, control, duration, result) -> None:
+        """OMPL's state propagator: one 0.1 s model step under `control`."""
+        t0 = time.perf_counter()
+        key = int(start[KEY] * 1e9 + 0.5)
+        c0 = control[0]
+        tab = self.table
+        ms = tab.mstate[key]
+        cont = key == self._last_key and c0 == self._last_c0
+        if c0 < self.steer_all:
+            mode = MODE_GOAL if c0 < self.steer_goal else MODE_EXPLORE
+            if cont and self._since + 1 < self.steer_every:
+                self._since += 1
+                action = self._last_action
+            else:
+                self._since = 0
+                if mode == MODE_GOAL:
+                    target = self.goal.position
+                else:
+                    k = 3 if self.continuous else 1
+                    target = (control[k], control[k + 1])
+                extra = (control[1], control[2]) if self.continuous else None
+                action = self._steer(key, ms, target, mode == MODE_GOAL, extra)
+        else:
+            mode = MODE_ACTION
+            if self.continuous:
+                action = self._last_action if cont else np.array((control[1], control[2]))
+            else:
+                i = int((c0 - self.steer_all) * self._inv_plain)
+                action = self._actions[i if i < 8 else 7]
+        pf = 0.0
+        if self.gate is not None:
+            row = tab.rows.get(key)
+            if row is None:
+                row = self.adapter.row(ms, key)
+            pf = float(self.gate.p_fail(row[None, :], action[None, :])[0])
+        nxt, ok = self.adapter.step(ms, action, key)
+        x, y, a = self.adapter.pose(nxt)
+        l1, l2 = self.adapter.hidden(nxt)
+        valid = ok and pf <= self.threshold and self.pose_valid(x, y, a)
+        new = tab.add(key, nxt, x, y, a, l1, l2, action, valid, pf, not cont, mode)
+        self.adapter.held = new
+        if self.gate is not None and valid:
+            tab.rows[new] = self.adapter.row(nxt, new)
+        result[0] = x
+        result[1] = y
+        result[2] = a * self.angle_scale
+        result[3] = l1 * self.load_scale
+        result[4] = l2 * self.load_scale
+        result[5] = new * KEY_SCALE
+        self._last_key = new
+        self._last_c0 = c0
+        self._last_action = action
+        self.propagations += 1
+        self.propagate_seconds += time.perf_counter() - t0
+
+    def _steer(self, key, ms, target, to_goal: bool, extra) -> np.ndarray:
+        cands = self._cands
+        if extra is not None:
+            cands = np.vstack([cands, np.clip(np.array(extra, dtype=float), -ACTION_LIMIT, ACTION_LIMIT)])
+        pos, ok = self.adapter.lookahead(ms, cands, self.lookahead)
+        d = (pos[:, 0] - target[0]) ** 2 + (pos[:, 1] - target[1]) ** 2
+        a0 = self.table.aux[key, 2]
+        for i in range(len(cands)):
+            if not ok[i] or not self.pose_valid(pos[i, 0], pos[i, 1], a0):
+                d[i] = np.inf
+        if self.gate is not None:
+            row = self.table.rows.get(key)
+            if row is None:
+                row = self.adapter.row(ms, key)
+            pf = np.asarray(self.gate.p_fail(np.repeat(row[None, :], len(cands), axis=0), cands), dtype=float)
+            d[pf > self.threshold] = np.inf
+        i = int(np.argmin(d))
+        return cands[i].copy() if extra is not None else self._actions[i]
+
+    def is_valid(self, state) -> bool:
+        key = int(state[KEY] * 1e9 + 0.5)
+        if 0 <= key < self.table.n:
+            return self.table.valid[key]
+        a = state[2] / self.angle_scale if self.angle_scale else 0.0
+        return self.pose_valid(state[0], state[1], a)
+
+    def should_stop(self) -> bool:
+        return self.interrupted
+
+    def state_values(self, key: int) -> tuple[float, ...]:
+        """The OMPL state coordinates of table entry `key`."""
+        x, y, a, l1, l2 = self.table.aux[key, :5]
+        return (float(x), float(y), float(a) * self.angle_scale, float(l1) * self.load_scale,
+                float(l2) * self.load_scale, key * KEY_SCALE)
+
+    # ------------------------------------------------------------------ control sampling (own planners)
+
+    def sample_control(self, control) -> None:
+        rng = self.rng
+        control[0] = rng.random()
+        k = 1
+        if self.continuous:
+            control[1] = rng.uniform(-ACTION_LIMIT, ACTION_LIMIT)
+            control[2] = rng.uniform(-ACTION_LIMIT, ACTION_LIMIT)
+            k = 3
+        control[k] = rng.uniform(*self.wx)
+        control[k + 1] = rng.uniform(*self.wy)
+
+    def control_dim(self) -> int:
+        return 5 if self.continuous else 3
+
+    # ------------------------------------------------------------------ best nodes
+
+    def best_valid(self) -> tuple[int, float]:
+        """The valid table entry closest to the goal: (key, goal distance)."""
+        n = self.table.n
+        aux = self.table.aux[:n]
+        g = self.goal
+        d = np.hypot(aux[:, 0] - g.position[0], aux[:, 1] - g.position[1])
+        if g.angle is not None and self.oriented:
+            e = np.abs((aux[:, 2] - g.angle + np.pi) % (2 * np.pi) - np.pi)
+            d = np.maximum(d, e * g.tolerance / g.angle_tolerance)
+        valid = np.fromiter(self.table.valid, dtype=bool, count=n)
+        d = np.where(valid, d, np.inf)
+        k = int(np.argmin(d))
+        return k, float(d[k])
+
+
+# ---------------------------------------------------------------------------- OMPL objects
+
+def _goal_class():
+    from ompl import base as ob
+
+    class ScenarioGoal(ob.GoalSampleableRegion):
+        """The scenario's goal region; samples its centre (for goal bias)."""
+
+        def __init__(self, si, problem):
+            super().__init__(si)
+            self.problem = problem
+            self.setThreshold(problem.goal.tolerance)
+            g = problem.goal
+            self._sample = (g.position[0], g.position[1], (g.angle or 0.0) * problem.angle_scale)
+            self._rng = problem.rng
+            self._lb = LOAD_BOUND * problem.load_scale
+
+        def distanceGoal(self, state):
+            p = self.problem
+            a = state[2] / p.angle_scale if p.angle_scale else 0.0
+            return p.goal_distance(state[0], state[1], a)
+
+        def sampleGoal(self, state):
+            # any closing level will do: random loads, so goal-biased samples pull on varied nodes
+            state[0], state[1], state[2] = self._sample
+            state[3] = self._rng.uniform(0.0, self._lb)
+            state[4] = self._rng.uniform(-self._lb, 0.0)
+            state[5] = 0.0
+
+        def maxSampleCount(self):
+            return 1
+
+    return ScenarioGoal
+
+
+class OmplSetup:
+    """The SimpleSetup of one problem, with everything it references kept alive."""
+
+    def __init__(self, problem: PlanningProblem):
+        from ompl import base as ob
+        from ompl import control as oc
+        from ompl import util as ou
+
+        ou.setLogLevel(ou.LOG_NONE)  # OMPL's console messages would only clutter the command's output
+        self.problem = p = problem
+        space = ob.RealVectorStateSpace(6)
+        b = ob.RealVectorBounds(6)
+        amax = math.pi * p.angle_scale + 1e-6 if p.angle_scale else 1.0
+        lb = LOAD_BOUND * p.load_scale if p.load_scale else 1.0
+        # load1 pulls positive, load2 negative (the real servos' signs)
+        self.state_bounds = (p.wx, p.wy, (-amax, amax), (-0.1 * lb, lb), (-lb, 0.1 * lb), (0.0, KEY_MAX * KEY_SCALE))
+        for i, (lo, hi) in enumerate(self.state_bounds):
+            b.setLow(i, float(lo))
+            b.setHigh(i, float(hi))
+        space.setBounds(b)
+        if p.load_scale:
+            # KPIECE1's and EST's grid: x, y and the grip (load1 - load2, how hard the hand squeezes)
+            mat = np.zeros((3, 6), order="F")
+            mat[0, 0] = mat[1, 1] = 1.0
+            mat[2, 3], mat[2, 4] = 0.5, -0.5
+            cells = [p.cell_size, p.cell_size, GRIP_CELL * p.load_scale]
+            self.projection = ob.RealVectorLinearProjectionEvaluator(space, cells, mat)
+        else:
+            self.projection = ob.RealVectorOrthogonalProjectionEvaluator(space, [p.cell_size, p.cell_size], [0, 1])
+        space.registerDefaultProjection(self.projection)
+        cdim = p.control_dim()
+        cspace = oc.RealVectorControlSpace(space, cdim)
+        cb = ob.RealVectorBounds(cdim)
+        cb.setLow(0, 0.0)
+        cb.setHigh(0, 1.0 - 1e-12)
+        k = 1
+        if p.continuous:
+            for i in (1, 2):
+                cb.setLow(i, -ACTION_LIMIT)
+                cb.setHigh(i, ACTION_LIMIT)
+            k = 3
+        cb.setLow(k, p.wx[0])
+        cb.setHigh(k, p.wx[1])
+        cb.setLow(k + 1, p.wy[0])
+        cb.setHigh(k + 1, p.wy[1])
+        cspace.setBounds(cb)
+        ss = oc.SimpleSetup(cspace)
+        si = ss.getSpaceInformation()
+        ss.setStatePropagator(p.propagate)
+        ss.setStateValidityChecker(p.is_valid)
+        si.setPropagationStepSize(CONTROL_PERIOD)
+        lo, hi = p.spec.steps
+        si.setMinMaxControlDuration(int(lo), int(hi))
+        start = space.allocState()
+        for i, v in enumerate(p.state_values(0)):
+            lo, hi = self.state_bounds[i]
+            start[i] = min(max(v, lo), hi)
+        ss.setStartState(start)
+        self.goal = _goal_class()(si, p)
+        ss.setGoal(self.goal)
+        self.space, self.cspace, self.ss, self.si, self.start = space, cspace, ss, si, start
+        self.bounds, self.cbounds = b, cb
+
+    def make_planner(self, name: str, **options):
+        """An OMPL planner (RRT, KPIECE1, EST) or handplan's own SST, configured."""
+        from ompl import control as oc
+
+        si, p = self.si, self.problem
+        if name == "rrt":
+            planner = oc.RRT(si)
+            planner.setGoalBias(float(p.spec.goal_bias))
+        elif name == "kpiece":
+            planner = oc.KPIECE1(si)
+        elif name == "est":
+            planner = oc.EST(si)
+        elif name == "sst":
+            from handplan.planners.sst import SST
+
+            planner = SST(si, p, **options)
+        else:
+            raise InputError("--planner", None, f"unknown planner {name!r}; expected one of rrt, kpiece, est, sst")
+        return planner
+
+    def close(self) -> None:
+        """Drop the OMPL objects (before interpreter shutdown, so nothing is left to leak)."""
+        for name in ("goal", "ss", "si", "start", "space", "cspace", "projection", "bounds", "cbounds"):
+            if hasattr(self, name):
+                delattr(self, name)
