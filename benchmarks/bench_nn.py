@@ -106,8 +106,8 @@ def main() -> None:
         row(f"train {args.samples:,} samples{m} (s)", f"{train_s:.1f}", "", f"{TARGET_TRAIN_S:.0f}",
             f"{hist['epochs_run']} epochs, {'early stop' if hist['stopped_early'] else 'max epochs'}, "
             f"{train_s / hist['epochs_run']:.2f} s/epoch")
-        row("  torch threads / cpu time per wall second", f"{threads} / {cpu_ratio:.2f}", "", "",
-            f"load average {load0:.2f} at start (other processes slow multi-threaded torch badly)")
+        row("  fit threads / cpu seconds per wall second", f"{min(threads, 2)} / {cpu_ratio:.2f}", "", "",
+            f"load average {load0:.2f} at start; a ratio near 1 means the cores were shared")
         row("  best validation MSE (normalised)", f"{hist['best_val_loss']:.2e}", "", "",
             f"held-out test MSE {test_mse:.2e} (target variance 1)")
 
