@@ -40,7 +40,9 @@ def synthetic(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return X, (Y - Y.mean(axis=0)) / Y.std(axis=0)
 
 
-def median_time(fn, arg, calls: int) -> float:
+def call_times(fn, arg, calls: int) -> tuple[float, float]:
+    """(median, fastest) seconds per call; the fastest shows the speed on
+    uncontended cores when other processes share the machine."""
     for _ in range(min(calls, 50)):  # warm up buffers and caches
         fn(arg)
     times = np.empty(calls)
@@ -48,7 +50,7 @@ def median_time(fn, arg, calls: int) -> float:
         t0 = time.perf_counter()
         fn(arg)
         times[i] = time.perf_counter() - t0
-    return float(np.median(times))
+    return float(np.median(times)), float(times.min())
 
 
 def untrained(ensemble: int) -> NNRegressor:
@@ -90,14 +92,16 @@ def main() -> None:
 
     x1 = np.random.default_rng(1).standard_normal((1, D_IN))
     xb = np.random.default_rng(2).standard_normal((1000, D_IN))
-    one = median_time(reg.predict, x1, args.calls)
-    batch = median_time(reg.predict, xb, max(200, args.calls // 50))
-    torch_one = median_time(reg.torch_forward, x1, max(500, args.calls // 10))
+    one, one_min = call_times(reg.predict, x1, args.calls)
+    batch, batch_min = call_times(reg.predict, xb, max(200, args.calls // 50))
+    torch_one, _ = call_times(reg.torch_forward, x1, max(500, args.calls // 10))
     m = f", ensemble {args.ensemble}" if args.ensemble > 1 else ""
     row(f"predict 1 sample, numpy{m} (us)", f"{one * 1e6:.1f}", f"{REFERENCE_MS * 1e3:.0f}",
-        f"{TARGET_ONE_MS * 1e3:.0f}", f"{REFERENCE_MS / one / 1e3:.0f}x faster than reference")
+        f"{TARGET_ONE_MS * 1e3:.0f}", f"{REFERENCE_MS / one / 1e3:.0f}x faster than reference; "
+        f"fastest call {one_min * 1e6:.1f}")
     row(f"predict batch of 1,000, numpy{m} (ms)", f"{batch * 1e3:.3f}", f"{REFERENCE_MS * 1e3:.0f}",
-        f"{TARGET_BATCH_MS:.1f}", f"{batch / 1000 * 1e6:.2f} us per sample (reference: 1,000 x 2.8 ms)")
+        f"{TARGET_BATCH_MS:.1f}", f"{batch / 1000 * 1e6:.2f} us per sample (reference: 1,000 x 2.8 ms); "
+        f"fastest call {batch_min * 1e3:.3f}")
     row(f"torch forward 1 sample{m} (us)", f"{torch_one * 1e6:.1f}", "", "",
         "float64 module incl. tensor conversion")
     if train_result is not None:

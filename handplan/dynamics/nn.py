@@ -39,8 +39,9 @@ Training (``fit``):
 Inference (``predict``) never touches torch: the weights live as float64
 numpy arrays with the biases folded into the matrices (activations carry a
 constant-one row), evaluated column-wise with preallocated per-thread
-buffers. torch is imported only inside ``fit`` and ``torch_forward``, casadi
-only inside ``to_casadi``.
+buffers; one BLAS thread per Python thread, large batches split over two
+threads (see `_OneBlasThread`). torch is imported only inside ``fit`` and
+``torch_forward``, casadi only inside ``to_casadi``.
 """
 
 from __future__ import annotations
@@ -74,6 +75,75 @@ def _n_cores() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not Linux
         return max(1, os.cpu_count() or 1)
+
+
+class _OneBlasThread:
+    """While any `predict` is inside, numpy's BLAS runs one thread.
+
+    Large batches split their rows over two Python threads instead (the
+    products release the GIL). A multi-threaded OpenBLAS synchronises its
+    threads inside every product, and on a busy machine one descheduled
+    thread stalls the call: with another process busy, a batch of 1,000 took
+    8-32 ms (median) that way against 1.7-1.9 ms with one BLAS thread, and
+    on idle cores the split is faster too (0.98 against 1.11 ms). Batches
+    of 2-511 rows run on the calling thread: 0.2-0.5 ms, against 0.15-0.35
+    ms with BLAS threads on idle cores but 8-16 ms on busy ones.
+    The limit is process-wide for the duration of the call (counted, so
+    overlapping calls from several threads restore the setting once).
+    """
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._count = 0
+        self._libs = None
+        self._saved: list[int] = []
+        self.user_threads = 1  # BLAS threads outside any predict
+
+    def _controllers(self) -> list:
+        if self._libs is None:
+            try:
+                from threadpoolctl import ThreadpoolController
+
+                libs = ThreadpoolController().select(user_api="blas").lib_controllers
+                self._libs = [lib for lib in libs if lib.get_num_threads() is not None]
+            except Exception:  # threadpoolctl missing or unusable: leave BLAS alone
+                self._libs = []
+        return self._libs
+
+    def __enter__(self) -> "_OneBlasThread":
+        with self._lock:
+            if self._count == 0:
+                libs = self._controllers()
+                self._saved = [lib.get_num_threads() for lib in libs]
+                self.user_threads = max(self._saved, default=1)
+                for lib in libs:
+                    lib.set_num_threads(1)
+            self._count += 1
+        return self
+
+    def __exit__(self, *exc) -> None:
+        with self._lock:
+            self._count -= 1
+            if self._count == 0:
+                for lib, n in zip(self._libs, self._saved):
+                    lib.set_num_threads(n)
+
+
+_ONE_BLAS = _OneBlasThread()
+_PREDICT_POOL: ThreadPoolExecutor | None = None
+_PREDICT_POOL_LOCK = threading.Lock()
+_PAR_MIN_ROWS = 512  # batches from this size are split over two threads
+
+
+def _predict_pool() -> ThreadPoolExecutor:
+    global _PREDICT_POOL
+    with _PREDICT_POOL_LOCK:
+        if _PREDICT_POOL is None:
+            _PREDICT_POOL = ThreadPoolExecutor(1, thread_name_prefix="nn-predict")
+        return _PREDICT_POOL
+
+
+_CORES = _n_cores()
 
 
 def _shards(start: int, stop: int) -> list[tuple[int, int]]:
@@ -390,13 +460,33 @@ class NNRegressor:
         if B == 1:
             return self._forward_one(X[0])[None]
         out = np.empty((B, self.d_out))
-        chunk = self._chunk
-        if B <= chunk:
-            self._forward_chunk(X, out)
-        else:
-            for s in range(0, B, chunk):
-                self._forward_chunk(X[s:s + chunk], out[s:s + chunk])
+        self._run_rows(X, out, None)
         return out
+
+    def _rows_serial(self, X: np.ndarray, out: np.ndarray | None, members: np.ndarray | None) -> None:
+        chunk = self._chunk
+        for s in range(0, X.shape[0], chunk):
+            self._forward_chunk(X[s:s + chunk], None if out is None else out[s:s + chunk],
+                                None if members is None else members[:, s:s + chunk])
+
+    def _run_rows(self, X: np.ndarray, out: np.ndarray | None, members: np.ndarray | None) -> None:
+        """Evaluate the rows of X into out (mean) or members, with one BLAS
+        thread per Python thread, the rows split over two threads for large
+        batches (rows are independent: the split does not change the result)."""
+        B = X.shape[0]
+        with _ONE_BLAS as blas:
+            if B < _PAR_MIN_ROWS or blas.user_threads < 2 or _CORES < 2:
+                self._rows_serial(X, out, members)
+                return
+            h = B // 2
+            job = _predict_pool().submit(
+                self._rows_serial, X[h:], None if out is None else out[h:],
+                None if members is None else members[:, h:])
+            try:
+                self._rows_serial(X[:h], None if out is None else out[:h],
+                                  None if members is None else members[:, :h])
+            finally:
+                job.result()
 
     def predict_members(self, X: np.ndarray) -> np.ndarray:
         """(B, d_in) -> (M, B, d_out): every member's prediction (numpy);
@@ -407,10 +497,8 @@ class NNRegressor:
             return np.stack([np.dot(self._fold_member_t[m], self._hidden_one(X, m))
                              for m in range(self.ensemble)])
         X = _as_2d(X, self.d_in, "X")
-        B = X.shape[0]
-        members = np.empty((self.ensemble, B, self.d_out))
-        for s in range(0, B, self._chunk):
-            self._forward_chunk(X[s:s + self._chunk], None, members[:, s:s + self._chunk])
+        members = np.empty((self.ensemble, X.shape[0], self.d_out))
+        self._run_rows(X, None, members)
         return members
 
     def _predict_dist(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
