@@ -90,8 +90,7 @@ def propagation_overhead(scenario_path: str, model, calls: int = 3000) -> dict:
         ms = problem.table.mstate[0].copy()
         action = np.array(DISCRETE_ACTIONS[0])
 
-        def ompl_call():
-            problem.reset()  # every call starts from the start state: a fresh segment
+        def ompl_call():  # every call starts from the start state: a fresh control segment
             si.propagate(start, ctrl, 1, result)
 
         def bare():
@@ -102,7 +101,6 @@ def propagation_overhead(scenario_path: str, model, calls: int = 3000) -> dict:
                 ad._predict(ms[None, :], action[None, :], ad.ctx)
 
         def steer_call():
-            problem.reset()
             si.propagate(start, steer_ctrl, 1, result)
 
         steer_ctrl = si.allocControl()

@@ -100,6 +100,27 @@ def test_sim_plan_small_scenario_is_valid_and_replays():
     assert v["sim_collision_steps"] == 0
 
 
+def test_sim_plan_with_handplans_sst():
+    sc = scenario()
+    p = plan(sc, model="sim", planner="sst", seed=0)
+    assert_valid_plan(p, sc)
+    assert p.stats["tree_nodes"] >= 1
+
+
+def test_nn_plan_states_are_the_models_predictions(small_nn):
+    from handplan.dynamics import load_model
+
+    sc = scenario()
+    p = plan(sc, model=str(small_nn), seed=4)
+    m = load_model(small_nn)
+    cols = [{"x": 0, "y": 1, "angle": 2, "load1": 11, "load2": 12}[f] for f in m.features]
+    ctx = p.states[:1, cols] if m.context else None  # the grasp is the episode's first state
+    f = p.states[:1, cols]
+    for i, a in enumerate(p.actions):
+        f = m.predict_features(f, a[None, :], ctx)
+        assert np.allclose(f[0], p.states[i + 1, cols]), i
+
+
 @pytest.mark.parametrize("planner", ["rrt", "kpiece", "est", "sst"])
 def test_nn_plan_every_planner(small_nn, planner):
     sc = scenario()
@@ -138,7 +159,7 @@ def test_gate_rejects_risky_actions(small_nn):
     assert_valid_plan(p, sc)
     assert gate.calls > 0
     assert np.all(p.actions[:, 0] <= 0.5)
-    assert p.p_fail is not None and len(p.p_fail) == p.steps and np.all(p.p_fail <= 0.5)
+    assert p.p_fail is not None and len(p.p_fail) == p.steps and np.all(p.p_fail < 0.5)
     assert p.p_fail_total == pytest.approx(1 - np.prod(1 - p.p_fail))
 
 

@@ -109,8 +109,13 @@ def _print_summary(result, scenario, wrote, verification, rerun, args) -> None:
     s = result.summary()
     kind = {"exact": "exact solution", "approximate": "approximate (no solution within budget)",
             "interrupted": "interrupted (best plan so far)"}[result.status]
-    pf = "n/a (no failure gate)" if s["p_fail_total"] is None else \
-        f"{s['p_fail_total']:.3f} total, {s['p_fail_max']:.3f} max per step"
+    if s["p_fail_total"] is None:
+        pf = "n/a (no failure gate)"
+    elif s["p_fail_max"] is None:
+        pf = "0 (no steps)"
+    else:
+        pf = (f"per step max {s['p_fail_max']:.3f}, mean {s['p_fail_mean']:.4f}; "
+              f"over the whole plan {s['p_fail_total']:.3f} (steps taken as independent)")
     print(f"plan {scenario.name}: {kind}")
     print(f"  planner {result.planner}, model {result.model}, solve time {result.solve_time:.2f} s "
           f"(budget {result.time_budget:g} s)")

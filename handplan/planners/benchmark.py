@@ -89,6 +89,7 @@ def run_benchmark(scenario, model=None, planners=DEFAULT_PLANNERS, runs: int = 1
 
         def pre_run(planner):
             problem.reset()
+            setup.configure_for(_short(planner.getName()))
             counters.update(snapshot())
 
         def post_run(planner, run):

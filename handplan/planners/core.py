@@ -132,6 +132,7 @@ def plan(scenario, model=None, planner: str | None = None, time: float | None = 
     setup = OmplSetup(problem)
     try:
         planner_obj = setup.make_planner(spec.name, **(sst_options or {}))
+        setup.configure_for(spec.name)
         setup.ss.setPlanner(planner_obj)
         setup.ss.setup()
         budget = float(spec.time)

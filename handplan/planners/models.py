@@ -209,9 +209,9 @@ class LearnedAdapter:
         return float(ms[self.il[0]]), float(ms[self.il[1]])
 
     def step(self, ms: np.ndarray, action: np.ndarray, key: int | None = None) -> tuple[np.ndarray, bool]:
-        nxt = self._predict(ms[None, :], action[None, :], self.ctx)[0]
         self.calls += 1
-        return nxt, bool(np.isfinite(nxt).all())
+        # no finiteness check here: a NaN position fails the workspace test of the planner
+        return self._predict(ms[None, :], action[None, :], self.ctx)[0], True
 
     def lookahead(self, ms: np.ndarray, actions: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
         f = np.repeat(ms[None, :], len(actions), axis=0)

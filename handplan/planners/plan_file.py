@@ -96,6 +96,7 @@ class Plan:
             "predicted_goal_angle_error": self.predicted_goal_angle_error,
             "p_fail_total": None if self.p_fail is None else round(self.p_fail_total, 6),
             "p_fail_max": None if self.p_fail is None or not len(self.p_fail) else float(np.max(self.p_fail)),
+            "p_fail_mean": None if self.p_fail is None or not len(self.p_fail) else float(np.mean(self.p_fail)),
         }
 
     # ---- files

@@ -25,7 +25,11 @@ Control (a real vector; OMPL's uniform control sampler draws it)::
 `mode` in [0, 1) picks what the control does for its whole duration:
 below `steer` it steers toward the goal, below `steer + explore` toward the
 target (tx, ty), otherwise it applies a plain action (one of the eight
-discrete actions by sub-interval, or (g1, g2)). Steering is the heuristic
+discrete actions by sub-interval, or (g1, g2)). The extension that follows a
+goal-biased sample (RRT and EST call the goal's `sampleGoal` right before
+extending toward it) always steers to the goal: OMPL 2.0.1's bindings do not
+let Python replace the directed control sampler, so this is how the goal-biased
+expansions get the steering heuristic. Steering is the heuristic
 that makes narrow goals reachable: every few steps it predicts, with one
 batched model call, where each candidate action (the eight, plus (g1, g2)
 for continuous controls) moves the object in a short look-ahead and takes
@@ -51,6 +55,8 @@ LOAD_SCALE = 0.2  # mm of planning distance per servo load unit
 LOAD_BOUND = 400.0  # |load| bound of the state space
 GRIP_CELL = 10.0  # load units per projection cell along the grip
 TYPICAL_SPEED = 0.1  # mm per 0.1 s step: how fast the fingers roll an object sideways
+EST_CELL_FACTOR = 4.0  # EST's density grid: cells this many times KPIECE1's (about one control's motion)
+GOAL_LOAD_JITTER = 5.0  # load units around the best node's loads in goal samples
 MODE_ACTION, MODE_GOAL, MODE_EXPLORE = 0, 1, 2
 
 
@@ -154,9 +160,11 @@ class PlanningProblem:
         self.steer_goal = float(self.spec.steer)
         self.steer_all = float(self.spec.steer + self.spec.explore)
         sim = adapter.kind == "sim"
-        # the simulator pays a full step per candidate and look-ahead step: decide less often
-        self.lookahead = lookahead or 2
-        self.steer_every = steer_every or (8 if sim else 3)
+        # steering looks 5 steps ahead and decides every 5 steps with a learned model (one batched
+        # call per look-ahead step); the simulator pays a full step per candidate and look-ahead
+        # step, so it looks 2 steps ahead and decides every 8
+        self.lookahead = lookahead or (2 if sim else 5)
+        self.steer_every = steer_every or (8 if sim else 5)
         # KPIECE1/EST grid cells: a quarter of what one control typically moves the object, so that
         # most expansions leave their cell (in-hand motion is slow: ~0.1 mm per step)
         lo, hi = self.spec.steps
@@ -200,8 +208,13 @@ class PlanningProblem:
         self._reset_cache()
 
     def _reset_cache(self) -> None:
+        self._gx, self._gy = self.goal.position
+        self.best_key = 0  # the valid entry closest to the goal centre so far (position only)
+        self.best_distance = math.inf
         self._last_key = -1
         self._last_c0 = -1.0
+        self._last_mode = MODE_ACTION
+        self.goal_sampled = False  # set by the goal when a planner samples it
         self._last_action = self._actions[0]
         self._since = 0
 
@@ -230,8 +243,17 @@ class PlanningProblem:
         tab = self.table
         ms = tab.mstate[key]
         cont = key == self._last_key and c0 == self._last_c0
-        if c0 < self.steer_all:
-            mode = MODE_GOAL if c0 < self.steer_goal else MODE_EXPLORE
+        if cont:
+            mode = self._last_mode
+        else:
+            mode = MODE_ACTION if c0 >= self.steer_all else (MODE_GOAL if c0 < self.steer_goal else MODE_EXPLORE)
+            if self.goal_sampled:
+                # the planner just drew the goal as its target (goal bias) and extends toward it:
+                # steer there, whatever control it drew
+                self.goal_sampled = False
+                if self.steer_goal > 0:
+                    mode = MODE_GOAL
+        if mode != MODE_ACTION:
             if cont and self._since + 1 < self.steer_every:
                 self._since += 1
                 action = self._last_action
@@ -245,7 +267,6 @@ class PlanningProblem:
                 extra = (control[1], control[2]) if self.continuous else None
                 action = self._steer(key, ms, target, mode == MODE_GOAL, extra)
         else:
-            mode = MODE_ACTION
             if self.continuous:
                 action = self._last_action if cont else np.array((control[1], control[2]))
             else:
@@ -260,9 +281,14 @@ class PlanningProblem:
         nxt, ok = self.adapter.step(ms, action, key)
         x, y, a = self.adapter.pose(nxt)
         l1, l2 = self.adapter.hidden(nxt)
-        valid = ok and pf <= self.threshold and self.pose_valid(x, y, a)
+        # the gate allows an action when P(fail) < threshold (threshold 1: anything but NaN)
+        valid = ok and (self.gate is None or pf < self.threshold) and self.pose_valid(x, y, a)
         new = tab.add(key, nxt, x, y, a, l1, l2, action, valid, pf, not cont, mode)
         self.adapter.held = new
+        if valid:
+            d = math.hypot(x - self._gx, y - self._gy)
+            if d < self.best_distance:
+                self.best_distance, self.best_key = d, new
         if self.gate is not None and valid:
             tab.rows[new] = self.adapter.row(nxt, new)
         result[0] = x
@@ -274,6 +300,7 @@ class PlanningProblem:
         self._last_key = new
         self._last_c0 = c0
         self._last_action = action
+        self._last_mode = mode
         self.propagations += 1
         self.propagate_seconds += time.perf_counter() - t0
 
@@ -292,7 +319,7 @@ class PlanningProblem:
             if row is None:
                 row = self.adapter.row(ms, key)
             pf = np.asarray(self.gate.p_fail(np.repeat(row[None, :], len(cands), axis=0), cands), dtype=float)
-            d[pf > self.threshold] = np.inf
+            d[~(pf < self.threshold)] = np.inf
         i = int(np.argmin(d))
         return cands[i].copy() if extra is not None else self._actions[i]
 
@@ -305,6 +332,20 @@ class PlanningProblem:
 
     def should_stop(self) -> bool:
         return self.interrupted
+
+    def goal_sample_loads(self, rng) -> tuple[float, float]:
+        """Scaled loads for a goal sample: half the time near the best node's, else anywhere.
+
+        A goal sample only says where the object should be; its loads decide which node a
+        nearest-neighbour planner extends toward it. Near the best node's loads, goal bias keeps
+        working on the node that got closest; random loads keep other closing levels in play.
+        """
+        lb = LOAD_BOUND * self.load_scale
+        if rng.random() < 0.5:
+            l1, l2 = self.table.aux[self.best_key, 3:5]
+            j = GOAL_LOAD_JITTER * self.load_scale
+            return float(l1) * self.load_scale + rng.uniform(-j, j), float(l2) * self.load_scale + rng.uniform(-j, j)
+        return rng.uniform(0.0, lb), rng.uniform(-lb, 0.0)
 
     def state_values(self, key: int) -> tuple[float, ...]:
         """The OMPL state coordinates of table entry `key`."""
@@ -360,7 +401,6 @@ def _goal_class():
             g = problem.goal
             self._sample = (g.position[0], g.position[1], (g.angle or 0.0) * problem.angle_scale)
             self._rng = problem.rng
-            self._lb = LOAD_BOUND * problem.load_scale
 
         def distanceGoal(self, state):
             p = self.problem
@@ -368,10 +408,11 @@ def _goal_class():
             return p.goal_distance(state[0], state[1], a)
 
         def sampleGoal(self, state):
-            # any closing level will do: random loads, so goal-biased samples pull on varied nodes
+            # RRT and EST sample the goal right before extending toward it: the propagator
+            # sees the flag on that extension's first step and steers to the goal
+            self.problem.goal_sampled = True
             state[0], state[1], state[2] = self._sample
-            state[3] = self._rng.uniform(0.0, self._lb)
-            state[4] = self._rng.uniform(-self._lb, 0.0)
+            state[3], state[4] = self.problem.goal_sample_loads(self._rng)
             state[5] = 0.0
 
         def maxSampleCount(self):
@@ -405,10 +446,9 @@ class OmplSetup:
             mat = np.zeros((3, 6), order="F")
             mat[0, 0] = mat[1, 1] = 1.0
             mat[2, 3], mat[2, 4] = 0.5, -0.5
-            cells = [p.cell_size, p.cell_size, GRIP_CELL * p.load_scale]
-            self.projection = ob.RealVectorLinearProjectionEvaluator(space, cells, mat)
+            self.projection = ob.RealVectorLinearProjectionEvaluator(space, self.cell_sizes("kpiece"), mat)
         else:
-            self.projection = ob.RealVectorOrthogonalProjectionEvaluator(space, [p.cell_size, p.cell_size], [0, 1])
+            self.projection = ob.RealVectorOrthogonalProjectionEvaluator(space, self.cell_sizes("kpiece"), [0, 1])
         space.registerDefaultProjection(self.projection)
         cdim = p.control_dim()
         cspace = oc.RealVectorControlSpace(space, cdim)
@@ -442,6 +482,20 @@ class OmplSetup:
         ss.setGoal(self.goal)
         self.space, self.cspace, self.ss, self.si, self.start = space, cspace, ss, si, start
         self.bounds, self.cbounds = b, cb
+
+    def cell_sizes(self, planner: str) -> list[float]:
+        """Projection cells for a planner: KPIECE1 wants small ones, EST (density) large ones."""
+        p = self.problem
+        f = EST_CELL_FACTOR if planner == "est" else 1.0
+        cells = [f * p.cell_size, f * p.cell_size]
+        if p.load_scale:
+            cells.append(f ** 0.5 * GRIP_CELL * p.load_scale)
+        return cells
+
+    def configure_for(self, planner: str) -> None:
+        """Set the shared projection's cells for `planner` (read by KPIECE1/EST while they solve)."""
+        for i, c in enumerate(self.cell_sizes(planner)):
+            self.projection.setCellSizes(i, c)
 
     def make_planner(self, name: str, **options):
         """An OMPL planner (RRT, KPIECE1, EST) or handplan's own SST, configured."""

@@ -104,7 +104,7 @@ class SST(ob.Planner):
                 break
             to_goal = rng.random() < self.goal_bias
             if to_goal:
-                q = np.array((gx, gy, ga, rng.uniform(0.0, lb), rng.uniform(-lb, 0.0)))
+                q = np.array((gx, gy, ga, *p.goal_sample_loads(rng)))
             else:
                 q = np.array((rng.uniform(*sx), rng.uniform(*sy), rng.uniform(-sa, sa) if scale else 0.0,
                               rng.uniform(0.0, lb), rng.uniform(-lb, 0.0)))
