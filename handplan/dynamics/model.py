@@ -224,18 +224,22 @@ class LearnedModel:
         es = None if episode_start is None else _rows(episode_start, "episode_start")
         return self.rollout_batch(_rows(start_state)[:1], a[None], es)[0]
 
-    def to_casadi(self):
-        """A CasADi Function of one step in feature space: (features, action[, context]) -> next features."""
+    def to_casadi(self, kind: str = "SX"):
+        """A CasADi Function of one step in feature space: (features, action[, context]) -> next features.
+
+        `kind` "SX" builds a scalar graph (what code generation wants), "MX" a matrix graph, much
+        faster to evaluate and differentiate for wide layers (what the MPC uses)."""
         if not hasattr(self.regressor, "to_casadi"):
             raise InputError("model", None, f"a {self.regressor.name} model is not differentiable in CasADi; "
                                             "use an NN model (or the sampling MPC)")
         import casadi as ca
 
         k, c = len(self.features), len(self.context)
-        net = self.regressor.to_casadi()
-        f = ca.SX.sym("features", k)
-        u = ca.SX.sym("action", ACTION_DIM)
-        ctx = ca.SX.sym("context", c)
+        net = self.regressor.to_casadi(kind)
+        sym = {"SX": ca.SX, "MX": ca.MX}[kind]
+        f = sym.sym("features", k)
+        u = sym.sym("action", ACTION_DIM)
+        ctx = sym.sym("context", c)
         n = self.norm
         x = ca.vertcat(f, u, ctx) if c else ca.vertcat(f, u)
         xn = (x - ca.DM(n["x_mean"])) / ca.DM(n["x_std"])
