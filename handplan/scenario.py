@@ -35,7 +35,7 @@ angles radians::
       steer: 0.15                       # share of controls that steer toward the goal
       explore: 0.15                     # share that steer toward a random target
     controller:                         # read by `handplan track`
-      type: carrot                      # carrot | mpc | open-loop
+      type: carrot                      # carrot | mpc | mppi | open-loop
       lookahead: 10                     # carrot: steps ahead on the plan
       horizon: 10                       # mpc: steps
       max_steps: 3000                   # give up after this many steps
@@ -73,7 +73,7 @@ __all__ = [
 SCENARIO_DIR = Path(__file__).resolve().parents[1] / "scenarios"
 PLANNER_NAMES = ("rrt", "kpiece", "est", "sst")
 CONTROL_SETS = ("discrete", "continuous")
-CONTROLLER_TYPES = ("carrot", "mpc", "open-loop")
+CONTROLLER_TYPES = ("carrot", "mpc", "mppi", "open-loop")
 DEFAULT_WORKSPACE = ((-40.0, 100.0), (60.0, 120.0))
 
 

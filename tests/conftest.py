@@ -19,3 +19,18 @@ def rum_dir() -> Path:
     if not path.is_dir() or not any(path.glob("testpaths_*.pkl")):
         pytest.skip(f"RUM validation files not found at {path} (set HANDPLAN_RUM_DIR to the folder)")
     return path
+
+
+@pytest.fixture(scope="session")
+def small_nn(tmp_path_factory) -> Path:
+    """A small NN of cyl35 trained on a few thousand sim transitions."""
+    from handplan.data.collection import CollectionConfig, collect
+    from handplan.dynamics.training import train_model
+
+    d = tmp_path_factory.mktemp("nn")
+    data = collect(CollectionConfig(object="cyl35", transitions=3000, seed=3, strategy="shoot",
+                                    max_episode_steps=800), d / "cyl35.npz")
+    model = train_model("nn", data, seed=0, epochs=10, hidden=(32, 32))
+    path = d / "cyl35_nn.npz"
+    model.save(path)
+    return path

@@ -53,21 +53,6 @@ def write_yaml(tmp_path, d, name):
     return p
 
 
-@pytest.fixture(scope="session")
-def small_nn(tmp_path_factory) -> Path:
-    """A small NN of cyl35 trained on a few thousand sim transitions."""
-    from handplan.data.collection import CollectionConfig, collect
-    from handplan.dynamics.training import train_model
-
-    d = tmp_path_factory.mktemp("nn")
-    data = collect(CollectionConfig(object="cyl35", transitions=3000, seed=3, strategy="shoot",
-                                    max_episode_steps=800), d / "cyl35.npz")
-    model = train_model("nn", data, seed=0, epochs=10, hidden=(32, 32))
-    path = d / "cyl35_nn.npz"
-    model.save(path)
-    return path
-
-
 def assert_valid_plan(p: Plan, sc, discrete=True):
     assert p.exact and p.status == "exact"
     assert len(p.states) == len(p.actions) + 1 and len(p.durations) == len(p.actions)

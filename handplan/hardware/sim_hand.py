@@ -20,6 +20,15 @@ class SimHand:
         self.sim = PlanarHand(obj, hand, seed=seed)
         self.object_name = self.sim.object.name
 
+    @classmethod
+    def holding(cls, planar_hand: PlanarHand) -> "SimHand":
+        """A SimHand around a planar hand that already holds its object (e.g. a scenario's start)."""
+        hand = cls.__new__(cls)
+        hand._obj, hand._hand = planar_hand.object, planar_hand.params
+        hand.sim = planar_hand
+        hand.object_name = planar_hand.object.name
+        return hand
+
     @property
     def params(self):
         return self.sim.params
@@ -44,6 +53,9 @@ class SimHand:
     @property
     def failure_reason(self) -> str | None:
         return self.sim.failure
+
+    #: why the hand stopped (the name every `Hand` uses for it)
+    stop_reason = failure_reason
 
     def release(self) -> None:
         # the simulated hand needs no safe state; opening the actuators ends the episode

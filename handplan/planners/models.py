@@ -29,17 +29,20 @@ _OBJECT_BODY = 4  # the object is the fifth body of PlanarHand.get_state()
 
 # ---------------------------------------------------------------------------- the start of a scenario
 
-def scenario_start(scenario):
+def scenario_start(scenario, hand_params=None, seed: int | None = None):
     """Run the scenario's start on a fresh simulated hand.
 
     Returns (hand, episode_start_row, start_row): the hand holding the start
     state, the RUM row of the episode's first state (the grasp, before any
     start moves; the context of learned models) and the RUM row of the start.
+    `hand_params` replaces the scenario's hand (e.g. perturbed parameters) and
+    `seed` the grasp's jitter seed.
     """
     from handplan.dynamics.planar_hand import PlanarHand
 
     sc = scenario
-    hand = PlanarHand(sc.profile(), sc.hand, seed=sc.start.seed)
+    hand = PlanarHand(sc.profile(), sc.hand if hand_params is None else hand_params,
+                      seed=sc.start.seed if seed is None else seed)
     if sc.start.kind == "state":
         hand.set_from_observation(np.asarray(sc.start.state, dtype=float))
         row = hand.observe()

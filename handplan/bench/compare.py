@@ -1,0 +1,241 @@
+"""Controllers compared on scenarios, the way the reference evaluated its tracking.
+
+For each scenario, K plans (test paths: the scenario's planner with seeds
+seed, seed + 1, ...), and for each plan T trials; a trial perturbs the start
+(the grasp's jitter seed) and, in the sim, the hand's parameters (springs,
+dampers, tendon gains, masses, frictions scaled by 1 + N(0, hand_noise)), and
+every controller runs on the same perturbed hand and start, so they are
+compared on equal terms. A controller name may end in `+gate` to run it with
+the failure gate (the scenario's, or the one given).
+
+`run_compare` returns the per-run figures and the table per scenario x
+controller; `write_outputs` writes it as markdown, CSV and JSON, and a plot of
+tracked against reference paths.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from handplan.errors import InputError
+
+TABLE_COLUMNS = (
+    ("scenario", "scenario", "{}"), ("controller", "controller", "{}"), ("runs", "runs", "{}"),
+    ("rmse_time_mm", "RMSE time (mm)", "{:.2f}"), ("rmse_nearest_mm", "RMSE nearest (mm)", "{:.2f}"),
+    ("goal_error_mm", "goal error (mm)", "{:.2f}"), ("success_pct", "success %", "{:.0f}"),
+    ("drops", "drops", "{}"), ("steps_mean", "steps", "{:.0f}"),
+    ("compute_mean_ms", "compute mean (ms)", "{:.2f}"), ("compute_max_ms", "compute max (ms)", "{:.2f}"),
+)
+
+
+@dataclass
+class CompareResult:
+    runs: list[dict]  # per run: scenario, controller, path, trial + the figures of metrics.summarize
+    table: list[dict]  # per scenario x controller (TABLE_COLUMNS)
+    tracks: dict = field(default_factory=dict)  # (scenario, controller, path, trial) -> tracked (T + 1, 2)
+    references: dict = field(default_factory=dict)  # (scenario, path) -> plan positions (N + 1, 2)
+    scenarios: dict = field(default_factory=dict)  # name -> Scenario
+
+
+def parse_controllers(text: str) -> list[str]:
+    from handplan.control import CONTROLLERS
+
+    names = [c.strip() for c in str(text).split(",") if c.strip()]
+    if not names:
+        raise InputError("--controllers", None, "expected a comma-separated list")
+    for n in names:
+        base = n[:-5] if n.endswith("+gate") else n
+        if base not in CONTROLLERS:
+            raise InputError("--controllers", None, f"unknown controller {n!r}; expected "
+                                                    f"{', '.join(CONTROLLERS)} (optionally with +gate)")
+    return names
+
+
+def run_compare(scenarios, controllers, trials: int = 10, paths: int = 10, model=None, plan_model=None,
+                gate_file=None, hand_noise: float = 0.05, seed: int = 0, plan_time: float | None = None,
+                progress=None, on_run=None) -> CompareResult:
+    """Every controller on every (scenario, plan, trial); see the module docstring."""
+    from handplan.control import controller_model, perturbed_hand, track_scenario
+    from handplan.dynamics.hand_params import load_hand
+    from handplan.failure import FailureGate
+    from handplan.planners import plan
+
+    if trials < 1 or paths < 1:
+        raise InputError("--trials/--paths", None, "expected positive counts")
+    total = len(scenarios) * paths * trials * len(controllers)
+    done = 0
+    out = CompareResult(runs=[], table=[])
+    for sc in scenarios:
+        out.scenarios[sc.name] = sc
+        gated = any(c.endswith("+gate") for c in controllers)
+        gate = None
+        if gated:
+            gate = FailureGate.load(gate_file) if gate_file else FailureGate.from_scenario(sc)
+            if gate is None:
+                raise InputError(sc.source, "gate", "a +gate controller needs a gate: the scenario names none "
+                                                    "(pass --gate FILE)")
+        ctrl_model = controller_model(model, sc)
+        base_params = load_hand(sc.hand)
+        for k in range(paths):
+            p = plan(sc, model=plan_model if plan_model is not None else model, seed=sc.planner.seed + k,
+                     time=plan_time, gate=None)
+            out.references[(sc.name, k)] = p.positions
+            for j in range(trials):
+                rng = np.random.default_rng([seed, k, j])
+                params = perturbed_hand(base_params, hand_noise, rng) if hand_noise > 0 else base_params
+                grasp_seed = int(rng.integers(0, 2**31 - 1))
+                for name in controllers:
+                    kind = name[:-5] if name.endswith("+gate") else name
+                    opts = sc.controller.options if kind == sc.controller.type else {}
+                    result, fig = track_scenario(sc, p, kind, model=ctrl_model,
+                                                 gate=gate if name.endswith("+gate") else None,
+                                                 hand_params=params, seed=grasp_seed, options=opts)
+                    fig.update(controller=name, path=k, trial=j, plan_exact=bool(p.exact), plan_steps=p.steps)
+                    out.runs.append(fig)
+                    out.tracks[(sc.name, name, k, j)] = result.positions
+                    if on_run is not None:
+                        on_run(sc, name, k, j, p, result)
+                    done += 1
+                    if progress is not None:
+                        progress(done, total)
+    out.table = aggregate(out.runs)
+    return out
+
+
+def aggregate(runs: list[dict]) -> list[dict]:
+    rows = []
+    keys = []
+    for r in runs:
+        key = (r["scenario"], r["controller"])
+        if key not in keys:
+            keys.append(key)
+    for sc, ctrl in keys:
+        rs = [r for r in runs if r["scenario"] == sc and r["controller"] == ctrl]
+
+        def med(name):
+            v = np.array([r[name] for r in rs], dtype=float)
+            v = v[np.isfinite(v)]
+            return float(np.median(v)) if len(v) else math.nan
+
+        rows.append({
+            "scenario": sc, "controller": ctrl, "runs": len(rs),
+            "rmse_time_mm": med("rmse_time_mm"), "rmse_nearest_mm": med("rmse_nearest_mm"),
+            "goal_error_mm": med("goal_error_mm"),
+            "success_pct": 100.0 * np.mean([r["success"] for r in rs]),
+            "reached_pct": 100.0 * np.mean([r["reached"] for r in rs]),
+            "drops": int(sum(r["dropped"] for r in rs)),
+            "steps_mean": float(np.mean([r["steps"] for r in rs])),
+            "compute_mean_ms": float(np.nanmean([r["compute_mean_ms"] for r in rs])),
+            "compute_max_ms": float(np.nanmax([r["compute_max_ms"] for r in rs])),
+            "fallbacks": int(sum(r["fallbacks"] for r in rs)),
+        })
+    return rows
+
+
+def format_markdown(table: list[dict]) -> str:
+    head = "| " + " | ".join(t for _, t, _ in TABLE_COLUMNS) + " |"
+    sep = "|" + "|".join("---" for _ in TABLE_COLUMNS) + "|"
+    lines = [head, sep]
+    for row in table:
+        cells = []
+        for key, _, fmt in TABLE_COLUMNS:
+            v = row[key]
+            cells.append("n/a" if isinstance(v, float) and not math.isfinite(v) else fmt.format(v))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def format_csv(table: list[dict]) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(table[0]) if table else [k for k, _, _ in TABLE_COLUMNS])
+    w.writeheader()
+    for row in table:
+        w.writerow(row)
+    return buf.getvalue()
+
+
+def write_outputs(result: CompareResult, out_dir, stem: str = "compare") -> dict[str, str]:
+    """compare.md, compare.csv, compare.json and compare.png under out_dir; returns the paths."""
+    from handplan.data.rum import atomic_write
+
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(str(out), None, f"cannot create the output folder: {exc.strerror}") from None
+    paths = {k: out / f"{stem}.{k}" for k in ("md", "csv", "json", "png")}
+    atomic_write(paths["md"], lambda f: f.write(format_markdown(result.table).encode()))
+    atomic_write(paths["csv"], lambda f: f.write(format_csv(result.table).encode()))
+    doc = {"format": "handplan-compare", "version": 1, "table": result.table, "runs": result.runs}
+    atomic_write(paths["json"], lambda f: f.write(json.dumps(_finite(doc), default=str).encode()))
+    plot_tracks(result, paths["png"])
+    return {k: str(v) for k, v in paths.items()}
+
+
+def plot_tracks(result: CompareResult, out_png) -> None:
+    """One panel per scenario: obstacles, goal, the reference paths and every tracked path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from handplan.data.rum import atomic_write
+
+    names = list(result.scenarios)
+    cols = min(3, len(names)) or 1
+    rows = math.ceil(len(names) / cols) or 1
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 4.2 * rows), squeeze=False)
+    controllers = sorted({k[1] for k in result.tracks})
+    colours = {c: plt.cm.tab10(i % 10) for i, c in enumerate(controllers)}
+    for ax, name in zip(axes.ravel(), names):
+        sc = result.scenarios[name]
+        for ob in sc.obstacles:
+            poly = np.vstack([ob.polygon, ob.polygon[:1]])
+            ax.fill(poly[:, 0], poly[:, 1], color="0.8")
+        g = sc.goal
+        ax.add_patch(plt.Circle(g.position, g.tolerance, color="g", alpha=0.3))
+        for (sname, k), ref in result.references.items():
+            if sname == name:
+                ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1.2, label="reference" if k == 0 else None)
+        seen = set()
+        for (sname, ctrl, k, j), tr in result.tracks.items():
+            if sname == name:
+                ax.plot(tr[:, 0], tr[:, 1], color=colours[ctrl], lw=0.7, alpha=0.6,
+                        label=ctrl if ctrl not in seen else None)
+                seen.add(ctrl)
+        pts = [r for (sn, _), r in result.references.items() if sn == name]
+        pts += [t for (sn, *_), t in result.tracks.items() if sn == name]
+        pts = np.vstack(pts + [np.atleast_2d(g.position)])
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        lo, hi = pts.min(axis=0) - 8.0, pts.max(axis=0) + 8.0
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_title(name)
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("y (mm)")
+        ax.legend(fontsize=7)
+    for ax in axes.ravel()[len(names):]:
+        ax.axis("off")
+    fig.tight_layout()
+    atomic_write(out_png, lambda f: fig.savefig(f, format="png", dpi=110))
+    plt.close(fig)
+
+
+def _finite(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_finite(x) for x in v]
+    if isinstance(v, np.generic):
+        return _finite(v.item())
+    return v

@@ -1,0 +1,102 @@
+"""Compare controllers on scenarios: the reference's evaluation of tracking.
+
+For each scenario: --paths plans (test paths, the scenario's planner with
+successive seeds), --trials runs of each with a perturbed start (the grasp's
+jitter) and, in the sim, perturbed hand parameters (--hand-noise, relative),
+every controller on the same perturbed hand. `+gate` after a controller's
+name runs it with the failure gate (the scenario's, or --gate). The table per
+scenario x controller: tracking RMSE (time-indexed against the plan, and to
+the nearest point of the path; medians over runs), goal error, success %,
+drops, steps, compute per step; written to --out as compare.md, compare.csv,
+compare.json (with every run) and compare.png (tracked vs reference paths).
+
+examples:
+  handplan compare scenarios/cyl35_pocket.yaml --controllers carrot,open-loop --trials 3 --paths 2
+  handplan compare scenarios/*.yaml --model models/nn_{object}.npz --controllers carrot,mpc,mppi,open-loop
+  handplan compare scenarios/poly10_hole_right.yaml --controllers carrot,carrot+gate --gate models/gate.npz
+  handplan compare cyl35_slot_left --controllers carrot,mppi --trials 10 --paths 10 --out results/ --json
+
+--model may contain {object}, replaced by each scenario's object name (one
+model per object). Without --model the controllers predict with the
+scenario's model (the simulated hand when it names none) and the plans are
+made with it too (--plan-model to plan with another).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+NAME = "compare"
+HELP = "compare controllers on scenarios (tracking RMSE, success, drops, compute)"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("scenarios", nargs="+", metavar="SCENARIO.yaml", help="scenario files or shipped names")
+    p.add_argument("--controllers", default="carrot,mpc,mppi,open-loop",
+                   help="comma-separated controllers, optionally with +gate (default carrot,mpc,mppi,open-loop)")
+    p.add_argument("--trials", type=int, default=10, help="trials per path (default 10)")
+    p.add_argument("--paths", type=int, default=10, help="plans (test paths) per scenario (default 10)")
+    p.add_argument("--model", metavar="sim|MODEL", help="the controllers' model; {object} is replaced by the "
+                                                        "scenario's object (default: the scenario's model)")
+    p.add_argument("--plan-model", metavar="sim|MODEL", help="model to plan with (default: --model)")
+    p.add_argument("--plan-time", type=float, metavar="S", help="planning budget per path (default: the scenario's)")
+    p.add_argument("--gate", metavar="FILE", help="failure classifier for +gate controllers (default: the scenario's)")
+    p.add_argument("--hand-noise", type=float, default=0.05, help="relative noise on the sim's hand parameters "
+                                                                  "(default 0.05; 0 for none)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the trials' noise (default 0)")
+    p.add_argument("--out", default="compare_out", metavar="DIR", help="output folder (default compare_out)")
+    p.add_argument("--json", action="store_true", help="print the table as JSON on stdout")
+
+
+def run(args) -> int:
+    from handplan.bench.compare import format_markdown, parse_controllers, run_compare, write_outputs
+    from handplan.errors import InputError
+    from handplan.progress import progress_bar
+    from handplan.scenario import load_scenario
+
+    controllers = parse_controllers(args.controllers)
+    if args.trials < 1 or args.paths < 1:
+        raise InputError("--trials/--paths", None, f"expected positive counts, got {args.trials} and {args.paths}")
+    if args.hand_noise < 0:
+        raise InputError("--hand-noise", None, f"expected a non-negative fraction, got {args.hand_noise}")
+    if args.plan_time is not None and not args.plan_time > 0:
+        raise InputError("--plan-time", None, f"expected a positive number of seconds, got {args.plan_time}")
+    scenarios = [load_scenario(s) for s in args.scenarios]
+    total = len(scenarios) * args.trials * args.paths * len(controllers)
+    tables, results = [], None
+    with progress_bar(total=total, unit="run", desc="compare") as bar:
+        done = 0
+        for sc in scenarios:
+            model = _per_object(args.model, sc)
+            res = run_compare([sc], controllers, trials=args.trials, paths=args.paths, model=model,
+                              plan_model=_per_object(args.plan_model, sc), gate_file=args.gate,
+                              hand_noise=args.hand_noise, seed=args.seed, plan_time=args.plan_time,
+                              progress=lambda d, t, base=done: bar.update_to(base + d))
+            done += len(res.runs)
+            results = res if results is None else _merge(results, res)
+    wrote = write_outputs(results, args.out)
+    if args.json:
+        from handplan.bench.compare import _finite
+
+        json.dump({"table": _finite(results.table), "outputs": wrote}, sys.stdout)
+        print()
+    else:
+        print(format_markdown(results.table), end="")
+        print(f"wrote {', '.join(wrote.values())}")
+    return 0
+
+
+def _per_object(spec, scenario):
+    if spec is None or "{object}" not in spec:
+        return spec
+    return spec.replace("{object}", scenario.profile().name)
+
+
+def _merge(a, b):
+    a.runs += b.runs
+    a.table += b.table
+    a.tracks.update(b.tracks)
+    a.references.update(b.references)
+    a.scenarios.update(b.scenarios)
+    return a

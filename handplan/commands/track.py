@@ -1,0 +1,218 @@
+"""Track a planned scenario in closed loop, on the simulated hand or the real one.
+
+Plans first when no --plan is given (the scenario's planner and model), then
+runs the controller at 10 Hz: observe the hand, choose an action, apply it,
+until the goal is reached, the object drops, the step cap, or Ctrl-C (the
+hand is left safe). Controllers: carrot (follow-the-carrot over the 8
+actions, as the reference tracked its plans), mpc (CasADi MPC, continuous
+actions, needs an NN model), mppi (sampling MPC, any model), open-loop (the
+plan's actions replayed). The controller predicts with --model (default: the
+scenario's model, the simulated hand when it names none). A failure gate
+(the scenario's, or --gate) removes risky actions.
+
+examples:
+  handplan track scenarios/cyl35_pocket.yaml
+  handplan track scenarios/cyl35_slot_left.yaml --plan plan.json --controller mpc --model models/cyl35_nn.npz
+  handplan track cyl30_slot_right --controller mppi --model models/cyl30_nn.npz --json
+  handplan track scenarios/poly10_hole_right.yaml --gate models/poly10_gate.npz --threshold 0.3
+  handplan track scenarios/cyl35_pocket.yaml --out run.json --rerun run.rrd
+  handplan track scenarios/cyl35_pocket.yaml --real --port /dev/ttyUSB0 --camera 0 --intrinsics cam.yaml
+  handplan track scenarios/cyl35_pocket.yaml --real --port /dev/pts/5 --camera synthetic   (against `handplan hand emulate`)
+
+Prints the tracking RMSE (time-indexed against the plan, and to the nearest
+point of the path), the goal error, success, drops and compute per step.
+Exit status: 0 when the goal was reached, 1 when not (drop, step cap, lost
+tracking), 2 on bad input, 130 when interrupted.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+
+NAME = "track"
+HELP = "track a plan in closed loop (carrot, mpc, mppi, open-loop) on the sim or the real hand"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("scenario", metavar="SCENARIO.yaml", help="scenario file (or the name of a shipped scenario)")
+    p.add_argument("--plan", metavar="plan.json", help="plan to follow (default: plan now)")
+    p.add_argument("--controller", choices=("carrot", "mpc", "mppi", "open-loop"),
+                   help="controller (default: the scenario's, else carrot)")
+    p.add_argument("--model", metavar="sim|MODEL", help="the controller's model (default: the scenario's, else sim); "
+                                                        "also the planner's when planning here")
+    p.add_argument("--gate", metavar="FILE", help="failure classifier file to gate actions with "
+                                                  "(default: the scenario's gate)")
+    p.add_argument("--threshold", type=float, metavar="P", help="gate threshold (default: the gate's)")
+    p.add_argument("--no-gate", action="store_true", help="ignore the scenario's gate")
+    p.add_argument("--seed", type=int, metavar="N", help="grasp seed of the simulated start (default: the scenario's)")
+    p.add_argument("--max-steps", type=int, metavar="N", help="step cap (default: the scenario's, else 3x the plan + 100)")
+    p.add_argument("--out", metavar="run.json", help="write the run (observed rows, actions, figures) as JSON")
+    p.add_argument("--rerun", metavar="TARGET", help="log the run to rerun: FILE.rrd, spawn or connect[=ADDR]")
+    real = p.add_argument_group("real hand")
+    real.add_argument("--real", action="store_true", help="run on the real hand (Dynamixel servos + camera)")
+    real.add_argument("--port", help="serial port of the servos, e.g. /dev/ttyUSB0 (or the emulator's pty)")
+    real.add_argument("--baud", type=int, default=57600, help="baud rate (default 57600)")
+    real.add_argument("--camera", help="camera index, video file, image folder, or synthetic (with the emulator)")
+    real.add_argument("--intrinsics", metavar="FILE", help="camera intrinsics file")
+    real.add_argument("--calibration", metavar="FILE", help="hand calibration file (`handplan hand calibrate`)")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+
+
+def run(args) -> int:
+    from handplan.control import track_scenario
+    from handplan.errors import InputError
+    from handplan.scenario import load_scenario
+
+    if args.max_steps is not None and args.max_steps < 1:
+        raise InputError("--max-steps", None, f"expected a positive count, got {args.max_steps}")
+    if not args.real and (args.port or args.camera or args.intrinsics or args.calibration):
+        raise InputError("--port/--camera", None, "only apply with --real")
+    if args.real and not args.port:
+        raise InputError("--port", None, "--real needs the servos' serial port (e.g. /dev/ttyUSB0)")
+    scenario = load_scenario(args.scenario)
+    if args.rerun:
+        from handplan.viz.target import parse_target
+
+        parse_target(args.rerun)  # a bad target fails now, before anything moves
+    controller = args.controller or scenario.controller.type
+    gate = _gate(args, scenario)
+    plan = _plan(args, scenario)
+    options = scenario.controller.options if controller == scenario.controller.type else {}
+
+    recording = _recording(args, scenario, plan) if args.rerun else None
+    on_step = None
+    if recording is not None:
+        def on_step(step, row, d, dt):
+            recording.log_step(step, row, action=d.action, reference=d.target, predicted=d.predicted,
+                               predicted_std=d.predicted_std, p_fail=d.p_fail, compute_ms=dt * 1e3)
+    hand = _real_hand(args, scenario) if args.real else None
+    try:
+        result, figures = track_scenario(scenario, plan, controller, model=args.model, gate=gate, hand=hand,
+                                         seed=args.seed, options=options, on_step=on_step, realtime=args.real,
+                                         max_steps=args.max_steps)
+    except BaseException:
+        if recording is not None:
+            recording.close()  # keep what was logged
+        raise
+    if recording is not None:
+        recording.log_tracked_path(result.rows)
+        recording.close()
+    figures["plan"] = args.plan or "planned now"
+    figures["rerun"] = args.rerun
+    if args.out:
+        _write_run(args.out, result, figures)
+    if args.json:
+        json.dump(_finite(figures), sys.stdout, default=_json_default)
+        print()
+    else:
+        _print(figures, scenario)
+    if result.stop == "interrupted":
+        return 130
+    return 0 if result.reached else 1
+
+
+def _gate(args, scenario):
+    from handplan.failure import FailureGate
+    from handplan.errors import InputError
+
+    if args.no_gate:
+        if args.gate or args.threshold is not None:
+            raise InputError("--no-gate", None, "does not combine with --gate or --threshold")
+        return None
+    if args.gate:
+        return FailureGate.load(args.gate, args.threshold)
+    gate = FailureGate.from_scenario(scenario)
+    if gate is not None and args.threshold is not None:
+        gate = gate.with_threshold(args.threshold)
+    if gate is None and args.threshold is not None:
+        raise InputError("--threshold", None, "no gate to apply it to (the scenario names none; pass --gate)")
+    return gate
+
+
+def _plan(args, scenario):
+    from handplan.planners import load_plan, plan
+    from handplan.progress import progress_bar
+
+    if args.plan:
+        return load_plan(args.plan)
+    budget = scenario.planner.time
+    with progress_bar(total=round(budget, 1), unit="s", desc=f"plan {scenario.name}") as bar:
+        p = plan(scenario, model=args.model, progress=lambda t, b: bar.update_to(round(min(t, b), 1)))
+    if not p.exact:
+        print(f"handplan track: no plan reaches the goal within {budget:g} s; following the closest one "
+              f"({p.predicted_goal_error_mm:.1f} mm short)", file=sys.stderr)
+    return p
+
+
+def _recording(args, scenario, plan):
+    from handplan.viz import open_recording
+
+    rec = open_recording(args.rerun, name=f"track {scenario.name}", kind="track")
+    rec.log_scenario(scenario)
+    rec.log_plan(plan, tree=False)
+    return rec
+
+
+def _real_hand(args, scenario):
+    from handplan.hardware.real import open_for_tracking
+
+    return open_for_tracking(port=args.port, baud=args.baud, camera=args.camera, intrinsics=args.intrinsics,
+                             calibration=args.calibration, object_name=scenario.profile().name)
+
+
+def _write_run(path, result, figures) -> None:
+    from pathlib import Path
+
+    from handplan.data.rum import atomic_write
+
+    def rows(a):
+        return [[None if not math.isfinite(v) else float(v) for v in r] for r in a]
+
+    doc = {"format": "handplan-track", "version": 1, "figures": figures, "rows": rows(result.rows),
+           "actions": rows(result.actions), "targets": rows(result.targets), "predicted": rows(result.predicted),
+           "p_fail": [None if not math.isfinite(v) else float(v) for v in result.p_fail],
+           "compute_ms": [float(v) * 1e3 for v in result.compute_s]}
+    text = json.dumps(_finite(doc), default=_json_default)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(Path(path), lambda f: f.write(text.encode("utf-8")))
+
+
+def _print(f, scenario) -> None:
+    status = {"goal": "goal reached", "dropped": f"dropped ({f['reason']})", "plan_done": "plan finished",
+              "step_cap": "step cap reached", "lost_tracking": f"lost tracking ({f['reason']})",
+              "interrupted": "interrupted (hand released)"}[f["stop"]]
+    print(f"track {scenario.name} with {f['controller']}: {status}, {f['steps']} steps")
+    print(f"  tracking RMSE {f['rmse_time_mm']:.2f} mm against the plan in time, "
+          f"{f['rmse_nearest_mm']:.2f} mm to the nearest point of the path")
+    print(f"  goal error {f['goal_error_mm']:.2f} mm (tolerance {scenario.goal.tolerance:g}); "
+          f"success {'yes' if f['success'] else 'no'}; obstacle contact in {f['collision_steps']} steps")
+    print(f"  compute per step: mean {f['compute_mean_ms']:.2f} ms, max {f['compute_max_ms']:.2f} ms"
+          + (f"; {f['fallbacks']} fallbacks to the carrot" if f["fallbacks"] else "")
+          + (f"; gate refused {f['refused']} candidate actions" if f["refused"] else ""))
+    if f.get("rerun"):
+        print(f"  rerun: {f['rerun']}")
+
+
+def _finite(v):
+    """NaN and infinities as null (JSON has no NaN)."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_finite(x) for x in v]
+    return v
+
+
+def _json_default(v):
+    import numpy as np
+
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return str(v)

@@ -1,0 +1,67 @@
+"""Follow-the-carrot, as the reference tracked its plans.
+
+The intermediate goal (the carrot) sits `lookahead` points ahead of where the
+object has got to along the reference path and moves forward as the object
+advances; past the path's end it is the goal's centre. Each step the model
+predicts the next position for every action of the discrete set, the gate
+(when given) removes those whose drop probability reaches its threshold, and
+the action landing closest to the carrot is applied. When the gate refuses
+them all, the least risky one is taken (and counted).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from handplan.control.base import Decision
+from handplan.control.predictor import StepPredictor
+from handplan.control.reference import Progress, Reference
+from handplan.layout import DISCRETE_ACTIONS
+
+
+class CarrotController:
+    name = "carrot"
+
+    def __init__(self, predictor: StepPredictor, reference: Reference, lookahead: int = 10, gate=None,
+                 goal=None, actions: np.ndarray = DISCRETE_ACTIONS):
+        self.predictor = predictor
+        self.reference = reference
+        self.lookahead = int(lookahead)
+        self.gate = gate
+        self.goal_centre = None if goal is None else np.asarray(goal.position, dtype=float)
+        self.actions = np.asarray(actions, dtype=float)
+        self.progress = Progress(reference)
+
+    def reset(self, row, episode_start=None) -> None:
+        self.progress = Progress(self.reference)
+        self.predictor.set_episode_start(episode_start if episode_start is not None else row)
+
+    def carrot(self, row) -> np.ndarray:
+        i = self.progress.update(row[:2])
+        if i + self.lookahead > self.reference.last and self.goal_centre is not None:
+            return self.goal_centre
+        return self.reference.point(i + self.lookahead)
+
+    def act(self, row, step: int) -> Decision:
+        target = self.carrot(row)
+        return self.choose(row, target)
+
+    def choose(self, row, target) -> Decision:
+        """The gated action among the set whose predicted next position is closest to `target`."""
+        pos, std = self.predictor.next_positions(row, self.actions, with_std=True)
+        d = np.hypot(pos[:, 0] - target[0], pos[:, 1] - target[1])
+        pf = None
+        refused = 0
+        if self.gate is not None:
+            rows = np.repeat(np.asarray(row, dtype=float)[None, :], len(self.actions), axis=0)
+            pf = np.asarray(self.gate.p_fail(rows, self.actions), dtype=float)
+            bad = ~(pf < self.gate.threshold)
+            refused = int(bad.sum())
+            if refused == len(d):
+                d = pf  # nothing allowed: the least risky action
+            else:
+                d = np.where(bad, np.inf, d)
+        k = int(np.argmin(d))
+        return Decision(self.actions[k].copy(), target=np.asarray(target, dtype=float), predicted=pos[k],
+                        predicted_std=None if std is None else std[k],
+                        p_fail=None if pf is None else float(pf[k]), refused=refused)

@@ -1,0 +1,226 @@
+"""Model predictive control with CasADi: continuous actions through a differentiable model.
+
+Each step minimises, over the next N actions u_k in [-1.5, 1.5]^2,
+
+    sum_k  w_k ||p_k - r_k||^2  +  effort ||u_k||^2  +  smooth ||u_k - u_{k-1}||^2  +  risk * sigma(s(f_k, u_k))
+
+with f_{k+1} = step(f_k, u_k, context) the model's features, p_k their object
+position and r_k the next N points of the reference from where the object
+has got to (the goal centre past the path's end; the terminal point weighted
+`terminal` times). The model enters as the CasADi `Function` of its NN
+weights (`LearnedModel.to_casadi("MX")`): one CasADi function rolls the
+horizon out and gives the trajectory's Jacobian with respect to all N
+actions, and each step runs `iterations` Gauss-Newton SQP iterations
+(real-time iteration, warm-started from the last solution shifted by one
+step), each a box-constrained QP solved by CasADi's `qrqp`. With ReLU layers
+the step is piecewise linear, so the Gauss-Newton Hessian is the exact one
+of the tracking terms.
+
+The failure gate's classifiers are not differentiable, so the risk term uses
+a surrogate: a logistic model of the gate's P(fail) in (features, action),
+fitted when the controller is reset on states along the reference. The gate
+itself has the last word: an action it refuses, or a failed QP, falls back to
+the (gated) carrot step, and both are counted.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from handplan.control.base import Decision
+from handplan.control.carrot import CarrotController
+from handplan.control.predictor import StepPredictor
+from handplan.control.reference import Progress, Reference
+from handplan.errors import InputError
+from handplan.layout import ACTION_LIMIT, COLUMN_INDEX
+
+DEFAULTS = {"effort": 1e-3, "smooth": 1e-2, "terminal": 3.0, "risk": 5.0, "iterations": 2, "damping": 1e-4}
+
+
+class MPCController:
+    name = "mpc"
+
+    def __init__(self, model, reference: Reference, horizon: int = 10, gate=None, goal=None, lookahead: int = 10,
+                 **options):
+        unknown = set(options) - set(DEFAULTS)
+        if unknown:
+            raise InputError("controller.options", ", ".join(sorted(unknown)),
+                             f"unknown MPC option; expected {', '.join(DEFAULTS)}")
+        self.opts = {**DEFAULTS, **options}
+        self.model = model
+        self.reference = reference
+        self.N = int(horizon)
+        self.gate = gate
+        self.goal_centre = None if goal is None else np.asarray(goal.position, dtype=float)
+        self.predictor = StepPredictor(model)
+        self.fallback = CarrotController(self.predictor, reference, lookahead=lookahead, gate=gate, goal=goal)
+        if not hasattr(model, "to_casadi"):
+            raise InputError("controller", "mpc", f"the CasADi MPC needs a differentiable model (an NN); "
+                                                  f"this is a {getattr(model, 'kind', type(model).__name__)} model: "
+                                                  "use --controller mppi or carrot")
+        feats = list(model.features)
+        self.k, self.c = len(feats), len(getattr(model, "context", []) or [])
+        self.ix, self.iy = feats.index("x"), feats.index("y")
+        self.fidx = np.array([COLUMN_INDEX[f] for f in feats])
+        self._risk_w = None  # surrogate (weights, bias, mean, std) once fitted
+        self._build()
+        self.progress = Progress(reference)
+        self.u_guess = np.zeros((self.N, 2))
+        self.solves = self.failures = 0
+
+    # ---- the horizon's rollout and Jacobian, and the QP, built once
+
+    def _build(self) -> None:
+        import casadi as ca
+
+        N, k, c = self.N, self.k, self.c
+        step = self.model.to_casadi("MX")
+        U = ca.MX.sym("U", 2, N)
+        f0 = ca.MX.sym("f0", k)
+        ctx = ca.MX.sym("ctx", c) if c else None
+        f, traj = f0, []
+        for t in range(N):
+            f = step(f, U[:, t], ctx) if c else step(f, U[:, t])
+            traj.append(f)
+        T = ca.horzcat(*traj)  # (k, N): the features after each step
+        ins = [f0, U] + ([ctx] if c else [])
+        self.rollout_fn = ca.Function("horizon", ins, [T, ca.jacobian(ca.vec(T), ca.vec(U))])
+        n = 2 * N
+        self.qp = ca.conic("mpc_qp", "qrqp", {"h": ca.Sparsity.dense(n, n)},
+                           {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False})
+        # the smoothness residuals u_k - u_{k-1} as a matrix on vec(U) (u_{-1} enters as a constant)
+        D = np.eye(n)
+        D[2:, :-2] -= np.eye(n - 2)
+        self._D = D
+
+    # ---- the risk surrogate
+
+    def _fit_risk(self, row: np.ndarray) -> None:
+        """Logistic fit of the gate's P(fail) on states along the reference (start row with its
+        position moved along the path, loads jittered) and random actions."""
+        rng = np.random.default_rng(0)
+        pts = self.reference.positions
+        n = 400
+        rows = np.repeat(np.asarray(row, dtype=float)[None, :], n, axis=0)
+        pick = rng.integers(0, len(pts), n)
+        rows[:, 0] = pts[pick, 0] + rng.normal(0, 1.0, n)
+        rows[:, 1] = pts[pick, 1] + rng.normal(0, 1.0, n)
+        for col in ("load1", "load2"):
+            j = COLUMN_INDEX[col]
+            if np.isfinite(rows[0, j]):
+                rows[:, j] = rows[:, j] + rng.normal(0, 0.2 * abs(rows[0, j]) + 5.0, n)
+        acts = rng.uniform(-ACTION_LIMIT, ACTION_LIMIT, (n, 2))
+        p = np.clip(np.asarray(self.gate.p_fail(rows, acts), dtype=float), 1e-4, 1 - 1e-4)
+        Z = np.column_stack([rows[:, self.fidx], acts])
+        mu, sd = Z.mean(axis=0), Z.std(axis=0)
+        sd = np.where(sd > 0, sd, 1.0)
+        A = np.column_stack([(Z - mu) / sd, np.ones(n)])
+        logit = np.log(p / (1 - p))
+        coef = np.linalg.solve(A.T @ A + 1e-2 * np.eye(A.shape[1]), A.T @ logit)
+        self._risk_w = (coef[:-1], float(coef[-1]), mu, sd)
+
+    # ---- control
+
+    def reset(self, row, episode_start=None) -> None:
+        es = episode_start if episode_start is not None else row
+        self.predictor.set_episode_start(es)
+        self.fallback.reset(row, es)
+        self.ctx = self.predictor.ctx
+        self.progress = Progress(self.reference)
+        self.u_guess = np.zeros((self.N, 2))
+        if self.gate is not None:
+            self._fit_risk(row)
+
+    def _refs(self, i: int) -> np.ndarray:
+        pts = self.reference.window(i, self.N)
+        if self.goal_centre is not None:
+            past = np.arange(i + 1, i + 1 + self.N) > self.reference.last
+            pts = np.where(past[:, None], self.goal_centre[None, :], pts)
+        return pts
+
+    def act(self, row, step: int) -> Decision:
+        row = np.asarray(row, dtype=float)
+        i = self.progress.update(row[:2])
+        refs = self._refs(i)
+        f0 = row[self.fidx]
+        if not np.all(np.isfinite(f0)):
+            return self.fallback.act(row, step)
+        u_prev = self.u_guess[0] if step else np.zeros(2)
+        U = np.vstack([self.u_guess[1:], self.u_guess[-1:]])
+        self.solves += 1
+        ok = True
+        for _ in range(int(self.opts["iterations"])):
+            dU = self._gauss_newton_step(f0, U, refs, u_prev)
+            if dU is None:
+                ok = False
+                break
+            U = np.clip(U + dU, -ACTION_LIMIT, ACTION_LIMIT)
+        if not ok or not np.all(np.isfinite(U)):
+            self.failures += 1
+            self.u_guess = np.zeros((self.N, 2))
+            d = self.fallback.act(row, step)
+            d.fallback = True
+            return d
+        action = U[0].copy()
+        pf = None
+        if self.gate is not None:
+            pf = float(self.gate.p_fail(row[None, :], action[None, :])[0])
+            if not pf < self.gate.threshold:
+                self.failures += 1
+                d = self.fallback.act(row, step)
+                d.fallback = True
+                return d
+        self.u_guess = U
+        pos, std = self.predictor.next_positions(row, action[None, :], with_std=True)
+        return Decision(action, target=refs[0], predicted=pos[0], predicted_std=None if std is None else std[0],
+                        p_fail=pf)
+
+    def _gauss_newton_step(self, f0, U, refs, u_prev) -> np.ndarray | None:
+        """One Gauss-Newton SQP step dU (N, 2) from U, or None when the QP fails."""
+        N, k, o = self.N, self.k, self.opts
+        args = [f0, U.T] + ([self.ctx.ravel()] if self.c else [])
+        T, J = self.rollout_fn(*args)
+        T = np.asarray(T).reshape(k, N, order="F")  # column t = features after step t
+        J = np.asarray(J)  # (k N, 2 N): rows vec(T) (feature-major per step), columns vec(U)
+        rows_x = np.arange(N) * k + self.ix
+        rows_y = np.arange(N) * k + self.iy
+        w = np.ones(N)
+        w[-1] = o["terminal"]
+        sw = np.sqrt(w)
+        u = U.ravel()  # vec of (2, N) column-major == row-major (N, 2)
+        r_track = np.concatenate([sw * (T[self.ix] - refs[:, 0]), sw * (T[self.iy] - refs[:, 1])])
+        J_track = np.vstack([sw[:, None] * J[rows_x], sw[:, None] * J[rows_y]])
+        se, ss = np.sqrt(o["effort"]), np.sqrt(o["smooth"])
+        prev = np.zeros(2 * N)
+        prev[:2] = u_prev
+        r = np.concatenate([r_track, se * u, ss * (self._D @ u - prev)])
+        Jr = np.vstack([J_track, se * np.eye(2 * N), ss * self._D])
+        H = Jr.T @ Jr + o["damping"] * np.eye(2 * N)
+        g = Jr.T @ r
+        if self._risk_w is not None and o["risk"] > 0:
+            gr, Hr = self._risk_terms(f0, T, J, U)
+            g, H = g + gr, H + Hr
+        sol = self.qp(h=H, g=g, lbx=-ACTION_LIMIT - u, ubx=ACTION_LIMIT - u)
+        if not self.qp.stats().get("success", False):
+            return None
+        return np.asarray(sol["x"]).reshape(N, 2)
+
+    def _risk_terms(self, f0, T, J, U):
+        """Gradient and Gauss-Newton Hessian of risk * sum_k sigma(s_k) on vec(U)."""
+        N, k = self.N, self.k
+        a, b, mu, sd = self._risk_w
+        af, au = a[:k] / sd[:k], a[k:] / sd[k:]
+        # the features before step t: f0, then the trajectory's columns 0..N-2
+        F_before = np.column_stack([f0, T[:, :-1]])
+        s = af @ (F_before - mu[:k, None]) + au @ ((U.T - mu[k:, None])) + b
+        sig = 1.0 / (1.0 + np.exp(-s))
+        ds = sig * (1.0 - sig) * self.opts["risk"]
+        grads = np.zeros((N, 2 * N))
+        for t in range(N):
+            grads[t, 2 * t:2 * t + 2] = au
+            if t:
+                grads[t] += af @ J[(t - 1) * k:t * k]
+        g = grads.T @ ds
+        Hm = (grads * ds[:, None]).T @ grads
+        return g, Hm
+

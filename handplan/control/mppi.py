@@ -1,0 +1,130 @@
+"""Sampling MPC (MPPI): works with any model, the GP, the sim and discrete action sets included.
+
+Each step draws K action sequences of N steps around the last plan (shifted
+by one step): Gaussian perturbations clipped to [-1.5, 1.5]^2 for continuous
+actions, or, for the discrete set, sequences that keep the previous plan's
+action or switch to a random one of the eight. The model rolls them all out
+in one batched call per step (`StepPredictor.rollout_positions`); each is
+scored like the CasADi MPC (distance to the next N reference points,
+terminal weighted, effort and smoothness) plus the gate's P(fail) of its
+first action (refused first actions cost infinity). Continuous actions take
+the exponentially weighted mean (temperature `lam`); discrete actions the
+best sequence.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from handplan.control.base import Decision
+from handplan.control.predictor import StepPredictor
+from handplan.control.reference import Progress, Reference
+from handplan.errors import InputError
+from handplan.layout import ACTION_LIMIT, DISCRETE_ACTIONS
+
+DEFAULTS = {"samples": 128, "sigma": 0.6, "lam": 0.05, "effort": 1e-3, "smooth": 1e-2, "terminal": 3.0,
+            "risk": 5.0, "switch": 0.15, "actions": "continuous", "seed": 0}
+
+
+class MPPIController:
+    name = "mppi"
+
+    def __init__(self, model, reference: Reference, horizon: int = 10, gate=None, goal=None, **options):
+        unknown = set(options) - set(DEFAULTS)
+        if unknown:
+            raise InputError("controller.options", ", ".join(sorted(unknown)),
+                             f"unknown MPPI option; expected {', '.join(DEFAULTS)}")
+        self.opts = {**DEFAULTS, **options}
+        if self.opts["actions"] not in ("continuous", "discrete"):
+            raise InputError("controller.options", "actions",
+                             f"expected continuous or discrete, got {self.opts['actions']!r}")
+        self.discrete = self.opts["actions"] == "discrete"
+        self.predictor = StepPredictor(model)
+        self.reference = reference
+        self.N = int(horizon)
+        self.gate = gate
+        self.goal_centre = None if goal is None else np.asarray(goal.position, dtype=float)
+        self.rng = np.random.default_rng(int(self.opts["seed"]))
+        self.reset(None)
+
+    def reset(self, row, episode_start=None) -> None:
+        self.progress = Progress(self.reference)
+        self.predictor.set_episode_start(episode_start if episode_start is not None else row)
+        self.plan = np.zeros((self.N, 2), dtype=float) if not self.discrete else np.repeat(
+            DISCRETE_ACTIONS[:1], self.N, axis=0)
+        self._plan_idx = np.zeros(self.N, dtype=int)
+        self.u_prev = np.zeros(2)
+
+    def _refs(self, i: int) -> np.ndarray:
+        pts = self.reference.window(i, self.N)
+        if self.goal_centre is not None:
+            past = np.arange(i + 1, i + 1 + self.N) > self.reference.last
+            pts = np.where(past[:, None], self.goal_centre[None, :], pts)
+        return pts
+
+    def _samples(self) -> tuple[np.ndarray, np.ndarray | None]:
+        K, N, o = int(self.opts["samples"]), self.N, self.opts
+        if not self.discrete:
+            base = np.vstack([self.plan[1:], self.plan[-1:]])
+            seq = base[None] + self.rng.normal(0.0, o["sigma"], (K, N, 2))
+            seq[0] = base  # the shifted previous plan is always a candidate
+            return np.clip(seq, -ACTION_LIMIT, ACTION_LIMIT), None
+        base = np.concatenate([self._plan_idx[1:], self._plan_idx[-1:]])
+        idx = np.repeat(base[None], K, axis=0)
+        switch = self.rng.random((K, N)) < o["switch"]
+        switch[1:, 0] = True  # every sample but the first tries another first action...
+        first = np.arange(K - 1) % len(DISCRETE_ACTIONS)  # ...spread over all eight
+        idx[1:, 0] = first
+        rand = self.rng.integers(0, len(DISCRETE_ACTIONS), (K, N))
+        idx[:, 1:] = np.where(switch[:, 1:], rand[:, 1:], idx[:, 1:])
+        # a switch holds: later steps follow the previous one unless they switch again
+        for t in range(1, N):
+            keep = ~switch[:, t]
+            idx[keep, t] = idx[keep, t - 1]
+        idx[0] = base
+        return DISCRETE_ACTIONS[idx], idx
+
+    def act(self, row, step: int) -> Decision:
+        row = np.asarray(row, dtype=float)
+        o = self.opts
+        i = self.progress.update(row[:2])
+        refs = self._refs(i)
+        seq, idx = self._samples()
+        pos = self.predictor.rollout_positions(row, seq)  # (K, N, 2)
+        w = np.ones(self.N)
+        w[-1] = o["terminal"]
+        err = np.sum((pos - refs[None]) ** 2, axis=2)
+        cost = err @ w
+        cost += o["effort"] * np.sum(seq ** 2, axis=(1, 2))
+        du = np.diff(np.concatenate([np.repeat(self.u_prev[None, None], len(seq), axis=0), seq], axis=1), axis=1)
+        cost += o["smooth"] * np.sum(du ** 2, axis=(1, 2))
+        cost = np.where(np.isfinite(cost), cost, np.inf)
+        pf_first = None
+        if self.gate is not None:
+            pf_first = np.asarray(self.gate.p_fail(np.repeat(row[None, :], len(seq), axis=0), seq[:, 0]),
+                                  dtype=float)
+            cost = cost + o["risk"] * pf_first
+            cost = np.where(pf_first < self.gate.threshold, cost, np.inf)
+        refused = 0 if pf_first is None else int(np.sum(~(pf_first < self.gate.threshold)))
+        if not np.isfinite(cost).any():
+            # every sample refused or diverged: the least risky first action, held
+            k = int(np.argmin(pf_first)) if pf_first is not None else 0
+            action = seq[k, 0].copy()
+            self.plan = np.repeat(action[None], self.N, axis=0)
+        elif self.discrete:
+            k = int(np.argmin(cost))
+            self.plan, self._plan_idx = seq[k], idx[k]
+            action = seq[k, 0].copy()
+        else:
+            c = cost - cost.min()
+            wts = np.exp(-c / max(o["lam"], 1e-9))
+            wts /= wts.sum()
+            self.plan = np.clip(np.tensordot(wts, seq, axes=1), -ACTION_LIMIT, ACTION_LIMIT)
+            action = self.plan[0].copy()
+        self.u_prev = action
+        pf = None
+        if self.gate is not None:
+            pf = float(self.gate.p_fail(row[None, :], action[None, :])[0])
+        nxt, std = self.predictor.next_positions(row, action[None, :], with_std=True)
+        return Decision(action, target=refs[0], predicted=nxt[0], predicted_std=None if std is None else std[0],
+                        p_fail=pf, refused=refused)

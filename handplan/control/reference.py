@@ -1,0 +1,52 @@
+"""The reference path a controller follows, and how far along it the object is.
+
+A reference is the (N + 1, 2) object positions of a plan, one per 0.1 s step.
+`Progress` keeps the index of the path point the object has reached: it only
+moves forward, searching a window ahead of where it was, so a path that
+doubles back near itself is not skipped.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class Reference:
+    def __init__(self, positions: np.ndarray, actions: np.ndarray | None = None):
+        p = np.asarray(positions, dtype=float)
+        if p.ndim != 2 or p.shape[1] != 2 or len(p) < 1 or not np.all(np.isfinite(p)):
+            raise ValueError(f"a reference path is (N + 1, 2) finite positions, got shape {p.shape}")
+        self.positions = p
+        self.actions = None if actions is None else np.asarray(actions, dtype=float)
+
+    @classmethod
+    def from_plan(cls, plan) -> "Reference":
+        return cls(plan.positions, plan.actions)
+
+    @property
+    def last(self) -> int:
+        return len(self.positions) - 1
+
+    def point(self, i: int) -> np.ndarray:
+        return self.positions[min(max(i, 0), self.last)]
+
+    def window(self, start: int, steps: int) -> np.ndarray:
+        """(steps, 2) the path points start+1 .. start+steps (the end repeated past it)."""
+        idx = np.minimum(np.arange(start + 1, start + 1 + steps), self.last)
+        return self.positions[idx]
+
+
+class Progress:
+    """Where along the reference the object is: the nearest point in a forward window."""
+
+    def __init__(self, reference: Reference, window: int = 40):
+        self.ref = reference
+        self.window = int(window)
+        self.index = 0
+
+    def update(self, position) -> int:
+        p = self.ref.positions
+        hi = min(self.ref.last, self.index + self.window) + 1
+        d = np.hypot(p[self.index:hi, 0] - position[0], p[self.index:hi, 1] - position[1])
+        self.index += int(np.argmin(d))
+        return self.index

@@ -1,0 +1,118 @@
+"""One tracking run, put together: plan check, model, controller, hand, runner, figures.
+
+`handplan track` and `handplan compare` both go through here:
+
+    from handplan.control import track_scenario
+    result, figures = track_scenario(scenario, plan, "carrot", model="sim")
+
+`make_controller` builds any controller from a scenario's settings;
+`check_plan` refuses a plan made for another object or hand.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from handplan.control.carrot import CarrotController
+from handplan.control.metrics import summarize
+from handplan.control.mpc import MPCController
+from handplan.control.mppi import MPPIController
+from handplan.control.open_loop import OpenLoopController
+from handplan.control.predictor import StepPredictor
+from handplan.control.reference import Reference
+from handplan.control.runner import TrackResult, run_closed_loop
+from handplan.errors import InputError
+
+CONTROLLERS = ("carrot", "mpc", "mppi", "open-loop")
+
+
+def check_plan(plan, scenario, source: str = "plan") -> None:
+    """A plan must be for the scenario's object and hand, and have steps to follow."""
+    obj = scenario.profile().name
+    if plan.object != obj:
+        raise InputError(source, "object", f"the plan is for {plan.object}, the scenario's object is {obj}")
+    hand, want = plan.hand, scenario.hand
+    if isinstance(hand, dict):
+        hand = hand.get("name")
+    if hand is not None and str(hand) != str(want) and Path(str(hand)).stem != Path(str(want)).stem:
+        raise InputError(source, "hand", f"the plan is for hand {hand}, the scenario's hand is {want}")
+    if plan.steps == 0:
+        raise InputError(source, "actions", "the plan has no steps to follow")
+
+
+def controller_model(spec, scenario):
+    """The model a controller predicts with: "sim" (the pymunk hand), a model file, or a model object."""
+    from handplan.dynamics.model import SimModel, load_model
+
+    spec = scenario.model if spec is None else spec
+    if isinstance(spec, (str, Path)):
+        if str(spec) == "sim":
+            return SimModel(scenario.profile(), scenario.hand)
+        return load_model(spec)
+    return spec
+
+
+def make_controller(kind: str, model, reference: Reference, scenario, gate=None, options: dict | None = None):
+    """A controller of `kind` for the reference, with the scenario's controller settings."""
+    cs = scenario.controller
+    opts = dict(cs.options if options is None else options)
+    if kind == "carrot":
+        if opts:
+            raise InputError("controller.options", ", ".join(sorted(opts)), "the carrot controller takes no options")
+        return CarrotController(StepPredictor(model), reference, lookahead=cs.lookahead, gate=gate, goal=scenario.goal)
+    if kind == "mpc":
+        return MPCController(model, reference, horizon=cs.horizon, gate=gate, goal=scenario.goal,
+                             lookahead=cs.lookahead, **opts)
+    if kind == "mppi":
+        return MPPIController(model, reference, horizon=cs.horizon, gate=gate, goal=scenario.goal, **opts)
+    if kind == "open-loop":
+        return OpenLoopController(reference)
+    raise InputError("--controller", None, f"unknown controller {kind!r}; expected one of {', '.join(CONTROLLERS)}")
+
+
+def max_steps_for(plan, scenario) -> int:
+    """The step cap: the scenario's, else three times the plan plus 10 s."""
+    return scenario.controller.max_steps or 3 * plan.steps + 100
+
+
+def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=None, *, hand=None,
+                   hand_params=None, seed: int | None = None, options: dict | None = None, on_step=None,
+                   realtime: bool = False, max_steps: int | None = None) -> tuple[TrackResult, dict]:
+    """Track `plan` on `hand` (default: a simulated hand at the scenario's start, with `hand_params`
+    and grasp `seed` when given). Returns the run and its figures (`metrics.summarize`)."""
+    from handplan.hardware.sim_hand import SimHand
+    from handplan.planners.models import scenario_start
+
+    check_plan(plan, scenario)
+    reference = Reference.from_plan(plan)
+    ctrl = make_controller(controller, controller_model(model, scenario), reference, scenario, gate, options)
+    if hand is None:
+        planar, first, _ = scenario_start(scenario, hand_params=hand_params, seed=seed)
+        hand = SimHand.holding(planar)
+    else:
+        first = None
+    with hand:
+        result = run_closed_loop(hand, ctrl, scenario.goal, max_steps=max_steps or max_steps_for(plan, scenario),
+                                 episode_start=first, realtime=realtime, on_step=on_step)
+    figures = summarize(result, plan.positions, scenario.goal, scenario.collision_checker())
+    figures["scenario"] = scenario.name
+    if hasattr(ctrl, "solves"):
+        figures["solves"] = ctrl.solves
+    return result, figures
+
+
+def perturbed_hand(params, scale: float, rng: np.random.Generator):
+    """Hand parameters with the springs, dampers, tendon gains, masses and frictions scaled by
+    independent factors 1 + N(0, scale) (clipped to +-3 scale): the sim's stand-in for another print."""
+    import dataclasses
+
+    def f() -> float:
+        return float(1.0 + np.clip(rng.normal(0.0, scale), -3 * scale, 3 * scale))
+
+    fingers = tuple(dataclasses.replace(
+        fp, stiffness=tuple(v * f() for v in fp.stiffness), damping=tuple(v * f() for v in fp.damping),
+        link_mass=tuple(v * f() for v in fp.link_mass), tendon_gain=fp.tendon_gain * f(),
+        pad_friction=fp.pad_friction * f()) for fp in params.fingers)
+    return dataclasses.replace(params, fingers=fingers, object_friction=params.object_friction * f())

@@ -1,0 +1,227 @@
+"""Closed-loop control on the simulated hand: carrot, MPC, MPPI, open loop, the runner, track and compare."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from handplan.control import TrackResult, make_controller, run_closed_loop, track_scenario
+from handplan.control.base import Decision
+from handplan.control.metrics import distance_to_polyline, nearest_point_rmse, time_indexed_rmse
+from handplan.control.reference import Progress, Reference
+from handplan.errors import InputError
+from handplan.hardware.sim_hand import SimHand
+from handplan.layout import DISCRETE_ACTIONS
+from handplan.planners import plan
+from handplan.planners.models import scenario_start
+from handplan.scenario import scenario_from_dict
+
+# a short lateral move past a wall (the planning tests' small scenario)
+SMALL = {
+    "name": "small",
+    "object": "cyl35",
+    "goal": {"position": [36.5, 103.5], "tolerance": 2.0},
+    "workspace": {"x": [-40, 100], "y": [70, 112]},
+    "obstacles": [{"name": "wall", "rect": [58, 60, 90, 96]},
+                  {"name": "roof", "polygon": [[0, 124], [60, 124], [60, 140], [0, 140]]}],
+    "planner": {"time": 20, "steps": [3, 15]},
+}
+
+
+def scenario(**changes):
+    return scenario_from_dict({**SMALL, **changes}, "<small>")
+
+
+@pytest.fixture(scope="module")
+def sim_plan():
+    sc = scenario()
+    p = plan(sc, model="sim", seed=0)
+    assert p.exact
+    return sc, p
+
+
+def start_hand(sc):
+    planar, first, _ = scenario_start(sc)
+    return SimHand.holding(planar), first
+
+
+def test_carrot_reaches_the_goal_in_the_sim(sim_plan):
+    sc, p = sim_plan
+    result, fig = track_scenario(sc, p, "carrot", model="sim")
+    assert result.stop == "goal" and fig["success"]
+    assert sc.goal.satisfied(*result.rows[-1, :2])
+    assert fig["rmse_nearest_mm"] < 1.5
+    assert all(any(np.array_equal(a, d) for d in DISCRETE_ACTIONS) for a in result.actions)
+    assert len(result.rows) == result.steps + 1 == len(result.compute_s) + 1
+
+
+def test_open_loop_replays_the_plan(sim_plan):
+    sc, p = sim_plan
+    result, fig = track_scenario(sc, p, "open-loop", model="sim")
+    n = result.steps
+    assert np.array_equal(result.actions, p.actions[:n])
+    assert result.stop in ("goal", "plan_done")
+    if result.stop == "plan_done":
+        assert n == p.steps
+
+
+def test_mpc_and_mppi_reach_the_goal_with_a_small_nn(sim_plan, small_nn):
+    sc, p = sim_plan
+    for kind in ("mpc", "mppi"):
+        result, fig = track_scenario(sc, p, kind, model=str(small_nn))
+        assert result.stop == "goal", (kind, fig)
+        assert np.all(np.abs(result.actions) <= 1.5 + 1e-9)
+    # the MPC's actions are continuous, not the discrete set
+    assert not all(any(np.allclose(a, d) for d in DISCRETE_ACTIONS) for a in result.actions)
+
+
+def test_mpc_casadi_step_equals_numpy_and_torch(small_nn):
+    import torch
+
+    from handplan.dynamics import load_model
+
+    m = load_model(small_nn)
+    rng = np.random.default_rng(0)
+    f = np.array([[30.0, 100.0, 120.0, -110.0]])[:, :len(m.features)] + rng.normal(0, 1, (1, len(m.features)))
+    u = np.array([[0.7, -1.2]])
+    ctx = f.copy() if m.context else None
+    args = [f[0], u[0]] + ([ctx[0]] if ctx is not None else [])
+    for kind in ("SX", "MX"):
+        step = m.to_casadi(kind)
+        ca_next = np.asarray(step(*args)).ravel()
+        assert np.allclose(ca_next, m.predict_features(f, u, ctx)[0], atol=1e-9), kind
+    n = m.norm
+    x = np.concatenate([f, u] + ([ctx] if ctx is not None else []), axis=1)
+    xn = (x - n["x_mean"]) / n["x_std"]
+    with torch.no_grad():
+        y = np.asarray(m.regressor.torch_forward(xn))
+    assert np.allclose(ca_next, f[0] + y[0] * n["y_std"] + n["y_mean"], atol=1e-9)
+
+
+def test_mpc_refuses_a_model_without_casadi(sim_plan):
+    sc, p = sim_plan
+    from handplan.dynamics.model import SimModel
+
+    with pytest.raises(InputError, match="differentiable"):
+        make_controller("mpc", SimModel("cyl35"), Reference.from_plan(p), sc)
+
+
+class OpenBoth:
+    """Opens both fingers every step: the object falls out."""
+
+    name = "open"
+
+    def reset(self, row, episode_start=None):
+        pass
+
+    def act(self, row, step):
+        return Decision(np.array([-1.5, -1.5]) if step % 2 else np.array([-1.0, -1.0]))
+
+
+def test_runner_stops_on_a_drop_and_reports_it():
+    sc = scenario()
+    hand, first = start_hand(sc)
+    result = run_closed_loop(hand, OpenBoth(), sc.goal, max_steps=2000, episode_start=first)
+    assert result.stop == "dropped" and result.dropped and not result.reached
+    assert result.reason in ("dropped", "actuator_limit", "overload")
+    assert hand.dropped()
+    assert result.steps < 2000 and len(result.rows) == result.steps + 1
+
+
+class Interrupting(OpenBoth):
+    def act(self, row, step):
+        if step == 5:
+            raise KeyboardInterrupt
+        return Decision(np.zeros(2))
+
+
+def test_ctrl_c_returns_the_run_so_far_and_releases_the_hand():
+    sc = scenario()
+    hand, first = start_hand(sc)
+    result = run_closed_loop(hand, Interrupting(), sc.goal, max_steps=100, episode_start=first)
+    assert result.stop == "interrupted" and result.steps == 5
+    assert np.allclose(hand.sim.phi, hand.params.open_angle)  # released: the sim's actuators open
+
+
+class SideGate:
+    """A stand-in gate: any action pulling actuator 1 hard fails with probability 0.9."""
+
+    threshold = 0.5
+
+    def p_fail(self, states, actions):
+        return np.where(np.asarray(actions)[:, 0] > 0.5, 0.9, 0.01)
+
+
+def test_carrot_gate_removes_refused_actions(sim_plan):
+    sc, p = sim_plan
+    result, fig = track_scenario(sc, p, "carrot", model="sim", gate=SideGate(), max_steps=80)
+    assert np.all(result.actions[:, 0] <= 0.5)
+    assert fig["refused"] >= 3 * result.steps  # (1,1), (1,-1), (1.5,0) refused every step
+    assert np.all(result.p_fail < 0.5)
+
+
+def test_plan_for_another_object_is_refused(sim_plan):
+    sc, p = sim_plan
+    other = scenario(object="cyl30")
+    with pytest.raises(InputError, match="the plan is for cyl35"):
+        track_scenario(other, p, "carrot", model="sim")
+
+
+def test_reference_progress_moves_forward_only():
+    ref = Reference(np.column_stack([np.arange(100.0), np.zeros(100)]))
+    prog = Progress(ref, window=10)
+    assert prog.update((5.2, 0.0)) == 5
+    assert prog.update((2.0, 0.0)) == 5  # never back
+    assert prog.update((40.0, 0.0)) == 15  # at most a window ahead per step
+
+
+def test_metrics():
+    ref = np.column_stack([np.arange(11.0), np.zeros(11)])
+    tracked = ref + np.array([0.0, 1.0])
+    assert time_indexed_rmse(tracked, ref) == pytest.approx(1.0)
+    assert nearest_point_rmse(tracked, ref) == pytest.approx(1.0)
+    lagging = np.vstack([ref[:1], ref[:-1]])  # one step behind, on the path
+    assert nearest_point_rmse(lagging, ref) == pytest.approx(0.0)
+    assert time_indexed_rmse(lagging, ref) == pytest.approx(np.sqrt(10 / 11))
+    assert distance_to_polyline(np.array([[5.5, 3.0]]), ref)[0] == pytest.approx(3.0)
+
+
+def test_compare_writes_markdown_csv_json_and_plot(tmp_path):
+    from handplan.bench.compare import run_compare, write_outputs
+
+    sc = scenario(planner={"time": 10, "steps": [3, 15]})
+    res = run_compare([sc], ["carrot", "open-loop"], trials=2, paths=1, model="sim", seed=1)
+    assert len(res.runs) == 4 and [r["controller"] for r in res.table] == ["carrot", "open-loop"]
+    assert all(r["runs"] == 2 for r in res.table)
+    out = write_outputs(res, tmp_path)
+    md = open(out["md"]).read().splitlines()
+    assert md[0].startswith("| scenario | controller |") and len(md) == 4
+    csv_rows = open(out["csv"]).read().strip().splitlines()
+    assert len(csv_rows) == 3 and csv_rows[1].startswith("small,carrot,2,")
+    doc = json.load(open(out["json"]))
+    assert doc["format"] == "handplan-compare" and len(doc["runs"]) == 4
+    assert open(out["png"], "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_track_cli_json_and_exit_status(tmp_path, sim_plan):
+    sc, p = sim_plan
+    import yaml
+
+    scen = tmp_path / "small.yaml"
+    scen.write_text(yaml.safe_dump(SMALL))
+    p.save(tmp_path / "plan.json")
+    run = subprocess.run([sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan",
+                          str(tmp_path / "plan.json"), "--json", "--out", str(tmp_path / "run.json")],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    fig = json.loads(run.stdout)
+    assert fig["controller"] == "carrot" and fig["stop"] == "goal"
+    doc = json.load(open(tmp_path / "run.json"))
+    assert len(doc["rows"]) == fig["steps"] + 1
+    bad = subprocess.run([sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan",
+                          str(tmp_path / "missing.json")], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "plan file not found" in bad.stderr and "Traceback" not in bad.stderr
