@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from handplan.errors import InputError
+from handplan.jsonable import finite, json_default
 
 TABLE_COLUMNS = (
     ("scenario", "scenario", "{}"), ("controller", "controller", "{}"), ("runs", "runs", "{}"),
@@ -174,7 +175,7 @@ def write_outputs(result: CompareResult, out_dir, stem: str = "compare") -> dict
     atomic_write(paths["md"], lambda f: f.write(format_markdown(result.table).encode()))
     atomic_write(paths["csv"], lambda f: f.write(format_csv(result.table).encode()))
     doc = {"format": "handplan-compare", "version": 1, "table": result.table, "runs": result.runs}
-    atomic_write(paths["json"], lambda f: f.write(json.dumps(_finite(doc), default=str).encode()))
+    atomic_write(paths["json"], lambda f: f.write(json.dumps(finite(doc), default=json_default).encode()))
     plot_tracks(result, paths["png"])
     return {k: str(v) for k, v in paths.items()}
 
@@ -227,15 +228,3 @@ def plot_tracks(result: CompareResult, out_png) -> None:
     fig.tight_layout()
     atomic_write(out_png, lambda f: fig.savefig(f, format="png", dpi=110))
     plt.close(fig)
-
-
-def _finite(v):
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _finite(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_finite(x) for x in v]
-    if isinstance(v, np.generic):
-        return _finite(v.item())
-    return v

@@ -77,9 +77,9 @@ def run(args) -> int:
             results = res if results is None else _merge(results, res)
     wrote = write_outputs(results, args.out)
     if args.json:
-        from handplan.bench.compare import _finite
+        from handplan.jsonable import finite
 
-        json.dump({"table": _finite(results.table), "outputs": wrote}, sys.stdout)
+        json.dump({"table": finite(results.table), "outputs": wrote}, sys.stdout)
         print()
     else:
         print(format_markdown(results.table), end="")

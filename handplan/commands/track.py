@@ -62,6 +62,7 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     from handplan.control import track_scenario
+    from handplan.jsonable import finite, json_default
     from handplan.errors import InputError
     from handplan.scenario import load_scenario
 
@@ -104,7 +105,7 @@ def run(args) -> int:
     if args.out:
         _write_run(args.out, result, figures)
     if args.json:
-        json.dump(_finite(figures), sys.stdout, default=_json_default)
+        json.dump(finite(figures), sys.stdout, default=json_default)
         print()
     else:
         _print(figures, scenario)
@@ -166,6 +167,7 @@ def _write_run(path, result, figures) -> None:
     from pathlib import Path
 
     from handplan.data.rum import atomic_write
+    from handplan.jsonable import finite, json_default
 
     def rows(a):
         return [[None if not math.isfinite(v) else float(v) for v in r] for r in a]
@@ -174,7 +176,7 @@ def _write_run(path, result, figures) -> None:
            "actions": rows(result.actions), "targets": rows(result.targets), "predicted": rows(result.predicted),
            "p_fail": [None if not math.isfinite(v) else float(v) for v in result.p_fail],
            "compute_ms": [float(v) * 1e3 for v in result.compute_s]}
-    text = json.dumps(_finite(doc), default=_json_default)
+    text = json.dumps(finite(doc), default=json_default)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     atomic_write(Path(path), lambda f: f.write(text.encode("utf-8")))
 
@@ -193,26 +195,3 @@ def _print(f, scenario) -> None:
           + (f"; gate refused {f['refused']} candidate actions" if f["refused"] else ""))
     if f.get("rerun"):
         print(f"  rerun: {f['rerun']}")
-
-
-def _finite(v):
-    """NaN and infinities as null (JSON has no NaN)."""
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _finite(x) for k, x in v.items()}
-    if isinstance(v, list):
-        return [_finite(x) for x in v]
-    return v
-
-
-def _json_default(v):
-    import numpy as np
-
-    if isinstance(v, np.generic):
-        return v.item()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return str(v)
