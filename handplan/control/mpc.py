@@ -132,11 +132,7 @@ class MPCController:
             self._fit_risk(row)
 
     def _refs(self, i: int) -> np.ndarray:
-        pts = self.reference.window(i, self.N)
-        if self.goal_centre is not None:
-            past = np.arange(i + 1, i + 1 + self.N) > self.reference.last
-            pts = np.where(past[:, None], self.goal_centre[None, :], pts)
-        return pts
+        return self.reference.window(i, self.N, beyond=self.goal_centre)
 
     def act(self, row, step: int) -> Decision:
         row = np.asarray(row, dtype=float)

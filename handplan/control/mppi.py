@@ -56,11 +56,7 @@ class MPPIController:
         self.u_prev = np.zeros(2)
 
     def _refs(self, i: int) -> np.ndarray:
-        pts = self.reference.window(i, self.N)
-        if self.goal_centre is not None:
-            past = np.arange(i + 1, i + 1 + self.N) > self.reference.last
-            pts = np.where(past[:, None], self.goal_centre[None, :], pts)
-        return pts
+        return self.reference.window(i, self.N, beyond=self.goal_centre)
 
     def _samples(self) -> tuple[np.ndarray, np.ndarray | None]:
         K, N, o = int(self.opts["samples"]), self.N, self.opts

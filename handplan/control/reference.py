@@ -30,10 +30,14 @@ class Reference:
     def point(self, i: int) -> np.ndarray:
         return self.positions[min(max(i, 0), self.last)]
 
-    def window(self, start: int, steps: int) -> np.ndarray:
-        """(steps, 2) the path points start+1 .. start+steps (the end repeated past it)."""
-        idx = np.minimum(np.arange(start + 1, start + 1 + steps), self.last)
-        return self.positions[idx]
+    def window(self, start: int, steps: int, beyond=None) -> np.ndarray:
+        """(steps, 2) the path points start+1 .. start+steps; past the end, `beyond` (e.g. the goal's
+        centre) or else the end point repeated."""
+        ahead = np.arange(start + 1, start + 1 + steps)
+        pts = self.positions[np.minimum(ahead, self.last)]
+        if beyond is not None:
+            pts = np.where((ahead > self.last)[:, None], np.asarray(beyond, dtype=float)[None, :], pts)
+        return pts
 
 
 class Progress:

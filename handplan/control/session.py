@@ -88,12 +88,20 @@ def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=
     check_plan(plan, scenario)
     reference = Reference.from_plan(plan)
     ctrl = make_controller(controller, controller_model(model, scenario), reference, scenario, gate, options)
+    grasp_first = hand is not None
     if hand is None:
         planar, first, _ = scenario_start(scenario, hand_params=hand_params, seed=seed)
         hand = SimHand.holding(planar)
-    else:
-        first = None
     with hand:
+        if grasp_first:
+            # a given hand (the real one) starts open: grasp, and track from wherever that leaves the object
+            hand.reset()
+            if not hand.grasp():
+                from handplan.errors import HandplanError
+
+                why = getattr(hand, "stop_reason", None) or "the object was not held"
+                raise HandplanError(f"the grasp failed: {why}")
+            first = hand.observe()
         result = run_closed_loop(hand, ctrl, scenario.goal, max_steps=max_steps or max_steps_for(plan, scenario),
                                  episode_start=first, realtime=realtime, on_step=on_step)
     figures = summarize(result, plan.positions, scenario.goal, scenario.collision_checker())

@@ -1,0 +1,37 @@
+"""The real hand as `handplan track --real` opens it: servos, camera and markers together.
+
+`open_for_tracking` checks everything before anything moves: the camera (a
+device index, a video, an image folder, or `synthetic`: markers rendered from
+the state that `handplan hand emulate` publishes for its pty), the markers
+seen at least once, then the port and both servos. The result is a
+`RealHand`; leaving its `with` block (or any exit of the process) releases
+the torque.
+"""
+
+from __future__ import annotations
+
+from handplan.errors import InputError
+
+MARKER_TIMEOUT_S = 5.0
+
+
+def open_for_tracking(port: str, baud: int = 57600, camera=None, intrinsics=None, calibration=None,
+                      object_name: str = "cyl35"):
+    from handplan.hardware.markers import open_pose_source
+    from handplan.hardware.real_hand import open_real_hand
+
+    if camera is None:
+        raise InputError("--camera", None, "tracking needs a camera: a device index, a video file, an image "
+                                           "folder, or synthetic (with `handplan hand emulate`)")
+    provider = None
+    if str(camera).strip().lower() == "synthetic":
+        from handplan.hardware.emulator_state import emulator_state_provider
+
+        provider = emulator_state_provider(port)
+    source = open_pose_source(camera, intrinsics, state_provider=provider)
+    try:
+        source.wait_for_markers(MARKER_TIMEOUT_S)
+        return open_real_hand(port, baud, calibration, camera=source, object_name=object_name)
+    except BaseException:
+        source.close()
+        raise
