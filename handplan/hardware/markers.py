@@ -1,0 +1,776 @@
+"""Object and finger pose from ArUco fiducial markers: a `PoseSource` for the real hand.
+
+The markers (dictionary DICT_4X4_50 unless the layout says otherwise):
+
+| marker | default id | default size | placed on                                  |
+|--------|-----------:|-------------:|--------------------------------------------|
+| base   | 0          | 40 mm        | the hand's base plate; defines the hand frame |
+| object | 1          | 20 mm        | the object's top face, centred, unrotated  |
+| f1..f4 | 2, 3, 4, 5 | 12 mm        | -x proximal, +x proximal, -x distal, +x distal link |
+
+Sizes are the side of the black square (the printed white margin around it is
+not counted). Every marker lies in a plane parallel to the base marker's, at
+its own `height` above it (towards the camera; default 0 mm).
+
+Per frame:
+
+1. detect the markers (OpenCV ArUco, sub-pixel corners);
+2. refine each marker's corners by fitting straight lines to its four edges
+   (`edge_refined_corners`: a few hundredths of a pixel, where corner-based
+   refinement is off by tenths on turned markers), undistorted by the lens model;
+3. start from the base marker's pose (`solvePnP`, IPPE for squares) and cut the
+   rays through every other marker's corners with that marker's plane;
+4. fit the camera pose and every marker's in-plane pose (x, y, angle) to all
+   corners at once (`fit_marker_plane`). A lone square fixes its own tilt
+   poorly when seen head-on, which would shift far markers by a millimetre;
+   the spread of all markers fixes it well. A marker that does not fit the
+   others (partly hidden, wrong size or height) is left out and reported.
+
+`base_pose` then places the base marker in the hand frame:
+hand = Rot(base_angle)·p + (base_x, base_y).
+
+Output, columns 0..10 of the RUM layout: object x, y (mm), angle (rad), then
+f1x..f4y (m). A marker not seen is NaN in its columns; so is a marker that
+moved more than its jump threshold since the previous frame (it is trusted
+again when the next frame agrees). The reading is invalid when the base or the
+object marker is lost or any marker jumped; a lost finger marker alone only
+clears its `fingers_seen` flag.
+
+A marker layout YAML (every key optional)::
+
+    dictionary: DICT_4X4_50
+    base:   {id: 0, size: 40.0, height: 0.0}
+    object: {id: 1, size: 20.0, height: 0.0}
+    fingers: {ids: [2, 3, 4, 5], size: 12.0, height: 0.0}   # or a list of four {id, size, height}
+    base_pose: [30.0, -15.0, 0.0]      # base marker centre (mm) and x-axis angle (rad) in the hand frame
+    object_marker: [0.0, 0.0, 0.0]     # object marker centre (mm) and angle (rad) in the object frame
+    max_jump_mm: 10.0                  # per frame, object and finger markers
+    max_jump_rad: 0.35                 # per frame, object angle
+    max_base_jump_mm: 5.0              # per frame, base marker relative to the camera
+    max_misfit_px: 1.5                 # a marker this far off the joint fit is left out
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from handplan.errors import HandplanError, InputError
+from handplan.hardware.camera import (FrameSource, Intrinsics, import_cv2, load_intrinsics, open_camera,
+                                     to_gray, undistort_points)
+from handplan.hardware.pose import PoseReading
+
+FINGER_NAMES = ("f1", "f2", "f3", "f4")
+MARKER_NAMES = ("base", "object") + FINGER_NAMES
+
+
+@dataclass(frozen=True)
+class MarkerSpec:
+    id: int
+    #: side of the black square, mm
+    size: float
+    #: height of the marker's plane above the base marker's, mm (towards the camera)
+    height: float = 0.0
+
+
+@dataclass(frozen=True)
+class MarkerLayout:
+    """Which markers exist, how big they are and where the hand frame sits."""
+
+    dictionary: str = "DICT_4X4_50"
+    base: MarkerSpec = MarkerSpec(0, 40.0)
+    object: MarkerSpec = MarkerSpec(1, 20.0)
+    #: f1..f4: -x proximal, +x proximal, -x distal, +x distal
+    fingers: tuple[MarkerSpec, MarkerSpec, MarkerSpec, MarkerSpec] = (
+        MarkerSpec(2, 12.0), MarkerSpec(3, 12.0), MarkerSpec(4, 12.0), MarkerSpec(5, 12.0))
+    #: base marker centre (mm) and x-axis angle (rad) in the hand frame
+    base_pose: tuple[float, float, float] = (30.0, -15.0, 0.0)
+    #: object marker centre (mm) and angle (rad) in the object frame
+    object_marker: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    max_jump_mm: float = 10.0
+    max_jump_rad: float = 0.35
+    max_base_jump_mm: float = 5.0
+    #: a marker with a corner this far (px) from the joint fit of all markers is left out
+    max_misfit_px: float = 1.5
+
+    def spec(self, name: str) -> MarkerSpec:
+        if name == "base":
+            return self.base
+        if name == "object":
+            return self.object
+        return self.fingers[FINGER_NAMES.index(name)]
+
+    def ids(self) -> dict[str, int]:
+        return {name: self.spec(name).id for name in MARKER_NAMES}
+
+
+def _aruco_dictionary(name: str, source: str = "marker layout"):
+    cv2 = import_cv2()
+    code = getattr(cv2.aruco, name, None) if name.startswith("DICT_") else None
+    if not isinstance(code, int):
+        known = ", ".join(n for n in dir(cv2.aruco) if n.startswith("DICT_") and n.upper() == n)
+        raise InputError(source, "dictionary", f"unknown ArUco dictionary {name!r}; expected one of {known}")
+    return cv2.aruco.getPredefinedDictionary(code)
+
+
+def validate_layout(layout: MarkerLayout, source: str = "marker layout") -> MarkerLayout:
+    """Check ids (distinct, in the dictionary), sizes and thresholds; returns the layout."""
+    dictionary = _aruco_dictionary(layout.dictionary, source)
+    count = dictionary.bytesList.shape[0]
+    seen: dict[int, str] = {}
+    for name in MARKER_NAMES:
+        spec = layout.spec(name)
+        if not (0 <= spec.id < count):
+            raise InputError(source, f"{name}.id", f"{layout.dictionary} has ids 0..{count - 1}, got {spec.id}")
+        if spec.id in seen:
+            raise InputError(source, f"{name}.id", f"id {spec.id} is already the {seen[spec.id]} marker's")
+        seen[spec.id] = name
+        if not (spec.size > 0 and math.isfinite(spec.size)):
+            raise InputError(source, f"{name}.size", f"must be a positive size in mm, got {spec.size}")
+        if not math.isfinite(spec.height):
+            raise InputError(source, f"{name}.height", f"must be a finite height in mm, got {spec.height}")
+    for key in ("max_jump_mm", "max_jump_rad", "max_base_jump_mm", "max_misfit_px"):
+        value = getattr(layout, key)
+        if not value > 0:
+            raise InputError(source, key, f"must be positive, got {value}")
+    return layout
+
+
+def load_marker_layout(path: str | Path) -> MarkerLayout:
+    """Read a marker layout YAML (see the module docstring); unknown keys are errors."""
+    src = str(path)
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(src, None, "marker layout file not found")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise InputError(src, None, f"cannot read the marker layout ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise InputError(src, None, "expected a mapping of layout keys")
+    return layout_from_dict(data, src)
+
+
+def layout_from_dict(data: dict, source: str = "marker layout") -> MarkerLayout:
+    default = MarkerLayout()
+    known = {"dictionary", "base", "object", "fingers", "base_pose", "object_marker",
+             "max_jump_mm", "max_jump_rad", "max_base_jump_mm", "max_misfit_px"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise InputError(source, unknown[0], f"unknown key; expected one of {', '.join(sorted(known))}")
+    kw: dict = {}
+    if "dictionary" in data:
+        if not isinstance(data["dictionary"], str):
+            raise InputError(source, "dictionary", f"expected a name like DICT_4X4_50, got {data['dictionary']!r}")
+        kw["dictionary"] = data["dictionary"]
+    for name in ("base", "object"):
+        if name in data:
+            kw[name] = _spec_from(data[name], getattr(default, name), source, name)
+    if "fingers" in data:
+        kw["fingers"] = _fingers_from(data["fingers"], default.fingers, source)
+    for key in ("base_pose", "object_marker"):
+        if key in data:
+            kw[key] = _triple(data[key], source, key)
+    for key in ("max_jump_mm", "max_jump_rad", "max_base_jump_mm", "max_misfit_px"):
+        if key in data:
+            kw[key] = _float(data[key], source, key)
+    return validate_layout(replace(default, **kw), source)
+
+
+def _float(value, source, key) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(source, key, f"expected a number, got {value!r}")
+    return float(value)
+
+
+def _int(value, source, key) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise InputError(source, key, f"expected an integer id, got {value!r}")
+    return value
+
+
+def _triple(value, source, key) -> tuple[float, float, float]:
+    if not (isinstance(value, (list, tuple)) and len(value) == 3):
+        raise InputError(source, key, f"expected [x_mm, y_mm, angle_rad], got {value!r}")
+    return tuple(_float(v, source, key) for v in value)
+
+
+def _spec_from(value, default: MarkerSpec, source, key) -> MarkerSpec:
+    if not isinstance(value, dict):
+        raise InputError(source, key, f"expected a mapping {{id, size, height}}, got {value!r}")
+    unknown = sorted(set(value) - {"id", "size", "height"})
+    if unknown:
+        raise InputError(source, f"{key}.{unknown[0]}", "unknown key; expected id, size, height")
+    return MarkerSpec(
+        _int(value["id"], source, f"{key}.id") if "id" in value else default.id,
+        _float(value["size"], source, f"{key}.size") if "size" in value else default.size,
+        _float(value["height"], source, f"{key}.height") if "height" in value else default.height,
+    )
+
+
+def _fingers_from(value, default, source):
+    if isinstance(value, list):
+        if len(value) != 4:
+            raise InputError(source, "fingers", f"expected four markers (f1..f4), got {len(value)}")
+        return tuple(_spec_from(v, d, source, f"fingers[{i}]") for i, (v, d) in enumerate(zip(value, default)))
+    if isinstance(value, dict):
+        unknown = sorted(set(value) - {"ids", "size", "height"})
+        if unknown:
+            raise InputError(source, f"fingers.{unknown[0]}", "unknown key; expected ids, size, height")
+        ids = value.get("ids", [d.id for d in default])
+        if not (isinstance(ids, list) and len(ids) == 4):
+            raise InputError(source, "fingers.ids", f"expected four ids (f1..f4), got {ids!r}")
+        size = _float(value["size"], source, "fingers.size") if "size" in value else default[0].size
+        height = _float(value["height"], source, "fingers.height") if "height" in value else default[0].height
+        return tuple(MarkerSpec(_int(i, source, "fingers.ids"), size, height) for i in ids)
+    raise InputError(source, "fingers", f"expected {{ids, size, height}} or a list of four markers, got {value!r}")
+
+
+def square_corners(size: float) -> np.ndarray:
+    """(4, 2) a marker's corners in its own frame (mm), in ArUco's order:
+    top-left, top-right, bottom-right, bottom-left (x right, y up)."""
+    h = size / 2.0
+    return np.array([[-h, h], [h, h], [h, -h], [-h, -h]])
+
+
+def wrap_angle(a: float) -> float:
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+@dataclass
+class MarkerPose:
+    """One marker in the hand frame."""
+
+    x: float  # mm
+    y: float  # mm
+    angle: float  # rad, the marker's x axis
+
+
+@dataclass
+class Detection:
+    """What one frame showed, before jump checks: hand-frame poses of the markers seen."""
+
+    poses: dict[str, MarkerPose] = field(default_factory=dict)
+    #: camera-frame position (mm) of the base marker, for the base jump check
+    base_in_camera: np.ndarray | None = None
+    #: why a marker that was in view was left out, by marker name
+    problems: dict[str, str] = field(default_factory=dict)
+
+
+class MarkerTracker:
+    """A `PoseSource`: markers in camera frames -> columns 0..10 of the RUM row.
+
+    Typical use::
+
+        tracker = MarkerTracker(open_camera("0"), load_intrinsics("cam.yaml"))
+        tracker.wait_for_markers(timeout=5.0)     # one-line error if never seen
+        reading = tracker.read()                   # PoseReading, once per control tick
+    """
+
+    def __init__(self, frames: FrameSource, intrinsics: Intrinsics, layout: MarkerLayout | None = None):
+        cv2 = import_cv2()
+        self.frames = frames
+        self.intrinsics = intrinsics
+        self.layout = validate_layout(layout or MarkerLayout())
+        params = cv2.aruco.DetectorParameters()
+        # sub-pixel corners as the start for the edge fit (edge_refined_corners), which sets the accuracy
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        dictionary = _aruco_dictionary(self.layout.dictionary)
+        self._detector = cv2.aruco.ArucoDetector(dictionary, params)
+        self._cells = dictionary.markerSize + 2  # data bits plus the black border, per side
+        self._name_of = {spec_id: name for name, spec_id in self.layout.ids().items()}
+        self._base_obj = np.hstack([square_corners(self.layout.base.size), np.zeros((4, 1))])
+        self._last: dict[str, np.ndarray] = {}  # newest raw measurement per marker, for jump checks
+        self._last_base: np.ndarray | None = None
+        #: the newest frame read (for logging or display), None before the first
+        self.last_frame = None
+        #: True once the frames ended for good (a recording's end, an unplugged camera)
+        self.exhausted = False
+        #: names of the markers detected in the newest frame (jumped ones included)
+        self.last_seen: set[str] = set()
+        #: capture time of the first of the current run of invalid readings; None while valid
+        self.invalid_since: float | None = None
+
+    def reset(self) -> None:
+        """Forget the jump history (a new episode, a re-grasp, after a long pause)."""
+        self._last.clear()
+        self._last_base = None
+        self.invalid_since = None
+
+    # --- PoseSource ---------------------------------------------------------
+
+    def read(self) -> PoseReading:
+        frame = self.frames.read()
+        if frame is None:
+            self.exhausted = bool(getattr(self.frames, "ended", True))
+            self.last_seen = set()
+            why = "no more frames" if self.exhausted else "no new frame (camera stalled?)"
+            return self._track_validity(_empty_reading(f"{self.frames.name}: {why}", time.monotonic()))
+        self.last_frame = frame
+        return self.measure(frame.image, frame.stamp)
+
+    def invalid_for(self, now: float | None = None) -> float:
+        """Seconds since the readings turned invalid (0 while they are valid): a runner
+        pauses on a short dropout and stops on a long one."""
+        if self.invalid_since is None:
+            return 0.0
+        return (time.monotonic() if now is None else now) - self.invalid_since
+
+    def _track_validity(self, reading: PoseReading) -> PoseReading:
+        if reading.valid:
+            self.invalid_since = None
+        elif self.invalid_since is None:
+            self.invalid_since = reading.stamp
+        return reading
+
+    def close(self) -> None:
+        self.frames.close()
+
+    def __enter__(self) -> "MarkerTracker":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # --- checks before a run ------------------------------------------------
+
+    def wait_for_markers(self, timeout: float = 5.0, require_fingers: bool = False) -> PoseReading:
+        """Read frames until the base and object markers (and the finger markers, if
+        required) are all seen in one frame; returns that reading.
+
+        Raises a one-line `InputError` naming the markers never seen when `timeout`
+        seconds pass or a recording ends first. Call it before anything moves.
+        """
+        required = ["base", "object"] + (list(FINGER_NAMES) if require_fingers else [])
+        ever_seen: set[str] = set()
+        deadline = time.monotonic() + timeout
+        frames = 0
+        while True:
+            frame = self.frames.read()
+            if frame is not None:
+                self.last_frame = frame
+                frames += 1
+                reading = self.measure(frame.image, frame.stamp)
+                ever_seen |= self.last_seen
+                if all(name in self.last_seen for name in required):
+                    return reading
+            elif getattr(self.frames, "ended", True):
+                self.exhausted = True
+                break
+            if time.monotonic() >= deadline:
+                break
+        missing = [n for n in required if n not in ever_seen]
+        ids = self.layout.ids()
+        if frames == 0:
+            problem = "gave no frame"
+        elif missing:
+            named = ", ".join(f"{n} (id {ids[n]})" for n in missing)
+            problem = (f"never saw the {named} marker{'s' if len(missing) > 1 else ''} of {self.layout.dictionary} "
+                       f"in {frames} frame{'s' if frames > 1 else ''}; check the view, lighting and ids")
+        else:
+            absent = [n for n in required if n not in self.last_seen]
+            problem = (f"never saw the required markers in one frame ({', '.join(absent)} missing "
+                       f"in the last of {frames}); check for occlusion")
+        raise InputError(self.frames.name, "markers", problem)
+
+    # --- one image ----------------------------------------------------------
+
+    def measure(self, image: np.ndarray, stamp: float = 0.0) -> PoseReading:
+        """The reading from one image (updates the jump history)."""
+        if image.ndim != 2 or image.dtype != np.uint8:
+            image = to_gray(image)
+        size = self.intrinsics.image_size
+        if size is not None and (image.shape[1], image.shape[0]) != tuple(size):
+            raise InputError(self.frames.name, "image size",
+                             f"frames are {image.shape[1]}x{image.shape[0]} but the intrinsics are for "
+                             f"{size[0]}x{size[1]}")
+        det = self.detect(image)
+        self.last_seen = set(det.poses)
+        ids = self.layout.ids()
+
+        def lost(name: str) -> str:
+            return det.problems.get(name, f"{name} marker (id {ids[name]}) lost")
+
+        if "base" not in det.poses:
+            self._last_base = None
+            return self._track_validity(_empty_reading(lost("base"), stamp))
+        last_base, self._last_base = self._last_base, det.base_in_camera
+        if last_base is not None:
+            moved = float(np.linalg.norm(det.base_in_camera - last_base))
+            if moved > self.layout.max_base_jump_mm:
+                # a bumped camera or a misdetection: every pose of this frame is suspect
+                reason = f"base marker jumped {moved:.1f} mm (camera moved?)"
+                return self._track_validity(_empty_reading(reason, stamp))
+
+        values = np.full(11, np.nan)
+        seen = np.zeros(4, dtype=bool)
+        problems: list[str] = []  # what makes this reading invalid
+        obj = self._object_pose(det.poses.get("object"))
+        if obj is None:
+            problems.append(lost("object"))
+        elif not self._jumped("object", obj, problems):
+            values[0:3] = obj
+        for k, name in enumerate(FINGER_NAMES):
+            pose = det.poses.get(name)
+            if pose is None:
+                continue  # a lost finger marker: NaN, and fingers_seen says so
+            xy = np.array([pose.x, pose.y])
+            if not self._jumped(name, xy, problems):
+                values[3 + 2 * k: 5 + 2 * k] = xy / 1000.0
+                seen[k] = True
+        return self._track_validity(PoseReading(values, not problems, "; ".join(problems) or None, stamp, seen))
+
+    def _object_pose(self, marker: MarkerPose | None) -> np.ndarray | None:
+        if marker is None:
+            return None
+        ox, oy, oa = self.layout.object_marker
+        angle = marker.angle - oa
+        c, s = math.cos(angle), math.sin(angle)
+        # the marker sits at (ox, oy) in the object frame: step back to the object's centre
+        return np.array([marker.x - (c * ox - s * oy), marker.y - (s * ox + c * oy), wrap_angle(angle)])
+
+    def _jumped(self, name: str, value: np.ndarray, problems: list[str]) -> bool:
+        """Compare with the previous measurement of this marker; remember this one."""
+        last = self._last.get(name)
+        self._last[name] = value
+        if last is None:
+            return False
+        dist = float(np.hypot(*(value[:2] - last[:2])))
+        if dist > self.layout.max_jump_mm:
+            problems.append(f"{name} marker jumped {dist:.1f} mm")
+            return True
+        if value.size > 2:
+            turn = abs(wrap_angle(float(value[2] - last[2])))
+            if turn > self.layout.max_jump_rad:
+                problems.append(f"{name} marker turned {math.degrees(turn):.0f} deg in one frame")
+                return True
+        return False
+
+    def detect(self, image: np.ndarray) -> Detection:
+        """Markers in one image, as hand-frame poses (no jump checks, no history)."""
+        cv2 = import_cv2()
+        corners, ids, _ = self._detector.detectMarkers(image)
+        det = Detection()
+        found: dict[str, list[np.ndarray]] = {}
+        for quad, marker_id in zip(corners, [] if ids is None else ids.ravel()):
+            name = self._name_of.get(int(marker_id))
+            if name is not None:
+                found.setdefault(name, []).append(quad.reshape(4, 2).astype(np.float64))
+        for name, quads in list(found.items()):
+            if len(quads) > 1:  # a reflection or a second print: which one is real is unknown
+                det.problems[name] = f"{name} marker (id {self.layout.spec(name).id}) seen {len(quads)} times"
+                del found[name]
+        if "base" not in found:
+            return det
+        rays = {name: self._refine(image, quads[0]) for name, quads in found.items()}
+        ok, rvec, tvec = cv2.solvePnP(self._base_obj, rays["base"], np.eye(3), None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        if not ok:
+            det.problems["base"] = "base marker pose not found"
+            return det
+        rot, _ = cv2.Rodrigues(rvec)
+        specs = {name: self.layout.spec(name) for name in rays}
+        planar = {}
+        for name, corners in rays.items():
+            if name != "base":
+                pose = pose_on_plane(corners, specs[name], rot, tvec.ravel())
+                if pose is not None:
+                    planar[name] = pose
+        if planar:
+            # one fit of the base plane and every marker on it: a lone square fixes its
+            # tilt poorly when seen head-on, the spread of all markers fixes it well
+            rvec, tvec, planar, misfits = fit_marker_plane(
+                rays, specs, rvec.ravel(), tvec.ravel(), planar, self.intrinsics.fx,
+                self.layout.max_misfit_px)
+            for name in misfits:
+                det.problems[name] = (f"{name} marker does not fit the others (partly hidden, "
+                                      f"or its size or height in the marker layout is wrong?)")
+        bx, by, ba = self.layout.base_pose
+        cb, sb = math.cos(ba), math.sin(ba)
+        to_hand = np.array([[cb, -sb], [sb, cb]])
+        det.base_in_camera = np.asarray(tvec, dtype=float).ravel().copy()
+        det.poses["base"] = MarkerPose(bx, by, ba)
+        for name, (px, py, pa) in planar.items():
+            hx, hy = to_hand @ (px, py) + (bx, by)
+            det.poses[name] = MarkerPose(float(hx), float(hy), wrap_angle(pa + ba))
+        return det
+
+    def _refine(self, image: np.ndarray, quad: np.ndarray) -> np.ndarray:
+        """(4, 2) corners as undistorted normalized image coordinates (rays z = 1)."""
+        refined = edge_refined_corners(image, quad, self._cells, self.intrinsics)
+        return refined if refined is not None else undistort_points(quad, self.intrinsics)
+
+
+_MIN_EDGE_CONTRAST = 10.0  # grey levels between the black border and the white margin
+_PROFILE_STEP = 0.25  # px between samples across an edge  # grey levels between the black border and the white margin
+
+
+def edge_refined_corners(image: np.ndarray, quad: np.ndarray, cells: int, intrinsics: Intrinsics) -> np.ndarray | None:
+    """A marker's corners from straight lines fitted to its four edges.
+
+    Gradient-based corner refinement (cornerSubPix) is biased by a few tenths of
+    a pixel on sharp, rotated corners; an edge is located without bias by the
+    centroid of the intensity gradient across it, and a line through tens of
+    such points is far steadier than one corner. Edge points are undistorted
+    before the fit, so lines are straight even through a distorting lens.
+
+    image: (H, W) uint8; quad: (4, 2) corners from the detector (clockwise in the
+    image, starting top-left of the marker); cells: black-square side in cells.
+    Returns (4, 2) undistorted normalized coordinates, or None when an edge is
+    too short, too faint or partly outside the image (the caller falls back).
+    """
+    cv2 = import_cv2()
+    quad = np.asarray(quad, dtype=np.float64).reshape(4, 2)
+    side = np.roll(quad, -1, axis=0) - quad  # side i runs from corner i to corner i+1
+    length = np.linalg.norm(side, axis=1)
+    if length.min() < 3.0 * cells:
+        return None  # under 3 px per cell: too small to fit edges
+    d = side / length[:, None]
+    normal = np.column_stack([d[:, 1], -d[:, 0]])  # outward: the corners run clockwise in the image
+    # half-width of the profile across an edge: inside the black border and the white margin
+    half = float(np.clip(0.4 * length.mean() / cells, 1.5, 6.0))
+    offsets = np.arange(-half, half + 1e-9, _PROFILE_STEP)
+    mids = 0.5 * (offsets[:-1] + offsets[1:])
+    # a taper keeps the noise at the profile's far ends (long levers) from pulling the
+    # centroid; re-centring the profile on the edge keeps the taper from biasing it
+    taper = np.cos(0.5 * np.pi * mids / (half + _PROFILE_STEP)) ** 2
+    n_along = int(np.clip(length.min() / 2.0, 6, 40))
+    t = np.linspace(0.12, 0.88, n_along)  # keep clear of the corners, where two edges meet
+    on_edge = quad[:, None, :] + t[None, :, None] * side[:, None, :]  # (4, N, 2)
+
+    # a float crop around the marker, so interpolated intensities are not rounded
+    pad = 2.0 * half + 2.0  # the profile's reach once re-centred
+    x0, y0 = np.floor(quad.min(axis=0) - pad).astype(int)
+    x1, y1 = np.ceil(quad.max(axis=0) + pad).astype(int) + 1
+    h, w = image.shape[:2]
+    if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+        return None
+    crop = image[y0:y1, x0:x1].astype(np.float32)
+
+    shift = np.zeros((4, n_along))
+    good = np.zeros((4, n_along), dtype=bool)
+    for _ in range(3):  # locate, re-centre the profile on the edge, locate again
+        centre = on_edge + shift[..., None] * normal[:, None, :]
+        pts = centre[:, :, None, :] + offsets[None, None, :, None] * normal[:, None, None, :]
+        mapx = (pts[..., 0] - x0).reshape(4 * n_along, -1).astype(np.float32)
+        mapy = (pts[..., 1] - y0).reshape(4 * n_along, -1).astype(np.float32)
+        prof = cv2.remap(crop, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        # dark inside -> bright outside; the centroid of the signed gradient is exact for a
+        # symmetric blur, and noise on the flat parts adds zero on average (a threshold would bias)
+        grad = np.diff(prof.reshape(4, n_along, -1).astype(np.float64), axis=2) * taper
+        total = grad.sum(axis=2)
+        good = total > _MIN_EDGE_CONTRAST
+        shift = shift + np.where(good, (grad * mids).sum(axis=2) / np.where(good, total, 1.0), 0.0)
+    good &= np.abs(shift) < half
+    if np.any(good.sum(axis=1) < 4):
+        return None
+
+    points = on_edge + shift[..., None] * normal[:, None, :]
+    flat = np.vstack([points[i][good[i]] for i in range(4)] + [quad])
+    rays = undistort_points(flat, intrinsics)
+    bounds = np.concatenate([[0], np.cumsum(good.sum(axis=1))])
+    lines = np.empty((4, 3))
+    for i in range(4):
+        ray = rays[bounds[i]:bounds[i + 1]]
+        mean = ray.mean(axis=0)
+        _, _, vt = np.linalg.svd(ray - mean, full_matrices=False)
+        nrm = vt[1]  # the line's normal: the direction of least spread
+        lines[i] = (nrm[0], nrm[1], -nrm @ mean)
+    # corner i joins side i-1 and side i: the cross product of the two lines
+    prev = np.roll(lines, 1, axis=0)
+    hom = np.column_stack([prev[:, 1] * lines[:, 2] - prev[:, 2] * lines[:, 1],
+                           prev[:, 2] * lines[:, 0] - prev[:, 0] * lines[:, 2],
+                           prev[:, 0] * lines[:, 1] - prev[:, 1] * lines[:, 0]])
+    if np.any(np.abs(hom[:, 2]) < 1e-12):
+        return None
+    corners = hom[:, :2] / hom[:, 2:3]
+    # sanity: the fitted corners must stay near the detector's
+    coarse = rays[-4:]
+    tolerance = 2.0 / intrinsics.fx * max(1.0, length.mean() / (4 * cells))
+    if np.max(np.linalg.norm(corners - coarse, axis=1)) > tolerance:
+        return None
+    return corners
+
+
+def pose_on_plane(corners: np.ndarray, spec: MarkerSpec, rot: np.ndarray, tvec: np.ndarray):
+    """(x mm, y mm, angle rad) of a marker in the base marker's frame, from its corner rays
+    (normalized coordinates) cut with the marker's plane z = height; None if degenerate."""
+    origin = -rot.T @ tvec  # the camera centre in the base marker's frame
+    dirs = (rot.T @ np.hstack([corners, np.ones((4, 1))]).T).T
+    if np.any(np.abs(dirs[:, 2]) < 1e-9):
+        return None  # rays parallel to the plane
+    s = (spec.height - origin[2]) / dirs[:, 2]
+    if np.any(s <= 0):
+        return None  # the plane is behind the camera
+    pts = origin[:2] + s[:, None] * dirs[:, :2]
+    centre = pts.mean(axis=0)
+    ideal = square_corners(spec.size)
+    rel = pts - centre
+    # least-squares rotation taking the ideal square onto the measured corners
+    angle = math.atan2(float(np.sum(ideal[:, 0] * rel[:, 1] - ideal[:, 1] * rel[:, 0])),
+                       float(np.sum(ideal[:, 0] * rel[:, 0] + ideal[:, 1] * rel[:, 1])))
+    return float(centre[0]), float(centre[1]), angle
+
+
+def _rotation(rvec: np.ndarray) -> np.ndarray:
+    """Rodrigues vector -> rotation matrix."""
+    theta = float(np.linalg.norm(rvec))
+    if theta < 1e-12:
+        return np.eye(3)
+    kx = _skew(np.asarray(rvec, dtype=float) / theta)
+    return np.eye(3) + math.sin(theta) * kx + (1.0 - math.cos(theta)) * (kx @ kx)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def fit_marker_plane(rays: dict[str, np.ndarray], specs: dict[str, MarkerSpec], rvec: np.ndarray,
+                     tvec: np.ndarray, planar: dict[str, tuple[float, float, float]], focal_px: float,
+                     max_misfit_px: float = 1.5):
+    """Least-squares fit of the camera pose relative to the base marker and of every other
+    marker's in-plane pose, to all corner rays at once (Gauss-Newton, analytic Jacobian).
+
+    rays: (4, 2) normalized corners per marker name, "base" included; planar: starting
+    (x, y, angle) per other marker in the base frame; focal_px: the camera's focal length,
+    to judge misfits in pixels; max_misfit_px: the worst corner error a marker may have.
+    Returns (rvec, tvec, planar, misfits): markers whose corners do not fit (occluded,
+    misdetected, wrong size or height) are left out of the fit, worst first, and named.
+    """
+    planar = dict(planar)
+    misfits: list[str] = []
+    rot0, t0 = _rotation(np.asarray(rvec, dtype=float)), np.asarray(tvec, dtype=float)
+    while planar:
+        names = list(planar)
+        rot, t, poses, err = _gauss_newton(rays, specs, names, rot0, t0, np.array([planar[n] for n in names]))
+        worst = int(np.argmax(err[1:]))
+        if err[1 + worst] * focal_px > max_misfit_px:
+            misfits.append(names[worst])
+            del planar[names[worst]]
+            continue
+        rvec_out = _rotation_vector(rot)
+        return rvec_out, t, {n: tuple(poses[k]) for k, n in enumerate(names)}, misfits
+    return np.asarray(rvec, dtype=float), t0, planar, misfits
+
+
+def _rotation_vector(rot: np.ndarray) -> np.ndarray:
+    cv2 = import_cv2()
+    return cv2.Rodrigues(rot)[0].ravel()
+
+
+def _gauss_newton(rays, specs, names, rot, t, poses, iterations: int = 10):
+    """The joint fit's solver: weighted Gauss-Newton with step halving. Rotation updates are
+    multiplicative (rot·exp[δ]), so the Jacobian of a camera-frame point rot·X + t in δ is
+    -rot·[X]x.
+
+    Returns rot, t, poses (M, 3) and each marker's worst corner error (normalized units)."""
+    base_local = square_corners(specs["base"].size)
+    local = np.stack([square_corners(specs[n].size) for n in names])  # (M, 4, 2)
+    heights = np.repeat([specs[n].height for n in names], 4)
+    measured = np.vstack([rays["base"]] + [rays[n] for n in names])
+    # a pixel of corner error says less about the shared plane on a small marker (its scale
+    # and foreshortening are what fix the tilt), so corners count in proportion to marker size
+    weight = np.repeat([1.0] + [specs[n].size / specs["base"].size for n in names], 4)
+    m = len(names)
+    n_pts = 4 * (m + 1)
+    owner = np.repeat(np.arange(m), 4)  # marker index of each non-base point
+
+    def model(rot, t, poses):
+        c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
+        lx, ly = local[..., 0], local[..., 1]
+        x = (poses[:, 0:1] + c * lx - s * ly).ravel()
+        y = (poses[:, 1:2] + s * lx + c * ly).ravel()
+        pts = np.vstack([np.column_stack([base_local, np.zeros(4)]), np.column_stack([x, y, heights])])
+        d_angle = np.column_stack([(-s * lx - c * ly).ravel(), (c * lx - s * ly).ravel(), np.zeros(4 * m)])
+        cam = pts @ rot.T + t
+        return pts, cam, d_angle
+
+    def cost_of(cam):
+        r = cam[:, :2] / cam[:, 2:3] - measured
+        return r, float(np.sum((r * weight[:, None]) ** 2))
+
+    pts, cam, d_angle = model(rot, t, poses)
+    r, cost = cost_of(cam)
+    for _ in range(iterations):
+        z = cam[:, 2]
+        du = np.zeros((n_pts, 2, 3))  # d(projection)/d(camera point)
+        du[:, 0, 0] = du[:, 1, 1] = 1.0 / z
+        du[:, 0, 2] = -cam[:, 0] / z ** 2
+        du[:, 1, 2] = -cam[:, 1] / z ** 2
+        jac = np.zeros((n_pts, 2, 6 + 3 * m))
+        skew = np.zeros((n_pts, 3, 3))
+        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -pts[:, 2], pts[:, 1], -pts[:, 0]
+        skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = pts[:, 2], -pts[:, 1], pts[:, 0]
+        jac[:, :, 0:3] = du @ (-rot @ skew)
+        jac[:, :, 3:6] = du
+        marker_du = du[4:] @ rot  # (4m, 2, 3): d(projection)/d(base-frame point)
+        rows = np.arange(4, n_pts)
+        cols = 6 + 3 * owner
+        jac[rows, :, cols] = marker_du[:, :, 0]
+        jac[rows, :, cols + 1] = marker_du[:, :, 1]
+        jac[rows, :, cols + 2] = np.einsum("nij,nj->ni", marker_du, d_angle)
+        step = np.linalg.lstsq((jac * weight[:, None, None]).reshape(2 * n_pts, -1), -(r * weight[:, None]).ravel(),
+                               rcond=None)[0]
+        for _halving in range(8):  # shorten the step until the cost drops
+            new_rot = rot @ _rotation(step[:3])
+            new_t, new_poses = t + step[3:6], poses + step[6:].reshape(m, 3)
+            new_pts, new_cam, new_d = model(new_rot, new_t, new_poses)
+            if np.all(new_cam[:, 2] > 0):
+                new_r, new_cost = cost_of(new_cam)
+                if new_cost <= cost:
+                    break
+            step = step / 2.0
+        else:
+            break
+        converged = np.max(np.abs(step[3:])) < 1e-6 and np.max(np.abs(step[:3])) < 1e-9
+        rot, t, poses, pts, cam, d_angle, r, cost = new_rot, new_t, new_poses, new_pts, new_cam, new_d, new_r, new_cost
+        if converged:
+            break
+    err = np.linalg.norm(r.reshape(-1, 4, 2), axis=2).max(axis=1)
+    return rot, t, poses, err
+
+
+def _empty_reading(reason: str, stamp: float) -> PoseReading:
+    return PoseReading(np.full(11, np.nan), False, reason, stamp, np.zeros(4, dtype=bool))
+
+
+def open_pose_source(camera: str | int, intrinsics: str | Path | Intrinsics | None = None,
+                     state_provider=None, layout: str | Path | MarkerLayout | None = None,
+                     **synthetic_options) -> MarkerTracker:
+    """A marker tracker over the camera a `--camera` value names.
+
+    camera: "synthetic" (renders the markers from `state_provider()`, a callable
+    returning the current (13,) RUM row: the sim run through the real pipeline),
+    a device index ("0"), a video file or an image folder. Real cameras need
+    `intrinsics` (a file or an `Intrinsics`); the synthetic camera brings its own
+    unless given. `synthetic_options` go to `SyntheticCamera` (noise, tilt_deg, obj...).
+    """
+    if isinstance(layout, (str, Path)):
+        layout = load_marker_layout(layout)
+    layout = validate_layout(layout or MarkerLayout())
+    if isinstance(intrinsics, (str, Path)):
+        intrinsics = load_intrinsics(intrinsics)
+    if isinstance(camera, str) and camera.strip().lower() == "synthetic":
+        from handplan.hardware.synthetic_camera import SyntheticCamera
+
+        if state_provider is None:
+            raise InputError("--camera", None, "the synthetic camera renders the simulated state; "
+                                               "it needs a state provider (a simulated hand)")
+        frames = SyntheticCamera(state_provider, intrinsics=intrinsics, layout=layout, **synthetic_options)
+        return MarkerTracker(frames, frames.intrinsics, layout)
+    if synthetic_options:
+        raise InputError("--camera", None,
+                         f"options {', '.join(sorted(synthetic_options))} only apply to the synthetic camera")
+    if intrinsics is None:
+        raise InputError("--intrinsics", None,
+                         "a real camera or recording needs its intrinsics file (fx, fy, cx, cy, distortion)")
+    frames = open_camera(camera)
+    try:
+        return MarkerTracker(frames, intrinsics, layout)
+    except HandplanError:
+        frames.close()
+        raise
