@@ -276,12 +276,7 @@ class PlanarHand:
         """
         p = self.params
         jitter = self.rng.uniform(-1.5, 1.5, size=2) if self.rng is not None else np.zeros(2)
-        cx, cy = p.palm_center
-        self.body.body_type = pymunk.Body.KINEMATIC
-        self.body.position = (cx + jitter[0], cy + self._offer_height() + jitter[1])
-        self.body.velocity = (0.0, 0.0)
-        self.body.angle = 0.0
-        self.body.angular_velocity = 0.0
+        self.offer_object(jitter)
         self.phi[:] = p.open_angle
         for _ in range(max_steps):
             closing = np.abs(self.loads()) < p.grasp_load
@@ -291,9 +286,7 @@ class PlanarHand:
             if self.phi.max() > p.actuator_limits[1]:
                 break
             self._physics(self.control_period)
-        self.body.body_type = pymunk.Body.DYNAMIC
-        self.body.mass = self._object_mass
-        self.body.moment = self._object_moment
+        self.let_go()
         for _ in range(_SETTLE_STEPS):
             self._physics(self.control_period)
         self.steps = 0
@@ -301,6 +294,40 @@ class PlanarHand:
         self._no_contact[:] = 0
         self._check_failure()
         return self.failure is None
+
+    def offer_object(self, jitter=(0.0, 0.0)) -> None:
+        """Hold the object still (kinematic) where the grasp routine offers it, shifted by `jitter` mm."""
+        cx, cy = self.params.palm_center
+        self.body.body_type = pymunk.Body.KINEMATIC
+        self.body.position = (cx + jitter[0], cy + self._offer_height() + jitter[1])
+        self.body.velocity = (0.0, 0.0)
+        self.body.angle = 0.0
+        self.body.angular_velocity = 0.0
+
+    def let_go(self) -> None:
+        """Hand the offered object over to the physics (dynamic again)."""
+        self.body.body_type = pymunk.Body.DYNAMIC
+        self.body.mass = self._object_mass
+        self.body.moment = self._object_moment
+
+    @property
+    def object_held_still(self) -> bool:
+        """True while the object is being offered (kinematic)."""
+        return self.body.body_type == pymunk.Body.KINEMATIC
+
+    def advance(self, duration: float) -> None:
+        """Run the physics for `duration` s with the actuators where `phi` puts them.
+
+        For real-time coupling (the servo emulator sets `phi` from its servos'
+        positions): fixed substeps of the control step's size, the remainder
+        carried to the next call. No failure checks, no step count.
+        """
+        dt = self.control_period / self.params.substeps
+        self._advance_debt = getattr(self, "_advance_debt", 0.0) + max(0.0, float(duration))
+        while self._advance_debt >= dt:
+            self._apply_tendons()
+            self.space.step(dt)
+            self._advance_debt -= dt
 
     def step(self, action) -> StepResult:
         """Apply action γ = (γ1, γ2) for one 10 Hz step: each actuator moves by λ·γi."""

@@ -1,0 +1,372 @@
+"""Bench utilities for the real Model T42's servos, and a servo emulator to try them on.
+
+subcommands:
+  emulate    serve emulated XM servos (Protocol 2.0) on a new pseudo-terminal; its path is
+             the first line on stdout; runs the pymunk hand behind them (--sim OBJ, or none)
+  ping       which servos answer (model, firmware); suggests the baud rate if none does
+  status     positions (ticks, normalized angle), loads, temperatures, torque, errors
+  calibrate  record each finger's open and closed encoder ticks into a calibration file
+  release    torque off on both servos (--reboot also clears hardware errors)
+
+fault injection (emulate --faults, comma-separated):
+  lost=P          drop each status packet with probability P
+  crc=P           corrupt each status packet's CRC with probability P
+  dead=ID[@T]     servo ID stops answering T s after start (dead=2@5s)
+  overheat=ID[@T] servo ID heats by 3 °C/s from T s on, up to its 80 °C limit
+  seed=N          seed of the dice
+
+examples:
+  handplan hand emulate --ids 1,2 --sim cyl35 &          # prints e.g. /dev/pts/4
+  handplan hand emulate --baud 1000000 --faults lost=0.05,dead=2@30s --link /tmp/ttyT42
+  handplan hand ping --port /dev/ttyUSB0 --json
+  handplan hand status --port /dev/pts/4 --watch 0.5
+  handplan hand calibrate --port /dev/ttyUSB0 --out my_t42.yaml
+  handplan hand calibrate --open-ticks 400,3700 --closed-ticks 3700,400 --out my_t42.yaml
+  handplan hand release --port /dev/ttyUSB0 --reboot
+  handplan track scenarios/cyl35_pocket.yaml --real --port /dev/pts/4 --camera synthetic
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+
+from handplan.errors import InputError
+
+_FAULT_HELP = __doc__[__doc__.index("fault injection"):__doc__.index("examples:")].rstrip()
+
+NAME = "hand"
+HELP = "real-hand bench utilities: emulate, ping, status, calibrate, release"
+
+
+def add_arguments(p) -> None:
+    sub = p.add_subparsers(dest="hand_command", metavar="SUBCOMMAND", required=True)
+
+    e = sub.add_parser("emulate", help="emulated servos on a pseudo-terminal (path printed first)",
+                       description="Serve emulated Dynamixel XM servos on a new pseudo-terminal until stopped "
+                                   "(Ctrl-C, SIGTERM). The pty path is the first line on stdout.",
+                       epilog=_FAULT_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    e.add_argument("--ids", help="servo ids (default: the calibration's, 1,2)")
+    e.add_argument("--baud", type=int, default=57600, help="the servos' baud rate (default 57600)")
+    e.add_argument("--sim", default="cyl35", help="object the simulated hand holds, or 'none' for free servos")
+    e.add_argument("--hand", help="hand preset or YAML for the sim (default: the calibration's, blue)")
+    e.add_argument("--calibration", help="calibration file mapping ticks to the sim's angles (default preset)")
+    e.add_argument("--faults", help="faults to inject, e.g. lost=0.1,crc=0.05,dead=2@5s,overheat=1")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--link", help="also make this symlink to the pty (e.g. /tmp/ttyT42)")
+    e.add_argument("--duration", type=float, help="stop after this many seconds")
+    e.add_argument("--json", action="store_true", help="print a JSON summary when stopped")
+
+    for name, help_, desc in (
+        ("ping", "which servos answer", "Ping the hand's servos; report model and firmware."),
+        ("status", "positions, loads, temperatures", "Read the servos' state once (or every --watch s)."),
+        ("release", "torque off", "Release torque on the hand's servos (optionally reboot them first)."),
+        ("calibrate", "write a calibration file", "Record each finger's open and closed encoder positions."),
+    ):
+        s = sub.add_parser(name, help=help_, description=desc)
+        s.add_argument("--port", help="serial port, e.g. /dev/ttyUSB0 or the emulator's /dev/pts/N")
+        s.add_argument("--baud", type=int, default=57600, help="baud rate (default 57600)")
+        s.add_argument("--ids", help="servo ids, comma-separated (default: the calibration's)")
+        s.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+        if name == "calibrate":
+            s.add_argument("--from", dest="base", metavar="FILE",
+                           help="calibration to start from (λ, grasp settings; default preset)")
+            s.add_argument("--out", required=True, help="calibration file to write")
+            s.add_argument("--open-ticks", metavar="A1,A2", help="open positions (no prompts; with --closed-ticks)")
+            s.add_argument("--closed-ticks", metavar="A1,A2", help="closed positions (no prompts)")
+        else:
+            s.add_argument("--calibration", help="calibration file (servo ids and tick mapping; default preset)")
+        if name == "status":
+            s.add_argument("--watch", type=float, metavar="S", help="repeat every S seconds until Ctrl-C")
+        if name == "release":
+            s.add_argument("--reboot", action="store_true", help="reboot the servos (clears hardware errors)")
+
+
+def run(args) -> int:
+    return {"emulate": _emulate, "ping": _ping, "status": _status, "calibrate": _calibrate,
+            "release": _release}[args.hand_command](args)
+
+
+# --- shared ----------------------------------------------------------------------------
+
+
+def _ids(text: str | None, flag: str = "--ids") -> tuple[int, ...] | None:
+    if not text:
+        return None
+    try:
+        ids = tuple(int(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise InputError(flag, None, f"expected comma-separated servo ids, got {text!r}") from None
+    if not ids or len(set(ids)) != len(ids) or not all(0 <= i <= 252 for i in ids):
+        raise InputError(flag, None, f"expected distinct servo ids 0..252, got {text!r}")
+    return ids
+
+
+def _calibration(path):
+    from handplan.hardware.calibration import load_calibration
+
+    return load_calibration(path)
+
+
+def _open_bus(args):
+    from handplan.hardware.bus import ServoBus
+
+    if not args.port:
+        raise InputError("--port", None, "required (e.g. /dev/ttyUSB0, or the path `handplan hand emulate` printed)")
+    return ServoBus(args.port, args.baud).open()
+
+
+def _no_servo_error(bus, ids):
+    other = bus.probe_baud(ids[0])
+    if other is not None:
+        return InputError("--baud", None, f"no servo answers at {bus.baud} baud on {bus.port_name}, but servo "
+                                          f"{ids[0]} answers at {other}: use --baud {other}")
+    return InputError("--port", None, f"{bus.port_name}: no servo answers (ids {', '.join(map(str, ids))} at "
+                                      f"{bus.baud} baud): check power, cable, port and baud")
+
+
+def _emit(args, summary: dict, lines: list[str]) -> None:
+    if args.json:
+        json.dump(summary, sys.stdout)
+        print()
+    else:
+        for line in lines:
+            print(line)
+
+
+# --- emulate ------------------------------------------------------------------------------
+
+
+def _emulate(args) -> int:
+    from handplan.hardware.emulator import ServoEmulator
+
+    sim = None if str(args.sim).lower() in ("none", "off", "") else args.sim
+    if sim is not None:
+        from handplan.objects import get_object
+
+        get_object(sim)  # an unknown object is a one-line error before the pty exists
+    emu = ServoEmulator(_ids(args.ids), baud=args.baud, sim=sim, hand=args.hand, calibration=args.calibration,
+                        faults=args.faults, seed=args.seed, link=args.link)
+    def on_signal(signum, frame):
+        emu.stop()  # serve() returns at its next wake-up
+
+    previous = signal.signal(signal.SIGTERM, on_signal)
+    t0 = time.monotonic()
+    try:
+        print(emu.path, flush=True)
+        ids = ", ".join(str(s.id) for s in emu.servos.values())
+        print(f"emulating servos {ids} at {args.baud} baud on {emu.path}"
+              + (f" (sim: {sim})" if sim else " (free servos)") + "; Ctrl-C to stop", file=sys.stderr)
+        try:
+            emu.serve(args.duration)
+        except KeyboardInterrupt:
+            pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        emu.close()
+    summary = {"port": emu.path, "seconds": round(time.monotonic() - t0, 3), **emu.stats}
+    if args.json:
+        print(json.dumps(summary), flush=True)
+    else:
+        print(f"stopped after {summary['seconds']:.1f} s: {emu.stats['packets']} packets, "
+              f"{emu.stats['replies']} replies", file=sys.stderr)
+    return 0
+
+
+# --- ping ------------------------------------------------------------------------------------
+
+
+def _ping(args) -> int:
+    from handplan.hardware.bus import CommunicationError
+    from handplan.hardware.control_table import MODEL_NAMES
+
+    ids = _ids(args.ids) or _calibration(args.calibration).ids
+    with _open_bus(args) as bus:
+        found = []
+        for i in ids:
+            try:
+                model = bus.ping(i)
+            except CommunicationError:
+                continue
+            found.append({"id": i, "model": model, "model_name": MODEL_NAMES.get(model, "unknown"),
+                          "firmware": bus.read(i, "firmware_version", check_alert=False)})
+        if not found:
+            raise _no_servo_error(bus, ids)
+    missing = [i for i in ids if i not in {f["id"] for f in found}]
+    summary = {"port": args.port, "baud": args.baud, "servos": found, "missing": missing}
+    _emit(args, summary, [f"servo {f['id']}: {f['model_name']} (model {f['model']}), firmware {f['firmware']}"
+                          for f in found])
+    if missing:
+        raise InputError("--ids", None, f"servo {', '.join(map(str, missing))} does not answer on {args.port} "
+                                        f"at {args.baud} baud")
+    return 0
+
+
+# --- status ------------------------------------------------------------------------------------
+
+
+def _read_status(bus, cal, ids) -> list[dict]:
+    from handplan.hardware.bus import CommunicationError
+    from handplan.hardware.control_table import hardware_error_names
+    from handplan.hardware.real_hand import LOAD_SIGN, TICK_BLOCK
+
+    acts = {a.id: (k, a) for k, a in enumerate(cal.actuators)}
+    rows = []
+    for i in ids:
+        try:
+            reg = bus.read_block(i, *TICK_BLOCK, check_alert=False)
+            torque = bus.read(i, "torque_enable", check_alert=False)
+            hw = bus.hardware_status(i)
+        except CommunicationError:
+            rows.append({"id": i, "answered": False})
+            continue
+        row = {"id": i, "answered": True, "torque": bool(torque), "ticks": reg["present_position"],
+               "current": reg["present_current"], "temperature": reg["present_temperature"],
+               "voltage": reg["present_input_voltage"] / 10.0, "hardware_errors": hardware_error_names(hw)}
+        if i in acts:
+            k, a = acts[i]
+            row["actuator"] = k + 1
+            row["angle"] = round(a.to_angle(reg["present_position"]), 4)
+            row["load"] = round(LOAD_SIGN[k] * a.direction * reg["present_current"] * cal.load_per_unit, 1)
+        rows.append(row)
+    return rows
+
+
+def _status_lines(rows) -> list[str]:
+    lines = [f"{'servo':>5} {'act':>3} {'torque':>6} {'ticks':>6} {'angle':>6} {'load':>7} {'temp':>5}  errors"]
+    for r in rows:
+        if not r["answered"]:
+            lines.append(f"{r['id']:>5}   no answer")
+            continue
+        angle = f"{r['angle']:.3f}" if "angle" in r else "-"
+        load = f"{r['load']:.0f}" if "load" in r else f"({r['current']})"
+        lines.append(f"{r['id']:>5} {r.get('actuator', '-'):>3} {'on' if r['torque'] else 'off':>6} {r['ticks']:>6} "
+                     f"{angle:>6} {load:>7} {r['temperature']:>4}C  {', '.join(r['hardware_errors']) or '-'}")
+    return lines
+
+
+def _status(args) -> int:
+    cal = _calibration(args.calibration)
+    ids = _ids(args.ids) or cal.ids
+    if args.watch is not None and args.watch <= 0:
+        raise InputError("--watch", None, "expected a period > 0 s")
+    with _open_bus(args) as bus:
+        try:
+            while True:
+                rows = _read_status(bus, cal, ids)
+                if not any(r["answered"] for r in rows):
+                    raise _no_servo_error(bus, ids)
+                _emit(args, {"port": args.port, "baud": args.baud, "servos": rows}, _status_lines(rows))
+                if args.watch is None:
+                    break
+                sys.stdout.flush()
+                time.sleep(args.watch)
+        except KeyboardInterrupt:
+            return 0
+    missing = [r["id"] for r in rows if not r["answered"]]
+    if missing:
+        raise InputError("--ids", None, f"servo {', '.join(map(str, missing))} does not answer on {args.port}")
+    return 0
+
+
+# --- release -------------------------------------------------------------------------------------
+
+
+def _release(args) -> int:
+    from handplan.hardware.bus import CommunicationError
+
+    ids = _ids(args.ids) or _calibration(args.calibration).ids
+    with _open_bus(args) as bus:
+        rebooted = []
+        if args.reboot:
+            for i in ids:
+                try:
+                    bus.reboot(i)
+                    rebooted.append(i)
+                except CommunicationError:
+                    pass
+            time.sleep(0.1)  # a rebooting servo answers again after a moment
+        confirmed = bus.torque_off(ids)
+        if not confirmed and not rebooted:
+            raise _no_servo_error(bus, ids)
+    summary = {"port": args.port, "released": confirmed, "rebooted": rebooted,
+               "unconfirmed": [i for i in ids if i not in confirmed]}
+    _emit(args, summary, [f"servo {i}: torque off" for i in confirmed]
+          + [f"servo {i}: rebooted" for i in rebooted])
+    if summary["unconfirmed"]:
+        raise InputError("--ids", None, f"servo {', '.join(map(str, summary['unconfirmed']))}: release not "
+                                        "confirmed (no answer); a broadcast torque-off was sent")
+    return 0
+
+
+# --- calibrate ------------------------------------------------------------------------------------
+
+
+def _ticks_pair(text: str, flag: str) -> tuple[int, int]:
+    try:
+        vals = tuple(int(t) for t in text.split(","))
+    except ValueError:
+        raise InputError(flag, None, f"expected two encoder positions like 400,3700, got {text!r}") from None
+    if len(vals) != 2 or not all(0 <= v <= 4095 for v in vals):
+        raise InputError(flag, None, f"expected two encoder positions 0..4095, got {text!r}")
+    return vals
+
+
+def _ask(prompt: str) -> None:
+    print(prompt, end="", file=sys.stderr, flush=True)
+    if sys.stdin.readline() == "":
+        raise InputError("stdin", None, "no answer (end of input): run calibrate at a terminal, or pass "
+                                        "--open-ticks and --closed-ticks")
+
+
+def _calibrate(args) -> int:
+    from handplan.hardware.bus import CommunicationError
+    from handplan.hardware.calibration import calibration_from_dict, save_calibration
+
+    base = _calibration(args.base)
+    ids = _ids(args.ids) or base.ids
+    if len(ids) != 2:
+        raise InputError("--ids", None, "the hand has two actuators: give two ids")
+    if (args.open_ticks is None) != (args.closed_ticks is None):
+        raise InputError("--open-ticks" if args.open_ticks is None else "--closed-ticks", None,
+                         "give both --open-ticks and --closed-ticks, or neither (interactive)")
+    if args.open_ticks is not None:
+        opened = _ticks_pair(args.open_ticks, "--open-ticks")
+        closed = _ticks_pair(args.closed_ticks, "--closed-ticks")
+    else:
+        opened, closed = [0, 0], [0, 0]
+        side = ("+x", "-x")
+        with _open_bus(args) as bus:
+            for i in ids:
+                try:
+                    bus.ping(i)
+                except CommunicationError:
+                    raise _no_servo_error(bus, ids) if i == ids[0] else InputError(
+                        "--ids", None, f"servo {i} does not answer on {args.port}") from None
+            bus.torque_off(ids)  # so the fingers can be moved by hand
+            for k, i in enumerate(ids):
+                for label, store in (("OPEN (tendon slack)", opened), ("CLOSED (fully flexed)", closed)):
+                    _ask(f"actuator {k + 1} (servo {i}, the {side[k]} finger): move it fully {label}, "
+                         "then press Enter ")
+                    store[k] = bus.read(i, "present_position", check_alert=False)
+                    print(f"  servo {i}: {store[k]} ticks", file=sys.stderr)
+    actuators = []
+    for k, i in enumerate(ids):
+        span = abs(closed[k] - opened[k])
+        if span < 100:
+            raise InputError("calibrate", f"actuator {k + 1}", f"open ({opened[k]}) and closed ({closed[k]}) "
+                             f"are only {span} ticks apart: did the finger move?")
+        actuators.append({"id": i, "direction": 1 if closed[k] > opened[k] else -1,
+                          "min_ticks": min(opened[k], closed[k]), "max_ticks": max(opened[k], closed[k])})
+    data = base.to_dict()
+    data["actuators"] = actuators
+    cal = calibration_from_dict(data, args.out)
+    path = save_calibration(cal, args.out)
+    summary = {"out": str(path), "actuators": actuators}
+    _emit(args, summary, [f"actuator {k + 1}: servo {a['id']}, direction {a['direction']:+d}, ticks "
+                          f"{a['min_ticks']}..{a['max_ticks']}" for k, a in enumerate(actuators)]
+          + [f"wrote {path}"])
+    return 0

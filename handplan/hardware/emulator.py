@@ -1,0 +1,442 @@
+"""A bus of emulated Dynamixel XM servos on a pseudo-terminal, driving the pymunk hand.
+
+The host side (dynamixel-sdk through pyserial, as with a USB2Dynamixel) opens
+the pty's slave path like any serial port; this end reads Protocol 2.0
+instruction packets from the master side and answers with status packets:
+ping (also broadcast), read, write, reg write / action, reboot, sync read,
+sync write, bulk read, bulk write; a bad instruction CRC gets a CRC-error
+status, an unknown instruction an instruction-error status.
+
+What is emulated of the wire:
+
+- baud rate: the emulator reads the line speed the host set on the pty; a
+  servo only hears packets sent at its own Baud Rate register's speed (a
+  host at the wrong baud gets no answer, as with real servos)
+- timing: each status packet leaves after the instruction's and its own
+  bytes' time on the wire (10 bits per byte at the line's baud) plus the
+  servo's Return Delay Time, servo after servo in a sync read
+- not emulated: the USB adapter's latency timer, bit errors on instructions
+
+The hand: actuator k's servo (ids from the calibration) turns encoder ticks
+into the sim's normalized actuator angle `phi[k]` through the calibration;
+the sim's tendon load comes back as Present Current (load / load_per_unit,
+signed by the servo's direction). The object is held in place (offered, as a
+person does at the bench) until both fingers press it with half the grasp
+load, then left to the physics; once dropped and the hand is open again it is
+offered anew. Without a sim, servos are free: load grows like a spring as
+an actuator closes past the open angle.
+
+    with ServoEmulator(ids=(1, 2), baud=57600, sim="cyl35") as emu:
+        emu.path                  # "/dev/pts/5": give it to ServoBus / open_real_hand
+        emu.servos[1].torque_enabled, emu.state_row()
+
+The sim's RUM row is also published for other processes
+(`handplan.hardware.emulator_state.emulator_state_provider(emu.path)`).
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import termios
+import threading
+import time
+import tty
+
+import numpy as np
+
+from handplan.errors import InputError
+from handplan.hardware import protocol
+from handplan.hardware.calibration import HandCalibration, load_calibration
+from handplan.hardware.emulated_servo import EmulatedServo
+from handplan.hardware.emulator_faults import OVERHEAT_RATE, FaultPlan, parse_faults
+from handplan.hardware.emulator_state import StatePublisher
+from handplan.layout import STATE_DIM
+
+FREE_STIFFNESS = 500.0  # load units per normalized angle past the open angle (free servos)
+OFFER_RELEASE = 0.5  # the object is let go at this fraction of the hand's grasp load on both fingers
+DROP_NO_CONTACT_S = 0.3
+REOFFER_OPEN_S = 0.5
+OPEN_MARGIN = 0.02
+FAR_MM = 250.0
+PUBLISH_EVERY_S = 0.01
+_IDLE_WAKE_S = 0.005
+
+_TERMIOS_BAUDS = {getattr(termios, f"B{b}"): b
+                  for b in (9600, 57600, 115200, 1000000, 2000000, 3000000, 4000000)
+                  if hasattr(termios, f"B{b}")}
+
+
+class ServoEmulator:
+    """Emulated servos on a fresh pty. `start()` serves in a thread; `serve()` in the caller's."""
+
+    def __init__(self, ids=None, *, baud: int = 57600, sim: str | None = "cyl35", hand=None,
+                 calibration: str | HandCalibration | None = None, faults: str | FaultPlan | None = None,
+                 seed: int = 0, heating: float = 0.002, cooling: float = 0.02, ambient: float = 30.0,
+                 publish_state: bool = True, link: str | None = None):
+        from handplan.hardware.bus import check_baud
+
+        self.calibration = calibration if isinstance(calibration, HandCalibration) else load_calibration(calibration)
+        ids = tuple(int(i) for i in (ids or self.calibration.ids))
+        if len(set(ids)) != len(ids) or not all(0 <= i <= protocol.MAX_ID for i in ids):
+            raise InputError("--ids", None, f"expected distinct servo ids 0..252, got {ids}")
+        self.baud = check_baud(baud)
+        self.faults = faults if isinstance(faults, FaultPlan) else parse_faults(faults)
+        self.heating, self.cooling = float(heating), float(cooling)
+        self._rng = np.random.default_rng(self.faults.seed if self.faults.seed is not None else seed)
+        self._sim_rng = np.random.default_rng(seed)
+
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)  # no echo, no line editing: the slave starts as a raw serial line
+        os.set_blocking(self._master, False)
+        self.path = os.ttyname(self._slave)
+
+        open_ticks = {a.id: a.to_ticks(self.calibration.open_angle) for a in self.calibration.actuators}
+        self.servos = {i: EmulatedServo(i, self.baud, open_ticks.get(i, 2048), ambient) for i in ids}
+
+        self.sim_object = sim
+        self.params = None
+        self._sim = None
+        self.phase = "free"
+        if sim:
+            from handplan.dynamics.hand_params import load_hand
+
+            self.params = load_hand(hand or self.calibration.hand)
+            self._new_sim()
+
+        self.lock = threading.RLock()
+        self._reader = protocol.PacketReader()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.started = self._last = time.monotonic()
+        self._last_publish = 0.0
+        self._applied: set[tuple[str, int]] = set()
+        self.stats = {"packets": 0, "replies": 0, "lost": 0, "corrupted": 0, "crc_errors": 0}
+        self._publisher = StatePublisher(self.path) if publish_state else None
+        self._link = None
+        if link:
+            self._make_link(link)
+        self._closed = False
+
+    # --- lifecycle --------------------------------------------------------------
+
+    def start(self) -> "ServoEmulator":
+        self._thread = threading.Thread(target=self.serve, name="handplan-servo-emulator", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+        self._thread = None
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self.stop()
+        self._closed = True
+        for fd in (self._master, self._slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        if self._publisher is not None:
+            self._publisher.close()
+        if self._link is not None:
+            try:
+                os.unlink(self._link)
+            except OSError:
+                pass
+
+    def __enter__(self) -> "ServoEmulator":
+        if self._thread is None:
+            self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _make_link(self, link: str) -> None:
+        if os.path.islink(link):
+            os.unlink(link)
+        elif os.path.exists(link):
+            raise InputError("--link", None, f"{link} exists and is not a symlink")
+        os.symlink(self.path, link)
+        self._link = link
+
+    # --- serving ------------------------------------------------------------------
+
+    def serve(self, duration: float | None = None) -> None:
+        """Answer packets until `stop()` (or for `duration` seconds)."""
+        end = None if duration is None else time.monotonic() + duration
+        while not self._stop.is_set() and (end is None or time.monotonic() < end):
+            try:
+                ready, _, _ = select.select([self._master], [], [], _IDLE_WAKE_S)
+            except (OSError, ValueError):
+                return  # closed under us
+            outgoing = []
+            with self.lock:
+                now = time.monotonic()
+                self._advance(now)
+                if ready:
+                    try:
+                        data = os.read(self._master, 4096)
+                    except (BlockingIOError, InterruptedError):
+                        data = b""
+                    except OSError:
+                        return
+                    if data:
+                        baud = self.line_baud()
+                        for pkt in self._reader.feed(data):
+                            self.stats["packets"] += 1
+                            replies = self._handle(pkt, baud)
+                            if replies and baud:
+                                outgoing.append((now, baud, 10 + len(pkt.params), replies))
+            for item in outgoing:
+                self._send(*item)
+
+    def line_baud(self) -> int | None:
+        """The baud rate the host set on the pty (None if not a standard rate)."""
+        try:
+            return _TERMIOS_BAUDS.get(termios.tcgetattr(self._master)[4])
+        except termios.error:
+            return self.baud
+
+    def _send(self, t_rx: float, baud: int, request_bytes: int, replies) -> None:
+        byte_s = 10.0 / baud
+        t = t_rx + request_bytes * byte_s
+        for servo, packet in replies:
+            t += servo.get("return_delay_time") * 2e-6 + len(packet) * byte_s
+            delay = t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            if self.faults.lost and self._rng.random() < self.faults.lost:
+                self.stats["lost"] += 1
+                continue
+            if self.faults.crc and self._rng.random() < self.faults.crc:
+                packet = packet[:-1] + bytes([packet[-1] ^ 0x5A])
+                self.stats["corrupted"] += 1
+            try:
+                os.write(self._master, packet)
+                self.stats["replies"] += 1
+            except (BlockingIOError, OSError):
+                pass  # nobody reads the line: the bytes are lost, as on a real bus
+
+    # --- packets -----------------------------------------------------------------
+
+    def _handle(self, pkt: protocol.Packet, baud: int | None) -> list[tuple[EmulatedServo, bytes]]:
+        if pkt.instruction == protocol.STATUS:
+            return []
+        listening = {s.id: s for s in self.servos.values() if not s.dead and s.baud == baud}
+        pid, ins, p = pkt.servo_id, pkt.instruction, pkt.params
+        broadcast = pid == protocol.BROADCAST_ID
+        if not pkt.crc_ok:
+            self.stats["crc_errors"] += 1
+            s = listening.get(pid)
+            return [(s, protocol.build_status(pid, s.error_byte(protocol.ERR_CRC)))] if s else []
+        targets = sorted(listening.values(), key=lambda s: s.id) if broadcast else (
+            [listening[pid]] if pid in listening else [])
+        out: list[tuple[EmulatedServo, bytes]] = []
+
+        def status(s: EmulatedServo, error: int = 0, data: bytes = b"", kind: str = "write"):
+            level = s.get("status_return_level")
+            if kind == "ping" or (kind == "read" and level >= 1) or level >= 2:
+                out.append((s, protocol.build_status(s.id, s.error_byte(error), data)))
+
+        if ins == protocol.PING:
+            for s in targets:
+                status(s, 0, s.get("model_number").to_bytes(2, "little") + bytes([s.get("firmware_version")]), "ping")
+        elif ins == protocol.READ:
+            for s in ([] if broadcast else targets):
+                if len(p) != 4:
+                    status(s, protocol.ERR_DATA_LENGTH, kind="read")
+                    continue
+                err, data = s.read(_u16(p, 0), _u16(p, 2))
+                status(s, err, data, "read")
+        elif ins in (protocol.WRITE, protocol.REG_WRITE):
+            for s in targets:
+                if len(p) < 3:
+                    err = protocol.ERR_DATA_LENGTH
+                elif ins == protocol.WRITE:
+                    err = s.write(_u16(p, 0), p[2:])
+                else:
+                    err = s.register_write(_u16(p, 0), p[2:])
+                if not broadcast:
+                    status(s, err)
+        elif ins == protocol.ACTION:
+            for s in targets:
+                err = s.action()
+                if not broadcast:
+                    status(s, err)
+        elif ins == protocol.REBOOT:
+            for s in targets:
+                if not broadcast:
+                    status(s)
+                s.reboot()
+        elif ins == protocol.SYNC_READ and broadcast and len(p) >= 4:
+            addr, n = _u16(p, 0), _u16(p, 2)
+            for i in p[4:]:
+                if (s := listening.get(i)) is not None:
+                    err, data = s.read(addr, n)
+                    status(s, err, data, "read")
+        elif ins == protocol.SYNC_WRITE and broadcast and len(p) >= 4:
+            addr, n = _u16(p, 0), _u16(p, 2)
+            for j in range(4, len(p) - n, 1 + n):
+                s = listening.get(p[j])
+                if s is not None:
+                    s.write(addr, p[j + 1: j + 1 + n])
+        elif ins == protocol.BULK_READ and broadcast:
+            for j in range(0, len(p) - 4, 5):
+                if (s := listening.get(p[j])) is not None:
+                    err, data = s.read(_u16(p, j + 1), _u16(p, j + 3))
+                    status(s, err, data, "read")
+        elif ins == protocol.BULK_WRITE and broadcast:
+            j = 0
+            while j + 5 <= len(p):
+                n = _u16(p, j + 3)
+                if (s := listening.get(p[j])) is not None:
+                    s.write(_u16(p, j + 1), p[j + 5: j + 5 + n])
+                j += 5 + n
+        elif not broadcast:
+            for s in targets:
+                status(s, protocol.ERR_INSTRUCTION)
+        return out
+
+    # --- the world ---------------------------------------------------------------------
+
+    def _advance(self, now: float) -> None:
+        dt = min(now - self._last, 0.1)
+        if dt <= 0:
+            return
+        self._last = now
+        self._timed_faults(now - self.started)
+        self._mechanics(dt)
+        for s in self.servos.values():
+            s.update(dt, self.heating, self.cooling)
+        if self._publisher is not None and now - self._last_publish >= PUBLISH_EVERY_S:
+            self._publisher.publish(self._row())
+            self._last_publish = now
+
+    def _timed_faults(self, elapsed: float) -> None:
+        for kind, plan in (("dead", self.faults.dead), ("overheat", self.faults.overheat)):
+            for sid, at in plan.items():
+                if elapsed >= at and (kind, sid) not in self._applied and sid in self.servos:
+                    self._applied.add((kind, sid))
+                    if kind == "dead":
+                        self.servos[sid].dead = True
+                    else:
+                        self.servos[sid].extra_heating = OVERHEAT_RATE
+
+    def _actuators(self):
+        by_id = {s.id: s for s in self.servos.values()}
+        return [(k, a, by_id.get(a.id)) for k, a in enumerate(self.calibration.actuators)]
+
+    def _mechanics(self, dt: float) -> None:
+        cal = self.calibration
+        acts = self._actuators()
+        if self._sim is None:
+            for _, a, s in acts:
+                if s is not None:
+                    load = FREE_STIFFNESS * max(0.0, a.to_angle(s.position) - cal.open_angle)
+                    s.current = a.direction * load / cal.load_per_unit
+            return
+        sim = self._sim
+        for k, a, s in acts:
+            if s is None:
+                continue
+            angle = a.to_angle(s.position)
+            sim.phi[k] = angle
+            # torque off: the finger springs pull a taut tendon (and the horn) back to the open angle
+            s.backdrive_target = a.to_ticks(cal.open_angle) if angle > cal.open_angle else None
+        sim.advance(dt)
+        loads = sim.loads()
+        for k, a, s in acts:
+            if s is not None:
+                s.current = a.direction * abs(loads[k]) / cal.load_per_unit
+        self._object(dt, sim, loads, acts)
+
+    def _new_sim(self) -> None:
+        from handplan.dynamics.planar_hand import PlanarHand
+
+        self._sim = PlanarHand(self.sim_object, self.params, seed=None)
+        for k, a, s in self._actuators():
+            if s is not None:
+                self._sim.phi[k] = a.to_angle(s.position)
+        self._sim.offer_object(self._sim_rng.uniform(-1.5, 1.5, size=2))
+        self.phase = "offered"
+        self._no_contact = 0.0
+        self._open_for = 0.0
+
+    def _object(self, dt: float, sim, loads: np.ndarray, acts) -> None:
+        touching = sim.contacts()
+        if self.phase == "offered":
+            if touching.all() and np.all(np.abs(loads) >= OFFER_RELEASE * self.params.grasp_load):
+                sim.let_go()
+                self.phase = "held"
+                self._no_contact = 0.0
+            return
+        if self.phase == "held":
+            self._no_contact = 0.0 if touching.all() else self._no_contact + dt
+            cx, cy = self.params.palm_center
+            pos = sim.body.position
+            far = np.hypot(pos.x - cx, pos.y - cy) > FAR_MM
+            if far or self._no_contact > DROP_NO_CONTACT_S:
+                self.phase = "dropped"
+            return
+        # dropped: offer the object again once the hand has stood open for a moment
+        is_open = all(a.to_angle(s.position) <= self.calibration.open_angle + OPEN_MARGIN
+                      for _, a, s in acts if s is not None)
+        self._open_for = self._open_for + dt if is_open else 0.0
+        if self._open_for >= REOFFER_OPEN_S:
+            self._new_sim()
+
+    def _row(self) -> np.ndarray:
+        if self._sim is not None:
+            return self._sim.observe()
+        row = np.full(STATE_DIM, np.nan)
+        for k, a, s in self._actuators():
+            if s is not None:
+                row[11 + k] = (1.0, -1.0)[k] * a.direction * s.current * self.calibration.load_per_unit
+        return row
+
+    # --- inspection and test hooks -------------------------------------------------------
+
+    def state_row(self) -> np.ndarray:
+        """The hand's (13,) RUM row now (sim mode; loads only for free servos)."""
+        with self.lock:
+            return self._row()
+
+    @property
+    def sim(self):
+        return self._sim
+
+    def servo(self, servo_id: int) -> EmulatedServo:
+        for s in self.servos.values():
+            if s.id == servo_id:
+                return s
+        raise KeyError(f"no emulated servo with id {servo_id}")
+
+    def set_temperature(self, servo_id: int, celsius: float) -> None:
+        with self.lock:
+            self.servo(servo_id).temperature = float(celsius)
+            self.servo(servo_id).update(0.0, 0.0, 0.0)
+
+    def set_load(self, servo_id: int, current: float | None) -> None:
+        """Force a servo's Present Current (None: back to the mechanics)."""
+        with self.lock:
+            self.servo(servo_id).load_override = current
+            self.servo(servo_id).update(0.0, 0.0, 0.0)
+
+    def kill(self, servo_id: int) -> None:
+        """The servo stops answering and obeying (a cut cable)."""
+        with self.lock:
+            self.servo(servo_id).dead = True
+
+    def revive(self, servo_id: int) -> None:
+        with self.lock:
+            self.servo(servo_id).dead = False
+
+
+def _u16(p: bytes, i: int) -> int:
+    return p[i] | (p[i + 1] << 8)

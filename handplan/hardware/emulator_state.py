@@ -1,0 +1,104 @@
+"""The emulator's simulated hand state, shared with other processes.
+
+`handplan hand emulate` runs the pymunk hand behind its servos; a tracker in
+another process (`handplan track --real --port PTY --camera synthetic`)
+needs that hand's current RUM row to render marker images. The emulator
+publishes the row in a small memory-mapped file whose path follows from the
+pseudo-terminal's path:
+
+    <tempdir>/handplan-emulator-<pty path with / as _>.state
+
+(the pty path resolved through symlinks first). Layout, little endian:
+uint64 sequence (odd while a write is in progress), float64 stamp
+(time.monotonic, system-wide on Linux), float64 x 13 the RUM row. Readers
+retry until they see the same even sequence before and after copying.
+
+    provider = emulator_state_provider("/dev/pts/4")
+    row = provider()      # (13,) the sim's row now; NaN if the emulator stopped
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+import struct
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from handplan.errors import InputError
+from handplan.layout import STATE_DIM
+
+_HEADER = struct.Struct("<Qd")
+_ROW = struct.Struct(f"<{STATE_DIM}d")
+SIZE = _HEADER.size + _ROW.size
+STALE_AFTER_S = 1.0  # a row older than this means the emulator stopped
+
+
+def state_path(port: str) -> Path:
+    real = os.path.realpath(str(port))
+    return Path(tempfile.gettempdir()) / f"handplan-emulator-{real.replace(os.sep, '_').strip('_')}.state"
+
+
+class StatePublisher:
+    """Writes rows for `emulator_state_provider` readers (the emulator's side)."""
+
+    def __init__(self, port: str):
+        self.path = state_path(port)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            os.ftruncate(fd, SIZE)
+            self._map = mmap.mmap(fd, SIZE)
+        finally:
+            os.close(fd)
+        self._seq = 0
+        self.publish(np.full(STATE_DIM, np.nan))
+
+    def publish(self, row: np.ndarray) -> None:
+        self._seq += 1
+        _HEADER.pack_into(self._map, 0, self._seq, time.monotonic())  # odd: writing
+        _ROW.pack_into(self._map, _HEADER.size, *np.asarray(row, dtype=float)[:STATE_DIM])
+        self._seq += 1
+        _HEADER.pack_into(self._map, 0, self._seq, time.monotonic())
+
+    def close(self) -> None:
+        try:
+            self._map.close()
+        finally:
+            try:
+                self.path.unlink()
+            except FileNotFoundError:
+                pass
+
+
+def emulator_state_provider(port: str) -> Callable[[], np.ndarray]:
+    """A callable returning the emulated hand's current (13,) RUM row (NaN once the emulator stops)."""
+    path = state_path(port)
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except FileNotFoundError:
+        raise InputError("--port", None, f"{port}: no emulated hand state ({path} missing); is "
+                                         "`handplan hand emulate` running with a simulated object?") from None
+    try:
+        view = mmap.mmap(fd, SIZE, access=mmap.ACCESS_READ)
+    finally:
+        os.close(fd)
+
+    def read() -> np.ndarray:
+        for _ in range(1000):
+            seq, stamp = _HEADER.unpack_from(view, 0)
+            if seq % 2:
+                continue
+            values = _ROW.unpack_from(view, _HEADER.size)
+            if _HEADER.unpack_from(view, 0)[0] == seq:
+                break
+        else:
+            return np.full(STATE_DIM, np.nan)
+        if time.monotonic() - stamp > STALE_AFTER_S:
+            return np.full(STATE_DIM, np.nan)
+        return np.array(values)
+
+    return read

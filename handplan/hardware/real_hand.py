@@ -1,0 +1,426 @@
+"""`RealHand`: a physical Model T42 (two Dynamixel XM servos) behind the `Hand` protocol.
+
+    from handplan.hardware.real_hand import open_real_hand
+    with open_real_hand("/dev/ttyUSB0", 57600, "my_t42.yaml", camera=pose_source) as hand:
+        hand.reset()                 # torque on, fingers to the open angle
+        if hand.grasp():             # close until each |load| reaches the grasp load
+            row = hand.observe()     # (13,) RUM row: pose from the camera, loads from the servos
+            ok = hand.apply((1, -1)) # each actuator moves by λ·γ
+    # leaving the block (any way, Ctrl-C and SIGTERM included) releases torque
+
+Every control tick costs one sync read (present current .. present
+temperature of both servos) in `observe()` and one sync write (goal
+positions) in `apply()`; `apply()` reuses the reading `observe()` just made.
+
+Safety (`handplan.hardware.safety`) cannot be turned off: commanded angles are
+clipped to [0.02, 0.9] (reaching a limit ends the episode, as in the sim), a
+move is refused above |load| 280 (and torque released), the hand holds still above 52 °C until the
+servos cool below 49 °C, a watchdog releases torque when neither `observe()`
+nor `apply()` is called for `watchdog_s` (default 1 s) while torque is on, a
+bus that stops answering or a servo hardware error releases torque at once,
+and closing the hand (with-exit, exception, Ctrl-C, SIGTERM, interpreter
+exit) releases torque.
+
+Faults during a run never raise out of `observe()`/`apply()`: `apply()`
+returns False, `dropped()` turns True, unreadable columns of `observe()` are
+NaN, and `stop_reason` says why ("category: detail"; `failure_reason` is the
+category). Problems found while opening (no port, wrong
+baud, a servo that does not answer, a bad calibration file) raise a one-line
+`HandplanError` before anything moves.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from handplan.errors import HandplanError, InputError
+from handplan.hardware.bus import CommunicationError, ServoBus, ServoFault
+from handplan.hardware.calibration import HandCalibration, load_calibration
+from handplan.hardware.control_table import OPERATING_MODES, POSITION_MODES
+from handplan.hardware.pose import POSE_COLUMNS, PoseSource
+from handplan.hardware.safety import (
+    ANGLE_LIMITS, DEFAULT_WATCHDOG_S, MAX_PAUSE_S, MAX_WATCHDOG_S, ExitGuard, TemperatureGuard, Watchdog,
+    clip_angles, overload, uninterrupted,
+)
+from handplan.layout import ACTION_LIMIT, STATE_DIM
+
+#: RUM load signs: load1 positive, load2 negative when pulling (as the sim reports them)
+LOAD_SIGN = (1.0, -1.0)
+#: the registers one tick reads: present current through present temperature
+TICK_BLOCK = ("present_current", "present_temperature")
+_STATUS_MAX_AGE = 0.1  # s: apply() reuses a reading this fresh
+_OPEN_TOLERANCE = 0.01  # normalized: reset() waits until both actuators are this close to open
+_RESET_TIMEOUT = 5.0
+_SETTLE_TICKS = 3
+
+
+@dataclass
+class ServoStatus:
+    """One reading of both servos, in actuator order."""
+
+    ticks: np.ndarray  # (2,) present position, encoder ticks
+    angles: np.ndarray  # (2,) normalized actuator angles
+    loads: np.ndarray  # (2,) RUM load units, signed like the RUM data
+    temperatures: np.ndarray  # (2,) °C
+    stamp: float  # time.monotonic() of the reading
+
+
+class RealHand:
+    """A Model T42 on a servo bus. Build it with `open_real_hand`, which checks the servos first."""
+
+    def __init__(self, bus: ServoBus, calibration: HandCalibration, pose_source: PoseSource | None = None,
+                 object_name: str = "cyl35", *, watchdog_s: float = DEFAULT_WATCHDOG_S, lost_frames: int = 3,
+                 guard_exit: bool = True):
+        if not 0.0 < float(watchdog_s) <= MAX_WATCHDOG_S:
+            raise InputError("watchdog_s", None, f"expected 0 < watchdog_s <= {MAX_WATCHDOG_S:g} s, got {watchdog_s}")
+        self.bus = bus
+        self.calibration = calibration
+        self.pose_source = pose_source
+        self.object_name = object_name
+        self.lost_frames = int(lost_frames)
+        #: why the episode ended (safety stop, bus fault, object lost); None while running
+        self.stop_reason: str | None = None
+        self.last_status: ServoStatus | None = None
+        self._ids = calibration.ids
+        self._command = np.full(2, calibration.open_angle)
+        self._torque = False
+        self._bus_dead = False
+        self._camera_dead = False
+        self._grasped = False
+        self._lost = 0
+        self._closed = False
+        self._temperature = TemperatureGuard()
+        self._adopt_present_state()
+        self._watchdog = Watchdog(watchdog_s, self._on_watchdog)
+        if self._torque:
+            self._watchdog.arm()  # torque left on by an earlier session: released unless the loop starts
+        self._exit_guard = ExitGuard(self.close) if guard_exit else None
+
+    # --- Hand protocol ----------------------------------------------------------
+
+    def reset(self, seed: int | None = None) -> None:
+        """Torque on and open both fingers to the calibration's open angle (seed: unused)."""
+        self._require_open()
+        self.stop_reason = None
+        self._bus_dead = False
+        self._grasped = False
+        self._lost = 0
+        try:
+            target = np.full(2, self.calibration.open_angle)
+            # goal first: enabling torque drives a servo to whatever its goal register holds
+            self._write_goals(target)
+            for i in self._ids:
+                self.bus.write(i, "torque_enable", 1)
+            self._torque = True
+            self._watchdog.arm()
+            deadline = time.monotonic() + _RESET_TIMEOUT
+            while time.monotonic() < deadline:
+                self._watchdog.kick()
+                status = self._read()
+                if np.all(np.abs(status.angles - target) < _OPEN_TOLERANCE):
+                    break
+                time.sleep(0.02)
+        except HandplanError as exc:
+            self._stop(f"reset_failed: {exc}", release=True)
+            raise
+
+    def grasp(self) -> bool:
+        """Close each actuator by `grasp_step` per `grasp_period` until its |load| reaches the grasp load."""
+        self._require_open()
+        if not self._torque or self.stop_reason is not None:
+            try:
+                self.reset()
+            except HandplanError:
+                return False
+        cal = self.calibration
+        hi = ANGLE_LIMITS[1]
+        command = self._command.copy()
+        max_steps = int(math.ceil((hi - command.min()) / cal.grasp_step)) + 2
+        next_tick = time.monotonic()
+        for _ in range(max_steps):
+            self._watchdog.kick()
+            status = self._try_read()
+            if status is None:
+                return False
+            if (why := overload(status.loads)) is not None:
+                self._stop(f"grasp_failed: {why}", release=True)
+                return False
+            closing = np.abs(status.loads) < cal.grasp_load
+            if not closing.any():
+                break
+            command = command + cal.grasp_step * closing
+            if command.max() > hi:
+                k = int(np.argmax(command))
+                self._stop(f"grasp_failed: actuator {k + 1} reached the closing limit {hi} before the grasp load "
+                           f"{cal.grasp_load:g} (no object?)", release=True)
+                return False
+            if not self._try_write(command):
+                return False
+            self._command = command
+            next_tick += cal.grasp_period
+            time.sleep(max(0.0, next_tick - time.monotonic()))
+        else:
+            self._stop(f"grasp_failed: the grasp load was not reached in {max_steps} steps", release=True)
+            return False
+        for _ in range(_SETTLE_TICKS):
+            self._watchdog.kick()
+            time.sleep(cal.grasp_period)
+        self._grasped = True
+        self._lost = 0
+        return self._try_read() is not None
+
+    def observe(self) -> np.ndarray:
+        """(13,) RUM row: columns 0..10 from the pose source (NaN without one), loads from the servos."""
+        self._watchdog.kick()
+        row = np.full(STATE_DIM, np.nan)
+        reading = None
+        if self.pose_source is not None and not self._camera_dead:
+            try:
+                reading = self.pose_source.read()
+            except (HandplanError, OSError) as exc:
+                self._camera_dead = True
+                self._stop(f"camera: {exc}", release=True)
+        if reading is not None:
+            row[POSE_COLUMNS] = np.asarray(reading.values, dtype=float)[:11]
+            if reading.valid:
+                self._lost = 0
+            else:
+                self._lost += 1
+                if self._grasped and self._lost >= self.lost_frames and self.stop_reason is None:
+                    self.stop_reason = f"dropped: object lost: {reading.reason or 'not seen'} ({self._lost} frames)"
+        if not self._bus_dead and not self._closed:
+            status = self._try_read()
+            if status is not None:
+                row[11:13] = status.loads
+        return row
+
+    def apply(self, action) -> bool:
+        """Move each actuator by λ·γ (γ clipped to ±1.5); False when the hand stopped or refused."""
+        self._watchdog.kick()
+        if self.stop_reason is not None or self._closed:
+            return False
+        a = np.asarray(action, dtype=float).reshape(-1)
+        if a.shape != (2,) or not np.all(np.isfinite(a)):
+            self.stop_reason = f"invalid_action: {action!r}, expected two finite numbers"
+            return False
+        if not self._torque:
+            self.stop_reason = "not_ready: torque is off; reset() and grasp() before apply()"
+            return False
+        a = np.clip(a, -ACTION_LIMIT, ACTION_LIMIT)
+        status = self.last_status
+        if status is None or time.monotonic() - status.stamp > _STATUS_MAX_AGE:
+            status = self._try_read()
+            if status is None:
+                return False
+        if (why := overload(status.loads)) is not None:
+            self._stop(f"{why}: move refused, torque released", release=True)
+            return False
+        if self._temperature.update(status.temperatures):
+            if self._temperature.paused_for > MAX_PAUSE_S:
+                self._stop(f"overheated: {self._temperature.reason} for {MAX_PAUSE_S:.0f} s", release=True)
+                return False
+            return True  # hold still while the servos cool
+        target = self._command + self.calibration.unit_angle * a
+        goal, hit = clip_angles(target)
+        if not self._try_write(goal):
+            return False
+        self._command = goal
+        if hit:
+            k = hit[0]
+            lo, hi = ANGLE_LIMITS
+            self._stop(f"actuator_limit: actuator {k + 1} at {goal[k]:.3f} (limits {lo}..{hi})")
+            return False
+        return True
+
+    def dropped(self) -> bool:
+        return self.stop_reason is not None
+
+    def release(self) -> None:
+        """Release torque on both servos (never raises; the fingers' springs open the hand)."""
+        self._watchdog.disarm()
+        self._torque = False
+        if self.bus.is_open:
+            uninterrupted(lambda: self.bus.torque_off(self._ids))
+
+    def close(self) -> None:
+        """Release torque, stop the watchdog, close the bus and the pose source. Idempotent."""
+        if self._closed:
+            return
+        try:
+            self.release()
+        finally:
+            self._closed = True
+            self._watchdog.close()
+            if self._exit_guard is not None:
+                self._exit_guard.uninstall()
+            self.bus.close()
+            if self.pose_source is not None:
+                try:
+                    self.pose_source.close()
+                except Exception:
+                    pass
+
+    def __enter__(self) -> "RealHand":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # --- state ----------------------------------------------------------------
+
+    @property
+    def failure_reason(self) -> str | None:
+        """The stop's category, as SimHand names them where they match: "dropped", "actuator_limit",
+        "overload", "overheated", "watchdog", "bus", "servo_fault", "camera", "grasp_failed", "reset_failed",
+        "invalid_action", "not_ready"; None while running."""
+        return None if self.stop_reason is None else self.stop_reason.split(":", 1)[0]
+
+    @property
+    def paused(self) -> bool:
+        """True while the hand holds still for the servos to cool."""
+        return self._temperature.paused
+
+    @property
+    def pause_reason(self) -> str | None:
+        return self._temperature.reason
+
+    @property
+    def torque(self) -> bool:
+        return self._torque
+
+    @property
+    def command(self) -> np.ndarray:
+        """The normalized actuator angles last commanded."""
+        return self._command.copy()
+
+    def status(self) -> ServoStatus:
+        """A fresh reading of both servos (raises the bus's errors)."""
+        return self._read()
+
+    # --- internals --------------------------------------------------------------
+
+    def _require_open(self) -> None:
+        if self._closed:
+            raise HandplanError("the hand is closed; open it again with open_real_hand()")
+
+    def _read(self) -> ServoStatus:
+        rows = self.bus.sync_read(self._ids, *TICK_BLOCK)
+        cal = self.calibration
+        ticks = np.array([rows[i]["present_position"] for i in self._ids], dtype=float)
+        current = np.array([rows[i]["present_current"] for i in self._ids], dtype=float)
+        temps = np.array([rows[i]["present_temperature"] for i in self._ids], dtype=float)
+        angles = np.array([a.to_angle(t) for a, t in zip(cal.actuators, ticks)])
+        # positive current turns a servo its positive way; `direction` makes pulling positive
+        loads = np.array([LOAD_SIGN[k] * cal.actuators[k].direction * current[k] * cal.load_per_unit
+                          for k in range(2)])
+        self.last_status = ServoStatus(ticks, angles, loads, temps, time.monotonic())
+        return self.last_status
+
+    def _write_goals(self, angles: np.ndarray) -> None:
+        lo, hi = ANGLE_LIMITS
+        goals = {a.id: a.to_ticks(min(max(float(v), lo), hi)) for a, v in zip(self.calibration.actuators, angles)}
+        self.bus.sync_write("goal_position", goals)
+
+    def _try_read(self) -> ServoStatus | None:
+        """A reading, or None after stopping safely on a bus fault or servo error."""
+        try:
+            return self._read()
+        except (CommunicationError, ServoFault) as exc:
+            self._fault(exc)
+            return None
+
+    def _try_write(self, angles: np.ndarray) -> bool:
+        try:
+            self._write_goals(angles)
+            return True
+        except (CommunicationError, ServoFault) as exc:
+            self._fault(exc)
+            return False
+
+    def _fault(self, exc: HandplanError) -> None:
+        if isinstance(exc, CommunicationError):
+            self._bus_dead = True
+            self._stop(f"bus: {exc}", release=True)
+        else:
+            self._stop(f"servo_fault: {exc}", release=True)
+
+    def _stop(self, reason: str, release: bool = False) -> None:
+        if self.stop_reason is None:
+            self.stop_reason = reason
+        if release:
+            self.release()
+
+    def _on_watchdog(self, stalled: float) -> None:
+        self._stop(f"watchdog: no observe()/apply() for {stalled:.1f} s, torque released", release=True)
+
+    def _adopt_present_state(self) -> None:
+        """Start from what the servos do now: their angles, and torque as it is (watched if on)."""
+        status = self._read()
+        self._command = np.clip(status.angles, *ANGLE_LIMITS)
+        self._torque = any(self.bus.read(i, "torque_enable") == 1 for i in self._ids)
+
+
+def check_servos(bus: ServoBus, calibration: HandCalibration) -> dict[int, int]:
+    """Ping the calibration's servos and check they can run the hand; {id: model number}.
+
+    One-line errors for: no servo answering (with the baud rate they do answer
+    at, if any), one servo missing, a servo not in a position mode, a servo
+    reporting a hardware error.
+    """
+    ids = calibration.ids
+    found = {}
+    for i in ids:
+        try:
+            found[i] = bus.ping(i)
+        except CommunicationError:
+            continue
+    if not found:
+        other = bus.probe_baud(ids[0])
+        if other is not None:
+            raise InputError("--baud", None, f"no servo answers at {bus.baud} baud on {bus.port_name}, "
+                                             f"but servo {ids[0]} answers at {other}: use --baud {other}")
+        raise InputError("--port", None, f"{bus.port_name}: no servo answers (ids {ids[0]}, {ids[1]} at "
+                                         f"{bus.baud} baud): check power, cable, port and baud")
+    missing = [i for i in ids if i not in found]
+    if missing:
+        k = ids.index(missing[0])
+        raise InputError(calibration.source, f"actuators[{k}].id",
+                         f"servo {missing[0]} does not answer on {bus.port_name} (servo {next(iter(found))} "
+                         "does): check its id and cable")
+    for i in ids:
+        mode = bus.read(i, "operating_mode", check_alert=False)
+        if mode not in POSITION_MODES:
+            raise InputError(bus.port_name, f"servo {i}",
+                             f"operating mode {mode} ({OPERATING_MODES.get(mode, 'unknown')}); the hand needs "
+                             "position mode (3)")
+        hw = bus.hardware_status(i)
+        if hw:
+            fault = ServoFault(i, "open", 0x80, hw)
+            raise HandplanError(f"{fault}: power-cycle it or run `handplan hand release --reboot`")
+    return found
+
+
+def open_real_hand(port: str, baud: int = 57600, calibration: str | HandCalibration | None = None,
+                   camera: PoseSource | None = None, object_name: str = "cyl35", *,
+                   watchdog_s: float = DEFAULT_WATCHDOG_S, retries: int = 2, latency_ms: float = 16.0,
+                   guard_exit: bool = True) -> RealHand:
+    """Open the port, check both servos, and return a `RealHand` (torque as the servos had it).
+
+    `calibration`: a file path, a loaded `HandCalibration`, or None for the
+    default. `camera`: a ready `PoseSource` (the hand closes it), or None for
+    servo-only use (columns 0..10 NaN). Nothing moves here.
+    """
+    cal = calibration if isinstance(calibration, HandCalibration) else load_calibration(calibration)
+    if camera is not None and not isinstance(camera, PoseSource):
+        raise TypeError(f"camera must be a PoseSource (read(), close()), got {type(camera).__name__}")
+    bus = ServoBus(port, baud, retries=retries, latency_ms=latency_ms).open()
+    try:
+        check_servos(bus, cal)
+        return RealHand(bus, cal, camera, object_name, watchdog_s=watchdog_s, guard_exit=guard_exit)
+    except BaseException:
+        bus.close()
+        raise

@@ -1,0 +1,151 @@
+"""The servo emulator: `handplan hand emulate`, faults, servo motion, load and heat, the shared sim state."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from handplan.errors import InputError
+from handplan.hardware.bus import ServoBus
+from handplan.hardware.calibration import load_calibration
+from handplan.hardware.control_table import XM430_MODEL
+from handplan.hardware.emulator import ServoEmulator
+from handplan.hardware.emulator_faults import parse_faults
+from handplan.hardware.emulator_state import emulator_state_provider
+
+FAST = 1_000_000
+LATENCY = 10.0
+
+
+def _wait_for(cond, timeout=3.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return cond()
+
+
+def test_fault_syntax():
+    plan = parse_faults("lost=0.1, crc=0.05,dead=2@5s,overheat=1,dead=3@0.5,seed=7")
+    assert plan.lost == 0.1 and plan.crc == 0.05 and plan.seed == 7
+    assert plan.dead == {2: 5.0, 3: 0.5} and plan.overheat == {1: 0.0}
+    assert not parse_faults("").any
+    for bad, where in (("lost=2", "lost=2"), ("melt=1", "melt=1"), ("dead=x@1", "dead=x@1"), ("crc", "crc")):
+        with pytest.raises(InputError) as exc:
+            parse_faults(bad)
+        assert exc.value.source == "--faults" and exc.value.field == where
+
+
+def test_emulate_command_prints_the_pty_then_serves_until_sigterm(tmp_path):
+    link = tmp_path / "ttyT42"
+    proc = subprocess.Popen([sys.executable, "-m", "handplan.cli", "hand", "emulate", "--baud", str(FAST),
+                             "--sim", "none", "--link", str(link), "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        path = proc.stdout.readline().strip()
+        assert path.startswith("/dev/pts/") and os.path.realpath(link) == path
+        with ServoBus(str(link), FAST, latency_ms=LATENCY) as bus:
+            assert bus.ping(1) == XM430_MODEL and bus.ping(2) == XM430_MODEL
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=5)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["packets"] >= 2 and summary["replies"] >= 2
+    assert not link.exists()
+
+
+def test_emulate_command_bad_input_is_one_line(capsys):
+    from handplan.cli import main
+
+    assert main(["hand", "emulate", "--faults", "lost=7"]) == 2
+    assert main(["hand", "emulate", "--sim", "nothing"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "lost=7" in err[0] and "nothing" in err[1]
+
+
+def test_position_follows_the_goal_at_the_velocity_limit():
+    with ServoEmulator(baud=FAST, sim=None, publish_state=False) as emu:
+        s = emu.servo(1)
+        speed = s.max_speed()  # ticks/s at the default Velocity Limit (≈ 46 rev/min)
+        assert 3000 < speed < 3300
+        with ServoBus(emu.path, FAST, latency_ms=LATENCY) as bus:
+            start = bus.read(1, "present_position")
+            bus.write(1, "torque_enable", 1)
+            t0 = time.monotonic()
+            bus.write(1, "goal_position", start + 2000)
+            time.sleep(0.2)
+            moved = bus.read(1, "present_position") - start
+            elapsed = time.monotonic() - t0
+            assert 0.5 * speed * 0.2 < moved <= speed * elapsed + 2
+            assert _wait_for(lambda: bus.read(1, "present_position") == start + 2000)
+            assert bus.read(1, "moving") == 0
+
+
+def test_load_rises_as_the_fingers_close_on_the_object():
+    cal = load_calibration()
+    with ServoEmulator(baud=FAST, sim="cyl35", calibration=cal, publish_state=False) as emu:
+        with ServoBus(emu.path, FAST, latency_ms=LATENCY) as bus:
+            for i in cal.ids:
+                bus.write(i, "torque_enable", 1)
+            loads = []
+            for angle in np.arange(0.3, 0.47, 0.01):
+                bus.sync_write("goal_position", {a.id: a.to_ticks(angle) for a in cal.actuators})
+                time.sleep(0.04)
+                rows = bus.sync_read(cal.ids, "present_current", "present_temperature")
+                loads.append([abs(rows[i]["present_current"]) for i in cal.ids])
+        loads = np.array(loads)
+        assert np.all(loads[:3] < 5)  # open: tendons just taut
+        assert np.all(loads[-1] > 60)  # closed on the cylinder
+        assert emu.phase == "held"  # the object was let go into the fingers
+        row = emu.state_row()
+        assert 15 < row[0] < 45 and 60 < row[1] < 130  # the object between the fingers
+
+
+def test_temperature_climbs_under_load_and_cools_without():
+    with ServoEmulator(baud=FAST, sim=None, publish_state=False, heating=0.1, cooling=0.2) as emu:
+        s = emu.servo(1)
+        emu.set_load(1, 150)
+        time.sleep(0.5)
+        hot = s.temperature
+        assert hot > 30 + 3
+        assert emu.servo(2).temperature < 30.5  # no load on servo 2
+        emu.set_load(1, 0)
+        time.sleep(0.3)
+        assert s.temperature < hot
+
+
+def test_overheat_fault_sets_the_hardware_error_and_cuts_torque():
+    with ServoEmulator(baud=FAST, sim=None, publish_state=False, faults="overheat=2") as emu:
+        with ServoBus(emu.path, FAST, latency_ms=LATENCY) as bus:
+            bus.write(2, "torque_enable", 1)
+            emu.set_temperature(2, 79.0)  # 3 °C/s from here
+            assert _wait_for(lambda: bus.hardware_status(2) != 0, timeout=2.0)
+            assert bus.read(2, "torque_enable", check_alert=False) == 0
+            assert bus.hardware_status(1) == 0
+
+
+def test_state_provider_gives_the_sim_row_to_another_reader():
+    with ServoEmulator(baud=FAST, sim="cyl35") as emu:
+        provider = emulator_state_provider(emu.path)
+        time.sleep(0.05)
+        row = provider()
+        assert row.shape == (13,)
+        now = emu.state_row()  # published at most 10 ms ago: the fingers may still be settling
+        np.testing.assert_allclose(row[:3], now[:3], atol=0.5)
+        np.testing.assert_allclose(row[3:11], now[3:11], atol=2e-3)
+        assert np.all(np.isfinite(row))
+        path = emu.path
+    time.sleep(1.1)  # the emulator stopped: its row goes stale
+    assert np.all(np.isnan(provider()))
+    with pytest.raises(InputError, match="emulate"):
+        emulator_state_provider(path)

@@ -1,0 +1,404 @@
+"""RealHand against the emulator over a real pty: grasp, moves, every safety limit, exits.
+
+Also the calibration file and the `handplan hand` bench commands.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from handplan.cli import main
+from handplan.errors import HandplanError, InputError
+from handplan.hardware.calibration import (
+    ActuatorCalibration, calibration_from_dict, load_calibration, save_calibration,
+)
+from handplan.hardware.emulator import ServoEmulator
+from handplan.hardware.hand import Hand
+from handplan.hardware.pose import PoseReading
+from handplan.hardware.real_hand import open_real_hand
+from handplan.hardware.safety import ANGLE_LIMITS, PAUSE_TEMPERATURE
+
+FAST = 1_000_000
+LATENCY = 10.0
+#: the default hand, grasping in fewer, larger steps to keep tests short
+CAL = dataclasses.replace(load_calibration(), grasp_step=0.01, grasp_period=0.05)
+
+
+def _wait_for(cond, timeout=3.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return cond()
+
+
+def _torque(emu) -> list[bool]:
+    return [emu.servo(i).torque_enabled for i in CAL.ids]
+
+
+@pytest.fixture
+def sim_emu():
+    with ServoEmulator(baud=FAST, sim="cyl35", calibration=CAL, publish_state=False) as e:
+        yield e
+
+
+@pytest.fixture
+def free_emu():
+    with ServoEmulator(baud=FAST, sim=None, calibration=CAL, publish_state=False) as e:
+        yield e
+
+
+def _open(emu, cal=CAL, **kw):
+    return open_real_hand(emu.path, FAST, cal, latency_ms=LATENCY, **kw)
+
+
+# --- calibration ---------------------------------------------------------------------------
+
+
+def test_calibration_maps_ticks_both_directions():
+    a = ActuatorCalibration(id=1, direction=1, min_ticks=400, max_ticks=3700)
+    b = ActuatorCalibration(id=2, direction=-1, min_ticks=400, max_ticks=3700)
+    assert a.to_angle(400) == 0.0 and b.to_angle(3700) == 0.0 and b.to_angle(400) == 1.0
+    for angle in (0.02, 0.3, 0.9):
+        assert abs(a.to_angle(a.to_ticks(angle)) - angle) < 1 / 3300
+        assert abs(b.to_angle(b.to_ticks(angle)) - angle) < 1 / 3300
+    cal = load_calibration()
+    assert cal.ids == (1, 2) and cal.unit_angle == 0.00035
+
+
+@pytest.mark.parametrize("text, field", [
+    ("actuators: [[1, 2]", None),  # not YAML
+    ("unit_angle: 0.1\n", "actuators"),
+    ("actuators:\n - {id: 1, direction: 1, min_ticks: 400, max_ticks: 3700}\n"
+     " - {id: 2, direction: 1, min_ticks: 400}\n", "actuators[1].max_ticks"),
+    ("actuators:\n - {id: 1, direction: 0, min_ticks: 400, max_ticks: 3700}\n"
+     " - {id: 2, direction: 1, min_ticks: 400, max_ticks: 3700}\n", "actuators[0].direction"),
+    ("actuators:\n - {id: 1, direction: 1, min_ticks: 400, max_ticks: 3700}\n"
+     " - {id: 2, direction: 1, min_ticks: 400, max_ticks: 3700}\ngrasp_load: 900\n", "grasp_load"),
+    ("actuators:\n - {id: 1, direction: 1, min_ticks: 400, max_ticks: 3700}\n"
+     " - {id: 2, direction: 1, min_ticks: 400, max_ticks: 3700}\ngrasp_lod: 90\n", "grasp_lod"),
+])
+def test_corrupted_calibration_names_file_and_field(tmp_path, text, field):
+    path = tmp_path / "hand.yaml"
+    path.write_text(text)
+    with pytest.raises(InputError) as exc:
+        load_calibration(path)
+    assert exc.value.source == str(path) and exc.value.field == field
+
+
+def test_calibration_round_trips_through_its_file(tmp_path):
+    cal = dataclasses.replace(load_calibration(), unit_angle=0.0005, grasp_load=90.0)
+    back = load_calibration(save_calibration(cal, tmp_path / "c.yaml"))
+    assert back.to_dict() == cal.to_dict()
+
+
+# --- opening: one-line errors before anything moves --------------------------------------------------
+
+
+def test_open_errors_come_before_anything_moves(free_emu, tmp_path):
+    wrong_id = calibration_from_dict({**CAL.to_dict(), "actuators": [
+        dict(id=1, direction=1, min_ticks=400, max_ticks=3700),
+        dict(id=7, direction=-1, min_ticks=400, max_ticks=3700)]}, "hand7.yaml")
+    with pytest.raises(InputError) as exc:
+        _open(free_emu, wrong_id)
+    assert exc.value.field == "actuators[1].id" and "servo 7" in str(exc.value)
+    with pytest.raises(InputError, match="use --baud 1000000"):
+        open_real_hand(free_emu.path, 57600, CAL, latency_ms=LATENCY)
+    with pytest.raises(InputError, match="no such device"):
+        open_real_hand(str(tmp_path / "ttyUSB0"), FAST, CAL)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("actuators: 3\n")
+    with pytest.raises(InputError, match="bad.yaml"):
+        open_real_hand(free_emu.path, FAST, bad)
+    assert _torque(free_emu) == [False, False]
+    assert all(free_emu.servo(i).get("goal_position") == round(free_emu.servo(i).position) for i in CAL.ids)
+
+
+# --- the Hand protocol ------------------------------------------------------------------------
+
+
+def test_grasp_observe_and_apply_move_by_lambda_gamma(sim_emu):
+    with _open(sim_emu) as hand:
+        assert isinstance(hand, Hand)
+        hand.reset()
+        assert _torque(sim_emu) == [True, True]
+        assert hand.grasp(), hand.stop_reason
+        row = hand.observe()
+        assert row.shape == (13,) and np.all(np.isnan(row[:11]))  # no camera: pose columns NaN
+        assert row[11] > 0.6 * CAL.grasp_load and row[12] < -0.6 * CAL.grasp_load  # signed like the RUM data
+        assert sim_emu.phase == "held"
+        start = hand.command
+        action = np.array([1.5, -1.0])
+        for _ in range(10):
+            assert hand.apply(action)
+            hand.observe()
+        expected = start + 10 * CAL.unit_angle * action
+        np.testing.assert_allclose(hand.command, expected, atol=1e-12)
+        goals = [sim_emu.servo(a.id).get("goal_position") for a in CAL.actuators]
+        assert _wait_for(lambda: [sim_emu.servo(a.id).get("goal_position") for a in CAL.actuators]
+                         == [a.to_ticks(v) for a, v in zip(CAL.actuators, expected)]), goals
+        assert not hand.dropped() and hand.stop_reason is None
+    assert _torque(sim_emu) == [False, False]
+
+
+def test_reset_and_grasp_again(sim_emu):
+    with _open(sim_emu) as hand:
+        assert hand.grasp()
+        hand.reset()  # opens: the object falls, the emulator offers it again
+        assert _wait_for(lambda: sim_emu.phase == "offered", timeout=3.0)
+        assert hand.grasp(), hand.stop_reason
+
+
+def test_angles_stay_in_the_limits(free_emu):
+    cal = dataclasses.replace(CAL, unit_angle=0.05)
+    with _open(free_emu, cal) as hand:
+        hand.reset()
+        results = [hand.apply((-1.5, -1.0)) for _ in range(6)]
+        assert results[:3] == [True] * 3 and results[-1] is False
+        assert hand.stop_reason.startswith("actuator_limit: actuator 1") and hand.failure_reason == "actuator_limit"
+        assert hand.dropped()
+        lowest = cal.actuators[0].to_ticks(ANGLE_LIMITS[0])
+        assert _wait_for(lambda: free_emu.servo(1).get("goal_position") == lowest)
+        assert hand.command[0] == ANGLE_LIMITS[0]
+
+
+def test_move_refused_above_the_load_limit(free_emu):
+    with _open(free_emu) as hand:
+        hand.reset()
+        free_emu.set_load(1, 300)  # Present Current units = RUM load at load_per_unit 1
+        row = hand.observe()
+        assert row[11] == 300
+        goal = free_emu.servo(1).get("goal_position")
+        assert hand.apply((1, 1)) is False
+        assert hand.failure_reason == "overload" and "refused" in hand.stop_reason
+        assert hand.command[0] == CAL.open_angle
+        time.sleep(0.05)
+        assert free_emu.servo(1).get("goal_position") == goal
+        assert _torque(free_emu) == [False, False]
+
+
+def test_pause_above_52_degrees_with_hysteresis(free_emu):
+    with _open(free_emu) as hand:
+        hand.reset()
+        start = hand.command
+        free_emu.set_temperature(2, PAUSE_TEMPERATURE + 3)
+        hand.observe()
+        assert hand.apply((1, 1)) is True and hand.paused  # holding still, not stopped
+        np.testing.assert_array_equal(hand.command, start)
+        free_emu.set_temperature(2, PAUSE_TEMPERATURE - 2)  # cooler, but not below the hysteresis
+        hand.observe()
+        assert hand.apply((1, 1)) and hand.paused
+        np.testing.assert_array_equal(hand.command, start)
+        free_emu.set_temperature(2, 45)
+        hand.observe()
+        assert hand.apply((1, 1)) and not hand.paused
+        assert hand.command[0] > start[0] and not hand.dropped()
+
+
+def test_watchdog_releases_torque_when_the_loop_stalls(free_emu):
+    with _open(free_emu, watchdog_s=0.3) as hand:
+        hand.reset()
+        for _ in range(5):  # a loop that keeps calling in keeps torque
+            hand.observe()
+            hand.apply((0, 0))
+            time.sleep(0.1)
+        assert _torque(free_emu) == [True, True]
+        time.sleep(0.6)  # ... and one that stalls loses it
+        assert _torque(free_emu) == [False, False]
+        assert hand.stop_reason.startswith("watchdog")
+        assert hand.apply((1, 1)) is False
+
+
+def test_bus_that_stops_answering_leaves_the_hand_safe(free_emu):
+    with _open(free_emu) as hand:
+        hand.reset()
+        free_emu.kill(2)
+        row = hand.observe()
+        assert np.all(np.isnan(row[11:13]))
+        assert hand.dropped() and hand.failure_reason == "bus"
+        assert "servo 2" in hand.stop_reason and "no answer" in hand.stop_reason
+        assert free_emu.servo(1).torque_enabled is False
+        assert hand.apply((1, 1)) is False
+
+
+def test_lost_replies_are_absorbed_by_retries():
+    with ServoEmulator(baud=FAST, sim=None, calibration=CAL, publish_state=False, faults="lost=0.1,seed=1") as emu:
+        with _open(emu, retries=6) as hand:
+            hand.reset()
+            for _ in range(30):
+                hand.observe()
+                assert hand.apply((0.5, 0.5)), hand.stop_reason
+        assert emu.stats["lost"] > 0
+
+
+def test_hardware_error_during_a_run_stops_and_releases(free_emu):
+    with _open(free_emu) as hand:
+        hand.reset()
+        free_emu.set_temperature(1, 85)
+        hand.observe()
+        assert hand.failure_reason == "servo_fault" and "overheating" in hand.stop_reason
+        assert _torque(free_emu) == [False, False]
+
+
+def test_with_block_releases_on_exception(free_emu):
+    with pytest.raises(RuntimeError):
+        with _open(free_emu) as hand:
+            hand.reset()
+            assert _torque(free_emu) == [True, True]
+            raise RuntimeError("controller crashed")
+    assert _torque(free_emu) == [False, False]
+
+
+class _FixedPose:
+    """A pose source that sees the object until told otherwise."""
+
+    def __init__(self):
+        self.values = np.arange(11, dtype=float)
+        self.valid = True
+        self.broken = False
+        self.closed = False
+
+    def read(self) -> PoseReading:
+        if self.broken:
+            raise OSError("camera unplugged")
+        if self.valid:
+            return PoseReading(self.values.copy(), True, stamp=time.monotonic())
+        return PoseReading(np.full(11, np.nan), False, "object marker lost", time.monotonic())
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_pose_source_fills_the_row_and_a_lost_object_ends_the_episode(sim_emu):
+    pose = _FixedPose()
+    with _open(sim_emu, camera=pose) as hand:
+        assert hand.grasp()
+        row = hand.observe()
+        np.testing.assert_array_equal(row[:11], pose.values)
+        assert np.isfinite(row[11:13]).all()
+        pose.valid = False
+        for _ in range(3):
+            assert np.all(np.isnan(hand.observe()[:11]))
+        assert hand.dropped() and hand.failure_reason == "dropped" and "object lost" in hand.stop_reason
+    assert pose.closed
+
+
+def test_camera_failure_stops_and_releases(free_emu):
+    pose = _FixedPose()
+    with _open(free_emu, camera=pose) as hand:
+        hand.reset()
+        pose.broken = True
+        row = hand.observe()
+        assert np.all(np.isnan(row[:11])) and hand.failure_reason == "camera"
+        assert _torque(free_emu) == [False, False]
+
+
+# --- signals and interpreter exit, in a child process -------------------------------------------------------
+
+_CHILD = textwrap.dedent("""
+    import sys, time
+    from handplan.hardware.calibration import load_calibration
+    from handplan.hardware.real_hand import open_real_hand
+    port, use_with = sys.argv[1], sys.argv[2] == "with"
+    hand = open_real_hand(port, 1000000, None, latency_ms=10)
+    def loop():
+        hand.reset()
+        print("ready", flush=True)
+        while True:
+            hand.observe()
+            hand.apply((0, 0))
+            time.sleep(0.05)
+    if use_with:
+        with hand:
+            loop()
+    else:
+        loop()
+""")
+
+
+@pytest.mark.parametrize("sig, mode", [(signal.SIGTERM, "with"), (signal.SIGINT, "with"), (signal.SIGTERM, "bare")])
+def test_signals_leave_the_hand_released(free_emu, sig, mode):
+    proc = subprocess.Popen([sys.executable, "-c", _CHILD, free_emu.path, mode], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready", proc.stderr.read()
+        assert _torque(free_emu) == [True, True]
+        proc.send_signal(sig)
+        proc.wait(timeout=10)
+    finally:
+        proc.kill()
+    assert _wait_for(lambda: _torque(free_emu) == [False, False], timeout=1.0)
+    if sig == signal.SIGTERM:
+        assert proc.returncode == 128 + signal.SIGTERM
+
+
+# --- bench commands -------------------------------------------------------------------------------
+
+
+def test_bench_commands_against_the_emulator(free_emu, capsys, tmp_path):
+    port = ["--port", free_emu.path, "--baud", str(FAST)]
+    assert main(["hand", "ping", *port, "--json"]) == 0
+    assert [s["id"] for s in json.loads(capsys.readouterr().out)["servos"]] == [1, 2]
+    free_emu.servo(1).set("torque_enable", 1)
+    free_emu.set_load(1, 42)
+    assert main(["hand", "status", *port, "--json"]) == 0
+    servos = json.loads(capsys.readouterr().out)["servos"]
+    assert servos[0]["torque"] is True and servos[0]["load"] == 42 and servos[1]["angle"] == CAL.open_angle
+    assert main(["hand", "release", *port, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["released"] == [1, 2] and _torque(free_emu) == [False, False]
+    assert main(["hand", "ping", "--port", free_emu.path]) == 2  # 57600: wrong baud
+    assert "use --baud 1000000" in capsys.readouterr().err
+    assert main(["hand", "status", "--port", str(tmp_path / "nothing")]) == 2
+    assert "no such device" in capsys.readouterr().err
+
+
+class _Bench(io.StringIO):
+    """Stdin of a person at the bench: before each Enter, move the finger as the prompt asks."""
+
+    def __init__(self, emu, moves):
+        super().__init__()
+        self.emu, self.moves = emu, list(moves)
+
+    def readline(self, *a):
+        servo, ticks = self.moves.pop(0)
+        with self.emu.lock:
+            self.emu.servo(servo).position = float(ticks)
+            self.emu.servo(servo).update(0.0, 0.0, 0.0)
+        return "\n"
+
+
+def test_interactive_calibration_writes_the_file(free_emu, monkeypatch, capsys, tmp_path):
+    out = tmp_path / "mine.yaml"
+    monkeypatch.setattr(sys, "stdin", _Bench(free_emu, [(1, 500), (1, 3500), (2, 3600), (2, 600)]))
+    assert main(["hand", "calibrate", "--port", free_emu.path, "--baud", str(FAST), "--out", str(out)]) == 0
+    cal = load_calibration(out)
+    assert cal.actuators[0] == ActuatorCalibration(1, 1, 500, 3500)
+    assert cal.actuators[1] == ActuatorCalibration(2, -1, 600, 3600)
+    assert "actuator 1 (servo 1" in capsys.readouterr().err
+    monkeypatch.setattr(sys, "stdin", io.StringIO(""))  # no answers: a one-line error, no file
+    assert main(["hand", "calibrate", "--port", free_emu.path, "--baud", str(FAST), "--out",
+                 str(tmp_path / "x.yaml")]) == 2
+    assert not (tmp_path / "x.yaml").exists()
+    assert main(["hand", "calibrate", "--open-ticks", "400,3700", "--closed-ticks", "420,400", "--out",
+                 str(tmp_path / "y.yaml")]) == 2
+    assert "did the finger move" in capsys.readouterr().err
+
+
+def test_closed_hand_refuses_work(free_emu):
+    hand = _open(free_emu)
+    hand.close()
+    hand.close()  # idempotent
+    with pytest.raises(HandplanError):
+        hand.reset()
+    assert hand.apply((1, 1)) is False
