@@ -11,8 +11,9 @@ examples:
   handplan collect --object cyl35 --transitions 300000 --out data/cyl35.npz --resume
   handplan collect --object my_peg.yaml --actions continuous --transitions 5000 --out data/peg.npz --json
   handplan collect --object cyl35 --validation-paths 10 --out data/cyl35_val.npz
-  handplan collect --object cyl35 --replay ../shared/data/rum/validation/testpaths_cyl35_d_v0.pkl \
+  handplan collect --object cyl35 --replay ../shared/data/rum/validation/testpaths_cyl35_d_v0.pkl \\
       --out data/cyl35_replayed.npz
+  handplan collect --object cyl35 --transitions 20000 --out data/cyl35.npz --rerun cyl35_collect.rrd
 
 Validation paths (`--validation-paths K` fixed action sequences, or `--replay`
 the action sequences of a RUM validation file) are replayed from fresh grasps,
@@ -47,7 +48,20 @@ def add_arguments(p) -> None:
     p.add_argument("--chunk", type=int, default=20_000, metavar="N",
                    help="transitions per chunk written while collecting (default 20000); "
                         "an interrupted run loses at most one chunk")
+    p.add_argument("--rerun", metavar="TARGET", help="when done, log the episodes and the workspace coverage to rerun: "
+                                                     "FILE.rrd, spawn or connect[=ADDR]")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+
+
+def _rerun(args, dataset) -> dict | None:
+    """The collected episodes and the coverage of the workspace, to rerun (after collecting)."""
+    if not args.rerun:
+        return None
+    from handplan.progress import progress_bar
+    from handplan.viz import record_collection
+
+    with progress_bar(total=len(dataset), unit="step", desc="rerun") as bar:
+        return record_collection(dataset, args.rerun, name=f"collect {args.out}", progress=bar.update_to)
 
 
 def run(args) -> int:
@@ -61,6 +75,10 @@ def run(args) -> int:
 
     if not args.out.endswith(".npz"):
         raise InputError("--out", None, f"expected a .npz path, got {args.out!r}")
+    if args.rerun:
+        from handplan.viz.target import parse_target
+
+        parse_target(args.rerun)  # a bad target fails before collecting, not after
     obj = get_object(args.object)  # fail fast on a bad object or hand, before any worker starts
     load_hand(args.hand)
     hand_spec = args.hand if args.hand in ("blue", "red") else str(Path(args.hand).resolve())
@@ -80,6 +98,9 @@ def run(args) -> int:
     summary = dataset.summary()
     summary.update(out=args.out, seconds=round(seconds, 2),
                    transitions_per_second=round(summary["transitions"] / max(seconds, 1e-9), 1))
+    rerun = _rerun(args, dataset)
+    if rerun:
+        summary["rerun"] = rerun
     if args.json:
         json.dump(summary, sys.stdout, default=float)
         print()
@@ -87,7 +108,13 @@ def run(args) -> int:
         print(f"wrote {args.out}: {summary['transitions']} transitions, {summary['episodes']} episodes, "
               f"failure rate {summary['failure_rate']:.4f}, {summary['transitions_per_second']:.0f} transitions/s "
               f"({summary['transitions_per_second'] / 10:.0f}x real time)")
+        if rerun:
+            print(f"rerun: {_where(rerun)}: {rerun['episodes']} episodes, workspace coverage")
     return 0
+
+
+def _where(rerun: dict) -> str:
+    return f"wrote {rerun['file']}" if "file" in rerun else f"sent to the viewer ({rerun['target']})"
 
 
 def _validation_paths(args, object_spec, hand_spec) -> int:
@@ -115,10 +142,15 @@ def _validation_paths(args, object_spec, hand_spec) -> int:
     data.save(args.out)
     summary = data.summary()
     summary["out"] = args.out
+    rerun = _rerun(args, data)
+    if rerun:
+        summary["rerun"] = rerun
     if args.json:
         json.dump(summary, sys.stdout, default=float)
         print()
     else:
         print(f"wrote {args.out}: {len(episodes)} validation paths, {summary['transitions']} transitions, "
               f"{int(summary['failures'])} dropped")
+        if rerun:
+            print(f"rerun: {_where(rerun)}: {rerun['episodes']} paths")
     return 0

@@ -12,6 +12,7 @@ examples:
   handplan evaluate --cv leave-one-path-out --kind nn --paths testpaths_cyl35_d_v0.pkl --json
   handplan evaluate --model models/sim_nn.npz --paths data/cyl35_val.npz --horizons 10,50,100 --plot rmse.png
   handplan evaluate --datasize 1000,3000,10000 --kind nn --data data/cyl35.npz --paths data/cyl35_val.npz
+  handplan evaluate --model models/cyl35_nn.pt --paths testpaths_cyl35_d_v0.pkl --rerun cyl35_eval.rrd
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ def add_arguments(p) -> None:
     ctx.add_argument("--no-context", dest="context", action="store_const", const=False,
                      help="when training: no episode-start context")
     p.add_argument("--plot", metavar="F.png", help="draw RMSE vs horizon")
+    p.add_argument("--rerun", metavar="TARGET", help="with --model: log predicted vs real rollouts on the paths "
+                                                     "to rerun (FILE.rrd, spawn or connect[=ADDR])")
     p.add_argument("--json", action="store_true", help="print the numbers as JSON on stdout")
 
 
@@ -81,6 +84,7 @@ def run(args) -> int:
         raise InputError("--kind", None, "--cv and --datasize train models: say which kind (nn, gp, local-gp, knn)")
     if args.starts < 1:
         raise InputError("--starts", None, "expected a positive count")
+    _check_rerun(args)
     report = {"horizons": horizons, "files": {}}
     curves = {}
     if args.model:
@@ -91,6 +95,8 @@ def run(args) -> int:
             errs = ev.rollout_errors(model, ev.paths_from_file(f), horizons, args.starts, args.seed)
             report["files"][f] = _file_report(errs, _object_of(f))
             curves[_label(f)] = errs
+        if args.rerun:
+            report["rerun"] = _rerun(args, model, horizons)
     elif args.cv:
         from handplan.dynamics.training import dataset_from_paths, train_model
 
@@ -181,3 +187,25 @@ def _print_report(report: dict) -> None:
         if rep.get("by_length_mm"):
             print("  by real path length in the window (mm): " + ", ".join(
                 f"{k}: {v['median']:.2f} (n={v['samples']})" for k, v in rep["by_length_mm"].items()))
+
+
+def _check_rerun(args) -> None:
+    from handplan.errors import InputError
+
+    if args.rerun:
+        if not args.model:
+            raise InputError("--rerun", None, "applies with --model (the rollouts of one model)")
+        from handplan.viz.target import parse_target
+
+        parse_target(args.rerun)  # fails before the evaluation, not after
+
+
+def _rerun(args, model, horizons) -> dict:
+    """The model's predictions and rollouts against the real paths, to rerun."""
+    from handplan.viz import record_evaluation
+
+    summary = record_evaluation(model, args.paths, horizons, args.rerun, name=f"evaluate {_label(args.model)}")
+    where = f"wrote {summary['file']}" if "file" in summary else f"sent to the viewer ({summary['target']})"
+    print(f"handplan evaluate: rerun: {where}: {summary['paths']} paths, {summary['rollouts']} rollouts of "
+          f"{summary['rollout_period']} steps", file=sys.stderr)
+    return summary

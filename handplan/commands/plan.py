@@ -13,6 +13,7 @@ examples:
   handplan plan cyl30_slot_right --planner sst --time 20 --seed 3 --json
   handplan plan scenarios/tri50_hole_right.yaml --model models/cyl35_nn.npz --out plan.json
   handplan plan scenarios/poly6_slot_right.yaml --time 2 --approximate --out best.json
+  handplan plan scenarios/cyl35_pocket.yaml --out plan.json --rerun plan.rrd   (then: handplan view plan.rrd)
   handplan plan scenarios/cyl35_pocket.yaml --benchmark --runs 10 --planners rrt,sst --log cyl35_pocket.log
 
 Exit status: 0 when the plan reaches the goal, 1 when no solution was found
@@ -46,7 +47,8 @@ def add_arguments(p) -> None:
                    help="when no plan reaches the goal, still write the closest one (exit status stays 1)")
     p.add_argument("--verify", action="store_true",
                    help="replay the plan open-loop in the sim and report predicted-vs-simulated error")
-    p.add_argument("--rerun", metavar="FILE.rrd", help="log the scenario and the plan for rerun")
+    p.add_argument("--rerun", metavar="TARGET", help="log the scenario, the planner's tree and the plan to rerun: "
+                                                     "FILE.rrd, spawn or connect[=ADDR]")
     p.add_argument("--benchmark", action="store_true", help="benchmark planners instead of planning once")
     p.add_argument("--runs", type=int, default=10, metavar="N", help="--benchmark: runs per planner (default 10)")
     p.add_argument("--planners", metavar="LIST", help="--benchmark: comma-separated planners "
@@ -65,6 +67,10 @@ def run(args) -> int:
     if args.out is not None and not args.out.strip():
         raise InputError("--out", None, "expected a file path")
     scenario = load_scenario(args.scenario)
+    if args.rerun and not args.benchmark:
+        from handplan.viz.target import parse_target
+
+        parse_target(args.rerun)  # a bad target fails now, not after planning
     if args.benchmark:
         return _benchmark(args, scenario)
     if args.runs != 10 or args.planners or args.log:
@@ -139,26 +145,15 @@ def _print_summary(result, scenario, wrote, verification, rerun, args) -> None:
     elif args.out:
         print(f"  no solution within budget: {args.out} not written (pass --approximate to keep the closest plan)")
     if rerun:
-        print(f"  rerun: {rerun}")
+        where = f"wrote {rerun['file']}" if "file" in rerun else f"sent to the viewer ({rerun['target']})"
+        print(f"  rerun: {where}: scenario, tree of {rerun['tree_nodes']} steps, plan of {result.steps} steps")
 
 
-def _rerun(path: str, result, scenario) -> str:
-    """Log to rerun through handplan.viz when it exists; otherwise say so (the flag is accepted)."""
-    import importlib
-    import importlib.util
+def _rerun(target: str, result, scenario) -> dict:
+    """The scenario, the planner's tree and the plan (played on the step timeline) to rerun."""
+    from handplan.viz import record_plan
 
-    if importlib.util.find_spec("handplan.viz") is None:
-        msg = "not yet available: rerun logging (handplan.viz) is not part of this version; --rerun ignored"
-        print(f"handplan plan: {msg}", file=sys.stderr)
-        return msg
-    viz = importlib.import_module("handplan.viz")
-    log_plan = getattr(viz, "log_plan", None)
-    if log_plan is None:
-        msg = "not yet available: handplan.viz has no log_plan yet; --rerun ignored"
-        print(f"handplan plan: {msg}", file=sys.stderr)
-        return msg
-    log_plan(result, scenario, path)
-    return f"wrote {path}"
+    return record_plan(result, scenario, target)
 
 
 def _benchmark(args, scenario) -> int:

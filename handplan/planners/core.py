@@ -19,7 +19,7 @@ import numpy as np
 
 from handplan.errors import DependencyNotInstalled, InputError
 from handplan.layout import CONTROL_PERIOD
-from handplan.planners.plan_file import Plan
+from handplan.planners.plan_file import Plan, PlanTree
 
 PLANNERS = {"rrt": "RRT", "kpiece": "KPIECE1", "est": "EST", "sst": "SST"}
 _MODES = ("action", "goal", "explore")
@@ -218,6 +218,8 @@ def _make_plan(problem, sc, label, spec, end_key, exact, solve_time, stats) -> P
         status=status, scenario_file=sc.source, model_kind=problem.adapter.kind, controls=spec.controls,
         seed=int(spec.seed), time_budget=float(spec.time), goal=sc.goal.to_dict(), segments=seg,
         predicted_goal_angle_error=ang_err, stats=stats,
+        tree=PlanTree(tab.aux[: tab.n, :2].copy(), np.asarray(tab.parent, dtype=np.int64),
+                      np.asarray(tab.valid, dtype=bool)),
     )
 
 

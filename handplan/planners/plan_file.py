@@ -21,7 +21,8 @@ A plan file is JSON::
      "stats": {...}}                       # tree size, propagations, timings
 
 `states[i]` is the model's prediction after `actions[:i]`; track replays
-`actions` and follows the (x, y) of `states`.
+`actions` and follows the (x, y) of `states`. A plan fresh from the planner
+also carries its search tree (`Plan.tree`, for the viewer); plan files do not.
 """
 
 from __future__ import annotations
@@ -38,6 +39,18 @@ from handplan.layout import CONTROL_PERIOD, STATE_DIM
 
 PLAN_FORMAT = "handplan-plan"
 PLAN_VERSION = 1
+
+
+@dataclass
+class PlanTree:
+    """The planner's tree: every step it propagated (kept in memory only, never in plan files)."""
+
+    positions: np.ndarray  # (n, 2) object centre after the step, mm; row 0 is the start
+    parent: np.ndarray  # (n,) int, the step it continued from; -1 for the start
+    valid: np.ndarray  # (n,) bool, whether the step was valid (in the workspace, clear, allowed by the gate)
+
+    def __len__(self) -> int:
+        return int(len(self.parent))
 
 
 @dataclass
@@ -65,6 +78,7 @@ class Plan:
     segments: list = field(default_factory=list)
     predicted_goal_angle_error: float | None = None
     stats: dict = field(default_factory=dict)
+    tree: PlanTree | None = field(default=None, repr=False, compare=False)
 
     # ---- derived
 
