@@ -77,7 +77,7 @@ def gate_for(obj: str, transitions: int) -> Path:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenarios", help="comma-separated shipped scenario names (default: all)")
-    ap.add_argument("--controllers", default="carrot,mpc,mppi,open-loop")
+    ap.add_argument("--controllers", default="carrot,carrot-paced,mpc,mppi,open-loop")
     ap.add_argument("--trials", type=int, default=3)
     ap.add_argument("--paths", type=int, default=3)
     ap.add_argument("--transitions", type=int, default=100_000)
@@ -121,12 +121,15 @@ def main() -> None:
     def per(ctrl, key):
         return {r["scenario"]: r[key] for r in total.table if r["controller"] == ctrl}
 
-    if "carrot" in controllers:
-        med = statistics.median(per("carrot", "rmse_time_mm").values())
-        near = statistics.median(per("carrot", "rmse_nearest_mm").values())
-        print(f"carrot RMSE, median over scenarios: {med:.2f} mm time-indexed, {near:.2f} mm nearest-point "
+    for name in ("carrot", "carrot-paced"):
+        if name not in controllers:
+            continue
+        med = statistics.median(per(name, "rmse_time_mm").values())
+        near = statistics.median(per(name, "rmse_nearest_mm").values())
+        print(f"{name} RMSE, median over scenarios: {med:.2f} mm time-indexed, {near:.2f} mm nearest-point "
               f"(target <= {TARGET_CARROT_MM} mm; reference 0.91-1.48 mm on the real hand): "
-              f"{'ok' if med <= TARGET_CARROT_MM else 'MISSES TARGET'}")
+              f"{'ok' if med <= TARGET_CARROT_MM else 'MISSES TARGET'} time-indexed, "
+              f"{'ok' if near <= TARGET_CARROT_MM else 'MISSES TARGET'} nearest-point")
     if "mpc" in controllers and "carrot" in controllers:
         c, m = per("carrot", "rmse_time_mm"), per("mpc", "rmse_time_mm")
         better = sum(m[s] <= c[s] for s in m)

@@ -6,7 +6,8 @@ seed, seed + 1, ...), and for each plan T trials; a trial perturbs the start
 dampers, tendon gains, masses, frictions scaled by 1 + N(0, hand_noise)), and
 every controller runs on the same perturbed hand and start, so they are
 compared on equal terms. A controller name may end in `+gate` to run it with
-the failure gate (the scenario's, or the one given).
+the failure gate (the scenario's, or the one given); `carrot-paced` is the
+carrot held to the plan's schedule (`paced: true`).
 
 `run_compare` returns the per-run figures and the table per scenario x
 controller; `write_outputs` writes it as markdown, CSV and JSON, and a plot of
@@ -45,6 +46,9 @@ class CompareResult:
     scenarios: dict = field(default_factory=dict)  # name -> Scenario
 
 
+VARIANTS = {"carrot-paced": ("carrot", {"paced": True})}  # named controller settings
+
+
 def parse_controllers(text: str) -> list[str]:
     from handplan.control import CONTROLLERS
 
@@ -53,10 +57,20 @@ def parse_controllers(text: str) -> list[str]:
         raise InputError("--controllers", None, "expected a comma-separated list")
     for n in names:
         base = n[:-5] if n.endswith("+gate") else n
-        if base not in CONTROLLERS:
+        if base not in CONTROLLERS and base not in VARIANTS:
             raise InputError("--controllers", None, f"unknown controller {n!r}; expected "
-                                                    f"{', '.join(CONTROLLERS)} (optionally with +gate)")
+                                                    f"{', '.join(CONTROLLERS + tuple(VARIANTS))} (optionally with +gate)")
     return names
+
+
+def controller_settings(name: str, scenario) -> tuple[str, dict, bool]:
+    """(controller kind, its options, gated) of a compare name like `carrot-paced+gate`."""
+    gated = name.endswith("+gate")
+    base = name[:-5] if gated else name
+    if base in VARIANTS:
+        kind, opts = VARIANTS[base]
+        return kind, dict(opts), gated
+    return base, dict(scenario.controller.options) if base == scenario.controller.type else {}, gated
 
 
 def run_compare(scenarios, controllers, trials: int = 10, paths: int = 10, model=None, plan_model=None,
@@ -93,10 +107,8 @@ def run_compare(scenarios, controllers, trials: int = 10, paths: int = 10, model
                 params = perturbed_hand(base_params, hand_noise, rng) if hand_noise > 0 else base_params
                 grasp_seed = int(rng.integers(0, 2**31 - 1))
                 for name in controllers:
-                    kind = name[:-5] if name.endswith("+gate") else name
-                    opts = sc.controller.options if kind == sc.controller.type else {}
-                    result, fig = track_scenario(sc, p, kind, model=ctrl_model,
-                                                 gate=gate if name.endswith("+gate") else None,
+                    kind, opts, gated_run = controller_settings(name, sc)
+                    result, fig = track_scenario(sc, p, kind, model=ctrl_model, gate=gate if gated_run else None,
                                                  hand_params=params, seed=grasp_seed, options=opts)
                     fig.update(controller=name, path=k, trial=j, plan_exact=bool(p.exact), plan_steps=p.steps)
                     out.runs.append(fig)

@@ -7,6 +7,11 @@ predicts the next position for every action of the discrete set, the gate
 (when given) removes those whose drop probability reaches its threshold, and
 the action landing closest to the carrot is applied. When the gate refuses
 them all, the least risky one is taken (and counted).
+
+`paced` (not in the reference) keeps the carrot from running ahead of the
+plan's schedule: the carrot's base is the lesser of the object's progress and
+the step count, so an object ahead of time is held back to the plan's pace
+(which is what the time-indexed tracking error scores).
 """
 
 from __future__ import annotations
@@ -23,7 +28,8 @@ class CarrotController:
     name = "carrot"
 
     def __init__(self, predictor: StepPredictor, reference: Reference, lookahead: int = 10, gate=None,
-                 goal=None, actions: np.ndarray = DISCRETE_ACTIONS):
+                 goal=None, actions: np.ndarray = DISCRETE_ACTIONS, paced: bool = False):
+        self.paced = bool(paced)
         self.predictor = predictor
         self.reference = reference
         self.lookahead = int(lookahead)
@@ -36,14 +42,17 @@ class CarrotController:
         self.progress = Progress(self.reference)
         self.predictor.set_episode_start(episode_start if episode_start is not None else row)
 
-    def carrot(self, row) -> np.ndarray:
+    def carrot(self, row, step: int = 0) -> np.ndarray:
         i = self.progress.update(row[:2])
+        if self.paced:
+            # never ahead of the plan's schedule: an object ahead of time waits for it
+            i = min(i, step)
         if i + self.lookahead > self.reference.last and self.goal_centre is not None:
             return self.goal_centre
         return self.reference.point(i + self.lookahead)
 
     def act(self, row, step: int) -> Decision:
-        target = self.carrot(row)
+        target = self.carrot(row, step)
         return self.choose(row, target)
 
     def choose(self, row, target) -> Decision:

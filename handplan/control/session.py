@@ -59,9 +59,12 @@ def make_controller(kind: str, model, reference: Reference, scenario, gate=None,
     cs = scenario.controller
     opts = dict(cs.options if options is None else options)
     if kind == "carrot":
-        if opts:
-            raise InputError("controller.options", ", ".join(sorted(opts)), "the carrot controller takes no options")
-        return CarrotController(StepPredictor(model), reference, lookahead=cs.lookahead, gate=gate, goal=scenario.goal)
+        unknown = set(opts) - {"paced"}
+        if unknown:
+            raise InputError("controller.options", ", ".join(sorted(unknown)),
+                             "unknown carrot option; expected paced")
+        return CarrotController(StepPredictor(model), reference, lookahead=cs.lookahead, gate=gate, goal=scenario.goal,
+                                paced=bool(opts.get("paced", False)))
     if kind == "mpc":
         return MPCController(model, reference, horizon=cs.horizon, gate=gate, goal=scenario.goal,
                              lookahead=cs.lookahead, **opts)
