@@ -216,3 +216,25 @@ def test_track_cli_json_and_exit_status(tmp_path, sim_plan):
     bad = subprocess.run([sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan",
                           str(tmp_path / "missing.json")], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "plan file not found" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_track_and_compare_recordings_hold_every_step(tmp_path, sim_plan):
+    from handplan.bench.compare import run_compare
+    from handplan.control import open_track_recording
+    from handplan.viz.reading import read_summary
+
+    sc, p = sim_plan
+    rec, on_step = open_track_recording(str(tmp_path / "track.rrd"), sc, p)
+    result, _ = track_scenario(sc, p, "carrot", model="sim", on_step=on_step)
+    rec.log_tracked_path(result.rows)
+    rec.close()
+    summary = read_summary(tmp_path / "track.rrd")
+    assert summary.steps("hand_frame/object/centre") == result.steps
+    assert summary.steps("timing/compute_ms") == result.steps
+
+    res = run_compare([sc], ["carrot", "open-loop"], trials=1, paths=1, model="sim", rerun=str(tmp_path / "cmp.rrd"))
+    files = sorted(f.name for f in tmp_path.glob("cmp_*.rrd"))
+    assert files == ["cmp_small_carrot_p0_t0.rrd", "cmp_small_open-loop_p0_t0.rrd"]
+    for r in res.runs:
+        s = read_summary(tmp_path / f"cmp_small_{r['controller']}_p0_t0.rrd")
+        assert s.steps("hand_frame/object/centre") == r["steps"]

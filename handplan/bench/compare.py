@@ -75,9 +75,11 @@ def controller_settings(name: str, scenario) -> tuple[str, dict, bool]:
 
 def run_compare(scenarios, controllers, trials: int = 10, paths: int = 10, model=None, plan_model=None,
                 gate_file=None, hand_noise: float = 0.05, seed: int = 0, plan_time: float | None = None,
-                progress=None, on_run=None) -> CompareResult:
-    """Every controller on every (scenario, plan, trial); see the module docstring."""
-    from handplan.control import controller_model, perturbed_hand, track_scenario
+                progress=None, on_run=None, rerun: str | None = None) -> CompareResult:
+    """Every controller on every (scenario, plan, trial); see the module docstring. `rerun`
+    (FILE.rrd, spawn, connect[=ADDR]) records every run: FILE_<scenario>_<controller>_p<k>_t<j>.rrd,
+    or one named recording per run in a viewer."""
+    from handplan.control import controller_model, open_track_recording, perturbed_hand, track_scenario
     from handplan.dynamics.hand_params import load_hand
     from handplan.failure import FailureGate
     from handplan.planners import plan
@@ -108,8 +110,21 @@ def run_compare(scenarios, controllers, trials: int = 10, paths: int = 10, model
                 grasp_seed = int(rng.integers(0, 2**31 - 1))
                 for name in controllers:
                     kind, opts, gated_run = controller_settings(name, sc)
-                    result, fig = track_scenario(sc, p, kind, model=ctrl_model, gate=gate if gated_run else None,
-                                                 hand_params=params, seed=grasp_seed, options=opts)
+                    rec = on_step = None
+                    if rerun:
+                        from handplan.viz import trial_target
+
+                        label = f"{sc.name}_{name}_p{k}_t{j}"
+                        rec, on_step = open_track_recording(trial_target(rerun, label), sc, p, label)
+                    try:
+                        result, fig = track_scenario(sc, p, kind, model=ctrl_model, gate=gate if gated_run else None,
+                                                     hand_params=params, seed=grasp_seed, options=opts,
+                                                     on_step=on_step)
+                        if rec is not None:
+                            rec.log_tracked_path(result.rows)
+                    finally:
+                        if rec is not None:
+                            rec.close()
                     fig.update(controller=name, path=k, trial=j, plan_exact=bool(p.exact), plan_steps=p.steps)
                     out.runs.append(fig)
                     out.tracks[(sc.name, name, k, j)] = result.positions

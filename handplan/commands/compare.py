@@ -15,6 +15,7 @@ examples:
   handplan compare scenarios/*.yaml --model models/nn_{object}.npz --controllers carrot,mpc,mppi,open-loop
   handplan compare scenarios/poly10_hole_right.yaml --controllers carrot,carrot+gate --gate models/gate.npz
   handplan compare cyl35_slot_left --controllers carrot,mppi --trials 10 --paths 10 --out results/ --json
+  handplan compare cyl35_pocket --controllers carrot,carrot-paced --trials 2 --paths 1 --rerun runs.rrd
 
 --model may contain {object}, replaced by each scenario's object name (one
 model per object). Without --model the controllers predict with the
@@ -45,6 +46,8 @@ def add_arguments(p) -> None:
     p.add_argument("--hand-noise", type=float, default=0.05, help="relative noise on the sim's hand parameters "
                                                                   "(default 0.05; 0 for none)")
     p.add_argument("--seed", type=int, default=0, help="seed of the trials' noise (default 0)")
+    p.add_argument("--rerun", metavar="TARGET", help="record every run: FILE.rrd (one file per run, "
+                                                     "FILE_<scenario>_<controller>_p<k>_t<j>.rrd), spawn or connect[=ADDR]")
     p.add_argument("--out", default="compare_out", metavar="DIR", help="output folder (default compare_out)")
     p.add_argument("--json", action="store_true", help="print the table as JSON on stdout")
 
@@ -63,6 +66,10 @@ def run(args) -> int:
     if args.plan_time is not None and not args.plan_time > 0:
         raise InputError("--plan-time", None, f"expected a positive number of seconds, got {args.plan_time}")
     scenarios = [load_scenario(s) for s in args.scenarios]
+    if args.rerun:
+        from handplan.viz.target import parse_target
+
+        parse_target(args.rerun)  # a bad target fails now, not after the first run
     total = len(scenarios) * args.trials * args.paths * len(controllers)
     tables, results = [], None
     with progress_bar(total=total, unit="run", desc="compare") as bar:
@@ -72,7 +79,7 @@ def run(args) -> int:
             res = run_compare([sc], controllers, trials=args.trials, paths=args.paths, model=model,
                               plan_model=_per_object(args.plan_model, sc), gate_file=args.gate,
                               hand_noise=args.hand_noise, seed=args.seed, plan_time=args.plan_time,
-                              progress=lambda d, t, base=done: bar.update_to(base + d))
+                              rerun=args.rerun, progress=lambda d, t, base=done: bar.update_to(base + d))
             done += len(res.runs)
             results = res if results is None else _merge(results, res)
     wrote = write_outputs(results, args.out)

@@ -61,7 +61,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from handplan.control import track_scenario
+    from handplan.control import open_track_recording, track_scenario
     from handplan.jsonable import finite, json_default
     from handplan.errors import InputError
     from handplan.scenario import load_scenario
@@ -82,12 +82,7 @@ def run(args) -> int:
     plan = _plan(args, scenario)
     options = scenario.controller.options if controller == scenario.controller.type else {}
 
-    recording = _recording(args, scenario, plan) if args.rerun else None
-    on_step = None
-    if recording is not None:
-        def on_step(step, row, d, dt):
-            recording.log_step(step, row, action=d.action, reference=d.target, predicted=d.predicted,
-                               predicted_std=d.predicted_std, p_fail=d.p_fail, compute_ms=dt * 1e3)
+    recording, on_step = open_track_recording(args.rerun, scenario, plan) if args.rerun else (None, None)
     hand = _real_hand(args, scenario) if args.real else None
     try:
         result, figures = track_scenario(scenario, plan, controller, model=args.model, gate=gate, hand=hand,
@@ -145,15 +140,6 @@ def _plan(args, scenario):
         print(f"handplan track: no plan reaches the goal within {budget:g} s; following the closest one "
               f"({p.predicted_goal_error_mm:.1f} mm short)", file=sys.stderr)
     return p
-
-
-def _recording(args, scenario, plan):
-    from handplan.viz import open_recording
-
-    rec = open_recording(args.rerun, name=f"track {scenario.name}", kind="track")
-    rec.log_scenario(scenario)
-    rec.log_plan(plan, tree=False)
-    return rec
 
 
 def _real_hand(args, scenario):

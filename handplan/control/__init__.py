@@ -11,8 +11,8 @@ progress along it), `carrot` (follow-the-carrot), `mpc` (CasADi MPC),
 """
 
 from handplan.control.runner import TrackResult, run_closed_loop
-from handplan.control.session import (CONTROLLERS, check_plan, controller_model, make_controller, perturbed_hand,
-                                      track_scenario)
+from handplan.control.session import (CONTROLLERS, check_plan, controller_model, make_controller,
+                                      open_track_recording, perturbed_hand, track_scenario)
 
-__all__ = ["CONTROLLERS", "TrackResult", "check_plan", "controller_model", "make_controller", "perturbed_hand",
-           "run_closed_loop", "track_scenario"]
+__all__ = ["CONTROLLERS", "TrackResult", "check_plan", "controller_model", "make_controller",
+           "open_track_recording", "perturbed_hand", "run_closed_loop", "track_scenario"]

@@ -114,6 +114,24 @@ def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=
     return result, figures
 
 
+def open_track_recording(target: str, scenario, plan, label: str | None = None):
+    """A rerun recording of one tracking run (scene and plan logged), and the runner's `on_step`
+    hook that logs every step to it."""
+    from handplan.dynamics.hand_params import load_hand
+    from handplan.viz import open_recording
+
+    rec = open_recording(target, name=label or f"track {scenario.name}", hand=load_hand(scenario.hand),
+                         kind="track", object=scenario.profile())
+    rec.log_scenario(scenario)
+    rec.log_plan(plan, tree=False)
+
+    def on_step(step, row, d, dt):
+        rec.log_step(step, row, action=d.action, reference=d.target, predicted=d.predicted,
+                     predicted_std=d.predicted_std, p_fail=d.p_fail, compute_ms=dt * 1e3)
+
+    return rec, on_step
+
+
 def perturbed_hand(params, scale: float, rng: np.random.Generator):
     """Hand parameters with the springs, dampers, tendon gains, masses and frictions scaled by
     independent factors 1 + N(0, scale) (clipped to +-3 scale): the sim's stand-in for another print."""
