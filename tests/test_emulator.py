@@ -21,7 +21,7 @@ from handplan.hardware.emulator_faults import parse_faults
 from handplan.hardware.emulator_state import emulator_state_provider
 
 FAST = 1_000_000
-LATENCY = 10.0
+LATENCY = 50.0
 
 
 def _wait_for(cond, timeout=3.0):

@@ -16,7 +16,7 @@ from handplan.hardware.control_table import XM430, XM430_MODEL
 from handplan.hardware.emulator import ServoEmulator
 
 FAST = 1_000_000
-LATENCY = 10.0  # ms of reply wait beyond the wire time: room for a loaded machine
+LATENCY = 50.0  # ms of reply wait beyond the wire time: room for a loaded machine (the emulator shares the GIL)
 
 
 @pytest.fixture

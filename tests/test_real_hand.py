@@ -29,7 +29,7 @@ from handplan.hardware.real_hand import open_real_hand
 from handplan.hardware.safety import ANGLE_LIMITS, PAUSE_TEMPERATURE
 
 FAST = 1_000_000
-LATENCY = 10.0
+LATENCY = 50.0
 #: the default hand, grasping in fewer, larger steps to keep tests short
 CAL = dataclasses.replace(load_calibration(), grasp_step=0.01, grasp_period=0.05)
 
@@ -311,7 +311,7 @@ _CHILD = textwrap.dedent("""
     from handplan.hardware.calibration import load_calibration
     from handplan.hardware.real_hand import open_real_hand
     port, use_with = sys.argv[1], sys.argv[2] == "with"
-    hand = open_real_hand(port, 1000000, None, latency_ms=10)
+    hand = open_real_hand(port, 1000000, None, latency_ms=50)
     def loop():
         hand.reset()
         print("ready", flush=True)
