@@ -238,3 +238,27 @@ def test_track_and_compare_recordings_hold_every_step(tmp_path, sim_plan):
     for r in res.runs:
         s = read_summary(tmp_path / f"cmp_small_{r['controller']}_p0_t0.rrd")
         assert s.steps("hand_frame/object/centre") == r["steps"]
+
+
+class Still(OpenBoth):
+    """Never moves: a controller stuck where its model is wrong."""
+
+    name = "still"
+
+    def act(self, row, step):
+        return Decision(np.zeros(2))
+
+
+def test_stall_recovery_replays_the_plan_from_where_the_object_is(sim_plan):
+    from handplan.control.recovery import StallRecovery
+
+    sc, p = sim_plan
+    hand, first = start_hand(sc)
+    ctrl = StallRecovery(Still(), Reference.from_plan(p), stall_steps=10, replay_steps=5)
+    result = run_closed_loop(hand, ctrl, sc.goal, max_steps=40, episode_start=first)
+    assert ctrl.recoveries >= 1
+    # ten still steps, then five of the plan's actions from the start (the object had not advanced)
+    assert np.all(result.actions[:10] == 0)
+    assert np.array_equal(result.actions[10:15], p.actions[:5])
+    result, fig = track_scenario(sc, p, "carrot", model="sim", options={"recover": True})
+    assert fig["recoveries"] == 0 and result.stop == "goal"  # a working carrot never stalls here

@@ -6,8 +6,9 @@ seed, seed + 1, ...), and for each plan T trials; a trial perturbs the start
 dampers, tendon gains, masses, frictions scaled by 1 + N(0, hand_noise)), and
 every controller runs on the same perturbed hand and start, so they are
 compared on equal terms. A controller name may end in `+gate` to run it with
-the failure gate (the scenario's, or the one given); `carrot-paced` is the
-carrot held to the plan's schedule (`paced: true`).
+the failure gate (the scenario's, or the one given) and `+recover` to add
+stall recovery (`handplan.control.recovery`); `carrot-paced` is the carrot
+held to the plan's schedule (`paced: true`).
 
 `run_compare` returns the per-run figures and the table per scenario x
 controller; `write_outputs` writes it as markdown, CSV and JSON, and a plot of
@@ -47,6 +48,16 @@ class CompareResult:
 
 
 VARIANTS = {"carrot-paced": ("carrot", {"paced": True})}  # named controller settings
+SUFFIXES = ("+gate", "+recover")  # with the failure gate; with stall recovery (control/recovery.py)
+
+
+def _split(name: str) -> tuple[str, set[str]]:
+    base, flags = name, set()
+    while base.endswith(SUFFIXES):
+        for suffix in SUFFIXES:
+            if base.endswith(suffix):
+                base, flags = base[:-len(suffix)], flags | {suffix[1:]}
+    return base, flags
 
 
 def parse_controllers(text: str) -> list[str]:
@@ -56,21 +67,27 @@ def parse_controllers(text: str) -> list[str]:
     if not names:
         raise InputError("--controllers", None, "expected a comma-separated list")
     for n in names:
-        base = n[:-5] if n.endswith("+gate") else n
+        base, flags = _split(n)
         if base not in CONTROLLERS and base not in VARIANTS:
             raise InputError("--controllers", None, f"unknown controller {n!r}; expected "
-                                                    f"{', '.join(CONTROLLERS + tuple(VARIANTS))} (optionally with +gate)")
+                                                    f"{', '.join(CONTROLLERS + tuple(VARIANTS))}, optionally "
+                                                    f"with {' and '.join(SUFFIXES)}")
+        if base == "open-loop" and "recover" in flags:
+            raise InputError("--controllers", None, "open-loop has nothing to recover: drop +recover")
     return names
 
 
 def controller_settings(name: str, scenario) -> tuple[str, dict, bool]:
-    """(controller kind, its options, gated) of a compare name like `carrot-paced+gate`."""
-    gated = name.endswith("+gate")
-    base = name[:-5] if gated else name
+    """(controller kind, its options, gated) of a compare name like `carrot-paced+gate+recover`."""
+    base, flags = _split(name)
     if base in VARIANTS:
         kind, opts = VARIANTS[base]
-        return kind, dict(opts), gated
-    return base, dict(scenario.controller.options) if base == scenario.controller.type else {}, gated
+        opts = dict(opts)
+    else:
+        kind, opts = base, dict(scenario.controller.options) if base == scenario.controller.type else {}
+    if "recover" in flags:
+        opts["recover"] = True
+    return kind, opts, "gate" in flags
 
 
 def run_compare(scenarios, controllers, trials: int = 10, paths: int = 10, model=None, plan_model=None,
@@ -91,7 +108,7 @@ def run_compare(scenarios, controllers, trials: int = 10, paths: int = 10, model
     out = CompareResult(runs=[], table=[])
     for sc in scenarios:
         out.scenarios[sc.name] = sc
-        gated = any(c.endswith("+gate") for c in controllers)
+        gated = any("gate" in _split(c)[1] for c in controllers)
         gate = None
         if gated:
             gate = FailureGate.load(gate_file) if gate_file else FailureGate.from_scenario(sc)

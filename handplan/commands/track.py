@@ -46,6 +46,8 @@ def add_arguments(p) -> None:
                                                   "(default: the scenario's gate)")
     p.add_argument("--threshold", type=float, metavar="P", help="gate threshold (default: the gate's)")
     p.add_argument("--no-gate", action="store_true", help="ignore the scenario's gate")
+    p.add_argument("--recover", action="store_true", help="stall recovery: replay the plan for a while when the "
+                                                           "object stops advancing along it")
     p.add_argument("--seed", type=int, metavar="N", help="grasp seed of the simulated start (default: the scenario's)")
     p.add_argument("--max-steps", type=int, metavar="N", help="step cap (default: the scenario's, else 3x the plan + 100)")
     p.add_argument("--out", metavar="run.json", help="write the run (observed rows, actions, figures) as JSON")
@@ -80,7 +82,9 @@ def run(args) -> int:
     controller = args.controller or scenario.controller.type
     gate = _gate(args, scenario)
     plan = _plan(args, scenario)
-    options = scenario.controller.options if controller == scenario.controller.type else {}
+    options = dict(scenario.controller.options) if controller == scenario.controller.type else {}
+    if args.recover:
+        options["recover"] = True
 
     recording, on_step = open_track_recording(args.rerun, scenario, plan) if args.rerun else (None, None)
     hand = _real_hand(args, scenario) if args.real else None
@@ -178,6 +182,7 @@ def _print(f, scenario) -> None:
           f"success {'yes' if f['success'] else 'no'}; obstacle contact in {f['collision_steps']} steps")
     print(f"  compute per step: mean {f['compute_mean_ms']:.2f} ms, max {f['compute_max_ms']:.2f} ms"
           + (f"; {f['fallbacks']} fallbacks to the carrot" if f["fallbacks"] else "")
-          + (f"; gate refused {f['refused']} candidate actions" if f["refused"] else ""))
+          + (f"; gate refused {f['refused']} candidate actions" if f["refused"] else "")
+          + (f"; {f['recoveries']} stall recoveries" if f.get("recoveries") else ""))
     if f.get("rerun"):
         print(f"  rerun: {f['rerun']}")

@@ -58,6 +58,19 @@ def make_controller(kind: str, model, reference: Reference, scenario, gate=None,
     """A controller of `kind` for the reference, with the scenario's controller settings."""
     cs = scenario.controller
     opts = dict(cs.options if options is None else options)
+    recover = bool(opts.pop("recover", False))
+    ctrl = _make(kind, model, reference, scenario, gate, opts)
+    if recover:
+        from handplan.control.recovery import StallRecovery
+
+        if kind == "open-loop":
+            raise InputError("controller.options", "recover", "open loop has nothing to recover")
+        ctrl = StallRecovery(ctrl, reference)
+    return ctrl
+
+
+def _make(kind: str, model, reference: Reference, scenario, gate, opts: dict):
+    cs = scenario.controller
     if kind == "carrot":
         unknown = set(opts) - {"paced"}
         if unknown:
@@ -109,8 +122,9 @@ def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=
                                  episode_start=first, realtime=realtime, on_step=on_step)
     figures = summarize(result, plan.positions, scenario.goal, scenario.collision_checker())
     figures["scenario"] = scenario.name
-    if hasattr(ctrl, "solves"):
-        figures["solves"] = ctrl.solves
+    for counter in ("solves", "recoveries"):
+        if hasattr(ctrl, counter):
+            figures[counter] = getattr(ctrl, counter)
     return result, figures
 
 
