@@ -34,6 +34,7 @@ angles radians::
       steps: [5, 30]                    # duration of one control, 0.1 s steps
       steer: 0.15                       # share of controls that steer toward the goal
       explore: 0.15                     # share that steer toward a random target
+      clearance: 0.5                    # mm kept from the obstacles (room for tracking error)
     controller:                         # read by `handplan track`
       type: carrot                      # carrot | mpc | mppi | open-loop
       lookahead: 10                     # carrot: steps ahead on the plan
@@ -172,6 +173,7 @@ class PlannerSpec:
     steps: tuple[int, int] = (5, 30)  # control duration, in 0.1 s steps
     steer: float = 0.15  # share of controls steering toward the goal
     explore: float = 0.15  # share of controls steering toward a random target
+    clearance: float = 0.5  # mm the planned object keeps from the obstacles (room for tracking error)
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -484,7 +486,7 @@ def _gate(ctx: _Ctx, value) -> GateSpec | None:
 def _planner(ctx: _Ctx, value) -> PlannerSpec:
     if value is None:
         return PlannerSpec()
-    keys = ("name", "time", "seed", "goal_bias", "controls", "steps", "steer", "explore")
+    keys = ("name", "time", "seed", "goal_bias", "controls", "steps", "steer", "explore", "clearance")
     d = ctx.mapping(value, "planner", keys)
     base = PlannerSpec()
     kw: dict = {}
@@ -510,6 +512,8 @@ def _planner(ctx: _Ctx, value) -> PlannerSpec:
     for k in ("steer", "explore"):
         if k in d:
             kw[k] = ctx.number(d[k], f"planner.{k}", lo=0.0, hi=1.0)
+    if "clearance" in d:
+        kw["clearance"] = ctx.number(d["clearance"], "planner.clearance", nonneg=True, unit="mm")
     steer = kw.get("steer", base.steer) + kw.get("explore", base.explore)
     if steer > 1.0:
         ctx.fail("planner.steer", f"planner.steer + planner.explore must not exceed 1, got {steer:g}")

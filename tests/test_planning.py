@@ -269,3 +269,16 @@ def test_benchmark_log_reads_with_ompl_tools(small_nn, tmp_path):
     assert con.execute("SELECT COUNT(*) FROM runs").fetchone()[0] == 4
     assert con.execute("SELECT COUNT(*) FROM runs WHERE solved = 1").fetchone()[0] >= 2
     con.close()
+
+
+def test_clearance_keeps_the_object_off_the_obstacles():
+    from handplan.planners.geometry import CollisionChecker, grow_convex
+
+    sq = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
+    assert np.allclose(grow_convex(sq, 1.0), [[-1, -1], [11, -1], [11, 11], [-1, 11]])
+    sc = scenario()
+    r = sc.profile().radius  # cyl35: 17.5 mm
+    wall_x = 58.0  # the wall's left edge
+    plain, kept = CollisionChecker(sc.profile(), sc.obstacles), CollisionChecker(sc.profile(), sc.obstacles, 0.5)
+    assert not plain.collides(wall_x - r - 0.3, 90.0) and kept.collides(wall_x - r - 0.3, 90.0)
+    assert not kept.collides(wall_x - r - 0.7, 90.0)

@@ -266,11 +266,12 @@ def verify_plan(plan: Plan, scenario) -> dict:
 
 
 def check_plan_states(plan: Plan, scenario) -> dict:
-    """Validity of every state of a plan: in the workspace and collision-free (for tests and reports)."""
+    """Validity of every state of a plan: in the workspace and collision-free, keeping the planner's
+    clearance (for tests and reports)."""
     from handplan.planners.geometry import CollisionChecker
 
     sc = _resolve(scenario)
-    checker = CollisionChecker(sc.profile(), sc.obstacles)
+    checker = CollisionChecker(sc.profile(), sc.obstacles, clearance=sc.planner.clearance)
     poses = plan.states[:, :3].copy()
     poses[~np.isfinite(poses[:, 2]), 2] = 0.0
     inside = np.array([sc.workspace.contains(x, y) for x, y in poses[:, :2]])

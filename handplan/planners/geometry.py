@@ -27,6 +27,21 @@ def _edges_normals(poly: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return n, np.einsum("ij,ij->i", n, poly)
 
 
+def grow_convex(poly: np.ndarray, margin: float) -> np.ndarray:
+    """The convex CCW polygon with every edge pushed out by `margin` (mitred corners: it contains
+    the polygon's Minkowski sum with a disc of that radius, so keeping off it keeps the margin)."""
+    if margin <= 0:
+        return np.asarray(poly, float)
+    n, d = _edges_normals(np.asarray(poly, float))
+    d = d + margin
+    # vertex k joins edge k-1 and edge k
+    n0, d0 = np.roll(n, 1, axis=0), np.roll(d, 1)
+    det = n0[:, 0] * n[:, 1] - n0[:, 1] * n[:, 0]
+    x = (d0 * n[:, 1] - d * n0[:, 1]) / det
+    y = (n0[:, 0] * d - n[:, 0] * d0) / det
+    return np.column_stack([x, y])
+
+
 def convex_overlap(a: np.ndarray, b: np.ndarray, eps: float = 1e-9) -> bool:
     """Do two convex CCW polygons touch or overlap? (separating axis theorem)"""
     for p in (a, b):
@@ -98,7 +113,8 @@ class _Piece:
 
 
 class CollisionChecker:
-    """`collides(x, y, angle)`: does the object at that pose touch an obstacle?
+    """`collides(x, y, angle)`: does the object at that pose touch an obstacle (or come closer to
+    one than `clearance` mm)?
 
     Per obstacle piece: the bounding box grown by the object's bounding radius
     (pure Python), then the object's bounding circle against the piece; a
@@ -107,11 +123,14 @@ class CollisionChecker:
     test of each convex part of the placed profile against the piece.
     """
 
-    def __init__(self, profile, obstacles):
+    def __init__(self, profile, obstacles, clearance: float = 0.0):
         self.profile = profile
         self.radius = float(profile.bounding_radius)
         self.circle = profile.radius is not None
-        self._pieces = [_Piece(k, part, self.radius) for k, ob in enumerate(obstacles) for part in ob.parts]
+        self.clearance = float(clearance)
+        # a clearance grows the obstacles: the object keeps that far from the real ones
+        self._pieces = [_Piece(k, grow_convex(part, self.clearance), self.radius)
+                        for k, ob in enumerate(obstacles) for part in ob.parts]
         self._object_parts = []
         for part in profile.convex_parts:
             part = np.asarray(part, float)

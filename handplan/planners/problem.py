@@ -147,7 +147,7 @@ class PlanningProblem:
         self.spec = spec or scenario.planner
         self.adapter = adapter
         self.profile = scenario.profile()
-        self.checker = CollisionChecker(self.profile, scenario.obstacles)
+        self.checker = CollisionChecker(self.profile, scenario.obstacles, clearance=self.spec.clearance)
         self.goal = scenario.goal
         self.gate = gate
         self.threshold = (threshold if threshold is not None else getattr(gate, "threshold", 0.5)) if gate else 1.0
