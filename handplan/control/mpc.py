@@ -34,7 +34,7 @@ from handplan.control.reference import Progress, Reference
 from handplan.errors import InputError
 from handplan.layout import ACTION_LIMIT, COLUMN_INDEX
 
-DEFAULTS = {"effort": 1e-3, "smooth": 1e-2, "terminal": 3.0, "risk": 5.0, "iterations": 2, "damping": 1e-4}
+DEFAULTS = {"effort": 1e-3, "smooth": 1e-2, "terminal": 3.0, "risk": 5.0, "iterations": 1, "damping": 1e-4}
 
 
 class MPCController:
