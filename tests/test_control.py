@@ -117,8 +117,8 @@ def test_runner_stops_on_a_drop_and_reports_it():
     sc = scenario()
     hand, first = start_hand(sc)
     result = run_closed_loop(hand, OpenBoth(), sc.goal, max_steps=2000, episode_start=first)
-    assert result.stop == "dropped" and result.dropped and not result.reached
-    assert result.reason in ("dropped", "actuator_limit", "overload")
+    assert result.reason in ("dropped", "actuator_limit", "overload") and not result.reached
+    assert result.stop == ("dropped" if result.reason == "dropped" else "hand_stopped")
     assert hand.dropped()
     assert result.steps < 2000 and len(result.rows) == result.steps + 1
 

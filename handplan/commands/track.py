@@ -16,6 +16,7 @@ examples:
   handplan track cyl30_slot_right --controller mppi --model models/cyl30_nn.npz --json
   handplan track scenarios/poly10_hole_right.yaml --gate models/poly10_gate.npz --threshold 0.3
   handplan track scenarios/cyl35_pocket.yaml --out run.json --rerun run.rrd
+  handplan track scenarios/elp40_hole_left.yaml --option paced=true --recover
   handplan track scenarios/cyl35_pocket.yaml --real --port /dev/ttyUSB0 --camera 0 --intrinsics cam.yaml
   handplan track scenarios/cyl35_pocket.yaml --real --port /dev/pts/5 --camera synthetic   (against `handplan hand emulate`)
 
@@ -46,6 +47,9 @@ def add_arguments(p) -> None:
                                                   "(default: the scenario's gate)")
     p.add_argument("--threshold", type=float, metavar="P", help="gate threshold (default: the gate's)")
     p.add_argument("--no-gate", action="store_true", help="ignore the scenario's gate")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a controller option (repeatable), e.g. paced=true (carrot), horizon options of mpc/mppi "
+                        "such as effort=0.01 or samples=256; overrides the scenario's controller.options")
     p.add_argument("--recover", action="store_true", help="stall recovery: replay the plan for a while when the "
                                                            "object stops advancing along it")
     p.add_argument("--seed", type=int, metavar="N", help="grasp seed of the simulated start (default: the scenario's)")
@@ -83,6 +87,7 @@ def run(args) -> int:
     gate = _gate(args, scenario)
     plan = _plan(args, scenario)
     options = dict(scenario.controller.options) if controller == scenario.controller.type else {}
+    options.update(_parse_options(args.option))
     if args.recover:
         options["recover"] = True
 
@@ -111,6 +116,23 @@ def run(args) -> int:
     if result.stop == "interrupted":
         return 130
     return 0 if result.reached else 1
+
+
+def _parse_options(items) -> dict:
+    import yaml
+
+    from handplan.errors import InputError
+
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise InputError("--option", None, f"expected KEY=VALUE, got {item!r}")
+        try:
+            out[key.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError:
+            raise InputError("--option", key.strip(), f"cannot read the value {value!r}") from None
+    return out
 
 
 def _gate(args, scenario):
@@ -172,7 +194,8 @@ def _write_run(path, result, figures) -> None:
 
 
 def _print(f, scenario) -> None:
-    status = {"goal": "goal reached", "dropped": f"dropped ({f['reason']})", "plan_done": "plan finished",
+    status = {"goal": "goal reached", "dropped": f"dropped ({f['reason']})",
+              "hand_stopped": f"the hand stopped ({f['reason']})", "plan_done": "plan finished",
               "step_cap": "step cap reached", "lost_tracking": f"lost tracking ({f['reason']})",
               "interrupted": "interrupted (hand released)"}[f["stop"]]
     print(f"track {scenario.name} with {f['controller']}: {status}, {f['steps']} steps")

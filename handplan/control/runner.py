@@ -1,8 +1,8 @@
 """The closed loop: observe, decide, apply, log, at 10 Hz.
 
 `run_closed_loop` drives any `Hand` with any `Controller` until the goal is
-reached, the hand stops (drop, actuator or load limit: the hand's
-`stop_reason`), the controller has nothing more to do (open loop), the step
+reached, the object drops, the hand stops (actuator or load limit, a bus or
+camera fault, the watchdog: the hand's `stop_reason` says which), the controller has nothing more to do (open loop), the step
 cap, lost tracking (the observed position NaN for `lost_limit` steps in a
 row: a real camera lost the object) or Ctrl-C. On a real hand the loop holds
 the 0.1 s period (`realtime=True`); the sim runs as fast as it can. Whatever
@@ -21,7 +21,9 @@ import numpy as np
 from handplan.control.base import Controller
 from handplan.layout import CONTROL_PERIOD
 
-STOPS = ("goal", "dropped", "plan_done", "step_cap", "lost_tracking", "interrupted")
+STOPS = ("goal", "dropped", "hand_stopped", "plan_done", "step_cap", "lost_tracking", "interrupted")
+#: hand failure categories that mean the object fell (others stop the hand: limits, bus, watchdog...)
+DROP_CATEGORIES = ("dropped", "object lost")
 
 
 @dataclass
@@ -116,7 +118,9 @@ def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episo
                 if on_step is not None:
                     on_step(step, row, decision, dt)
                 if not ok or hand.dropped():
-                    stop, reason = "dropped", getattr(hand, "stop_reason", None) or "the hand stopped"
+                    reason = getattr(hand, "stop_reason", None) or "the hand stopped"
+                    category = getattr(hand, "failure_reason", None) or reason.split(":")[0]
+                    stop = "dropped" if category in DROP_CATEGORIES else "hand_stopped"
                     break
                 if _at_goal(goal, row):
                     stop = "goal"
