@@ -33,7 +33,7 @@ TABLE_COLUMNS = (
     ("scenario", "scenario", "{}"), ("controller", "controller", "{}"), ("runs", "runs", "{}"),
     ("rmse_time_mm", "RMSE time (mm)", "{:.2f}"), ("rmse_nearest_mm", "RMSE nearest (mm)", "{:.2f}"),
     ("goal_error_mm", "goal error (mm)", "{:.2f}"), ("success_pct", "success %", "{:.0f}"),
-    ("drops", "drops", "{}"), ("steps_mean", "steps", "{:.0f}"),
+    ("drops", "drops", "{}"), ("hand_stops", "hand stops", "{}"), ("steps_mean", "steps", "{:.0f}"),
     ("compute_mean_ms", "compute mean (ms)", "{:.2f}"), ("compute_max_ms", "compute max (ms)", "{:.2f}"),
 )
 
@@ -176,6 +176,7 @@ def aggregate(runs: list[dict]) -> list[dict]:
             "success_pct": 100.0 * np.mean([r["success"] for r in rs]),
             "reached_pct": 100.0 * np.mean([r["reached"] for r in rs]),
             "drops": int(sum(r["dropped"] for r in rs)),
+            "hand_stops": int(sum(r["stop"] == "hand_stopped" for r in rs)),  # actuator or load limit, faults
             "steps_mean": float(np.mean([r["steps"] for r in rs])),
             "compute_mean_ms": float(np.nanmean([r["compute_mean_ms"] for r in rs])),
             "compute_max_ms": float(np.nanmax([r["compute_max_ms"] for r in rs])),
