@@ -6,8 +6,9 @@ Each step minimises, over the next N actions u_k in [-1.5, 1.5]^2,
 
 with f_{k+1} = step(f_k, u_k, context) the model's features, p_k their object
 position and r_k the next N points of the reference from where the object
-has got to (the goal centre past the path's end; the terminal point weighted
-`terminal` times). The model enters as the CasADi `Function` of its NN
+has got to, held to the plan's schedule (`paced`, the default: never from a
+point further than the step count; the goal centre past the path's end; the
+terminal point weighted `terminal` times). The model enters as the CasADi `Function` of its NN
 weights (`LearnedModel.to_casadi("MX")`): one CasADi function rolls the
 horizon out and gives the trajectory's Jacobian with respect to all N
 actions, and each step runs `iterations` Gauss-Newton SQP iterations
@@ -34,7 +35,8 @@ from handplan.control.reference import Progress, Reference
 from handplan.errors import InputError
 from handplan.layout import ACTION_LIMIT, COLUMN_INDEX
 
-DEFAULTS = {"effort": 1e-3, "smooth": 1e-2, "terminal": 3.0, "risk": 5.0, "iterations": 1, "damping": 1e-4}
+DEFAULTS = {"paced": True, "effort": 1e-3, "smooth": 1e-2, "terminal": 3.0, "risk": 5.0, "iterations": 1,
+            "damping": 1e-4}
 
 
 class MPCController:
@@ -137,6 +139,8 @@ class MPCController:
     def act(self, row, step: int) -> Decision:
         row = np.asarray(row, dtype=float)
         i = self.progress.update(row[:2])
+        if self.opts["paced"]:
+            i = min(i, step)  # the references follow the plan's schedule, never run ahead of it
         refs = self._refs(i)
         f0 = row[self.fidx]
         if not np.all(np.isfinite(f0)):

@@ -5,7 +5,8 @@ by one step): Gaussian perturbations clipped to [-1.5, 1.5]^2 for continuous
 actions, or, for the discrete set, sequences that keep the previous plan's
 action or switch to a random one of the eight. The model rolls them all out
 in one batched call per step (`StepPredictor.rollout_positions`); each is
-scored like the CasADi MPC (distance to the next N reference points,
+scored like the CasADi MPC (distance to the next N reference points, held to
+the plan's schedule like the MPC's,
 terminal weighted, effort and smoothness) plus the gate's P(fail) of its
 first action (refused first actions cost infinity). Continuous actions take
 the exponentially weighted mean (temperature `lam`); discrete actions the
@@ -22,8 +23,8 @@ from handplan.control.reference import Progress, Reference
 from handplan.errors import InputError
 from handplan.layout import ACTION_LIMIT, DISCRETE_ACTIONS
 
-DEFAULTS = {"samples": 128, "sigma": 0.6, "lam": 0.05, "effort": 1e-3, "smooth": 1e-2, "terminal": 3.0,
-            "risk": 5.0, "switch": 0.15, "actions": "continuous", "seed": 0}
+DEFAULTS = {"paced": True, "samples": 128, "sigma": 0.6, "lam": 0.05, "effort": 1e-3, "smooth": 1e-2,
+            "terminal": 3.0, "risk": 5.0, "switch": 0.15, "actions": "continuous", "seed": 0}
 
 
 class MPPIController:
@@ -84,6 +85,8 @@ class MPPIController:
         row = np.asarray(row, dtype=float)
         o = self.opts
         i = self.progress.update(row[:2])
+        if self.opts["paced"]:
+            i = min(i, step)  # the references follow the plan's schedule, never run ahead of it
         refs = self._refs(i)
         seq, idx = self._samples()
         pos = self.predictor.rollout_positions(row, seq)  # (K, N, 2)
