@@ -24,11 +24,19 @@ def finite(v):
 
 
 def json_default(v):
-    """`json.dump(default=...)` for numpy values and paths."""
+    """`json.dump(default=...)` for numpy values and paths; anything else is an error (files)."""
     if isinstance(v, np.generic):
         return v.item()
     if isinstance(v, np.ndarray):
         return v.tolist()
     if isinstance(v, Path):
         return str(v)
-    return str(v)
+    raise TypeError(f"{type(v).__name__} is not JSON serialisable")
+
+
+def summary_default(v):
+    """`json_default`, then any other value as its text (command summaries on stdout)."""
+    try:
+        return json_default(v)
+    except TypeError:
+        return str(v)

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from handplan.errors import InputError
-from handplan.jsonable import finite, json_default
+from handplan.jsonable import finite, summary_default
 
 TABLE_COLUMNS = (
     ("scenario", "scenario", "{}"), ("controller", "controller", "{}"), ("runs", "runs", "{}"),
@@ -220,7 +220,7 @@ def write_outputs(result: CompareResult, out_dir, stem: str = "compare") -> dict
     atomic_write(paths["md"], lambda f: f.write(format_markdown(result.table).encode()))
     atomic_write(paths["csv"], lambda f: f.write(format_csv(result.table).encode()))
     doc = {"format": "handplan-compare", "version": 1, "table": result.table, "runs": result.runs}
-    atomic_write(paths["json"], lambda f: f.write(json.dumps(finite(doc), default=json_default).encode()))
+    atomic_write(paths["json"], lambda f: f.write(json.dumps(finite(doc), default=summary_default).encode()))
     plot_tracks(result, paths["png"])
     return {k: str(v) for k, v in paths.items()}
 

@@ -28,6 +28,8 @@ from __future__ import annotations
 import json
 import sys
 
+from handplan.jsonable import summary_default
+
 NAME = "plan"
 HELP = "plan a scenario with OMPL (rrt, kpiece, est, sst) on the sim or a learned model"
 
@@ -102,7 +104,7 @@ def _plan(args, scenario) -> int:
         rerun = _rerun(args.rerun, result, scenario)
         summary["rerun"] = rerun
     if args.json:
-        json.dump(summary, sys.stdout, default=_json_default)
+        json.dump(summary, sys.stdout, default=summary_default)
         print()
     else:
         _print_summary(result, scenario, wrote, verification, rerun, args)
@@ -172,18 +174,8 @@ def _benchmark(args, scenario) -> int:
         summary = run_benchmark(scenario, model=args.model, planners=planners, runs=args.runs, time=args.time,
                                 log=log, seed=args.seed, progress=bar.update_to)
     if args.json:
-        json.dump(summary, sys.stdout, default=_json_default)
+        json.dump(summary, sys.stdout, default=summary_default)
         print()
     else:
         print(format_table(summary))
     return 0
-
-
-def _json_default(v):
-    import numpy as np
-
-    if isinstance(v, np.generic):
-        return v.item()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    return str(v)

@@ -68,7 +68,7 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     from handplan.control import open_track_recording, track_scenario
-    from handplan.jsonable import finite, json_default
+    from handplan.jsonable import finite, summary_default
     from handplan.errors import InputError
     from handplan.scenario import load_scenario
 
@@ -109,7 +109,7 @@ def run(args) -> int:
     if args.out:
         _write_run(args.out, result, figures)
     if args.json:
-        json.dump(finite(figures), sys.stdout, default=json_default)
+        json.dump(finite(figures), sys.stdout, default=summary_default)
         print()
     else:
         _print(figures, scenario)
@@ -179,7 +179,7 @@ def _write_run(path, result, figures) -> None:
     from pathlib import Path
 
     from handplan.data.rum import atomic_write
-    from handplan.jsonable import finite, json_default
+    from handplan.jsonable import finite, summary_default
 
     def rows(a):
         return [[None if not math.isfinite(v) else float(v) for v in r] for r in a]
@@ -188,7 +188,7 @@ def _write_run(path, result, figures) -> None:
            "actions": rows(result.actions), "targets": rows(result.targets), "predicted": rows(result.predicted),
            "p_fail": [None if not math.isfinite(v) else float(v) for v in result.p_fail],
            "compute_ms": [float(v) * 1e3 for v in result.compute_s]}
-    text = json.dumps(finite(doc), default=json_default)
+    text = json.dumps(finite(doc), default=summary_default)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     atomic_write(Path(path), lambda f: f.write(text.encode("utf-8")))
 

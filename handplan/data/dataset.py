@@ -30,6 +30,7 @@ import numpy as np
 from handplan.data import rum
 from handplan.data.transitions import Episode, episode_to_transitions, new_episode_mask
 from handplan.errors import InputError
+from handplan.jsonable import json_default
 from handplan.layout import ACTION_DIM, CONTROL_PERIOD, DISCRETE_ACTIONS, STATE_DIM
 
 __all__ = ["Dataset", "load_any", "FORMAT_VERSION", "ACTION_MODES", "ARRAYS"]
@@ -114,17 +115,6 @@ def _normalised_metadata(source: str, metadata: dict | None) -> dict:
     if not isinstance(meta["hand"], dict):
         raise InputError(source, "metadata.hand", f"expected a dict of hand parameters, got {type(meta['hand']).__name__}")
     return meta
-
-
-def _json_default(value):
-    # numpy scalars and arrays sneak into metadata (seeds, hand parameters)
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
 
 
 @dataclass
@@ -226,7 +216,7 @@ class Dataset:
         if not meta.get("created"):
             meta["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
         try:
-            text = json.dumps(meta, default=_json_default, sort_keys=True)
+            text = json.dumps(meta, default=json_default, sort_keys=True)
         except (TypeError, ValueError) as exc:
             raise InputError(path, "metadata", f"cannot be stored as JSON ({exc})") from None
         arrays = {name: getattr(self, name) for name in ARRAYS}

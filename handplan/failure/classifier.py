@@ -55,6 +55,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from handplan.errors import InputError
+from handplan.jsonable import json_default
 from handplan.failure.compiled import (Calibration, CompiledModel, ModelFormatError, compile_calibration,
                                        compile_estimator, model_from_arrays)
 from handplan.failure.labels import ACTION_INPUTS, FailureData, check_contrast
@@ -295,7 +296,7 @@ class FailureClassifier:
         header = self.header()
         header["handplan_version"] = __version__
         try:
-            text = json.dumps(header, default=_json_default, allow_nan=False)
+            text = json.dumps(header, default=json_default, allow_nan=False)
         except (TypeError, ValueError) as exc:
             raise InputError(path, "header", f"cannot be stored as JSON ({exc})") from None
         payload = {"__header__": np.array(text), "scale_mean": self.mean, "scale_std": self.scale}
@@ -362,16 +363,6 @@ class FailureClassifier:
             raise InputError(source, "model", str(exc)) from None
         except (TypeError, ValueError) as exc:
             raise InputError(source, "header", f"malformed ({exc})") from None
-
-
-def _json_default(v):
-    if isinstance(v, np.generic):
-        return v.item()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, Path):
-        return str(v)
-    raise TypeError(f"cannot store {type(v).__name__} in a classifier header")
 
 
 # --------------------------------------------------------------------------- training

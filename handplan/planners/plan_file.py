@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from handplan.errors import InputError
+from handplan.jsonable import json_default
 from handplan.layout import CONTROL_PERIOD, STATE_DIM
 
 PLAN_FORMAT = "handplan-plan"
@@ -142,7 +143,7 @@ class Plan:
                 path.parent.mkdir(parents=True, exist_ok=True)
             except OSError as exc:
                 raise InputError(str(path), None, f"cannot create folder {path.parent}: {exc.strerror}") from None
-        text = json.dumps(self.to_dict(), indent=1, default=_json_default, allow_nan=False)
+        text = json.dumps(self.to_dict(), indent=1, default=json_default, allow_nan=False)
         atomic_write(path, lambda f: f.write(text.encode("utf-8")))
 
     @classmethod
@@ -223,13 +224,3 @@ def _array(rows, source, key, width, allow_nan=False) -> np.ndarray:
     if not allow_nan and not np.all(np.isfinite(a)):
         raise InputError(source, key, "expected finite numbers")
     return a
-
-
-def _json_default(v):
-    if isinstance(v, np.generic):
-        return v.item()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, Path):
-        return str(v)
-    raise TypeError(f"cannot store {type(v).__name__} in a plan file")
