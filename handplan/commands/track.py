@@ -86,7 +86,7 @@ def run(args) -> int:
     controller = args.controller or scenario.controller.type
     gate = _gate(args, scenario)
     plan = _plan(args, scenario)
-    if plan.status == "interrupted":
+    if not args.plan and plan.status == "interrupted":
         print("handplan track: interrupted while planning; nothing was run", file=sys.stderr)
         return 130
     options = dict(scenario.controller.options) if controller == scenario.controller.type else {}
