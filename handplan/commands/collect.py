@@ -14,6 +14,19 @@ examples:
   handplan collect --object cyl35 --replay ../shared/data/rum/validation/testpaths_cyl35_d_v0.pkl \\
       --out data/cyl35_replayed.npz
   handplan collect --object cyl35 --transitions 20000 --out data/cyl35.npz --rerun cyl35_collect.rrd
+  handplan collect --object cyl35,sqr30,tri50 --hand blue,red --transitions 300000 --workers 2 \\
+      --out 'data/{object}_{hand}.npz'
+  handplan collect --object cyl35 --transitions 300000 --executor ray=auto --out data/cyl35.npz
+
+Several objects and hands (comma-separated, or repeated after the flag)
+collect one dataset per pair in one call, their episodes spread over the
+same workers; --out then names them with {object} and {hand}. A pair's
+dataset is the one a call for that pair alone would write.
+
+--executor picks where episodes run: a local process pool of --workers
+processes (the default), a new local Ray instance (`ray`), or a Ray cluster
+(`ray=auto` on a node of it, `ray=HOST:PORT`); the same --seed gives the
+same data on any of them. Ray is an extra: pip install "handplan[ray]".
 
 Validation paths (`--validation-paths K` fixed action sequences, or `--replay`
 the action sequences of a RUM validation file) are replayed from fresh grasps,
@@ -26,13 +39,17 @@ import json
 import sys
 import time
 
+from handplan.executor import add_executor_arguments
+
 NAME = "collect"
 HELP = "collect transitions on the simulated hand (naive or shooting exploration)"
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--object", required=True, help="object name (cyl35, sqr30, ...) or a YAML profile file")
-    p.add_argument("--hand", default="blue", help="hand preset (blue, red) or a hand YAML file (default: blue)")
+    p.add_argument("--object", required=True, nargs="+", metavar="OBJECT",
+                   help="object name (cyl35, sqr30, ...) or a YAML profile file; several: one dataset each")
+    p.add_argument("--hand", default=["blue"], nargs="+", metavar="HAND",
+                   help="hand preset (blue, red) or a hand YAML file (default: blue); several: one dataset each")
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--transitions", type=int, metavar="N", help="number of transitions to collect")
     what.add_argument("--validation-paths", type=int, metavar="K",
@@ -40,10 +57,10 @@ def add_arguments(p) -> None:
     what.add_argument("--replay", metavar="FILE", help="instead: replay the action sequences of a RUM validation file")
     p.add_argument("--strategy", default="naive", choices=("naive", "shoot"), help="exploration strategy")
     p.add_argument("--actions", default="discrete", choices=("discrete", "continuous"), help="action set")
-    p.add_argument("--workers", type=int, default=1, metavar="K", help="worker processes (default 1)")
     p.add_argument("--seed", type=int, default=0, help="run seed: same seed, same data (default 0)")
     p.add_argument("--max-episode-steps", type=int, default=1500, metavar="N", help="step cap per episode")
-    p.add_argument("--out", required=True, help="output dataset (.npz)")
+    p.add_argument("--out", required=True,
+                   help="output dataset (.npz); with several objects or hands a pattern with {object} and {hand}")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run writing to --out")
     p.add_argument("--chunk", type=int, default=20_000, metavar="N",
                    help="transitions per chunk written while collecting (default 20000); "
@@ -51,65 +68,131 @@ def add_arguments(p) -> None:
     p.add_argument("--rerun", metavar="TARGET", help="when done, log the episodes and the workspace coverage to rerun: "
                                                      "FILE.rrd, spawn or connect[=ADDR]")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    add_executor_arguments(p)
 
 
-def _rerun(args, dataset) -> dict | None:
+def _label(pair: dict, pairs: list[dict]) -> str | None:
+    """The rerun label of one of several datasets (None for a single one)."""
+    return None if len(pairs) == 1 else f"{pair['object']}_{pair['hand']}"
+
+
+def _rerun(args, dataset, out: str, label: str | None = None) -> dict | None:
     """The collected episodes and the coverage of the workspace, to rerun (after collecting)."""
     if not args.rerun:
         return None
     from handplan.progress import progress_bar
     from handplan.viz import record_collection
+    from handplan.viz.target import trial_target
 
+    target = args.rerun if label is None else trial_target(args.rerun, label)
     with progress_bar(total=len(dataset), unit="step", desc="rerun") as bar:
-        return record_collection(dataset, args.rerun, name=f"collect {args.out}", progress=bar.update_to)
+        return record_collection(dataset, target, name=f"collect {out}", progress=bar.update_to)
+
+
+def _names(values: list[str]) -> list[str]:
+    """Flag values, comma-separated or repeated, in order, without repeats."""
+    out = []
+    for v in values:
+        for part in str(v).split(","):
+            part = part.strip()
+            if part and part not in out:
+                out.append(part)
+    return out
+
+
+def _pairs(args) -> list[dict]:
+    """(object, hand) pairs with their specs for workers and their output paths."""
+    from pathlib import Path
+
+    from handplan.dynamics.hand_params import PRESETS, load_hand
+    from handplan.errors import InputError
+    from handplan.objects import get_object
+
+    objects, hands = _names(args.object), _names(args.hand)
+    if not objects:
+        raise InputError("--object", None, "expected an object name or file")
+    if not hands:
+        raise InputError("--hand", None, "expected a hand preset or file")
+    pairs = []
+    for o in objects:
+        obj = get_object(o, "--object")  # fail fast on a bad object or hand, before any worker starts
+        for h in hands:
+            load_hand(h)
+            pairs.append({
+                "object": obj.name, "hand": h if h in PRESETS else Path(h).stem,
+                "object_spec": obj.name if Path(o).suffix == "" else str(Path(o).resolve()),
+                "hand_spec": h if h in PRESETS else str(Path(h).resolve()),
+            })
+    for pair in pairs:
+        try:
+            pair["out"] = args.out.format(object=pair["object"], hand=pair["hand"])
+        except (KeyError, IndexError, ValueError):
+            raise InputError("--out", None,
+                             f"{args.out!r}: the only placeholders are {{object}} and {{hand}}") from None
+    if len({p["out"] for p in pairs}) != len(pairs):
+        raise InputError("--out", None, f"collecting {len(pairs)} datasets ({len(objects)} objects x {len(hands)} "
+                                        "hands): --out needs {object} and {hand} in it, e.g. data/{object}_{hand}.npz")
+    return pairs
 
 
 def run(args) -> int:
-    from pathlib import Path
-
-    from handplan.data.collection import CollectionConfig, collect
-    from handplan.dynamics.hand_params import load_hand
+    from handplan.data.collection import CollectionConfig, collect_many
     from handplan.errors import InputError
-    from handplan.objects import get_object
+    from handplan.executor import ExecutorSpec, executor_from_args
     from handplan.progress import progress_bar
 
     if not args.out.endswith(".npz"):
         raise InputError("--out", None, f"expected a .npz path, got {args.out!r}")
+    ExecutorSpec.parse(args.executor)  # a bad --executor fails before anything runs
     if args.rerun:
         from handplan.viz.target import parse_target
 
         parse_target(args.rerun)  # a bad target fails before collecting, not after
-    obj = get_object(args.object)  # fail fast on a bad object or hand, before any worker starts
-    load_hand(args.hand)
-    hand_spec = args.hand if args.hand in ("blue", "red") else str(Path(args.hand).resolve())
-    object_spec = obj.name if Path(args.object).suffix == "" else str(Path(args.object).resolve())
+    if args.workers is not None and args.workers < 1:
+        raise InputError("--workers", None, f"expected a positive count, got {args.workers}")
+    pairs = _pairs(args)
     if args.transitions is None:
-        return _validation_paths(args, object_spec, hand_spec)
-    config = CollectionConfig(
-        object=object_spec, hand=hand_spec, transitions=args.transitions, strategy=args.strategy,
+        return _report_validation(args, [_validation_paths(args, p, _label(p, pairs)) for p in pairs])
+    configs = [CollectionConfig(
+        object=p["object_spec"], hand=p["hand_spec"], transitions=args.transitions, strategy=args.strategy,
         actions=args.actions, seed=args.seed, max_episode_steps=args.max_episode_steps,
-    )
-    config.validate()
+    ) for p in pairs]
+    for config in configs:
+        config.validate()
     t0 = time.perf_counter()
-    with progress_bar(total=args.transitions, unit="tr", desc=f"collect {obj.name}") as bar:
-        dataset = collect(config, args.out, workers=args.workers, resume=args.resume,
-                          chunk_transitions=args.chunk, progress=bar.update_to)
+    what = pairs[0]["object"] if len(pairs) == 1 else f"{len(pairs)} datasets"
+    with executor_from_args(args) as ex, \
+            progress_bar(total=args.transitions * len(pairs), unit="tr", desc=f"collect {what}") as bar:
+        datasets = collect_many(configs, [p["out"] for p in pairs], resume=args.resume,
+                                chunk_transitions=args.chunk, progress=bar.update_to, executor=ex)
+        executor = {"executor": str(ex.spec), "workers": ex.workers}
     seconds = time.perf_counter() - t0
-    summary = dataset.summary()
-    summary.update(out=args.out, seconds=round(seconds, 2),
-                   transitions_per_second=round(summary["transitions"] / max(seconds, 1e-9), 1))
-    rerun = _rerun(args, dataset)
-    if rerun:
-        summary["rerun"] = rerun
-    if args.json:
-        json.dump(summary, sys.stdout, default=float)
-        print()
-    else:
-        print(f"wrote {args.out}: {summary['transitions']} transitions, {summary['episodes']} episodes, "
-              f"failure rate {summary['failure_rate']:.4f}, {summary['transitions_per_second']:.0f} transitions/s "
-              f"({summary['transitions_per_second'] / 10:.0f}x real time)")
+    summaries = []
+    for pair, dataset in zip(pairs, datasets):
+        summary = dataset.summary()
+        summary["out"] = pair["out"]
+        rerun = _rerun(args, dataset, pair["out"], _label(pair, pairs))
         if rerun:
-            print(f"rerun: {_where(rerun)}: {rerun['episodes']} episodes, workspace coverage")
+            summary["rerun"] = rerun
+        summaries.append(summary)
+    transitions = sum(s["transitions"] for s in summaries)
+    rate = round(transitions / max(seconds, 1e-9), 1)
+    if args.json:
+        if len(summaries) == 1:
+            doc = dict(summaries[0], seconds=round(seconds, 2), transitions_per_second=rate, **executor)
+        else:
+            doc = {"datasets": summaries, "transitions": transitions, "seconds": round(seconds, 2),
+                   "transitions_per_second": rate, **executor}
+        json.dump(doc, sys.stdout, default=float)
+        print()
+        return 0
+    for s in summaries:
+        print(f"wrote {s['out']}: {s['transitions']} transitions, {s['episodes']} episodes, "
+              f"failure rate {s['failure_rate']:.4f}")
+        if s.get("rerun"):
+            print(f"rerun: {_where(s['rerun'])}: {s['rerun']['episodes']} episodes, workspace coverage")
+    print(f"{transitions} transitions in {seconds:.1f} s on {executor['executor']} x{executor['workers']}: "
+          f"{rate:.0f} transitions/s ({rate / 10:.0f}x real time)")
     return 0
 
 
@@ -117,10 +200,12 @@ def _where(rerun: dict) -> str:
     return f"wrote {rerun['file']}" if "file" in rerun else f"sent to the viewer ({rerun['target']})"
 
 
-def _validation_paths(args, object_spec, hand_spec) -> int:
+def _validation_paths(args, pair: dict, label: str | None) -> dict:
+    """Replay the validation action sequences for one (object, hand) pair; its summary."""
     from handplan.data.collection import replay_paths, validation_action_sequences
     from handplan.data.dataset import Dataset
     from handplan.data.rum import read_validation_paths
+    from handplan.dynamics.hand_params import load_hand
     from handplan.errors import InputError
 
     if args.replay:
@@ -131,26 +216,31 @@ def _validation_paths(args, object_spec, hand_spec) -> int:
             raise InputError("--validation-paths", None, f"expected a positive count, got {args.validation_paths}")
         seqs = validation_action_sequences(args.validation_paths, args.seed)
         source = f"{args.validation_paths} fixed sequences, seed {args.seed}"
+    object_spec, hand_spec, out = pair["object_spec"], pair["hand_spec"], pair["out"]
     episodes = replay_paths(object_spec, hand_spec, seqs, args.seed)
     if not episodes:
         raise InputError("--object", None, f"the hand could not grasp {object_spec}")
-    from handplan.dynamics.hand_params import load_hand
-
     meta = {"object": object_spec, "hand": load_hand(hand_spec).to_dict(), "strategy": "validation", "seed": args.seed,
             "action_mode": "discrete", "replayed": source}
     data = Dataset.from_episodes(episodes, meta)
-    data.save(args.out)
+    data.save(out)
     summary = data.summary()
-    summary["out"] = args.out
-    rerun = _rerun(args, data)
+    summary.update(out=out, paths=len(episodes))
+    rerun = _rerun(args, data, out, label)
     if rerun:
         summary["rerun"] = rerun
+    return summary
+
+
+def _report_validation(args, summaries: list[dict]) -> int:
     if args.json:
-        json.dump(summary, sys.stdout, default=float)
+        doc = summaries[0] if len(summaries) == 1 else {"datasets": summaries}
+        json.dump(doc, sys.stdout, default=float)
         print()
-    else:
-        print(f"wrote {args.out}: {len(episodes)} validation paths, {summary['transitions']} transitions, "
-              f"{int(summary['failures'])} dropped")
-        if rerun:
-            print(f"rerun: {_where(rerun)}: {rerun['episodes']} paths")
+        return 0
+    for s in summaries:
+        print(f"wrote {s['out']}: {s['paths']} validation paths, {s['transitions']} transitions, "
+              f"{int(s['failures'])} dropped")
+        if s.get("rerun"):
+            print(f"rerun: {_where(s['rerun'])}: {s['rerun']['episodes']} paths")
     return 0

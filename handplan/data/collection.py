@@ -9,7 +9,10 @@ and the hand regrasps for the next one. Exploration strategies:
   which reaches the edges of the workspace that random walks rarely visit.
 
 Episode i is generated from its own seed (the run seed and i), so a run is
-the same whatever the number of worker processes. Finished episodes are
+the same whatever the number of workers and whichever executor runs them
+(a local process pool or Ray, `handplan.executor`); a worker that dies has
+its episode rerun, with the same result. Several runs (objects x hands) can
+share one executor (`collect_many`). Finished episodes are
 written in chunks (`OUT.partial/chunk_NNNNN.npz`, each atomic); an
 interrupted run loses at most the episodes not yet in a chunk, and
 `resume=True` continues from the chunks on disk. The final dataset is
@@ -19,7 +22,6 @@ written atomically to `OUT` and the chunks removed.
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import shutil
 import time
 from dataclasses import asdict, dataclass
@@ -127,9 +129,10 @@ def run_episode(config: CollectionConfig, index: int) -> Episode | None:
     )
 
 
-def _episode_worker(job):
-    config, index = job
-    return index, run_episode(config, index)
+def _episode_task(task) -> tuple[int, int, Episode | None]:
+    """One executor task: episode `index` of run `run` (the run's config travels with it)."""
+    run, config, index = task
+    return run, index, run_episode(config, index)
 
 
 class _Chunks:
@@ -184,74 +187,129 @@ class _Chunks:
         shutil.rmtree(self.dir, ignore_errors=True)
 
 
-def _episode_stream(config: CollectionConfig, start: int, workers: int) -> Iterator[tuple[int, Episode | None]]:
-    """Episodes start, start+1, ... in index order, from a process pool when workers > 1."""
-    if workers <= 1:
-        index = start
-        while True:
-            yield index, run_episode(config, index)
-            index += 1
-    ctx = mp.get_context("spawn")  # no state inherited from the parent: same episodes as one worker
-    with ctx.Pool(workers) as pool:
-        index = start
-        batch = 4 * workers
-        while True:
-            jobs = [(config, i) for i in range(index, index + batch)]
-            yield from pool.imap(_episode_worker, jobs)
-            index += batch
+class _Run:
+    """One dataset being collected: its episodes so far, its chunks, the next index to hand out."""
+
+    def __init__(self, number: int, config: CollectionConfig, out: Path, chunk_transitions: int, resume: bool):
+        from handplan.dynamics.hand_params import load_hand
+
+        self.number, self.config, self.out = number, config, out
+        self.metadata = config.metadata(load_hand(config.hand).to_dict())
+        self.chunks = _Chunks(out, json.loads(json.dumps(self.metadata)), chunk_transitions)
+        self.episodes, self.next_index = self.chunks.existing(resume)
+        self.done = sum(len(e) for e in self.episodes)
+        self.last_index = self.next_index - 1  # the last episode index consumed
+
+    @property
+    def finished(self) -> bool:
+        return self.done >= self.config.transitions
+
+    def add(self, index: int, episode: Episode | None) -> None:
+        """Consume episode `index` (episodes arrive in index order)."""
+        self.last_index = index
+        if episode is None or len(episode) == 0:
+            return
+        remaining = self.config.transitions - self.done
+        if len(episode) > remaining:  # the run ends inside this episode: keep its first part
+            episode = _truncate(episode, remaining)
+        self.episodes.append(episode)
+        self.done += len(episode)
+        self.chunks.add(episode, index + 1)
+
+    def finish(self) -> Dataset:
+        self.chunks.flush(next_index=self.episodes[-1].episode_number + 1 if self.episodes else 0)
+        dataset = Dataset.from_episodes(self.episodes, self.metadata)
+        dataset.save(self.out)
+        self.chunks.remove()
+        return dataset
 
 
-def collect(config: CollectionConfig, out: str | Path, workers: int = 1, resume: bool = False,
-            chunk_transitions: int = 20_000, progress: Callable[[int, int], None] | None = None) -> Dataset:
+def _episode_tasks(runs: list[_Run]) -> Iterator[tuple[int, CollectionConfig, int]]:
+    """Episode tasks of the unfinished runs, round robin, each run's indices in order.
+
+    Pulled lazily by the executor, so a run that has finished gets no more
+    episodes (beyond the few already in flight, which are discarded).
+    """
+    while True:
+        live = [r for r in runs if not r.finished]
+        if not live:
+            return
+        for run in live:
+            if not run.finished:
+                yield run.number, run.config, run.next_index
+                run.next_index += 1
+
+
+def collect(config: CollectionConfig, out: str | Path, workers: int | None = 1, resume: bool = False,
+            chunk_transitions: int = 20_000, progress: Callable[[int, int], None] | None = None,
+            executor=None) -> Dataset:
     """Run a collection and write the dataset to `out` (atomically). Returns it.
 
-    `progress(done, total)` is called after every episode.
+    `progress(done, total)` is called after every episode. `executor` is a
+    `handplan.executor.Executor` or a spec (`local`, `ray`, `ray=ADDRESS`);
+    by default a local pool of `workers` processes.
     """
-    from handplan.dynamics.hand_params import load_hand
+    return collect_many([config], [out], workers, resume, chunk_transitions, progress, executor)[0]
 
-    config.validate()
-    if workers < 1:
+
+def collect_many(configs: list[CollectionConfig], outs: list[str | Path], workers: int | None = 1, resume: bool = False,
+                 chunk_transitions: int = 20_000, progress: Callable[[int, int], None] | None = None,
+                 executor=None) -> list[Dataset]:
+    """Several collections (e.g. objects x hands) at once, their episodes spread over one executor.
+
+    Dataset k is what `collect(configs[k], outs[k])` alone would write.
+    """
+    from handplan.executor import Executor, get_executor
+
+    if len(configs) != len(outs) or not configs:
+        raise ValueError("expected one output path per configuration")
+    for config in configs:
+        config.validate()
+    if workers is not None and workers < 1:
         raise InputError("--workers", None, f"expected a positive count, got {workers}")
     if chunk_transitions < 1:
         raise InputError("--chunk", None, f"expected a positive count, got {chunk_transitions}")
-    out = Path(out)
+    outs = [Path(o) for o in outs]
+    if len({o.resolve() for o in outs}) != len(outs):
+        raise InputError("--out", None, "two collections would write the same file")
+    for out in outs:
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(out, None, f"cannot create folder {out.parent}: {exc.strerror}") from None
+    runs = [_Run(k, c, o, chunk_transitions, resume) for k, (c, o) in enumerate(zip(configs, outs))]
+    for run in runs:
+        run.chunks.start()
+    total = sum(c.transitions for c in configs)
+
+    def report():
+        if progress:
+            progress(sum(min(r.done, r.config.transitions) for r in runs), total)
+
+    report()
+    own = not isinstance(executor, Executor)
+    ex = get_executor(executor or "local", workers) if own else executor
+    stream = ex.map(_episode_task, _episode_tasks(runs))
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(out, None, f"cannot create folder {out.parent}: {exc.strerror}") from None
-    hand = load_hand(config.hand)
-    metadata = config.metadata(hand.to_dict())
-    chunks = _Chunks(out, json.loads(json.dumps(metadata)), chunk_transitions)
-    episodes, next_index = chunks.existing(resume)
-    chunks.start()
-    done = sum(len(e) for e in episodes)
-    if progress:
-        progress(min(done, config.transitions), config.transitions)
-    stream = _episode_stream(config, next_index, workers)
-    index = next_index - 1
-    try:
-        while done < config.transitions:
-            index, episode = next(stream)
-            if episode is None or len(episode) == 0:
-                continue
-            remaining = config.transitions - done
-            if len(episode) > remaining:  # the run ends inside this episode: keep its first part
-                episode = _truncate(episode, remaining)
-            episodes.append(episode)
-            done += len(episode)
-            chunks.add(episode, index + 1)
-            if progress:
-                progress(done, config.transitions)
+        while not all(r.finished for r in runs):
+            try:
+                number, index, episode = next(stream)
+            except StopIteration:
+                break
+            run = runs[number]
+            if run.finished:
+                continue  # in flight when its run completed
+            run.add(index, episode)
+            report()
     except KeyboardInterrupt:
-        chunks.flush(index + 1)  # finished episodes are kept for --resume
+        for run in runs:
+            run.chunks.flush(run.last_index + 1)  # finished episodes are kept for --resume
         raise
     finally:
         stream.close()
-    chunks.flush(next_index=episodes[-1].episode_number + 1 if episodes else 0)
-    dataset = Dataset.from_episodes(episodes, metadata)
-    dataset.save(out)
-    chunks.remove()
-    return dataset
+        if own:
+            ex.close()
+    return [run.finish() for run in runs]
 
 
 def _truncate(episode: Episode, n: int) -> Episode:
