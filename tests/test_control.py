@@ -262,3 +262,19 @@ def test_stall_recovery_replays_the_plan_from_where_the_object_is(sim_plan):
     assert np.array_equal(result.actions[10:15], p.actions[:5])
     result, fig = track_scenario(sc, p, "carrot", model="sim", options={"recover": True})
     assert fig["recoveries"] == 0 and result.stop == "goal"  # a working carrot never stalls here
+
+
+def test_compare_gives_the_same_runs_on_a_process_pool(sim_plan):
+    from handplan.bench.compare import run_compare
+    from handplan.executor import get_executor
+
+    sc, p = sim_plan
+    timing = {"compute_mean_ms", "compute_max_ms", "wall_time_s"}
+    kw = dict(trials=2, paths=1, model="sim", seed=3, plans={sc.name: [p]})  # OMPL seeds once per process
+    here = run_compare([sc], ["carrot", "open-loop"], **kw)
+    with get_executor("local", workers=2) as ex:
+        pool = run_compare([sc], ["carrot", "open-loop"], executor=ex, **kw)
+    assert [{k: v for k, v in r.items() if k not in timing} for r in here.runs] == \
+           [{k: v for k, v in r.items() if k not in timing} for r in pool.runs]
+    for key, track in here.tracks.items():
+        assert np.array_equal(track, pool.tracks[key])

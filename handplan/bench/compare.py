@@ -92,66 +92,104 @@ def controller_settings(name: str, scenario) -> tuple[str, dict, bool]:
 
 def run_compare(scenarios, controllers, trials: int = 10, paths: int = 10, model=None, plan_model=None,
                 gate_file=None, hand_noise: float = 0.05, seed: int = 0, plan_time: float | None = None,
-                progress=None, on_run=None, rerun: str | None = None) -> CompareResult:
-    """Every controller on every (scenario, plan, trial); see the module docstring. `rerun`
-    (FILE.rrd, spawn, connect[=ADDR]) records every run: FILE_<scenario>_<controller>_p<k>_t<j>.rrd,
-    or one named recording per run in a viewer."""
-    from handplan.control import controller_model, open_track_recording, perturbed_hand, track_scenario
-    from handplan.dynamics.hand_params import load_hand
-    from handplan.failure import FailureGate
+                progress=None, rerun: str | None = None, executor=None, plans: dict | None = None) -> CompareResult:
+    """Every controller on every (scenario, plan, trial); see the module docstring.
+
+    `model`: "sim", a model file or None (the scenario's); the plans are made here, then every run is a
+    task of `executor` (a `handplan.executor.Executor`; None runs them here, one after the other), with
+    the same results whichever executor ran them (OMPL takes a seed once per process, so plans repeat only
+    in a fresh process: `plans`, {scenario name: [Plan] * paths}, gives them instead). `rerun` (FILE.rrd, spawn, connect[=ADDR]) records every
+    run: FILE_<scenario>_<controller>_p<k>_t<j>.rrd, or one named recording per run in a viewer.
+    """
+    from handplan.executor import get_executor
     from handplan.planners import plan
 
     if trials < 1 or paths < 1:
         raise InputError("--trials/--paths", None, "expected positive counts")
+    if model is not None and not isinstance(model, (str, Path)):
+        raise InputError("model", None, "compare takes a model file or sim (workers load it themselves)")
     total = len(scenarios) * paths * trials * len(controllers)
     done = 0
     out = CompareResult(runs=[], table=[])
-    for sc in scenarios:
-        out.scenarios[sc.name] = sc
-        gated = any("gate" in _split(c)[1] for c in controllers)
-        gate = None
-        if gated:
-            gate = FailureGate.load(gate_file) if gate_file else FailureGate.from_scenario(sc)
-            if gate is None:
+    own = executor is None
+    executor = get_executor("local", 1) if own else executor
+    try:
+        for sc in scenarios:
+            out.scenarios[sc.name] = sc
+            if any("gate" in _split(c)[1] for c in controllers) and not gate_file and sc.gate is None:
                 raise InputError(sc.source, "gate", "a +gate controller needs a gate: the scenario names none "
                                                     "(pass --gate FILE)")
-        ctrl_model = controller_model(model, sc)
-        base_params = load_hand(sc.hand)
-        for k in range(paths):
-            p = plan(sc, model=plan_model if plan_model is not None else model, seed=sc.planner.seed + k,
-                     time=plan_time, gate=None)
-            out.references[(sc.name, k)] = p.positions
-            for j in range(trials):
-                rng = np.random.default_rng([seed, k, j])
-                params = perturbed_hand(base_params, hand_noise, rng) if hand_noise > 0 else base_params
-                grasp_seed = int(rng.integers(0, 2**31 - 1))
-                for name in controllers:
-                    kind, opts, gated_run = controller_settings(name, sc)
-                    rec = on_step = None
-                    if rerun:
-                        from handplan.viz import trial_target
-
-                        label = f"{sc.name}_{name}_p{k}_t{j}"
-                        rec, on_step = open_track_recording(trial_target(rerun, label), sc, p, label)
-                    try:
-                        result, fig = track_scenario(sc, p, kind, model=ctrl_model, gate=gate if gated_run else None,
-                                                     hand_params=params, seed=grasp_seed, options=opts,
-                                                     on_step=on_step)
-                        if rec is not None:
-                            rec.log_tracked_path(result.rows)
-                    finally:
-                        if rec is not None:
-                            rec.close()
-                    fig.update(controller=name, path=k, trial=j, plan_exact=bool(p.exact), plan_steps=p.steps)
-                    out.runs.append(fig)
-                    out.tracks[(sc.name, name, k, j)] = result.positions
-                    if on_run is not None:
-                        on_run(sc, name, k, j, p, result)
-                    done += 1
-                    if progress is not None:
-                        progress(done, total)
+            given = (plans or {}).get(sc.name)
+            if given is not None and len(given) != paths:
+                raise InputError("plans", sc.name, f"expected {paths} plans, got {len(given)}")
+            made = list(given) if given is not None else [
+                plan(sc, model=plan_model if plan_model is not None else model, seed=sc.planner.seed + k,
+                     time=plan_time, gate=None) for k in range(paths)]
+            for k, p in enumerate(made):
+                out.references[(sc.name, k)] = p.positions
+            shared = _TrialSetup(sc, made, None if model is None else str(model),
+                                 None if gate_file is None else str(gate_file), hand_noise, seed, rerun)
+            tasks = [(name, k, j) for k in range(paths) for j in range(trials) for name in controllers]
+            for (name, k, j), (fig, positions) in zip(tasks, executor.map(run_trial, tasks, shared=shared)):
+                out.runs.append(fig)
+                out.tracks[(sc.name, name, k, j)] = positions
+                done += 1
+                if progress is not None:
+                    progress(done, total)
+    finally:
+        if own:
+            executor.close()
     out.table = aggregate(out.runs)
     return out
+
+
+@dataclass
+class _TrialSetup:
+    """What every run of one scenario shares (sent once per scenario to the executor's workers)."""
+
+    scenario: object
+    plans: list
+    model: str | None
+    gate_file: str | None
+    hand_noise: float
+    seed: int
+    rerun: str | None
+
+
+def run_trial(setup: _TrialSetup, task) -> tuple[dict, np.ndarray]:
+    """One run: controller `name` on plan k, trial j (its perturbed hand and grasp drawn from
+    (seed, k, j), so every controller of a trial meets the same hand). Returns (figures, tracked
+    positions)."""
+    from handplan.control import controller_model, open_track_recording, perturbed_hand, track_scenario
+    from handplan.dynamics.hand_params import load_hand
+    from handplan.failure import FailureGate
+
+    name, k, j = task
+    sc, p = setup.scenario, setup.plans[k]
+    rng = np.random.default_rng([setup.seed, k, j])
+    base = load_hand(sc.hand)
+    params = perturbed_hand(base, setup.hand_noise, rng) if setup.hand_noise > 0 else base
+    grasp_seed = int(rng.integers(0, 2**31 - 1))
+    kind, opts, gated = controller_settings(name, sc)
+    gate = None
+    if gated:
+        gate = FailureGate.load(setup.gate_file) if setup.gate_file else FailureGate.from_scenario(sc)
+    rec = on_step = None
+    if setup.rerun:
+        from handplan.viz import trial_target
+
+        label = f"{sc.name}_{name}_p{k}_t{j}"
+        rec, on_step = open_track_recording(trial_target(setup.rerun, label), sc, p, label)
+    try:
+        result, fig = track_scenario(sc, p, kind, model=controller_model(setup.model, sc), gate=gate,
+                                     hand_params=params, seed=grasp_seed, options=opts, on_step=on_step)
+        if rec is not None:
+            rec.log_tracked_path(result.rows)
+    finally:
+        if rec is not None:
+            rec.close()
+    fig.update(controller=name, path=k, trial=j, plan_exact=bool(p.exact), plan_steps=p.steps)
+    return fig, result.positions
 
 
 def aggregate(runs: list[dict]) -> list[dict]:

@@ -16,6 +16,7 @@ examples:
   handplan compare scenarios/poly10_hole_right.yaml --controllers carrot,carrot+gate --gate models/gate.npz
   handplan compare cyl35_slot_left --controllers carrot,mppi --trials 10 --paths 10 --out results/ --json
   handplan compare cyl35_pocket --controllers carrot,carrot-paced --trials 2 --paths 1 --rerun runs.rrd
+  handplan compare scenarios/*.yaml --model models/nn_{object}.npz --executor ray --workers 8
 
 --model may contain {object}, replaced by each scenario's object name (one
 model per object). Without --model the controllers predict with the
@@ -33,6 +34,8 @@ HELP = "compare controllers on scenarios (tracking RMSE, success, drops, compute
 
 
 def add_arguments(p) -> None:
+    from handplan.executor import add_executor_arguments
+
     p.add_argument("scenarios", nargs="+", metavar="SCENARIO.yaml", help="scenario files or shipped names")
     p.add_argument("--controllers", default="carrot,mpc,mppi,open-loop",
                    help="comma-separated controllers, optionally with +gate (default carrot,mpc,mppi,open-loop)")
@@ -49,6 +52,7 @@ def add_arguments(p) -> None:
     p.add_argument("--rerun", metavar="TARGET", help="record every run: FILE.rrd (one file per run, "
                                                      "FILE_<scenario>_<controller>_p<k>_t<j>.rrd), spawn or connect[=ADDR]")
     p.add_argument("--out", default="compare_out", metavar="DIR", help="output folder (default compare_out)")
+    add_executor_arguments(p)
     p.add_argument("--json", action="store_true", help="print the table as JSON on stdout")
 
 
@@ -70,16 +74,18 @@ def run(args) -> int:
         from handplan.viz.target import parse_target
 
         parse_target(args.rerun)  # a bad target fails now, not after the first run
+    from handplan.executor import executor_from_args
+
     total = len(scenarios) * args.trials * args.paths * len(controllers)
-    tables, results = [], None
-    with progress_bar(total=total, unit="run", desc="compare") as bar:
+    results = None
+    with executor_from_args(args) as ex, progress_bar(total=total, unit="run", desc="compare") as bar:
         done = 0
         for sc in scenarios:
             model = _per_object(args.model, sc)
             res = run_compare([sc], controllers, trials=args.trials, paths=args.paths, model=model,
                               plan_model=_per_object(args.plan_model, sc), gate_file=args.gate,
                               hand_noise=args.hand_noise, seed=args.seed, plan_time=args.plan_time,
-                              rerun=args.rerun, progress=lambda d, t, base=done: bar.update_to(base + d))
+                              rerun=args.rerun, executor=ex, progress=lambda d, t, base=done: bar.update_to(base + d))
             done += len(res.runs)
             results = res if results is None else _merge(results, res)
     wrote = write_outputs(results, args.out)
