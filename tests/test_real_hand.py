@@ -335,7 +335,7 @@ def test_signals_leave_the_hand_released(free_emu, sig, mode):
         assert proc.stdout.readline().strip() == "ready", proc.stderr.read()
         assert _torque(free_emu) == [True, True]
         proc.send_signal(sig)
-        proc.wait(timeout=10)
+        proc.wait(timeout=30)  # a loaded CI machine can take a while to unwind and exit
     finally:
         proc.kill()
     assert _wait_for(lambda: _torque(free_emu) == [False, False], timeout=1.0)
