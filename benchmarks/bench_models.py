@@ -5,11 +5,17 @@
    grasps): median position RMSE by horizon; target < 1 mm at H = 100.
 2. Real: leave-one-path-out on the shared blue-hand validation files, per
    object, next to the reference GP (trained on ~300,000 real transitions) and
-   a constant-velocity baseline.
+   a constant-velocity baseline; the target is a median at or below the
+   reference's at H = 100 and H = 200. `--real-loo` runs this part only and
+   ends with the H = 100 / 200 table of every kind against the reference.
+   `--smooth 0` trains on the raw (unsmoothed) paths, `--features` overrides
+   the default features (the figures before smoothing: `--smooth 0
+   --features auto-angle`, i.e. with the angle for non-circular objects).
 
     python benchmarks/bench_models.py                  # both parts
     python benchmarks/bench_models.py --skip-real --kinds nn,knn
-    python benchmarks/bench_models.py --skip-sim --objects cyl35,sqr30 --kinds nn
+    python benchmarks/bench_models.py --real-loo --kinds nn,knn
+    python benchmarks/bench_models.py --real-loo --kinds nn --baseline
 """
 
 from __future__ import annotations
@@ -55,9 +61,24 @@ def sim_part(kinds, transitions: int, cache: Path) -> None:
               f"   (context: {'yes' if model.context else 'no'}; target H=100 < 1.00)")
 
 
-def real_part(kinds, objects, rum_dir: Path, starts: int) -> None:
-    print(f"\nreal blue hand, leave-one-path-out (median RMSE mm; {starts} starts per path and horizon)")
-    print(f"{'object':>8} {'model':>10} " + " ".join(f"{'H=' + str(h):>7}" for h in HORIZONS))
+def _features(spec: str | None, obj: str):
+    if spec is None:
+        return None
+    if spec == "auto-angle":  # the simulated-data default: with the angle for non-circular objects
+        from handplan.dynamics.training import default_features
+
+        return default_features(obj, real=False)
+    return spec.split(",")
+
+
+def real_part(kinds, objects, rum_dir: Path, starts: int, smooth: int | None = None,
+              features: str | None = None, threads: int | None = None, mirror: bool | None = None,
+              hidden: tuple[int, ...] | None = None, seed: int = 0, ensemble: int | None = None) -> None:
+    print(f"\nreal blue hand, leave-one-path-out (median RMSE mm; {starts} starts per path and horizon; "
+          f"smoothing {'default' if smooth is None else smooth}, features {features or 'default'}, "
+          f"mirror {'default' if mirror is None else mirror}, nn hidden {hidden or 'default'}, training seed {seed})")
+    print(f"{'object':>8} {'model':>10} " + " ".join(f"{'H=' + str(h):>7}" for h in HORIZONS) + "   fit s/model")
+    table = {}
     for obj in objects:
         f = rum_dir / f"testpaths_{obj}_d_v0.pkl"
         if not f.exists():
@@ -69,12 +90,39 @@ def real_part(kinds, objects, rum_dir: Path, starts: int) -> None:
         base = ev.rollout_errors(None, paths, HORIZONS, starts, positions=ev.constant_velocity_positions).median()
         print(f"{'':>8} {'const-vel':>10} " + " ".join(f"{base[h]:7.2f}" for h in HORIZONS))
         for kind in kinds:
+            fit_times = []
+
             def train(subset, kind=kind):
-                return train_model(kind, dataset_from_paths(subset, {"object": obj}), seed=0)
+                opts = {"threads": threads, "hidden": hidden, "ensemble": ensemble} if kind == "nn" else {}
+                t0 = time.perf_counter()
+                model = train_model(kind, dataset_from_paths(subset, {"object": obj}), _features(features, obj),
+                                    smooth=smooth, mirror=mirror, seed=seed, **opts)
+                fit_times.append(time.perf_counter() - t0)
+                return model
 
             errs, _ = ev.leave_one_path_out(train, paths, HORIZONS, starts)
             med = errs.median()
-            print(f"{'':>8} {kind:>10} " + " ".join(f"{med[h]:7.2f}" for h in HORIZONS))
+            table[obj, kind] = med
+            print(f"{'':>8} {kind:>10} " + " ".join(f"{med[h]:7.2f}" for h in HORIZONS)
+                  + f"   {np.mean(fit_times):5.1f}", flush=True)
+    if not table:
+        return
+    print("\nH = 100 / H = 200 median RMSE (mm) against the reference GP (* = at or below it)")
+    print(f"{'object':>8} {'ref GP':>12} " + " ".join(f"{k:>14}" for k in kinds))
+    for obj in objects:
+        if (obj, kinds[0]) not in table:
+            continue
+        r = (reference_gp(obj, 100), reference_gp(obj, 200))
+        cells = []
+        for kind in kinds:
+            m = table[obj, kind]
+            cells.append(" ".join(f"{m[h]:5.2f}{'*' if m[h] <= rr else ' '}" for h, rr in zip((100, 200), r)))
+        print(f"{obj:>8} {r[0]:5.2f} {r[1]:5.2f}  " + " ".join(f"{c:>14}" for c in cells))
+    for kind in kinds:
+        rows = [(table[o, kind], (reference_gp(o, 100), reference_gp(o, 200))) for o in objects if (o, kind) in table]
+        met = sum(m[h] <= rr for m, r in rows for h, rr in zip((100, 200), r))
+        ratio = np.mean([m[h] / rr for m, r in rows for h, rr in zip((100, 200), r)])
+        print(f"{kind}: at or below the reference in {met} of {2 * len(rows)} cells; mean ratio to it {ratio:.2f}")
 
 
 def main() -> None:
@@ -86,13 +134,28 @@ def main() -> None:
     ap.add_argument("--cache", default="/tmp/handplan_bench")
     ap.add_argument("--skip-sim", action="store_true")
     ap.add_argument("--skip-real", action="store_true")
+    ap.add_argument("--real-loo", action="store_true", help="the real leave-one-path-out part only")
+    ap.add_argument("--smooth", type=int, help="training-trajectory smoothing window (default: the training default)")
+    ap.add_argument("--features", help="comma-separated features, or auto-angle (default: the training default)")
+    ap.add_argument("--seed", type=int, default=0, help="training seed of the real part (NN results vary with it)")
+    ap.add_argument("--ensemble", type=int, help="nn ensemble members of the real part")
+    ap.add_argument("--no-mirror", action="store_true", help="no mirror-image augmentation")
+    ap.add_argument("--baseline", action="store_true",
+                    help="the recipe before the real-data defaults: raw paths, angle, no mirror, nn 2 x 200")
+    ap.add_argument("--threads", type=int, help="nn training threads (1 for a one-core measurement)")
     args = ap.parse_args()
+    mirror, hidden = (False if args.no_mirror else None), None
+    if args.baseline:
+        args.smooth, args.features, mirror, hidden = 0, args.features or "auto-angle", False, (200, 200)
+    if args.real_loo:
+        args.skip_sim, args.skip_real = True, False
     kinds = args.kinds.split(",")
     if not args.skip_sim:
         sim_part(kinds, args.transitions, Path(args.cache))
     if not args.skip_real:
         rum = Path(os.environ.get("HANDPLAN_RUM_DIR", Path(__file__).resolve().parents[2] / "shared/data/rum/validation"))
-        real_part(kinds, args.objects.split(","), rum, args.starts)
+        real_part(kinds, args.objects.split(","), rum, args.starts, args.smooth, args.features, args.threads,
+                  mirror, hidden, args.seed, args.ensemble)
 
 
 if __name__ == "__main__":

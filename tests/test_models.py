@@ -130,3 +130,69 @@ def test_model_file_of_another_version_is_refused(tmp_path, models):
     np.savez(tmp_path / "v99.npz", **arrays)
     with pytest.raises(InputError, match="version"):
         load_model(tmp_path / "v99.npz")
+
+
+def _real_dataset(rum_dir, obj="sqr30", n=2):
+    return dataset_from_paths(ev.paths_from_file(rum_dir / f"testpaths_{obj}_d_v0.pkl")[:n], {"object": obj})
+
+
+def test_smoothing_matches_the_evaluation_reference_and_spares_the_drop(rum_dir):
+    from handplan.dynamics.training import smooth_trajectories
+
+    path = ev.paths_from_file(rum_dir / "testpaths_cyl35_d_v0.pkl")[0]
+    data = dataset_from_paths([path], {"object": "cyl35"})
+    data.failed[-1] = True
+    smooth = smooth_trajectories(data)
+    m = len(data) - 1  # transitions before the drop
+    ref = ev.smooth_positions(path.states[:m + 1, :2])
+    np.testing.assert_allclose(smooth.next_states[:m, :2], ref[1:], atol=1e-12)
+    assert np.abs(smooth.states[:, :2] - data.states[:, :2]).max() > 0.1  # it did smooth
+    np.testing.assert_array_equal(smooth.next_states[-1], data.next_states[-1])  # the drop kept raw
+    np.testing.assert_array_equal(smooth.states[:, 11:], data.states[:, 11:])  # loads untouched
+    np.testing.assert_array_equal(smooth.actions, data.actions)
+
+
+def test_mirror_image_swaps_actions_fingers_and_loads_and_is_an_involution(rum_dir):
+    from handplan.dynamics.training import _mirror_rows, mirror_augment, mirror_centre
+
+    data = _real_dataset(rum_dir, "cyl35")
+    c = mirror_centre(data)
+    assert 20.0 < c < 35.0  # mm: between the fingers
+    both = mirror_augment(data, c)
+    n = len(data)
+    assert len(both) == 2 * n and both.n_episodes == 2 * data.n_episodes
+    np.testing.assert_array_equal(both.actions[n:], data.actions[:, ::-1])
+    mirrored = both.states[n:]
+    np.testing.assert_allclose(mirrored[:, 0], 2 * c - data.states[:, 0])
+    np.testing.assert_array_equal(mirrored[:, 11], -data.states[:, 12])
+    np.testing.assert_array_equal(mirrored[:, 4], data.states[:, 6])  # f1y <- f2y
+    assert np.isnan(mirrored[:, 2]).all()
+    back = _mirror_rows(mirrored, c)
+    keep = [i for i in range(13) if i != 2]
+    np.testing.assert_allclose(back[:, keep], data.states[:, keep], atol=1e-9)
+
+
+def test_real_data_defaults_are_recorded_and_sim_data_keeps_its_own(rum_dir, sim_data, tmp_path):
+    real = train_model("knn", _real_dataset(rum_dir, "sqr30"))
+    assert real.features == ["x", "y", "load1", "load2"]  # no angle on real data
+    assert real.info["smooth_window"] == 21 and real.info["mirror_centre_mm"] is not None
+    path = tmp_path / "real.npz"
+    real.save(path)
+    loaded = load_model(path)
+    assert loaded.info["smooth_window"] == 21 and loaded.info["mirror_centre_mm"] == real.info["mirror_centre_mm"]
+    s = _real_dataset(rum_dir, "sqr30", 1).states[:5]
+    np.testing.assert_allclose(loaded.predict(s, np.ones((5, 2))), real.predict(s, np.ones((5, 2))), equal_nan=True)
+    sim = train_model("knn", sim_data)
+    assert sim.info["smooth_window"] == 0 and sim.info["mirror_centre_mm"] is None
+    from handplan.dynamics.training import REAL_NN_HIDDEN
+
+    nn = train_model("nn", _real_dataset(rum_dir, "sqr30"), epochs=2, threads=1)
+    assert nn.regressor.hidden == REAL_NN_HIDDEN
+    assert load_model(nn.save(tmp_path / "nn.npz") or tmp_path / "nn.npz").regressor.hidden == REAL_NN_HIDDEN
+    assert train_model("nn", _real_dataset(rum_dir, "sqr30"), epochs=2, hidden=(8,), threads=1).regressor.hidden == (8,)
+    raw = train_model("knn", _real_dataset(rum_dir, "sqr30"), smooth=0, mirror=False)
+    assert raw.info["smooth_window"] == 0 and raw.info["transitions"] == real.info["transitions"] // 2
+    with pytest.raises(InputError, match="angle"):
+        train_model("knn", _real_dataset(rum_dir, "sqr30"), ["x", "y", "angle"], mirror=True)
+    with pytest.raises(InputError, match="window"):
+        train_model("knn", sim_data, smooth=-1)

@@ -44,7 +44,7 @@ def paths_from_file(path, only: Sequence[int] | None = None) -> list[EvalPath]:
 
     name = Path(path).name
     parsed = parse_rum_name(path)
-    if parsed is not None and parsed.kind == "validation":
+    if parsed is not None and parsed.kind == "testpaths":
         vp = read_validation_paths(path)
         out = [EvalPath(np.asarray(s, float), np.asarray(a, float), f"{name}[{i}]")
                for i, (a, s) in enumerate(zip(vp.action_seqs, vp.state_paths))]

@@ -104,8 +104,11 @@ def run(args) -> int:
             paths = ev.paths_from_file(f)
             obj = _object_of(f)
 
-            def train(subset, obj=obj):
-                data = dataset_from_paths(subset, {"object": obj})
+            # a dataset file's own metadata says whether it is simulated (training defaults differ)
+            meta = {"object": obj} if obj else {"object": None, **_file_metadata(f)}
+
+            def train(subset, meta=meta):
+                data = dataset_from_paths(subset, meta)
                 return train_model(args.kind, data, context=args.context, seed=args.seed,
                                    **_train_options(args))
 
@@ -153,6 +156,13 @@ def _datasize(args, horizons) -> dict:
         errs = ev.rollout_errors(model, paths, horizons, args.starts, args.seed)
         out[str(len(rows))] = {str(h): v for h, v in errs.median().items()}
     return out
+
+
+def _file_metadata(path: str) -> dict:
+    from handplan.data.dataset import load_any
+
+    meta = load_any(path).metadata
+    return {k: meta[k] for k in ("object", "strategy") if meta.get(k) is not None}
 
 
 def _label(path: str) -> str:

@@ -4,7 +4,11 @@ Data: handplan datasets (.npz), RUM raw episodes (raw_t42_*.obj), RUM
 validation paths (testpaths_*.pkl; `--holdout-paths` keeps some out), several
 files at once. The model predicts state deltas of the chosen features from
 [features, action, the episode's first state]; the file records its kind,
-features and normalisation, so `load_model` needs nothing else.
+features and normalisation, so `load_model` needs nothing else. Real data
+(anything `handplan collect` did not simulate) is trained on trajectories
+smoothed over 21 steps, as the evaluation smooths its reference (`--smooth`),
+plus their left-right mirror image (`--no-mirror`), without the angle, and an
+nn is an ensemble of three 2 x 64 nets (`--hidden`, `--ensemble`).
 
 kinds: nn (2 x 200 ReLU, `--ensemble M` for uncertainty), gp (local GP on a
 diffusion-map manifold, as the reference), local-gp (no manifold), knn.
@@ -37,6 +41,11 @@ def add_arguments(p) -> None:
                      help="append the episode's first state to the input (default: when the data has >= 30 episodes)")
     ctx.add_argument("--no-context", dest="context", action="store_const", const=False,
                      help="do not append the episode's first state")
+    p.add_argument("--smooth", type=int, metavar="STEPS",
+                   help="moving median/mean window for the training trajectories (default: 21 on real data, "
+                        "none on simulated data; 0 = none)")
+    p.add_argument("--no-mirror", dest="mirror", action="store_const", const=False, default=None,
+                   help="do not add the data's left-right mirror image (default: added on real data without angle)")
     p.add_argument("--holdout-paths", metavar="I,J", help="validation-path indices to keep out of training")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--epochs", type=int, help="nn: maximum epochs")
@@ -90,7 +99,7 @@ def load_training_data(files, holdout=None):
     parts = []
     for f in files:
         parsed = parse_rum_name(f)
-        if holdout and parsed is not None and parsed.kind == "validation":
+        if holdout and parsed is not None and parsed.kind == "testpaths":
             paths = paths_from_file(f)
             bad = [i for i in holdout if i >= len(paths)]
             if bad:
@@ -119,13 +128,15 @@ def run(args) -> int:
             raise InputError("--features", None, f"unknown column {unknown[0]!r}; expected names like x,y,angle,load1,load2")
     t0 = time.perf_counter()
     with progress_bar(desc=f"train {args.kind}", unit="epoch") as bar:
-        model = train_model(args.kind, data, features, context=args.context, seed=args.seed,
-                            progress=bar.update_to, source=", ".join(args.data), **model_options(args))
+        model = train_model(args.kind, data, features, context=args.context, smooth=args.smooth,
+                            mirror=args.mirror, seed=args.seed, progress=bar.update_to,
+                            source=", ".join(args.data), **model_options(args))
     seconds = time.perf_counter() - t0
     model.info["data"] = list(args.data)
     model.save(args.out)
     summary = {"out": args.out, "kind": args.kind, "features": model.features, "context": model.context,
                "transitions": model.info["transitions"], "dropped_nan": model.info["dropped_nan"],
+               "smooth_window": model.info["smooth_window"], "mirror_centre_mm": model.info["mirror_centre_mm"],
                "seconds": round(seconds, 2)}
     if args.json:
         json.dump(summary, sys.stdout)

@@ -1,9 +1,37 @@
 """Training recipes: which regressor, which features, from which data.
 
 `train_model("nn", dataset)` is what `handplan train` and the evaluation
-harness call; the defaults follow the reference work (x, y, load1, load2,
-plus the angle for non-circular objects; the episode's first state as
-context).
+harness call. Defaults: features x, y, load1, load2 (plus the angle for
+non-circular objects on simulated data; see `default_features`), the
+episode's first state as context only with enough episodes; on real data
+(anything `handplan collect` did not simulate) also the trajectories
+smoothed along each episode (`smooth_trajectories`), the data's mirror image
+added (`mirror_augment`) and an ensemble of three 2 x 64 networks
+(`REAL_NN_HIDDEN`, `REAL_NN_ENSEMBLE`). Each
+choice is recorded in the model file (`info`, the regressor's config), and
+prediction does not depend on any of them, so `load_model` needs no flags.
+
+Why smoothing: the real object positions come from a camera tracking
+markers; the recorded path holds a position for several steps and then
+jumps (about 40 % of the real one-step x deltas of cyl35 are exactly 0), so a
+model fit to raw deltas learns the tracker's jitter. The evaluation compares
+rollouts with the real path smoothed over about 2 s; training on paths
+smoothed the same way (a moving median, then a moving mean, of
+`REAL_SMOOTH_WINDOW` steps) is the largest single gain. Only training data
+is smoothed; the model file records the window, and prediction is unchanged.
+
+Measured (real leave-one-path-out, median RMSE at H = 100 / 200 averaged over
+the eight blue-hand objects; the reference GP's: 2.41 / 4.29 mm):
+raw paths with the angle, 2 x 200: 3.42 / 5.18; smoothed: 1.80 / 3.30;
+smoothed, no angle: 1.64 / 3.14; plus the mirror image: 1.37 / 2.57; plus
+2 x 64: 1.29 / 2.38 (single nets, one seed). The defaults as they are, in
+benchmarks/bench_models.py --real-loo: an ensemble of three 2 x 64 nets
+1.38 / 2.49, single nets 1.45 / 2.57 and 1.40 / 2.62 for seeds 0 and 1
+(`--baseline`, the recipe before: 3.42 / 5.18). Episode-start
+context (1.11 / 2.11 -> 1.39 / 2.89 on the cylinders) and input noise made it
+worse; smoothing the loads too, wider windows (31, 41), weight decay, other
+net sizes and epochs, and a 10-step rollout loss did not help beyond the
+seed-to-seed spread. A k-NN on the same data is about as good (1.40 / 2.64).
 """
 
 from __future__ import annotations
@@ -18,18 +46,81 @@ from handplan.errors import InputError
 KINDS = {"nn": "nn", "gp": "gp", "local-gp": "local_gp", "knn": "knn"}
 
 
-def default_features(object_name: str | None) -> list[str]:
-    """x, y, load1, load2, plus angle when the object's orientation is observable."""
+def default_features(object_name: str | None, real: bool = False) -> list[str]:
+    """x, y, load1, load2, plus angle when the object's orientation is observable
+    and the data is simulated.
+
+    On real data the angle is left out: every recorded grasp holds the object
+    at its own orientation (the tri50 paths span disjoint angle ranges), so
+    the absolute angle names the grasp rather than describing the motion, and
+    a model extrapolates on a new grasp. Leaving it out took the real
+    leave-one-path-out H = 100 median of sqr30 / poly6 / str40 from 2.40 /
+    2.87 / 1.98 to 1.79 / 2.34 / 1.35 mm (tri50 2.23 -> 2.71; all smoothed).
+    """
     from handplan.data.rum import split_hand
     from handplan.data.transitions import default_features as base
     from handplan.objects import OBJECT_NAMES, get_object
 
     circular = True
-    if object_name:
+    if object_name and not real:
         name = split_hand(str(object_name))[0]
         if name in OBJECT_NAMES:
             circular = get_object(name).circular
     return base(circular)
+
+
+#: sim-collection strategies (`handplan collect`): data recorded by them is simulated
+_SIM_STRATEGIES = ("naive", "shoot")
+#: moving median-then-mean window (steps) for real training targets: the evaluation's 2 s
+REAL_SMOOTH_WINDOW = 21
+#: columns smoothed along each episode (the tracked pose; loads are servo readings)
+SMOOTHED_COLUMNS = ("x", "y", "angle")
+
+
+def is_simulated(dataset) -> bool:
+    """True for data `handplan collect` produced (its metadata names a sim strategy)."""
+    return dataset.metadata.get("strategy") in _SIM_STRATEGIES
+
+
+def _smooth_series(v: np.ndarray, window: int, angle: bool) -> np.ndarray:
+    """Moving median then moving mean of the finite entries of a 1-D series."""
+    from scipy.ndimage import median_filter, uniform_filter1d
+
+    out = v.copy()
+    ok = np.isfinite(v)
+    if ok.sum() < 3:
+        return out
+    w = v[ok]
+    if angle:
+        w = np.unwrap(w)
+    w = uniform_filter1d(median_filter(w, size=window, mode="nearest"), size=window, mode="nearest")
+    out[ok] = (w + np.pi) % (2 * np.pi) - np.pi if angle else w
+    return out
+
+
+def smooth_trajectories(dataset, window: int = REAL_SMOOTH_WINDOW, columns: Sequence[str] = SMOOTHED_COLUMNS):
+    """A copy of `dataset` with `columns` of states and next states smoothed along each episode.
+
+    The transition on which the object dropped keeps its raw next state (a
+    moving mean would spread the drop over the steps before it) and is left
+    out of the smoothing of the others.
+    """
+    from handplan.data.dataset import Dataset
+    from handplan.data.transitions import new_episode_mask
+    from handplan.layout import COLUMN_INDEX
+
+    if window <= 1:
+        return dataset
+    states, nexts = dataset.states.copy(), dataset.next_states.copy()
+    starts = np.flatnonzero(new_episode_mask(dataset.episode))
+    for a, b in zip(starts, np.r_[starts[1:], len(dataset)]):
+        rows = np.arange(a, b)[~dataset.failed[a:b]]
+        for c in columns:
+            j = COLUMN_INDEX[c]
+            states[a:b, j] = _smooth_series(states[a:b, j], window, c == "angle")
+            nexts[rows, j] = _smooth_series(nexts[rows, j], window, c == "angle")
+    return Dataset(states=states, actions=dataset.actions, next_states=nexts, failed=dataset.failed,
+                   episode=dataset.episode, metadata=dict(dataset.metadata))
 
 
 def build_regressor(kind: str, **options):
@@ -49,22 +140,114 @@ def build_regressor(kind: str, **options):
 CONTEXT_MIN_EPISODES = 30
 
 
+#: NN hidden layers on real data: a few thousand noisy transitions per object fit a smaller net better
+#: than the reference's 2 x 200 (real leave-one-path-out, H = 100 / 200 mean over the eight blue-hand
+#: objects: 1.37 / 2.57 mm with 2 x 200, 1.29 / 2.38 mm with 2 x 64, fitted 3 times faster)
+REAL_NN_HIDDEN = (64, 64)
+#: NN ensemble members on real data: one small net's leave-one-path-out figures move by 10-20 % with
+#: its seed (12 or 14 of the 16 object x horizon cells at or below the reference for seeds 0 and 1);
+#: the mean of 3 is steadier (14 of 16) and gives `predict_dist` an uncertainty
+REAL_NN_ENSEMBLE = 3
+
+#: the finger markers' (x, y) columns in the order of their mirror images (finger 1 <-> finger 2)
+_MARKER_MIRROR = (("f1x", "f1y", "f2x", "f2y"), ("f3x", "f3y", "f4x", "f4y"))
+
+
+def mirror_centre(dataset) -> float:
+    """The hand's centre line (x, mm): the median, over episodes, of the midpoint of
+    the two proximal finger markers in the episode's first state."""
+    from handplan.data.transitions import new_episode_mask
+    from handplan.layout import COLUMN_INDEX
+
+    first = dataset.states[new_episode_mask(dataset.episode)]
+    mid = 1000.0 * 0.5 * (first[:, COLUMN_INDEX["f1x"]] + first[:, COLUMN_INDEX["f2x"]])
+    mid = mid[np.isfinite(mid)]
+    if not len(mid):
+        raise InputError("dataset", "f1x, f2x", "no finite finger markers to find the hand's centre line for mirroring")
+    return float(np.median(mid))
+
+
+def _mirror_rows(rows: np.ndarray, centre_mm: float) -> np.ndarray:
+    from handplan.layout import COLUMN_INDEX as C
+
+    out = rows.copy()
+    out[:, C["x"]] = 2.0 * centre_mm - rows[:, C["x"]]
+    out[:, C["angle"]] = np.nan  # its mirror image depends on the object's symmetry: not modelled
+    for a_x, a_y, b_x, b_y in _MARKER_MIRROR:  # markers are in m
+        out[:, C[a_x]], out[:, C[b_x]] = 2e-3 * centre_mm - rows[:, C[b_x]], 2e-3 * centre_mm - rows[:, C[a_x]]
+        out[:, C[a_y]], out[:, C[b_y]] = rows[:, C[b_y]], rows[:, C[a_y]]
+    out[:, C["load1"]], out[:, C["load2"]] = -rows[:, C["load2"]], -rows[:, C["load1"]]
+    return out
+
+
+def mirror_augment(dataset, centre_mm: float | None = None):
+    """`dataset` plus its mirror image about the hand's centre line, as new episodes.
+
+    The hand is left-right symmetric: swapping the actuators' actions
+    (g1, g2) -> (g2, g1) mirrors the motion, x -> 2c - x, the fingers swap
+    and load1 <-> -load2 (checked on the real data: action (-1, 1) moves the
+    object +x with loads about (20, -109), action (1, -1) moves it -x with
+    about (91, -27)). The angle has no mirror image here (NaN), so a model of
+    the angle cannot use it. On the real paths this matters where one path
+    alone visits one side of the hand: leave-one-path-out on the cylinders
+    then extrapolates, and the mirror of the other side fills the gap
+    (cyl35 H = 100 / 200: 1.52 / 3.01 -> 1.39 / 2.31 mm).
+    """
+    from handplan.data.dataset import Dataset
+
+    c = mirror_centre(dataset) if centre_mm is None else float(centre_mm)
+    mirrored = Dataset(states=_mirror_rows(dataset.states, c), actions=dataset.actions[:, ::-1].copy(),
+                       next_states=_mirror_rows(dataset.next_states, c), failed=dataset.failed,
+                       episode=dataset.episode, metadata=dict(dataset.metadata))
+    both = Dataset.concatenate([dataset, mirrored])
+    both.metadata = dict(dataset.metadata)
+    return both
+
+
 def train_model(kind: str, dataset, features: Sequence[str] | None = None, context: bool | None = None, *,
-                seed: int = 0, progress=None, source: str = "dataset", **options):
+                smooth: int | None = None, mirror: bool | None = None, seed: int = 0, progress=None,
+                source: str = "dataset", **options):
     """Fit a `LearnedModel` of `kind` on a Dataset.
 
     context: append the episode's first state to the input; None decides by the
     number of training episodes (`CONTEXT_MIN_EPISODES`).
+    smooth: moving-median/mean window (steps) for the training trajectories
+    (`smooth_trajectories`); None means `REAL_SMOOTH_WINDOW` on real data and
+    none on simulated data (`is_simulated`), 0 or 1 none.
+    mirror: add the data's mirror image (`mirror_augment`); None means on
+    real data when the features leave out the angle.
     """
     from handplan.dynamics.model import LearnedModel
 
+    real = not is_simulated(dataset)
     if context is None:
         context = dataset.n_episodes >= CONTEXT_MIN_EPISODES
-    feats = list(features) if features else default_features(dataset.metadata.get("object"))
+    if smooth is None:
+        smooth = REAL_SMOOTH_WINDOW if real else 0
+    if smooth < 0:
+        raise InputError("smooth", None, f"expected a window of 0 (none) or more steps, got {smooth}")
+    feats = list(features) if features else default_features(dataset.metadata.get("object"), real)
+    if kind == "nn" and real:
+        if options.get("hidden") is None:
+            options["hidden"] = REAL_NN_HIDDEN
+        if options.get("ensemble") is None:
+            options["ensemble"] = REAL_NN_ENSEMBLE
     reg = build_regressor(kind, **options)
-    model = LearnedModel.fit(reg, dataset, feats, feats if context else (), seed=seed, progress=progress,
+    if mirror is None:
+        mirror = real and "angle" not in feats
+    if mirror and "angle" in feats:
+        raise InputError("mirror", None, "mirroring cannot be used with the angle feature (its mirror image "
+                                         "depends on the object's symmetry)")
+    data = smooth_trajectories(dataset, smooth) if smooth > 1 else dataset
+    centre = None
+    if mirror:
+        centre = mirror_centre(data)
+        data = mirror_augment(data, centre)
+    model = LearnedModel.fit(reg, data, feats, feats if context else (), seed=seed, progress=progress,
                              source=source)
     model.info["kind"] = kind
+    model.info["smooth_window"] = int(smooth) if smooth > 1 else 0
+    model.info["mirror_centre_mm"] = centre
     return model
 
 
