@@ -196,3 +196,23 @@ def test_real_data_defaults_are_recorded_and_sim_data_keeps_its_own(rum_dir, sim
         train_model("knn", _real_dataset(rum_dir, "sqr30"), ["x", "y", "angle"], mirror=True)
     with pytest.raises(InputError, match="window"):
         train_model("knn", sim_data, smooth=-1)
+
+
+def test_train_holdout_paths_keeps_those_paths_out(rum_dir, tmp_path):
+    """`--holdout-paths` on a RUM validation file trains on the other paths only."""
+    import json
+    import subprocess
+    import sys
+
+    from handplan.bench.evaluate import paths_from_file
+
+    f = rum_dir / "testpaths_cyl35_d_v0.pkl"
+    paths = paths_from_file(f)
+    out = []
+    for extra in ([], ["--holdout-paths", "0"]):
+        r = subprocess.run([sys.executable, "-m", "handplan.cli", "train", "knn", "--data", str(f), "--out",
+                            str(tmp_path / "m.npz"), "--json", *extra], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        out.append(json.loads(r.stdout)["transitions"])
+    held = len(paths[0].states) - 1
+    assert out[1] < out[0] and out[0] - out[1] >= 0.5 * held
