@@ -216,3 +216,17 @@ def test_train_holdout_paths_keeps_those_paths_out(rum_dir, tmp_path):
         out.append(json.loads(r.stdout)["transitions"])
     held = len(paths[0].states) - 1
     assert out[1] < out[0] and out[0] - out[1] >= 0.5 * held
+
+
+def test_leave_one_path_out_folds_are_the_same_on_a_process_pool(rum_dir):
+    from handplan.bench import evaluate as ev
+    from handplan.executor import get_executor
+
+    paths = ev.paths_from_file(rum_dir / "testpaths_cyl35_d_v0.pkl")[:3]
+    setup = ev.FoldSetup(paths, "knn", {"object": "cyl35"}, {}, (10, 50), 5, 0)
+    with get_executor("local", 1) as here, get_executor("local", 2) as pool:
+        a, per_a = ev.leave_one_path_out_on(here, setup)
+        b, per_b = ev.leave_one_path_out_on(pool, setup)
+    assert per_a == per_b and len(per_a) == 3
+    for h in (10, 50):
+        assert np.array_equal(a.rmse[h], b.rmse[h]) and len(a.rmse[h]) > 0

@@ -157,15 +157,55 @@ def leave_one_path_out(train: Callable[[list[EvalPath]], object], paths: Sequenc
                        horizons=DEFAULT_HORIZONS, starts_per_path: int = 50, seed: int = 0,
                        progress: Callable[[int, int], None] | None = None) -> tuple[RolloutErrors, list[dict]]:
     """Train on all paths but one (`train(paths) -> model`), test on that one; every path in turn."""
-    total = RolloutErrors()
-    per_path = []
+    folds = []
     for j, held in enumerate(paths):
         model = train([p for i, p in enumerate(paths) if i != j])
-        errs = rollout_errors(model, [held], horizons, starts_per_path, seed + j)
-        total.extend(errs)
-        per_path.append({"path": held.name, "median": {str(h): v for h, v in errs.median().items()}})
+        folds.append(rollout_errors(model, [held], horizons, starts_per_path, seed + j))
         if progress:
             progress(j + 1, len(paths))
+    return _pool_folds(paths, folds)
+
+
+@dataclass
+class FoldSetup:
+    """What every fold of a leave-one-path-out run shares (sent once to an executor's workers)."""
+
+    paths: list
+    kind: str
+    metadata: dict
+    train_options: dict
+    horizons: tuple
+    starts_per_path: int
+    seed: int
+
+
+def run_fold(setup: FoldSetup, j: int) -> RolloutErrors:
+    """Fold j: train a `setup.kind` model on every path but j, roll it out on path j."""
+    from handplan.dynamics.training import dataset_from_paths, train_model
+
+    data = dataset_from_paths([p for i, p in enumerate(setup.paths) if i != j], setup.metadata)
+    model = train_model(setup.kind, data, seed=setup.seed, **setup.train_options)
+    return rollout_errors(model, [setup.paths[j]], setup.horizons, setup.starts_per_path, setup.seed + j)
+
+
+def leave_one_path_out_on(executor, setup: FoldSetup,
+                          progress: Callable[[int, int], None] | None = None) -> tuple[RolloutErrors, list[dict]]:
+    """`leave_one_path_out` with `train_model(setup.kind, ...)`, the folds run by `executor`
+    (a `handplan.executor.Executor`): the same numbers whichever executor runs them."""
+    folds = []
+    for j, errs in enumerate(executor.map(run_fold, range(len(setup.paths)), shared=setup)):
+        folds.append(errs)
+        if progress:
+            progress(j + 1, len(setup.paths))
+    return _pool_folds(setup.paths, folds)
+
+
+def _pool_folds(paths, folds) -> tuple[RolloutErrors, list[dict]]:
+    total = RolloutErrors()
+    per_path = []
+    for held, errs in zip(paths, folds):
+        total.extend(errs)
+        per_path.append({"path": held.name, "median": {str(h): v for h, v in errs.median().items()}})
     return total, per_path
 
 

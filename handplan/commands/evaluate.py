@@ -25,6 +25,8 @@ HELP = "prediction RMSE vs horizon on validation paths (reference protocol)"
 
 
 def add_arguments(p) -> None:
+    from handplan.executor import add_executor_arguments
+
     p.add_argument("--model", help="a saved model (any kind)")
     p.add_argument("--paths", nargs="+", required=True, metavar="FILE",
                    help="validation paths: RUM testpaths_*.pkl or any dataset file (episodes as paths)")
@@ -45,6 +47,7 @@ def add_arguments(p) -> None:
     p.add_argument("--plot", metavar="F.png", help="draw RMSE vs horizon")
     p.add_argument("--rerun", metavar="TARGET", help="with --model: log predicted vs real rollouts on the paths "
                                                      "to rerun (FILE.rrd, spawn or connect[=ADDR])")
+    add_executor_arguments(p)  # --cv folds: --executor local|ray[=ADDRESS], --workers K
     p.add_argument("--json", action="store_true", help="print the numbers as JSON on stdout")
 
 
@@ -98,7 +101,7 @@ def run(args) -> int:
         if args.rerun:
             report["rerun"] = _rerun(args, model, horizons)
     elif args.cv:
-        from handplan.dynamics.training import dataset_from_paths, train_model
+        from handplan.executor import executor_from_args
 
         for f in args.paths:
             paths = ev.paths_from_file(f)
@@ -107,14 +110,11 @@ def run(args) -> int:
             # a dataset file's own metadata says whether it is simulated (training defaults differ)
             meta = {"object": obj} if obj else {"object": None, **_file_metadata(f)}
 
-            def train(subset, meta=meta):
-                data = dataset_from_paths(subset, meta)
-                return train_model(args.kind, data, context=args.context, seed=args.seed,
-                                   **_train_options(args))
-
-            with progress_bar(total=len(paths), desc=f"cv {_label(f)}", unit="path") as bar:
-                errs, per_path = ev.leave_one_path_out(train, paths, horizons, args.starts, args.seed,
-                                                       progress=bar.update_to)
+            setup = ev.FoldSetup(paths, args.kind, meta, {"context": args.context, **_train_options(args)},
+                                 tuple(horizons), args.starts, args.seed)
+            with executor_from_args(args) as ex, \
+                    progress_bar(total=len(paths), desc=f"cv {_label(f)}", unit="path") as bar:
+                errs, per_path = ev.leave_one_path_out_on(ex, setup, progress=bar.update_to)
             report["files"][f] = dict(_file_report(errs, obj), per_path=per_path)
             curves[f"{args.kind} {_label(f)}"] = errs
     else:
