@@ -342,6 +342,8 @@ class SimModel:
 
 
 MODEL_KINDS = {"learned": LearnedModel, "sim": SimModel}
+#: kinds defined in other modules, which register themselves in MODEL_KINDS when imported
+MODEL_KIND_MODULES = {"transfer": "handplan.dynamics.transfer"}
 
 
 # --------------------------------------------------------------------------- files
@@ -390,6 +392,10 @@ def load_model(path) -> TransitionModel:
         raise InputError(path, "version", f"this handplan reads model format version {MODEL_VERSION}, "
                                           f"the file has {header.get('version')!r}")
     kind = header.get("kind")
+    if kind not in MODEL_KINDS and kind in MODEL_KIND_MODULES:
+        import importlib
+
+        importlib.import_module(MODEL_KIND_MODULES[kind])
     if kind not in MODEL_KINDS:
         raise InputError(path, "kind", f"unknown model kind {kind!r}; expected one of {', '.join(MODEL_KINDS)}")
     return MODEL_KINDS[kind].from_saved(header, arrays, str(path))

@@ -1,0 +1,79 @@
+"""Sim-to-real calibration: sim-vs-real rollout RMSE before and after, on held-out real paths.
+
+Calibrates the planar hand (all parameters, from the preset) on the real
+validation paths of one object and hand, holding some paths out, and prints
+the held-out median position RMSE at H = 100 and 400 of the uncalibrated
+preset and of the calibrated hand (evaluation protocol: random start points,
+the sim set to the real state, the recorded actions replayed, RMSE against
+the smoothed real path). Target: a 2x reduction.
+
+    python benchmarks/bench_calibrate.py                         # cyl35, blue hand, 200 evaluations
+    python benchmarks/bench_calibrate.py --hand red --start red  # the red hand's paths (mirrored frame)
+    python benchmarks/bench_calibrate.py --budget 60 --params unit_angle,tendon_gain,load_scale
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+
+TARGET_REDUCTION = 2.0
+
+
+def main() -> None:
+    from handplan.calibration.fit import calibrate, read_paths, save_calibrated_hand, split_paths, to_sim_frame
+    from handplan.dynamics.hand_params import load_hand
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    default_rum = Path(__file__).resolve().parents[2] / "shared/data/rum/validation"
+    ap.add_argument("--rum-dir", default=os.environ.get("HANDPLAN_RUM_DIR", default_rum))
+    ap.add_argument("--object", default="cyl35")
+    ap.add_argument("--hand", default="blue", choices=("blue", "red"), help="whose real paths")
+    ap.add_argument("--start", default="blue", help="starting preset or hand file (default blue)")
+    ap.add_argument("--params", default="all")
+    ap.add_argument("--budget", type=int, default=200)
+    ap.add_argument("--windows", default="100,400", help="window lengths fitted on (default 100,400)")
+    ap.add_argument("--holdout", default="4,5", help="held-out path indices (default 4,5)")
+    ap.add_argument("--stride", type=int, default=100, help="steps between training windows (default 100)")
+    ap.add_argument("--starts", type=int, default=20, help="held-out start points per path and horizon")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", help="also write the calibrated hand here")
+    args = ap.parse_args()
+
+    name = f"testpaths_{args.object}{'' if args.hand == 'blue' else '_' + args.hand}_d_v0.pkl"
+    file = Path(args.rum_dir) / name
+    data, mirrored = to_sim_frame(read_paths([str(file)]))
+    holdout = [int(i) for i in args.holdout.split(",")]
+    train, held = split_paths(data, holdout)
+    note = " (mirrored into the sim frame)" if mirrored else ""
+    print(f"{name}: {len(train)} training paths, held out {holdout}{note}; "
+          f"start {args.start}, parameters {args.params}, budget {args.budget} evaluations, {args.workers} workers")
+    t0 = time.perf_counter()
+    result = calibrate(train, args.object, args.start, args.params, holdout=held, budget=args.budget,
+                       horizon=[int(h) for h in args.windows.split(",")], stride=args.stride,
+                       starts_per_path=args.starts, workers=args.workers,
+                       progress=lambda d, n: print(f"  {d}/{n} evaluations, {time.perf_counter() - t0:.0f} s",
+                                                   flush=True) if d % 25 == 0 else None)
+    seconds = time.perf_counter() - t0
+    result.mirrored = mirrored
+    before, after = result.holdout["before"], result.holdout["after"]
+    print(f"\nheld-out sim-vs-real rollout RMSE (median, mm), {seconds:.0f} s:")
+    print(f"{'H':>5} {'preset':>8} {'calibrated':>11} {'reduction':>10} {'target':>8}")
+    for h in sorted(after):
+        print(f"{h:>5} {before[h]:8.2f} {after[h]:11.2f} {before[h] / after[h]:9.2f}x {TARGET_REDUCTION:7.1f}x")
+    for key, b in result.train["before"]["by_window"].items():
+        a = result.train["after"]["by_window"][key]
+        print(f"training windows {key}: position {b['position_rmse_mm']:.2f} -> {a['position_rmse_mm']:.2f} mm, "
+              f"loads {b['load_rmse']:.1f} -> {a['load_rmse']:.1f} units")
+    print("found: " + ", ".join(f"{k} {v:.3g}" for k, v in result.values.items()))
+    out = args.out or str(Path(tempfile.gettempdir()) / f"{args.object}_{args.hand}_calibrated.yaml")
+    save_calibrated_hand(result, out, [str(file)])
+    load_hand(out)  # the file reads back as a hand
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,270 @@
+"""Fit the sim hand to real paths, and check the fit on held-out paths.
+
+`calibrate` searches the chosen parameters (`parameters.PARAMETERS`) with
+a bounded Nelder-Mead simplex (scipy) in unit coordinates, gradient-free
+because the contact simulation is not differentiable; every cost
+evaluation rolls the sim out over all training windows in a process pool
+(`objective.RolloutObjective`). The budget is a number of cost evaluations.
+Before and after, the sim is scored on the held-out paths with the
+evaluation protocol (`handplan.bench.evaluate.rollout_errors`: random start
+points, RMSE against the smoothed real path, median per horizon).
+
+Real paths must be in the sim's frame (action (-1, 1) moves the object
+towards +x): `to_sim_frame` mirrors a mirrored recording (the red hand's)
+about its own centre line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from handplan.calibration.objective import DEFAULT_LOAD_WEIGHT, RolloutObjective, make_window_sets
+from handplan.calibration.parameters import ParameterSpace, parse_parameters
+from handplan.dynamics.hand_params import HandParams, load_hand
+from handplan.errors import InputError
+
+DEFAULT_BUDGET = 200
+#: window lengths fitted on: 100 steps for the response to each action, 400 for the drift
+DEFAULT_WINDOWS = (100, 400)
+DEFAULT_HORIZONS = (100, 400)
+#: below this many windows a fit says more about the windows than about the hand
+MIN_WINDOWS = 3
+_PROVENANCE = "# handplan calibrate:"
+
+
+@dataclass
+class CalibrationResult:
+    hand: HandParams
+    start: HandParams
+    object: str
+    values: dict[str, float]  # factors (or palm offsets, mm) relative to the starting hand
+    readings: dict[str, tuple[float, float]]  # parameter: (start value, calibrated value)
+    train: dict[str, dict]  # "before" / "after": window errors on the training paths
+    holdout: dict[str, dict[int, float]] = field(default_factory=dict)  # "before" / "after": H -> median RMSE
+    evaluations: int = 0
+    mirrored: bool = False
+    history: list[float] = field(default_factory=list)  # best cost after each evaluation
+
+    def summary(self) -> dict:
+        return {"object": self.object, "start_hand": self.start.name, "hand": self.hand.name,
+                "mirrored": self.mirrored, "evaluations": self.evaluations,
+                "values": self.values, "parameters": {k: {"start": a, "calibrated": b}
+                                                      for k, (a, b) in self.readings.items()},
+                "train": self.train,
+                "holdout_rmse": {k: {str(h): v for h, v in row.items()} for k, row in self.holdout.items()}}
+
+
+# --------------------------------------------------------------------------- inputs
+
+def read_paths(files: Sequence[str]):
+    """One Dataset of the paths in `files` (episodes as paths); they must be of one object and one hand."""
+    from handplan.data.dataset import Dataset, load_any
+
+    if not files:
+        raise InputError("--paths", None, "give at least one file of real paths")
+    parts = [load_any(f) for f in files]
+    objects = {_object_of(p) for p in parts}
+    if len(objects) > 1 or None in objects:
+        named = ", ".join(f"{f}: {_object_of(p) or '?'}" for f, p in zip(files, parts))
+        raise InputError("--paths", "object", f"the paths must all be of one known object ({named})")
+    hands = {_hand_of(p) for p in parts} - {None}
+    if len(hands) > 1:
+        raise InputError("--paths", "hand", f"the paths are of several hands ({', '.join(sorted(hands))}): "
+                                            "calibrate one hand at a time")
+    data = parts[0] if len(parts) == 1 else Dataset.concatenate(parts)
+    data.metadata["object"] = objects.pop()
+    data.metadata["calibrated_hand"] = hands.pop() if hands else None
+    return data
+
+
+def _object_of(dataset) -> str | None:
+    from handplan.data.rum import split_hand
+
+    obj = dataset.metadata.get("object")
+    return split_hand(str(obj))[0] if obj else None
+
+
+def _hand_of(dataset) -> str | None:
+    hand = dataset.metadata.get("hand")
+    if isinstance(hand, dict):
+        return hand.get("name")
+    return None
+
+
+def to_sim_frame(dataset, frame: str = "auto"):
+    """`dataset` in the sim's frame, and whether it was mirrored: "auto" mirrors a recording in which
+    action (-1, 1) moves the object towards -x, "mirror" always, "none" never."""
+    from handplan.data.dataset import Dataset
+    from handplan.dynamics.transfer import HandFrame, hand_centre, lateral_direction
+
+    if frame not in ("auto", "mirror", "none"):
+        raise InputError("--frame", None, f"expected auto, mirror or none, got {frame!r}")
+    mirror = frame == "mirror" or (frame == "auto" and lateral_direction(dataset) < 0)
+    if not mirror:
+        return dataset, False
+    c = hand_centre(dataset)
+    hf = HandFrame(True, c, c)
+    return Dataset(states=hf.to_base_rows(dataset.states), actions=dataset.actions,
+                   next_states=hf.to_base_rows(dataset.next_states), failed=dataset.failed,
+                   episode=dataset.episode, metadata=dict(dataset.metadata)), True
+
+
+def split_paths(dataset, holdout: Sequence[int] | None):
+    """(training paths, held-out paths) as EvalPaths; default holdout: the last path."""
+    from handplan.dynamics.transfer import episode_paths
+
+    paths = episode_paths(dataset)
+    if holdout is None:
+        holdout = [len(paths) - 1] if len(paths) > 1 else []
+    bad = [i for i in holdout if not 0 <= i < len(paths)]
+    if bad:
+        raise InputError("--holdout-paths", None, f"the paths have {len(paths)} paths; no path {bad[0]}")
+    train = [p for i, p in enumerate(paths) if i not in holdout]
+    if not train:
+        raise InputError("--holdout-paths", None, "every path is held out: nothing left to fit on")
+    return train, [paths[i] for i in holdout]
+
+
+def calibrated_object(path) -> str | None:
+    """The object a hand file was calibrated on (from its `handplan calibrate` header), or None."""
+    p = Path(str(path))
+    if not p.is_file():
+        return None
+    for line in p.read_text().splitlines()[:5]:
+        if line.startswith(_PROVENANCE):
+            for part in line[len(_PROVENANCE):].split(","):
+                key, _, value = part.strip().partition(" ")
+                if key == "object":
+                    return value.strip() or None
+    return None
+
+
+# --------------------------------------------------------------------------- the fit
+
+def holdout_errors(objective: RolloutObjective, hand, paths, horizons=DEFAULT_HORIZONS,
+                   starts_per_path: int = 20, seed: int = 0) -> dict[int, float]:
+    """Median sim-vs-real position RMSE per horizon on `paths`, by the evaluation protocol,
+    the sim rollouts spread over the objective's pool."""
+    from handplan.bench.evaluate import rollout_errors
+
+    def positions(path, idx, h):
+        acts = np.stack([path.actions[i:i + h] for i in idx])
+        return objective.rollouts(hand, path.states[idx, :13], acts)[:, :, :2]
+
+    if not paths:
+        return {}
+    return rollout_errors(None, paths, horizons, starts_per_path, seed, positions=positions).median()
+
+
+def nelder_mead(cost: Callable[[np.ndarray], float], x0: np.ndarray, budget: int, step: float = 0.15):
+    """Bounded Nelder-Mead on [0, 1]^d from x0 (scipy), at most `budget` cost evaluations."""
+    from scipy.optimize import minimize
+
+    d = len(x0)
+    # the initial simplex steps into the box from wherever x0 sits
+    simplex = [x0]
+    for i in range(d):
+        v = x0.copy()
+        v[i] = v[i] + step if v[i] + step <= 1.0 else v[i] - step
+        simplex.append(v)
+    minimize(cost, x0, method="Nelder-Mead", bounds=[(0.0, 1.0)] * d,
+             options={"maxfev": max(budget, 1), "initial_simplex": np.array(simplex), "adaptive": d > 2,
+                      "xatol": 1e-3, "fatol": 1e-4})
+
+
+def calibrate(paths, obj, start="blue", parameters=None, *, holdout=(), budget: int = DEFAULT_BUDGET,
+              horizon: "int | Sequence[int]" = DEFAULT_WINDOWS, stride: int = 100,
+              load_weight: float = DEFAULT_LOAD_WEIGHT,
+              eval_horizons: Sequence[int] = DEFAULT_HORIZONS, starts_per_path: int = 20, workers: int = 2,
+              name: str | None = None, seed: int = 0,
+              progress: Callable[[int, int], None] | None = None) -> CalibrationResult:
+    """Fit `parameters` of the `start` hand so that the sim, set to real states of `paths` (EvalPaths,
+    in the sim frame) and replaying their actions for `horizon` steps (one or several window lengths;
+    windows of H steps start every max(stride, H) steps), follows the real object and loads.
+
+    `holdout`: EvalPaths scored before and after (not fitted on). `budget`: cost evaluations.
+    """
+    from handplan.objects import get_object
+
+    obj = get_object(obj, "--paths").name if not hasattr(obj, "convex_parts") else obj
+    start_hand = load_hand(start)
+    space = ParameterSpace(start_hand, tuple(parse_parameters(parameters)))
+    if budget < 1:
+        raise InputError("--budget", None, f"expected a positive number of evaluations, got {budget}")
+    horizons = [int(horizon)] if np.isscalar(horizon) else [int(h) for h in horizon]
+    if not horizons or min(horizons) < 1 or stride < 1:
+        raise InputError("--windows", None, "expected positive window lengths and stride")
+    windows = make_window_sets(paths, horizons, stride)
+    n_windows = sum(len(w) for w in windows)
+    if n_windows < MIN_WINDOWS or not len(windows[0]):
+        raise InputError("--paths", None, f"{n_windows} windows of {', '.join(map(str, horizons))} steps in the "
+                                          f"training paths; need at least {MIN_WINDOWS} (more or longer paths, "
+                                          "or shorter --windows)")
+    x0 = space.start_unit()
+    best = {"cost": math.inf, "x": x0}
+    history: list[float] = []
+    with RolloutObjective(obj, windows, load_weight, workers) as objective:
+        def cost(x):
+            if len(history) >= budget:  # scipy may overshoot maxfev inside an iteration
+                return best["cost"] + 1.0
+            c = objective.costs([space.hand(np.asarray(x))])[0]
+            if c < best["cost"]:
+                best.update(cost=c, x=np.array(x, float))
+            history.append(best["cost"])
+            if progress:
+                progress(len(history), budget)
+            return c
+
+        before = objective.errors(start_hand)
+        hold_before = holdout_errors(objective, start_hand, holdout, eval_horizons, starts_per_path, seed)
+        cost(x0)
+        if budget > 1:
+            nelder_mead(cost, x0, budget)
+        hand = space.hand(best["x"], name or f"{start_hand.name}-calibrated")
+        after = objective.errors(hand)
+        hold_after = holdout_errors(objective, hand, holdout, eval_horizons, starts_per_path, seed)
+    start_read, end_read = space.readings(start_hand), space.readings(hand)
+    return CalibrationResult(
+        hand=hand, start=start_hand, object=str(obj), values=space.values(best["x"]),
+        readings={k: (start_read[k], end_read[k]) for k in start_read},
+        train={"before": before, "after": after}, holdout={"before": hold_before, "after": hold_after},
+        evaluations=len(history), history=history)
+
+
+# --------------------------------------------------------------------------- the hand file
+
+def hand_yaml(hand: HandParams, header: str = "") -> str:
+    """A hand file `load_hand` reads back (every field, the fingers one by one)."""
+    import yaml
+
+    def plain(v):
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        return v
+
+    data = {f.name: plain(getattr(hand, f.name)) for f in dataclasses.fields(hand) if f.name != "fingers"}
+    data["fingers"] = [{k: plain(v) for k, v in dataclasses.asdict(f).items()} for f in hand.fingers]
+    return header + yaml.safe_dump(data, sort_keys=False)
+
+
+def save_calibrated_hand(result: CalibrationResult, path, sources: Sequence[str] = ()) -> None:
+    """Write the calibrated hand, with a comment header saying what it was fitted on."""
+    from handplan.data.rum import atomic_write
+
+    hold = result.holdout
+    fit = ", ".join(f"H={h} {hold['before'][h]:.2f} -> {hold['after'][h]:.2f} mm"
+                    for h in hold.get("after", {}) if h in hold.get("before", {}))
+    lines = [f"{_PROVENANCE} object {result.object}, start {result.start.name}, "
+             f"evaluations {result.evaluations}, mirrored {'yes' if result.mirrored else 'no'}",
+             f"# fitted on: {', '.join(str(s) for s in sources) or 'given paths'}"]
+    if fit:
+        lines.append(f"# held-out sim-vs-real rollout RMSE (median): {fit}")
+    lines.append("# factors found: " + ", ".join(f"{k} {v:.4g}" for k, v in result.values.items()))
+    text = hand_yaml(result.hand, "\n".join(lines) + "\n")
+    atomic_write(path, lambda f: f.write(text.encode()))

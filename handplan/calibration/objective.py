@@ -1,0 +1,195 @@
+"""How far the sim is from the real paths: rollouts from real states, in parallel.
+
+A window is a stretch of a real path: the sim is set to the real state at
+its start (`PlanarHand.set_from_observation`) and replays the recorded
+actions for H steps. Its error is the RMSE of the object position against
+the real path smoothed as the evaluation smooths it (mm), combined with the
+RMSE of the two loads (smoothed the same way) times `load_weight` (mm per
+load unit): sqrt(pos^2 + (w * load)^2). The cost of a hand is the mean over
+windows, each capped at `WINDOW_CAP` mm so that a window where the object
+drops in the sim does not drown the others. With windows of several lengths
+(short ones for the step response, long ones for the drift), the cost is the
+mean of each length's cost.
+
+Rollouts run in a process pool (`workers`), split into chunks of windows.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from handplan.layout import COLUMN_INDEX
+
+WINDOW_CAP = 50.0  # mm
+DEFAULT_LOAD_WEIGHT = 0.05  # mm per load unit: a 20-unit load error weighs like 1 mm of position
+_LOADS = [COLUMN_INDEX["load1"], COLUMN_INDEX["load2"]]
+
+
+@dataclass
+class Windows:
+    """Rollout windows over real paths: start rows (W, 13), actions (W, H, 2), and the smoothed
+    real positions (W, H, 2) and loads (W, H, 2) after each step."""
+
+    starts: np.ndarray
+    actions: np.ndarray
+    positions: np.ndarray
+    loads: np.ndarray
+    path_index: np.ndarray  # (W,) which path each window is on
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    @property
+    def horizon(self) -> int:
+        return self.actions.shape[1]
+
+    def take(self, rows) -> "Windows":
+        return Windows(self.starts[rows], self.actions[rows], self.positions[rows], self.loads[rows],
+                       self.path_index[rows])
+
+
+def make_windows(paths: Sequence, horizon: int, stride: int) -> Windows:
+    """Windows of `horizon` steps every `stride` steps along each path (`EvalPath`s)."""
+    from handplan.bench.evaluate import smooth_positions
+
+    starts, actions, pos, loads, which = [], [], [], [], []
+    for k, path in enumerate(paths):
+        ref = smooth_positions(path.states[:, :2])
+        load_ref = smooth_positions(path.states[:, _LOADS])
+        last = min(len(path.states) - 1, len(path.actions)) - horizon
+        for i in range(0, last + 1, stride):
+            if not np.isfinite(path.states[i, :13]).all():
+                continue
+            starts.append(path.states[i, :13])
+            actions.append(path.actions[i:i + horizon])
+            pos.append(ref[i + 1:i + horizon + 1])
+            loads.append(load_ref[i + 1:i + horizon + 1])
+            which.append(k)
+    if not starts:
+        return Windows(np.zeros((0, 13)), np.zeros((0, horizon, 2)), np.zeros((0, horizon, 2)),
+                       np.zeros((0, horizon, 2)), np.zeros(0, int))
+    return Windows(np.array(starts), np.array(actions), np.array(pos), np.array(loads), np.array(which))
+
+
+def simulate_windows(obj, hand, starts: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """(W, H, 4) sim x, y, load1, load2 after each step of each window, from the window's real start."""
+    from handplan.dynamics.planar_hand import PlanarHand
+
+    sim = PlanarHand(obj, hand, seed=0)
+    out = np.empty((len(starts), actions.shape[1], 4))
+    cols = [0, 1, *_LOADS]
+    for i in range(len(starts)):
+        sim.set_from_observation(starts[i])
+        for t in range(actions.shape[1]):
+            sim.step(actions[i, t])
+            out[i, t] = sim.observe()[cols]
+    return out
+
+
+def _simulate_job(job):
+    return simulate_windows(*job)
+
+
+def window_errors(sim: np.ndarray, windows: Windows, load_weight: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per window: position RMSE (mm) and load RMSE (units)."""
+    pos = np.sqrt(np.nanmean(np.sum((sim[:, :, :2] - windows.positions) ** 2, axis=2), axis=1))
+    load = np.sqrt(np.nanmean(np.sum((sim[:, :, 2:] - windows.loads) ** 2, axis=2), axis=1))
+    pos = np.where(np.isfinite(pos), pos, WINDOW_CAP)
+    load = np.where(np.isfinite(load), load, WINDOW_CAP / max(load_weight, 1e-9))
+    return pos, load
+
+
+def window_cost(pos: np.ndarray, load: np.ndarray, load_weight: float) -> float:
+    return float(np.mean(np.minimum(np.sqrt(pos ** 2 + (load_weight * load) ** 2), WINDOW_CAP)))
+
+
+def make_window_sets(paths: Sequence, horizons: Sequence[int], stride: int) -> list[Windows]:
+    """One set of windows per horizon; windows of H steps start every max(stride, H) steps."""
+    return [make_windows(paths, h, max(stride, h)) for h in horizons]
+
+
+class RolloutObjective:
+    """The cost of hands on sets of windows, rollouts spread over a process pool.
+
+    Use as a context manager (the pool is closed on exit); `workers=1` runs in this process.
+    """
+
+    def __init__(self, obj, windows: "Windows | Sequence[Windows]", load_weight: float = DEFAULT_LOAD_WEIGHT,
+                 workers: int = 2):
+        self.obj = obj
+        sets = [windows] if isinstance(windows, Windows) else list(windows)
+        self.sets = [w for w in sets if len(w)]
+        self.load_weight = float(load_weight)
+        self.workers = max(1, int(workers))
+        self._pool: ProcessPoolExecutor | None = None
+        self.evaluations = 0
+
+    def __enter__(self) -> "RolloutObjective":
+        if self.workers > 1:
+            # spawn: the workers start clean, whatever the parent has loaded or threaded
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(cancel_futures=True)
+            self._pool = None
+
+    def _jobs(self, hands: Sequence) -> list[tuple]:
+        """(hand index, set index, rows, job) for every chunk: enough chunks to keep every worker busy."""
+        steps = [len(w) * w.horizon for w in self.sets]
+        per_set = [max(1, round(2 * self.workers * s / max(sum(steps), 1) / max(len(hands), 1))) for s in steps]
+        out = []
+        for i, h in enumerate(hands):
+            for k, (w, n) in enumerate(zip(self.sets, per_set)):
+                for c in np.array_split(np.arange(len(w)), min(n, len(w))):
+                    if len(c):
+                        out.append((i, k, c, (self.obj, h, w.starts[c], w.actions[c])))
+        return out
+
+    def simulate(self, hands: Sequence) -> list[list[np.ndarray]]:
+        """Rollouts (W, H, 4) of every hand over each window set."""
+        jobs = self._jobs(hands)
+        if self._pool is None:
+            results = [_simulate_job(j[3]) for j in jobs]
+        else:
+            results = list(self._pool.map(_simulate_job, [j[3] for j in jobs]))
+        out = [[[] for _ in self.sets] for _ in hands]
+        for (i, k, _, _), r in zip(jobs, results):
+            out[i][k].append(r)
+        return [[np.concatenate(parts) for parts in per_hand] for per_hand in out]
+
+    def rollouts(self, hand, starts: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """(B, H, 4) rollouts of one hand from any starts (B, 13) under actions (B, H, 2), on the pool."""
+        chunks = [c for c in np.array_split(np.arange(len(starts)), 2 * self.workers) if len(c)]
+        jobs = [(self.obj, hand, starts[c], actions[c]) for c in chunks]
+        if self._pool is None:
+            return np.concatenate([_simulate_job(j) for j in jobs])
+        return np.concatenate(list(self._pool.map(_simulate_job, jobs)))
+
+    def costs(self, hands: Sequence) -> list[float]:
+        out = []
+        for sims in self.simulate(hands):
+            parts = [window_cost(*window_errors(sim, w, self.load_weight), self.load_weight)
+                     for sim, w in zip(sims, self.sets)]
+            out.append(float(np.mean(parts)))
+        self.evaluations += len(hands)
+        return out
+
+    def errors(self, hand) -> dict:
+        """Median position and load RMSE over the windows of each length, and the cost, for one hand."""
+        sims = self.simulate([hand])[0]
+        out = {}
+        costs = []
+        for sim, w in zip(sims, self.sets):
+            pos, load = window_errors(sim, w, self.load_weight)
+            costs.append(window_cost(pos, load, self.load_weight))
+            out[f"H{w.horizon}"] = {"position_rmse_mm": float(np.median(pos)), "load_rmse": float(np.median(load))}
+        first = out[f"H{self.sets[0].horizon}"]
+        return {"position_rmse_mm": first["position_rmse_mm"], "load_rmse": first["load_rmse"],
+                "cost": float(np.mean(costs)), "by_window": out}

@@ -1,0 +1,112 @@
+"""Fit the sim hand's parameters to real paths (sim-to-real calibration).
+
+The sim is set to real states along the paths and replays the recorded
+actions; a gradient-free search (bounded Nelder-Mead, scipy) moves joint
+stiffness and damping, the tendon distribution R and gain Q, the unit angle,
+pad friction, link lengths and width, the palm's place and the load scale
+until the sim follows the real object and loads. Rollouts run in a process
+pool (--workers). One path is held out (the last, or --holdout-paths) and
+the sim-vs-real rollout RMSE there is reported before and after. A mirrored
+recording (the red hand's: action (-1, 1) moves the object towards -x) is
+mirrored into the sim's frame first (--frame).
+
+The hand file works wherever a preset does (--hand FILE.yaml of collect,
+plan, track, compare). This is not `handplan hand calibrate`, which
+calibrates the servos of a real hand.
+
+parameters (--params, default all): stiffness_proximal, stiffness_distal,
+damping, distribution, tendon_gain, unit_angle, friction, proximal_length,
+distal_length, link_width, base_separation, palm_x, palm_y, load_scale.
+
+examples:
+  handplan calibrate --paths ../shared/data/rum/validation/testpaths_cyl35_d_v0.pkl --out hands/blue_cal.yaml
+  handplan calibrate --paths testpaths_cyl35_red_d_v0.pkl --hand red --budget 300 --out hands/red_cal.yaml --json
+  handplan calibrate --paths testpaths_cyl35_d_v0.pkl --params unit_angle,tendon_gain,load_scale \\
+      --holdout-paths 4,5 --budget 60 --windows 100 --out hands/quick.yaml
+  handplan collect --object cyl35 --hand hands/red_cal.yaml --transitions 20000 --out data/cyl35_redcal.npz
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+NAME = "calibrate"
+HELP = "fit the sim hand's parameters to real paths (sim-to-real)"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--paths", nargs="+", required=True, metavar="FILE",
+                   help="real paths: RUM testpaths_*.pkl (or any dataset file; episodes as paths), one object")
+    p.add_argument("--hand", default="blue", help="starting hand: preset (blue, red) or YAML file (default blue)")
+    p.add_argument("--out", required=True, metavar="HAND.yaml", help="calibrated hand file to write")
+    p.add_argument("--params", default="all", help="comma-separated parameters to fit (default all)")
+    p.add_argument("--budget", type=int, default=200, metavar="N", help="cost evaluations (default 200)")
+    p.add_argument("--windows", default="100,400", metavar="H,H",
+                   help="rollout window lengths fitted on (default 100,400: the response, and the drift)")
+    p.add_argument("--stride", type=int, default=100, metavar="S",
+                   help="steps between window starts, at least the window's length (default 100)")
+    p.add_argument("--load-weight", type=float, default=0.05, metavar="W",
+                   help="mm of position error one load unit weighs (default 0.05)")
+    p.add_argument("--holdout-paths", metavar="I,J",
+                   help="paths kept out of the fit for validation (default: the last)")
+    p.add_argument("--horizons", default="100,400", help="horizons of the held-out RMSE (default 100,400)")
+    p.add_argument("--starts", type=int, default=20, help="held-out start points per path and horizon (default 20)")
+    p.add_argument("--frame", default="auto", choices=("auto", "mirror", "none"),
+                   help="mirror the paths into the sim's frame: auto (when action (-1,1) moves -x), mirror, none")
+    p.add_argument("--workers", type=int, default=2, metavar="K", help="rollout processes (default 2)")
+    p.add_argument("--name", help="name of the calibrated hand (default: START-calibrated)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+
+
+def run(args) -> int:
+    from handplan.calibration.fit import calibrate, calibrated_object, read_paths, save_calibrated_hand, split_paths
+    from handplan.calibration.fit import to_sim_frame
+    from handplan.commands.train import parse_index_list
+    from handplan.errors import InputError
+    from handplan.jsonable import finite
+    from handplan.progress import progress_bar
+
+    if args.workers < 1:
+        raise InputError("--workers", None, f"expected a positive count, got {args.workers}")
+    if args.starts < 1:
+        raise InputError("--starts", None, "expected a positive count")
+    if args.load_weight < 0:
+        raise InputError("--load-weight", None, "expected a non-negative weight")
+    windows = parse_index_list(args.windows, "--windows") or []
+    if not windows or min(windows) < 1:
+        raise InputError("--windows", None, "expected positive step counts, e.g. 100,400")
+    horizons = parse_index_list(args.horizons, "--horizons") or []
+    if not horizons or min(horizons) < 1:
+        raise InputError("--horizons", None, "expected positive step counts, e.g. 100,400")
+    data = read_paths(args.paths)
+    obj = data.metadata["object"]
+    fitted_on = calibrated_object(args.hand)
+    if fitted_on and fitted_on != obj:
+        raise InputError("--hand", "object", f"{args.hand} was calibrated on {fitted_on} paths, these are {obj}: "
+                                             "start from a preset, or give paths of the same object")
+    data, mirrored = to_sim_frame(data, args.frame)
+    train, held = split_paths(data, parse_index_list(args.holdout_paths, "--holdout-paths"))
+    with progress_bar(total=args.budget, desc="calibrate", unit="eval") as bar:
+        result = calibrate(train, obj, args.hand, args.params, holdout=held, budget=args.budget,
+                           horizon=windows, stride=args.stride, load_weight=args.load_weight,
+                           eval_horizons=horizons, starts_per_path=args.starts, workers=args.workers,
+                           name=args.name, seed=args.seed, progress=bar.update_to)
+    result.mirrored = mirrored
+    save_calibrated_hand(result, args.out, args.paths)
+    summary = dict(result.summary(), out=args.out, training_paths=len(train), holdout_paths=len(held))
+    if args.json:
+        json.dump(finite(summary), sys.stdout)
+        print()
+        return 0
+    print(f"wrote {args.out}: {result.hand.name}, {result.evaluations} evaluations on {len(train)} paths"
+          f"{' (mirrored into the sim frame)' if mirrored else ''}")
+    tb, ta = result.train["before"], result.train["after"]
+    print(f"  training windows: position RMSE {tb['position_rmse_mm']:.2f} -> {ta['position_rmse_mm']:.2f} mm, "
+          f"load RMSE {tb['load_rmse']:.1f} -> {ta['load_rmse']:.1f}")
+    for h, after in result.holdout.get("after", {}).items():
+        before = result.holdout["before"][h]
+        print(f"  held-out H={h}: {before:.2f} -> {after:.2f} mm  ({before / max(after, 1e-9):.2f}x)")
+    print("  " + ", ".join(f"{k} {a:.4g} -> {b:.4g}" for k, (a, b) in result.readings.items()))
+    return 0

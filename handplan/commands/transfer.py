@@ -1,0 +1,149 @@
+"""Adapt a learned model of one hand to another from a few new transitions.
+
+The new hand's data is first put into the base model's frame (a mirrored
+camera frame, as the red hand's, is found and undone: --frame), then the
+model is adapted by one of these methods:
+
+  align           per-feature affine map of the state and gain on its change, fitted on short rollouts
+                  (the default)
+  finetune        the base network trained further on the new data
+  residual        a small network (--residual nn) or local GP (--residual local-gp) on the base's errors
+  align+finetune  the alignment, then fine-tuning in the aligned frame (best with ~1,000 real transitions)
+  align+residual  the alignment, then a residual
+
+The adapted model saves and loads like any model (evaluate, plan, track).
+`--curve` measures instead: on each held-out path of --paths, RMSE against
+N new transitions (--budgets; from --data, or the other paths), next to a
+model trained from scratch on the same N and to a new-hand model trained
+leave-one-path-out on all the other paths.
+
+examples:
+  handplan transfer --base models/cyl35_blue.npz --data testpaths_cyl35_red_d_v0.pkl --budget 1000 \\
+      --method align+finetune --out models/cyl35_red_xfer.npz
+  handplan transfer --base models/sim_blue.npz --data data/red_300.npz --method align --out models/sim_red.npz --json
+  handplan transfer --base models/cyl35_blue.npz --curve --paths testpaths_cyl35_red_d_v0.pkl \\
+      --methods align,finetune,residual,align+finetune
+  handplan transfer --base models/sim_blue.npz --curve --paths data/red_val.npz --data data/red_3000.npz \\
+      --budgets 0,100,300,1000 --horizons 50,100 --json
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+NAME = "transfer"
+HELP = "adapt a model to another hand from a few new transitions (or measure the transfer curve)"
+
+
+def add_arguments(p) -> None:
+    from handplan.dynamics.transfer import DEFAULT_METHOD, METHODS
+
+    p.add_argument("--base", required=True, metavar="MODEL", help="the model of the first hand (nn, gp, ...)")
+    p.add_argument("--data", nargs="+", metavar="FILE", help="the new hand's transitions (any data file)")
+    p.add_argument("--out", metavar="MODEL", help="the adapted model to write")
+    p.add_argument("--method", default=DEFAULT_METHOD, choices=METHODS, help=f"default {DEFAULT_METHOD}")
+    p.add_argument("--budget", type=int, metavar="N", help="use the first N new transitions (default all)")
+    p.add_argument("--frame", default="auto", choices=("auto", "mirror", "none"),
+                   help="new hand's frame vs the base's: auto (the one the base predicts better), mirror, none")
+    p.add_argument("--residual", default="nn", choices=("nn", "local-gp"), help="residual model kind (default nn)")
+    p.add_argument("--smooth", type=int, metavar="STEPS",
+                   help="moving median/mean window for the new trajectories (default: 21 on real data, none on sim)")
+    p.add_argument("--curve", action="store_true", help="measure the transfer curve on --paths instead")
+    p.add_argument("--paths", metavar="FILE",
+                   help="--curve: the new hand's validation paths (episodes of any data file)")
+    p.add_argument("--methods", help="--curve: comma-separated methods (default: the default method)")
+    p.add_argument("--budgets", default="0,100,300,1000,3000", help="--curve: numbers of new transitions")
+    p.add_argument("--horizons", default="100", help="--curve: horizons in steps (default 100)")
+    p.add_argument("--starts", type=int, default=50, help="--curve: start points per path and horizon (default 50)")
+    p.add_argument("--no-scratch", action="store_true", help="--curve: no model from scratch on the same data")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+
+
+def run(args) -> int:
+    from handplan.errors import InputError
+
+    if args.curve:
+        if not args.paths:
+            raise InputError("--paths", None, "--curve needs the new hand's validation paths (--paths FILE)")
+        return _curve(args)
+    if not args.data or not args.out:
+        raise InputError("transfer", None, "give --data (the new hand's transitions) and --out, or --curve")
+    if args.budget is not None and args.budget < 1:
+        raise InputError("--budget", None, f"expected a positive count, got {args.budget}")
+    return _transfer(args)
+
+
+def _transfer(args) -> int:
+    import time
+
+    from handplan.commands.train import load_training_data
+    from handplan.dynamics.model import load_model
+    from handplan.dynamics.transfer import transfer
+    from handplan.progress import progress_bar
+
+    base = load_model(args.base)
+    data = load_training_data(args.data)
+    t0 = time.perf_counter()
+    with progress_bar(desc=f"transfer {args.method}", unit="epoch") as bar:
+        model = transfer(base, data, args.method, budget=args.budget, frame=args.frame, residual_kind=args.residual,
+                         smooth=args.smooth, seed=args.seed, progress=bar.update_to, source=", ".join(args.data))
+    seconds = time.perf_counter() - t0
+    model.info["data"] = list(args.data)
+    model.save(args.out)
+    frame = model.info["frame"]
+    summary = {"out": args.out, "method": args.method, "base": args.base, "features": model.features,
+               "transitions": model.info["transitions"], "mirrored": frame["mirror"],
+               "scale": model.info["scale"], "offset": model.info["offset"], "gain": model.info["gain"],
+               "seconds": round(seconds, 2)}
+    if args.json:
+        from handplan.jsonable import finite
+
+        json.dump(finite(summary), sys.stdout)
+        print()
+    else:
+        print(f"wrote {args.out}: {args.method} of {args.base} on {summary['transitions']} new transitions, "
+              f"frame {'mirrored' if frame['mirror'] else 'as is'}, {seconds:.1f} s")
+    return 0
+
+
+def _curve(args) -> int:
+    from handplan.commands.train import load_training_data, parse_index_list
+    from handplan.data.dataset import load_any
+    from handplan.dynamics.model import load_model
+    from handplan.dynamics.transfer import DEFAULT_METHOD, transfer_curve
+    from handplan.errors import InputError
+    from handplan.progress import progress_bar
+
+    base = load_model(args.base)
+    budgets = parse_index_list(args.budgets, "--budgets") or []
+    horizons = parse_index_list(args.horizons, "--horizons") or []
+    if not budgets:
+        raise InputError("--budgets", None, "expected numbers of new transitions, e.g. 0,100,300")
+    if not horizons or min(horizons) < 1:
+        raise InputError("--horizons", None, "expected positive step counts, e.g. 50,100")
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else [DEFAULT_METHOD]
+    paths = load_any(args.paths)
+    adapt = load_training_data(args.data) if args.data else None
+    with progress_bar(desc="transfer curve", unit="fit") as bar:
+        curve = transfer_curve(base, paths, budgets, methods, adapt_data=adapt, horizons=horizons,
+                               scratch=not args.no_scratch, starts_per_path=args.starts, seed=args.seed,
+                               frame=args.frame, residual_kind=args.residual, progress=bar.update_to)
+    summary = dict(curve.summary(), base=args.base, paths=args.paths, data=args.data)
+    if args.json:
+        from handplan.jsonable import finite
+
+        json.dump(finite(summary), sys.stdout)
+        print()
+        return 0
+    source = "the first N of " + ", ".join(args.data) if args.data else "the first N of the other paths"
+    print(f"transfer curve of {args.base} on {args.paths}: median position RMSE (mm) on each held-out path, "
+          f"new transitions from {source}")
+    for h in horizons:
+        print(f"\nH = {h}")
+        print(curve.table(h))
+    for name, row in curve.skipped.items():
+        for n, why in row.items():
+            print(f"  ({name} at N={n} skipped: {why})")
+    return 0

@@ -1,0 +1,803 @@
+"""Adapting a learned model of one hand to another copy from a few new transitions.
+
+Two prints of the Model T42 differ in springs, link lengths, pads and
+tendon routing, and a model of one ("blue") is 5-10x worse on the other
+("red"). `transfer(base, new_data, method)` adapts a base `LearnedModel` to
+the new hand; the result is a `TransferredModel` (model kind "transfer"),
+which saves and loads through `load_model` like any model.
+
+Every method first puts the new hand's data into the base model's frame
+(`HandFrame`). The real red hand's camera frame is mirrored in x: under
+action (-1, 1) the object moves towards -x there and towards +x on the blue
+hand, while the loads behave alike. `frame="auto"` rolls the base model out
+on the new data in both frames and keeps the one it predicts better; a
+mirror is about the new hand's centre line (the midpoint of its proximal
+finger markers), which lands on the base's when the base records it.
+
+Methods (`METHODS`):
+
+- ``align``: a per-feature affine map of the state into the base frame
+  (scale, offset) and a gain on the predicted change, fitted by least
+  squares on short rollouts of the new data (12 numbers for x, y, loads).
+- ``finetune``: the base network trained further on the new data, from its
+  own weights and normalisation, with early stopping on a share of the data.
+- ``residual``: a small network (or a local GP, ``residual_kind="local-gp"``)
+  learns the base model's one-step error on the new data.
+- ``align+finetune``, ``align+residual``: the alignment first, then the
+  other in the aligned frame.
+
+Which wins (benchmarks/bench_transfer.py, median RMSE at H = 100): on the
+real cyl35 blue -> red pair, align 1.52 / 1.33 / 1.13 mm with 100 / 300 /
+1,000 red transitions and align+finetune 1.41 / 1.82 / 1.06, against 1.29
+for a red model trained on all other red paths and 9.58 for the blue model
+unadapted; in the sim (blue -> red presets, naive-collected red data) align
+0.42 / 0.26 / 0.26 and align+finetune 0.52 / 0.29 / 0.18, against 0.47 and
+0.54. Fine-tuning and residuals alone trail at small N (residuals learnt
+one step at a time compound over a rollout). `align` is the default: never
+far from the best and never worse than the base.
+
+`transfer_curve` measures them the way the issue asks: on each held-out path
+of the new hand, RMSE against N new transitions from the other paths, next
+to a model trained from scratch on the same N and to a new-hand model
+trained leave-one-path-out on all the other paths.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from handplan.dynamics.model import DROP_MARGIN_STEPS, MODEL_KINDS, LearnedModel, _write_model, wrap_angle
+from handplan.dynamics.nn import NNRegressor
+from handplan.errors import InputError
+from handplan.layout import COLUMN_INDEX
+
+METHODS = ("align", "finetune", "residual", "align+finetune", "align+residual")
+DEFAULT_METHOD = "align"
+RESIDUAL_KINDS = ("nn", "local-gp")
+#: fewest usable new transitions each method accepts: fewer say nothing reliable about the new hand
+MIN_TRANSITIONS = {"align": 30, "finetune": 50, "residual": 50, "align+finetune": 50, "align+residual": 50}
+#: rollout windows (steps) the alignment and the frame check are fitted on
+FIT_HORIZON = 20
+FIT_STRIDE = 5
+#: prior scales of the alignment (log scale, offset in base-data std, log gain): they keep a small sample
+#: from bending the map further than it supports
+ALIGN_PRIOR = (0.2, 0.5, 0.5)
+BOX_MARGIN = 0.1
+
+
+# --------------------------------------------------------------------------- frames
+
+@dataclass(frozen=True)
+class HandFrame:
+    """How the new hand's frame maps onto the base model's: an optional mirror in x about
+    the new hand's centre line, which then lands on the base hand's centre line (mm)."""
+
+    mirror: bool = False
+    centre_new: float = 0.0
+    centre_base: float = 0.0
+
+    def column_affine(self, name: str) -> tuple[float, float]:
+        """(scale, offset) with base = scale * new + offset for state column `name`."""
+        s = -1.0 if self.mirror else 1.0
+        if name == "x":
+            return s, self.centre_base - s * self.centre_new
+        if name == "angle":
+            return s, 0.0  # a mirrored body turns the other way
+        if self.mirror and name in _MARKER_X + _MARKER_Y:
+            raise InputError("features", name, "a mirrored frame swaps the fingers' markers: adapt a model "
+                                               "of object position, angle and loads only")
+        return 1.0, 0.0
+
+    def to_base_rows(self, rows: np.ndarray) -> np.ndarray:
+        """Full RUM rows (N, 13+) of the new hand in the base frame (markers swapped when mirrored)."""
+        out = np.array(rows, dtype=float, copy=True)
+        if not self.mirror:
+            out[:, COLUMN_INDEX["x"]] += self.centre_base - self.centre_new
+            for c in _MARKER_X:
+                out[:, COLUMN_INDEX[c]] += 1e-3 * (self.centre_base - self.centre_new)
+            return out
+        out[:, COLUMN_INDEX["x"]] = self.centre_base + self.centre_new - rows[:, COLUMN_INDEX["x"]]
+        out[:, COLUMN_INDEX["angle"]] = -rows[:, COLUMN_INDEX["angle"]]
+        shift = 1e-3 * (self.centre_base + self.centre_new)  # markers are in m
+        for a, b in _MARKER_PAIRS:  # the -x finger's marker becomes the +x finger's
+            for axis in ("x", "y"):
+                ia, ib = COLUMN_INDEX[f"{a}{axis}"], COLUMN_INDEX[f"{b}{axis}"]
+                va, vb = rows[:, ia], rows[:, ib]
+                out[:, ia], out[:, ib] = (shift - vb, shift - va) if axis == "x" else (vb, va)
+        return out
+
+    def to_dict(self) -> dict:
+        return {"mirror": self.mirror, "centre_new_mm": self.centre_new, "centre_base_mm": self.centre_base}
+
+
+_MARKER_PAIRS = (("f1", "f2"), ("f3", "f4"))
+_MARKER_X = ("f1x", "f2x", "f3x", "f4x")
+_MARKER_Y = ("f1y", "f2y", "f3y", "f4y")
+
+
+def hand_centre(dataset) -> float:
+    """The hand's centre line (mm) in a dataset's frame: the midpoint of the proximal finger markers."""
+    from handplan.dynamics.training import mirror_centre
+
+    return mirror_centre(dataset)
+
+
+def lateral_direction(dataset) -> float:
+    """+1 when action (-1, 1) moves the object towards +x in this data's frame (as in the sim and on
+    the blue hand), -1 when towards -x (a mirrored frame), 0 when the data has no lateral move."""
+    acts, dx = dataset.actions, dataset.next_states[:, 0] - dataset.states[:, 0]
+    ok = np.isfinite(dx) & ~dataset.failed
+    right = ok & np.all(np.isclose(acts, (-1.0, 1.0)), axis=1)
+    left = ok & np.all(np.isclose(acts, (1.0, -1.0)), axis=1)
+    parts = [np.mean(dx[right])] if right.any() else []
+    parts += [-np.mean(dx[left])] if left.any() else []
+    return float(np.sign(np.mean(parts))) if parts else 0.0
+
+
+# --------------------------------------------------------------------------- the transferred model
+
+class TransferredModel(LearnedModel):
+    """A base model's regressor seen through a per-feature map of the new hand's state.
+
+    One step, features f of the new hand (B, k):
+        z  = A * f + B                    (the base model's frame; A holds the mirror sign)
+        dz = D * base_step(z, u, ctx) + A * residual(f, u)
+        f' = (clip(z + dz) - B) / A
+    `norm` and `regressor` are the base model's (fine-tuned or not); the box
+    is the base data's feature box joined with the new data's.
+    """
+
+    kind = "transfer"
+
+    def __init__(self, regressor, features, context=(), norm=None, info=None, *,
+                 scale=None, offset=None, gain=None, low=None, high=None, residual: "ResidualModel | None" = None):
+        super().__init__(regressor, features, context, norm, info)
+        k = len(self.features)
+        self.scale = np.ones(k) if scale is None else np.asarray(scale, float)
+        self.offset = np.zeros(k) if offset is None else np.asarray(offset, float)
+        self.gain = np.ones(k) if gain is None else np.asarray(gain, float)
+        n = self.norm
+        self.low = np.asarray(n["f_low"] if low is None else low, float)
+        self.high = np.asarray(n["f_high"] if high is None else high, float)
+        self.residual = residual
+        # context columns are mapped like the same state columns
+        fpos = {f: i for i, f in enumerate(self.features)}
+        self._ctx_scale = np.array([self.scale[fpos[c]] if c in fpos else 1.0 for c in self.context])
+        self._ctx_offset = np.array([self.offset[fpos[c]] if c in fpos else 0.0 for c in self.context])
+
+    @classmethod
+    def from_base(cls, base: LearnedModel, frame: HandFrame, info: dict | None = None) -> "TransferredModel":
+        aff = [frame.column_affine(f) for f in base.features]
+        return cls(base.regressor, base.features, base.context, dict(base.norm), dict(info or {}),
+                   scale=[a for a, _ in aff], offset=[b for _, b in aff])
+
+    def with_changes(self, **changes) -> "TransferredModel":
+        """A copy with some of regressor, scale, offset, gain, low, high, residual replaced."""
+        args = dict(regressor=self.regressor, scale=self.scale, offset=self.offset, gain=self.gain, low=self.low,
+                    high=self.high, residual=self.residual)
+        args.update(changes)
+        reg = args.pop("regressor")
+        return TransferredModel(reg, self.features, self.context, self.norm, dict(self.info), **args)
+
+    # ---- the step
+
+    def to_base_features(self, feats: np.ndarray) -> np.ndarray:
+        return feats * self.scale + self.offset
+
+    def base_context(self, ctx: np.ndarray | None) -> np.ndarray | None:
+        return None if ctx is None else ctx * self._ctx_scale + self._ctx_offset
+
+    def base_delta(self, z: np.ndarray, actions: np.ndarray, zc: np.ndarray | None, with_std: bool = False):
+        """The base regressor's change of the base-frame features z (unclipped, before the gain)."""
+        n = self.norm
+        parts = [z, actions] if zc is None else [z, actions, np.broadcast_to(zc, (len(z), zc.shape[-1]))]
+        x = (np.concatenate(parts, axis=1) - n["x_mean"]) / n["x_std"]
+        if with_std:
+            mu, sd = self.regressor.predict_dist(x)
+            return mu * n["y_std"] + n["y_mean"], sd * n["y_std"]
+        return self.regressor.predict(x) * n["y_std"] + n["y_mean"], None
+
+    def predict_features(self, feats, actions, ctx=None, with_std=False):
+        z = self.to_base_features(feats)
+        dz, sd = self.base_delta(z, actions, self.base_context(ctx), with_std)
+        dz = self.gain * dz
+        if self.residual is not None:
+            dz = dz + self.scale * self.residual.predict(feats, actions)
+        nxt = (np.clip(z + dz, self.low, self.high) - self.offset) / self.scale
+        if with_std:
+            return nxt, np.abs(self.gain * sd / self.scale)
+        return nxt
+
+    def predict_dist(self, states, actions, episode_start=None):
+        if self.residual is not None:
+            raise InputError("model", None, "a transferred model with a residual has no predictive uncertainty")
+        return super().predict_dist(states, actions, episode_start)
+
+    def to_casadi(self, kind: str = "SX"):
+        """One step in the new hand's feature space as a CasADi Function (no box clip, as the base's)."""
+        if not hasattr(self.regressor, "to_casadi") or (self.residual is not None
+                                                        and not hasattr(self.residual.regressor, "to_casadi")):
+            raise InputError("model", None, "this transferred model is not differentiable in CasADi (it needs "
+                                            "an NN base and an NN residual); use the sampling MPC")
+        import casadi as ca
+
+        k, c = len(self.features), len(self.context)
+        sym = {"SX": ca.SX, "MX": ca.MX}[kind]
+        f, u, ctx = sym.sym("features", k), sym.sym("action", 2), sym.sym("context", c)
+        n = self.norm
+        z = f * ca.DM(self.scale) + ca.DM(self.offset)
+        parts = [z, u] + ([ctx * ca.DM(self._ctx_scale) + ca.DM(self._ctx_offset)] if c else [])
+        xn = (ca.vertcat(*parts) - ca.DM(n["x_mean"])) / ca.DM(n["x_std"])
+        dz = ca.DM(self.gain) * (self.regressor.to_casadi(kind)(xn) * ca.DM(n["y_std"]) + ca.DM(n["y_mean"]))
+        if self.residual is not None:
+            dz = dz + ca.DM(self.scale) * self.residual.to_casadi(f, u, kind)
+        nxt = (z + dz - ca.DM(self.offset)) / ca.DM(self.scale)
+        inputs, names = ([f, u, ctx], ["features", "action", "context"]) if c else ([f, u], ["features", "action"])
+        return ca.Function("step", inputs, [nxt], names, ["next_features"])
+
+    # ---- persistence
+
+    def header(self) -> dict:
+        head = super().header()
+        if self.residual is not None:
+            head["residual"] = {"regressor": self.residual.regressor.name,
+                                "regressor_config": self.residual.regressor.config()}
+        return head
+
+    def save(self, path) -> None:
+        arrays = {f"norm/{k}": v for k, v in self.norm.items()}
+        arrays.update({f"reg/{k}": v for k, v in self.regressor.arrays().items()})
+        arrays.update({"map/scale": self.scale, "map/offset": self.offset, "map/gain": self.gain,
+                       "map/low": self.low, "map/high": self.high})
+        if self.residual is not None:
+            arrays.update({f"res/norm/{k}": v for k, v in self.residual.norm.items()})
+            arrays.update({f"res/reg/{k}": v for k, v in self.residual.regressor.arrays().items()})
+        _write_model(path, self.header(), arrays)
+
+    @classmethod
+    def from_saved(cls, header: dict, arrays: dict, source: str) -> "TransferredModel":
+        from handplan.dynamics.regressor import get_regressor_class
+
+        def regressor(name, config, prefix):
+            try:
+                reg_cls = get_regressor_class(name)
+            except KeyError:
+                raise InputError(source, "regressor", f"unknown regressor {name!r}") from None
+            return reg_cls.from_saved(config, {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)})
+
+        missing = [k for k in ("map/scale", "map/offset", "map/gain", "map/low", "map/high") if k not in arrays]
+        if missing:
+            raise InputError(source, missing[0], "missing array of a transferred model")
+        reg = regressor(header["regressor"], header["regressor_config"], "reg/")
+        norm = {k[5:]: v for k, v in arrays.items() if k.startswith("norm/")}
+        residual = None
+        if "residual" in header:
+            r = header["residual"]
+            residual = ResidualModel(regressor(r["regressor"], r["regressor_config"], "res/reg/"),
+                                     {k[9:]: v for k, v in arrays.items() if k.startswith("res/norm/")})
+        return cls(reg, header["features"], header["context"], norm, header.get("info"),
+                   scale=arrays["map/scale"], offset=arrays["map/offset"], gain=arrays["map/gain"],
+                   low=arrays["map/low"], high=arrays["map/high"], residual=residual)
+
+
+MODEL_KINDS[TransferredModel.kind] = TransferredModel
+
+
+@dataclass
+class ResidualModel:
+    """A regressor of the transferred model's one-step error, in the new hand's feature units.
+
+    Inputs are [features, action] normalised by the new data's statistics."""
+
+    regressor: object
+    norm: dict
+
+    def predict(self, feats: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        n = self.norm
+        x = (np.concatenate([feats, actions], axis=1) - n["x_mean"]) / n["x_std"]
+        return self.regressor.predict(x) * n["y_std"] + n["y_mean"]
+
+    def to_casadi(self, f, u, kind: str):
+        import casadi as ca
+
+        n = self.norm
+        xn = (ca.vertcat(f, u) - ca.DM(n["x_mean"])) / ca.DM(n["x_std"])
+        return self.regressor.to_casadi(kind)(xn) * ca.DM(n["y_std"]) + ca.DM(n["y_mean"])
+
+
+# --------------------------------------------------------------------------- new-hand data
+
+@dataclass
+class NewHandData:
+    """The new hand's transitions ready to fit on (its own frame), contiguous per episode.
+
+    states, next_states, starts: (N, 13); actions (N, 2); episode (N,); `usable` marks the rows
+    a one-step fit may use (finite features, not in the steps before a drop)."""
+
+    states: np.ndarray
+    actions: np.ndarray
+    next_states: np.ndarray
+    starts: np.ndarray
+    episode: np.ndarray
+    usable: np.ndarray
+    centre: float
+    smooth_window: int
+    symmetric: bool
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+
+def is_simulated_data(dataset) -> bool:
+    """Sim data (collected, or sim validation paths) is not smoothed before fitting."""
+    from handplan.dynamics.training import is_simulated
+
+    return is_simulated(dataset) or dataset.metadata.get("strategy") == "validation"
+
+
+def prepare_new_data(dataset, features: Sequence[str], *, smooth: int | None = None,
+                     symmetric: bool | None = None, source: str = "data") -> NewHandData:
+    """Smooth the new hand's trajectories like training does (real data: the evaluation's 2 s window)
+    and add their mirror image about the hand's centre line (`training.mirror_augment`) when the
+    features allow it, as `train_model` does for real data."""
+    from handplan.data.transitions import episode_starts, fail_labels
+    from handplan.dynamics.training import REAL_SMOOTH_WINDOW, mirror_augment, smooth_trajectories
+
+    real = not is_simulated_data(dataset)
+    window = (REAL_SMOOTH_WINDOW if real else 0) if smooth is None else int(smooth)
+    if window < 0:
+        raise InputError("smooth", None, f"expected a window of 0 (none) or more steps, got {window}")
+    if symmetric is None:
+        symmetric = real and "angle" not in features
+    idx = [COLUMN_INDEX[f] for f in features]
+    for f, j in zip(features, idx):
+        if not np.isfinite(dataset.states[:, j]).any():
+            raise InputError(source, f, f"the base model uses feature {f!r} but the new data has none: "
+                                        "adapt a base model of the features the new data has")
+    centre = hand_centre(dataset)
+    data = smooth_trajectories(dataset, window) if window > 1 else dataset
+    if symmetric:
+        data = mirror_augment(data, centre)
+    usable = ~fail_labels(data, k_before=DROP_MARGIN_STEPS)
+    usable &= np.isfinite(data.states[:, idx]).all(axis=1) & np.isfinite(data.next_states[:, idx]).all(axis=1)
+    usable &= np.isfinite(data.actions).all(axis=1)
+    return NewHandData(data.states, data.actions, data.next_states, data.states[episode_starts(data.episode)],
+                       data.episode, usable, centre, window if window > 1 else 0, bool(symmetric))
+
+
+def first_transitions(dataset, n: int | None):
+    """The first n transitions of a dataset, in its order (the last episode taken may be cut)."""
+    if n is None or n >= len(dataset):
+        return dataset
+    if n < 0:
+        raise InputError("--budget", None, f"expected a non-negative count, got {n}")
+    return dataset.subset(np.arange(n))
+
+
+@dataclass
+class _Windows:
+    """Rollout windows of the new data: the row indices (W, H) each covers, the first one its start."""
+
+    rows: np.ndarray  # (W, H)
+
+    @property
+    def horizon(self) -> int:
+        return self.rows.shape[1]
+
+
+def _windows(data: NewHandData, horizon: int = FIT_HORIZON, stride: int = FIT_STRIDE) -> _Windows:
+    """Windows of `horizon` usable, consecutive rows of one episode, every `stride` rows."""
+    ok = data.usable
+    same = np.r_[data.episode[1:] == data.episode[:-1], False]
+    runs, start = [], None
+    for i in range(len(data)):
+        if ok[i] and start is None:
+            start = i
+        if start is not None and (not ok[i] or not same[i] or i == len(data) - 1):
+            end = i + 1 if ok[i] else i
+            runs.append((start, end))
+            start = None
+    longest = max((b - a for a, b in runs), default=0)
+    h = min(horizon, longest)
+    rows = [np.arange(s, s + h) for a, b in runs for s in range(a, b - h + 1, stride)] if h > 0 else []
+    return _Windows(np.array(rows, dtype=int).reshape(-1, max(h, 1)))
+
+
+def _window_residuals(model: TransferredModel, data: NewHandData, win: _Windows, feat_std: np.ndarray) -> np.ndarray:
+    """(W, H, k) rollout errors of `model` over the windows, in units of the new data's feature std."""
+    first = win.rows[:, 0]
+    pred = model.rollout_batch(data.states[first], data.actions[win.rows], data.starts[first])
+    fidx = model._fidx
+    true = data.next_states[win.rows][:, :, fidx]
+    err = pred[:, 1:, fidx] - true
+    for j in model._angle_out:
+        err[:, :, j] = wrap_angle(err[:, :, j])
+    return err / feat_std
+
+
+def _feature_std(data: NewHandData, model: LearnedModel) -> np.ndarray:
+    f = data.states[data.usable][:, model._fidx]
+    sd = np.nanstd(f, axis=0) if len(f) else np.ones(len(model.features))
+    return np.where(sd > 0, sd, 1.0)
+
+
+# --------------------------------------------------------------------------- frame choice
+
+def model_lateral_direction(base: LearnedModel) -> float:
+    """+1 when `base` predicts that action (-1, 1) moves the object towards +x (at its data's mean
+    state), -1 when towards -x."""
+    k = len(base.features)
+    feats = base.norm["x_mean"][None, :k]
+    ctx = base.norm["x_mean"][None, k + 2:] if len(base.context) else None
+    j = base.features.index("x")
+    right = base.predict_features(feats, np.array([[-1.0, 1.0]]), ctx)[0, j]
+    left = base.predict_features(feats, np.array([[1.0, -1.0]]), ctx)[0, j]
+    return float(np.sign(right - left))
+
+
+def choose_frame(base: LearnedModel, data: NewHandData, dataset=None, frame: str = "auto") -> tuple[HandFrame, dict]:
+    """The frame the new data is mapped by: "mirror", "none", or "auto": mirrored when the base model
+    and the new data (`dataset`, as recorded) disagree on which way action (-1, 1) moves the object;
+    without a lateral move in the data, the frame the base model rolls out better in."""
+    if frame not in ("auto", "mirror", "none"):
+        raise InputError("--frame", None, f"expected auto, mirror or none, got {frame!r}")
+    c_base = base.info.get("mirror_centre_mm") or base.info.get("hand_centre_mm")
+    c_base = float(c_base) if c_base is not None else data.centre
+    if frame != "auto":
+        return HandFrame(frame == "mirror", data.centre, c_base), {}
+    if "x" not in base.features:
+        return HandFrame(False, data.centre, c_base), {}
+    seen = lateral_direction(dataset) if dataset is not None else 0.0
+    if seen != 0.0:
+        predicted = model_lateral_direction(base)
+        return HandFrame(seen * predicted < 0, data.centre, c_base), {"frame_by": "lateral direction"}
+    win = _windows(data)
+    if not len(win.rows):
+        return HandFrame(False, data.centre, c_base), {}
+    sd = _feature_std(data, base)
+    scores = {}
+    for m in (False, True):
+        err = _window_residuals(TransferredModel.from_base(base, HandFrame(m, data.centre, c_base)), data, win, sd)
+        scores[m] = float(np.sqrt(np.mean(err ** 2)))
+    return HandFrame(min(scores, key=scores.get), data.centre, c_base), {"frame_by": "rollout error"}
+
+
+# --------------------------------------------------------------------------- methods
+
+def fit_alignment(model: TransferredModel, data: NewHandData, *, prior=ALIGN_PRIOR,
+                  max_evaluations: int = 400) -> TransferredModel:
+    """Per-feature scale, offset and delta gain on top of `model`'s map, by least squares on rollouts."""
+    from scipy.optimize import least_squares
+
+    win = _windows(data)
+    if not len(win.rows):
+        raise InputError("data", None, "no run of consecutive usable transitions to fit an alignment on")
+    k = len(model.features)
+    sd_new = _feature_std(data, model)
+    sd_base = model.norm["x_std"][:k]
+    A0, B0 = model.scale.copy(), model.offset.copy()
+    # the box must not bite while fitting: the new hand may reach past the base data
+    loose = model.with_changes(low=np.full(k, -np.inf), high=np.full(k, np.inf))
+    n_res = win.rows.size * k
+    prior_w = np.repeat(np.asarray(prior, float), k)
+
+    def unpack(theta):
+        la, b, lg = theta[:k], theta[k:2 * k], theta[2 * k:]
+        a = np.exp(la)
+        return a * A0, a * B0 + b * sd_base, np.exp(lg)
+
+    def residuals(theta):
+        A, B, D = unpack(theta)
+        err = _window_residuals(loose.with_changes(scale=A, offset=B, gain=D), data, win, sd_new)
+        err = np.nan_to_num(err, nan=10.0, posinf=10.0, neginf=-10.0).ravel() / math.sqrt(n_res)
+        return np.concatenate([err, theta / prior_w / math.sqrt(len(win.rows))])
+
+    sol = least_squares(residuals, np.zeros(3 * k), method="trf", x_scale=np.repeat(prior, k),
+                        diff_step=1e-3, max_nfev=max_evaluations)
+    A, B, D = unpack(sol.x)
+    return model.with_changes(scale=A, offset=B, gain=D)
+
+
+#: rows per block of the fine-tuning validation split: consecutive rows of smoothed trajectories are
+#: nearly copies of each other, so a row-wise random split would validate on the training data
+SPLIT_BLOCK = 25
+
+
+class BlockSplitNN(NNRegressor):
+    """An NNRegressor validated on whole blocks of consecutive rows (every k-th block) rather than
+    on random rows, so that early stopping sees data the fit did not."""
+
+    def split(self, n: int, seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        if self.val_fraction <= 0 or n < 4 * SPLIT_BLOCK:
+            return super().split(n, seed)
+        every = max(2, int(round(1.0 / self.val_fraction)))
+        block = np.arange(n) // SPLIT_BLOCK
+        val = block % every == (0 if seed is None else int(seed)) % every
+        return np.flatnonzero(~val), np.flatnonzero(val)
+
+
+class ContinuedNN(BlockSplitNN):
+    """A BlockSplitNN whose `fit` starts from the weights it holds (fine-tuning)."""
+
+    def _init_weights(self, d_in, d_out, seed):
+        if (d_in, d_out) != (self.d_in, self.d_out):
+            raise ValueError("fine-tuning data does not match the network's inputs and outputs")
+        return [W.copy() for W in self._W], [b.copy() for b in self._b]
+
+
+def _continued_nn(reg, **settings) -> ContinuedNN:
+    """A copy of NN regressor `reg` that trains on from its weights, with `settings` changed."""
+    net = ContinuedNN.from_saved(reg.config(), reg.arrays())
+    for key, value in settings.items():
+        setattr(net, key, value)
+    return net
+
+
+def _one_step_arrays(model: TransferredModel, data: NewHandData):
+    """Base-frame inputs z, actions, contexts and next z of the usable rows."""
+    rows = np.flatnonzero(data.usable)
+    fidx, cidx = model._fidx, model._cidx
+    z = model.to_base_features(data.states[rows][:, fidx])
+    z1 = model.to_base_features(data.next_states[rows][:, fidx])
+    zc = model.base_context(data.starts[rows][:, cidx]) if len(cidx) else None
+    return rows, z, data.actions[rows], zc, z1
+
+
+def fine_tune(model: TransferredModel, data: NewHandData, *, epochs: int = 300, lr: float = 5e-4,
+              seed: int = 0, threads: int | None = None, progress=None) -> TransferredModel:
+    """The base network trained further on the new data, in the base frame and normalisation."""
+    if getattr(model.regressor, "name", None) != "nn":
+        raise InputError("--base", None, f"finetune needs an nn base model, this one is {model.regressor.name}; "
+                                         "use --method align or residual")
+    _, z, u, zc, z1 = _one_step_arrays(model, data)
+    n = model.norm
+    parts = [z, u] + ([zc] if zc is not None else [])
+    X = (np.concatenate(parts, axis=1) - n["x_mean"]) / n["x_std"]
+    dz = z1 - z
+    for j in model._angle_out:
+        dz[:, j] = wrap_angle(dz[:, j])
+    Y = (dz / model.gain - n["y_mean"]) / n["y_std"]
+    batch = int(np.clip(len(X) // 8, 16, 256))
+    net = _continued_nn(model.regressor, epochs=epochs, lr=lr, batch_size=batch, patience=20, val_fraction=0.2,
+                        lr_patience=6, threads=threads)
+    net.fit(X, Y, seed=seed, progress=progress)
+    return model.with_changes(regressor=net)
+
+
+def fit_residual(model: TransferredModel, data: NewHandData, kind: str = "nn", *, seed: int = 0,
+                 threads: int | None = None, progress=None) -> TransferredModel:
+    """A regressor of `model`'s one-step error on the new data, added to its steps."""
+    from handplan.dynamics.training import build_regressor
+
+    if kind not in RESIDUAL_KINDS:
+        raise InputError("--residual", None, f"expected one of {', '.join(RESIDUAL_KINDS)}, got {kind!r}")
+    rows = np.flatnonzero(data.usable)
+    fidx = model._fidx
+    f, u = data.states[rows][:, fidx], data.actions[rows]
+    ctx = data.starts[rows][:, model._cidx] if len(model._cidx) else None
+    pred = model.with_changes(residual=None).predict_features(f, u, ctx)
+    r = data.next_states[rows][:, fidx] - pred
+    for j in model._angle_out:
+        r[:, j] = wrap_angle(r[:, j])
+    X = np.concatenate([f, u], axis=1)
+    sx, sy = X.std(axis=0), r.std(axis=0)
+    norm = {"x_mean": X.mean(axis=0), "x_std": np.where(sx > 0, sx, 1.0),
+            "y_mean": r.mean(axis=0), "y_std": np.where(sy > 0, sy, 1.0)}
+    if kind == "nn":
+        reg = BlockSplitNN(hidden=(64, 64), epochs=400, lr=1e-3, weight_decay=1e-3, patience=25, val_fraction=0.2,
+                           batch_size=int(np.clip(len(X) // 8, 16, 256)), threads=threads)
+    else:
+        reg = build_regressor("local-gp", k2=min(100, len(X)))
+    reg.fit((X - norm["x_mean"]) / norm["x_std"], (r - norm["y_mean"]) / norm["y_std"], seed=seed, progress=progress)
+    return model.with_changes(residual=ResidualModel(reg, norm))
+
+
+def _widen_box(model: TransferredModel, data: NewHandData) -> TransferredModel:
+    """The clip box: the base data's joined with the new data's (in the base frame), plus a margin."""
+    f = data.states[data.usable][:, model._fidx]
+    if not len(f):
+        return model
+    z = model.to_base_features(f)
+    lo, hi = z.min(axis=0), z.max(axis=0)
+    span = hi - lo
+    return model.with_changes(low=np.minimum(model.low, lo - BOX_MARGIN * span),
+                              high=np.maximum(model.high, hi + BOX_MARGIN * span))
+
+
+def check_base(base, new_object: str | None = None, source: str = "--base") -> LearnedModel:
+    """A base model transfer can adapt: a learned model (not the sim, not already transferred) of the same object."""
+    from handplan.data.rum import split_hand
+
+    if not isinstance(base, LearnedModel) or isinstance(base, TransferredModel):
+        raise InputError(source, None, f"cannot adapt a {getattr(base, 'kind', type(base).__name__)} model: "
+                                       "give a model `handplan train` wrote")
+    base_obj = base.info.get("object")
+    if base_obj and new_object:
+        a, b = split_hand(str(base_obj))[0], split_hand(str(new_object))[0]
+        if a != b:
+            raise InputError(source, "object", f"the base model is of {a}, the new data of {b}: "
+                                               "transfer adapts a model to another hand holding the same object")
+    return base
+
+
+def transfer(base, dataset, method: str = DEFAULT_METHOD, *, budget: int | None = None, frame: str = "auto",
+             residual_kind: str = "nn", smooth: int | None = None, symmetric: bool | None = None, seed: int = 0,
+             threads: int | None = None, progress=None, source: str = "data") -> TransferredModel:
+    """Adapt `base` (a LearnedModel) to the hand that recorded `dataset` (its first `budget` transitions)."""
+    if method not in METHODS:
+        raise InputError("--method", None, f"expected one of {', '.join(METHODS)}, got {method!r}")
+    base = check_base(base, dataset.metadata.get("object"))
+    dataset = first_transitions(dataset, budget)
+    data = prepare_new_data(dataset, base.features, smooth=smooth, symmetric=symmetric, source=source)
+    # the hand's mirror image doubles the rows: the minimum counts recorded transitions
+    recorded = int(data.usable.sum() // (2 if data.symmetric else 1))
+    if recorded < MIN_TRANSITIONS[method]:
+        raise InputError(source, None, f"{recorded} usable new transitions; method {method} needs at least "
+                                       f"{MIN_TRANSITIONS[method]}")
+    hand_frame, frame_info = choose_frame(base, data, dataset, frame)
+    info = {"kind": "transfer", "method": method, "object": dataset.metadata.get("object") or base.info.get("object"),
+            "base": {k: base.info.get(k) for k in ("object", "kind", "transitions", "data") if k in base.info},
+            "new_transitions": recorded, "frame": hand_frame.to_dict(), **frame_info,
+            "smooth_window": data.smooth_window, "mirror_centre_mm": data.centre if data.symmetric else None,
+            "hand_centre_mm": data.centre, "seed": seed}
+    model = TransferredModel.from_base(base, hand_frame, info)
+    if method.startswith("align"):
+        model = fit_alignment(model, data)
+    model = _widen_box(model, data)
+    if method.endswith("finetune"):
+        model = fine_tune(model, data, seed=seed, threads=threads, progress=progress)
+    elif method.endswith("residual"):
+        model = fit_residual(model, data, residual_kind, seed=seed, threads=threads, progress=progress)
+        model.info["residual_kind"] = residual_kind
+    model.info["transitions"] = recorded
+    model.info["scale"] = model.scale.tolist()
+    model.info["offset"] = model.offset.tolist()
+    model.info["gain"] = model.gain.tolist()
+    return model
+
+
+# --------------------------------------------------------------------------- the transfer curve
+
+DEFAULT_BUDGETS = (0, 100, 300, 1000, 3000)
+
+
+@dataclass
+class TransferCurve:
+    """Median RMSE (mm) per method, budget and horizon over held-out new-hand paths."""
+
+    budgets: list[int]
+    horizons: list[int]
+    errors: dict[str, dict[int, object]] = field(default_factory=dict)  # method -> budget -> RolloutErrors
+    reference: object = None  # RolloutErrors of the new-hand model trained on all other paths
+    reference_transitions: list[int] = field(default_factory=list)
+    skipped: dict[str, dict[int, str]] = field(default_factory=dict)
+
+    def add(self, name: str, budget: int, errs) -> None:
+        from handplan.bench.evaluate import RolloutErrors
+
+        self.errors.setdefault(name, {}).setdefault(budget, RolloutErrors()).extend(errs)
+
+    def medians(self) -> dict[str, dict[int, dict[int, float]]]:
+        return {name: {n: errs.median() for n, errs in sorted(row.items())} for name, row in self.errors.items()}
+
+    def summary(self) -> dict:
+        ref = self.reference.median() if self.reference is not None else {}
+        return {"budgets": self.budgets, "horizons": self.horizons,
+                "median_rmse": {name: {str(n): {str(h): v for h, v in by_h.items()} for n, by_h in row.items()}
+                                for name, row in self.medians().items()},
+                "reference_loo": {str(h): v for h, v in ref.items()},
+                "reference_transitions": self.reference_transitions,
+                "skipped": {k: {str(n): why for n, why in v.items()} for k, v in self.skipped.items()}}
+
+    def table(self, horizon: int) -> str:
+        """A plain-text table at one horizon: rows methods, columns budgets."""
+        meds = self.medians()
+        head = f"{'method':>16} | " + " | ".join(f"N={n:<6}" for n in self.budgets)
+        lines = [head, "-" * len(head)]
+        for name, row in meds.items():
+            cells = [f"{row[n][horizon]:8.2f}" if n in row and horizon in row[n] else f"{'-':>8}"
+                     for n in self.budgets]
+            lines.append(f"{name:>16} | " + " | ".join(cells))
+        if self.reference is not None:
+            ref = self.reference.median().get(horizon, float("nan"))
+            n_ref = int(np.median(self.reference_transitions)) if self.reference_transitions else 0
+            lines.append(f"{'new-hand LOO':>16} | {ref:8.2f}   (trained on all other paths, ~{n_ref} transitions; "
+                         f"target <= {1.5 * ref:.2f})")
+        return "\n".join(lines)
+
+
+def episode_paths(dataset) -> list:
+    """The episodes of a dataset as evaluation paths (states (M + 1, 13), actions (M, 2))."""
+    from handplan.bench.evaluate import EvalPath
+
+    return [EvalPath(np.vstack([ep.states[:, :13], ep.next_states[-1:, :13]]), ep.actions, f"path {i}")
+            for i, ep in enumerate(dataset.episodes())]
+
+
+def _episodes_from(dataset, order: Sequence[int]):
+    """The dataset's episodes in `order` (episode positions), as one dataset."""
+    from handplan.data.dataset import Dataset
+    from handplan.data.transitions import new_episode_mask
+
+    block = np.cumsum(new_episode_mask(dataset.episode)) - 1
+    parts = [dataset.subset(np.flatnonzero(block == k)) for k in order]
+    out = Dataset.concatenate(parts)
+    out.metadata = dict(dataset.metadata)
+    return out
+
+
+def transfer_curve(base, paths, budgets: Sequence[int] = DEFAULT_BUDGETS, methods: Sequence[str] = (DEFAULT_METHOD,),
+                   *, adapt_data=None, horizons: Sequence[int] = (100,), scratch: bool = True,
+                   reference: bool = True, kind: str = "nn", starts_per_path: int = 50, seed: int = 0,
+                   frame: str = "auto", residual_kind: str = "nn", threads: int | None = None,
+                   train_options: dict | None = None,
+                   progress: Callable[[int, int], None] | None = None) -> TransferCurve:
+    """Transfer RMSE against the number of new transitions, on each held-out path of the new hand.
+
+    `paths` is a Dataset whose episodes are the new hand's validation paths. For held-out path j
+    the new transitions are the first N of `adapt_data` when given, else of the other paths taken
+    from path j + 1 on (cyclically); N = 0 is the base model unadapted. `scratch` adds a `kind`
+    model trained on the same N, `reference` one trained on all the other paths
+    (leave-one-path-out), the figure a transfer is measured against; `train_options` go to their
+    `train_model` (e.g. epochs).
+    """
+    from handplan.bench.evaluate import rollout_errors
+    from handplan.dynamics.training import REAL_SMOOTH_WINDOW, train_model
+
+    check_base(base, paths.metadata.get("object"))
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        raise InputError("--methods", None, f"unknown method {bad[0]!r}; expected some of {', '.join(METHODS)}")
+    held_out = episode_paths(paths)
+    n_paths = len(held_out)
+    if n_paths < 2:
+        raise InputError("--paths", None, "a transfer curve needs at least two new-hand paths (one held out)")
+    simulated = is_simulated_data(paths)
+    smooth = 0 if simulated else REAL_SMOOTH_WINDOW
+    mirror = (not simulated) and "angle" not in base.features
+    options = dict({"threads": threads} if kind == "nn" else {}, **(train_options or {}))
+    curve = TransferCurve(list(budgets), list(horizons))
+    total, done = n_paths * len(budgets), 0
+    for j, held in enumerate(held_out):
+        others = _episodes_from(paths, [(j + i) % n_paths for i in range(1, n_paths)])
+        pool = others if adapt_data is None else adapt_data
+
+        def errors(model, j=j, held=held):
+            return rollout_errors(model, [held], horizons, starts_per_path, seed + j)
+
+        if reference:
+            ref = train_model(kind, others, base.features, smooth=smooth, mirror=mirror, seed=seed, **options)
+            curve.reference_transitions.append(int(ref.info["transitions"] // (2 if mirror else 1)))
+            errs = errors(ref)
+            if curve.reference is None:
+                curve.reference = errs
+            else:
+                curve.reference.extend(errs)
+        for n in budgets:
+            if n == 0:
+                for m in methods:
+                    curve.add(m, 0, errors(base))
+            else:
+                sub = first_transitions(pool, n)
+                for m in methods:
+                    try:
+                        model = transfer(base, sub, m, smooth=smooth, symmetric=mirror, frame=frame, seed=seed,
+                                         residual_kind=residual_kind, threads=threads)
+                        curve.add(m, n, errors(model))
+                    except InputError as exc:
+                        curve.skipped.setdefault(m, {})[n] = exc.problem
+                if scratch:
+                    try:
+                        model = train_model(kind, sub, base.features, context=False, smooth=smooth, mirror=mirror,
+                                            seed=seed, **options)
+                        curve.add(f"scratch {kind}", n, errors(model))
+                    except InputError as exc:
+                        curve.skipped.setdefault(f"scratch {kind}", {})[n] = exc.problem
+            done += 1
+            if progress:
+                progress(done, total)
+    return curve

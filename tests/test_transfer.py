@@ -1,0 +1,161 @@
+"""Model transfer between hands: a sim base model adapted to a second sim hand."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from handplan.bench.evaluate import rollout_errors
+from handplan.data.collection import CollectionConfig, collect, replay_paths, validation_action_sequences
+from handplan.data.dataset import Dataset
+from handplan.dynamics.model import load_model
+from handplan.dynamics.training import train_model
+from handplan.dynamics.transfer import (HandFrame, TransferredModel, episode_paths, hand_centre,
+                                        lateral_direction, transfer, transfer_curve)
+from handplan.errors import InputError
+
+H = (50,)
+SMALL_NN = {"epochs": 30, "hidden": (64, 64), "threads": 1}
+
+
+def _mirrored(data: Dataset) -> Dataset:
+    """The same recording seen through a camera mirrored in x (as the real red hand's)."""
+    c = hand_centre(data)
+    f = HandFrame(True, c, c)
+    return Dataset(states=f.to_base_rows(data.states), actions=data.actions,
+                   next_states=f.to_base_rows(data.next_states), failed=data.failed, episode=data.episode,
+                   metadata=dict(data.metadata))
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    """A blue-hand base model, 300 transitions of another hand, and that hand's validation paths.
+
+    The other hand is the red preset seated 6 mm off in x and y, with 30 % more load per force:
+    a second copy of the hand, mounted and wired a little differently."""
+    from handplan.calibration.fit import hand_yaml
+    from handplan.dynamics.hand_params import load_hand
+
+    d = tmp_path_factory.mktemp("transfer")
+    red = load_hand("red")
+    other = dataclasses.replace(red, palm_center=(36.0, 31.0), load_scale=1.3 * red.load_scale, name="other")
+    (d / "other.yaml").write_text(hand_yaml(other))
+    blue = collect(CollectionConfig(object="cyl35", transitions=3000, seed=2, strategy="shoot", max_episode_steps=800),
+                   d / "blue.npz")
+    base = train_model("nn", blue, seed=0, **SMALL_NN)
+    base.save(d / "base.npz")
+    new = collect(CollectionConfig(object="cyl35", hand=str(d / "other.yaml"), transitions=300, seed=4,
+                                   max_episode_steps=800), d / "new.npz")
+    episodes = replay_paths("cyl35", str(d / "other.yaml"), validation_action_sequences(3, seed=9), seed=9)
+    val = Dataset.from_episodes(episodes, {"object": "cyl35", "strategy": "validation"})
+    val.save(d / "val.npz")
+    return {"dir": d, "base": base, "new": new, "val": val, "paths": episode_paths(val)}
+
+
+def _rmse(model, paths) -> float:
+    return rollout_errors(model, paths, H, 30).median()[H[0]]
+
+
+def test_transfer_beats_the_base_and_a_scratch_model(pair):
+    base, new, paths = pair["base"], pair["new"], pair["paths"]
+    adapted = transfer(base, new, seed=0, threads=1)
+    scratch = train_model("nn", new, base.features, context=False, seed=0, **SMALL_NN)
+    e_base, e_adapted, e_scratch = _rmse(base, paths), _rmse(adapted, paths), _rmse(scratch, paths)
+    print(f"\nH=50 RMSE: base {e_base:.2f}, scratch {e_scratch:.2f}, transferred {e_adapted:.2f} mm")
+    assert e_adapted < 0.5 * e_base
+    assert e_adapted < 0.5 * e_scratch
+    assert adapted.info["transitions"] == 300 and not adapted.info["frame"]["mirror"]
+
+
+def test_alignment_alone_finds_the_offset_and_beats_the_base(pair):
+    base, new, paths = pair["base"], pair["new"], pair["paths"]
+    aligned = transfer(base, new, "align")
+    assert _rmse(aligned, paths) < 0.5 * _rmse(base, paths)
+    # the other hand sits about 6 mm higher in y: its positions map down onto the base's
+    y = base.features.index("y")
+    shift = aligned.offset[y] + (aligned.scale[y] - 1.0) * np.nanmean(new.states[:, 1])
+    assert -9.0 < shift < -3.0
+
+
+def test_a_saved_transfer_loads_back_and_predicts_the_same(pair, tmp_path):
+    adapted = transfer(pair["base"], pair["new"], "align+residual", seed=0, threads=1)
+    adapted.save(tmp_path / "x.npz")
+    back = load_model(tmp_path / "x.npz")
+    assert isinstance(back, TransferredModel) and back.kind == "transfer"
+    p = pair["paths"][0]
+    a = p.actions[:40]
+    np.testing.assert_allclose(back.rollout(p.states[0], a), adapted.rollout(p.states[0], a), rtol=1e-9, atol=1e-9)
+    s = pair["new"].states[:7]
+    np.testing.assert_allclose(back.predict(s, pair["new"].actions[:7]), adapted.predict(s, pair["new"].actions[:7]))
+
+
+def test_a_mirrored_camera_frame_is_found_and_undone(pair):
+    base, new, paths = pair["base"], pair["new"], pair["paths"]
+    mirrored = _mirrored(new)
+    assert lateral_direction(new) > 0 > lateral_direction(mirrored)
+    adapted = transfer(base, mirrored, "align")
+    assert adapted.info["frame"]["mirror"]
+    mirrored_paths = episode_paths(_mirrored(pair["val"]))
+    e_base, e_adapted = _rmse(base, mirrored_paths), _rmse(adapted, mirrored_paths)
+    assert e_adapted < 0.3 * e_base
+    # the unmirrored transfer on the unmirrored paths does about as well
+    assert e_adapted < 2.0 * _rmse(transfer(base, new, "align"), paths)
+
+
+def test_transfer_curve_reports_every_budget_next_to_scratch_and_the_reference(pair):
+    curve = transfer_curve(pair["base"], pair["val"], budgets=(0, 300), methods=("align",), adapt_data=pair["new"],
+                           horizons=(20,), starts_per_path=10, train_options=SMALL_NN)
+    med = curve.medians()
+    assert set(med) == {"align", "scratch nn"}
+    assert set(med["align"]) == {0, 300} and set(med["scratch nn"]) == {300}
+    assert med["align"][300][20] < med["align"][0][20]
+    assert np.isfinite(curve.reference.median()[20])
+    text = curve.table(20)
+    assert "N=300" in text and "new-hand LOO" in text
+    assert json.loads(json.dumps(curve.summary()))["median_rmse"]["align"]["0"]["20"] > 0
+
+
+def test_too_few_transitions_another_object_or_feature_set_are_refused(pair):
+    base, new = pair["base"], pair["new"]
+    with pytest.raises(InputError, match="needs at least"):
+        transfer(base, new, "finetune", budget=20)
+    other = dataclasses.replace(new, metadata=dict(new.metadata, object="sqr30"))
+    with pytest.raises(InputError, match="same object"):
+        transfer(base, other, "align")
+    no_angle = dataclasses.replace(new, states=new.states.copy(), next_states=new.next_states.copy())
+    no_angle.states[:, 2] = np.nan
+    no_angle.next_states[:, 2] = np.nan
+    angle_base = train_model("knn", pair["new"], ["x", "y", "angle", "load1", "load2"], context=False)
+    with pytest.raises(InputError, match="angle"):
+        transfer(angle_base, no_angle, "align")
+    with pytest.raises(InputError, match="nn base"):
+        transfer(angle_base, new, "finetune")
+    with pytest.raises(InputError, match="cannot adapt"):
+        transfer(transfer(base, new, "align"), new, "align")
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "handplan.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_cli_transfers_and_the_model_evaluates(pair, tmp_path):
+    d = pair["dir"]
+    r = _cli("transfer", "--base", d / "base.npz", "--data", d / "new.npz", "--method", "align",
+             "--out", tmp_path / "x.npz", "--json")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    assert summary["transitions"] == 300 and summary["mirrored"] is False
+    r = _cli("evaluate", "--model", tmp_path / "x.npz", "--paths", d / "val.npz", "--horizons", "10", "--json")
+    assert r.returncode == 0, r.stderr
+    r = _cli("transfer", "--base", d / "base.npz", "--data", d / "new.npz", "--budget", "10",
+             "--out", tmp_path / "y.npz")
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and "needs at least" in r.stderr
+    r = _cli("transfer", "--base", d / "new.npz", "--data", d / "new.npz", "--out", tmp_path / "z.npz")
+    assert r.returncode == 2 and "not a handplan model" in r.stderr
