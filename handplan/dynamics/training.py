@@ -70,7 +70,7 @@ def default_features(object_name: str | None, real: bool = False) -> list[str]:
 
 
 #: sim-collection strategies (`handplan collect`): data recorded by them is simulated
-_SIM_STRATEGIES = ("naive", "shoot")
+_SIM_STRATEGIES = ("naive", "shoot", "validation")  # "validation": `collect --validation-paths`
 #: moving median-then-mean window (steps) for real training targets: the evaluation's 2 s
 REAL_SMOOTH_WINDOW = 21
 #: columns smoothed along each episode (the tracked pose; loads are servo readings)

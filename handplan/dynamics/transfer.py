@@ -332,22 +332,15 @@ class NewHandData:
         return len(self.states)
 
 
-def is_simulated_data(dataset) -> bool:
-    """Sim data (collected, or sim validation paths) is not smoothed before fitting."""
-    from handplan.dynamics.training import is_simulated
-
-    return is_simulated(dataset) or dataset.metadata.get("strategy") == "validation"
-
-
 def prepare_new_data(dataset, features: Sequence[str], *, smooth: int | None = None,
                      symmetric: bool | None = None, source: str = "data") -> NewHandData:
     """Smooth the new hand's trajectories like training does (real data: the evaluation's 2 s window)
     and add their mirror image about the hand's centre line (`training.mirror_augment`) when the
     features allow it, as `train_model` does for real data."""
     from handplan.data.transitions import episode_starts, fail_labels
-    from handplan.dynamics.training import REAL_SMOOTH_WINDOW, mirror_augment, smooth_trajectories
+    from handplan.dynamics.training import REAL_SMOOTH_WINDOW, is_simulated, mirror_augment, smooth_trajectories
 
-    real = not is_simulated_data(dataset)
+    real = not is_simulated(dataset)
     window = (REAL_SMOOTH_WINDOW if real else 0) if smooth is None else int(smooth)
     if window < 0:
         raise InputError("smooth", None, f"expected a window of 0 (none) or more steps, got {window}")
@@ -746,7 +739,7 @@ def transfer_curve(base, paths, budgets: Sequence[int] = DEFAULT_BUDGETS, method
     `train_model` (e.g. epochs).
     """
     from handplan.bench.evaluate import rollout_errors
-    from handplan.dynamics.training import REAL_SMOOTH_WINDOW, train_model
+    from handplan.dynamics.training import REAL_SMOOTH_WINDOW, is_simulated, train_model
 
     check_base(base, paths.metadata.get("object"))
     bad = [m for m in methods if m not in METHODS]
@@ -756,7 +749,7 @@ def transfer_curve(base, paths, budgets: Sequence[int] = DEFAULT_BUDGETS, method
     n_paths = len(held_out)
     if n_paths < 2:
         raise InputError("--paths", None, "a transfer curve needs at least two new-hand paths (one held out)")
-    simulated = is_simulated_data(paths)
+    simulated = is_simulated(paths)
     smooth = 0 if simulated else REAL_SMOOTH_WINDOW
     mirror = (not simulated) and "angle" not in base.features
     options = dict({"threads": threads} if kind == "nn" else {}, **(train_options or {}))
