@@ -159,3 +159,20 @@ def test_cli_transfers_and_the_model_evaluates(pair, tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1 and "needs at least" in r.stderr
     r = _cli("transfer", "--base", d / "new.npz", "--data", d / "new.npz", "--out", tmp_path / "z.npz")
     assert r.returncode == 2 and "not a handplan model" in r.stderr
+
+
+def test_evaluate_reports_the_transfer_curve(pair):
+    import subprocess
+    import sys
+
+    d = pair["dir"]
+    r = subprocess.run([sys.executable, "-m", "handplan.cli", "evaluate", "--transfer-from", str(d / "base.npz"),
+                        "--paths", str(d / "val.npz"), "--data", str(d / "new.npz"), "--budgets", "0,300",
+                        "--horizons", "20", "--starts", "5", "--json"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    med = json.loads(r.stdout)["median_rmse"]
+    assert set(med["align"]) == {"0", "300"} and med["align"]["300"]["20"] > 0
+    bad = subprocess.run([sys.executable, "-m", "handplan.cli", "evaluate", "--transfer-from", str(d / "base.npz"),
+                          "--model", str(d / "base.npz"), "--paths", str(d / "val.npz")],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "exactly one of" in bad.stderr

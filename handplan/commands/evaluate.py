@@ -13,6 +13,7 @@ examples:
   handplan evaluate --model models/sim_nn.npz --paths data/cyl35_val.npz --horizons 10,50,100 --plot rmse.png
   handplan evaluate --datasize 1000,3000,10000 --kind nn --data data/cyl35.npz --paths data/cyl35_val.npz
   handplan evaluate --model models/cyl35_nn.pt --paths testpaths_cyl35_d_v0.pkl --rerun cyl35_eval.rrd
+  handplan evaluate --transfer-from models/cyl35_blue.npz --paths testpaths_cyl35_red_d_v0.pkl --budgets 0,300,1000
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ def add_arguments(p) -> None:
                    help="validation paths: RUM testpaths_*.pkl or any dataset file (episodes as paths)")
     p.add_argument("--cv", choices=("leave-one-path-out",), help="cross-validate over the paths of each file")
     p.add_argument("--kind", choices=("nn", "gp", "local-gp", "knn"), help="model kind for --cv / --datasize")
-    p.add_argument("--data", nargs="+", metavar="FILE", help="training data for --datasize")
+    p.add_argument("--data", nargs="+", metavar="FILE", help="training data for --datasize; --transfer-from: the "
+                                                            "new hand's transitions (default: its other paths)")
     p.add_argument("--datasize", metavar="N,N,...", help="RMSE vs number of training transitions")
     p.add_argument("--horizons", default="10,50,100,200,400", help="horizons in steps (default 10,50,100,200,400)")
     p.add_argument("--starts", type=int, default=50, help="random start points per path and horizon (default 50)")
@@ -47,6 +49,11 @@ def add_arguments(p) -> None:
     p.add_argument("--plot", metavar="F.png", help="draw RMSE vs horizon")
     p.add_argument("--rerun", metavar="TARGET", help="with --model: log predicted vs real rollouts on the paths "
                                                      "to rerun (FILE.rrd, spawn or connect[=ADDR])")
+    p.add_argument("--transfer-from", metavar="BASE_MODEL",
+                   help="the transfer curve: RMSE on each held-out path of --paths (the new hand) against the "
+                        "number of new transitions (--budgets), adapting BASE_MODEL (see handplan transfer)")
+    p.add_argument("--budgets", default="0,100,300,1000,3000", help="--transfer-from: numbers of new transitions")
+    p.add_argument("--methods", help="--transfer-from: comma-separated transfer methods (default: align)")
     add_executor_arguments(p)  # --cv folds: --executor local|ray[=ADDRESS], --workers K
     p.add_argument("--json", action="store_true", help="print the numbers as JSON on stdout")
 
@@ -79,10 +86,17 @@ def run(args) -> int:
     from handplan.errors import InputError
     from handplan.progress import progress_bar
 
-    horizons = _horizons(args.horizons)
-    modes = [bool(args.model), bool(args.cv), bool(args.datasize)]
+    modes = [bool(args.model), bool(args.cv), bool(args.datasize), bool(args.transfer_from)]
     if sum(modes) != 1:
-        raise InputError("evaluate", None, "give exactly one of --model, --cv or --datasize")
+        raise InputError("evaluate", None, "give exactly one of --model, --cv, --datasize or --transfer-from")
+    if args.transfer_from:
+        from handplan.commands.transfer import run_curve
+
+        if len(args.paths) != 1:
+            raise InputError("--paths", None, "--transfer-from takes the new hand's validation paths: one file")
+        return run_curve(args.transfer_from, args.paths[0], args.budgets, args.horizons, args.methods, args.data,
+                         starts=args.starts, seed=args.seed, as_json=args.json)
+    horizons = _horizons(args.horizons)
     if (args.cv or args.datasize) and not args.kind:
         raise InputError("--kind", None, "--cv and --datasize train models: say which kind (nn, gp, local-gp, knn)")
     if args.starts < 1:

@@ -109,6 +109,15 @@ def _transfer(args) -> int:
 
 
 def _curve(args) -> int:
+    return run_curve(args.base, args.paths, args.budgets, args.horizons, args.methods, args.data,
+                     scratch=not args.no_scratch, starts=args.starts, seed=args.seed, frame=args.frame,
+                     residual=args.residual, as_json=args.json)
+
+
+def run_curve(base_file, paths_file, budgets: str, horizons: str, methods: str | None, data=None, *,
+              scratch: bool = True, starts: int = 50, seed: int = 0, frame: str = "auto", residual: str = "nn",
+              as_json: bool = False) -> int:
+    """Measure and print the transfer curve (`handplan transfer --curve`, `handplan evaluate --transfer-from`)."""
     from handplan.commands.train import load_training_data, parse_index_list
     from handplan.data.dataset import load_any
     from handplan.dynamics.model import load_model
@@ -116,31 +125,31 @@ def _curve(args) -> int:
     from handplan.errors import InputError
     from handplan.progress import progress_bar
 
-    base = load_model(args.base)
-    budgets = parse_index_list(args.budgets, "--budgets") or []
-    horizons = parse_index_list(args.horizons, "--horizons") or []
-    if not budgets:
+    base = load_model(base_file)
+    budget_list = parse_index_list(budgets, "--budgets") or []
+    horizon_list = parse_index_list(horizons, "--horizons") or []
+    if not budget_list:
         raise InputError("--budgets", None, "expected numbers of new transitions, e.g. 0,100,300")
-    if not horizons or min(horizons) < 1:
+    if not horizon_list or min(horizon_list) < 1:
         raise InputError("--horizons", None, "expected positive step counts, e.g. 50,100")
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else [DEFAULT_METHOD]
-    paths = load_any(args.paths)
-    adapt = load_training_data(args.data) if args.data else None
+    method_list = [m.strip() for m in methods.split(",") if m.strip()] if methods else [DEFAULT_METHOD]
+    paths = load_any(paths_file)
+    adapt = load_training_data(data) if data else None
     with progress_bar(desc="transfer curve", unit="fit") as bar:
-        curve = transfer_curve(base, paths, budgets, methods, adapt_data=adapt, horizons=horizons,
-                               scratch=not args.no_scratch, starts_per_path=args.starts, seed=args.seed,
-                               frame=args.frame, residual_kind=args.residual, progress=bar.update_to)
-    summary = dict(curve.summary(), base=args.base, paths=args.paths, data=args.data)
-    if args.json:
+        curve = transfer_curve(base, paths, budget_list, method_list, adapt_data=adapt, horizons=horizon_list,
+                               scratch=scratch, starts_per_path=starts, seed=seed, frame=frame,
+                               residual_kind=residual, progress=bar.update_to)
+    summary = dict(curve.summary(), base=str(base_file), paths=str(paths_file), data=data)
+    if as_json:
         from handplan.jsonable import finite
 
         json.dump(finite(summary), sys.stdout)
         print()
         return 0
-    source = "the first N of " + ", ".join(args.data) if args.data else "the first N of the other paths"
-    print(f"transfer curve of {args.base} on {args.paths}: median position RMSE (mm) on each held-out path, "
+    source = "the first N of " + ", ".join(data) if data else "the first N of the other paths"
+    print(f"transfer curve of {base_file} on {paths_file}: median position RMSE (mm) on each held-out path, "
           f"new transitions from {source}")
-    for h in horizons:
+    for h in horizon_list:
         print(f"\nH = {h}")
         print(curve.table(h))
     for name, row in curve.skipped.items():
