@@ -19,18 +19,8 @@ from handplan.hardware.control_table import XM430_MODEL
 from handplan.hardware.emulator import ServoEmulator
 from handplan.hardware.emulator_faults import parse_faults
 from handplan.hardware.emulator_state import emulator_state_provider
+from hardware_fixtures import FAST, LATENCY, wait_for  # noqa: E402  (tests/ is on sys.path)
 
-FAST = 1_000_000
-LATENCY = 50.0
-
-
-def _wait_for(cond, timeout=3.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
 
 
 def test_fault_syntax():
@@ -87,7 +77,7 @@ def test_position_follows_the_goal_at_the_velocity_limit():
             moved = bus.read(1, "present_position") - start
             elapsed = time.monotonic() - t0
             assert 0.5 * speed * 0.2 < moved <= speed * elapsed + 2
-            assert _wait_for(lambda: bus.read(1, "present_position") == start + 2000)
+            assert wait_for(lambda: bus.read(1, "present_position") == start + 2000)
             assert bus.read(1, "moving") == 0
 
 
@@ -129,7 +119,7 @@ def test_overheat_fault_sets_the_hardware_error_and_cuts_torque():
         with ServoBus(emu.path, FAST, latency_ms=LATENCY) as bus:
             bus.write(2, "torque_enable", 1)
             emu.set_temperature(2, 79.0)  # 3 °C/s from here
-            assert _wait_for(lambda: bus.hardware_status(2) != 0, timeout=2.0)
+            assert wait_for(lambda: bus.hardware_status(2) != 0, timeout=2.0)
             assert bus.read(2, "torque_enable", check_alert=False) == 0
             assert bus.hardware_status(1) == 0
 

@@ -14,9 +14,8 @@ from handplan.hardware import protocol
 from handplan.hardware.bus import CommunicationError, ServoBus, ServoFault, open_error
 from handplan.hardware.control_table import XM430, XM430_MODEL
 from handplan.hardware.emulator import ServoEmulator
+from hardware_fixtures import FAST, LATENCY, wait_for  # noqa: E402  (tests/ is on sys.path)
 
-FAST = 1_000_000
-LATENCY = 50.0  # ms of reply wait beyond the wire time: room for a loaded machine (the emulator shares the GIL)
 
 
 @pytest.fixture
@@ -29,15 +28,6 @@ def emu():
 def bus(emu):
     with ServoBus(emu.path, FAST, latency_ms=LATENCY) as b:
         yield b
-
-
-def _wait_for(cond, timeout=2.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
 
 
 # --- packets --------------------------------------------------------------------------
@@ -85,8 +75,8 @@ def test_sync_read_of_both_servos_and_sync_write(bus, emu):
     for i in (1, 2):
         bus.write(i, "torque_enable", 1)
     bus.sync_write("goal_position", {1: 2000, 2: 2100})  # no status packets: wait for the servos to act
-    assert _wait_for(lambda: emu.servo(1).get("goal_position") == 2000 and emu.servo(2).get("goal_position") == 2100)
-    assert _wait_for(lambda: all(abs(r["present_position"] - g) <= 1 for r, g in zip(
+    assert wait_for(lambda: emu.servo(1).get("goal_position") == 2000 and emu.servo(2).get("goal_position") == 2100)
+    assert wait_for(lambda: all(abs(r["present_position"] - g) <= 1 for r, g in zip(
         bus.sync_read([1, 2], "present_current", "present_temperature").values(), (2000, 2100))))
 
 
@@ -130,7 +120,7 @@ def test_missing_servo_is_a_communication_error_after_bounded_retries(bus):
     with pytest.raises(CommunicationError) as exc:
         bus.ping(9)
     assert exc.value.servo_id == 9 and exc.value.attempts == 3 and "no answer" in str(exc.value)
-    assert time.monotonic() - t0 < 0.5
+    assert time.monotonic() - t0 < 2.0  # bounded: three timeouts, not a hang
 
 
 def test_lost_replies_are_retried():

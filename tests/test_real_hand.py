@@ -27,20 +27,10 @@ from handplan.hardware.hand import Hand
 from handplan.hardware.pose import PoseReading
 from handplan.hardware.real_hand import open_real_hand
 from handplan.hardware.safety import ANGLE_LIMITS, PAUSE_TEMPERATURE
+from hardware_fixtures import FAST, LATENCY, wait_for  # noqa: E402  (tests/ is on sys.path)
 
-FAST = 1_000_000
-LATENCY = 50.0
 #: the default hand, grasping in fewer, larger steps to keep tests short
 CAL = dataclasses.replace(load_calibration(), grasp_step=0.01, grasp_period=0.05)
-
-
-def _wait_for(cond, timeout=3.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
 
 
 def _torque(emu) -> list[bool]:
@@ -146,7 +136,7 @@ def test_grasp_observe_and_apply_move_by_lambda_gamma(sim_emu):
         expected = start + 10 * CAL.unit_angle * action
         np.testing.assert_allclose(hand.command, expected, atol=1e-12)
         goals = [sim_emu.servo(a.id).get("goal_position") for a in CAL.actuators]
-        assert _wait_for(lambda: [sim_emu.servo(a.id).get("goal_position") for a in CAL.actuators]
+        assert wait_for(lambda: [sim_emu.servo(a.id).get("goal_position") for a in CAL.actuators]
                          == [a.to_ticks(v) for a, v in zip(CAL.actuators, expected)]), goals
         assert not hand.dropped() and hand.stop_reason is None
     assert _torque(sim_emu) == [False, False]
@@ -156,7 +146,7 @@ def test_reset_and_grasp_again(sim_emu):
     with _open(sim_emu) as hand:
         assert hand.grasp()
         hand.reset()  # opens: the object falls, the emulator offers it again
-        assert _wait_for(lambda: sim_emu.phase == "offered", timeout=3.0)
+        assert wait_for(lambda: sim_emu.phase == "offered", timeout=3.0)
         assert hand.grasp(), hand.stop_reason
 
 
@@ -169,7 +159,7 @@ def test_angles_stay_in_the_limits(free_emu):
         assert hand.stop_reason.startswith("actuator_limit: actuator 1") and hand.failure_reason == "actuator_limit"
         assert hand.dropped()
         lowest = cal.actuators[0].to_ticks(ANGLE_LIMITS[0])
-        assert _wait_for(lambda: free_emu.servo(1).get("goal_position") == lowest)
+        assert wait_for(lambda: free_emu.servo(1).get("goal_position") == lowest)
         assert hand.command[0] == ANGLE_LIMITS[0]
 
 
@@ -338,7 +328,7 @@ def test_signals_leave_the_hand_released(free_emu, sig, mode):
         proc.wait(timeout=30)  # a loaded CI machine can take a while to unwind and exit
     finally:
         proc.kill()
-    assert _wait_for(lambda: _torque(free_emu) == [False, False], timeout=1.0)
+    assert wait_for(lambda: _torque(free_emu) == [False, False], timeout=1.0)
     if sig == signal.SIGTERM:
         assert proc.returncode == 128 + signal.SIGTERM
 

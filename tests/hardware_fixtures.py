@@ -1,0 +1,19 @@
+"""Helpers shared by the servo, emulator and real-hand tests."""
+
+from __future__ import annotations
+
+import time
+
+FAST = 1_000_000
+#: ms of reply wait beyond the wire time: room for a loaded machine (the in-process emulator shares the GIL)
+LATENCY = 50.0
+
+
+def wait_for(cond, timeout: float = 3.0) -> bool:
+    """Poll `cond()` every 20 ms until it holds or `timeout` s pass; its last value."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return cond()
