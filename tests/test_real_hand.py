@@ -297,7 +297,10 @@ def test_camera_failure_stops_and_releases(free_emu):
 # --- signals and interpreter exit, in a child process -------------------------------------------------------
 
 _CHILD = textwrap.dedent("""
-    import sys, time
+    import signal, sys, time
+    # Ctrl-C as a terminal delivers it: a parent started in the background (CI) hands its
+    # children SIGINT ignored, and Python then never raises KeyboardInterrupt
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     from handplan.hardware.calibration import load_calibration
     from handplan.hardware.real_hand import open_real_hand
     port, use_with = sys.argv[1], sys.argv[2] == "with"
