@@ -182,13 +182,14 @@ def calibrate(paths, obj, start="blue", parameters=None, *, holdout=(), budget: 
               horizon: "int | Sequence[int]" = DEFAULT_WINDOWS, stride: int = 100,
               load_weight: float = DEFAULT_LOAD_WEIGHT,
               eval_horizons: Sequence[int] = DEFAULT_HORIZONS, starts_per_path: int = 20, workers: int = 2,
-              name: str | None = None, seed: int = 0,
+              executor: str = "local", name: str | None = None, seed: int = 0,
               progress: Callable[[int, int], None] | None = None) -> CalibrationResult:
     """Fit `parameters` of the `start` hand so that the sim, set to real states of `paths` (EvalPaths,
     in the sim frame) and replaying their actions for `horizon` steps (one or several window lengths;
     windows of H steps start every max(stride, H) steps), follows the real object and loads.
 
-    `holdout`: EvalPaths scored before and after (not fitted on). `budget`: cost evaluations.
+    `holdout`: EvalPaths scored before and after (not fitted on). `budget`: cost evaluations. The
+    rollouts run on `executor` (local or ray[=ADDRESS], `workers` at once).
     """
     from handplan.objects import get_object
 
@@ -209,7 +210,7 @@ def calibrate(paths, obj, start="blue", parameters=None, *, holdout=(), budget: 
     x0 = space.start_unit()
     best = {"cost": math.inf, "x": x0}
     history: list[float] = []
-    with RolloutObjective(obj, windows, load_weight, workers) as objective:
+    with RolloutObjective(obj, windows, load_weight, workers, executor) as objective:
         def cost(x):
             if len(history) >= budget:  # scipy may overshoot maxfev inside an iteration
                 return best["cost"] + 1.0

@@ -11,13 +11,12 @@ drops in the sim does not drown the others. With windows of several lengths
 (short ones for the step response, long ones for the drift), the cost is the
 mean of each length's cost.
 
-Rollouts run in a process pool (`workers`), split into chunks of windows.
+Rollouts run on an executor (`handplan.executor`: a local process pool or Ray, `workers` at
+once), split into chunks of windows.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -114,31 +113,38 @@ def make_window_sets(paths: Sequence, horizons: Sequence[int], stride: int) -> l
 
 
 class RolloutObjective:
-    """The cost of hands on sets of windows, rollouts spread over a process pool.
+    """The cost of hands on sets of windows, rollouts spread over an executor's workers.
 
-    Use as a context manager (the pool is closed on exit); `workers=1` runs in this process.
+    Use as a context manager (the executor is closed on exit); `workers=1` on `local` runs in this
+    process.
     """
 
     def __init__(self, obj, windows: "Windows | Sequence[Windows]", load_weight: float = DEFAULT_LOAD_WEIGHT,
-                 workers: int = 2):
+                 workers: int = 2, executor: str = "local"):
         self.obj = obj
         sets = [windows] if isinstance(windows, Windows) else list(windows)
         self.sets = [w for w in sets if len(w)]
         self.load_weight = float(load_weight)
         self.workers = max(1, int(workers))
-        self._pool: ProcessPoolExecutor | None = None
+        self.executor_spec = executor
+        self._executor = None
         self.evaluations = 0
 
     def __enter__(self) -> "RolloutObjective":
-        if self.workers > 1:
-            # spawn: the workers start clean, whatever the parent has loaded or threaded
-            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"))
+        from handplan.executor import get_executor
+
+        self._executor = get_executor(self.executor_spec, self.workers)
         return self
 
     def __exit__(self, *exc) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(cancel_futures=True)
-            self._pool = None
+        if self._executor is not None:
+            self._executor.close()
+            self._executor = None
+
+    def _map(self, jobs: list) -> list:
+        if self._executor is None:
+            return [_simulate_job(j) for j in jobs]
+        return list(self._executor.map(_simulate_job, jobs))
 
     def _jobs(self, hands: Sequence) -> list[tuple]:
         """(hand index, set index, rows, job) for every chunk: enough chunks to keep every worker busy."""
@@ -155,10 +161,7 @@ class RolloutObjective:
     def simulate(self, hands: Sequence) -> list[list[np.ndarray]]:
         """Rollouts (W, H, 4) of every hand over each window set."""
         jobs = self._jobs(hands)
-        if self._pool is None:
-            results = [_simulate_job(j[3]) for j in jobs]
-        else:
-            results = list(self._pool.map(_simulate_job, [j[3] for j in jobs]))
+        results = self._map([j[3] for j in jobs])
         out = [[[] for _ in self.sets] for _ in hands]
         for (i, k, _, _), r in zip(jobs, results):
             out[i][k].append(r)
@@ -168,9 +171,7 @@ class RolloutObjective:
         """(B, H, 4) rollouts of one hand from any starts (B, 13) under actions (B, H, 2), on the pool."""
         chunks = [c for c in np.array_split(np.arange(len(starts)), 2 * self.workers) if len(c)]
         jobs = [(self.obj, hand, starts[c], actions[c]) for c in chunks]
-        if self._pool is None:
-            return np.concatenate([_simulate_job(j) for j in jobs])
-        return np.concatenate(list(self._pool.map(_simulate_job, jobs)))
+        return np.concatenate(self._map(jobs))
 
     def costs(self, hands: Sequence) -> list[float]:
         out = []

@@ -5,7 +5,7 @@ actions; a gradient-free search (bounded Nelder-Mead, scipy) moves joint
 stiffness and damping, the tendon distribution R and gain Q, the unit angle,
 pad friction, link lengths and width, the palm's place and the load scale
 until the sim follows the real object and loads. Rollouts run in a process
-pool (--workers). One path is held out (the last, or --holdout-paths) and
+pool or Ray cluster (--executor, --workers). One path is held out (the last, or --holdout-paths) and
 the sim-vs-real rollout RMSE there is reported before and after. A mirrored
 recording (the red hand's: action (-1, 1) moves the object towards -x) is
 mirrored into the sim's frame first (--frame).
@@ -36,6 +36,8 @@ HELP = "fit the sim hand's parameters to real paths (sim-to-real)"
 
 
 def add_arguments(p) -> None:
+    from handplan.executor import add_executor_arguments
+
     p.add_argument("--paths", nargs="+", required=True, metavar="FILE",
                    help="real paths: RUM testpaths_*.pkl (or any dataset file; episodes as paths), one object")
     p.add_argument("--hand", default="blue", help="starting hand: preset (blue, red) or YAML file (default blue)")
@@ -54,7 +56,7 @@ def add_arguments(p) -> None:
     p.add_argument("--starts", type=int, default=20, help="held-out start points per path and horizon (default 20)")
     p.add_argument("--frame", default="auto", choices=("auto", "mirror", "none"),
                    help="mirror the paths into the sim's frame: auto (when action (-1,1) moves -x), mirror, none")
-    p.add_argument("--workers", type=int, default=2, metavar="K", help="rollout processes (default 2)")
+    add_executor_arguments(p, default_workers=2)  # rollouts: --executor local|ray[=ADDRESS], --workers K
     p.add_argument("--name", help="name of the calibrated hand (default: START-calibrated)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
@@ -92,6 +94,7 @@ def run(args) -> int:
         result = calibrate(train, obj, args.hand, args.params, holdout=held, budget=args.budget,
                            horizon=windows, stride=args.stride, load_weight=args.load_weight,
                            eval_horizons=horizons, starts_per_path=args.starts, workers=args.workers,
+                           executor=args.executor,
                            name=args.name, seed=args.seed, progress=bar.update_to)
     result.mirrored = mirrored
     save_calibrated_hand(result, args.out, args.paths)
