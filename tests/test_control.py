@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from handplan.control import TrackResult, make_controller, run_closed_loop, track_scenario
+from handplan.control import make_controller, run_closed_loop, track_scenario
 from handplan.control.base import Decision
 from handplan.control.metrics import distance_to_polyline, nearest_point_rmse, time_indexed_rmse
 from handplan.control.reference import Progress, Reference

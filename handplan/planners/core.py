@@ -13,7 +13,6 @@ import math
 import signal
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 
