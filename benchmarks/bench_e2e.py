@@ -1,12 +1,14 @@
 """End-to-end tracking through the real-hand pipeline, against the pure sim (issue target: within 2x).
 
-Plans a shipped scenario once on the sim, tracks it on the simulated hand, then again through the
-whole real pipeline: `handplan hand emulate` (Protocol 2.0 servos on a pty driving the pymunk hand)
+Tracks a shipped scenario on the simulated hand (planning from the sim's grasp), then again through
+the whole real pipeline, which grasps first and plans from where its grasp left the object (what
+`track --real` does without --plan; `--same-plan` follows the sim's plan instead): `handplan hand emulate` (Protocol 2.0 servos on a pty driving the pymunk hand)
 and `track --real --camera synthetic` (marker images rendered from the emulator's state through the
 ArUco tracker), for each controller setting; prints both RMSEs and their ratios.
 
     python benchmarks/bench_e2e.py
     python benchmarks/bench_e2e.py --scenario cyl35_slot_left --options "" "paced=true"
+    python benchmarks/bench_e2e.py --same-plan
 """
 
 from __future__ import annotations
@@ -22,8 +24,10 @@ from pathlib import Path
 TARGET_RATIO = 2.0
 
 
-def track(scenario: str, plan: Path, option: str, real_port: str | None) -> dict:
-    cmd = [sys.executable, "-m", "handplan.cli", "track", scenario, "--plan", str(plan), "--json"]
+def track(scenario: str, plan: Path | None, option: str, real_port: str | None) -> dict:
+    cmd = [sys.executable, "-m", "handplan.cli", "track", scenario, "--json"]
+    if plan is not None:
+        cmd += ["--plan", str(plan)]
     if option:
         cmd += ["--option", option]
     if real_port:
@@ -38,12 +42,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="cyl35_pocket")
     ap.add_argument("--options", nargs="*", default=["", "paced=true"], help="carrot options, one run each")
+    ap.add_argument("--same-plan", action="store_true", help="the emulated run follows the sim's plan")
     args = ap.parse_args()
 
-    tmp = Path(tempfile.mkdtemp(prefix="handplan_e2e_"))
-    plan = tmp / "plan.json"
-    subprocess.run([sys.executable, "-m", "handplan.cli", "plan", args.scenario, "--out", str(plan)], check=True,
-                   stdout=subprocess.DEVNULL)
+    plan = None
+    if args.same_plan:
+        plan = Path(tempfile.mkdtemp(prefix="handplan_e2e_")) / "plan.json"
+        subprocess.run([sys.executable, "-m", "handplan.cli", "plan", args.scenario, "--out", str(plan)], check=True,
+                       stdout=subprocess.DEVNULL)
     print(f"{'controller':<22}{'sim time/nearest':>20}{'emulated time/nearest':>24}{'ratio time/nearest':>22}")
     for option in args.options:
         sim = track(args.scenario, plan, option, None)

@@ -51,3 +51,17 @@ def test_track_real_needs_a_port_and_a_camera(tmp_path):
     r = subprocess.run([sys.executable, "-m", "handplan.cli", "track", str(scen), "--real"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--port" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_track_real_without_a_plan_plans_from_its_own_grasp(tmp_path, emulator):
+    scen = tmp_path / "small.yaml"
+    scen.write_text(yaml.safe_dump(SMALL))
+    run = subprocess.run([sys.executable, "-m", "handplan.cli", "track", str(scen), "--real", "--port", emulator.path,
+                          "--baud", "1000000", "--camera", "synthetic", "--model", "sim", "--json",
+                          "--out", str(tmp_path / "run.json")], capture_output=True, text=True, timeout=300)
+    assert run.returncode in (0, 1), run.stderr
+    fig = json.loads(run.stdout)
+    assert fig["plan"] == "planned from the real grasp" and fig["stop"] == "goal", fig
+    rows = json.load(open(tmp_path / "run.json"))["rows"]
+    assert len(rows) == fig["steps"] + 1
+    assert not any(s.torque_enabled for s in emulator.servos.values())

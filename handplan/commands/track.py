@@ -67,8 +67,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from handplan.control import open_track_recording, track_scenario
-    from handplan.jsonable import finite, summary_default
     from handplan.errors import InputError
     from handplan.scenario import load_scenario
 
@@ -85,29 +83,46 @@ def run(args) -> int:
         parse_target(args.rerun)  # a bad target fails now, before anything moves
     controller = args.controller or scenario.controller.type
     gate = _gate(args, scenario)
+    if args.real and not args.plan:
+        return _real_from_its_grasp(args, scenario, controller, gate)
     plan = _plan(args, scenario)
     if not args.plan and plan.status == "interrupted":
         print("handplan track: interrupted while planning; nothing was run", file=sys.stderr)
         return 130
+    hand = _real_hand(args, scenario) if args.real else None
+    result, figures = _tracking(args, scenario, plan, controller, gate, hand=hand, seed=args.seed)
+    return _report(args, scenario, result, figures, args.plan or "planned now")
+
+
+def _controller_options(args, scenario, controller) -> dict:
     options = dict(scenario.controller.options) if controller == scenario.controller.type else {}
     options.update(_parse_options(args.option))
     if args.recover:
         options["recover"] = True
+    return options
+
+
+def _tracking(args, scenario, plan, controller, gate, **run):
+    """The run, logged to rerun when asked (what was logged is kept whatever happens)."""
+    from handplan.control import open_track_recording, track_scenario
 
     recording, on_step = open_track_recording(args.rerun, scenario, plan) if args.rerun else (None, None)
-    hand = _real_hand(args, scenario) if args.real else None
     try:
-        result, figures = track_scenario(scenario, plan, controller, model=args.model, gate=gate, hand=hand,
-                                         seed=args.seed, options=options, on_step=on_step, realtime=args.real,
-                                         max_steps=args.max_steps)
-    except BaseException:
+        result, figures = track_scenario(scenario, plan, controller, model=args.model, gate=gate,
+                                         options=_controller_options(args, scenario, controller), on_step=on_step,
+                                         realtime=args.real, max_steps=args.max_steps, **run)
         if recording is not None:
-            recording.close()  # keep what was logged
-        raise
-    if recording is not None:
-        recording.log_tracked_path(result.rows)
-        recording.close()
-    figures["plan"] = args.plan or "planned now"
+            recording.log_tracked_path(result.rows)
+    finally:
+        if recording is not None:
+            recording.close()
+    return result, figures
+
+
+def _report(args, scenario, result, figures, plan_label: str) -> int:
+    from handplan.jsonable import finite, summary_default
+
+    figures["plan"] = plan_label
     figures["rerun"] = args.rerun
     if args.out:
         _write_run(args.out, result, figures)
@@ -119,6 +134,38 @@ def run(args) -> int:
     if result.stop == "interrupted":
         return 130
     return 0 if result.reached else 1
+
+
+def _real_from_its_grasp(args, scenario, controller, gate) -> int:
+    """On the real hand without a plan: grasp, plan from the state the grasp left, then track.
+
+    The plan starts where the object really is, not at the sim's grasp. While planning, the hand
+    is observed every 0.2 s, which keeps its watchdog (it releases torque after 1 s) fed.
+    """
+    import dataclasses
+
+    import numpy as np
+
+    from handplan.errors import HandplanError
+    from handplan.scenario import StartSpec
+
+    hand = _real_hand(args, scenario)
+    with hand:
+        hand.reset()
+        if not hand.grasp():
+            raise HandplanError(f"the grasp failed: {getattr(hand, 'stop_reason', None) or 'object not held'}")
+        row = np.asarray(hand.observe(), dtype=float)
+        if not np.isfinite(row[:2]).all():
+            raise HandplanError("the camera does not see the object after the grasp: nothing to plan from")
+        start = np.where(np.isfinite(row[:13]), row[:13], 0.0)
+        grasped = dataclasses.replace(scenario, start=StartSpec(kind="state", state=start))
+        plan = _plan(args, grasped, keep_alive=hand.observe)
+        if plan.status == "interrupted":
+            print("handplan track: interrupted while planning; nothing was run", file=sys.stderr)
+            return 130
+        result, figures = _tracking(args, grasped, plan, controller, gate, hand=hand, grasp=False,
+                                    episode_start=row)
+    return _report(args, scenario, result, figures, "planned from the real grasp")
 
 
 def _parse_options(items) -> dict:
@@ -156,15 +203,23 @@ def _gate(args, scenario):
     return gate
 
 
-def _plan(args, scenario):
+def _plan(args, scenario, keep_alive=None):
+    """The plan to follow: --plan, else planned now (`keep_alive()` is called with every progress
+    report, about every 0.2 s: a real hand's watchdog is fed that way)."""
     from handplan.planners import load_plan, plan
     from handplan.progress import progress_bar
 
     if args.plan:
         return load_plan(args.plan)
     budget = scenario.planner.time
+
     with progress_bar(total=round(budget, 1), unit="s", desc=f"plan {scenario.name}") as bar:
-        p = plan(scenario, model=args.model, progress=lambda t, b: bar.update_to(round(min(t, b), 1)))
+        def progress(t, b):
+            bar.update_to(round(min(t, b), 1))
+            if keep_alive is not None:
+                keep_alive()
+
+        p = plan(scenario, model=args.model, progress=progress)
     if not p.exact:
         print(f"handplan track: no plan reaches the goal within {budget:g} s; following the closest one "
               f"({p.predicted_goal_error_mm:.1f} mm short)", file=sys.stderr)

@@ -95,16 +95,20 @@ def max_steps_for(plan, scenario) -> int:
 
 def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=None, *, hand=None,
                    hand_params=None, seed: int | None = None, options: dict | None = None, on_step=None,
-                   realtime: bool = False, max_steps: int | None = None) -> tuple[TrackResult, dict]:
+                   realtime: bool = False, max_steps: int | None = None, grasp: bool = True,
+                   episode_start=None) -> tuple[TrackResult, dict]:
     """Track `plan` on `hand` (default: a simulated hand at the scenario's start, with `hand_params`
-    and grasp `seed` when given). Returns the run and its figures (`metrics.summarize`)."""
+    and grasp `seed` when given). A given hand is grasped first unless `grasp` is False (it already
+    holds the object; `episode_start` is then its grasp row). Returns the run and its figures
+    (`metrics.summarize`)."""
     from handplan.hardware.sim_hand import SimHand
     from handplan.planners.models import scenario_start
 
     check_plan(plan, scenario)
     reference = Reference.from_plan(plan)
     ctrl = make_controller(controller, controller_model(model, scenario), reference, scenario, gate, options)
-    grasp_first = hand is not None
+    grasp_first = hand is not None and grasp
+    first = episode_start
     if hand is None:
         planar, first, _ = scenario_start(scenario, hand_params=hand_params, seed=seed)
         hand = SimHand.holding(planar)
