@@ -119,15 +119,6 @@ def _open_bus(args):
     return ServoBus(args.port, args.baud).open()
 
 
-def _no_servo_error(bus, ids):
-    other = bus.probe_baud(ids[0])
-    if other is not None:
-        return InputError("--baud", None, f"no servo answers at {bus.baud} baud on {bus.port_name}, but servo "
-                                          f"{ids[0]} answers at {other}: use --baud {other}")
-    return InputError("--port", None, f"{bus.port_name}: no servo answers (ids {', '.join(map(str, ids))} at "
-                                      f"{bus.baud} baud): check power, cable, port and baud")
-
-
 def _emit(args, summary: dict, lines: list[str]) -> None:
     if args.json:
         json.dump(summary, sys.stdout)
@@ -180,6 +171,7 @@ def _emulate(args) -> int:
 
 
 def _ping(args) -> int:
+    from handplan.hardware.real_hand import no_servo_error
     from handplan.hardware.bus import CommunicationError
     from handplan.hardware.control_table import MODEL_NAMES
 
@@ -194,7 +186,7 @@ def _ping(args) -> int:
             found.append({"id": i, "model": model, "model_name": MODEL_NAMES.get(model, "unknown"),
                           "firmware": bus.read(i, "firmware_version", check_alert=False)})
         if not found:
-            raise _no_servo_error(bus, ids)
+            raise no_servo_error(bus, ids)
     missing = [i for i in ids if i not in {f["id"] for f in found}]
     summary = {"port": args.port, "baud": args.baud, "servos": found, "missing": missing}
     _emit(args, summary, [f"servo {f['id']}: {f['model_name']} (model {f['model']}), firmware {f['firmware']}"
@@ -249,6 +241,7 @@ def _status_lines(rows) -> list[str]:
 
 
 def _status(args) -> int:
+    from handplan.hardware.real_hand import no_servo_error
     cal = _calibration(args.calibration)
     ids = _ids(args.ids) or cal.ids
     if args.watch is not None and args.watch <= 0:
@@ -258,7 +251,7 @@ def _status(args) -> int:
             while True:
                 rows = _read_status(bus, cal, ids)
                 if not any(r["answered"] for r in rows):
-                    raise _no_servo_error(bus, ids)
+                    raise no_servo_error(bus, ids)
                 _emit(args, {"port": args.port, "baud": args.baud, "servos": rows}, _status_lines(rows))
                 if args.watch is None:
                     break
@@ -276,6 +269,7 @@ def _status(args) -> int:
 
 
 def _release(args) -> int:
+    from handplan.hardware.real_hand import no_servo_error
     from handplan.hardware.bus import CommunicationError
 
     ids = _ids(args.ids) or _calibration(args.calibration).ids
@@ -291,7 +285,7 @@ def _release(args) -> int:
             time.sleep(0.1)  # a rebooting servo answers again after a moment
         confirmed = bus.torque_off(ids)
         if not confirmed and not rebooted:
-            raise _no_servo_error(bus, ids)
+            raise no_servo_error(bus, ids)
     summary = {"port": args.port, "released": confirmed, "rebooted": rebooted,
                "unconfirmed": [i for i in ids if i not in confirmed]}
     _emit(args, summary, [f"servo {i}: torque off" for i in confirmed]
@@ -323,6 +317,7 @@ def _ask(prompt: str) -> None:
 
 
 def _calibrate(args) -> int:
+    from handplan.hardware.real_hand import no_servo_error
     from handplan.hardware.bus import CommunicationError
     from handplan.hardware.calibration import calibration_from_dict, save_calibration
 
@@ -344,7 +339,7 @@ def _calibrate(args) -> int:
                 try:
                     bus.ping(i)
                 except CommunicationError:
-                    raise _no_servo_error(bus, ids) if i == ids[0] else InputError(
+                    raise no_servo_error(bus, ids) if i == ids[0] else InputError(
                         "--ids", None, f"servo {i} does not answer on {args.port}") from None
             bus.torque_off(ids)  # so the fingers can be moved by hand
             for k, i in enumerate(ids):

@@ -364,6 +364,16 @@ class RealHand:
         self._torque = any(self.bus.read(i, "torque_enable") == 1 for i in self._ids)
 
 
+def no_servo_error(bus: ServoBus, ids) -> InputError:
+    """The one-line error when none of `ids` answers: with the baud rate they answer at, if any."""
+    other = bus.probe_baud(ids[0])
+    if other is not None:
+        return InputError("--baud", None, f"no servo answers at {bus.baud} baud on {bus.port_name}, but servo "
+                                          f"{ids[0]} answers at {other}: use --baud {other}")
+    return InputError("--port", None, f"{bus.port_name}: no servo answers (ids {', '.join(map(str, ids))} at "
+                                      f"{bus.baud} baud): check power, cable, port and baud")
+
+
 def check_servos(bus: ServoBus, calibration: HandCalibration) -> dict[int, int]:
     """Ping the calibration's servos and check they can run the hand; {id: model number}.
 
@@ -379,12 +389,7 @@ def check_servos(bus: ServoBus, calibration: HandCalibration) -> dict[int, int]:
         except CommunicationError:
             continue
     if not found:
-        other = bus.probe_baud(ids[0])
-        if other is not None:
-            raise InputError("--baud", None, f"no servo answers at {bus.baud} baud on {bus.port_name}, "
-                                             f"but servo {ids[0]} answers at {other}: use --baud {other}")
-        raise InputError("--port", None, f"{bus.port_name}: no servo answers (ids {ids[0]}, {ids[1]} at "
-                                         f"{bus.baud} baud): check power, cable, port and baud")
+        raise no_servo_error(bus, ids)
     missing = [i for i in ids if i not in found]
     if missing:
         k = ids.index(missing[0])
