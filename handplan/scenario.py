@@ -23,6 +23,9 @@ angles radians::
     obstacles:                          # polygons (or rectangles) in the hand frame
       - {name: left wall, rect: [-40, 60, -15.5, 86]}      # [xmin, ymin, xmax, ymax]
       - {name: right wall, polygon: [[25.5, 60], [60, 60], [60, 86], [25.5, 86]]}
+    walls: solid                        # `solid`: the sim's object bumps into the obstacles
+                                        # (jams, is pushed); default `virtual`: it passes them
+                                        # and touching them is only counted
     model: sim                          # `sim` (the default) or a model file
     gate: {file: models/gate.npz, threshold: 0.3}           # optional failure gate
     planner:
@@ -205,6 +208,7 @@ class Scenario:
     description: str = ""
     workspace: Workspace = Workspace()
     obstacles: tuple[Obstacle, ...] = ()
+    solid_walls: bool = False  # the simulated object collides with the obstacles
     model: str = "sim"  # "sim" or a resolved model path
     gate: GateSpec | None = None
     planner: PlannerSpec = PlannerSpec()
@@ -220,13 +224,17 @@ class Scenario:
 
         return CollisionChecker(self.profile(), self.obstacles)
 
+    def sim_walls(self) -> tuple[np.ndarray, ...]:
+        """The convex pieces the simulated object collides with (none unless `walls: solid`)."""
+        return tuple(part for o in self.obstacles for part in o.parts) if self.solid_walls else ()
+
     def to_dict(self) -> dict:
         """A plain mapping (as YAML would hold it) of the validated scenario."""
         d = {
             "name": self.name, "description": self.description, "object": self.object, "hand": self.hand,
             "start": self.start.to_dict(), "goal": self.goal.to_dict(), "workspace": self.workspace.to_dict(),
-            "obstacles": [o.to_dict() for o in self.obstacles], "model": self.model,
-            "planner": self.planner.to_dict(), "controller": self.controller.to_dict(),
+            "obstacles": [o.to_dict() for o in self.obstacles], "walls": "solid" if self.solid_walls else "virtual",
+            "model": self.model, "planner": self.planner.to_dict(), "controller": self.controller.to_dict(),
         }
         if self.gate is not None:
             d["gate"] = self.gate.to_dict()
@@ -319,8 +327,8 @@ def _show(value) -> str:
 
 # ---------------------------------------------------------------------------- sections
 
-_TOP_KEYS = ("name", "description", "object", "hand", "start", "goal", "workspace", "obstacles", "model", "gate",
-             "planner", "controller")
+_TOP_KEYS = ("name", "description", "object", "hand", "start", "goal", "workspace", "obstacles", "walls", "model",
+             "gate", "planner", "controller")
 
 
 def _object(ctx: _Ctx, value) -> tuple[str, object]:
@@ -556,13 +564,16 @@ def scenario_from_dict(data, source: str = "<scenario>", base: Path | str | None
     goal = _goal(ctx, d["goal"], profile.circular)
     workspace = _workspace(ctx, d.get("workspace"))
     obstacles = _obstacles(ctx, d.get("obstacles"))
+    walls = d.get("walls", "virtual")
+    if walls not in ("solid", "virtual"):
+        ctx.fail("walls", f"expected solid or virtual, got {_show(walls)}")
     model = _model(ctx, d.get("model"))
     gate = _gate(ctx, d.get("gate"))
     planner = _planner(ctx, d.get("planner"))
     controller = _controller(ctx, d.get("controller"))
     scenario = Scenario(name=name, source=str(source), object=obj_spec, hand=hand, start=start, goal=goal,
-                        description=description.strip(), workspace=workspace, obstacles=obstacles, model=model,
-                        gate=gate, planner=planner, controller=controller)
+                        description=description.strip(), workspace=workspace, obstacles=obstacles,
+                        solid_walls=walls == "solid", model=model, gate=gate, planner=planner, controller=controller)
     _check_consistency(ctx, scenario, profile)
     return scenario
 

@@ -43,6 +43,26 @@ def test_lateral_actions_move_the_object_in_opposite_directions():
     assert left[-1, 0] - left[0, 0] < -3.0
 
 
+def test_a_solid_wall_stops_the_object_and_the_hand_jams_against_it():
+    # a wall 3 mm right of the grasped cylinder: pushing right jams it there until the load limit
+    free = PlanarHand("cyl35", "blue", seed=0)
+    assert free.grasp()
+    x0 = free.observe()[0]
+    walled = PlanarHand("cyl35", "blue", seed=0, walls=[[[x0 + 20.5, 60], [x0 + 60, 60], [x0 + 60, 140],
+                                                          [x0 + 20.5, 140]]])
+    assert walled.grasp()
+    moved_free, moved_walled = _held(free, (-1, 1), 150), _held(walled, (-1, 1), 150)
+    assert moved_free[-1, 0] - x0 > 10.0
+    assert moved_walled[:, 0].max() - x0 < 3.5
+    # the wall survives a state restore (the space is rebuilt)
+    walled.set_state(walled.get_state())
+    assert len(walled.walls) == 1 and _held(walled, (-1, 1), 5)[:, 0].max() - x0 < 3.5
+    for _ in range(400):
+        if not walled.step((-1, 1)).ok:
+            break
+    assert walled.failure == "overload"
+
+
 def test_loads_rise_when_closing_and_fall_when_opening():
     hand = PlanarHand("poly10", "blue", seed=0)
     assert hand.grasp()

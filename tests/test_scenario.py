@@ -69,6 +69,10 @@ def test_defaults_and_round_trip(tmp_path):
     again = scenario_from_dict(sc.to_dict(), "again")
     assert again.goal == sc.goal and again.planner == sc.planner
     assert np.allclose(again.obstacles[0].polygon, sc.obstacles[0].polygon)
+    assert not sc.solid_walls and sc.sim_walls() == ()
+    solid = scenario_from_dict({**sc.to_dict(), "walls": "solid"}, "solid")
+    assert solid.solid_walls and scenario_from_dict(solid.to_dict(), "again").solid_walls
+    assert len(solid.sim_walls()) == sum(len(o.parts) for o in solid.obstacles) > 0
 
 
 def test_full_schema(tmp_path):
@@ -138,6 +142,7 @@ BAD = [
     (BASE + "start: {moves: [[-3, 1, 10]]}\n", "start.moves[0][0]", "[-1.5, 1.5]"),
     (BASE + "controller: {type: pid}\n", "controller.type", "expected one of carrot"),
     (BASE + "workspace: {x: [50, 10]}\n", "workspace.x", "low < high"),
+    (BASE + "walls: hard\n", "walls", "expected solid or virtual"),
 ]
 
 

@@ -30,7 +30,7 @@ from handplan.dynamics.hand_params import HandParams, load_hand
 from handplan.layout import STATE_DIM
 
 # collision categories
-_PALM, _LINK, _OBJECT = 0b001, 0b010, 0b100
+_PALM, _LINK, _OBJECT, _WALL = 0b0001, 0b0010, 0b0100, 0b1000
 #: actuator k drives finger ACTUATOR_FINGER[k] (finger 0 is the -x finger)
 ACTUATOR_FINGER = (1, 0)
 _LOAD_SIGN = (1.0, -1.0)
@@ -63,12 +63,14 @@ class PlanarHand:
     """
 
     def __init__(self, obj="cyl35", hand: str | HandParams | dict | None = None, seed: int | None = None,
-                 control_period: float = 0.1):
+                 control_period: float = 0.1, walls=()):
         from handplan.objects import get_object
 
         self.object = obj if hasattr(obj, "convex_parts") else get_object(str(obj))
         self.params = load_hand(hand)
         self.control_period = control_period
+        # solid obstacles (convex polygons, mm, hand frame) that the object bumps into
+        self.walls = tuple(np.asarray(w, dtype=float).reshape(-1, 2) for w in walls)
         self.rng = np.random.default_rng(seed)
         self._build()
 
@@ -87,6 +89,12 @@ class PlanarHand:
         self._palm_shape.friction = 0.5
         self._palm_shape.filter = pymunk.ShapeFilter(categories=_PALM, mask=_OBJECT)
         space.add(self._palm_shape)
+        for poly in self.walls:
+            # the object meets the walls; the fingers pass them (they work above the task's plane)
+            wall = pymunk.Poly(space.static_body, [tuple(v) for v in poly])
+            wall.friction = p.object_friction
+            wall.filter = pymunk.ShapeFilter(categories=_WALL, mask=_OBJECT)
+            space.add(wall)
 
         self.links: list[tuple[pymunk.Body, pymunk.Body]] = []
         self._link_shapes: list[list[pymunk.Shape]] = []

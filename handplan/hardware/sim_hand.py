@@ -35,7 +35,7 @@ class SimHand:
 
     def reset(self, seed: int | None = None) -> None:
         rng = self.sim.rng if seed is None else np.random.default_rng(seed)
-        self.sim = PlanarHand(self.sim.object, self.sim.params, seed=None)
+        self.sim = PlanarHand(self.sim.object, self.sim.params, seed=None, walls=self.sim.walls)
         self.sim.rng = rng
 
     def grasp(self) -> bool:

@@ -42,7 +42,7 @@ def scenario_start(scenario, hand_params=None, seed: int | None = None):
 
     sc = scenario
     hand = PlanarHand(sc.profile(), sc.hand if hand_params is None else hand_params,
-                      seed=sc.start.seed if seed is None else seed)
+                      seed=sc.start.seed if seed is None else seed, walls=sc.sim_walls())
     if sc.start.kind == "state":
         hand.set_from_observation(np.asarray(sc.start.state, dtype=float))
         row = hand.observe()
