@@ -32,7 +32,8 @@ from pathlib import Path
 CACHE = Path("/tmp/handplan_bench")
 TARGET_CARROT_MM = 1.0
 TARGET_MPC_MS = 30.0
-NARROW = ("cyl30_slot_right", "cyl35_slot_left", "poly6_slot_right", "str40_slot_left", "tri50_hole_right")
+NARROW = ("cyl30_slot_right", "cyl35_slot_left", "cyl35_press_fit", "poly6_slot_right", "str40_slot_left",
+          "tri50_hole_right")
 
 
 def nn_for(obj: str, transitions: int, epochs: int) -> Path:
@@ -140,12 +141,16 @@ def main() -> None:
               f"max {max_ms:.1f} ms (target <= {TARGET_MPC_MS} ms)")
     if "carrot+gate" in controllers and "carrot" in controllers:
         narrow = [s for s in per("carrot", "drops") if s in NARROW] or list(per("carrot", "drops"))
-        d0 = sum(per("carrot", "drops")[s] for s in narrow)
-        d1 = sum(per("carrot+gate", "drops")[s] for s in narrow)
+
+        def failures(ctrl):
+            # what the gate's classifier predicts: every episode-ending failure (drops, load and actuator limits)
+            return sum(per(ctrl, "drops")[s] + per(ctrl, "hand_stops")[s] for s in narrow)
+
+        d0, d1 = failures("carrot"), failures("carrot+gate")
         s0 = np.mean([per("carrot", "steps_mean")[s] for s in narrow])
         s1 = np.mean([per("carrot+gate", "steps_mean")[s] for s in narrow])
-        print(f"gating on {', '.join(narrow)}: drops {d0} ungated -> {d1} gated; execution {s0:.0f} -> {s1:.0f} "
-              f"steps ({100 * (s1 / s0 - 1):+.0f} %) (target: drops halved, <= +10 %)")
+        print(f"gating on {', '.join(narrow)}: failures {d0} ungated -> {d1} gated; execution {s0:.0f} -> {s1:.0f} "
+              f"steps ({100 * (s1 / s0 - 1):+.0f} %) (target: failures halved, <= +10 %)")
 
 
 if __name__ == "__main__":
