@@ -102,7 +102,7 @@ def test_bad_model_files_and_inputs(tmp_path, sim_data, models):
         load_model(tmp_path / "none.npz")
     data_file = tmp_path / "d.npz"
     sim_data.save(data_file)
-    with pytest.raises(InputError, match="not a handplan model .a handplan dataset"):
+    with pytest.raises(InputError, match=r"not a handplan model file \(a handplan dataset"):
         load_model(data_file)
     (tmp_path / "junk.pt").write_bytes(b"\x00junk")
     with pytest.raises(InputError, match="junk.pt"):

@@ -280,14 +280,25 @@ class SimModel:
     """The pymunk hand as a transition model (no training).
 
     A RUM row does not hold the whole simulator state (velocities, contact
-    history): `predict` rebuilds a resting simulator state from each row (joint
-    angles from the finger markers, actuator angles from the loads), which is
-    exact for rows the sim produced at rest and approximate otherwise.
-    `rollout` rebuilds once and then keeps the full state along the way.
-    `predict_sim_states` steps full simulator states, as a planner does.
+    history), and a real row does not fit the sim's geometry exactly:
+    `predict` and `rollout` rebuild a settled simulator state from each row
+    (`PlanarHand.set_from_observation`: the fingers closed on the object at
+    its observed pose under the observed loads, then released to rest) and
+    report the sim's motion from there, anchored on the row: a predicted row
+    is the given row plus the sim's change since the settled state. The
+    settled state is where the sim holds the object nearest the observed
+    grasp; what is left between the two (a few mm on real rows, < 0.1 mm on
+    rows the sim produced itself) is a fixed offset between the sim's and the
+    observed geometry, not motion, so a rollout starts at the given row
+    itself. `rollout` rebuilds once and then keeps the full state along the
+    way. `predict_sim_states` steps full simulator states, as a planner does.
+    After a failure (the sim dropped the object, an actuator limit, an
+    overload) a rollout's rows stay where the failure left them;
+    `last_failures` says which rollouts of the last call failed and how.
     """
 
     kind = "sim"
+    _CACHE = 64  # settled states kept (the MPC asks about one row many times over)
 
     def __init__(self, obj="cyl35", hand="blue"):
         from handplan.dynamics.planar_hand import PlanarHand
@@ -296,15 +307,41 @@ class SimModel:
         self.object_name = self.hand.object.name
         self.features = list(STATE_COLUMNS)
         self._hand_spec = hand if isinstance(hand, str) else None
+        self._settled: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+        self.last_failures: list[str | None] = []
+
+    def _start(self, row: np.ndarray) -> np.ndarray:
+        """Put the hand in the settled state rebuilt from `row`; returns the offset (13,) that
+        anchors the sim's rows on the row (0 where the row has NaN)."""
+        row = np.asarray(row[:STATE_DIM], dtype=float)
+        key = row.tobytes()
+        if key not in self._settled:
+            settled = self.hand.set_from_observation(row)
+            offset = np.where(np.isfinite(row), row - settled, 0.0)
+            offset[_ANGLE] = wrap_angle(offset[_ANGLE])
+            if len(self._settled) >= self._CACHE:
+                self._settled.pop(next(iter(self._settled)))
+            self._settled[key] = (self.hand.get_state(), offset)
+        state, offset = self._settled[key]
+        # from the snapshot every time, so that a row gives the same answer whether cached or not
+        self.hand.set_state(state)
+        return offset
+
+    def _anchored(self, rows: np.ndarray, offset: np.ndarray) -> np.ndarray:
+        out = rows + offset
+        out[..., _ANGLE] = wrap_angle(out[..., _ANGLE])
+        return out
 
     def predict(self, states, actions, episode_start=None) -> np.ndarray:
         s = _rows(states)
         a = _actions(actions, len(s))
         out = np.empty((len(s), STATE_DIM))
+        self.last_failures = []
         for i in range(len(s)):
-            self.hand.set_from_observation(s[i])
+            offset = self._start(s[i])
             self.hand.step(a[i])
-            out[i] = self.hand.observe()
+            out[i] = self._anchored(self.hand.observe(), offset)
+            self.last_failures.append(self.hand.failure)
         return out
 
     def predict_sim_states(self, sim_states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -317,19 +354,32 @@ class SimModel:
             nxt[i] = self.hand.get_state()
         return nxt, ok
 
-    def rollout(self, start_state, actions, episode_start=None) -> np.ndarray:
-        a = _actions(actions)
-        self.hand.set_from_observation(_rows(start_state)[0])
-        out = np.empty((len(a) + 1, STATE_DIM))
+    def _rollout(self, start_state, actions: np.ndarray) -> np.ndarray:
+        offset = self._start(_rows(start_state)[0])
+        out = np.empty((len(actions) + 1, STATE_DIM))
         out[0] = self.hand.observe()
-        for t in range(len(a)):
-            self.hand.step(a[t])
+        for t in range(len(actions)):
+            self.hand.step(actions[t])
             out[t + 1] = self.hand.observe()
+        return self._anchored(out, offset)
+
+    def rollout(self, start_state, actions, episode_start=None) -> np.ndarray:
+        out = self._rollout(start_state, _actions(actions))
+        self.last_failures = [self.hand.failure]
         return out
 
     def rollout_batch(self, starts, actions, episode_start=None) -> np.ndarray:
+        """(B, 13) starts, (B, H, 2) actions -> (B, H + 1, 13)."""
         s = _rows(starts)
-        return np.stack([self.rollout(s[i], actions[i]) for i in range(len(s))])
+        a = np.asarray(actions, dtype=float)
+        if a.ndim != 3 or a.shape[0] != len(s) or a.shape[2] != ACTION_DIM:
+            raise InputError("actions", None, f"expected shape ({len(s)}, H, 2), got {a.shape}")
+        out, failures = [], []
+        for i in range(len(s)):
+            out.append(self._rollout(s[i], a[i]))
+            failures.append(self.hand.failure)
+        self.last_failures = failures
+        return np.stack(out) if out else np.zeros((0, a.shape[1] + 1, STATE_DIM))
 
     def save(self, path) -> None:
         header = {"kind": self.kind, "object": self.object_name, "hand": self.hand.params.to_dict(),
@@ -371,21 +421,12 @@ def _json_default(v):
 
 def load_model(path) -> TransitionModel:
     """Load any saved model kind; a clear one-line error for anything else."""
+    from handplan.data.header_npz import read_header_npz
+
     path = Path(path)
     if not path.is_file():
         raise InputError(path, None, "model file not found")
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            names = set(npz.files)
-            if "__header__" not in names:
-                what = "a handplan dataset" if {"states", "actions"} <= names else "an .npz of unknown content"
-                raise InputError(path, None, f"not a handplan model ({what})")
-            header = json.loads(str(npz["__header__"]))
-            arrays = {k: npz[k] for k in names if k != "__header__"}
-    except InputError:
-        raise
-    except (OSError, ValueError, EOFError) as exc:
-        raise InputError(path, None, f"not a handplan model file ({type(exc).__name__})") from None
+    header, arrays = read_header_npz(path, "handplan model")
     if header.get("format") != MODEL_FORMAT:
         raise InputError(path, "format", f"expected {MODEL_FORMAT!r}, got {header.get('format')!r}")
     if header.get("version") != MODEL_VERSION:

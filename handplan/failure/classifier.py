@@ -46,7 +46,6 @@ import json
 import math
 import time
 import warnings
-import zipfile
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -312,35 +311,10 @@ class FailureClassifier:
     @classmethod
     def load(cls, path) -> "FailureClassifier":
         """Read a classifier file; InputError naming the file and the field on any problem."""
-        path = Path(path)
+        from handplan.data.header_npz import read_header_npz
+
         source = str(path)
-        if not path.exists():
-            raise InputError(source, None, "no such file")
-        if path.is_dir():
-            raise InputError(source, None, "is a directory, expected a classifier file")
-        try:
-            with open(path, "rb") as f:
-                magic = f.read(4)
-        except OSError as exc:
-            raise InputError(source, None, f"cannot read ({exc.strerror or exc})") from None
-        if magic not in (b"PK\x03\x04", b"PK\x05\x06"):
-            raise InputError(source, None, "not a failure-classifier file (not an .npz archive)")
-        try:
-            with np.load(path, allow_pickle=False) as npz:
-                names = set(npz.files)
-                if "__header__" not in names:
-                    what = "a handplan dataset" if {"states", "actions"} <= names else "an .npz of unknown content"
-                    raise InputError(source, None, f"not a failure-classifier file ({what})")
-                header = json.loads(str(npz["__header__"]))
-                arrays = {k: npz[k] for k in names if k != "__header__"}
-        except InputError:
-            raise
-        except ValueError as exc:
-            if "pickle" in str(exc):
-                raise InputError(source, None, "holds pickled objects; classifier files hold plain arrays only") from None
-            raise InputError(source, None, f"not a failure-classifier file ({exc})") from None
-        except (OSError, EOFError, zipfile.BadZipFile, AttributeError) as exc:
-            raise InputError(source, None, f"not a failure-classifier file (not a readable .npz: {exc})") from None
+        header, arrays = read_header_npz(path, "failure-classifier")
         if not isinstance(header, dict) or header.get("format") != FILE_FORMAT:
             got = header.get("format") if isinstance(header, dict) else None
             hint = " (a transition model? load it with handplan.dynamics.load_model)" if got else ""
