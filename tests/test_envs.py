@@ -138,6 +138,35 @@ def test_model_env_starts_like_the_sim_and_steps_the_model(small_nn):
     np.testing.assert_array_equal(run(again, [CLOSE] * 20, seed=5)[0], run(env, [CLOSE] * 20, seed=5)[0])
 
 
+def test_rgb_array_frames_show_the_object_where_it_is(small_nn):
+    from handplan.envs.render import GOAL, OBJECT
+
+    env = gym.make(PLANAR, scenario="cyl35_slot_left", render_mode="rgb_array")
+    env.reset(seed=1)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+    renderer = env.unwrapped._renderer
+
+    def object_centre(img):
+        ys, xs = np.nonzero(np.all(img == OBJECT, axis=2))
+        return renderer.X[0, int(xs.mean())], renderer.Y[int(ys.mean()), 0]
+
+    row = env.unwrapped.state
+    assert np.hypot(*(np.subtract(object_centre(frame), row[:2]))) < 2 * renderer.mm_per_px
+    assert np.any(np.all(frame == GOAL, axis=2)) and len(np.unique(frame.reshape(-1, 3), axis=0)) >= 5
+    for _ in range(60):
+        env.step(2)  # (-1, 1): the object moves +x
+    moved = env.render()
+    assert object_centre(moved)[0] > object_centre(frame)[0] + 3.0
+    # the model-backed environment has no markers: the object and the goal, no fingers
+    frames = gym.make(MODEL, model=str(small_nn), scenario="cyl35_pocket", render_mode="rgb_array")
+    frames.reset(seed=0)
+    assert np.any(np.all(frames.render() == OBJECT, axis=2))
+    plain = gym.make(PLANAR, scenario="cyl35_pocket")
+    plain.reset(seed=0)
+    assert plain.render() is None
+
+
 @pytest.mark.filterwarnings("ignore:.*render_mode")  # gym.make's own warning before the environment's error
 @pytest.mark.parametrize("env_id, options, needle", [
     (PLANAR, {"colour": "red"}, "colour: unknown option"),
@@ -149,7 +178,7 @@ def test_model_env_starts_like_the_sim_and_steps_the_model(small_nn):
     (PLANAR, {"scenario": "no_such_scenario"}, "scenario file not found"),
     (PLANAR, {"goal": (500.0, 90.0)}, "goal: [500.0, 90.0] lies outside the workspace"),
     (PLANAR, {"goal_tolerance": -1}, "goal_tolerance: expected a positive number"),
-    (PLANAR, {"render_mode": "human"}, "render_mode"),
+    (PLANAR, {"render_mode": "ansi"}, "render_mode"),
     (MODEL, {}, "model: required"),
     (MODEL, {"model": "missing.npz"}, "model file not found"),
 ])

@@ -31,7 +31,7 @@ COMMON_OPTIONS = ("scenario", "object", "hand", "goal", "goal_tolerance", "actio
 class HandEnv(gym.Env):
     """Within-hand manipulation toward a goal on a Model T42 (a subclass steps the state)."""
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
     env_id = "handplan/HandEnv"
     extra_options: tuple[str, ...] = ()
 
@@ -44,10 +44,11 @@ class HandEnv(gym.Env):
         opt.update(actions="discrete", reward="dense", goal_in_observation=False, random_start=True)
         opt.update(options)
         self.options = opt
-        if opt["render_mode"] is not None:
-            raise EnvOptionError(self.env_id, "render_mode", f"no render modes (log episodes to rerun instead), "
+        if opt["render_mode"] not in (None, *self.metadata["render_modes"]):
+            raise EnvOptionError(self.env_id, "render_mode", f"expected rgb_array or none (or log episodes to rerun), "
                                                              f"got {opt['render_mode']!r}")
-        self.render_mode = None
+        self.render_mode = opt["render_mode"]
+        self._renderer = None
         if opt["actions"] not in ACTION_SETS:
             raise EnvOptionError(self.env_id, "actions", f"expected one of {', '.join(ACTION_SETS)}, "
                                                          f"got {opt['actions']!r}")
@@ -134,6 +135,21 @@ class HandEnv(gym.Env):
         self._distance = distance
         self._ended = reason
         return self._observe(), reward, reason is not None, False, self._info(reason)
+
+    def render(self):
+        """The current state as an RGB frame (`render_mode="rgb_array"`), None without a render mode."""
+        if self.render_mode is None:
+            return None
+        if self._row is None:
+            raise gym.error.ResetNeeded(f"{self.env_id}: call reset() before render()")
+        if self._renderer is None:
+            from handplan.dynamics.hand_params import load_hand
+            from handplan.envs.render import FrameRenderer
+
+            sc = self.task.scenario
+            self._renderer = FrameRenderer(load_hand(sc.hand), sc.profile(), self.task.goal, sc.obstacles,
+                                           self.task.workspace)
+        return self._renderer.frame(self._row)
 
     def _observe(self) -> np.ndarray:
         return self.layout(self._row, self.task.goal.position)
