@@ -34,7 +34,7 @@ Options (keyword arguments of `gym.make`; an unknown or bad one raises
 | `max_episode_steps` | 300 | the `truncated` step limit (a `gym.make` argument) |
 | `model` | (required, ModelT42) | a model file or a `TransitionModel` |
 | `gate`, `gate_threshold` | the scenario's gate | (ModelT42) a failure gate that ends episodes on refused actions |
-| `render_mode` | none | `rgb_array`: `env.render()` gives an RGB frame of the hand, object, goal and obstacles (`handplan.envs.render`; `gym.make`'s `human` shows those frames in a window) |
+| `render_mode` | none | `rgb_array`: `env.render()` gives an RGB frame of the hand, object, goal and obstacles (`handplan.envs.render`; `gym.make(..., render_mode="human")` shows them through Gymnasium's HumanRendering wrapper, which needs pygame) |
 
 `terminated` is True on the goal and on a failure (drop, overload, actuator
 limit, obstacle contact, leaving the workspace, and for models a refused or
