@@ -141,7 +141,7 @@ class _Outcome:
     error: tuple | None = None  # (exception class or None, args, attributes, traceback text)
 
 
-def _call(fn: Callable, shared: Any, task: Any, has_shared: bool) -> _Outcome:
+def call_captured(fn: Callable, shared: Any, task: Any, has_shared: bool) -> _Outcome:
     """Run one task in a worker; an exception comes back as data (every executor alike)."""
     try:
         return _Outcome(value=fn(shared, task) if has_shared else fn(task))
@@ -155,7 +155,8 @@ def _call(fn: Callable, shared: Any, task: Any, has_shared: bool) -> _Outcome:
         return _Outcome(error=packed)
 
 
-def _reraise(error: tuple, index: int):
+def reraise_captured(error: tuple, index: int):
+    """Raise in the caller the exception `call_captured` sent back from task `index`."""
     cls, args, attributes, text = error
     exc = None
     if cls is not None:
@@ -253,7 +254,7 @@ class _PoolBackend:
         for _ in range(2):
             pool = self._current()
             try:
-                return _PoolHandle(pool.submit(_call, fn, shared, task, has_shared), pool)
+                return _PoolHandle(pool.submit(call_captured, fn, shared, task, has_shared), pool)
             except BrokenProcessPool:
                 self._drop(pool)
         raise WorkerLost("the local process pool keeps breaking: its workers die as they start")
@@ -306,7 +307,7 @@ class _RayBackend:
         cpus = int(ray.cluster_resources().get("CPU", 1))
         self.workers = int(workers) if workers else max(1, cpus)
         self.window = 2 * self.workers
-        self._remote = ray.remote(max_retries=0, num_cpus=1)(_call)
+        self._remote = ray.remote(max_retries=0, num_cpus=1)(call_captured)
         ex = ray.exceptions
         self._lost_types = tuple(getattr(ex, n) for n in ("WorkerCrashedError", "NodeDiedError", "ObjectLostError",
                                                            "LocalRayletDiedError", "OwnerDiedError")
@@ -324,7 +325,7 @@ class _RayBackend:
         except self._lost_types:
             raise _LostTask from None
         except self._ray.exceptions.RayTaskError as exc:
-            # `_call` catches the task's own errors: this one happened before it ran
+            # `call_captured` catches the task's own errors: this one happened before it ran
             cause = getattr(exc, "cause", None)
             if isinstance(cause, ImportError):
                 raise HandplanError(f"a Ray worker cannot import what the task needs ({cause}): install the same "
@@ -489,7 +490,7 @@ class Executor:
                     continue
                 slots.popleft()
                 if outcome.error is not None:
-                    _reraise(outcome.error, head.index)
+                    reraise_captured(outcome.error, head.index)
                 yield outcome.value
         finally:
             backend.cancel([s.handle for s in slots])

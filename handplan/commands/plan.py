@@ -15,6 +15,16 @@ examples:
   handplan plan scenarios/poly6_slot_right.yaml --time 2 --approximate --out best.json
   handplan plan scenarios/cyl35_pocket.yaml --out plan.json --rerun plan.rrd   (then: handplan view plan.rrd)
   handplan plan scenarios/cyl35_pocket.yaml --benchmark --runs 10 --planners rrt,sst --log cyl35_pocket.log
+  handplan plan scenarios/cyl35_pocket.yaml --benchmark --runs 20 --workers 2 --model models/cyl35_nn.npz
+  handplan plan scenarios/cyl35_pocket.yaml --benchmark --runs 50 --executor ray=auto --time 30
+
+--benchmark runs every planning run as one task of --executor (a local
+process pool of --workers processes, default 1, or Ray), each in a fresh
+process seeded with the scenario's seed (or --seed) plus the run index, and
+writes one OMPL benchmark log of all runs (readable by
+ompl_benchmark_statistics.py). Whichever executor, the same runs, planners
+and seeds; a run that solves before its budget gives the same plan; times,
+and runs that end at the budget, depend on the machine.
 
 Exit status: 0 when the plan reaches the goal, 1 when no solution was found
 within the budget (with --approximate the closest plan is still written),
@@ -35,6 +45,8 @@ HELP = "plan a scenario with OMPL (rrt, kpiece, est, sst) on the sim or a learne
 
 
 def add_arguments(p) -> None:
+    from handplan.executor import add_executor_arguments
+
     p.add_argument("scenario", metavar="SCENARIO.yaml", help="scenario file (or the name of a shipped scenario)")
     p.add_argument("--planner", choices=("rrt", "kpiece", "est", "sst"),
                    help="planner (default: the scenario's, else rrt)")
@@ -57,6 +69,7 @@ def add_arguments(p) -> None:
                                                       "(default rrt,kpiece,est,sst)")
     p.add_argument("--log", metavar="FILE.log", help="--benchmark: OMPL benchmark log to write "
                                                      "(default SCENARIO_benchmark.log)")
+    add_executor_arguments(p)  # --benchmark: --executor local|ray[=ADDRESS] and --workers K
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 
@@ -75,8 +88,8 @@ def run(args) -> int:
         parse_target(args.rerun)  # a bad target fails now, not after planning
     if args.benchmark:
         return _benchmark(args, scenario)
-    if args.runs != 10 or args.planners or args.log:
-        raise InputError("--runs/--planners/--log", None, "only apply with --benchmark")
+    if args.runs != 10 or args.planners or args.log or args.executor != "local" or args.workers is not None:
+        raise InputError("--runs/--planners/--log/--executor/--workers", None, "only apply with --benchmark")
     return _plan(args, scenario)
 
 
@@ -160,7 +173,8 @@ def _rerun(target: str, result, scenario) -> dict:
 
 def _benchmark(args, scenario) -> int:
     from handplan.errors import InputError
-    from handplan.planners.benchmark import format_table, parse_planners, run_benchmark
+    from handplan.executor import ExecutorSpec, executor_from_args
+    from handplan.planners.benchmark import format_table, parse_planners, prepare_benchmark, run_prepared
     from handplan.progress import progress_bar
 
     if args.runs < 1:
@@ -168,11 +182,17 @@ def _benchmark(args, scenario) -> int:
     if args.out or args.verify or args.approximate or args.planner or args.rerun:
         raise InputError("--benchmark", None, "does not combine with --out, --verify, --approximate, --planner "
                                               "or --rerun (use --planners)")
+    if args.workers is not None and args.workers < 1:
+        raise InputError("--workers", None, f"expected a positive count, got {args.workers}")
+    ExecutorSpec.parse(args.executor)  # a bad --executor fails before anything runs
     planners = parse_planners(args.planners)
     log = args.log or f"{scenario.name}_benchmark.log"
-    with progress_bar(total=args.runs * len(planners), unit="run", desc=f"benchmark {scenario.name}") as bar:
-        summary = run_benchmark(scenario, model=args.model, planners=planners, runs=args.runs, time=args.time,
-                                log=log, seed=args.seed, progress=bar.update_to)
+    # a bad model or start fails here, before any worker starts
+    job = prepare_benchmark(scenario, model=args.model, planners=planners, runs=args.runs, time=args.time,
+                            seed=args.seed, controls=args.controls)
+    with executor_from_args(args) as ex, \
+            progress_bar(total=args.runs * len(planners), unit="run", desc=f"benchmark {scenario.name}") as bar:
+        summary = run_prepared(job, executor=ex, log=log, progress=bar.update_to)
     if args.json:
         json.dump(summary, sys.stdout, default=summary_default)
         print()
