@@ -1,14 +1,22 @@
 """NN regressor speed, against the reference's 2.8 ms per NN prediction.
 
-Prints: one-sample predict time (numpy fast path, median of many calls), the
-time of a batch of 1,000, the torch forward of one sample for comparison,
-and the wall time of training on a RUM-sized synthetic set (300,000 samples,
-d_in=8, d_out=4, a smooth target) with the default settings, together with
-the validation loss it reached.
+Prints, on ONE core (numpy's BLAS held to one thread with threadpoolctl, the
+same as OMP_NUM_THREADS=1): the one-sample predict time and the time of a
+batch of 1,000, each in float64 and float32 (median and fastest of many
+calls), with the precision `predict` picks by default for each, and how far
+float32 lands from float64; then the batch of 1,000 on all cores (the
+two-thread split) when the machine has two; the torch forward of one sample
+for comparison; and the wall time of training on a RUM-sized synthetic set
+(300,000 samples, d_in=8, d_out=4, a smooth target) with the default
+settings, together with the validation loss it reached.
 
     python benchmarks/bench_nn.py                    # defaults, 300,000 samples
     python benchmarks/bench_nn.py --samples 50000 --ensemble 5
     python benchmarks/bench_nn.py --no-train         # inference timings only
+    OMP_NUM_THREADS=1 python benchmarks/bench_nn.py --no-train   # one core throughout
+
+The machine may be shared: the fastest call shows the speed on an
+uncontended core, the median what a caller typically got.
 """
 
 from __future__ import annotations
@@ -18,6 +26,8 @@ import os
 import time
 
 import numpy as np
+
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from handplan.dynamics.nn import NNRegressor, _n_cores
 
@@ -61,6 +71,27 @@ def untrained(ensemble: int) -> NNRegressor:
     return reg
 
 
+def with_float32_from(reg: NNRegressor, rows: int | None) -> NNRegressor:
+    """The same network with another `float32_min_rows` (None: float64 throughout)."""
+    return NNRegressor.from_saved({**reg.config(), "float32_min_rows": rows}, reg.arrays())
+
+
+def one_step_float32(reg: NNRegressor):
+    """One sample through the float32 column path (what `predict` would do for one sample in
+    float32; it keeps float64 for single samples)."""
+    out = np.empty((1, reg.d_out))
+
+    def step(x):
+        reg._forward_chunk(x, out, None, np.dtype(np.float32))
+        return out
+
+    return step
+
+
+def blas_threads() -> int:
+    return max((lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"), default=1)
+
+
 def row(label: str, value: str, reference: str = "", target: str = "", note: str = "") -> None:
     print(f"{label:46s} {value:>12s} {reference:>11s} {target:>10s}   {note}")
 
@@ -92,16 +123,42 @@ def main() -> None:
 
     x1 = np.random.default_rng(1).standard_normal((1, D_IN))
     xb = np.random.default_rng(2).standard_normal((1000, D_IN))
-    one, one_min = call_times(reg.predict, x1, args.calls)
-    batch, batch_min = call_times(reg.predict, xb, max(200, args.calls // 50))
-    torch_one, _ = call_times(reg.torch_forward, x1, max(500, args.calls // 10))
+    f64 = with_float32_from(reg, None)
+    f32 = with_float32_from(reg, 2)
+    batch_calls = max(200, args.calls // 50)
     m = f", ensemble {args.ensemble}" if args.ensemble > 1 else ""
-    row(f"predict 1 sample, numpy{m} (us)", f"{one * 1e6:.1f}", f"{REFERENCE_MS * 1e3:.0f}",
-        f"{TARGET_ONE_MS * 1e3:.0f}", f"{REFERENCE_MS / one / 1e3:.0f}x faster than reference; "
-        f"fastest call {one_min * 1e6:.1f}")
-    row(f"predict batch of 1,000, numpy{m} (ms)", f"{batch * 1e3:.3f}", f"{REFERENCE_MS * 1e3:.0f}",
-        f"{TARGET_BATCH_MS:.1f}", f"{batch / 1000 * 1e6:.2f} us per sample (reference: 1,000 x 2.8 ms); "
-        f"fastest call {batch_min * 1e3:.3f}")
+    ref_one, ref_batch = f"{REFERENCE_MS * 1e3:.0f}", f"{REFERENCE_MS * 1e3:.0f}"
+    cores, threads = _n_cores(), blas_threads()
+    print(f"-- one core (BLAS held to 1 thread; cores available {cores}, BLAS threads otherwise {threads}); "
+          f"predict's default: float64 below {reg.float32_min_rows} rows, float32 from there")
+    with threadpool_limits(limits=1, user_api="blas"):
+        one64 = call_times(reg.predict, x1, args.calls)
+        one32 = call_times(one_step_float32(f32), x1, args.calls)
+        b32 = call_times(f32.predict, xb, batch_calls)
+        b64 = call_times(f64.predict, xb, batch_calls)
+    default = {1: reg.inference_dtype(1).name, 1000: reg.inference_dtype(1000).name}
+    for label, (med, fastest) in (("float64", one64), ("float32", one32)):
+        path = "predict's path" if label == default[1] else "float32 column path, not predict's"
+        row(f"predict 1 sample, 1 core, {label}{m} (us)", f"{med * 1e6:.1f}", ref_one, f"{TARGET_ONE_MS * 1e3:.0f}",
+            f"fastest call {fastest * 1e6:.1f}; {REFERENCE_MS / med / 1e3:.0f}x faster than reference; {path}")
+    for label, (med, fastest) in (("float32", b32), ("float64", b64)):
+        ok = "meets" if med <= TARGET_BATCH_MS * 1e-3 else "misses"
+        path = "predict's path" if label == default[1000] else "float32_min_rows=None"
+        row(f"predict batch of 1,000, 1 core, {label}{m} (ms)", f"{med * 1e3:.3f}", ref_batch,
+            f"{TARGET_BATCH_MS:.1f}", f"fastest call {fastest * 1e3:.3f}; median {ok} the target; "
+                                      f"{med / 1000 * 1e6:.2f} us per sample; {path}")
+    yb32, yb64 = f32.predict(xb), f64.predict(xb)
+    row("  float32 - float64 on the batch, max |diff|", f"{np.abs(yb32 - yb64).max():.1e}", "", "",
+        f"relative to 1 + |y|: {np.max(np.abs(yb32 - yb64) / (1 + np.abs(yb64))):.1e} (normalised outputs)")
+    print("-- all cores")
+    if cores >= 2 and threads >= 2:
+        b32_all = call_times(f32.predict, xb, batch_calls)
+        row(f"predict batch of 1,000, 2 threads, float32{m} (ms)", f"{b32_all[0] * 1e3:.3f}", ref_batch, "",
+            f"fastest call {b32_all[1] * 1e3:.3f}; the rows split over two threads (one BLAS thread each)")
+    else:
+        row("predict batch of 1,000, 2 threads", "n/a", "", "",
+            f"{cores} core(s), {threads} BLAS thread(s): predict stays on one thread (e.g. OMP_NUM_THREADS=1)")
+    torch_one, _ = call_times(reg.torch_forward, x1, max(500, args.calls // 10))
     row(f"torch forward 1 sample{m} (us)", f"{torch_one * 1e6:.1f}", "", "",
         "float64 module incl. tensor conversion")
     if train_result is not None:

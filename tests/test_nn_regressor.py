@@ -64,23 +64,79 @@ def test_predict_shapes(smooth_fit):
         NNRegressor().predict(X)
 
 
-@pytest.mark.parametrize("B", [1, 2, 1000, 9000])  # 9000 spans several evaluation chunks
+# float32 evaluation of large batches: a few float32 ulps of (1 + |y|) per
+# output (measured about 1e-6 on these nets for inputs of std 2 to 5)
+F32_RTOL = F32_ATOL = 1e-5
+
+
+def float64_copy(reg: NNRegressor) -> NNRegressor:
+    """The same fitted network with float32 evaluation switched off."""
+    return NNRegressor.from_saved({**reg.config(), "float32_min_rows": None}, reg.arrays())
+
+
+@pytest.mark.parametrize("B", [1, 2, 31, 32, 1000, 9000])  # 9000 spans several evaluation chunks
 def test_numpy_path_equals_torch(smooth_fit, B):
     X = np.random.default_rng(B).standard_normal((B, 4)) * 2
-    np.testing.assert_allclose(smooth_fit.predict(X), smooth_fit.torch_forward(X),
-                               rtol=1e-6, atol=1e-12)
+    ref = smooth_fit.torch_forward(X)
+    # float64 evaluation, the default below float32_min_rows, equals torch float64
+    np.testing.assert_allclose(float64_copy(smooth_fit).predict(X), ref, rtol=1e-6, atol=1e-12)
+    if smooth_fit.inference_dtype(B) == np.float64:
+        np.testing.assert_allclose(smooth_fit.predict(X), ref, rtol=1e-6, atol=1e-12)
+    else:
+        np.testing.assert_allclose(smooth_fit.predict(X), ref, rtol=F32_RTOL, atol=F32_ATOL)
+
+
+def test_large_batches_use_float32(smooth_fit, ensemble_fit):
+    assert smooth_fit.float32_min_rows == 32
+    assert smooth_fit.inference_dtype(1) == np.float64
+    assert smooth_fit.inference_dtype(31) == np.float64
+    assert smooth_fit.inference_dtype(32) == np.float32
+    assert smooth_fit.inference_dtype(1000) == np.float32
+    assert float64_copy(smooth_fit).inference_dtype(10**6) == np.float64
+    X = np.random.default_rng(8).standard_normal((1000, 4)) * 2
+    got = smooth_fit.predict(X)
+    assert got.dtype == np.float64
+    exact = float64_copy(smooth_fit).predict(X)
+    # really computed in float32: off the float64 result, but only by float32 rounding
+    assert 1e-9 < np.abs(got - exact).max() < 1e-4
+    # the threshold is a setting: a copy with float32 from 8 rows evaluates 8 rows in float32
+    low = NNRegressor.from_saved({**smooth_fit.config(), "float32_min_rows": 8}, smooth_fit.arrays())
+    assert not np.array_equal(low.predict(X[:8]), exact[:8])
+    np.testing.assert_allclose(low.predict(X[:8]), exact[:8], rtol=F32_RTOL, atol=F32_ATOL)
+    np.testing.assert_array_equal(low.predict(X[:7]), exact[:7])
+    with pytest.raises(ValueError, match="float32_min_rows"):
+        NNRegressor(float32_min_rows=1)
+
+    # ensembles: mean, members and spread in float32 against the float64 members
+    Xe = np.random.default_rng(9).standard_normal((500, 3))
+    ref = ensemble_fit.torch_forward(Xe)
+    np.testing.assert_allclose(ensemble_fit.predict(Xe), ref, rtol=F32_RTOL, atol=F32_ATOL)
+    members = ensemble_fit.predict_members(Xe)
+    exact_members = float64_copy(ensemble_fit).predict_members(Xe)
+    assert not np.array_equal(members, exact_members)
+    np.testing.assert_allclose(members, exact_members, rtol=F32_RTOL, atol=F32_ATOL)
+    mean, std = ensemble_fit.predict_dist(Xe)
+    np.testing.assert_allclose(mean, ensemble_fit.predict(Xe), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(std, exact_members.std(axis=0), rtol=1e-3, atol=F32_ATOL)
 
 
 def test_numpy_path_equals_torch_ensemble_and_depths(ensemble_fit):
     X = np.random.default_rng(0).standard_normal((300, 3))
+    exact = float64_copy(ensemble_fit)
+    np.testing.assert_allclose(exact.predict(X), ensemble_fit.torch_forward(X),
+                               rtol=1e-6, atol=1e-12)
     np.testing.assert_allclose(ensemble_fit.predict(X), ensemble_fit.torch_forward(X),
-                               rtol=1e-6, atol=1e-12)
-    np.testing.assert_allclose(ensemble_fit.predict(X[:1]), ensemble_fit.torch_forward(X[:1]),
-                               rtol=1e-6, atol=1e-12)
+                               rtol=F32_RTOL, atol=F32_ATOL)
+    for rows in (X[:1], X[:20]):  # float64 below float32_min_rows
+        np.testing.assert_allclose(ensemble_fit.predict(rows), ensemble_fit.torch_forward(rows),
+                                   rtol=1e-6, atol=1e-12)
     Xs, Ys = X[:200], np.c_[X[:200, 0], X[:200, 1] ** 2]
     for hidden in [(16,), (16, 8, 12)]:
         reg = NNRegressor(hidden=hidden, ensemble=2, epochs=2).fit(Xs, Ys)
-        np.testing.assert_allclose(reg.predict(X), reg.torch_forward(X), rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(float64_copy(reg).predict(X), reg.torch_forward(X),
+                                   rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(reg.predict(X), reg.torch_forward(X),
+                                   rtol=F32_RTOL, atol=F32_ATOL)
 
 
 @pytest.mark.parametrize("kind", ["SX", "MX"])
@@ -156,6 +212,10 @@ def test_arrays_from_saved_round_trip(tmp_path, ensemble_fit):
     np.testing.assert_array_equal(back.predict(X), ensemble_fit.predict(X))
     np.testing.assert_array_equal(back.predict_dist(X)[1], ensemble_fit.predict_dist(X)[1])
     assert back.history == cfg["history"]
+    assert back.float32_min_rows == cfg["float32_min_rows"] == 32
+    # files saved before the setting existed load with the default
+    older = {k: v for k, v in cfg.items() if k != "float32_min_rows"}
+    assert NNRegressor.from_saved(older, arrs).float32_min_rows == 32
 
     # a fresh interpreter predicts from the saved arrays without importing torch
     np.savez(tmp_path / "nn.npz", **arrs)

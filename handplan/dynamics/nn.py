@@ -36,12 +36,19 @@ Training (``fit``):
     shuffling, the shards depend on the batch sizes only, torch runs with
     deterministic algorithms.
 
-Inference (``predict``) never touches torch: the weights live as float64
-numpy arrays with the biases folded into the matrices (activations carry a
+Inference (``predict``) never touches torch: the weights live as numpy
+arrays with the biases folded into the matrices (activations carry a
 constant-one row), evaluated column-wise with preallocated per-thread
 buffers; one BLAS thread per Python thread, large batches split over two
-threads (see `_OneBlasThread`). torch is imported only inside ``fit`` and
-``torch_forward``, casadi only inside ``to_casadi``.
+threads (see `_OneBlasThread`). Single samples and batches of fewer than
+``float32_min_rows`` (default 32) rows are computed in float64 and match the
+float64 torch forward to ~1e-15; larger batches in float32 (results still
+returned as float64), within 1e-5 * (1 + |y|) of it. On one core of the
+development machine (2x200 net, d_in 8) float32 halves the time from 32 rows
+on (1,000 rows: 0.80 against 1.56 ms) but saves only 1-6 us (7-18 %) below
+that, where float64 keeps its exactness. torch is imported only inside
+``fit`` and ``torch_forward``, casadi only inside ``to_casadi`` (which is
+float64 always).
 """
 
 from __future__ import annotations
@@ -63,11 +70,17 @@ _FORMAT = 1
 # order; the number of threads actually used does not change the result.
 _SHARDS = 2
 _MIN_SHARD = 64  # rows: smaller batches are not split
-# Columns evaluated per chunk in `predict` for large batches: keeps the
-# activation buffers at a few MB.
-_CHUNK = 4096
-# Per-thread buffer sets kept for distinct chunk sizes.
+# Columns evaluated per chunk in `predict` for large batches: a chunk's two
+# 201-row activations (1.6 MB float32, 3.3 MB float64) stay near the 2.5 MB L2
+# of the development machine; on one core 10-15 % faster per row than 4096
+# for batches of 9,000-40,000 rows.
+_CHUNK = 1024
+# Per-thread buffer sets kept for distinct (chunk size, float type) pairs.
 _MAX_BUFFER_SETS = 4
+_F64 = np.dtype(np.float64)
+_F32 = np.dtype(np.float32)
+# Default `float32_min_rows`: batches from this size are evaluated in float32.
+_F32_MIN_ROWS = 32
 
 
 def _n_cores() -> int:
@@ -87,8 +100,8 @@ class _OneBlasThread:
     8-32 ms (median) that way against 1.7-1.9 ms with one BLAS thread, and
     on idle cores the split is faster too (0.98 against 1.11 ms). Batches
     of 2-511 rows run on the calling thread: 0.2-0.5 ms, against 0.15-0.35
-    ms with BLAS threads on idle cores but 8-16 ms on busy ones.
-    The limit is process-wide for the duration of the call (counted, so
+    ms with BLAS threads on idle cores but 8-16 ms on busy ones (all these
+    figures in float64). The limit is process-wide for the duration of the call (counted, so
     overlapping calls from several threads restore the setting once).
     """
 
@@ -231,6 +244,10 @@ class NNRegressor:
         because it makes the result depend on machine speed.
     threads : threads computing the batch shards during fit (at most 2);
         default all available cores. The result does not depend on it.
+    float32_min_rows : batches of at least this many rows (>= 2) are
+        evaluated in float32 (see `inference_dtype`); None keeps every
+        prediction in float64. A row's prediction can therefore differ at
+        the float32 level (~1e-6) between a small and a large batch.
     """
 
     name = "nn"  # set again by register_regressor
@@ -241,7 +258,8 @@ class NNRegressor:
                  val_fraction: float = 0.1, patience: int = 10,
                  lr_patience: int = 4, lr_factor: float = 0.5, min_lr: float = 1e-5,
                  bootstrap: bool = False, seed: int = 0,
-                 max_seconds: float | None = None, threads: int | None = None):
+                 max_seconds: float | None = None, threads: int | None = None,
+                 float32_min_rows: int | None = _F32_MIN_ROWS):
         hidden = tuple(int(h) for h in hidden)
         if not hidden or min(hidden) < 1:
             raise ValueError(f"hidden must be a non-empty tuple of positive widths, got {hidden}")
@@ -266,6 +284,9 @@ class NNRegressor:
         self.seed = int(seed)
         self.max_seconds = None if max_seconds is None else float(max_seconds)
         self.threads = None if threads is None else max(1, int(threads))
+        if float32_min_rows is not None and int(float32_min_rows) < 2:
+            raise ValueError(f"float32_min_rows must be >= 2 or None, got {float32_min_rows}")
+        self.float32_min_rows = None if float32_min_rows is None else int(float32_min_rows)
 
         self.d_in: int | None = None
         self.d_out: int | None = None
@@ -293,7 +314,7 @@ class NNRegressor:
             "val_fraction": self.val_fraction, "patience": self.patience,
             "lr_patience": self.lr_patience, "lr_factor": self.lr_factor, "min_lr": self.min_lr,
             "bootstrap": self.bootstrap, "seed": self.seed, "max_seconds": self.max_seconds,
-            "threads": self.threads,
+            "threads": self.threads, "float32_min_rows": self.float32_min_rows,
         }
 
     def config(self) -> dict:
@@ -315,7 +336,7 @@ class NNRegressor:
         settings = {k: config[k] for k in (
             "hidden", "ensemble", "epochs", "batch_size", "lr", "weight_decay", "val_fraction",
             "patience", "lr_patience", "lr_factor", "min_lr", "bootstrap", "seed", "max_seconds",
-            "threads")
+            "threads", "float32_min_rows")
             if k in config}
         reg = cls(**settings)
         n_layers = len(reg.hidden) + 1
@@ -361,40 +382,53 @@ class NNRegressor:
         Members run one after another through the same buffers, which keeps
         the working set in cache (a stacked (M, ·, B) evaluation is several
         times slower here once its activations outgrow the caches).
+        The float32 copies (see `inference_dtype`) are the hidden layers and
+        the undivided output matrices.
         """
         M = self.ensemble
-        self._fold = []  # per member: list of hidden-layer matrices
-        self._fold_out = []  # per member: output matrix
+        fold = []  # per member: list of hidden-layer matrices
+        fold_out = []  # per member: output matrix, divided by M
+        fold_member = []  # per member: output matrix, undivided (per-member outputs)
         for m in range(M):
             layers = []
             for W, b in zip(self._W[:-1], self._b[:-1]):
                 layers.append(np.ascontiguousarray(np.c_[W[m].T, b[m]]))  # (out, in+1)
-            self._fold.append(layers)
+            fold.append(layers)
             W, b = self._W[-1][m], self._b[-1][m]
-            self._fold_out.append(np.ascontiguousarray(np.r_[W, b[None, :]] / M))  # (h+1, d_out)
-        self._fold_out_t = [np.ascontiguousarray(W.T) for W in self._fold_out]
-        # undivided, for per-member outputs (predict_members / predict_dist)
-        self._fold_member_t = [np.ascontiguousarray(W.T * M) for W in self._fold_out]
-        for WT, W, b in zip(self._fold_member_t, self._W[-1], self._b[-1]):
-            WT[:, :-1], WT[:, -1] = W.T, b  # exact values, not W / M * M
+            fold_out.append(np.ascontiguousarray(np.r_[W, b[None, :]] / M))  # (h+1, d_out)
+            fold_member.append(np.ascontiguousarray(np.r_[W, b[None, :]]))  # exact, not W / M * M
+        self._fold, self._fold_out, self._fold_member = fold, fold_out, fold_member
+        self._fold_out_t = [np.ascontiguousarray(W.T) for W in fold_out]
+        self._fold_member_t = [np.ascontiguousarray(W.T) for W in fold_member]
+        self._fold32 = [[W.astype(_F32) for W in layers] for layers in fold]
+        self._fold_member32 = [W.astype(_F32) for W in fold_member]
         self._chunk = _CHUNK
         self._tls = threading.local()
         self._torch_cache = None
 
-    def _buffers(self, n: int):
+    def inference_dtype(self, rows: int) -> np.dtype:
+        """The float type `predict` / `predict_members` compute a batch of
+        `rows` rows in: float32 from `float32_min_rows` rows on, float64
+        below (and always for a single sample)."""
+        if self.float32_min_rows is not None and rows >= max(2, self.float32_min_rows):
+            return _F32
+        return _F64
+
+    def _buffers(self, n: int, dtype: np.dtype):
         """Per-thread activation buffers for a chunk of n columns."""
         cache = getattr(self._tls, "bufs", None)
         if cache is None:
             cache = self._tls.bufs = {}
-        bufs = cache.get(n)
+        bufs = cache.get((n, dtype))
         if bufs is None:
             if len(cache) >= _MAX_BUFFER_SETS:
                 cache.pop(next(iter(cache)))
-            xa = np.ones((self.d_in + 1, n))
-            acts = [np.ones((h + 1, n)) for h in self.hidden]
-            zero = np.zeros(n)  # broadcast row: faster than a scalar in np.maximum
-            tmp = np.empty((n, self.d_out)) if self.ensemble > 1 else None
-            bufs = cache[n] = (xa, acts, zero, tmp)
+            xa = np.ones((self.d_in + 1, n), dtype)
+            acts = [np.ones((h + 1, n), dtype) for h in self.hidden]
+            zero = np.zeros(n, dtype)  # broadcast row: faster than a scalar in np.maximum
+            # float32 outputs are cast into the caller's float64 arrays from here
+            tmp = np.empty((n, self.d_out), dtype) if self.ensemble > 1 or dtype != _F64 else None
+            bufs = cache[(n, dtype)] = (xa, acts, zero, tmp)
         return bufs
 
     def _hidden_one(self, x: np.ndarray, m: int) -> np.ndarray:
@@ -421,35 +455,59 @@ class NNRegressor:
             y += np.dot(self._fold_out_t[m], self._hidden_one(x, m))
         return y
 
-    def _hidden_chunk(self, X: np.ndarray, m: int, bufs) -> np.ndarray:
-        """Last hidden activations (h + 1, n) of member m for a chunk."""
+    @staticmethod
+    def _hidden_chunk(X: np.ndarray, layers: list[np.ndarray], first: bool, bufs) -> np.ndarray:
+        """Last hidden activations (h + 1, n) of one member for a chunk; the
+        input buffer is filled by the first member only."""
         xa, acts, zero, _ = bufs
-        if m == 0:
+        if first:
             xa[:-1] = X.T
         h = xa
-        for Wa, a in zip(self._fold[m], acts):
+        for Wa, a in zip(layers, acts):
             np.matmul(Wa, h, out=a[:-1])
             np.maximum(a, zero, out=a)  # the ones row stays one
             h = a
         return h
 
-    def _forward_chunk(self, X: np.ndarray, out: np.ndarray, members: np.ndarray | None = None) -> None:
+    def _forward_chunk(self, X: np.ndarray, out: np.ndarray | None, members: np.ndarray | None,
+                       dtype: np.dtype) -> None:
         """X (n, d_in) -> out (n, d_out) member mean, or with `members`
-        (M, n, d_out) every member's output (`out` unused)."""
-        bufs = self._buffers(X.shape[0])
-        for m in range(self.ensemble):
-            h = self._hidden_chunk(X, m, bufs)
+        (M, n, d_out) every member's output (`out` unused); computed in
+        `dtype`, written into the float64 out / members."""
+        bufs = self._buffers(X.shape[0], dtype)
+        tmp = bufs[3]
+        M = self.ensemble
+        if dtype == _F64:
+            for m in range(M):
+                h = self._hidden_chunk(X, self._fold[m], m == 0, bufs)
+                if members is not None:
+                    np.matmul(h.T, self._fold_member[m], out=members[m])
+                elif m == 0:
+                    np.matmul(h.T, self._fold_out[m], out=out)
+                else:
+                    np.matmul(h.T, self._fold_out[m], out=tmp)
+                    out += tmp
+            return
+        # float32: every member's output is cast to float64 and the mean
+        # taken there, as `predict_members(X).mean(0)` does, so that the
+        # mean of `predict_dist` stays equal to `predict`
+        fold, fold_member = self._fold32, self._fold_member32
+        for m in range(M):
+            h = self._hidden_chunk(X, fold[m], m == 0, bufs)
+            np.matmul(h.T, fold_member[m], out=tmp)
             if members is not None:
-                np.matmul(h.T, self._fold_member_t[m].T, out=members[m])
+                members[m] = tmp
             elif m == 0:
-                np.matmul(h.T, self._fold_out[m], out=out)
+                out[...] = tmp
             else:
-                np.matmul(h.T, self._fold_out[m], out=bufs[3])
-                out += bufs[3]
+                out += tmp
+        if members is None and M > 1:
+            out /= M
 
     def predict(self, X: np.ndarray) -> np.ndarray:
         """(B, d_in) -> (B, d_out) ensemble-mean prediction; a (d_in,) vector
-        gives a (d_out,) vector. Pure numpy (float64)."""
+        gives a (d_out,) vector. Pure numpy; float64 results, computed in
+        `inference_dtype(B)`."""
         self._require_fitted()
         X = np.asarray(X, dtype=np.float64)
         if X.ndim == 1 and X.shape[0] == self.d_in:
@@ -463,28 +521,32 @@ class NNRegressor:
         self._run_rows(X, out, None)
         return out
 
-    def _rows_serial(self, X: np.ndarray, out: np.ndarray | None, members: np.ndarray | None) -> None:
+    def _rows_serial(self, X: np.ndarray, out: np.ndarray | None, members: np.ndarray | None,
+                     dtype: np.dtype) -> None:
         chunk = self._chunk
         for s in range(0, X.shape[0], chunk):
             self._forward_chunk(X[s:s + chunk], None if out is None else out[s:s + chunk],
-                                None if members is None else members[:, s:s + chunk])
+                                None if members is None else members[:, s:s + chunk], dtype)
 
     def _run_rows(self, X: np.ndarray, out: np.ndarray | None, members: np.ndarray | None) -> None:
         """Evaluate the rows of X into out (mean) or members, with one BLAS
         thread per Python thread, the rows split over two threads for large
-        batches (rows are independent: the split does not change the result)."""
+        batches (rows are independent: the split does not change the result).
+        The float type is chosen from the whole batch, so it does not depend
+        on the split either."""
         B = X.shape[0]
+        dtype = self.inference_dtype(B)
         with _ONE_BLAS as blas:
             if B < _PAR_MIN_ROWS or blas.user_threads < 2 or _CORES < 2:
-                self._rows_serial(X, out, members)
+                self._rows_serial(X, out, members, dtype)
                 return
             h = B // 2
             job = _predict_pool().submit(
                 self._rows_serial, X[h:], None if out is None else out[h:],
-                None if members is None else members[:, h:])
+                None if members is None else members[:, h:], dtype)
             try:
                 self._rows_serial(X[:h], None if out is None else out[:h],
-                                  None if members is None else members[:, :h])
+                                  None if members is None else members[:, :h], dtype)
             finally:
                 job.result()
 
