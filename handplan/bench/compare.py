@@ -6,9 +6,17 @@ seed, seed + 1, ...), and for each plan T trials; a trial perturbs the start
 dampers, tendon gains, masses, frictions scaled by 1 + N(0, hand_noise)), and
 every controller runs on the same perturbed hand and start, so they are
 compared on equal terms. A controller name may end in `+gate` to run it with
-the failure gate (the scenario's, or the one given) and `+recover` to add
-stall recovery (`handplan.control.recovery`); `carrot-paced` is the carrot
-held to the plan's schedule (`paced: true`).
+the failure gate (the scenario's, or the one given), `+recover` to add
+stall recovery (`handplan.control.recovery`) and `+adapt` to correct its
+model online (`handplan.control.adaptation`); `carrot-paced` is the carrot
+held to the plan's schedule (`paced: true`). With a `drift`
+(`handplan.control.session.Drift`) every simulated hand's parameters change
+mid-run, the same way for every controller.
+
+Besides tracking, the table reports the controllers' one-step prediction
+error (the model's predicted position of each applied action against the
+observed one; after the drift too when there is one) and, for `+adapt`, the
+re-identifications.
 
 `run_compare` returns the per-run figures and the table per scenario x
 controller; `write_outputs` writes it as markdown, CSV and JSON, and a plot of
@@ -34,7 +42,13 @@ TABLE_COLUMNS = (
     ("rmse_time_mm", "RMSE time (mm)", "{:.2f}"), ("rmse_nearest_mm", "RMSE nearest (mm)", "{:.2f}"),
     ("goal_error_mm", "goal error (mm)", "{:.2f}"), ("success_pct", "success %", "{:.0f}"),
     ("drops", "drops", "{}"), ("hand_stops", "hand stops", "{}"), ("steps_mean", "steps", "{:.0f}"),
+    ("pred_error_mm", "1-step error (mm)", "{:.3f}"),
     ("compute_mean_ms", "compute mean (ms)", "{:.2f}"), ("compute_max_ms", "compute max (ms)", "{:.2f}"),
+)
+#: shown when some row has them: runs with a drift, adapting controllers
+OPTIONAL_COLUMNS = (
+    ("pred_error_after_drift_mm", "1-step error after drift (mm)", "{:.3f}"),
+    ("reidentifications", "re-ids", "{:.0f}"),
 )
 
 
@@ -48,7 +62,8 @@ class CompareResult:
 
 
 VARIANTS = {"carrot-paced": ("carrot", {"paced": True})}  # named controller settings
-SUFFIXES = ("+gate", "+recover")  # with the failure gate; with stall recovery (control/recovery.py)
+#: with the failure gate; with stall recovery (control/recovery.py); with online adaptation (control/adaptation.py)
+SUFFIXES = ("+gate", "+recover", "+adapt")
 
 
 def _split(name: str) -> tuple[str, set[str]]:
@@ -74,11 +89,14 @@ def parse_controllers(text: str) -> list[str]:
                                                     f"with {' and '.join(SUFFIXES)}")
         if base == "open-loop" and "recover" in flags:
             raise InputError("--controllers", None, "open-loop has nothing to recover: drop +recover")
+        if base == "open-loop" and "adapt" in flags:
+            raise InputError("--controllers", None, "open-loop predicts nothing to adapt: drop +adapt")
     return names
 
 
-def controller_settings(name: str, scenario) -> tuple[str, dict, bool]:
-    """(controller kind, its options, gated) of a compare name like `carrot-paced+gate+recover`."""
+def controller_settings(name: str, scenario, adapt=True) -> tuple[str, dict, bool]:
+    """(controller kind, its options, gated) of a compare name like `carrot-paced+gate+recover`
+    (`adapt`: the settings of `+adapt`, true for the defaults)."""
     base, flags = _split(name)
     if base in VARIANTS:
         kind, opts = VARIANTS[base]
@@ -87,13 +105,19 @@ def controller_settings(name: str, scenario) -> tuple[str, dict, bool]:
         kind, opts = base, dict(scenario.controller.options) if base == scenario.controller.type else {}
     if "recover" in flags:
         opts["recover"] = True
+    if "adapt" in flags:
+        opts["adapt"] = adapt
     return kind, opts, "gate" in flags
 
 
 def run_compare(scenarios, controllers, trials: int = 10, paths: int = 10, model=None, plan_model=None,
                 gate_file=None, hand_noise: float = 0.05, seed: int = 0, plan_time: float | None = None,
-                progress=None, rerun: str | None = None, executor=None, plans: dict | None = None) -> CompareResult:
+                progress=None, rerun: str | None = None, executor=None, plans: dict | None = None,
+                drift=None, adapt=None) -> CompareResult:
     """Every controller on every (scenario, plan, trial); see the module docstring.
+
+    `drift`: a `Drift` (or its `STEP:FRACTION[:PARAM,...]` text) every simulated hand undergoes;
+    `adapt`: the `+adapt` controllers' settings (a mapping of `AdaptSettings` fields; None: defaults).
 
     `model`: "sim", a model file or None (the scenario's); the plans are made here, then every run is a
     task of `executor` (a `handplan.executor.Executor`; None runs them here, one after the other), with
@@ -101,11 +125,15 @@ def run_compare(scenarios, controllers, trials: int = 10, paths: int = 10, model
     in a fresh process: `plans`, {scenario name: [Plan] * paths}, gives them instead). `rerun` (FILE.rrd, spawn, connect[=ADDR]) records every
     run: FILE_<scenario>_<controller>_p<k>_t<j>.rrd, or one named recording per run in a viewer.
     """
+    from handplan.control.adaptation import AdaptSettings
+    from handplan.control.session import parse_drift
     from handplan.executor import get_executor
     from handplan.planners import plan
 
     if trials < 1 or paths < 1:
         raise InputError("--trials/--paths", None, "expected positive counts")
+    drift = None if drift is None else parse_drift(drift)
+    adapt = True if adapt is None else AdaptSettings.from_options(adapt, "adapt").to_dict()
     if model is not None and not isinstance(model, (str, Path)):
         raise InputError("model", None, "compare takes a model file or sim (workers load it themselves)")
     total = len(scenarios) * paths * trials * len(controllers)
@@ -128,7 +156,7 @@ def run_compare(scenarios, controllers, trials: int = 10, paths: int = 10, model
             for k, p in enumerate(made):
                 out.references[(sc.name, k)] = p.positions
             shared = _TrialSetup(sc, made, None if model is None else str(model),
-                                 None if gate_file is None else str(gate_file), hand_noise, seed, rerun)
+                                 None if gate_file is None else str(gate_file), hand_noise, seed, rerun, drift, adapt)
             tasks = [(name, k, j) for k in range(paths) for j in range(trials) for name in controllers]
             for (name, k, j), (fig, positions) in zip(tasks, executor.map(run_trial, tasks, shared=shared)):
                 out.runs.append(fig)
@@ -154,6 +182,8 @@ class _TrialSetup:
     hand_noise: float
     seed: int
     rerun: str | None
+    drift: object = None  # a session.Drift, or None
+    adapt: object = True  # the +adapt settings (true: the defaults)
 
 
 def run_trial(setup: _TrialSetup, task) -> tuple[dict, np.ndarray]:
@@ -170,7 +200,7 @@ def run_trial(setup: _TrialSetup, task) -> tuple[dict, np.ndarray]:
     base = load_hand(sc.hand)
     params = perturbed_hand(base, setup.hand_noise, rng) if setup.hand_noise > 0 else base
     grasp_seed = int(rng.integers(0, 2**31 - 1))
-    kind, opts, gated = controller_settings(name, sc)
+    kind, opts, gated = controller_settings(name, sc, setup.adapt)
     gate = None
     if gated:
         gate = FailureGate.load(setup.gate_file) if setup.gate_file else FailureGate.from_scenario(sc)
@@ -182,7 +212,8 @@ def run_trial(setup: _TrialSetup, task) -> tuple[dict, np.ndarray]:
         rec, on_step = open_track_recording(trial_target(setup.rerun, label), sc, p, label)
     try:
         result, fig = track_scenario(sc, p, kind, model=controller_model(setup.model, sc), gate=gate,
-                                     hand_params=params, seed=grasp_seed, options=opts, on_step=on_step)
+                                     hand_params=params, seed=grasp_seed, options=opts, on_step=on_step,
+                                     drift=setup.drift)
         if rec is not None:
             rec.log_tracked_path(result.rows)
     finally:
@@ -203,7 +234,7 @@ def aggregate(runs: list[dict]) -> list[dict]:
         rs = [r for r in runs if r["scenario"] == sc and r["controller"] == ctrl]
 
         def med(name):
-            v = np.array([r[name] for r in rs], dtype=float)
+            v = np.array([r.get(name, math.nan) for r in rs], dtype=float)
             v = v[np.isfinite(v)]
             return float(np.median(v)) if len(v) else math.nan
 
@@ -219,18 +250,24 @@ def aggregate(runs: list[dict]) -> list[dict]:
             "compute_mean_ms": float(np.nanmean([r["compute_mean_ms"] for r in rs])),
             "compute_max_ms": float(np.nanmax([r["compute_max_ms"] for r in rs])),
             "fallbacks": int(sum(r["fallbacks"] for r in rs)),
+            "pred_error_mm": med("pred_error_mm"), "pred_error_after_drift_mm": med("pred_error_after_drift_mm"),
+            # NaN for a controller that does not adapt
+            "reidentifications": float(sum(r["reidentifications"] for r in rs)) if all(
+                "reidentifications" in r for r in rs) else math.nan,
         })
     return rows
 
 
 def format_markdown(table: list[dict]) -> str:
-    head = "| " + " | ".join(t for _, t, _ in TABLE_COLUMNS) + " |"
-    sep = "|" + "|".join("---" for _ in TABLE_COLUMNS) + "|"
+    columns = TABLE_COLUMNS[:-2] + tuple(c for c in OPTIONAL_COLUMNS if any(
+        isinstance(r.get(c[0]), (int, float)) and math.isfinite(r[c[0]]) for r in table)) + TABLE_COLUMNS[-2:]
+    head = "| " + " | ".join(t for _, t, _ in columns) + " |"
+    sep = "|" + "|".join("---" for _ in columns) + "|"
     lines = [head, sep]
     for row in table:
         cells = []
-        for key, _, fmt in TABLE_COLUMNS:
-            v = row[key]
+        for key, _, fmt in columns:
+            v = row.get(key, math.nan)
             cells.append("n/a" if isinstance(v, float) and not math.isfinite(v) else fmt.format(v))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -4,11 +4,20 @@ For each scenario: --paths plans (test paths, the scenario's planner with
 successive seeds), --trials runs of each with a perturbed start (the grasp's
 jitter) and, in the sim, perturbed hand parameters (--hand-noise, relative),
 every controller on the same perturbed hand. `+gate` after a controller's
-name runs it with the failure gate (the scenario's, or --gate). The table per
-scenario x controller: tracking RMSE (time-indexed against the plan, and to
-the nearest point of the path; medians over runs), goal error, success %,
-drops, steps, compute per step; written to --out as compare.md, compare.csv,
-compare.json (with every run) and compare.png (tracked vs reference paths).
+name runs it with the failure gate (the scenario's, or --gate), `+recover`
+with stall recovery, `+adapt` with its model corrected online from what it
+observes (--adapt-window, --adapt-forgetting, --adapt-threshold,
+--adapt-terms tune it).
+--drift STEP:FRACTION[:PARAM,...] changes every simulated hand mid-run (at
+applied step STEP, the named parameters scaled by 1 + FRACTION: tendon,
+stiffness, damping, friction, each optionally ending in 1 or 2 for that
+actuator's finger only; default tendon). The table per scenario x
+controller: tracking RMSE (time-indexed against the plan, and to the nearest
+point of the path; medians over runs), goal error, success %, drops, steps,
+one-step prediction error of the applied actions (after the drift too, and
+re-identifications of +adapt controllers), compute per step; written to
+--out as compare.md, compare.csv, compare.json (with every run) and
+compare.png (tracked vs reference paths).
 
 examples:
   handplan compare scenarios/cyl35_pocket.yaml --controllers carrot,open-loop --trials 3 --paths 2
@@ -17,6 +26,8 @@ examples:
   handplan compare cyl35_slot_left --controllers carrot,mppi --trials 10 --paths 10 --out results/ --json
   handplan compare cyl35_pocket --controllers carrot,carrot-paced --trials 2 --paths 1 --rerun runs.rrd
   handplan compare scenarios/*.yaml --model models/nn_{object}.npz --executor ray --workers 8
+  handplan compare cyl35_slot_left --model models/cyl35_nn.npz --controllers carrot,carrot+adapt,mppi,mppi+adapt \
+      --drift 60:-0.5:tendon
 
 --model may contain {object}, replaced by each scenario's object name (one
 model per object). Without --model the controllers predict with the
@@ -38,7 +49,8 @@ def add_arguments(p) -> None:
 
     p.add_argument("scenarios", nargs="+", metavar="SCENARIO.yaml", help="scenario files or shipped names")
     p.add_argument("--controllers", default="carrot,mpc,mppi,open-loop",
-                   help="comma-separated controllers, optionally with +gate (default carrot,mpc,mppi,open-loop)")
+                   help="comma-separated controllers, optionally with +gate, +recover, +adapt "
+                        "(default carrot,mpc,mppi,open-loop)")
     p.add_argument("--trials", type=int, default=10, help="trials per path (default 10)")
     p.add_argument("--paths", type=int, default=10, help="plans (test paths) per scenario (default 10)")
     p.add_argument("--model", metavar="sim|MODEL", help="the controllers' model; {object} is replaced by the "
@@ -49,6 +61,12 @@ def add_arguments(p) -> None:
     p.add_argument("--hand-noise", type=float, default=0.05, help="relative noise on the sim's hand parameters "
                                                                   "(default 0.05; 0 for none)")
     p.add_argument("--seed", type=int, default=0, help="seed of the trials' noise (default 0)")
+    p.add_argument("--drift", metavar="STEP:FRACTION[:PARAM,...]",
+                   help="change every simulated hand mid-run, e.g. 60:-0.5 (tendon gains halved from step 60) or "
+                        "60:1:stiffness,damping; PARAM in tendon, stiffness, damping, friction (+1/2: one finger)")
+    from handplan.control.adaptation import add_adapt_arguments
+
+    add_adapt_arguments(p, flag=False)
     p.add_argument("--rerun", metavar="TARGET", help="record every run: FILE.rrd (one file per run, "
                                                      "FILE_<scenario>_<controller>_p<k>_t<j>.rrd), spawn or connect[=ADDR]")
     p.add_argument("--out", default="compare_out", metavar="DIR", help="output folder (default compare_out)")
@@ -58,11 +76,15 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     from handplan.bench.compare import format_markdown, parse_controllers, run_compare, write_outputs
+    from handplan.control.adaptation import adapt_options
+    from handplan.control.session import parse_drift
     from handplan.errors import InputError
     from handplan.progress import progress_bar
     from handplan.scenario import load_scenario
 
     controllers = parse_controllers(args.controllers)
+    drift = None if args.drift is None else parse_drift(args.drift)
+    adapt = adapt_options(args, any("adapt" in c.split("+")[1:] for c in controllers), "a +adapt controller")
     if args.trials < 1 or args.paths < 1:
         raise InputError("--trials/--paths", None, f"expected positive counts, got {args.trials} and {args.paths}")
     if args.hand_noise < 0:
@@ -85,7 +107,8 @@ def run(args) -> int:
             res = run_compare([sc], controllers, trials=args.trials, paths=args.paths, model=model,
                               plan_model=_per_object(args.plan_model, sc), gate_file=args.gate,
                               hand_noise=args.hand_noise, seed=args.seed, plan_time=args.plan_time,
-                              rerun=args.rerun, executor=ex, progress=lambda d, t, base=done: bar.update_to(base + d))
+                              rerun=args.rerun, executor=ex, drift=drift, adapt=adapt,
+                              progress=lambda d, t, base=done: bar.update_to(base + d))
             done += len(res.runs)
             results = res if results is None else _merge(results, res)
     wrote = write_outputs(results, args.out)

@@ -8,7 +8,12 @@ actions, as the reference tracked its plans), mpc (CasADi MPC, continuous
 actions, needs an NN model), mppi (sampling MPC, any model), open-loop (the
 plan's actions replayed). The controller predicts with --model (default: the
 scenario's model, the simulated hand when it names none). A failure gate
-(the scenario's, or --gate) removes risky actions.
+(the scenario's, or --gate) removes risky actions. --adapt corrects the
+model online: after every step the model's error on it is learnt (a ridge
+fit on the last --adapt-window steps, recent ones weighted more), added to
+every prediction, and re-identified when the error jumps. --drift changes
+the simulated hand's parameters mid-run (a stretched tendon, worn pads) to
+try it on.
 
 examples:
   handplan track scenarios/cyl35_pocket.yaml
@@ -17,11 +22,15 @@ examples:
   handplan track scenarios/poly10_hole_right.yaml --gate models/poly10_gate.npz --threshold 0.3
   handplan track scenarios/cyl35_pocket.yaml --out run.json --rerun run.rrd
   handplan track scenarios/elp40_hole_left.yaml --option paced=true --recover
+  handplan track cyl35_slot_left --model models/cyl35_nn.npz --controller mppi --adapt --drift 60:-0.5:tendon
+  handplan track cyl35_slot_left --model models/cyl35_nn.npz --adapt --adapt-window 60 --adapt-forgetting 0.95
   handplan track scenarios/cyl35_pocket.yaml --real --port /dev/ttyUSB0 --camera 0 --intrinsics cam.yaml
   handplan track scenarios/cyl35_pocket.yaml --real --port /dev/pts/5 --camera synthetic   (against `handplan hand emulate`)
 
 Prints the tracking RMSE (time-indexed against the plan, and to the nearest
-point of the path), the goal error, success, drops and compute per step.
+point of the path), the goal error, success, drops, compute per step, the
+one-step prediction error of the applied actions and, with --adapt, the
+re-identifications and that error before and after the correction.
 Exit status: 0 when the goal was reached, 1 when not (drop, step cap, lost
 tracking), 2 on bad input, 130 when interrupted.
 """
@@ -52,6 +61,13 @@ def add_arguments(p) -> None:
                         "such as effort=0.01 or samples=256; overrides the scenario's controller.options")
     p.add_argument("--recover", action="store_true", help="stall recovery: replay the plan for a while when the "
                                                            "object stops advancing along it")
+    from handplan.control.adaptation import add_adapt_arguments
+
+    add_adapt_arguments(p)
+    p.add_argument("--drift", metavar="STEP:FRACTION[:PARAM,...]",
+                   help="the simulated hand's parameters change at applied step STEP by 1 + FRACTION, e.g. 60:-0.5 "
+                        "(tendon gains halved); PARAM in tendon, stiffness, damping, friction, optionally ending in "
+                        "1 or 2 (that actuator's finger only); default tendon")
     p.add_argument("--seed", type=int, metavar="N", help="grasp seed of the simulated start (default: the scenario's)")
     p.add_argument("--max-steps", type=int, metavar="N", help="step cap (default: the scenario's, else 3x the plan + 100)")
     p.add_argument("--out", metavar="run.json", help="write the run (observed rows, actions, figures) as JSON")
@@ -76,6 +92,13 @@ def run(args) -> int:
         raise InputError("--port/--camera", None, "only apply with --real")
     if args.real and not args.port:
         raise InputError("--port", None, "--real needs the servos' serial port (e.g. /dev/ttyUSB0)")
+    if args.real and args.drift:
+        raise InputError("--drift", None, "only the simulated hand drifts on demand (not with --real)")
+    from handplan.control.adaptation import adapt_options
+    from handplan.control.session import parse_drift
+
+    args.drift = None if args.drift is None else parse_drift(args.drift)
+    args.adapt_settings = adapt_options(args, args.adapt)
     scenario = load_scenario(args.scenario)
     if args.rerun:
         from handplan.viz.target import parse_target
@@ -90,7 +113,7 @@ def run(args) -> int:
         print("handplan track: interrupted while planning; nothing was run", file=sys.stderr)
         return 130
     hand = _real_hand(args, scenario) if args.real else None
-    result, figures = _tracking(args, scenario, plan, controller, gate, hand=hand, seed=args.seed)
+    result, figures = _tracking(args, scenario, plan, controller, gate, hand=hand, seed=args.seed, drift=args.drift)
     return _report(args, scenario, result, figures, args.plan or "planned now")
 
 
@@ -99,6 +122,8 @@ def _controller_options(args, scenario, controller) -> dict:
     options.update(_parse_options(args.option))
     if args.recover:
         options["recover"] = True
+    if args.adapt_settings is not None:
+        options["adapt"] = args.adapt_settings
     return options
 
 
@@ -265,5 +290,21 @@ def _print(f, scenario) -> None:
           + (f"; {f['fallbacks']} fallbacks to the carrot" if f["fallbacks"] else "")
           + (f"; gate refused {f['refused']} candidate actions" if f["refused"] else "")
           + (f"; {f['recoveries']} stall recoveries" if f.get("recoveries") else ""))
+    if f.get("pred_error_mm") is not None:
+        drift = ""
+        if f.get("drift"):
+            drift = (f" ({_mm(f['pred_error_before_drift_mm'])} before the drift {f['drift']}, "
+                     f"{_mm(f['pred_error_after_drift_mm'])} after)")
+        print(f"  one-step prediction error of the applied actions: {_mm(f['pred_error_mm'])} mm{drift}")
+    a = f.get("adaptation")
+    if a:
+        at = f" (at steps {', '.join(str(s) for s in a['reidentified_at'])})" if a["reidentified_at"] else ""
+        print(f"  adaptation: {a['updates']} steps learnt, {a['reidentifications']} re-identifications{at}; "
+              f"one-step position error {_mm(a['pred_error_base_mm'])} mm by the model alone, "
+              f"{_mm(a['pred_error_corrected_mm'])} mm corrected")
     if f.get("rerun"):
         print(f"  rerun: {f['rerun']}")
+
+
+def _mm(v) -> str:
+    return "n/a" if v is None or not math.isfinite(v) else f"{v:.3f}"

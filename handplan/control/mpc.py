@@ -76,16 +76,17 @@ class MPCController:
         import casadi as ca
 
         N, k, c = self.N, self.k, self.c
-        step = self.model.to_casadi("MX")
+        step = self.predictor.casadi_step("MX")  # the model's step plus the online correction theta (zero without)
+        theta = ca.MX.sym("theta", step.size1_in(step.n_in() - 1))
         U = ca.MX.sym("U", 2, N)
         f0 = ca.MX.sym("f0", k)
         ctx = ca.MX.sym("ctx", c) if c else None
         f, traj = f0, []
         for t in range(N):
-            f = step(f, U[:, t], ctx) if c else step(f, U[:, t])
+            f = step(f, U[:, t], ctx, theta) if c else step(f, U[:, t], theta)
             traj.append(f)
         T = ca.horzcat(*traj)  # (k, N): the features after each step
-        ins = [f0, U] + ([ctx] if c else [])
+        ins = [f0, U] + ([ctx] if c else []) + [theta]
         self.rollout_fn = ca.Function("horizon", ins, [T, ca.jacobian(ca.vec(T), ca.vec(U))])
         n = 2 * N
         self.qp = ca.conic("mpc_qp", "qrqp", {"h": ca.Sparsity.dense(n, n)},
@@ -178,7 +179,7 @@ class MPCController:
     def _gauss_newton_step(self, f0, U, refs, u_prev) -> np.ndarray | None:
         """One Gauss-Newton SQP step dU (N, 2) from U, or None when the QP fails."""
         N, k, o = self.N, self.k, self.opts
-        args = [f0, U.T] + ([self.ctx.ravel()] if self.c else [])
+        args = [f0, U.T] + ([self.ctx.ravel()] if self.c else []) + [self.predictor.casadi_theta()]
         T, J = self.rollout_fn(*args)
         T = np.asarray(T).reshape(k, N, order="F")  # column t = features after step t
         J = np.asarray(J)  # (k N, 2 N): rows vec(T) (feature-major per step), columns vec(U)

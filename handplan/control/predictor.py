@@ -10,14 +10,21 @@ model is wrapped the same way:
   `rollout_batch` on RUM rows.
 
 `next_positions` answers the carrot's question (one step, C candidates),
-`rollout_positions` the sampling MPC's (K sequences of H steps).
+`rollout_positions` the sampling MPC's (K sequences of H steps),
+`casadi_step` the CasADi MPC's (the step as a CasADi function).
+
+With an online residual (`adapt`, `handplan.control.adaptation`) every one
+of them adds its correction to each step the model predicts, and
+`observe(prev_row, action, row)`, called after every applied step, teaches
+it the model's latest error. Without one, predictions are the model's own.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from handplan.layout import COLUMN_INDEX, STATE_DIM
+from handplan.errors import InputError
+from handplan.layout import ACTION_DIM, COLUMN_INDEX, STATE_DIM
 
 _X, _Y = COLUMN_INDEX["x"], COLUMN_INDEX["y"]
 
@@ -25,14 +32,32 @@ _X, _Y = COLUMN_INDEX["x"], COLUMN_INDEX["y"]
 class StepPredictor:
     def __init__(self, model, episode_start: np.ndarray | None = None):
         self.model = model
-        self.fast = hasattr(model, "predict_features") and hasattr(model, "features")
+        self.fast = self.is_fast(model)
         self.has_std = self.fast and hasattr(getattr(model, "regressor", None), "predict_dist")
         self.kind = getattr(model, "kind", type(model).__name__)
+        self.adapter = None
         if self.fast:
             feats = list(model.features)
             self.fidx = np.array([COLUMN_INDEX[f] for f in feats])
             self.ix, self.iy = feats.index("x"), feats.index("y")
         self.set_episode_start(episode_start)
+
+    @staticmethod
+    def is_fast(model) -> bool:
+        """Does `model` step in its own feature space (a learned model)?"""
+        return hasattr(model, "predict_features") and hasattr(model, "features")
+
+    def adapt(self, residual) -> None:
+        """Correct every prediction from now on with `residual` (an `OnlineResidual`), fitted in
+        the model's feature space, or on its ROW_FEATURES for a model without one."""
+        from handplan.control.adaptation import ROW_FEATURES
+
+        if not self.fast:
+            self.aidx = np.array([COLUMN_INDEX[f] for f in ROW_FEATURES])
+        k = len(self.fidx) if self.fast else len(self.aidx)
+        if residual.k != k:
+            raise InputError("adapt", None, f"the residual has {residual.k} features, the model {k}")
+        self.adapter = residual
 
     def set_episode_start(self, row: np.ndarray | None) -> None:
         """The first state of the episode (the grasp): the context some models need."""
@@ -48,21 +73,38 @@ class StepPredictor:
         """(1, k) model features of an observed row (learned models)."""
         return np.asarray(row, dtype=float)[self.fidx][None, :]
 
+    def _step(self, f: np.ndarray, actions: np.ndarray, with_std: bool = False):
+        """One step in feature space, corrected when adapting."""
+        if with_std:
+            mu, sd = self.model.predict_features(f, actions, self.ctx, with_std=True)
+        else:
+            mu, sd = self.model.predict_features(f, actions, self.ctx), None
+        if self.adapter is not None:
+            mu = mu + self.adapter.correction(f, actions)
+        return mu, sd
+
+    def _row_correction(self, rows: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """(B, 2) position correction of a model without a feature space, from RUM rows."""
+        c = self.adapter.correction(rows[:, self.aidx], actions)
+        ix, iy = self.adapter.pos
+        return c[:, [ix, iy]]
+
     def next_positions(self, row: np.ndarray, actions: np.ndarray, with_std: bool = False):
         """(C, 2) predicted object positions after one step of each action from `row`
         (and (C, 2) std where the model has uncertainty and `with_std`)."""
         actions = np.asarray(actions, dtype=float).reshape(-1, 2)
         if self.fast:
             f = np.repeat(self.features_of(row), len(actions), axis=0)
-            if with_std and self.has_std:
-                mu, sd = self.model.predict_features(f, actions, self.ctx, with_std=True)
-                return mu[:, [self.ix, self.iy]], sd[:, [self.ix, self.iy]]
-            nxt = self.model.predict_features(f, actions, self.ctx)
+            nxt, sd = self._step(f, actions, with_std and self.has_std)
             pos = nxt[:, [self.ix, self.iy]]
+            if sd is not None:
+                return pos, sd[:, [self.ix, self.iy]]
         else:
             rows = np.repeat(np.asarray(row, dtype=float)[None, :STATE_DIM], len(actions), axis=0)
             es = None if self.episode_start is None else np.repeat(self.episode_start, len(actions), axis=0)
             pos = self.model.predict(rows, actions, es)[:, [_X, _Y]]
+            if self.adapter is not None:
+                pos = pos + self._row_correction(rows, actions)
         return (pos, None) if with_std else pos
 
     def rollout_positions(self, row: np.ndarray, sequences: np.ndarray) -> np.ndarray:
@@ -73,9 +115,63 @@ class StepPredictor:
         if self.fast:
             f = np.repeat(self.features_of(row), K, axis=0)
             for t in range(H):
-                f = self.model.predict_features(f, seq[:, t], self.ctx)
+                f, _ = self._step(f, seq[:, t])
                 out[:, t, 0], out[:, t, 1] = f[:, self.ix], f[:, self.iy]
             return out
         rows = np.repeat(np.asarray(row, dtype=float)[None, :STATE_DIM], K, axis=0)
         es = None if self.episode_start is None else np.repeat(self.episode_start, K, axis=0)
-        return self.model.rollout_batch(rows, seq, es)[:, 1:, :][:, :, [_X, _Y]]
+        traj = self.model.rollout_batch(rows, seq, es)  # (K, H + 1, 13)
+        pos = traj[:, 1:, :][:, :, [_X, _Y]]
+        if self.adapter is not None:
+            # the simulator's state cannot take the corrections: they add up along the rollout
+            steps = [self._row_correction(traj[:, t, :STATE_DIM], seq[:, t]) for t in range(H)]
+            pos = pos + np.cumsum(np.stack(steps, axis=1), axis=1)
+        return pos
+
+    def observe(self, prev_row: np.ndarray, action, row: np.ndarray) -> None:
+        """One applied step: `action` from `prev_row` led to `row`. Teaches the residual (if any)
+        the model's error on it; steps with unseen features (a lost camera frame) are skipped."""
+        if self.adapter is None:
+            return
+        prev = np.asarray(prev_row, dtype=float)
+        new = np.asarray(row, dtype=float)
+        a = np.asarray(action, dtype=float).reshape(1, ACTION_DIM)
+        if self.fast:
+            f = self.features_of(prev)
+            if not np.isfinite(f).all():
+                return
+            base = self.model.predict_features(f, a, self.ctx)[0]
+            self.adapter.update(f[0], a[0], base, new[self.fidx])
+            return
+        if not np.isfinite(prev[self.aidx]).all():
+            return
+        es = self.episode_start
+        base = self.model.predict(prev[None, :STATE_DIM], a, es)[0]
+        self.adapter.update(prev[self.aidx], a[0], base[self.aidx], new[self.aidx])
+
+    # ---- the CasADi MPC's step
+
+    def casadi_step(self, kind: str = "MX"):
+        """The model's step as a CasADi Function (features, action[, context], theta) -> next
+        features, plus the online correction [f, u, 1] theta (theta the (k + 3) x k residual
+        coefficients flattened column-major; `casadi_theta()` gives the current ones, zeros
+        without a residual)."""
+        import casadi as ca
+
+        step = self.model.to_casadi(kind)
+        k, c = len(self.fidx), len(getattr(self.model, "context", []) or [])
+        sym = {"SX": ca.SX, "MX": ca.MX}[kind]
+        f, u = sym.sym("features", k), sym.sym("action", ACTION_DIM)
+        ctx = sym.sym("context", c) if c else None
+        theta = sym.sym("theta", (k + ACTION_DIM + 1) * k)
+        T = ca.reshape(theta, k + ACTION_DIM + 1, k)
+        base = step(f, u, ctx) if c else step(f, u)
+        nxt = base + ca.mtimes(T.T, ca.vertcat(f, u, 1))
+        ins = [f, u] + ([ctx] if c else []) + [theta]
+        return ca.Function("adapted_step", ins, [nxt])
+
+    def casadi_theta(self) -> np.ndarray:
+        k = len(self.fidx)
+        if self.adapter is None:
+            return np.zeros((k + ACTION_DIM + 1) * k)
+        return self.adapter.theta.ravel(order="F")

@@ -66,11 +66,14 @@ def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episo
 
     `goal` has `satisfied(x, y, angle)` (a scenario's goal region).
     `on_step(step, row, decision, compute_s)` is called after every applied
-    action (the rerun logger hooks here). The hand is released when the run
-    ends by an interruption or an exception.
+    action (the rerun logger hooks here). A controller with an
+    `observe(prev_row, action, row)` method (one adapting its model online) is
+    told every applied step. The hand is released when the run ends by an
+    interruption or an exception.
     """
     row = np.asarray(hand.observe(), dtype=float)
     controller.reset(row, episode_start)
+    observe = getattr(controller, "observe", None)
     rows, actions, targets, predicted, p_fail, compute = [row], [], [], [], [], []
     fallbacks = refused = 0
     stop, reason = "step_cap", None
@@ -106,7 +109,12 @@ def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episo
                         time.sleep(delay)
                     else:
                         next_tick = time.monotonic()
-                row = np.asarray(hand.observe(), dtype=float)
+                prev, row = row, np.asarray(hand.observe(), dtype=float)
+                if observe is not None:
+                    # an adapting controller learns from the step (its time counts as the controller's)
+                    t1 = time.perf_counter()
+                    observe(prev, decision.action, row)
+                    dt += time.perf_counter() - t1
                 rows.append(row)
                 actions.append(np.asarray(decision.action, dtype=float))
                 targets.append(_xy(decision.target))

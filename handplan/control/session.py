@@ -5,12 +5,19 @@
     from handplan.control import track_scenario
     result, figures = track_scenario(scenario, plan, "carrot", model="sim")
 
-`make_controller` builds any controller from a scenario's settings;
-`check_plan` refuses a plan made for another object or hand.
+`make_controller` builds any controller from a scenario's settings (with
+online adaptation and stall recovery as options); `check_plan` refuses a
+plan made for another object or hand. The simulated hand can stand in for
+other prints (`perturbed_hand`) and for a hand that changes mid-run
+(`Drift`, `drifting_hand`: tendon gains, springs, dampers or frictions
+scaled at a given step, in place, the grasp carrying on).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +31,7 @@ from handplan.control.predictor import StepPredictor
 from handplan.control.reference import Reference
 from handplan.control.runner import TrackResult, run_closed_loop
 from handplan.errors import InputError
+from handplan.hardware.sim_hand import SimHand
 
 CONTROLLERS = ("carrot", "mpc", "mppi", "open-loop")
 
@@ -55,11 +63,22 @@ def controller_model(spec, scenario):
 
 
 def make_controller(kind: str, model, reference: Reference, scenario, gate=None, options: dict | None = None):
-    """A controller of `kind` for the reference, with the scenario's controller settings."""
+    """A controller of `kind` for the reference, with the scenario's controller settings.
+
+    Two options wrap any model-based controller: `adapt` (true, or a mapping of
+    `adaptation.AdaptSettings`) corrects its model online from what it observes, `recover`
+    adds stall recovery."""
     cs = scenario.controller
     opts = dict(cs.options if options is None else options)
     recover = bool(opts.pop("recover", False))
+    adapt = opts.pop("adapt", False)
     ctrl = _make(kind, model, reference, scenario, gate, opts)
+    if adapt is not False and adapt is not None:
+        from handplan.control.adaptation import AdaptiveController, AdaptSettings
+
+        if kind == "open-loop":
+            raise InputError("controller.options", "adapt", "open loop predicts nothing: there is no model to adapt")
+        ctrl = AdaptiveController(ctrl, AdaptSettings.from_options(adapt))
     if recover:
         from handplan.control.recovery import StallRecovery
 
@@ -96,12 +115,11 @@ def max_steps_for(plan, scenario) -> int:
 def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=None, *, hand=None,
                    hand_params=None, seed: int | None = None, options: dict | None = None, on_step=None,
                    realtime: bool = False, max_steps: int | None = None, grasp: bool = True,
-                   episode_start=None) -> tuple[TrackResult, dict]:
+                   episode_start=None, drift: Drift | None = None) -> tuple[TrackResult, dict]:
     """Track `plan` on `hand` (default: a simulated hand at the scenario's start, with `hand_params`
-    and grasp `seed` when given). A given hand is grasped first unless `grasp` is False (it already
-    holds the object; `episode_start` is then its grasp row). Returns the run and its figures
-    (`metrics.summarize`)."""
-    from handplan.hardware.sim_hand import SimHand
+    and grasp `seed` when given, whose parameters change mid-run as `drift` says when given). A
+    given hand is grasped first unless `grasp` is False (it already holds the object; `episode_start`
+    is then its grasp row). Returns the run and its figures (`metrics.summarize`)."""
     from handplan.planners.models import scenario_start
 
     check_plan(plan, scenario)
@@ -109,9 +127,11 @@ def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=
     ctrl = make_controller(controller, controller_model(model, scenario), reference, scenario, gate, options)
     grasp_first = hand is not None and grasp
     first = episode_start
+    if drift is not None and hand is not None:
+        raise InputError("--drift", None, "only the simulated hand drifts on demand (not with --real)")
     if hand is None:
         planar, first, _ = scenario_start(scenario, hand_params=hand_params, seed=seed)
-        hand = SimHand.holding(planar)
+        hand = SimHand.holding(planar) if drift is None else drifting_hand(planar, drift)
     with hand:
         if grasp_first:
             # a given hand (the real one) starts open: grasp, and track from wherever that leaves the object
@@ -129,7 +149,31 @@ def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=
     for counter in ("solves", "recoveries"):
         if hasattr(ctrl, counter):
             figures[counter] = getattr(ctrl, counter)
+    figures.update(prediction_errors(result, None if drift is None else drift.step))
+    if drift is not None:
+        figures["drift"] = drift.label()
+    if hasattr(ctrl, "adaptation"):
+        stats = ctrl.adaptation
+        figures["adaptation"] = stats
+        figures["reidentifications"] = stats["reidentifications"]
     return result, figures
+
+
+def prediction_errors(result: TrackResult, split: int | None = None) -> dict:
+    """Mean one-step prediction error (mm) of the applied actions: the position the controller's
+    model predicted against the one observed next, over the steps that had a prediction (None when
+    none had: open loop); with `split`, also before and after that step (a drift's)."""
+
+    def mean(err):
+        err = err[np.isfinite(err)]
+        return float(err.mean()) if len(err) else None
+
+    err = np.hypot(*(result.rows[1:, :2] - result.predicted).T) if result.steps else np.zeros(0)
+    out = {"pred_error_mm": mean(err)}
+    if split is not None:
+        out["pred_error_before_drift_mm"] = mean(err[:split])
+        out["pred_error_after_drift_mm"] = mean(err[split:])
+    return out
 
 
 def open_track_recording(target: str, scenario, plan, label: str | None = None):
@@ -153,8 +197,6 @@ def open_track_recording(target: str, scenario, plan, label: str | None = None):
 def perturbed_hand(params, scale: float, rng: np.random.Generator):
     """Hand parameters with the springs, dampers, tendon gains, masses and frictions scaled by
     independent factors 1 + N(0, scale) (clipped to +-3 scale): the sim's stand-in for another print."""
-    import dataclasses
-
     def f() -> float:
         return float(1.0 + np.clip(rng.normal(0.0, scale), -3 * scale, 3 * scale))
 
@@ -163,3 +205,138 @@ def perturbed_hand(params, scale: float, rng: np.random.Generator):
         link_mass=tuple(v * f() for v in fp.link_mass), tendon_gain=fp.tendon_gain * f(),
         pad_friction=fp.pad_friction * f()) for fp in params.fingers)
     return dataclasses.replace(params, fingers=fingers, object_friction=params.object_friction * f())
+
+
+# ---------------------------------------------------------------------------- a hand that drifts
+
+#: what a drift changes: tendon gain (a stretched tendon is softer), joint springs, dampers, pad
+#: friction (worn pads; "friction" also scales the object's). A trailing 1 or 2 limits it to the
+#: finger of that actuator (tendon1: actuator 1's tendon only).
+DRIFT_PARAMS = ("tendon", "stiffness", "damping", "friction")
+_FINGER_FIELD = {"tendon": "tendon_gain", "stiffness": "stiffness", "damping": "damping", "friction": "pad_friction"}
+
+
+@dataclass(frozen=True)
+class Drift:
+    """At applied action `step` (0 = the first) the parameters named in `params` are scaled by 1 + `fraction`."""
+
+    step: int
+    fraction: float
+    params: tuple[str, ...] = ("tendon",)
+
+    def label(self) -> str:
+        return f"{self.step}:{self.fraction:g}:{','.join(self.params)}"
+
+
+def parse_drift(text, source: str = "--drift") -> Drift:
+    """`STEP:FRACTION[:PARAM,...]`, e.g. `40:-0.3` (both tendon gains 30 % lower from step 40),
+    `40:-0.3:tendon,friction` or `40:-0.5:tendon1` (actuator 1's tendon only)."""
+    if isinstance(text, Drift):
+        return text
+    parts = str(text).split(":")
+    expected = (f"STEP:FRACTION[:PARAM,...] with PARAM one of {', '.join(DRIFT_PARAMS)} (optionally ending in "
+                f"1 or 2: that actuator's finger only), e.g. 40:-0.3")
+    if len(parts) not in (2, 3):
+        raise InputError(source, None, f"expected {expected}; got {text!r}")
+    try:
+        step, fraction = int(parts[0]), float(parts[1])
+    except ValueError:
+        raise InputError(source, None, f"expected {expected}; got {text!r}") from None
+    if step < 0:
+        raise InputError(source, "STEP", f"expected a step >= 0, got {step}")
+    if not (math.isfinite(fraction) and fraction > -1.0):
+        raise InputError(source, "FRACTION", f"expected a fraction above -1 (a scale 1 + FRACTION > 0), got {fraction}")
+    params = tuple(p.strip() for p in parts[2].split(",") if p.strip()) if len(parts) == 3 else ("tendon",)
+    unknown = [p for p in params if _drift_param(p) is None]
+    if unknown or not params:
+        raise InputError(source, "PARAM", f"unknown {', '.join(unknown) or '(none)'}; expected {expected}")
+    return Drift(step, fraction, params)
+
+
+def _drift_param(name: str) -> tuple[str, tuple[int, ...]] | None:
+    """(parameter, the fingers it changes) of a drift PARAM name, None when unknown."""
+    from handplan.dynamics.planar_hand import ACTUATOR_FINGER
+
+    if name in DRIFT_PARAMS:
+        return name, (0, 1)
+    if name[:-1] in DRIFT_PARAMS and name[-1:] in ("1", "2"):
+        return name[:-1], (ACTUATOR_FINGER[int(name[-1]) - 1],)
+    return None
+
+
+def drifted_hand(params, drift: Drift):
+    """`params` with what `drift` names scaled by 1 + drift.fraction."""
+    s = 1.0 + drift.fraction
+    fingers = [dict() for _ in params.fingers]
+    object_friction = params.object_friction
+    for name in drift.params:
+        what, which = _drift_param(name)
+        if what == "friction" and which == (0, 1):
+            object_friction = params.object_friction * s
+        field = _FINGER_FIELD[what]
+        for i in which:
+            v = getattr(params.fingers[i], field)
+            fingers[i][field] = tuple(x * s for x in v) if isinstance(v, tuple) else v * s
+    return dataclasses.replace(params, object_friction=object_friction, fingers=tuple(
+        dataclasses.replace(fp, **values) for fp, values in zip(params.fingers, fingers)))
+
+
+def set_hand_params(sim, params) -> None:
+    """Give a running planar hand `sim` new spring, damper, tendon and friction parameters in place.
+
+    The tendon gains are read every substep from `sim.params`; the joint springs and the contact
+    frictions live in pymunk and are updated here. Geometry, masses and the actuator's settings
+    must not change (a rebuild would be needed for those, and a rebuild loses the solver's warm
+    start: a 0.1-1 mm jolt of the held object).
+    """
+    import pymunk
+
+    old = sim.params
+    same = dataclasses.replace(params, fingers=tuple(
+        dataclasses.replace(fp, tendon_gain=o.tendon_gain, stiffness=o.stiffness, damping=o.damping,
+                            pad_friction=o.pad_friction) for fp, o in zip(params.fingers, old.fingers)),
+        object_friction=old.object_friction)
+    if same != old:
+        raise ValueError("only tendon gains, joint springs and dampers, and frictions change in a running hand")
+    for fp, (prox, dist) in zip(params.fingers, sim.links):
+        for c in sim.space.constraints:
+            if isinstance(c, pymunk.DampedRotarySpring) and c.b in (prox, dist):
+                j = 0 if c.b is prox else 1
+                c.stiffness, c.damping = fp.stiffness[j], fp.damping[j]
+        for shape in list(prox.shapes) + list(dist.shapes):
+            shape.friction = fp.pad_friction
+    for shape in sim.body.shapes:
+        shape.friction = params.object_friction
+    sim.params = params
+
+
+class DriftingSimHand(SimHand):
+    """A SimHand whose parameters change once, just before its `drift.step`-th applied action.
+
+    The change is made in place (`set_hand_params`): the bodies, contacts and solver state carry
+    on, so the grasp holds and only the physics from then on differs (a drift of 0 changes nothing).
+    """
+
+    @classmethod
+    def holding(cls, planar_hand, drift: Drift) -> "DriftingSimHand":
+        hand = super().holding(planar_hand)
+        hand.drift, hand.nominal = drift, planar_hand.params
+        hand.applied, hand.drifted = 0, False
+        return hand
+
+    def reset(self, seed: int | None = None) -> None:
+        set_hand_params(self.sim, self.nominal)
+        super().reset(seed)
+        self.applied, self.drifted = 0, False
+
+    def apply(self, action) -> bool:
+        if self.applied == self.drift.step and not self.drifted:
+            set_hand_params(self.sim, drifted_hand(self.nominal, self.drift))
+            self.drifted = True
+        self.applied += 1
+        return super().apply(action)
+
+
+def drifting_hand(planar_hand, drift: Drift):
+    """A `Hand` around `planar_hand` (holding its object) whose parameters drift as `drift` says."""
+    return DriftingSimHand.holding(planar_hand, drift)
