@@ -5,7 +5,7 @@ For each scenario the object's NN (trained on simulator data and cached under
 tracked --trials times per drift setting (a perturbed grasp and hand, the
 same for every controller, handplan.bench.compare) by each controller with
 and without online adaptation. A drift changes the simulated hand at a step
-(`STEP:FRACTION[:PARAM,...]`, handplan.control.session.Drift); "none" keeps it.
+(`STEP:FRACTION[:PARAM,...]`, handplan.control.drift.Drift); "none" keeps it.
 Prints, per scenario x drift x controller, the tracking RMSE (time-indexed,
 nearest point), success, the one-step prediction error of the applied actions
 (overall and after the drift) and re-identifications, then the medians over
@@ -68,7 +68,7 @@ def main() -> None:
     from bench_control import nn_for
 
     from handplan.bench.compare import format_markdown, run_compare, write_outputs
-    from handplan.control.session import parse_drift
+    from handplan.control.drift import parse_drift
     from handplan.executor import get_executor
     from handplan.jsonable import finite
     from handplan.planners import plan

@@ -12,7 +12,7 @@ import pytest
 
 from handplan.control.adaptation import AdaptSettings, OnlineResidual, residual_for
 from handplan.control.predictor import StepPredictor
-from handplan.control.session import Drift, drifting_hand, parse_drift
+from handplan.control.drift import Drift, drifting_hand, parse_drift
 from handplan.dynamics import load_model
 from handplan.errors import InputError
 from handplan.hardware.sim_hand import SimHand

@@ -10,7 +10,7 @@ the failure gate (the scenario's, or the one given), `+recover` to add
 stall recovery (`handplan.control.recovery`) and `+adapt` to correct its
 model online (`handplan.control.adaptation`); `carrot-paced` is the carrot
 held to the plan's schedule (`paced: true`). With a `drift`
-(`handplan.control.session.Drift`) every simulated hand's parameters change
+(`handplan.control.drift.Drift`) every simulated hand's parameters change
 mid-run, the same way for every controller.
 
 Besides tracking, the table reports the controllers' one-step prediction
@@ -126,7 +126,7 @@ def run_compare(scenarios, controllers, trials: int = 10, paths: int = 10, model
     run: FILE_<scenario>_<controller>_p<k>_t<j>.rrd, or one named recording per run in a viewer.
     """
     from handplan.control.adaptation import AdaptSettings
-    from handplan.control.session import parse_drift
+    from handplan.control.drift import parse_drift
     from handplan.executor import get_executor
     from handplan.planners import plan
 
@@ -182,7 +182,7 @@ class _TrialSetup:
     hand_noise: float
     seed: int
     rerun: str | None
-    drift: object = None  # a session.Drift, or None
+    drift: object = None  # a drift.Drift, or None
     adapt: object = True  # the +adapt settings (true: the defaults)
 
 

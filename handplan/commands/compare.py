@@ -77,7 +77,7 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from handplan.bench.compare import format_markdown, parse_controllers, run_compare, write_outputs
     from handplan.control.adaptation import adapt_options
-    from handplan.control.session import parse_drift
+    from handplan.control.drift import parse_drift
     from handplan.errors import InputError
     from handplan.progress import progress_bar
     from handplan.scenario import load_scenario

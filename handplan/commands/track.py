@@ -95,7 +95,7 @@ def run(args) -> int:
     if args.real and args.drift:
         raise InputError("--drift", None, "only the simulated hand drifts on demand (not with --real)")
     from handplan.control.adaptation import adapt_options
-    from handplan.control.session import parse_drift
+    from handplan.control.drift import parse_drift
 
     args.drift = None if args.drift is None else parse_drift(args.drift)
     args.adapt_settings = adapt_options(args, args.adapt)
