@@ -6,13 +6,18 @@
 Modules: `base` (the Controller protocol, Decision), `predictor` (what
 controllers ask of any transition model), `reference` (the path and the
 progress along it), `carrot` (follow-the-carrot), `mpc` (CasADi MPC),
-`mppi` (sampling MPC), `open_loop`, `runner` (the 10 Hz loop on any Hand),
-`metrics` (tracking RMSE, goal error), `session` (one run put together).
+`mppi` (sampling MPC), `open_loop`, `recovery` (stall recovery),
+`adaptation` (an online residual on the model, `--adapt`), `drift` (a
+simulated hand whose parameters change mid-run), `runner` (the 10 Hz loop
+on any Hand), `metrics` (tracking RMSE, goal error), `session` (one run put
+together).
 """
 
+from handplan.control.adaptation import AdaptSettings, OnlineResidual
+from handplan.control.drift import Drift, drifting_hand, parse_drift
 from handplan.control.runner import TrackResult, run_closed_loop
 from handplan.control.session import (CONTROLLERS, check_plan, controller_model, make_controller,
                                       open_track_recording, perturbed_hand, track_scenario)
 
-__all__ = ["CONTROLLERS", "TrackResult", "check_plan", "controller_model", "make_controller",
+__all__ = ["CONTROLLERS", "AdaptSettings", "Drift", "OnlineResidual", "TrackResult", "drifting_hand", "parse_drift", "check_plan", "controller_model", "make_controller",
            "open_track_recording", "perturbed_hand", "run_closed_loop", "track_scenario"]
