@@ -19,5 +19,6 @@ from handplan.control.runner import TrackResult, run_closed_loop
 from handplan.control.session import (CONTROLLERS, check_plan, controller_model, make_controller,
                                       open_track_recording, perturbed_hand, track_scenario)
 
-__all__ = ["CONTROLLERS", "AdaptSettings", "Drift", "OnlineResidual", "TrackResult", "drifting_hand", "parse_drift", "check_plan", "controller_model", "make_controller",
-           "open_track_recording", "perturbed_hand", "run_closed_loop", "track_scenario"]
+__all__ = ["CONTROLLERS", "AdaptSettings", "Drift", "OnlineResidual", "TrackResult", "drifting_hand",
+           "parse_drift", "check_plan", "controller_model", "make_controller", "open_track_recording",
+           "perturbed_hand", "run_closed_loop", "track_scenario"]
