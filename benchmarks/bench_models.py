@@ -8,6 +8,8 @@
    a constant-velocity baseline; the target is a median at or below the
    reference's at H = 100 and H = 200. `--real-loo` runs this part only and
    ends with the H = 100 / 200 table of every kind against the reference.
+   `--pool-cylinders` also trains every cylinder's folds on the other
+   cylinders' paths (same hand; more data than the reference protocol).
    `--smooth 0` trains on the raw (unsmoothed) paths, `--features` overrides
    the default features (the figures before smoothing: `--smooth 0
    --features auto-angle`, i.e. with the angle for non-circular objects).
@@ -16,6 +18,7 @@
     python benchmarks/bench_models.py --skip-real --kinds nn,knn
     python benchmarks/bench_models.py --real-loo --kinds nn,knn
     python benchmarks/bench_models.py --real-loo --kinds nn --baseline
+    python benchmarks/bench_models.py --real-loo --kinds nn --objects cyl30,cyl35,cyl45 --pool-cylinders
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from handplan.data.dataset import Dataset
 from handplan.dynamics.training import dataset_from_paths, train_model
 
 HORIZONS = (10, 50, 100, 200, 400)
+CYLINDERS = ("cyl30", "cyl35", "cyl45")
 BLUE = ("cyl30", "cyl35", "cyl45", "sqr30", "poly6", "poly10", "str40", "tri50")
 
 
@@ -73,10 +77,12 @@ def _features(spec: str | None, obj: str):
 
 def real_part(kinds, objects, rum_dir: Path, starts: int, smooth: int | None = None,
               features: str | None = None, threads: int | None = None, mirror: bool | None = None,
-              hidden: tuple[int, ...] | None = None, seed: int = 0, ensemble: int | None = None) -> None:
+              hidden: tuple[int, ...] | None = None, seed: int = 0, ensemble: int | None = None,
+              pool_cylinders: bool = False) -> None:
     print(f"\nreal blue hand, leave-one-path-out (median RMSE mm; {starts} starts per path and horizon; "
           f"smoothing {'default' if smooth is None else smooth}, features {features or 'default'}, "
-          f"mirror {'default' if mirror is None else mirror}, nn hidden {hidden or 'default'}, training seed {seed})")
+          f"mirror {'default' if mirror is None else mirror}, nn hidden {hidden or 'default'}, training seed {seed}"
+          f"{', cylinders pooled' if pool_cylinders else ''})")
     print(f"{'object':>8} {'model':>10} " + " ".join(f"{'H=' + str(h):>7}" for h in HORIZONS) + "   fit s/model")
     table = {}
     for obj in objects:
@@ -85,6 +91,12 @@ def real_part(kinds, objects, rum_dir: Path, starts: int, smooth: int | None = N
             print(f"{obj:>8} (no file)")
             continue
         paths = ev.paths_from_file(f)
+        pooled = []
+        if pool_cylinders and obj in CYLINDERS:
+            for other in CYLINDERS:
+                g = rum_dir / f"testpaths_{other}_d_v0.pkl"
+                if other != obj and g.exists():
+                    pooled += ev.paths_from_file(g)
         ref = [reference_gp(obj, h) for h in HORIZONS]
         print(f"{obj:>8} {'ref GP':>10} " + " ".join(f"{r:7.2f}" if r else f"{'-':>7}" for r in ref))
         base = ev.rollout_errors(None, paths, HORIZONS, starts, positions=ev.constant_velocity_positions).median()
@@ -95,7 +107,7 @@ def real_part(kinds, objects, rum_dir: Path, starts: int, smooth: int | None = N
             def train(subset, kind=kind):
                 opts = {"threads": threads, "hidden": hidden, "ensemble": ensemble} if kind == "nn" else {}
                 t0 = time.perf_counter()
-                model = train_model(kind, dataset_from_paths(subset, {"object": obj}), _features(features, obj),
+                model = train_model(kind, dataset_from_paths(subset + pooled, {"object": obj}), _features(features, obj),
                                     smooth=smooth, mirror=mirror, seed=seed, **opts)
                 fit_times.append(time.perf_counter() - t0)
                 return model
@@ -143,6 +155,8 @@ def main() -> None:
     ap.add_argument("--baseline", action="store_true",
                     help="the recipe before the real-data defaults: raw paths, angle, no mirror, nn 2 x 200")
     ap.add_argument("--threads", type=int, help="nn training threads (1 for a one-core measurement)")
+    ap.add_argument("--pool-cylinders", action="store_true",
+                    help="train each cylinder's folds on the other cylinders' paths too (same hand)")
     args = ap.parse_args()
     mirror, hidden = (False if args.no_mirror else None), None
     if args.baseline:
@@ -155,7 +169,7 @@ def main() -> None:
     if not args.skip_real:
         rum = Path(os.environ.get("HANDPLAN_RUM_DIR", Path(__file__).resolve().parents[2] / "shared/data/rum/validation"))
         real_part(kinds, args.objects.split(","), rum, args.starts, args.smooth, args.features, args.threads,
-                  mirror, hidden, args.seed, args.ensemble)
+                  mirror, hidden, args.seed, args.ensemble, args.pool_cylinders)
 
 
 if __name__ == "__main__":

@@ -230,3 +230,22 @@ def test_leave_one_path_out_folds_are_the_same_on_a_process_pool(rum_dir):
     assert per_a == per_b and len(per_a) == 3
     for h in (10, 50):
         assert np.array_equal(a.rmse[h], b.rmse[h]) and len(a.rmse[h]) > 0
+
+
+def test_pooled_paths_join_every_fold_and_pool_files_are_checked(rum_dir, capsys):
+    from handplan.bench import evaluate as ev
+    from handplan.cli import main
+
+    paths = ev.paths_from_file(rum_dir / "testpaths_cyl45_d_v0.pkl")[:2]
+    pooled = tuple(ev.paths_from_file(rum_dir / "testpaths_cyl35_d_v0.pkl")[:2])
+    alone = ev.run_fold(ev.FoldSetup(paths, "knn", {"object": "cyl45"}, {}, (10, 50), 5, 0), 0)
+    joined = ev.run_fold(ev.FoldSetup(paths, "knn", {"object": "cyl45"}, {}, (10, 50), 5, 0, pooled), 0)
+    # the same starts, other training data: other (finite) errors
+    assert all(np.isfinite(joined.rmse[h]).all() and len(joined.rmse[h]) == len(alone.rmse[h]) for h in (10, 50))
+    assert not np.array_equal(alone.rmse[50], joined.rmse[50])
+    f, red = rum_dir / "testpaths_cyl35_d_v0.pkl", rum_dir / "testpaths_cyl35_red_d_v0.pkl"
+    for pool, words in ((f, "also cross-validated"), (red, "recorded on hand red")):
+        assert main(["evaluate", "--cv", "leave-one-path-out", "--kind", "knn", "--paths", str(f),
+                     "--pool", str(pool)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert words in err and len(err.splitlines()) == 1

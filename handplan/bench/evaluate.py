@@ -177,13 +177,14 @@ class FoldSetup:
     horizons: tuple
     starts_per_path: int
     seed: int
+    pooled: tuple = ()  # paths of other files (other objects, same hand) every fold also trains on
 
 
 def run_fold(setup: FoldSetup, j: int) -> RolloutErrors:
-    """Fold j: train a `setup.kind` model on every path but j, roll it out on path j."""
+    """Fold j: train a `setup.kind` model on every path but j (and the pooled paths), roll it out on path j."""
     from handplan.dynamics.training import dataset_from_paths, train_model
 
-    data = dataset_from_paths([p for i, p in enumerate(setup.paths) if i != j], setup.metadata)
+    data = dataset_from_paths([p for i, p in enumerate(setup.paths) if i != j] + list(setup.pooled), setup.metadata)
     model = train_model(setup.kind, data, seed=setup.seed, **setup.train_options)
     return rollout_errors(model, [setup.paths[j]], setup.horizons, setup.starts_per_path, setup.seed + j)
 

@@ -5,11 +5,16 @@ the recorded actions for H steps; the RMSE (mm) of the object position
 against the real path (smoothed by a 2 s moving median and mean) is
 reported by horizon and by length of real path covered, with the reference
 GP's figure for the object beside it. `--cv leave-one-path-out` trains a
-model per held-out path of the file; `--datasize` trains on growing subsets.
+model per held-out path of the file (`--pool`: also on the paths of other
+files, e.g. the other cylinders on the same hand; more data than the
+reference protocol, never the held-out path); `--datasize` trains on
+growing subsets.
 
 examples:
   handplan evaluate --model models/cyl35_nn.pt --paths ../shared/data/rum/validation/testpaths_cyl35_d_v0.pkl
   handplan evaluate --cv leave-one-path-out --kind nn --paths testpaths_cyl35_d_v0.pkl --json
+  handplan evaluate --cv leave-one-path-out --kind nn --paths testpaths_cyl45_d_v0.pkl \
+      --pool testpaths_cyl30_d_v0.pkl testpaths_cyl35_d_v0.pkl
   handplan evaluate --model models/sim_nn.npz --paths data/cyl35_val.npz --horizons 10,50,100 --plot rmse.png
   handplan evaluate --datasize 1000,3000,10000 --kind nn --data data/cyl35.npz --paths data/cyl35_val.npz
   handplan evaluate --model models/cyl35_nn.pt --paths testpaths_cyl35_d_v0.pkl --rerun cyl35_eval.rrd
@@ -33,6 +38,9 @@ def add_arguments(p) -> None:
                    help="validation paths: RUM testpaths_*.pkl or any dataset file (episodes as paths)")
     p.add_argument("--cv", choices=("leave-one-path-out",), help="cross-validate over the paths of each file")
     p.add_argument("--kind", choices=("nn", "gp", "local-gp", "knn"), help="model kind for --cv / --datasize")
+    p.add_argument("--pool", nargs="+", metavar="FILE", default=[],
+                   help="--cv: validation paths of other files (other objects on the same hand) added to every "
+                        "fold's training data")
     p.add_argument("--data", nargs="+", metavar="FILE", help="training data for --datasize; --transfer-from: the "
                                                             "new hand's transitions (default: its other paths)")
     p.add_argument("--datasize", metavar="N,N,...", help="RMSE vs number of training transitions")
@@ -101,6 +109,8 @@ def run(args) -> int:
         raise InputError("--kind", None, "--cv and --datasize train models: say which kind (nn, gp, local-gp, knn)")
     if args.starts < 1:
         raise InputError("--starts", None, "expected a positive count")
+    if args.pool and not args.cv:
+        raise InputError("--pool", None, "pooled training paths go with --cv")
     _check_rerun(args)
     report = {"horizons": horizons, "files": {}}
     curves = {}
@@ -117,6 +127,7 @@ def run(args) -> int:
     elif args.cv:
         from handplan.executor import executor_from_args
 
+        pooled = _pooled_paths(args.pool, args.paths)
         for f in args.paths:
             paths = ev.paths_from_file(f)
             obj = _object_of(f)
@@ -125,7 +136,7 @@ def run(args) -> int:
             meta = {"object": obj} if obj else {"object": None, **_file_metadata(f)}
 
             setup = ev.FoldSetup(paths, args.kind, meta, {"context": args.context, **_train_options(args)},
-                                 tuple(horizons), args.starts, args.seed)
+                                 tuple(horizons), args.starts, args.seed, pooled)
             with executor_from_args(args) as ex, \
                     progress_bar(total=len(paths), desc=f"cv {_label(f)}", unit="path") as bar:
                 errs, per_path = ev.leave_one_path_out_on(ex, setup, progress=bar.update_to)
@@ -141,6 +152,28 @@ def run(args) -> int:
     else:
         _print_report(report)
     return 0
+
+
+def _pooled_paths(pool_files, cv_files) -> tuple:
+    """The paths of the --pool files; a file also cross-validated would train on its held-out paths."""
+    from pathlib import Path
+
+    from handplan.bench import evaluate as ev
+    from handplan.data.rum import parse_rum_name
+    from handplan.errors import InputError
+
+    cv = {Path(f).resolve() for f in cv_files}
+    hands = {getattr(parse_rum_name(f), "hand", None) for f in cv_files}
+    pooled = []
+    for f in pool_files:
+        if Path(f).resolve() in cv:
+            raise InputError(f, "--pool", "this file is also cross-validated: its held-out paths would be trained on")
+        hand = getattr(parse_rum_name(f), "hand", None)
+        if hand not in hands:
+            raise InputError(f, "--pool", f"recorded on hand {hand or 'unknown'}, the --paths on "
+                                          f"{', '.join(sorted(str(h) for h in hands))}: pool paths of the same hand")
+        pooled += ev.paths_from_file(f)
+    return tuple(pooled)
 
 
 def _datasize(args, horizons) -> dict:
