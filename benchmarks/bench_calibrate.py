@@ -35,10 +35,16 @@ def main() -> None:
     ap.add_argument("--start", default="blue", help="starting preset or hand file (default blue)")
     ap.add_argument("--params", default="all")
     ap.add_argument("--budget", type=int, default=200)
+    ap.add_argument("--method", default="auto", choices=("auto", "cmaes", "nelder-mead"))
+    ap.add_argument("--sigma", type=float, default=0.15, help="initial step in unit coordinates")
+    ap.add_argument("--popsize", type=int, help="CMA-ES candidates per generation")
+    ap.add_argument("--load-weight", type=float, default=None, help="mm per load unit in the cost")
+    ap.add_argument("--failure-cost", type=float, default=None, help="mm added per window the sim fails in")
+    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--windows", default="100,400", help="window lengths fitted on (default 100,400)")
     ap.add_argument("--holdout", default="4,5", help="held-out path indices (default 4,5)")
     ap.add_argument("--stride", type=int, default=100, help="steps between training windows (default 100)")
-    ap.add_argument("--starts", type=int, default=20, help="held-out start points per path and horizon")
+    ap.add_argument("--starts", type=int, default=50, help="held-out start points per path and horizon (default 50)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", help="also write the calibrated hand here")
     args = ap.parse_args()
@@ -49,25 +55,36 @@ def main() -> None:
     holdout = [int(i) for i in args.holdout.split(",")]
     train, held = split_paths(data, holdout)
     note = " (mirrored into the sim frame)" if mirrored else ""
-    print(f"{name}: {len(train)} training paths, held out {holdout}{note}; "
-          f"start {args.start}, parameters {args.params}, budget {args.budget} evaluations, {args.workers} workers")
+    print(f"{name}: {len(train)} training paths, held out {holdout}{note}; start {args.start}, parameters "
+          f"{args.params}, search {args.method}, budget {args.budget} evaluations, {args.workers} workers")
     t0 = time.perf_counter()
+    extra = {} if args.load_weight is None else {"load_weight": args.load_weight}
+    if args.failure_cost is not None:
+        extra["failure_cost"] = args.failure_cost
     result = calibrate(train, args.object, args.start, args.params, holdout=held, budget=args.budget,
                        horizon=[int(h) for h in args.windows.split(",")], stride=args.stride,
-                       starts_per_path=args.starts, workers=args.workers,
+                       starts_per_path=args.starts, workers=args.workers, method=args.method,
+                       sigma=args.sigma, popsize=args.popsize, seed=args.seed, **extra,
                        progress=lambda d, n: print(f"  {d}/{n} evaluations, {time.perf_counter() - t0:.0f} s",
                                                    flush=True) if d % 25 == 0 else None)
     seconds = time.perf_counter() - t0
     result.mirrored = mirrored
     before, after = result.holdout["before"], result.holdout["after"]
     print(f"\nheld-out sim-vs-real rollout RMSE (median, mm), {seconds:.0f} s:")
-    print(f"{'H':>5} {'preset':>8} {'calibrated':>11} {'reduction':>10} {'target':>8}")
+    fails = result.holdout_failures
+    print(f"{'H':>5} {'preset':>8} {'calibrated':>11} {'reduction':>10} {'target':>8}"
+          "   sim failed (preset, calibrated)")
     for h in sorted(after):
-        print(f"{h:>5} {before[h]:8.2f} {after[h]:11.2f} {before[h] / after[h]:9.2f}x {TARGET_REDUCTION:7.1f}x")
+        (fb, n), (fa, _) = fails["before"][h], fails["after"][h]
+        print(f"{h:>5} {before[h]:8.2f} {after[h]:11.2f} {before[h] / after[h]:9.2f}x {TARGET_REDUCTION:7.1f}x"
+              f"   {fb}/{n}, {fa}/{n} windows")
     for key, b in result.train["before"]["by_window"].items():
         a = result.train["after"]["by_window"][key]
         print(f"training windows {key}: position {b['position_rmse_mm']:.2f} -> {a['position_rmse_mm']:.2f} mm, "
-              f"loads {b['load_rmse']:.1f} -> {a['load_rmse']:.1f} units")
+              f"loads {b['load_rmse']:.1f} -> {a['load_rmse']:.1f} units, sim failed in {b['sim_failed']} -> "
+              f"{a['sim_failed']} of {a['windows']}")
+    print(f"training cost {result.history[0]:.3f} -> {result.history[-1]:.3f} "
+          f"(after {len(result.history) // 2} evaluations {result.history[len(result.history) // 2 - 1]:.3f})")
     print("found: " + ", ".join(f"{k} {v:.3g}" for k, v in result.values.items()))
     out = args.out or str(Path(tempfile.gettempdir()) / f"{args.object}_{args.hand}_calibrated.yaml")
     save_calibrated_hand(result, out, [str(file)])

@@ -13,15 +13,17 @@ import pytest
 from handplan.calibration.fit import (calibrate, calibrated_object, hand_yaml, read_paths, save_calibrated_hand,
                                       split_paths, to_sim_frame)
 from handplan.calibration.parameters import PARAMETERS, ParameterSpace, parse_parameters
+from handplan.calibration.search import cmaes, nelder_mead, reflect
 from handplan.data.collection import replay_paths
 from handplan.data.dataset import Dataset
 from handplan.dynamics.hand_params import load_hand
+from handplan.dynamics.model import SimModel
 from handplan.dynamics.planar_hand import PlanarHand
 from handplan.dynamics.transfer import episode_paths
 from handplan.errors import InputError
 
-#: the hidden hand: blue, its actuators 25 % faster and its loads 20 % smaller per force
-TRUTH = {"unit_angle": 1.25, "load_scale": 0.8}
+#: the hidden hand: blue, its actuators 25 % faster, its loads 20 % smaller per force, its tendons 30 % softer
+TRUTH = {"unit_angle": 1.25, "load_scale": 0.8, "tendon_gain": 0.7}
 
 
 def _sequences():
@@ -39,7 +41,9 @@ def recorded(tmp_path_factory):
     d = tmp_path_factory.mktemp("calibrate")
     blue = load_hand("blue")
     hidden = dataclasses.replace(blue, unit_angle=TRUTH["unit_angle"] * blue.unit_angle,
-                                 load_scale=TRUTH["load_scale"] * blue.load_scale, name="hidden")
+                                 load_scale=TRUTH["load_scale"] * blue.load_scale, name="hidden",
+                                 fingers=tuple(dataclasses.replace(f, tendon_gain=TRUTH["tendon_gain"] * f.tendon_gain)
+                                               for f in blue.fingers))
     episodes = replay_paths("cyl35", hidden, _sequences(), seed=1)
     data = Dataset.from_episodes(episodes, {"object": "cyl35", "hand": {"name": "hidden"}, "strategy": "validation"})
     data.save(d / "paths.npz")
@@ -49,13 +53,14 @@ def recorded(tmp_path_factory):
 def test_calibration_recovers_known_parameters_within_10_percent(recorded):
     paths = episode_paths(recorded["data"])
     # one window per path, from its grasp at rest: the sim restarts exactly where the hidden hand was
-    result = calibrate(paths, "cyl35", "blue", ["unit_angle", "load_scale"], budget=40, horizon=120, stride=1000,
-                       workers=2)
+    result = calibrate(paths, "cyl35", "blue", list(TRUTH), budget=80, horizon=120, stride=1000, workers=2)
+    assert result.method == "nelder-mead"  # "auto" for three parameters
     print("\nfound", result.values, result.train)
     for name, truth in TRUTH.items():
         assert abs(result.values[name] / truth - 1.0) < 0.10, f"{name}: {result.values[name]:.3f} vs {truth}"
     assert result.train["after"]["cost"] < 0.5 * result.train["before"]["cost"]
-    assert result.evaluations <= 40
+    assert result.evaluations <= 80
+    assert result.history == sorted(result.history, reverse=True) and len(result.history) == result.evaluations
 
 
 def test_parameter_space_maps_unit_coordinates_to_hands():
@@ -145,3 +150,101 @@ def test_cli_calibrates_and_refuses_bad_input(recorded, tmp_path):
     assert r.returncode == 2 and "--budget" in r.stderr
     r = _cli("calibrate", "--paths", paths, "--windows", "500", "--out", tmp_path / "d.yaml")
     assert r.returncode == 2 and "windows" in r.stderr
+
+
+# ---------------------------------------------------------------------------- real rows in the sim
+
+def _real_rows(rum_dir, every=60):
+    data, _ = to_sim_frame(read_paths([str(rum_dir / "testpaths_cyl35_d_v0.pkl")]))
+    return data.states[::every, :13], data
+
+
+def test_a_real_row_is_rebuilt_into_a_state_the_sim_holds_still(rum_dir):
+    rows, _ = _real_rows(rum_dir)
+    hand = PlanarHand("cyl35", "blue", seed=0)
+    raw, settled = [], []
+    for row in rows:
+        for settle, out in ((False, raw), (True, settled)):
+            start = hand.set_from_observation(row, settle=settle)
+            held = hand.failure is None
+            hand.step((0.0, 0.0))  # no action: a consistent state stays where it is
+            if held and hand.failure is None:
+                out.append(np.linalg.norm(hand.observe()[:2] - start[:2]))
+    # placed as observed, the object overlaps the sim's fingers and is shot out on the first step
+    assert np.median(raw) > 3.0
+    assert np.median(settled) < 0.3 and len(settled) >= 0.8 * len(rows)
+
+
+def test_the_sim_model_anchors_its_rollouts_on_the_given_row(rum_dir):
+    rows, data = _real_rows(rum_dir, every=200)
+    model = SimModel("cyl35", "blue")
+    acts = np.tile([[-1.0, 1.0]], (30, 1))
+    for row in rows[:4]:
+        roll = model.rollout(row, acts)
+        np.testing.assert_allclose(roll[0], row, atol=1e-9)  # the rollout starts at the real row itself
+        if model.last_failures[0] is None:
+            assert roll[-1, 0] - roll[0, 0] > 1.0  # and moves as the sim moves (+x under (-1, 1))
+    # the same row gives the same rollout, cached or not
+    np.testing.assert_allclose(model.rollout(rows[0], acts), SimModel("cyl35", "blue").rollout(rows[0], acts))
+    # a row the sim produced at rest: the anchor is (almost) nothing
+    sim = PlanarHand("cyl35", "blue", seed=3)
+    assert sim.grasp()
+    rest = sim.observe()
+    assert np.max(np.abs(model.hand.set_from_observation(rest)[:2] - rest[:2])) < 0.1
+    with pytest.raises(InputError, match="finite object position"):
+        model.rollout(np.full(13, np.nan), acts)
+
+
+def test_a_sim_drop_is_flagged_and_held_where_the_sim_last_held_the_object():
+    sim = PlanarHand("cyl35", "blue", seed=0)
+    assert sim.grasp()
+    row = sim.observe()
+    row[11:13] = 0.0  # no tendon force: the sim cannot hold the object there
+    model = SimModel("cyl35", "blue")
+    roll = model.rollout(row, np.zeros((20, 2)))
+    assert model.last_failures == ["dropped"]
+    np.testing.assert_allclose(roll[:, :2], np.tile(row[:2], (21, 1)), atol=1e-9)
+    # held, the same row with its loads moves by a fraction of a millimetre
+    row = sim.observe()
+    roll = model.rollout(row, np.zeros((20, 2)))
+    assert model.last_failures == [None] and np.max(np.abs(roll[:, :2] - row[:2])) < 0.5
+
+
+def test_calibration_reports_held_out_windows_where_the_sim_failed(recorded):
+    train, held = split_paths(recorded["data"], [2])
+    result = calibrate(train, "cyl35", "blue", ["unit_angle"], holdout=held, budget=2, horizon=40, stride=40,
+                       eval_horizons=(20,), starts_per_path=3, workers=1)
+    (failed, windows) = result.holdout_failures["after"][20]
+    assert windows == 3 and 0 <= failed <= windows
+    assert result.summary()["holdout_sim_failures"]["before"]["20"]["windows"] == 3
+
+
+# ---------------------------------------------------------------------------- the searches
+
+def _bowl(target, scale):
+    def cost_batch(xs):
+        return [float(np.sum(scale * (np.asarray(x) - target) ** 2)) for x in xs]
+    return cost_batch
+
+
+@pytest.mark.parametrize("search", [cmaes, nelder_mead])
+def test_searches_find_a_bowl_inside_the_box_within_budget(search):
+    target = np.linspace(0.15, 0.85, 6)
+    seen = []
+
+    def cost_batch(xs):
+        seen.extend(np.asarray(x) for x in xs)
+        return _bowl(target, np.arange(1.0, 7.0))(xs)
+
+    x0 = np.full(6, 0.5)
+    start = cost_batch([x0])[0]
+    x, c = search(cost_batch, x0, 300, first_cost=start)
+    assert len(seen) <= 300  # the starting point counts in the budget
+    assert np.all((np.array(seen) >= 0.0) & (np.array(seen) <= 1.0))
+    assert c < 0.02 * start and np.max(np.abs(x - target)) < 0.1
+
+
+def test_cmaes_reflects_samples_into_the_box_and_finds_a_corner():
+    np.testing.assert_allclose(reflect(np.array([-0.25, 1.25, 0.5, 2.5])), [0.25, 0.75, 0.5, 0.5])
+    x, c = cmaes(_bowl(np.array([1.0, 0.0, 1.0]), np.ones(3)), np.full(3, 0.5), 150)
+    assert c < 0.01 and np.all((x >= 0.0) & (x <= 1.0))

@@ -1,13 +1,16 @@
 """Fit the sim hand to real paths, and check the fit on held-out paths.
 
-`calibrate` searches the chosen parameters (`parameters.PARAMETERS`) with
-a bounded Nelder-Mead simplex (scipy) in unit coordinates, gradient-free
-because the contact simulation is not differentiable; every cost
-evaluation rolls the sim out over all training windows in a process pool
-(`objective.RolloutObjective`). The budget is a number of cost evaluations.
-Before and after, the sim is scored on the held-out paths with the
-evaluation protocol (`handplan.bench.evaluate.rollout_errors`: random start
-points, RMSE against the smoothed real path, median per horizon).
+`calibrate` searches the chosen parameters (`parameters.PARAMETERS`) in unit
+coordinates with a gradient-free search (`search`: CMA-ES, or bounded
+Nelder-Mead for a few parameters), because the contact simulation is not
+differentiable; every cost evaluation rolls the sim out over all training
+windows in a process pool (`objective.RolloutObjective`), a CMA-ES
+generation's candidates together. The budget is a number of cost
+evaluations, the starting hand's among them. Before and after, the sim is
+scored on the held-out paths with the evaluation protocol
+(`handplan.bench.evaluate.rollout_errors`: random start points, RMSE against
+the smoothed real path, median per horizon), counting the windows in which
+the sim failed.
 
 Real paths must be in the sim's frame (action (-1, 1) moves the object
 towards +x): `to_sim_frame` mirrors a mirrored recording (the red hand's)
@@ -24,12 +27,15 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from handplan.calibration.objective import DEFAULT_LOAD_WEIGHT, RolloutObjective, make_window_sets
+from handplan.calibration.objective import (DEFAULT_FAILURE_COST, DEFAULT_LOAD_WEIGHT, RolloutObjective,
+                                           make_window_sets)
 from handplan.calibration.parameters import ParameterSpace, parse_parameters
+from handplan.calibration.search import DEFAULT_SIGMA, METHODS, cmaes, nelder_mead, pick_method
 from handplan.dynamics.hand_params import HandParams, load_hand
 from handplan.errors import InputError
 
 DEFAULT_BUDGET = 200
+DEFAULT_METHOD = "auto"  # Nelder-Mead for up to 4 parameters, CMA-ES above (`search.pick_method`)
 #: window lengths fitted on: 100 steps for the response to each action, 400 for the drift
 DEFAULT_WINDOWS = (100, 400)
 DEFAULT_HORIZONS = (100, 400)
@@ -47,17 +53,22 @@ class CalibrationResult:
     readings: dict[str, tuple[float, float]]  # parameter: (start value, calibrated value)
     train: dict[str, dict]  # "before" / "after": window errors on the training paths
     holdout: dict[str, dict[int, float]] = field(default_factory=dict)  # "before" / "after": H -> median RMSE
+    #: "before" / "after": H -> [held-out windows where the sim failed, windows]
+    holdout_failures: dict[str, dict[int, list[int]]] = field(default_factory=dict)
     evaluations: int = 0
+    method: str = ""
     mirrored: bool = False
     history: list[float] = field(default_factory=list)  # best cost after each evaluation
 
     def summary(self) -> dict:
         return {"object": self.object, "start_hand": self.start.name, "hand": self.hand.name,
-                "mirrored": self.mirrored, "evaluations": self.evaluations,
+                "mirrored": self.mirrored, "evaluations": self.evaluations, "method": self.method,
                 "values": self.values, "parameters": {k: {"start": a, "calibrated": b}
                                                       for k, (a, b) in self.readings.items()},
                 "train": self.train,
-                "holdout_rmse": {k: {str(h): v for h, v in row.items()} for k, row in self.holdout.items()}}
+                "holdout_rmse": {k: {str(h): v for h, v in row.items()} for k, row in self.holdout.items()},
+                "holdout_sim_failures": {k: {str(h): {"failed": n, "windows": m} for h, (n, m) in row.items()}
+                                         for k, row in self.holdout_failures.items()}}
 
 
 # --------------------------------------------------------------------------- inputs
@@ -148,41 +159,35 @@ def calibrated_object(path) -> str | None:
 # --------------------------------------------------------------------------- the fit
 
 def holdout_errors(objective: RolloutObjective, hand, paths, horizons=DEFAULT_HORIZONS,
-                   starts_per_path: int = 20, seed: int = 0) -> dict[int, float]:
-    """Median sim-vs-real position RMSE per horizon on `paths`, by the evaluation protocol,
-    the sim rollouts spread over the objective's pool."""
+                   starts_per_path: int = 20, seed: int = 0) -> tuple[dict[int, float], dict[int, list[int]]]:
+    """Median sim-vs-real position RMSE per horizon on `paths`, by the evaluation protocol, the sim
+    rollouts spread over the objective's pool; and per horizon [windows where the sim failed (dropped
+    the object where the real hand held it, ...), windows]. A failed rollout counts with the
+    positions it reached (they stay where the failure left them)."""
     from handplan.bench.evaluate import rollout_errors
+
+    failures: dict[int, list[int]] = {}
 
     def positions(path, idx, h):
         acts = np.stack([path.actions[i:i + h] for i in idx])
-        return objective.rollouts(hand, path.states[idx, :13], acts)[:, :, :2]
+        sim, failed = objective.rollouts(hand, path.states[idx, :13], acts)
+        count = failures.setdefault(h, [0, 0])
+        count[0] += int(failed.sum())
+        count[1] += len(idx)
+        return sim[:, :, :2]
 
     if not paths:
-        return {}
-    return rollout_errors(None, paths, horizons, starts_per_path, seed, positions=positions).median()
-
-
-def nelder_mead(cost: Callable[[np.ndarray], float], x0: np.ndarray, budget: int, step: float = 0.15):
-    """Bounded Nelder-Mead on [0, 1]^d from x0 (scipy), at most `budget` cost evaluations."""
-    from scipy.optimize import minimize
-
-    d = len(x0)
-    # the initial simplex steps into the box from wherever x0 sits
-    simplex = [x0]
-    for i in range(d):
-        v = x0.copy()
-        v[i] = v[i] + step if v[i] + step <= 1.0 else v[i] - step
-        simplex.append(v)
-    minimize(cost, x0, method="Nelder-Mead", bounds=[(0.0, 1.0)] * d,
-             options={"maxfev": max(budget, 1), "initial_simplex": np.array(simplex), "adaptive": d > 2,
-                      "xatol": 1e-3, "fatol": 1e-4})
+        return {}, {}
+    medians = rollout_errors(None, paths, horizons, starts_per_path, seed, positions=positions).median()
+    return medians, failures
 
 
 def calibrate(paths, obj, start="blue", parameters=None, *, holdout=(), budget: int = DEFAULT_BUDGET,
               horizon: "int | Sequence[int]" = DEFAULT_WINDOWS, stride: int = 100,
-              load_weight: float = DEFAULT_LOAD_WEIGHT,
+              load_weight: float = DEFAULT_LOAD_WEIGHT, failure_cost: float = DEFAULT_FAILURE_COST,
               eval_horizons: Sequence[int] = DEFAULT_HORIZONS, starts_per_path: int = 20, workers: int = 2,
               executor: str = "local", name: str | None = None, seed: int = 0,
+              method: str = DEFAULT_METHOD, sigma: float = DEFAULT_SIGMA, popsize: int | None = None,
               progress: Callable[[int, int], None] | None = None) -> CalibrationResult:
     """Fit `parameters` of the `start` hand so that the sim, set to real states of `paths` (EvalPaths,
     in the sim frame) and replaying their actions for `horizon` steps (one or several window lengths;
@@ -198,6 +203,13 @@ def calibrate(paths, obj, start="blue", parameters=None, *, holdout=(), budget: 
     space = ParameterSpace(start_hand, tuple(parse_parameters(parameters)))
     if budget < 1:
         raise InputError("--budget", None, f"expected a positive number of evaluations, got {budget}")
+    if method != "auto" and method not in METHODS:
+        raise InputError("--method", None, f"expected auto or one of {', '.join(METHODS)}, got {method!r}")
+    method = pick_method(method, space.dim)
+    if not 0.0 < sigma <= 0.5:
+        raise InputError("--sigma", None, f"expected a step in (0, 0.5] of the unit box, got {sigma}")
+    if popsize is not None and popsize < 2:
+        raise InputError("--popsize", None, f"expected at least 2 candidates per generation, got {popsize}")
     horizons = [int(horizon)] if np.isscalar(horizon) else [int(h) for h in horizon]
     if not horizons or min(horizons) < 1 or stride < 1:
         raise InputError("--windows", None, "expected positive window lengths and stride")
@@ -210,31 +222,37 @@ def calibrate(paths, obj, start="blue", parameters=None, *, holdout=(), budget: 
     x0 = space.start_unit()
     best = {"cost": math.inf, "x": x0}
     history: list[float] = []
-    with RolloutObjective(obj, windows, load_weight, workers, executor) as objective:
-        def cost(x):
-            if len(history) >= budget:  # scipy may overshoot maxfev inside an iteration
-                return best["cost"] + 1.0
-            c = objective.costs([space.hand(np.asarray(x))])[0]
-            if c < best["cost"]:
-                best.update(cost=c, x=np.array(x, float))
-            history.append(best["cost"])
-            if progress:
+    with RolloutObjective(obj, windows, load_weight, workers, executor, failure_cost) as objective:
+        def cost_batch(xs):
+            xs = [np.asarray(x, float) for x in xs][:max(budget - len(history), 0)]
+            costs = objective.costs([space.hand(x) for x in xs]) if xs else []
+            for x, c in zip(xs, costs):
+                if c < best["cost"]:
+                    best.update(cost=c, x=x.copy())
+                history.append(best["cost"])
+            if progress and xs:
                 progress(len(history), budget)
-            return c
+            return costs
 
-        before = objective.errors(start_hand)
-        hold_before = holdout_errors(objective, start_hand, holdout, eval_horizons, starts_per_path, seed)
-        cost(x0)
+        before = objective.errors(start_hand)  # the starting hand's cost is the first evaluation
+        first = before["cost"]
+        best.update(cost=first, x=x0.copy())
+        history.append(first)
+        hold_before, fail_before = holdout_errors(objective, start_hand, holdout, eval_horizons, starts_per_path, seed)
         if budget > 1:
-            nelder_mead(cost, x0, budget)
+            if method == "cmaes":
+                cmaes(cost_batch, x0, budget, sigma=sigma, popsize=popsize, seed=seed, first_cost=first)
+            else:
+                nelder_mead(cost_batch, x0, budget, step=sigma, first_cost=first)
         hand = space.hand(best["x"], name or f"{start_hand.name}-calibrated")
         after = objective.errors(hand)
-        hold_after = holdout_errors(objective, hand, holdout, eval_horizons, starts_per_path, seed)
+        hold_after, fail_after = holdout_errors(objective, hand, holdout, eval_horizons, starts_per_path, seed)
     start_read, end_read = space.readings(start_hand), space.readings(hand)
     return CalibrationResult(
         hand=hand, start=start_hand, object=str(obj), values=space.values(best["x"]),
         readings={k: (start_read[k], end_read[k]) for k in start_read},
-        train={"before": before, "after": after}, holdout={"before": hold_before, "after": hold_after},
+        train={"before": before, "after": after}, holdout={"before": hold_before, "after": hold_after}, method=method,
+        holdout_failures={"before": fail_before, "after": fail_after},
         evaluations=len(history), history=history)
 
 

@@ -1,15 +1,18 @@
 """How far the sim is from the real paths: rollouts from real states, in parallel.
 
 A window is a stretch of a real path: the sim is set to the real state at
-its start (`PlanarHand.set_from_observation`) and replays the recorded
-actions for H steps. Its error is the RMSE of the object position against
-the real path smoothed as the evaluation smooths it (mm), combined with the
-RMSE of the two loads (smoothed the same way) times `load_weight` (mm per
-load unit): sqrt(pos^2 + (w * load)^2). The cost of a hand is the mean over
-windows, each capped at `WINDOW_CAP` mm so that a window where the object
-drops in the sim does not drown the others. With windows of several lengths
-(short ones for the step response, long ones for the drift), the cost is the
-mean of each length's cost.
+its start and replays the recorded actions for H steps (`SimModel.rollout`:
+the state rebuilt from the real row and settled, the sim's motion from there
+anchored on the real row). Its error is the RMSE of the object position
+against the real path smoothed as the evaluation smooths it (mm), combined
+with the RMSE of the two loads (smoothed the same way) times `load_weight`
+(mm per load unit): sqrt(pos^2 + (w * load)^2). The cost of a hand is the
+mean over windows, each capped at `WINDOW_CAP` mm, plus `failure_cost` mm
+for each window in which the sim failed (dropped the object, ...) where the
+real hand did not; a failed rollout is scored with the positions it reached
+(`SimModel` holds them where the sim last held the object). With windows of
+several lengths (short ones for the step response, long ones for the
+drift), the cost is the mean of each length's cost.
 
 Rollouts run on an executor (`handplan.executor`: a local process pool or Ray, `workers` at
 once), split into chunks of windows.
@@ -25,7 +28,13 @@ import numpy as np
 from handplan.layout import COLUMN_INDEX
 
 WINDOW_CAP = 50.0  # mm
-DEFAULT_LOAD_WEIGHT = 0.05  # mm per load unit: a 20-unit load error weighs like 1 mm of position
+#: mm per load unit: a 50-unit load error weighs like 1 mm of position. Over 400 steps the real
+#: loads drift by some 70 units in ways no parameter of the sim follows (the load error there stays
+#: between 60 and 95 units whatever one parameter does); weighed more, that part outweighs the
+#: position error the fit is for
+DEFAULT_LOAD_WEIGHT = 0.02
+#: mm added for a window in which the sim fails (drops the object, ...) where the real hand did not
+DEFAULT_FAILURE_COST = 0.0
 _LOADS = [COLUMN_INDEX["load1"], COLUMN_INDEX["load2"]]
 
 
@@ -75,19 +84,20 @@ def make_windows(paths: Sequence, horizon: int, stride: int) -> Windows:
     return Windows(np.array(starts), np.array(actions), np.array(pos), np.array(loads), np.array(which))
 
 
-def simulate_windows(obj, hand, starts: np.ndarray, actions: np.ndarray) -> np.ndarray:
-    """(W, H, 4) sim x, y, load1, load2 after each step of each window, from the window's real start."""
-    from handplan.dynamics.planar_hand import PlanarHand
+def simulate_windows(obj, hand, starts: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sim x, y, load1, load2 after each step of each window (W, H, 4), from the window's real start
+    (`SimModel.rollout`: a settled state rebuilt from the real row, its motion anchored on the row),
+    and whether the sim failed (dropped the object, ...) in each window (W,)."""
+    from handplan.dynamics.model import SimModel
 
-    sim = PlanarHand(obj, hand, seed=0)
+    model = SimModel(obj, hand)
     out = np.empty((len(starts), actions.shape[1], 4))
+    failed = np.zeros(len(starts), dtype=bool)
     cols = [0, 1, *_LOADS]
     for i in range(len(starts)):
-        sim.set_from_observation(starts[i])
-        for t in range(actions.shape[1]):
-            sim.step(actions[i, t])
-            out[i, t] = sim.observe()[cols]
-    return out
+        out[i] = model.rollout(starts[i], actions[i])[1:, cols]
+        failed[i] = model.last_failures[0] is not None
+    return out, failed
 
 
 def _simulate_job(job):
@@ -103,8 +113,13 @@ def window_errors(sim: np.ndarray, windows: Windows, load_weight: float) -> tupl
     return pos, load
 
 
-def window_cost(pos: np.ndarray, load: np.ndarray, load_weight: float) -> float:
-    return float(np.mean(np.minimum(np.sqrt(pos ** 2 + (load_weight * load) ** 2), WINDOW_CAP)))
+def window_cost(pos: np.ndarray, load: np.ndarray, load_weight: float, failed: np.ndarray | None = None,
+                failure_cost: float = 0.0) -> float:
+    """Mean over windows of the capped combined error, plus `failure_cost` (mm) per failed window."""
+    err = np.minimum(np.sqrt(pos ** 2 + (load_weight * load) ** 2), WINDOW_CAP)
+    if failed is not None:
+        err = err + failure_cost * failed
+    return float(np.mean(err))
 
 
 def make_window_sets(paths: Sequence, horizons: Sequence[int], stride: int) -> list[Windows]:
@@ -120,11 +135,12 @@ class RolloutObjective:
     """
 
     def __init__(self, obj, windows: "Windows | Sequence[Windows]", load_weight: float = DEFAULT_LOAD_WEIGHT,
-                 workers: int = 2, executor: str = "local"):
+                 workers: int = 2, executor: str = "local", failure_cost: float = DEFAULT_FAILURE_COST):
         self.obj = obj
         sets = [windows] if isinstance(windows, Windows) else list(windows)
         self.sets = [w for w in sets if len(w)]
         self.load_weight = float(load_weight)
+        self.failure_cost = float(failure_cost)
         self.workers = max(1, int(workers))
         self.executor_spec = executor
         self._executor = None
@@ -158,39 +174,43 @@ class RolloutObjective:
                         out.append((i, k, c, (self.obj, h, w.starts[c], w.actions[c])))
         return out
 
-    def simulate(self, hands: Sequence) -> list[list[np.ndarray]]:
-        """Rollouts (W, H, 4) of every hand over each window set."""
+    def simulate(self, hands: Sequence) -> list[list[tuple[np.ndarray, np.ndarray]]]:
+        """Rollouts (W, H, 4) and failure flags (W,) of every hand over each window set."""
         jobs = self._jobs(hands)
         results = self._map([j[3] for j in jobs])
         out = [[[] for _ in self.sets] for _ in hands]
         for (i, k, _, _), r in zip(jobs, results):
             out[i][k].append(r)
-        return [[np.concatenate(parts) for parts in per_hand] for per_hand in out]
+        return [[(np.concatenate([r[0] for r in parts]), np.concatenate([r[1] for r in parts]))
+                 for parts in per_hand] for per_hand in out]
 
-    def rollouts(self, hand, starts: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """(B, H, 4) rollouts of one hand from any starts (B, 13) under actions (B, H, 2), on the pool."""
+    def rollouts(self, hand, starts: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rollouts (B, H, 4) of one hand from any starts (B, 13) under actions (B, H, 2), on the pool,
+        and the failure flags (B,)."""
         chunks = [c for c in np.array_split(np.arange(len(starts)), 2 * self.workers) if len(c)]
-        jobs = [(self.obj, hand, starts[c], actions[c]) for c in chunks]
-        return np.concatenate(self._map(jobs))
+        results = self._map([(self.obj, hand, starts[c], actions[c]) for c in chunks])
+        return np.concatenate([r[0] for r in results]), np.concatenate([r[1] for r in results])
 
     def costs(self, hands: Sequence) -> list[float]:
         out = []
         for sims in self.simulate(hands):
-            parts = [window_cost(*window_errors(sim, w, self.load_weight), self.load_weight)
-                     for sim, w in zip(sims, self.sets)]
+            parts = [window_cost(*window_errors(sim, w, self.load_weight), self.load_weight, failed,
+                                 self.failure_cost) for (sim, failed), w in zip(sims, self.sets)]
             out.append(float(np.mean(parts)))
         self.evaluations += len(hands)
         return out
 
     def errors(self, hand) -> dict:
-        """Median position and load RMSE over the windows of each length, and the cost, for one hand."""
+        """Median position and load RMSE over the windows of each length, the windows where the sim
+        failed, and the cost, for one hand."""
         sims = self.simulate([hand])[0]
         out = {}
         costs = []
-        for sim, w in zip(sims, self.sets):
+        for (sim, failed), w in zip(sims, self.sets):
             pos, load = window_errors(sim, w, self.load_weight)
-            costs.append(window_cost(pos, load, self.load_weight))
-            out[f"H{w.horizon}"] = {"position_rmse_mm": float(np.median(pos)), "load_rmse": float(np.median(load))}
+            costs.append(window_cost(pos, load, self.load_weight, failed, self.failure_cost))
+            out[f"H{w.horizon}"] = {"position_rmse_mm": float(np.median(pos)), "load_rmse": float(np.median(load)),
+                                   "windows": len(w), "sim_failed": int(failed.sum())}
         first = out[f"H{self.sets[0].horizon}"]
         return {"position_rmse_mm": first["position_rmse_mm"], "load_rmse": first["load_rmse"],
                 "cost": float(np.mean(costs)), "by_window": out}

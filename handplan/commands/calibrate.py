@@ -1,14 +1,22 @@
 """Fit the sim hand's parameters to real paths (sim-to-real calibration).
 
 The sim is set to real states along the paths and replays the recorded
-actions; a gradient-free search (bounded Nelder-Mead, scipy) moves joint
-stiffness and damping, the tendon distribution R and gain Q, the unit angle,
-pad friction, link lengths and width, the palm's place and the load scale
-until the sim follows the real object and loads. Rollouts run in a process
-pool or Ray cluster (--executor, --workers). One path is held out (the last, or --holdout-paths) and
-the sim-vs-real rollout RMSE there is reported before and after. A mirrored
-recording (the red hand's: action (-1, 1) moves the object towards -x) is
-mirrored into the sim's frame first (--frame).
+actions; a gradient-free search (CMA-ES, or bounded Nelder-Mead for up to
+4 parameters; --method) moves joint stiffness and damping, the tendon
+distribution R and gain Q, the unit angle, pad friction, link lengths and
+width, the palm's place and the load scale until the sim follows the real
+object and loads. Rollouts run in a process pool or Ray cluster (--executor,
+--workers). One path is held out (the last, or --holdout-paths) and the
+sim-vs-real rollout RMSE there is reported before and after, with the number
+of held-out windows in which the sim failed (dropped the object where the
+real hand held it, ...): those count with the positions the sim reached. A
+mirrored recording (the red hand's: action (-1, 1) moves the object towards
+-x) is mirrored into the sim's frame first (--frame).
+
+A real state does not fit the sim's geometry exactly: each rollout starts
+from the sim state rebuilt from the real row and settled (the fingers closed
+on the object at its observed pose under the observed loads, then released),
+and the sim's motion from there is added to the real start (`SimModel`).
 
 The hand file works wherever a preset does (--hand FILE.yaml of collect,
 plan, track, compare). This is not `handplan hand calibrate`, which
@@ -44,12 +52,18 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, metavar="HAND.yaml", help="calibrated hand file to write")
     p.add_argument("--params", default="all", help="comma-separated parameters to fit (default all)")
     p.add_argument("--budget", type=int, default=200, metavar="N", help="cost evaluations (default 200)")
+    p.add_argument("--method", default="auto", choices=("auto", "cmaes", "nelder-mead"),
+                   help="search: cmaes (a generation's candidates share the pool), nelder-mead, or auto "
+                        "(default: nelder-mead for up to 4 parameters, cmaes above)")
+    p.add_argument("--sigma", type=float, default=0.15, metavar="S",
+                   help="initial search step, as a fraction of each parameter's range (default 0.15)")
+    p.add_argument("--popsize", type=int, metavar="N", help="CMA-ES candidates per generation (default 4 + 3 ln d)")
     p.add_argument("--windows", default="100,400", metavar="H,H",
                    help="rollout window lengths fitted on (default 100,400: the response, and the drift)")
     p.add_argument("--stride", type=int, default=100, metavar="S",
                    help="steps between window starts, at least the window's length (default 100)")
-    p.add_argument("--load-weight", type=float, default=0.05, metavar="W",
-                   help="mm of position error one load unit weighs (default 0.05)")
+    p.add_argument("--load-weight", type=float, default=0.02, metavar="W",
+                   help="mm of position error one load unit weighs (default 0.02)")
     p.add_argument("--holdout-paths", metavar="I,J",
                    help="paths kept out of the fit for validation (default: the last)")
     p.add_argument("--horizons", default="100,400", help="horizons of the held-out RMSE (default 100,400)")
@@ -94,7 +108,7 @@ def run(args) -> int:
         result = calibrate(train, obj, args.hand, args.params, holdout=held, budget=args.budget,
                            horizon=windows, stride=args.stride, load_weight=args.load_weight,
                            eval_horizons=horizons, starts_per_path=args.starts, workers=args.workers,
-                           executor=args.executor,
+                           executor=args.executor, method=args.method, sigma=args.sigma, popsize=args.popsize,
                            name=args.name, seed=args.seed, progress=bar.update_to)
     result.mirrored = mirrored
     save_calibrated_hand(result, args.out, args.paths)
@@ -108,8 +122,13 @@ def run(args) -> int:
     tb, ta = result.train["before"], result.train["after"]
     print(f"  training windows: position RMSE {tb['position_rmse_mm']:.2f} -> {ta['position_rmse_mm']:.2f} mm, "
           f"load RMSE {tb['load_rmse']:.1f} -> {ta['load_rmse']:.1f}")
+    fails = result.holdout_failures
     for h, after in result.holdout.get("after", {}).items():
         before = result.holdout["before"][h]
-        print(f"  held-out H={h}: {before:.2f} -> {after:.2f} mm  ({before / max(after, 1e-9):.2f}x)")
+        (fb, n), (fa, _) = fails["before"][h], fails["after"][h]
+        print(f"  held-out H={h}: {before:.2f} -> {after:.2f} mm  ({before / max(after, 1e-9):.2f}x); "
+              f"the sim failed (dropped the object...) in {fb} -> {fa} of {n} windows")
+    if not result.holdout.get("after"):
+        print("  no held-out path long enough for the horizons: nothing validated")
     print("  " + ", ".join(f"{k} {a:.4g} -> {b:.4g}" for k, (a, b) in result.readings.items()))
     return 0

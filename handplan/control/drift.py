@@ -89,39 +89,10 @@ def drifted_hand(params, drift: Drift):
         dataclasses.replace(fp, **values) for fp, values in zip(params.fingers, fingers)))
 
 
-def set_hand_params(sim, params) -> None:
-    """Give a running planar hand `sim` new spring, damper, tendon and friction parameters in place.
-
-    The tendon gains are read every substep from `sim.params`; the joint springs and the contact
-    frictions live in pymunk and are updated here. Geometry, masses and the actuator's settings
-    must not change (a rebuild would be needed for those, and a rebuild loses the solver's warm
-    start: a 0.1-1 mm jolt of the held object).
-    """
-    import pymunk
-
-    old = sim.params
-    same = dataclasses.replace(params, fingers=tuple(
-        dataclasses.replace(fp, tendon_gain=o.tendon_gain, stiffness=o.stiffness, damping=o.damping,
-                            pad_friction=o.pad_friction) for fp, o in zip(params.fingers, old.fingers)),
-        object_friction=old.object_friction)
-    if same != old:
-        raise ValueError("only tendon gains, joint springs and dampers, and frictions change in a running hand")
-    for fp, (prox, dist) in zip(params.fingers, sim.links):
-        for c in sim.space.constraints:
-            if isinstance(c, pymunk.DampedRotarySpring) and c.b in (prox, dist):
-                j = 0 if c.b is prox else 1
-                c.stiffness, c.damping = fp.stiffness[j], fp.damping[j]
-        for shape in list(prox.shapes) + list(dist.shapes):
-            shape.friction = fp.pad_friction
-    for shape in sim.body.shapes:
-        shape.friction = params.object_friction
-    sim.params = params
-
-
 class DriftingSimHand(SimHand):
     """A SimHand whose parameters change once, just before its `drift.step`-th applied action.
 
-    The change is made in place (`set_hand_params`): the bodies, contacts and solver state carry
+    The change is made in place (`PlanarHand.retune`): the bodies, contacts and solver state carry
     on, so the grasp holds and only the physics from then on differs (a drift of 0 changes nothing).
     """
 
@@ -133,13 +104,13 @@ class DriftingSimHand(SimHand):
         return hand
 
     def reset(self, seed: int | None = None) -> None:
-        set_hand_params(self.sim, self.nominal)
+        self.sim.retune(self.nominal)
         super().reset(seed)
         self.applied, self.drifted = 0, False
 
     def apply(self, action) -> bool:
         if self.applied == self.drift.step and not self.drifted:
-            set_hand_params(self.sim, drifted_hand(self.nominal, self.drift))
+            self.sim.retune(drifted_hand(self.nominal, self.drift))
             self.drifted = True
         self.applied += 1
         return super().apply(action)

@@ -286,15 +286,16 @@ class SimModel:
     its observed pose under the observed loads, then released to rest) and
     report the sim's motion from there, anchored on the row: a predicted row
     is the given row plus the sim's change since the settled state. The
-    settled state is where the sim holds the object nearest the observed
-    grasp; what is left between the two (a few mm on real rows, < 0.1 mm on
-    rows the sim produced itself) is a fixed offset between the sim's and the
-    observed geometry, not motion, so a rollout starts at the given row
-    itself. `rollout` rebuilds once and then keeps the full state along the
+    settled state is a grasp the sim holds at rest, reached from the observed
+    pose; what is left between the two (about 7 mm median on the real cyl35
+    paths, < 0.1 mm on rows the sim produced itself) is an offset between the
+    sim's and the observed geometry, not motion, so a rollout starts at the
+    given row itself. `rollout` rebuilds once and then keeps the full state along the
     way. `predict_sim_states` steps full simulator states, as a planner does.
-    After a failure (the sim dropped the object, an actuator limit, an
-    overload) a rollout's rows stay where the failure left them;
-    `last_failures` says which rollouts of the last call failed and how.
+    After a failure (an actuator limit, an overload) a rollout's rows stay
+    where the failure left them, after a drop where the sim last held the
+    object; `last_failures` says which rollouts of the last call failed and
+    how.
     """
 
     kind = "sim"
@@ -358,9 +359,19 @@ class SimModel:
         offset = self._start(_rows(start_state)[0])
         out = np.empty((len(actions) + 1, STATE_DIM))
         out[0] = self.hand.observe()
+        lag = self.hand.params.drop_no_contact_steps
         for t in range(len(actions)):
+            if self.hand.failure is not None:  # failed while settling: nothing moves
+                out[t + 1:] = out[t]
+                break
             self.hand.step(actions[t])
             out[t + 1] = self.hand.observe()
+            if self.hand.failure is not None:
+                # a drop is called `lag` steps after the object left a finger, by when it has fallen
+                # tens of mm: the rows stay at the last step it can have been held
+                keep = max(t + 1 - lag, 0) if self.hand.failure == "dropped" else t + 1
+                out[keep + 1:] = out[keep]
+                break
         return self._anchored(out, offset)
 
     def rollout(self, start_state, actions, episode_start=None) -> np.ndarray:

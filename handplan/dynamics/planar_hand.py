@@ -27,6 +27,7 @@ import numpy as np
 import pymunk
 
 from handplan.dynamics.hand_params import HandParams, load_hand
+from handplan.errors import InputError
 from handplan.layout import STATE_DIM
 
 # collision categories
@@ -41,6 +42,10 @@ _MARKER_FRACTION = (0.7, 0.25)
 _GRASP_RATE = 0.004  # normalized closing per control step during the grasp
 _GRASP_MAX_STEPS = 400
 _SETTLE_STEPS = 10
+#: rebuilding a state from a row: control steps the fingers close on the held object, then
+#: control steps the released object settles (see `set_from_observation`)
+_REBUILD_HOLD_STEPS = 5
+_REBUILD_SETTLE_STEPS = 15
 _TALL_HALF_HEIGHT = 22.0  # mm: objects taller than twice this are offered lower
 
 
@@ -381,6 +386,34 @@ class PlanarHand:
         parts += list(self.phi) + list(self._no_contact) + [self.steps, _FAILURES.index(self.failure)]
         return np.array(parts, dtype=float)
 
+    def retune(self, params: HandParams) -> None:
+        """New tendon gains, joint springs and dampers, and frictions, in the running hand.
+
+        The tendon gains are read every substep from `self.params`; the springs and the contact
+        frictions live in pymunk and are set here. Nothing is rebuilt: a rebuild would lose the
+        solver's warm start, a 0.1-1 mm jolt of the held object. Geometry, masses and the actuator
+        settings cannot change this way.
+        """
+        import dataclasses
+
+        old = self.params
+        kept = dataclasses.replace(params, fingers=tuple(
+            dataclasses.replace(fp, tendon_gain=o.tendon_gain, stiffness=o.stiffness, damping=o.damping,
+                                pad_friction=o.pad_friction) for fp, o in zip(params.fingers, old.fingers)),
+            object_friction=old.object_friction)
+        if kept != old:
+            raise ValueError("only tendon gains, joint springs and dampers, and frictions change in a running hand")
+        for fp, (prox, dist) in zip(params.fingers, self.links):
+            for c in self.space.constraints:
+                if isinstance(c, pymunk.DampedRotarySpring) and c.b in (prox, dist):
+                    j = 0 if c.b is prox else 1
+                    c.stiffness, c.damping = fp.stiffness[j], fp.damping[j]
+            for shape in list(prox.shapes) + list(dist.shapes):
+                shape.friction = fp.pad_friction
+        for shape in self.body.shapes:
+            shape.friction = params.object_friction
+        self.params = params
+
     def set_state(self, state: np.ndarray) -> None:
         """Restore a `get_state()` vector exactly."""
         s = np.asarray(state, dtype=float)
@@ -401,18 +434,60 @@ class PlanarHand:
         self.steps = int(s[n + 4])
         self.failure = _FAILURES[int(s[n + 5])]
 
-    def set_from_observation(self, row: np.ndarray) -> None:
-        """Rebuild a resting simulator state from a RUM row.
+    def set_from_observation(self, row: np.ndarray, settle: bool = True) -> np.ndarray:
+        """Rebuild a resting simulator state from a RUM row; returns the rebuilt state's row.
 
         Link angles come from the finger markers (each lies on its link's centre
         line), the object pose from x, y, angle, the actuator angles from the
-        loads (tendon force -> stretch -> pull). Velocities are zero. Exact for
-        rows this hand produced at rest, an approximation for any other row.
+        loads (tendon force -> stretch -> pull). Velocities are zero.
+
+        A row the sim did not produce at rest does not fit the sim's geometry:
+        a real hand's markers are not on the sim's link axes nor its pads where
+        the sim's are, so the object placed at its observed pose overlaps the
+        sim's fingers by up to ~25 mm (pymunk then shoots it out on the first
+        step) or hangs clear of them. With `settle` the state is made
+        consistent the way the grasp routine makes its own: the object is held
+        still at the observed pose while the fingers close on it under the
+        observed tendon forces (the actuators follow the fingers so that the
+        tendon forces stay at the observed loads), then released and left to
+        settle with the actuators fixed, the failure checks running. When the
+        sim cannot hold the object under the observed pair of loads (servo
+        loads carry gearbox friction, so a real pair need not balance in the
+        sim), both tendons are set to their mean and it tries once more; a
+        grip the sim cannot hold either way ends as "dropped". The object
+        comes to rest a few mm from the observed pose; the returned row says
+        where. For a row this hand produced at rest both ways give the row
+        back (within 0.1 mm).
         """
         p = self.params
+        row = np.asarray(row, dtype=float)
+        if row.ndim != 1 or len(row) < STATE_DIM or not np.all(np.isfinite(row[:2])):
+            raise InputError("state", "x, y", f"expected a RUM row with a finite object position, got "
+                                              f"{np.array2string(row[:2], precision=3)}")
+
+        def pull_for(forces):
+            """The actuator angles at which the tendons carry `forces` (mN), the fingers as they are."""
+            for k, finger in enumerate(ACTUATOR_FINGER):
+                stretch = forces[k] / p.fingers[finger].tendon_gain
+                self.phi[k] = (stretch + self._taken_up(finger) + self._pull0) / p.actuator_travel
+
+        def close_and_release(forces):
+            self.body.body_type = pymunk.Body.KINEMATIC
+            dt = self.control_period / p.substeps
+            for _ in range(_REBUILD_HOLD_STEPS * p.substeps):
+                pull_for(forces)
+                self._apply_tendons()
+                self.space.step(dt)
+            pull_for(forces)
+            self.let_go()
+            for _ in range(_REBUILD_SETTLE_STEPS):
+                self._physics(self.control_period)
+                self._check_failure()
+                if self.failure is not None:
+                    break
+
         self._build()
-        marks = np.asarray(row[3:11], dtype=float).reshape(4, 2) * 1000.0
-        loads = np.asarray(row[11:13], dtype=float)
+        marks = row[3:11].reshape(4, 2) * 1000.0
         for i, ((prox, dist), fp, base) in enumerate(zip(self.links, p.fingers, self._bases)):
             if np.all(np.isfinite(marks[[i, 2 + i]])):
                 d = marks[i] - np.asarray(base)
@@ -424,14 +499,22 @@ class PlanarHand:
                 dist.position = tip
         self.body.angle = float(row[2]) if np.isfinite(row[2]) else 0.0
         self.body.position = (float(row[0]), float(row[1]))
-        for k, finger in enumerate(ACTUATOR_FINGER):
-            force = abs(loads[k]) / p.load_scale if np.isfinite(loads[k]) else 0.0
-            stretch = force / p.fingers[finger].tendon_gain
-            self.phi[k] = (stretch + self._taken_up(finger) + self._pull0) / p.actuator_travel
+        forces = np.array([abs(v) / p.load_scale if np.isfinite(v) else 0.0 for v in row[11:13]])
+        pull_for(forces)
         self.space.reindex_shapes_for_body(self.body)
         for prox, dist in self.links:
             self.space.reindex_shapes_for_body(prox)
             self.space.reindex_shapes_for_body(dist)
+        if settle:
+            start = self.get_state()
+            close_and_release(forces)
+            if self.failure is not None and forces.max() > forces.min():
+                # servo loads carry gearbox friction: a pair the sim's grip cannot balance is
+                # tried again with both tendons at their mean
+                self.set_state(start)
+                close_and_release(np.full(2, forces.mean()))
+        self.steps = 0
+        return self.observe()
 
     @property
     def state_size(self) -> int:
