@@ -71,13 +71,15 @@ def main() -> None:
     result.mirrored = mirrored
     before, after = result.holdout["before"], result.holdout["after"]
     print(f"\nheld-out sim-vs-real rollout RMSE (median, mm), {seconds:.0f} s:")
-    fails = result.holdout_failures
-    print(f"{'H':>5} {'preset':>8} {'calibrated':>11} {'reduction':>10} {'target':>8}"
-          "   sim failed (preset, calibrated)")
+    fails, held = result.holdout_failures, result.holdout_held
+    print(f"{'H':>5} {'preset':>8} {'calibrated':>11} {'reduction':>10} {'target':>8}   sim failed in   "
+          "windows neither failed in: preset, calibrated")
     for h in sorted(after):
         (fb, n), (fa, _) = fails["before"][h], fails["after"][h]
+        kept = held[h]
         print(f"{h:>5} {before[h]:8.2f} {after[h]:11.2f} {before[h] / after[h]:9.2f}x {TARGET_REDUCTION:7.1f}x"
-              f"   {fb}/{n}, {fa}/{n} windows")
+              f"   {fb:3d}, {fa:3d} /{n:3d}   {kept['before']:.2f}, {kept['after']:.2f} mm "
+              f"({kept['before'] / kept['after']:.2f}x, {kept['windows']} windows)")
     for key, b in result.train["before"]["by_window"].items():
         a = result.train["after"]["by_window"][key]
         print(f"training windows {key}: position {b['position_rmse_mm']:.2f} -> {a['position_rmse_mm']:.2f} mm, "

@@ -217,6 +217,9 @@ def test_calibration_reports_held_out_windows_where_the_sim_failed(recorded):
     (failed, windows) = result.holdout_failures["after"][20]
     assert windows == 3 and 0 <= failed <= windows
     assert result.summary()["holdout_sim_failures"]["before"]["20"]["windows"] == 3
+    # the same held-out windows for both hands: those neither failed in are compared on their own too
+    held = result.holdout_held[20]
+    assert held["windows"] <= windows - failed and np.isfinite(held["after"]) == (held["windows"] > 0)
 
 
 # ---------------------------------------------------------------------------- the searches

@@ -55,6 +55,8 @@ class CalibrationResult:
     holdout: dict[str, dict[int, float]] = field(default_factory=dict)  # "before" / "after": H -> median RMSE
     #: "before" / "after": H -> [held-out windows where the sim failed, windows]
     holdout_failures: dict[str, dict[int, list[int]]] = field(default_factory=dict)
+    #: H -> {"windows", "before", "after"}: median RMSE over the held-out windows neither hand failed in
+    holdout_held: dict[int, dict] = field(default_factory=dict)
     evaluations: int = 0
     method: str = ""
     mirrored: bool = False
@@ -68,7 +70,8 @@ class CalibrationResult:
                 "train": self.train,
                 "holdout_rmse": {k: {str(h): v for h, v in row.items()} for k, row in self.holdout.items()},
                 "holdout_sim_failures": {k: {str(h): {"failed": n, "windows": m} for h, (n, m) in row.items()}
-                                         for k, row in self.holdout_failures.items()}}
+                                         for k, row in self.holdout_failures.items()},
+                "holdout_rmse_where_held": {str(h): v for h, v in self.holdout_held.items()}}
 
 
 # --------------------------------------------------------------------------- inputs
@@ -158,28 +161,43 @@ def calibrated_object(path) -> str | None:
 
 # --------------------------------------------------------------------------- the fit
 
-def holdout_errors(objective: RolloutObjective, hand, paths, horizons=DEFAULT_HORIZONS,
-                   starts_per_path: int = 20, seed: int = 0) -> tuple[dict[int, float], dict[int, list[int]]]:
-    """Median sim-vs-real position RMSE per horizon on `paths`, by the evaluation protocol, the sim
-    rollouts spread over the objective's pool; and per horizon [windows where the sim failed (dropped
-    the object where the real hand held it, ...), windows]. A failed rollout counts with the
-    positions it reached (they stay where the failure left them)."""
+def holdout_windows(objective: RolloutObjective, hand, paths, horizons=DEFAULT_HORIZONS,
+                    starts_per_path: int = 20, seed: int = 0) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Per horizon: the sim-vs-real position RMSE (mm) of every held-out window of the evaluation
+    protocol, and whether the sim failed in it (dropped the object where the real hand held it, ...);
+    the sim rollouts spread over the objective's pool. A failed rollout counts with the positions it
+    reached. The same `seed` picks the same windows for any hand."""
     from handplan.bench.evaluate import rollout_errors
 
-    failures: dict[int, list[int]] = {}
+    failed: dict[int, list[np.ndarray]] = {}
 
     def positions(path, idx, h):
         acts = np.stack([path.actions[i:i + h] for i in idx])
-        sim, failed = objective.rollouts(hand, path.states[idx, :13], acts)
-        count = failures.setdefault(h, [0, 0])
-        count[0] += int(failed.sum())
-        count[1] += len(idx)
+        sim, f = objective.rollouts(hand, path.states[idx, :13], acts)
+        failed.setdefault(h, []).append(f)
         return sim[:, :, :2]
 
     if not paths:
-        return {}, {}
-    medians = rollout_errors(None, paths, horizons, starts_per_path, seed, positions=positions).median()
-    return medians, failures
+        return {}
+    errs = rollout_errors(None, paths, horizons, starts_per_path, seed, positions=positions)
+    return {h: (errs.rmse[h], np.concatenate(failed[h])) for h in sorted(errs.rmse)}
+
+
+def holdout_summary(before: dict, after: dict) -> tuple[dict, dict, dict]:
+    """From `holdout_windows` of the starting and the calibrated hand: the median RMSE per horizon
+    ({"before": {H: mm}, "after": ...}), the failed windows ({"before": {H: [failed, windows]}, ...}),
+    and the medians over the windows in which neither hand failed ({H: {"windows", "before", "after"}})."""
+    def med(v):
+        return float(np.median(v)) if len(v) else float("nan")
+
+    rmse = {k: {h: med(e) for h, (e, _) in w.items()} for k, w in (("before", before), ("after", after))}
+    fails = {k: {h: [int(f.sum()), len(f)] for h, (_, f) in w.items()} for k, w in (("before", before),
+                                                                                    ("after", after))}
+    held = {}
+    for h in after:
+        ok = ~before[h][1] & ~after[h][1]
+        held[h] = {"windows": int(ok.sum()), "before": med(before[h][0][ok]), "after": med(after[h][0][ok])}
+    return rmse, fails, held
 
 
 def calibrate(paths, obj, start="blue", parameters=None, *, holdout=(), budget: int = DEFAULT_BUDGET,
@@ -238,7 +256,7 @@ def calibrate(paths, obj, start="blue", parameters=None, *, holdout=(), budget: 
         first = before["cost"]
         best.update(cost=first, x=x0.copy())
         history.append(first)
-        hold_before, fail_before = holdout_errors(objective, start_hand, holdout, eval_horizons, starts_per_path, seed)
+        hold_before = holdout_windows(objective, start_hand, holdout, eval_horizons, starts_per_path, seed)
         if budget > 1:
             if method == "cmaes":
                 cmaes(cost_batch, x0, budget, sigma=sigma, popsize=popsize, seed=seed, first_cost=first)
@@ -246,13 +264,14 @@ def calibrate(paths, obj, start="blue", parameters=None, *, holdout=(), budget: 
                 nelder_mead(cost_batch, x0, budget, step=sigma, first_cost=first)
         hand = space.hand(best["x"], name or f"{start_hand.name}-calibrated")
         after = objective.errors(hand)
-        hold_after, fail_after = holdout_errors(objective, hand, holdout, eval_horizons, starts_per_path, seed)
+        hold_after = holdout_windows(objective, hand, holdout, eval_horizons, starts_per_path, seed)
+    hold_rmse, hold_fails, hold_held = holdout_summary(hold_before, hold_after)
     start_read, end_read = space.readings(start_hand), space.readings(hand)
     return CalibrationResult(
         hand=hand, start=start_hand, object=str(obj), values=space.values(best["x"]),
         readings={k: (start_read[k], end_read[k]) for k in start_read},
-        train={"before": before, "after": after}, holdout={"before": hold_before, "after": hold_after}, method=method,
-        holdout_failures={"before": fail_before, "after": fail_after},
+        train={"before": before, "after": after}, holdout=hold_rmse, holdout_failures=hold_fails,
+        holdout_held=hold_held, method=method,
         evaluations=len(history), history=history)
 
 

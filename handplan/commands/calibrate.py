@@ -122,12 +122,13 @@ def run(args) -> int:
     tb, ta = result.train["before"], result.train["after"]
     print(f"  training windows: position RMSE {tb['position_rmse_mm']:.2f} -> {ta['position_rmse_mm']:.2f} mm, "
           f"load RMSE {tb['load_rmse']:.1f} -> {ta['load_rmse']:.1f}")
-    fails = result.holdout_failures
+    fails, held = result.holdout_failures, result.holdout_held
     for h, after in result.holdout.get("after", {}).items():
         before = result.holdout["before"][h]
         (fb, n), (fa, _) = fails["before"][h], fails["after"][h]
         print(f"  held-out H={h}: {before:.2f} -> {after:.2f} mm  ({before / max(after, 1e-9):.2f}x); "
-              f"the sim failed (dropped the object...) in {fb} -> {fa} of {n} windows")
+              f"the sim failed (dropped the object...) in {fb} -> {fa} of {n} windows; in the "
+              f"{held[h]['windows']} neither failed in: {held[h]['before']:.2f} -> {held[h]['after']:.2f} mm")
     if not result.holdout.get("after"):
         print("  no held-out path long enough for the horizons: nothing validated")
     print("  " + ", ".join(f"{k} {a:.4g} -> {b:.4g}" for k, (a, b) in result.readings.items()))
