@@ -5,7 +5,11 @@ validation paths of one object and hand, holding some paths out, and prints
 the held-out median position RMSE at H = 100 and 400 of the uncalibrated
 preset and of the calibrated hand (evaluation protocol: random start points,
 the sim set to the real state, the recorded actions replayed, RMSE against
-the smoothed real path). Target: a 2x reduction.
+the smoothed real path; `SimModel`: the state rebuilt from the real row and
+settled, the sim's motion added to the real start). Target: a 2x reduction.
+Also printed: the held-out windows in which the sim failed (dropped the
+object where the real hand held it, ...; scored with the positions the sim
+reached) and the medians over the windows neither hand failed in.
 
     python benchmarks/bench_calibrate.py                         # cyl35, blue hand, 200 evaluations
     python benchmarks/bench_calibrate.py --hand red --start red  # the red hand's paths (mirrored frame)
