@@ -520,6 +520,14 @@ def _check_importable(fn: Callable) -> None:
         raise TypeError(f"executor tasks need a module-level function (workers import it by name), got {fn!r}")
 
 
+def checked_spec(spec: str | ExecutorSpec = "local", workers: int | None = None) -> ExecutorSpec:
+    """The executor spec, with `workers` checked: one-line errors before anything starts."""
+    spec = spec if isinstance(spec, ExecutorSpec) else ExecutorSpec.parse(spec)
+    if workers is not None and int(workers) < 1:
+        raise InputError("--workers", None, f"expected a positive count, got {workers}")
+    return spec
+
+
 def get_executor(spec: str | ExecutorSpec = "local", workers: int | None = None,
                  retries: int = DEFAULT_RETRIES) -> Executor:
     """An executor for `local`, `ray` or `ray=ADDRESS` (see the module docstring).
@@ -527,9 +535,7 @@ def get_executor(spec: str | ExecutorSpec = "local", workers: int | None = None,
     `workers`: local processes (default 1: in this process), or Ray tasks at
     once (default: the cluster's CPUs; on a new local instance, its CPUs).
     """
-    spec = spec if isinstance(spec, ExecutorSpec) else ExecutorSpec.parse(spec)
-    if workers is not None and int(workers) < 1:
-        raise InputError("--workers", None, f"expected a positive count, got {workers}")
+    spec = checked_spec(spec, workers)
     if retries < 0:
         raise InputError("retries", None, f"expected a count >= 0, got {retries}")
     if spec.kind == "local":

@@ -173,7 +173,7 @@ def _rerun(target: str, result, scenario) -> dict:
 
 def _benchmark(args, scenario) -> int:
     from handplan.errors import InputError
-    from handplan.executor import ExecutorSpec, executor_from_args
+    from handplan.executor import checked_spec, executor_from_args
     from handplan.planners.benchmark import format_table, parse_planners, prepare_benchmark, run_prepared
     from handplan.progress import progress_bar
 
@@ -182,9 +182,7 @@ def _benchmark(args, scenario) -> int:
     if args.out or args.verify or args.approximate or args.planner or args.rerun:
         raise InputError("--benchmark", None, "does not combine with --out, --verify, --approximate, --planner "
                                               "or --rerun (use --planners)")
-    if args.workers is not None and args.workers < 1:
-        raise InputError("--workers", None, f"expected a positive count, got {args.workers}")
-    ExecutorSpec.parse(args.executor)  # a bad --executor fails before anything runs
+    checked_spec(args.executor, args.workers)  # a bad --executor or --workers fails before anything runs
     planners = parse_planners(args.planners)
     log = args.log or f"{scenario.name}_benchmark.log"
     # a bad model or start fails here, before any worker starts
