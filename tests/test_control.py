@@ -193,6 +193,7 @@ def test_compare_writes_markdown_csv_json_and_plot(tmp_path):
     assert md[0].startswith("| scenario | controller |") and len(md) == 4
     csv_rows = open(out["csv"]).read().strip().splitlines()
     assert len(csv_rows) == 3 and csv_rows[1].startswith("small,carrot,2,")
+    assert "nan" not in open(out["csv"]).read()  # figures a row lacks are empty cells
     doc = json.load(open(out["json"]))
     assert doc["format"] == "handplan-compare" and len(doc["runs"]) == 4
     assert open(out["png"], "rb").read(8) == b"\x89PNG\r\n\x1a\n"

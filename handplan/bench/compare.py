@@ -274,11 +274,13 @@ def format_markdown(table: list[dict]) -> str:
 
 
 def format_csv(table: list[dict]) -> str:
+    """One row per (scenario, controller); a figure a row does not have (re-ids of a controller
+    without adaptation, ...) is an empty cell."""
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(table[0]) if table else [k for k, _, _ in TABLE_COLUMNS])
     w.writeheader()
     for row in table:
-        w.writerow(row)
+        w.writerow({k: "" if isinstance(v, float) and not math.isfinite(v) else v for k, v in row.items()})
     return buf.getvalue()
 
 
