@@ -84,6 +84,24 @@ def test_trained_model_beats_constant_velocity(models, sim_paths):
         assert errs[50] < base[50], (kind, errs, base)
 
 
+def test_the_mean_step_per_action_baseline_replays_a_path_of_steady_steps():
+    # two actions, each with a steady step: the baseline learns both and replays a mix of them exactly
+    actions = np.array([[1.0, -1.0]] * 60 + [[-1.0, 1.0]] * 60)
+    steps = np.where(actions[:, :1] > 0, [0.1, 0.02], [-0.05, 0.0])
+    states = np.zeros((121, 13))
+    states[1:, :2] = np.cumsum(steps, axis=0)
+    train = ev.EvalPath(states, actions)
+    predict = ev.action_mean_positions([train], smooth_window=1)
+    mixed = np.array([[-1.0, 1.0]] * 5 + [[1.0, -1.0]] * 5 + [[0.0, 1.5]] * 5)
+    test = ev.EvalPath(np.zeros((16, 13)), mixed)
+    out = predict(test, np.array([0, 5]), 5)
+    assert out[0, -1] == pytest.approx([-0.25, 0.0])
+    assert out[1, -1] == pytest.approx([0.5, 0.1])
+    assert np.all(np.diff(predict(test, np.array([10]), 5)[0], axis=0) == 0.0)  # an action never seen: still
+    still = ev.still_positions(test, np.array([3]), 4)
+    assert still.shape == (1, 4, 2) and np.all(still == 0.0)
+
+
 def test_leave_one_path_out_on_a_real_file_grows_with_horizon(rum_dir):
     paths = ev.paths_from_file(rum_dir / "testpaths_cyl35_d_v0.pkl")
 

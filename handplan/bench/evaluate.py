@@ -125,6 +125,32 @@ def constant_velocity_positions(path: EvalPath, idx: np.ndarray, h: int) -> np.n
     return path.states[idx, None, :2] + v[:, None, :] * np.arange(1, h + 1)[None, :, None]
 
 
+def still_positions(path: EvalPath, idx: np.ndarray, h: int) -> np.ndarray:
+    """The object stays where it is."""
+    return np.repeat(path.states[idx, None, :2], h, axis=1)
+
+
+def action_mean_positions(train_paths: Sequence[EvalPath],
+                          smooth_window: int = SMOOTH_WINDOW) -> Callable[[EvalPath, np.ndarray, int], np.ndarray]:
+    """The simplest model learned from data: each action moves the object by its mean (smoothed)
+    step on `train_paths`; an action they never took does not move it."""
+    sums: dict[tuple, np.ndarray] = {}
+    counts: dict[tuple, int] = {}
+    for p in train_paths:
+        step = np.diff(smooth_positions(p.states[:, :2], smooth_window), axis=0)
+        for a, d in zip(map(tuple, p.actions[:len(step)]), step):
+            if np.isfinite(d).all():
+                sums[a] = sums.get(a, 0.0) + d
+                counts[a] = counts.get(a, 0) + 1
+    mean = {a: sums[a] / counts[a] for a in sums}
+
+    def predict(path: EvalPath, idx: np.ndarray, h: int) -> np.ndarray:
+        steps = np.array([mean.get(tuple(a), np.zeros(2)) for a in path.actions], dtype=float).reshape(-1, 2)
+        return np.stack([path.states[i, :2] + np.cumsum(steps[i:i + h], axis=0) for i in idx])
+
+    return predict
+
+
 def rollout_errors(model, paths: Sequence[EvalPath], horizons=DEFAULT_HORIZONS, starts_per_path: int = 50,
                    seed: int = 0, smooth_window: int = SMOOTH_WINDOW,
                    positions: Callable[[EvalPath, np.ndarray, int], np.ndarray] | None = None) -> RolloutErrors:
