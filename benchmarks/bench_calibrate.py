@@ -9,11 +9,17 @@ the smoothed real path; `SimModel`: the state rebuilt from the real row and
 settled, the sim's motion added to the real start). Target: a 2x reduction.
 Also printed: the held-out windows in which the sim failed (dropped the
 object where the real hand held it, ...; scored with the positions the sim
-reached) and the medians over the windows neither hand failed in.
+reached) and the medians over the windows neither hand failed in, and on
+the same held-out windows three baselines: the object standing still, its
+last velocity kept, and each action moving it by its mean step on the
+training paths (the simplest model learned from the same data).
+`--fit-held-out` also fits on the held-out paths: the best this model
+class reaches on them, an upper bound for any held-out figure.
 
     python benchmarks/bench_calibrate.py                         # cyl35, blue hand, 200 evaluations
     python benchmarks/bench_calibrate.py --hand red --start red  # the red hand's paths (mirrored frame)
     python benchmarks/bench_calibrate.py --budget 60 --params unit_angle,tendon_gain,load_scale
+    python benchmarks/bench_calibrate.py --budget 300 --fit-held-out  # the model class's ceiling
 """
 
 from __future__ import annotations
@@ -23,6 +29,8 @@ import os
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 TARGET_REDUCTION = 2.0
 
@@ -50,6 +58,8 @@ def main() -> None:
     ap.add_argument("--stride", type=int, default=100, help="steps between training windows (default 100)")
     ap.add_argument("--starts", type=int, default=50, help="held-out start points per path and horizon (default 50)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--fit-held-out", action="store_true",
+                    help="fit on the held-out paths too (in-sample: the model class's ceiling on them)")
     ap.add_argument("--out", help="also write the calibrated hand here")
     args = ap.parse_args()
 
@@ -58,6 +68,7 @@ def main() -> None:
     data, mirrored = to_sim_frame(read_paths([str(file)]))
     holdout = [int(i) for i in args.holdout.split(",")]
     train, held = split_paths(data, holdout)
+    held_paths = held
     note = " (mirrored into the sim frame)" if mirrored else ""
     print(f"{name}: {len(train)} training paths, held out {holdout}{note}; start {args.start}, parameters "
           f"{args.params}, search {args.method}, budget {args.budget} evaluations, {args.workers} workers")
@@ -65,16 +76,23 @@ def main() -> None:
     extra = {} if args.load_weight is None else {"load_weight": args.load_weight}
     if args.failure_cost is not None:
         extra["failure_cost"] = args.failure_cost
-    result = calibrate(train, args.object, args.start, args.params, holdout=held, budget=args.budget,
+    shown = {"next": 25}
+
+    def progress(done, budget):
+        if done >= shown["next"] or done == budget:
+            print(f"  {done}/{budget} evaluations, {time.perf_counter() - t0:.0f} s", flush=True)
+            shown["next"] = (done // 25 + 1) * 25
+
+    fitted = train + held if args.fit_held_out else train
+    result = calibrate(fitted, args.object, args.start, args.params, holdout=held, budget=args.budget,
                        horizon=[int(h) for h in args.windows.split(",")], stride=args.stride,
                        starts_per_path=args.starts, workers=args.workers, method=args.method,
-                       sigma=args.sigma, popsize=args.popsize, seed=args.seed, **extra,
-                       progress=lambda d, n: print(f"  {d}/{n} evaluations, {time.perf_counter() - t0:.0f} s",
-                                                   flush=True) if d % 25 == 0 else None)
+                       sigma=args.sigma, popsize=args.popsize, seed=args.seed, **extra, progress=progress)
     seconds = time.perf_counter() - t0
     result.mirrored = mirrored
     before, after = result.holdout["before"], result.holdout["after"]
-    print(f"\nheld-out sim-vs-real rollout RMSE (median, mm), {seconds:.0f} s:")
+    fitted_on = " (fitted on them too: in-sample)" if args.fit_held_out else ""
+    print(f"\nheld-out sim-vs-real rollout RMSE (median, mm){fitted_on}, {seconds:.0f} s:")
     fails, held = result.holdout_failures, result.holdout_held
     print(f"{'H':>5} {'preset':>8} {'calibrated':>11} {'reduction':>10} {'target':>8}   sim failed in   "
           "windows neither failed in: preset, calibrated")
@@ -84,6 +102,7 @@ def main() -> None:
         print(f"{h:>5} {before[h]:8.2f} {after[h]:11.2f} {before[h] / after[h]:9.2f}x {TARGET_REDUCTION:7.1f}x"
               f"   {fb:3d}, {fa:3d} /{n:3d}   {kept['before']:.2f}, {kept['after']:.2f} mm "
               f"({kept['before'] / kept['after']:.2f}x, {kept['windows']} windows)")
+    print_baselines(train, held_paths, sorted(after), args.starts, args.seed)
     for key, b in result.train["before"]["by_window"].items():
         a = result.train["after"]["by_window"][key]
         print(f"training windows {key}: position {b['position_rmse_mm']:.2f} -> {a['position_rmse_mm']:.2f} mm, "
@@ -96,6 +115,18 @@ def main() -> None:
     save_calibrated_hand(result, out, [str(file)])
     load_hand(out)  # the file reads back as a hand
     print(f"wrote {out}")
+
+
+def print_baselines(train, held, horizons, starts: int, seed: int) -> None:
+    """Baselines on the held-out windows the hands were scored on (same paths, starts and seed)."""
+    from handplan.bench.evaluate import (action_mean_positions, constant_velocity_positions, rollout_errors,
+                                         still_positions)
+
+    for label, positions in (("standing still", still_positions), ("last velocity", constant_velocity_positions),
+                             ("mean step per action (training paths)", action_mean_positions(train))):
+        errs = rollout_errors(None, held, horizons, starts, seed, positions=positions)
+        figures = ", ".join(f"H {h}: {np.median(errs.rmse[h]):.2f}" for h in horizons if h in errs.rmse)
+        print(f"baseline {label}: {figures} mm")
 
 
 if __name__ == "__main__":

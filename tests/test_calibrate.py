@@ -63,6 +63,20 @@ def test_calibration_recovers_known_parameters_within_10_percent(recorded):
     assert result.history == sorted(result.history, reverse=True) and len(result.history) == result.evaluations
 
 
+def test_calibration_recovers_a_known_difference_between_the_fingers():
+    blue = load_hand("blue")
+    ratio = PARAMETERS["spool_ratio"]
+    hidden = ratio.apply(blue, 1.2)  # actuator 1's spool 20 % larger than actuator 2's, their mean kept
+    assert hidden.fingers[1].spool / hidden.fingers[0].spool == pytest.approx(1.2)
+    assert hidden.fingers[1].spool * hidden.fingers[0].spool == pytest.approx(1.0)
+    episodes = replay_paths("cyl35", hidden, _sequences(), seed=1)
+    data = Dataset.from_episodes(episodes, {"object": "cyl35", "hand": {"name": "hidden"}})
+    result = calibrate(episode_paths(data), "cyl35", "blue", ["spool_ratio"], budget=16, horizon=120, stride=1000,
+                       workers=1)
+    assert abs(result.values["spool_ratio"] / 1.2 - 1.0) < 0.05, result.values
+    assert result.readings["spool_ratio"] == (pytest.approx(1.0), pytest.approx(result.values["spool_ratio"]))
+
+
 def test_parameter_space_maps_unit_coordinates_to_hands():
     space = ParameterSpace(load_hand("red"), tuple(parse_parameters("stiffness_distal,palm_y,unit_angle")))
     start = space.start_unit()
@@ -76,6 +90,15 @@ def test_parameter_space_maps_unit_coordinates_to_hands():
     assert hand.fingers[0].stiffness[0] == red.fingers[0].stiffness[0]
     assert hand.palm_center[1] == pytest.approx(red.palm_center[1] + 15.0)
     assert hand.unit_angle == pytest.approx(red.unit_angle / 3.0)
+    shifted = ParameterSpace(red, tuple(parse_parameters("rest_proximal,gravity,friction_ratio")))
+    hand = shifted.hand(np.array([1.0, 0.0, 1.0]))
+    assert [f.rest_angles[0] for f in hand.fingers] == pytest.approx([f.rest_angles[0] + 0.5 for f in red.fingers])
+    assert hand.gravity[1] == pytest.approx(0.05 * red.gravity[1])
+    # a ratio moves the fingers apart, actuator 1's (+x) finger up, and keeps their geometric mean
+    assert hand.fingers[1].pad_friction / hand.fingers[0].pad_friction == pytest.approx(
+        2.0 * red.fingers[1].pad_friction / red.fingers[0].pad_friction)
+    assert hand.fingers[1].pad_friction * hand.fingers[0].pad_friction == pytest.approx(
+        red.fingers[1].pad_friction * red.fingers[0].pad_friction)
     assert set(parse_parameters("all")) == set(PARAMETERS.values())
     with pytest.raises(InputError, match="unknown parameter"):
         parse_parameters("stiffness,damping")

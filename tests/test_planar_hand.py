@@ -138,3 +138,49 @@ def test_presets_differ_like_two_prints_of_one_design():
     assert hb.grasp() and hr.grasp()
     assert not np.allclose(hb.observe(), hr.observe())
 
+
+
+def _with_tendon_friction(mn: float):
+    import dataclasses
+
+    blue = load_hand("blue")
+    return dataclasses.replace(blue, fingers=tuple(dataclasses.replace(f, tendon_friction=mn) for f in blue.fingers))
+
+
+def _x_moves_after_a_reversal(hand_params, pushes=100, after=(20, 100)):
+    hand = PlanarHand("cyl35", hand_params, seed=0)
+    assert hand.grasp()
+    _held(hand, (1.0, -1.0), pushes)
+    x0 = hand.observe()[0]
+    rows = _held(hand, (-1.0, 1.0), after[1])
+    return rows[after[0], 0] - x0, rows[after[1], 0] - rows[after[1] - 20, 0]
+
+
+def test_tendon_friction_delays_the_fingers_after_a_reversal_and_shows_in_the_loads():
+    early_free, late_free = _x_moves_after_a_reversal(_with_tendon_friction(0.0))
+    early, late = _x_moves_after_a_reversal(_with_tendon_friction(1500.0))
+    assert early_free > 1.0
+    assert early < 0.2 * early_free  # the tendons stick in their guides until the forces differ enough
+    assert late == pytest.approx(late_free, rel=0.2)  # then the hand moves at its usual pace
+    # the servo feels more than the finger gets while pulling in, less while paying out
+    hand = PlanarHand("cyl35", _with_tendon_friction(1500.0), seed=0)
+    assert hand.grasp()
+    _held(hand, (1.0, 1.0), 30)
+    pulling = np.abs(hand.loads()) / hand.params.load_scale - hand.tendon_forces()[[1, 0]]
+    _held(hand, (-1.0, -1.0), 80)  # 54 steps to cross the friction band, the fingers held still
+    paying_out = np.abs(hand.loads()) / hand.params.load_scale - hand.tendon_forces()[[1, 0]]
+    assert np.all(pulling == pytest.approx(1500.0, rel=0.02)) and np.all(paying_out == pytest.approx(-1500.0, rel=0.02))
+    snap = hand.get_state()
+    hand.set_state(snap)
+    assert np.array_equal(hand.get_state(), snap)  # the tendons' places in their guides are state
+
+
+def test_a_row_is_rebuilt_with_the_tendons_where_the_motion_left_them():
+    hand = PlanarHand("cyl35", _with_tendon_friction(1500.0), seed=0)
+    assert hand.grasp()
+    row = hand.observe()
+    for moving, sign in (((1, 1), 1.0), ((-1, -1), -1.0), ((0, 0), 0.0)):
+        rebuilt = hand.set_from_observation(row, settle=False, moving=moving)
+        assert rebuilt[11:13] == pytest.approx(row[11:13], abs=0.5)  # the servos read the row's loads
+        gap = np.abs(rebuilt[11:13]) / hand.params.load_scale - hand.tendon_forces()[[1, 0]]
+        assert gap == pytest.approx(np.full(2, sign * 1500.0), abs=1.0)

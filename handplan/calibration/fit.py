@@ -28,7 +28,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from handplan.calibration.objective import (DEFAULT_FAILURE_COST, DEFAULT_LOAD_WEIGHT, RolloutObjective,
-                                           make_window_sets)
+                                           make_window_sets, previous_actions)
 from handplan.calibration.parameters import ParameterSpace, parse_parameters
 from handplan.calibration.search import DEFAULT_SIGMA, METHODS, cmaes, nelder_mead, pick_method
 from handplan.dynamics.hand_params import HandParams, load_hand
@@ -173,7 +173,7 @@ def holdout_windows(objective: RolloutObjective, hand, paths, horizons=DEFAULT_H
 
     def positions(path, idx, h):
         acts = np.stack([path.actions[i:i + h] for i in idx])
-        sim, f = objective.rollouts(hand, path.states[idx, :13], acts)
+        sim, f = objective.rollouts(hand, path.states[idx, :13], acts, previous_actions(path, idx))
         failed.setdefault(h, []).append(f)
         return sim[:, :, :2]
 

@@ -38,16 +38,29 @@ DEFAULT_FAILURE_COST = 0.0
 _LOADS = [COLUMN_INDEX["load1"], COLUMN_INDEX["load2"]]
 
 
+#: what the hand did before a path's first row: the grasp, both actuators pulling in
+GRASP_ACTION = (1.0, 1.0)
+
+
+def previous_actions(path, idx) -> np.ndarray:
+    """(B, 2) the action that led to each start row `idx` of a path (the grasp's before row 0)."""
+    idx = np.asarray(idx, dtype=int)
+    acts = np.asarray(path.actions, dtype=float)
+    return np.where((idx > 0)[:, None], acts[np.maximum(idx - 1, 0)], np.asarray(GRASP_ACTION))
+
+
 @dataclass
 class Windows:
     """Rollout windows over real paths: start rows (W, 13), actions (W, H, 2), and the smoothed
-    real positions (W, H, 2) and loads (W, H, 2) after each step."""
+    real positions (W, H, 2) and loads (W, H, 2) after each step; `previous` (W, 2), the action
+    before each start (how the actuators were moving: tendon friction)."""
 
     starts: np.ndarray
     actions: np.ndarray
     positions: np.ndarray
     loads: np.ndarray
     path_index: np.ndarray  # (W,) which path each window is on
+    previous: np.ndarray
 
     def __len__(self) -> int:
         return len(self.starts)
@@ -58,14 +71,14 @@ class Windows:
 
     def take(self, rows) -> "Windows":
         return Windows(self.starts[rows], self.actions[rows], self.positions[rows], self.loads[rows],
-                       self.path_index[rows])
+                       self.path_index[rows], self.previous[rows])
 
 
 def make_windows(paths: Sequence, horizon: int, stride: int) -> Windows:
     """Windows of `horizon` steps every `stride` steps along each path (`EvalPath`s)."""
     from handplan.bench.evaluate import smooth_positions
 
-    starts, actions, pos, loads, which = [], [], [], [], []
+    starts, actions, pos, loads, which, before = [], [], [], [], [], []
     for k, path in enumerate(paths):
         ref = smooth_positions(path.states[:, :2])
         load_ref = smooth_positions(path.states[:, _LOADS])
@@ -78,16 +91,20 @@ def make_windows(paths: Sequence, horizon: int, stride: int) -> Windows:
             pos.append(ref[i + 1:i + horizon + 1])
             loads.append(load_ref[i + 1:i + horizon + 1])
             which.append(k)
+            before.append(previous_actions(path, [i])[0])
     if not starts:
         return Windows(np.zeros((0, 13)), np.zeros((0, horizon, 2)), np.zeros((0, horizon, 2)),
-                       np.zeros((0, horizon, 2)), np.zeros(0, int))
-    return Windows(np.array(starts), np.array(actions), np.array(pos), np.array(loads), np.array(which))
+                       np.zeros((0, horizon, 2)), np.zeros(0, int), np.zeros((0, 2)))
+    return Windows(np.array(starts), np.array(actions), np.array(pos), np.array(loads), np.array(which),
+                   np.array(before))
 
 
-def simulate_windows(obj, hand, starts: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def simulate_windows(obj, hand, starts: np.ndarray, actions: np.ndarray,
+                     previous: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Sim x, y, load1, load2 after each step of each window (W, H, 4), from the window's real start
-    (`SimModel.rollout`: a settled state rebuilt from the real row, its motion anchored on the row),
-    and whether the sim failed (dropped the object, ...) in each window (W,)."""
+    (`SimModel.rollout`: a settled state rebuilt from the real row, its motion anchored on the row;
+    `previous` (W, 2): the actions that led to the starts), and whether the sim failed (dropped the
+    object, ...) in each window (W,)."""
     from handplan.dynamics.model import SimModel
 
     model = SimModel(obj, hand)
@@ -95,7 +112,8 @@ def simulate_windows(obj, hand, starts: np.ndarray, actions: np.ndarray) -> tupl
     failed = np.zeros(len(starts), dtype=bool)
     cols = [0, 1, *_LOADS]
     for i in range(len(starts)):
-        out[i] = model.rollout(starts[i], actions[i])[1:, cols]
+        before = None if previous is None else previous[i]
+        out[i] = model.rollout(starts[i], actions[i], previous_action=before)[1:, cols]
         failed[i] = model.last_failures[0] is not None
     return out, failed
 
@@ -171,7 +189,7 @@ class RolloutObjective:
             for k, (w, n) in enumerate(zip(self.sets, per_set)):
                 for c in np.array_split(np.arange(len(w)), min(n, len(w))):
                     if len(c):
-                        out.append((i, k, c, (self.obj, h, w.starts[c], w.actions[c])))
+                        out.append((i, k, c, (self.obj, h, w.starts[c], w.actions[c], w.previous[c])))
         return out
 
     def simulate(self, hands: Sequence) -> list[list[tuple[np.ndarray, np.ndarray]]]:
@@ -184,11 +202,13 @@ class RolloutObjective:
         return [[(np.concatenate([r[0] for r in parts]), np.concatenate([r[1] for r in parts]))
                  for parts in per_hand] for per_hand in out]
 
-    def rollouts(self, hand, starts: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Rollouts (B, H, 4) of one hand from any starts (B, 13) under actions (B, H, 2), on the pool,
-        and the failure flags (B,)."""
+    def rollouts(self, hand, starts: np.ndarray, actions: np.ndarray,
+                 previous: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Rollouts (B, H, 4) of one hand from any starts (B, 13) under actions (B, H, 2) (`previous`
+        (B, 2): the actions that led to the starts), on the pool, and the failure flags (B,)."""
         chunks = [c for c in np.array_split(np.arange(len(starts)), 2 * self.workers) if len(c)]
-        results = self._map([(self.obj, hand, starts[c], actions[c]) for c in chunks])
+        results = self._map([(self.obj, hand, starts[c], actions[c], None if previous is None else previous[c])
+                             for c in chunks])
         return np.concatenate([r[0] for r in results]), np.concatenate([r[1] for r in results])
 
     def costs(self, hands: Sequence) -> list[float]:

@@ -1,10 +1,12 @@
 """The sim hand's parameters a calibration may move, with their bounds.
 
-Each parameter is one number applied to both fingers alike, so the
-differences between the fingers of the starting hand are kept: a *factor*
-on the starting value (searched on a log scale) or, for the palm position,
-an *offset* in mm. The optimizer works in unit coordinates, t in [0, 1] per
-parameter, which map onto the bounds.
+Most parameters are one number applied to both fingers alike, so the
+differences between the fingers of the starting hand are kept; the
+`*_ratio` ones move those differences. Each is a *factor* on the starting
+value (searched on a log scale) or an *offset* in the field's unit (mm for
+the palm, rad for the rest angle, mN for tendon friction). The optimizer
+works in unit coordinates, t in [0, 1] per parameter, which map onto the
+bounds.
 """
 
 from __future__ import annotations
@@ -66,6 +68,46 @@ def _finger_factor(field: str, index: int | None = None):
     return apply, read
 
 
+def _finger_ratio(field: str):
+    """Scale a finger field by sqrt(k) on actuator 1's finger (+x) and 1/sqrt(k) on actuator 2's (-x):
+    their ratio moves by k, their geometric mean stays."""
+
+    def apply(hand: HandParams, k: float) -> HandParams:
+        def scaled(f, r):
+            v = getattr(f, field)
+            return dataclasses.replace(f, **{field: tuple(x * r for x in v) if isinstance(v, tuple) else v * r})
+
+        minus_x, plus_x = hand.fingers
+        return dataclasses.replace(hand, fingers=(scaled(minus_x, k ** -0.5), scaled(plus_x, k ** 0.5)))
+
+    def read(hand: HandParams) -> float:
+        a, b = (getattr(f, field) for f in hand.fingers)
+        return float(b[0] / a[0] if isinstance(a, tuple) else b / a)
+
+    return apply, read
+
+
+def _rest_offset(index: int):
+    """Shift a joint's spring rest angle (rad) on both fingers."""
+
+    def apply(hand: HandParams, d: float) -> HandParams:
+        return _fingers(hand, lambda f: {"rest_angles": tuple(x + d if i == index else x
+                                                              for i, x in enumerate(f.rest_angles))})
+
+    return apply, lambda hand: float(hand.fingers[0].rest_angles[index])
+
+
+def _finger_offset(field: str, floor: float = 0.0):
+    """Add to a finger field on both fingers (at least `floor`)."""
+    return (lambda hand, d: _fingers(hand, lambda f: {field: max(getattr(f, field) + d, floor)}),
+            lambda hand: float(getattr(hand.fingers[0], field)))
+
+
+def _gravity_factor():
+    return (lambda hand, k: dataclasses.replace(hand, gravity=tuple(g * k for g in hand.gravity)),
+            lambda hand: float(np.hypot(*hand.gravity)))
+
+
 def _hand_factor(field: str):
     return (lambda hand, k: dataclasses.replace(hand, **{field: getattr(hand, field) * k}),
             lambda hand: float(getattr(hand, field)))
@@ -104,6 +146,21 @@ PARAMETERS: dict[str, Parameter] = {p.name: p for p in (
     _param("palm_x", "palm centre x in the data's frame (offset, mm)", -15.0, 15.0, _palm_offset(0), offset=True),
     _param("palm_y", "palm centre y in the data's frame (offset, mm)", -15.0, 15.0, _palm_offset(1), offset=True),
     _param("load_scale", "servo load units per tendon force (factor)", 0.25, 4.0, _hand_factor("load_scale")),
+    _param("tendon_friction", "tendon friction in its guides (offset, mN): the lag after each reversal",
+           0.0, 3000.0, _finger_offset("tendon_friction"), offset=True),
+    _param("rest_proximal", "proximal spring rest angle (offset, rad): where the fingers sit unloaded",
+           -0.3, 0.5, _rest_offset(0), offset=True),
+    _param("gravity", "gravity in the hand's plane (factor): the hand's tilt from facing down", 0.05, 1.5,
+           _gravity_factor()),
+    # the two fingers of one hand differ (spools, springs, tendons, pads): the ratios fit that
+    _param("spool_ratio", "tendon pull per actuator move, actuator 1's finger over actuator 2's (factor)",
+           0.7, 1 / 0.7, _finger_ratio("spool")),
+    _param("tendon_gain_ratio", "tendon gain Q, actuator 1's finger over actuator 2's (factor)", 0.5, 2.0,
+           _finger_ratio("tendon_gain")),
+    _param("stiffness_ratio", "joint springs, actuator 1's finger over actuator 2's (factor)", 0.5, 2.0,
+           _finger_ratio("stiffness")),
+    _param("friction_ratio", "pad friction, actuator 1's finger over actuator 2's (factor)", 0.5, 2.0,
+           _finger_ratio("pad_friction")),
 )}
 DEFAULT_PARAMETERS = tuple(PARAMETERS)
 

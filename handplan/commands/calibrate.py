@@ -4,7 +4,9 @@ The sim is set to real states along the paths and replays the recorded
 actions; a gradient-free search (CMA-ES, or bounded Nelder-Mead for up to
 4 parameters; --method) moves joint stiffness and damping, the tendon
 distribution R and gain Q, the unit angle, pad friction, link lengths and
-width, the palm's place and the load scale until the sim follows the real
+width, the palm's place, the load scale, the springs' rest angle, the
+gravity in the hand's plane (its tilt), and the differences between the two
+fingers (spools, tendons, springs, pads) until the sim follows the real
 object and loads. Rollouts run in a process pool or Ray cluster (--executor,
 --workers). One path is held out (the last, or --holdout-paths) and the
 sim-vs-real rollout RMSE there is reported before and after, with the number
@@ -24,7 +26,9 @@ calibrates the servos of a real hand.
 
 parameters (--params, default all): stiffness_proximal, stiffness_distal,
 damping, distribution, tendon_gain, unit_angle, friction, proximal_length,
-distal_length, link_width, base_separation, palm_x, palm_y, load_scale.
+distal_length, link_width, base_separation, palm_x, palm_y, load_scale,
+rest_proximal, gravity, spool_ratio, tendon_gain_ratio, stiffness_ratio,
+friction_ratio (the ratios: actuator 1's finger over actuator 2's).
 
 examples:
   handplan calibrate --paths ../shared/data/rum/validation/testpaths_cyl35_d_v0.pkl --out hands/blue_cal.yaml

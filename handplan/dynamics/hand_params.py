@@ -34,6 +34,8 @@ class FingerParams:
     tendon_radii: tuple[float, float] = (10.0, 5.0)  # mm: the tendon's moment arm at each joint (R)
     tendon_gain: float = 2000.0  # mN per mm of tendon stretch (Q)
     pad_friction: float = 1.2
+    spool: float = 1.0  # this finger's tendon pull per actuator travel, relative to the hand's (spool radius)
+    tendon_friction: float = 0.0  # mN: friction of the tendon in its guides; servo and finger forces differ by up to this
 
 
 @dataclass(frozen=True)
@@ -112,10 +114,13 @@ def _check_finger(f: FingerParams, source: str, prefix: str) -> None:
     positive = {
         "proximal_length": f.proximal_length, "distal_length": f.distal_length,
         "link_width": f.link_width, "tendon_gain": f.tendon_gain, "pad_friction": f.pad_friction,
+        "spool": f.spool,
     }
     for key, v in positive.items():
         if not v > 0:
             raise InputError(source, f"{prefix}.{key}", f"expected a positive number, got {v}")
+    if not f.tendon_friction >= 0:
+        raise InputError(source, f"{prefix}.tendon_friction", f"expected a number >= 0, got {f.tendon_friction}")
     for key in ("link_mass", "stiffness", "tendon_radii"):
         if min(getattr(f, key)) <= 0:
             raise InputError(source, f"{prefix}.{key}", "expected positive numbers")

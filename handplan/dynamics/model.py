@@ -311,13 +311,17 @@ class SimModel:
         self._settled: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         self.last_failures: list[str | None] = []
 
-    def _start(self, row: np.ndarray) -> np.ndarray:
-        """Put the hand in the settled state rebuilt from `row`; returns the offset (13,) that
-        anchors the sim's rows on the row (0 where the row has NaN)."""
+    def _start(self, row: np.ndarray, moving) -> np.ndarray:
+        """Put the hand in the settled state rebuilt from `row`, its actuators `moving` as the signs
+        say (+1 pulling in, -1 releasing: where tendon friction leaves the finger forces); returns
+        the offset (13,) that anchors the sim's rows on the row (0 where the row has NaN)."""
         row = np.asarray(row[:STATE_DIM], dtype=float)
-        key = row.tobytes()
+        moving = np.sign(np.asarray(moving, dtype=float).reshape(ACTION_DIM))
+        if not any(f.tendon_friction > 0.0 for f in self.hand.params.fingers):
+            moving = np.zeros(ACTION_DIM)  # it makes no difference: one settled state per row
+        key = row.tobytes() + moving.tobytes()
         if key not in self._settled:
-            settled = self.hand.set_from_observation(row)
+            settled = self.hand.set_from_observation(row, moving=moving)
             offset = np.where(np.isfinite(row), row - settled, 0.0)
             offset[_ANGLE] = wrap_angle(offset[_ANGLE])
             if len(self._settled) >= self._CACHE:
@@ -339,7 +343,7 @@ class SimModel:
         out = np.empty((len(s), STATE_DIM))
         self.last_failures = []
         for i in range(len(s)):
-            offset = self._start(s[i])
+            offset = self._start(s[i], a[i])  # the hand moving as the action moves it
             self.hand.step(a[i])
             out[i] = self._anchored(self.hand.observe(), offset)
             self.last_failures.append(self.hand.failure)
@@ -355,8 +359,10 @@ class SimModel:
             nxt[i] = self.hand.get_state()
         return nxt, ok
 
-    def _rollout(self, start_state, actions: np.ndarray) -> np.ndarray:
-        offset = self._start(_rows(start_state)[0])
+    def _rollout(self, start_state, actions: np.ndarray, previous_action=None) -> np.ndarray:
+        # without the action before the start, the hand is taken to be moving as its first action says
+        moving = actions[0] if previous_action is None else previous_action
+        offset = self._start(_rows(start_state)[0], moving if len(actions) else np.zeros(ACTION_DIM))
         out = np.empty((len(actions) + 1, STATE_DIM))
         out[0] = self.hand.observe()
         lag = self.hand.params.drop_no_contact_steps
@@ -374,8 +380,10 @@ class SimModel:
                 break
         return self._anchored(out, offset)
 
-    def rollout(self, start_state, actions, episode_start=None) -> np.ndarray:
-        out = self._rollout(start_state, _actions(actions))
+    def rollout(self, start_state, actions, episode_start=None, previous_action=None) -> np.ndarray:
+        """Rows (H + 1, 13) from `start_state` under `actions`; `previous_action`, the action that led
+        to the start, says how the actuators were moving (tendon friction); default the first action."""
+        out = self._rollout(start_state, _actions(actions), previous_action)
         self.last_failures = [self.hand.failure]
         return out
 

@@ -126,11 +126,10 @@ class PlanarHand:
         self.body = self._make_object()
         space.add(self.body, *self.body.shapes)
         self.phi = np.full(2, self.params.open_angle)  # normalized actuator angles, actuator order
+        self._guide = np.zeros(2)  # mm: where each tendon sits in its guide (finger order; with friction)
         self._no_contact = np.zeros(2, dtype=int)
         self.steps = 0
         self.failure: str | None = None
-        # the tendons are just taut at the grasp routine's open position
-        self._pull0 = self.params.open_angle * self.params.actuator_travel
 
     @staticmethod
     def _make_link(length, width, mass, friction, group) -> pymunk.Body:
@@ -213,17 +212,46 @@ class PlanarHand:
         q2 = s * (dist.angle - prox.angle) - fp.rest_angles[1]
         return fp.tendon_radii[0] * q1 + fp.tendon_radii[1] * q2
 
-    def tendon_forces(self) -> np.ndarray:
-        """(2,) tendon forces (mN) in finger order (-x finger, +x finger)."""
+    def _tendon_ends(self, k: int) -> tuple[float, float]:
+        """Actuator k's tendon: the length (mm) its servo has pulled in, and the length its finger's
+        joints take up."""
         p = self.params
-        out = np.empty(2)
+        finger = ACTUATOR_FINGER[k]
+        pull = (self.phi[k] - p.open_angle) * p.actuator_travel * p.fingers[finger].spool
+        return pull, self._taken_up(finger)
+
+    def _slide_guides(self) -> None:
+        """Move each tendon through its guide where the forces either side differ by more than its
+        friction; within the friction band it sticks (the hysteresis of a tendon-driven finger)."""
         for k, finger in enumerate(ACTUATOR_FINGER):
-            pull = self.phi[k] * p.actuator_travel
-            stretch = pull - self._taken_up(finger) - self._pull0
-            out[finger] = p.fingers[finger].tendon_gain * max(stretch, 0.0)
-        return out
+            fp = self.params.fingers[finger]
+            if fp.tendon_friction <= 0.0:
+                continue
+            pull, taken = self._tendon_ends(k)
+            mid = 0.5 * (pull + taken)
+            band = fp.tendon_friction / (4.0 * fp.tendon_gain)  # each half of the tendon has gain 2 Q
+            guide = mid if pull <= taken else self._guide[finger]  # a slack tendon is free
+            self._guide[finger] = min(max(guide, mid - band), mid + band)
+
+    def _forces(self) -> tuple[np.ndarray, np.ndarray]:
+        """(2,) tendon forces (mN) at the fingers and (2,) at the servos, in finger order."""
+        at_finger, at_servo = np.empty(2), np.empty(2)
+        for k, finger in enumerate(ACTUATOR_FINGER):
+            fp = self.params.fingers[finger]
+            pull, taken = self._tendon_ends(k)
+            if fp.tendon_friction <= 0.0:
+                at_finger[finger] = at_servo[finger] = fp.tendon_gain * max(pull - taken, 0.0)
+            else:
+                at_finger[finger] = 2.0 * fp.tendon_gain * max(self._guide[finger] - taken, 0.0)
+                at_servo[finger] = 2.0 * fp.tendon_gain * max(pull - self._guide[finger], 0.0)
+        return at_finger, at_servo
+
+    def tendon_forces(self) -> np.ndarray:
+        """(2,) tendon forces (mN) on the fingers, in finger order (-x finger, +x finger)."""
+        return self._forces()[0]
 
     def _apply_tendons(self) -> None:
+        self._slide_guides()
         forces = self.tendon_forces()
         for i, (prox, dist) in enumerate(self.links):
             fp = self.params.fingers[i]
@@ -243,8 +271,9 @@ class PlanarHand:
     # --- observation --------------------------------------------------------
 
     def loads(self) -> np.ndarray:
-        """(2,) signed servo loads in actuator order (load1, load2)."""
-        f = self.tendon_forces()
+        """(2,) signed servo loads in actuator order (load1, load2): the servos feel the tendon forces
+        on their side of the guides."""
+        f = self._forces()[1]
         return np.array([_LOAD_SIGN[k] * self.params.load_scale * f[ACTUATOR_FINGER[k]] for k in range(2)])
 
     def markers(self) -> np.ndarray:
@@ -384,6 +413,7 @@ class PlanarHand:
         for b in self._bodies():
             parts += [b.position.x, b.position.y, b.angle, b.velocity.x, b.velocity.y, b.angular_velocity]
         parts += list(self.phi) + list(self._no_contact) + [self.steps, _FAILURES.index(self.failure)]
+        parts += list(self._guide)
         return np.array(parts, dtype=float)
 
     def retune(self, params: HandParams) -> None:
@@ -433,8 +463,9 @@ class PlanarHand:
         self._no_contact = s[n + 2:n + 4].astype(int)
         self.steps = int(s[n + 4])
         self.failure = _FAILURES[int(s[n + 5])]
+        self._guide = s[n + 6:n + 8].copy()
 
-    def set_from_observation(self, row: np.ndarray, settle: bool = True) -> np.ndarray:
+    def set_from_observation(self, row: np.ndarray, settle: bool = True, moving=None) -> np.ndarray:
         """Rebuild a resting simulator state from a RUM row; returns the rebuilt state's row.
 
         Link angles come from the finger markers (each lies on its link's centre
@@ -458,18 +489,30 @@ class PlanarHand:
         comes to rest a few mm from the observed pose; the returned row says
         where. For a row this hand produced at rest both ways give the row
         back (within 0.1 mm).
+
+        `moving` (2,), per actuator: +1 if it was pulling in (closing) when the
+        row was taken, -1 releasing, 0 unknown. With tendon friction the
+        servo's load is then the finger's force plus, minus or (0) equal to
+        the friction, and the tendon sits at that edge of its friction band.
         """
         p = self.params
         row = np.asarray(row, dtype=float)
+        direction = np.zeros(2) if moving is None else np.sign(np.asarray(moving, dtype=float).reshape(2))
         if row.ndim != 1 or len(row) < STATE_DIM or not np.all(np.isfinite(row[:2])):
             raise InputError("state", "x, y", f"expected a RUM row with a finite object position, got "
                                               f"{np.array2string(row[:2], precision=3)}")
 
         def pull_for(forces):
-            """The actuator angles at which the tendons carry `forces` (mN), the fingers as they are."""
+            """The actuator angles at which the servos feel `forces` (mN), the fingers as they are;
+            each tendon at the edge of its friction band that `moving` says."""
             for k, finger in enumerate(ACTUATOR_FINGER):
-                stretch = forces[k] / p.fingers[finger].tendon_gain
-                self.phi[k] = (stretch + self._taken_up(finger) + self._pull0) / p.actuator_travel
+                fp = p.fingers[finger]
+                taken = self._taken_up(finger)
+                # pulling, the servo feels more than the finger gets; releasing, less
+                shift = -direction[k] * fp.tendon_friction / (4.0 * fp.tendon_gain)
+                pull = taken + forces[k] / fp.tendon_gain + 2.0 * shift
+                self.phi[k] = p.open_angle + pull / (p.actuator_travel * fp.spool)
+                self._guide[finger] = 0.5 * (pull + taken) + shift
 
         def close_and_release(forces):
             self.body.body_type = pymunk.Body.KINEMATIC
@@ -518,7 +561,7 @@ class PlanarHand:
 
     @property
     def state_size(self) -> int:
-        return 6 * 5 + 6
+        return 6 * 5 + 8
 
 
 _FAILURES = (None, "dropped", "actuator_limit", "overload")

@@ -30,6 +30,8 @@ fingers:
     tendon_radii: [10.0, 5.0]       # R: tendon moment arms, the reference's [1, 0.5] distribution
     tendon_gain: 2000.0             # Q: mN per mm of tendon stretch
     pad_friction: 1.2
+    spool: 1.0                      # tendon pulled per actuator move, relative to actuator_travel
+    tendon_friction: 0.0             # mN: the tendon's friction in its guides (the servo's and the finger's forces differ by up to this)
   - proximal_length: 62.5
     distal_length: 48.0
     link_width: 14.0
@@ -41,3 +43,5 @@ fingers:
     tendon_radii: [10.0, 5.0]
     tendon_gain: 2000.0
     pad_friction: 1.2
+    spool: 1.0
+    tendon_friction: 0.0

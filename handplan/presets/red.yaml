@@ -31,6 +31,8 @@ fingers:
     tendon_radii: [10.0, 5.2]
     tendon_gain: 1900.0
     pad_friction: 1.3
+    spool: 1.0
+    tendon_friction: 0.0
   - proximal_length: 61.8
     distal_length: 48.6
     link_width: 14.1
@@ -42,3 +44,5 @@ fingers:
     tendon_radii: [10.2, 5.0]
     tendon_gain: 2100.0
     pad_friction: 1.25
+    spool: 1.0
+    tendon_friction: 0.0
