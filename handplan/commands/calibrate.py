@@ -4,10 +4,13 @@ The sim is set to real states along the paths and replays the recorded
 actions; a gradient-free search (CMA-ES, or bounded Nelder-Mead for up to
 4 parameters; --method) moves joint stiffness and damping, the tendon
 distribution R and gain Q, the unit angle, pad friction, link lengths and
-width, the palm's place, the load scale, the springs' rest angle, the
-gravity in the hand's plane (its tilt), and the differences between the two
-fingers (spools, tendons, springs, pads) until the sim follows the real
-object and loads. Rollouts run in a process pool or Ray cluster (--executor,
+width, the palm's place, the load scale, the tendons' friction in their
+guides (the lag after each reversal), the springs' rest angle, the gravity
+in the hand's plane (its tilt), and the differences between the two fingers
+(spools, tendons, springs, pads) until the sim follows the real object and
+loads. Each rollout starts with the actuators moving as the action before
+its start moved them (that decides which edge of its friction band a tendon
+sits at). Rollouts run in a process pool or Ray cluster (--executor,
 --workers). One path is held out (the last, or --holdout-paths) and the
 sim-vs-real rollout RMSE there is reported before and after, with the number
 of held-out windows in which the sim failed (dropped the object where the
@@ -27,7 +30,7 @@ calibrates the servos of a real hand.
 parameters (--params, default all): stiffness_proximal, stiffness_distal,
 damping, distribution, tendon_gain, unit_angle, friction, proximal_length,
 distal_length, link_width, base_separation, palm_x, palm_y, load_scale,
-rest_proximal, gravity, spool_ratio, tendon_gain_ratio, stiffness_ratio,
+tendon_friction, rest_proximal, gravity, spool_ratio, tendon_gain_ratio, stiffness_ratio,
 friction_ratio (the ratios: actuator 1's finger over actuator 2's).
 
 examples:
