@@ -58,6 +58,8 @@ def main() -> None:
     ap.add_argument("--stride", type=int, default=100, help="steps between training windows (default 100)")
     ap.add_argument("--starts", type=int, default=50, help="held-out start points per path and horizon (default 50)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--balance", action="store_true",
+                    help="weigh each window length by the preset's cost on it (relative gains count alike)")
     ap.add_argument("--fit-held-out", action="store_true",
                     help="fit on the held-out paths too (in-sample: the model class's ceiling on them)")
     ap.add_argument("--out", help="also write the calibrated hand here")
@@ -70,7 +72,8 @@ def main() -> None:
     train, held = split_paths(data, holdout)
     held_paths = held
     note = " (mirrored into the sim frame)" if mirrored else ""
-    print(f"{name}: {len(train)} training paths, held out {holdout}{note}; start {args.start}, parameters "
+    fitting = " (fitted on too)" if args.fit_held_out else ""
+    print(f"{name}: {len(train)} training paths, held out {holdout}{fitting}{note}; start {args.start}, parameters "
           f"{args.params}, search {args.method}, budget {args.budget} evaluations, {args.workers} workers")
     t0 = time.perf_counter()
     extra = {} if args.load_weight is None else {"load_weight": args.load_weight}
@@ -87,7 +90,8 @@ def main() -> None:
     result = calibrate(fitted, args.object, args.start, args.params, holdout=held, budget=args.budget,
                        horizon=[int(h) for h in args.windows.split(",")], stride=args.stride,
                        starts_per_path=args.starts, workers=args.workers, method=args.method,
-                       sigma=args.sigma, popsize=args.popsize, seed=args.seed, **extra, progress=progress)
+                       sigma=args.sigma, popsize=args.popsize, seed=args.seed, balance=args.balance, **extra,
+                       progress=progress)
     seconds = time.perf_counter() - t0
     result.mirrored = mirrored
     before, after = result.holdout["before"], result.holdout["after"]

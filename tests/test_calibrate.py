@@ -245,6 +245,22 @@ def test_calibration_reports_held_out_windows_where_the_sim_failed(recorded):
     assert held["windows"] <= windows - failed and np.isfinite(held["after"]) == (held["windows"] > 0)
 
 
+def test_balanced_window_lengths_weigh_relative_gains_alike(recorded):
+    from handplan.calibration.objective import RolloutObjective, make_window_sets
+
+    paths = episode_paths(recorded["data"])
+    with RolloutObjective("cyl35", make_window_sets(paths, (20, 80), 40), workers=1) as objective:
+        plain = objective.errors(load_hand("blue"))
+        assert objective.costs([load_hand("blue")])[0] == pytest.approx(plain["cost"])
+        balanced = objective.errors(load_hand("blue"), balance=True)
+        assert balanced["cost"] == pytest.approx(plain["cost"])  # the balancing hand's cost is unchanged
+        # its cost on the short windows (smaller errors) now weighs as much as on the long ones
+        short, long = objective.weights
+        assert short > long
+        faster = dataclasses.replace(load_hand("blue"), unit_angle=1.2 * load_hand("blue").unit_angle)
+        assert objective.costs([faster])[0] != pytest.approx(plain["cost"])
+
+
 # ---------------------------------------------------------------------------- the searches
 
 def _bowl(target, scale):

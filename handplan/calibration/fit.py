@@ -206,7 +206,7 @@ def calibrate(paths, obj, start="blue", parameters=None, *, holdout=(), budget: 
               eval_horizons: Sequence[int] = DEFAULT_HORIZONS, starts_per_path: int = 20, workers: int = 2,
               executor: str = "local", name: str | None = None, seed: int = 0,
               method: str = DEFAULT_METHOD, sigma: float = DEFAULT_SIGMA, popsize: int | None = None,
-              progress: Callable[[int, int], None] | None = None) -> CalibrationResult:
+              balance: bool = False, progress: Callable[[int, int], None] | None = None) -> CalibrationResult:
     """Fit `parameters` of the `start` hand so that the sim, set to real states of `paths` (EvalPaths,
     in the sim frame) and replaying their actions for `horizon` steps (one or several window lengths;
     windows of H steps start every max(stride, H) steps), follows the real object and loads.
@@ -252,7 +252,7 @@ def calibrate(paths, obj, start="blue", parameters=None, *, holdout=(), budget: 
                 progress(len(history), budget)
             return costs
 
-        before = objective.errors(start_hand)  # the starting hand's cost is the first evaluation
+        before = objective.errors(start_hand, balance)  # the starting hand's cost is the first evaluation
         first = before["cost"]
         best.update(cost=first, x=x0.copy())
         history.append(first)

@@ -163,6 +163,7 @@ class RolloutObjective:
         self.executor_spec = executor
         self._executor = None
         self.evaluations = 0
+        self.weights = np.ones(len(self.sets))  # per window length (see `errors(balance=True)`)
 
     def __enter__(self) -> "RolloutObjective":
         from handplan.executor import get_executor
@@ -216,13 +217,15 @@ class RolloutObjective:
         for sims in self.simulate(hands):
             parts = [window_cost(*window_errors(sim, w, self.load_weight), self.load_weight, failed,
                                  self.failure_cost) for (sim, failed), w in zip(sims, self.sets)]
-            out.append(float(np.mean(parts)))
+            out.append(float(np.mean(self.weights * np.array(parts))))
         self.evaluations += len(hands)
         return out
 
-    def errors(self, hand) -> dict:
+    def errors(self, hand, balance: bool = False) -> dict:
         """Median position and load RMSE over the windows of each length, the windows where the sim
-        failed, and the cost, for one hand."""
+        failed, and the cost, for one hand. `balance`: from now on weigh each window length by this
+        hand's cost on it (its own cost stays the same), so that a relative gain on the short
+        windows counts as much as one on the long windows, whose errors are larger."""
         sims = self.simulate([hand])[0]
         out = {}
         costs = []
@@ -231,6 +234,9 @@ class RolloutObjective:
             costs.append(window_cost(pos, load, self.load_weight, failed, self.failure_cost))
             out[f"H{w.horizon}"] = {"position_rmse_mm": float(np.median(pos)), "load_rmse": float(np.median(load)),
                                    "windows": len(w), "sim_failed": int(failed.sum())}
+        costs = np.array(costs)
+        if balance and np.all(costs > 0):
+            self.weights = costs.mean() / costs
         first = out[f"H{self.sets[0].horizon}"]
         return {"position_rmse_mm": first["position_rmse_mm"], "load_rmse": first["load_rmse"],
-                "cost": float(np.mean(costs)), "by_window": out}
+                "cost": float(np.mean(self.weights * costs)), "by_window": out}
