@@ -155,8 +155,9 @@ def _cli(*args):
 def test_cli_calibrates_and_refuses_bad_input(recorded, tmp_path):
     paths = recorded["dir"] / "paths.npz"
     out = tmp_path / "cal.yaml"
-    r = _cli("calibrate", "--paths", paths, "--params", "unit_angle", "--budget", "3", "--windows", "40",
-             "--stride", "40", "--horizons", "20", "--starts", "2", "--workers", "1", "--out", out, "--json")
+    r = _cli("calibrate", "--paths", paths, "--params", "unit_angle", "--budget", "3", "--windows", "20,40",
+             "--stride", "40", "--horizons", "20", "--starts", "2", "--workers", "1", "--balance", "--out", out,
+             "--json")
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
     assert summary["evaluations"] == 3 and summary["holdout_paths"] == 1

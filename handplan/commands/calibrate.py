@@ -65,6 +65,9 @@ def add_arguments(p) -> None:
     p.add_argument("--sigma", type=float, default=0.15, metavar="S",
                    help="initial search step, as a fraction of each parameter's range (default 0.15)")
     p.add_argument("--popsize", type=int, metavar="N", help="CMA-ES candidates per generation (default 4 + 3 ln d)")
+    p.add_argument("--balance", action="store_true",
+                   help="weigh each window length by the starting hand's cost on it, so that a relative gain on "
+                        "the short windows counts as much as on the long ones")
     p.add_argument("--windows", default="100,400", metavar="H,H",
                    help="rollout window lengths fitted on (default 100,400: the response, and the drift)")
     p.add_argument("--stride", type=int, default=100, metavar="S",
@@ -116,6 +119,7 @@ def run(args) -> int:
                            horizon=windows, stride=args.stride, load_weight=args.load_weight,
                            eval_horizons=horizons, starts_per_path=args.starts, workers=args.workers,
                            executor=args.executor, method=args.method, sigma=args.sigma, popsize=args.popsize,
+                           balance=args.balance,
                            name=args.name, seed=args.seed, progress=bar.update_to)
     result.mirrored = mirrored
     save_calibrated_hand(result, args.out, args.paths)
