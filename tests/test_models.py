@@ -67,6 +67,7 @@ def test_sim_model_is_a_transition_model_and_round_trips(tmp_path, sim_paths):
     assert isinstance(sim, TransitionModel)
     path = sim_paths[0]
     roll = sim.rollout(path.states[0], path.actions[:50])
+    assert sim.rollout(path.states[0], np.zeros((0, 2))).shape == (1, 13)  # no actions: the start alone
     assert roll.shape == (51, 13) and np.all(np.isfinite(roll))
     # the sim replaying its own path from the recorded start reproduces it closely
     assert np.max(np.abs(roll[:, :2] - path.states[:51, :2])) < 1.0

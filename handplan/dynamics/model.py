@@ -361,8 +361,11 @@ class SimModel:
 
     def _rollout(self, start_state, actions: np.ndarray, previous_action=None) -> np.ndarray:
         # without the action before the start, the hand is taken to be moving as its first action says
-        moving = actions[0] if previous_action is None else previous_action
-        offset = self._start(_rows(start_state)[0], moving if len(actions) else np.zeros(ACTION_DIM))
+        if previous_action is not None:
+            moving = previous_action
+        else:
+            moving = actions[0] if len(actions) else np.zeros(ACTION_DIM)
+        offset = self._start(_rows(start_state)[0], moving)
         out = np.empty((len(actions) + 1, STATE_DIM))
         out[0] = self.hand.observe()
         lag = self.hand.params.drop_no_contact_steps
