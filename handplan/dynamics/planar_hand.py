@@ -220,30 +220,30 @@ class PlanarHand:
         pull = (self.phi[k] - p.open_angle) * p.actuator_travel * p.fingers[finger].spool
         return pull, self._taken_up(finger)
 
-    def _slide_guides(self) -> None:
-        """Move each tendon through its guide where the forces either side differ by more than its
-        friction; within the friction band it sticks (the hysteresis of a tendon-driven finger)."""
-        for k, finger in enumerate(ACTUATOR_FINGER):
-            fp = self.params.fingers[finger]
-            if fp.tendon_friction <= 0.0:
-                continue
-            pull, taken = self._tendon_ends(k)
-            mid = 0.5 * (pull + taken)
-            band = fp.tendon_friction / (4.0 * fp.tendon_gain)  # each half of the tendon has gain 2 Q
-            guide = mid if pull <= taken else self._guide[finger]  # a slack tendon is free
-            self._guide[finger] = min(max(guide, mid - band), mid + band)
+    @staticmethod
+    def _friction_band(fp) -> float:
+        """Half-width (mm) of the band a tendon sticks in: its guide moves once the forces either side
+        differ by more than the friction, each half of the tendon having gain 2 Q."""
+        return fp.tendon_friction / (4.0 * fp.tendon_gain)
 
-    def _forces(self) -> tuple[np.ndarray, np.ndarray]:
-        """(2,) tendon forces (mN) at the fingers and (2,) at the servos, in finger order."""
+    def _forces(self, slide: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(2,) tendon forces (mN) at the fingers and (2,) at the servos, in finger order. `slide`
+        (once per physics substep): first move each tendon through its guide where the forces either
+        side differ by more than its friction; within the friction band it sticks (the hysteresis of
+        a tendon-driven finger)."""
         at_finger, at_servo = np.empty(2), np.empty(2)
         for k, finger in enumerate(ACTUATOR_FINGER):
             fp = self.params.fingers[finger]
             pull, taken = self._tendon_ends(k)
             if fp.tendon_friction <= 0.0:
                 at_finger[finger] = at_servo[finger] = fp.tendon_gain * max(pull - taken, 0.0)
-            else:
-                at_finger[finger] = 2.0 * fp.tendon_gain * max(self._guide[finger] - taken, 0.0)
-                at_servo[finger] = 2.0 * fp.tendon_gain * max(pull - self._guide[finger], 0.0)
+                continue
+            if slide:
+                mid, band = 0.5 * (pull + taken), self._friction_band(fp)
+                guide = mid if pull <= taken else self._guide[finger]  # a slack tendon is free
+                self._guide[finger] = min(max(guide, mid - band), mid + band)
+            at_finger[finger] = 2.0 * fp.tendon_gain * max(self._guide[finger] - taken, 0.0)
+            at_servo[finger] = 2.0 * fp.tendon_gain * max(pull - self._guide[finger], 0.0)
         return at_finger, at_servo
 
     def tendon_forces(self) -> np.ndarray:
@@ -251,8 +251,7 @@ class PlanarHand:
         return self._forces()[0]
 
     def _apply_tendons(self) -> None:
-        self._slide_guides()
-        forces = self.tendon_forces()
+        forces = self._forces(slide=True)[0]
         for i, (prox, dist) in enumerate(self.links):
             fp = self.params.fingers[i]
             s = _FLEX_SIGN[i] * forces[i]
@@ -509,7 +508,7 @@ class PlanarHand:
                 fp = p.fingers[finger]
                 taken = self._taken_up(finger)
                 # pulling, the servo feels more than the finger gets; releasing, less
-                shift = -direction[k] * fp.tendon_friction / (4.0 * fp.tendon_gain)
+                shift = -direction[k] * self._friction_band(fp)
                 pull = taken + forces[k] / fp.tendon_gain + 2.0 * shift
                 self.phi[k] = p.open_angle + pull / (p.actuator_travel * fp.spool)
                 self._guide[finger] = 0.5 * (pull + taken) + shift
