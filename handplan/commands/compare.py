@@ -26,7 +26,7 @@ examples:
   handplan compare cyl35_slot_left --controllers carrot,mppi --trials 10 --paths 10 --out results/ --json
   handplan compare cyl35_pocket --controllers carrot,carrot-paced --trials 2 --paths 1 --rerun runs.rrd
   handplan compare scenarios/*.yaml --model models/nn_{object}.npz --executor ray --workers 8
-  handplan compare cyl35_slot_left --model models/cyl35_nn.npz --controllers carrot,carrot+adapt,mppi,mppi+adapt \
+  handplan compare cyl35_slot_left --model models/cyl35_nn.npz --controllers carrot,carrot+adapt,mppi,mppi+adapt \\
       --drift 60:-0.5:tendon
 
 --model may contain {object}, replaced by each scenario's object name (one
@@ -61,11 +61,10 @@ def add_arguments(p) -> None:
     p.add_argument("--hand-noise", type=float, default=0.05, help="relative noise on the sim's hand parameters "
                                                                   "(default 0.05; 0 for none)")
     p.add_argument("--seed", type=int, default=0, help="seed of the trials' noise (default 0)")
-    p.add_argument("--drift", metavar="STEP:FRACTION[:PARAM,...]",
-                   help="change every simulated hand mid-run, e.g. 60:-0.5 (tendon gains halved from step 60) or "
-                        "60:1:stiffness,damping; PARAM in tendon, stiffness, damping, friction (+1/2: one finger)")
     from handplan.control.adaptation import add_adapt_arguments
+    from handplan.control.drift import add_drift_argument
 
+    add_drift_argument(p, "every simulated hand's")
     add_adapt_arguments(p, flag=False)
     p.add_argument("--rerun", metavar="TARGET", help="record every run: FILE.rrd (one file per run, "
                                                      "FILE_<scenario>_<controller>_p<k>_t<j>.rrd), spawn or connect[=ADDR]")

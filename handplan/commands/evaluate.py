@@ -13,7 +13,7 @@ growing subsets.
 examples:
   handplan evaluate --model models/cyl35_nn.pt --paths ../shared/data/rum/validation/testpaths_cyl35_d_v0.pkl
   handplan evaluate --cv leave-one-path-out --kind nn --paths testpaths_cyl35_d_v0.pkl --json
-  handplan evaluate --cv leave-one-path-out --kind nn --paths testpaths_cyl45_d_v0.pkl \
+  handplan evaluate --cv leave-one-path-out --kind nn --paths testpaths_cyl45_d_v0.pkl \\
       --pool testpaths_cyl30_d_v0.pkl testpaths_cyl35_d_v0.pkl
   handplan evaluate --model models/sim_nn.npz --paths data/cyl35_val.npz --horizons 10,50,100 --plot rmse.png
   handplan evaluate --datasize 1000,3000,10000 --kind nn --data data/cyl35.npz --paths data/cyl35_val.npz

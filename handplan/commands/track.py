@@ -64,10 +64,9 @@ def add_arguments(p) -> None:
     from handplan.control.adaptation import add_adapt_arguments
 
     add_adapt_arguments(p)
-    p.add_argument("--drift", metavar="STEP:FRACTION[:PARAM,...]",
-                   help="the simulated hand's parameters change at applied step STEP by 1 + FRACTION, e.g. 60:-0.5 "
-                        "(tendon gains halved); PARAM in tendon, stiffness, damping, friction, optionally ending in "
-                        "1 or 2 (that actuator's finger only); default tendon")
+    from handplan.control.drift import add_drift_argument
+
+    add_drift_argument(p)
     p.add_argument("--seed", type=int, metavar="N", help="grasp seed of the simulated start (default: the scenario's)")
     p.add_argument("--max-steps", type=int, metavar="N", help="step cap (default: the scenario's, else 3x the plan + 100)")
     p.add_argument("--out", metavar="run.json", help="write the run (observed rows, actions, figures) as JSON")
