@@ -70,7 +70,6 @@ def main() -> None:
     data, mirrored = to_sim_frame(read_paths([str(file)]))
     holdout = [int(i) for i in args.holdout.split(",")]
     train, held = split_paths(data, holdout)
-    held_paths = held
     note = " (mirrored into the sim frame)" if mirrored else ""
     fitting = " (fitted on too)" if args.fit_held_out else ""
     print(f"{name}: {len(train)} training paths, held out {holdout}{fitting}{note}; start {args.start}, parameters "
@@ -97,16 +96,16 @@ def main() -> None:
     before, after = result.holdout["before"], result.holdout["after"]
     fitted_on = " (fitted on them too: in-sample)" if args.fit_held_out else ""
     print(f"\nheld-out sim-vs-real rollout RMSE (median, mm){fitted_on}, {seconds:.0f} s:")
-    fails, held = result.holdout_failures, result.holdout_held
+    fails, where_held = result.holdout_failures, result.holdout_held
     print(f"{'H':>5} {'preset':>8} {'calibrated':>11} {'reduction':>10} {'target':>8}   sim failed in   "
           "windows neither failed in: preset, calibrated")
     for h in sorted(after):
         (fb, n), (fa, _) = fails["before"][h], fails["after"][h]
-        kept = held[h]
+        kept = where_held[h]
         print(f"{h:>5} {before[h]:8.2f} {after[h]:11.2f} {before[h] / after[h]:9.2f}x {TARGET_REDUCTION:7.1f}x"
               f"   {fb:3d}, {fa:3d} /{n:3d}   {kept['before']:.2f}, {kept['after']:.2f} mm "
               f"({kept['before'] / kept['after']:.2f}x, {kept['windows']} windows)")
-    print_baselines(train, held_paths, sorted(after), args.starts, args.seed)
+    print_baselines(train, held, sorted(after), args.starts, args.seed)
     for key, b in result.train["before"]["by_window"].items():
         a = result.train["after"]["by_window"][key]
         print(f"training windows {key}: position {b['position_rmse_mm']:.2f} -> {a['position_rmse_mm']:.2f} mm, "
