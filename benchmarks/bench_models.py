@@ -171,6 +171,10 @@ LOOO_CONFIGS = {
     "ensemble5": {"ensemble": 5},
     "angle": {"features": ["x", "y", "load1", "load2", "angle"], "mirror": False},
     "no-context-2x128": {"context": False, "hidden": (128, 128)},
+    "ms10": {"multistep": 10},
+    "ms30": {"multistep": 30},
+    "ms60": {"multistep": 60},
+    "ms30-no-mirror": {"multistep": 30, "mirror": False},
 }
 
 

@@ -102,6 +102,8 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--epochs", type=int, help="nn: maximum epochs when training (--cv, --datasize)")
     p.add_argument("--ensemble", type=int, help="nn: ensemble members when training")
+    p.add_argument("--multistep", type=int, metavar="H",
+                   help="nn, when training: fine-tune on H-step rollouts (default: as handplan train; 0 = none)")
     ctx = p.add_mutually_exclusive_group()
     ctx.add_argument("--context", dest="context", action="store_const", const=True,
                      help="when training: append the episode's first state (default: on simulated data "
@@ -131,7 +133,7 @@ def _horizons(text: str) -> list[int]:
 def _train_options(args) -> dict:
     opts = {"context": args.context}
     if args.kind == "nn":
-        opts.update(epochs=args.epochs, ensemble=args.ensemble)
+        opts.update(epochs=args.epochs, ensemble=args.ensemble, multistep=args.multistep)
     if args.object_features:
         opts["object_features"] = object_feature_option(args.object_features)
     if args.prior:

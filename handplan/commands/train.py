@@ -67,6 +67,9 @@ def add_arguments(p) -> None:
                         "none on simulated data; 0 = none)")
     p.add_argument("--no-mirror", dest="mirror", action="store_const", const=False, default=None,
                    help="do not add the data's left-right mirror image (default: added on real data without angle)")
+    p.add_argument("--multistep", type=int, metavar="H",
+                   help="nn: fine-tune on H-step rollouts of the training paths after the one-step fit "
+                        "(default: the real-data default, see the README; 0 = none)")
     p.add_argument("--holdout-paths", metavar="I,J", help="validation-path indices to keep out of training")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--epochs", type=int, help="nn: maximum epochs")
@@ -202,7 +205,7 @@ def run(args) -> int:
         else:
             model = train_model(args.kind, data, features, context=args.context, smooth=args.smooth,
                                 mirror=args.mirror, seed=args.seed, progress=bar.update_to,
-                                source=", ".join(args.data),
+                                source=", ".join(args.data), multistep=args.multistep,
                                 object_features=object_feature_option(args.object_features),
                                 **model_options(args))
             if args.object:

@@ -51,6 +51,7 @@ from handplan.data.rum import split_hand
 from handplan.data.transitions import Episode, new_episode_mask
 from handplan.data.transitions import default_features as transition_default_features
 from handplan.dynamics.model import LearnedModel
+from handplan.dynamics.multistep import multistep_finetune
 from handplan.dynamics.regressor import get_regressor_class
 from handplan.errors import InputError
 from handplan.layout import COLUMN_INDEX
@@ -159,6 +160,10 @@ REAL_NN_HIDDEN = (64, 64)
 #: the mean of 3 is steadier (14 of 16) and gives `predict_dist` an uncertainty
 REAL_NN_ENSEMBLE = 3
 
+#: rollout steps an nn on real data is fine-tuned on (0: one-step training only)
+REAL_MULTISTEP = 0
+MAX_MULTISTEP = 400
+
 #: the finger markers' (x, y) columns in the order of their mirror images (finger 1 <-> finger 2)
 _MARKER_MIRROR = (("f1x", "f1y", "f2x", "f2y"), ("f3x", "f3y", "f4x", "f4y"))
 
@@ -244,7 +249,8 @@ def _object_feature_names(object_features) -> tuple[str, ...]:
 
 def train_model(kind: str, dataset, features: Sequence[str] | None = None, context: bool | None = None, *,
                 smooth: int | None = None, mirror: bool | None = None, seed: int = 0, progress=None,
-                source: str = "dataset", object_features: bool | Sequence[str] | None = None, **options):
+                source: str = "dataset", object_features: bool | Sequence[str] | None = None,
+                multistep: int | None = None, **options):
     """Fit a `LearnedModel` of `kind` on a Dataset.
 
     context: append the episode's first state to the input; None means none on
@@ -258,6 +264,9 @@ def train_model(kind: str, dataset, features: Sequence[str] | None = None, conte
     object_features: True (`DEFAULT_OBJECT_FEATURES`) or descriptor names: the
     input also describes each row's object (`row_objects`), so one model
     learns several objects and predicts for a new profile (`with_object`).
+    multistep: an nn is then fine-tuned on rollouts of this many steps
+    (`handplan.dynamics.multistep`); None means `REAL_MULTISTEP` on real data
+    and none on simulated data, 0 none.
     """
     real = not is_simulated(dataset)
     object_names = _object_feature_names(object_features)
@@ -274,6 +283,12 @@ def train_model(kind: str, dataset, features: Sequence[str] | None = None, conte
             options["hidden"] = REAL_NN_HIDDEN
         if options.get("ensemble") is None:
             options["ensemble"] = REAL_NN_ENSEMBLE
+    if multistep is None:
+        multistep = REAL_MULTISTEP if real and kind == "nn" else 0
+    if not 0 <= int(multistep) <= MAX_MULTISTEP:
+        raise InputError("--multistep", None, f"expected 0 (none) to {MAX_MULTISTEP} rollout steps, got {multistep}")
+    if multistep and kind != "nn":
+        raise InputError("--multistep", None, f"multi-step fine-tuning is for nn models, not {kind}")
     reg = build_regressor(kind, **options)
     if mirror is None:
         mirror = real and "angle" not in feats
@@ -294,6 +309,10 @@ def train_model(kind: str, dataset, features: Sequence[str] | None = None, conte
     if "epochs_run" in history:
         model.info["epochs_run"] = int(history["epochs_run"])
         model.info["stopped_early"] = bool(history.get("stopped_early"))
+    if multistep:
+        fitted = model.info.get("epochs_run", 0)
+        step_progress = None if progress is None else (lambda e, total: progress(fitted + e, fitted + total))
+        multistep_finetune(model, data, int(multistep), seed=seed, row_objects=objects, progress=step_progress)
     model.info["smooth_window"] = int(smooth) if smooth > 1 else 0
     model.info["mirror_centre_mm"] = centre
     return model
@@ -310,6 +329,8 @@ def applied_choices(model) -> dict:
            "smooth_window": model.info.get("smooth_window", 0),
            "mirror": model.info.get("mirror_centre_mm") is not None, "transitions": model.info.get("transitions")}
     out.update({k: config[k] for k in ("hidden", "ensemble", "epochs", "k") if k in config})
+    tuned = model.info.get("multistep") or {}
+    out["multistep"] = 0 if "skipped" in tuned else int(tuned.get("horizon", 0))
     if getattr(model, "object_features", None):
         out["object_features"] = list(model.object_features)
     if "prior" in model.info:
