@@ -138,6 +138,15 @@ class LearnedModel:
         out.info = dict(self.info, object=profile.name)
         return out
 
+    def training_arrays(self, dataset, row_objects: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The unnormalised inputs (N, d_in) and target deltas (N, k) of `dataset`'s rows for this model
+        (context from each episode's first state, `row_objects` naming each row's object when the model
+        has object features); rows with NaN are kept (callers drop them)."""
+        starts = initial_state_context(dataset) if len(self.context) else None
+        objects = object_rows(row_objects, self.object_features) if self.object_features else None
+        return (self._inputs(dataset.states, dataset.actions, starts, objects),
+                self._deltas(dataset.states, dataset.next_states))
+
     def _deltas(self, states, next_states) -> np.ndarray:
         d = next_states[:, self._fidx] - states[:, self._fidx]
         for j in self._angle_out:

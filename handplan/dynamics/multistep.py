@@ -23,7 +23,9 @@ import time
 
 import numpy as np
 
-from handplan.data.transitions import fail_labels, initial_state_context, new_episode_mask
+from handplan.data.transitions import fail_labels, new_episode_mask
+from handplan.dynamics.model import DROP_MARGIN_STEPS
+from handplan.layout import COLUMN_INDEX
 
 #: rollout steps per training window
 MULTISTEP_HORIZON = 30
@@ -57,21 +59,18 @@ def window_starts(episode: np.ndarray, usable: np.ndarray, horizon: int, stride:
     return starts[offset % stride == 0]
 
 
-def rollout_windows(model, dataset, horizon: int, stride: int, row_objects=None, drop_margin: int = 5):
+def rollout_windows(model, dataset, horizon: int, stride: int, row_objects=None):
     """Training windows of `dataset` for `model`: the first features (W, k), the actions (W, H, 2),
     the inputs after the action (W, e; context and object descriptor, constant along an episode)
     and the target features of the next H states (W, H, k)."""
-    from handplan.dynamics.model import object_rows
-
     k = len(model.features)
-    starts = initial_state_context(dataset) if len(model.context) else None
-    objects = object_rows(row_objects, model.object_features) if model.object_features else None
-    X = model._inputs(dataset.states, dataset.actions, starts, objects)
-    Y = model._deltas(dataset.states, dataset.next_states)
-    usable = np.isfinite(X).all(axis=1) & np.isfinite(Y).all(axis=1) & ~fail_labels(dataset, k_before=drop_margin)
+    X, Y = model.training_arrays(dataset, row_objects)
+    usable = (np.isfinite(X).all(axis=1) & np.isfinite(Y).all(axis=1)
+              & ~fail_labels(dataset, k_before=DROP_MARGIN_STEPS))
     t0 = window_starts(dataset.episode, usable, horizon, stride)
     steps = t0[:, None] + np.arange(horizon)[None, :]
-    targets = dataset.next_states[:, model._fidx][steps]
+    columns = [COLUMN_INDEX[f] for f in model.features]
+    targets = dataset.next_states[:, columns][steps]
     return X[t0, :k], X[steps, k:k + 2], X[t0, k + 2:], targets
 
 
@@ -84,8 +83,6 @@ def multistep_finetune(model, dataset, horizon: int = MULTISTEP_HORIZON, *, stri
     With too few windows (fewer than 20) the model is returned unchanged and says so in its info."""
     import torch
 
-    from handplan.dynamics.nn import _torch_module_class
-
     reg = model.regressor
     f0, acts, extra, targets = rollout_windows(model, dataset, horizon, stride, row_objects)
     info = {"horizon": int(horizon), "windows": int(len(f0))}
@@ -94,8 +91,7 @@ def multistep_finetune(model, dataset, horizon: int = MULTISTEP_HORIZON, *, stri
         return model
     n = model.norm
     k = len(model.features)
-    angle = np.zeros(k, dtype=bool)
-    angle[model._angle_out] = True
+    angle = np.array([f == "angle" for f in model.features])
     rng = np.random.default_rng([seed, 7])
     order = rng.permutation(len(f0))
     n_val = max(1, int(round(MULTISTEP_VAL_FRACTION * len(f0))))
@@ -103,10 +99,8 @@ def multistep_finetune(model, dataset, horizon: int = MULTISTEP_HORIZON, *, stri
 
     t_start = time.perf_counter()
     prev_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(1)  # one intra-op thread, as the nn's own fit (see handplan.dynamics.nn)
     try:
-        f32 = torch.float32
-
         def tensor(a):
             return torch.as_tensor(np.asarray(a, dtype=np.float32))
 
@@ -116,14 +110,14 @@ def multistep_finetune(model, dataset, horizon: int = MULTISTEP_HORIZON, *, stri
         scale = tensor(n["x_std"][:k])
         is_angle = torch.as_tensor(angle)
         data = [tensor(a) for a in (f0, acts, extra, targets)]
-        module = _torch_module_class()(reg._W, [b for b in reg._b], f32)
+        module = reg.torch_module()
         params = list(module.parameters())
         opt = torch.optim.Adam(params, lr=lr)
         M = reg.ensemble
 
         def loss_of(idx) -> torch.Tensor:
             f, a, e, y = (d[idx] for d in data)
-            feats = f.expand(M, *f.shape)
+            feats = f.expand(M, *f.shape)  # (M, B, k): every member rolls out on its own
             total = 0.0
             for t in range(horizon):
                 parts = [feats, a[:, t].expand(M, *a[:, t].shape)]
@@ -139,8 +133,8 @@ def multistep_finetune(model, dataset, horizon: int = MULTISTEP_HORIZON, *, stri
 
         def val_loss() -> float:
             with torch.no_grad():
-                return float(sum(loss_of(torch.as_tensor(va[s:s + 4096])) * len(va[s:s + 4096])
-                                 for s in range(0, len(va), 4096)) / len(va))
+                chunks = [va[s:s + 4096] for s in range(0, len(va), 4096)]
+                return float(sum(loss_of(torch.as_tensor(c)) * len(c) for c in chunks) / len(va))
 
         best = [p.detach().clone() for p in params]
         best_val = first_val = val_loss()
@@ -149,8 +143,7 @@ def multistep_finetune(model, dataset, horizon: int = MULTISTEP_HORIZON, *, stri
             perm = rng.permutation(tr)
             for s in range(0, len(perm), batch):
                 opt.zero_grad()
-                loss = loss_of(torch.as_tensor(perm[s:s + batch]))
-                loss.backward()
+                loss_of(torch.as_tensor(perm[s:s + batch])).backward()
                 opt.step()
             v = val_loss()
             if v < best_val * (1.0 - 1e-4):
@@ -160,9 +153,10 @@ def multistep_finetune(model, dataset, horizon: int = MULTISTEP_HORIZON, *, stri
                 progress(epoch, epochs)
             if epoch - best_epoch >= patience:
                 break
-        layers = len(reg.hidden) + 1
-        reg._set_weights([best[i].double().numpy().copy() for i in range(layers)],
-                         [best[layers + i].double().numpy()[:, 0, :].copy() for i in range(layers)])
+        with torch.no_grad():
+            for p, b in zip(params, best):
+                p.copy_(b)
+        reg.load_torch_module(module)
     finally:
         torch.set_num_threads(prev_threads)
     model.info["multistep"] = dict(info, epochs_run=int(epoch), best_epoch=int(best_epoch),

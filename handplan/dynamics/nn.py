@@ -595,6 +595,22 @@ class NNRegressor:
         with torch.no_grad():
             return module(torch.from_numpy(X)).mean(dim=0).numpy()
 
+    def torch_module(self):
+        """A trainable float32 torch module (`StackedMLP`) holding a copy of the fitted weights, for
+        training beyond `fit` (e.g. `handplan.dynamics.multistep`); `load_torch_module` takes them back."""
+        self._require_fitted()
+        import torch
+
+        return _torch_module_class()(self._W, self._b, torch.float32)
+
+    def load_torch_module(self, module) -> None:
+        """Take the weights of a module from `torch_module` (same sizes) as the fitted weights."""
+        layers = len(self.hidden) + 1
+        params = [p.detach() for p in module.parameters()]
+        self._set_weights([params[i].double().numpy().copy() for i in range(layers)],
+                          [params[layers + i].double().numpy()[:, 0, :].copy() for i in range(layers)])
+        self._torch_cache = None
+
     def to_casadi(self, kind: str = "SX"):
         """A casadi.Function "nn": x (d_in, 1) -> y (d_out, 1), the member
         mean, built from the numpy weights. `kind` is the symbolic type of

@@ -160,7 +160,12 @@ REAL_NN_HIDDEN = (64, 64)
 #: the mean of 3 is steadier (14 of 16) and gives `predict_dist` an uncertainty
 REAL_NN_ENSEMBLE = 3
 
-#: rollout steps an nn on real data is fine-tuned on (0: one-step training only)
+#: rollout steps an nn on real data is fine-tuned on (0: one-step training only). Off: fine-tuning on
+#: 30-step rollouts cut the held-out windows' rollout loss by 40 %, but leave-one-object-out over the
+#: eight blue-hand files (ratio to the reference GP, 100-199 / 200-399, mean over the objects) moved only
+#: from 0.69 to 0.66 (training seed 0; windows every 5 steps, 30 epochs, 4.5x the fit time) and 0.68 to
+#: 0.68 (seed 1; every 10 steps, 20 epochs, the `multistep` defaults, 1.7x the fit time);
+#: benchmarks/bench_models.py --looo --configs default,ms30 --seed S
 REAL_MULTISTEP = 0
 MAX_MULTISTEP = 400
 
