@@ -19,6 +19,9 @@
    reference GP's, with K (`--target-paths`) of the object's own paths
    trained on and not tested on; the decision table for the real-data
    training defaults.
+4. `--lopo-pooled`: the object's own paths and everything else: per object,
+   leave-one-path-out with every other object's paths in each fold's
+   training data (one table row per configuration).
 
     python benchmarks/bench_models.py                  # both parts
     python benchmarks/bench_models.py --skip-real --kinds nn,knn
@@ -26,6 +29,7 @@
     python benchmarks/bench_models.py --real-loo --kinds nn --baseline
     python benchmarks/bench_models.py --real-loo --kinds nn --objects cyl30,cyl35,cyl45 --pool-cylinders
     python benchmarks/bench_models.py --looo --configs default,context --target-paths 0,5
+    python benchmarks/bench_models.py --lopo-pooled --configs default,objsize
 """
 
 from __future__ import annotations
@@ -175,6 +179,10 @@ LOOO_CONFIGS = {
     "ms30": {"multistep": 30},
     "ms60": {"multistep": 60},
     "ms30-no-mirror": {"multistep": 30, "mirror": False},
+    "objsize": {"object_features": True},  # the object's size as an input (`train --object-features`)
+    "objsize-no-mirror": {"object_features": True, "mirror": False},
+    "objshape": {"object_features": ["width", "height", "sqrt_area", "gyration_radius", "min_radius",
+                                     "mean_radius", "max_radius"]},
 }
 
 
@@ -224,6 +232,40 @@ def looo_part(configs, objects, rum_dir: Path, starts: int, target_paths, worker
             .rjust(11) for i in range(len(objects))))
 
 
+def lopo_pooled_part(configs, objects, rum_dir: Path, starts: int, workers: int, seed: int = 0) -> None:
+    """The object's own paths and everything else: per object, leave-one-path-out on its file with every
+    other object's paths added to each fold's training data; bucket medians as a ratio to the reference GP."""
+    from handplan.bench.anchors import REFERENCE_BUCKETS, reference_gp_bucket
+    from handplan.executor import get_executor
+
+    data = {o: paths_from_file(rum_dir / f"testpaths_{o}_d_v0.pkl") for o in objects}
+    print(f"\nreal blue hand, leave-one-path-out with the other objects pooled ({', '.join(objects)}; median "
+          f"position RMSE, mm, buckets {', '.join(f'{lo}-{hi}' for lo, hi in REFERENCE_BUCKETS)}, horizons drawn "
+          f"across each; {starts} starts per path and bucket; ratio = ours / reference GP; every path of every "
+          f"object held out in turn)")
+    print(f"{'config':>18} " + " ".join(f"{o:>11}" for o in objects) + "   max   mean  <=1 <=0.8  fit s  wall s")
+    for name in configs:
+        opts = LOOO_CONFIGS[name]
+        cells, mm, ratios, fit = [], [], [], 0.0
+        t0 = time.perf_counter()
+        for o in objects:
+            pooled = tuple(p for q in objects if q != o for p in data[q])
+            setup = ev.FoldSetup(data[o], "nn", {"object": o}, dict(opts), (), starts, seed, pooled,
+                                 REFERENCE_BUCKETS)
+            with get_executor("local", workers) as ex:
+                total, rows = ev.leave_one_path_out_on(ex, setup)
+            med = total.bucket_median()
+            rr = [med[b] / reference_gp_bucket(o, b) for b in REFERENCE_BUCKETS]
+            ratios += rr
+            fit += sum(r["fit_seconds"] for r in rows)
+            cells.append(f"{rr[0]:5.2f}/{rr[1]:5.2f}")
+            mm.append("/".join(f"{med[b]:.2f}" for b in REFERENCE_BUCKETS))
+        print(f"{name:>18} " + " ".join(cells) + f" {max(ratios):5.2f} {np.mean(ratios):6.2f} "
+              f"{sum(x <= 1.0 for x in ratios):2d}/{len(ratios)} {sum(x <= 0.8 for x in ratios):2d}/{len(ratios)} "
+              f"{fit:6.0f} {time.perf_counter() - t0:7.0f}")
+        print(f"{'mm':>18} " + " ".join(c.rjust(11) for c in mm), flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--kinds", default="nn,knn")
@@ -244,8 +286,10 @@ def main() -> None:
     ap.add_argument("--threads", type=int, help="nn training threads (1 for a one-core measurement)")
     ap.add_argument("--looo", action="store_true",
                     help="leave-one-object-out over the blue-hand files, per configuration (--configs)")
+    ap.add_argument("--lopo-pooled", action="store_true",
+                    help="leave-one-path-out per object with every other object's paths pooled, per configuration")
     ap.add_argument("--configs", default="default",
-                    help=f"--looo: comma-separated configurations of {', '.join(LOOO_CONFIGS)}")
+                    help=f"--looo, --lopo-pooled: comma-separated configurations of {', '.join(LOOO_CONFIGS)}")
     ap.add_argument("--target-paths", default="0", help="--looo: own paths trained on, e.g. 0,1,2,5")
     ap.add_argument("--workers", type=int, default=2, help="--looo: folds in parallel")
     ap.add_argument("--pool-all", action="store_true",
@@ -258,6 +302,9 @@ def main() -> None:
     if args.baseline:
         args.smooth, args.features, mirror, hidden = 0, args.features or "auto-angle", False, (200, 200)
     rum = Path(os.environ.get("HANDPLAN_RUM_DIR", Path(__file__).resolve().parents[2] / "shared/data/rum/validation"))
+    if args.lopo_pooled:
+        lopo_pooled_part(args.configs.split(","), args.objects.split(","), rum, args.starts, args.workers, args.seed)
+        return
     if args.looo:
         looo_part(args.configs.split(","), args.objects.split(","), rum, args.starts,
                   [int(k) for k in args.target_paths.split(",")], args.workers, args.seed)

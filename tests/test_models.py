@@ -193,6 +193,18 @@ def test_mirror_image_swaps_actions_fingers_and_loads_and_is_an_involution(rum_d
     np.testing.assert_allclose(back[:, keep], data.states[:, keep], atol=1e-9)
 
 
+def test_the_mirror_image_is_added_to_a_few_real_paths_but_not_to_many_pooled_ones(rum_dir):
+    from handplan.data.dataset import Dataset
+    from handplan.dynamics.training import MIRROR_MAX_EPISODES
+
+    few = _real_dataset(rum_dir, "sqr30", 6)
+    pooled = Dataset.concatenate([_real_dataset(rum_dir, o, 6) for o in ("sqr30", "cyl30", "cyl35", "poly10")])
+    assert few.n_episodes < MIRROR_MAX_EPISODES <= pooled.n_episodes
+    assert train_model("knn", few).info["mirror_centre_mm"] is not None
+    assert train_model("knn", pooled).info["mirror_centre_mm"] is None
+    assert train_model("knn", pooled, mirror=True).info["mirror_centre_mm"] is not None
+
+
 def test_real_data_defaults_are_recorded_and_sim_data_keeps_its_own(rum_dir, sim_data, tmp_path):
     real = train_model("knn", _real_dataset(rum_dir, "sqr30"))
     assert real.features == ["x", "y", "load1", "load2"]  # no angle on real data

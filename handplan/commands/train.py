@@ -7,8 +7,11 @@ files at once. The model predicts state deltas of the chosen features from
 features and normalisation, so `load_model` needs nothing else. Real data
 (anything `handplan collect` did not simulate) is trained on trajectories
 smoothed over 21 steps, as the evaluation smooths its reference (`--smooth`),
-plus their left-right mirror image (`--no-mirror`), without the angle, and an
-nn is an ensemble of three 2 x 64 nets (`--hidden`, `--ensemble`).
+plus their left-right mirror image when the data hold fewer than 20 episodes
+(`--mirror`, `--no-mirror`), without the angle, and an nn is an ensemble of
+three 2 x 64 nets (`--hidden`, `--ensemble`). For a new object, train on
+every other object's real paths of the hand plus whatever paths of the new
+object there are (see the README, "Which route for a new object").
 
 kinds: nn (2 x 200 ReLU, `--ensemble M` for uncertainty), gp (local GP on a
 diffusion-map manifold, as the reference), local-gp (no manifold), knn.
@@ -65,8 +68,12 @@ def add_arguments(p) -> None:
     p.add_argument("--smooth", type=int, metavar="STEPS",
                    help="moving median/mean window for the training trajectories (default: 21 on real data, "
                         "none on simulated data; 0 = none)")
-    p.add_argument("--no-mirror", dest="mirror", action="store_const", const=False, default=None,
-                   help="do not add the data's left-right mirror image (default: added on real data without angle)")
+    mirror = p.add_mutually_exclusive_group()
+    mirror.add_argument("--mirror", dest="mirror", action="store_const", const=True, default=None,
+                        help="add the data's left-right mirror image (default: on real data of fewer than "
+                             "20 episodes, without the angle)")
+    mirror.add_argument("--no-mirror", dest="mirror", action="store_const", const=False,
+                        help="do not add the mirror image")
     p.add_argument("--multistep", type=int, metavar="H",
                    help="nn: fine-tune on H-step rollouts of the training paths after the one-step fit "
                         "(default: the real-data default, see the README; 0 = none)")

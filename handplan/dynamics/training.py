@@ -169,6 +169,15 @@ REAL_NN_ENSEMBLE = 3
 REAL_MULTISTEP = 0
 MAX_MULTISTEP = 400
 
+#: the mirror image is added by default only to real data of fewer episodes than this: it fills the side
+#: of the hand a few paths never visited (one object's five other paths, leave-one-path-out: cyl35
+#: H = 100 / 200 1.52 / 3.01 -> 1.39 / 2.31 mm), while the many paths of pooled objects cover both sides
+#: and the mirror only blurs the hand's asymmetry. Pooled over the other seven blue-hand objects (42-47
+#: paths), without it: leave-one-object-out mean ratio to the reference GP 0.65 / 0.65 against 0.69 /
+#: 0.68 with it (training seeds 0 / 1), leave-one-path-out with the others pooled 0.61 against 0.66, in
+#: half the fit time (benchmarks/bench_models.py --looo and --lopo-pooled, configs default, no-mirror)
+MIRROR_MAX_EPISODES = 20
+
 #: the finger markers' (x, y) columns in the order of their mirror images (finger 1 <-> finger 2)
 _MARKER_MIRROR = (("f1x", "f1y", "f2x", "f2y"), ("f3x", "f3y", "f4x", "f4y"))
 
@@ -265,7 +274,8 @@ def train_model(kind: str, dataset, features: Sequence[str] | None = None, conte
     (`smooth_trajectories`); None means `REAL_SMOOTH_WINDOW` on real data and
     none on simulated data (`is_simulated`), 0 or 1 none.
     mirror: add the data's mirror image (`mirror_augment`); None means on
-    real data when the features leave out the angle.
+    real data of fewer than `MIRROR_MAX_EPISODES` episodes when the features
+    leave out the angle.
     object_features: True (`DEFAULT_OBJECT_FEATURES`) or descriptor names: the
     input also describes each row's object (`row_objects`), so one model
     learns several objects and predicts for a new profile (`with_object`).
@@ -296,7 +306,7 @@ def train_model(kind: str, dataset, features: Sequence[str] | None = None, conte
         raise InputError("--multistep", None, f"multi-step fine-tuning is for nn models, not {kind}")
     reg = build_regressor(kind, **options)
     if mirror is None:
-        mirror = real and "angle" not in feats
+        mirror = real and "angle" not in feats and dataset.n_episodes < MIRROR_MAX_EPISODES
     if mirror and "angle" in feats:
         raise InputError("mirror", None, "mirroring cannot be used with the angle feature (its mirror image "
                                          "depends on the object's symmetry)")
