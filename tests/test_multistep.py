@@ -84,3 +84,20 @@ def test_too_few_windows_leave_the_model_unchanged():
     assert after.info["multistep"]["skipped"] == "too few windows"
     np.testing.assert_array_equal(before.predict(data.states[:5], data.actions[:5]),
                                   after.predict(data.states[:5], data.actions[:5]))
+
+
+def test_train_command_fine_tunes_on_request_and_says_so(rum_dir, tmp_path, capsys):
+    import json
+
+    from handplan.cli import main
+
+    f = str(rum_dir / "testpaths_cyl35_d_v0.pkl")
+    out = tmp_path / "m.npz"
+    common = ["train", "nn", "--data", f, "--holdout-paths", "1,2,3,4,5", "--epochs", "2", "--hidden", "8",
+              "--ensemble", "1", "--out", str(out), "--json"]
+    assert main([*common, "--multistep", "10"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["multistep"]["horizon"] == 10 and summary["multistep"]["windows"] > 20
+    assert main([*common, "--multistep", "-3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--multistep" in err[0]

@@ -103,7 +103,7 @@ def add_arguments(p) -> None:
     p.add_argument("--epochs", type=int, help="nn: maximum epochs when training (--cv, --datasize)")
     p.add_argument("--ensemble", type=int, help="nn: ensemble members when training")
     p.add_argument("--multistep", type=int, metavar="H",
-                   help="nn, when training: fine-tune on H-step rollouts (default: as handplan train; 0 = none)")
+                   help="nn, when training: fine-tune on H-step rollouts (default 0: none, as handplan train)")
     ctx = p.add_mutually_exclusive_group()
     ctx.add_argument("--context", dest="context", action="store_const", const=True,
                      help="when training: append the episode's first state (default: on simulated data "

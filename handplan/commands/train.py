@@ -76,7 +76,7 @@ def add_arguments(p) -> None:
                         help="do not add the mirror image")
     p.add_argument("--multistep", type=int, metavar="H",
                    help="nn: fine-tune on H-step rollouts of the training paths after the one-step fit "
-                        "(default: the real-data default, see the README; 0 = none)")
+                        "(default 0: none; measured in the README)")
     p.add_argument("--holdout-paths", metavar="I,J", help="validation-path indices to keep out of training")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--epochs", type=int, help="nn: maximum epochs")
@@ -233,6 +233,8 @@ def run(args) -> int:
                        objects=model.info.get("objects"))
     if "prior" in model.info:
         summary["prior"] = model.info["prior"]
+    if "multistep" in model.info:
+        summary["multistep"] = model.info["multistep"]
     if args.json:
         json.dump(summary, sys.stdout)
         print()
