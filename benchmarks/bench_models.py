@@ -161,26 +161,23 @@ def real_part(kinds, objects, rum_dir: Path, starts: int, smooth: int | None = N
               f"max {max(ratios):.2f}")
 
 
-#: leave-one-object-out configurations: train_model options on top of the defaults
+#: leave-one-object-out and pooled leave-one-path-out configurations: train_model options on top of the
+#: defaults. The README's variants of the former default (the mirror image on) keep it on explicitly.
 LOOO_CONFIGS = {
     "default": {},
-    "context": {"context": True},  # the episode-start context (the default before, with >= 30 episodes)
-    "no-context": {"context": False},
+    "mirror": {"mirror": True},  # the mirror image added (the default before, whatever the number of paths)
     "no-mirror": {"mirror": False},
-    "raw": {"smooth": 0},
-    "smooth31": {"smooth": 31},
+    "context": {"context": True, "mirror": True},  # the episode-start context (an earlier default)
+    "no-context": {"context": False},
+    "raw": {"smooth": 0, "mirror": True},
+    "smooth31": {"smooth": 31, "mirror": True},
     "2x200": {"hidden": (200, 200)},
-    "2x128": {"hidden": (128, 128)},
+    "2x128": {"hidden": (128, 128), "mirror": True},
     "single": {"ensemble": 1},
     "ensemble5": {"ensemble": 5},
     "angle": {"features": ["x", "y", "load1", "load2", "angle"], "mirror": False},
-    "no-context-2x128": {"context": False, "hidden": (128, 128)},
-    "ms10": {"multistep": 10},
-    "ms30": {"multistep": 30},
-    "ms60": {"multistep": 60},
-    "ms30-no-mirror": {"multistep": 30, "mirror": False},
+    "ms30": {"multistep": 30, "mirror": True},  # fine-tuned on 30-step rollouts (`train --multistep 30`)
     "objsize": {"object_features": True},  # the object's size as an input (`train --object-features`)
-    "objsize-no-mirror": {"object_features": True, "mirror": False},
     "objshape": {"object_features": ["width", "height", "sqrt_area", "gyration_radius", "min_radius",
                                      "mean_radius", "max_radius"]},
 }

@@ -40,8 +40,8 @@ MULTISTEP_VAL_FRACTION = 0.1
 
 
 def window_starts(episode: np.ndarray, usable: np.ndarray, horizon: int, stride: int) -> np.ndarray:
-    """Row indices t such that rows t .. t + horizon - 1 are usable and in one episode block,
-    every `stride`-th of each block's first usable row."""
+    """Row indices t such that rows t .. t + horizon - 1 are usable and in one episode block; of each
+    run of consecutive such starts, every `stride`-th from the run's first."""
     n = len(episode)
     if n < horizon:
         return np.empty(0, dtype=int)

@@ -167,6 +167,7 @@ REAL_NN_ENSEMBLE = 3
 #: 0.68 (seed 1; every 10 steps, 20 epochs, the `multistep` defaults, 1.7x the fit time);
 #: benchmarks/bench_models.py --looo --configs default,ms30 --seed S
 REAL_MULTISTEP = 0
+#: the longest rollout `--multistep` trains on: the reference's longest bucket ends at 399 steps
 MAX_MULTISTEP = 400
 
 #: the mirror image is added by default only to real data of fewer episodes than this: it fills the side
