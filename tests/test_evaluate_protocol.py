@@ -40,6 +40,37 @@ def test_bucket_horizons_are_drawn_across_the_bucket_and_scored_on_their_own_len
     assert len(short.bucket_rmse[(100, 199)]) == 0
 
 
+def test_steps_with_a_lost_marker_are_neither_starts_nor_scored_and_do_not_spread():
+    path = _line_path()
+    lost = np.arange(150, 160)
+    path.states[lost, :2] = np.nan  # the tracker lost the object for 1 s
+    ref = ev.smooth_positions(path.states[:, :2])
+    assert np.isnan(ref[lost]).all() and np.isfinite(np.delete(ref, lost, axis=0)).all()
+    # a straight line stays itself through the smoothing, the gap bridged
+    assert np.allclose(np.delete(ref, lost, axis=0)[30:-30, 0], np.delete(path.states[:, 0], lost)[30:-30])
+    starts = []
+
+    def exact(p, idx, h):
+        starts.extend(idx)
+        return 0.1 * (idx[:, None, None] + np.arange(1, h + 1)[None, :, None]) * np.array([1.0, 0.0])
+
+    errs = ev.rollout_errors(None, [path], horizons=(10, 100), starts_per_path=400, positions=exact,
+                             buckets=[(100, 199)])
+    assert not set(starts) & set(lost)
+    for e in [errs.rmse[10], errs.rmse[100], errs.bucket_rmse[(100, 199)]]:
+        assert len(e) > 0 and np.isfinite(e).all() and np.max(e) < 0.2  # the smoothing's ends only
+    # the 10-step windows wholly inside the gap have nothing to score
+    assert len(errs.rmse[10]) < 400 - 10 - len(lost)
+
+    def lost_model(p, idx, h):  # a rollout that loses the object is the worst, not skipped
+        out = exact(p, idx, h)
+        out[:, h // 2:] = np.nan
+        return out
+
+    bad = ev.rollout_errors(None, [path], horizons=(10,), starts_per_path=50, positions=lost_model)
+    assert np.isinf(bad.rmse[10]).all()
+
+
 def test_reference_figures_follow_the_files_version_and_hand():
     assert reference_key("testpaths_str40_d_v1.pkl") == "str40_v1"
     assert reference_key("testpaths_cyl35_red_d_v0.pkl") == "cyl35_red"
@@ -71,16 +102,23 @@ def test_leave_one_object_out_never_tests_on_what_it_trained_on(rum_dir, tmp_pat
     assert all(float(r["ratio_200-399"]) > 0 for r in rows)
 
 
-def test_bad_protocol_arguments_are_one_line(rum_dir, capsys):
+def test_bad_protocol_arguments_are_one_line(rum_dir, tmp_path, capsys):
     f = str(rum_dir / "testpaths_cyl35_d_v0.pkl")
     red = str(rum_dir / "testpaths_cyl35_red_d_v0.pkl")
     cases = ((["--cv", "leave-one-path-out", "--kind", "knn", "--paths", f, "--buckets", "100-"], "--buckets"),
              (["--cv", "leave-one-object-out", "--kind", "knn", "--paths", f], "at least two files"),
              (["--cv", "leave-one-object-out", "--kind", "knn", "--paths", f, red], "several hands"),
              (["--cv", "leave-one-path-out", "--kind", "knn", "--paths", f, "--target-paths", "1"],
-              "--target-paths"))
+              "--target-paths"),
+             (["--cv", "leave-one-path-out", "--kind", "nn", "--paths", f, "--epochs", "0"], "--epochs"))
     for extra, words in cases:
         assert main(["evaluate", *extra]) == 2
+        err = capsys.readouterr().err.strip()
+        assert words in err and len(err.splitlines()) == 1
+    out = str(tmp_path / "m.npz")
+    for extra, words in ((["--epochs", "0"], "--epochs"), (["--ensemble", "-1"], "--ensemble"),
+                         (["--hidden", "64,0"], "--hidden")):
+        assert main(["train", "nn", "--data", f, *extra, "--out", out]) == 2
         err = capsys.readouterr().err.strip()
         assert words in err and len(err.splitlines()) == 1
 

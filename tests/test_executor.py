@@ -231,20 +231,27 @@ def test_an_unreachable_ray_address_is_one_line(tmp_path):
     assert "cannot reach a Ray cluster" in run.stderr and time.perf_counter() - t0 < 30
 
 
-def test_a_port_that_answers_without_a_ray_cluster_times_out_in_one_line(tmp_path):
+def test_a_port_that_answers_without_a_ray_cluster_is_one_line(tmp_path):
     pytest.importorskip("ray", reason="Ray is not installed (pip install 'handplan[ray]')")
     server = socket.socket()
     server.bind(("127.0.0.1", 0))
-    server.listen(8)
-    threading.Thread(target=lambda: [server.accept() for _ in range(8)], daemon=True).start()
+    server.listen(16)
+    threading.Thread(target=lambda: [server.accept() for _ in range(16)], daemon=True).start()
+    address = f"127.0.0.1:{server.getsockname()[1]}"
+    runs = {}
     try:
-        run = _cli(["collect", "--object", "cyl35", "--transitions", "10", "--executor",
-                    f"ray=127.0.0.1:{server.getsockname()[1]}", "--out", str(tmp_path / "x.npz")],
-                   HANDPLAN_RAY_CONNECT_TIMEOUT="2")
+        # a probe that cannot finish in time (50 ms: not even Ray's import) is the timeout's message;
+        # given time, Ray's own refusal (newer Ray refuses at once, older ones hang to the timeout)
+        for timeout in ("0.05", "5"):
+            runs[timeout] = _cli(["collect", "--object", "cyl35", "--transitions", "10", "--executor",
+                                  f"ray={address}", "--out", str(tmp_path / "x.npz")],
+                                 HANDPLAN_RAY_CONNECT_TIMEOUT=timeout)
     finally:
         server.close()
-    assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1, run.stderr
-    assert "no Ray cluster answered" in run.stderr
+    for run in runs.values():
+        assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1, run.stderr
+        assert address in run.stderr and not (tmp_path / "x.npz").exists()
+    assert "no Ray cluster answered" in runs["0.05"].stderr
 
 
 # ---------------------------------------------------------------- Ray (a local instance with 2 CPUs)

@@ -38,11 +38,24 @@ LENGTH_BINS = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0, np.inf)  # mm of real path cove
 
 
 def smooth_positions(xy: np.ndarray, window: int = SMOOTH_WINDOW) -> np.ndarray:
-    """(M, 2) positions smoothed by a centred moving median, then a moving mean."""
+    """(M, 2) positions smoothed by a centred moving median, then a moving mean.
+
+    Steps without a position (NaN: the tracker lost a marker) are bridged linearly for the filters, so
+    they do not spread over whole windows, and stay NaN in the result: they are not scored."""
     if window <= 1 or len(xy) < 3:
         return xy.copy()
-    med = median_filter(xy, size=(window, 1), mode="nearest")
-    return uniform_filter1d(med, size=window, axis=0, mode="nearest")
+    lost = ~np.isfinite(xy)
+    filled = xy.copy()
+    for c in range(xy.shape[1]):
+        have = np.flatnonzero(~lost[:, c])
+        if len(have) == 0:
+            return np.full_like(xy, np.nan)
+        if len(have) < len(xy):
+            filled[:, c] = np.interp(np.arange(len(xy)), have, xy[have, c])
+    med = median_filter(filled, size=(window, 1), mode="nearest")
+    out = uniform_filter1d(med, size=window, axis=0, mode="nearest")
+    out[lost] = np.nan
+    return out
 
 
 @dataclass
@@ -114,7 +127,7 @@ def model_positions(model) -> Callable[[EvalPath, np.ndarray, int], np.ndarray]:
 def constant_velocity_positions(path: EvalPath, idx: np.ndarray, h: int) -> np.ndarray:
     """The baseline a model must beat: the last observed velocity, kept for H steps."""
     prev = np.maximum(idx - 1, 0)
-    v = path.states[idx, :2] - path.states[prev, :2]
+    v = np.nan_to_num(path.states[idx, :2] - path.states[prev, :2])  # no previous position: no velocity
     return path.states[idx, None, :2] + v[:, None, :] * np.arange(1, h + 1)[None, :, None]
 
 
@@ -166,16 +179,20 @@ def rollout_errors(model, paths: Sequence[EvalPath], horizons=DEFAULT_HORIZONS, 
             err, hs = _bucket_errors(predict, path, ref, b, starts_per_path, bucket_rng)
             out.bucket_rmse[tuple(b)] = np.concatenate([out.bucket_rmse.get(tuple(b), np.empty(0)), err])
             out.bucket_horizon[tuple(b)] = np.concatenate([out.bucket_horizon.get(tuple(b), np.empty(0, int)), hs])
+        startable = np.flatnonzero(np.isfinite(path.states).all(axis=1))  # a rollout starts from a whole state
         for h in horizons:
             last = min(m - 1, len(path.actions)) - h  # the last start with H actions and H real states after it
-            if last < 0:
+            valid = startable[startable <= last]
+            if len(valid) == 0:
                 continue
-            idx = np.arange(last + 1) if last + 1 <= starts_per_path else \
-                np.sort(rng.choice(last + 1, size=starts_per_path, replace=False))
+            idx = valid if len(valid) <= starts_per_path else \
+                np.sort(rng.choice(valid, size=starts_per_path, replace=False))
             pred = predict(path, idx, h)
             real = np.stack([ref[i + 1:i + h + 1] for i in idx])
-            err = np.sqrt(np.nanmean(np.sum((pred - real) ** 2, axis=2), axis=1))
-            covered = np.array([np.linalg.norm(np.diff(ref[i:i + h + 1], axis=0), axis=1).sum() for i in idx])
+            err = _window_rmse(pred, real)
+            covered = np.array([np.nansum(np.linalg.norm(np.diff(ref[i:i + h + 1], axis=0), axis=1)) for i in idx])
+            scored = ~np.isnan(err)  # windows with no real position are not scored
+            err, covered = err[scored], covered[scored]
             out.rmse[h] = np.concatenate([out.rmse.get(h, np.empty(0)), err])
             out.length[h] = np.concatenate([out.length.get(h, np.empty(0)), covered])
     return out
@@ -187,16 +204,42 @@ def _bucket_errors(predict, path: EvalPath, ref: np.ndarray, bucket, n: int, rng
     most = min(len(path.states) - 1, len(path.actions))  # the longest horizon the path has real states for
     if most < lo:
         return np.empty(0), np.empty(0, int)
+    startable = np.flatnonzero(np.isfinite(path.states).all(axis=1))  # a rollout starts from a whole state
     hs = rng.integers(lo, min(hi, most) + 1, size=n)
-    idx = np.array([rng.integers(0, most - h + 1) for h in hs])
+    keep = np.array([np.any(startable <= most - h) for h in hs], dtype=bool)
+    hs = hs[keep]
+    if len(hs) == 0:
+        return np.empty(0), np.empty(0, int)
+    whole = len(startable) == len(path.states)
+    idx = np.array([_draw_start(startable, most - h, whole, rng) for h in hs])
     # one batch of the longest horizon: actions past the path's end are padded, and their steps not scored
     longest = int(hs.max())
     pad = np.repeat(path.actions[-1:], longest, axis=0)
     padded = EvalPath(path.states, np.vstack([path.actions, pad]), path.name)
     pred = predict(padded, idx, longest)
-    err = np.array([np.sqrt(np.nanmean(np.sum((pred[j, :h] - ref[i + 1:i + h + 1]) ** 2, axis=1)))
+    err = np.array([_window_rmse(pred[j:j + 1, :h], ref[None, i + 1:i + h + 1])[0]
                     for j, (i, h) in enumerate(zip(idx, hs))])
-    return err, hs
+    scored = ~np.isnan(err)  # windows with no real position are not scored
+    return err[scored], hs[scored]
+
+
+def _draw_start(startable: np.ndarray, last: int, whole: bool, rng) -> int:
+    """A start drawn uniformly among the startable steps up to `last` (on a `whole` path, exactly
+    `rng.integers(0, last + 1)`, so figures on paths with no step lost do not depend on this)."""
+    if whole:
+        return int(rng.integers(0, last + 1))
+    valid = startable[startable <= last]
+    return int(valid[rng.integers(0, len(valid))])
+
+
+def _window_rmse(pred: np.ndarray, real: np.ndarray) -> np.ndarray:
+    """(B,) RMSE over the steps of each window that have a real position (NaN where none has); a
+    rollout that predicts no position (non-finite) on a scored step has an infinite error."""
+    have = np.isfinite(real).all(axis=2)
+    sq = np.sum((np.where(np.isfinite(pred), pred, np.inf) - np.where(have[..., None], real, 0.0)) ** 2, axis=2)
+    n = have.sum(axis=1)
+    total = np.where(have, sq, 0.0).sum(axis=1)
+    return np.sqrt(np.divide(total, n, out=np.full(len(sq), np.nan), where=n > 0))
 
 
 def leave_one_path_out(train: Callable[[list[EvalPath]], object], paths: Sequence[EvalPath],

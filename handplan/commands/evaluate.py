@@ -28,7 +28,7 @@ $HANDPLAN_RUM_DIR, then ../shared/data/rum/validation.
 examples:
   handplan evaluate --model models/cyl35_nn.npz --paths ../shared/data/rum/validation/testpaths_cyl35_d_v0.pkl
   handplan evaluate --cv leave-one-path-out --kind nn --paths testpaths_cyl35_d_v0.pkl --json
-  handplan evaluate --cv leave-one-object-out --kind nn --paths ../shared/data/rum/validation/testpaths_*_d_v0.pkl \
+  handplan evaluate --cv leave-one-object-out --kind nn --paths ../shared/data/rum/validation/testpaths_*_d_v0.pkl \\
       --target-paths 0,1,2,5 --csv looo.csv --workers 2
   handplan evaluate --cv leave-one-object-out --kind nn --object-features --paths V/testpaths_*_d_v0.pkl
   handplan evaluate --cv leave-one-object-out --kind nn --prior sim --target-paths 1,2,5 --paths V/testpaths_*_d_v0.pkl
@@ -46,7 +46,7 @@ import json
 import sys
 
 from handplan.bench.anchors import bucket_label, parse_buckets, reference_gp, reference_gp_bucket, reference_key
-from handplan.commands.train import load_training_data, object_feature_option, parse_index_list
+from handplan.commands.train import load_training_data, object_feature_option, parse_index_list, require_positive
 from handplan.commands.transfer import run_curve
 from handplan.data.dataset import load_any
 from handplan.data.paths import paths_from_file
@@ -132,6 +132,7 @@ def _horizons(text: str) -> list[int]:
 
 def _train_options(args) -> dict:
     opts = {"context": args.context}
+    require_positive(args, "--epochs", "--ensemble")
     if args.kind == "nn":
         opts.update(epochs=args.epochs, ensemble=args.ensemble, multistep=args.multistep)
     if args.object_features:

@@ -22,7 +22,7 @@ examples:
       --holdout-paths 2 --ensemble 5 --out models/cyl35_real_nn.npz
   handplan train gp --data data/cyl35.npz --out models/cyl35_gp.npz --json
   handplan train knn --data data/sqr30.npz --features x,y,angle,load1,load2 --out models/sqr30_knn.npz
-  handplan train nn --object-features --object cyl45 --data V/testpaths_cyl30_d_v0.pkl \
+  handplan train nn --object-features --object cyl45 --data V/testpaths_cyl30_d_v0.pkl \\
       V/testpaths_cyl35_d_v0.pkl V/testpaths_poly10_d_v0.pkl --out models/cyl45_zero_shot.npz
   handplan train nn --prior sim --object cyl45 --data real_cyl45_two_paths.npz --out models/cyl45_sim_prior.npz
 
@@ -116,14 +116,25 @@ def parse_index_list(text: str | None, flag: str) -> list[int] | None:
     return values
 
 
+def require_positive(args, *flags: str) -> None:
+    """One-line error for a count flag (e.g. "--epochs") given as zero or less."""
+    for flag in flags:
+        value = getattr(args, flag.lstrip("-").replace("-", "_"), None)
+        if value is not None and value < 1:
+            raise InputError(flag, None, f"expected a positive count, got {value}")
+
+
 def model_options(args) -> dict:
     opts = {}
+    require_positive(args, "--epochs", "--ensemble", "--k1", "--k2", "--workers")
     if args.kind == "nn":
         if args.hidden:
             try:
                 opts["hidden"] = tuple(int(t) for t in args.hidden.split(","))
             except ValueError:
                 raise InputError("--hidden", None, f"expected sizes like 200,200, got {args.hidden!r}") from None
+            if min(opts["hidden"], default=0) < 1:
+                raise InputError("--hidden", None, f"expected positive layer sizes like 200,200, got {args.hidden!r}")
         opts.update(epochs=args.epochs, ensemble=args.ensemble)
     elif args.kind == "gp":
         opts.update(k1=args.k1, k2=args.k2)
