@@ -46,7 +46,8 @@ import json
 import sys
 
 from handplan.bench.anchors import bucket_label, parse_buckets, reference_gp, reference_gp_bucket, reference_key
-from handplan.commands.train import load_training_data, object_feature_option, parse_index_list, require_positive
+from handplan.commands.train import (add_on_off, load_training_data, object_feature_option, parse_index_list,
+                                     require_positive)
 from handplan.commands.transfer import run_curve
 from handplan.data.dataset import load_any
 from handplan.data.paths import paths_from_file
@@ -104,12 +105,8 @@ def add_arguments(p) -> None:
     p.add_argument("--ensemble", type=int, help="nn: ensemble members when training")
     p.add_argument("--multistep", type=int, metavar="H",
                    help="nn, when training: fine-tune on H-step rollouts (default 0: none, as handplan train)")
-    ctx = p.add_mutually_exclusive_group()
-    ctx.add_argument("--context", dest="context", action="store_const", const=True,
-                     help="when training: append the episode's first state (default: on simulated data "
-                          "with >= 30 episodes)")
-    ctx.add_argument("--no-context", dest="context", action="store_const", const=False,
-                     help="when training: no episode-start context")
+    add_on_off(p, "context", "when training: append the episode's first state (default: on simulated data "
+                             "with >= 30 episodes)", "when training: no episode-start context")
     p.add_argument("--plot", metavar="F.png",
                    help="draw RMSE vs horizon (median, 25-75 %% band) beside the reference GP per horizon bucket")
     p.add_argument("--rerun", metavar="TARGET", help="with --model: log predicted vs real rollouts on the paths "

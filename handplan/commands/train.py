@@ -59,21 +59,13 @@ def add_arguments(p) -> None:
     p.add_argument("--data", nargs="+", required=True, metavar="FILE", help="training data file(s)")
     p.add_argument("--out", required=True, help="model file to write (any extension)")
     p.add_argument("--features", help="comma-separated state columns (default: x,y,load1,load2 [+angle])")
-    ctx = p.add_mutually_exclusive_group()
-    ctx.add_argument("--context", dest="context", action="store_const", const=True,
-                     help="append the episode's first state to the input (default: on simulated "
-                          "data with >= 30 episodes)")
-    ctx.add_argument("--no-context", dest="context", action="store_const", const=False,
-                     help="do not append the episode's first state")
+    add_on_off(p, "context", "append the episode's first state to the input (default: on simulated data "
+                             "with >= 30 episodes)", "do not append the episode's first state")
     p.add_argument("--smooth", type=int, metavar="STEPS",
                    help="moving median/mean window for the training trajectories (default: 21 on real data, "
                         "none on simulated data; 0 = none)")
-    mirror = p.add_mutually_exclusive_group()
-    mirror.add_argument("--mirror", dest="mirror", action="store_const", const=True, default=None,
-                        help="add the data's left-right mirror image (default: on real data of fewer than "
-                             "20 episodes, without the angle)")
-    mirror.add_argument("--no-mirror", dest="mirror", action="store_const", const=False,
-                        help="do not add the mirror image")
+    add_on_off(p, "mirror", "add the data's left-right mirror image (default: on real data of fewer than "
+                            "20 episodes, without the angle)", "do not add the mirror image")
     p.add_argument("--multistep", type=int, metavar="H",
                    help="nn: fine-tune on H-step rollouts of the training paths after the one-step fit "
                         "(default 0: none; measured in the README)")
@@ -102,6 +94,13 @@ def add_arguments(p) -> None:
                    help="--prior sim: read the sim data from FILE if it exists, else collect it into FILE")
     p.add_argument("--workers", type=int, default=1, help="--prior sim: collection worker processes")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+
+
+def add_on_off(p, name: str, on_help: str, off_help: str) -> None:
+    """--NAME / --no-NAME, mutually exclusive; neither given leaves args.NAME None (the automatic choice)."""
+    group = p.add_mutually_exclusive_group()
+    group.add_argument(f"--{name}", dest=name, action="store_const", const=True, default=None, help=on_help)
+    group.add_argument(f"--no-{name}", dest=name, action="store_const", const=False, help=off_help)
 
 
 def parse_index_list(text: str | None, flag: str) -> list[int] | None:
