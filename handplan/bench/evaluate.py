@@ -175,11 +175,11 @@ def rollout_errors(model, paths: Sequence[EvalPath], horizons=DEFAULT_HORIZONS, 
     for path in paths:
         ref = smooth_positions(path.states[:, :2], smooth_window)
         m = len(path.states)
+        startable = np.flatnonzero(np.isfinite(path.states).all(axis=1))  # a rollout starts from a whole state
         for b in buckets:
-            err, hs = _bucket_errors(predict, path, ref, b, starts_per_path, bucket_rng)
+            err, hs = _bucket_errors(predict, path, ref, startable, b, starts_per_path, bucket_rng)
             out.bucket_rmse[tuple(b)] = np.concatenate([out.bucket_rmse.get(tuple(b), np.empty(0)), err])
             out.bucket_horizon[tuple(b)] = np.concatenate([out.bucket_horizon.get(tuple(b), np.empty(0, int)), hs])
-        startable = np.flatnonzero(np.isfinite(path.states).all(axis=1))  # a rollout starts from a whole state
         for h in horizons:
             last = min(m - 1, len(path.actions)) - h  # the last start with H actions and H real states after it
             valid = startable[startable <= last]
@@ -198,20 +198,19 @@ def rollout_errors(model, paths: Sequence[EvalPath], horizons=DEFAULT_HORIZONS, 
     return out
 
 
-def _bucket_errors(predict, path: EvalPath, ref: np.ndarray, bucket, n: int, rng) -> tuple[np.ndarray, np.ndarray]:
-    """RMSE of `n` rollouts from `path`, each of its own horizon drawn in `bucket`."""
+def _bucket_errors(predict, path: EvalPath, ref: np.ndarray, startable: np.ndarray, bucket, n: int,
+                   rng) -> tuple[np.ndarray, np.ndarray]:
+    """RMSE of `n` rollouts from `path`, each of its own horizon drawn in `bucket` and started at one of
+    the `startable` steps (ascending)."""
     lo, hi = int(bucket[0]), int(bucket[1])
     most = min(len(path.states) - 1, len(path.actions))  # the longest horizon the path has real states for
     if most < lo:
         return np.empty(0), np.empty(0, int)
-    startable = np.flatnonzero(np.isfinite(path.states).all(axis=1))  # a rollout starts from a whole state
     hs = rng.integers(lo, min(hi, most) + 1, size=n)
-    keep = np.array([np.any(startable <= most - h) for h in hs], dtype=bool)
-    hs = hs[keep]
+    hs = hs[startable[0] <= most - hs] if len(startable) else hs[:0]  # horizons with a start early enough
     if len(hs) == 0:
         return np.empty(0), np.empty(0, int)
-    whole = len(startable) == len(path.states)
-    idx = np.array([_draw_start(startable, most - h, whole, rng) for h in hs])
+    idx = np.array([_draw_start(startable, most - h, rng) for h in hs])
     # one batch of the longest horizon: actions past the path's end are padded, and their steps not scored
     longest = int(hs.max())
     pad = np.repeat(path.actions[-1:], longest, axis=0)
@@ -223,11 +222,9 @@ def _bucket_errors(predict, path: EvalPath, ref: np.ndarray, bucket, n: int, rng
     return err[scored], hs[scored]
 
 
-def _draw_start(startable: np.ndarray, last: int, whole: bool, rng) -> int:
-    """A start drawn uniformly among the startable steps up to `last` (on a `whole` path, exactly
-    `rng.integers(0, last + 1)`, so figures on paths with no step lost do not depend on this)."""
-    if whole:
-        return int(rng.integers(0, last + 1))
+def _draw_start(startable: np.ndarray, last: int, rng) -> int:
+    """A start drawn uniformly among the startable steps up to `last` (on a path with no step lost, the
+    same draw as `rng.integers(0, last + 1)`)."""
     valid = startable[startable <= last]
     return int(valid[rng.integers(0, len(valid))])
 

@@ -138,12 +138,13 @@ class LearnedModel:
         out.info = dict(self.info, object=profile.name)
         return out
 
-    def training_arrays(self, dataset, row_objects: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def training_arrays(self, dataset, row_objects: Sequence[str] | None = None,
+                        source: str = "data") -> tuple[np.ndarray, np.ndarray]:
         """The unnormalised inputs (N, d_in) and target deltas (N, k) of `dataset`'s rows for this model
         (context from each episode's first state, `row_objects` naming each row's object when the model
-        has object features); rows with NaN are kept (callers drop them)."""
+        has object features, descriptors last); rows with NaN are kept (`usable_rows` says which to use)."""
         starts = initial_state_context(dataset) if len(self.context) else None
-        objects = object_rows(row_objects, self.object_features) if self.object_features else None
+        objects = object_rows(row_objects, self.object_features, source) if self.object_features else None
         return (self._inputs(dataset.states, dataset.actions, starts, objects),
                 self._deltas(dataset.states, dataset.next_states))
 
@@ -162,23 +163,16 @@ class LearnedModel:
         With `object_features`, `row_objects` names each row's object (N,); the model keeps the
         descriptor of the dataset's object (or of the first row's when the rows mix objects)."""
         model = cls(regressor, features, context, object_features=object_features)
-        states, actions, nexts = dataset.states, dataset.actions, dataset.next_states
-        starts = initial_state_context(dataset) if model.context else None
-        objects = None
+        if model.object_features and (row_objects is None or len(row_objects) != len(dataset)):
+            raise InputError(source, "object", "object features need each training row's object")
+        X, Y = model.training_arrays(dataset, row_objects, source)
         if model.object_features:
-            if row_objects is None or len(row_objects) != len(dataset):
-                raise InputError(source, "object", "object features need each training row's object")
-            objects = object_rows(row_objects, model.object_features, source)
             own = dataset.metadata.get("object") or row_objects[0]
-            model.object_profile = objects[list(row_objects).index(own)][None] if own in row_objects \
+            p = len(model.object_features)
+            model.object_profile = X[list(row_objects).index(own), -p:][None] if own in row_objects \
                 else object_descriptor(own, model.object_features)[None]
-        X = model._inputs(states, actions, starts, objects)
-        Y = model._deltas(states, nexts)
-        finite = np.isfinite(X).all(axis=1) & np.isfinite(Y).all(axis=1)
+        finite, keep = usable_rows(dataset, X, Y)
         dropped = int((~finite).sum())
-        # the drop, and the steps just before it while the object was already slipping out,
-        # say nothing about in-hand motion (and their huge deltas would swamp the rest)
-        keep = finite & ~fail_labels(dataset, k_before=DROP_MARGIN_STEPS)
         X, Y = X[keep], Y[keep]
         if len(X) < 10:
             raise InputError(source, None, f"too few usable transitions to train on ({len(X)} after dropping "
@@ -356,6 +350,14 @@ def object_descriptor(obj, names: Sequence[str]) -> np.ndarray:
     """The entries `names` of `handplan.objects.profile_descriptor(obj)`."""
     full = profile_descriptor(obj)
     return np.array([full[PROFILE_DESCRIPTOR.index(n)] for n in names])
+
+
+def usable_rows(dataset, X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(finite, usable) row masks of training arrays from `LearnedModel.training_arrays`: finite rows,
+    and of those the ones to learn from. The drop, and the steps just before it while the object was
+    already slipping out, say nothing about in-hand motion (and their huge deltas would swamp the rest)."""
+    finite = np.isfinite(X).all(axis=1) & np.isfinite(Y).all(axis=1)
+    return finite, finite & ~fail_labels(dataset, k_before=DROP_MARGIN_STEPS)
 
 
 def object_rows(row_objects: Sequence[str], names: Sequence[str], source: str = "data") -> np.ndarray:

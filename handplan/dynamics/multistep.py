@@ -23,8 +23,8 @@ import time
 
 import numpy as np
 
-from handplan.data.transitions import fail_labels, new_episode_mask
-from handplan.dynamics.model import DROP_MARGIN_STEPS
+from handplan.data.transitions import new_episode_mask
+from handplan.dynamics.model import usable_rows
 from handplan.layout import COLUMN_INDEX
 
 #: rollout steps per training window
@@ -65,8 +65,7 @@ def rollout_windows(model, dataset, horizon: int, stride: int, row_objects=None)
     and the target features of the next H states (W, H, k)."""
     k = len(model.features)
     X, Y = model.training_arrays(dataset, row_objects)
-    usable = (np.isfinite(X).all(axis=1) & np.isfinite(Y).all(axis=1)
-              & ~fail_labels(dataset, k_before=DROP_MARGIN_STEPS))
+    _, usable = usable_rows(dataset, X, Y)
     t0 = window_starts(dataset.episode, usable, horizon, stride)
     steps = t0[:, None] + np.arange(horizon)[None, :]
     columns = [COLUMN_INDEX[f] for f in model.features]
