@@ -241,26 +241,26 @@ def lopo_pooled_part(configs, objects, rum_dir: Path, starts: int, workers: int,
           f"across each; {starts} starts per path and bucket; ratio = ours / reference GP; every path of every "
           f"object held out in turn)")
     print(f"{'config':>18} " + " ".join(f"{o:>11}" for o in objects) + "   max   mean  <=1 <=0.8  fit s  wall s")
-    for name in configs:
-        opts = LOOO_CONFIGS[name]
-        cells, mm, ratios, fit = [], [], [], 0.0
-        t0 = time.perf_counter()
-        for o in objects:
-            pooled = tuple(p for q in objects if q != o for p in data[q])
-            setup = ev.FoldSetup(data[o], "nn", {"object": o}, dict(opts), (), starts, seed, pooled,
-                                 REFERENCE_BUCKETS)
-            with get_executor("local", workers) as ex:
+    with get_executor("local", workers) as ex:  # one pool for every configuration and object
+        for name in configs:
+            opts = LOOO_CONFIGS[name]
+            cells, mm, ratios, fit = [], [], [], 0.0
+            t0 = time.perf_counter()
+            for o in objects:
+                pooled = tuple(p for q in objects if q != o for p in data[q])
+                setup = ev.FoldSetup(data[o], "nn", {"object": o}, dict(opts), (), starts, seed, pooled,
+                                     REFERENCE_BUCKETS)
                 total, rows = ev.leave_one_path_out_on(ex, setup)
-            med = total.bucket_median()
-            rr = [med[b] / reference_gp_bucket(o, b) for b in REFERENCE_BUCKETS]
-            ratios += rr
-            fit += sum(r["fit_seconds"] for r in rows)
-            cells.append(f"{rr[0]:5.2f}/{rr[1]:5.2f}")
-            mm.append("/".join(f"{med[b]:.2f}" for b in REFERENCE_BUCKETS))
-        print(f"{name:>18} " + " ".join(cells) + f" {max(ratios):5.2f} {np.mean(ratios):6.2f} "
-              f"{sum(x <= 1.0 for x in ratios):2d}/{len(ratios)} {sum(x <= 0.8 for x in ratios):2d}/{len(ratios)} "
-              f"{fit:6.0f} {time.perf_counter() - t0:7.0f}")
-        print(f"{'mm':>18} " + " ".join(c.rjust(11) for c in mm), flush=True)
+                med = total.bucket_median()
+                rr = [med[b] / reference_gp_bucket(o, b) for b in REFERENCE_BUCKETS]
+                ratios += rr
+                fit += sum(r["fit_seconds"] for r in rows)
+                cells.append(f"{rr[0]:5.2f}/{rr[1]:5.2f}")
+                mm.append("/".join(f"{med[b]:.2f}" for b in REFERENCE_BUCKETS))
+            print(f"{name:>18} " + " ".join(cells) + f" {max(ratios):5.2f} {np.mean(ratios):6.2f} "
+                  f"{sum(x <= 1.0 for x in ratios):2d}/{len(ratios)} {sum(x <= 0.8 for x in ratios):2d}/"
+                  f"{len(ratios)} {fit:6.0f} {time.perf_counter() - t0:7.0f}")
+            print(f"{'mm':>18} " + " ".join(c.rjust(11) for c in mm), flush=True)
 
 
 def main() -> None:
