@@ -386,3 +386,27 @@ def test_models_keep_their_training_range_and_warn_beyond_it(models, sim_data, t
     # a file saved before the range was stored: the feature box less its margin
     loaded.info.pop("feature_range")
     assert loaded.training_range()["y"] == pytest.approx((lo, hi))
+
+
+def test_a_model_scored_on_its_own_training_paths_is_told_so(rum_dir, tmp_path, capsys):
+    """The model file fingerprints the episodes it was trained on: `evaluate` warns about the paths it
+    saw (and only those), and the transfer curve, which scores held-out paths, refuses such a base."""
+    import json
+
+    from handplan import cli
+
+    f = str(rum_dir / "testpaths_cyl35_d_v0.pkl")
+    model = str(tmp_path / "m.npz")
+    assert cli.main(["train", "knn", "--data", f, "--holdout-paths", "0", "--out", model]) == 0
+    capsys.readouterr()
+    assert cli.main(["evaluate", "--model", model, "--paths", f, "--horizons", "10", "--buckets", "none",
+                     "--starts", "2", "--json"]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out)["files"][f]["trained_on_paths"] == [1, 2, 3, 4, 5]
+    assert "trained on 5 of the 6 paths" in err and "not a held-out score" in err
+    assert cli.main(["evaluate", "--transfer-from", model, "--paths", f, "--budgets", "0"]) == 2
+    assert "was trained on 5 of these paths" in capsys.readouterr().err
+    other = str(rum_dir / "testpaths_cyl30_d_v0.pkl")  # never trained on: no warning
+    assert cli.main(["evaluate", "--model", model, "--paths", other, "--horizons", "10", "--buckets", "none",
+                     "--starts", "2"]) == 0
+    assert "warning" not in capsys.readouterr().err

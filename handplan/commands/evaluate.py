@@ -50,7 +50,7 @@ from handplan.commands.train import (add_on_off, load_training_data, object_feat
                                      require_positive)
 from handplan.commands.transfer import run_curve
 from handplan.data.dataset import load_any
-from handplan.data.paths import paths_from_file
+from handplan.data.paths import paths_from_file, starts_trained_on
 from handplan.data.rum import atomic_write, parse_rum_name, resolve_rum_path
 from handplan.dynamics.loading import load_model
 from handplan.errors import InputError
@@ -201,8 +201,15 @@ def run(args) -> int:
                 _no_object_features(args.model)
         report["training"] = applied_choices(model)
         for f in args.paths:
-            errs = ev.rollout_errors(model, paths_from_file(f), horizons, args.starts, args.seed, buckets=buckets)
+            paths = paths_from_file(f)
+            errs = ev.rollout_errors(model, paths, horizons, args.starts, args.seed, buckets=buckets)
             report["files"][f] = _file_report(errs, reference_key(f))
+            seen = starts_trained_on(getattr(model, "info", {}), (p.states[0] for p in paths))
+            if seen:
+                report["files"][f]["trained_on_paths"] = seen
+                print(f"handplan evaluate: warning: {args.model} was trained on {len(seen)} of the {len(paths)} "
+                      f"paths of {f} ({', '.join(map(str, seen[:10]))}{', ...' if len(seen) > 10 else ''}): "
+                      "not a held-out score", file=sys.stderr)
             curves[_label(f)] = errs
         if args.rerun:
             report["rerun"] = _rerun(args, model, horizons)

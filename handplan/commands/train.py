@@ -204,7 +204,7 @@ def _train_with_prior(args, data, bar):
 def run(args) -> int:
     from handplan.progress import progress_bar
 
-    from handplan.dynamics.training import train_model
+    from handplan.dynamics.training import record_training_data, train_model
 
     out = check_output(args.out)  # before the training, not after it
     _check_prior_options(args)
@@ -232,7 +232,7 @@ def run(args) -> int:
         elif bar.total:
             bar.finish()
     seconds = time.perf_counter() - t0
-    model.info["data"] = list(args.data)
+    record_training_data(model, args.data, data)
     save_or_keep(out, model.save)
     summary = {"out": args.out, "kind": args.kind, "features": model.features, "context": model.context,
                "transitions": model.info["transitions"], "dropped_nan": model.info.get("dropped_nan"),

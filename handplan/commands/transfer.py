@@ -39,6 +39,7 @@ import sys
 from handplan.bench.anchors import bucket_label, parse_buckets
 from handplan.commands.train import load_training_data, parse_index_list
 from handplan.data.dataset import load_any
+from handplan.data.paths import starts_trained_on
 from handplan.dynamics.loading import load_model
 from handplan.dynamics.transfer import DEFAULT_METHOD, METHODS, transfer
 from handplan.errors import InputError
@@ -93,6 +94,8 @@ def run(args) -> int:
 def _transfer(args) -> int:
     from handplan.progress import progress_bar
 
+    from handplan.dynamics.training import record_training_data
+
     import time
 
     base = load_model(args.base)
@@ -102,7 +105,7 @@ def _transfer(args) -> int:
         model = transfer(base, data, args.method, budget=args.budget, frame=args.frame, residual_kind=args.residual,
                          smooth=args.smooth, seed=args.seed, progress=bar.update_to, source=", ".join(args.data))
     seconds = time.perf_counter() - t0
-    model.info["data"] = list(args.data)
+    record_training_data(model, args.data, data, base=base)
     save_or_keep(args.out, model.save)
     frame = model.info["frame"]
     summary = {"out": args.out, "method": args.method, "base": args.base, "features": model.features,
@@ -146,6 +149,10 @@ def run_curve(base_file, paths_file, budgets: str, horizons: str, methods: str |
     bucket_list = parse_buckets(buckets)
     method_list = [m.strip() for m in methods.split(",") if m.strip()] if methods else [DEFAULT_METHOD]
     paths = load_any(paths_file)
+    seen = starts_trained_on(getattr(base, "info", {}), (ep.states[0] for ep in paths.episodes()))
+    if seen:
+        raise InputError(paths_file, None, f"{base_file} was trained on {len(seen)} of these paths "
+                                           f"({', '.join(map(str, seen[:10]))}): the curve scores held-out paths")
     adapt = load_training_data(data) if data else None
     with progress_bar(desc="transfer curve", unit="fit") as bar:
         curve = transfer_curve(base, paths, budget_list, method_list, adapt_data=adapt, horizons=horizon_list,

@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -43,3 +44,28 @@ def paths_from_file(path, only: Sequence[int] | None = None) -> list[EvalPath]:
     if only is not None:
         out = [out[i] for i in only]
     return out
+
+
+#: at most this many episodes are fingerprinted in a model file (real data has tens; a big sim set is
+#: never scored against its own episodes, and its list would bloat the file)
+MAX_FINGERPRINTS = 10_000
+
+
+def start_fingerprint(row) -> str:
+    """A short digest of a path's first state: the same recorded path, whatever file or name it came in."""
+    r = np.round(np.nan_to_num(np.asarray(row, dtype=float)[:13], nan=-1e300), 6) + 0.0  # -0.0 reads as 0.0
+    return hashlib.sha1(r.tobytes()).hexdigest()[:12]
+
+
+def episode_fingerprints(dataset) -> list[str] | None:
+    """The fingerprints of a dataset's episodes (their first states); None past `MAX_FINGERPRINTS`."""
+    if dataset.n_episodes > MAX_FINGERPRINTS:
+        return None
+    return [start_fingerprint(ep.states[0]) for ep in dataset.episodes()]
+
+
+def starts_trained_on(info: dict, starts) -> list[int]:
+    """Indices of the paths whose first states (`starts`, one row each) are among the episodes a model's
+    `info` says it was trained on (`trained_on_episodes`)."""
+    seen = set(info.get("trained_on_episodes") or ())
+    return [i for i, row in enumerate(starts) if start_fingerprint(row) in seen] if seen else []

@@ -47,6 +47,7 @@ from typing import Sequence
 import numpy as np
 
 from handplan.data.dataset import Dataset
+from handplan.data.paths import episode_fingerprints
 from handplan.data.rum import split_hand
 from handplan.data.transitions import Episode, new_episode_mask
 from handplan.data.transitions import default_features as transition_default_features
@@ -352,6 +353,15 @@ def applied_choices(model) -> dict:
     if "prior" in model.info:
         out["prior"] = {"sim": model.info["prior"], "adapted": model.info.get("method")}
     return out
+
+
+def record_training_data(model, files: Sequence[str], dataset, base=None) -> None:
+    """Store in `model.info` the files it was trained on and its episodes' fingerprints (with those of
+    the `base` model it was adapted from), so that scoring it on its own training paths can be told."""
+    own = episode_fingerprints(dataset)
+    inherited = (base.info.get("trained_on_episodes") if base is not None else None) or []
+    model.info["data"] = list(files)
+    model.info["trained_on_episodes"] = None if own is None else sorted(set(own) | set(inherited))
 
 
 def dataset_from_paths(paths, metadata: dict | None = None):
