@@ -370,3 +370,23 @@ def test_gate_refuses_the_actions_that_drop_the_object(trained):
     from sklearn.metrics import roc_auc_score
 
     assert roc_auc_score(grasped.failed, p) > 0.75
+
+
+def test_one_resolver_gives_every_caller_its_gate(trained, tmp_path):
+    """`FailureGate.resolve`: a gate object, a file, a scenario's GateSpec or the scenario's own entry,
+    the threshold replacing the stored one when given; nothing asked, no gate."""
+    from handplan.failure import FailureGate
+    from handplan.scenario import GateSpec
+
+    gate_file_for_resolve = trained["decision-tree"].save(tmp_path / "gate.npz")
+    gate = FailureGate.load(gate_file_for_resolve)
+    assert FailureGate.resolve(gate) is gate
+    assert FailureGate.resolve(gate, threshold=0.2).threshold == 0.2
+    assert FailureGate.resolve(str(gate_file_for_resolve)).threshold == gate.threshold
+    spec = GateSpec(file=gate_file_for_resolve, threshold=0.3)
+    assert FailureGate.resolve(spec).threshold == 0.3
+    assert FailureGate.resolve(spec, threshold=0.7).threshold == 0.7
+    assert FailureGate.resolve(None, {"gate": {"file": str(gate_file_for_resolve), "threshold": 0.4}}).threshold == 0.4
+    assert FailureGate.resolve(None, {"name": "no gate"}) is None and FailureGate.resolve() is None
+    with pytest.raises(InputError, match="not found"):
+        FailureGate.resolve(GateSpec(file=tmp_path / "missing.npz", threshold=None))

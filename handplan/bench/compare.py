@@ -234,7 +234,7 @@ def run_trial(setup: _TrialSetup, task) -> tuple[dict, np.ndarray]:
     kind, opts, gated = controller_settings(name, sc, setup.adapt)
     gate = None
     if gated:
-        gate = FailureGate.load(setup.gate_file) if setup.gate_file else FailureGate.from_scenario(sc)
+        gate = FailureGate.resolve(setup.gate_file, sc)
     rec = on_step = None
     if setup.rerun:
         label = f"{sc.name}_{name}_p{k}_t{j}"

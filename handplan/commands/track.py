@@ -308,11 +308,7 @@ def _gate(args, scenario):
         if args.gate or args.threshold is not None:
             raise InputError("--no-gate", None, "does not combine with --gate or --threshold")
         return None
-    if args.gate:
-        return FailureGate.load(args.gate, args.threshold)
-    gate = FailureGate.from_scenario(scenario)
-    if gate is not None and args.threshold is not None:
-        gate = gate.with_threshold(args.threshold)
+    gate = FailureGate.resolve(args.gate, scenario, args.threshold)
     if gate is None and args.threshold is not None:
         raise InputError("--threshold", None, "no gate to apply it to (the scenario names none; pass --gate)")
     return gate

@@ -74,12 +74,7 @@ def _model(env_id: str, value):
 
 
 def _gate(env_id: str, value, threshold, scenario):
-    if isinstance(value, FailureGate):
-        return value if threshold is None else value.with_threshold(threshold)
     try:
-        if value is not None:
-            return FailureGate.load(value, threshold)
-        gate = FailureGate.from_scenario(scenario)
-        return gate if gate is None or threshold is None else gate.with_threshold(threshold)
+        return FailureGate.resolve(value, scenario, threshold)
     except InputError as exc:
         raise EnvOptionError(env_id, "gate", str(exc)) from None

@@ -119,6 +119,25 @@ class FailureGate:
         return cls(FailureClassifier.load(path), threshold)
 
     @classmethod
+    def resolve(cls, gate=None, scenario=None, threshold: float | None = None):
+        """The one way a run gets its gate: `gate` (a gate object, a classifier file, or a scenario's
+        `GateSpec`), else the gate `scenario` asks for (`from_scenario`), else None; `threshold`, when
+        given, replaces the stored one."""
+        if gate is None:
+            found = cls.from_scenario(scenario) if scenario is not None else None
+        elif hasattr(gate, "p_fail"):
+            found = gate
+        elif isinstance(gate, (str, Path)):
+            found = cls.load(gate)
+        else:
+            found = cls.from_scenario({"gate": gate})
+        if found is None or threshold is None:
+            return found
+        if not hasattr(found, "with_threshold"):
+            raise InputError("threshold", None, f"the gate {type(found).__name__} takes no threshold")
+        return found.with_threshold(threshold)
+
+    @classmethod
     def from_scenario(cls, scenario, base_dir=None) -> "FailureGate | None":
         """The gate a scenario asks for, or None when it has none.
 

@@ -12,8 +12,8 @@ SST is handplan's own `ompl.base.Planner` because OMPL 2.0.1's bindings
 cannot construct theirs.
 """
 
-from handplan.planners.core import PLANNERS, check_plan_states, load_gate, plan, verify_plan
+from handplan.planners.core import PLANNERS, check_plan_states, plan, verify_plan
 from handplan.planners.plan_file import PLAN_FORMAT, PLAN_VERSION, Plan, load_plan
 
-__all__ = ["plan", "Plan", "load_plan", "verify_plan", "check_plan_states", "load_gate", "PLANNERS",
+__all__ = ["plan", "Plan", "load_plan", "verify_plan", "check_plan_states", "PLANNERS",
            "PLAN_FORMAT", "PLAN_VERSION"]

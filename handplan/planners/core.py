@@ -33,13 +33,6 @@ PLANNERS = {"rrt": "RRT", "kpiece": "KPIECE1", "est": "EST", "sst": "SST"}
 _MODES = ("action", "goal", "explore")
 
 
-def load_gate(spec, source: str = "gate"):
-    """A failure gate from a GateSpec (FailureGate.load), or the object itself when it has p_fail."""
-    if spec is None or hasattr(spec, "p_fail"):
-        return spec
-    return FailureGate.load(str(spec.file), threshold=spec.threshold)
-
-
 def _resolve(scenario):
     if isinstance(scenario, Scenario):
         return scenario
@@ -77,11 +70,11 @@ def build_problem(scenario, model=None, *, planner_spec=None, gate="scenario", t
     sc = _resolve(scenario)
     adapter, label = resolve_model(model, sc)
     if gate == "scenario":
-        gate_obj = load_gate(sc.gate)
+        gate_obj = FailureGate.resolve(sc.gate)
         if threshold is None and sc.gate is not None:
             threshold = sc.gate.threshold
     else:
-        gate_obj = load_gate(gate)
+        gate_obj = FailureGate.resolve(gate)
     problem = PlanningProblem(sc, adapter, gate=gate_obj, threshold=threshold, spec=planner_spec or sc.planner,
                               **(options or {}))
     hand, first, start_row = scenario_start(sc)
