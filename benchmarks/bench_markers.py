@@ -26,7 +26,8 @@ import numpy as np  # noqa: E402
 
 from handplan.hardware.camera import Intrinsics  # noqa: E402
 from handplan.hardware.marker_layout import MARKER_NAMES, square_corners  # noqa: E402
-from handplan.hardware.markers import MarkerTracker, wrap_angle  # noqa: E402
+from handplan.hardware.markers import MarkerTracker  # noqa: E402
+from handplan.layout import wrap_angle  # noqa: E402
 from handplan.hardware.synthetic_camera import DEFAULT_INTRINSICS, SyntheticCamera  # noqa: E402
 
 cv2.setNumThreads(1)

@@ -40,3 +40,8 @@ def column_indices(names) -> list[int]:
             raise KeyError(f"unknown state column {name!r}; expected one of {', '.join(STATE_COLUMNS)}")
         out.append(COLUMN_INDEX[name])
     return out
+
+
+def wrap_angle(a):
+    """Angles (rad, scalar or array) wrapped into [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi

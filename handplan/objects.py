@@ -64,6 +64,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .layout import wrap_angle
 from .yamlfile import read_yaml
 
 __all__ = [
@@ -145,7 +146,7 @@ def is_convex(points, tol: float = 1e-9) -> bool:
     e = nxt - p
     ang = np.arctan2(e[:, 1], e[:, 0])
     d = np.diff(np.append(ang, ang[0]))
-    d = (d + np.pi) % (2 * np.pi) - np.pi
+    d = wrap_angle(d)
     return abs(d.sum() - 2 * np.pi) < 1e-6
 
 

@@ -30,7 +30,7 @@ from handplan.data.transitions import fail_labels, initial_state_context
 from handplan.dynamics.planar_hand import PlanarHand
 from handplan.dynamics.regressor import get_regressor_class
 from handplan.errors import InputError, short_repr
-from handplan.layout import ACTION_DIM, COLUMN_INDEX, STATE_COLUMNS, STATE_DIM
+from handplan.layout import ACTION_DIM, COLUMN_INDEX, STATE_COLUMNS, STATE_DIM, wrap_angle
 from handplan.objects import OBJECT_NAMES, PROFILE_DESCRIPTOR, get_object, profile_descriptor
 
 MODEL_FORMAT = "handplan-model"
@@ -55,10 +55,6 @@ class TransitionModel(Protocol):
         """(13,) start, (H, 2) actions -> (H + 1, 13) states, the start first."""
 
     def save(self, path: str | Path) -> None: ...
-
-
-def wrap_angle(a):
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 def _rows(states, source="states") -> np.ndarray:

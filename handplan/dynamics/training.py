@@ -55,7 +55,7 @@ from handplan.dynamics.model import LearnedModel
 from handplan.dynamics.multistep import multistep_finetune
 from handplan.dynamics.regressor import get_regressor_class
 from handplan.errors import InputError
-from handplan.layout import COLUMN_INDEX
+from handplan.layout import COLUMN_INDEX, wrap_angle
 from handplan.objects import OBJECT_NAMES, PROFILE_DESCRIPTOR, get_object
 
 #: model kinds of `handplan train` and the regressor each one builds
@@ -106,7 +106,7 @@ def _smooth_series(v: np.ndarray, window: int, angle: bool) -> np.ndarray:
     if angle:
         w = np.unwrap(w)
     w = uniform_filter1d(median_filter(w, size=window, mode="nearest"), size=window, mode="nearest")
-    out[ok] = (w + np.pi) % (2 * np.pi) - np.pi if angle else w
+    out[ok] = wrap_angle(w) if angle else w
     return out
 
 

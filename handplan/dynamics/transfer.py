@@ -63,12 +63,12 @@ from handplan.data.paths import EvalPath
 from handplan.data.rum import split_hand
 from handplan.data.transitions import episode_starts, fail_labels
 from handplan.dynamics.model import (DROP_MARGIN_STEPS, LearnedModel, _write_model, saved_learned_parts,
-                                     saved_regressor, saved_vectors, wrap_angle)
+                                     saved_regressor, saved_vectors)
 from handplan.dynamics.nn import NNRegressor
 from handplan.dynamics.training import (REAL_SMOOTH_WINDOW, build_regressor, is_simulated, mirror_augment,
                                         mirror_centre, smooth_trajectories)
 from handplan.errors import InputError, short_repr
-from handplan.layout import ACTION_DIM, COLUMN_INDEX
+from handplan.layout import ACTION_DIM, COLUMN_INDEX, wrap_angle
 
 METHODS = ("align", "finetune", "residual", "align+finetune", "align+residual")
 DEFAULT_METHOD = "align"

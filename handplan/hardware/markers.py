@@ -56,10 +56,7 @@ from handplan.hardware.marker_layout import (FINGER_NAMES, MarkerLayout, MarkerS
                                             load_marker_layout, square_corners, validate_layout)
 from handplan.hardware.pose import PoseReading
 from handplan.hardware.synthetic_camera import SyntheticCamera
-
-
-def wrap_angle(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))
+from handplan.layout import wrap_angle
 
 
 @dataclass
@@ -252,7 +249,7 @@ class MarkerTracker:
         angle = marker.angle - oa
         c, s = math.cos(angle), math.sin(angle)
         # the marker sits at (ox, oy) in the object frame: step back to the object's centre
-        return np.array([marker.x - (c * ox - s * oy), marker.y - (s * ox + c * oy), wrap_angle(angle)])
+        return np.array([marker.x - (c * ox - s * oy), marker.y - (s * ox + c * oy), float(wrap_angle(angle))])
 
     def _jumped(self, name: str, value: np.ndarray, problems: list[str]) -> bool:
         """Compare with the previous measurement of this marker; remember this one."""
@@ -265,7 +262,7 @@ class MarkerTracker:
             problems.append(f"{name} marker jumped {dist:.1f} mm")
             return True
         if value.size > 2:
-            turn = abs(wrap_angle(float(value[2] - last[2])))
+            turn = abs(float(wrap_angle(value[2] - last[2])))
             if turn > self.layout.max_jump_rad:
                 problems.append(f"{name} marker turned {math.degrees(turn):.0f} deg in one frame")
                 return True
@@ -316,7 +313,7 @@ class MarkerTracker:
         det.poses["base"] = MarkerPose(bx, by, ba)
         for name, (px, py, pa) in planar.items():
             hx, hy = to_hand @ (px, py) + (bx, by)
-            det.poses[name] = MarkerPose(float(hx), float(hy), wrap_angle(pa + ba))
+            det.poses[name] = MarkerPose(float(hx), float(hy), float(wrap_angle(pa + ba)))
         return det
 
     def _refine(self, image: np.ndarray, quad: np.ndarray) -> np.ndarray:

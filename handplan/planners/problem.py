@@ -50,7 +50,7 @@ from ompl import util as ou
 
 from handplan.errors import InputError
 from handplan.geometry import CollisionChecker
-from handplan.layout import ACTION_LIMIT, CONTROL_PERIOD, DISCRETE_ACTIONS
+from handplan.layout import ACTION_LIMIT, CONTROL_PERIOD, DISCRETE_ACTIONS, wrap_angle
 from handplan.planners.space import KEY, KEY_MAX, KEY_SCALE, LOAD_BOUND, LOAD_SCALE
 from handplan.planners.sst import SST
 
@@ -378,7 +378,7 @@ class PlanningProblem:
         g = self.goal
         d = np.hypot(aux[:, 0] - g.position[0], aux[:, 1] - g.position[1])
         if g.angle is not None and self.oriented:
-            e = np.abs((aux[:, 2] - g.angle + np.pi) % (2 * np.pi) - np.pi)
+            e = np.abs(wrap_angle(aux[:, 2] - g.angle))
             d = np.maximum(d, e * g.tolerance / g.angle_tolerance)
         valid = np.fromiter(self.table.valid, dtype=bool, count=n)
         d = np.where(valid, d, np.inf)
