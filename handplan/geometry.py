@@ -177,6 +177,15 @@ class CollisionChecker:
     def collides(self, x: float, y: float, angle: float = 0.0) -> bool:
         return self.first_hit(x, y, angle) is not None
 
+    def near(self, x: float, y: float, margin: float) -> bool:
+        """Whether the object centred at (x, y) could touch a piece if it moved up to `margin` mm
+        (the broad phase's boxes grown by the margin): False rules a collision out."""
+        for pc in self._pieces:
+            x0, y0, x1, y1 = pc.box
+            if x0 - margin <= x <= x1 + margin and y0 - margin <= y <= y1 + margin:
+                return True
+        return False
+
     def collides_many(self, poses) -> np.ndarray:
         """(B,) bool for (B, 2|3) poses (angle 0 when absent or NaN)."""
         p = np.atleast_2d(np.asarray(poses, dtype=float))

@@ -75,7 +75,7 @@ from handplan.yamlfile import load_yaml
 __all__ = [
     "Scenario", "Goal", "Obstacle", "StartSpec", "Workspace", "GateSpec", "PlannerSpec", "ControllerSpec",
     "load_scenario", "scenario_from_dict", "shipped_scenarios", "resolve_scenario_path", "SCENARIO_DIR",
-    "PLANNER_NAMES", "CONTROLLER_TYPES",
+    "PLANNER_NAMES", "CONTROLLER_TYPES", "RobustSpec",
 ]
 
 #: the folder of shipped scenarios: package data, so an installed wheel has them too
@@ -190,6 +190,20 @@ class GateSpec:
 
 
 @dataclass(frozen=True)
+class RobustSpec:
+    """Belief-space planning (`planner: {robust: ...}`; `handplan.planners.belief`): the bounds a plan
+    keeps under the model's predictive distribution."""
+
+    collision: float = 0.05  # at most this P(the object touches an obstacle) at any step
+    goal: float = 0.9  # at least this P(the object is inside the goal region) at the end
+    drop: float | None = None  # at most this P(a drop) over the whole plan (the failure gate's); None: reported only
+    samples: int = 64  # Gaussian samples per state for the collision and goal probabilities
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
 class PlannerSpec:
     name: str = "rrt"
     time: float = 10.0  # s
@@ -200,10 +214,15 @@ class PlannerSpec:
     steer: float = 0.15  # share of controls steering toward the goal
     explore: float = 0.15  # share of controls steering toward a random target
     clearance: float = 0.5  # mm the planned object keeps from the obstacles (room for tracking error)
+    robust: RobustSpec | None = None  # plan in belief space under these bounds (None: on the mean)
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
         d["steps"] = list(self.steps)
+        if self.robust is None:
+            del d["robust"]
+        else:
+            d["robust"] = self.robust.to_dict()
         return d
 
 
@@ -521,7 +540,7 @@ def _gate(ctx: _Ctx, value) -> GateSpec | None:
 def _planner(ctx: _Ctx, value) -> PlannerSpec:
     if value is None:
         return PlannerSpec()
-    keys = ("name", "time", "seed", "goal_bias", "controls", "steps", "steer", "explore", "clearance")
+    keys = ("name", "time", "seed", "goal_bias", "controls", "steps", "steer", "explore", "clearance", "robust")
     d = ctx.mapping(value, "planner", keys)
     base = PlannerSpec()
     kw: dict = {}
@@ -551,10 +570,30 @@ def _planner(ctx: _Ctx, value) -> PlannerSpec:
             kw[k] = ctx.number(d[k], f"planner.{k}", lo=0.0, hi=1.0)
     if "clearance" in d:
         kw["clearance"] = ctx.number(d["clearance"], "planner.clearance", lo=0.0, hi=COORDINATE_LIMIT, unit="mm")
+    if d.get("robust") is not None:
+        kw["robust"] = _robust(ctx, d["robust"])
     steer = kw.get("steer", base.steer) + kw.get("explore", base.explore)
     if steer > 1.0:
         ctx.fail("planner.steer", f"planner.steer + planner.explore must not exceed 1, got {steer:g}")
     return PlannerSpec(**{**base.__dict__, **kw})
+
+
+#: Gaussian samples per planner state at most (each costs a collision test)
+MAX_ROBUST_SAMPLES = 4096
+
+
+def _robust(ctx: _Ctx, value) -> RobustSpec:
+    """`planner.robust`: true (the default bounds) or a mapping of them."""
+    if value is True:
+        return RobustSpec()
+    d = ctx.mapping(value, "planner.robust", ("collision", "goal", "drop", "samples"))
+    kw: dict = {}
+    for k in ("collision", "goal", "drop"):
+        if d.get(k) is not None:
+            kw[k] = ctx.number(d[k], f"planner.robust.{k}", lo=0.0, hi=1.0)
+    if "samples" in d:
+        kw["samples"] = ctx.integer(d["samples"], "planner.robust.samples", minimum=8, maximum=MAX_ROBUST_SAMPLES)
+    return RobustSpec(**kw)
 
 
 def _controller(ctx: _Ctx, value) -> ControllerSpec:

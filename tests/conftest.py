@@ -22,15 +22,32 @@ def rum_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
-def small_nn(tmp_path_factory) -> Path:
-    """A small NN of cyl35 trained on a few thousand sim transitions."""
+def small_sim_data(tmp_path_factory):
+    """A few thousand shoot-strategy sim transitions of cyl35 (what the small models learn from)."""
     from handplan.data.collection import CollectionConfig, collect
+
+    d = tmp_path_factory.mktemp("sim_data")
+    return collect(CollectionConfig(object="cyl35", transitions=3000, seed=3, strategy="shoot",
+                                    max_episode_steps=800), d / "cyl35.npz")
+
+
+@pytest.fixture(scope="session")
+def small_nn(small_sim_data, tmp_path_factory) -> Path:
+    """A small NN of cyl35 trained on a few thousand sim transitions."""
     from handplan.dynamics.training import train_model
 
-    d = tmp_path_factory.mktemp("nn")
-    data = collect(CollectionConfig(object="cyl35", transitions=3000, seed=3, strategy="shoot",
-                                    max_episode_steps=800), d / "cyl35.npz")
-    model = train_model("nn", data, seed=0, epochs=10, hidden=(32, 32))
-    path = d / "cyl35_nn.npz"
+    model = train_model("nn", small_sim_data, seed=0, epochs=10, hidden=(32, 32))
+    path = tmp_path_factory.mktemp("nn") / "cyl35_nn.npz"
+    model.save(path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def small_ensemble(small_sim_data, tmp_path_factory) -> Path:
+    """Three small NN members of cyl35 on the same transitions (a model with a predictive distribution)."""
+    from handplan.dynamics.training import train_model
+
+    model = train_model("nn", small_sim_data, seed=0, epochs=10, hidden=(32, 32), ensemble=3)
+    path = tmp_path_factory.mktemp("ensemble") / "cyl35_ensemble.npz"
     model.save(path)
     return path

@@ -13,6 +13,7 @@ examples:
   handplan plan cyl30_slot_right --planner sst --time 20 --seed 3 --json
   handplan plan scenarios/tri50_hole_right.yaml --model models/cyl35_nn.npz --out plan.json
   handplan plan scenarios/poly6_slot_right.yaml --time 2 --approximate --out best.json
+  handplan plan scenarios/cyl35_slot_left.yaml --model models/cyl35_nn.npz --robust --out robust.json
   handplan plan scenarios/cyl35_pocket.yaml --out plan.json --rerun plan.rrd   (then: handplan view plan.rrd)
   handplan plan scenarios/cyl35_pocket.yaml --benchmark --runs 10 --planners rrt,sst --log cyl35_pocket.log
   handplan plan scenarios/cyl35_pocket.yaml --benchmark --runs 20 --workers 2 --model models/cyl35_nn.npz
@@ -65,6 +66,11 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, metavar="N", help="random seed (default: the scenario's)")
     p.add_argument("--controls", choices=("discrete", "continuous"),
                    help="control set: the 8 discrete actions or continuous [-1.5, 1.5]^2 (default: the scenario's)")
+    p.add_argument("--robust", action="store_true",
+                   help="plan in belief space under the model's predictive distribution (an NN ensemble): "
+                        "every state's P(collision) at most planner.robust.collision (default 0.05), the goal "
+                        "reached with P at least planner.robust.goal (0.9); the scenario's planner.robust sets "
+                        "the bounds")
     p.add_argument("--out", metavar="plan.json", help="write the plan here")
     p.add_argument("--approximate", action="store_true",
                    help="when no plan reaches the goal, still write the closest one (exit status stays 1)")
@@ -93,6 +99,9 @@ def run(args) -> int:
 
         parse_target(args.rerun)  # a bad target fails now, not after planning
     if args.benchmark:
+        if args.robust:
+            raise InputError("--robust", None, "applies to one plan; for --benchmark set planner.robust in the "
+                                               "scenario")
         return _benchmark(args, scenario)
     if args.runs != 10 or args.planners or args.log or args.executor != "local" or args.workers is not None:
         raise InputError("--runs/--planners/--log/--executor/--workers", None, "only apply with --benchmark")
@@ -113,7 +122,8 @@ def _plan(args, scenario) -> int:
     _warn(warnings)
     with progress_bar(total=round(budget, 1), unit="s", desc=f"plan {scenario.name}") as bar:
         result = plan(scenario, model=args.model, planner=args.planner, time=args.time, seed=args.seed,
-                      controls=args.controls, progress=lambda t, b: bar.update_to(round(min(t, b), 1)))
+                      controls=args.controls, progress=lambda t, b: bar.update_to(round(min(t, b), 1)),
+                      robust=True if args.robust else None)
     if learned is not None:
         late = coverage_warnings(learned, path=result.positions)
         _warn(late)
@@ -170,6 +180,13 @@ def _print_summary(result, scenario, wrote, verification, rerun, args) -> None:
         print(f"  predicted orientation error {s['predicted_goal_angle_error']:.3f} rad "
               f"(tolerance {scenario.goal.angle_tolerance:g})")
     print(f"  predicted failure probability: {pf}")
+    belief = result.stats.get("belief")
+    if belief is not None:
+        drop = "" if belief["p_no_drop"] is None else f", P(no drop) {belief['p_no_drop']:.3f}"
+        b = belief["bounds"]
+        print(f"  belief ({belief['model']}): P(goal) {belief['p_goal']:.2f} (at least {b['goal']:g}), "
+              f"P(collision) at most {belief['p_collision_max']:.3f} per state (bound {b['collision']:g}){drop}; "
+              f"final position std {belief['final_position_std_mm']:.2f} mm")
     if verification is not None:
         v = verification
         end = "reached the goal" if v["sim_reached_goal"] else (

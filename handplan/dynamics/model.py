@@ -229,6 +229,19 @@ class LearnedModel:
             return np.clip(feats + mu * n["y_std"] + n["y_mean"], n["f_low"], n["f_high"]), sd * n["y_std"]
         return np.clip(feats + self.regressor.predict(x) * n["y_std"] + n["y_mean"], n["f_low"], n["f_high"])
 
+    def step_members(self, particles: np.ndarray, actions: np.ndarray, ctx: np.ndarray | None = None) -> np.ndarray:
+        """An ensemble's particles one step on: (M, B, k) features (one particle per member), (B, 2)
+        actions [, (B or 1, c) context] -> (M, B, k), member m stepping particle m."""
+        n = self.norm
+        M, B, k = particles.shape
+        flat = particles.reshape(M * B, k)
+        acts = np.tile(np.asarray(actions, dtype=float), (M, 1))
+        parts = [flat, acts] if ctx is None else [flat, acts, np.broadcast_to(ctx, (M * B, ctx.shape[-1]))]
+        x = (np.concatenate(parts, axis=1) - n["x_mean"]) / n["x_std"]
+        every = self.regressor.predict_members(x)  # (M, M * B, k): every member on every particle
+        own = every[np.arange(M)[:, None], np.arange(M * B).reshape(M, B)]
+        return np.clip(particles + own * n["y_std"] + n["y_mean"], n["f_low"], n["f_high"])
+
     def _context_features(self, episode_start, batch: int) -> np.ndarray | None:
         """The inputs after the action: episode-start context, then the object descriptor."""
         if self.object_features:

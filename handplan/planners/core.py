@@ -22,11 +22,12 @@ from handplan.errors import InputError
 from handplan.failure import FailureGate
 from handplan.geometry import CollisionChecker
 from handplan.layout import CONTROL_PERIOD
+from handplan.planners.belief import BeliefAdapter
 from handplan.planners.models import resolve_model
 from handplan.planners.plan_file import Plan, PlanTree
 from handplan.planners.problem import OmplSetup, PlanningProblem, seed_ompl
 from handplan.planners.space import KEY
-from handplan.scenario import MAX_PLAN_TIME, MAX_SEED, Scenario, load_scenario
+from handplan.scenario import MAX_PLAN_TIME, MAX_SEED, RobustSpec, Scenario, load_scenario
 from handplan.scenario_start import scenario_start
 
 PLANNERS = {"rrt": "RRT", "kpiece": "KPIECE1", "est": "EST", "sst": "SST"}
@@ -69,6 +70,8 @@ def build_problem(scenario, model=None, *, planner_spec=None, gate="scenario", t
     """(problem, model label): the scenario's start computed and the model wrapped, ready for OMPL."""
     sc = _resolve(scenario)
     adapter, label = resolve_model(model, sc)
+    if (planner_spec or sc.planner).robust is not None and adapter.kind == "learned":
+        adapter = BeliefAdapter(adapter.model)  # the sim, deterministic, keeps its own
     if gate == "scenario":
         gate_obj = FailureGate.resolve(sc.gate)
         if threshold is None and sc.gate is not None:
@@ -86,7 +89,8 @@ def build_problem(scenario, model=None, *, planner_spec=None, gate="scenario", t
 
 def plan(scenario, model=None, planner: str | None = None, time: float | None = None, seed: int | None = None, *,
          gate="scenario", threshold: float | None = None, controls: str | None = None, progress=None,
-         handle_interrupt: bool = True, sst_options: dict | None = None, options: dict | None = None) -> Plan:
+         handle_interrupt: bool = True, sst_options: dict | None = None, options: dict | None = None,
+         robust=None) -> Plan:
     """Plan the scenario; returns the best plan found (`plan.exact` says whether it reaches the goal).
 
     scenario: a Scenario or a scenario file; model: None (the scenario's model), "sim", a model file or a
@@ -95,7 +99,8 @@ def plan(scenario, model=None, planner: str | None = None, time: float | None = 
     progress(elapsed, budget) is called while planning. Ctrl-C stops planning and returns the best plan
     so far (status "interrupted"). `options` tunes the problem (lookahead, steer_every, cell_size,
     load_scale: see PlanningProblem); `sst_options` the SST planner (selection_radius, pruning_radius,
-    optimize).
+    optimize). `robust`: True (the scenario's bounds, else the defaults) or a RobustSpec plans in belief
+    space (`handplan.planners.belief`); None as the scenario says.
     """
     sc = _resolve(scenario)
     spec = sc.planner
@@ -114,6 +119,8 @@ def plan(scenario, model=None, planner: str | None = None, time: float | None = 
         changes["seed"] = int(seed)
     if controls is not None:
         changes["controls"] = controls
+    if robust is not None:
+        changes["robust"] = (spec.robust or RobustSpec()) if robust is True else robust
     spec = dataclasses.replace(spec, **changes)
     problem, label = build_problem(sc, model, planner_spec=spec, gate=gate, threshold=threshold, options=options)
     seeded = seed_ompl(spec.seed)
@@ -198,8 +205,12 @@ def _make_plan(problem, sc, label, spec, end_key, exact, solve_time, stats) -> P
     if problem.gate is not None:
         pf = np.array([tab.pfail[k] for k in keys[1:]])
     length = float(np.sum(np.hypot(np.diff(aux[:, 0]), np.diff(aux[:, 1])))) if len(aux) > 1 else 0.0
-    status = "exact" if exact else ("interrupted" if problem.interrupted else "approximate")
     stats = dict(stats, start=[float(v) for v in aux[0, :3]])
+    if problem.risk is not None:
+        stats["belief"] = problem.belief_summary(keys)
+        if exact and stats["belief"]["p_goal"] < problem.robust.goal:
+            exact = False  # inside on the mean, not probably enough
+    status = "exact" if exact else ("interrupted" if problem.interrupted else "approximate")
     return Plan(
         scenario=sc.name, object=problem.profile.name, hand=sc.hand, model=label, planner=spec.name,
         states=states, actions=actions, durations=np.full(len(actions), CONTROL_PERIOD), exact=exact,

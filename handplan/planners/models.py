@@ -88,6 +88,10 @@ class SimAdapter:
         self.calls += 1
         return hand.get_state(), ok
 
+    def position_cov(self, ms: np.ndarray) -> None:
+        """No position covariance: the simulator is deterministic."""
+        return None
+
     def hidden(self, ms: np.ndarray) -> tuple[float, float]:
         """(load1, load2) of `ms`, which the hand must hold (right after `step`)."""
         l1, l2 = self.hand.loads()
@@ -200,6 +204,10 @@ class LearnedAdapter:
         return float(ms[self.ix]), float(ms[self.iy]), a
 
     held = None
+
+    def position_cov(self, ms: np.ndarray) -> None:
+        """No position covariance: planning on the mean (`BeliefAdapter` plans on the belief)."""
+        return None
 
     def hidden(self, ms: np.ndarray) -> tuple[float, float]:
         if self.il is None:

@@ -51,6 +51,7 @@ from ompl import util as ou
 from handplan.errors import InputError
 from handplan.geometry import CollisionChecker
 from handplan.layout import ACTION_LIMIT, CONTROL_PERIOD, DISCRETE_ACTIONS, wrap_angle
+from handplan.planners.belief import BeliefRisk
 from handplan.planners.space import KEY, KEY_MAX, KEY_SCALE, LOAD_BOUND, LOAD_SCALE
 from handplan.planners.sst import SST
 
@@ -91,10 +92,14 @@ class NodeTable:
         self.mode: list[int] = []
         #: the step started from a restored simulator state (no solver warm start; see SimAdapter)
         self.restored: list[bool] = []
+        #: belief-space planning: P(collision) of each state, P(no drop) from the root to it
+        self.pcollide: list[float] = []
+        self.nodrop: list[float] = []
         self.rows: dict[int, np.ndarray] = {}  # RUM rows, kept only when a gate needs them
         self.n = 0
 
-    def add(self, parent, ms, x, y, a, l1, l2, action, valid, pfail, seg, mode, restored=False) -> int:
+    def add(self, parent, ms, x, y, a, l1, l2, action, valid, pfail, seg, mode, restored=False, pcollide=0.0,
+            nodrop=1.0) -> int:
         n = self.n
         if n == self._cap:
             self._grow()
@@ -106,6 +111,8 @@ class NodeTable:
         self.seg.append(seg)
         self.mode.append(mode)
         self.restored.append(restored)
+        self.pcollide.append(pcollide)
+        self.nodrop.append(nodrop)
         self.n = n + 1
         return n
 
@@ -122,7 +129,8 @@ class NodeTable:
 
     def truncate(self, n: int) -> None:
         self.n = n
-        for lst in (self.parent, self.valid, self.pfail, self.seg, self.mode, self.restored):
+        for lst in (self.parent, self.valid, self.pfail, self.seg, self.mode, self.restored, self.pcollide,
+                    self.nodrop):
             del lst[n:]
         for k in [k for k in self.rows if k >= n]:
             del self.rows[k]
@@ -174,6 +182,10 @@ class PlanningProblem:
         self._cands = np.array(DISCRETE_ACTIONS, dtype=float)
         self._inv_plain = 8.0 / (1.0 - self.steer_all) if self.steer_all < 1.0 else 0.0
         self.table = NodeTable(adapter.size)
+        #: belief-space planning (`handplan.planners.belief`): the bounds, and their probabilities
+        self.robust = self.spec.robust
+        self.risk = BeliefRisk(self.robust, self.checker, self.goal) if self.robust is not None else None
+        self._p_goal: dict[int, float] = {}
         self.rng = np.random.default_rng(self.spec.seed)
         self.interrupted = False
         self.propagations = 0
@@ -209,6 +221,7 @@ class PlanningProblem:
 
     def _reset_cache(self) -> None:
         self._gx, self._gy = self.goal.position
+        self._p_goal = {}
         self.best_key = 0  # the valid entry closest to the goal centre so far (position only)
         self.best_distance = math.inf
         self._last_key = -1
@@ -228,6 +241,38 @@ class PlanningProblem:
             e = abs((a - g.angle + math.pi) % (2 * math.pi) - math.pi)
             d = max(d, e * g.tolerance / g.angle_tolerance)
         return d
+
+    def goal_score(self, x: float, y: float, a: float, key: int) -> float:
+        """`goal_distance`, but in belief space a state whose mean is inside the goal counts as
+        reached only when P(inside the goal) is high enough: short of it, it scores just outside
+        the tolerance (the less probable, the farther)."""
+        d = self.goal_distance(x, y, a)
+        if self.risk is None or d >= self.goal.tolerance or not 0 <= key < self.table.n:
+            return d
+        p = self.goal_probability(key)
+        if p >= self.robust.goal:
+            return d
+        return self.goal.tolerance * (1.0 + (self.robust.goal - p))
+
+    def goal_probability(self, key: int) -> float:
+        """P(the object is inside the goal region) at table entry `key` (1 or 0 with no belief)."""
+        if key not in self._p_goal:
+            x, y, a = (float(v) for v in self.table.aux[key, :3])
+            cov = self.adapter.position_cov(self.table.mstate[key]) if self.risk is not None else None
+            angle = a if self.oriented else None
+            self._p_goal[key] = (self.risk.goal_probability(x, y, angle, cov) if self.risk is not None
+                                 else float(self.goal.satisfied(x, y, angle)))
+        return self._p_goal[key]
+
+    def belief_summary(self, keys: list[int]) -> dict:
+        """What the belief says of a plan (the table entries `keys`, root first)."""
+        end = keys[-1]
+        cov = self.adapter.position_cov(self.table.mstate[end])
+        return {"p_goal": self.goal_probability(end),
+                "p_collision_max": float(max(self.table.pcollide[k] for k in keys)),
+                "p_no_drop": float(self.table.nodrop[end]) if self.gate is not None else None,
+                "final_position_std_mm": self.risk.max_std(cov), "bounds": self.robust.to_dict(),
+                "model": self.adapter.kind, "variance_scale": getattr(self.adapter, "variance_scale", None)}
 
     def pose_valid(self, x: float, y: float, a: float) -> bool:
         return (self.wx[0] <= x <= self.wx[1] and self.wy[0] <= y <= self.wy[1]
@@ -283,7 +328,15 @@ class PlanningProblem:
         l1, l2 = self.adapter.hidden(nxt)
         # the gate allows an action when P(fail) < threshold (threshold 1: anything but NaN)
         valid = ok and (self.gate is None or pf < self.threshold) and self.pose_valid(x, y, a)
-        new = tab.add(key, nxt, x, y, a, l1, l2, action, valid, pf, not cont, mode, self.adapter.restored_last)
+        pc, nodrop = 0.0, 1.0
+        if self.risk is not None:
+            nodrop = tab.nodrop[key] * (1.0 - pf)
+            if valid:
+                pc = self.risk.collision(x, y, a, self.adapter.position_cov(nxt))
+                drop = self.robust.drop
+                valid = pc <= self.robust.collision and (drop is None or 1.0 - nodrop <= drop)
+        new = tab.add(key, nxt, x, y, a, l1, l2, action, valid, pf, not cont, mode, self.adapter.restored_last,
+                      pc, nodrop)
         self.adapter.held = new
         if valid:
             d = math.hypot(x - self._gx, y - self._gy)
@@ -403,7 +456,7 @@ def _goal_class():
         def distanceGoal(self, state):
             p = self.problem
             a = state[2] / p.angle_scale if p.angle_scale else 0.0
-            return p.goal_distance(state[0], state[1], a)
+            return p.goal_score(state[0], state[1], a, int(state[KEY] * 1e9 + 0.5))
 
         def sampleGoal(self, state):
             # RRT and EST sample the goal right before extending toward it: the propagator

@@ -1,0 +1,148 @@
+"""Belief-space planning: plans that keep their bounds under the model's predictive distribution.
+
+`planner: {robust: {collision: 0.05, goal: 0.9, drop: 0.1}}` (or `plan --robust`)
+plans on the belief instead of the mean:
+
+- **The belief** of a planner state is the ensemble's particles: one state
+  per member, each member stepping its own particle (per-member rollouts, the
+  spread that compounds along a path, as the model's `rollout_dist` gives
+  it). Its position is a Gaussian: the particles' mean, and their covariance
+  times the model's calibrated variance scale (fitted on real paths, stored
+  in the model file; 1 when none was fitted). The planner's own state (the
+  mean pose and loads) is what OMPL's distances and projections see.
+- **Chance constraints on the position Gaussian**: a step is valid only when
+  P(the object's profile, placed at a position drawn from the Gaussian,
+  touches an obstacle) is at most `collision`; the goal is reached only when
+  P(the position lies inside the goal region) is at least `goal`. Both are
+  estimated with a fixed set of `samples` standard-normal draws, so a plan is
+  reproducible, and a state far from every obstacle (4 standard deviations
+  beyond the broad phase's boxes) skips them.
+- **Drops**: the failure gate's P(fail) of each step accumulates into
+  P(no drop over the plan) = prod(1 - p_t); with `drop` set, a step that
+  takes the whole plan's P(drop) above it is invalid.
+
+Why these choices: a per-state chance constraint keeps every state's test a
+cheap, local one that OMPL's validity checker can make (a bound on the whole
+path's collision probability would couple every state of a branch, and the
+union over the highly correlated states of one path is far too
+conservative); the Gaussian and the samples need no distance field of the
+obstacles (concave objects, any polygon); and the drop probability, unlike
+the position, is a per-step event, so it multiplies along the path.
+
+With a deterministic model (the sim: no uncertainty declared) every
+probability is 0 or 1 and the test is today's; with no `drop` bound the plan
+is exactly today's plan.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from handplan.errors import InputError
+from handplan.planners.models import LearnedAdapter
+
+#: a position standard deviation (mm) below this is treated as none (the sample test is skipped)
+NEGLIGIBLE_STD = 1e-6
+#: states farther than this many standard deviations beyond every obstacle's box need no samples
+FAR_STDS = 4.0
+#: the draws the probabilities are estimated with (fixed: the same plan for the same seed)
+SAMPLE_SEED = 20201
+
+
+class BeliefAdapter(LearnedAdapter):
+    """An ensemble model's belief: the model state is the M members' particles, (M * k,) flat."""
+
+    kind = "belief"
+
+    def __init__(self, model):
+        super().__init__(model)
+        self.members = int(model.regressor.ensemble)
+        if self.members < 2:
+            raise InputError("model", None, "belief-space planning needs a model with a predictive distribution "
+                                            "(an NN ensemble: train with --ensemble 3)")
+        self.k = self.size
+        self.size = self.members * self.k
+        self.variance_scale = float(model.info.get("variance_scale", 1.0))
+
+    def particles(self, ms: np.ndarray) -> np.ndarray:
+        return ms.reshape(self.members, self.k)
+
+    def mean(self, ms: np.ndarray) -> np.ndarray:
+        return self.particles(ms).mean(axis=0)
+
+    def initial(self, hand, episode_row, start_row) -> np.ndarray:
+        return np.tile(super().initial(hand, episode_row, start_row), self.members)
+
+    def pose(self, ms) -> tuple[float, float, float]:
+        return super().pose(self.mean(ms))
+
+    def hidden(self, ms: np.ndarray) -> tuple[float, float]:
+        return super().hidden(self.mean(ms))
+
+    def step(self, ms: np.ndarray, action: np.ndarray, key: int | None = None) -> tuple[np.ndarray, bool]:
+        self.calls += self.members
+        nxt = self.model.step_members(self.particles(ms)[:, None, :], action[None, :], self.ctx)[:, 0]
+        return nxt.reshape(-1), True
+
+    def lookahead(self, ms: np.ndarray, actions: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        # the steering heuristic looks ahead from the mean (it only ranks candidate actions)
+        return super().lookahead(self.mean(ms), actions, steps)
+
+    def row(self, ms: np.ndarray, key: int | None = None) -> np.ndarray:
+        return super().row(self.mean(ms), key)
+
+    def rows(self, mstates: np.ndarray) -> np.ndarray:
+        return super().rows(np.array([self.mean(ms) for ms in mstates]).reshape(len(mstates), self.k))
+
+    def position_cov(self, ms: np.ndarray) -> np.ndarray:
+        """(2, 2) covariance of the object position (mm^2): the particles' spread (population), scaled."""
+        p = self.particles(ms)[:, [self.ix, self.iy]]
+        dev = p - p.mean(axis=0)
+        return self.variance_scale * (dev.T @ dev) / self.members
+
+
+class BeliefRisk:
+    """P(collision) and P(goal) of a position Gaussian, from fixed standard-normal draws."""
+
+    def __init__(self, spec, checker, goal):
+        self.spec = spec
+        self.checker = checker
+        self.goal = goal
+        self.z = np.random.default_rng(SAMPLE_SEED).standard_normal((int(spec.samples), 2))
+
+    def _points(self, x: float, y: float, cov: np.ndarray) -> np.ndarray | None:
+        """The draws placed on N((x, y), cov), or None when the spread is negligible."""
+        if cov is None or not np.all(np.isfinite(cov)):
+            return None
+        w, v = np.linalg.eigh(0.5 * (cov + cov.T))
+        if w[-1] <= NEGLIGIBLE_STD ** 2:
+            return None
+        root = v * np.sqrt(np.clip(w, 0.0, None))
+        return np.array([x, y]) + self.z @ root.T
+
+    def max_std(self, cov) -> float:
+        if cov is None:
+            return 0.0
+        return float(math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (cov + cov.T))[-1]), 0.0)))
+
+    def collision(self, x: float, y: float, a: float, cov) -> float:
+        """P(the profile at a position drawn from N((x, y), cov), angle a, touches an obstacle)."""
+        chk = self.checker
+        if chk.empty:
+            return 0.0
+        sd = self.max_std(cov)
+        if sd <= NEGLIGIBLE_STD:
+            return float(chk.collides(x, y, a))
+        if not chk.near(x, y, FAR_STDS * sd):
+            return 0.0
+        pts = self._points(x, y, cov)
+        return float(np.mean([chk.collides(px, py, a) for px, py in pts]))
+
+    def goal_probability(self, x: float, y: float, a: float | None, cov) -> float:
+        """P(a position drawn from N((x, y), cov), angle a, satisfies the goal)."""
+        pts = self._points(x, y, cov)
+        if pts is None:
+            return float(self.goal.satisfied(x, y, a))
+        return float(np.mean([self.goal.satisfied(px, py, a) for px, py in pts]))

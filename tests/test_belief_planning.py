@@ -1,0 +1,147 @@
+"""Belief-space planning (handplan.planners.belief): the chance constraints, the belief's particles,
+and plans that keep their bounds."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy.stats import norm
+
+from handplan.errors import InputError
+from handplan.geometry import CollisionChecker
+from handplan.objects import get_object
+from handplan.planners import plan
+from handplan.planners.belief import BeliefAdapter, BeliefRisk
+from handplan.scenario import Goal, Obstacle, RobustSpec, scenario_from_dict
+
+from scenario_fixtures import SMALL  # noqa: E402  (tests/ is on sys.path)
+
+
+def _wall_checker(x_wall: float):
+    """A 35 mm cylinder and a wall filling x >= x_wall."""
+    wall = scenario_from_dict({"name": "w", "object": "cyl35", "goal": {"position": [0, 90], "tolerance": 2},
+                               "obstacles": [{"name": "wall", "rect": [x_wall, 0, x_wall + 200, 300]}]}, "<w>")
+    return CollisionChecker(get_object("cyl35"), wall.obstacles)
+
+
+def test_collision_probability_of_a_gaussian_beside_a_wall_matches_the_normal_tail():
+    """A circle of radius r at x ~ N(mu, s^2) touches the wall at w when x >= w - r: P = 1 - Phi((w - r - mu) / s)."""
+    r = get_object("cyl35").bounding_radius
+    risk = BeliefRisk(RobustSpec(samples=4096), _wall_checker(50.0), None)
+    for mu, s in ((30.0, 2.0), (31.0, 1.0), (25.0, 3.0)):
+        exact = 1.0 - norm.cdf((50.0 - r - mu) / s)
+        got = risk.collision(mu, 90.0, 0.0, np.diag([s * s, 4.0]))
+        assert got == pytest.approx(exact, abs=0.03), (mu, s)
+    # far from the wall (more than 4 std beyond the broad phase) and with no spread: exact answers
+    assert risk.collision(-60.0, 90.0, 0.0, np.diag([1.0, 1.0])) == 0.0
+    assert risk.collision(50.0 - r + 0.1, 90.0, 0.0, np.zeros((2, 2))) == 1.0
+    assert risk.collision(50.0 - r - 0.1, 90.0, 0.0, None) == 0.0
+
+
+def test_goal_probability_of_an_isotropic_gaussian_is_the_rayleigh_cdf():
+    """Centred on a goal disc of radius R, N(g, s^2 I) is inside it with P = 1 - exp(-R^2 / (2 s^2))."""
+    goal = Goal(position=(10.0, 90.0), tolerance=2.0)
+    risk = BeliefRisk(RobustSpec(samples=4096), _wall_checker(80.0), goal)
+    for s in (0.5, 1.0, 2.0):
+        exact = 1.0 - math.exp(-4.0 / (2 * s * s))
+        assert risk.goal_probability(10.0, 90.0, None, np.eye(2) * s * s) == pytest.approx(exact, abs=0.03)
+    assert risk.goal_probability(10.0, 91.9, None, None) == 1.0 and risk.goal_probability(10.0, 92.1, None, None) == 0.0
+
+
+def test_the_belief_particles_are_the_members_rolled_out(small_ensemble):
+    """Each particle steps under its own member: after H steps they are the members' own rollouts."""
+    from handplan.dynamics import load_model
+
+    model = load_model(small_ensemble)
+    adapter = BeliefAdapter(model)
+    assert adapter.members == 3 and adapter.size == 3 * len(model.features)
+    sc = scenario_from_dict(SMALL, "<small>")
+    from handplan.scenario_start import scenario_start
+
+    hand, first, start_row = scenario_start(sc)
+    ms = adapter.initial(hand, first, start_row)
+    actions = np.array([[1.0, -1.0]] * 6 + [[1.5, 0.0]] * 6)
+    for a in actions:
+        ms, ok = adapter.step(ms, a)
+        assert ok
+    parts = adapter.particles(ms)
+    f0 = start_row[[0, 1, 11, 12]]
+    reg, n = model.regressor, model.norm
+    for m in range(3):  # member m alone, from the start
+        f = f0.copy()
+        for a in actions:
+            x = (np.concatenate([f, a]) - n["x_mean"]) / n["x_std"]
+            f = np.clip(f + reg.predict_members(x[None])[m, 0] * n["y_std"] + n["y_mean"], n["f_low"], n["f_high"])
+        np.testing.assert_allclose(parts[m], f, rtol=1e-9, atol=1e-9)
+    cov = adapter.position_cov(ms)
+    dev = parts[:, :2] - parts[:, :2].mean(axis=0)
+    np.testing.assert_allclose(cov, dev.T @ dev / 3)
+    assert np.all(np.linalg.eigvalsh(cov) >= -1e-12) and np.trace(cov) > 0
+
+
+def test_a_robust_plan_keeps_its_bounds_and_is_the_belief_of_its_actions(small_ensemble):
+    sc = scenario_from_dict({**SMALL, "planner": {**SMALL["planner"], "robust": {"collision": 0.05, "goal": 0.4}}},
+                            "<small robust>")
+    p = plan(sc, model=str(small_ensemble), time=20)
+    belief = p.stats["belief"]
+    assert p.exact and belief["p_goal"] >= 0.4 and belief["p_collision_max"] <= 0.05
+    assert belief["bounds"]["collision"] == 0.05 and belief["model"] == "belief"
+    # the plan's states are the particles' mean under the plan's actions, replayed from the start
+    from handplan.dynamics import load_model
+    from handplan.scenario_start import scenario_start
+
+    adapter = BeliefAdapter(load_model(small_ensemble))
+    hand, first, start_row = scenario_start(sc)
+    ms = adapter.initial(hand, first, start_row)
+    risk = BeliefRisk(sc.planner.robust, CollisionChecker(sc.profile(), sc.obstacles, clearance=sc.planner.clearance),
+                      sc.goal)
+    worst = 0.0
+    for i, a in enumerate(p.actions):
+        ms, _ = adapter.step(ms, a)
+        x, y, _ = adapter.pose(ms)
+        np.testing.assert_allclose((x, y), p.states[i + 1, :2], atol=1e-9)
+        worst = max(worst, risk.collision(x, y, 0.0, adapter.position_cov(ms)))
+    assert worst == pytest.approx(belief["p_collision_max"])
+    assert risk.goal_probability(x, y, None, adapter.position_cov(ms)) == pytest.approx(belief["p_goal"])
+
+
+def test_an_unreachable_goal_probability_gives_no_exact_plan(small_ensemble):
+    sc = scenario_from_dict({**SMALL, "planner": {**SMALL["planner"], "robust": {"goal": 1.0, "samples": 8}}},
+                            "<small certain>")
+    p = plan(sc, model=str(small_ensemble), time=1.5)
+    assert not p.exact and p.stats["belief"]["p_goal"] < 1.0
+
+
+def test_a_model_without_a_distribution_is_refused_for_belief_planning(small_nn):
+    sc = scenario_from_dict({**SMALL, "planner": {**SMALL["planner"], "robust": True}}, "<small robust>")
+    with pytest.raises(InputError, match="predictive distribution"):
+        plan(sc, model=str(small_nn), time=1)
+
+
+def test_robust_bounds_in_the_scenario_are_checked():
+    ok = scenario_from_dict({**SMALL, "planner": {"robust": True}}, "<s>")
+    assert ok.planner.robust == RobustSpec() and ok.planner.to_dict()["robust"]["goal"] == 0.9
+    assert "robust" not in scenario_from_dict(SMALL, "<s>").planner.to_dict()
+    for bad, field in (({"collision": 2}, "planner.robust.collision"), ({"samples": 3}, "planner.robust.samples"),
+                       ({"risk": 0.1}, "planner.robust.risk"), ("yes", "planner.robust")):
+        with pytest.raises(InputError, match=field.replace(".", r"\.")):
+            scenario_from_dict({**SMALL, "planner": {"robust": bad}}, "<s>")
+
+
+def test_with_the_deterministic_sim_a_robust_plan_is_todays_plan(tmp_path):
+    """The sim declares no uncertainty: every probability is 0 or 1 and the plan is the same plan."""
+    out = []
+    for extra in ([], ["--robust"]):
+        f = tmp_path / f"plan{len(extra)}.json"
+        r = subprocess.run([sys.executable, "-m", "handplan.cli", "plan", "cyl35_slot_left", "--time", "10",
+                            "--out", str(f), "--json", *extra], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        out.append((json.loads(f.read_text()), json.loads(r.stdout)))
+    (a, _), (b, summary) = out
+    assert a["actions"] == b["actions"] and a["states"] == b["states"]
+    assert summary["stats"]["belief"]["p_goal"] == 1.0 and summary["stats"]["belief"]["p_collision_max"] == 0.0
