@@ -410,3 +410,22 @@ def test_a_model_scored_on_its_own_training_paths_is_told_so(rum_dir, tmp_path, 
     assert cli.main(["evaluate", "--model", model, "--paths", other, "--horizons", "10", "--buckets", "none",
                      "--starts", "2"]) == 0
     assert "warning" not in capsys.readouterr().err
+
+
+def test_evaluate_scores_a_files_failed_paths_apart_from_its_successful_ones(rum_dir, tmp_path, capsys):
+    import json
+
+    from handplan import cli
+
+    model = str(tmp_path / "m.npz")
+    assert cli.main(["train", "knn", "--data", str(rum_dir / "testpaths_cyl30_d_v0.pkl"), "--out", model]) == 0
+    f = str(rum_dir / "testpaths_cyl35_d_v0.pkl")  # path 4 dropped the object: success flag False
+    capsys.readouterr()
+    assert cli.main(["evaluate", "--model", model, "--paths", f, "--horizons", "10", "--buckets", "10-30",
+                     "--starts", "5", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)["files"][f]
+    ok, failed = rep["by_success"]["successful"], rep["by_success"]["failed"]
+    assert (ok["paths"], failed["paths"]) == (5, 1)
+    assert ok["10-30"]["samples"] == 25 and failed["10-30"]["samples"] == 5
+    assert rep["by_bucket"]["10-30"]["samples"] == 30
+    assert failed["10-30"]["median"] != ok["10-30"]["median"]

@@ -204,6 +204,7 @@ def run(args) -> int:
             paths = paths_from_file(f)
             errs = ev.rollout_errors(model, paths, horizons, args.starts, args.seed, buckets=buckets)
             report["files"][f] = _file_report(errs, reference_key(f))
+            report["files"][f].update(_by_success(model, paths, horizons, buckets, args))
             seen = starts_trained_on(getattr(model, "info", {}), (p.states[0] for p in paths))
             if seen:
                 report["files"][f]["trained_on_paths"] = seen
@@ -246,6 +247,20 @@ def run(args) -> int:
     else:
         _print_report(report)
     return 0
+
+
+def _by_success(model, paths, horizons, buckets, args) -> dict:
+    """The file's successful and failed paths (its success flags) scored apart, when it has both."""
+    from handplan.bench import evaluate as ev
+
+    groups = {"successful": [p for p in paths if p.success is True], "failed": [p for p in paths if p.success is False]}
+    if not all(groups.values()):
+        return {}
+    out = {}
+    for label, group in groups.items():
+        errs = ev.rollout_errors(model, group, horizons, args.starts, args.seed, buckets=buckets)
+        out[label] = dict(errs.summary()["by_bucket"], paths=len(group))
+    return {"by_success": out}
 
 
 def _no_object_features(path):
@@ -462,6 +477,9 @@ def _print_file(title: str, rep: dict) -> None:
         for h, row in rep["by_horizon"].items():
             print(f"  {h:>9} {row['median']:8.2f} {ref_cell(row['reference_gp']):>8} {row['mean']:15.2f} "
                   f"{row['p90']:8.2f} {row['samples']:8d}")
+    for label, row in (rep.get("by_success") or {}).items():
+        cells = ", ".join(f"{b} {v['median']:.2f}" for b, v in row.items() if isinstance(v, dict))
+        print(f"  {label} paths only ({row['paths']}): median by bucket {cells or '-'}")
     if rep.get("by_length_mm"):
         print("  by real path length in the window (mm): " + ", ".join(
             f"{k}: {v['median']:.2f} (n={v['samples']})" for k, v in rep["by_length_mm"].items()))

@@ -17,11 +17,13 @@ from handplan.data.rum import parse_rum_name, read_validation_paths
 
 @dataclass
 class EvalPath:
-    """One validation path: states (M, 13), actions (N >= M - 1, 2)."""
+    """One validation path: states (M, 13), actions (N >= M - 1, 2); `success` the file's flag (False
+    where the object dropped before the path's end; None when the file has none)."""
 
     states: np.ndarray
     actions: np.ndarray
     name: str = ""
+    success: bool | None = None
 
     @property
     def start(self) -> np.ndarray:
@@ -34,8 +36,8 @@ def paths_from_file(path, only: Sequence[int] | None = None) -> list[EvalPath]:
     parsed = parse_rum_name(path)
     if parsed is not None and parsed.kind == "testpaths":
         vp = read_validation_paths(path)
-        out = [EvalPath(np.asarray(s, float), np.asarray(a, float), f"{name}[{i}]")
-               for i, (a, s) in enumerate(zip(vp.action_seqs, vp.state_paths))]
+        out = [EvalPath(np.asarray(s, float), np.asarray(a, float), f"{name}[{i}]", bool(ok))
+               for i, (a, s, ok) in enumerate(zip(vp.action_seqs, vp.state_paths, vp.success))]
     else:
         out = []
         for i, ep in enumerate(load_any(path).episodes()):
