@@ -70,6 +70,10 @@ def add_arguments(p) -> None:
                    help="nn: fine-tune on H-step rollouts of the training paths after the one-step fit "
                         "(default 0: none; measured in the README)")
     p.add_argument("--holdout-paths", metavar="I,J", help="validation-path indices to keep out of training")
+    p.add_argument("--own", nargs="+", metavar="FILE",
+                   help="a new object's own recorded paths, with --data the other objects': they are pooled in "
+                        "only when, held out on their last 30 %%, the pooled model rolls out better than the model "
+                        "of --data alone, which is kept otherwise (so they never make it worse; README)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--epochs", type=int, help="nn: maximum epochs")
     p.add_argument("--ensemble", type=int, help="nn: ensemble members (uncertainty from their spread)")
@@ -201,6 +205,31 @@ def _train_with_prior(args, data, bar):
                            seed=args.seed, workers=args.workers, progress=bar.update_to, **opts)
 
 
+def _check_own_options(args) -> None:
+    for flag, v in (("--prior", args.prior), ("--object-features", args.object_features),
+                    ("--holdout-paths", args.holdout_paths)):
+        if v:
+            raise InputError("--own", None, f"does not combine with {flag}")
+
+
+def _train_with_own(args, features, bar):
+    """--own: the guarded choice between the model of --data alone and the one pooled with --own."""
+    from handplan.bench.own_paths import guarded_model
+    from handplan.dynamics.training import dataset_from_paths
+
+    others = [p for f in args.data for p in paths_from_file(f)]
+    own = [p for f in args.own for p in paths_from_file(f)]
+    model, choice = guarded_model(args.kind, others, own, {"object": None}, seed=args.seed, features=features,
+                                  context=args.context, smooth=args.smooth, mirror=args.mirror,
+                                  progress=bar.update_to, source=", ".join(args.data), multistep=args.multistep,
+                                  **model_options(args))
+    model.info["own_paths"] = choice.to_dict()
+    print(f"handplan train: --own: {choice.chosen} kept (median RMSE on the own paths' held-out tails: zero-shot "
+          f"{choice.zero_shot_mm:.2f} mm, pooled {choice.pooled_mm:.2f} mm)", file=sys.stderr)
+    trained = others + own if choice.chosen == "pooled" else others
+    return model, dataset_from_paths(trained, {"object": None})
+
+
 def run(args) -> int:
     from handplan.progress import progress_bar
 
@@ -216,8 +245,12 @@ def run(args) -> int:
         if unknown:
             raise InputError("--features", None, f"unknown column {unknown[0]!r}; expected names like x,y,angle,load1,load2")
     t0 = time.perf_counter()
+    if args.own:
+        _check_own_options(args)
     with progress_bar(desc=f"train {args.kind}", unit="epoch") as bar:
-        if args.prior == "sim":
+        if args.own:
+            model, data = _train_with_own(args, features, bar)
+        elif args.prior == "sim":
             model = _train_with_prior(args, data, bar)
         else:
             model = train_model(args.kind, data, features, context=args.context, smooth=args.smooth,
@@ -232,7 +265,8 @@ def run(args) -> int:
         elif bar.total:
             bar.finish()
     seconds = time.perf_counter() - t0
-    record_training_data(model, args.data, data)
+    record_training_data(model, list(args.data) + (list(args.own) if model.info.get("own_paths", {}).get("chosen")
+                                                   == "pooled" else []), data)
     save_or_keep(out, model.save)
     summary = {"out": args.out, "kind": args.kind, "features": model.features, "context": model.context,
                "transitions": model.info["transitions"], "dropped_nan": model.info.get("dropped_nan"),
@@ -245,6 +279,8 @@ def run(args) -> int:
         summary["prior"] = model.info["prior"]
     if "multistep" in model.info:
         summary["multistep"] = model.info["multistep"]
+    if "own_paths" in model.info:
+        summary["own_paths"] = model.info["own_paths"]
     if args.json:
         json.dump(summary, sys.stdout)
         print()
