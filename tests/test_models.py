@@ -439,22 +439,24 @@ def test_own_paths_are_pooled_only_when_their_held_out_tails_say_so(rum_dir, tmp
     from handplan import cli
     from handplan.bench.own_paths import guarded_model, split_path
 
-    own = paths_from_file(rum_dir / "testpaths_cyl35_d_v0.pkl")[:2]
+    own = paths_from_file(rum_dir / "testpaths_cyl35_d_v0.pkl")[:1]
     head, tail = split_path(own[0])
     assert len(head.states) + len(tail.states) == len(own[0].states) + 1
     assert np.array_equal(head.states[-1], tail.states[0]) and len(head.actions) == len(head.states) - 1
     assert np.array_equal(np.vstack([head.actions, tail.actions]), own[0].actions)
-    others = paths_from_file(rum_dir / "testpaths_poly10_d_v0.pkl")
+    others = paths_from_file(rum_dir / "testpaths_poly10_d_v0.pkl")[:2]
     zero = train_model("knn", dataset_from_paths(others, {"object": None}))
     model, choice = guarded_model("knn", others, own, {"object": None}, zero_shot=zero)
-    assert (choice.chosen == "pooled") == (choice.pooled_mm < choice.zero_shot_mm) and choice.tails == 2
+    assert (choice.chosen == "pooled") == (choice.pooled_mm < choice.zero_shot_mm) and choice.tails == 1
     assert (model is zero) == (choice.chosen == "zero-shot")
 
+    files = {}
+    for name, paths in (("others", others), ("own", own)):
+        files[name] = str(tmp_path / f"{name}.npz")
+        dataset_from_paths(paths, {"object": None}).save(files[name])
     out = str(tmp_path / "m.npz")
-    assert cli.main(["train", "knn", "--data", str(rum_dir / "testpaths_poly10_d_v0.pkl"), "--own",
-                     str(rum_dir / "testpaths_cyl35_d_v0.pkl"), "--out", out, "--json"]) == 0
+    assert cli.main(["train", "knn", "--data", files["others"], "--own", files["own"], "--out", out, "--json"]) == 0
     captured = capsys.readouterr()
-    summary = json.loads(captured.out)
-    assert summary["own_paths"]["chosen"] in ("pooled", "zero-shot") and "--own:" in captured.err
-    assert cli.main(["train", "knn", "--data", str(rum_dir / "testpaths_poly10_d_v0.pkl"), "--own",
-                     str(rum_dir / "testpaths_cyl35_d_v0.pkl"), "--prior", "sim", "--out", out]) == 2
+    assert json.loads(captured.out)["own_paths"] == choice.to_dict() and "--own:" in captured.err
+    assert cli.main(["train", "knn", "--data", files["others"], "--own", files["own"], "--prior", "sim",
+                     "--out", out]) == 2
