@@ -1,6 +1,6 @@
 """Output files of the commands: checked before the work starts, kept when the final write fails.
 
-    from handplan.outputs import check_output, save_or_keep
+    from handplan.outputs import atomic_write, check_output, save_or_keep
     out = check_output(args.out)                   # one-line InputError now, not after an hour's work
     ...
     save_or_keep(out, model.save)                  # on failure: a copy elsewhere, named in the error
@@ -10,6 +10,7 @@ anything under /proc, /sys or /dev (but /dev/shm), an existing read-only
 file (it is never replaced), or one whose folder cannot be written (the
 nearest existing folder is tried with a real temporary file: permissions,
 read-only mounts and root alike). Missing folders are fine: the writers create them.
+`atomic_write` is how every file is written: whole or not at all.
 `save_or_keep` writes the results of a finished run to a fallback file (in
 the working folder, else the temporary folder) when the final write still
 fails, and says where in the one-line error.
@@ -18,11 +19,12 @@ fails, and says where in the one-line error.
 from __future__ import annotations
 
 import os
+import secrets
 import stat
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Any, BinaryIO, Callable
 
 from handplan.errors import InputError
 
@@ -70,6 +72,35 @@ def _folder_problem(folder: Path) -> str | None:
     except OSError as exc:
         return f"cannot write in folder {existing} ({exc.strerror or exc})"
     return None
+
+
+def atomic_write(path, write: Callable[[BinaryIO], Any]) -> None:
+    """Call `write(file)` on a temporary file beside `path`, then move it over
+    `path` in one step: readers see the old file or the whole new one, never
+    a half-written one. Creates missing parent directories; never replaces a
+    read-only file."""
+    path = Path(path)
+    if is_read_only(path):
+        raise InputError(path, None, "is read-only; it is not replaced")
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        # O_EXCL: never clobber someone else's file; mode 0o666 lets the umask decide
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    except OSError as exc:
+        raise InputError(path, None, f"cannot write ({exc.strerror or exc})") from None
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
 
 
 def check_output(path, source: str = "--out") -> Path:

@@ -34,12 +34,13 @@ from handplan.calibration.objective import (DEFAULT_FAILURE_COST, DEFAULT_LOAD_W
 from handplan.calibration.parameters import ParameterSpace, parse_parameters
 from handplan.calibration.search import DEFAULT_SIGMA, METHODS, cmaes, nelder_mead, pick_method
 from handplan.data.dataset import Dataset, load_any
-from handplan.data.rum import atomic_write, split_hand
+from handplan.data.rum import split_hand
 from handplan.dynamics.hand_params import HandParams, load_hand
 from handplan.dynamics.transfer import HandFrame, episode_paths, hand_centre, lateral_direction
 from handplan.errors import InputError
 from handplan.files import read_text
 from handplan.objects import get_object
+from handplan.outputs import atomic_write
 
 DEFAULT_BUDGET = 200
 DEFAULT_METHOD = "auto"  # Nelder-Mead for up to 4 parameters, CMA-ES above (`search.pick_method`)

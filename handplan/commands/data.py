@@ -20,9 +20,8 @@ import json
 from pathlib import Path
 
 from handplan.data import Dataset, load_any, write_raw_episodes
-from handplan.data.rum import atomic_write
 from handplan.errors import DependencyNotInstalled, InputError
-from handplan.outputs import check_output
+from handplan.outputs import atomic_write, check_output
 
 NAME = "data"
 HELP = "inspect, plot and convert datasets (handplan .npz, RUM files)"

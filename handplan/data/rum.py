@@ -26,12 +26,10 @@ folder and from the source checkout.
 
 from __future__ import annotations
 
-import io
 import os
 import pickle
 import pickletools
 import re
-import secrets
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
@@ -43,7 +41,7 @@ from handplan.data.safe_pickle import RestrictedUnpickler
 from handplan.data.transitions import Episode, float_matrix, real_array
 from handplan.errors import InputError, short_repr
 from handplan.layout import ACTION_DIM, CONTROL_PERIOD, STATE_DIM
-from handplan.outputs import is_read_only
+from handplan.outputs import atomic_write  # noqa: F401  (its home was here; callers import it from outputs)
 
 __all__ = [
     "RestrictedUnpickler", "load_pickle", "ValidationPaths", "read_validation_paths",
@@ -420,30 +418,3 @@ def rum_kind(obj: Any) -> str | None:
     return None
 
 
-def atomic_write(path, write: Callable[[io.BufferedWriter], Any]) -> None:
-    """Call `write(file)` on a temporary file beside `path`, then move it over
-    `path` in one step: readers see the old file or the whole new one, never
-    a half-written one. Creates missing parent directories; never replaces a
-    read-only file."""
-    path = Path(path)
-    if is_read_only(path):
-        raise InputError(path, None, "is read-only; it is not replaced")
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        # O_EXCL: never clobber someone else's file; mode 0o666 lets the umask decide
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    except OSError as exc:
-        raise InputError(path, None, f"cannot write ({exc.strerror or exc})") from None
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise

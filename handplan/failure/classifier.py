@@ -55,13 +55,13 @@ import numpy as np
 
 from handplan import __version__
 from handplan.data.header_npz import check_finite, read_header_npz
-from handplan.data.rum import atomic_write
 from handplan.errors import InputError
 from handplan.failure.compiled import (Calibration, CompiledModel, ModelFormatError, compile_calibration,
                                        compile_estimator, model_from_arrays)
 from handplan.failure.labels import ACTION_INPUTS, FailureData, check_contrast
 from handplan.jsonable import json_default
 from handplan.layout import ACTION_DIM, STATE_DIM, column_indices
+from handplan.outputs import atomic_write
 
 __all__ = [
     "CLASSIFIER_NAMES", "CLASSIFIERS", "ClassifierSpec", "FailureClassifier", "train_classifier",

@@ -39,10 +39,9 @@ import tempfile
 import time as _time
 from pathlib import Path
 
-from handplan.data.rum import atomic_write
 from handplan.errors import HandplanError, InputError
 from handplan.executor import call_captured, get_executor, reraise_captured
-from handplan.outputs import save_or_keep
+from handplan.outputs import atomic_write, save_or_keep
 from handplan.planners.core import PLANNERS, _resolve, build_problem
 from handplan.planners.problem import OmplSetup, seed_ompl
 
