@@ -1,6 +1,7 @@
 """Autonomous collection: valid datasets, determinism, strategies, interrupted runs."""
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -148,3 +149,114 @@ def test_a_hand_that_cannot_hold_stops_the_run_and_names_the_hand(tmp_path, caps
     assert str(hand) in err and "cannot hold cyl35" in err and "base_separation" in err
     assert "start.grasp.seed" not in err
     assert not out.exists() and not (tmp_path / "x.npz.partial").exists()
+
+
+# --- resume trusts nothing in the chunk folder ----------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def interrupted_run(tmp_path_factory):
+    """The chunk folder of a run stopped (as by Ctrl-C) once 350 of its 600 transitions were in."""
+    out = tmp_path_factory.mktemp("interrupted") / "cut.npz"
+
+    def stop(done, total):
+        if done >= 350:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        collect(small(max_episode_steps=60), out, chunk_transitions=100, progress=stop)
+    partial = out.with_name(out.name + ".partial")
+    assert len(list(partial.glob("chunk_*.npz"))) >= 3
+    return partial
+
+
+def _interrupted(tmp_path, partial):
+    """A copy of the interrupted run in `tmp_path`: its out path and chunk folder."""
+    out = tmp_path / "cut.npz"
+    shutil.copytree(partial, out.with_name(out.name + ".partial"))
+    return out, out.with_name(out.name + ".partial")
+
+
+def _rewrite_metadata(chunk, **changes):
+    """The chunk with its metadata JSON text edited (values given as JSON text)."""
+    with np.load(chunk) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays["metadata"]))
+    text = json.dumps(meta)
+    for key, value in changes.items():
+        text = text.replace(f'"{key}": {json.dumps(meta[key])}', f'"{key}": {value}')
+    arrays["metadata"] = np.array(text)
+    np.savez(chunk, **arrays)
+
+
+def _resume_error(out, capsys) -> str:
+    assert main(["collect", "--object", "cyl35", "--transitions", "600", "--seed", "7", "--max-episode-steps", "60",
+                 "--chunk", "100", "--out", str(out), "--resume"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert not out.exists()
+    return err
+
+
+def test_a_resume_continues_the_interrupted_run_with_nothing_repeated(tmp_path, interrupted_run):
+    out, partial = _interrupted(tmp_path, interrupted_run)
+    whole = collect(small(max_episode_steps=60), tmp_path / "whole.npz")
+    resumed = collect(small(max_episode_steps=60), out, resume=True, chunk_transitions=100)
+    np.testing.assert_array_equal(resumed.states, whole.states)
+    np.testing.assert_array_equal(resumed.episode, whole.episode)
+    assert not partial.exists()
+
+
+@pytest.mark.parametrize("tamper, field", [
+    ("copy", "chunk"),  # a chunk copied in as the next one
+    ("sim_dataset", "run_id"),  # another collection's dataset dropped in as a chunk
+    ("negative_next", "next_index"),
+    ("next_abc", "next_index"), ("next_null", "next_index"), ("next_1e400", "next_index"),
+    ("gap", None),  # chunk 1 missing
+    ("other_run", "run_id"),
+])
+def test_resume_refuses_a_chunk_that_is_not_the_next_of_this_run_naming_it(tmp_path, capsys, interrupted_run,
+                                                                           tamper, field):
+    out, partial = _interrupted(tmp_path, interrupted_run)
+    chunks = sorted(partial.glob("chunk_*.npz"))
+    bad = partial / f"chunk_{len(chunks):05d}.npz"
+    if tamper == "copy":
+        shutil.copy(chunks[-1], bad)
+    elif tamper == "sim_dataset":
+        collect(small(transitions=50, seed=1), tmp_path / "other.npz")
+        shutil.copy(tmp_path / "other.npz", bad)
+    elif tamper == "negative_next":
+        bad = chunks[0]
+        _rewrite_metadata(bad, next_index="-3")
+    elif tamper.startswith("next_"):
+        bad = chunks[-1]
+        _rewrite_metadata(bad, next_index={"abc": '"abc"', "null": "null", "1e400": "1e400"}[tamper[5:]])
+    elif tamper == "gap":
+        chunks[1].unlink()
+        bad = chunks[2]
+    elif tamper == "other_run":
+        bad = chunks[-1]
+        _rewrite_metadata(bad, run_id='"' + "0" * 32 + '"')
+    err = _resume_error(out, capsys)
+    assert bad.name in err and (field is None or field in err), err
+    assert bad.exists() and len(list(partial.glob("chunk_*.npz"))) >= 1  # nothing on disk was touched
+
+
+@pytest.mark.parametrize("damage", ["garbage", "binary", "folder", "long_integer", "deep", "next_index", "empty",
+                                    "no_run_id"])
+def test_a_damaged_run_file_is_a_one_line_error(tmp_path, capsys, interrupted_run, damage):
+    out, partial = _interrupted(tmp_path, interrupted_run)
+    run_file = partial / "run.json"
+    saved = json.loads(run_file.read_text())
+    if damage == "folder":
+        run_file.unlink()
+        run_file.mkdir()
+    else:
+        run_file.write_bytes({
+            "garbage": b"{not json at all", "binary": b"\xff\xfe\x00\x81" * 10, "long_integer": b"1" * 5000,
+            "deep": b"[" * 100_000 + b"]" * 100_000, "empty": b"",
+            "next_index": json.dumps(dict(saved, next_index="abc")).encode(),
+            "no_run_id": json.dumps({k: v for k, v in saved.items() if k != "run_id"}).encode(),
+        }[damage])
+    err = _resume_error(out, capsys)
+    assert "run.json" in err, err

@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
+import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Iterator
@@ -33,10 +34,12 @@ from typing import Callable, Iterator
 import numpy as np
 
 from handplan.data.dataset import Dataset
-from handplan.data.transitions import Episode
+from handplan.data.rum import atomic_write
+from handplan.data.transitions import Episode, new_episode_mask
 from handplan.dynamics.hand_params import cannot_hold, load_hand
-from handplan.errors import InputError
+from handplan.errors import InputError, short_repr
 from handplan.executor import Executor, get_executor
+from handplan.files import read_text
 from handplan.hardware.sim_hand import SimHand
 from handplan.layout import ACTION_LIMIT, CONTROL_PERIOD, DISCRETE_ACTIONS
 from handplan.outputs import check_output, save_or_keep
@@ -160,9 +163,13 @@ class ChunkWriter:
     """The chunk folder beside the output: what an interrupted run keeps.
 
     `add(episode, next_index)` queues a finished episode and writes a chunk
-    (atomically) once `chunk_transitions` are queued; each chunk records the
-    next episode index to run, so `existing(resume=True)` continues after
-    the last chunk on disk, with nothing repeated.
+    (atomically) once `chunk_transitions` are queued. `run.json` holds the
+    run's key and a run id; each chunk carries them, its number and the
+    episode indices it covers (`first_index` to `next_index`, contiguous from
+    chunk to chunk), so `existing(resume=True)` continues after the last
+    chunk on disk, with nothing repeated, and refuses, naming it, a chunk
+    that is not the next one of this run (a copy, another run's, a dataset
+    dropped in, a damaged one).
     """
 
     def __init__(self, out: Path, metadata: dict, chunk_transitions: int, key: tuple[str, ...] = RUN_KEY,
@@ -175,6 +182,9 @@ class ChunkWriter:
         self.pending: list[Episode] = []
         #: the metadata of every chunk found by `existing()`, in order
         self.resumed_metadata: list[dict] = []
+        self.run_id = uuid.uuid4().hex  # a resumed run keeps the one in run.json
+        self._chunks = 0  # chunks on disk
+        self._first_index = 0  # the episode index the next chunk starts from
 
     def _key(self) -> dict:
         return {k: self.metadata.get(k) for k in self.key}
@@ -183,24 +193,74 @@ class ChunkWriter:
         """Episodes already on disk and the next episode index to run."""
         if not self.dir.exists():
             return [], 0
+        if not self.dir.is_dir():
+            raise InputError(self.dir, None, "is not a folder: the chunk folder of this --out must be one; "
+                                             "move the file away")
         if not resume:
             raise InputError(self.dir, None, "an interrupted collection is here: pass --resume to continue it, "
                                              "or delete the folder to start over")
-        key_file = self.dir / "run.json"
-        if not key_file.exists() or json.loads(key_file.read_text()) != json.loads(json.dumps(self._key())):
-            raise InputError(self.dir, "run.json", "the interrupted run used other settings (object, hand, "
-                                                   "strategy, actions or seed); resume it with the same ones")
-        episodes, next_index = [], 0
-        for chunk in sorted(self.dir.glob("chunk_*.npz")):
+        self.run_id = self._read_run_file()
+        episodes: list[Episode] = []
+        names = sorted(p.name for p in self.dir.glob("chunk_*.npz"))
+        for number, name in enumerate(names):
+            chunk = self.dir / name
+            if name != _chunk_name(number):
+                raise InputError(chunk, None, f"expected {_chunk_name(number)} before it (chunks are numbered from "
+                                              "0 without gaps: one is missing, or this one is stray)")
             data = Dataset.load(chunk)
+            self._check_chunk(chunk, data, number)
             self.resumed_metadata.append(data.metadata)
             episodes.extend(data.episodes())
-            next_index = max(next_index, int(data.metadata.get("next_index", 0)))
-        return episodes, next_index
+            self._first_index = data.metadata["next_index"]
+        self._chunks = len(names)
+        return episodes, self._first_index
+
+    def _read_run_file(self) -> str:
+        """The interrupted run's id, once its run.json says it had this run's settings."""
+        key_file = self.dir / "run.json"
+        try:
+            saved = json.loads(read_text(key_file, what="run file (JSON)"))
+        except (ValueError, RecursionError):  # bad JSON, an integer too long to read, nesting too deep
+            raise InputError(key_file, None, "is damaged (not the JSON a collection writes); restore it, or "
+                                             "delete the folder to start over") from None
+        run_id = saved.get("run_id") if isinstance(saved, dict) else None
+        if not _is_run_id(run_id):
+            raise InputError(key_file, "run_id", "missing or damaged (a folder from an older handplan, or not a "
+                                                 "collection's); delete the folder to start over")
+        if {k: v for k, v in saved.items() if k != "run_id"} != json.loads(json.dumps(self._key())):
+            raise InputError(key_file, None, "the interrupted run used other settings (object, hand, strategy, "
+                                             "actions or seed); resume it with the same ones")
+        return run_id
+
+    def _check_chunk(self, chunk: Path, data: Dataset, number: int) -> None:
+        """InputError naming `chunk` unless it is chunk `number` of this run, right after the one before."""
+        meta = data.metadata
+        if meta.get("run_id") != self.run_id or {k: meta.get(k) for k in self.key} != \
+                json.loads(json.dumps(self._key())):
+            raise InputError(chunk, "run_id", "not a chunk of this run (another run's, or a dataset dropped in); "
+                                              "move it out of the folder to resume")
+        for name in ("chunk", "first_index", "next_index"):
+            value = meta.get(name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise InputError(chunk, name, f"expected a count (integer >= 0), got {short_repr(value)}")
+        if meta["chunk"] != number or meta["first_index"] != self._first_index:
+            raise InputError(chunk, "chunk", f"is chunk {meta['chunk']} from episode {meta['first_index']}, "
+                                             f"expected chunk {number} from episode {self._first_index} (a copy of "
+                                             "another chunk?); move it out of the folder to resume")
+        numbers = [int(n) for n in np.unique(data.episode)]
+        ordered = [int(data.episode[i]) for i in np.flatnonzero(new_episode_mask(data.episode))]
+        if not numbers or ordered != numbers or not meta["first_index"] <= numbers[0] <= numbers[-1] < \
+                meta["next_index"]:
+            got = f"episodes {numbers[0]}..{numbers[-1]} (in file order {short_repr(ordered)})" if numbers else \
+                "no episodes"
+            raise InputError(chunk, "episode", f"expected episodes in order from first_index {meta['first_index']} "
+                                               f"to below next_index {meta['next_index']}, got {got}; move it out "
+                                               "of the folder to resume")
 
     def start(self) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
-        (self.dir / "run.json").write_text(json.dumps(self._key()))
+        text = json.dumps(dict(self._key(), run_id=self.run_id)).encode()
+        atomic_write(self.dir / "run.json", lambda f: f.write(text))  # a crash never leaves half a run.json
 
     def add(self, episode: Episode, next_index: int, force: bool = False) -> None:
         self.pending.append(episode)
@@ -211,11 +271,13 @@ class ChunkWriter:
         """Write the queued episodes as the next chunk."""
         if not self.pending:
             return
-        number = len(list(self.dir.glob("chunk_*.npz")))
         extra = self.chunk_metadata(self.pending) if self.chunk_metadata else {}
-        meta = dict(self.metadata, **extra, next_index=next_index)
-        Dataset.from_episodes(self.pending, meta).save(self.dir / f"chunk_{number:05d}.npz")
+        meta = dict(self.metadata, **extra, run_id=self.run_id, chunk=self._chunks, first_index=self._first_index,
+                    next_index=next_index)
+        Dataset.from_episodes(self.pending, meta).save(self.dir / _chunk_name(self._chunks))
         self.pending = []
+        self._chunks += 1
+        self._first_index = next_index
 
     def remove(self) -> None:
         shutil.rmtree(self.dir, ignore_errors=True)
@@ -223,6 +285,14 @@ class ChunkWriter:
     def remove_if_empty(self) -> None:
         if not any(self.dir.glob("chunk_*.npz")):
             self.remove()
+
+
+def _chunk_name(number: int) -> str:
+    return f"chunk_{number:05d}.npz"
+
+
+def _is_run_id(value) -> bool:
+    return isinstance(value, str) and len(value) == 32 and all(c in "0123456789abcdef" for c in value)
 
 
 class _Run:
