@@ -318,6 +318,85 @@ def test_a_reset_command_must_exit_zero_in_time():
     CommandReset("true", 10.0)(lambda t, stop: True, lambda s: None)
 
 
+def _running(pid: int) -> bool:
+    """The process exists and is not a zombie waiting to be reaped."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+def _pid_in(path) -> int:
+    assert wait_for(lambda: path.exists() and path.read_text().strip().isdigit(), 10.0)
+    return int(path.read_text())
+
+
+def test_a_reset_command_and_whatever_it_leaves_running_end_with_it(tmp_path):
+    child = tmp_path / "child.pid"
+    # exits 0 at once, a background child still running (and holding its output open): a success
+    t0 = time.monotonic()
+    CommandReset(f"sleep 30 & echo $! > {child}; echo started", 10.0)(lambda t, stop: True, lambda s: None)
+    assert time.monotonic() - t0 < 5.0
+    assert wait_for(lambda: not _running(_pid_in(child)), 5.0)
+    # hangs past the timeout: it and its child are ended
+    child.unlink()
+    with pytest.raises(ResetFailed, match="did not exit within"):
+        CommandReset(f"sleep 31 & echo $! > {child}; sleep 32", 0.5)(lambda t, stop: True, lambda s: None)
+    assert wait_for(lambda: not _running(_pid_in(child)), 5.0)
+
+
+def test_a_reset_command_does_not_outlive_a_collector_killed_by_sigkill(tmp_path):
+    child = tmp_path / "child.pid"
+    collector = subprocess.Popen([sys.executable, "-c", "import sys\n"
+                                  "from handplan.hardware.resets import CommandReset\n"
+                                  "CommandReset(sys.argv[1], 60.0)(lambda t, stop: True, print)",
+                                  f"sleep 33 & echo $! > {child}; wait"], env=ENV)
+    pid = _pid_in(child)
+    assert _running(pid)
+    collector.kill()
+    collector.wait(timeout=10)
+    assert wait_for(lambda: not _running(pid), 10.0)
+
+
+def test_a_reset_commands_output_is_quoted_on_one_printable_bounded_line():
+    with pytest.raises(ResetFailed) as failed:
+        CommandReset("printf 'arm \\033[31mstuck\\033[0m\\nsee log\\n\\377\\n'; exit 3", 10.0)(
+            lambda t, stop: True, lambda s: None)
+    message = str(failed.value)
+    assert message.endswith("exited with status 3: arm stuck see log \ufffd"), message
+    with pytest.raises(ResetFailed) as failed:
+        CommandReset("head -c 100000 /dev/zero | tr '\\0' x; echo; echo last words; exit 1", 10.0)(
+            lambda t, stop: True, lambda s: None)
+    message = str(failed.value)
+    assert len(message) < 450 and message.endswith("last words") and "\n" not in message
+    # invalid UTF-8 from a command that succeeds is no reason to stop
+    CommandReset("printf '\\377'; exit 0", 10.0)(lambda t, stop: True, lambda s: None)
+
+
+def test_reset_timeouts_must_be_finite_positive_seconds():
+    for bad in (float("nan"), float("inf"), 0.0, -1.0, 1e9):
+        with pytest.raises(InputError, match="--reset-timeout"):
+            parse_reset("command:true", "/dev/null", bad)
+        with pytest.raises(InputError, match="--reset-timeout"):
+            parse_reset("emulator", "/dev/null", bad)
+
+
+def test_the_operator_reset_stops_at_once_when_standard_input_is_closed():
+    read_end, write_end = os.pipe()
+    os.close(write_end)
+
+    def never_seen(timeout, stop):
+        assert wait_for(stop, 10.0)
+        return False
+
+    with os.fdopen(read_end) as stdin:
+        t0 = time.monotonic()
+        with pytest.raises(ResetFailed, match="standard input is closed"):
+            OperatorReset(stdin)(never_seen, lambda s: None)
+        assert time.monotonic() - t0 < 5.0
+
+
 def test_the_operator_reset_goes_on_at_enter_or_when_the_camera_sees_the_object():
     read_end, write_end = os.pipe()
     os.write(write_end, b"\n")
@@ -361,6 +440,8 @@ def test_recorded_arrays_survive_save_subset_and_concatenate(tmp_path):
     (("--port", "/dev/null", "--camera", "synthetic", "--workers", "2"), "--workers"),
     (("--port", "/dev/null", "--camera", "synthetic", "--reset", "robot"), "--reset"),
     (("--port", "/dev/null", "--camera", "synthetic", "--grasp-region", "1,2"), "--grasp-region"),
+    (("--port", "/dev/null", "--camera", "synthetic", "--reset-timeout", "nan"), "--reset-timeout"),
+    (("--port", "/dev/null", "--camera", "synthetic", "--reset-timeout", "inf"), "--reset-timeout"),
 ])
 def test_collect_real_bad_arguments_are_one_line(tmp_path, capsys, extra, field):
     argv = ["collect", "--real", "--transitions", "10", "--out", str(tmp_path / "x.npz")]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from pathlib import Path
 
 from handplan.commands._collect_common import flag_values, rerun_collection, save_paths
 from handplan.data.collection import CollectionConfig, validation_action_sequences
@@ -14,7 +15,7 @@ from handplan.data.rum import read_validation_paths
 from handplan.errors import InputError
 from handplan.hardware.episodes import GraspRegion
 from handplan.hardware.real import open_for_tracking
-from handplan.hardware.resets import parse_reset
+from handplan.hardware.resets import checked_timeout, parse_reset
 from handplan.objects import get_object
 from handplan.outputs import check_output, save_or_keep
 from handplan.progress import progress_bar
@@ -44,8 +45,7 @@ def _checked(args) -> str:
         raise InputError("--out", None, "one dataset with --real: no {object}/{hand} placeholders")
     if not 0.0 < args.latency_ms <= 1000.0:
         raise InputError("--latency-ms", None, f"expected 0 < MS <= 1000, got {args.latency_ms}")
-    if args.reset_timeout <= 0:
-        raise InputError("--reset-timeout", None, f"expected a positive number of seconds, got {args.reset_timeout}")
+    checked_timeout(args.reset_timeout)
     check_output(args.out)  # before the hand moves, not after a night of collection
     return get_object(objects[0], "--object").name
 
@@ -96,8 +96,9 @@ def _until_stopped(work, out: str, kept: str):
     try:
         return None, work()
     except CollectionPaused as exc:
-        print(f"handplan collect: paused: {exc}. {kept.capitalize()} are in {out}.partial; "
-              "fix it and run the same command with --resume", file=sys.stderr)
+        where = (f"{kept.capitalize()} are in {out}.partial; fix it and run the same command with --resume"
+                 if Path(f"{out}.partial").is_dir() else "Nothing was recorded; fix it and run the command again")
+        print(f"handplan collect: paused: {exc}. {where}", file=sys.stderr)
         return PAUSED_EXIT, (None, None)
     except KeyboardInterrupt:
         print(f"handplan collect: interrupted (torque released); {kept} are in {out}.partial: "

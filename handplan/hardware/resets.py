@@ -6,19 +6,28 @@ ends once the object is back where the hand can grasp it:
 - `operator` (default): ask on the terminal, wait for Enter or for the camera
   to see the object still in the grasp region;
 - `command:CMD`: run CMD (a shell command: a robot arm, a conveyor) and wait for
-  it to exit 0 within `timeout` s, then for the object to be seen;
+  it to exit 0 within `timeout` s, then for the object to be seen. CMD runs
+  in its own process group, ended when CMD exits or times out (whatever it
+  left running goes with it) and when the collector dies, even by SIGKILL;
 - `emulator`: ask `handplan hand emulate` on the hand's port to offer the
   object again (`emulator_state.request_reset`), then wait for it to be seen.
 
 A reset that fails raises `ResetFailed` with what went wrong; the collector
 pauses on it (finished episodes are on disk) instead of grasping at nothing.
+The operator reset fails at once when standard input is closed: nobody could
+press Enter.
 """
 
 from __future__ import annotations
 
+import math
+import os
+import re
 import select
+import signal
 import subprocess
 import sys
+import tempfile
 import time
 from typing import Callable, Protocol
 
@@ -27,7 +36,22 @@ from handplan.hardware.emulator_state import request_reset, reset_answered
 
 RESET_KINDS = ("operator", "command:CMD", "emulator")
 DEFAULT_TIMEOUT_S = 60.0
+MAX_TIMEOUT_S = 86_400.0
 _OUTPUT_TAIL = 300  # characters of a failed command's output quoted in the message
+_OUTPUT_READ = 4096  # bytes read from the end of its output (a command may print a lot)
+_GROUP_GRACE_S = 1.0  # a command's processes have this long after SIGTERM before SIGKILL
+#: escape sequences (colours, cursor moves, titles) stripped from a command's output before it is quoted
+_ESCAPES = re.compile(r"\x1b(\[[0-?]*[ -/]*[@-~]|\][^\x07\x1b]*(\x07|\x1b\\)?|[@-_])")
+#: run beside a reset command: when its standard input ends (the collector gone, however it
+#: died), it kills the command's process group
+_GUARDIAN = """
+import os, signal, sys
+os.read(0, 1)
+try:
+    os.killpg(int(sys.argv[1]), signal.SIGKILL)
+except OSError:
+    pass
+"""
 
 
 class ResetFailed(HandplanError):
@@ -41,6 +65,7 @@ ObjectWait = Callable[[float, Callable[[], bool]], bool]
 
 class Reset(Protocol):
     name: str
+    needs_operator: bool  # a person puts the object back (False when absent: it happens by itself)
 
     def __call__(self, wait_for_object: ObjectWait, say: Callable[[str], None]) -> None:
         """Put the object back; raise ResetFailed when that did not happen."""
@@ -48,6 +73,7 @@ class Reset(Protocol):
 
 class OperatorReset:
     name = "operator"
+    needs_operator = True
 
     def __init__(self, stdin=None):
         self.stdin = stdin if stdin is not None else sys.stdin
@@ -63,13 +89,15 @@ class OperatorReset:
             try:
                 ready, _, _ = select.select([self.stdin], [], [], 0)
             except (ValueError, OSError, TypeError):
-                return False
+                ready, closed = [], True
+            else:
+                closed = False
             if ready:
-                line = self.stdin.readline()
-                if line == "":  # stdin closed: only the camera can tell now
-                    self.stdin = _Never()
-                    return False
-                pressed.append(True)
+                closed = self.stdin.readline() == ""
+                pressed.append(not closed)
+            if closed:  # nobody can press Enter: waiting for one would never end
+                raise ResetFailed("standard input is closed, so no operator can press Enter; run from a "
+                                  "terminal, or pass --reset command:CMD")
             return bool(pressed)
 
         while not wait_for_object(3600.0, enter):
@@ -77,9 +105,20 @@ class OperatorReset:
                 return  # Enter: the operator says it is there (the grasp will tell)
 
 
-class _Never:
-    def fileno(self):
-        raise ValueError("closed")
+def checked_timeout(timeout_s, source: str = "--reset-timeout") -> float:
+    """A reset's timeout in seconds: finite, positive, at most a day (one-line InputError otherwise)."""
+    t = float(timeout_s)
+    if not (math.isfinite(t) and 0.0 < t <= MAX_TIMEOUT_S):
+        raise InputError(source, None, f"expected a number of seconds in (0, {MAX_TIMEOUT_S:g}], got {timeout_s}")
+    return t
+
+
+def quoted_output(raw: bytes, limit: int = _OUTPUT_TAIL) -> str:
+    """A command's output as a message quotes it: invalid UTF-8 replaced, escape sequences and other
+    unprintable characters gone, one line, its last `limit` characters."""
+    text = _ESCAPES.sub("", raw.decode("utf-8", errors="replace"))
+    text = " ".join("".join(c if c.isprintable() else " " for c in text).split())
+    return text if len(text) <= limit else "..." + text[-(limit - 3):]
 
 
 class CommandReset:
@@ -87,25 +126,96 @@ class CommandReset:
         if not command.strip():
             raise InputError("--reset", None, "command: needs a command, e.g. command:'./put_back.sh'")
         self.command = command
-        self.timeout_s = float(timeout_s)
+        self.timeout_s = checked_timeout(timeout_s)
         self.name = f"command {command!r}"
 
     def __call__(self, wait_for_object: ObjectWait, say: Callable[[str], None]) -> None:
         say(f"waiting for the reset command {self.command!r} to exit (at most {self.timeout_s:g} s)")
-        try:
-            done = subprocess.run(self.command, shell=True, capture_output=True, text=True, timeout=self.timeout_s)
-        except subprocess.TimeoutExpired:
-            raise ResetFailed(f"the reset command {self.command!r} did not exit within {self.timeout_s:g} s") from None
-        except OSError as exc:
-            raise ResetFailed(f"the reset command {self.command!r} could not run: {exc}") from None
-        if done.returncode != 0:
-            out = (done.stderr or done.stdout or "").strip()[-_OUTPUT_TAIL:]
-            raise ResetFailed(f"the reset command {self.command!r} exited with status {done.returncode}"
+        with tempfile.TemporaryFile() as stdout, tempfile.TemporaryFile() as stderr:
+            # files, not pipes: a background child the command leaves would hold a pipe open
+            status = run_in_own_group(self.command, self.timeout_s, stdout, stderr)
+            out = quoted_output(_tail(stderr)) or quoted_output(_tail(stdout))
+        if status is None:
+            raise ResetFailed(f"the reset command {self.command!r} did not exit within {self.timeout_s:g} s")
+        if status != 0:
+            raise ResetFailed(f"the reset command {self.command!r} exited with status {status}"
                               + (f": {out}" if out else ""))
         say("waiting for the camera to see the object in the grasp region")
         if not wait_for_object(self.timeout_s, lambda: False):
             raise ResetFailed(f"the reset command {self.command!r} exited 0 but the camera does not see the object "
                               f"in the grasp region after {self.timeout_s:g} s")
+
+
+def run_in_own_group(command: str, timeout_s: float, stdout, stderr) -> int | None:
+    """Run the shell `command` in a process group of its own; its exit status, None after `timeout_s`.
+
+    Whatever the command leaves running (background children) is ended with
+    it, and a guardian process ends the group if this process dies first.
+    ResetFailed when the command cannot start.
+    """
+    try:
+        proc = subprocess.Popen(command, shell=True, stdout=stdout, stderr=stderr, start_new_session=True)
+    except OSError as exc:
+        raise ResetFailed(f"the reset command {command!r} could not run: {exc}") from None
+    guard_read, guard_write = os.pipe()  # not inherited: only the guardian holds the read end
+    guardian = None
+    try:
+        guardian = subprocess.Popen([sys.executable, "-c", _GUARDIAN, str(proc.pid)], stdin=guard_read,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        # exited but not reaped: its pid, the group's id, cannot be reused while the group is ended
+        exited = wait_until(lambda: _exited(proc.pid), timeout_s, lambda: False, 0.02)
+        _end_group(proc)
+        return proc.returncode if exited else None
+    finally:
+        if proc.returncode is None:
+            _end_group(proc)
+        if guardian is not None:
+            guardian.kill()
+            guardian.wait()
+        os.close(guard_read)
+        os.close(guard_write)
+
+
+def _exited(pid: int) -> bool:
+    return os.waitid(os.P_PID, pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+        return True
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # a member changed user: still there
+        return True
+
+
+def _end_group(proc: subprocess.Popen) -> None:
+    """End the command's process group: SIGTERM, then SIGKILL to what is left after a grace period."""
+    pgid = proc.pid
+    deadline = time.monotonic() + _GROUP_GRACE_S
+    _signal_group(pgid, signal.SIGTERM)
+    try:
+        proc.wait(timeout=_GROUP_GRACE_S)  # reaped, the shell no longer counts as a member
+    except subprocess.TimeoutExpired:
+        pass
+    if proc.returncode is None or not wait_until(lambda: not _group_alive(pgid),
+                                                 max(0.0, deadline - time.monotonic()), lambda: False, 0.02):
+        _signal_group(pgid, signal.SIGKILL)
+    proc.wait()
+
+
+def _signal_group(pgid: int, sig: int) -> None:
+    try:
+        os.killpg(pgid, sig)
+    except OSError:  # already gone
+        pass
+
+
+def _tail(f) -> bytes:
+    size = f.seek(0, os.SEEK_END)
+    f.seek(max(0, size - _OUTPUT_READ))
+    return f.read()
 
 
 class EmulatorReset:
@@ -132,10 +242,11 @@ class EmulatorReset:
 def parse_reset(spec: str | None, port: str, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reset:
     """The reset a `--reset` value names."""
     spec = (spec or "operator").strip()
+    checked_timeout(timeout_s)
     if spec == "operator":
         return OperatorReset()
     if spec == "emulator":
-        return EmulatorReset(port, timeout_s=min(timeout_s, DEFAULT_TIMEOUT_S))
+        return EmulatorReset(port, timeout_s=min(checked_timeout(timeout_s), DEFAULT_TIMEOUT_S))
     if spec.startswith("command:"):
         return CommandReset(spec[len("command:"):], timeout_s)
     raise InputError("--reset", None, f"expected one of {', '.join(RESET_KINDS)}, got {spec!r}")
