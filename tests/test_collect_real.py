@@ -4,6 +4,7 @@ faults included. Every run is short: a few episodes of a few seconds."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -16,18 +17,24 @@ import numpy as np
 import pytest
 
 from handplan.cli import main
+from handplan.data.collection import CollectionConfig
 from handplan.data.dataset import Dataset
+from handplan.data.real_collection import RealRun, collect_real
 from handplan.data.rum import read_raw_episodes, read_validation_paths, write_validation_paths
 from handplan.data.transitions import STEP_FLAGS, Episode
 from handplan.errors import InputError
 from handplan.hardware.emulator import ServoEmulator
 from handplan.hardware.emulator_state import read_reset_request, reset_request_path
 from handplan.hardware.episodes import EndDetector, GraspRegion, is_drop, is_failure, observation_flags
-from handplan.hardware.resets import CommandReset, OperatorReset, ResetFailed, parse_reset
+from handplan.hardware.calibration import load_calibration
+from handplan.hardware.real import open_for_tracking
+from handplan.hardware.resets import CommandReset, EmulatorReset, OperatorReset, ResetFailed, parse_reset
 from hardware_fixtures import LATENCY, wait_for  # noqa: E402  (tests/ is on sys.path)
 
 ENV = dict(os.environ, OMP_NUM_THREADS="1")
 RUN_TIMEOUT = 240  # s: a loaded 2-core machine
+FAST_PERIOD = 0.05  # s: the library-level runs' control period (the emulator keeps up; the CLI runs at 0.1)
+FAST_CAL = dataclasses.replace(load_calibration(), grasp_step=0.01, grasp_period=0.05)
 
 
 @pytest.fixture
@@ -260,6 +267,51 @@ def test_the_camera_losing_the_object_and_hot_servos_end_episodes_and_the_run_go
     assert len(data) == 50
     lost = data.step_flags & STEP_FLAGS["marker_lost"] != 0
     assert lost.any() and np.isnan(data.next_states[lost, 0]).any()  # flagged, and NaN: never filled in
+
+
+@pytest.fixture
+def fast_emulator():
+    """The emulator of `emulator`, with a hand that grasps five times faster (library-level runs)."""
+    with ServoEmulator(baud=1_000_000, sim="cyl35", reoffer="request", faults="lost=0.02,seed=3",
+                       calibration=FAST_CAL) as e:
+        yield e
+
+
+def _library_run(emu) -> RealRun:
+    """`collect --real --camera synthetic --reset emulator` on `fast_emulator`, at a faster control rate."""
+    return RealRun(hand=lambda: open_for_tracking(port=emu.path, baud=1_000_000, camera="synthetic",
+                                                  calibration=FAST_CAL, background_camera=True, require_object=False,
+                                                  latency_ms=LATENCY),
+                   reset=EmulatorReset(emu.path), period=FAST_PERIOD)
+
+
+def test_any_exception_keeps_the_recorded_steps_on_disk(tmp_path, fast_emulator):
+    emulator = fast_emulator
+    out = tmp_path / "real.npz"
+    config = CollectionConfig(object="cyl35", transitions=100, max_episode_steps=5)
+
+    def broken_display(stats, done):  # a caller's progress display that fails mid-run
+        if done >= 8:
+            raise RuntimeError("the display broke")
+
+    with pytest.raises(RuntimeError, match="the display broke"):
+        collect_real(config, _library_run(emulator), out, chunk_transitions=100, say=lambda s: None,
+                     on_step=broken_display)
+    kept = chunk_rows(out.with_name(out.name + ".partial"))
+    assert kept is not None and len(kept) == 8  # episode 0 and the steps of episode 1 up to the failure
+    assert kept.metadata["episode_ends"]["1"] == "interrupted: RuntimeError"
+    assert torque_off(emulator)
+
+
+def test_a_finished_run_puts_the_object_back_so_the_next_one_starts_with_a_grasp(tmp_path, fast_emulator):
+    emulator = fast_emulator
+    config = CollectionConfig(object="cyl35", transitions=4, max_episode_steps=4)
+    collect_real(config, _library_run(emulator), tmp_path / "first.npz", say=lambda s: None)
+    assert wait_for(lambda: emulator.phase == "offered", 10.0)  # released, then put back for whoever comes next
+    said = []
+    collect_real(config, _library_run(emulator), tmp_path / "next.npz", say=said.append)
+    assert said[0].startswith("episode 0: grasped"), said  # no reset first: the object was there
+    assert torque_off(emulator)
 
 
 # --- pieces -----------------------------------------------------------------------------------

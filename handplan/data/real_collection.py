@@ -13,9 +13,12 @@ Every step keeps its time stamp (Unix s) and `STEP_FLAGS` (late, missing,
 marker lost: the NaN stay); each chunk records why each of its episodes ended
 (`episode_ends` in its metadata, merged into the dataset's). The hand is never
 left gripping while the loop waits: it is released before a reset or a
-cool-down. Ctrl-C and SIGTERM keep what was recorded (the episode under way
-too, ended "interrupted") in the chunks, so `resume=True` continues with
-nothing lost or repeated; a SIGKILL loses at most the chunk being filled.
+cool-down. Whatever ends a run early (Ctrl-C, SIGTERM, a pause, an error)
+keeps what was recorded (the episode under way too, ended "interrupted") in
+the chunks, so `resume=True` continues with nothing lost or repeated; a
+SIGKILL loses at most the chunk being filled. A finished run puts the object
+back after its last episode too (unless an operator does the resets), so the
+next run starts with a grasp, not a reset.
 
 A pause (`CollectionPaused`: a reset that failed, the hand or camera gone, the
 servos not cooling) stops the run the same way, with the finished episodes on
@@ -44,6 +47,7 @@ from handplan.hardware.episodes import (
 from handplan.hardware.resets import Reset, ResetFailed, wait_until
 from handplan.hardware.safety import PAUSE_TEMPERATURE, RESUME_TEMPERATURE, uninterrupted
 from handplan.layout import CONTROL_PERIOD
+from handplan.outputs import save_or_keep
 
 #: the metadata a resumed real run must share with the interrupted one
 REAL_RUN_KEY = RUN_KEY + ("collected_on",)
@@ -373,10 +377,10 @@ def collect_real(config: CollectionConfig, run: RealRun, out: str | Path, resume
         collector = RealCollector(hand, run.reset, region, run.period, say,
                                   (lambda s: on_step(s, done + collector.steps_under_way)) if on_step else None,
                                   run.cooldown_timeout_s)
-        collector.check_camera()
-        if done:
-            say(f"resuming: {done} transitions in {len(episodes)} episodes on disk, next episode {index}")
         try:
+            collector.check_camera()
+            if done:
+                say(f"resuming: {done} transitions in {len(episodes)} episodes on disk, next episode {index}")
             while done < config.transitions:
                 policy = ActionPolicy(config, np.random.default_rng(episode_seed(config.seed, index).spawn(2)[1]))
                 collector.prepare()
@@ -389,23 +393,44 @@ def collect_real(config: CollectionConfig, run: RealRun, out: str | Path, resume
                     chunks.add(ep, index)
                 if done < config.transitions:
                     collector.put_back()
-        except (KeyboardInterrupt, SystemExit, CollectionPaused) as stop:
+        except BaseException as stop:  # whatever ends the run (Ctrl-C, a pause, a bug), what it recorded stays
             ep = collector.take_episode(index)  # the episode under way, up to the interruption
             if ep is not None:
                 ends[str(index)] = f"interrupted: {type(stop).__name__}"
                 chunks.pending.append(ep)
                 index += 1
-            uninterrupted(lambda: chunks.flush(index))
-            say(f"stopped: {collector.stats.transitions} transitions recorded in this session, all kept in "
-                f"{chunks.dir}" + (f" (the episode under way: {len(ep)} steps)" if ep is not None else ""))
+            uninterrupted(lambda: _keep(chunks, index))
+            if collector.stats.transitions:
+                say(f"stopped: {collector.stats.transitions} transitions recorded in this session, all kept in "
+                    f"{chunks.dir}" + (f" (the episode under way: {len(ep)} steps)" if ep is not None else ""))
             raise
         chunks.flush(index)
         meta["episode_ends"] = {str(e.episode_number): ends.get(str(e.episode_number)) for e in episodes}
         meta["run"] = collector.stats.to_dict()
         dataset = Dataset.from_episodes(episodes, meta)
-        dataset.save(out)
+        save_or_keep(out, dataset.save)  # the chunks stay for --resume when this fails
         chunks.remove()
+        _leave_object_back(collector, run.reset, say)
         return dataset, collector.stats
+
+
+def _leave_object_back(collector: RealCollector, reset: Reset, say: Callable[[str], None]) -> None:
+    """After the last episode, the object put back, as after every other one: the next run then starts
+    with it in the grasp region instead of with a reset. Not with an operator (a finished run does not
+    wait for a person) and never failing the finished run."""
+    if getattr(reset, "needs_operator", False):
+        return
+    try:
+        collector.put_back()
+    except (CollectionPaused, KeyboardInterrupt) as exc:
+        say(f"the object was not put back after the last episode ({exc or 'interrupted'}); the next run resets "
+            "it first")
+
+
+def _keep(chunks: ChunkWriter, next_index: int) -> None:
+    """The queued episodes on disk; no chunk folder (that would ask for --resume) when nothing is in it."""
+    chunks.flush(next_index)
+    chunks.remove_if_empty()
 
 
 def record_paths_real(action_seqs: list[np.ndarray], run: RealRun, out: str | Path,
@@ -433,8 +458,8 @@ def record_paths_real(action_seqs: list[np.ndarray], run: RealRun, out: str | Pa
         chunks.start()
         collector = RealCollector(hand, run.reset, _region(run, hand), run.period, say,
                                   (lambda s: on_step(s, index)) if on_step else None, run.cooldown_timeout_s)
-        collector.check_camera()
         try:
+            collector.check_camera()
             while index < len(action_seqs):
                 collector.prepare()
                 seq = np.asarray(action_seqs[index], dtype=float)
@@ -447,13 +472,14 @@ def record_paths_real(action_seqs: list[np.ndarray], run: RealRun, out: str | Pa
                 chunks.flush(index)  # a path with nothing recorded still moves the index on
                 if index < len(action_seqs):
                     collector.put_back()
-        except (KeyboardInterrupt, SystemExit, CollectionPaused):
-            uninterrupted(lambda: chunks.flush(index))  # the path under way is not kept: it must be whole
+        except BaseException:  # whatever ends the recording, the finished paths stay
+            uninterrupted(lambda: _keep(chunks, index))  # the path under way is not kept: it must be whole
             raise
         meta["episode_ends"] = dict(ends)
         meta["run"] = collector.stats.to_dict()
         write(episodes, meta)
         chunks.remove()
+        _leave_object_back(collector, run.reset, say)
         return episodes, collector.stats
 
 
