@@ -386,3 +386,23 @@ def test_models_keep_their_training_range_and_warn_beyond_it(models, sim_data, t
     # a file saved before the range was stored: the feature box less its margin
     loaded.info.pop("feature_range")
     assert loaded.training_range()["y"] == pytest.approx((lo, hi))
+
+
+def test_data_recorded_on_a_hand_trains_as_real_data_whatever_its_strategy(tmp_path):
+    """`collect --real` (on the hand or its emulator) names the sim's strategies; its metadata says where it was
+    recorded, and that decides: smoothed, no angle, as RUM files are."""
+    from handplan.data.dataset import Dataset
+    from handplan.dynamics.training import REAL_SMOOTH_WINDOW, is_simulated
+
+    sim = collect(CollectionConfig(object="sqr30", transitions=400, seed=3, max_episode_steps=200),
+                  tmp_path / "sim.npz")
+    for strategy in ("naive", "validation"):
+        recorded = Dataset(states=sim.states, actions=sim.actions, next_states=sim.next_states, failed=sim.failed,
+                           episode=sim.episode, metadata=dict(sim.metadata, strategy=strategy,
+                                                              collected_on="real hand"))
+        assert not is_simulated(recorded)
+        model = train_model("knn", recorded)
+        assert model.info["smooth_window"] == REAL_SMOOTH_WINDOW and "angle" not in model.features
+    assert is_simulated(sim)
+    model = train_model("knn", sim)
+    assert model.info["smooth_window"] == 0 and "angle" in model.features

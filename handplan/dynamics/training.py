@@ -5,7 +5,8 @@ harness call. Defaults: features x, y, load1, load2 (plus the angle for
 non-circular objects on simulated data; see `default_features`), the
 episode's first state as context only on simulated data with enough
 episodes (never by default on real data: `REAL_CONTEXT`); on real data
-(anything `handplan collect` did not simulate) also the trajectories
+(anything `handplan collect` did not simulate, `is_simulated`: RUM files and
+what `collect --real` recorded) also the trajectories
 smoothed along each episode (`smooth_trajectories`), the data's mirror image
 added (`mirror_augment`) and an ensemble of three 2 x 64 networks
 (`REAL_NN_HIDDEN`, `REAL_NN_ENSEMBLE`). Each
@@ -89,8 +90,10 @@ SMOOTHED_COLUMNS = ("x", "y", "angle")
 
 
 def is_simulated(dataset) -> bool:
-    """True for data `handplan collect` produced (its metadata names a sim strategy)."""
-    return dataset.metadata.get("strategy") in _SIM_STRATEGIES
+    """True for data `handplan collect` simulated: its metadata names a sim strategy and no hand it was
+    recorded on (`collect --real`, on the real hand or its emulator, records `collected_on`)."""
+    meta = dataset.metadata
+    return meta.get("strategy") in _SIM_STRATEGIES and not meta.get("collected_on")
 
 
 def _smooth_series(v: np.ndarray, window: int, angle: bool) -> np.ndarray:
