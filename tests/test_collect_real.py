@@ -4,6 +4,7 @@ faults included. Every run is short: a few episodes of a few seconds."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -16,18 +17,24 @@ import numpy as np
 import pytest
 
 from handplan.cli import main
+from handplan.data.collection import CollectionConfig
 from handplan.data.dataset import Dataset
+from handplan.data.real_collection import RealRun, collect_real
 from handplan.data.rum import read_raw_episodes, read_validation_paths, write_validation_paths
 from handplan.data.transitions import STEP_FLAGS, Episode
 from handplan.errors import InputError
 from handplan.hardware.emulator import ServoEmulator
 from handplan.hardware.emulator_state import read_reset_request, reset_request_path
 from handplan.hardware.episodes import EndDetector, GraspRegion, is_drop, is_failure, observation_flags
-from handplan.hardware.resets import CommandReset, OperatorReset, ResetFailed, parse_reset
+from handplan.hardware.calibration import load_calibration
+from handplan.hardware.real import open_for_tracking
+from handplan.hardware.resets import CommandReset, EmulatorReset, OperatorReset, ResetFailed, parse_reset
 from hardware_fixtures import LATENCY, wait_for  # noqa: E402  (tests/ is on sys.path)
 
 ENV = dict(os.environ, OMP_NUM_THREADS="1")
 RUN_TIMEOUT = 240  # s: a loaded 2-core machine
+FAST_PERIOD = 0.05  # s: the library-level runs' control period (the emulator keeps up; the CLI runs at 0.1)
+FAST_CAL = dataclasses.replace(load_calibration(), grasp_step=0.01, grasp_period=0.05)
 
 
 @pytest.fixture
@@ -262,6 +269,51 @@ def test_the_camera_losing_the_object_and_hot_servos_end_episodes_and_the_run_go
     assert lost.any() and np.isnan(data.next_states[lost, 0]).any()  # flagged, and NaN: never filled in
 
 
+@pytest.fixture
+def fast_emulator():
+    """The emulator of `emulator`, with a hand that grasps five times faster (library-level runs)."""
+    with ServoEmulator(baud=1_000_000, sim="cyl35", reoffer="request", faults="lost=0.02,seed=3",
+                       calibration=FAST_CAL) as e:
+        yield e
+
+
+def _library_run(emu) -> RealRun:
+    """`collect --real --camera synthetic --reset emulator` on `fast_emulator`, at a faster control rate."""
+    return RealRun(hand=lambda: open_for_tracking(port=emu.path, baud=1_000_000, camera="synthetic",
+                                                  calibration=FAST_CAL, background_camera=True, require_object=False,
+                                                  latency_ms=LATENCY),
+                   reset=EmulatorReset(emu.path), period=FAST_PERIOD)
+
+
+def test_any_exception_keeps_the_recorded_steps_on_disk(tmp_path, fast_emulator):
+    emulator = fast_emulator
+    out = tmp_path / "real.npz"
+    config = CollectionConfig(object="cyl35", transitions=100, max_episode_steps=5)
+
+    def broken_display(stats, done):  # a caller's progress display that fails mid-run
+        if done >= 8:
+            raise RuntimeError("the display broke")
+
+    with pytest.raises(RuntimeError, match="the display broke"):
+        collect_real(config, _library_run(emulator), out, chunk_transitions=100, say=lambda s: None,
+                     on_step=broken_display)
+    kept = chunk_rows(out.with_name(out.name + ".partial"))
+    assert kept is not None and len(kept) == 8  # episode 0 and the steps of episode 1 up to the failure
+    assert kept.metadata["episode_ends"]["1"] == "interrupted: RuntimeError"
+    assert torque_off(emulator)
+
+
+def test_a_finished_run_puts_the_object_back_so_the_next_one_starts_with_a_grasp(tmp_path, fast_emulator):
+    emulator = fast_emulator
+    config = CollectionConfig(object="cyl35", transitions=4, max_episode_steps=4)
+    collect_real(config, _library_run(emulator), tmp_path / "first.npz", say=lambda s: None)
+    assert wait_for(lambda: emulator.phase == "offered", 10.0)  # released, then put back for whoever comes next
+    said = []
+    collect_real(config, _library_run(emulator), tmp_path / "next.npz", say=said.append)
+    assert said[0].startswith("episode 0: grasped"), said  # no reset first: the object was there
+    assert torque_off(emulator)
+
+
 # --- pieces -----------------------------------------------------------------------------------
 
 
@@ -318,6 +370,85 @@ def test_a_reset_command_must_exit_zero_in_time():
     CommandReset("true", 10.0)(lambda t, stop: True, lambda s: None)
 
 
+def _running(pid: int) -> bool:
+    """The process exists and is not a zombie waiting to be reaped."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+def _pid_in(path) -> int:
+    assert wait_for(lambda: path.exists() and path.read_text().strip().isdigit(), 10.0)
+    return int(path.read_text())
+
+
+def test_a_reset_command_and_whatever_it_leaves_running_end_with_it(tmp_path):
+    child = tmp_path / "child.pid"
+    # exits 0 at once, a background child still running (and holding its output open): a success
+    t0 = time.monotonic()
+    CommandReset(f"sleep 30 & echo $! > {child}; echo started", 10.0)(lambda t, stop: True, lambda s: None)
+    assert time.monotonic() - t0 < 5.0
+    assert wait_for(lambda: not _running(_pid_in(child)), 5.0)
+    # hangs past the timeout: it and its child are ended
+    child.unlink()
+    with pytest.raises(ResetFailed, match="did not exit within"):
+        CommandReset(f"sleep 31 & echo $! > {child}; sleep 32", 0.5)(lambda t, stop: True, lambda s: None)
+    assert wait_for(lambda: not _running(_pid_in(child)), 5.0)
+
+
+def test_a_reset_command_does_not_outlive_a_collector_killed_by_sigkill(tmp_path):
+    child = tmp_path / "child.pid"
+    collector = subprocess.Popen([sys.executable, "-c", "import sys\n"
+                                  "from handplan.hardware.resets import CommandReset\n"
+                                  "CommandReset(sys.argv[1], 60.0)(lambda t, stop: True, print)",
+                                  f"sleep 33 & echo $! > {child}; wait"], env=ENV)
+    pid = _pid_in(child)
+    assert _running(pid)
+    collector.kill()
+    collector.wait(timeout=10)
+    assert wait_for(lambda: not _running(pid), 10.0)
+
+
+def test_a_reset_commands_output_is_quoted_on_one_printable_bounded_line():
+    with pytest.raises(ResetFailed) as failed:
+        CommandReset("printf 'arm \\033[31mstuck\\033[0m\\nsee log\\n\\377\\n'; exit 3", 10.0)(
+            lambda t, stop: True, lambda s: None)
+    message = str(failed.value)
+    assert message.endswith("exited with status 3: arm stuck see log \ufffd"), message
+    with pytest.raises(ResetFailed) as failed:
+        CommandReset("head -c 100000 /dev/zero | tr '\\0' x; echo; echo last words; exit 1", 10.0)(
+            lambda t, stop: True, lambda s: None)
+    message = str(failed.value)
+    assert len(message) < 450 and message.endswith("last words") and "\n" not in message
+    # invalid UTF-8 from a command that succeeds is no reason to stop
+    CommandReset("printf '\\377'; exit 0", 10.0)(lambda t, stop: True, lambda s: None)
+
+
+def test_reset_timeouts_must_be_finite_positive_seconds():
+    for bad in (float("nan"), float("inf"), 0.0, -1.0, 1e9):
+        with pytest.raises(InputError, match="--reset-timeout"):
+            parse_reset("command:true", "/dev/null", bad)
+        with pytest.raises(InputError, match="--reset-timeout"):
+            parse_reset("emulator", "/dev/null", bad)
+
+
+def test_the_operator_reset_stops_at_once_when_standard_input_is_closed():
+    read_end, write_end = os.pipe()
+    os.close(write_end)
+
+    def never_seen(timeout, stop):
+        assert wait_for(stop, 10.0)
+        return False
+
+    with os.fdopen(read_end) as stdin:
+        t0 = time.monotonic()
+        with pytest.raises(ResetFailed, match="standard input is closed"):
+            OperatorReset(stdin)(never_seen, lambda s: None)
+        assert time.monotonic() - t0 < 5.0
+
+
 def test_the_operator_reset_goes_on_at_enter_or_when_the_camera_sees_the_object():
     read_end, write_end = os.pipe()
     os.write(write_end, b"\n")
@@ -361,6 +492,8 @@ def test_recorded_arrays_survive_save_subset_and_concatenate(tmp_path):
     (("--port", "/dev/null", "--camera", "synthetic", "--workers", "2"), "--workers"),
     (("--port", "/dev/null", "--camera", "synthetic", "--reset", "robot"), "--reset"),
     (("--port", "/dev/null", "--camera", "synthetic", "--grasp-region", "1,2"), "--grasp-region"),
+    (("--port", "/dev/null", "--camera", "synthetic", "--reset-timeout", "nan"), "--reset-timeout"),
+    (("--port", "/dev/null", "--camera", "synthetic", "--reset-timeout", "inf"), "--reset-timeout"),
 ])
 def test_collect_real_bad_arguments_are_one_line(tmp_path, capsys, extra, field):
     argv = ["collect", "--real", "--transitions", "10", "--out", str(tmp_path / "x.npz")]

@@ -460,3 +460,23 @@ def test_own_paths_are_pooled_only_when_their_held_out_tails_say_so(rum_dir, tmp
     assert json.loads(captured.out)["own_paths"] == choice.to_dict() and "--own:" in captured.err
     assert cli.main(["train", "knn", "--data", files["others"], "--own", files["own"], "--prior", "sim",
                      "--out", out]) == 2
+
+
+def test_data_recorded_on_a_hand_trains_as_real_data_whatever_its_strategy(tmp_path):
+    """`collect --real` (on the hand or its emulator) names the sim's strategies; its metadata says where it was
+    recorded, and that decides: smoothed, no angle, as RUM files are."""
+    from handplan.data.dataset import Dataset
+    from handplan.dynamics.training import REAL_SMOOTH_WINDOW, is_simulated
+
+    sim = collect(CollectionConfig(object="sqr30", transitions=400, seed=3, max_episode_steps=200),
+                  tmp_path / "sim.npz")
+    for strategy in ("naive", "validation"):
+        recorded = Dataset(states=sim.states, actions=sim.actions, next_states=sim.next_states, failed=sim.failed,
+                           episode=sim.episode, metadata=dict(sim.metadata, strategy=strategy,
+                                                              collected_on="real hand"))
+        assert not is_simulated(recorded)
+        model = train_model("knn", recorded)
+        assert model.info["smooth_window"] == REAL_SMOOTH_WINDOW and "angle" not in model.features
+    assert is_simulated(sim)
+    model = train_model("knn", sim)
+    assert model.info["smooth_window"] == 0 and "angle" in model.features
