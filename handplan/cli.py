@@ -3,7 +3,9 @@
 Every subcommand module defines `NAME`, `HELP`, a module docstring with shell
 examples (shown by `--help`), `add_arguments(parser)` and `run(args) -> int`;
 modules are found by name, listed in the order of `COMMANDS` first.
-`HandplanError`s become one line on stderr and exit code 2.
+`HandplanError`s become one line on stderr and exit code 2. Ctrl-C, SIGTERM and
+SIGHUP stop a command (`handplan.stopping`): one line on stderr saying what was
+kept, exit code 128 + the signal's number.
 """
 
 from __future__ import annotations
@@ -11,13 +13,12 @@ from __future__ import annotations
 import argparse
 import importlib
 import pkgutil
-import signal
 import sys
-import threading
 
 import handplan.commands
 from handplan import __version__
 from handplan.errors import HandplanError
+from handplan.stopping import StopRequested, handle_signals, signal_name
 
 #: the order `--help` lists subcommands in; other modules of handplan.commands follow
 COMMANDS = ("collect", "data", "train", "evaluate", "classify", "plan", "track", "compare", "view",
@@ -62,33 +63,26 @@ def _version() -> str:
     return f"handplan {__version__}"
 
 
-def _exit_on_sigterm(signum, frame):
-    # SystemExit unwinds the stack: `finally` clauses end worker processes, keep partial results
-    # and leave a real hand safe, as on Ctrl-C
-    raise SystemExit(128 + signum)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
-    replaced = (threading.current_thread() is threading.main_thread()
-                and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL)
-    if replaced:
-        signal.signal(signal.SIGTERM, _exit_on_sigterm)
-    try:
-        return int(args._run(args) or 0)
-    except HandplanError as exc:
-        print(f"handplan {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"handplan {args.command}: interrupted", file=sys.stderr)
-        return 130
-    finally:
-        if replaced:
-            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    # argv None: this process is the command, and its handlers stay until it exits
+    with handle_signals(f"handplan {args.command}", keep=argv is None):
+        try:
+            return int(args._run(args) or 0)
+        except HandplanError as exc:
+            print(f"handplan {args.command}: error: {exc}", file=sys.stderr)
+            return 2
+        except StopRequested as exc:
+            kept = f": {exc.kept}" if exc.kept else ""
+            print(f"handplan {args.command}: stopped by {signal_name(exc.signum)}{kept}", file=sys.stderr)
+            return 128 + exc.signum
+        except KeyboardInterrupt:
+            print(f"handplan {args.command}: interrupted", file=sys.stderr)
+            return 130
 
 
 if __name__ == "__main__":

@@ -23,6 +23,10 @@
   message (the worker's traceback chained as its cause); the tasks still in
   flight are cancelled. Closing the generator (leaving the loop) cancels
   them too.
+- Stopping (`handplan.stopping`): workers ignore Ctrl-C and SIGHUP (the
+  parent decides); the wait for a result gives way to a second signal;
+  `close()` after a stop ends the workers instead of waiting for tasks whose
+  results nobody will read, and a signal during `close()` never breaks it.
 
 Executors:
 
@@ -68,6 +72,7 @@ import logging
 import multiprocessing
 import os
 import pickle
+import signal
 import socket
 import sys
 import threading
@@ -77,6 +82,7 @@ from dataclasses import dataclass
 from multiprocessing.connection import wait as wait_for
 from typing import Any, Callable, Iterable, Iterator
 
+from handplan import stopping
 from handplan.errors import DependencyNotInstalled, HandplanError, InputError
 
 __all__ = ["Executor", "ExecutorSpec", "TaskError", "WorkerLost", "get_executor", "add_executor_arguments",
@@ -88,6 +94,8 @@ RAY_INSTALL = 'pip install "handplan[ray]"  (or: pip install "ray>=2.9")'
 RAY_DEFAULT_PORT = 6379
 #: seconds to wait for a Ray cluster to answer (HANDPLAN_RAY_CONNECT_TIMEOUT overrides)
 RAY_CONNECT_TIMEOUT_S = 30.0
+#: seconds between looks at a stop request while a worker's result is awaited
+STOP_POLL_S = 0.2
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -179,6 +187,11 @@ def _init_worker() -> None:
     # one BLAS thread per worker process: the pool is the parallelism
     for var in _THREAD_VARS:
         os.environ.setdefault(var, "1")
+    # Ctrl-C and a hang-up reach the terminal's whole process group: stopping is the parent's
+    # decision (handplan.stopping), which ends its workers itself
+    for sig in (signal.SIGINT, getattr(signal, "SIGHUP", None)):
+        if sig is not None:
+            signal.signal(sig, signal.SIG_IGN)
     _exit_with_parent()
 
 
@@ -212,6 +225,9 @@ class _InlineBackend:
 
     def submit(self, fn, shared, task, has_shared):
         return fn, shared, task, has_shared
+
+    def ready(self, handle, timeout: float) -> bool:
+        return True
 
     def wait(self, handle) -> _Outcome:
         fn, shared, task, has_shared = handle
@@ -277,6 +293,11 @@ class _PoolBackend:
                 self._drop(pool)
         raise WorkerLost("the local process pool keeps breaking: its workers die as they start")
 
+    def ready(self, handle: _PoolHandle, timeout: float) -> bool:
+        from concurrent.futures import wait
+
+        return bool(wait([handle.future], timeout=timeout).done)
+
     def wait(self, handle: _PoolHandle) -> _Outcome:
         from concurrent.futures.process import BrokenProcessPool
 
@@ -298,6 +319,10 @@ class _PoolBackend:
 
     def close(self) -> None:
         if self._pool is not None:
+            if stopping.stop_requested():
+                # the tasks still running are dropped: end them rather than wait for them
+                for process in list(getattr(self._pool, "_processes", {}).values()):
+                    process.terminate()
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 
@@ -336,6 +361,10 @@ class _RayBackend:
 
     def submit(self, fn, shared, task, has_shared):
         return self._remote.remote(fn, shared, task, has_shared)
+
+    def ready(self, ref, timeout: float) -> bool:
+        done, _ = self._ray.wait([ref], timeout=timeout)
+        return bool(done)
 
     def wait(self, ref) -> _Outcome:
         try:
@@ -498,6 +527,8 @@ class Executor:
                 if not slots:
                     return
                 head = slots[0]
+                while not backend.ready(head.handle, STOP_POLL_S):
+                    stopping.check_hurry()  # a second Ctrl-C does not wait for a long task
                 try:
                     outcome = backend.wait(head.handle)
                 except _LostTask:
@@ -523,7 +554,8 @@ class Executor:
         slot.handle = self._backend.submit(fn, shared_handle, slot.task, has_shared)
 
     def close(self) -> None:
-        self._backend.close()
+        with stopping.polled():  # a signal meanwhile is recorded: a pool shut half-way hangs the exit
+            self._backend.close()
 
     def __enter__(self) -> "Executor":
         return self

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from handplan import stopping
 from handplan.control import (CONTROLLERS, available_controllers, controller_model, controller_unavailable,
                               perturbed_hand, track_scenario)
 from handplan.control.adaptation import AdaptSettings
@@ -44,8 +45,10 @@ from handplan.dynamics.hand_params import load_hand
 from handplan.errors import InputError
 from handplan.executor import get_executor
 from handplan.failure import FailureGate
+from handplan.files import read_text
 from handplan.jsonable import finite, summary_default
 from handplan.planners import plan
+from handplan.planners.plan_file import Plan
 from handplan.viz import open_track_recording, trial_target
 
 TABLE_COLUMNS = (
@@ -70,6 +73,8 @@ class CompareResult:
     tracks: dict = field(default_factory=dict)  # (scenario, controller, path, trial) -> tracked (T + 1, 2)
     references: dict = field(default_factory=dict)  # (scenario, path) -> plan positions (N + 1, 2)
     scenarios: dict = field(default_factory=dict)  # name -> Scenario
+    plans: dict = field(default_factory=dict)  # scenario name -> [Plan] * paths, once all are made
+    stopped: bool = False  # a stop signal ended it before every run was done (handplan.stopping)
 
 
 VARIANTS = {"carrot-paced": ("carrot", {"paced": True})}  # named controller settings
@@ -140,13 +145,18 @@ def controller_settings(name: str, scenario, adapt=True) -> tuple[str, dict, boo
 def run_compare(scenarios, controllers, trials: int = 10, paths: int = 10, model=None, plan_model=None,
                 gate_file=None, hand_noise: float = 0.05, seed: int = 0, plan_time: float | None = None,
                 progress=None, rerun: str | None = None, executor=None, plans: dict | None = None,
-                drift=None, adapt=None, plan_progress=None) -> CompareResult:
+                drift=None, adapt=None, plan_progress=None, finished: dict | None = None) -> CompareResult:
     """Every controller on every (scenario, plan, trial); see the module docstring.
 
     `drift`: a `Drift` (or its `STEP:FRACTION[:PARAM,...]` text) every simulated hand undergoes;
     `adapt`: the `+adapt` controllers' settings (a mapping of `AdaptSettings` fields; None: defaults).
     `progress(done, total)` is called after every run, `plan_progress(scenario, k, paths, elapsed,
     budget)` while plan k is made, and with k = paths and None times once the plans are made.
+    `finished`: runs already done, {(scenario, controller, path, trial): (figures, tracked positions)},
+    taken as they are (a resumed comparison; give their plans in `plans`).
+
+    A stop signal (`handplan.stopping`) ends it between runs: the result holds the runs that
+    finished, its table theirs, and `stopped` is set.
 
     `controllers`: names (`parse_controllers`), or None for every controller that can run with the
     model (`resolve_controllers`); each is checked against the model before anything is planned.
@@ -167,38 +177,52 @@ def run_compare(scenarios, controllers, trials: int = 10, paths: int = 10, model
         raise InputError("model", None, "compare takes a model file or sim (workers load it themselves)")
     per_scenario = [resolve_controllers(controllers, sc, model) for sc in scenarios]  # before any work
     total = paths * trials * sum(len(c) for c in per_scenario)
+    finished = finished or {}
     done = 0
     out = CompareResult(runs=[], table=[])
     own = executor is None
     executor = get_executor("local", 1) if own else executor
     try:
-        for sc, controllers in zip(scenarios, per_scenario):
-            out.scenarios[sc.name] = sc
-            if any("gate" in _split(c)[1] for c in controllers) and not gate_file and sc.gate is None:
-                raise InputError(sc.source, "gate", "a +gate controller needs a gate: the scenario names none "
-                                                    "(pass --gate FILE)")
-            given = (plans or {}).get(sc.name)
-            if given is not None and len(given) != paths:
-                raise InputError("plans", sc.name, f"expected {paths} plans, got {len(given)}")
-            made = list(given) if given is not None else [
-                plan(sc, model=plan_model if plan_model is not None else model, seed=sc.planner.seed + k,
-                     time=plan_time, gate=None,
-                     progress=None if plan_progress is None else (
-                         lambda t, b, k=k, name=sc.name: plan_progress(name, k, paths, t, b)))
-                for k in range(paths)]
-            if plan_progress is not None:
-                plan_progress(sc.name, paths, paths, None, None)  # planned: the runs follow
-            for k, p in enumerate(made):
-                out.references[(sc.name, k)] = p.positions
-            shared = _TrialSetup(sc, made, None if model is None else str(model),
-                                 None if gate_file is None else str(gate_file), hand_noise, seed, rerun, drift, adapt)
-            tasks = [(name, k, j) for k in range(paths) for j in range(trials) for name in controllers]
-            for (name, k, j), (fig, positions) in zip(tasks, executor.map(run_trial, tasks, shared=shared)):
-                out.runs.append(fig)
-                out.tracks[(sc.name, name, k, j)] = positions
-                done += 1
-                if progress is not None:
-                    progress(done, total)
+        with stopping.polled():  # a stop signal ends the comparison between runs
+            for sc, controllers in zip(scenarios, per_scenario):
+                out.scenarios[sc.name] = sc
+                if any("gate" in _split(c)[1] for c in controllers) and not gate_file and sc.gate is None:
+                    raise InputError(sc.source, "gate", "a +gate controller needs a gate: the scenario names none "
+                                                        "(pass --gate FILE)")
+                given = (plans or {}).get(sc.name)
+                if given is not None and len(given) != paths:
+                    raise InputError("plans", sc.name, f"expected {paths} plans, got {len(given)}")
+                made = list(given) if given is not None else [
+                    plan(sc, model=plan_model if plan_model is not None else model, seed=sc.planner.seed + k,
+                         time=plan_time, gate=None, handle_interrupt=False,
+                         progress=None if plan_progress is None else (
+                             lambda t, b, k=k, name=sc.name: plan_progress(name, k, paths, t, b)))
+                    for k in range(paths)]
+                stopping.check()  # a plan cut short by the stop is not run
+                out.plans[sc.name] = made
+                if plan_progress is not None:
+                    plan_progress(sc.name, paths, paths, None, None)  # planned: the runs follow
+                for k, p in enumerate(made):
+                    out.references[(sc.name, k)] = p.positions
+                shared = _TrialSetup(sc, made, None if model is None else str(model),
+                                     None if gate_file is None else str(gate_file), hand_noise, seed, rerun, drift,
+                                     adapt)
+                every = [(name, k, j) for k in range(paths) for j in range(trials) for name in controllers]
+                fresh = executor.map(run_trial, [t for t in every if (sc.name, *t) not in finished], shared=shared)
+                try:
+                    for name, k, j in every:
+                        stopping.check()
+                        key = (sc.name, name, k, j)
+                        fig, positions = finished[key] if key in finished else next(fresh)
+                        out.runs.append(fig)
+                        out.tracks[key] = positions
+                        done += 1
+                        if progress is not None:
+                            progress(done, total)
+                finally:
+                    fresh.close()
+    except stopping.StopRequested:
+        out.stopped = True
     finally:
         if own:
             executor.close()
@@ -243,6 +267,9 @@ def run_trial(setup: _TrialSetup, task) -> tuple[dict, np.ndarray]:
         result, fig = track_scenario(sc, p, kind, model=controller_model(setup.model, sc), gate=gate,
                                      hand_params=params, seed=grasp_seed, options=opts, on_step=on_step,
                                      drift=setup.drift)
+        if result.stop == "interrupted":  # a second signal dropped it under way: not a finished run
+            stopping.check()
+            raise KeyboardInterrupt
         if rec is not None:
             rec.log_tracked_path(result.rows)
     finally:
@@ -327,6 +354,98 @@ def write_outputs(result: CompareResult, out_dir, stem: str = "compare") -> dict
     atomic_write(paths["json"], lambda f: f.write(json.dumps(finite(doc), default=summary_default).encode()))
     plot_tracks(result, paths["png"])
     return {k: str(v) for k, v in paths.items()}
+
+
+#: about how long one run of each controller takes with one worker (s): plans of about 250 steps
+#: (cyl35_pocket) on this project's shared 2-core machine, where 300 runs of carrot, mppi and open-loop
+#: took about 20 min on 2 workers; `mpc` taken as slow as mppi. What `cost_line` foretells
+SECONDS_PER_RUN = {"open-loop": 0.5, "carrot": 9.0, "mppi": 14.0, "mpc": 14.0}
+
+
+def cost_line(scenarios, chosen, paths: int, trials: int, workers: int, plan_time: float | None,
+              finished: int = 0, plans: dict | None = None) -> str:
+    """What a comparison will cost, said before it starts: its runs, its plans, about how long."""
+    runs = sum(len(c) for c in chosen) * paths * trials
+    sizes = {len(c) for c in chosen}
+    shape = (f"{_count(len(scenarios), 'scenario')} x {_count(len(chosen[0]), 'controller')}" if len(sizes) == 1
+             else f"{_count(sum(sizes), 'scenario x controller pair')}")
+    shape += f" x {_count(paths, 'path')} x {_count(trials, 'trial')}"
+    one_each = sum(SECONDS_PER_RUN.get(_kind(n), max(SECONDS_PER_RUN.values())) for c in chosen for n in c)
+    run_s = one_each * paths * trials * (runs - finished) / max(runs, 1) / max(workers, 1)
+    to_plan = [sc for sc in scenarios if sc.name not in (plans or {})]
+    budgets = sorted({float(plan_time if plan_time is not None else sc.planner.time) for sc in to_plan})
+    resumed = f", {finished} already finished" if finished else ""
+    planning = (f", after planning {_count(paths * len(to_plan), 'path')} (up to "
+                f"{'/'.join(f'{b:g}' for b in budgets)} s each)" if to_plan else "")
+    more = "" if workers > 1 else "; --workers 2 shares them over 2 processes"
+    return (f"compare: {_count(runs, 'run')} ({shape}{resumed}): about {_duration(run_s)} with "
+            f"{_count(workers, 'worker')}{planning}{more}")
+
+
+def _kind(name: str) -> str:
+    base = _split(name)[0]
+    return VARIANTS.get(base, (base,))[0]
+
+
+def _count(n: int, what: str) -> str:
+    return f"{n} {what}{'s' if n != 1 else ''}"
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{max(seconds, 1):.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+#: what a stopped comparison keeps beside its tables, so the same command resumes it
+RESUME_FILE = "compare_resume.json"
+RESUME_FORMAT = "handplan-compare-resume"
+RESUME_MAX_BYTES = 256 << 20  # every run's tracked path: a few MB per hundred runs
+
+
+def _plain(v):
+    """`v` as JSON reads it back (tuples as lists, NaN as None)."""
+    return json.loads(json.dumps(finite(v), default=summary_default))
+
+
+def save_resume(result: CompareResult, path, key: dict) -> None:
+    """The plans and finished runs of a stopped comparison, with the `key` (the arguments that
+    decide its runs) a resuming call must match."""
+    runs = [[r["scenario"], r["controller"], r["path"], r["trial"], r,
+             result.tracks[(r["scenario"], r["controller"], r["path"], r["trial"])]]
+            for r in result.runs if r["scenario"] in result.plans]
+    doc = {"format": RESUME_FORMAT, "version": 1, "key": _plain(key),
+           "plans": {name: [p.to_dict() for p in ps] for name, ps in result.plans.items()}, "runs": runs}
+    try:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(str(path), None, f"cannot create the output folder: {exc.strerror}") from None
+    atomic_write(path, lambda f: f.write(json.dumps(finite(doc), default=summary_default).encode()))
+
+
+def load_resume(path, key: dict) -> tuple[dict, dict]:
+    """(plans, finished runs) of a stopped comparison for `run_compare`; InputError when it was
+    made with other arguments or is not such a file."""
+    src = str(path)
+    try:
+        doc = json.loads(read_text(path, max_bytes=RESUME_MAX_BYTES, what="compare resume file"))
+    except ValueError as exc:
+        raise InputError(src, None, f"not valid JSON ({exc}); delete it to start over") from None
+    if not isinstance(doc, dict) or doc.get("format") != RESUME_FORMAT or doc.get("version") != 1:
+        raise InputError(src, "format", f"expected a {RESUME_FORMAT} version 1 file; delete it to start over")
+    if doc.get("key") != _plain(key):
+        differ = sorted(k for k in set(doc.get("key") or {}) | set(_plain(key))
+                        if (doc.get("key") or {}).get(k) != _plain(key).get(k))
+        raise InputError(src, None, f"a stopped comparison with other arguments ({', '.join(differ)}) is here: "
+                                    "rerun it with the same ones to resume it, or delete this file to start over")
+    plans = {name: [Plan.from_dict(d, src) for d in ps] for name, ps in doc["plans"].items()}
+    finished = {}
+    for sc, ctrl, k, j, fig, positions in doc["runs"]:
+        fig = {f: math.nan if v is None else v for f, v in fig.items()}  # NaN travels as null
+        finished[(sc, ctrl, k, j)] = fig, np.array(positions, dtype=float).reshape(-1, 2)
+    return plans, finished
 
 
 #: room (mm) around the paths in the plot, beyond the object's own size, so the walls it meets show

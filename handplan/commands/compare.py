@@ -38,8 +38,12 @@ made with it too (--plan-model to plan with another).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import sys
+from pathlib import Path
+
+from handplan import stopping
 
 from handplan.control.adaptation import adapt_options, add_adapt_arguments
 from handplan.control.drift import add_drift_argument, parse_drift
@@ -53,6 +57,10 @@ from handplan.scenario import load_scenario
 # imported by `run`: `handplan --help` builds every command's parser and pays for what command modules import
 # at the top
 
+#: a comparison a user can wait for: 18 runs with the sim's three controllers, a few minutes on one
+#: worker (the reference's protocol, 10 paths x 10 trials, is 300 runs: about 20 min on 2 workers)
+DEFAULT_PATHS, DEFAULT_TRIALS = 2, 3
+
 NAME = "compare"
 HELP = "compare controllers on scenarios (tracking RMSE, success, drops, compute)"
 
@@ -63,8 +71,10 @@ def add_arguments(p) -> None:
                    help="comma-separated controllers, optionally with +gate, +recover, +adapt "
                         "(default: every one the model can run: carrot,mpc,mppi,open-loop with an NN, "
                         "carrot,mppi,open-loop with the sim)")
-    p.add_argument("--trials", type=int, default=10, help="trials per path (default 10)")
-    p.add_argument("--paths", type=int, default=10, help="plans (test paths) per scenario (default 10)")
+    p.add_argument("--trials", type=int, default=DEFAULT_TRIALS,
+                   help=f"trials per path (default {DEFAULT_TRIALS}; the reference's protocol: 10)")
+    p.add_argument("--paths", type=int, default=DEFAULT_PATHS,
+                   help=f"plans (test paths) per scenario (default {DEFAULT_PATHS}; the reference's protocol: 10)")
     p.add_argument("--model", metavar="sim|MODEL", help="the controllers' model; {object} is replaced by the "
                                                         "scenario's object (default: the scenario's model)")
     p.add_argument("--plan-model", metavar="sim|MODEL", help="model to plan with (default: --model)")
@@ -86,8 +96,8 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from handplan.progress import progress_bar
 
-    from handplan.bench.compare import (format_markdown, parse_controllers, resolve_controllers, run_compare,
-                                        write_outputs)
+    from handplan.bench.compare import (RESUME_FILE, cost_line, format_markdown, load_resume, parse_controllers,
+                                        resolve_controllers, run_compare, write_outputs)
 
     controllers = None if args.controllers is None else parse_controllers(args.controllers)
     drift = None if args.drift is None else parse_drift(args.drift)
@@ -110,21 +120,34 @@ def run(args) -> int:
     # every controller checked against its model before anything is planned
     chosen = [resolve_controllers(controllers, sc, _per_object(args.model, sc)) for sc in scenarios]
     total = args.trials * args.paths * sum(len(c) for c in chosen)
+    key = _resume_key(args, scenarios, chosen, drift, adapt)
+    resume_file = out / RESUME_FILE
+    plans, finished = load_resume(resume_file, key) if resume_file.exists() else ({}, {})
     results = None
-    with executor_from_args(args) as ex, progress_bar(total=total, unit="run", desc="compare") as bar:
-        done = 0
-        for sc, names in zip(scenarios, chosen):
-            model = _per_object(args.model, sc)
-            res = run_compare([sc], names, trials=args.trials, paths=args.paths, model=model,
-                              plan_model=_per_object(args.plan_model, sc), gate_file=args.gate,
-                              hand_noise=args.hand_noise, seed=args.seed, plan_time=args.plan_time,
-                              rerun=args.rerun, executor=ex, drift=drift, adapt=adapt,
-                              progress=lambda d, t, base=done: _ran(bar, base + d),
-                              plan_progress=lambda name, k, n, t, b: _planning(bar, name, k, n, t, b))
-            done += len(res.runs)
-            results = res if results is None else _merge(results, res)
+    with executor_from_args(args) as ex:
+        print(cost_line(scenarios, chosen, args.paths, args.trials, ex.workers, args.plan_time, len(finished),
+                        plans), file=sys.stderr)
+        with progress_bar(total=total, unit="run", desc="compare") as bar:
+            done = 0
+            for sc, names in zip(scenarios, chosen):
+                model = _per_object(args.model, sc)
+                res = run_compare([sc], names, trials=args.trials, paths=args.paths, model=model,
+                                  plan_model=_per_object(args.plan_model, sc), gate_file=args.gate,
+                                  hand_noise=args.hand_noise, seed=args.seed, plan_time=args.plan_time,
+                                  rerun=args.rerun, executor=ex, drift=drift, adapt=adapt,
+                                  plans={sc.name: plans[sc.name]} if sc.name in plans else None,
+                                  finished=finished, progress=lambda d, t, base=done: _ran(bar, base + d),
+                                  plan_progress=lambda name, k, n, t, b: _planning(bar, name, k, n, t, b))
+                done += len(res.runs)
+                results = res if results is None else _merge(results, res)
+                if res.stopped:
+                    bar.finish(f"stopped after {done} of {total} runs")
+                    break
+    if results.stopped:
+        _keep_stopped(results, out, resume_file, key, done, total)
     wrote: dict = {}
     save_or_keep(out, lambda folder: wrote.update(write_outputs(results, folder)))
+    resume_file.unlink(missing_ok=True)  # done: nothing left to resume
     if args.json:
         json.dump({"table": finite(results.table), "outputs": wrote}, sys.stdout)
         print()
@@ -132,6 +155,36 @@ def run(args) -> int:
         print(format_markdown(results.table), end="")
         print(f"wrote {', '.join(wrote.values())}")
     return 0
+
+
+def _keep_stopped(results, out, resume_file, key, done: int, total: int):
+    """A stopped comparison: the table of its finished runs, and what the same command resumes from."""
+    from handplan.bench.compare import save_resume, write_outputs
+
+    with stopping.polled():  # a later signal does not cut these writes short
+        if results.runs:
+            save_or_keep(out, lambda folder: write_outputs(results, folder))
+        if results.plans:
+            save_resume(results, resume_file, key)
+    what = (f"the table of the {done} finished runs of {total} in {out}/compare.md (.csv, .json, .png)"
+            if results.runs else f"no run had finished, nothing written to {out}")
+    resumes = "; the same command resumes from the next run" if results.plans else ""
+    raise stopping.StopRequested(stopping.last_signal(), kept=what + resumes)
+
+
+def _resume_key(args, scenarios, chosen, drift, adapt) -> dict:
+    """The arguments that decide a comparison's runs (its executor and outputs do not)."""
+    return {"scenarios": [[sc.name, _file_digest(sc.source)] for sc in scenarios], "controllers": chosen,
+            "trials": args.trials, "paths": args.paths, "model": args.model, "plan_model": args.plan_model,
+            "plan_time": args.plan_time, "gate": args.gate, "hand_noise": args.hand_noise, "seed": args.seed,
+            "drift": args.drift, "adapt": adapt, "rerun": args.rerun}
+
+
+def _file_digest(path: str) -> str | None:
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return None
 
 
 def _planning(bar, name, k, n, elapsed, budget) -> None:
@@ -158,4 +211,6 @@ def _merge(a, b):
     a.tracks.update(b.tracks)
     a.references.update(b.references)
     a.scenarios.update(b.scenarios)
+    a.plans.update(b.plans)
+    a.stopped = a.stopped or b.stopped
     return a

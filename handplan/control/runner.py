@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from handplan import stopping
 from handplan.control.base import Controller
 from handplan.layout import CONTROL_PERIOD
 
@@ -85,6 +86,7 @@ def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episo
             stop = "goal"
         else:
             for step in range(max_steps):
+                stopping.check_hurry()  # also where a Ctrl-C that a pymunk callback swallowed shows
                 if not np.isfinite(row[0]) or not np.isfinite(row[1]):
                     lost += 1
                     if lost >= lost_limit:
@@ -133,8 +135,9 @@ def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episo
                 if _at_goal(goal, row):
                     stop = "goal"
                     break
-    except KeyboardInterrupt:
-        stop, reason = "interrupted", "Ctrl-C"
+    except KeyboardInterrupt as exc:
+        stop = "interrupted"
+        reason = stopping.signal_name(exc.signum) if isinstance(exc, stopping.StopRequested) else "Ctrl-C"
         hand.release()
     except BaseException:
         hand.release()

@@ -32,6 +32,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
+from handplan import stopping
 from handplan.data.dataset import Dataset
 from handplan.data.transitions import Episode
 from handplan.dynamics.hand_params import cannot_hold, load_hand
@@ -129,6 +130,7 @@ def _grasp_and_run(config: CollectionConfig, index: int) -> Episode | str:
     states, actions, nexts = [], [], []
     state = hand.observe()
     for _ in range(config.max_episode_steps):
+        stopping.check_hurry()  # a second Ctrl-C drops the episode under way
         action = policy()
         ok = hand.apply(action)
         nxt = hand.observe()
@@ -336,20 +338,27 @@ def collect_many(configs: list[CollectionConfig], outs: list[str | Path], worker
     ex = get_executor(executor or "local", workers) if own else executor
     stream = ex.map(_episode_task, _episode_tasks(runs))
     try:
-        while not all(r.finished for r in runs):
-            try:
-                number, index, episode = next(stream)
-            except StopIteration:
-                break
-            run = runs[number]
-            if run.finished:
-                continue  # in flight when its run completed
-            run.add(index, episode)
-            report()
-    except BaseException:
+        with stopping.polled():  # a stop signal ends the run between episodes
+            while not all(r.finished for r in runs):
+                stopping.check()
+                try:
+                    number, index, episode = next(stream)
+                except StopIteration:
+                    break
+                run = runs[number]
+                if run.finished:
+                    continue  # in flight when its run completed
+                run.add(index, episode)
+                report()
+    except BaseException as exc:
         for run in runs:
             run.chunks.flush(run.last_index + 1)  # finished episodes are kept for --resume
             run.chunks.remove_if_empty()  # nothing to resume: no folder that asks for --resume
+        if isinstance(exc, stopping.StopRequested):
+            kept = [r for r in runs if r.chunks.dir.exists()]
+            exc.kept = (f"{sum(r.done for r in kept)} transitions kept in "
+                        f"{', '.join(str(r.chunks.dir) for r in kept)} (the same command with --resume continues)"
+                        if kept else "no episode had finished: nothing kept")
         raise
     finally:
         stream.close()

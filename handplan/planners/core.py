@@ -18,6 +18,7 @@ import time
 import numpy as np
 from ompl import base as ob
 
+from handplan import stopping
 from handplan.errors import InputError
 from handplan.failure import FailureGate
 from handplan.geometry import CollisionChecker
@@ -140,10 +141,12 @@ def plan(scenario, model=None, planner: str | None = None, time: float | None = 
             if progress is not None and now - last[0] > 0.2:
                 last[0] = now
                 progress(now - t0, budget)
-            return problem.interrupted or now >= deadline
+            return problem.interrupted or stopping.stop_requested() or now >= deadline
 
         ptc = ob.PlannerTerminationCondition(stop)
-        with _Interrupt(problem, handle_interrupt):
+        # SIGTERM and SIGHUP, recorded (handplan.stopping), end the search as Ctrl-C does: never an
+        # exception raised into OMPL's callback
+        with _Interrupt(problem, handle_interrupt), stopping.polled():
             status = setup.ss.solve(ptc)
         solve_time = _now() - t0
         exact = bool(setup.ss.haveExactSolutionPath())
@@ -205,7 +208,8 @@ def _make_plan(problem, sc, label, spec, end_key, exact, solve_time, stats) -> P
     if problem.gate is not None:
         pf = np.array([tab.pfail[k] for k in keys[1:]])
     length = float(np.sum(np.hypot(np.diff(aux[:, 0]), np.diff(aux[:, 1])))) if len(aux) > 1 else 0.0
-    status = "exact" if exact else ("interrupted" if problem.interrupted else "approximate")
+    interrupted = problem.interrupted or stopping.stop_requested()
+    status = "exact" if exact else ("interrupted" if interrupted else "approximate")
     stats = dict(stats, start=[float(v) for v in aux[0, :3]])
     return Plan(
         scenario=sc.name, object=problem.profile.name, hand=sc.hand, model=label, planner=spec.name,
