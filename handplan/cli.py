@@ -18,7 +18,7 @@ import sys
 import handplan.commands
 from handplan import __version__
 from handplan.errors import HandplanError
-from handplan.stopping import StopRequested, handle_signals, signal_name
+from handplan.stopping import StopRequested, handle_signals, last_signal, signal_name, stop_requested
 
 #: the order `--help` lists subcommands in; other modules of handplan.commands follow
 COMMANDS = ("collect", "data", "train", "evaluate", "classify", "plan", "track", "compare", "view",
@@ -72,7 +72,11 @@ def main(argv: list[str] | None = None) -> int:
     # argv None: this process is the command, and its handlers stay until it exits
     with handle_signals(f"handplan {args.command}", keep=argv is None):
         try:
-            return int(args._run(args) or 0)
+            code = int(args._run(args) or 0)
+            if code == 0 and stop_requested():  # a stop signal it honoured without raising (a cut-short plan)
+                print(f"handplan {args.command}: stopped by {signal_name(last_signal())}", file=sys.stderr)
+                return 128 + last_signal()
+            return code
         except HandplanError as exc:
             print(f"handplan {args.command}: error: {exc}", file=sys.stderr)
             return 2

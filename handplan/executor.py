@@ -554,7 +554,7 @@ class Executor:
         slot.handle = self._backend.submit(fn, shared_handle, slot.task, has_shared)
 
     def close(self) -> None:
-        with stopping.polled():  # a signal meanwhile is recorded: a pool shut half-way hangs the exit
+        with stopping.protected():  # a signal meanwhile is recorded: a pool shut half-way hangs the exit
             self._backend.close()
 
     def __enter__(self) -> "Executor":

@@ -15,15 +15,19 @@ record the request while a loop has said it looks for it:
             stopping.check()              # raises StopRequested once a stop was asked for
             ...                           # a run, a fold, an episode, an epoch, a generation
 
-Work inside a unit calls `stopping.check_hurry()` at safe points (a control
-step, a sim step, a wait for a worker): it raises only after a second signal,
-so the unit under way is dropped rather than finished. The command catches
-`StopRequested` where it can keep what finished, says what it kept in
-`exc.kept`, and lets it go on; `cli.main` ends with one line and exit status
-128 + the first signal's number. Outside `polled()` (a command with no such
-loop) the first signal raises `StopRequested` at once, as Ctrl-C always did,
-and `check_hurry()` raises too (for a raise cffi swallowed). No signal after
-the first raises anything, so the clean-up always runs to its end.
+A second signal hurries: it raises `StopRequested` where it lands, so the
+unit under way is dropped rather than finished, except inside `protected()`
+(a pool's shutdown, the writes that keep what finished, a planner's search in
+OMPL), where it is only recorded; work inside a unit also calls
+`stopping.check_hurry()` at safe points (a control step, a sim step, a wait
+for a worker), which raises after a second signal whatever swallowed it (cffi
+does, in a pymunk callback). The command catches `StopRequested` where it can
+keep what finished, says what it kept in `exc.kept`, and lets it go on;
+`cli.main` ends with one line and exit status 128 + the first signal's number.
+Outside `polled()` (a command with no such loop) the first signal raises
+`StopRequested` at once, as Ctrl-C always did, and `check_hurry()` raises too.
+No signal after the second raises anything (outside `polled()`, none after the
+first), so the clean-up always runs to its end.
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ import signal
 import sys
 import threading
 
-__all__ = ["StopRequested", "handle_signals", "polled", "check", "check_hurry", "stop_requested",
+__all__ = ["StopRequested", "handle_signals", "polled", "protected", "check", "check_hurry", "stop_requested",
            "STOP_SIGNALS", "signal_name", "last_signal"]
 
 #: the signals that stop a command (SIGHUP: the terminal went away)
@@ -60,6 +64,7 @@ class _State:
         self.hurry = threading.Event()
         self.signum: int | None = None
         self.polling = 0  # depth of `polled()` blocks
+        self.protecting = 0  # depth of `protected()` blocks
         self.finished = False  # the command is over: a signal is only recorded
         self.label = "handplan"
 
@@ -88,15 +93,18 @@ def _on_signal(signum, frame) -> None:
     if not _state.requested.is_set():
         _state.signum = signum
         _state.requested.set()
-        if _state.polling == 0:
+        if _state.polling == 0 and not _state.protecting:
             raise StopRequested(signum)
-        again = "Ctrl-C" if signum == signal.SIGINT else signal_name(signum)
-        _notice(f"{signal_name(signum)}: stopping after the work under way, keeping what finished "
-                f"({again} again: stop sooner)")
+        if _state.polling:
+            again = "Ctrl-C" if signum == signal.SIGINT else signal_name(signum)
+            _notice(f"{signal_name(signum)}: stopping after the work under way, keeping what finished "
+                    f"({again} again: stop sooner)")
     elif not _state.hurry.is_set():
         _state.hurry.set()
         if _state.polling:
             _notice(f"{signal_name(signum)} again: dropping the work under way")
+            if not _state.protecting:
+                raise StopRequested(_state.signum)
 
 
 def stop_requested() -> bool:
@@ -130,6 +138,17 @@ def polled():
         yield
     finally:
         _state.polling -= 1
+
+
+@contextlib.contextmanager
+def protected():
+    """Within: no signal raises, the first included (they are recorded): for work that must not be
+    cut half-way."""
+    _state.protecting += 1
+    try:
+        yield
+    finally:
+        _state.protecting -= 1
 
 
 @contextlib.contextmanager

@@ -20,7 +20,8 @@ from handplan.data.collection import CollectionConfig, collect, collect_many
 from handplan.errors import InputError
 from handplan.executor import ExecutorSpec, TaskError, WorkerLost, get_executor
 
-from scenario_fixtures import SMALL  # noqa: E402  (tests/ is on sys.path)
+from processes import session_members  # noqa: E402  (tests/ is on sys.path)
+from scenario_fixtures import SMALL  # noqa: E402
 
 
 # ---------------------------------------------------------------- task functions (workers import them by name)
@@ -317,22 +318,6 @@ def test_collect_cli_joins_a_running_ray_cluster_by_address(tmp_path, ray_execut
 
 # ---------------------------------------------------------------- no process outlives the command
 
-def _session_members(sid: int) -> set[int]:
-    """Live processes of session `sid` (Linux /proc), zombies excluded."""
-    out = set()
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-        except OSError:
-            continue
-        fields = stat[stat.rindex(")") + 2:].split()  # after "pid (comm) "
-        if fields[0] != "Z" and int(fields[3]) == sid:
-            out.add(int(entry.name))
-    return out
-
-
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
 def test_a_stopped_collect_with_workers_leaves_no_process_and_the_run_resumes(tmp_path, sig):
@@ -346,20 +331,20 @@ def test_a_stopped_collect_with_workers_leaves_no_process_and_the_run_resumes(tm
     partial = tmp_path / "x.npz.partial"
     deadline = time.monotonic() + 120
     try:
-        while time.monotonic() < deadline and not (len(_session_members(proc.pid)) >= 3
+        while time.monotonic() < deadline and not (len(session_members(proc.pid)) >= 3
                                                    and any(partial.glob("chunk_*.npz"))):
             assert proc.poll() is None, proc.stderr.read().decode()
             time.sleep(0.05)
-        assert len(_session_members(proc.pid)) >= 3, "the workers never started"
+        assert len(session_members(proc.pid)) >= 3, "the workers never started"
         proc.send_signal(sig)
         proc.wait(timeout=60)
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and _session_members(proc.pid):
+        while time.monotonic() < deadline and session_members(proc.pid):
             time.sleep(0.05)
-        left = _session_members(proc.pid)
+        left = session_members(proc.pid)
         assert not left, f"processes outlived the command: {left}"
     finally:
-        if proc.poll() is None or _session_members(proc.pid):
+        if proc.poll() is None or session_members(proc.pid):
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode != 0 and not out.exists()
     assert "Traceback" not in proc.stderr.read().decode()

@@ -549,7 +549,23 @@ def tracks_figure(result: CompareResult):
             ax.set_ylabel("y (mm)")
             ax.grid(alpha=0.25)
     fig.tight_layout()
+    _fit_contents(fig)
     return fig
+
+
+def _fit_contents(fig, pad_in: float = 0.1) -> None:
+    """Grow the figure until every title and legend is inside it: a long scenario or controller name,
+    or one panel whose legend is wider than the panel, would otherwise be cut at the edges."""
+    for _ in range(3):
+        fig.canvas.draw()
+        box = fig.get_tightbbox(fig.canvas.get_renderer())  # inches
+        w, h = fig.get_size_inches()
+        over_x = max(0.0, -box.x0) + max(0.0, box.x1 - w)
+        over_y = max(0.0, -box.y0) + max(0.0, box.y1 - h)
+        if over_x <= 0 and over_y <= 0:
+            return
+        fig.set_size_inches(w + over_x + 2 * pad_in * (over_x > 0), h + over_y + 2 * pad_in * (over_y > 0))
+        fig.tight_layout()
 
 
 def _plot_bounds(sc, refs, tracks, object_radius: float) -> tuple[np.ndarray, np.ndarray]:

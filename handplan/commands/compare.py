@@ -161,7 +161,7 @@ def _keep_stopped(results, out, resume_file, key, done: int, total: int):
     """A stopped comparison: the table of its finished runs, and what the same command resumes from."""
     from handplan.bench.compare import save_resume, write_outputs
 
-    with stopping.polled():  # a later signal does not cut these writes short
+    with stopping.protected():  # a later signal does not cut these writes short
         if results.runs:
             save_or_keep(out, lambda folder: write_outputs(results, folder))
         if results.plans:

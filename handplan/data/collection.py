@@ -351,9 +351,10 @@ def collect_many(configs: list[CollectionConfig], outs: list[str | Path], worker
                 run.add(index, episode)
                 report()
     except BaseException as exc:
-        for run in runs:
-            run.chunks.flush(run.last_index + 1)  # finished episodes are kept for --resume
-            run.chunks.remove_if_empty()  # nothing to resume: no folder that asks for --resume
+        with stopping.protected():  # a later signal does not cut the keeping short
+            for run in runs:
+                run.chunks.flush(run.last_index + 1)  # finished episodes are kept for --resume
+                run.chunks.remove_if_empty()  # nothing to resume: no folder that asks for --resume
         if isinstance(exc, stopping.StopRequested):
             kept = [r for r in runs if r.chunks.dir.exists()]
             exc.kept = (f"{sum(r.done for r in kept)} transitions kept in "

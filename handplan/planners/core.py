@@ -146,7 +146,7 @@ def plan(scenario, model=None, planner: str | None = None, time: float | None = 
         ptc = ob.PlannerTerminationCondition(stop)
         # SIGTERM and SIGHUP, recorded (handplan.stopping), end the search as Ctrl-C does: never an
         # exception raised into OMPL's callback
-        with _Interrupt(problem, handle_interrupt), stopping.polled():
+        with _Interrupt(problem, handle_interrupt), stopping.protected():
             status = setup.ss.solve(ptc)
         solve_time = _now() - t0
         exact = bool(setup.ss.haveExactSolutionPath())
