@@ -114,3 +114,24 @@ def test_rmse_figure_without_reference_figures(objects):
         assert labels == ["x: median", "x: 25-75 % of start points"]
     finally:
         plt.close(fig)
+
+
+def test_compare_figure_of_one_scenario_holds_its_titles_and_legends_inside(tmp_path):
+    import matplotlib.pyplot as plt
+
+    res = _compare_result()
+    long = "carrot-paced+gate+recover+adapt"  # one panel whose title and legend are wider than it
+    res.runs = [dict(r, controller=long, scenario="small") for r in res.runs if r["controller"] == "carrot"]
+    res.table = [dict(res.table[0], controller=long, runs=100)]
+    res.tracks = {(k[0], long, k[2], k[3]): v for k, v in res.tracks.items() if k[1] == "carrot"}
+    fig = tracks_figure(res)
+    try:
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        for ax in fig.axes:
+            for artist in (ax.title, ax.get_legend(), ax.xaxis.label, ax.yaxis.label):
+                box = artist.get_window_extent(renderer)
+                assert box.x0 >= 0 and box.y0 >= 0 and box.x1 <= fig.bbox.width and box.y1 <= fig.bbox.height, \
+                    (artist, box.extents, fig.bbox.extents)
+    finally:
+        plt.close(fig)
