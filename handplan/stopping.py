@@ -46,7 +46,8 @@ STOP_SIGNALS = tuple(s for s in (signal.SIGINT, getattr(signal, "SIGTERM", None)
 
 
 class StopRequested(KeyboardInterrupt):
-    """A stop signal asked the work to end. `kept` says what was kept (for the command's last line).
+    """A stop signal asked the work to end. `kept` says what was kept (for the command's last line),
+    `partial` carries the results that finished to a caller that keeps them.
 
     A KeyboardInterrupt, so every `except KeyboardInterrupt` that already
     releases a hand or flushes a file treats SIGTERM and SIGHUP as it treats Ctrl-C.
@@ -56,6 +57,7 @@ class StopRequested(KeyboardInterrupt):
         super().__init__(signum)
         self.signum = int(signum)
         self.kept = kept
+        self.partial = None
 
 
 class _State:

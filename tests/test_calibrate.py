@@ -323,3 +323,22 @@ def test_cmaes_is_deterministic_in_its_seed_and_leaves_numpys_generator_alone():
     assert c1 == c2 and np.array_equal(x1, x2)
     _, seen3 = run(5)
     assert not np.allclose(seen1[1:], seen3[1:])
+
+
+def test_a_stop_signal_ends_the_search_with_the_best_hand_so_far(recorded):
+    import os
+    import signal
+
+    from handplan import stopping
+
+    paths = episode_paths(recorded["data"])
+
+    def stop_after_three(done, total):
+        if done == 3:
+            os.kill(os.getpid(), signal.SIGTERM)  # recorded: the search ends before its next step
+
+    with stopping.handle_signals("test"):
+        result = calibrate(paths, "cyl35", "blue", ["unit_angle"], budget=40, horizon=60, stride=1000, workers=1,
+                           progress=stop_after_three)
+    assert result.stopped and 3 <= result.evaluations < 40
+    assert result.train["after"]["cost"] <= result.train["before"]["cost"]  # the best so far, scored

@@ -183,3 +183,49 @@ def test_a_hang_up_stops_a_sim_collection_keeping_every_finished_episode(tmp_pat
     kept = sum(len(Dataset.load(c)) for c in chunks)  # the episodes not yet in a full chunk too
     assert kept > 0 and f"{kept} transitions kept" in line[0]
     assert not out.exists() and np.isfinite(Dataset.load(chunks[0]).states[:, :2]).all()
+
+
+# ---------------------------------------------------------------- train, evaluate --cv
+
+def test_a_stop_signal_ends_an_nn_training_after_the_epoch_under_way(tmp_path):
+    from handplan.data.collection import CollectionConfig, collect
+    from handplan.dynamics.training import train_model
+
+    data = collect(CollectionConfig(object="cyl35", transitions=600, seed=3, max_episode_steps=200), tmp_path / "d.npz")
+
+    def stop_at_two(epoch, total):
+        if epoch == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with stopping.handle_signals("test"), stopping.polled():
+        model = train_model("nn", data, seed=0, epochs=50, hidden=(8,), progress=stop_at_two,
+                            should_stop=stopping.stop_requested)
+    assert model.info["stopped"] and model.info["epochs_run"] == 2
+    assert np.isfinite(model.predict(data.states[:5], data.actions[:5])[:, :2]).all()
+
+
+def test_evaluate_cv_stopped_by_ctrl_c_reports_the_folds_that_finished(rum_dir):
+    cmd = CLI + ["evaluate", "--cv", "leave-one-path-out", "--kind", "knn", "--starts", "2", "--horizons", "10",
+                 "--paths", str(rum_dir / "testpaths_cyl35_d_v0.pkl"), "--json"]
+    env = dict(os.environ)
+    env.pop("HANDPLAN_PROGRESS", None)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    err = []
+    try:
+        for line in proc.stderr:
+            err.append(line)
+            if line.startswith("cv testpaths_cyl35_d_v0: 1/"):
+                proc.send_signal(signal.SIGINT)
+                break
+        out, rest = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    err = "".join(err) + rest
+    assert proc.returncode == 130, err
+    report = json.loads(out)
+    (rep,) = report["files"].values()
+    folds = len(rep["per_path"])
+    total = int(err.split(" paths (")[0].rsplit("/", 1)[1])
+    assert 1 <= folds < total and f"the report of the {folds} finished folds of {total}" in report["stopped"]
+    assert [ln for ln in err.splitlines() if "stopped by SIGINT" in ln] and "Traceback" not in err

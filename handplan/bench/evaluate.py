@@ -23,6 +23,7 @@ from typing import Callable, Sequence
 import numpy as np
 from scipy.ndimage import median_filter, uniform_filter1d
 
+from handplan import stopping
 from handplan.bench.anchors import HORIZON_BUCKETS, REFERENCE_BUCKETS, REFERENCE_GP_RMSE, bucket_label
 from handplan.data.dataset import Dataset
 from handplan.data.paths import EvalPath
@@ -347,12 +348,25 @@ def leave_one_path_out_on(executor, setup: FoldSetup,
                           progress: Callable[[int, int], None] | None = None) -> tuple[RolloutErrors, list[dict]]:
     """`leave_one_path_out` with `train_model(setup.kind, ...)`, the folds run by `executor`
     (a `handplan.executor.Executor`): the same numbers whichever executor runs them. The per-path
-    rows also say what each fold trained on (transitions, fit time, the training choices applied)."""
+    rows also say what each fold trained on (transitions, fit time, the training choices applied).
+
+    A stop signal (`handplan.stopping`) ends it between folds: the StopRequested raised carries the
+    same of the folds that finished as `partial`."""
     folds = []
-    for j, result in enumerate(executor.map(run_fold, range(len(setup.paths)), shared=setup)):
-        folds.append(result)
-        if progress:
-            progress(j + 1, len(setup.paths))
+    try:
+        with stopping.polled():
+            for j, result in enumerate(executor.map(run_fold, range(len(setup.paths)), shared=setup)):
+                folds.append(result)
+                if progress:
+                    progress(j + 1, len(setup.paths))
+                stopping.check()
+    except stopping.StopRequested as exc:
+        exc.partial = _path_folds(setup, folds)
+        raise
+    return _path_folds(setup, folds)
+
+
+def _path_folds(setup: FoldSetup, folds: list) -> tuple[RolloutErrors, list[dict]]:
     total, per_path = _pool_folds(setup.paths, [r.errors for r in folds])
     for row, r in zip(per_path, folds):
         row.update(_fold_facts(r))
@@ -400,12 +414,20 @@ def object_fold_tasks(setup: ObjectFoldSetup, target_paths: Sequence[int]) -> li
 
 def leave_one_object_out_on(executor, setup: ObjectFoldSetup, tasks: Sequence[tuple[int, int]],
                             progress: Callable[[int, int], None] | None = None) -> dict[tuple[int, int], FoldResult]:
-    """The folds `tasks` of `run_object_fold`, run by `executor`."""
+    """The folds `tasks` of `run_object_fold`, run by `executor`. A stop signal ends it between
+    folds: the StopRequested raised carries those that finished as `partial`."""
     out = {}
-    for n, (task, result) in enumerate(zip(tasks, executor.map(run_object_fold, list(tasks), shared=setup))):
-        out[task] = result
-        if progress:
-            progress(n + 1, len(tasks))
+    try:
+        with stopping.polled():
+            for n, (task, result) in enumerate(zip(tasks, executor.map(run_object_fold, list(tasks),
+                                                                       shared=setup))):
+                out[task] = result
+                if progress:
+                    progress(n + 1, len(tasks))
+                stopping.check()
+    except stopping.StopRequested as exc:
+        exc.partial = out
+        raise
     return out
 
 

@@ -28,6 +28,7 @@ from typing import Callable, Sequence
 import numpy as np
 import yaml
 
+from handplan import stopping
 from handplan.bench.evaluate import rollout_errors
 from handplan.calibration.objective import (DEFAULT_FAILURE_COST, DEFAULT_LOAD_WEIGHT, RolloutObjective,
                                            make_window_sets, previous_actions)
@@ -68,6 +69,7 @@ class CalibrationResult:
     method: str = ""
     mirrored: bool = False
     history: list[float] = field(default_factory=list)  # best cost after each evaluation
+    stopped: bool = False  # a stop signal ended the search early: `hand` is the best found by then
 
     def summary(self) -> dict:
         return {"object": self.object, "start_hand": self.start.name, "hand": self.hand.name,
@@ -208,7 +210,9 @@ def calibrate(paths, obj, start="blue", parameters=None, *, holdout=(), budget: 
     windows of H steps start every max(stride, H) steps), follows the real object and loads.
 
     `holdout`: EvalPaths scored before and after (not fitted on). `budget`: cost evaluations. The
-    rollouts run on `executor` (local or ray[=ADDRESS], `workers` at once).
+    rollouts run on `executor` (local or ray[=ADDRESS], `workers` at once). A stop signal
+    (`handplan.stopping`) ends the search between generations: the result is the best hand so far,
+    scored as usual, with `stopped` set.
     """
     obj = get_object(obj, "--paths").name if not hasattr(obj, "convex_parts") else obj
     start_hand = load_hand(start)
@@ -236,6 +240,7 @@ def calibrate(paths, obj, start="blue", parameters=None, *, holdout=(), budget: 
     history: list[float] = []
     with RolloutObjective(obj, windows, load_weight, workers, executor, failure_cost) as objective:
         def cost_batch(xs):
+            stopping.check()  # between generations (or simplex steps)
             xs = [np.asarray(x, float) for x in xs][:max(budget - len(history), 0)]
             costs = objective.costs([space.hand(x) for x in xs]) if xs else []
             for x, c in zip(xs, costs):
@@ -251,14 +256,20 @@ def calibrate(paths, obj, start="blue", parameters=None, *, holdout=(), budget: 
         best.update(cost=first, x=x0.copy())
         history.append(first)
         hold_before = holdout_windows(objective, start_hand, holdout, eval_horizons, starts_per_path, seed)
+        stopped = False
         if budget > 1:
-            if method == "cmaes":
-                cmaes(cost_batch, x0, budget, sigma=sigma, popsize=popsize, seed=seed, first_cost=first)
-            else:
-                nelder_mead(cost_batch, x0, budget, step=sigma, first_cost=first)
+            try:
+                with stopping.polled():
+                    if method == "cmaes":
+                        cmaes(cost_batch, x0, budget, sigma=sigma, popsize=popsize, seed=seed, first_cost=first)
+                    else:
+                        nelder_mead(cost_batch, x0, budget, step=sigma, first_cost=first)
+            except stopping.StopRequested:
+                stopped = True  # the best hand so far is the result
         hand = space.hand(best["x"], name or f"{start_hand.name}-calibrated")
-        after = objective.errors(hand)
-        hold_after = holdout_windows(objective, hand, holdout, eval_horizons, starts_per_path, seed)
+        with stopping.polled():  # scored even after a stop (a second signal drops it)
+            after = objective.errors(hand)
+            hold_after = holdout_windows(objective, hand, holdout, eval_horizons, starts_per_path, seed)
     hold_rmse, hold_fails, hold_held = holdout_summary(hold_before, hold_after)
     start_read, end_read = space.readings(start_hand), space.readings(hand)
     return CalibrationResult(
@@ -266,7 +277,7 @@ def calibrate(paths, obj, start="blue", parameters=None, *, holdout=(), budget: 
         readings={k: (start_read[k], end_read[k]) for k in start_read},
         train={"before": before, "after": after}, holdout=hold_rmse, holdout_failures=hold_fails,
         holdout_held=hold_held, method=method,
-        evaluations=len(history), history=history)
+        evaluations=len(history), history=history, stopped=stopped)
 
 
 # --------------------------------------------------------------------------- the hand file

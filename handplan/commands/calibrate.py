@@ -49,6 +49,7 @@ from __future__ import annotations
 import json
 import sys
 
+from handplan import stopping
 from handplan.commands.train import parse_index_list
 from handplan.errors import InputError
 from handplan.executor import add_executor_arguments
@@ -132,6 +133,10 @@ def run(args) -> int:
                            name=args.name, seed=args.seed, progress=bar.update_to)
     result.mirrored = mirrored
     save_or_keep(args.out, lambda path: save_calibrated_hand(result, path, args.paths))
+    if result.stopped:
+        raise stopping.StopRequested(stopping.last_signal(), kept=f"wrote {args.out}: the best hand of the "
+                                                                 f"{result.evaluations} evaluations of {args.budget} "
+                                                                 "made before the stop")
     summary = dict(result.summary(), out=args.out, training_paths=len(train), holdout_paths=len(held))
     if args.json:
         json.dump(finite(summary), sys.stdout)

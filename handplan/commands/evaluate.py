@@ -45,6 +45,7 @@ from __future__ import annotations
 import json
 import sys
 
+from handplan import stopping
 from handplan.bench.anchors import bucket_label, parse_buckets, reference_gp, reference_gp_bucket, reference_key
 from handplan.commands.train import (add_on_off, load_training_data, object_feature_option, parse_index_list,
                                      require_positive)
@@ -193,6 +194,7 @@ def run(args) -> int:
               "buckets": [list(b) for b in buckets], "files": {}}
     curves = {}
     csv_rows = []
+    stopped = None  # the StopRequested that ended a cross-validation: what finished is reported
     t_start = time.perf_counter()
     if args.model:
         model = load_model(args.model)
@@ -213,20 +215,37 @@ def run(args) -> int:
             paths = paths_from_file(f)
             setup = ev.FoldSetup(paths, args.kind, _cv_metadata(f), _train_options(args), tuple(horizons),
                                  args.starts, args.seed, pooled, tuple(buckets))
-            with executor_from_args(args) as ex, \
-                    progress_bar(total=len(paths), desc=f"cv {_label(f)}", unit="path") as bar:
-                errs, per_path = ev.leave_one_path_out_on(ex, setup, progress=bar.update_to)
+            try:
+                with executor_from_args(args) as ex, \
+                        progress_bar(total=len(paths), desc=f"cv {_label(f)}", unit="path") as bar:
+                    errs, per_path = ev.leave_one_path_out_on(ex, setup, progress=bar.update_to)
+            except stopping.StopRequested as exc:
+                if exc.partial is None:
+                    raise
+                stopped, (errs, per_path) = exc, exc.partial
+                exc.kept = f"the report of the {len(per_path)} finished folds of {len(paths)} of {f}"
+                if not per_path:
+                    raise
             key = reference_key(f)
             report["files"][f] = dict(_file_report(errs, key), **_training_facts(per_path), per_path=per_path)
             curves[f"{args.kind} {_label(f)}"] = errs
             csv_rows += [_csv_row("leave-one-path-out", f, key, "fold", row["path"], 0, row, buckets)
                          for row in per_path]
             csv_rows.append(_csv_row("leave-one-path-out", f, key, "object", "", 0, report["files"][f], buckets))
+            if stopped is not None:
+                break
     elif args.cv == "leave-one-object-out":
-        csv_rows = _leave_one_object_out(args, horizons, buckets, target_paths, report, curves)
+        try:
+            csv_rows = _leave_one_object_out(args, horizons, buckets, target_paths, report, curves)
+        except stopping.StopRequested as exc:
+            if exc.partial is None:
+                raise
+            stopped, csv_rows = exc, exc.partial
     else:
         report["datasize"] = _datasize(args, horizons, buckets)
     report["wall_seconds"] = round(time.perf_counter() - t_start, 1)
+    if stopped is not None:
+        report["stopped"] = f"by {stopping.signal_name(stopped.signum)}: {stopped.kept}"
     if args.csv:
         _write_csv(args.csv, csv_rows)
     if args.plot and curves:
@@ -238,6 +257,8 @@ def run(args) -> int:
         print()
     else:
         _print_report(report)
+    if stopped is not None:
+        raise stopped
     return 0
 
 
@@ -277,8 +298,15 @@ def _leave_one_object_out(args, horizons, buckets, target_paths, report, curves)
     setup = ev.ObjectFoldSetup(objects, args.kind, meta, _train_options(args), tuple(horizons), args.starts,
                                args.seed, tuple(buckets), pooled)
     tasks = ev.object_fold_tasks(setup, target_paths)
-    with executor_from_args(args) as ex, progress_bar(total=len(tasks), desc="cv objects", unit="fold") as bar:
-        results = ev.leave_one_object_out_on(ex, setup, tasks, progress=bar.update_to)
+    stopped = None
+    try:
+        with executor_from_args(args) as ex, progress_bar(total=len(tasks), desc="cv objects", unit="fold") as bar:
+            results = ev.leave_one_object_out_on(ex, setup, tasks, progress=bar.update_to)
+    except stopping.StopRequested as exc:
+        if not exc.partial:
+            raise
+        stopped, results = exc, exc.partial
+        exc.kept = f"the report of the {len(results)} finished folds of {len(tasks)}"
     report["target_paths"] = target_paths
     rows = []
     all_facts = []
@@ -299,6 +327,9 @@ def _leave_one_object_out(args, horizons, buckets, target_paths, report, curves)
                 curves[f"{args.kind} {_label(f)} (K={k})"] = r.errors
         report["files"][f] = {"object": key, "by_target_paths": by_k}
     report.update(_training_facts(all_facts))
+    if stopped is not None:
+        stopped.partial = rows  # the caller reports what finished, then stops
+        raise stopped
     return rows
 
 

@@ -40,6 +40,7 @@ import json
 import sys
 import time
 
+from handplan import stopping
 from handplan.data.dataset import Dataset, load_any
 from handplan.data.paths import paths_from_file
 from handplan.data.rum import parse_rum_name
@@ -216,7 +217,8 @@ def run(args) -> int:
         if unknown:
             raise InputError("--features", None, f"unknown column {unknown[0]!r}; expected names like x,y,angle,load1,load2")
     t0 = time.perf_counter()
-    with progress_bar(desc=f"train {args.kind}", unit="epoch") as bar:
+    # a stop signal ends an nn's training after the epoch under way; the model so far is saved
+    with progress_bar(desc=f"train {args.kind}", unit="epoch") as bar, stopping.polled():
         if args.prior == "sim":
             model = _train_with_prior(args, data, bar)
         else:
@@ -224,16 +226,23 @@ def run(args) -> int:
                                 mirror=args.mirror, seed=args.seed, progress=bar.update_to,
                                 source=", ".join(args.data), multistep=args.multistep,
                                 object_features=object_feature_option(args.object_features),
-                                **model_options(args))
+                                should_stop=stopping.stop_requested, **model_options(args))
             if args.object:
                 model = model.with_object(args.object)
-        if model.info.get("stopped_early"):
+        if model.info.get("stopped"):
+            bar.finish(f"stopped at epoch {model.info['epochs_run']}")
+        elif model.info.get("stopped_early"):
             bar.finish(f"early stop at epoch {model.info['epochs_run']}: the validation loss stopped improving")
         elif bar.total:
             bar.finish()
     seconds = time.perf_counter() - t0
     model.info["data"] = list(args.data)
-    save_or_keep(out, model.save)
+    with stopping.protected():
+        save_or_keep(out, model.save)
+    if stopping.stop_requested():
+        epochs = (f"after {model.info['epochs_run']} of its {model.regressor.epochs} epochs (the best validation "
+                  "epoch's weights)" if model.info.get("stopped") else "its training had finished")
+        raise stopping.StopRequested(stopping.last_signal(), kept=f"wrote {args.out}: {epochs}")
     summary = {"out": args.out, "kind": args.kind, "features": model.features, "context": model.context,
                "transitions": model.info["transitions"], "dropped_nan": model.info.get("dropped_nan"),
                "smooth_window": model.info["smooth_window"], "mirror_centre_mm": model.info["mirror_centre_mm"],

@@ -157,11 +157,12 @@ class LearnedModel:
     @classmethod
     def fit(cls, regressor, dataset, features: Sequence[str], context: Sequence[str] = (), *,
             seed: int = 0, progress=None, source: str = "dataset", object_features: Sequence[str] = (),
-            row_objects: Sequence[str] | None = None) -> "LearnedModel":
+            row_objects: Sequence[str] | None = None, should_stop=None) -> "LearnedModel":
         """Train `regressor` on a `handplan.data.dataset.Dataset`.
 
         With `object_features`, `row_objects` names each row's object (N,); the model keeps the
-        descriptor of the dataset's object (or of the first row's when the rows mix objects)."""
+        descriptor of the dataset's object (or of the first row's when the rows mix objects).
+        `should_stop`: for a regressor trained in epochs, ends its training early when true."""
         model = cls(regressor, features, context, object_features=object_features)
         if model.object_features and (row_objects is None or len(row_objects) != len(dataset)):
             raise InputError(source, "object", "object features need each training row's object")
@@ -190,7 +191,8 @@ class LearnedModel:
             "f_low": X[:, :k].min(axis=0) - BOX_MARGIN * span, "f_high": X[:, :k].max(axis=0) + BOX_MARGIN * span,
         }
         regressor.fit((X - model.norm["x_mean"]) / model.norm["x_std"],
-                      (Y - model.norm["y_mean"]) / model.norm["y_std"], seed=seed, progress=progress)
+                      (Y - model.norm["y_mean"]) / model.norm["y_std"], seed=seed, progress=progress,
+                      **({} if should_stop is None else {"should_stop": should_stop}))
         model.info = {"transitions": int(len(X)), "dropped_nan": dropped,
                       "dropped_failures": int(np.sum(finite & ~keep)), "seed": seed,
                       "object": dataset.metadata.get("object"),

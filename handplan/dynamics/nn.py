@@ -58,7 +58,7 @@ import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -666,9 +666,10 @@ class NNRegressor:
         return order[n_val:], order[:n_val]
 
     def fit(self, X: np.ndarray, Y: np.ndarray, *, seed: int | None = None,
-            progress: ProgressFn | None = None) -> "NNRegressor":
+            progress: ProgressFn | None = None, should_stop: Callable[[], bool] | None = None) -> "NNRegressor":
         """Train on (N, d_in) -> (N, d_out) normalised arrays; returns self.
-        `progress(epoch, max_epochs)` is called after every epoch."""
+        `progress(epoch, max_epochs)` is called after every epoch; training ends after the epoch
+        at which `should_stop()` is true (a stop signal: the best weights so far are kept)."""
         import torch
 
         X = np.asarray(X, dtype=np.float64)
@@ -742,6 +743,7 @@ class NNRegressor:
             hist_lr: list[float] = []
             stopped_early = False
             timed_out = False
+            stopped = False
             bs = self.batch_size
             epoch = 0
             for epoch in range(1, self.epochs + 1):
@@ -784,6 +786,9 @@ class NNRegressor:
                 if self.max_seconds is not None and time.perf_counter() - t0 > self.max_seconds:
                     timed_out = epoch < self.epochs
                     break
+                if should_stop is not None and should_stop():
+                    stopped = epoch < self.epochs
+                    break
 
             final = best if n_val else [p.detach() for p in params]
             n_layers = len(self.hidden) + 1
@@ -800,6 +805,7 @@ class NNRegressor:
             "epochs_run": epoch,
             "stopped_early": bool(stopped_early),
             "timed_out": bool(timed_out),
+            "stopped": bool(stopped),
             "best_val_loss": float(best_val.mean()) if n_val else None,
             "member_best_val_loss": [float(v) for v in best_val] if n_val else None,
             "best_epoch": [int(e) for e in best_epoch] if n_val else None,

@@ -265,7 +265,7 @@ def _object_feature_names(object_features) -> tuple[str, ...]:
 def train_model(kind: str, dataset, features: Sequence[str] | None = None, context: bool | None = None, *,
                 smooth: int | None = None, mirror: bool | None = None, seed: int = 0, progress=None,
                 source: str = "dataset", object_features: bool | Sequence[str] | None = None,
-                multistep: int | None = None, **options):
+                multistep: int | None = None, should_stop=None, **options):
     """Fit a `LearnedModel` of `kind` on a Dataset.
 
     context: append the episode's first state to the input; None means none on
@@ -283,6 +283,8 @@ def train_model(kind: str, dataset, features: Sequence[str] | None = None, conte
     multistep: an nn is then fine-tuned on rollouts of this many steps
     (`handplan.dynamics.multistep`); None means `REAL_MULTISTEP` on real data
     and none on simulated data, 0 none.
+    should_stop: an nn ends its training after the epoch at which this is true (a stop signal), with
+    info "stopped" set and no fine-tuning.
     """
     real = not is_simulated(dataset)
     object_names = _object_feature_names(object_features)
@@ -319,13 +321,16 @@ def train_model(kind: str, dataset, features: Sequence[str] | None = None, conte
         if objects is not None:  # the mirror image follows the rows; the descriptor is mirror-invariant
             objects = np.concatenate([objects, objects])
     model = LearnedModel.fit(reg, data, feats, feats if context else (), seed=seed, progress=progress,
-                             source=source, object_features=object_names, row_objects=objects)
+                             source=source, object_features=object_names, row_objects=objects,
+                             should_stop=should_stop if kind == "nn" else None)
     model.info["kind"] = kind
     history = getattr(reg, "history", None) or {}
     if "epochs_run" in history:
         model.info["epochs_run"] = int(history["epochs_run"])
         model.info["stopped_early"] = bool(history.get("stopped_early"))
-    if multistep:
+        if history.get("stopped"):
+            model.info["stopped"] = True  # by a stop signal, after epochs_run of its epochs
+    if multistep and not model.info.get("stopped"):
         fitted = model.info.get("epochs_run", 0)
         step_progress = None if progress is None else (lambda e, total: progress(fitted + e, fitted + total))
         multistep_finetune(model, data, int(multistep), seed=seed, row_objects=objects, progress=step_progress)
