@@ -38,6 +38,8 @@ import sys
 import time
 from pathlib import Path
 
+from handplan.stopping import run_script
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 DEFAULT_SCENARIOS = "cyl35_slot_left,cyl30_slot_right,sqr30_hole_left"
@@ -132,4 +134,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main, "bench_adapt"))

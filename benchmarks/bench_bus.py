@@ -44,6 +44,7 @@ import numpy as np
 from handplan.hardware.bus import ServoBus
 from handplan.hardware.calibration import load_calibration
 from handplan.hardware.real_hand import TICK_BLOCK, open_real_hand
+from handplan.stopping import run_script
 
 PERIOD = 0.1
 TARGET_HEADROOM = 0.5
@@ -209,4 +210,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main, "bench_bus"))

@@ -26,11 +26,14 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from handplan.stopping import run_script
 
 TARGET_REDUCTION = 2.0
 
@@ -133,4 +136,4 @@ def print_baselines(train, held, horizons, starts: int, seed: int) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main, "bench_calibrate"))

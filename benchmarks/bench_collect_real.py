@@ -46,6 +46,7 @@ from handplan.data.paths import paths_from_file
 from handplan.hardware.emulator import ServoEmulator
 from handplan.hardware.episodes import is_drop
 from handplan.hardware.real_hand import open_real_hand
+from handplan.stopping import run_script
 
 PERIOD = 0.1
 TARGET_HZ = 9.5
@@ -307,4 +308,4 @@ def _print(r: dict, args) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_script(main, "bench_collect_real"))

@@ -29,6 +29,8 @@ import sys
 import time
 from pathlib import Path
 
+from handplan.stopping import run_script
+
 CACHE = Path("/tmp/handplan_bench")
 TARGET_CARROT_MM = 1.0
 TARGET_MPC_MS = 30.0
@@ -154,4 +156,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main, "bench_control"))

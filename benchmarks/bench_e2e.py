@@ -21,6 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from handplan.stopping import run_script
+
 TARGET_RATIO = 2.0
 
 
@@ -77,4 +79,4 @@ def _object(scenario: str) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main, "bench_e2e"))

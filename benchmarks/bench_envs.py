@@ -15,12 +15,15 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 
 import gymnasium as gym
 import numpy as np
 
 import handplan.envs  # noqa: F401  (registers the environments)
+
+from handplan.stopping import run_script
 
 OBSERVATION = ["x", "y", "load1", "load2"]
 
@@ -129,4 +132,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main, "bench_envs"))

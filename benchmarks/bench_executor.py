@@ -22,12 +22,14 @@ from __future__ import annotations
 import argparse
 import os
 import pickle
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 from handplan.data.collection import CollectionConfig, collect, run_episode
 from handplan.executor import get_executor
+from handplan.stopping import run_script
 
 
 def noop(x):
@@ -179,4 +181,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main, "bench_executor"))

@@ -39,6 +39,7 @@ from handplan.failure import (CLASSIFIER_NAMES, CLASSIFIERS, FailureGate, compar
                               load_labelled, prepare_splits, select)
 from handplan.failure.compare import GATE_BUDGET
 from handplan.failure.probe import probe_actions
+from handplan.stopping import run_script
 
 OBJECTS = ("cyl35", "poly10", "sqr30", "tri50", "str40")
 TARGET_BALANCED_ACCURACY = 0.97
@@ -220,4 +221,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_script(main, "bench_failure"))

@@ -15,6 +15,7 @@ RMSE in units of the target std. Then the diffusion-map eigensolvers.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import numpy as np
@@ -22,6 +23,7 @@ from threadpoolctl import threadpool_limits
 
 from handplan.dynamics.gp import KNNRegressor, LocalGPRegressor, ManifoldGPRegressor, diffusion_map
 from handplan.layout import DISCRETE_ACTIONS
+from handplan.stopping import run_script
 
 REFERENCE_MS = 440.0  # the reference's time per GP prediction
 TARGET_ONE_MS = 10.0
@@ -135,4 +137,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main, "bench_gp"))

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import sys
 import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -28,6 +29,7 @@ from handplan.hardware.camera import Intrinsics  # noqa: E402
 from handplan.hardware.marker_layout import MARKER_NAMES, square_corners  # noqa: E402
 from handplan.hardware.markers import MarkerTracker, wrap_angle  # noqa: E402
 from handplan.hardware.synthetic_camera import DEFAULT_INTRINSICS, SyntheticCamera  # noqa: E402
+from handplan.stopping import run_script
 
 cv2.setNumThreads(1)
 
@@ -167,4 +169,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main, "bench_markers"))

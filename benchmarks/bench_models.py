@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -47,6 +48,7 @@ from handplan.data.collection import CollectionConfig, collect, replay_paths, va
 from handplan.data.dataset import Dataset
 from handplan.data.paths import EvalPath, paths_from_file
 from handplan.dynamics.training import dataset_from_paths, train_model
+from handplan.stopping import run_script
 
 HORIZONS = (10, 50, 100, 200, 400)
 REAL_HORIZONS = (10, 50)  # the real tables: these, then the reference's buckets
@@ -318,4 +320,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main, "bench_models"))

@@ -13,10 +13,13 @@ iteration count asked; the carrot step on the same states is the baseline.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from handplan.stopping import run_script
 
 TARGET_MS = 30.0
 
@@ -69,4 +72,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main, "bench_mpc"))

@@ -14,7 +14,10 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
+
+from handplan.stopping import run_script
 
 
 def step_ms(scenario, samples: int, workers: int, steps: int) -> float:
@@ -64,4 +67,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main, "bench_mppi_sim"))

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 
 import numpy as np
@@ -30,6 +31,7 @@ import numpy as np
 from threadpoolctl import threadpool_info, threadpool_limits
 
 from handplan.dynamics.nn import NNRegressor, _n_cores
+from handplan.stopping import run_script
 
 REFERENCE_MS = 2.8  # reference: per NN prediction
 TARGET_ONE_MS = 0.05
@@ -174,4 +176,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main, "bench_nn"))

@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from handplan.stopping import run_script
+
 CACHE = Path("/tmp/handplan_bench")
 TARGET_MEDIAN_S = 2.0
 TARGET_SUCCESS = 0.95
@@ -241,4 +243,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_script(main, "bench_plan"))

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -40,6 +41,7 @@ from handplan.bench.evaluate import action_mean_positions, rollout_errors
 from handplan.data.dataset import Dataset
 from handplan.data.paths import paths_from_file
 from handplan.dynamics.training import dataset_from_paths, train_model
+from handplan.stopping import run_script
 
 OBJECTS = ("cyl30", "cyl35", "cyl45", "poly10", "poly6", "sqr30", "str40", "tri50")
 HORIZONS = (150, 300)
@@ -208,4 +210,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main, "bench_priors"))

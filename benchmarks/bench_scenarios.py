@@ -20,6 +20,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from handplan.stopping import run_script
+
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
 
@@ -56,4 +58,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_script(main, "bench_scenarios"))

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -29,6 +30,7 @@ import numpy as np
 from handplan.data.collection import CollectionConfig, collect, collection_rate
 from handplan.dynamics.hand_params import load_hand
 from handplan.dynamics.planar_hand import _FLEX_SIGN, _LOAD_SIGN, ACTUATOR_FINGER, PlanarHand
+from handplan.stopping import run_script
 
 GAZEBO_RATE = 10.0  # transitions/s of the reference simulation (about real time)
 TARGET_RATE = 1000.0
@@ -185,4 +187,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main, "bench_sim"))

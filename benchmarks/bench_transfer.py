@@ -25,8 +25,11 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from pathlib import Path
+
+from handplan.stopping import run_script
 
 TARGET_RATIO = 1.2
 HORIZONS = (50, 100)
@@ -132,4 +135,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main, "bench_transfer"))

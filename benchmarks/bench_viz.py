@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -30,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from handplan.hardware.sim_hand import SimHand
+from handplan.stopping import run_script
 from handplan.viz import open_recording, record_collection
 
 TARGET_RATIO = 1.10
@@ -129,4 +131,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main, "bench_viz"))

@@ -18,7 +18,7 @@ import sys
 import handplan.commands
 from handplan import __version__
 from handplan.errors import HandplanError
-from handplan.stopping import StopRequested, handle_signals, last_signal, signal_name, stop_requested
+from handplan.stopping import StopRequested, handle_signals, stop_requested, stopped_status
 
 #: the order `--help` lists subcommands in; other modules of handplan.commands follow
 COMMANDS = ("collect", "data", "train", "evaluate", "classify", "plan", "track", "compare", "view",
@@ -73,17 +73,13 @@ def main(argv: list[str] | None = None) -> int:
     with handle_signals(f"handplan {args.command}", keep=argv is None):
         try:
             code = int(args._run(args) or 0)
-            if code == 0 and stop_requested():  # a stop signal it honoured without raising (a cut-short plan)
-                print(f"handplan {args.command}: stopped by {signal_name(last_signal())}", file=sys.stderr)
-                return 128 + last_signal()
-            return code
+            # a stop signal it honoured without raising (a plan cut short) still says so
+            return stopped_status(f"handplan {args.command}") if code == 0 and stop_requested() else code
         except HandplanError as exc:
             print(f"handplan {args.command}: error: {exc}", file=sys.stderr)
             return 2
         except StopRequested as exc:
-            kept = f": {exc.kept}" if exc.kept else ""
-            print(f"handplan {args.command}: stopped by {signal_name(exc.signum)}{kept}", file=sys.stderr)
-            return 128 + exc.signum
+            return stopped_status(f"handplan {args.command}", exc)
         except KeyboardInterrupt:
             print(f"handplan {args.command}: interrupted", file=sys.stderr)
             return 130

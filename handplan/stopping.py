@@ -38,7 +38,8 @@ import sys
 import threading
 
 __all__ = ["StopRequested", "handle_signals", "polled", "protected", "check", "check_hurry", "stop_requested",
-           "STOP_SIGNALS", "signal_name", "last_signal"]
+           "STOP_SIGNALS", "signal_name", "last_signal",
+           "stopped_status", "run_script"]
 
 #: the signals that stop a command (SIGHUP: the terminal went away)
 STOP_SIGNALS = tuple(s for s in (signal.SIGINT, getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None))
@@ -151,6 +152,25 @@ def protected():
         yield
     finally:
         _state.protecting -= 1
+
+
+def stopped_status(label: str, exc: StopRequested | None = None) -> int:
+    """Say on stderr, in one line, that a stop signal ended the work (and what was kept); the exit status."""
+    signum = exc.signum if exc is not None else last_signal()
+    kept = f": {exc.kept}" if exc is not None and exc.kept else ""
+    print(f"{label}: stopped by {signal_name(signum)}{kept}", file=sys.stderr)
+    return 128 + signum
+
+
+def run_script(main, label: str) -> int:
+    """A script's `main()` (a benchmark's) under the stop handlers, as `handplan.cli.main` runs a
+    command: a stop signal ends it with one line and exit status 128 + the signal's number."""
+    with handle_signals(label, keep=True):
+        try:
+            code = int(main() or 0)
+        except StopRequested as exc:
+            return stopped_status(label, exc)
+        return stopped_status(label) if code == 0 and stop_requested() else code
 
 
 @contextlib.contextmanager

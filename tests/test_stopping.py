@@ -26,6 +26,12 @@ from scenario_fixtures import SMALL  # noqa: E402
 CLI = [sys.executable, "-m", "handplan.cli"]
 
 
+def _with_ctrl_c():
+    # Ctrl-C as a terminal delivers it: a parent started in the background (CI) hands its children
+    # SIGINT ignored, and a command then rightly never sees it
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 # ---------------------------------------------------------------- the mechanism, in this process
 
 def test_a_first_signal_in_a_polled_loop_is_recorded_and_a_second_raises():
@@ -93,7 +99,8 @@ def _signal_after_first_run(cmd, signals, gap_s=0.05, **popen):
     """Start `cmd`, send `signals` once its progress says a run finished; (returncode, stderr, pid)."""
     env = dict(os.environ)
     env.pop("HANDPLAN_PROGRESS", None)  # the log lines of a command off a terminal
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env, **popen)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=_with_ctrl_c, **popen)
     seen = []
     try:
         for line in proc.stderr:
@@ -209,7 +216,8 @@ def test_evaluate_cv_stopped_by_ctrl_c_reports_the_folds_that_finished(rum_dir):
                  "--paths", str(rum_dir / "testpaths_cyl35_d_v0.pkl"), "--json"]
     env = dict(os.environ)
     env.pop("HANDPLAN_PROGRESS", None)
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=_with_ctrl_c)
     err = []
     try:
         for line in proc.stderr:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import sys
 import time
 
@@ -99,10 +100,10 @@ def _until_stopped(work, out: str, kept: str):
         print(f"handplan collect: paused: {exc}. {kept.capitalize()} are in {out}.partial; "
               "fix it and run the same command with --resume", file=sys.stderr)
         return PAUSED_EXIT, (None, None)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM/SIGHUP as handplan.stopping raises them
         print(f"handplan collect: interrupted (torque released); {kept} are in {out}.partial: "
               "--resume continues", file=sys.stderr)
-        return 130, (None, None)
+        return 128 + getattr(exc, "signum", signal.SIGINT), (None, None)
 
 
 def _summary(args, data, **figures) -> dict:
