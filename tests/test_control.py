@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -13,11 +14,12 @@ from handplan.control import make_controller, run_closed_loop, track_scenario
 from handplan.control.base import Decision
 from handplan.control.metrics import distance_to_polyline, nearest_point_rmse, time_indexed_rmse
 from handplan.control.reference import Progress, Reference
+from handplan.control.session import controller_model
 from handplan.errors import InputError
 from handplan.hardware.sim_hand import SimHand
 from handplan.layout import DISCRETE_ACTIONS
 from handplan.planners import plan
-from handplan.scenario import scenario_from_dict
+from handplan.scenario import Goal, load_scenario, resolve_scenario_path, scenario_from_dict
 from handplan.scenario_start import scenario_start
 
 from scenario_fixtures import SMALL  # noqa: E402  (tests/ is on sys.path)
@@ -117,10 +119,29 @@ def test_runner_stops_on_a_drop_and_reports_it():
     sc = scenario()
     hand, first = start_hand(sc)
     result = run_closed_loop(hand, OpenBoth(), sc.goal, max_steps=2000, episode_start=first)
-    assert result.reason in ("dropped", "actuator_limit", "overload") and not result.reached
-    assert result.stop == ("dropped" if result.reason == "dropped" else "hand_stopped")
+    assert hand.failure_reason in ("dropped", "actuator_limit", "overload") and not result.reached
+    assert result.stop == ("dropped" if hand.failure_reason == "dropped" else "hand_stopped")
+    if hand.failure_reason != "dropped":  # which actuator, and how far past its limit
+        assert re.match(r"(overload: actuator [12] load \d+ > |actuator_limit: actuator [12] at )", result.reason)
     assert hand.dropped()
     assert result.steps < 2000 and len(result.rows) == result.steps + 1
+
+
+class CloseBoth(OpenBoth):
+    """Closes both fingers every step: the tendons tighten until a servo overloads."""
+
+    def act(self, row, step):
+        return Decision(np.array([1.5, 1.5]))
+
+
+def test_an_overload_says_which_actuator_and_by_how_much():
+    sc = scenario()
+    hand, first = start_hand(sc)
+    result = run_closed_loop(hand, CloseBoth(), sc.goal, max_steps=2000, episode_start=first)
+    assert result.stop == "hand_stopped" and hand.failure_reason == "overload"
+    k = int(np.argmax(np.abs(result.rows[-1, 11:13])))
+    load = re.match(r"overload: actuator ([12]) load (\d+) > 280$", result.reason)
+    assert load and int(load[1]) == k + 1 and abs(int(load[2]) - abs(result.rows[-1, 11 + k])) <= 1
 
 
 class Interrupting(OpenBoth):
@@ -276,6 +297,38 @@ def test_stall_recovery_replays_the_plan_from_where_the_object_is(sim_plan):
     assert np.array_equal(result.actions[10:15], p.actions[:5])
     result, fig = track_scenario(sc, p, "carrot", model="sim", options={"recover": True})
     assert fig["recoveries"] == 0 and result.stop == "goal"  # a working carrot never stalls here
+
+
+def test_a_run_at_the_step_cap_says_where_it_stalled(sim_plan):
+    sc, p = sim_plan
+    hand, first = start_hand(sc)
+    result = run_closed_loop(hand, Still(), sc.goal, max_steps=30, episode_start=first,
+                             reference=Reference.from_plan(p))
+    assert result.stop == "step_cap"
+    stalled = re.match(r"stalled at \d+ % of the path, [\d.]+ mm from the goal: no progress along the path "
+                       r"for (\d+) steps \(the object moved ([\d.]+) mm over the last \d+\)$", result.reason)
+    assert stalled and int(stalled[1]) >= 25 and float(stalled[2]) < 0.5, result.reason
+    # at the goal's position but turned: the orientation is what is missing
+    row = hand.observe()
+    turned = Goal(tuple(row[:2]), 2.0, angle=row[2] + 1.0, angle_tolerance=0.3)
+    result = run_closed_loop(hand, Still(), turned, max_steps=3, episode_start=first, reference=Reference.from_plan(p))
+    assert result.reason.startswith("at the goal's position (0.0 mm) but 1.00 rad off its orientation")
+
+
+def test_carrot_does_not_stall_where_no_single_step_brings_the_object_closer():
+    # on the shipped elp40 plan the carrot used to stop at the path's 60th point: from there every
+    # action of the set takes the object away from the carrot in its first step (the fingers' response
+    # lags), so the one-step choice swapped between closing and opening both fingers for ever
+    sc = load_scenario(resolve_scenario_path("elp40_hole_left"))
+    p = plan(sc, model="sim")
+    n = 110
+    ref = Reference(p.positions[:n + 1], p.actions[:n])
+    goal = Goal(tuple(p.positions[n]), 1.0)
+    ctrl = make_controller("carrot", controller_model("sim", sc), ref, sc)
+    hand, first = start_hand(sc)
+    result = run_closed_loop(hand, ctrl, goal, max_steps=150, episode_start=first, reference=ref)
+    assert result.stop == "goal", result.reason
+    assert ctrl.lookaheads > 0  # it got there by looking further than one step
 
 
 def test_compare_gives_the_same_runs_on_a_process_pool(sim_plan):

@@ -8,6 +8,14 @@ predicts the next position for every action of the discrete set, the gate
 the action landing closest to the carrot is applied. When the gate refuses
 them all, the least risky one is taken (and counted).
 
+Where no action of the set brings the object closer in one step (not in the
+reference: the fingers' response lags, or the object must first move away
+from the carrot), the one-step choice is a local minimum: it swaps between
+actions that undo each other and the object stays put until the step cap.
+There each action is judged instead by its rollout held for `lookahead`
+steps (the carrot's own horizon; plans hold their actions for 5-30 steps),
+by how close it passes to the carrot; `lookaheads` counts those steps.
+
 `paced` (not in the reference) keeps the carrot from running ahead of the
 plan's schedule: the carrot's base is the lesser of the object's progress and
 the step count, so an object ahead of time is held back to the plan's pace
@@ -37,9 +45,11 @@ class CarrotController:
         self.goal_centre = None if goal is None else np.asarray(goal.position, dtype=float)
         self.actions = np.asarray(actions, dtype=float)
         self.progress = Progress(reference)
+        self.lookaheads = 0  # steps chosen by the held rollouts (no single step came closer)
 
     def reset(self, row, episode_start=None) -> None:
         self.progress = Progress(self.reference)
+        self.lookaheads = 0
         self.predictor.set_episode_start(episode_start if episode_start is not None else row)
 
     def carrot(self, row, step: int = 0) -> np.ndarray:
@@ -59,6 +69,13 @@ class CarrotController:
         """The gated action among the set whose predicted next position is closest to `target`."""
         pos, std = self.predictor.next_positions(row, self.actions, with_std=True)
         d = np.hypot(pos[:, 0] - target[0], pos[:, 1] - target[1])
+        now = float(np.hypot(row[0] - target[0], row[1] - target[1]))
+        if self.lookahead > 1 and np.isfinite(now) and not (np.nanmin(d) < now):
+            # no action brings the object closer in one step: judge each held for `lookahead` steps
+            held = np.repeat(self.actions[:, None, :], self.lookahead, axis=1)
+            roll = self.predictor.rollout_positions(row, held)
+            d = np.min(np.hypot(roll[..., 0] - target[0], roll[..., 1] - target[1]), axis=1)
+            self.lookaheads += 1
         pf = None
         refused = 0
         if self.gate is not None:

@@ -8,6 +8,12 @@ row: a real camera lost the object) or Ctrl-C. On a real hand the loop holds
 the 0.1 s period (`realtime=True`); the sim runs as fast as it can. Whatever
 stops it, the hand is released on the way out when the run was interrupted
 or failed, and everything recorded so far is returned.
+
+A run that ends at the step cap says why in its `reason`: given the
+reference it followed, how far along the path the object got, how far from
+the goal it is, and whether it had stopped advancing (for how many steps, and
+how little it moved meanwhile) or was at the goal's position with the wrong
+orientation.
 """
 
 from __future__ import annotations
@@ -19,7 +25,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from handplan.control.base import Controller
+from handplan.control.reference import Progress
 from handplan.layout import CONTROL_PERIOD
+
+#: steps without progress along the path after which a run at the step cap is called stalled
+STALL_STEPS = 20
 
 STOPS = ("goal", "dropped", "hand_stopped", "plan_done", "step_cap", "lost_tracking", "interrupted")
 #: hand failure categories that mean the object fell (others stop the hand: limits, bus, watchdog...)
@@ -61,7 +71,7 @@ class TrackResult:
 
 def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episode_start=None,
                     realtime: bool = False, period: float = CONTROL_PERIOD, lost_limit: int = 10,
-                    on_step=None) -> TrackResult:
+                    on_step=None, reference=None) -> TrackResult:
     """Run `controller` on `hand` (already holding the object at the start).
 
     `goal` has `satisfied(x, y, angle)` (a scenario's goal region).
@@ -69,7 +79,8 @@ def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episo
     action (the rerun logger hooks here). A controller with an
     `observe(prev_row, action, row)` method (one adapting its model online) is
     told every applied step. The hand is released when the run ends by an
-    interruption or an exception.
+    interruption or an exception. With the `reference` (a `Reference`) it
+    followed, a run ending at the step cap says where it got stuck.
     """
     row = np.asarray(hand.observe(), dtype=float)
     controller.reset(row, episode_start)
@@ -78,6 +89,7 @@ def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episo
     fallbacks = refused = 0
     stop, reason = "step_cap", None
     lost = 0
+    watch = None if reference is None else _ProgressWatch(reference)
     t_start = time.perf_counter()
     next_tick = time.monotonic()
     try:
@@ -116,6 +128,8 @@ def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episo
                     observe(prev, decision.action, row)
                     dt += time.perf_counter() - t1
                 rows.append(row)
+                if watch is not None:
+                    watch.update(row, step)
                 actions.append(np.asarray(decision.action, dtype=float))
                 targets.append(_xy(decision.target))
                 predicted.append(_xy(decision.predicted))
@@ -133,6 +147,8 @@ def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episo
                 if _at_goal(goal, row):
                     stop = "goal"
                     break
+        if stop == "step_cap":
+            reason = _step_cap_reason(goal, rows, watch)
     except KeyboardInterrupt:
         stop, reason = "interrupted", "Ctrl-C"
         hand.release()
@@ -144,6 +160,45 @@ def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episo
         targets=np.array(targets).reshape(-1, 2), predicted=np.array(predicted).reshape(-1, 2),
         p_fail=np.array(p_fail, dtype=float), compute_s=np.array(compute, dtype=float), stop=stop,
         reason=reason, fallbacks=fallbacks, refused=refused, wall_time=time.perf_counter() - t_start)
+
+
+class _ProgressWatch:
+    """How far along the reference the object has got, and the last step it advanced."""
+
+    def __init__(self, reference):
+        self.reference = reference
+        self.progress = Progress(reference)
+        self.best, self.advanced_at = 0, -1
+
+    def update(self, row, step: int) -> None:
+        if np.isfinite(row[0]) and np.isfinite(row[1]):
+            i = self.progress.update(row[:2])
+            if i > self.best:
+                self.best, self.advanced_at = i, step
+
+
+def _step_cap_reason(goal, rows: list, watch: _ProgressWatch | None) -> str | None:
+    """Why a run used up its steps, in one line (None when nothing is known: no finite position)."""
+    seen = [r for r in rows if np.isfinite(r[0]) and np.isfinite(r[1])]
+    if not seen:
+        return None
+    last = seen[-1]
+    err, ang = goal.error(float(last[0]), float(last[1]), float(last[2]) if np.isfinite(last[2]) else None)
+    if err <= goal.tolerance and ang is not None:
+        return (f"at the goal's position ({err:.1f} mm) but {ang:.2f} rad off its orientation "
+                f"(tolerance {goal.angle_tolerance:g} rad)")
+    where = f"{err:.1f} mm from the goal"
+    if watch is None:
+        return where
+    pct = 100.0 * watch.best / max(watch.reference.last, 1)
+    steps = len(rows) - 1
+    idle = steps - 1 - watch.advanced_at
+    if idle < STALL_STEPS:
+        return f"still advancing at {pct:.0f} % of the path, {where}"
+    span = min(idle, 100, len(seen) - 1)
+    moved = float(np.hypot(*(np.asarray(seen[-1][:2]) - np.asarray(seen[-1 - span][:2]))))
+    return (f"stalled at {pct:.0f} % of the path, {where}: no progress along the path for {idle} steps "
+            f"(the object moved {moved:.2f} mm over the last {span})")
 
 
 def _at_goal(goal, row) -> bool:

@@ -212,10 +212,10 @@ def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=
                 raise HandplanError(f"the grasp failed: {why}")
             first = hand.observe()
         result = run_closed_loop(hand, ctrl, scenario.goal, max_steps=max_steps or max_steps_for(plan, scenario),
-                                 episode_start=first, realtime=realtime, on_step=on_step)
+                                 episode_start=first, realtime=realtime, on_step=on_step, reference=reference)
     figures = summarize(result, plan.positions, scenario.goal, scenario.collision_checker())
     figures["scenario"] = scenario.name
-    for counter in ("solves", "recoveries"):
+    for counter in ("solves", "recoveries", "lookaheads"):
         if hasattr(ctrl, counter):
             figures[counter] = getattr(ctrl, counter)
     figures.update(prediction_errors(result, None if drift is None else drift.step))

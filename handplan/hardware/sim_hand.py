@@ -54,8 +54,21 @@ class SimHand:
     def failure_reason(self) -> str | None:
         return self.sim.failure
 
-    #: why the hand stopped (the name every `Hand` uses for it)
-    stop_reason = failure_reason
+    @property
+    def stop_reason(self) -> str | None:
+        """Why the hand stopped, as every `Hand` says it ("category: detail"): which actuator passed
+        its limit or its load limit, and by how much."""
+        failure = self.sim.failure
+        if failure not in ("actuator_limit", "overload"):
+            return failure
+        p = self.sim.params
+        if failure == "overload":
+            loads = np.abs(self.sim.loads())
+            k = int(np.argmax(loads))
+            return f"overload: actuator {k + 1} load {loads[k]:.0f} > {p.max_load:g}"
+        lo, hi = p.actuator_limits
+        k = int(np.argmax(np.maximum(lo - self.sim.phi, self.sim.phi - hi)))
+        return f"actuator_limit: actuator {k + 1} at {self.sim.phi[k]:.3f}, outside [{lo:g}, {hi:g}]"
 
     def release(self) -> None:
         # the simulated hand needs no safe state; opening the actuators ends the episode
