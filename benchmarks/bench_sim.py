@@ -4,12 +4,15 @@ Prints: transitions/s of one process stepping the planar hand (grasps
 included), the real-time factor (10 transitions/s is real time), and the wall
 time of a RUM-sized collection with the given number of workers.
 
-The stepping rate is printed beside a baseline measured in the same run:
-`PerSubstepHand`, the planar hand's tendon and failure-check code as it was
-before its substep loop was restructured (kept here, the same model). Both
-give the same rows bit for bit (checked here too, with and without tendon
-friction). The two are measured in alternation, best of `--rounds`, so a
-busy machine slows both alike.
+The stepping rates (stepping and observing from a grasp; whole episodes with
+their grasps, as a collection runs them) are printed beside a baseline
+measured in the same run: `WrapperHand`, the planar hand as it was before it
+called Chipmunk straight, every read and write through pymunk's Python
+wrappers (kept here, the same model and code otherwise). Both give the same
+rows bit for bit (checked here too, with and without tendon friction). The two
+are measured in alternation, best of `--rounds`, in wall time and in this
+process's CPU time (the figure a shared machine disturbs least), with the
+Python calls per transition, which the load does not move at all.
 
     python benchmarks/bench_sim.py                       # 300,000 transitions, 2 workers
     python benchmarks/bench_sim.py --transitions 50000 --workers 1
@@ -18,102 +21,162 @@ busy machine slows both alike.
 from __future__ import annotations
 
 import argparse
+import cProfile
 import dataclasses
 import math
+import os
+import pstats
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+import pymunk
 
-from handplan.data.collection import CollectionConfig, collect, collection_rate
-from handplan.dynamics.hand_params import load_hand
-from handplan.dynamics.planar_hand import _FLEX_SIGN, _LOAD_SIGN, ACTUATOR_FINGER, PlanarHand
+from handplan.data.collection import CollectionConfig, collect, collection_rate, run_episode
+from handplan.dynamics.hand_params import PRESETS, _preset, load_hand
+from handplan.hardware import sim_hand
+from handplan.dynamics.planar_hand import _LOAD_SIGN, _MARKER_FRACTION, ACTUATOR_FINGER, PlanarHand
+from handplan.layout import STATE_DIM
 
+_body_angle = pymunk.Body.angle.fget  # pymunk's accessors as plain functions, as the baseline used them
+_set_torque = pymunk.Body.torque.fset
 GAZEBO_RATE = 10.0  # transitions/s of the reference simulation (about real time)
 TARGET_RATE = 1000.0
+TARGET_STEP_RATE = 5000.0  # transitions/s per core
 TARGET_COLLECTION_S = 300.0
 
 
-class PerSubstepHand(PlanarHand):
-    """The baseline: the planar hand's tendon code as it stepped before its substep loop was
-    restructured (the same model, the same rows): every substep each tendon's ends recomputed
-    from the parameters, the forces gathered in arrays, the torques written through pymunk's
-    attributes; the failure checks on numpy arrays."""
+class WrapperHand(PlanarHand):
+    """The baseline: the planar hand as it stepped before it called Chipmunk straight (the same
+    model, the same rows, the same code otherwise): every read and write through pymunk's Python
+    wrappers (`Body.angle`, `Body.torque`, `Space.step`, `local_to_world`, `each_arbiter` and its
+    Arbiter and Shapes), the tendon forces and the failure checks on numpy arrays."""
 
-    def _taken_up(self, finger):
-        fp = self.params.fingers[finger]
-        prox, dist = self.links[finger]
-        s = _FLEX_SIGN[finger]
-        q1 = s * prox.angle - fp.rest_angles[0]
-        q2 = s * (dist.angle - prox.angle) - fp.rest_angles[1]
-        return fp.tendon_radii[0] * q1 + fp.tendon_radii[1] * q2
+    def __init__(self, obj="cyl35", hand=None, seed=None, **kw):
+        # a preset's YAML parsed for every new hand, as it was then
+        super().__init__(obj, _preset.__wrapped__(hand) if hand in PRESETS else hand, seed, **kw)
 
-    def _tendon_ends(self, k):
+    def _build(self):
+        super()._build()
+        self._finger_of_shape = {shape: i for i, shapes in enumerate(self._link_shapes) for shape in shapes}
+
+    def _tendon_table(self):
+        cache = self._tendon_cache
+        if cache is not None and cache[0] is self.params:
+            return cache[1]
+        rows = tuple(row._replace(proximal=self.links[row.finger][0], distal=self.links[row.finger][1])
+                     for row in PlanarHand._tendon_table(self))
+        self._tendon_cache = (self.params, rows)
+        return rows
+
+    def _pulls(self, table):
         p = self.params
-        finger = ACTUATOR_FINGER[k]
-        pull = (self.phi[k] - p.open_angle) * p.actuator_travel * p.fingers[finger].spool
-        return pull, self._taken_up(finger)
+        return [(self.phi[k] - p.open_angle) * p.actuator_travel * row.spool for k, row in enumerate(table)]
+
+    @staticmethod
+    def _row_forces(row, pull, guide, slide):
+        finger = row.finger
+        a_prox = _body_angle(row.proximal)
+        taken = (row.radius_proximal * (row.sign * a_prox - row.rest_proximal)
+                 + row.radius_distal * (row.sign * (_body_angle(row.distal) - a_prox) - row.rest_distal))
+        if not row.sticky:
+            f = row.gain * max(pull - taken, 0.0)
+            return f, f
+        if slide:
+            mid, band = 0.5 * (pull + taken), row.band
+            g = mid if pull <= taken else guide[finger]
+            guide[finger] = min(max(g, mid - band), mid + band)
+        g = guide[finger]
+        return row.gain_2q * max(g - taken, 0.0), row.gain_2q * max(pull - g, 0.0)
 
     def _forces(self, slide=False):
         at_finger, at_servo = np.empty(2), np.empty(2)
-        for k, finger in enumerate(ACTUATOR_FINGER):
-            fp = self.params.fingers[finger]
-            pull, taken = self._tendon_ends(k)
-            if fp.tendon_friction <= 0.0:
-                at_finger[finger] = at_servo[finger] = fp.tendon_gain * max(pull - taken, 0.0)
-                continue
-            if slide:
-                mid, band = 0.5 * (pull + taken), self._friction_band(fp)
-                guide = mid if pull <= taken else self._guide[finger]
-                self._guide[finger] = min(max(guide, mid - band), mid + band)
-            at_finger[finger] = 2.0 * fp.tendon_gain * max(self._guide[finger] - taken, 0.0)
-            at_servo[finger] = 2.0 * fp.tendon_gain * max(pull - self._guide[finger], 0.0)
+        table = self._tendon_table()
+        for row, pull in zip(table, self._pulls(table)):
+            at_finger[row.finger], at_servo[row.finger] = self._row_forces(row, pull, self._guide, slide)
         return at_finger, at_servo
 
     def _apply_tendons(self, table=None, pulls=None):
-        forces = self._forces(slide=True)[0]
-        for i, (prox, dist) in enumerate(self.links):
-            fp = self.params.fingers[i]
-            s = _FLEX_SIGN[i] * forces[i]
-            tau_p = s * fp.tendon_radii[0]
-            tau_d = s * fp.tendon_radii[1]
-            prox.torque = tau_p - tau_d
-            dist.torque = tau_d
+        if table is None:
+            table = self._tendon_table()
+            pulls = self._pulls(table)
+        guide = self._guide
+        for (finger, prox, dist, s, rest_p, rest_d, r_p, r_d, gain, sticky, gain_2q, band, _), pull in zip(
+                table, pulls):
+            a_prox = _body_angle(prox)
+            taken = r_p * (s * a_prox - rest_p) + r_d * (s * (_body_angle(dist) - a_prox) - rest_d)
+            if sticky:
+                mid = 0.5 * (pull + taken)
+                g = mid if pull <= taken else guide[finger]
+                guide[finger] = g = min(max(g, mid - band), mid + band)
+                force = gain_2q * max(g - taken, 0.0)
+            else:
+                force = gain * max(pull - taken, 0.0)
+            sf = s * force
+            tau_d = sf * r_d
+            _set_torque(prox, sf * r_p - tau_d)
+            _set_torque(dist, tau_d)
+
+    def _substeps(self, count, dt):
+        for _ in range(count):
+            self._apply_tendons()
+            self.space.step(dt)
 
     def _physics(self, duration):
         n = self.params.substeps
         dt = duration / n
+        table = self._tendon_table()
+        pulls = self._pulls(table)
+        apply, step = self._apply_tendons, self.space.step
         for _ in range(n):
-            self._apply_tendons()
-            self.space.step(dt)
+            apply(table, pulls)
+            step(dt)
 
-    def loads(self):
+    def _load_values(self):
         f = self._forces()[1]
-        return np.array([_LOAD_SIGN[k] * self.params.load_scale * f[ACTUATOR_FINGER[k]] for k in range(2)])
+        return [_LOAD_SIGN[k] * self.params.load_scale * f[ACTUATOR_FINGER[k]] for k in range(2)]
 
-    def contacts(self):
+    def markers(self):
+        out = np.empty((4, 2))
+        for i, (prox, dist) in enumerate(self.links):
+            fp = self.params.fingers[i]
+            out[i] = prox.local_to_world((0.0, _MARKER_FRACTION[0] * fp.proximal_length))
+            out[2 + i] = dist.local_to_world((0.0, _MARKER_FRACTION[1] * fp.distal_length))
+        return out / 1000.0
+
+    def observe(self):
+        row = np.empty(STATE_DIM)
+        pos = self.body.position
+        row[0], row[1] = pos.x, pos.y
+        row[2] = math.atan2(math.sin(self.body.angle), math.cos(self.body.angle))
+        row[3:11] = self.markers().ravel()
+        row[11:13] = self.loads()
+        return row
+
+    def _touching(self):
         touching = [False, False]
+        finger_of = self._finger_of_shape
 
         def visit(arbiter):
             for shape in arbiter.shapes:
-                for i in range(2):
-                    if shape in self._link_shapes[i]:
-                        touching[i] = True
+                i = finger_of.get(shape)
+                if i is not None:
+                    touching[i] = True
 
         self.body.each_arbiter(visit)
-        return np.array(touching)
+        return touching
 
     def _check_failure(self):
         p = self.params
         lo, hi = p.actuator_limits
-        if np.any(self.phi < lo) or np.any(self.phi > hi):
+        if any(v < lo or v > hi for v in self.phi.tolist()):
             self.failure = "actuator_limit"
             return
-        if np.any(np.abs(self.loads()) > p.max_load):
+        if any(abs(v) > p.max_load for v in self._load_values()):
             self.failure = "overload"
             return
-        touching = self.contacts()
+        touching = np.array(self._touching())
         self._no_contact = np.where(touching, 0, self._no_contact + 1)
         cx, cy = p.palm_center
         far = math.hypot(self.body.position.x - cx, self.body.position.y - cy) > 250.0
@@ -127,7 +190,7 @@ def same_rows(obj: str, steps: int = 200, tendon_friction: float = 0.0) -> bool:
     hand_params = dataclasses.replace(blue, fingers=tuple(
         dataclasses.replace(f, tendon_friction=tendon_friction) for f in blue.fingers))
     rows = []
-    for cls in (PlanarHand, PerSubstepHand):
+    for cls in (PlanarHand, WrapperHand):
         hand = cls(obj, hand_params, seed=0)
         hand.grasp()
         out = [hand.observe()]
@@ -138,18 +201,73 @@ def same_rows(obj: str, steps: int = 200, tendon_friction: float = 0.0) -> bool:
     return bool(np.array_equal(rows[0], rows[1], equal_nan=True))
 
 
-def step_rate(obj: str, steps: int = 3000, hand_class=PlanarHand) -> float:
-    hand = hand_class(obj, "blue", seed=0)
-    hand.grasp()
+def _stepping(hand, steps):
+    """`steps` transitions from the hand's grasp, 100 at a time (each from the grasped state), stepped
+    and observed as a collection does."""
+    assert hand.grasp()
     start = hand.get_state()
-    t0 = time.perf_counter()
     done = 0
     while done < steps:
         hand.set_state(start)
         for action in ((-1, 1), (1, -1)) * 50:
             hand.step(action)
+            hand.observe()
             done += 1
-    return done / (time.perf_counter() - t0)
+    return done
+
+
+def _episodes(hand_class, obj, steps):
+    """Collection-like episodes (a fresh hand, its grasp, 100 steps observed) until `steps` transitions."""
+    done, seed = 0, 0
+    while done < steps:
+        hand = hand_class(obj, "blue", seed=seed)
+        seed += 1
+        if not hand.grasp():
+            continue
+        for i in range(100):
+            ok = hand.step(((-1, 1), (1, -1), (1, 1), (-1, -1))[(i // 10) % 4]).ok
+            hand.observe()
+            done += 1
+            if not ok:
+                break
+    return done
+
+
+def _collected(hand_class, obj, transitions):
+    """Transitions of `run_episode`, a collection's episodes (a new sim hand, its grasp, the policy's
+    steps until a drop or the step cap), until `transitions`; `hand_class` as the sim hand's."""
+    planar_hand, sim_hand.PlanarHand = sim_hand.PlanarHand, hand_class
+    try:
+        done, index = 0, 0
+        while done < transitions:
+            episode = run_episode(CollectionConfig(object=obj, seed=1), index)
+            done += 0 if episode is None else len(episode)
+            index += 1
+    finally:
+        sim_hand.PlanarHand = planar_hand
+    return done
+
+
+def rates(run, rounds):
+    """{hand class: (best transitions/s of wall time, best of this process's CPU time)}, the classes
+    measured in alternation."""
+    best = {PlanarHand: [0.0, 0.0], WrapperHand: [0.0, 0.0]}
+    for _ in range(rounds):
+        for cls, b in best.items():
+            wall, cpu = time.perf_counter(), time.process_time()
+            done = run(cls)
+            b[0] = max(b[0], done / (time.perf_counter() - wall))
+            b[1] = max(b[1], done / (time.process_time() - cpu))
+    return best
+
+
+def python_calls_per_step(hand_class, obj, steps=200):
+    """Python-level function calls (cProfile's count, C functions included) per stepped and observed
+    transition: a figure the machine's load does not move."""
+    hand = hand_class(obj, "blue", seed=0)
+    profile = cProfile.Profile()
+    profile.runcall(_stepping, hand, steps)
+    return pstats.Stats(profile).total_calls / steps
 
 
 def main() -> None:
@@ -157,31 +275,39 @@ def main() -> None:
     ap.add_argument("--transitions", type=int, default=300_000)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--object", default="cyl35")
-    ap.add_argument("--rounds", type=int, default=3, help="alternating measurements of the stepping rates")
+    ap.add_argument("--rounds", type=int, default=5, help="alternating measurements of the stepping rates")
     args = ap.parse_args()
 
-    print(f"{'measure':44s} {'handplan':>12s} {'reference':>12s} {'target':>10s}")
+    print(f"load: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (1-minute average)")
+    print(f"{'measure':48s} {'handplan':>12s} {'reference':>12s} {'target':>10s}")
     for obj in (args.object, "str40", "cre55"):
         rate = collection_rate(CollectionConfig(object=obj, seed=1), seconds=4.0)
-        print(f"{'collection rate, 1 core, ' + obj + ' (tr/s)':44s} {rate:12.0f} {GAZEBO_RATE:12.0f} {TARGET_RATE:10.0f}"
-              f"   {rate / GAZEBO_RATE:.0f}x real time")
-    rates = {PlanarHand: 0.0, PerSubstepHand: 0.0}
-    for _ in range(args.rounds):
-        for cls in rates:
-            rates[cls] = max(rates[cls], step_rate(args.object, hand_class=cls))
-    fast, base = rates[PlanarHand], rates[PerSubstepHand]
-    print(f"{'stepping only, 1 core (tr/s)':44s} {fast:12.0f} {GAZEBO_RATE:12.0f}")
-    print(f"{'  baseline: tendons per substep (tr/s)':44s} {base:12.0f}"
-          f"   {fast / base:.2f}x faster; same rows: {same_rows(args.object) and same_rows(args.object, 200, 1500.0)}")
+        print(f"{'collection rate, 1 core, ' + obj + ' (tr/s)':48s} {rate:12.0f} {GAZEBO_RATE:12.0f}"
+              f" {TARGET_RATE:10.0f}   {rate / GAZEBO_RATE:.0f}x real time")
+    print(f"\n{'per core, best of ' + str(args.rounds) + ' alternating rounds':48s} {'wall tr/s':>12s}"
+          f" {'CPU tr/s':>12s}")
+    for obj in dict.fromkeys((args.object, "cre55")):
+        for label, run in ((f"stepping + observing, {obj}", lambda cls: _stepping(cls(obj, "blue", seed=0), 3000)),
+                           (f"100-step episodes with their grasps, {obj}", lambda cls: _episodes(cls, obj, 1000)),
+                           (f"collection's episodes (run_episode), {obj}", lambda cls: _collected(cls, obj, 3000))):
+            measured = rates(run, args.rounds)
+            (fast_wall, fast_cpu), (base_wall, base_cpu) = measured[PlanarHand], measured[WrapperHand]
+            print(f"{label:48s} {fast_wall:12.0f} {fast_cpu:12.0f}   target {TARGET_STEP_RATE:.0f}")
+            print(f"{'  baseline: through pymunk wrappers':48s} {base_wall:12.0f} {base_cpu:12.0f}"
+                  f"   {fast_wall / base_wall:.2f}x (wall), {fast_cpu / base_cpu:.2f}x (CPU) faster")
+    calls = {cls: python_calls_per_step(cls, args.object) for cls in (PlanarHand, WrapperHand)}
+    print(f"{'Python calls per transition':48s} {calls[PlanarHand]:12.0f} {calls[WrapperHand]:12.0f} (baseline)")
+    print(f"same rows as the baseline: {same_rows(args.object) and same_rows(args.object, 200, 1500.0)}")
 
     with tempfile.TemporaryDirectory() as tmp:
         config = CollectionConfig(object=args.object, transitions=args.transitions, seed=0)
         t0 = time.perf_counter()
         collect(config, Path(tmp) / "bench.npz", workers=args.workers)
         seconds = time.perf_counter() - t0
-    label = f"collect {args.transitions:,} tr, {args.workers} workers (s)"
-    print(f"{label:44s} {seconds:12.1f} {args.transitions / GAZEBO_RATE:12.0f} {TARGET_COLLECTION_S:10.0f}"
+    label = f"\ncollect {args.transitions:,} tr, {args.workers} workers (s)"
+    print(f"{label:48s} {seconds:12.1f} {args.transitions / GAZEBO_RATE:12.0f} {TARGET_COLLECTION_S:10.0f}"
           f"   {args.transitions / seconds:.0f} tr/s")
+    print(f"load: {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,11 @@
 """The pymunk planar hand: grasps, holds, moves the way the real hand does."""
 
+import sys
+from collections import Counter
+from pathlib import Path
+
 import numpy as np
+import pymunk
 import pytest
 
 from handplan.dynamics.hand_params import load_hand
@@ -187,20 +192,49 @@ def test_a_row_is_rebuilt_with_the_tendons_where_the_motion_left_them():
 
 
 class _ModelHand(PlanarHand):
-    """The tendon model stepped the plain way: every substep, the forces of `_forces` (the tendon
-    law behind the loads and `tendon_forces`) turned into the joint torques of the README,
-    τ_distal = R_d·f, τ_proximal = R_p·f - τ_distal, the reaction of the distal joint."""
+    """The tendon model stepped and observed the plain way, through pymunk's own objects: every
+    substep, the forces of `_forces` (the tendon law behind the loads and `tendon_forces`) turned
+    into the joint torques of the README, τ_distal = R_d·f, τ_proximal = R_p·f - τ_distal, the
+    reaction of the distal joint, set by `Body.torque` and stepped by `Space.step`; the markers by
+    `local_to_world`, the contacts by `each_arbiter` and the arbiters' shapes."""
 
-    def _physics(self, duration):
-        n = self.params.substeps
-        for _ in range(n):
+    def _substeps(self, count, dt):
+        for _ in range(count):
             forces = self._forces(slide=True)[0]
             for i, (prox, dist) in enumerate(self.links):
                 fp = self.params.fingers[i]
                 s = (-1.0, 1.0)[i] * forces[i]
                 prox.torque = s * fp.tendon_radii[0] - s * fp.tendon_radii[1]
                 dist.torque = s * fp.tendon_radii[1]
-            self.space.step(duration / n)
+            self.space.step(dt)
+
+    def _load_values(self):
+        at_servo = self._forces()[1]
+        return [sign * self.params.load_scale * at_servo[finger] for sign, finger in ((1.0, 1), (-1.0, 0))]
+
+    def _marker_values(self):
+        out = []
+        for link, fraction in ((0, 0.7), (1, 0.25)):  # proximal markers (-x, +x), then distal
+            for pair, fp in zip(self.links, self.params.fingers):
+                v = pair[link].local_to_world((0.0, fraction * (fp.proximal_length, fp.distal_length)[link]))
+                out += [v.x / 1000.0, v.y / 1000.0]
+        return out
+
+    def observe(self):
+        pos, angle = self.body.position, self.body.angle
+        return np.array([pos.x, pos.y, np.arctan2(np.sin(angle), np.cos(angle)), *self._marker_values(),
+                         *self._load_values()])
+
+    def _touching(self):
+        touching = [False, False]
+
+        def visit(arbiter):
+            for shape in arbiter.shapes:
+                for i, pair in enumerate(self.links):
+                    touching[i] |= shape.body in pair
+
+        self.body.each_arbiter(visit)
+        return touching
 
 
 @pytest.mark.parametrize("friction", [0.0, 1500.0])
@@ -215,6 +249,53 @@ def test_the_substep_loop_steps_the_tendon_model_exactly(friction):
     for k in range(60):
         a = actions[(k // 3) % len(actions)]
         assert fast.step(a).ok == plain.step(a).ok
-        np.testing.assert_allclose(fast.observe(), plain.observe(), rtol=0, atol=1e-9)
-    np.testing.assert_allclose(fast.get_state(), plain.get_state(), rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(fast.observe(), plain.observe())
+    np.testing.assert_array_equal(fast.get_state(), plain.get_state())
     assert fast.failure is None
+
+
+@pytest.mark.parametrize("obj, friction", [("cre55", 0.0), ("cyl35", 1500.0)])
+def test_whole_episodes_are_the_plain_ways_bit_for_bit(obj, friction):
+    # grasp, continuous actions, then opening until the object drops: every row, contact and the end
+    params = _with_tendon_friction(friction)
+    rng = np.random.default_rng(1)
+    actions = np.vstack([np.repeat(rng.uniform(-1.5, 1.5, size=(10, 2)), 5, axis=0), np.tile((-1.0, -1.0), (200, 1))])
+    runs = []
+    for hand in (PlanarHand(obj, params, seed=4), _ModelHand(obj, params, seed=4)):
+        assert hand.grasp()
+        rows, touching = [hand.observe()], [hand.contacts()]
+        for a in actions:
+            ok = hand.step(a).ok
+            rows.append(hand.observe())
+            touching.append(hand.contacts())
+            if not ok:
+                break
+        runs.append((np.array(rows), np.array(touching), hand.get_state(), hand.failure))
+    (rows, touching, state, failure), (plain_rows, plain_touching, plain_state, plain_failure) = runs
+    assert failure == plain_failure == "dropped"
+    np.testing.assert_array_equal(rows, plain_rows)
+    np.testing.assert_array_equal(touching, plain_touching)
+    np.testing.assert_array_equal(state, plain_state)
+    assert touching[0].all() and not touching[-1].all()
+
+
+def test_a_step_goes_through_pymunks_python_code_once():
+    # the substeps, the failure checks and the observation call Chipmunk straight: pymunk's Python
+    # wrappers (a call per read, write and arbiter) cost most of a step; one Space.step a step remains
+    hand = PlanarHand("cyl35", "blue", seed=0)
+    assert hand.grasp()
+    package = str(Path(pymunk.__file__).parent)
+    calls = Counter()
+
+    def count(frame, event, arg):
+        if event == "call" and frame.f_code.co_filename.startswith(package):
+            calls[frame.f_code.co_name] += 1
+
+    sys.setprofile(count)
+    try:
+        for _ in range(10):
+            assert hand.step((1, -1)).ok
+            hand.observe()
+    finally:
+        sys.setprofile(None)
+    assert calls["step"] == 10 and sum(calls.values()) <= 20, calls

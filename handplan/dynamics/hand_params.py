@@ -10,6 +10,7 @@ failing is reported by `cannot_hold`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 from importlib import resources
@@ -266,8 +267,7 @@ def load_hand(spec: str | Path | dict | HandParams | None = None) -> HandParams:
         return hand_from_dict(spec)
     text_spec = str(spec)
     if text_spec in PRESETS:
-        text = resources.files("handplan").joinpath("presets", f"{text_spec}.yaml").read_text()
-        return hand_from_dict(load_yaml(text), f"preset {text_spec}")
+        return _preset(text_spec)
     path = Path(text_spec)
     if not path.suffix and not path.exists():
         raise InputError("--hand", None, f"unknown hand {text_spec!r}; expected a preset ({', '.join(PRESETS)}) or a YAML file")
@@ -282,6 +282,14 @@ def load_hand(spec: str | Path | dict | HandParams | None = None) -> HandParams:
         where = f"line {mark.line + 1}" if mark else None
         raise InputError(path, where, "not valid YAML") from None
     return hand_from_dict(data, str(path))
+
+
+@functools.cache
+def _preset(name: str) -> HandParams:
+    """A preset, read once per process: parsing its YAML took most of a new planar hand's time
+    (a collection makes one per episode). HandParams are frozen, so one object serves all."""
+    text = resources.files("handplan").joinpath("presets", f"{name}.yaml").read_text()
+    return hand_from_dict(load_yaml(text), f"preset {name}")
 
 
 def save_hand(hand: HandParams, path: str | Path) -> None:

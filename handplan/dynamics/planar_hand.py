@@ -26,6 +26,8 @@ from typing import NamedTuple
 
 import numpy as np
 import pymunk
+from pymunk._chipmunk import ffi as _ffi
+from pymunk._chipmunk import lib as _cp
 
 from handplan.dynamics.hand_params import HandParams, load_hand
 from handplan.errors import InputError
@@ -49,10 +51,16 @@ _SETTLE_STEPS = 10
 _REBUILD_HOLD_STEPS = 5
 _REBUILD_SETTLE_STEPS = 15
 _TALL_HALF_HEIGHT = 22.0  # mm: objects taller than twice this are offered lower
-# pymunk's accessors called as plain functions: the substep loop skips the attribute machinery of
-# pymunk's objects (a Python-level __setattr__ on every write), most of a step's time otherwise
-_body_angle = pymunk.Body.angle.fget
-_set_torque = pymunk.Body.torque.fset
+# Chipmunk's C functions called straight through pymunk's cffi module: the substep loop and the
+# per-step reads skip pymunk's Python wrappers (a Python call per read or write, Space.step's
+# bookkeeping), most of a step's time otherwise. The same C calls in the same order: the same rows.
+_cp_angle = _cp.cpBodyGetAngle
+_cp_set_torque = _cp.cpBodySetTorque
+_cp_step = _cp.cpSpaceStep
+_cp_local_to_world = _cp.cpBodyLocalToWorld
+_cp_position = _cp.cpBodyGetPosition
+_cp_arbiter_bodies = _cp.cpArbiterGetBodies
+_cp_each_arbiter = _cp.cpBodyEachArbiter
 
 
 @dataclass
@@ -135,7 +143,15 @@ class PlanarHand:
         self.steps = 0
         self.failure: str | None = None
         self._tendon_cache = None  # (params, table) of `_tendon_table`, for these bodies
-        self._finger_of_shape = {shape: i for i, shapes in enumerate(self._link_shapes) for shape in shapes}
+        # the finger of each link's Chipmunk body; a link's shapes are its finger's (see `contacts`)
+        self._finger_of_body = {link._body: i for i, pair in enumerate(self.links) for link in pair}
+        self._arbiter_scratch = (self._finger_of_body, _ffi.new("cpBody *[1]"), _ffi.new("cpBody *[1]"))
+        # each marker's link and place on it (local coordinates), in `markers` order
+        self._marker_points = []
+        for part, fraction in enumerate(_MARKER_FRACTION):  # the proximal markers, then the distal
+            for (prox, dist), fp in zip(self.links, p.fingers):
+                link, length = (prox, fp.proximal_length) if part == 0 else (dist, fp.distal_length)
+                self._marker_points.append((link._body, (0.0, fraction * length)))
 
     @staticmethod
     def _make_link(length, width, mass, friction, group) -> pymunk.Body:
@@ -229,16 +245,16 @@ class PlanarHand:
         for finger in ACTUATOR_FINGER:
             fp = self.params.fingers[finger]
             prox, dist = self.links[finger]
-            rows.append(_TendonRow(finger, prox, dist, _FLEX_SIGN[finger], fp.rest_angles[0], fp.rest_angles[1],
-                                   fp.tendon_radii[0], fp.tendon_radii[1], fp.tendon_gain, fp.tendon_friction > 0.0,
-                                   2.0 * fp.tendon_gain, self._friction_band(fp), fp.spool))
+            rows.append(_TendonRow(finger, prox._body, dist._body, _FLEX_SIGN[finger], fp.rest_angles[0],
+                                   fp.rest_angles[1], fp.tendon_radii[0], fp.tendon_radii[1], fp.tendon_gain,
+                                   fp.tendon_friction > 0.0, 2.0 * fp.tendon_gain, self._friction_band(fp), fp.spool))
         self._tendon_cache = (self.params, tuple(rows))
         return self._tendon_cache[1]
 
     def _pulls(self, table) -> list[float]:
         """Per actuator, the tendon length (mm) its servo has pulled in."""
         p = self.params
-        return [(self.phi[k] - p.open_angle) * p.actuator_travel * row.spool for k, row in enumerate(table)]
+        return [(phi - p.open_angle) * p.actuator_travel * row.spool for phi, row in zip(self.phi.tolist(), table)]
 
     def _forces(self, slide: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """(2,) tendon forces (mN) at the fingers and (2,) at the servos, in finger order. `slide`
@@ -255,43 +271,51 @@ class PlanarHand:
         """(2,) tendon forces (mN) on the fingers, in finger order (-x finger, +x finger)."""
         return self._forces()[0]
 
-    def _apply_tendons(self, table=None, pulls=None) -> None:
-        """Slide the tendons in their guides and set the joint torques for the next substep
-        (`table`, `pulls`: `_tendon_table()` and `_pulls()` when the caller holds them).
+    def _substeps(self, count: int, dt: float) -> None:
+        """`count` physics substeps of `dt` s with the actuators held where `phi` puts them; before
+        each, the tendons slide in their guides and set the joint torques. Each tendon's pulled-in
+        length is worked out once, not every substep.
 
-        `_tendon_forces` written out inline: this runs every substep and the calls would cost
-        a tenth of a step; `test_planar_hand` checks the two agree."""
-        if table is None:
-            table = self._tendon_table()
-            pulls = self._pulls(table)
-        guide = self._guide
-        for (finger, prox, dist, s, rest_p, rest_d, r_p, r_d, gain, sticky, gain_2q, band, _), pull in zip(
-                table, pulls):
-            a_prox = _body_angle(prox)
-            taken = r_p * (s * a_prox - rest_p) + r_d * (s * (_body_angle(dist) - a_prox) - rest_d)
-            if sticky:
-                mid = 0.5 * (pull + taken)
-                g = mid if pull <= taken else guide[finger]  # a slack tendon is free
-                guide[finger] = g = min(max(g, mid - band), mid + band)
-                force = gain_2q * max(g - taken, 0.0)
+        `_tendon_forces` written out inline and Chipmunk called straight: this runs every substep,
+        where the calls and pymunk's wrappers would cost most of a step; `test_planar_hand` checks
+        the rows are the tendon model's stepped the plain way, bit for bit."""
+        table = self._tendon_table()
+        tendons = [(row.finger, row.proximal, row.distal, row.sign, row.rest_proximal, row.rest_distal,
+                    row.radius_proximal, row.radius_distal, row.gain, row.sticky, row.gain_2q, row.band, pull)
+                   for row, pull in zip(table, self._pulls(table))]
+        guide = self._guide.tolist()
+        space = self.space._space
+        for k in range(count):
+            for finger, prox, dist, s, rest_p, rest_d, r_p, r_d, gain, sticky, gain_2q, band, pull in tendons:
+                a_prox = _cp_angle(prox)
+                taken = r_p * (s * a_prox - rest_p) + r_d * (s * (_cp_angle(dist) - a_prox) - rest_d)
+                # max and min as conditionals, with the builtins' choice on ties and NaN
+                if sticky:
+                    mid = 0.5 * (pull + taken)
+                    g = mid if pull <= taken else guide[finger]  # a slack tendon is free
+                    lo, hi = mid - band, mid + band
+                    g = lo if lo > g else g
+                    guide[finger] = g = hi if hi < g else g
+                    stretch, gain = g - taken, gain_2q  # each half of the tendon has gain 2 Q
+                else:
+                    stretch = pull - taken
+                force = gain * (0.0 if stretch < 0.0 else stretch)
+                sf = s * force
+                tau_d = sf * r_d
+                _cp_set_torque(prox, sf * r_p - tau_d)  # the distal joint's reaction acts on the proximal link
+                _cp_set_torque(dist, tau_d)
+            if k:
+                _cp_step(space, dt)
             else:
-                force = gain * max(pull - taken, 0.0)
-            sf = s * force
-            tau_d = sf * r_d
-            _set_torque(prox, sf * r_p - tau_d)  # the distal joint's reaction acts on the proximal link
-            _set_torque(dist, tau_d)
+                # pymunk's Space.step once, for its checks of the bodies added since the last step;
+                # the rest straight into Chipmunk (this hand adds, removes and calls back nothing)
+                self.space.step(dt)
+        self._guide[:] = guide
 
     def _physics(self, duration: float) -> None:
-        """`duration` s of physics with the actuators held where `phi` puts them: each tendon's
-        pulled-in length is worked out once, not every substep."""
+        """`duration` s of physics with the actuators held where `phi` puts them."""
         n = self.params.substeps
-        dt = duration / n
-        table = self._tendon_table()
-        pulls = self._pulls(table)
-        apply, step = self._apply_tendons, self.space.step
-        for _ in range(n):
-            apply(table, pulls)
-            step(dt)
+        self._substeps(n, duration / n)
 
     # --- observation --------------------------------------------------------
 
@@ -301,41 +325,38 @@ class PlanarHand:
         return np.array(self._load_values())
 
     def _load_values(self) -> list[float]:
-        f = self._forces()[1]
-        return [_LOAD_SIGN[k] * self.params.load_scale * f[ACTUATOR_FINGER[k]] for k in range(2)]
+        table, scale, guide = self._tendon_table(), self.params.load_scale, self._guide
+        return [sign * scale * _tendon_forces(row, pull, guide, False)[1]
+                for sign, row, pull in zip(_LOAD_SIGN, table, self._pulls(table))]
 
     def markers(self) -> np.ndarray:
         """(4, 2) finger marker positions in m: -x proximal, +x proximal, -x distal, +x distal."""
-        out = np.empty((4, 2))
-        for i, (prox, dist) in enumerate(self.links):
-            fp = self.params.fingers[i]
-            out[i] = prox.local_to_world((0.0, _MARKER_FRACTION[0] * fp.proximal_length))
-            out[2 + i] = dist.local_to_world((0.0, _MARKER_FRACTION[1] * fp.distal_length))
-        return out / 1000.0
+        return np.array(self._marker_values()).reshape(4, 2)
+
+    def _marker_values(self) -> list[float]:
+        out = []
+        for body, point in self._marker_points:
+            v = _cp_local_to_world(body, point)
+            out += (v.x / 1000.0, v.y / 1000.0)
+        return out
 
     def observe(self) -> np.ndarray:
         """(13,) the RUM-layout state row."""
-        row = np.empty(STATE_DIM)
-        pos = self.body.position
-        row[0], row[1] = pos.x, pos.y
-        row[2] = math.atan2(math.sin(self.body.angle), math.cos(self.body.angle))
-        row[3:11] = self.markers().ravel()
-        row[11:13] = self.loads()
-        return row
+        body = self.body._body
+        pos, angle = _cp_position(body), _cp_angle(body)
+        return np.array([pos.x, pos.y, math.atan2(math.sin(angle), math.cos(angle)),
+                         *self._marker_values(), *self._load_values()])
 
     def contacts(self) -> np.ndarray:
         """(2,) bool: is the object touching finger i's links (-x, +x)."""
+        return np.array(self._touching())
+
+    def _touching(self) -> list[bool]:
         touching = [False, False]
-        finger_of = self._finger_of_shape
-
-        def visit(arbiter):
-            for shape in arbiter.shapes:
-                i = finger_of.get(shape)
-                if i is not None:
-                    touching[i] = True
-
-        self.body.each_arbiter(visit)
-        return np.array(touching)
+        finger_of, body_a, body_b = self._arbiter_scratch
+        visit = _ffi.new_handle((finger_of, body_a, body_b, touching))
+        _cp_each_arbiter(self.body._body, _mark_touching_finger, visit)
+        return touching
 
     # --- control --------------------------------------------------------------
 
@@ -396,8 +417,7 @@ class PlanarHand:
         dt = self.control_period / self.params.substeps
         self._advance_debt = getattr(self, "_advance_debt", 0.0) + max(0.0, float(duration))
         while self._advance_debt >= dt:
-            self._apply_tendons()
-            self.space.step(dt)
+            self._substeps(1, dt)
             self._advance_debt -= dt
 
     def step(self, action) -> StepResult:
@@ -420,11 +440,12 @@ class PlanarHand:
         if any(abs(v) > p.max_load for v in self._load_values()):
             self.failure = "overload"
             return
-        touching = self.contacts()
-        self._no_contact = np.where(touching, 0, self._no_contact + 1)
+        no_contact = [0 if touching else n + 1 for touching, n in zip(self._touching(), self._no_contact.tolist())]
+        self._no_contact = np.array(no_contact)
         cx, cy = p.palm_center
-        far = math.hypot(self.body.position.x - cx, self.body.position.y - cy) > 250.0
-        if far or np.any(self._no_contact >= p.drop_no_contact_steps):
+        pos = _cp_position(self.body._body)
+        far = math.hypot(pos.x - cx, pos.y - cy) > 250.0
+        if far or max(no_contact) >= p.drop_no_contact_steps:
             self.failure = "dropped"
 
     @property
@@ -548,8 +569,7 @@ class PlanarHand:
             dt = self.control_period / p.substeps
             for _ in range(_REBUILD_HOLD_STEPS * p.substeps):
                 pull_for(forces)
-                self._apply_tendons()
-                self.space.step(dt)
+                self._substeps(1, dt)
             pull_for(forces)
             self.let_go()
             for _ in range(_REBUILD_SETTLE_STEPS):
@@ -599,8 +619,8 @@ class _TendonRow(NamedTuple):
     """What a tendon update reads for one actuator (a row of `PlanarHand._tendon_table`)."""
 
     finger: int
-    proximal: pymunk.Body
-    distal: pymunk.Body
+    proximal: object  # the links' Chipmunk bodies (cffi pointers)
+    distal: object
     sign: float  # flexion sign of the finger
     rest_proximal: float  # rad
     rest_distal: float
@@ -615,9 +635,9 @@ class _TendonRow(NamedTuple):
 
 def _taken_up(row: _TendonRow) -> float:
     """Tendon length (mm) the joints of the row's finger take up relative to the rest pose."""
-    a_prox = _body_angle(row.proximal)
+    a_prox = _cp_angle(row.proximal)
     return (row.radius_proximal * (row.sign * a_prox - row.rest_proximal)
-            + row.radius_distal * (row.sign * (_body_angle(row.distal) - a_prox) - row.rest_distal))
+            + row.radius_distal * (row.sign * (_cp_angle(row.distal) - a_prox) - row.rest_distal))
 
 
 def _tendon_forces(row: _TendonRow, pull: float, guide: np.ndarray, slide: bool) -> tuple[float, float]:
@@ -634,6 +654,19 @@ def _tendon_forces(row: _TendonRow, pull: float, guide: np.ndarray, slide: bool)
         guide[finger] = min(max(g, mid - band), mid + band)
     g = guide[finger]
     return row.gain_2q * max(g - taken, 0.0), row.gain_2q * max(pull - g, 0.0)
+
+
+@_ffi.callback("void(cpBody *, cpArbiter *, void *)")
+def _mark_touching_finger(body, arbiter, data) -> None:
+    """cpBodyEachArbiter's visit for `PlanarHand._touching`: the finger whose link is in the arbiter
+    touches. A Chipmunk callback, not pymunk's `each_arbiter`, which builds an Arbiter and its
+    Shapes for every visit."""
+    finger_of, body_a, body_b, touching = _ffi.from_handle(data)
+    _cp_arbiter_bodies(arbiter, body_a, body_b)
+    for other in (body_a[0], body_b[0]):
+        finger = finger_of.get(other)
+        if finger is not None:
+            touching[finger] = True
 
 
 def _area(poly: np.ndarray) -> float:
