@@ -4,7 +4,10 @@ Prints, on ONE core (numpy's BLAS held to one thread with threadpoolctl, the
 same as OMP_NUM_THREADS=1): the one-sample predict time and the time of a
 batch of 1,000, each in float64 and float32 (median and fastest of many
 calls), with the precision `predict` picks by default for each, and how far
-float32 lands from float64; then the batch of 1,000 on all cores (the
+float32 lands from float64; beside the one-sample time, in the same run and
+in alternation, the baseline: the members evaluated one by one, as before
+they were stacked (and how far both land from a plain reference forward of
+the saved weights); then the batch of 1,000 on all cores (the
 two-thread split) when the machine has two; the torch forward of one sample
 for comparison; and the wall time of training on a RUM-sized synthetic set
 (300,000 samples, d_in=8, d_out=4, a smooth target) with the default
@@ -13,6 +16,7 @@ settings, together with the validation loss it reached.
     python benchmarks/bench_nn.py                    # defaults, 300,000 samples
     python benchmarks/bench_nn.py --samples 50000 --ensemble 5
     python benchmarks/bench_nn.py --no-train         # inference timings only
+    python benchmarks/bench_nn.py --no-train --ensemble 3 --hidden 64,64   # the real-data default net
     OMP_NUM_THREADS=1 python benchmarks/bench_nn.py --no-train   # one core throughout
 
 The machine may be shared: the fastest call shows the speed on an
@@ -32,7 +36,7 @@ from threadpoolctl import threadpool_info, threadpool_limits
 from handplan.dynamics.nn import NNRegressor, _n_cores
 
 REFERENCE_MS = 2.8  # reference: per NN prediction
-TARGET_ONE_MS = 0.05
+TARGET_ONE_MS = 0.02
 TARGET_BATCH_MS = 1.0
 TARGET_TRAIN_S = 180.0
 D_IN, D_OUT = 8, 4
@@ -63,9 +67,53 @@ def call_times(fn, arg, calls: int) -> tuple[float, float]:
     return float(np.median(times)), float(times.min())
 
 
-def untrained(ensemble: int) -> NNRegressor:
+def interleaved_call_times(fns: dict, arg, calls: int, rounds: int = 10) -> dict:
+    """{name: (median, fastest) seconds per call}, the functions timed in turn, `calls // rounds`
+    calls at a time, so that a busy machine slows them alike."""
+    times = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            for _ in range(20):
+                fn(arg)
+            for _ in range(max(1, calls // rounds)):
+                t0 = time.perf_counter()
+                fn(arg)
+                times[name].append(time.perf_counter() - t0)
+    return {name: (float(np.median(t)), float(np.min(t))) for name, t in times.items()}
+
+
+def per_member_one_step(reg: NNRegressor):
+    """The baseline one-sample path: the members one after another (2 numpy calls per layer and
+    member, then one product and sum per member), as `predict` evaluated one sample before the
+    members were stacked."""
+
+    def step(x):
+        x = np.asarray(x, dtype=np.float64)[0]
+        y = np.dot(reg._fold_out_t[0], reg._hidden_one(x, 0))
+        for m in range(1, reg.ensemble):
+            y += np.dot(reg._fold_out_t[m], reg._hidden_one(x, m))
+        return y
+
+    return step
+
+
+def reference_one_step(reg: NNRegressor, x: np.ndarray) -> np.ndarray:
+    """One sample through each member from the saved weights, plainly (x W + b, ReLU), averaged."""
+    arrays = reg.arrays()
+    layers = len(reg.hidden) + 1
+    outs = []
+    for m in range(reg.ensemble):
+        h = x
+        for i in range(1, layers + 1):
+            h = h @ arrays[f"W{i}"][m] + arrays[f"b{i}"][m]
+            h = np.maximum(h, 0.0) if i < layers else h
+        outs.append(h)
+    return np.mean(outs, axis=0)
+
+
+def untrained(ensemble: int, hidden=(200, 200)) -> NNRegressor:
     """A regressor with initial weights (timings do not depend on the values)."""
-    reg = NNRegressor(ensemble=ensemble)
+    reg = NNRegressor(hidden=hidden, ensemble=ensemble)
     W, b = reg._init_weights(D_IN, D_OUT, seed=0)
     reg._set_weights(W, b)
     return reg
@@ -100,16 +148,19 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--samples", type=int, default=300_000)
     ap.add_argument("--ensemble", type=int, default=1)
+    ap.add_argument("--hidden", default="200,200", help="hidden widths, e.g. 64,64 (the real-data default)")
     ap.add_argument("--calls", type=int, default=20_000, help="calls for the one-sample median")
     ap.add_argument("--threads", type=int, default=None, help="torch threads in fit (default: all cores)")
     ap.add_argument("--no-train", action="store_true")
     args = ap.parse_args()
+    hidden = tuple(int(h) for h in args.hidden.split(","))
 
+    print(f"load {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (1-minute average); hidden {hidden}")
     print(f"{'measure':46s} {'handplan':>12s} {'reference':>11s} {'target':>10s}")
     train_result = None
     if not args.no_train:
         X, Y = synthetic(args.samples)
-        reg = NNRegressor(ensemble=args.ensemble, threads=args.threads)
+        reg = NNRegressor(hidden=hidden, ensemble=args.ensemble, threads=args.threads)
         load0 = os.getloadavg()[0]
         t0, c0 = time.perf_counter(), time.process_time()
         reg.fit(X, Y, seed=0)
@@ -119,7 +170,7 @@ def main() -> None:
         test_mse = float(np.mean((reg.predict(Xt) - Yt) ** 2))
         train_result = (train_s, reg.history, test_mse, cpu_ratio, load0)
     else:
-        reg = untrained(args.ensemble)
+        reg = untrained(args.ensemble, hidden)
 
     x1 = np.random.default_rng(1).standard_normal((1, D_IN))
     xb = np.random.default_rng(2).standard_normal((1000, D_IN))
@@ -132,7 +183,9 @@ def main() -> None:
     print(f"-- one core (BLAS held to 1 thread; cores available {cores}, BLAS threads otherwise {threads}); "
           f"predict's default: float64 below {reg.float32_min_rows} rows, float32 from there")
     with threadpool_limits(limits=1, user_api="blas"):
-        one64 = call_times(reg.predict, x1, args.calls)
+        one = interleaved_call_times({"stacked": reg.predict, "per member": per_member_one_step(reg)}, x1,
+                                     args.calls)
+        one64 = one["stacked"]
         one32 = call_times(one_step_float32(f32), x1, args.calls)
         b32 = call_times(f32.predict, xb, batch_calls)
         b64 = call_times(f64.predict, xb, batch_calls)
@@ -141,6 +194,12 @@ def main() -> None:
         path = "predict's path" if label == default[1] else "float32 column path, not predict's"
         row(f"predict 1 sample, 1 core, {label}{m} (us)", f"{med * 1e6:.1f}", ref_one, f"{TARGET_ONE_MS * 1e3:.0f}",
             f"fastest call {fastest * 1e6:.1f}; {REFERENCE_MS / med / 1e3:.0f}x faster than reference; {path}")
+    base_med, base_fastest = one["per member"]
+    gap = np.abs(reg.predict(x1) - per_member_one_step(reg)(x1)).max()
+    ref_gap = np.abs(reg.predict(x1[0]) - reference_one_step(reg, x1[0])).max()
+    row("  baseline: members one by one, float64 (us)", f"{base_med * 1e6:.1f}", "", "",
+        f"fastest call {base_fastest * 1e6:.1f}; stacked {base_med / one64[0]:.2f}x faster (median); "
+        f"max |diff| {gap:.1e}, to the plain reference {ref_gap:.1e}")
     for label, (med, fastest) in (("float32", b32), ("float64", b64)):
         ok = "meets" if med <= TARGET_BATCH_MS * 1e-3 else "misses"
         path = "predict's path" if label == default[1000] else "float32_min_rows=None"

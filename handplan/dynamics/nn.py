@@ -404,6 +404,10 @@ class NNRegressor:
         self._fold, self._fold_out, self._fold_member = fold, fold_out, fold_member
         self._fold_out_t = [np.ascontiguousarray(W.T) for W in fold_out]
         self._fold_member_t = [np.ascontiguousarray(W.T) for W in fold_member]
+        # one sample: the members side by side, each hidden layer one stacked (M, out, in + 1)
+        # product, the output one (d_out, M (h + 1)) product that sums the members too
+        self._fold_stacked = [np.ascontiguousarray(np.stack(layers)) for layers in zip(*fold)]
+        self._fold_out_stacked = np.ascontiguousarray(np.concatenate(self._fold_out_t, axis=1))
         self._fold32 = [[W.astype(_F32) for W in layers] for layers in fold]
         self._fold_member32 = [W.astype(_F32) for W in fold_member]
         self._chunk = _CHUNK
@@ -451,13 +455,31 @@ class NNRegressor:
             h = a
         return h
 
+    def _hidden_stacked_one(self, x: np.ndarray) -> np.ndarray:
+        """Last hidden activations (M, h + 1), ones column included, of every
+        member for one sample, in this thread's buffers: per layer one stacked
+        product and one ReLU for all members, however many there are."""
+        bufs = getattr(self._tls, "stacked_one", None)
+        if bufs is None:
+            bufs = self._tls.stacked_one = (np.ones(self.d_in + 1),
+                                            [np.ones((self.ensemble, h + 1)) for h in self.hidden])
+        xa, acts = bufs
+        xa[:-1] = x
+        first = acts[0]
+        np.matmul(self._fold_stacked[0], xa, out=first[:, :-1])
+        np.maximum(first, 0.0, out=first)  # the ones column stays one
+        h = first
+        for Wa, a in zip(self._fold_stacked[1:], acts[1:]):
+            np.matmul(Wa, h[:, :, None], out=a[:, :-1, None])
+            np.maximum(a, 0.0, out=a)
+            h = a
+        return h
+
     def _forward_one(self, x: np.ndarray) -> np.ndarray:
         """One sample x (d_in,) -> (d_out,) member mean: the folded evaluation
-        on 1-d buffers (matrix-vector products, fewest numpy calls)."""
-        y = np.dot(self._fold_out_t[0], self._hidden_one(x, 0))
-        for m in range(1, self.ensemble):
-            y += np.dot(self._fold_out_t[m], self._hidden_one(x, m))
-        return y
+        with the members stacked (fewest numpy calls: 2 per layer, the output
+        product summing the members, whose matrices are divided by M)."""
+        return np.dot(self._fold_out_stacked, self._hidden_stacked_one(x).reshape(-1))
 
     @staticmethod
     def _hidden_chunk(X: np.ndarray, layers: list[np.ndarray], first: bool, bufs) -> np.ndarray:
