@@ -3,11 +3,33 @@
 from __future__ import annotations
 
 import os
+from collections import Counter
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+
+# pytester runs the skip summary's own test on a small suite in this process
+pytest_plugins = ["pytester"]
+
+
+def skip_reason(report) -> str:
+    """Why a skipped test skipped, without pytest's "Skipped: " prefix."""
+    reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+    return reason.removeprefix("Skipped: ")
+
+
+def pytest_terminal_summary(terminalreporter):
+    """Each reason tests skipped for, once, with its count (`pytest -q` shows only the total);
+    nothing more under `-rs`, which lists every skip itself."""
+    skipped = terminalreporter.stats.get("skipped", [])
+    if not skipped or terminalreporter.hasopt("s"):
+        return
+    reasons = Counter(skip_reason(r) for r in skipped)
+    terminalreporter.write_sep("-", f"{len(skipped)} skipped, {len(reasons)} reason{'s' * (len(reasons) > 1)}")
+    for reason, n in reasons.most_common():
+        terminalreporter.write_line(f"{n:4d}  {reason}")
 
 
 @pytest.fixture(scope="session")
