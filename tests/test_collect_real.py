@@ -1,9 +1,13 @@
 """`handplan collect --real` end to end without hardware: the servo emulator on a pty (in this process),
 the synthetic camera through the ArUco tracker and the emulated reset (in the collector's process),
-faults included. Every run is short: a few episodes of a few seconds."""
+faults included. Every run is short: a few episodes of a few seconds.
+
+One run is the user's, whole: 10 Hz and the default calibration. Where neither the rate nor the grasp
+is under test, runs go at 20 Hz and grasp in fewer, larger steps (`quick`): the same pipeline, sooner."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -20,6 +24,7 @@ from handplan.data.dataset import Dataset
 from handplan.data.rum import read_raw_episodes, read_validation_paths, write_validation_paths
 from handplan.data.transitions import STEP_FLAGS, Episode
 from handplan.errors import InputError
+from handplan.hardware.calibration import load_calibration, save_calibration
 from handplan.hardware.emulator import ServoEmulator
 from handplan.hardware.emulator_state import read_reset_request, reset_request_path
 from handplan.hardware.episodes import EndDetector, GraspRegion, is_drop, is_failure, observation_flags
@@ -28,19 +33,39 @@ from hardware_fixtures import LATENCY, wait_for  # noqa: E402  (tests/ is on sys
 
 ENV = dict(os.environ, OMP_NUM_THREADS="1")
 RUN_TIMEOUT = 240  # s: a loaded 2-core machine
+#: the default hand, grasping in fewer, larger steps
+QUICK_GRASP = dataclasses.replace(load_calibration(), grasp_step=0.01, grasp_period=0.05)
+QUICK_RATE = "20"
+
+
+def _emulator(calibration=None):
+    # request: a dropped object stays dropped until the collector's reset asks for it
+    return ServoEmulator(baud=1_000_000, sim="cyl35", reoffer="request", faults="lost=0.02,seed=3",
+                         calibration=calibration)
 
 
 @pytest.fixture
-def emulator():
-    # request: a dropped object stays dropped until the collector's reset asks for it
-    with ServoEmulator(baud=1_000_000, sim="cyl35", reoffer="request", faults="lost=0.02,seed=3") as e:
+def emulator(tmp_path):
+    """The emulated hand grasping quickly, and its calibration file for the collector."""
+    with _emulator(QUICK_GRASP) as e:
+        e.calibration_file = save_calibration(QUICK_GRASP, tmp_path / "quick_grasp.yaml")
         yield e
 
 
-def collect(emu, out, *extra) -> list[str]:
+@pytest.fixture
+def default_emulator():
+    """The emulated default hand, as `handplan hand emulate` runs it."""
+    with _emulator() as e:
+        yield e
+
+
+def collect(emu, out, *extra, rate: str = QUICK_RATE) -> list[str]:
+    """The collect command on `emu` at `rate` Hz, with the emulated hand's calibration file if it has one."""
+    calibration = getattr(emu, "calibration_file", None)
     return [sys.executable, "-m", "handplan.cli", "collect", "--real", "--port", emu.path, "--baud", "1000000",
             "--camera", "synthetic", "--reset", "emulator", "--object", "cyl35", "--out", str(out),
-            "--latency-ms", str(LATENCY), *extra]
+            "--latency-ms", str(LATENCY), "--rate", rate,
+            *(() if calibration is None else ("--calibration", str(calibration))), *extra]
 
 
 def run(cmd) -> subprocess.CompletedProcess:
@@ -83,9 +108,10 @@ def assert_resumed_whole(final: Dataset, kept: Dataset, total: int) -> None:
 # --- the whole loop ----------------------------------------------------------------------
 
 
-def test_collect_real_unattended_with_emulated_resets_and_lost_replies(tmp_path, emulator):
+def test_collect_real_unattended_with_emulated_resets_and_lost_replies(tmp_path, default_emulator):
     out = tmp_path / "real.npz"
-    r = run(collect(emulator, out, "--transitions", "60", "--max-episode-steps", "20", "--chunk", "25", "--json"))
+    r = run(collect(default_emulator, out, "--transitions", "60", "--max-episode-steps", "20", "--chunk", "25",
+                    "--json", rate="10"))
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
     data = Dataset.load(out)
@@ -100,9 +126,9 @@ def test_collect_real_unattended_with_emulated_resets_and_lost_replies(tmp_path,
     assert summary["run"]["control_rate_hz"] > 3.0
     assert sum(summary["run"]["end_reasons"].values()) >= data.n_episodes
     # the emulator only offered the object again when asked: the collector's resets did it
-    assert read_reset_request(reset_request_path(emulator.path)) >= data.n_episodes - 1
-    assert emulator.stats["lost"] > 0  # replies were lost on the way and the bus retried
-    assert torque_off(emulator)
+    assert read_reset_request(reset_request_path(default_emulator.path)) >= data.n_episodes - 1
+    assert default_emulator.stats["lost"] > 0  # replies were lost on the way and the bus retried
+    assert torque_off(default_emulator)
     assert not out.with_name(out.name + ".partial").exists()
     raw = tmp_path / "raw_t42_cyl35_d.obj"
     e = subprocess.run([sys.executable, "-m", "handplan.cli", "data", "export", str(out), "--out", str(raw)],
@@ -120,7 +146,7 @@ def test_drop_seen_within_two_steps_on_recorded_test_paths(tmp_path, emulator):
     write_validation_paths(paths, [opening, lateral], "cyl35")
     out = tmp_path / "paths.npz"
     offset = time.time() - time.monotonic()  # the emulator's clock (monotonic) to the recorded one (Unix)
-    r = run(collect(emulator, out, "--replay", str(paths), "--json"))
+    r = run(collect(emulator, out, "--replay", str(paths), "--json", rate="10"))
     assert r.returncode == 0, r.stderr
     data = Dataset.load(out)
     eps = list(data.episodes())
@@ -260,6 +286,9 @@ def test_the_camera_losing_the_object_and_hot_servos_end_episodes_and_the_run_go
     assert len(data) == 50
     lost = data.step_flags & STEP_FLAGS["marker_lost"] != 0
     assert lost.any() and np.isnan(data.next_states[lost, 0]).any()  # flagged, and NaN: never filled in
+    # --rate 20: steps closer together than 10 Hz allows (a loaded machine stretches some, never shortens them)
+    gaps = np.concatenate([np.diff(ep.time_stamps) for ep in data.episodes()])
+    assert gaps.min() < 0.09, np.median(gaps)
 
 
 # --- pieces -----------------------------------------------------------------------------------
@@ -361,6 +390,8 @@ def test_recorded_arrays_survive_save_subset_and_concatenate(tmp_path):
     (("--port", "/dev/null", "--camera", "synthetic", "--workers", "2"), "--workers"),
     (("--port", "/dev/null", "--camera", "synthetic", "--reset", "robot"), "--reset"),
     (("--port", "/dev/null", "--camera", "synthetic", "--grasp-region", "1,2"), "--grasp-region"),
+    (("--port", "/dev/null", "--camera", "synthetic", "--rate", "0"), "--rate"),
+    (("--port", "/dev/null", "--camera", "synthetic", "--rate", "nan"), "--rate"),
 ])
 def test_collect_real_bad_arguments_are_one_line(tmp_path, capsys, extra, field):
     argv = ["collect", "--real", "--transitions", "10", "--out", str(tmp_path / "x.npz")]
@@ -373,6 +404,9 @@ def test_collect_real_bad_arguments_are_one_line(tmp_path, capsys, extra, field)
 
 def test_real_hand_options_need_real(tmp_path, capsys):
     assert main(["collect", "--object", "cyl35", "--transitions", "10", "--port", "/dev/null",
+                 "--out", str(tmp_path / "x.npz")]) == 2
+    assert "only apply with --real" in capsys.readouterr().err
+    assert main(["collect", "--object", "cyl35", "--transitions", "10", "--rate", "20",
                  "--out", str(tmp_path / "x.npz")]) == 2
     assert "only apply with --real" in capsys.readouterr().err
 

@@ -13,6 +13,7 @@ from handplan.data.real_collection import CollectionPaused, RealRun, collect_rea
 from handplan.data.rum import read_validation_paths
 from handplan.errors import InputError
 from handplan.hardware.episodes import GraspRegion
+from handplan.hardware.rate import control_period
 from handplan.hardware.real import open_for_tracking
 from handplan.hardware.resets import parse_reset
 from handplan.objects import get_object
@@ -44,6 +45,7 @@ def _checked(args) -> str:
         raise InputError("--out", None, "one dataset with --real: no {object}/{hand} placeholders")
     if not 0.0 < args.latency_ms <= 1000.0:
         raise InputError("--latency-ms", None, f"expected 0 < MS <= 1000, got {args.latency_ms}")
+    control_period(args.rate)
     if args.reset_timeout <= 0:
         raise InputError("--reset-timeout", None, f"expected a positive number of seconds, got {args.reset_timeout}")
     check_output(args.out)  # before the hand moves, not after a night of collection
@@ -64,7 +66,7 @@ def run_real(args) -> int:
                                  calibration=args.calibration, object_name=obj,
                                  background_camera=True, require_object=False, latency_ms=args.latency_ms)
 
-    run = RealRun(hand=open_hand, reset=reset, region=region)
+    run = RealRun(hand=open_hand, reset=reset, region=region, period=control_period(args.rate))
     if args.transitions is None:
         return _paths(args, obj, run)
     config = CollectionConfig(object=obj, hand="blue", transitions=args.transitions, strategy=args.strategy,

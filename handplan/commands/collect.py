@@ -75,6 +75,7 @@ from handplan.data.rum import read_validation_paths
 from handplan.dynamics.hand_params import PRESETS, cannot_hold, load_hand
 from handplan.errors import InputError
 from handplan.executor import ExecutorSpec, add_executor_arguments, executor_from_args
+from handplan.hardware.rate import DEFAULT_RATE_HZ, add_rate_argument
 from handplan.objects import get_object
 from handplan.outputs import check_output, save_or_keep
 
@@ -126,6 +127,7 @@ def add_arguments(p) -> None:
     real.add_argument("--grasp-region", metavar="XMIN,XMAX,YMIN,YMAX",
                       help="where a held object's centre may be (mm, hand frame); outside it the episode ends "
                            "(default: around the palm of the calibration's hand preset)")
+    add_rate_argument(real)
 
 
 def _label(pair: dict, pairs: list[dict]) -> str | None:
@@ -178,8 +180,8 @@ def run(args) -> int:
     if args.real:
         return run_real(args)
     if args.port or args.camera or args.intrinsics or args.calibration or args.grasp_region or \
-            args.reset != "operator":
-        raise InputError("--port/--camera/--reset", None, "only apply with --real")
+            args.reset != "operator" or args.rate != DEFAULT_RATE_HZ:
+        raise InputError("--port/--camera/--reset/--rate", None, "only apply with --real")
     ExecutorSpec.parse(args.executor)  # a bad --executor fails before anything runs
     if args.rerun:
         from handplan.viz.target import parse_target

@@ -55,6 +55,7 @@ from handplan.control.drift import add_drift_argument, parse_drift
 from handplan.data.rum import atomic_write
 from handplan.dynamics.coverage import coverage_warnings
 from handplan.errors import HandplanError, InputError
+from handplan.hardware.rate import DEFAULT_RATE_HZ, add_rate_argument, control_period
 from handplan.jsonable import finite, summary_default
 from handplan.layout import CONTROL_PERIOD
 from handplan.outputs import check_output, save_or_keep
@@ -99,6 +100,7 @@ def add_arguments(p) -> None:
     real.add_argument("--camera", help="camera index, video file, image folder, or synthetic (with the emulator)")
     real.add_argument("--intrinsics", metavar="FILE", help="camera intrinsics file")
     real.add_argument("--calibration", metavar="FILE", help="hand calibration file (`handplan hand calibrate`)")
+    add_rate_argument(real)
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 
@@ -107,8 +109,10 @@ def run(args) -> int:
         raise InputError("--max-steps", None, f"expected a positive count, got {args.max_steps}")
     if args.out:
         check_output(args.out)  # before anything moves: a finished run is not lost to its output
-    if not args.real and (args.port or args.camera or args.intrinsics or args.calibration):
-        raise InputError("--port/--camera", None, "only apply with --real")
+    if not args.real and (args.port or args.camera or args.intrinsics or args.calibration
+                          or args.rate != DEFAULT_RATE_HZ):
+        raise InputError("--port/--camera/--rate", None, "only apply with --real")
+    args.period = control_period(args.rate)
     if args.real and not args.port:
         raise InputError("--port", None, "--real needs the servos' serial port (e.g. /dev/ttyUSB0)")
     if args.force and not args.plan:
@@ -154,10 +158,11 @@ def _check_pace(args, scenario, controller, gate):
         raise InputError("--controller", controller, f"{why} (the model here is {label}); "
                                                      "use --controller carrot or mppi, or --model NN")
     seconds = step_time(controller, model, scenario, gate, _controller_options(args, scenario, controller))
-    if seconds <= CONTROL_PERIOD:
+    period = args.period if args.real else CONTROL_PERIOD
+    if seconds <= period:
         return model
     slow = (f"{controller} takes {seconds * 1e3:.0f} ms per step with the {label} model, more than the "
-            f"{CONTROL_PERIOD * 1e3:.0f} ms control period")
+            f"{period * 1e3:.0f} ms control period")
     if args.real:
         raise InputError("--controller", controller, f"{slow}: the hand's watchdog would stop it; use a faster "
                                                      "controller (carrot) or model"
@@ -204,7 +209,8 @@ def _tracking(args, scenario, plan, controller, gate, **run):
 
             result, figures = track_scenario(scenario, plan, controller, model=args.controller_model, gate=gate,
                                              options=_controller_options(args, scenario, controller),
-                                             on_step=on_step, realtime=args.real, max_steps=args.max_steps,
+                                             on_step=on_step, realtime=args.real, period=args.period,
+                                             max_steps=args.max_steps,
                                              force=args.force, **run)
             bar.finish(result.stop.replace("_", " "))
         if recording is not None:

@@ -39,6 +39,7 @@ from handplan.dynamics.loading import load_model
 from handplan.dynamics.model import SimModel
 from handplan.errors import HandplanError, InputError
 from handplan.hardware.sim_hand import SimHand
+from handplan.layout import CONTROL_PERIOD
 from handplan.scenario import MAX_TRACK_STEPS
 from handplan.scenario_start import scenario_start
 
@@ -184,12 +185,13 @@ def max_steps_for(plan, scenario) -> int:
 
 def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=None, *, hand=None,
                    hand_params=None, seed: int | None = None, options: dict | None = None, on_step=None,
-                   realtime: bool = False, max_steps: int | None = None, grasp: bool = True,
-                   episode_start=None, drift: Drift | None = None, force: bool = False) -> tuple[TrackResult, dict]:
+                   realtime: bool = False, period: float = CONTROL_PERIOD, max_steps: int | None = None,
+                   grasp: bool = True, episode_start=None, drift: Drift | None = None,
+                   force: bool = False) -> tuple[TrackResult, dict]:
     """Track `plan` on `hand` (default: a simulated hand at the scenario's start, with `hand_params`
-    and grasp `seed` when given, whose parameters change mid-run as `drift` says when given). A
-    given hand is grasped first unless `grasp` is False (it already holds the object; `episode_start`
-    is then its grasp row). `force` tracks a plan made for another scenario of the same object and
+    and grasp `seed` when given, whose parameters change mid-run as `drift` says when given), in real
+    time at `period` s a step when `realtime`. A given hand is grasped first unless `grasp` is False
+    (it already holds the object; `episode_start` is then its grasp row). `force` tracks a plan made for another scenario of the same object and
     hand. Returns the run and its figures (`metrics.summarize`)."""
     if max_steps is not None and not 1 <= max_steps <= MAX_TRACK_STEPS:
         raise InputError("--max-steps", None, f"expected a count in [1, {MAX_TRACK_STEPS}], got {max_steps}")
@@ -212,7 +214,7 @@ def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=
                 raise HandplanError(f"the grasp failed: {why}")
             first = hand.observe()
         result = run_closed_loop(hand, ctrl, scenario.goal, max_steps=max_steps or max_steps_for(plan, scenario),
-                                 episode_start=first, realtime=realtime, on_step=on_step)
+                                 episode_start=first, realtime=realtime, period=period, on_step=on_step)
     figures = summarize(result, plan.positions, scenario.goal, scenario.collision_checker())
     figures["scenario"] = scenario.name
     for counter in ("solves", "recoveries"):
