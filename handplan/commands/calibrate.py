@@ -49,6 +49,7 @@ from __future__ import annotations
 import json
 import sys
 
+from handplan.argtypes import MAX_BUDGET, MAX_POPSIZE, MAX_STARTS, count, number, seed
 from handplan.commands.train import parse_index_list
 from handplan.errors import InputError
 from handplan.executor import add_executor_arguments
@@ -68,31 +69,34 @@ def add_arguments(p) -> None:
     p.add_argument("--hand", default="blue", help="starting hand: preset (blue, red) or YAML file (default blue)")
     p.add_argument("--out", required=True, metavar="HAND.yaml", help="calibrated hand file to write")
     p.add_argument("--params", default="all", help="comma-separated parameters to fit (default all)")
-    p.add_argument("--budget", type=int, default=200, metavar="N", help="cost evaluations (default 200)")
+    p.add_argument("--budget", type=count(1, MAX_BUDGET), default=200, metavar="N",
+                   help=f"cost evaluations (default 200; at most {MAX_BUDGET:,})")
     p.add_argument("--method", default="auto", choices=("auto", "cmaes", "nelder-mead"),
                    help="search: cmaes (a generation's candidates share the pool), nelder-mead, or auto "
                         "(default: nelder-mead for up to 4 parameters, cmaes above)")
-    p.add_argument("--sigma", type=float, default=0.15, metavar="S",
+    p.add_argument("--sigma", type=number(above=0), default=0.15, metavar="S",
                    help="initial search step, as a fraction of each parameter's range (default 0.15)")
-    p.add_argument("--popsize", type=int, metavar="N", help="CMA-ES candidates per generation (default 4 + 3 ln d)")
+    p.add_argument("--popsize", type=count(2, MAX_POPSIZE), metavar="N",
+                   help=f"CMA-ES candidates per generation (default 4 + 3 ln d; 2 to {MAX_POPSIZE})")
     p.add_argument("--balance", action="store_true",
                    help="weigh each window length by the starting hand's cost on it, so that a relative gain on "
                         "the short windows counts as much as on the long ones")
     p.add_argument("--windows", default="100,400", metavar="H,H",
                    help="rollout window lengths fitted on (default 100,400: the response, and the drift)")
-    p.add_argument("--stride", type=int, default=100, metavar="S",
+    p.add_argument("--stride", type=count(1, 100_000), default=100, metavar="S",
                    help="steps between window starts, at least the window's length (default 100)")
-    p.add_argument("--load-weight", type=float, default=0.02, metavar="W",
+    p.add_argument("--load-weight", type=number(lo=0), default=0.02, metavar="W",
                    help="mm of position error one load unit weighs (default 0.02)")
     p.add_argument("--holdout-paths", metavar="I,J",
                    help="paths kept out of the fit for validation (default: the last)")
     p.add_argument("--horizons", default="100,400", help="horizons of the held-out RMSE (default 100,400)")
-    p.add_argument("--starts", type=int, default=20, help="held-out start points per path and horizon (default 20)")
+    p.add_argument("--starts", type=count(1, MAX_STARTS), default=20, metavar="N",
+                   help=f"held-out start points per path and horizon (default 20; at most {MAX_STARTS:,})")
     p.add_argument("--frame", default="auto", choices=("auto", "mirror", "none"),
                    help="mirror the paths into the sim's frame: auto (when action (-1,1) moves -x), mirror, none")
     add_executor_arguments(p, default_workers=2)  # rollouts: --executor local|ray[=ADDRESS], --workers K
     p.add_argument("--name", help="name of the calibrated hand (default: START-calibrated)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed, default=0, metavar="N", help="seed of the search (default 0)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 

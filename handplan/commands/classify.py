@@ -43,6 +43,7 @@ import json
 import sys
 from pathlib import Path
 
+from handplan.argtypes import count, number, seed
 from handplan.errors import InputError
 from handplan.outputs import check_output, save_or_keep
 
@@ -59,17 +60,17 @@ def add_arguments(p) -> None:
     p.add_argument("--classifiers", default="all", metavar="LIST",
                    help="all, or comma-separated: gp,decision-tree,linear-svm,rbf-svm,adaboost,random-forest,knn,nn")
     p.add_argument("--features", metavar="COLS", help="state columns (default x,y,load1,load2 [+angle if not circular])")
-    p.add_argument("--k-before", type=int, metavar="K", help="also label the K steps before a drop as fail (default 5)")
+    p.add_argument("--k-before", type=count(0, 10_000), metavar="K", help="also label the K steps before a drop as fail (default 5)")
     p.add_argument("--out", metavar="MODEL", help="classifier file to write (several objects: MODEL_<object>.npz, "
                                                   "or put {object} in the name)")
     p.add_argument("--select", default="best", metavar="best|NAME", help="which classifier --out keeps (default best)")
-    p.add_argument("--threshold", type=float, metavar="P",
+    p.add_argument("--threshold", type=number(0, 1), metavar="P",
                    help="P(fail) at or above which an action is refused (stored as the gate default; default 0.5)")
-    p.add_argument("--test-fraction", type=float, default=0.25, metavar="F",
+    p.add_argument("--test-fraction", type=number(), default=0.25, metavar="F",
                    help="share of episodes held out for scoring (default 0.25)")
-    p.add_argument("--gp-points", type=int, metavar="N",
+    p.add_argument("--gp-points", type=count(1, 100_000), metavar="N",
                    help="gp: fit on a random subset of at most N training rows (default 1000; cost grows as N^3)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed, default=0, metavar="N", help="seed of the split and the fits (default 0)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 

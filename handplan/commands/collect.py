@@ -69,6 +69,7 @@ import json
 import sys
 import time
 
+from handplan.argtypes import MAX_BAUD, MAX_TRANSITIONS, MAX_VALIDATION_PATHS, count, number, seed
 from handplan.commands._collect_common import flag_values, rerun_collection, save_paths
 from handplan.data.dataset import Dataset
 from handplan.data.rum import read_validation_paths
@@ -91,18 +92,20 @@ def add_arguments(p) -> None:
     p.add_argument("--hand", default=["blue"], nargs="+", metavar="HAND",
                    help="hand preset (blue, red) or a hand YAML file (default: blue); several: one dataset each")
     what = p.add_mutually_exclusive_group(required=True)
-    what.add_argument("--transitions", type=int, metavar="N", help="number of transitions to collect")
-    what.add_argument("--validation-paths", type=int, metavar="K",
-                      help="instead: replay K fixed action sequences (validation paths)")
+    what.add_argument("--transitions", type=count(1, MAX_TRANSITIONS), metavar="N",
+                      help=f"number of transitions to collect (at most {MAX_TRANSITIONS:,})")
+    what.add_argument("--validation-paths", type=count(1, MAX_VALIDATION_PATHS), metavar="K",
+                      help=f"instead: replay K fixed action sequences (validation paths; at most {MAX_VALIDATION_PATHS:,})")
     what.add_argument("--replay", metavar="FILE", help="instead: replay the action sequences of a RUM validation file")
     p.add_argument("--strategy", default="naive", choices=("naive", "shoot"), help="exploration strategy")
     p.add_argument("--actions", default="discrete", choices=("discrete", "continuous"), help="action set")
-    p.add_argument("--seed", type=int, default=0, help="run seed: same seed, same data (default 0)")
-    p.add_argument("--max-episode-steps", type=int, default=1500, metavar="N", help="step cap per episode")
+    p.add_argument("--seed", type=seed, default=0, metavar="N", help="run seed: same seed, same data (default 0)")
+    p.add_argument("--max-episode-steps", type=count(1, MAX_TRANSITIONS), default=1500, metavar="N",
+                   help="step cap per episode (default 1500)")
     p.add_argument("--out", required=True,
                    help="output dataset (.npz); with several objects or hands a pattern with {object} and {hand}")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run writing to --out")
-    p.add_argument("--chunk", type=int, default=20_000, metavar="N",
+    p.add_argument("--chunk", type=count(1, MAX_TRANSITIONS), default=20_000, metavar="N",
                    help="transitions per chunk written while collecting (default 20000); "
                         "an interrupted run loses at most one chunk")
     p.add_argument("--rerun", metavar="TARGET", help="when done, log the episodes and the workspace coverage to rerun: "
@@ -112,16 +115,16 @@ def add_arguments(p) -> None:
     real = p.add_argument_group("real hand")
     real.add_argument("--real", action="store_true", help="collect on the real hand (Dynamixel servos + camera)")
     real.add_argument("--port", help="serial port of the servos, e.g. /dev/ttyUSB0 (or the emulator's pty)")
-    real.add_argument("--baud", type=int, default=57600, help="baud rate (default 57600)")
+    real.add_argument("--baud", type=count(1, MAX_BAUD), default=57600, metavar="N", help="baud rate (default 57600)")
     real.add_argument("--camera", help="camera index, video file, image folder, or synthetic (with the emulator)")
     real.add_argument("--intrinsics", metavar="FILE", help="camera intrinsics file")
     real.add_argument("--calibration", metavar="FILE", help="hand calibration file (`handplan hand calibrate`)")
-    real.add_argument("--latency-ms", type=float, default=16.0, metavar="MS",
+    real.add_argument("--latency-ms", type=number(0, 1000), default=16.0, metavar="MS",
                       help="the serial adapter's latency allowed for in each reply wait (default 16, the USB "
                            "adapters' default timer; 1 with the timer set to 1 ms)")
     real.add_argument("--reset", metavar="HOW", default="operator",
                       help="how the object is put back between episodes: operator (default), command:CMD, emulator")
-    real.add_argument("--reset-timeout", type=float, default=60.0, metavar="S",
+    real.add_argument("--reset-timeout", type=number(above=0), default=60.0, metavar="S",
                       help="seconds a reset command (and the camera seeing the object after it) may take (default 60)")
     real.add_argument("--grasp-region", metavar="XMIN,XMAX,YMIN,YMAX",
                       help="where a held object's centre may be (mm, hand frame); outside it the episode ends "

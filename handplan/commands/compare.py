@@ -41,6 +41,7 @@ from __future__ import annotations
 import json
 import sys
 
+from handplan.argtypes import MAX_TRIALS, count, number, seed
 from handplan.control.adaptation import adapt_options, add_adapt_arguments
 from handplan.control.drift import add_drift_argument, parse_drift
 from handplan.errors import InputError
@@ -63,16 +64,18 @@ def add_arguments(p) -> None:
                    help="comma-separated controllers, optionally with +gate, +recover, +adapt "
                         "(default: every one the model can run: carrot,mpc,mppi,open-loop with an NN, "
                         "carrot,mppi,open-loop with the sim)")
-    p.add_argument("--trials", type=int, default=10, help="trials per path (default 10)")
-    p.add_argument("--paths", type=int, default=10, help="plans (test paths) per scenario (default 10)")
+    p.add_argument("--trials", type=count(1, MAX_TRIALS), default=10, metavar="N",
+                   help=f"trials per path (default 10; at most {MAX_TRIALS})")
+    p.add_argument("--paths", type=count(1, MAX_TRIALS), default=10, metavar="N",
+                   help=f"plans (test paths) per scenario (default 10; at most {MAX_TRIALS})")
     p.add_argument("--model", metavar="sim|MODEL", help="the controllers' model; {object} is replaced by the "
                                                         "scenario's object (default: the scenario's model)")
     p.add_argument("--plan-model", metavar="sim|MODEL", help="model to plan with (default: --model)")
-    p.add_argument("--plan-time", type=float, metavar="S", help="planning budget per path (default: the scenario's)")
+    p.add_argument("--plan-time", type=number(above=0), metavar="S", help="planning budget per path (default: the scenario's)")
     p.add_argument("--gate", metavar="FILE", help="failure classifier for +gate controllers (default: the scenario's)")
-    p.add_argument("--hand-noise", type=float, default=0.05, help="relative noise on the sim's hand parameters "
+    p.add_argument("--hand-noise", type=number(0, 1), default=0.05, metavar="F", help="relative noise on the sim's hand parameters "
                                                                   "(default 0.05; 0 for none)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the trials' noise (default 0)")
+    p.add_argument("--seed", type=seed, default=0, metavar="N", help="seed of the trials' noise (default 0)")
 
     add_drift_argument(p, "every simulated hand's")
     add_adapt_arguments(p, flag=False)

@@ -45,6 +45,8 @@ from __future__ import annotations
 import json
 import sys
 
+from handplan.argtypes import (MAX_ENSEMBLE, MAX_EPOCHS, MAX_HORIZON, MAX_SIM_TRANSITIONS, MAX_STARTS,
+                               MIN_SIM_TRANSITIONS, count, seed)
 from handplan.bench.anchors import bucket_label, parse_buckets, reference_gp, reference_gp_bucket, reference_key
 from handplan.commands.train import (add_on_off, load_training_data, object_feature_option, parse_index_list,
                                      require_positive)
@@ -88,7 +90,8 @@ def add_arguments(p) -> None:
     p.add_argument("--prior", choices=("sim",),
                    help="--cv, nn: the sim of the tested object's profile, adapted to its own training paths "
                         "(as `train --prior sim`; with --target-paths 0 the sim model alone)")
-    p.add_argument("--sim-transitions", type=int, metavar="N", help="--prior sim: sim transitions per fold")
+    p.add_argument("--sim-transitions", type=count(MIN_SIM_TRANSITIONS, MAX_SIM_TRANSITIONS), metavar="N",
+                   help=f"--prior sim: sim transitions per fold ({MIN_SIM_TRANSITIONS} to {MAX_SIM_TRANSITIONS:,})")
     p.add_argument("--prior-method", choices=("align", "align+finetune", "finetune"),
                    help="--prior sim: how the sim model is adapted (default align+finetune)")
     p.add_argument("--data", nargs="+", metavar="FILE", help="training data for --datasize; --transfer-from: the "
@@ -98,12 +101,12 @@ def add_arguments(p) -> None:
     p.add_argument("--buckets", default="100-199,200-399",
                    help="horizon buckets LO-HI,... each start drawing its horizon in the bucket (default "
                         "100-199,200-399, the reference's); 'none' for none")
-    p.add_argument("--starts", type=int, default=50,
-                   help="random start points per path and horizon or bucket (default 50)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--epochs", type=int, help="nn: maximum epochs when training (--cv, --datasize)")
-    p.add_argument("--ensemble", type=int, help="nn: ensemble members when training")
-    p.add_argument("--multistep", type=int, metavar="H",
+    p.add_argument("--starts", type=count(1, MAX_STARTS), default=50, metavar="N",
+                   help=f"random start points per path and horizon or bucket (default 50; at most {MAX_STARTS:,})")
+    p.add_argument("--seed", type=seed, default=0, metavar="N", help="seed of the start draw and the training (default 0)")
+    p.add_argument("--epochs", type=count(1, MAX_EPOCHS), metavar="N", help="nn: maximum epochs when training (--cv, --datasize)")
+    p.add_argument("--ensemble", type=count(1, MAX_ENSEMBLE), metavar="M", help="nn: ensemble members when training")
+    p.add_argument("--multistep", type=count(0, MAX_HORIZON), metavar="H",
                    help="nn, when training: fine-tune on H-step rollouts (default 0: none, as handplan train)")
     add_on_off(p, "context", "when training: append the episode's first state (default: on simulated data "
                              "with >= 30 episodes)", "when training: no episode-start context")

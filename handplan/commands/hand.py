@@ -36,6 +36,7 @@ import signal
 import sys
 import time
 
+from handplan.argtypes import MAX_BAUD, count, number, seed
 from handplan.errors import InputError
 from handplan.objects import get_object
 from handplan.outputs import check_output, save_or_keep
@@ -57,17 +58,17 @@ def add_arguments(p) -> None:
                                    "(Ctrl-C, SIGTERM). The pty path is the first line on stdout.",
                        epilog=_FAULT_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     e.add_argument("--ids", help="servo ids (default: the calibration's, 1,2)")
-    e.add_argument("--baud", type=int, default=57600, help="the servos' baud rate (default 57600)")
+    e.add_argument("--baud", type=count(1, MAX_BAUD), default=57600, metavar="N", help="the servos' baud rate (default 57600)")
     e.add_argument("--sim", default="cyl35", help="object the simulated hand holds, or 'none' for free servos")
     e.add_argument("--hand", help="hand preset or YAML for the sim (default: the calibration's, blue)")
     e.add_argument("--calibration", help="calibration file mapping ticks to the sim's angles (default preset)")
     e.add_argument("--faults", help="faults to inject, e.g. lost=0.1,crc=0.05,dead=2@5s,overheat=1")
-    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--seed", type=seed, default=0, metavar="N", help="seed of the simulated hand (default 0)")
     e.add_argument("--link", help="also make this symlink to the pty (e.g. /tmp/ttyT42)")
     e.add_argument("--reoffer", choices=("auto", "request"), default="auto",
                    help="after a drop, offer the object again by itself once the hand is open (auto, default), "
                         "or only when `collect --real --reset emulator` asks (request)")
-    e.add_argument("--duration", type=float, help="stop after this many seconds")
+    e.add_argument("--duration", type=number(above=0), metavar="S", help="stop after S seconds")
     e.add_argument("--json", action="store_true", help="print a JSON summary when stopped")
 
     for name, help_, desc in (
@@ -78,7 +79,7 @@ def add_arguments(p) -> None:
     ):
         s = sub.add_parser(name, help=help_, description=desc)
         s.add_argument("--port", help="serial port, e.g. /dev/ttyUSB0 or the emulator's /dev/pts/N")
-        s.add_argument("--baud", type=int, default=57600, help="baud rate (default 57600)")
+        s.add_argument("--baud", type=count(1, MAX_BAUD), default=57600, metavar="N", help="baud rate (default 57600)")
         s.add_argument("--ids", help="servo ids, comma-separated (default: the calibration's)")
         s.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
         if name == "calibrate":
@@ -90,7 +91,7 @@ def add_arguments(p) -> None:
         else:
             s.add_argument("--calibration", help="calibration file (servo ids and tick mapping; default preset)")
         if name == "status":
-            s.add_argument("--watch", type=float, metavar="S", help="repeat every S seconds until Ctrl-C")
+            s.add_argument("--watch", type=number(above=0), metavar="S", help="repeat every S seconds until Ctrl-C")
         if name == "release":
             s.add_argument("--reboot", action="store_true", help="reboot the servos (clears hardware errors)")
 

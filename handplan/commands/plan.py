@@ -39,6 +39,7 @@ from __future__ import annotations
 import json
 import sys
 
+from handplan.argtypes import MAX_RUNS, count, number, seed
 from handplan.dynamics import load_model
 from handplan.dynamics.coverage import coverage_warnings
 from handplan.errors import InputError
@@ -61,8 +62,8 @@ def add_arguments(p) -> None:
                    help="planner (default: the scenario's, else rrt)")
     p.add_argument("--model", metavar="sim|MODEL", help="propagator: sim (the simulated hand) or a model file "
                                                         "(default: the scenario's model, else sim)")
-    p.add_argument("--time", type=float, metavar="S", help="time budget in seconds (default: the scenario's)")
-    p.add_argument("--seed", type=int, metavar="N", help="random seed (default: the scenario's)")
+    p.add_argument("--time", type=number(above=0), metavar="S", help="time budget in seconds (default: the scenario's)")
+    p.add_argument("--seed", type=seed, metavar="N", help="random seed (default: the scenario's)")
     p.add_argument("--controls", choices=("discrete", "continuous"),
                    help="control set: the 8 discrete actions or continuous [-1.5, 1.5]^2 (default: the scenario's)")
     p.add_argument("--out", metavar="plan.json", help="write the plan here")
@@ -73,7 +74,8 @@ def add_arguments(p) -> None:
     p.add_argument("--rerun", metavar="TARGET", help="log the scenario, the planner's tree and the plan to rerun: "
                                                      "FILE.rrd, spawn or connect[=ADDR]")
     p.add_argument("--benchmark", action="store_true", help="benchmark planners instead of planning once")
-    p.add_argument("--runs", type=int, default=10, metavar="N", help="--benchmark: runs per planner (default 10)")
+    p.add_argument("--runs", type=count(1, MAX_RUNS), default=10, metavar="N",
+                   help=f"--benchmark: runs per planner (default 10; at most {MAX_RUNS})")
     p.add_argument("--planners", metavar="LIST", help="--benchmark: comma-separated planners "
                                                       "(default rrt,kpiece,est,sst)")
     p.add_argument("--log", metavar="FILE.log", help="--benchmark: OMPL benchmark log to write "

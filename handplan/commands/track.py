@@ -49,6 +49,7 @@ import sys
 import numpy as np
 import yaml
 
+from handplan.argtypes import MAX_BAUD, MAX_STEPS, count, number, seed
 from handplan.control import check_plan, controller_model, controller_unavailable, step_time, track_scenario
 from handplan.control.adaptation import adapt_options, add_adapt_arguments
 from handplan.control.drift import add_drift_argument, parse_drift
@@ -79,7 +80,7 @@ def add_arguments(p) -> None:
                                                         "also the planner's when planning here")
     p.add_argument("--gate", metavar="FILE", help="failure classifier file to gate actions with "
                                                   "(default: the scenario's gate)")
-    p.add_argument("--threshold", type=float, metavar="P", help="gate threshold (default: the gate's)")
+    p.add_argument("--threshold", type=number(0, 1), metavar="P", help="gate threshold (default: the gate's)")
     p.add_argument("--no-gate", action="store_true", help="ignore the scenario's gate")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="a controller option (repeatable), e.g. paced=true (carrot), horizon options of mpc/mppi "
@@ -88,14 +89,15 @@ def add_arguments(p) -> None:
                                                            "object stops advancing along it")
     add_adapt_arguments(p)
     add_drift_argument(p)
-    p.add_argument("--seed", type=int, metavar="N", help="grasp seed of the simulated start (default: the scenario's)")
-    p.add_argument("--max-steps", type=int, metavar="N", help="step cap (default: the scenario's, else 3x the plan + 100)")
+    p.add_argument("--seed", type=seed, metavar="N", help="grasp seed of the simulated start (default: the scenario's)")
+    p.add_argument("--max-steps", type=count(1, MAX_STEPS), metavar="N",
+                   help=f"step cap (default: the scenario's, else 3x the plan + 100; at most {MAX_STEPS:,})")
     p.add_argument("--out", metavar="run.json", help="write the run (observed rows, actions, figures) as JSON")
     p.add_argument("--rerun", metavar="TARGET", help="log the run to rerun: FILE.rrd, spawn or connect[=ADDR]")
     real = p.add_argument_group("real hand")
     real.add_argument("--real", action="store_true", help="run on the real hand (Dynamixel servos + camera)")
     real.add_argument("--port", help="serial port of the servos, e.g. /dev/ttyUSB0 (or the emulator's pty)")
-    real.add_argument("--baud", type=int, default=57600, help="baud rate (default 57600)")
+    real.add_argument("--baud", type=count(1, MAX_BAUD), default=57600, metavar="N", help="baud rate (default 57600)")
     real.add_argument("--camera", help="camera index, video file, image folder, or synthetic (with the emulator)")
     real.add_argument("--intrinsics", metavar="FILE", help="camera intrinsics file")
     real.add_argument("--calibration", metavar="FILE", help="hand calibration file (`handplan hand calibrate`)")

@@ -40,10 +40,14 @@ import json
 import sys
 import time
 
+from handplan.argtypes import (MAX_ENSEMBLE, MAX_EPOCHS, MAX_HORIZON, MAX_LAYER, MAX_LAYERS, MAX_NEIGHBOURS,
+                               MAX_NN_PARAMETERS, MAX_SIM_TRANSITIONS, MAX_SMOOTH, MAX_WORKERS, MIN_SIM_TRANSITIONS,
+                               count, seed)
 from handplan.data.dataset import Dataset, load_any
 from handplan.data.paths import paths_from_file
 from handplan.data.rum import parse_rum_name
-from handplan.errors import InputError
+from handplan.dynamics.training import REAL_NN_ENSEMBLE
+from handplan.errors import InputError, short_repr
 from handplan.layout import COLUMN_INDEX
 from handplan.outputs import check_output, save_or_keep
 
@@ -61,21 +65,24 @@ def add_arguments(p) -> None:
     p.add_argument("--features", help="comma-separated state columns (default: x,y,load1,load2 [+angle])")
     add_on_off(p, "context", "append the episode's first state to the input (default: on simulated data "
                              "with >= 30 episodes)", "do not append the episode's first state")
-    p.add_argument("--smooth", type=int, metavar="STEPS",
+    p.add_argument("--smooth", type=count(0, MAX_SMOOTH), metavar="STEPS",
                    help="moving median/mean window for the training trajectories (default: 21 on real data, "
-                        "none on simulated data; 0 = none)")
+                        "none on simulated data; 0 = none; at most 1000)")
     add_on_off(p, "mirror", "add the data's left-right mirror image (default: on real data of fewer than "
                             "20 episodes, without the angle)", "do not add the mirror image")
-    p.add_argument("--multistep", type=int, metavar="H",
+    p.add_argument("--multistep", type=count(0, MAX_HORIZON), metavar="H",
                    help="nn: fine-tune on H-step rollouts of the training paths after the one-step fit "
                         "(default 0: none; measured in the README)")
     p.add_argument("--holdout-paths", metavar="I,J", help="validation-path indices to keep out of training")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--epochs", type=int, help="nn: maximum epochs")
-    p.add_argument("--ensemble", type=int, help="nn: ensemble members (uncertainty from their spread)")
-    p.add_argument("--hidden", help="nn: hidden layer sizes, e.g. 200,200")
-    p.add_argument("--k1", type=int, help="gp: nearest neighbours for the manifold (default 1000)")
-    p.add_argument("--k2", type=int, help="gp/local-gp: GP neighbourhood size (default 100)")
+    p.add_argument("--seed", type=seed, default=0, metavar="N",
+                   help="seed of the initialisation, the batches and the validation split (default 0)")
+    p.add_argument("--epochs", type=count(1, MAX_EPOCHS), metavar="N", help=f"nn: maximum epochs (at most {MAX_EPOCHS:,})")
+    p.add_argument("--ensemble", type=count(1, MAX_ENSEMBLE), metavar="M",
+                   help=f"nn: ensemble members (uncertainty from their spread; at most {MAX_ENSEMBLE})")
+    p.add_argument("--hidden", metavar="N,N", help=f"nn: hidden layer sizes, e.g. 200,200 (each at most {MAX_LAYER}; "
+                                                 f"at most {MAX_NN_PARAMETERS:,} weights over the ensemble)")
+    p.add_argument("--k1", type=count(1, MAX_NEIGHBOURS), metavar="K", help="gp: nearest neighbours for the manifold (default 1000)")
+    p.add_argument("--k2", type=count(1, MAX_NEIGHBOURS), metavar="K", help="gp/local-gp: GP neighbourhood size (default 100)")
     p.add_argument("--object-features", nargs="?", const="default", metavar="NAMES",
                    help="also give the model each training file's object, described by its profile "
                         "(default its size, sqrt_area; NAMES: entries of objects.PROFILE_DESCRIPTOR), "
@@ -88,11 +95,13 @@ def add_arguments(p) -> None:
                    help="nn: pretrain on sim data of the object's profile, then adapt to --data (the real paths)")
     p.add_argument("--prior-method", choices=("align", "align+finetune", "finetune"),
                    help="--prior sim: how the sim model is adapted to the real data (default align+finetune)")
-    p.add_argument("--sim-transitions", type=int, metavar="N",
-                   help="--prior sim: sim transitions to collect (default 30000, ~11 s per worker)")
+    p.add_argument("--sim-transitions", type=count(MIN_SIM_TRANSITIONS, MAX_SIM_TRANSITIONS), metavar="N",
+                   help=f"--prior sim: sim transitions to collect (default 30000, ~11 s per worker; "
+                        f"{MIN_SIM_TRANSITIONS} to {MAX_SIM_TRANSITIONS:,})")
     p.add_argument("--sim-data", metavar="FILE",
                    help="--prior sim: read the sim data from FILE if it exists, else collect it into FILE")
-    p.add_argument("--workers", type=int, default=1, help="--prior sim: collection worker processes")
+    p.add_argument("--workers", type=count(1, MAX_WORKERS), default=1, metavar="K",
+                   help="--prior sim: collection worker processes")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 
@@ -131,9 +140,18 @@ def model_options(args) -> dict:
             try:
                 opts["hidden"] = tuple(int(t) for t in args.hidden.split(","))
             except ValueError:
-                raise InputError("--hidden", None, f"expected sizes like 200,200, got {args.hidden!r}") from None
-            if min(opts["hidden"], default=0) < 1:
-                raise InputError("--hidden", None, f"expected positive layer sizes like 200,200, got {args.hidden!r}")
+                raise InputError("--hidden", None, f"expected sizes like 200,200, got {short_repr(args.hidden)}") from None
+            hidden = opts["hidden"]
+            if min(hidden, default=0) < 1 or max(hidden) > MAX_LAYER or len(hidden) > MAX_LAYERS:
+                raise InputError("--hidden", None, f"expected 1 to {MAX_LAYERS} layer sizes from 1 to {MAX_LAYER} "
+                                                   f"like 200,200, got {short_repr(args.hidden)}")
+            # the inputs and outputs are a few dozen columns: the weights between hidden layers dominate
+            weights = (args.ensemble or REAL_NN_ENSEMBLE) * (sum(a * b for a, b in zip(hidden, hidden[1:]))
+                                                            + 64 * (hidden[0] + hidden[-1]))
+            if weights > MAX_NN_PARAMETERS:
+                raise InputError("--hidden", None, f"{short_repr(args.hidden)} x {args.ensemble or REAL_NN_ENSEMBLE} "
+                                                   f"members is about {weights:,} weights, more than the "
+                                                   f"{MAX_NN_PARAMETERS:,} this machine trains")
         opts.update(epochs=args.epochs, ensemble=args.ensemble)
     elif args.kind == "gp":
         opts.update(k1=args.k1, k2=args.k2)
@@ -208,6 +226,7 @@ def run(args) -> int:
 
     out = check_output(args.out)  # before the training, not after it
     _check_prior_options(args)
+    model_options(args)  # bad sizes are refused before the data is read
     holdout = parse_index_list(args.holdout_paths, "--holdout-paths")
     data = load_training_data(args.data, holdout)
     features = [f.strip() for f in args.features.split(",")] if args.features else None

@@ -36,6 +36,7 @@ from __future__ import annotations
 import json
 import sys
 
+from handplan.argtypes import MAX_SMOOTH, MAX_STARTS, MAX_TRANSITIONS, count, seed
 from handplan.bench.anchors import bucket_label, parse_buckets
 from handplan.commands.train import load_training_data, parse_index_list
 from handplan.data.dataset import load_any
@@ -57,11 +58,11 @@ def add_arguments(p) -> None:
     p.add_argument("--data", nargs="+", metavar="FILE", help="the new hand's transitions (any data file)")
     p.add_argument("--out", metavar="MODEL", help="the adapted model to write")
     p.add_argument("--method", default=DEFAULT_METHOD, choices=METHODS, help=f"default {DEFAULT_METHOD}")
-    p.add_argument("--budget", type=int, metavar="N", help="use the first N new transitions (default all)")
+    p.add_argument("--budget", type=count(1, MAX_TRANSITIONS), metavar="N", help="use the first N new transitions (default all)")
     p.add_argument("--frame", default="auto", choices=("auto", "mirror", "none"),
                    help="new hand's frame vs the base's: auto (the one the base predicts better), mirror, none")
     p.add_argument("--residual", default="nn", choices=("nn", "local-gp"), help="residual model kind (default nn)")
-    p.add_argument("--smooth", type=int, metavar="STEPS",
+    p.add_argument("--smooth", type=count(0, MAX_SMOOTH), metavar="STEPS",
                    help="moving median/mean window for the new trajectories (default: 21 on real data, none on sim)")
     p.add_argument("--curve", action="store_true", help="measure the transfer curve on --paths instead")
     p.add_argument("--paths", metavar="FILE",
@@ -71,9 +72,10 @@ def add_arguments(p) -> None:
     p.add_argument("--horizons", default="100", help="--curve: horizons in steps (default 100)")
     p.add_argument("--buckets", default="100-199,200-399",
                    help="--curve: horizon buckets LO-HI,... (default the reference's 100-199,200-399; 'none')")
-    p.add_argument("--starts", type=int, default=50, help="--curve: start points per path and horizon (default 50)")
+    p.add_argument("--starts", type=count(1, MAX_STARTS), default=50, metavar="N",
+                   help=f"--curve: start points per path and horizon (default 50; at most {MAX_STARTS:,})")
     p.add_argument("--no-scratch", action="store_true", help="--curve: no model from scratch on the same data")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed, default=0, metavar="N", help="seed of the fit and the start draw (default 0)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 
