@@ -452,3 +452,97 @@ def test_plan_and_classifier_data_readers_refuse_fifos_and_deep_json(tmp_path):
     os.mkfifo(fifo)
     with pytest.raises(InputError, match="FIFO"):
         load_labelled(fifo)
+
+
+# ---------------------------------------------------------------------- hostile plan files
+
+def _plan_text(**fields) -> str:
+    """A valid 3-step plan file's JSON with `fields` replaced; a value "RAW:text" is written as bare JSON text."""
+    import json
+
+    from handplan.planners.plan_file import Plan
+
+    states = np.zeros((4, 13))
+    states[:, :2] = [[30.5, 103.8], [30.6, 103.0], [30.6, 102.0], [30.6, 101.0]]
+    d = Plan(scenario="cyl35_pocket", object="cyl35", hand="blue", model="sim", planner="rrt", states=states,
+             actions=np.ones((3, 2)), durations=np.full(3, 0.1), exact=True, solve_time=0.5,
+             predicted_goal_error_mm=1.0, path_length_mm=2.8, p_fail=np.full(3, 0.01),
+             goal={"position": [30.5, 97.0], "tolerance": 2.0},
+             segments=[{"first": 0, "steps": 3, "mode": "action"}]).to_dict()
+    raw = {}
+    for key, value in fields.items():
+        if isinstance(value, str) and value.startswith("RAW:"):
+            raw[f'"@{key}@"'] = value[4:]
+            value = f"@{key}@"
+        d[key] = value
+    text = json.dumps(d)
+    for placeholder, value in raw.items():
+        text = text.replace(placeholder, value)
+    return text
+
+
+HOSTILE_PLAN_FIELDS = {
+    "seed string": ("seed", "abc"),
+    "seed 1e999": ("seed", "RAW:1e999"),
+    "seed 5000 digits": (None, "RAW:" + "9" * 5000),
+    "seed list": ("seed", [1, 2]),
+    "seed negative": ("seed", -1),
+    "solve_time string": ("solve_time", "fast"),
+    "solve_time infinite": ("solve_time", "RAW:-1e999"),
+    "goal string": ("goal", "north"),
+    "goal position": ("goal.position", {"position": ["a", 1], "tolerance": 2.0}),
+    "stats list": ("stats", [1, 2]),
+    "segments": ("segments[0]", [{"first": "zero", "steps": 3}]),
+    "durations strings": ("durations", ["a", "b", "c"]),
+    "durations nested": ("durations", [[0.1], [0.1], [0.1]]),
+    "durations negative": ("durations", [0.1, -0.1, 0.1]),
+    "p_fail above 1": ("p_fail", [0.1, 2.0, 0.1]),
+    "p_fail nested": ("p_fail", [[0.1, 0.2]]),
+    "error string": ("predicted_goal_error_mm", "small"),
+    "length 1e999": ("path_length_mm", "RAW:1e999"),
+    "angle error list": ("predicted_goal_angle_error", [0.1]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(HOSTILE_PLAN_FIELDS))
+def test_hostile_plan_fields_are_refused_in_one_line(tmp_path, capsys, name):
+    from handplan.cli import main
+
+    field, value = HOSTILE_PLAN_FIELDS[name]
+    key = "seed" if field is None else field.split(".")[0].split("[")[0]
+    path = tmp_path / "plan.json"
+    path.write_text(_plan_text(**{key: value}))
+    assert main(["track", "cyl35_pocket", "--plan", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(path) in err, err
+    assert (field or "digits") in err, err
+
+
+def test_a_valid_plan_file_still_loads(tmp_path):
+    from handplan.planners import load_plan
+
+    path = tmp_path / "plan.json"
+    path.write_text(_plan_text())
+    plan = load_plan(path)
+    assert plan.steps == 3 and plan.seed == 0 and plan.goal["tolerance"] == 2.0
+    path.write_text(_plan_text(durations=None, p_fail=None, segments=None, stats=None, goal=None))
+    assert load_plan(path).duration == pytest.approx(0.3)
+
+
+# ---------------------------------------------------------------------- dataset metadata
+
+def test_dataset_metadata_with_a_5000_digit_integer(tmp_path, capsys):
+    from handplan.cli import main
+    from handplan.data.dataset import Dataset
+
+    path = tmp_path / "big.npz"
+    n = 3
+    Dataset(states=np.zeros((n, 13)), actions=np.zeros((n, 2)), next_states=np.zeros((n, 13)),
+            failed=np.zeros(n, bool), episode=np.zeros(n, int), metadata={"object": "cyl35"}).save(path)
+    arrays = dict(np.load(path))
+    arrays["metadata"] = np.array('{"version": 1, "object": "cyl35", "seed": ' + "9" * 5000 + "}")
+    np.savez(path, **arrays)
+    for argv in (["data", "info", str(path)], ["train", "knn", "--data", str(path), "--out", str(tmp_path / "m.npz")]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "metadata" in err and "digits" in err, err

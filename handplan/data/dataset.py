@@ -25,6 +25,7 @@ Files are read with `allow_pickle=False` and written atomically.
 from __future__ import annotations
 
 import json
+import sys
 import zipfile
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -324,6 +325,9 @@ def _read_metadata(source: str, arr: np.ndarray) -> dict:
         meta = json.loads(str(arr))
     except json.JSONDecodeError as exc:
         raise InputError(source, "metadata", f"not valid JSON ({exc})") from None
+    except ValueError:  # the only other failure: an integer of more digits than Python converts
+        raise InputError(source, "metadata", f"not readable JSON (an integer of more than "
+                                             f"{sys.get_int_max_str_digits()} digits)") from None
     except RecursionError:
         raise InputError(source, "metadata", "not valid JSON (nested too deeply)") from None
     if not isinstance(meta, dict):

@@ -142,7 +142,7 @@ def load_intrinsics(path: str | Path) -> Intrinsics:
     is_json = path.suffix.lower() == ".json"
     try:
         data = json.loads(text) if is_json else load_yaml(text)
-    except (json.JSONDecodeError, yaml.YAMLError) as exc:
+    except (ValueError, yaml.YAMLError) as exc:  # ValueError: bad JSON, or an integer of too many digits
         reason = str(exc).splitlines()[0]
         raise InputError(src, None, f"not valid {'JSON' if is_json else 'YAML'}: {reason}") from None
     if not isinstance(data, dict):

@@ -30,13 +30,15 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from handplan.data.rum import atomic_write
-from handplan.errors import InputError
+from handplan.errors import InputError, short_repr
+from handplan.argtypes import MAX_SEED
 from handplan.files import read_text
 from handplan.jsonable import json_default
 from handplan.layout import CONTROL_PERIOD, STATE_DIM
@@ -168,29 +170,26 @@ class Plan:
         if len(states) != len(actions) + 1:
             raise InputError(source, "states", f"expected one more state than actions ({len(actions) + 1}), "
                                                f"got {len(states)}")
+        n = len(actions)
         durations = d.get("durations")
-        if durations is None:
-            durations = [CONTROL_PERIOD] * len(actions)
-        durations = np.asarray(durations, dtype=float)
-        if durations.shape != (len(actions),):
-            raise InputError(source, "durations", f"expected {len(actions)} numbers, got shape {durations.shape}")
+        durations = np.full(n, CONTROL_PERIOD) if durations is None else \
+            _vector(durations, n, source, "durations", "positive seconds", above=0.0)
         pf = d.get("p_fail")
         if pf is not None:
-            pf = np.asarray(pf, dtype=float)
-            if pf.shape != (len(actions),):
-                raise InputError(source, "p_fail", f"expected {len(actions)} numbers or null")
+            pf = _vector(pf, n, source, "p_fail", "probabilities in 0..1", lo=0.0, hi=1.0)
         return cls(
             scenario=str(need("scenario")), object=str(need("object")), hand=d.get("hand", "blue"),
             model=str(need("model")), planner=str(need("planner")), states=states, actions=actions,
-            durations=durations, exact=bool(need("exact")), solve_time=float(d.get("solve_time", 0.0)),
-            predicted_goal_error_mm=float(d.get("predicted_goal_error_mm", math.nan)),
-            path_length_mm=float(d.get("path_length_mm", math.nan)), p_fail=pf,
+            durations=durations, exact=bool(need("exact")), solve_time=_number(d, "solve_time", source, 0.0, lo=0.0),
+            predicted_goal_error_mm=_number(d, "predicted_goal_error_mm", source, math.nan, lo=0.0),
+            path_length_mm=_number(d, "path_length_mm", source, math.nan, lo=0.0), p_fail=pf,
             status=str(d.get("status", "exact" if d.get("exact") else "approximate")),
             scenario_file=d.get("scenario_file"), model_kind=d.get("model_kind"),
-            controls=str(d.get("controls", "discrete")), seed=int(d.get("seed", 0)),
-            time_budget=d.get("time_budget"), goal=dict(d.get("goal") or {}), segments=list(d.get("segments") or []),
-            predicted_goal_angle_error=d.get("predicted_goal_angle_error"), stats=dict(d.get("stats") or {}),
-            restored=_steps(d.get("restored"), len(actions), source),
+            controls=str(d.get("controls", "discrete")), seed=_seed(d.get("seed", 0), source),
+            time_budget=_number(d, "time_budget", source, None, lo=0.0), goal=_goal(d.get("goal"), source),
+            segments=_segments(d.get("segments"), n, source),
+            predicted_goal_angle_error=_number(d, "predicted_goal_angle_error", source, None, lo=0.0),
+            stats=_mapping(d.get("stats"), source, "stats"), restored=_steps(d.get("restored"), n, source),
         )
 
 
@@ -208,6 +207,9 @@ def load_plan(path) -> Plan:
         raise InputError(src, None, f"not a JSON file (line {exc.lineno}: {exc.msg})") from None
     except RecursionError:
         raise InputError(src, None, "not a handplan plan (JSON nested too deeply)") from None
+    except ValueError:  # the only other failure: an integer of more digits than Python converts
+        raise InputError(src, None, f"not a handplan plan (an integer of more than {sys.get_int_max_str_digits()} "
+                                    "digits)") from None
     if not isinstance(d, dict) or d.get("format") != PLAN_FORMAT:
         got = d.get("format") if isinstance(d, dict) else type(d).__name__
         raise InputError(src, "format", f"not a handplan plan: expected format {PLAN_FORMAT!r}, got {got!r}")
@@ -222,6 +224,74 @@ def _steps(value, n: int, source: str) -> list[int]:
         return []
     if not isinstance(value, list) or not all(isinstance(i, int) and 0 <= i < max(n, 1) for i in value):
         raise InputError(source, "restored", f"expected a list of step indices in [0, {n})")
+    return list(value)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _number(d: dict, key: str, source: str, default, *, lo: float | None = None):
+    """A finite number (at least `lo`) of the plan, `default` when absent or null."""
+    value = d.get(key)
+    if value is None:
+        return default
+    if not _is_number(value) or not math.isfinite(value) or (lo is not None and value < lo):
+        bound = "" if lo is None else f" >= {lo:g}"
+        raise InputError(source, key, f"expected a finite number{bound} or null, got {short_repr(value)}")
+    return float(value)
+
+
+def _seed(value, source: str) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value <= MAX_SEED:
+        raise InputError(source, "seed", f"expected a seed, a whole number 0..{MAX_SEED}, got {short_repr(value)}")
+    return value
+
+
+def _mapping(value, source: str, key: str) -> dict:
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise InputError(source, key, f"expected a mapping or null, got {type(value).__name__}")
+    return dict(value)
+
+
+def _vector(value, n: int, source: str, key: str, what: str, *, lo=None, hi=None, above=None) -> np.ndarray:
+    """`n` finite numbers in the given range, as a float array."""
+    ok = isinstance(value, list) and len(value) == n and all(_is_number(v) for v in value)
+    a = np.array(value, dtype=float) if ok else np.empty(0)
+    ok = ok and bool(np.all(np.isfinite(a))) and (lo is None or bool(np.all(a >= lo))) \
+        and (hi is None or bool(np.all(a <= hi))) and (above is None or bool(np.all(a > above)))
+    if not ok:
+        got = f"a list of {len(value)}" if isinstance(value, list) else type(value).__name__
+        raise InputError(source, key, f"expected {n} {what} (one per action), got {got}")
+    return a
+
+
+def _goal(value, source: str) -> dict:
+    goal = _mapping(value, source, "goal")
+    position = goal.get("position")
+    if position is not None and not (isinstance(position, list) and len(position) == 2
+                                     and all(_is_number(v) and math.isfinite(v) for v in position)):
+        raise InputError(source, "goal.position", f"expected [x, y] in mm, got {short_repr(position)}")
+    for key in ("tolerance", "angle", "angle_tolerance"):
+        if goal.get(key) is not None:
+            _number(goal, key, f"{source}: goal", None)
+    return goal
+
+
+def _segments(value, n: int, source: str) -> list[dict]:
+    if value is None:
+        return []
+    if not isinstance(value, list):
+        raise InputError(source, "segments", f"expected a list, got {type(value).__name__}")
+    for i, seg in enumerate(value):
+        ok = isinstance(seg, dict) and all(isinstance(seg.get(k), int) and not isinstance(seg.get(k), bool)
+                                           for k in ("first", "steps"))
+        if not ok or not (0 <= seg["first"] and 0 <= seg["steps"] and seg["first"] + seg["steps"] <= n) \
+                or not isinstance(seg.get("mode", ""), str):
+            raise InputError(source, f"segments[{i}]", f"expected {{\"first\": i, \"steps\": k, \"mode\": ...}} "
+                                                      f"within the {n} steps, got {short_repr(seg)}")
     return list(value)
 
 
