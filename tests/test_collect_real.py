@@ -19,7 +19,8 @@ import pytest
 from handplan.cli import main
 from handplan.data.collection import CollectionConfig
 from handplan.data.dataset import Dataset
-from handplan.data.real_collection import RealRun, collect_real
+from handplan.data.real_collection import RealCollector, RealRun, collect_real
+from handplan.dynamics.hand_params import load_hand
 from handplan.data.rum import read_raw_episodes, read_validation_paths, write_validation_paths
 from handplan.data.transitions import STEP_FLAGS, Episode
 from handplan.errors import InputError
@@ -312,6 +313,25 @@ def test_a_finished_run_puts_the_object_back_so_the_next_one_starts_with_a_grasp
     collect_real(config, _library_run(emulator), tmp_path / "next.npz", say=said.append)
     assert said[0].startswith("episode 0: grasped"), said  # no reset first: the object was there
     assert torque_off(emulator)
+
+
+def test_the_look_before_a_grasp_counts_frames_so_a_slow_camera_still_sees_the_object(fast_emulator):
+    region = GraspRegion.around(load_hand("blue").palm_center)
+    with open_for_tracking(port=fast_emulator.path, baud=1_000_000, camera="synthetic", calibration=FAST_CAL,
+                           background_camera=True, require_object=False, latency_ms=LATENCY) as hand:
+        observe = hand.observe
+
+        def slow_observe():  # a camera on a loaded machine: a second per observation
+            time.sleep(1.0)
+            return observe()
+
+        hand.observe = slow_observe
+        said = []
+        collector = RealCollector(hand, EmulatorReset(fast_emulator.path), region, FAST_PERIOD, said.append)
+        collector.prepare()
+        assert said == [] and fast_emulator.phase == "held"  # grasped where it was offered, no reset first
+        hand.release()
+    assert torque_off(fast_emulator)
 
 
 # --- pieces -----------------------------------------------------------------------------------

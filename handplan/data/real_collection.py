@@ -27,6 +27,7 @@ disk and a message saying what it waited for.
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from collections import Counter
@@ -56,6 +57,8 @@ HAND_ATTEMPTS = 3  # failed resets of the hand (bus, servo) in a row before the 
 COOLDOWN_TIMEOUT_S = 1800.0
 _STILL_MM = 2.0  # the object counts as put back once it moves less than this over `_STILL_FRAMES` frames
 _STILL_FRAMES = 3
+_LOOK_FRAMES = 2 * _STILL_FRAMES  # observations the look before a grasp may take to see the object still
+_LOOK_TIMEOUT_S = 10.0  # however slow they are, the look ends after this
 _LATE_FRACTION = 0.5  # an observation this far past its tick (of the period) is late
 
 
@@ -131,7 +134,7 @@ class RealCollector:
         failures = 0
         while True:
             self._cool_down()
-            if not self.wait_for_object(1.0, lambda: False):
+            if not self.object_in_place():
                 self.say("the object is not in the grasp region")
                 self.put_back()
             self._reset_hand()
@@ -250,6 +253,13 @@ class RealCollector:
             self.reset(self.wait_for_object, self.say)
         except ResetFailed as exc:
             raise CollectionPaused(f"reset failed: {exc}") from None
+
+    def object_in_place(self) -> bool:
+        """True when the camera sees the object still in the grasp region within `_LOOK_FRAMES`
+        observations: counted, not timed, so a slow camera or bus (a loaded machine) still gets the
+        frames the answer needs."""
+        failed = itertools.count(1)
+        return self.wait_for_object(_LOOK_TIMEOUT_S, lambda: next(failed) >= _LOOK_FRAMES)
 
     def wait_for_object(self, timeout_s: float, stop: Callable[[], bool]) -> bool:
         """True once the camera sees the object still in the grasp region (the hand is not touched)."""
