@@ -153,11 +153,13 @@ def run_in_own_group(command: str, timeout_s: float, stdout, stderr) -> int | No
     it, and a guardian process ends the group if this process dies first.
     ResetFailed when the command cannot start.
     """
+    guard_read, guard_write = os.pipe()  # not inherited: only the guardian gets the read end
     try:
         proc = subprocess.Popen(command, shell=True, stdout=stdout, stderr=stderr, start_new_session=True)
     except OSError as exc:
+        os.close(guard_read)
+        os.close(guard_write)
         raise ResetFailed(f"the reset command {command!r} could not run: {exc}") from None
-    guard_read, guard_write = os.pipe()  # not inherited: only the guardian holds the read end
     guardian = None
     try:
         guardian = subprocess.Popen([sys.executable, "-c", _GUARDIAN, str(proc.pid)], stdin=guard_read,
