@@ -18,6 +18,7 @@ import threading
 import handplan.commands
 from handplan import __version__
 from handplan.errors import HandplanError
+from handplan.outputs import quiet_stdout
 
 #: the order `--help` lists subcommands in; other modules of handplan.commands follow
 COMMANDS = ("collect", "data", "train", "evaluate", "classify", "plan", "track", "compare", "view",
@@ -79,13 +80,18 @@ def main(argv: list[str] | None = None) -> int:
     if replaced:
         signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
-        return int(args._run(args) or 0)
+        code = int(args._run(args) or 0)
+        sys.stdout.flush()  # a reader that left (`| head`) is seen here, not in the interpreter's last flush
+        return code
     except HandplanError as exc:
         print(f"handplan {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"handplan {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        quiet_stdout()  # the reader left (`| head`): what it read is all it wanted
+        return 0
     finally:
         if replaced:
             signal.signal(signal.SIGTERM, signal.SIG_DFL)

@@ -6,6 +6,7 @@
     save_or_keep(out, model.save)                  # on failure: a copy elsewhere, named in the error
 
 `check_output` refuses a path that is a folder, a device, pipe or socket,
+a symlink loop, too long a name or path,
 anything under /proc, /sys or /dev (but /dev/shm), an existing read-only
 file (it is never replaced), or one whose folder cannot be written (the
 nearest existing folder is tried with a real temporary file: permissions,
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import os
 import stat
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -26,7 +28,8 @@ from typing import Callable
 
 from handplan.errors import InputError
 
-__all__ = ["check_output", "check_output_folder", "is_read_only", "save_or_keep", "SYSTEM_ROOTS"]
+__all__ = ["check_output", "check_output_folder", "check_link", "is_read_only", "quiet_stdout", "save_or_keep",
+           "SYSTEM_ROOTS"]
 
 #: trees of the kernel's own files: nothing a command writes belongs there
 SYSTEM_ROOTS = (Path("/proc"), Path("/sys"), Path("/dev"))
@@ -41,6 +44,31 @@ def is_read_only(path: Path) -> bool:
     except OSError:
         return False
     return not mode & (stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH) or not os.access(path, os.W_OK)
+
+
+#: the longest file name and path the kernel takes (Linux: bytes per name, bytes per path)
+NAME_MAX, PATH_MAX = 255, 4096
+
+
+def _path_problem(path: Path) -> str | None:
+    """Why `path` can never name a file (too long a name or path, a symlink loop), or None."""
+    length = len(os.fsencode(path))
+    if length >= PATH_MAX:
+        return f"the path is {length} bytes long; at most {PATH_MAX - 1}"
+    for part in path.parts:
+        if len(os.fsencode(part)) > NAME_MAX:
+            return f"the name {part[:40]}... is {len(os.fsencode(part))} bytes long; at most {NAME_MAX}"
+    try:
+        path.resolve()
+    except (RuntimeError, OSError) as exc:  # RuntimeError: Python 3.11's symlink loop
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else "a symlink loop"
+        return f"it cannot be resolved ({reason})"
+    return None
+
+
+def _short(text: str) -> str:
+    """A long path as a message shows it: its start and its end."""
+    return text if len(text) <= 100 else f"{text[:60]}...{text[-30:]}"
 
 
 def _system_root(path: Path) -> Path | None:
@@ -78,6 +106,9 @@ def check_output(path, source: str = "--out") -> Path:
     if not text:
         raise InputError(source, None, "expected a file path")
     p = Path(text).expanduser()
+    problem = _path_problem(p)
+    if problem:
+        raise InputError(source, None, f"cannot write {_short(text)}: {problem}")
     root = _system_root(p)
     if root is not None:
         raise InputError(source, None, f"{text} is under {root}, the system's own files; expected a file path "
@@ -102,6 +133,9 @@ def check_output_folder(path, source: str = "--out") -> Path:
     if not text:
         raise InputError(source, None, "expected a folder path")
     p = Path(text).expanduser()
+    problem = _path_problem(p)
+    if problem:
+        raise InputError(source, None, f"cannot write in {_short(text)}: {problem}")
     root = _system_root(p)
     if root is not None:
         raise InputError(source, None, f"{text} is under {root}, the system's own files; expected a folder of yours")
@@ -110,6 +144,30 @@ def check_output_folder(path, source: str = "--out") -> Path:
     problem = _folder_problem(p)
     if problem:
         raise InputError(source, None, f"cannot write in {text}: {problem}")
+    return p
+
+
+def check_link(path, source: str = "--link") -> Path:
+    """`path` as a Path when a symlink can be made there: in an existing folder of the user's, where
+    nothing but an old symlink is (it is replaced); else InputError naming `source`."""
+    text = str(path).strip() if path is not None else ""
+    if not text:
+        raise InputError(source, None, "expected a path for the link")
+    p = Path(text).expanduser()
+    problem = _path_problem(p)
+    if problem:
+        raise InputError(source, None, f"cannot make a link at {_short(text)}: {problem}")
+    root = _system_root(p.parent)
+    if root is not None:
+        raise InputError(source, None, f"{text} is under {root}, the system's own files; expected a path in a "
+                                       "folder of yours")
+    if not p.parent.is_dir():
+        raise InputError(source, None, f"cannot make a link at {text}: no folder {p.parent}")
+    if p.exists() and not p.is_symlink():
+        raise InputError(source, None, f"{text} exists and is not a symlink; it is not replaced")
+    problem = _folder_problem(p.parent)
+    if problem:
+        raise InputError(source, None, f"cannot make a link at {text}: {problem}")
     return p
 
 
@@ -145,3 +203,11 @@ def save_or_keep(path, save: Callable[[Path], object], source: str = "--out") ->
         raise InputError(source, None, f"cannot write {path} ({reason}), nor a copy in the working or "
                                        "temporary folder: the results are lost")
     raise InputError(source, None, f"cannot write {path} ({reason}); the results are kept in {fallback}")
+
+
+def quiet_stdout() -> None:
+    """Point stdout at /dev/null once its reader has left (`| head`), so the interpreter's last flush
+    to the closed pipe does not fail."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)

@@ -14,7 +14,8 @@ from handplan.data.rum import atomic_write
 from handplan.errors import InputError
 from handplan.outputs import check_output, check_output_folder, save_or_keep
 
-VALIDATION = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "rum" / "validation"
+VALIDATION = Path(os.environ.get("HANDPLAN_RUM_DIR")
+                  or Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "rum" / "validation")
 PATHS = VALIDATION / "testpaths_cyl35_d_v0.pkl"
 
 
@@ -48,6 +49,28 @@ def test_check_output_refuses_each_bad_path_in_one_line(bad_outputs, tmp_path):
         assert err.value.source == "--out"
     assert check_output(tmp_path / "new" / "deeper" / "x.npz") == tmp_path / "new" / "deeper" / "x.npz"
     assert not (tmp_path / "new").exists()  # checking creates nothing
+
+
+def unwritable_names(tmp_path, suffix: str = ".npz") -> dict:
+    """Paths no file can have, each with a word its error must carry: a symlink loop, a name of 300
+    characters, a path of 5000."""
+    loop = tmp_path / f"loop{suffix}"
+    loop.symlink_to(loop.name)
+    return {"symlink loop": (loop, "symlink loop"), "long name": (tmp_path / ("n" * 300 + suffix), "at most 255"),
+            "long path": (tmp_path.joinpath(*["d" * 200] * 25, f"x{suffix}"), "bytes long")}
+
+
+def test_check_output_refuses_names_no_file_can_have(tmp_path):
+    for name, (path, words) in unwritable_names(tmp_path).items():
+        for check in (check_output, check_output_folder):
+            with pytest.raises(InputError) as err:
+                check(path, "--out")
+            message = str(err.value)
+            assert words in message and "\n" not in message and len(message) < 400, (name, message)
+    near_limit = tmp_path / ("n" * 250 + ".npz")  # 254 bytes: a name the kernel takes
+    assert check_output(near_limit) == near_limit
+    atomic_write(near_limit, lambda f: f.write(b"ok"))  # its temporary file's name fits too
+    assert near_limit.read_bytes() == b"ok"
 
 
 def test_check_output_folder(tmp_path):
@@ -112,6 +135,10 @@ def test_every_command_refuses_a_bad_output_before_working(tmp_path, capsys, arg
         assert main([str(bad) if a == "{out}" else a for a in argv]) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and str(bad) in err, err
+    for name, (bad, words) in unwritable_names(tmp_path, ".rrd" if "--rerun" in argv else ".npz").items():
+        assert main([str(bad) if a == "{out}" else a for a in argv]) == 2, name
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and words in err, err
     assert locked.read_text() == "keep me"
 
 

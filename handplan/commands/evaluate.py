@@ -170,8 +170,9 @@ def run(args) -> int:
 
     from handplan.bench import evaluate as ev
 
-    if args.plot:
-        check_output(args.plot, "--plot")  # before the evaluation, not after
+    for flag, path in (("--plot", args.plot), ("--csv", args.csv)):
+        if path:
+            check_output(path, flag)  # before the evaluation, not after
     modes = [bool(args.model), bool(args.cv), bool(args.datasize), bool(args.transfer_from)]
     if sum(modes) != 1:
         raise InputError("evaluate", None, "give exactly one of --model, --cv, --datasize or --transfer-from")
@@ -231,7 +232,7 @@ def run(args) -> int:
         report["datasize"] = _datasize(args, horizons, buckets)
     report["wall_seconds"] = round(time.perf_counter() - t_start, 1)
     if args.csv:
-        _write_csv(args.csv, csv_rows)
+        save_or_keep(args.csv, lambda path: _write_csv(path, csv_rows), "--csv")
     if args.plot and curves:
         objects = {key: _object_of(f) for f in args.paths for key in (_label(f), f"{args.kind} {_label(f)}")}
         save_or_keep(args.plot, lambda path: ev.plot_rmse(curves, path, title="position RMSE vs horizon",

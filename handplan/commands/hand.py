@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import sys
 import time
@@ -39,7 +38,7 @@ import time
 from handplan.argtypes import MAX_BAUD, count, number, seed
 from handplan.errors import InputError
 from handplan.objects import get_object
-from handplan.outputs import check_output, save_or_keep
+from handplan.outputs import check_link, check_output, quiet_stdout, save_or_keep
 
 _FAULT_HELP = __doc__[__doc__.index("fault injection"):__doc__.index("examples:")].rstrip()
 
@@ -130,13 +129,6 @@ def _open_bus(args):
     return ServoBus(args.port, args.baud).open()
 
 
-def _quiet_stdout() -> None:
-    """Point stdout at /dev/null, so the interpreter's last flush to a closed pipe does not fail."""
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, sys.stdout.fileno())
-    os.close(devnull)
-
-
 def _emit(args, summary: dict, lines: list[str]) -> None:
     if args.json:
         json.dump(summary, sys.stdout)
@@ -151,12 +143,23 @@ def _emit(args, summary: dict, lines: list[str]) -> None:
 
 def _emulate(args) -> int:
     from handplan.hardware.emulator import ServoEmulator
+    from handplan.hardware.emulator_faults import parse_faults
 
     sim = None if str(args.sim).lower() in ("none", "off", "") else args.sim
     if sim is not None:
         get_object(sim)  # an unknown object is a one-line error before the pty exists
-    emu = ServoEmulator(_ids(args.ids), baud=args.baud, sim=sim, hand=args.hand, calibration=args.calibration,
-                        faults=args.faults, seed=args.seed, link=args.link, reoffer=args.reoffer)
+    calibration = _calibration(args.calibration)
+    ids = _ids(args.ids) or calibration.ids
+    faults = parse_faults(args.faults)
+    for kind in ("dead", "overheat"):
+        stray = sorted(set(getattr(faults, kind)) - set(ids))
+        if stray:
+            raise InputError("--faults", f"{kind}={stray[0]}", f"no servo {stray[0]} is emulated (servos "
+                                                              f"{', '.join(map(str, ids))})")
+    if args.link:
+        check_link(args.link, "--link")
+    emu = ServoEmulator(ids, baud=args.baud, sim=sim, hand=args.hand, calibration=calibration,
+                        faults=faults, seed=args.seed, link=args.link, reoffer=args.reoffer)
     def on_signal(signum, frame):
         emu.stop()  # serve() returns at its next wake-up
 
@@ -282,7 +285,7 @@ def _status(args) -> int:
         except KeyboardInterrupt:
             return 0
         except BrokenPipeError:
-            _quiet_stdout()  # the reader left (`| head`): stop quietly; status never changes torque
+            quiet_stdout()  # the reader left (`| head`): stop quietly; status never changes torque
             return 0
     missing = [r["id"] for r in rows if not r["answered"]]
     if missing:

@@ -60,6 +60,7 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
+from handplan.argtypes import MAX_STEPS, count, number
 from handplan.control.predictor import ROW_FEATURES, StepPredictor
 from handplan.errors import InputError
 from handplan.layout import ACTION_DIM
@@ -316,7 +317,7 @@ def add_adapt_arguments(p, flag: bool = True) -> None:
                        help="correct the controller's model online from the observed steps (a residual on its "
                             "one-step predictions, re-identified when its error jumps)")
     for name, metavar, text in _FLAGS:
-        kind = {"window": int, "terms": str}.get(name, float)
+        kind = {"window": count(1, MAX_STEPS), "terms": str}.get(name, number())
         g.add_argument(f"--adapt-{name}", type=kind, metavar=metavar, help=f"{text} (default {getattr(d, name)})")
 
 

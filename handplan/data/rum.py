@@ -428,7 +428,8 @@ def atomic_write(path, write: Callable[[io.BufferedWriter], Any]) -> None:
     path = Path(path)
     if is_read_only(path):
         raise InputError(path, None, "is read-only; it is not replaced")
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    # the name cut short: a name near the kernel's 255 bytes leaves no room for the suffix
+    tmp = path.parent / f".{path.name[:120]}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         # O_EXCL: never clobber someone else's file; mode 0o666 lets the umask decide

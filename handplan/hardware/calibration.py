@@ -25,6 +25,7 @@ from pathlib import Path
 
 import yaml
 
+from handplan.data.rum import atomic_write
 from handplan.errors import InputError
 from handplan.hardware.safety import ANGLE_LIMITS, MAX_LOAD
 from handplan.yamlfile import read_yaml
@@ -136,11 +137,8 @@ def save_calibration(cal: HandCalibration, path: str | Path) -> Path:
             "#   direction +1: (ticks - min_ticks) / (max_ticks - min_ticks); -1: (max_ticks - ticks) / (...)\n"
             "# actuator 1 drives the +x finger, actuator 2 the -x finger.\n")
     text += yaml.safe_dump(cal.to_dict(), sort_keys=False)
-    try:
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(text)
-    except OSError as exc:
-        raise InputError(str(p), None, f"cannot write: {exc.strerror or exc}") from None
+    # a new file moved into place: a symlink at `path` is replaced, its target never half-written
+    atomic_write(p, lambda f: f.write(text.encode("utf-8")))
     return p
 
 

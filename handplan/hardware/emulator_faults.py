@@ -14,9 +14,10 @@ repeat for several servos.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
-from handplan.errors import InputError
+from handplan.errors import InputError, short_repr
 
 OVERHEAT_RATE = 3.0  # °C/s
 
@@ -59,6 +60,8 @@ def parse_faults(text: str | None, source: str = "--faults") -> FaultPlan:
             getattr(plan, key)[servo] = t
         elif key == "seed":
             plan.seed = _int(value, source, item)
+            if not 0 <= plan.seed < 2**32:
+                raise InputError(source, item, f"a seed must be in 0..{2**32 - 1}")
         else:
             raise InputError(source, item, f"unknown fault {key!r}; expected lost, crc, dead, overheat, seed")
     return plan
@@ -66,13 +69,16 @@ def parse_faults(text: str | None, source: str = "--faults") -> FaultPlan:
 
 def _float(text: str, source: str, item: str) -> float:
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
-        raise InputError(source, item, f"expected a number, got {text!r}") from None
+        value = math.nan
+    if not math.isfinite(value):
+        raise InputError(source, item, f"expected a finite number, got {short_repr(text)}")
+    return value
 
 
 def _int(text: str, source: str, item: str) -> int:
     try:
         return int(text)
     except ValueError:
-        raise InputError(source, item, f"expected a servo id (integer), got {text!r}") from None
+        raise InputError(source, item, f"expected a whole number, got {short_repr(text)}") from None
