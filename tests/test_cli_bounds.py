@@ -128,3 +128,58 @@ def test_a_reader_leaving_the_pipe_ends_the_command_quietly(rum_dir):
                           stderr=subprocess.PIPE, text=True, env=env, timeout=60)
     os.close(write)
     assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+
+
+# ---------------------------------------------------------------------- evaluate --cv leave-one-object-out
+
+def _looo(rum_dir, *files, extra=()):
+    return ["evaluate", "--cv", "leave-one-object-out", "--kind", "knn", "--paths", str(rum_dir / DATA),
+            *map(str, files), "--starts", "2", "--horizons", "10", "--buckets", "none", *extra]
+
+
+@pytest.mark.parametrize("kind", ["folder", "device", "model", "text"])
+def test_leave_one_object_out_names_the_file_that_is_not_paths(rum_dir, tmp_path, capsys, kind):
+    from handplan.dynamics.model import SimModel
+
+    path = {"folder": tmp_path, "device": Path("/dev/zero"), "model": tmp_path / "sim.npz",
+            "text": tmp_path / "notes.txt"}[kind]
+    if kind == "model":
+        SimModel().save(path)
+    elif kind == "text":
+        path.write_text("not paths\n")
+    err = _refused(_looo(rum_dir, path), capsys)
+    assert str(path) in err and "several hands" not in err, err
+
+
+def test_leave_one_object_out_takes_a_dataset_beside_a_rum_file(rum_dir, tmp_path, capsys):
+    from handplan.data.paths import paths_from_file
+    from handplan.dynamics.training import dataset_from_paths
+
+    other = tmp_path / "cyl30_paths.npz"
+    dataset_from_paths(paths_from_file(rum_dir / "testpaths_cyl30_d_v0.pkl"), {"object": "cyl30"}).save(other)
+    csv = tmp_path / "looo.csv"
+    assert main(_looo(rum_dir, other, extra=["--csv", str(csv)])) == 0
+    assert str(other) in capsys.readouterr().out
+    assert len(csv.read_text().splitlines()) == 3  # the header and one row per object
+
+
+def test_leave_one_object_out_refuses_what_leaves_nothing_to_test_or_write(rum_dir, tmp_path, capsys):
+    second = rum_dir / "testpaths_cyl30_d_v0.pkl"
+    err = _refused(_looo(rum_dir, second, extra=["--target-paths", "99"]), capsys)
+    assert "--target-paths" in err and "6 paths" in err, err
+    for bad in (tmp_path, Path("/proc/looo.csv")):
+        start = time.perf_counter()
+        err = _refused(_looo(rum_dir, second, extra=["--csv", str(bad)]), capsys)
+        assert "--csv" in err and str(bad) in err, err
+        assert time.perf_counter() - start < 2  # before the folds, not after
+
+
+def test_the_leave_one_object_out_example_matches_one_hand(rum_dir):
+    """`evaluate --help`'s glob picks the blue hand's files only, as the command requires."""
+    from handplan.commands import evaluate
+    from handplan.data.rum import parse_rum_name
+
+    pattern = next(w for line in evaluate.__doc__.splitlines() if "leave-one-object-out" in line
+                   for w in line.split() if "testpaths_*" in w).rsplit("/", 1)[1]
+    files = sorted(rum_dir.glob(pattern))
+    assert len(files) >= 2 and {parse_rum_name(f).hand for f in files} == {"blue"}

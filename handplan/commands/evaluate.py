@@ -23,15 +23,16 @@ states the training choices applied, training transitions and time;
 `--csv` writes the per-fold and per-object figures.
 
 A bare RUM file name (testpaths_cyl35_d_v0.pkl) is looked up in
-$HANDPLAN_RUM_DIR, then ../shared/data/rum/validation.
+$HANDPLAN_RUM_DIR, then ../shared/data/rum/validation. testpaths_*[0-9]_d_v0.pkl
+are the blue hand's files (the red hand's end in _red_d_v0.pkl).
 
 examples:
   handplan evaluate --model models/cyl35_nn.npz --paths ../shared/data/rum/validation/testpaths_cyl35_d_v0.pkl
   handplan evaluate --cv leave-one-path-out --kind nn --paths testpaths_cyl35_d_v0.pkl --json
-  handplan evaluate --cv leave-one-object-out --kind nn --paths ../shared/data/rum/validation/testpaths_*_d_v0.pkl \\
+  handplan evaluate --cv leave-one-object-out --kind nn --paths ../shared/data/rum/validation/testpaths_*[0-9]_d_v0.pkl \\
       --target-paths 0,1,2,5 --csv looo.csv --workers 2
-  handplan evaluate --cv leave-one-object-out --kind nn --object-features --paths V/testpaths_*_d_v0.pkl
-  handplan evaluate --cv leave-one-object-out --kind nn --prior sim --target-paths 1,2,5 --paths V/testpaths_*_d_v0.pkl
+  handplan evaluate --cv leave-one-object-out --kind nn --object-features --paths V/testpaths_*[0-9]_d_v0.pkl
+  handplan evaluate --cv leave-one-object-out --kind nn --prior sim --target-paths 1,2,5 --paths V/testpaths_*[0-9]_d_v0.pkl
   handplan evaluate --cv leave-one-path-out --kind nn --paths testpaths_cyl45_d_v0.pkl \\
       --pool testpaths_cyl30_d_v0.pkl testpaths_cyl35_d_v0.pkl
   handplan evaluate --model models/sim_nn.npz --paths data/cyl35_val.npz --horizons 10,50,100 --plot rmse.png
@@ -270,13 +271,18 @@ def _leave_one_object_out(args, horizons, buckets, target_paths, report, curves)
         raise InputError("--paths", None, "leave-one-object-out needs at least two files (objects)")
     if len({Path(f).resolve() for f in args.paths}) != len(args.paths):
         raise InputError("--paths", None, "a file is given twice: it would be trained and tested on")
-    hands = {getattr(parse_rum_name(f), "hand", None) for f in args.paths}
+    objects = [(_label(f), paths_from_file(f)) for f in args.paths]  # each file's own error first
+    # a dataset file names no hand: only RUM files of different hands are refused
+    hands = {parse_rum_name(f).hand for f in args.paths if parse_rum_name(f) is not None}
     if len(hands) > 1:
-        raise InputError("--paths", None, f"files of several hands ({', '.join(sorted(map(str, hands)))}): "
+        raise InputError("--paths", None, f"RUM files of several hands ({', '.join(sorted(hands))}): "
                                           "leave-one-object-out compares objects on one hand")
+    for f, (_, paths) in zip(args.paths, objects):
+        if max(target_paths) >= len(paths):
+            raise InputError("--target-paths", None, f"{f} has {len(paths)} paths: training on "
+                                                     f"{max(target_paths)} of them leaves none to test on")
     pooled = _pooled_paths(args.pool, args.paths)
     report["pooling"] = {"files": list(args.pool), "paths": len(pooled), "other_objects": len(args.paths) - 1}
-    objects = [(_label(f), paths_from_file(f)) for f in args.paths]
     meta = {"object": None, **(_file_metadata(args.paths[0]) if reference_key(args.paths[0]) is None else {})}
     setup = ev.ObjectFoldSetup(objects, args.kind, meta, _train_options(args), tuple(horizons), args.starts,
                                args.seed, tuple(buckets), pooled)
