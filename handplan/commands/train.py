@@ -13,7 +13,8 @@ three 2 x 64 nets (`--hidden`, `--ensemble`). For a new object, train on
 every other object's real paths of the hand plus whatever paths of the new
 object there are (see the README, "Which route for a new object").
 
-kinds: nn (2 x 200 ReLU, `--ensemble M` for uncertainty), gp (local GP on a
+kinds: nn (ReLU nets: one 2 x 200 net on simulated data, an ensemble of three
+2 x 64 on real data; `--hidden`, `--ensemble M`), gp (local GP on a
 diffusion-map manifold, as the reference), local-gp (no manifold), knn.
 
 examples:
@@ -268,7 +269,8 @@ def run(args) -> int:
         json.dump(summary, sys.stdout)
         print()
     else:
-        print(f"wrote {args.out}: {args.kind} on {summary['transitions']} transitions "
-              f"({summary['dropped_nan']} with NaN dropped), features {','.join(model.features)}"
+        dropped = "" if summary["dropped_nan"] is None else f" ({summary['dropped_nan']} with NaN dropped)"
+        print(f"wrote {args.out}: {args.kind} on {summary['transitions']} transitions{dropped}, "
+              f"features {','.join(model.features)}"
               f"{' + context' if model.context else ''}, {seconds:.1f} s")
     return 0
