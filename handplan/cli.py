@@ -18,6 +18,7 @@ import sys
 import handplan.commands
 from handplan import __version__
 from handplan.errors import HandplanError
+from handplan.outputs import quiet_stdout
 from handplan.stopping import StopRequested, handle_signals, stop_requested, stopped_status
 
 #: the order `--help` lists subcommands in; other modules of handplan.commands follow
@@ -73,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     with handle_signals(f"handplan {args.command}", keep=argv is None):
         try:
             code = int(args._run(args) or 0)
+            sys.stdout.flush()  # a reader that left (`| head`) is seen here, not in the interpreter's last flush
             # a stop signal it honoured without raising (a plan cut short) still says so
             return stopped_status(f"handplan {args.command}") if code == 0 and stop_requested() else code
         except HandplanError as exc:
@@ -83,6 +85,9 @@ def main(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt:
             print(f"handplan {args.command}: interrupted", file=sys.stderr)
             return 130
+        except BrokenPipeError:
+            quiet_stdout()  # the reader left (`| head`): what it read is all it wanted
+            return 0
 
 
 if __name__ == "__main__":
