@@ -22,6 +22,7 @@ from handplan.progress import LogProgress, progress_bar
 
 from processes import session_members  # noqa: E402  (tests/ is on sys.path)
 from scenario_fixtures import SMALL  # noqa: E402
+from test_collect_real import collect as collect_real_cmd, emulator, torque_off, wait_mid_episode  # noqa: E402,F401
 
 CLI = [sys.executable, "-m", "handplan.cli"]
 
@@ -63,6 +64,46 @@ def test_outside_a_polled_loop_the_first_signal_raises_and_protected_work_is_nev
             os.kill(os.getpid(), signal.SIGINT)
         with pytest.raises(stopping.StopRequested):
             stopping.check_hurry()  # what protected work postponed shows at the next safe point
+
+
+def sleep_then(x):
+    time.sleep(x)
+    return x
+
+
+def test_signals_during_a_pool_shutdown_are_recorded_and_never_break_it():
+    import threading
+
+    from handplan.executor import get_executor
+
+    ex = get_executor("local", 2)
+    results = ex.map(sleep_then, [0.0, 1.5, 1.5])
+    assert next(results) == 0.0
+    results.close()  # the two long tasks still run: the shutdown waits for them
+    main = threading.main_thread().ident
+    closing = threading.Event()
+
+    def pester():
+        # once the main thread is inside the pool's shutdown, Ctrl-C after Ctrl-C
+        while not any(f.f_code.co_name == "shutdown" for f in _stack(sys._current_frames().get(main))):
+            time.sleep(0.005)
+        closing.set()
+        for _ in range(5):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.02)
+
+    with stopping.handle_signals("test"):
+        thread = threading.Thread(target=pester, daemon=True)
+        thread.start()
+        ex.close()  # returns, and raises nothing
+        thread.join(timeout=10)
+        assert closing.is_set() and stopping.stop_requested()
+
+
+def _stack(frame):
+    while frame is not None:
+        yield frame
+        frame = frame.f_back
 
 
 # ---------------------------------------------------------------- progress off a terminal
@@ -237,3 +278,28 @@ def test_evaluate_cv_stopped_by_ctrl_c_reports_the_folds_that_finished(rum_dir):
     total = int(err.split(" paths (")[0].rsplit("/", 1)[1])
     assert 1 <= folds < total and f"the report of the {folds} finished folds of {total}" in report["stopped"]
     assert [ln for ln in err.splitlines() if "stopped by SIGINT" in ln] and "Traceback" not in err
+
+
+# ---------------------------------------------------------------- the real hand (the servo emulator)
+
+@pytest.mark.parametrize("sig, count", [(signal.SIGINT, 5), (signal.SIGTERM, 2)], ids=["5 SIGINT", "2 SIGTERM"])
+def test_repeated_signals_during_a_real_collection_stop_it_cleanly_with_torque_off(tmp_path, emulator, sig, count):
+    out = tmp_path / "real.npz"
+    err_file = tmp_path / "err.txt"
+    cmd = collect_real_cmd(emulator, out, "--transitions", "45", "--max-episode-steps", "12", "--chunk", "10")
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(err_file, "w"), text=True,
+                            env=dict(os.environ, OMP_NUM_THREADS="1"), preexec_fn=_with_ctrl_c)
+    try:
+        wait_mid_episode(proc, err_file, emulator)
+        for _ in range(count):
+            proc.send_signal(sig)
+            time.sleep(0.05)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    err = err_file.read_text()
+    assert proc.returncode == 128 + sig, err  # never a signal death (SIGABRT: -6)
+    assert "Traceback" not in err and "FATAL" not in err
+    assert torque_off(emulator)
+    assert any((tmp_path / "real.npz.partial").glob("chunk_*.npz"))

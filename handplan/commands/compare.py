@@ -19,6 +19,10 @@ re-identifications of +adapt controllers), compute per step; written to
 --out as compare.md, compare.csv, compare.json (with every run) and
 compare.png (a panel per scenario x controller: obstacles, start, goal, the
 plans and every trial, the success rate, RMSE and drops in its legend).
+Before it starts it says what it will cost (runs, plans, about how long).
+Ctrl-C (or SIGTERM, SIGHUP) stops it after the run under way (again: at
+once) and writes the table of the finished runs, with compare_resume.json
+beside it: the same command then resumes from the next run.
 
 examples:
   handplan compare scenarios/cyl35_pocket.yaml --controllers carrot,open-loop --trials 3 --paths 2
