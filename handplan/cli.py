@@ -18,7 +18,7 @@ import sys
 import handplan.commands
 from handplan import __version__
 from handplan.errors import HandplanError
-from handplan.stopping import StopRequested, handle_signals, stop_requested, stopped_status
+from handplan.stopping import StopRequested, handle_signals, stopped_status
 
 #: the order `--help` lists subcommands in; other modules of handplan.commands follow
 COMMANDS = ("collect", "data", "train", "evaluate", "classify", "plan", "track", "compare", "view",
@@ -72,9 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     # argv None: this process is the command, and its handlers stay until it exits
     with handle_signals(f"handplan {args.command}", keep=argv is None):
         try:
-            code = int(args._run(args) or 0)
-            # a stop signal it honoured without raising (a plan cut short) still says so
-            return stopped_status(f"handplan {args.command}") if code == 0 and stop_requested() else code
+            return int(args._run(args) or 0)
         except HandplanError as exc:
             print(f"handplan {args.command}: error: {exc}", file=sys.stderr)
             return 2

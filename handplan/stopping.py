@@ -154,12 +154,11 @@ def protected():
         _state.protecting -= 1
 
 
-def stopped_status(label: str, exc: StopRequested | None = None) -> int:
+def stopped_status(label: str, exc: StopRequested) -> int:
     """Say on stderr, in one line, that a stop signal ended the work (and what was kept); the exit status."""
-    signum = exc.signum if exc is not None else last_signal()
-    kept = f": {exc.kept}" if exc is not None and exc.kept else ""
-    print(f"{label}: stopped by {signal_name(signum)}{kept}", file=sys.stderr)
-    return 128 + signum
+    kept = f": {exc.kept}" if exc.kept else ""
+    print(f"{label}: stopped by {signal_name(exc.signum)}{kept}", file=sys.stderr)
+    return 128 + exc.signum
 
 
 def run_script(main, label: str) -> int:
@@ -167,10 +166,9 @@ def run_script(main, label: str) -> int:
     command: a stop signal ends it with one line and exit status 128 + the signal's number."""
     with handle_signals(label, keep=True):
         try:
-            code = int(main() or 0)
+            return int(main() or 0)
         except StopRequested as exc:
             return stopped_status(label, exc)
-        return stopped_status(label) if code == 0 and stop_requested() else code
 
 
 @contextlib.contextmanager
