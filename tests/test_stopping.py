@@ -77,7 +77,7 @@ def test_signals_during_a_pool_shutdown_are_recorded_and_never_break_it():
     from handplan.executor import get_executor
 
     ex = get_executor("local", 2)
-    results = ex.map(sleep_then, [0.0, 1.5, 1.5])
+    results = ex.map(sleep_then, [0.0, 3.0, 3.0])
     assert next(results) == 0.0
     results.close()  # the two long tasks still run: the shutdown waits for them
     main = threading.main_thread().ident
