@@ -199,3 +199,4 @@ def handle_signals(label: str = "handplan", keep: bool = False):
             for sig, previous in replaced.items():
                 if signal.getsignal(sig) is _on_signal:
                     signal.signal(sig, previous)
+            _state = _State()  # an in-process caller's later work starts with no stop asked
