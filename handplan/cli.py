@@ -19,7 +19,7 @@ import handplan.commands
 from handplan import __version__
 from handplan.errors import HandplanError
 from handplan.outputs import quiet_stdout
-from handplan.stopping import StopRequested, handle_signals, stop_requested, stopped_status
+from handplan.stopping import StopRequested, handle_signals, stopped_status
 
 #: the order `--help` lists subcommands in; other modules of handplan.commands follow
 COMMANDS = ("collect", "data", "train", "evaluate", "classify", "plan", "track", "compare", "view",
@@ -78,8 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             code = int(args._run(args) or 0)
             sys.stdout.flush()  # a reader that left (`| head`) is seen here, not in the interpreter's last flush
-            # a stop signal it honoured without raising (a plan cut short) still says so
-            return stopped_status(f"handplan {args.command}") if code == 0 and stop_requested() else code
+            return code
         except HandplanError as exc:
             print(f"handplan {args.command}: error: {exc}", file=sys.stderr)
             return 2
