@@ -10,6 +10,7 @@ from handplan.bench import evaluate as ev
 from handplan.bench.anchors import reference_gp, reference_gp_bucket, reference_key
 from handplan.cli import main
 from handplan.data.paths import EvalPath, paths_from_file
+from handplan.dynamics.uncertainty import fit_variance_scale, region_scores, window_coverage, window_nll
 
 
 def _line_path(n: int = 400) -> EvalPath:
@@ -132,3 +133,29 @@ def test_real_data_gets_no_episode_context_by_default_however_many_episodes(rum_
     assert data.n_episodes >= CONTEXT_MIN_EPISODES
     assert not train_model("knn", data).context
     assert train_model("knn", data, context=True).context
+
+
+def test_region_coverage_and_nll_on_a_synthetic_gaussian():
+    rng = np.random.default_rng(0)
+    n = 20_000
+    L = np.array([[2.0, 0.0], [1.2, 0.5]])
+    cov = np.broadcast_to(L @ L.T, (1, n, 2, 2))
+    pred = rng.normal(size=(1, n, 2))
+    real = pred + rng.standard_normal((1, n, 2)) @ L.T  # drawn from the predicted Gaussian
+    d2, logdet = region_scores(pred, cov, real)
+    assert window_coverage(d2[0], 0.5) == pytest.approx(0.5, abs=0.015)
+    assert window_coverage(d2[0], 0.9) == pytest.approx(0.9, abs=0.01)
+    # the expected NLL of a 2-D Gaussian is its entropy: log 2 pi + log det / 2 + 1
+    entropy = np.log(2 * np.pi) + 0.5 * np.log(np.linalg.det(L @ L.T)) + 1.0
+    assert window_nll(d2[0], logdet[0]) == pytest.approx(entropy, abs=0.03)
+    # a covariance 4x too small: regions too tight, and the fitted variance scale puts it right
+    d2_tight, logdet_tight = region_scores(pred, cov / 4, real)
+    assert window_coverage(d2_tight[0], 0.9) < 0.5
+    assert fit_variance_scale([d2_tight[0]]) == pytest.approx(4.0, rel=0.03)
+    assert window_nll(d2_tight[0], logdet_tight[0], 4.0) == pytest.approx(window_nll(d2[0], logdet[0]), abs=1e-6)
+    # a real position missing is not scored; a prediction lost is outside every region
+    real[0, :10] = np.nan
+    pred[0, 10:20] = np.nan
+    d2, logdet = region_scores(pred, cov, real)
+    assert np.isnan(d2[0, :10]).all() and np.isinf(d2[0, 10:20]).all()
+    assert window_coverage(d2[0, :20], 0.9) == 0.0 and window_nll(d2[0, :20], logdet[0, :20]) == np.inf

@@ -272,3 +272,55 @@ def test_bad_inputs():
     reg = KNNRegressor().fit(np.random.default_rng(0).normal(size=(30, 3)), np.zeros((30, 2)))
     with pytest.raises(ValueError, match=r"\(B, 3\)"):
         reg.predict(np.zeros((2, 4)))
+
+
+@pytest.fixture(scope="module")
+def small_gp():
+    """A local GP of 600 samples of the smooth function: small enough for Monte Carlo checks."""
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-2, 2, size=(600, 6))
+    Y = target(X) + 0.01 * rng.normal(size=(600, 2))
+    return LocalGPRegressor(k2=40, n_hyper_neighbourhoods=5).fit((X - X.mean(0)) / X.std(0),
+                                                                 (Y - Y.mean(0)) / Y.std(0), seed=0)
+
+
+def test_moment_matching_matches_monte_carlo_through_the_gp(small_gp):
+    reg = small_gp
+    m = reg.X_[[5]] * 0.8
+    J = reg._neighbour_sets(m)  # the query's neighbourhood, held fixed for both
+    S = np.zeros((1, 6, 6))
+    L = np.array([[0.30, 0.0, 0.0], [0.10, 0.25, 0.0], [0.0, -0.05, 0.20]])
+    S[0, :3, :3] = L @ L.T  # uncertain state columns; the rest (as an action) known
+    mean, cov, cross = G.gp_moments(reg.X_, reg.Y_, J, m, S, reg.hyper_)
+
+    rng = np.random.default_rng(0)
+    n = 5_000
+    x = m + rng.standard_normal((n, 3)) @ L.T @ np.eye(3, 6)
+    mu, sd = G.gp_predict(reg.X_, reg.Y_, np.repeat(J, n, axis=0), x, reg.hyper_)
+    mc_mean = mu.mean(axis=0)
+    mc_cov = np.cov(mu.T, ddof=0) + np.diag((sd ** 2).mean(axis=0))  # the outputs' GPs are independent given x
+    mc_cross = ((x - x.mean(0)).T @ (mu - mc_mean)) / n
+    spread = np.sqrt(np.diag(mc_cov))
+    np.testing.assert_allclose(mean[0], mc_mean, atol=0.02 * spread.max())
+    np.testing.assert_allclose(cov[0], mc_cov, rtol=0.05, atol=0.02 * mc_cov.max())
+    np.testing.assert_allclose(cross[0], mc_cross, atol=0.08 * np.abs(mc_cross).max())  # MC error ~ 5 %
+    assert np.abs(cross[0, 3:]).max() == 0.0  # known inputs do not covary with the output
+    # the input's spread is carried: wider than the GP's own variance at the mean
+    assert (np.diag(cov[0]) > G.gp_predict(reg.X_, reg.Y_, J, m, reg.hyper_)[1][0] ** 2).all()
+
+
+def test_moment_matching_of_a_known_input_is_the_gp_prediction(small_gp):
+    reg = small_gp
+    q = reg.X_[:7] * 0.9
+    mean, cov, cross = reg.predict_moments(q, np.zeros((7, 6, 6)))
+    mu, sd = reg.predict_dist(q)
+    np.testing.assert_allclose(mean, mu, atol=1e-8)
+    # sf2 - k K^-1 k cancels down to about the noise: equal to rounding of the signal variance
+    tol = 1e-6 * np.exp(reg.hyper_.log_sf2).max()
+    np.testing.assert_allclose(np.diagonal(cov, axis1=1, axis2=2), sd ** 2, atol=tol)
+    np.testing.assert_allclose(cov[:, 0, 1], 0.0, atol=tol)
+    assert np.abs(cross).max() == 0.0
+    nan = q.copy()
+    nan[2, 0] = np.nan
+    m2, c2, _ = reg.predict_moments(nan, np.zeros((7, 6, 6)))
+    assert np.isnan(m2[2]).all() and np.isnan(c2[2]).all() and np.allclose(m2[3], mean[3])

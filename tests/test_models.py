@@ -7,7 +7,9 @@ from handplan.bench import evaluate as ev
 from handplan.data.collection import CollectionConfig, collect, run_episode
 from handplan.data.paths import EvalPath, paths_from_file
 from handplan.dynamics import LearnedModel, SimModel, TransitionModel, load_model
+from handplan.dynamics.nn import NNRegressor
 from handplan.dynamics.training import dataset_from_paths, train_model
+from handplan.dynamics.uncertainty import Capability, CapabilityError, RolloutDistribution, require
 from handplan.errors import InputError
 from handplan.layout import COLUMN_INDEX
 from model_files import damaged_copy  # noqa: E402  (tests/ is on sys.path)
@@ -386,3 +388,122 @@ def test_models_keep_their_training_range_and_warn_beyond_it(models, sim_data, t
     # a file saved before the range was stored: the feature box less its margin
     loaded.info.pop("feature_range")
     assert loaded.training_range()["y"] == pytest.approx((lo, hi))
+
+
+# --------------------------------------------------------------------------- capabilities and uncertainty
+
+@pytest.fixture(scope="module")
+def small_models(tmp_path_factory):
+    """Tiny models of each uncertainty kind on a short sim dataset (fast to fit)."""
+    out = tmp_path_factory.mktemp("small") / "cyl35.npz"
+    data = collect(CollectionConfig(object="cyl35", transitions=800, seed=5, max_episode_steps=300), out)
+    return {"nn": train_model("nn", data, seed=0, ensemble=3, hidden=[16, 16], epochs=4),
+            "local-gp": train_model("local-gp", data, seed=0, k2=30, n_hyper_neighbourhoods=4),
+            "knn": train_model("knn", data, seed=0)}
+
+
+def _member_model(model, m):
+    """Member m of an NN ensemble model as a model of its own (a single net, same normalisation)."""
+    arrays = {k: v[m:m + 1] for k, v in model.regressor.arrays().items()}
+    single = NNRegressor.from_saved(dict(model.regressor.config(), ensemble=1), arrays)
+    return LearnedModel(single, model.features, model.context, model.norm, model.info)
+
+
+def _starts(sim_paths, n=5):
+    path = sim_paths[0]
+    idx = np.arange(n) * 20
+    acts = np.stack([path.actions[i:i + 30] for i in idx])
+    return path.states[idx], acts, np.repeat(path.start[None], n, axis=0)
+
+
+def test_ensemble_rollout_distribution_is_its_members_spread_about_the_rollout(small_models, sim_paths, tmp_path):
+    model = small_models["nn"]
+    assert model.regressor.ensemble == 3
+    assert {Capability.FEATURE_STEP, Capability.ROLLOUT_UNCERTAINTY, Capability.CASADI} <= model.capabilities
+    starts, acts, es = _starts(sim_paths)
+    dist = model.rollout_dist(starts, acts, es)
+    # the mean path is the model's rollout, bit for bit
+    np.testing.assert_array_equal(dist.mean, model.rollout_batch(starts, acts, es))
+    members = np.stack([_member_model(model, m).rollout_batch(starts, acts, es) for m in range(3)], axis=1)
+    k = [COLUMN_INDEX[f] for f in model.features]
+    np.testing.assert_allclose(dist.samples, members[..., k], rtol=1e-9, atol=1e-9)
+    dev = members[..., k] - members[..., k].mean(axis=1, keepdims=True)
+    np.testing.assert_allclose(dist.cov, np.einsum("bmhi,bmhj->bhij", dev, dev) / 3, rtol=1e-9, atol=1e-12)
+    assert dist.cov.shape == (5, 31, 4, 4) and not dist.cov[:, 0].any() and not dist.aleatoric
+    assert np.trace(dist.position_cov()[:, -1], axis1=1, axis2=2).min() > 0
+    # particles drawing a member at every step: seeded, each step one member's
+    p1 = model.rollout_dist(starts, acts, es, particles=8, seed=1)
+    assert p1.samples.shape == (5, 8, 31, 4)
+    np.testing.assert_array_equal(p1.samples, model.rollout_dist(starts, acts, es, particles=8, seed=1).samples)
+    np.testing.assert_array_equal(p1.mean, dist.mean)
+    # a stored variance scale multiplies the covariance, survives the file, and `raw` skips it
+    model.info["variance_scale"] = 4.0
+    try:
+        model.save(tmp_path / "scaled.npz")
+    finally:
+        del model.info["variance_scale"]
+    loaded = load_model(tmp_path / "scaled.npz")
+    assert loaded.variance_scale == 4.0
+    np.testing.assert_allclose(loaded.rollout_dist(starts, acts, es).cov, 4.0 * dist.cov, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(loaded.rollout_dist(starts, acts, es, raw=True).cov, dist.cov, rtol=1e-9, atol=1e-12)
+
+
+def test_gp_rollout_distribution_moment_matches_from_the_one_step_variance(small_models, sim_paths):
+    model = small_models["local-gp"]
+    assert Capability.ROLLOUT_UNCERTAINTY in model.capabilities and Capability.CASADI not in model.capabilities
+    starts, acts, es = _starts(sim_paths, 3)
+    acts = acts[:, :8]
+    dist = model.rollout_dist(starts, acts, es)
+    np.testing.assert_array_equal(dist.mean, model.rollout_batch(starts, acts, es))
+    assert dist.samples is None and dist.aleatoric
+    # from a known start the first step's covariance is the GP's own one-step variance
+    _, std = model.predict_dist(starts, acts[:, 0], es)
+    k = [COLUMN_INDEX[f] for f in model.features]
+    np.testing.assert_allclose(np.diagonal(dist.cov[:, 1], axis1=1, axis2=2), std[:, k] ** 2, rtol=1e-3)  # up to the rounding of sf2 - k K^-1 k
+    # symmetric, positive semi-definite and growing along the rollout
+    np.testing.assert_allclose(dist.cov, dist.cov.transpose(0, 1, 3, 2))
+    assert np.linalg.eigvalsh(dist.cov[:, 1:]).min() > -1e-9
+    var = np.trace(dist.position_cov(), axis1=2, axis2=3)
+    assert (np.diff(var, axis=1) > 0).all()
+
+
+def test_models_declare_their_capabilities_and_refuse_what_they_lack(small_models, sim_paths):
+    sim = SimModel("cyl35")
+    assert sim.capabilities == frozenset()
+    with pytest.raises(CapabilityError, match=r"a sim model has no predictive distribution through a rollout"):
+        require(sim, Capability.ROLLOUT_UNCERTAINTY)
+    starts, acts, es = _starts(sim_paths, 2)
+    rows = sim.rollout_batch(starts, acts[:, :5], es)
+    point = RolloutDistribution.point(rows, sim.features)
+    assert point.cov.shape == (2, 6, 13, 13) and not point.cov.any() and point.mean is rows
+    single = _member_model(small_models["nn"], 0)
+    assert single.capabilities == {Capability.FEATURE_STEP, Capability.CASADI}
+    with pytest.raises(CapabilityError, match=r"learned \(nn\) model has no predictive distribution.*ensemble"):
+        single.rollout_dist(starts, acts, es)
+    knn = small_models["knn"]
+    assert Capability.STEP_UNCERTAINTY in knn.capabilities and Capability.ROLLOUT_UNCERTAINTY not in knn.capabilities
+    with pytest.raises(CapabilityError, match="differentiable"):
+        knn.to_casadi()
+
+
+def test_calibration_scores_ride_on_the_same_rollouts(small_models, sim_paths):
+    model = small_models["nn"]
+    plain = ev.rollout_errors(model, sim_paths, (), 6, buckets=[(20, 40)])
+    scored = ev.rollout_errors(model, sim_paths, (), 6, buckets=[(20, 40)], uncertainty=True)
+    np.testing.assert_array_equal(plain.bucket_rmse[(20, 40)], scored.bucket_rmse[(20, 40)])
+    cal = scored.calibration()[(20, 40)]
+    assert cal["windows"] == len(scored.bucket_rmse[(20, 40)])
+    assert 0 <= cal["coverage_50"] <= cal["coverage_90"] <= 1 and np.isfinite(cal["nll_median"])
+    row = scored.summary()["by_bucket"]["20-40"]
+    assert row["coverage_90"] == cal["coverage_90"] and "coverage_50" not in plain.summary()["by_bucket"]["20-40"]
+    # a wider covariance holds more of the real positions
+    assert scored.calibration(scale=100.0)[(20, 40)]["coverage_90"] >= cal["coverage_90"]
+    with pytest.raises(CapabilityError):
+        ev.rollout_errors(small_models["knn"], sim_paths, (), 2, buckets=[(20, 40)], uncertainty=True)
+
+
+def test_a_bad_stored_variance_scale_is_a_one_line_error(small_models, tmp_path):
+    for bad in (0, -1.0, "wide", True):
+        broken = _damaged(small_models["nn"], tmp_path, lambda h, a, v=bad: _set(h["info"], "variance_scale", v))
+        with pytest.raises(InputError, match="info.variance_scale: expected a positive number"):
+            load_model(broken)

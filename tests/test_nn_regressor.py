@@ -13,6 +13,7 @@ import pytest
 
 from handplan.dynamics.nn import NNRegressor
 from handplan.dynamics.regressor import Regressor, get_regressor_class
+from handplan.dynamics.uncertainty import Capability, CapabilityError
 
 
 def smooth_data(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -257,11 +258,24 @@ def test_ensemble_uncertainty(ensemble_fit, smooth_fit):
     assert members.shape == (4, 200, 2)
     np.testing.assert_allclose(members.std(axis=0), std_in)
 
-    # a single network claims no uncertainty
+    assert Capability.ROLLOUT_UNCERTAINTY in ensemble_fit.capabilities and not ensemble_fit.aleatoric
+
+    # a single network claims no uncertainty, and says so when asked
     assert not smooth_fit.has_uncertainty
-    assert not hasattr(smooth_fit, "predict_dist")
-    with pytest.raises(AttributeError):
+    assert smooth_fit.capabilities == {Capability.CASADI}
+    with pytest.raises(CapabilityError, match="single network"):
         smooth_fit.predict_dist(inside[:, :1].repeat(4, axis=1))
+
+
+def test_each_member_steps_its_own_inputs(ensemble_fit):
+    rng = np.random.default_rng(5)
+    X = rng.uniform(-1.0, 1.0, size=(4, 6, 3))  # a different batch per member
+    each = ensemble_fit.predict_each(X)
+    assert each.shape == (4, 6, 2)
+    for m in range(4):  # member m's rows are member m's predictions of its own inputs
+        np.testing.assert_allclose(each[m], ensemble_fit.predict_members(X[m])[m], rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match=r"\(4, B, 3\)"):
+        ensemble_fit.predict_each(X[:2])
 
 
 def test_bootstrap_members_differ():

@@ -13,6 +13,15 @@ held-out one; leave-one-object-out trains on the other files (other
 objects), optionally plus a few of the object's own paths, and tests on the
 rest. The figure that matters is the median over all start points of all
 held-out paths.
+
+Calibration (`uncertainty=True`, for a model that declares a rollout
+uncertainty): every bucket rollout also comes with its predicted position
+Gaussian per step (`rollout_dist`; its mean path is the rollout itself, so
+the RMSE figures do not change), and each window scores, over the same
+steps as its RMSE, the share of real positions inside the predicted 50 % and
+90 % regions and the mean negative log-likelihood (nats per step, mm).
+A bucket reports the mean coverage and the median NLL over its windows
+(`RolloutErrors.calibration`).
 """
 
 from __future__ import annotations
@@ -29,12 +38,15 @@ from handplan.data.paths import EvalPath
 from handplan.data.rum import atomic_write, parse_rum_name
 from handplan.dynamics.priors import DEFAULT_PRIOR_METHOD, SIM_PRIOR_TRANSITIONS, sim_prior_model
 from handplan.dynamics.training import applied_choices, dataset_from_paths, train_model
+from handplan.dynamics.uncertainty import (Capability, fit_variance_scale, region_scores, require, window_coverage,
+                                           window_nll)
 from handplan.errors import InputError
 
 DEFAULT_HORIZONS = (10, 50, 100, 200, 400)
 DEFAULT_BUCKETS = REFERENCE_BUCKETS
 SMOOTH_WINDOW = 21  # steps: about 2 s at 10 Hz
 LENGTH_BINS = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0, np.inf)  # mm of real path covered in the window
+COVERAGE_LEVELS = (0.5, 0.9)  # probabilities of the predicted position regions scored
 
 
 def smooth_positions(xy: np.ndarray, window: int = SMOOTH_WINDOW) -> np.ndarray:
@@ -67,6 +79,28 @@ class RolloutErrors:
     length: dict[int, np.ndarray] = field(default_factory=dict)
     bucket_rmse: dict[tuple, np.ndarray] = field(default_factory=dict)
     bucket_horizon: dict[tuple, np.ndarray] = field(default_factory=dict)
+    #: per bucket, per window: squared Mahalanobis distances and log det of the scored steps (calibration)
+    bucket_d2: dict[tuple, list] = field(default_factory=dict)
+    bucket_logdet: dict[tuple, list] = field(default_factory=dict)
+
+    def calibration(self, scale: float = 1.0) -> dict[tuple, dict]:
+        """Per bucket with calibration scores: the mean share of real positions inside the predicted
+        50 % and 90 % regions, and the median and mean negative log-likelihood per step (nats),
+        the covariances scaled by `scale`."""
+        out = {}
+        for b, d2s in sorted(self.bucket_d2.items()):
+            if not d2s:
+                continue
+            nll = np.array([window_nll(d, ld, scale) for d, ld in zip(d2s, self.bucket_logdet[b])])
+            row = {f"coverage_{round(100 * p)}": float(np.nanmean([window_coverage(d, p, scale) for d in d2s]))
+                   for p in COVERAGE_LEVELS}
+            row.update(nll_median=float(np.nanmedian(nll)), nll_mean=float(np.nanmean(nll)), windows=len(d2s))
+            out[b] = row
+        return out
+
+    def fit_variance_scale(self) -> float:
+        """The variance scale that maximises the likelihood of these windows (all buckets)."""
+        return fit_variance_scale([d for d2s in self.bucket_d2.values() for d in d2s])
 
     def extend(self, other: "RolloutErrors") -> None:
         for h in other.rmse:
@@ -76,6 +110,9 @@ class RolloutErrors:
             self.bucket_rmse[b] = np.concatenate([self.bucket_rmse.get(b, np.empty(0)), other.bucket_rmse[b]])
             self.bucket_horizon[b] = np.concatenate([self.bucket_horizon.get(b, np.empty(0, int)),
                                                      other.bucket_horizon[b]])
+        for b in other.bucket_d2:
+            self.bucket_d2[b] = self.bucket_d2.get(b, []) + list(other.bucket_d2[b])
+            self.bucket_logdet[b] = self.bucket_logdet.get(b, []) + list(other.bucket_logdet[b])
 
     def median(self) -> dict[int, float]:
         return {h: float(np.median(v)) if len(v) else float("nan") for h, v in sorted(self.rmse.items())}
@@ -99,18 +136,28 @@ class RolloutErrors:
                 label = f"{lo:g}-{hi:g}" if np.isfinite(hi) else f">{lo:g}"
                 by_length[label] = {"median": float(np.median(all_r[sel])), "samples": int(sel.sum())}
         by_bucket = {}
+        calibration = self.calibration()
         for b, v in sorted(self.bucket_rmse.items()):
             if len(v):
                 by_bucket[bucket_label(b)] = {
                     "median": float(np.median(v)), "mean": float(np.mean(v)), "p90": float(np.percentile(v, 90)),
-                    "samples": int(len(v)), "mean_horizon": float(np.mean(self.bucket_horizon[b]))}
+                    "samples": int(len(v)), "mean_horizon": float(np.mean(self.bucket_horizon[b])),
+                    **calibration.get(b, {})}
         return {"by_bucket": by_bucket, "by_horizon": rows, "by_length_mm": by_length}
 
 
-def _rollouts(model, starts, actions, episode_start) -> np.ndarray:
-    if hasattr(model, "rollout_batch"):
-        return model.rollout_batch(starts, actions, episode_start)
-    return np.stack([model.rollout(starts[i], actions[i], episode_start[i:i + 1]) for i in range(len(starts))])
+def model_distribution(model) -> Callable[[EvalPath, np.ndarray, int], tuple[np.ndarray, np.ndarray]]:
+    """Predicted positions (B, H, 2) and their covariances (B, H, 2, 2) of `model`'s `rollout_dist`
+    from path states `idx` for H steps (the positions are `model_positions`' own)."""
+    require(model, Capability.ROLLOUT_UNCERTAINTY, "calibration needs a predictive distribution")
+
+    def predict(path: EvalPath, idx: np.ndarray, h: int):
+        acts = np.stack([path.actions[i:i + h] for i in idx])
+        ep_start = np.repeat(path.start[None], len(idx), axis=0)
+        dist = model.rollout_dist(path.states[idx], acts, ep_start)
+        return dist.mean[:, 1:, :2], dist.position_cov()[:, 1:]
+
+    return predict
 
 
 def model_positions(model) -> Callable[[EvalPath, np.ndarray, int], np.ndarray]:
@@ -119,7 +166,7 @@ def model_positions(model) -> Callable[[EvalPath, np.ndarray, int], np.ndarray]:
     def predict(path: EvalPath, idx: np.ndarray, h: int) -> np.ndarray:
         acts = np.stack([path.actions[i:i + h] for i in idx])
         ep_start = np.repeat(path.start[None], len(idx), axis=0)
-        return _rollouts(model, path.states[idx], acts, ep_start)[:, 1:, :2]
+        return model.rollout_batch(path.states[idx], acts, ep_start)[:, 1:, :2]
 
     return predict
 
@@ -160,15 +207,18 @@ def action_mean_positions(train_paths: Sequence[EvalPath],
 def rollout_errors(model, paths: Sequence[EvalPath], horizons=DEFAULT_HORIZONS, starts_per_path: int = 50,
                    seed: int = 0, smooth_window: int = SMOOTH_WINDOW,
                    positions: Callable[[EvalPath, np.ndarray, int], np.ndarray] | None = None,
-                   buckets: Sequence[tuple[int, int]] = ()) -> RolloutErrors:
+                   buckets: Sequence[tuple[int, int]] = (), uncertainty: bool = False) -> RolloutErrors:
     """Errors of `model` rolled out from random start points of every path.
 
     `positions(path, idx, h)` replaces the model's rollouts (for baselines).
     Per bucket (lo, hi) of `buckets`, `starts_per_path` rollouts per path,
     each of a horizon drawn uniformly in [lo, hi] (at most the path's length)
     from a start drawn uniformly among those with that many steps after it.
+    With `uncertainty`, the bucket rollouts also score the model's predicted position regions
+    (calibration, see the module doc): the same rollouts, the same errors.
     """
     predict = positions or model_positions(model)
+    distribution = model_distribution(model) if uncertainty else None
     rng = np.random.default_rng(seed)
     bucket_rng = np.random.default_rng([seed, 1])  # the per-horizon starts do not depend on the buckets
     out = RolloutErrors()
@@ -177,9 +227,13 @@ def rollout_errors(model, paths: Sequence[EvalPath], horizons=DEFAULT_HORIZONS, 
         m = len(path.states)
         startable = np.flatnonzero(np.isfinite(path.states).all(axis=1))  # a rollout starts from a whole state
         for b in buckets:
-            err, hs = _bucket_errors(predict, path, ref, startable, b, starts_per_path, bucket_rng)
+            err, hs, d2s, logdets = _bucket_errors(predict, path, ref, startable, b, starts_per_path, bucket_rng,
+                                                   distribution)
             out.bucket_rmse[tuple(b)] = np.concatenate([out.bucket_rmse.get(tuple(b), np.empty(0)), err])
             out.bucket_horizon[tuple(b)] = np.concatenate([out.bucket_horizon.get(tuple(b), np.empty(0, int)), hs])
+            if distribution is not None:
+                out.bucket_d2.setdefault(tuple(b), []).extend(d2s)
+                out.bucket_logdet.setdefault(tuple(b), []).extend(logdets)
         for h in horizons:
             last = min(m - 1, len(path.actions)) - h  # the last start with H actions and H real states after it
             valid = startable[startable <= last]
@@ -199,27 +253,39 @@ def rollout_errors(model, paths: Sequence[EvalPath], horizons=DEFAULT_HORIZONS, 
 
 
 def _bucket_errors(predict, path: EvalPath, ref: np.ndarray, startable: np.ndarray, bucket, n: int,
-                   rng) -> tuple[np.ndarray, np.ndarray]:
+                   rng, distribution=None) -> tuple[np.ndarray, np.ndarray, list, list]:
     """RMSE of `n` rollouts from `path`, each of its own horizon drawn in `bucket` and started at one of
-    the `startable` steps (ascending)."""
+    the `startable` steps (ascending), and their horizons; with `distribution` (`model_distribution`)
+    the rollouts are its own, and each scored window's squared Mahalanobis distances and log
+    determinants per step (`region_scores`) come too."""
     lo, hi = int(bucket[0]), int(bucket[1])
     most = min(len(path.states) - 1, len(path.actions))  # the longest horizon the path has real states for
+    nothing = np.empty(0), np.empty(0, int), [], []
     if most < lo:
-        return np.empty(0), np.empty(0, int)
+        return nothing
     hs = rng.integers(lo, min(hi, most) + 1, size=n)
     hs = hs[startable[0] <= most - hs] if len(startable) else hs[:0]  # horizons with a start early enough
     if len(hs) == 0:
-        return np.empty(0), np.empty(0, int)
+        return nothing
     idx = np.array([_draw_start(startable, most - h, rng) for h in hs])
     # one batch of the longest horizon: actions past the path's end are padded, and their steps not scored
     longest = int(hs.max())
     pad = np.repeat(path.actions[-1:], longest, axis=0)
     padded = EvalPath(path.states, np.vstack([path.actions, pad]), path.name)
-    pred = predict(padded, idx, longest)
+    if distribution is None:
+        pred, cov = predict(padded, idx, longest), None
+    else:
+        pred, cov = distribution(padded, idx, longest)
     err = np.array([_window_rmse(pred[j:j + 1, :h], ref[None, i + 1:i + h + 1])[0]
                     for j, (i, h) in enumerate(zip(idx, hs))])
     scored = ~np.isnan(err)  # windows with no real position are not scored
-    return err[scored], hs[scored]
+    d2s, logdets = [], []
+    if cov is not None:
+        for j in np.flatnonzero(scored):
+            d2, logdet = region_scores(pred[j, :hs[j]], cov[j, :hs[j]], ref[idx[j] + 1:idx[j] + hs[j] + 1])
+            d2s.append(d2)
+            logdets.append(logdet)
+    return err[scored], hs[scored], d2s, logdets
 
 
 def _draw_start(startable: np.ndarray, last: int, rng) -> int:
@@ -278,6 +344,7 @@ class FoldSetup:
     seed: int
     pooled: tuple = ()  # paths of other files (other objects, same hand) every fold also trains on
     buckets: tuple = ()  # horizon buckets (lo, hi) measured the reference's way
+    uncertainty: bool = False  # score the predicted position regions too (calibration)
 
 
 def train_for_paths(kind: str, paths, objects: Sequence[str | None], target: str | None, *, seed: int = 0,
@@ -310,8 +377,9 @@ def train_for_paths(kind: str, paths, objects: Sequence[str | None], target: str
 
 def fit_and_test(kind: str, train_paths: Sequence[EvalPath], test_paths: Sequence[EvalPath], metadata: dict,
                  train_options: dict, horizons, buckets, starts_per_path: int, seed: int,
-                 eval_seed: int) -> FoldResult:
-    """Train a `kind` model on `train_paths`, roll it out on `test_paths`."""
+                 eval_seed: int, uncertainty: bool = False) -> FoldResult:
+    """Train a `kind` model on `train_paths`, roll it out on `test_paths` (scoring its predicted
+    regions too with `uncertainty`)."""
     import time
 
     t0 = time.perf_counter()
@@ -322,7 +390,8 @@ def fit_and_test(kind: str, train_paths: Sequence[EvalPath], test_paths: Sequenc
     else:
         model = train_model(kind, dataset_from_paths(list(train_paths), metadata), seed=seed, **train_options)
     fit = time.perf_counter() - t0
-    errs = rollout_errors(model, list(test_paths), horizons, starts_per_path, eval_seed, buckets=buckets)
+    errs = rollout_errors(model, list(test_paths), horizons, starts_per_path, eval_seed, buckets=buckets,
+                          uncertainty=uncertainty)
     return FoldResult(errs, int(model.info.get("transitions", 0)), fit, applied_choices(model),
                       tested_on=tuple(p.name for p in test_paths))
 
@@ -340,7 +409,7 @@ def run_fold(setup: FoldSetup, j: int) -> FoldResult:
     """Fold j: train a `setup.kind` model on every path but j (and the pooled paths), roll it out on path j."""
     train = [p for i, p in enumerate(setup.paths) if i != j] + list(setup.pooled)
     return fit_and_test(setup.kind, train, [setup.paths[j]], setup.metadata, setup.train_options, setup.horizons,
-                        setup.buckets, setup.starts_per_path, setup.seed, setup.seed + j)
+                        setup.buckets, setup.starts_per_path, setup.seed, setup.seed + j, setup.uncertainty)
 
 
 def leave_one_path_out_on(executor, setup: FoldSetup,
@@ -374,6 +443,7 @@ class ObjectFoldSetup:
     seed: int
     buckets: tuple = ()
     pooled: tuple = ()  # paths every fold also trains on (never an object of `objects`)
+    uncertainty: bool = False  # score the predicted position regions too (calibration)
 
     def own_order(self, i: int) -> np.ndarray:
         return np.random.default_rng([self.seed, i]).permutation(len(self.objects[i][1]))
@@ -388,7 +458,7 @@ def run_object_fold(setup: ObjectFoldSetup, task: tuple[int, int]) -> FoldResult
     others = [p for n, (_, ps) in enumerate(setup.objects) if n != i for p in ps]
     result = fit_and_test(setup.kind, others + trained + list(setup.pooled), tested, setup.metadata,
                           setup.train_options, setup.horizons, setup.buckets, setup.starts_per_path, setup.seed,
-                          setup.seed + i)
+                          setup.seed + i, setup.uncertainty)
     result.trained_on = tuple(p.name for p in trained)
     return result
 

@@ -20,7 +20,12 @@ files' paths (plus `--target-paths K` of the file's own, then not tested
 on) and tests on the file's paths: how a model does on an object it has not
 seen. `--datasize` trains on growing subsets. The report (and `--json`)
 states the training choices applied, training transitions and time;
-`--csv` writes the per-fold and per-object figures.
+`--csv` writes the per-fold and per-object figures. `--uncertainty` also
+scores, per bucket, the model's predicted position regions on the same
+rollouts: the share of real positions inside the 50 % and 90 % regions and
+the negative log-likelihood per step (for models that declare a rollout
+uncertainty: NN ensembles, the GP kinds; the variance scale a model file
+stores is applied).
 
 A bare RUM file name (testpaths_cyl35_d_v0.pkl) is looked up in
 $HANDPLAN_RUM_DIR, then ../shared/data/rum/validation.
@@ -31,6 +36,7 @@ examples:
   handplan evaluate --cv leave-one-object-out --kind nn --paths ../shared/data/rum/validation/testpaths_*_d_v0.pkl \\
       --target-paths 0,1,2,5 --csv looo.csv --workers 2
   handplan evaluate --cv leave-one-object-out --kind nn --object-features --paths V/testpaths_*_d_v0.pkl
+  handplan evaluate --cv leave-one-object-out --kind nn --uncertainty --starts 10 --paths V/testpaths_*_d_v0.pkl
   handplan evaluate --cv leave-one-object-out --kind nn --prior sim --target-paths 1,2,5 --paths V/testpaths_*_d_v0.pkl
   handplan evaluate --cv leave-one-path-out --kind nn --paths testpaths_cyl45_d_v0.pkl \\
       --pool testpaths_cyl30_d_v0.pkl testpaths_cyl35_d_v0.pkl
@@ -53,6 +59,8 @@ from handplan.data.dataset import load_any
 from handplan.data.paths import paths_from_file
 from handplan.data.rum import atomic_write, parse_rum_name, resolve_rum_path
 from handplan.dynamics.loading import load_model
+from handplan.dynamics.model import LearnedModel
+from handplan.dynamics.uncertainty import Capability, require
 from handplan.errors import InputError
 from handplan.executor import add_executor_arguments, executor_from_args
 from handplan.outputs import check_output, save_or_keep
@@ -117,6 +125,8 @@ def add_arguments(p) -> None:
     p.add_argument("--budgets", default="0,100,300,1000,3000", help="--transfer-from: numbers of new transitions")
     p.add_argument("--methods", help="--transfer-from: comma-separated transfer methods (default: align)")
     add_executor_arguments(p)  # --cv folds: --executor local|ray[=ADDRESS], --workers K
+    p.add_argument("--uncertainty", action="store_true",
+                   help="also score the predicted 50 %% / 90 %% position regions and the NLL per bucket")
     p.add_argument("--json", action="store_true", help="print the numbers as JSON on stdout")
 
 
@@ -187,6 +197,11 @@ def run(args) -> int:
         raise InputError("--pool", None, "pooled training paths go with --cv")
     if args.csv and not args.cv:
         raise InputError("--csv", None, "the per-fold figures come from --cv")
+    if args.uncertainty and not (args.model or args.cv):
+        raise InputError("--uncertainty", None, "scores the rollouts of --model or of --cv")
+    if args.uncertainty and args.cv and (args.kind == "knn" or args.ensemble == 1 or args.prior):
+        raise InputError("--uncertainty", None, "needs models with a rollout uncertainty: an nn ensemble "
+                                                "(--ensemble >= 2, no --prior) or a GP kind")
     target_paths = _target_paths(args)
     _check_rerun(args)
     report = {"units": "median position RMSE, mm; horizons in steps at 10 Hz", "horizons": horizons,
@@ -197,11 +212,14 @@ def run(args) -> int:
     if args.model:
         model = load_model(args.model)
         if args.object:
-            model = model.with_object(args.object) if hasattr(model, "with_object") else \
+            model = model.with_object(args.object) if isinstance(model, LearnedModel) else \
                 _no_object_features(args.model)
         report["training"] = applied_choices(model)
+        if args.uncertainty:
+            require(model, Capability.ROLLOUT_UNCERTAINTY, "--uncertainty needs an NN ensemble or a GP kind")
         for f in args.paths:
-            errs = ev.rollout_errors(model, paths_from_file(f), horizons, args.starts, args.seed, buckets=buckets)
+            errs = ev.rollout_errors(model, paths_from_file(f), horizons, args.starts, args.seed, buckets=buckets,
+                                     uncertainty=args.uncertainty)
             report["files"][f] = _file_report(errs, reference_key(f))
             curves[_label(f)] = errs
         if args.rerun:
@@ -212,7 +230,7 @@ def run(args) -> int:
         for f in args.paths:
             paths = paths_from_file(f)
             setup = ev.FoldSetup(paths, args.kind, _cv_metadata(f), _train_options(args), tuple(horizons),
-                                 args.starts, args.seed, pooled, tuple(buckets))
+                                 args.starts, args.seed, pooled, tuple(buckets), args.uncertainty)
             with executor_from_args(args) as ex, \
                     progress_bar(total=len(paths), desc=f"cv {_label(f)}", unit="path") as bar:
                 errs, per_path = ev.leave_one_path_out_on(ex, setup, progress=bar.update_to)
@@ -275,7 +293,7 @@ def _leave_one_object_out(args, horizons, buckets, target_paths, report, curves)
     objects = [(_label(f), paths_from_file(f)) for f in args.paths]
     meta = {"object": None, **(_file_metadata(args.paths[0]) if reference_key(args.paths[0]) is None else {})}
     setup = ev.ObjectFoldSetup(objects, args.kind, meta, _train_options(args), tuple(horizons), args.starts,
-                               args.seed, tuple(buckets), pooled)
+                               args.seed, tuple(buckets), pooled, args.uncertainty)
     tasks = ev.object_fold_tasks(setup, target_paths)
     with executor_from_args(args) as ex, progress_bar(total=len(tasks), desc="cv objects", unit="fold") as bar:
         results = ev.leave_one_object_out_on(ex, setup, tasks, progress=bar.update_to)
@@ -450,6 +468,13 @@ def _print_file(title: str, rep: dict) -> None:
             ratio = "-" if row["ratio_to_reference"] is None else f"{row['ratio_to_reference']:.2f}"
             print(f"  {label:>9} {row['median']:8.2f} {ref_cell(row['reference_gp']):>8} {ratio:>6} "
                   f"{row['mean_horizon']:7.0f} {row['p90']:8.2f} {row['samples']:8d}")
+        if any("coverage_50" in row for row in rep["by_bucket"].values()):
+            print(f"  {'bucket':>9} {'in 50 %':>8} {'in 90 %':>8} {'NLL med':>8} {'NLL mean':>9}  (predicted "
+                  "position regions; NLL nats per step)")
+            for label, row in rep["by_bucket"].items():
+                if "coverage_50" in row:
+                    print(f"  {label:>9} {row['coverage_50']:8.2f} {row['coverage_90']:8.2f} "
+                          f"{row['nll_median']:8.2f} {row['nll_mean']:9.2f}")
     if rep.get("by_horizon"):
         print(f"  {'H':>9} {'median':>8} {'ref GP':>8} {'mean':>15} {'p90':>8} {'samples':>8}")
         for h, row in rep["by_horizon"].items():

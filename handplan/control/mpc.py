@@ -32,6 +32,7 @@ from handplan.control.base import Decision, checked_options
 from handplan.control.carrot import CarrotController
 from handplan.control.predictor import StepPredictor
 from handplan.control.reference import Progress, Reference
+from handplan.dynamics.uncertainty import Capability
 from handplan.errors import InputError
 from handplan.layout import ACTION_LIMIT, COLUMN_INDEX
 
@@ -55,7 +56,7 @@ class MPCController:
         self.goal_centre = None if goal is None else np.asarray(goal.position, dtype=float)
         self.predictor = StepPredictor(model)
         self.fallback = CarrotController(self.predictor, reference, lookahead=lookahead, gate=gate, goal=goal)
-        if not hasattr(model, "to_casadi"):
+        if Capability.CASADI not in model.capabilities:
             raise InputError("controller", "mpc", f"the CasADi MPC needs a differentiable model (an NN); "
                                                   f"this is a {getattr(model, 'kind', type(model).__name__)} model: "
                                                   "use --controller mppi or carrot")

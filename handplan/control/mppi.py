@@ -56,7 +56,7 @@ class MPPIController:
         if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
             raise InputError("controller.options", "workers", f"expected a positive count, got {workers!r}")
         self._pool = None
-        if workers > 1 and not StepPredictor.is_fast(model) and hasattr(model, "header"):
+        if workers > 1 and StepPredictor.pools(model):
             self._pool = get_executor("local", workers)
         self.predictor = StepPredictor(model, executor=self._pool)
         self.reference = reference

@@ -30,6 +30,7 @@ import json
 import numpy as np
 
 from handplan.dynamics.model import SimModel
+from handplan.dynamics.uncertainty import Capability
 from handplan.errors import InputError
 from handplan.layout import ACTION_DIM, COLUMN_INDEX, STATE_DIM
 
@@ -58,10 +59,9 @@ class StepPredictor:
     def __init__(self, model, episode_start: np.ndarray | None = None, executor=None):
         self.model = model
         # a pool for a simulator's rollouts (a learned model steps all sequences at once anyway)
-        self.executor = executor if executor is not None and executor.workers > 1 and hasattr(model, "header") \
-            and not self.is_fast(model) else None
+        self.executor = executor if executor is not None and executor.workers > 1 and self.pools(model) else None
         self.fast = self.is_fast(model)
-        self.has_std = self.fast and hasattr(getattr(model, "regressor", None), "predict_dist")
+        self.has_std = self.fast and Capability.STEP_UNCERTAINTY in model.capabilities
         self.kind = getattr(model, "kind", type(model).__name__)
         self.adapter = None
         if self.fast:
@@ -73,7 +73,13 @@ class StepPredictor:
     @staticmethod
     def is_fast(model) -> bool:
         """Does `model` step in its own feature space (a learned model)?"""
-        return hasattr(model, "predict_features") and hasattr(model, "features")
+        return Capability.FEATURE_STEP in model.capabilities
+
+    @staticmethod
+    def pools(model) -> bool:
+        """Are `model`'s rollouts worth a pool of workers (a simulator, which workers rebuild from its
+        header; a learned model steps all sequences at once anyway)?"""
+        return isinstance(model, SimModel)
 
     def adapt(self, residual) -> None:
         """Correct every prediction from now on with `residual` (an `OnlineResidual`), fitted in

@@ -37,6 +37,7 @@ from handplan.control.reference import Reference
 from handplan.control.runner import TrackResult, run_closed_loop
 from handplan.dynamics.loading import load_model
 from handplan.dynamics.model import SimModel
+from handplan.dynamics.uncertainty import Capability
 from handplan.errors import HandplanError, InputError
 from handplan.hardware.sim_hand import SimHand
 from handplan.scenario import MAX_TRACK_STEPS
@@ -92,7 +93,7 @@ def controller_unavailable(kind: str, model) -> str | None:
     if kind != "mpc":
         return None
     what = getattr(model, "kind", type(model).__name__)
-    if not hasattr(model, "to_casadi"):
+    if Capability.CASADI not in model.capabilities:
         return f"mpc needs a differentiable model (an NN), and this is a {what} model"
     try:
         model.to_casadi("MX")

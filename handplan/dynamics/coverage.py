@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from handplan.dynamics.model import LearnedModel
+
 #: mm a position may lie beyond the training range before it counts as outside
 SLACK_MM = 0.5
 
 
 def _position_range(model):
-    get = getattr(model, "training_range", None)
-    rng = get() if callable(get) else None
+    rng = model.training_range() if isinstance(model, LearnedModel) else None
     if not rng or "x" not in rng or "y" not in rng:
         return None
     return np.array(rng["x"], dtype=float), np.array(rng["y"], dtype=float)

@@ -66,6 +66,15 @@ training points, each built exactly as prediction builds them.
 observation, i.e. *including* the learned noise variance (the spread a
 real next-state delta has about the mean); `include_noise=False` gives the
 latent-function std instead.
+
+Uncertainty through a rollout (both GPs): `predict_moments` takes a Gaussian
+input N(m, S) and returns the exact moments of the GP's output under it,
+moment matching for an SE-ARD GP (Girard et al. 2003; Quinonero-Candela et
+al. 2003; Deisenroth 2010, PILCO): the mean, the output covariance across
+outputs and the input-output cross-covariance (`gp_moments`). The GP is the
+query's local one, on the neighbourhood of the input mean. The noise variance
+(aleatoric) is included in the output variance with `include_noise`, the rest
+is the GP's own (epistemic) variance and the spread the input's carries.
 """
 
 from __future__ import annotations
@@ -81,6 +90,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import pdist
 
 from handplan.dynamics.regressor import ProgressFn, register_regressor
+from handplan.dynamics.uncertainty import Capability
 
 __all__ = ["ManifoldGPRegressor", "LocalGPRegressor", "KNNRegressor", "Neighbourhoods"]
 
@@ -224,6 +234,72 @@ def gp_predict(X: np.ndarray, Y: np.ndarray, J: np.ndarray, Q: np.ndarray, hyp: 
             var += sn2[None, :]
         std[s:e] = np.sqrt(var)
     return mean, std
+
+
+def gp_moments(X: np.ndarray, Y: np.ndarray, J: np.ndarray, M: np.ndarray, S: np.ndarray, hyp: ARDHyper,
+               include_noise: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact moments of the local GP's outputs for Gaussian inputs N(M[b], S[b]).
+
+    X (N, d), Y (N, m) training arrays; J (B, n) each query's neighbours; M (B, d) input means;
+    S (B, d, d) input covariances (symmetric PSD, zero is allowed). Returns the output mean (B, m),
+    the output covariance (B, m, m) (with the noise variance on its diagonal under
+    `include_noise`) and the input-output cross-covariance Cov[x, y] (B, d, m). With S = 0 the
+    mean and the variances are `gp_predict`'s. Queries are solved on their own (stacked).
+    """
+    B, m = len(M), Y.shape[1]
+    d = X.shape[1]
+    ls2 = np.exp(2.0 * hyp.log_ls)  # (m, d) squared lengthscales
+    sf2, sn2 = np.exp(hyp.log_sf2), np.exp(hyp.log_sn2)
+    mean = np.empty((B, m))
+    cov = np.empty((B, m, m))
+    cross = np.empty((B, d, m))
+    eye = np.eye(d)
+    for s0 in range(0, B, _GP_CHUNK):
+        e0 = min(B, s0 + _GP_CHUNK)
+        nu = X[J[s0:e0]] - M[s0:e0, None, :]                            # (b, n, d) neighbours about the mean
+        Yn = Y[J[s0:e0]]                                                # (b, n, m)
+        Sb = S[s0:e0]                                                   # (b, d, d)
+        b, n = nu.shape[:2]
+        R0 = Yn - Yn.mean(axis=1, keepdims=True)                        # local prior mean, as gp_predict
+        logk = np.empty((m, b, n))
+        beta = np.empty((m, b, n))
+        kinv = np.empty((m, b, n, n))
+        qbeta = np.empty((m, b))
+        for a in range(m):
+            z = nu / np.sqrt(ls2[a])
+            sq = np.einsum("bnd,bnd->bn", z, z)
+            K = sf2[a] * np.exp(-0.5 * (sq[:, :, None] + sq[:, None, :] - 2.0 * np.matmul(z, z.swapaxes(1, 2))))
+            K[:, np.arange(n), np.arange(n)] += sn2[a] + _jitter(sf2[a])
+            kinv[a] = np.linalg.inv(K)
+            beta[a] = np.einsum("bij,bj->bi", kinv[a], R0[:, :, a])
+            logk[a] = hyp.log_sf2[a] - 0.5 * sq
+            # q_i = sf2 |S / L + I|^-1/2 exp(-nu_i^T (S + L)^-1 nu_i / 2)
+            sol = np.linalg.solve(Sb + np.diag(ls2[a]), nu.swapaxes(1, 2))          # (b, d, n)
+            _, logdet = np.linalg.slogdet(Sb / ls2[a][None, None, :] + eye)
+            q = sf2[a] * np.exp(-0.5 * logdet[:, None] - 0.5 * np.einsum("bdn,bnd->bn", sol, nu))
+            qbeta[a] = np.einsum("bn,bn->b", q, beta[a])
+            mean[s0:e0, a] = Yn.mean(axis=1)[:, a] + qbeta[a]
+            cross[s0:e0, :, a] = np.einsum("bde,ben->bd", Sb, sol * (beta[a] * q)[:, None, :])
+        for a in range(m):
+            for c in range(a, m):
+                R = Sb * (1.0 / ls2[a] + 1.0 / ls2[c])[None, None, :] + eye
+                T = np.linalg.solve(R, Sb)
+                T = 0.5 * (T + T.swapaxes(1, 2))
+                U, W = nu / ls2[a], nu / ls2[c]
+                _, logdet_r = np.linalg.slogdet(R)
+                UT, WT = np.matmul(U, T), np.matmul(W, T)
+                row = logk[a] + 0.5 * np.einsum("bnd,bnd->bn", UT, U) - 0.5 * logdet_r[:, None]
+                col = logk[c] + 0.5 * np.einsum("bnd,bnd->bn", WT, W)
+                Q = np.matmul(UT, W.swapaxes(1, 2))                     # in place: few n x n passes
+                Q += row[:, :, None]
+                Q += col[:, None, :]
+                np.exp(Q, out=Q)
+                v = np.matmul(np.matmul(beta[a][:, None, :], Q), beta[c][:, :, None])[:, 0, 0] - qbeta[a] * qbeta[c]
+                if a == c:
+                    v = v + np.maximum(sf2[a] - np.einsum("bij,bij->b", kinv[a], Q), 0.0) \
+                        + (sn2[a] if include_noise else 0.0)
+                cov[s0:e0, a, c] = cov[s0:e0, c, a] = v
+    return mean, cov, cross
 
 
 def _spd_solve(K: np.ndarray, rhs: np.ndarray) -> np.ndarray:
@@ -527,8 +603,12 @@ class KNNRegressor(_TreeRegressor):
     """Distance-weighted k-NN regression (weights 1/distance).
 
     predict_dist std: the neighbours' weighted standard deviation about the
-    weighted mean (the spread of the data near the query, not a posterior).
+    weighted mean (the spread of the data near the query, not a posterior):
+    a one-step uncertainty, with no rule to carry it through a rollout.
     """
+
+    capabilities = frozenset({Capability.STEP_UNCERTAINTY})
+    propagation = None
 
     def __init__(self, k: int = 10):
         self.k = int(k)
@@ -572,6 +652,30 @@ class KNNRegressor(_TreeRegressor):
 
 class _GPBase(_TreeRegressor):
     """Offline-learned ARD GP on per-query neighbourhoods (`_neighbour_sets`)."""
+
+    capabilities = frozenset({Capability.STEP_UNCERTAINTY, Capability.ROLLOUT_UNCERTAINTY})
+    #: how a rollout carries the uncertainty: moment matching (`predict_moments`)
+    propagation = "moments"
+    #: the predictive variance includes the data's noise (aleatoric) unless include_noise=False
+    aleatoric = property(lambda self: self.include_noise)
+
+    @_one_blas_thread
+    def predict_moments(self, X, S) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(B, d_in) input means, (B, d_in, d_in) input covariances (normalised units) -> output mean
+        (B, d_out), output covariance (B, d_out, d_out), input-output cross-covariance
+        (B, d_in, d_out) (`gp_moments` on each query's neighbourhood); NaN for a non-finite mean."""
+        self._check_fitted()
+        Q = _query_array(X, self.d_in)
+        S = np.asarray(S, dtype=np.float64).reshape(len(Q), self.d_in, self.d_in)
+        ok = np.isfinite(Q).all(axis=1) & np.isfinite(S).all(axis=(1, 2))
+        mean = np.full((len(Q), self.d_out), np.nan)
+        cov = np.full((len(Q), self.d_out, self.d_out), np.nan)
+        cross = np.full((len(Q), self.d_in, self.d_out), np.nan)
+        if ok.any():
+            J = self._neighbour_sets(Q[ok])
+            mean[ok], cov[ok], cross[ok] = gp_moments(self.X_, self.Y_, J, Q[ok], S[ok], self.hyper_,
+                                                      self.include_noise)
+        return mean, cov, cross
 
     def _init_gp(self, k2: int, n_hyper_neighbourhoods: int, include_noise: bool) -> None:
         self.k2 = int(k2)

@@ -1,8 +1,11 @@
 """Transition models: the one protocol every propagator meets.
 
 `TransitionModel` is what planners, MPC and trackers use: batched one-step
-`predict` and `rollout` on RUM-layout rows (columns a model does not model
-come back NaN). Two kinds implement it here:
+`predict`, `rollout` and `rollout_batch` on RUM-layout rows (columns a model
+does not model come back NaN), the state columns it models (`features`), and
+what it can do beyond the mean as declared `capabilities`
+(`handplan.dynamics.uncertainty.Capability`: a feature-space step, one-step
+and rollout uncertainty, a CasADi form). Two kinds implement it here:
 
 - `LearnedModel`: a regressor (NN, GP, k-NN; `handplan.dynamics.regressor`)
   on normalised inputs [state features, action, episode-start features]
@@ -29,6 +32,7 @@ from handplan.data.rum import atomic_write, split_hand
 from handplan.data.transitions import fail_labels, initial_state_context
 from handplan.dynamics.planar_hand import PlanarHand
 from handplan.dynamics.regressor import get_regressor_class
+from handplan.dynamics.uncertainty import Capability, RolloutDistribution, require
 from handplan.errors import InputError, short_repr
 from handplan.layout import ACTION_DIM, COLUMN_INDEX, STATE_COLUMNS, STATE_DIM
 from handplan.objects import OBJECT_NAMES, PROFILE_DESCRIPTOR, get_object, profile_descriptor
@@ -45,6 +49,10 @@ _ANGLE = COLUMN_INDEX["angle"]
 class TransitionModel(Protocol):
     kind: str
     features: list[str]
+    #: what the model can do beyond the mean (`Capability`); each comes with its method:
+    #: FEATURE_STEP `predict_features`, STEP_UNCERTAINTY `predict_dist`, ROLLOUT_UNCERTAINTY
+    #: `rollout_dist`, CASADI `to_casadi`
+    capabilities: frozenset
 
     def predict(self, states: np.ndarray, actions: np.ndarray,
                 episode_start: np.ndarray | None = None) -> np.ndarray:
@@ -53,6 +61,10 @@ class TransitionModel(Protocol):
     def rollout(self, start_state: np.ndarray, actions: np.ndarray,
                 episode_start: np.ndarray | None = None) -> np.ndarray:
         """(13,) start, (H, 2) actions -> (H + 1, 13) states, the start first."""
+
+    def rollout_batch(self, starts: np.ndarray, actions: np.ndarray,
+                      episode_start: np.ndarray | None = None) -> np.ndarray:
+        """(B, 13) starts, (B, H, 2) actions [, (B, 13) episode starts] -> (B, H + 1, 13)."""
 
     def save(self, path: str | Path) -> None: ...
 
@@ -123,6 +135,17 @@ class LearnedModel:
         if self.object_features:
             parts.append(objects)
         return np.concatenate(parts, axis=1)
+
+    @property
+    def capabilities(self) -> frozenset:
+        """The feature-space step, and what the regressor offers (uncertainty, a CasADi form)."""
+        return frozenset({Capability.FEATURE_STEP}) | self.regressor.capabilities
+
+    @property
+    def variance_scale(self) -> float:
+        """The factor `rollout_dist` multiplies its covariances by (a calibration fitted on real
+        data and stored in the model file's info; 1 when none was)."""
+        return float(self.info.get("variance_scale", 1.0))
 
     def with_object(self, obj) -> "LearnedModel":
         """This model predicting for another object profile (a name, a YAML path or an ObjectProfile).
@@ -267,8 +290,7 @@ class LearnedModel:
 
     def predict_dist(self, states, actions, episode_start=None) -> tuple[np.ndarray, np.ndarray]:
         """Mean rows and std rows (NaN where unmodelled); needs a regressor with uncertainty."""
-        if not hasattr(self.regressor, "predict_dist"):
-            raise InputError("model", None, f"a {self.regressor.name} model has no predictive uncertainty")
+        require(self, Capability.STEP_UNCERTAINTY)
         s = _rows(states)
         a = _actions(actions, len(s))
         mu, sd = self.predict_features(s[:, self._fidx], a, self._context_features(episode_start, len(s)),
@@ -277,22 +299,113 @@ class LearnedModel:
         std_rows[:, self._fidx] = sd
         return self._to_rows(mu, s), std_rows
 
-    def rollout_batch(self, starts, actions, episode_start=None) -> np.ndarray:
-        """(B, 13) starts, (B, H, 2) actions -> (B, H + 1, 13) rolled-out states."""
+    def _batch_inputs(self, starts, actions, episode_start):
+        """Checked rollout inputs: rows (B, 13+), actions (B, H, 2), context (B or 1, c) or None."""
         s = _rows(starts)
         a = np.asarray(actions, dtype=float)
         if a.ndim != 3 or a.shape[0] != len(s) or a.shape[2] != ACTION_DIM:
             raise InputError("actions", None, f"expected shape ({len(s)}, H, 2), got {a.shape}")
-        ctx = self._context_features(episode_start, len(s))
+        return s, a, self._context_features(episode_start, len(s))
+
+    def _feature_rollout(self, s, a, ctx) -> np.ndarray:
+        """(B, H + 1, k) feature path (angles unwrapped, as each step takes them)."""
         feats = s[:, self._fidx]
-        out = np.full((len(s), a.shape[1] + 1, STATE_DIM), np.nan)
-        out[:, 0, :STATE_DIM] = s[:, :STATE_DIM]
+        path = np.empty((len(s), a.shape[1] + 1, len(self._fidx)))
+        path[:, 0] = feats
         for t in range(a.shape[1]):
             feats = self.predict_features(feats, a[:, t], ctx)
-            out[:, t + 1, self._fidx] = feats
+            path[:, t + 1] = feats
+        return path
+
+    def _path_rows(self, s, path) -> np.ndarray:
+        out = np.full((len(s), path.shape[1], STATE_DIM), np.nan)
+        out[:, 0, :STATE_DIM] = s[:, :STATE_DIM]
+        out[:, 1:, self._fidx] = path[:, 1:]
         for j in self._angle_out:
             out[:, 1:, self._fidx[j]] = wrap_angle(out[:, 1:, self._fidx[j]])
         return out
+
+    def rollout_batch(self, starts, actions, episode_start=None) -> np.ndarray:
+        """(B, 13) starts, (B, H, 2) actions -> (B, H + 1, 13) rolled-out states."""
+        s, a, ctx = self._batch_inputs(starts, actions, episode_start)
+        return self._path_rows(s, self._feature_rollout(s, a, ctx))
+
+    def rollout_dist(self, starts, actions, episode_start=None, *, particles: int | None = None,
+                     seed: int = 0, raw: bool = False) -> RolloutDistribution:
+        """The predictive distribution along rollouts: (B, 13) starts, (B, H, 2) actions.
+
+        Its `mean` is `rollout_batch`'s rows, bit for bit. Its covariance (of the modelled columns,
+        per step) comes from the regressor's `propagation`:
+        - "members" (an NN ensemble of M): every member rolled out under its own dynamics from the
+          start, the covariance their spread (population, ddof 0) and `samples` (B, M, H + 1, k)
+          their paths; with `particles` = P, P particles that each take a member drawn at random
+          (`seed`) at every step instead, `samples` (B, P, H + 1, k). Epistemic only.
+        - "moments" (the GP kinds): exact moment matching through the local GP of each step, for
+          the Gaussian input N(mean path, covariance so far); the next covariance is
+          S + Cov[delta] + Cov[f, delta] + Cov[f, delta]^T. With the GP's noise variance
+          (aleatoric) when it includes noise.
+        The covariances are multiplied by the stored `variance_scale` unless `raw`."""
+        require(self, Capability.ROLLOUT_UNCERTAINTY, "train an NN ensemble (--ensemble 3) or a GP kind")
+        s, a, ctx = self._batch_inputs(starts, actions, episode_start)
+        path = self._feature_rollout(s, a, ctx)
+        if self.regressor.propagation == "members":
+            samples = self._member_paths(path[:, 0], a, ctx, particles, seed)
+            dev = samples - samples.mean(axis=1, keepdims=True)
+            cov = np.einsum("bphi,bphj->bhij", dev, dev) / samples.shape[1]
+            cov[:, 0] = 0.0  # the start is known (not the rounding of its mean)
+        else:
+            samples, cov = None, self._moment_covariances(path, a, ctx)
+        dist = RolloutDistribution(self._path_rows(s, path), tuple(self.features), cov, samples,
+                                   aleatoric=bool(self.regressor.aleatoric))
+        return dist if raw or self.variance_scale == 1.0 else dist.scaled(self.variance_scale)
+
+    def _step_inputs(self, feats, actions, ctx) -> np.ndarray:
+        """Normalised regressor inputs (..., d_in) of features (..., k) and actions (..., 2)."""
+        parts = [feats, actions]
+        if ctx is not None:
+            parts.append(np.broadcast_to(ctx, feats.shape[:-1] + (ctx.shape[-1],)))
+        return (np.concatenate(parts, axis=-1) - self.norm["x_mean"]) / self.norm["x_std"]
+
+    def _member_paths(self, start, a, ctx, particles, seed) -> np.ndarray:
+        """(B, P, H + 1, k) feature paths of the members (P = M), or of P particles drawing a member
+        at every step."""
+        n, reg = self.norm, self.regressor
+        M, (B, H) = reg.ensemble, a.shape[:2]
+        P = M if particles is None else int(particles)
+        if P < 1:
+            raise InputError("particles", None, f"expected a positive count, got {particles!r}")
+        rng = np.random.default_rng(seed)
+        f = np.repeat(start[None], P, axis=0)  # (P, B, k)
+        ctx_rows = None if ctx is None else np.broadcast_to(ctx, (B, ctx.shape[-1]))
+        out = np.empty((B, P, H + 1, start.shape[1]))
+        out[:, :, 0] = start[:, None]
+        for t in range(H):
+            x = self._step_inputs(f, np.broadcast_to(a[:, t], (P, B, ACTION_DIM)), ctx_rows)
+            if particles is None:  # member m steps path m
+                dy = reg.predict_each(x)
+            else:  # every particle through every member, then each keeps the one it drew
+                every = reg.predict_each(np.broadcast_to(x.reshape(1, P * B, -1), (M, P * B, x.shape[-1])))
+                pick = rng.integers(0, M, size=P * B)
+                dy = every[pick, np.arange(P * B)].reshape(P, B, -1)
+            f = np.clip(f + dy * n["y_std"] + n["y_mean"], n["f_low"], n["f_high"])
+            out[:, :, t + 1] = f.transpose(1, 0, 2)
+        return out
+
+    def _moment_covariances(self, path, a, ctx) -> np.ndarray:
+        """(B, H + 1, k, k) covariances along the mean feature path (B, H + 1, k) by moment matching."""
+        n, reg = self.norm, self.regressor
+        (B, H), k = a.shape[:2], len(self.features)
+        xs, ys = n["x_std"], n["y_std"]
+        in_scale = np.outer(xs[:k], xs[:k])
+        cov = np.zeros((B, H + 1, k, k))
+        S_in = np.zeros((B, reg.d_in, reg.d_in))
+        for t in range(H):
+            S_in[:, :k, :k] = cov[:, t] / in_scale
+            _, cov_y, cross_y = reg.predict_moments(self._step_inputs(path[:, t], a[:, t], ctx), S_in)
+            cov_delta = cov_y * np.outer(ys, ys)
+            cross = cross_y[:, :k, :] * xs[:k][None, :, None] * ys[None, None, :]  # Cov[f, delta]
+            cov[:, t + 1] = cov[:, t] + cov_delta + cross + cross.transpose(0, 2, 1)
+        return cov
 
     def rollout(self, start_state, actions, episode_start=None) -> np.ndarray:
         a = _actions(actions)
@@ -304,9 +417,7 @@ class LearnedModel:
 
         `kind` "SX" builds a scalar graph (what code generation wants), "MX" a matrix graph, much
         faster to evaluate and differentiate for wide layers (what the MPC uses)."""
-        if not hasattr(self.regressor, "to_casadi"):
-            raise InputError("model", None, f"a {self.regressor.name} model is not differentiable in CasADi; "
-                                            "use an NN model (or the sampling MPC)")
+        require(self, Capability.CASADI, "it is not differentiable in CasADi; use an NN model (or the sampling MPC)")
         import casadi as ca
 
         k, c = len(self.features), len(self.context)
@@ -343,7 +454,20 @@ class LearnedModel:
     def from_saved(cls, header: dict, arrays: dict, source: str) -> "LearnedModel":
         names, profile = _saved_object_inputs(header, source)
         reg, features, context, norm = saved_learned_parts(header, arrays, source, object_inputs=len(names))
-        return cls(reg, features, context, norm, header.get("info"), object_features=names, object_profile=profile)
+        return cls(reg, features, context, norm, saved_info(header, source), object_features=names,
+                   object_profile=profile)
+
+
+def saved_info(header: dict, source: str) -> dict:
+    """A learned model header's `info`, its stored `variance_scale` (if any) checked."""
+    info = header.get("info") or {}
+    if not isinstance(info, dict):
+        raise InputError(source, "info", f"expected a mapping, got {short_repr(info)}")
+    if "variance_scale" in info:
+        v = info["variance_scale"]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            raise InputError(source, "info.variance_scale", f"expected a positive number, got {short_repr(v)}")
+    return info
 
 
 def object_descriptor(obj, names: Sequence[str]) -> np.ndarray:
@@ -416,6 +540,9 @@ class SimModel:
     """
 
     kind = "sim"
+    #: deterministic, and no feature space of its own: nothing beyond the mean
+    #: (`RolloutDistribution.point` of a rollout is its distribution)
+    capabilities = frozenset()
     _CACHE = 64  # settled states kept (the MPC asks about one row many times over)
 
     def __init__(self, obj="cyl35", hand="blue", walls=()):

@@ -9,11 +9,13 @@ split; with ``bootstrap=True`` each member also trains on a bootstrap
 resample of it). ``predict`` is the member mean; ``predict_dist`` adds the
 standard deviation across members as the uncertainty.
 
-A single network (``ensemble=1``) claims no uncertainty: ``predict_dist``
-is then not available at all (``hasattr(reg, "predict_dist")`` is False and
-accessing it raises AttributeError), so callers that duck-type on the
-optional method fall back to the mean cleanly. ``has_uncertainty`` says the
-same thing explicitly.
+A single network (``ensemble=1``) claims no uncertainty: its
+``capabilities`` (`handplan.dynamics.uncertainty.Capability`) hold only the
+CasADi form, and ``predict_dist`` raises a `CapabilityError`. An ensemble
+declares a one-step and a rollout uncertainty: ``predict_each`` steps every
+member on its own inputs, so that each member rolls out under its own
+dynamics (``propagation = "members"``). The nets are trained on the mean
+squared error and predict no variance: their spread is epistemic only.
 
 Training (``fit``):
   * float32 torch on CPU, Adam (decoupled weight decay, i.e. AdamW, when
@@ -63,6 +65,7 @@ from typing import Any
 import numpy as np
 
 from handplan.dynamics.regressor import ProgressFn, register_regressor
+from handplan.dynamics.uncertainty import Capability, CapabilityError
 
 _FORMAT = 1
 # Every training batch (and the validation set) is cut into this many shards
@@ -306,6 +309,18 @@ class NNRegressor:
     def has_uncertainty(self) -> bool:
         """True when `predict_dist` is available (an ensemble of >= 2)."""
         return self.ensemble >= 2
+
+    @property
+    def capabilities(self) -> frozenset:
+        """The CasADi form always; one-step and rollout uncertainty for an ensemble of >= 2."""
+        if self.ensemble >= 2:
+            return frozenset({Capability.CASADI, Capability.STEP_UNCERTAINTY, Capability.ROLLOUT_UNCERTAINTY})
+        return frozenset({Capability.CASADI})
+
+    #: how a rollout carries the uncertainty: every member rolled out on its own (`predict_each`)
+    propagation = "members"
+    #: the spread is the members' disagreement only: the nets predict no noise variance
+    aleatoric = False
 
     def _settings(self) -> dict[str, Any]:
         return {
@@ -573,14 +588,28 @@ class NNRegressor:
         members = self.predict_members(X)
         return members.mean(axis=0), members.std(axis=0)
 
-    @property
-    def predict_dist(self):
-        """Available only for ensembles (see module doc); a single network
-        raises AttributeError, so `hasattr(reg, "predict_dist")` is False."""
+    def predict_dist(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and std across members (see `_predict_dist`); an ensemble's only (a single network
+        raises `CapabilityError`: it gives no uncertainty)."""
         if self.ensemble < 2:
-            raise AttributeError(
-                "predict_dist needs ensemble >= 2: a single network gives no uncertainty")
-        return self._predict_dist
+            raise CapabilityError("model", None, "a single network (ensemble 1) has no predictive uncertainty: "
+                                                 "train an ensemble (--ensemble 3)")
+        return self._predict_dist(X)
+
+    def predict_each(self, X: np.ndarray) -> np.ndarray:
+        """(M, B, d_in) one input batch per member -> (M, B, d_out), member m on its own rows X[m]
+        (float64): what a rollout of every member under its own dynamics steps."""
+        self._require_fitted()
+        h = np.asarray(X, dtype=np.float64)
+        if h.ndim != 3 or h.shape[0] != self.ensemble or h.shape[2] != self.d_in:
+            raise ValueError(f"X must have shape ({self.ensemble}, B, {self.d_in}), got {h.shape}")
+        last = len(self._W) - 1
+        with _ONE_BLAS:
+            for i, (W, b) in enumerate(zip(self._W, self._b)):
+                h = np.matmul(h, W) + b[:, None, :]
+                if i < last:
+                    np.maximum(h, 0.0, out=h)
+        return h
 
     def torch_forward(self, X: np.ndarray) -> np.ndarray:
         """The same computation as `predict` through the torch module, in

@@ -25,6 +25,12 @@ ProgressFn = Callable[[int, int], None]  # (done, total)
 @runtime_checkable
 class Regressor(Protocol):
     name: ClassVar[str]
+    #: what it offers beyond `predict` (`handplan.dynamics.uncertainty.Capability`): STEP_UNCERTAINTY
+    #: is `predict_dist(X) -> (mean, std)` (B, d_out) each in normalised units; ROLLOUT_UNCERTAINTY
+    #: comes with `propagation`, "members" (`predict_each`, an ensemble) or "moments"
+    #: (`predict_moments`, moment matching for Gaussian inputs); CASADI is `to_casadi(kind)`
+    capabilities: frozenset
+    propagation: str | None
 
     def fit(self, X: np.ndarray, Y: np.ndarray, *, seed: int = 0,
             progress: ProgressFn | None = None) -> "Regressor":
@@ -42,11 +48,6 @@ class Regressor(Protocol):
     @classmethod
     def from_saved(cls, config: dict, arrays: dict[str, np.ndarray]) -> "Regressor":
         """Rebuild a fitted regressor from `config()` and `arrays()`."""
-
-
-class DistRegressor(Regressor, Protocol):
-    def predict_dist(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(B, d_in) -> mean (B, d_out), std (B, d_out), in normalised units."""
 
 
 REGRESSORS: dict[str, type] = {}

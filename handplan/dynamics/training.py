@@ -338,9 +338,9 @@ def applied_choices(model) -> dict:
     """The training choices a `train_model` model was fitted with, defaults resolved (JSON-able):
     features, episode-start context, smoothing window, mirror image, and the regressor's sizes
     (only the kind for a model not learned from data, as the sim)."""
-    if not hasattr(model, "regressor"):
+    if not isinstance(model, LearnedModel):
         return {"kind": getattr(model, "kind", type(model).__name__)}
-    config = model.regressor.config() if hasattr(model.regressor, "config") else {}
+    config = model.regressor.config()
     out = {"kind": model.info.get("kind"), "features": list(model.features), "context": bool(len(model.context)),
            "smooth_window": model.info.get("smooth_window", 0),
            "mirror": model.info.get("mirror_centre_mm") is not None, "transitions": model.info.get("transitions")}

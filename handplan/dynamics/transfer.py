@@ -65,6 +65,7 @@ from handplan.data.transitions import episode_starts, fail_labels
 from handplan.dynamics.model import (DROP_MARGIN_STEPS, LearnedModel, _write_model, saved_learned_parts,
                                      saved_regressor, saved_vectors, wrap_angle)
 from handplan.dynamics.nn import NNRegressor
+from handplan.dynamics.uncertainty import Capability, require
 from handplan.dynamics.training import (REAL_SMOOTH_WINDOW, build_regressor, is_simulated, mirror_augment,
                                         mirror_centre, smooth_trajectories)
 from handplan.errors import InputError, short_repr
@@ -188,6 +189,20 @@ class TransferredModel(LearnedModel):
         return cls(base.regressor, base.features, base.context, dict(base.norm), dict(info or {}),
                    scale=[a for a, _ in aff], offset=[b for _, b in aff])
 
+    @property
+    def capabilities(self) -> frozenset:
+        """The feature-space step; the base's one-step uncertainty without a residual (the map and
+        gain scale it); a CasADi form when the base and the residual have one. No rollout
+        uncertainty: the map is not carried through the base's propagation."""
+        reg = self.regressor.capabilities
+        caps = {Capability.FEATURE_STEP}
+        if Capability.STEP_UNCERTAINTY in reg and self.residual is None:
+            caps.add(Capability.STEP_UNCERTAINTY)
+        if Capability.CASADI in reg and (self.residual is None
+                                         or Capability.CASADI in self.residual.regressor.capabilities):
+            caps.add(Capability.CASADI)
+        return frozenset(caps)
+
     def with_changes(self, **changes) -> "TransferredModel":
         """A copy with some of regressor, scale, offset, gain, low, high, residual replaced."""
         args = dict(regressor=self.regressor, scale=self.scale, offset=self.offset, gain=self.gain, low=self.low,
@@ -226,16 +241,13 @@ class TransferredModel(LearnedModel):
         return nxt
 
     def predict_dist(self, states, actions, episode_start=None):
-        if self.residual is not None:
-            raise InputError("model", None, "a transferred model with a residual has no predictive uncertainty")
+        require(self, Capability.STEP_UNCERTAINTY, "a transferred model with a residual has none")
         return super().predict_dist(states, actions, episode_start)
 
     def to_casadi(self, kind: str = "SX"):
         """One step in the new hand's feature space as a CasADi Function (no box clip, as the base's)."""
-        if not hasattr(self.regressor, "to_casadi") or (self.residual is not None
-                                                        and not hasattr(self.residual.regressor, "to_casadi")):
-            raise InputError("model", None, "this transferred model is not differentiable in CasADi (it needs "
-                                            "an NN base and an NN residual); use the sampling MPC")
+        require(self, Capability.CASADI, "it is not differentiable in CasADi (it needs an NN base and an NN "
+                                         "residual); use the sampling MPC")
         import casadi as ca
 
         k, c = len(self.features), len(self.context)

@@ -32,8 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from handplan.dynamics.loading import load_model
-from handplan.dynamics.model import LearnedModel, SimModel
+from handplan.dynamics.model import SimModel
 from handplan.dynamics.planar_hand import PlanarHand
+from handplan.dynamics.uncertainty import Capability
 from handplan.errors import InputError
 from handplan.layout import COLUMN_INDEX, STATE_DIM
 
@@ -258,6 +259,6 @@ def resolve_model(spec, scenario):
             raise InputError(label, None, f"this is the simulator of {model.hand.object.name}, but the scenario's "
                                           f"object is {scenario.profile().name}")
         return SimAdapter(model), label
-    if isinstance(model, LearnedModel) or hasattr(model, "predict_features"):
+    if Capability.FEATURE_STEP in model.capabilities:
         return LearnedAdapter(model), label
     raise InputError(label, None, "the planner needs a SimModel or a learned model (with predict_features)")

@@ -19,6 +19,7 @@ from handplan.data.dataset import Dataset
 from handplan.data.paths import paths_from_file
 from handplan.data.rum import parse_rum_name, read_validation_paths
 from handplan.dynamics.hand_params import load_hand
+from handplan.dynamics.uncertainty import Capability
 from handplan.errors import HandplanError
 from handplan.layout import STATE_DIM
 from handplan.objects import get_object
@@ -158,11 +159,8 @@ def rollout_period(horizons) -> int:
 def _one_step(model, states, actions, start):
     """Predicted next rows of `states` under `actions`, and std rows when the model has uncertainty."""
     ep_start = np.repeat(start[None], len(states), axis=0)
-    if hasattr(model, "predict_dist"):
-        try:
-            return model.predict_dist(states, actions, ep_start)
-        except HandplanError:
-            pass  # this regressor has no uncertainty: plain predictions
+    if Capability.STEP_UNCERTAINTY in model.capabilities:
+        return model.predict_dist(states, actions, ep_start)
     return model.predict(states, actions, ep_start), None
 
 
