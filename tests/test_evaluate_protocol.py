@@ -111,7 +111,11 @@ def test_bad_protocol_arguments_are_one_line(rum_dir, tmp_path, capsys):
              (["--cv", "leave-one-object-out", "--kind", "knn", "--paths", f, red], "several hands"),
              (["--cv", "leave-one-path-out", "--kind", "knn", "--paths", f, "--target-paths", "1"],
               "--target-paths"),
-             (["--cv", "leave-one-path-out", "--kind", "nn", "--paths", f, "--epochs", "0"], "--epochs"))
+             (["--cv", "leave-one-path-out", "--kind", "nn", "--paths", f, "--epochs", "0"], "--epochs"),
+             (["--cv", "leave-one-path-out", "--kind", "knn", "--paths", f, "--uncertainty"],
+              "--uncertainty: needs models with a rollout uncertainty"),
+             (["--cv", "leave-one-path-out", "--kind", "nn", "--ensemble", "1", "--paths", f, "--uncertainty"],
+              "--uncertainty: needs models with a rollout uncertainty"))
     for extra, words in cases:
         assert main(["evaluate", *extra]) == 2
         err = capsys.readouterr().err.strip()

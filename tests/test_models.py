@@ -1,9 +1,12 @@
 """Transition models behind one protocol: shapes, NaN columns, persistence, accuracy."""
 
+import json
+
 import numpy as np
 import pytest
 
 from handplan.bench import evaluate as ev
+from handplan.cli import main
 from handplan.data.collection import CollectionConfig, collect, run_episode
 from handplan.data.paths import EvalPath, paths_from_file
 from handplan.dynamics import LearnedModel, SimModel, TransitionModel, load_model
@@ -507,3 +510,19 @@ def test_a_bad_stored_variance_scale_is_a_one_line_error(small_models, tmp_path)
         broken = _damaged(small_models["nn"], tmp_path, lambda h, a, v=bad: _set(h["info"], "variance_scale", v))
         with pytest.raises(InputError, match="info.variance_scale: expected a positive number"):
             load_model(broken)
+
+
+def test_evaluate_reports_the_regions_of_a_model_file_and_refuses_one_without(small_models, rum_dir, tmp_path,
+                                                                             capsys):
+    f = str(rum_dir / "testpaths_cyl35_d_v0.pkl")
+    for kind in ("nn", "knn"):
+        small_models[kind].save(tmp_path / f"{kind}.npz")
+    args = ["--paths", f, "--horizons", "10", "--buckets", "100-120", "--starts", "2", "--uncertainty"]
+    assert main(["evaluate", "--model", str(tmp_path / "nn.npz"), *args, "--json"]) == 0
+    cell = json.loads(capsys.readouterr().out)["files"][f]["by_bucket"]["100-120"]
+    assert 0 <= cell["coverage_50"] <= cell["coverage_90"] <= 1 and cell["windows"] == cell["samples"]
+    assert main(["evaluate", "--model", str(tmp_path / "nn.npz"), *args]) == 0
+    assert "in 90 %" in capsys.readouterr().out
+    assert main(["evaluate", "--model", str(tmp_path / "knn.npz"), *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "no predictive distribution through a rollout" in err and len(err.splitlines()) == 1
