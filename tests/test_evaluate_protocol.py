@@ -10,6 +10,7 @@ from handplan.bench import evaluate as ev
 from handplan.bench.anchors import reference_gp, reference_gp_bucket, reference_key
 from handplan.cli import main
 from handplan.data.paths import EvalPath, paths_from_file
+from handplan.dynamics import load_model
 from handplan.dynamics.uncertainty import fit_variance_scale, region_scores, window_coverage, window_nll
 
 
@@ -122,7 +123,9 @@ def test_bad_protocol_arguments_are_one_line(rum_dir, tmp_path, capsys):
         assert words in err and len(err.splitlines()) == 1
     out = str(tmp_path / "m.npz")
     for extra, words in ((["--epochs", "0"], "--epochs"), (["--ensemble", "-1"], "--ensemble"),
-                         (["--hidden", "64,0"], "--hidden")):
+                         (["--hidden", "64,0"], "--hidden"), (["--variance-scale", "0"], "--variance-scale"),
+                         (["--variance-scale", "nan"], "--variance-scale"),
+                         (["--ensemble", "1", "--variance-scale", "2"], "--variance-scale: scales a rollout")):
         assert main(["train", "nn", "--data", f, *extra, "--out", out]) == 2
         err = capsys.readouterr().err.strip()
         assert words in err and len(err.splitlines()) == 1
@@ -163,3 +166,17 @@ def test_region_coverage_and_nll_on_a_synthetic_gaussian():
     d2, logdet = region_scores(pred, cov, real)
     assert np.isnan(d2[0, :10]).all() and np.isinf(d2[0, 10:20]).all()
     assert window_coverage(d2[0, :20], 0.9) == 0.0 and window_nll(d2[0, :20], logdet[0, :20]) == np.inf
+
+
+def test_train_stores_a_variance_scale_the_model_applies(rum_dir, tmp_path):
+    f = str(rum_dir / "testpaths_cyl35_d_v0.pkl")
+    out = tmp_path / "m.npz"
+    assert main(["train", "nn", "--data", f, "--holdout-paths", "1,2,3,4,5", "--epochs", "1", "--ensemble", "2",
+                 "--hidden", "8", "--variance-scale", "2.5", "--out", str(out)]) == 0
+    model = load_model(out)
+    assert model.variance_scale == 2.5
+    path = paths_from_file(f)[0]
+    starts, acts = path.states[[0, 40]], np.stack([path.actions[:20], path.actions[40:60]])
+    raw = model.rollout_dist(starts, acts, raw=True).cov
+    assert raw[:, -1].any()
+    np.testing.assert_allclose(model.rollout_dist(starts, acts).cov, 2.5 * raw)

@@ -317,6 +317,13 @@ def _leave_one_object_out(args, horizons, buckets, target_paths, report, curves)
                 curves[f"{args.kind} {_label(f)} (K={k})"] = r.errors
         report["files"][f] = {"object": key, "by_target_paths": by_k}
     report.update(_training_facts(all_facts))
+    if args.uncertainty:
+        # the calibration a model of all these objects would store (train --variance-scale)
+        pooled_errs = ev.RolloutErrors()
+        for (i, k), r in results.items():
+            if k == target_paths[0]:
+                pooled_errs.extend(r.errors)
+        report["variance_scale"] = {"target_paths": target_paths[0], "fitted": pooled_errs.fit_variance_scale()}
     return rows
 
 
@@ -441,6 +448,9 @@ def _print_report(report: dict) -> None:
         print("training: " + ", ".join(f"{k} {v}" for k, v in report["training"].items()))
     if report.get("pooling", {}).get("paths"):
         print(f"pooled: {report['pooling']['paths']} paths of {', '.join(report['pooling']['files'])}")
+    if "variance_scale" in report:
+        print(f"variance scale fitted on every held-out object (K = {report['variance_scale']['target_paths']}): "
+              f"{report['variance_scale']['fitted']:.4g} (train --variance-scale)")
     for f, rep in report["files"].items():
         if "by_target_paths" in rep:
             for k, sub in rep["by_target_paths"].items():

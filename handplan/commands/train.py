@@ -21,6 +21,7 @@ examples:
   handplan train nn --data ../shared/data/rum/validation/testpaths_cyl35_d_v0.pkl \\
       --holdout-paths 2 --ensemble 5 --out models/cyl35_real_nn.npz
   handplan train gp --data data/cyl35.npz --out models/cyl35_gp.npz --json
+  handplan train nn --data V/testpaths_*_d_v0.pkl --variance-scale 2.5 --out models/blue_nn.npz
   handplan train knn --data data/sqr30.npz --features x,y,angle,load1,load2 --out models/sqr30_knn.npz
   handplan train nn --object-features --object cyl45 --data V/testpaths_cyl30_d_v0.pkl \\
       V/testpaths_cyl35_d_v0.pkl V/testpaths_poly10_d_v0.pkl --out models/cyl45_zero_shot.npz
@@ -37,12 +38,14 @@ read from --sim-data) adapted to the real data (transfer's align+finetune).
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 
 from handplan.data.dataset import Dataset, load_any
 from handplan.data.paths import paths_from_file
 from handplan.data.rum import parse_rum_name
+from handplan.dynamics.uncertainty import Capability, require
 from handplan.errors import InputError
 from handplan.layout import COLUMN_INDEX
 from handplan.outputs import check_output, save_or_keep
@@ -93,6 +96,9 @@ def add_arguments(p) -> None:
     p.add_argument("--sim-data", metavar="FILE",
                    help="--prior sim: read the sim data from FILE if it exists, else collect it into FILE")
     p.add_argument("--workers", type=int, default=1, help="--prior sim: collection worker processes")
+    p.add_argument("--variance-scale", type=float, metavar="S",
+                   help="store S as the model's calibration: its rollout covariances are multiplied by S "
+                        "(fit it with evaluate --cv leave-one-object-out --uncertainty)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 
@@ -208,6 +214,11 @@ def run(args) -> int:
 
     out = check_output(args.out)  # before the training, not after it
     _check_prior_options(args)
+    if args.variance_scale is not None and not (math.isfinite(args.variance_scale) and args.variance_scale > 0):
+        raise InputError("--variance-scale", None, f"expected a positive number, got {args.variance_scale!r}")
+    if args.variance_scale is not None and (args.kind == "knn" or args.ensemble == 1 or args.prior):
+        raise InputError("--variance-scale", None, "scales a rollout uncertainty: an nn ensemble (--ensemble >= 2, "
+                                                   "no --prior) or a GP kind has one")
     holdout = parse_index_list(args.holdout_paths, "--holdout-paths")
     data = load_training_data(args.data, holdout)
     features = [f.strip() for f in args.features.split(",")] if args.features else None
@@ -233,6 +244,9 @@ def run(args) -> int:
             bar.finish()
     seconds = time.perf_counter() - t0
     model.info["data"] = list(args.data)
+    if args.variance_scale is not None:
+        require(model, Capability.ROLLOUT_UNCERTAINTY, "--variance-scale needs an nn ensemble (--ensemble 3) or a GP")
+        model.info["variance_scale"] = float(args.variance_scale)
     save_or_keep(out, model.save)
     summary = {"out": args.out, "kind": args.kind, "features": model.features, "context": model.context,
                "transitions": model.info["transitions"], "dropped_nan": model.info.get("dropped_nan"),
