@@ -45,7 +45,6 @@ import time
 from handplan.data.dataset import Dataset, load_any
 from handplan.data.paths import paths_from_file
 from handplan.data.rum import parse_rum_name
-from handplan.dynamics.uncertainty import Capability, require
 from handplan.errors import InputError
 from handplan.layout import COLUMN_INDEX
 from handplan.outputs import check_output, save_or_keep
@@ -211,6 +210,7 @@ def run(args) -> int:
     from handplan.progress import progress_bar
 
     from handplan.dynamics.training import train_model
+    from handplan.dynamics.uncertainty import Capability, require
 
     out = check_output(args.out)  # before the training, not after it
     _check_prior_options(args)
