@@ -7,7 +7,7 @@ reference's buckets (100-199, 200-399; `--starts` rollouts per path and bucket).
 the share of real positions inside the predicted 50 % and 90 % position regions and the negative
 log-likelihood per step (`handplan.bench.evaluate`, `uncertainty=True`).
 
-Raw: the model's own covariance. Calibrated: one variance scale, fitted (maximum likelihood,
+Raw: the model's own covariance. Calibrated: one variance scale, fitted (the 90 % region holds,
 `fit_variance_scale`) on the other seven objects' folds only, applied to the held-out object's,
 so the calibrated figure is zero-shot too. The scale fitted on all eight folds is what a model
 trained on all eight objects stores (`info.variance_scale`).
@@ -56,7 +56,7 @@ def main() -> None:
     ap.add_argument("--starts", type=int, default=10, help="rollouts per path and bucket")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--json", metavar="FILE", help="also write the scales and every window's d2 here")
+    ap.add_argument("--json", metavar="FILE", help="also write the scales and every window's d2 and log det here")
     args = ap.parse_args()
 
     objects = args.objects.split(",")
@@ -85,7 +85,9 @@ def main() -> None:
     if args.json:
         Path(args.json).write_text(json.dumps({
             "kind": args.kind, "starts": args.starts, "scales": scales, "scale_all": everything,
-            "d2": {o: [d.tolist() for d in ws] for o, ws in windows.items()}}))
+            "d2": {o: [d.tolist() for d in ws] for o, ws in windows.items()},
+            "logdet": {o: [ld.tolist() for b in REFERENCE_BUCKETS for ld in e.bucket_logdet.get(tuple(b), [])]
+                       for o, e in errs.items()}}))
 
 
 if __name__ == "__main__":

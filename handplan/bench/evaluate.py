@@ -99,7 +99,7 @@ class RolloutErrors:
         return out
 
     def fit_variance_scale(self) -> float:
-        """The variance scale that maximises the likelihood of these windows (all buckets)."""
+        """The variance scale under which the 90 % position regions hold on these windows (all buckets)."""
         return fit_variance_scale([d for d2s in self.bucket_d2.values() for d in d2s])
 
     def extend(self, other: "RolloutErrors") -> None:

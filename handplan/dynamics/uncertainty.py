@@ -153,12 +153,21 @@ def window_nll(d2: np.ndarray, logdet: np.ndarray, scale: float = 1.0) -> float:
     return float(np.mean(_LOG_2PI + 0.5 * (logdet[keep] + 2.0 * np.log(scale)) + 0.5 * d2[keep] / scale))
 
 
-def fit_variance_scale(windows_d2) -> float:
-    """The variance scale s that maximises the mean per-window Gaussian likelihood of the scored
-    steps of `windows_d2` (arrays of d2, NaN not scored): s = mean over windows of mean(d2) / 2.
-    Windows with an infinite d2 (a rollout that predicts no position) are left out."""
-    means = [np.mean(d[~np.isnan(d)]) for d in windows_d2 if np.isfinite(d[~np.isnan(d)]).all()
-             and (~np.isnan(d)).any()]
-    if not means:
+def fit_variance_scale(windows_d2, level: float = 0.9) -> float:
+    """The variance scale s under which a `level` share of the scored steps of `windows_d2` (arrays
+    of d2, NaN not scored; infinite for a lost prediction) lies inside the `level` position
+    region: s = quantile(d2, level) / chi2_2(level).
+
+    A region rather than the likelihood: on the real paths the errors are heavy-tailed, and the
+    maximum-likelihood scale (mean d2 / 2) is set by the worst rollouts (zero-shot over the blue
+    objects it put 94 % of the positions inside the 50 % region); a planner's chance constraint
+    asks for the tail region to hold."""
+    d2 = np.concatenate([np.asarray(d, dtype=float)[~np.isnan(d)] for d in windows_d2]) if len(windows_d2) \
+        else np.empty(0)
+    if not len(d2):
         raise InputError("calibration", None, "no scored rollout to fit a variance scale on")
-    return float(np.mean(means) / 2.0)
+    s = float(np.quantile(d2, level, method="inverted_cdf")) / chi2_2(level)
+    if not (np.isfinite(s) and s > 0):
+        raise InputError("calibration", None, f"no finite variance scale: over {100 * (1 - level):.0f} % of the "
+                                              "scored positions were predicted with no spread or were lost")
+    return s
