@@ -32,7 +32,7 @@ from handplan.control.base import Decision, checked_options
 from handplan.control.carrot import CarrotController
 from handplan.control.predictor import StepPredictor
 from handplan.control.reference import Progress, Reference
-from handplan.dynamics.uncertainty import Capability
+from handplan.dynamics.uncertainty import Capability, model_kind
 from handplan.errors import InputError
 from handplan.layout import ACTION_LIMIT, COLUMN_INDEX
 
@@ -58,7 +58,7 @@ class MPCController:
         self.fallback = CarrotController(self.predictor, reference, lookahead=lookahead, gate=gate, goal=goal)
         if Capability.CASADI not in model.capabilities:
             raise InputError("controller", "mpc", f"the CasADi MPC needs a differentiable model (an NN); "
-                                                  f"this is a {getattr(model, 'kind', type(model).__name__)} model: "
+                                                  f"this is a {model_kind(model)} model: "
                                                   "use --controller mppi or carrot")
         feats = list(model.features)
         self.k, self.c = len(feats), len(getattr(model, "context", []) or [])

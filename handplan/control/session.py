@@ -37,7 +37,7 @@ from handplan.control.reference import Reference
 from handplan.control.runner import TrackResult, run_closed_loop
 from handplan.dynamics.loading import load_model
 from handplan.dynamics.model import SimModel
-from handplan.dynamics.uncertainty import Capability
+from handplan.dynamics.uncertainty import Capability, model_kind
 from handplan.errors import HandplanError, InputError
 from handplan.hardware.sim_hand import SimHand
 from handplan.scenario import MAX_TRACK_STEPS
@@ -92,7 +92,7 @@ def controller_unavailable(kind: str, model) -> str | None:
     model with a CasADi step (an NN); the others take any model."""
     if kind != "mpc":
         return None
-    what = getattr(model, "kind", type(model).__name__)
+    what = model_kind(model)
     if Capability.CASADI not in model.capabilities:
         return f"mpc needs a differentiable model (an NN), and this is a {what} model"
     try:
