@@ -22,6 +22,7 @@ examples:
   handplan train nn --data ../shared/data/rum/validation/testpaths_cyl35_d_v0.pkl \\
       --holdout-paths 2 --ensemble 5 --out models/cyl35_real_nn.npz
   handplan train gp --data data/cyl35.npz --out models/cyl35_gp.npz --json
+  handplan train nn --data V/testpaths_*_d_v0.pkl --variance-scale 2.5 --out models/blue_nn.npz
   handplan train knn --data data/sqr30.npz --features x,y,angle,load1,load2 --out models/sqr30_knn.npz
   handplan train nn --object-features --object cyl45 --data V/testpaths_cyl30_d_v0.pkl \\
       V/testpaths_cyl35_d_v0.pkl V/testpaths_poly10_d_v0.pkl --out models/cyl45_zero_shot.npz
@@ -38,6 +39,7 @@ read from --sim-data) adapted to the real data (transfer's align+finetune).
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 
@@ -108,6 +110,9 @@ def add_arguments(p) -> None:
                    help="--prior sim: read the sim data from FILE if it exists, else collect it into FILE")
     p.add_argument("--workers", type=count(1, MAX_WORKERS), default=1, metavar="K",
                    help="--prior sim: collection worker processes")
+    p.add_argument("--variance-scale", type=float, metavar="S",
+                   help="store S as the model's calibration: its rollout covariances are multiplied by S "
+                        "(fit it with evaluate --cv leave-one-object-out --uncertainty)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 
@@ -254,10 +259,16 @@ def run(args) -> int:
     from handplan.progress import progress_bar
 
     from handplan.dynamics.training import record_training_data, train_model
+    from handplan.dynamics.uncertainty import Capability, require
 
     out = check_output(args.out)  # before the training, not after it
     _check_prior_options(args)
     model_options(args)  # bad sizes are refused before the data is read
+    if args.variance_scale is not None and not (math.isfinite(args.variance_scale) and args.variance_scale > 0):
+        raise InputError("--variance-scale", None, f"expected a positive number, got {args.variance_scale!r}")
+    if args.variance_scale is not None and (args.kind == "knn" or args.ensemble == 1 or args.prior):
+        raise InputError("--variance-scale", None, "scales a rollout uncertainty: an nn ensemble (--ensemble >= 2, "
+                                                   "no --prior) or a GP kind has one")
     holdout = parse_index_list(args.holdout_paths, "--holdout-paths")
     data = load_training_data(args.data, holdout)
     features = [f.strip() for f in args.features.split(",")] if args.features else None
@@ -291,6 +302,9 @@ def run(args) -> int:
     seconds = time.perf_counter() - t0
     record_training_data(model, list(args.data) + (list(args.own) if model.info.get("own_paths", {}).get("chosen")
                                                    == "pooled" else []), data)
+    if args.variance_scale is not None:
+        require(model, Capability.ROLLOUT_UNCERTAINTY, "--variance-scale needs an nn ensemble (--ensemble 3) or a GP")
+        model.info["variance_scale"] = float(args.variance_scale)
     with stopping.protected():
         save_or_keep(out, model.save)
     if stopping.stop_requested():

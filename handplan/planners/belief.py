@@ -40,7 +40,7 @@ import math
 
 import numpy as np
 
-from handplan.errors import InputError
+from handplan.dynamics.uncertainty import Capability, CapabilityError, model_kind, require
 from handplan.planners.models import LearnedAdapter
 
 #: a position standard deviation (mm) below this is treated as none (the sample test is skipped)
@@ -57,14 +57,16 @@ class BeliefAdapter(LearnedAdapter):
     kind = "belief"
 
     def __init__(self, model):
+        hint = "belief-space planning steps an NN ensemble's members (train with --ensemble 3)"
+        require(model, Capability.ROLLOUT_UNCERTAINTY, hint)
+        if model.regressor.propagation != "members":
+            raise CapabilityError("model", None, f"a {model_kind(model)} model propagates its uncertainty by "
+                                                 f"{model.regressor.propagation}: {hint}")
         super().__init__(model)
         self.members = int(model.regressor.ensemble)
-        if self.members < 2:
-            raise InputError("model", None, "belief-space planning needs a model with a predictive distribution "
-                                            "(an NN ensemble: train with --ensemble 3)")
         self.k = self.size
         self.size = self.members * self.k
-        self.variance_scale = float(model.info.get("variance_scale", 1.0))
+        self.variance_scale = model.variance_scale
 
     def particles(self, ms: np.ndarray) -> np.ndarray:
         return ms.reshape(self.members, self.k)
