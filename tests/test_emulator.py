@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 
 import numpy as np
@@ -142,6 +143,31 @@ def test_state_provider_gives_the_sim_row_to_another_reader():
     assert wait_for(lambda: np.all(np.isnan(provider())), timeout=10.0)
     with pytest.raises(InputError, match="emulate"):
         emulator_state_provider(path)
+
+
+_TRUNCATES = textwrap.dedent("""
+    import os, time
+    import numpy as np
+    from handplan.hardware.emulator import ServoEmulator
+    from handplan.hardware.emulator_state import emulator_state_provider, state_path
+    with ServoEmulator(baud=1000000, sim=None) as emu:
+        provider = emulator_state_provider(emu.path)
+        published = lambda: np.all(np.isfinite(provider()[11:13]))  # free servos: the loads only
+        for _ in range(3):
+            while not published():
+                time.sleep(0.005)
+            with emu.lock:  # between two of the emulator's writes: the reader must see the short file
+                os.truncate(state_path(emu.path), 0)
+                assert np.all(np.isnan(provider()))
+        print("alive", flush=True)
+""")
+
+
+def test_a_truncated_state_file_is_no_row_not_a_sigbus():
+    """Both the emulator (writing) and the driver (reading) outlive a state file truncated under them;
+    the emulator's next write makes it whole again. In a child: a SIGBUS would kill the test run."""
+    r = subprocess.run([sys.executable, "-c", _TRUNCATES], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout == "alive\n", (r.returncode, r.stderr)
 
 
 def test_bus_watchdog_halts_a_servo_the_host_stops_talking_to():

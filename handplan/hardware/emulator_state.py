@@ -3,7 +3,7 @@
 `handplan hand emulate` runs the pymunk hand behind its servos; a tracker in
 another process (`handplan track --real --port PTY --camera synthetic`)
 needs that hand's current RUM row to render marker images. The emulator
-publishes the row in a small memory-mapped file whose path follows from the
+publishes the row in a small file whose path follows from the
 pseudo-terminal's path:
 
     <tempdir>/handplan-<uid>/emulator-<pty path with / as _>.state
@@ -19,6 +19,12 @@ uint64 sequence (odd while a write is in progress), float64 stamp
 (time.monotonic, system-wide on Linux), float64 x 13 the RUM row. Readers
 retry until they see the same even sequence before and after copying.
 
+Both sides use pread/pwrite on the file, never a memory map: a map of a
+file that someone truncates kills its process with SIGBUS at the next
+access (a driver killed that way cannot release the servos). A truncated
+or vanished file reads as "no row" (NaN), and the emulator's next write
+gives it its full size again.
+
     provider = emulator_state_provider("/dev/pts/4")
     row = provider()      # (13,) the sim's row now; NaN if the emulator stopped
 
@@ -32,7 +38,6 @@ and then writes the number it answered to `<state path>.reset_done`
 
 from __future__ import annotations
 
-import mmap
 import os
 import stat
 import struct
@@ -80,25 +85,23 @@ class StatePublisher:
             os.unlink(self.path)  # a stale file of an emulator that was killed (pty paths come back)
         except FileNotFoundError:
             pass
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
-        try:
-            os.ftruncate(fd, SIZE)
-            self._map = mmap.mmap(fd, SIZE)
-        finally:
-            os.close(fd)
+        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
         self._seq = 0
         self.publish(np.full(STATE_DIM, np.nan))
 
     def publish(self, row: np.ndarray) -> None:
-        self._seq += 1
-        _HEADER.pack_into(self._map, 0, self._seq, time.monotonic())  # odd: writing
-        _ROW.pack_into(self._map, _HEADER.size, *np.asarray(row, dtype=float)[:STATE_DIM])
-        self._seq += 1
-        _HEADER.pack_into(self._map, 0, self._seq, time.monotonic())
+        """Write `row` (a file that cannot be written, a full disk: readers see the row go stale)."""
+        self._seq += 2
+        try:
+            os.pwrite(self._fd, _HEADER.pack(self._seq - 1, time.monotonic()), 0)  # odd: writing
+            os.pwrite(self._fd, _ROW.pack(*np.asarray(row, dtype=float)[:STATE_DIM]), _HEADER.size)
+            os.pwrite(self._fd, _HEADER.pack(self._seq, time.monotonic()), 0)
+        except OSError:
+            pass
 
     def close(self) -> None:
         try:
-            self._map.close()
+            os.close(self._fd)
         finally:
             try:
                 self.path.unlink()
@@ -150,22 +153,23 @@ def emulator_state_provider(port: str) -> Callable[[], np.ndarray]:
     """A callable returning the emulated hand's current (13,) RUM row (NaN once the emulator stops)."""
     path = state_path(port)
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+        file = open(os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC), "rb", buffering=0)
     except FileNotFoundError:
         raise InputError("--port", None, f"{port}: no emulated hand state ({path} missing); is "
                                          "`handplan hand emulate` running with a simulated object?") from None
-    try:
-        view = mmap.mmap(fd, SIZE, access=mmap.ACCESS_READ)
-    finally:
-        os.close(fd)
 
     def read() -> np.ndarray:
         for _ in range(1000):
-            seq, stamp = _HEADER.unpack_from(view, 0)
-            if seq % 2:
-                continue
-            values = _ROW.unpack_from(view, _HEADER.size)
-            if _HEADER.unpack_from(view, 0)[0] == seq:
+            try:
+                data = os.pread(file.fileno(), SIZE, 0)
+                check = os.pread(file.fileno(), _HEADER.size, 0)
+            except OSError:
+                return np.full(STATE_DIM, np.nan)
+            if len(data) < SIZE or len(check) < _HEADER.size:
+                return np.full(STATE_DIM, np.nan)  # truncated under us: no row until the emulator writes again
+            seq, stamp = _HEADER.unpack_from(data, 0)
+            if seq % 2 == 0 and _HEADER.unpack(check)[0] == seq:
+                values = _ROW.unpack_from(data, _HEADER.size)
                 break
         else:
             return np.full(STATE_DIM, np.nan)
