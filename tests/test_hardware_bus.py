@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import errno
+import os
 import random
+import subprocess
+import sys
+import termios
 import time
 
 import pytest
@@ -11,7 +15,7 @@ import serial
 
 from handplan.errors import InputError
 from handplan.hardware import protocol
-from handplan.hardware.bus import CommunicationError, ServoBus, ServoFault, open_error
+from handplan.hardware.bus import CommunicationError, PortInUse, ServoBus, ServoFault, open_error
 from handplan.hardware.control_table import XM430, XM430_MODEL
 from handplan.hardware.emulator import ServoEmulator
 from hardware_fixtures import FAST, LATENCY, wait_for  # noqa: E402  (tests/ is on sys.path)
@@ -205,6 +209,27 @@ def test_port_problems_are_one_line_input_errors(tmp_path):
         ServoBus("")
     denied = open_error("/dev/ttyUSB0", serial.SerialException(errno.EACCES, "could not open port: Permission denied"))
     assert "permission denied" in str(denied) and "dialout" in str(denied)
+
+
+def test_a_held_port_is_refused_before_a_byte_is_sent(bus, emu, tmp_path):
+    link = tmp_path / "ttyT42"
+    link.symlink_to(emu.path)
+    packets = emu.stats["packets"]
+    settings = termios.tcgetattr(bus._port.ser.fd)
+    for name in (emu.path, str(link)):  # the device's lock, whatever name reaches it
+        with pytest.raises(PortInUse, match=f"in use by this process \\(pid {os.getpid()}\\)") as refused:
+            ServoBus(name, 57600, latency_ms=LATENCY).open()
+        assert refused.value.pid == os.getpid()
+    r = subprocess.run([sys.executable, "-m", "handplan.cli", "hand", "status", "--port", str(link), "--baud",
+                        "57600"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1
+    assert f"in use by pid {os.getpid()} (" in r.stderr and "pytest" in r.stderr, r.stderr
+    assert emu.stats["packets"] == packets  # nothing reached the bus
+    assert termios.tcgetattr(bus._port.ser.fd) == settings  # nor the line's settings (its speed)
+    assert bus.ping(1) == XM430_MODEL
+    bus.close()
+    with ServoBus(str(link), FAST, latency_ms=LATENCY) as again:  # given back on close
+        assert again.ping(1) == XM430_MODEL
 
 
 def test_emulator_gone_mid_run_is_a_communication_error_not_a_termios_traceback():

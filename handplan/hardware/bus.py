@@ -16,7 +16,8 @@ Two kinds of failure stay apart, as they mean different things at the bench:
   bit with its Hardware Error Status (overheating, overload, ...).
 
 Port problems (missing, permission denied, not a serial device, a baud the
-servos cannot use) are `InputError`s raised by `open()` before a byte is sent;
+servos cannot use, a port another live process holds: `PortInUse`, naming
+it) are `InputError`s raised by `open()` before a byte is sent;
 a port that fails later (unplugged, the emulator's pty closed: OSError or
 termios.error) is a `CommunicationError` ("port failed").
 
@@ -45,6 +46,7 @@ import time
 from handplan.errors import DependencyNotInstalled, HandplanError, InputError
 from handplan.hardware import protocol
 from handplan.hardware.control_table import XM430, Register, block, hardware_error_names, unpack
+from handplan.hardware.port_lock import PortInUse, PortLock
 
 #: baud rates both the servos and the SDK's port handler support
 SUPPORTED_BAUDS = (9600, 57600, 115200, 1_000_000, 2_000_000, 3_000_000, 4_000_000)
@@ -138,7 +140,11 @@ def check_baud(baud) -> int:
 
 
 class ServoBus:
-    """A Protocol 2.0 bus on one serial port. Thread-safe: one transaction at a time."""
+    """A Protocol 2.0 bus on one serial port. Thread-safe: one transaction at a time.
+
+    The port is the bus's alone while it is open (`PortLock`): a second `open()`
+    of the same device, from any process, raises `PortInUse`.
+    """
 
     def __init__(self, port: str, baud: int = 57600, *, retries: int = DEFAULT_RETRIES,
                  latency_ms: float = DEFAULT_LATENCY_MS, table: dict[str, Register] = XM430):
@@ -156,6 +162,7 @@ class ServoBus:
         self.stats = {"transactions": 0, "retries": 0, "failures": 0}
         self._port = None
         self._ph = None
+        self._lock: PortLock | None = None
         self._last_sent: float | None = None
         self._longest_silence = 0.0
 
@@ -165,13 +172,19 @@ class ServoBus:
         sdk = _sdk()
         if not os.path.exists(self.port_name):
             raise open_error(self.port_name, FileNotFoundError(errno.ENOENT, "No such file"))
+        lock = PortLock(self.port_name)
+        try:
+            lock.acquire()  # before the port is opened: its settings (the line speed) are the holder's
+        except OSError as exc:
+            raise open_error(self.port_name, exc) from None
         port = _make_port(self.port_name, self.latency_ms)
         port.baudrate = self.baud
         try:
             port.openPort()
         except Exception as exc:  # serial.SerialException, OSError
+            lock.release()
             raise open_error(self.port_name, exc) from None
-        self._port, self._ph = port, sdk.PacketHandler(2.0)
+        self._port, self._ph, self._lock = port, sdk.PacketHandler(2.0), lock
         return self
 
     @property
@@ -187,6 +200,7 @@ class ServoBus:
                     pass  # the device is gone already
                 finally:
                     self._port = None
+                    self._lock.release()
 
     def set_baud(self, baud: int) -> None:
         with self.lock:
@@ -468,5 +482,5 @@ def _describe(result: int) -> str:
     }.get(result, f"communication result {result}")
 
 
-__all__ = ["ServoBus", "CommunicationError", "ServoFault", "SUPPORTED_BAUDS", "PORT_ERRORS", "check_baud",
-           "open_error"]
+__all__ = ["ServoBus", "CommunicationError", "ServoFault", "PortInUse", "SUPPORTED_BAUDS", "PORT_ERRORS",
+           "check_baud", "open_error"]
