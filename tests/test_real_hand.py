@@ -384,6 +384,55 @@ def test_signals_leave_the_hand_released(free_emu, sig, mode):
         assert proc.returncode == 128 + signal.SIGTERM
 
 
+_CLOSE_UNDER_CTRL_C = textwrap.dedent("""
+    import os, signal, sys, threading, time
+    import numpy as np
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # as a terminal delivers Ctrl-C (see _CHILD)
+    from handplan.hardware.pose import PoseReading
+    from handplan.hardware.pose_reader import BackgroundPoseSource
+    from handplan.hardware.real_hand import open_real_hand
+
+    class SlowCamera:  # a frame takes until `frame_done`: closing the hand waits for its reader thread
+        frame_done, closed = threading.Event(), False
+        def read(self):
+            self.frame_done.wait(10.0)
+            return PoseReading(np.full(11, np.nan), False, "no object", time.monotonic())
+        def close(self):
+            self.closed = True
+
+    camera = SlowCamera()
+    reader = BackgroundPoseSource(camera)
+    hand = open_real_hand(sys.argv[1], 1000000, None, camera=reader, latency_ms=50, guard_exit=False)
+    hand.reset()
+    handler = signal.getsignal(signal.SIGINT)
+
+    def ctrl_c():
+        for _ in range(5):
+            time.sleep(0.05)
+            os.kill(os.getpid(), signal.SIGINT)
+        camera.frame_done.set()
+
+    threading.Thread(target=ctrl_c).start()
+    try:
+        hand.close()
+    except KeyboardInterrupt:
+        print("interrupted after close", flush=True)
+    print(camera.closed, reader._thread.is_alive(), hand.unreleased, signal.getsignal(signal.SIGINT) is handler,
+          flush=True)
+""")
+
+
+def test_ctrl_c_repeated_during_close_cannot_cut_it_short(free_emu):
+    """Five SIGINTs 50 ms apart while the hand closes: the release, the reader thread's join and the camera's
+    close all run to their end (a reader left running into interpreter exit can abort it: "FATAL: exception
+    not rethrown"); the Ctrl-C comes after, once."""
+    r = subprocess.run([sys.executable, "-c", _CLOSE_UNDER_CTRL_C, free_emu.path], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines() == ["interrupted after close", "True False [] True"], r.stdout
+    assert _torque(free_emu) == [False, False]
+
+
 def test_sigkill_of_the_driver_and_its_guardian_leaves_the_servos_stopped_by_their_watchdogs(free_emu):
     """Nothing on the host can act: the servos' own Bus Watchdog stops them. An XM servo's watchdog
     halts the motion and keeps torque on (holding), and so does the emulated one."""
@@ -524,3 +573,123 @@ def test_release_guardian_releases_only_when_its_driver_vanishes(free_emu, how):
     else:
         assert _torque(free_emu) == [False, False]
         assert "died without releasing it: torque released on servo 1, 2" in run.stderr
+
+
+# --- the release guardian runs the driver's own code; one process per port ------------------------------
+
+
+def _driver(port: str, cwd=None) -> subprocess.Popen:
+    # -P: the driver itself imports the installed handplan, not the working folder's
+    return subprocess.Popen([sys.executable, "-P", "-c", _CHILD, port, "with"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=cwd)
+
+
+def test_release_guardian_ignores_a_release_guardian_in_the_working_folder(free_emu, tmp_path):
+    fake = tmp_path / "handplan" / "hardware"
+    fake.mkdir(parents=True)
+    (tmp_path / "handplan" / "__init__.py").write_text("")
+    (fake / "__init__.py").write_text("")
+    (fake / "release_guardian.py").write_text("import sys\nsys.stdin.read()  # waits for the driver, releases nothing\n")
+    proc = _driver(free_emu.path, cwd=tmp_path)
+    try:
+        assert proc.stdout.readline().strip() == "ready", proc.stderr.read()
+        assert _torque(free_emu) == [True, True]
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+        assert wait_for(lambda: _torque(free_emu) == [False, False], timeout=10.0)
+        assert "died without releasing it: torque released on servo 1, 2" in proc.stderr.read()
+    finally:
+        proc.kill()
+
+
+def test_release_guardian_not_the_drivers_own_is_refused_before_anything_moves(free_emu, monkeypatch):
+    from handplan.hardware import release_guardian
+
+    monkeypatch.setattr(release_guardian, "module_file", lambda: "/elsewhere/release_guardian.py")
+    with pytest.raises(HandplanError, match="not the driver's own /elsewhere/release_guardian.py"):
+        _open(free_emu)
+    assert _torque(free_emu) == [False, False]
+    monkeypatch.undo()
+    _open(free_emu).close()  # the port was given back
+
+
+def test_a_second_process_on_the_port_is_refused_and_the_first_drives_on(free_emu, tmp_path):
+    link = tmp_path / "ttyT42"
+    link.symlink_to(free_emu.path)
+    proc = _driver(free_emu.path)
+    try:
+        assert proc.stdout.readline().strip() == "ready", proc.stderr.read()
+        for cmd in (("status", "--port", str(link)), ("release", "--port", free_emu.path)):
+            r = subprocess.run([sys.executable, "-m", "handplan.cli", "hand", *cmd, "--baud", str(FAST)],
+                               capture_output=True, text=True, timeout=60)
+            assert r.returncode == 2 and r.stdout == ""
+            assert r.stderr.count("\n") == 1 and f"is in use by pid {proc.pid} (" in r.stderr, r.stderr
+            assert _torque(free_emu) == [True, True]  # the release was refused: the driver holds the hand
+        packets = free_emu.stats["packets"]
+        assert wait_for(lambda: free_emu.stats["packets"] > packets + 10)  # still driving
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM and wait_for(lambda: _torque(free_emu) == [False, False])
+    assert proc.stderr.read() == ""  # no stop, no fault while the others were refused
+
+
+_STALE = textwrap.dedent("""
+    import fcntl, os, sys
+    fd = os.open(sys.argv[1], os.O_RDONLY | os.O_NOCTTY | os.O_NONBLOCK)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    if os.fork() == 0:  # the child keeps the lock it inherited
+        sys.stdin.read()
+        os._exit(0)
+    print(os.getpid(), flush=True)
+    os._exit(0)  # the process that took the lock is gone
+""")
+
+
+def test_a_lock_whose_holder_died_does_not_block_the_release(free_emu):
+    from handplan.hardware.bus import ServoBus
+
+    with ServoBus(free_emu.path, FAST, latency_ms=LATENCY) as bus:
+        for i in CAL.ids:
+            bus.write(i, "torque_enable", 1)
+    keeper = subprocess.Popen([sys.executable, "-c", _STALE, free_emu.path], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        taker = int(keeper.stdout.readline())
+        assert wait_for(lambda: _gone(taker))
+        r = subprocess.run([sys.executable, "-m", "handplan.cli", "hand", "release", "--port", free_emu.path,
+                            "--baud", str(FAST)], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        assert _torque(free_emu) == [False, False]
+    finally:
+        keeper.stdin.close()
+        keeper.kill()
+
+
+_FORKS = textwrap.dedent("""
+    import os, sys
+    from handplan.hardware.bus import ServoBus
+    bus = ServoBus(sys.argv[1], 1000000).open()
+    if os.fork() == 0:  # a forked helper: it must not keep the port locked
+        sys.stdin.read()
+        os._exit(0)
+    print("forked", flush=True)
+    os._exit(0)
+""")
+
+
+def test_a_forked_child_does_not_keep_the_port_locked(free_emu):
+    from handplan.hardware.port_lock import PortLock
+
+    proc = subprocess.Popen([sys.executable, "-c", _FORKS, free_emu.path], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "forked"
+        proc.wait(timeout=30)
+        lock = PortLock(free_emu.path).acquire()
+        assert lock.held and not lock.stale
+        lock.release()
+    finally:
+        proc.stdin.close()
+        proc.kill()

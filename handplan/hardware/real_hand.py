@@ -124,7 +124,11 @@ class RealHand:
             try:
                 self._guardian = ReleaseGuardian(bus.port_name, bus.baud, self._ids)
             except OSError as exc:
+                self._watchdog.close()
                 raise HandplanError(f"cannot start the release guardian process: {exc}") from None
+            except BaseException:
+                self._watchdog.close()
+                raise
         self._exit_guard = ExitGuard(self.close) if guard_exit else None
 
     # --- Hand protocol ----------------------------------------------------------
@@ -283,7 +287,14 @@ class RealHand:
             self.unreleased = [i for i in self._ids if i not in confirmed]
 
     def close(self) -> None:
-        """Release torque, stop the watchdog, close the bus and the pose source. Idempotent."""
+        """Release torque, stop the watchdog, close the bus and the pose source. Idempotent.
+
+        Runs to its end whatever signals arrive meanwhile (they are handled after it): a close cut short
+        would leave torque on, or a pose reader thread running into interpreter exit.
+        """
+        uninterrupted(self._close)
+
+    def _close(self) -> None:
         if self._closed:
             return
         try:

@@ -14,6 +14,15 @@ guardian opens the port itself, releases torque (a broadcast, then a
 confirmed write to each servo) and says on stderr what it did, naming any
 servo whose release it could not confirm.
 
+The guardian runs the driver's own code, whatever folder the driver runs in:
+it starts in Python's isolated mode (no working folder, PYTHONPATH or user
+site on its import path) with the driver's own import path, the folder of
+the driver's `handplan` package first, and the driver waits until it reports
+ready from the driver's own `release_guardian.py` (else a one-line
+`HandplanError`: no guardian, no driving). Once the driver is gone it waits
+for the driver's lock on the port to go with it (`PortLock`); a port that
+another live process holds by then is that process's to release.
+
 It cannot act when the whole host stops (power, kernel) or the adapter is
 unplugged: then only the servos' Bus Watchdog acts (motion stops, torque
 stays on).
@@ -25,25 +34,77 @@ stays on).
 
 from __future__ import annotations
 
+import os
+import select
 import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
+import handplan
+from handplan.errors import HandplanError
 # imported before the guardian waits: once the driver is dead, only the release should take time
 from handplan.hardware.bus import ServoBus
+from handplan.hardware.port_lock import PortInUse
 
 RELEASED = b"released\n"
+READY = b"ready "
 _REAP_S = 1.0
+READY_TIMEOUT_S = 30.0  # a loaded machine: the guardian's start costs about 0.2 s on an idle one
+LOCK_WAIT_S = 5.0  # how long the dead driver's lock on the port may take to go
+#: run by `python -I`: the driver's import path replaces the isolated one, then the guardian runs
+_BOOTSTRAP = ("import os, sys; sys.path[:] = sys.argv.pop(1).split(os.pathsep); "
+              "from handplan.hardware.release_guardian import main; sys.exit(main())")
+
+
+def module_file() -> str:
+    """This module's file, resolved: what a guardian must report to be the driver's own."""
+    return os.path.realpath(__file__)
+
+
+def import_path() -> list[str]:
+    """The driver's import path for the guardian: its `handplan` package's folder first, no relative entries."""
+    root = str(Path(handplan.__file__).resolve().parent.parent)
+    return [root] + [p for p in sys.path if p and os.path.isabs(p) and p != root]
 
 
 class ReleaseGuardian:
-    """The driver's side: start the guardian; `dismiss()` once torque was released normally."""
+    """The driver's side: start the guardian and wait for it; `dismiss()` once torque was released normally."""
 
-    def __init__(self, port: str, baud: int, ids):
+    def __init__(self, port: str, baud: int, ids, *, ready_timeout_s: float = READY_TIMEOUT_S):
         ids_arg = ",".join(str(int(i)) for i in ids)
-        self._proc = subprocess.Popen([sys.executable, "-m", "handplan.hardware.release_guardian", str(port),
-                                       str(int(baud)), ids_arg], stdin=subprocess.PIPE,
-                                      stdout=subprocess.DEVNULL, start_new_session=True, close_fds=True)
+        self._proc = subprocess.Popen([sys.executable, "-I", "-c", _BOOTSTRAP, os.pathsep.join(import_path()),
+                                       str(port), str(int(baud)), ids_arg, str(os.getpid())],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True,
+                                      close_fds=True)
+        try:
+            self._wait_ready(ready_timeout_s)
+        except BaseException:
+            self._proc.kill()
+            self._proc.wait()
+            raise
+
+    def _wait_ready(self, timeout_s: float) -> None:
+        out = self._proc.stdout
+        line = b""
+        deadline = time.monotonic() + timeout_s
+        while not line.endswith(b"\n") and (left := deadline - time.monotonic()) > 0:
+            if select.select([out], [], [], left)[0]:
+                chunk = os.read(out.fileno(), 4096)
+                if not chunk:
+                    break  # it exited
+                line += chunk
+        out.close()
+        if not line.endswith(b"\n"):
+            why = (f"it exited with code {self._proc.poll()}" if self._proc.poll() is not None
+                   else f"no word from it in {timeout_s:g} s")
+            raise HandplanError(f"the release guardian process did not start ({why}): the hand is not driven "
+                                "without it")
+        ran = os.fsdecode(line[len(READY):].strip()) if line.startswith(READY) else line.decode(errors="replace")
+        if ran != module_file():
+            raise HandplanError(f"the release guardian process ran {ran!r}, not the driver's own {module_file()}: "
+                                "the hand is not driven without it")
 
     @property
     def pid(self) -> int:
@@ -64,7 +125,19 @@ class ReleaseGuardian:
             pass  # it exits on its own once it reads the word
 
 
-def _guard(port: str, baud: int, ids: list[int]) -> int:
+def _open_after(port: str, baud: int, driver: int) -> ServoBus:
+    """The port, once the dead driver's lock on it has gone (PortInUse if another process holds it)."""
+    deadline = time.monotonic() + LOCK_WAIT_S
+    while True:
+        try:
+            return ServoBus(port, baud, latency_ms=50.0).open()
+        except PortInUse as exc:
+            if exc.pid != driver or time.monotonic() > deadline:
+                raise
+            time.sleep(0.005)  # the kernel is still closing the driver's files
+
+
+def _guard(port: str, baud: int, ids: list[int], driver: int) -> int:
     heard = b""
     while chunk := sys.stdin.buffer.read1(64):
         heard += chunk
@@ -72,8 +145,12 @@ def _guard(port: str, baud: int, ids: list[int]) -> int:
         return 0
     who = ", ".join(map(str, ids))
     try:
-        with ServoBus(port, baud, latency_ms=50.0) as bus:
+        with _open_after(port, baud, driver) as bus:
             confirmed = bus.torque_off(ids)
+    except PortInUse as exc:
+        print(f"handplan: the process driving the hand on {port} died; {exc.holder} holds the port now: "
+              "the guardian leaves the hand to it", file=sys.stderr, flush=True)
+        return 1
     except Exception as exc:  # no port any more: nothing can be sent
         print(f"handplan: the process driving the hand on {port} died; could not release servos {who}: {exc}; "
               f"power them off", file=sys.stderr, flush=True)
@@ -94,9 +171,8 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     for sig in (signal.SIGINT, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)  # the driver's Ctrl-C or hang-up is the driver's to handle
-    port, baud, ids = argv[0], int(argv[1]), [int(t) for t in argv[2].split(",")]
-    return _guard(port, baud, ids)
+    port, baud, ids, driver = argv[0], int(argv[1]), [int(t) for t in argv[2].split(",")], int(argv[3])
+    sys.stdout.buffer.write(READY + os.fsencode(module_file()) + b"\n")
+    sys.stdout.close()  # the driver's read ends here
+    return _guard(port, baud, ids, driver)
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -10,6 +10,8 @@ not loosen them.
 - a `Watchdog` thread releases torque when the control loop stops calling in
 - an `ExitGuard` turns SIGTERM/SIGHUP into a normal exit (so `with` blocks and
   `finally` run) and releases at interpreter exit (atexit)
+- `uninterrupted` (`DeferredSignals`) runs a release or a close to its end
+  whatever signals arrive meanwhile: they are handled after it, never inside
 """
 
 from __future__ import annotations
@@ -112,7 +114,7 @@ class Watchdog:
                 self._armed = False
                 try:
                     self._on_trip(stalled)
-                except Exception:  # the thread must survive a failing release (bus gone)
+                except BaseException:  # the thread must survive a failing release (bus gone, sys.exit)
                     pass
 
 
@@ -150,20 +152,73 @@ class ExitGuard:
         self._replaced.clear()
 
 
+#: the signals a release or a close holds back until it is done
+DEFERRED_SIGNALS = tuple(s for s in (getattr(signal, n, None) for n in ("SIGINT", "SIGTERM", "SIGHUP")) if s)
+
+
+class DeferredSignals:
+    """While the block runs, SIGINT/SIGTERM/SIGHUP are noted, not handled; on leaving it each one noted
+    reaches the handler it was meant for (once per signal, in arrival order).
+
+    Python runs signal handlers in the main thread, between any two bytecodes:
+    a Ctrl-C raising KeyboardInterrupt half-way through a release or a thread's
+    join leaves torque on or a thread running into interpreter exit. Elsewhere
+    than in the main thread (where no handler runs) the block changes nothing.
+    Handlers installed from C (`signal.getsignal` None) and ignored signals
+    are left alone.
+    """
+
+    def __enter__(self) -> "DeferredSignals":
+        self._noted: list[int] = []
+        self._saved: dict[int, object] = {}
+        if threading.current_thread() is not threading.main_thread():
+            return self
+        try:
+            for sig in DEFERRED_SIGNALS:
+                previous = signal.getsignal(sig)
+                if previous is not None and previous is not signal.SIG_IGN:
+                    self._saved[sig] = signal.signal(sig, self._note)
+        except BaseException:  # a signal handled before all were held: nothing stays replaced
+            self._restore()
+            raise
+        return self
+
+    def _note(self, signum, frame) -> None:
+        if signum not in self._noted:
+            self._noted.append(signum)
+
+    def _restore(self) -> None:
+        for sig, previous in self._saved.items():
+            signal.signal(sig, previous)
+        self._saved = {}
+
+    def __exit__(self, *exc) -> None:
+        self._restore()
+        for sig in self._noted:
+            signal.raise_signal(sig)  # its own handler runs now (SIG_DFL: what it would have done)
+
+
 def uninterrupted(fn: Callable[[], object], attempts: int = 3):
-    """Run `fn` to completion even if Ctrl-C or SIGTERM arrives meanwhile; re-raise that afterwards.
+    """Run `fn` to completion even if Ctrl-C or SIGTERM arrives meanwhile; their handlers run afterwards.
 
     A release interrupted half-way would leave torque on; the interruption is
-    postponed, not lost.
+    postponed (`DeferredSignals`), not lost. One that came before the signals
+    were held (`fn` has not started) is re-raised once `fn` has run.
     """
     pending: BaseException | None = None
     result = None
     for _ in range(attempts):
+        done = False
         try:
-            result = fn()
-            break
+            with DeferredSignals():
+                result = fn()
+                done = True
         except (KeyboardInterrupt, SystemExit) as exc:
+            if done:  # a held signal's handler, once fn was done
+                raise
             pending = pending or exc
+            continue
+        break
     if pending is not None:
         raise pending
     return result
