@@ -223,7 +223,9 @@ def test_a_held_port_is_refused_before_a_byte_is_sent(bus, emu, tmp_path):
     r = subprocess.run([sys.executable, "-m", "handplan.cli", "hand", "status", "--port", str(link), "--baud",
                         "57600"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stderr.count("\n") == 1
-    assert f"in use by pid {os.getpid()} (" in r.stderr and "pytest" in r.stderr, r.stderr
+    with open(f"/proc/{os.getpid()}/cmdline") as f:
+        program = f.read().split("\0")[0]
+    assert f"in use by pid {os.getpid()} ({program} " in r.stderr, r.stderr  # its command named
     assert emu.stats["packets"] == packets  # nothing reached the bus
     assert termios.tcgetattr(bus._port.ser.fd) == settings  # nor the line's settings (its speed)
     assert bus.ping(1) == XM430_MODEL

@@ -45,6 +45,7 @@ import yaml
 
 from handplan.errors import DependencyNotInstalled, InputError
 from handplan.files import read_text
+from handplan.hardware.safety import uninterrupted
 from handplan.yamlfile import load_yaml
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
@@ -378,6 +379,10 @@ class LiveCamera:
             return self._latest
 
     def close(self) -> None:
+        # whatever signals arrive meanwhile: a grab thread left inside OpenCV at interpreter exit aborts it
+        uninterrupted(self._close)
+
+    def _close(self) -> None:
         self._running = False
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout=2.0)

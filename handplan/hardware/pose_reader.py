@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 from handplan.hardware.pose import PoseReading, PoseSource
+from handplan.hardware.safety import uninterrupted
 
 
 class BackgroundPoseSource:
@@ -84,6 +85,11 @@ class BackgroundPoseSource:
                 self.source.reset()
 
     def close(self) -> None:
+        """Stop the reader thread (waiting for its frame) and close the source, whatever signals arrive
+        meanwhile: a reader left running into interpreter exit can abort it."""
+        uninterrupted(self._close)
+
+    def _close(self) -> None:
         self._stop.set()
         if self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)

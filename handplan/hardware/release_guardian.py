@@ -83,6 +83,7 @@ class ReleaseGuardian:
         except BaseException:
             self._proc.kill()
             self._proc.wait()
+            self._proc.stdin.close()
             raise
 
     def _wait_ready(self, timeout_s: float) -> None:
