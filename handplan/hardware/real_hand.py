@@ -35,9 +35,10 @@ release was not confirmed.
 Faults during a run never raise out of `observe()`/`apply()`: `apply()`
 returns False, `dropped()` turns True, unreadable columns of `observe()` are
 NaN, and `stop_reason` says why ("category: detail"; `failure_reason` is the
-category). Problems found while opening (no port, wrong
-baud, a servo that does not answer, a bad calibration file) raise a one-line
-`HandplanError` before anything moves.
+category). Problems found while opening (no port, a port another process
+drives, wrong baud, a servo that does not answer, a bad calibration file, a
+release guardian that does not start) raise a one-line `HandplanError`
+before anything moves.
 """
 
 from __future__ import annotations
