@@ -70,6 +70,9 @@ class PortLock:
             return self
         # O_NONBLOCK: a tty without carrier would block open(); O_NOCTTY: never our controlling terminal
         fd = os.open(self.port, os.O_RDONLY | os.O_NOCTTY | os.O_NONBLOCK | os.O_CLOEXEC)
+        if not os.isatty(fd):  # not a serial line (/dev/null, a file): opening it as a port fails next
+            os.close(fd)
+            return self
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
