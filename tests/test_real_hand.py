@@ -422,6 +422,14 @@ _CLOSE_UNDER_CTRL_C = textwrap.dedent("""
 """)
 
 
+def test_closing_gives_back_the_sigterm_handler(free_emu):
+    handler = signal.getsignal(signal.SIGTERM)
+    hand = _open(free_emu)
+    assert signal.getsignal(signal.SIGTERM) is not handler  # SIGTERM releases the hand while it is open
+    hand.close()
+    assert signal.getsignal(signal.SIGTERM) is handler
+
+
 def test_ctrl_c_repeated_during_close_cannot_cut_it_short(free_emu):
     """Five SIGINTs 50 ms apart while the hand closes: the release, the reader thread's join and the camera's
     close all run to their end (a reader left running into interpreter exit can abort it: "FATAL: exception

@@ -293,7 +293,12 @@ class RealHand:
         Runs to its end whatever signals arrive meanwhile (they are handled after it): a close cut short
         would leave torque on, or a pose reader thread running into interpreter exit.
         """
-        uninterrupted(self._close)
+        try:
+            uninterrupted(self._close)
+        finally:
+            # out of the deferral, which holds its own handler in place of the one the guard restores
+            if self._exit_guard is not None:
+                self._exit_guard.uninstall()
 
     def _close(self) -> None:
         if self._closed:
@@ -305,8 +310,6 @@ class RealHand:
             self._watchdog.close()
             if self._guardian is not None:
                 self._guardian.dismiss()
-            if self._exit_guard is not None:
-                self._exit_guard.uninstall()
             self.bus.close()
             if self.pose_source is not None:
                 try:
