@@ -35,9 +35,10 @@ release was not confirmed.
 Faults during a run never raise out of `observe()`/`apply()`: `apply()`
 returns False, `dropped()` turns True, unreadable columns of `observe()` are
 NaN, and `stop_reason` says why ("category: detail"; `failure_reason` is the
-category). Problems found while opening (no port, wrong
-baud, a servo that does not answer, a bad calibration file) raise a one-line
-`HandplanError` before anything moves.
+category). Problems found while opening (no port, a port another process
+drives, wrong baud, a servo that does not answer, a bad calibration file, a
+release guardian that does not start) raise a one-line `HandplanError`
+before anything moves.
 """
 
 from __future__ import annotations
@@ -124,7 +125,11 @@ class RealHand:
             try:
                 self._guardian = ReleaseGuardian(bus.port_name, bus.baud, self._ids)
             except OSError as exc:
+                self._watchdog.close()
                 raise HandplanError(f"cannot start the release guardian process: {exc}") from None
+            except BaseException:
+                self._watchdog.close()
+                raise
         self._exit_guard = ExitGuard(self.close) if guard_exit else None
 
     # --- Hand protocol ----------------------------------------------------------
@@ -283,7 +288,19 @@ class RealHand:
             self.unreleased = [i for i in self._ids if i not in confirmed]
 
     def close(self) -> None:
-        """Release torque, stop the watchdog, close the bus and the pose source. Idempotent."""
+        """Release torque, stop the watchdog, close the bus and the pose source. Idempotent.
+
+        Runs to its end whatever signals arrive meanwhile (they are handled after it): a close cut short
+        would leave torque on, or a pose reader thread running into interpreter exit.
+        """
+        try:
+            uninterrupted(self._close)
+        finally:
+            # out of the deferral, which holds its own handler in place of the one the guard restores
+            if self._exit_guard is not None:
+                self._exit_guard.uninstall()
+
+    def _close(self) -> None:
         if self._closed:
             return
         try:
@@ -293,8 +310,6 @@ class RealHand:
             self._watchdog.close()
             if self._guardian is not None:
                 self._guardian.dismiss()
-            if self._exit_guard is not None:
-                self._exit_guard.uninstall()
             self.bus.close()
             if self.pose_source is not None:
                 try:
