@@ -279,23 +279,36 @@ def test_whole_episodes_are_the_plain_ways_bit_for_bit(obj, friction):
     assert touching[0].all() and not touching[-1].all()
 
 
-def test_a_step_goes_through_pymunks_python_code_once():
-    # the substeps, the failure checks and the observation call Chipmunk straight: pymunk's Python
-    # wrappers (a call per read, write and arbiter) cost most of a step; one Space.step a step remains
+def test_steps_go_around_pymunks_python_code():
+    # the substeps, the failure checks, the observation and the state's save and restore call
+    # Chipmunk straight: pymunk's Python wrappers (a call per read, write and arbiter) cost most of a
+    # step; only the first step after a rebuilt space goes through Space.step, for its body checks
     hand = PlanarHand("cyl35", "blue", seed=0)
     assert hand.grasp()
     package = str(Path(pymunk.__file__).parent)
-    calls = Counter()
 
-    def count(frame, event, arg):
-        if event == "call" and frame.f_code.co_filename.startswith(package):
-            calls[frame.f_code.co_name] += 1
+    def pymunk_calls(run):
+        calls = Counter()
 
-    sys.setprofile(count)
-    try:
+        def count(frame, event, arg):
+            if event == "call" and frame.f_code.co_filename.startswith(package):
+                calls[frame.f_code.co_name] += 1
+
+        sys.setprofile(count)
+        try:
+            run()
+        finally:
+            sys.setprofile(None)
+        return calls
+
+    def steps():
         for _ in range(10):
             assert hand.step((1, -1)).ok
             hand.observe()
-    finally:
-        sys.setprofile(None)
-    assert calls["step"] == 10 and sum(calls.values()) <= 20, calls
+            hand.get_state()
+
+    assert pymunk_calls(steps) == Counter()
+    state = hand.get_state()
+    hand.set_state(state)
+    after_rebuild = pymunk_calls(steps)
+    assert after_rebuild["step"] == 1 and set(after_rebuild) <= {"step", "add", "body_type", "mass", "moment"}

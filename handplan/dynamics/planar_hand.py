@@ -59,6 +59,12 @@ _cp_set_torque = _cp.cpBodySetTorque
 _cp_step = _cp.cpSpaceStep
 _cp_local_to_world = _cp.cpBodyLocalToWorld
 _cp_position = _cp.cpBodyGetPosition
+_cp_velocity = _cp.cpBodyGetVelocity
+_cp_angular_velocity = _cp.cpBodyGetAngularVelocity
+_cp_set_angle = _cp.cpBodySetAngle
+_cp_set_position = _cp.cpBodySetPosition
+_cp_set_velocity = _cp.cpBodySetVelocity
+_cp_set_angular_velocity = _cp.cpBodySetAngularVelocity
 _cp_arbiter_bodies = _cp.cpArbiterGetBodies
 _cp_each_arbiter = _cp.cpBodyEachArbiter
 
@@ -143,6 +149,7 @@ class PlanarHand:
         self.steps = 0
         self.failure: str | None = None
         self._tendon_cache = None  # (params, table) of `_tendon_table`, for these bodies
+        self._bodies_added = True  # until the next step (see `_substeps`)
         # the finger of each link's Chipmunk body; a link's shapes are its finger's (see `contacts`)
         self._finger_of_body = {link._body: i for i, pair in enumerate(self.links) for link in pair}
         self._arbiter_scratch = (self._finger_of_body, _ffi.new("cpBody *[1]"), _ffi.new("cpBody *[1]"))
@@ -304,12 +311,13 @@ class PlanarHand:
                 tau_d = sf * r_d
                 _cp_set_torque(prox, sf * r_p - tau_d)  # the distal joint's reaction acts on the proximal link
                 _cp_set_torque(dist, tau_d)
-            if k:
-                _cp_step(space, dt)
-            else:
-                # pymunk's Space.step once, for its checks of the bodies added since the last step;
-                # the rest straight into Chipmunk (this hand adds, removes and calls back nothing)
+            if self._bodies_added:
+                # pymunk's Space.step once after bodies were added, for its checks of them; else
+                # straight into Chipmunk (this hand adds, removes and calls back nothing while stepping)
                 self.space.step(dt)
+                self._bodies_added = False
+            else:
+                _cp_step(space, dt)
         self._guide[:] = guide
 
     def _physics(self, duration: float) -> None:
@@ -461,7 +469,9 @@ class PlanarHand:
         """The full simulator state as a flat float vector (bodies, actuators, counters)."""
         parts = []
         for b in self._bodies():
-            parts += [b.position.x, b.position.y, b.angle, b.velocity.x, b.velocity.y, b.angular_velocity]
+            body = b._body
+            pos, vel = _cp_position(body), _cp_velocity(body)
+            parts += [pos.x, pos.y, _cp_angle(body), vel.x, vel.y, _cp_angular_velocity(body)]
         parts += list(self.phi) + list(self._no_contact) + [self.steps, _FAILURES.index(self.failure)]
         parts += list(self._guide)
         return np.array(parts, dtype=float)
@@ -503,11 +513,12 @@ class PlanarHand:
         # the next step depends on `state` alone
         self._build()
         for k, b in enumerate(self._bodies()):
-            x, y, a, vx, vy, w = s[6 * k: 6 * k + 6]
-            b.angle = a  # angle first: pymunk rotates a body about its centre of gravity
-            b.position = (x, y)
-            b.velocity = (vx, vy)
-            b.angular_velocity = w
+            x, y, a, vx, vy, w = s[6 * k: 6 * k + 6].tolist()
+            body = b._body
+            _cp_set_angle(body, a)  # angle first: Chipmunk rotates a body about its centre of gravity
+            _cp_set_position(body, (x, y))
+            _cp_set_velocity(body, (vx, vy))
+            _cp_set_angular_velocity(body, w)
         n = 6 * len(self._bodies())
         self.phi = s[n:n + 2].copy()
         self._no_contact = s[n + 2:n + 4].astype(int)
