@@ -16,6 +16,10 @@ scenario is planned with it (--paths plans) and tracked on the simulated hand
     python benchmarks/bench_control.py                                  # all scenarios, 3 paths x 3 trials
     python benchmarks/bench_control.py --scenarios cyl35_pocket --controllers carrot,mpc --trials 10 --paths 10
     python benchmarks/bench_control.py --gate --controllers carrot,carrot+gate --hand-noise 0.1
+    python benchmarks/bench_control.py --carrot-sim     # carrot compute per step with the sim model only
+
+`--carrot-sim` times the carrot step with the sim model (target <= 10 ms) beside
+the planar hand of before it called Chipmunk straight, in alternation.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from pathlib import Path
 CACHE = Path("/tmp/handplan_bench")
 TARGET_CARROT_MM = 1.0
 TARGET_MPC_MS = 30.0
+TARGET_CARROT_SIM_MS = 10.0  # carrot compute per step with the sim model
 NARROW = ("cyl30_slot_right", "cyl35_slot_left", "cyl35_press_fit", "poly6_slot_right", "str40_slot_left",
           "tri50_hole_right")
 
@@ -75,6 +80,69 @@ def gate_for(obj: str, transitions: int) -> Path:
     return path
 
 
+def carrot_sim_steps(scenario_name: str, steps: int, rounds: int) -> None:
+    """Carrot compute per step with the sim model (the pymunk hand predicting all 8 actions from a
+    row rebuilt each step), in this process's CPU time and wall time, beside today's planar hand
+    before it called Chipmunk straight (`bench_sim.WrapperHand`) as the model's hand, in alternation;
+    the reference is the sim's own path under a push from the scenario's start."""
+    import numpy as np
+
+    from bench_sim import WrapperHand
+    from handplan.control.carrot import CarrotController
+    from handplan.control.predictor import StepPredictor
+    from handplan.control.reference import Reference
+    from handplan.dynamics.model import SimModel
+    from handplan.hardware.sim_hand import SimHand
+    from handplan.scenario import load_scenario
+    from handplan.scenario_start import scenario_start
+
+    sc = load_scenario(scenario_name)
+    hand, episode_start, start = scenario_start(sc)
+    snapshot = hand.get_state()
+    path = [start[:2]]
+    for action in [(-1, 1)] * 30 + [(1, 1)] * 10 + [(1, -1)] * 20:
+        SimHand.holding(hand).apply(action)
+        path.append(hand.observe()[:2])
+    reference = Reference(np.array(path))
+
+    def track(hand_class):
+        model = SimModel(sc.profile(), sc.hand, walls=sc.sim_walls())
+        if hand_class is not None:
+            model.hand = hand_class(sc.profile(), sc.hand, seed=0, walls=sc.sim_walls())
+        controller = CarrotController(StepPredictor(model), reference, lookahead=10)
+        hand.set_state(snapshot)
+        row = hand.observe()
+        controller.reset(row, episode_start)
+        cpu, wall, actions = [], [], []
+        for k in range(steps):
+            c0, w0 = time.process_time(), time.perf_counter()
+            decision = controller.act(row, k)
+            cpu.append(time.process_time() - c0)
+            wall.append(time.perf_counter() - w0)
+            actions.append(decision.action)
+            SimHand.holding(hand).apply(decision.action)
+            row = hand.observe()
+        return cpu, wall, actions
+
+    times = {"handplan": ([], []), "baseline": ([], [])}
+    decided = {}
+    for _ in range(rounds):
+        for name, cls in (("handplan", None), ("baseline", WrapperHand)):
+            cpu, wall, decided[name] = track(cls)
+            times[name][0].extend(cpu)
+            times[name][1].extend(wall)
+    print(f"load {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; carrot with the sim model on "
+          f"{scenario_name}, {steps} steps x {rounds} alternating rounds")
+    print(f"{'':36s} {'CPU median':>11s} {'CPU fastest':>12s} {'wall median':>12s}   target")
+    for name, label in (("handplan", "carrot step, sim model (ms)"), ("baseline", "  baseline: pymunk wrappers (ms)")):
+        cpu, wall = (np.array(t) * 1e3 for t in times[name])
+        print(f"{label:36s} {np.median(cpu):11.2f} {cpu.min():12.2f} {np.median(wall):12.2f}   "
+              f"<= {TARGET_CARROT_SIM_MS:.0f} ms")
+    ratio = np.median(times["baseline"][0]) / np.median(times["handplan"][0])
+    same = np.array_equal(np.array(decided["handplan"]), np.array(decided["baseline"]))
+    print(f"{ratio:.2f}x faster (CPU median); the same actions chosen: {same}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenarios", help="comma-separated shipped scenario names (default: all)")
@@ -87,7 +155,14 @@ def main() -> None:
     ap.add_argument("--gate", action="store_true", help="train a gate per object for +gate controllers")
     ap.add_argument("--plan-time", type=float, default=10.0)
     ap.add_argument("--out", default="/tmp/handplan_bench/control", help="folder for the compare outputs")
+    ap.add_argument("--carrot-sim", action="store_true",
+                    help="only time the carrot step with the sim model (the first --scenarios, default "
+                         "cyl35_pocket), beside the baseline; no training")
+    ap.add_argument("--steps", type=int, default=40, help="--carrot-sim: steps per round (3 rounds)")
     args = ap.parse_args()
+    if args.carrot_sim:
+        carrot_sim_steps((args.scenarios or "cyl35_pocket").split(",")[0], args.steps, 3)
+        return
 
     import numpy as np
 

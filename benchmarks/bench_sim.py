@@ -36,7 +36,7 @@ import pymunk
 from handplan.data.collection import CollectionConfig, collect, collection_rate, run_episode
 from handplan.dynamics.hand_params import PRESETS, _preset, load_hand
 from handplan.hardware import sim_hand
-from handplan.dynamics.planar_hand import _LOAD_SIGN, _MARKER_FRACTION, ACTUATOR_FINGER, PlanarHand
+from handplan.dynamics.planar_hand import _FAILURES, _LOAD_SIGN, _MARKER_FRACTION, ACTUATOR_FINGER, PlanarHand
 from handplan.layout import STATE_DIM
 
 _body_angle = pymunk.Body.angle.fget  # pymunk's accessors as plain functions, as the baseline used them
@@ -73,6 +73,12 @@ class WrapperHand(PlanarHand):
     def _pulls(self, table):
         p = self.params
         return [(self.phi[k] - p.open_angle) * p.actuator_travel * row.spool for k, row in enumerate(table)]
+
+    def _taken_up(self, finger):
+        row = self._tendon_table()[ACTUATOR_FINGER.index(finger)]
+        a_prox = _body_angle(row.proximal)
+        return (row.radius_proximal * (row.sign * a_prox - row.rest_proximal)
+                + row.radius_distal * (row.sign * (_body_angle(row.distal) - a_prox) - row.rest_distal))
 
     @staticmethod
     def _row_forces(row, pull, guide, slide):
@@ -166,6 +172,30 @@ class WrapperHand(PlanarHand):
 
         self.body.each_arbiter(visit)
         return touching
+
+    def get_state(self):
+        parts = []
+        for b in self._bodies():
+            parts += [b.position.x, b.position.y, b.angle, b.velocity.x, b.velocity.y, b.angular_velocity]
+        parts += list(self.phi) + list(self._no_contact) + [self.steps, _FAILURES.index(self.failure)]
+        parts += list(self._guide)
+        return np.array(parts, dtype=float)
+
+    def set_state(self, state):
+        s = np.asarray(state, dtype=float)
+        self._build()
+        for k, b in enumerate(self._bodies()):
+            x, y, a, vx, vy, w = s[6 * k: 6 * k + 6]
+            b.angle = a
+            b.position = (x, y)
+            b.velocity = (vx, vy)
+            b.angular_velocity = w
+        n = 6 * len(self._bodies())
+        self.phi = s[n:n + 2].copy()
+        self._no_contact = s[n + 2:n + 4].astype(int)
+        self.steps = int(s[n + 4])
+        self.failure = _FAILURES[int(s[n + 5])]
+        self._guide = s[n + 6:n + 8].copy()
 
     def _check_failure(self):
         p = self.params
