@@ -287,13 +287,11 @@ class PlanarHand:
         where the calls and pymunk's wrappers would cost most of a step; `test_planar_hand` checks
         the rows are the tendon model's stepped the plain way, bit for bit."""
         table = self._tendon_table()
-        tendons = [(row.finger, row.proximal, row.distal, row.sign, row.rest_proximal, row.rest_distal,
-                    row.radius_proximal, row.radius_distal, row.gain, row.sticky, row.gain_2q, row.band, pull)
-                   for row, pull in zip(table, self._pulls(table))]
+        tendons = [row + (pull,) for row, pull in zip(table, self._pulls(table))]
         guide = self._guide.tolist()
         space = self.space._space
-        for k in range(count):
-            for finger, prox, dist, s, rest_p, rest_d, r_p, r_d, gain, sticky, gain_2q, band, pull in tendons:
+        for _ in range(count):
+            for finger, prox, dist, s, rest_p, rest_d, r_p, r_d, gain, sticky, gain_2q, band, _, pull in tendons:
                 a_prox = _cp_angle(prox)
                 taken = r_p * (s * a_prox - rest_p) + r_d * (s * (_cp_angle(dist) - a_prox) - rest_d)
                 # max and min as conditionals, with the builtins' choice on ties and NaN
