@@ -25,8 +25,10 @@ the planar hand of before it called Chipmunk straight, in alternation.
 from __future__ import annotations
 
 import argparse
+import cProfile
 import json
 import os
+import pstats
 import statistics
 import subprocess
 import sys
@@ -138,6 +140,13 @@ def carrot_sim_steps(scenario_name: str, steps: int, rounds: int) -> None:
         cpu, wall = (np.array(t) * 1e3 for t in times[name])
         print(f"{label:36s} {np.median(cpu):11.2f} {cpu.min():12.2f} {np.median(wall):12.2f}   "
               f"<= {TARGET_CARROT_SIM_MS:.0f} ms")
+    calls = {}
+    for name, cls in (("handplan", None), ("baseline", WrapperHand)):
+        profile = cProfile.Profile()
+        profile.runcall(track, cls)
+        calls[name] = pstats.Stats(profile).total_calls / steps  # the tracking's own steps are few
+    print(f"{'Python calls per carrot step':36s} {calls['handplan']:11.0f} {calls['baseline']:12.0f} (baseline)"
+          f"   a count the load does not move")
     ratio = np.median(times["baseline"][0]) / np.median(times["handplan"][0])
     same = np.array_equal(np.array(decided["handplan"]), np.array(decided["baseline"]))
     print(f"{ratio:.2f}x faster (CPU median); the same actions chosen: {same}")
