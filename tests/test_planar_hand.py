@@ -1,5 +1,6 @@
 """The pymunk planar hand: grasps, holds, moves the way the real hand does."""
 
+import gc
 import sys
 from collections import Counter
 from pathlib import Path
@@ -294,11 +295,14 @@ def test_steps_go_around_pymunks_python_code():
             if event == "call" and frame.f_code.co_filename.startswith(package):
                 calls[frame.f_code.co_name] += 1
 
+        gc.collect()  # earlier hands' spaces are freed by the collector, through pymunk's finalizers
+        gc.disable()
         sys.setprofile(count)
         try:
             run()
         finally:
             sys.setprofile(None)
+            gc.enable()
         return calls
 
     def steps():
