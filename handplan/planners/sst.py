@@ -39,6 +39,114 @@ from ompl import control as oc
 from handplan.planners.space import KEY, LOAD_BOUND
 
 
+#: the state metric's coordinates kept per node: x, y, scaled angle, scaled loads
+METRIC_DIM = 5
+
+
+class SearchTree:
+    """SST's tree: per node its pose in the state metric, the state table key, the cost (duration
+    from the start), the parent, the number of live children, whether it is active (may be
+    extended) and alive (still in the tree), and the control that led into it.
+
+    Node 0 is the start. Nodes are never reused: a pruned node stays in the arrays, not alive.
+    """
+
+    def __init__(self, root_pose, capacity: int = 1024):
+        self.pose = np.empty((capacity, METRIC_DIM))
+        self.key = np.empty(capacity, dtype=np.int64)
+        self.cost = np.empty(capacity)
+        self.parent = np.empty(capacity, dtype=np.int64)
+        self.children = np.zeros(capacity, dtype=np.int64)
+        self.active = np.zeros(capacity, dtype=bool)
+        self.alive = np.zeros(capacity, dtype=bool)
+        self.edge: list = [None]  # (control values, steps) into each node
+        self.pose[0] = root_pose
+        self.key[0], self.cost[0], self.parent[0], self.active[0], self.alive[0] = 0, 0.0, -1, True, True
+        self.size = 1
+
+    def select(self, target, radius2: float) -> int:
+        """The cheapest active node within sqrt(radius2) of `target`, else the nearest active node."""
+        n = self.size
+        d2 = ((self.pose[:n] - target) ** 2).sum(axis=1)
+        d2 = np.where(self.active[:n], d2, np.inf)
+        near = d2 <= radius2
+        if near.any():
+            return int(np.argmin(np.where(near, self.cost[:n], np.inf)))
+        return int(np.argmin(d2))
+
+    def is_live(self, v: int) -> bool:
+        """`v` is a node (not -1) still in the tree."""
+        return v >= 0 and bool(self.alive[v])
+
+    def add(self, pose, key: int, cost: float, parent: int, edge) -> int:
+        """A new active leaf under `parent`, reached by `edge` (control values, steps); its index."""
+        n = self.size
+        if n == len(self.pose):
+            self._grow()
+        self.pose[n], self.key[n], self.cost[n], self.parent[n] = pose, key, cost, parent
+        self.active[n], self.alive[n], self.children[n] = True, True, 0
+        self.children[parent] += 1
+        self.edge.append(edge)
+        self.size = n + 1
+        return n
+
+    def deactivate(self, v: int) -> None:
+        """Stop extending `v`, and remove it and every ancestor left an inactive leaf."""
+        self.active[v] = False
+        while v > 0 and not self.active[v] and self.children[v] == 0 and self.alive[v]:
+            self.alive[v] = False
+            u = int(self.parent[v])
+            self.children[u] -= 1
+            v = u
+
+    def live_count(self) -> int:
+        return int(self.alive[:self.size].sum())
+
+    def branch(self, end: int) -> list[int]:
+        """The nodes from the start to `end`."""
+        nodes = []
+        v = end
+        while v >= 0:
+            nodes.append(v)
+            v = int(self.parent[v])
+        nodes.reverse()
+        return nodes
+
+    def _grow(self) -> None:
+        grow = len(self.pose)
+        self.pose = np.concatenate([self.pose, np.empty((grow, METRIC_DIM))])
+        self.key = np.concatenate([self.key, np.empty(grow, dtype=np.int64)])
+        self.cost = np.concatenate([self.cost, np.empty(grow)])
+        self.parent = np.concatenate([self.parent, np.empty(grow, dtype=np.int64)])
+        self.children = np.concatenate([self.children, np.zeros(grow, dtype=np.int64)])
+        self.active = np.concatenate([self.active, np.zeros(grow, dtype=bool)])
+        self.alive = np.concatenate([self.alive, np.zeros(grow, dtype=bool)])
+
+
+class Witnesses:
+    """SST's witness set: sparse points of the state metric, each with the tree node that
+    represents its `pruning_radius` neighbourhood (-1 while none does)."""
+
+    def __init__(self, root_pose, capacity: int = 1024):
+        self.pose = np.empty((capacity, METRIC_DIM))
+        self.representative = np.empty(capacity, dtype=np.int64)
+        self.pose[0], self.representative[0] = root_pose, 0  # the start represents itself
+        self.size = 1
+
+    def witness_of(self, pose, radius2: float) -> int:
+        """The witness nearest to `pose`, or a new one at `pose` when none is within sqrt(radius2)."""
+        m = self.size
+        d2 = ((self.pose[:m] - pose) ** 2).sum(axis=1)
+        w = int(np.argmin(d2))
+        if d2[w] > radius2:
+            if m == len(self.pose):
+                self.pose = np.concatenate([self.pose, np.empty_like(self.pose)])
+                self.representative = np.concatenate([self.representative, np.empty_like(self.representative)])
+            self.pose[m], self.representative[m] = pose, -1
+            w, self.size = m, m + 1
+        return w
+
+
 class SST(ob.Planner):
     def __init__(self, si, problem, selection_radius: float | None = None, pruning_radius: float | None = None,
                  goal_bias: float | None = None, optimize: bool = False, steer_to_sample: float = 0.5):
@@ -67,144 +175,95 @@ class SST(ob.Planner):
         s_in, s_out = si.allocState(), si.allocState()
         ctrl = si.allocControl()
         cdim = p.control_dim()
-        scale = p.angle_scale
-
-        cap = 1024
-        D = 5  # the state metric's coordinates: x, y, scaled angle, scaled loads
-        P = np.empty((cap, D))
-        key = np.empty(cap, dtype=np.int64)
-        cost = np.empty(cap)
-        parent = np.empty(cap, dtype=np.int64)
-        children = np.zeros(cap, dtype=np.int64)
-        active = np.zeros(cap, dtype=bool)
-        alive = np.zeros(cap, dtype=bool)
-        edge: list = [None]  # (control values, steps) into each node
-        W = np.empty((cap, D))
-        rep = np.empty(cap, dtype=np.int64)
-        n = m = 0
-
-        x0, y0, a0 = p.table.aux[0, :3]
-        P[0] = p.state_values(0)[:D]
-        key[0], cost[0], parent[0], active[0], alive[0] = 0, 0.0, -1, True, True
-        W[0], rep[0] = P[0], 0
-        n, m = 1, 1
-        best_goal, best_d = -1, p.goal_distance(x0, y0, a0)
-        best_near = 0
-        sx, sy = p.wx, p.wy
-        sa = np.pi * scale
-        lb = LOAD_BOUND * p.load_scale
-        gx, gy = p.goal.position
-        ga = (p.goal.angle or 0.0) * scale
-        tk = 3 if p.continuous else 1  # where the target (tx, ty) sits in the control
         r_sel2 = self.selection_radius ** 2
         r_prune2 = self.pruning_radius ** 2
+
+        tree = SearchTree(p.state_values(0)[:METRIC_DIM])
+        witnesses = Witnesses(tree.pose[0])
+        x0, y0, a0 = p.table.aux[0, :3]
+        best_goal, best_d = -1, p.goal_distance(x0, y0, a0)
+        best_near = 0
 
         while not ptc.eval():
             if best_goal >= 0 and not self.optimize:
                 break
             to_goal = rng.random() < self.goal_bias
-            if to_goal:
-                q = np.array((gx, gy, ga, *p.goal_sample_loads(rng)))
-            else:
-                q = np.array((rng.uniform(*sx), rng.uniform(*sy), rng.uniform(-sa, sa) if scale else 0.0,
-                              rng.uniform(0.0, lb), rng.uniform(-lb, 0.0)))
-            d2 = ((P[:n] - q) ** 2).sum(axis=1)
-            d2 = np.where(active[:n], d2, np.inf)
-            near = d2 <= r_sel2
-            if near.any():
-                sel = int(np.argmin(np.where(near, cost[:n], np.inf)))
-            else:
-                sel = int(np.argmin(d2))
-            for i, v in enumerate(p.state_values(int(key[sel]))):
+            target = self._target(to_goal)
+            sel = tree.select(target, r_sel2)
+            for i, v in enumerate(p.state_values(int(tree.key[sel]))):
                 s_in[i] = v
-            p.sample_control(ctrl)
-            # this planner knows its target: goal-biased iterations steer to the goal, and half
-            # of the others steer to the sample (when the scenario allows steering at all)
-            if to_goal and p.steer_goal > 0:
-                ctrl[0] = 0.5 * p.steer_goal
-            elif not to_goal and p.steer_all > p.steer_goal and rng.random() < self.steer_to_sample:
-                ctrl[0] = 0.5 * (p.steer_goal + p.steer_all)
-                ctrl[tk], ctrl[tk + 1] = float(q[0]), float(q[1])
+            self._control(ctrl, to_goal, target)
             steps = int(rng.integers(lo, hi + 1))
             done = si.propagateWhileValid(s_in, ctrl, steps, s_out)
             if done < lo:
                 continue
             k_new = int(s_out[KEY] * 1e9 + 0.5)
             xn, yn, an = p.table.aux[k_new, :3]
-            pn = np.array(p.state_values(k_new)[:D])
-            c_new = cost[sel] + done * step
-            # witness
-            wd2 = ((W[:m] - pn) ** 2).sum(axis=1)
-            w = int(np.argmin(wd2))
-            if wd2[w] > r_prune2:
-                if m == len(W):
-                    W = np.concatenate([W, np.empty_like(W)])
-                    rep = np.concatenate([rep, np.empty_like(rep)])
-                W[m], rep[m] = pn, -1
-                w, m = m, m + 1
-            old = int(rep[w])
-            if old >= 0 and alive[old] and cost[old] <= c_new:
+            pose = np.array(p.state_values(k_new)[:METRIC_DIM])
+            c_new = tree.cost[sel] + done * step
+            # keep the new node only if it is the cheapest in its witness's neighbourhood
+            w = witnesses.witness_of(pose, r_prune2)
+            old = int(witnesses.representative[w])
+            if tree.is_live(old) and tree.cost[old] <= c_new:
                 continue
-            # add the node
-            if n == len(P):
-                grow = len(P)
-                P = np.concatenate([P, np.empty((grow, D))])
-                key = np.concatenate([key, np.empty(grow, dtype=np.int64)])
-                cost = np.concatenate([cost, np.empty(grow)])
-                parent = np.concatenate([parent, np.empty(grow, dtype=np.int64)])
-                children = np.concatenate([children, np.zeros(grow, dtype=np.int64)])
-                active = np.concatenate([active, np.zeros(grow, dtype=bool)])
-                alive = np.concatenate([alive, np.zeros(grow, dtype=bool)])
-            P[n], key[n], cost[n], parent[n] = pn, k_new, c_new, sel
-            active[n], alive[n], children[n] = True, True, 0
-            children[sel] += 1
-            edge.append((tuple(ctrl[i] for i in range(cdim)), done))
-            new = n
-            n += 1
-            rep[w] = new
-            if old >= 0 and alive[old]:
-                active[old] = False
-                # remove inactive leaves up the tree
-                v = old
-                while v > 0 and not active[v] and children[v] == 0 and alive[v]:
-                    alive[v] = False
-                    u = int(parent[v])
-                    children[u] -= 1
-                    v = u
+            new = tree.add(pose, k_new, c_new, sel, (tuple(ctrl[i] for i in range(cdim)), done))
+            witnesses.representative[w] = new
+            if tree.is_live(old):
+                tree.deactivate(old)
             dg = p.goal_distance(xn, yn, an)
             if dg < p.goal.tolerance:
-                if best_goal < 0 or c_new < cost[best_goal]:
+                if best_goal < 0 or c_new < tree.cost[best_goal]:
                     best_goal = new
             elif best_goal < 0 and dg < best_d:
                 best_d, best_near = dg, new
-        self.nodes = int(alive[:n].sum())
+        self.nodes = tree.live_count()
         end = best_goal if best_goal >= 0 else best_near
         approximate = best_goal < 0
         if end == 0 and approximate:
             return ob.PlannerStatus(ob.PlannerStatus.TIMEOUT)
-        path = self._path(end, key, parent, edge, s_in)
+        path = self._path(tree, end, s_in)
         d = 0.0 if not approximate else best_d
         self.getProblemDefinition().addSolutionPath(path, approximate, d, self.getName())
         return ob.PlannerStatus(True, approximate)
 
-    def _path(self, end, key, parent, edge, scratch):
+    def _target(self, to_goal: bool) -> np.ndarray:
+        """The point to grow towards: the goal (with sampled loads), else uniform over the workspace."""
+        p, rng = self.problem, self.problem.rng
+        scale = p.angle_scale
+        if to_goal:
+            gx, gy = p.goal.position
+            ga = (p.goal.angle or 0.0) * scale
+            return np.array((gx, gy, ga, *p.goal_sample_loads(rng)))
+        sa = np.pi * scale
+        lb = LOAD_BOUND * p.load_scale
+        return np.array((rng.uniform(*p.wx), rng.uniform(*p.wy), rng.uniform(-sa, sa) if scale else 0.0,
+                         rng.uniform(0.0, lb), rng.uniform(-lb, 0.0)))
+
+    def _control(self, ctrl, to_goal: bool, target) -> None:
+        """A random control into `ctrl`; this planner knows its target: goal-biased iterations steer
+        to the goal, and `steer_to_sample` of the others steer to the target (when the scenario
+        allows steering at all)."""
+        p, rng = self.problem, self.problem.rng
+        p.sample_control(ctrl)
+        if to_goal and p.steer_goal > 0:
+            ctrl[0] = 0.5 * p.steer_goal
+        elif not to_goal and p.steer_all > p.steer_goal and rng.random() < self.steer_to_sample:
+            tk = 3 if p.continuous else 1  # where the target (tx, ty) sits in the control
+            ctrl[0] = 0.5 * (p.steer_goal + p.steer_all)
+            ctrl[tk], ctrl[tk + 1] = float(target[0]), float(target[1])
+
+    def _path(self, tree: SearchTree, end: int, scratch):
         si = self._si
-        nodes = []
-        v = end
-        while v >= 0:
-            nodes.append(v)
-            v = int(parent[v])
-        nodes.reverse()
         path = oc.PathControl(si)
         ctrl = si.allocControl()
         step = si.getPropagationStepSize()
-        for j, v in enumerate(nodes):
-            for i, c in enumerate(self.problem.state_values(int(key[v]))):
+        for j, v in enumerate(tree.branch(end)):
+            for i, c in enumerate(self.problem.state_values(int(tree.key[v]))):
                 scratch[i] = c
             if j == 0:
                 path.append(scratch)
             else:
-                values, steps = edge[v]
+                values, steps = tree.edge[v]
                 for i, c in enumerate(values):
                     ctrl[i] = c
                 path.append(scratch, ctrl, steps * step)
