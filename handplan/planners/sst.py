@@ -146,6 +146,10 @@ class Witnesses:
             w, self.size = m, m + 1
         return w
 
+    def represent(self, w: int, node: int) -> None:
+        """Make `node` the representative of witness `w`."""
+        self.representative[w] = node
+
 
 class SST(ob.Planner):
     def __init__(self, si, problem, selection_radius: float | None = None, pruning_radius: float | None = None,
@@ -207,7 +211,7 @@ class SST(ob.Planner):
             if tree.is_live(old) and tree.cost[old] <= c_new:
                 continue
             new = tree.add(pose, k_new, c_new, sel, (tuple(ctrl[i] for i in range(cdim)), done))
-            witnesses.representative[w] = new
+            witnesses.represent(w, new)
             if tree.is_live(old):
                 tree.deactivate(old)
             dg = p.goal_distance(xn, yn, an)
