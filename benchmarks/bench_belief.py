@@ -37,6 +37,7 @@ from handplan.geometry import CollisionChecker
 from handplan.planners import plan
 from handplan.scenario import RobustSpec, load_scenario
 from handplan.scenario_start import scenario_start
+from handplan.stopping import run_script
 
 CACHE = Path("/tmp/handplan_bench")
 
@@ -154,4 +155,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_script(main, "bench_belief"))

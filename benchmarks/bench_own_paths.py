@@ -32,6 +32,7 @@ from handplan.bench.evaluate import rollout_errors
 from handplan.bench.own_paths import guarded_model
 from handplan.data.paths import paths_from_file
 from handplan.dynamics.training import dataset_from_paths, train_model
+from handplan.stopping import run_script
 
 OBJECTS = ("cyl30", "cyl35", "cyl45", "sqr30", "poly6", "poly10", "str40", "tri50")
 
@@ -87,8 +88,10 @@ def main(argv=None) -> int:
     with ProcessPoolExecutor(args.workers) as pool:
         for n, part in enumerate(pool.map(run_object, tasks)):
             rows += part
-            print(f"[{n + 1}/{len(tasks)}] {part[0]['object']} done ({part[-1]['seconds']:.0f} s)", file=sys.stderr,
-                  flush=True)
+            print(f"[{n + 1}/{len(tasks)}] {part[0]['object']} done ({part[-1]['seconds']:.0f} s): "
+                  + "; ".join(f"K={r['k']} zero-shot {r['zero_shot'][0]:.2f}/{r['zero_shot'][1]:.2f}, pooled "
+                              f"{r['pooled'][0]:.2f}/{r['pooled'][1]:.2f}, guarded {r['choice']['chosen']}"
+                              for r in part), file=sys.stderr, flush=True)
     print("ratio to the reference GP, 100-199 / 200-399 (tested on the object's paths not trained on)")
     print(f"{'object':<7} {'K':>2} {'zero-shot':>12} {'pooled':>12} {'guarded':>12}  choice (tail RMSE zero/pooled mm)")
     worse = {"pooled": 0, "guarded": 0}
@@ -112,4 +115,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_script(main, "bench_own_paths"))
