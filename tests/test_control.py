@@ -331,6 +331,24 @@ def test_carrot_does_not_stall_where_no_single_step_brings_the_object_closer():
     assert ctrl.lookaheads > 0  # it got there by looking further than one step
 
 
+def test_carrot_sets_aside_an_action_the_object_does_not_follow(sim_plan):
+    # a model wrong about this state (the str40 pocket: the rebuilt grasp moves the star, the hand
+    # does not) kept promising one action while the object stood still; after MISS_LIMIT such steps
+    # the carrot tries the next best, and advancing along the path forgives it
+    from handplan.control.carrot import MISS_LIMIT
+
+    sc, p = sim_plan
+    ctrl = make_controller("carrot", controller_model("sim", sc), Reference.from_plan(p), sc)
+    _, first, row = scenario_start(sc)
+    ctrl.reset(row, first)
+    chosen = [tuple(ctrl.act(row, t).action) for t in range(MISS_LIMIT + 1)]  # the object never moves
+    assert len(set(chosen[:MISS_LIMIT])) == 1 and chosen[MISS_LIMIT] != chosen[0]
+    assert ctrl.misses.max() == MISS_LIMIT
+    ahead = np.concatenate([p.positions[30], row[2:]])
+    ctrl.act(ahead, MISS_LIMIT + 1)
+    assert ctrl.misses.max() == 0
+
+
 def test_compare_gives_the_same_runs_on_a_process_pool(sim_plan):
     from handplan.bench.compare import run_compare
     from handplan.executor import get_executor

@@ -16,6 +16,13 @@ There each action is judged instead by its rollout held for `lookahead`
 steps (the carrot's own horizon; plans hold their actions for 5-30 steps),
 by how close it passes to the carrot; `lookaheads` counts those steps.
 
+A model can also be wrong about a state and keep promising progress the
+object does not make (on a concave object's pocket, the grasp the sim
+rebuilds from the row is not the hand's): an action that, `MISS_LIMIT`
+times in a row, brought the object less than half as much closer to the
+carrot as predicted is set aside, and the next best tried, until the object
+advances along the path (`misses` per action).
+
 `paced` (not in the reference) keeps the carrot from running ahead of the
 plan's schedule: the carrot's base is the lesser of the object's progress and
 the step count, so an object ahead of time is held back to the plan's pace
@@ -32,6 +39,10 @@ from handplan.control.reference import Progress, Reference
 from handplan.layout import DISCRETE_ACTIONS
 
 
+#: promised-but-undelivered steps in a row after which an action is set aside until the object advances
+MISS_LIMIT = 5
+
+
 class CarrotController:
     name = "carrot"
 
@@ -46,10 +57,14 @@ class CarrotController:
         self.actions = np.asarray(actions, dtype=float)
         self.progress = Progress(reference)
         self.lookaheads = 0  # steps chosen by the held rollouts (no single step came closer)
+        self.misses = np.zeros(len(self.actions), dtype=int)  # per action: promised progress not delivered
+        self._last = None
 
     def reset(self, row, episode_start=None) -> None:
         self.progress = Progress(self.reference)
         self.lookaheads = 0
+        self.misses[:] = 0
+        self._last = None
         self.predictor.set_episode_start(episode_start if episode_start is not None else row)
 
     def carrot(self, row, step: int = 0) -> np.ndarray:
@@ -62,13 +77,41 @@ class CarrotController:
         return self.reference.point(i + self.lookahead)
 
     def act(self, row, step: int) -> Decision:
+        before = self.progress.index
         target = self.carrot(row, step)
-        return self.choose(row, target)
+        self._judge_last(row, advanced=self.progress.index > before)
+        decision = self.choose(row, target)
+        k = int(np.flatnonzero(np.all(self.actions == decision.action, axis=1))[0])
+        self._last = (np.asarray(row[:2], dtype=float), k, decision.predicted, np.asarray(target, dtype=float))
+        return decision
+
+    def _judge_last(self, row, advanced: bool) -> None:
+        """Count a miss for the last action when the model said it would bring the object closer to
+        the carrot and it did not, by half as much; advancing along the path forgives them all."""
+        last, self._last = self._last, None
+        if advanced:
+            self.misses[:] = 0
+            return
+        if last is None or not np.all(np.isfinite(row[:2])):
+            return
+        prev, k, predicted, target = last
+        promised = np.hypot(*(prev - target)) - np.hypot(*(predicted - target))
+        delivered = np.hypot(*(prev - target)) - np.hypot(*(np.asarray(row[:2]) - target))
+        if promised > 0 and not delivered > 0.5 * promised:
+            self.misses[k] += 1
+        else:
+            self.misses[k] = 0
 
     def choose(self, row, target) -> Decision:
         """The gated action among the set whose predicted next position is closest to `target`."""
         pos, std = self.predictor.next_positions(row, self.actions, with_std=True)
         d = np.hypot(pos[:, 0] - target[0], pos[:, 1] - target[1])
+        distrusted = self.misses >= MISS_LIMIT
+        if distrusted.all():
+            self.misses[:] = 0
+        elif distrusted.any():
+            # the model keeps promising these actions here and the object does not follow: others first
+            d = np.where(distrusted, np.inf, d)
         now = float(np.hypot(row[0] - target[0], row[1] - target[1]))
         if self.lookahead > 1 and np.isfinite(now) and not (np.nanmin(d) < now):
             # no action brings the object closer in one step: judge each held for `lookahead` steps
