@@ -328,7 +328,21 @@ def test_carrot_does_not_stall_where_no_single_step_brings_the_object_closer():
     hand, first = start_hand(sc)
     result = run_closed_loop(hand, ctrl, goal, max_steps=150, episode_start=first, reference=ref)
     assert result.stop == "goal", result.reason
-    assert ctrl.lookaheads > 0  # it got there by looking further than one step
+
+
+def test_carrot_judges_held_actions_where_no_single_step_comes_closer(sim_plan):
+    sc, p = sim_plan
+    ctrl = make_controller("carrot", controller_model("sim", sc), Reference.from_plan(p), sc)
+    _, first, row = scenario_start(sc)
+    ctrl.reset(row, first)
+    target = row[:2] + np.array([0.05, 0.0])  # nearer than any one step of the set moves the object
+    assert not (np.hypot(*(ctrl.predictor.next_positions(row, DISCRETE_ACTIONS) - target).T) <
+                np.hypot(*(row[:2] - target))).any()
+    decision = ctrl.choose(row, target)
+    assert ctrl.lookaheads == 1
+    held = np.repeat(DISCRETE_ACTIONS[:, None, :], ctrl.lookahead, axis=1)
+    passes = np.hypot(*(ctrl.predictor.rollout_positions(row, held) - target).transpose(2, 0, 1)).min(axis=1)
+    assert np.array_equal(decision.action, DISCRETE_ACTIONS[np.argmin(passes)])
 
 
 def test_carrot_sets_aside_an_action_the_object_does_not_follow(sim_plan):
