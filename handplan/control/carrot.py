@@ -79,22 +79,23 @@ class CarrotController:
     def act(self, row, step: int) -> Decision:
         before = self.progress.index
         target = self.carrot(row, step)
-        self._judge_last(row, advanced=self.progress.index > before)
+        self._judge_last(row, step, advanced=self.progress.index > before)
         decision = self.choose(row, target)
         k = int(np.flatnonzero(np.all(self.actions == decision.action, axis=1))[0])
-        self._last = (np.asarray(row[:2], dtype=float), k, decision.predicted, np.asarray(target, dtype=float))
+        self._last = (step, np.asarray(row[:2], dtype=float), k, decision.predicted, np.asarray(target, dtype=float))
         return decision
 
-    def _judge_last(self, row, advanced: bool) -> None:
-        """Count a miss for the last action when the model said it would bring the object closer to
-        the carrot and it did not, by half as much; advancing along the path forgives them all."""
+    def _judge_last(self, row, step: int, advanced: bool) -> None:
+        """Count a miss for the last step's action when the model said it would bring the object
+        closer to the carrot and it did not, by half as much; advancing along the path forgives them
+        all. (The MPC's fallback acts now and then: only a step right after its own is judged.)"""
         last, self._last = self._last, None
         if advanced:
             self.misses[:] = 0
             return
-        if last is None or not np.all(np.isfinite(row[:2])):
+        if last is None or last[0] != step - 1 or not np.all(np.isfinite(row[:2])):
             return
-        prev, k, predicted, target = last
+        _, prev, k, predicted, target = last
         promised = np.hypot(*(prev - target)) - np.hypot(*(predicted - target))
         delivered = np.hypot(*(prev - target)) - np.hypot(*(np.asarray(row[:2]) - target))
         if promised > 0 and not delivered > 0.5 * promised:
