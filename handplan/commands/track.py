@@ -372,7 +372,8 @@ def _write_run(path, result, figures) -> None:
 def _print(f, scenario) -> None:
     status = {"goal": "goal reached", "dropped": f"dropped ({f['reason']})",
               "hand_stopped": f"the hand stopped ({f['reason']})", "plan_done": "plan finished",
-              "step_cap": "step cap reached" + (f" ({f['reason']})" if f["reason"] else ""), "lost_tracking": f"lost tracking ({f['reason']})",
+              "step_cap": "step cap reached" + (f" ({f['reason']})" if f["reason"] else ""),
+              "lost_tracking": f"lost tracking ({f['reason']})",
               "interrupted": "interrupted (hand released)"}[f["stop"]]
     print(f"track {scenario.name} with {f['controller']}: {status}, {f['steps']} steps")
     print(f"  tracking RMSE {f['rmse_time_mm']:.2f} mm against the plan in time, "
