@@ -3,7 +3,8 @@
 Every subcommand module defines `NAME`, `HELP`, a module docstring with shell
 examples (shown by `--help`), `add_arguments(parser)` and `run(args) -> int`;
 modules are found by name, listed in the order of `COMMANDS` first.
-`HandplanError`s become one line on stderr and exit code 2.
+`HandplanError`s and usage errors (a flag out of its bounds) become one line on
+stderr and exit code 2, returned by `main`.
 """
 
 from __future__ import annotations
@@ -71,7 +72,10 @@ def _exit_on_sigterm(signum, frame):
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, or a usage error (its one line already printed)
+        return int(exc.code or 0)
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2

@@ -18,10 +18,7 @@ DATA = "testpaths_cyl35_d_v0.pkl"
 
 def _refused(argv, capsys) -> str:
     """The one line `handplan ARGV` answers with, exiting 2 (a usage error or an InputError)."""
-    try:
-        code = main(argv)
-    except SystemExit as exc:  # argparse's usage errors
-        code = exc.code
+    code = main(argv)
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, (code, err)
     return err

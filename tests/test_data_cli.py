@@ -108,6 +108,4 @@ def test_export_raw_and_npz(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv", [["data"], ["data", "info"], ["data", "plot", "x.npz"]])
 def test_usage_errors_exit_2(argv, capsys):
-    with pytest.raises(SystemExit) as exc:
-        _main(argv)
-    assert exc.value.code == 2
+    assert _main(argv) == 2
