@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -224,6 +225,13 @@ def test_connect_streams_to_a_listening_server_and_refuses_a_silent_port(sim_row
         port = s.getsockname()[1]
     with pytest.raises(InputError, match="no rerun viewer is listening"):
         parse_target(f"connect=127.0.0.1:{port}")
+    with socket.socket() as silent:  # accepts connections, never answers: refused before the work
+        silent.bind(("127.0.0.1", 0))
+        silent.listen()
+        start = time.perf_counter()
+        with pytest.raises(InputError, match="does not answer as a rerun viewer"):
+            parse_target(f"connect=127.0.0.1:{silent.getsockname()[1]}")
+        assert time.perf_counter() - start < 10
     server = rr.RecordingStream("test server", recording_id=uuid.uuid4())
     server.serve_grpc(grpc_port=port)  # a rerun gRPC proxy, as a viewer runs one
     try:

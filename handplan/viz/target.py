@@ -60,18 +60,45 @@ def connect_url(addr: str | None, source: str = "--rerun") -> str:
     raise InputError(source, None, f"connect={addr}: expected HOST:PORT, a port, or a rerun URL like {DEFAULT_URL}")
 
 
+#: what an HTTP/2 client sends first (the connection preface, then an empty SETTINGS frame)
+_H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
+_H2_SETTINGS = 4
+#: seconds a viewer has to accept the connection, and to answer the preface
+LISTEN_TIMEOUT_S, ANSWER_TIMEOUT_S = 1.0, 3.0
+
+
 def _check_listening(url: str, source: str) -> None:
-    """A viewer must be listening before the work starts (rerun would only fail at the end)."""
+    """A viewer must be listening before the work starts (rerun would only fail at the end, the
+    recording lost): something accepting connections that answers as a gRPC server does."""
     import socket
     from urllib.parse import urlsplit
 
     parts = urlsplit(url)
     port = parts.port or (443 if parts.scheme.endswith("https") else 9876)
+    where = f"{parts.hostname}:{port}"
     try:
-        socket.create_connection((parts.hostname, port), timeout=1.0).close()
+        conn = socket.create_connection((parts.hostname, port), timeout=LISTEN_TIMEOUT_S)
     except OSError:
-        raise InputError(source, None, f"no rerun viewer is listening at {parts.hostname}:{port} "
+        raise InputError(source, None, f"no rerun viewer is listening at {where} "
                                        "(start one with `rerun`, or save with --rerun FILE.rrd)") from None
+    with conn:
+        if parts.scheme.endswith("https"):
+            return  # TLS first: the plain HTTP/2 greeting below cannot be tried
+        # a gRPC server (a rerun viewer) answers the HTTP/2 preface with its SETTINGS frame
+        try:
+            conn.settimeout(ANSWER_TIMEOUT_S)
+            conn.sendall(_H2_PREFACE)
+            header = b""
+            while len(header) < 9:
+                chunk = conn.recv(9 - len(header))
+                if not chunk:
+                    break
+                header += chunk
+        except OSError:
+            header = b""
+    if len(header) < 9 or header[3] != _H2_SETTINGS:
+        raise InputError(source, None, f"something at {where} accepts connections but does not answer as a rerun "
+                                       "viewer (gRPC); check the address, or save with --rerun FILE.rrd")
 
 
 def parse_target(text: str, source: str = "--rerun") -> Target:
