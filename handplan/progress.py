@@ -15,6 +15,17 @@ class _Bar(tqdm):
             self.total = total
         self.update(done - self.n)
 
+    def stage(self, desc: str, unit: str):
+        """An `update_to` for one stage of a longer task: the first report turns the bar to this stage
+        (its name, unit and total), so one bar shows, say, a collection and then a training."""
+        def report(done: int, total: int | None = None) -> None:
+            if self.unit != unit or self.desc.rstrip(": ") != desc:
+                self.set_description(desc, refresh=False)
+                self.unit = unit
+                self.reset(total)
+            self.update_to(done, total)
+        return report
+
     def finish(self, note: str | None = None) -> None:
         """End the bar where the work really ended (an early stop before its total), saying why."""
         self.total = self.n

@@ -151,3 +151,12 @@ def test_leave_one_object_out_trains_one_model_with_object_features_and_the_sim_
     assert entry["training"]["prior"]["sim"]["sim_transitions"] >= 400
     assert main([*common, "--kind", "knn", "--prior", "sim"]) == 2
     assert "--prior" in capsys.readouterr().err
+
+
+def test_the_sim_collection_of_a_prior_reports_its_progress():
+    """Collecting the sim data (up to a million transitions) is long work: it reports as it goes."""
+    from handplan.dynamics.priors import sim_data
+
+    calls = []
+    data = sim_data("cyl35", 150, seed=11, progress=lambda done, total=None: calls.append((done, total)))
+    assert calls and calls[-1][0] == len(data) == 150 and calls[-1][1] == 150

@@ -217,7 +217,8 @@ def _train_with_prior(args, data, bar):
     opts = {k: v for k, v in model_options(args).items() if v is not None}
     return sim_prior_model(obj, data, transitions=args.sim_transitions or SIM_PRIOR_TRANSITIONS,
                            method=args.prior_method or DEFAULT_PRIOR_METHOD, sim_out=args.sim_data,
-                           seed=args.seed, workers=args.workers, progress=bar.update_to, **opts)
+                           seed=args.seed, workers=args.workers, progress=bar.stage(f"train {args.kind}", "epoch"),
+                           sim_progress=bar.stage("sim prior: collect", "transition"), **opts)
 
 
 def run(args) -> int:

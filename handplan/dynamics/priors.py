@@ -37,8 +37,9 @@ _SIM_CACHE_SIZE = 4
 
 
 def sim_data(obj, transitions: int = SIM_PRIOR_TRANSITIONS, *, hand="blue", out: str | Path | None = None,
-             seed: int = 0, workers: int = 1):
-    """Sim transitions of `obj`'s profile: read from `out` when it holds them, else collected (into `out`)."""
+             seed: int = 0, workers: int = 1, progress=None):
+    """Sim transitions of `obj`'s profile: read from `out` when it holds them, else collected (into `out`;
+    `progress(done, total)` in transitions while collecting)."""
     name = get_object(obj, "--object").name
     if out is not None and Path(out).is_file():
         data = Dataset.load(out)
@@ -48,11 +49,11 @@ def sim_data(obj, transitions: int = SIM_PRIOR_TRANSITIONS, *, hand="blue", out:
     config = CollectionConfig(object=str(obj), hand=hand, transitions=int(transitions), seed=seed)
     config.validate()
     if out is not None:
-        return collect(config, out, workers=workers)
+        return collect(config, out, workers=workers, progress=progress)
     key = json.dumps([name, hand, int(transitions), int(seed)], sort_keys=True, default=str)
     if key not in _SIM_CACHE:  # cross-validation folds of one object share its sim data
         with tempfile.TemporaryDirectory(prefix="handplan-sim-prior-") as tmp:
-            _SIM_CACHE[key] = collect(config, Path(tmp) / "sim.npz", workers=workers)
+            _SIM_CACHE[key] = collect(config, Path(tmp) / "sim.npz", workers=workers, progress=progress)
         while len(_SIM_CACHE) > _SIM_CACHE_SIZE:
             _SIM_CACHE.pop(next(iter(_SIM_CACHE)))
     return _SIM_CACHE[key]
@@ -60,12 +61,13 @@ def sim_data(obj, transitions: int = SIM_PRIOR_TRANSITIONS, *, hand="blue", out:
 
 def sim_prior_model(obj, real=None, *, transitions: int = SIM_PRIOR_TRANSITIONS, method: str = DEFAULT_PRIOR_METHOD,
                     hand="blue", sim_out: str | Path | None = None, seed: int = 0, workers: int = 1,
-                    progress=None, **nn_options):
-    """An nn of the sim of `obj`, adapted to the real Dataset `real` (None: the sim model alone)."""
+                    progress=None, sim_progress=None, **nn_options):
+    """An nn of the sim of `obj`, adapted to the real Dataset `real` (None: the sim model alone).
+    `progress(done, total)`: the training's epochs; `sim_progress`: the sim collection's transitions."""
     if method not in PRIOR_METHODS:
         raise InputError("--prior-method", None, f"expected one of {', '.join(PRIOR_METHODS)}, got {method!r}")
     t0 = time.perf_counter()
-    sim = sim_data(obj, transitions, hand=hand, out=sim_out, seed=seed, workers=workers)
+    sim = sim_data(obj, transitions, hand=hand, out=sim_out, seed=seed, workers=workers, progress=sim_progress)
     t1 = time.perf_counter()
     model = train_model("nn", sim, list(PRIOR_FEATURES), seed=seed, progress=progress, source="sim prior",
                         **nn_options)
