@@ -126,3 +126,13 @@ def test_absurd_numbers_in_every_field_of_a_preset_are_one_line_errors(preset):
             with pytest.raises(InputError) as err:
                 hand_from_dict(with_value(base, path, bad), "hand.yaml")
             assert err.value.field and "\n" not in str(err.value), (path, bad)
+
+
+def test_a_saved_hand_replaces_a_symlink_never_writing_through_it(tmp_path):
+    target = tmp_path / "shared_hand.yaml"
+    target.write_text("keep me")
+    link = tmp_path / "my_hand.yaml"
+    link.symlink_to(target)
+    save_hand(load_hand("red"), link)
+    assert target.read_text() == "keep me" and not link.is_symlink()
+    assert load_hand(str(link)).name == load_hand("red").name

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import yaml
 
+from handplan.data.rum import atomic_write
 from handplan.errors import InputError, shown
 from handplan.yamlfile import load_yaml, read_yaml
 
@@ -297,7 +298,8 @@ def save_hand(hand: HandParams, path: str | Path) -> None:
     data = plain(data)
     data.pop("fingers")
     data["fingers"] = [plain(dataclasses.asdict(f)) for f in hand.fingers]
-    Path(path).write_text(yaml.safe_dump(data, sort_keys=False))
+    text = yaml.safe_dump(data, sort_keys=False)
+    atomic_write(path, lambda f: f.write(text.encode("utf-8")))  # replaces a symlink, never writes through it
 
 
 __all__ = ["FingerParams", "HandParams", "PRESETS", "HAND_RANGES", "FINGER_RANGES", "hand_from_dict", "load_hand",
