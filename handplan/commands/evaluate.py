@@ -49,8 +49,7 @@ import sys
 from handplan.argtypes import (MAX_ENSEMBLE, MAX_EPOCHS, MAX_HORIZON, MAX_SIM_TRANSITIONS, MAX_STARTS,
                                MIN_SIM_TRANSITIONS, count, seed)
 from handplan.bench.anchors import bucket_label, parse_buckets, reference_gp, reference_gp_bucket, reference_key
-from handplan.commands.train import (add_on_off, load_training_data, object_feature_option, parse_index_list,
-                                     require_positive)
+from handplan.commands.train import add_on_off, load_training_data, object_feature_option, parse_index_list
 from handplan.commands.transfer import run_curve
 from handplan.data.dataset import load_any
 from handplan.data.paths import paths_from_file
@@ -133,7 +132,6 @@ def _horizons(text: str) -> list[int]:
 
 def _train_options(args) -> dict:
     opts = {"context": args.context}
-    require_positive(args, "--epochs", "--ensemble")
     if args.kind == "nn":
         opts.update(epochs=args.epochs, ensemble=args.ensemble, multistep=args.multistep)
     if args.object_features:
@@ -186,8 +184,6 @@ def run(args) -> int:
     buckets = parse_buckets(args.buckets)
     if (args.cv or args.datasize) and not args.kind:
         raise InputError("--kind", None, "--cv and --datasize train models: say which kind (nn, gp, local-gp, knn)")
-    if args.starts < 1:
-        raise InputError("--starts", None, "expected a positive count")
     if args.pool and not args.cv:
         raise InputError("--pool", None, "pooled training paths go with --cv")
     if args.csv and not args.cv:

@@ -269,8 +269,6 @@ def _status(args) -> int:
 
     cal = _calibration(args.calibration)
     ids = _ids(args.ids) or cal.ids
-    if args.watch is not None and args.watch <= 0:
-        raise InputError("--watch", None, "expected a period > 0 s")
     with _open_bus(args) as bus:
         try:
             while True:

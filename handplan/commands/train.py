@@ -125,17 +125,8 @@ def parse_index_list(text: str | None, flag: str) -> list[int] | None:
     return values
 
 
-def require_positive(args, *flags: str) -> None:
-    """One-line error for a count flag (e.g. "--epochs") given as zero or less."""
-    for flag in flags:
-        value = getattr(args, flag.lstrip("-").replace("-", "_"), None)
-        if value is not None and value < 1:
-            raise InputError(flag, None, f"expected a positive count, got {value}")
-
-
 def model_options(args) -> dict:
     opts = {}
-    require_positive(args, "--epochs", "--ensemble", "--k1", "--k2", "--workers")
     if args.kind == "nn":
         if args.hidden:
             try:
@@ -203,8 +194,6 @@ def _check_prior_options(args) -> None:
         raise InputError("--prior", None, f"a sim prior is for nn models, not {args.kind}")
     if args.object_features:
         raise InputError("--prior", None, "a sim prior is of one object: not with --object-features")
-    if args.sim_transitions is not None and args.sim_transitions < 100:
-        raise InputError("--sim-transitions", None, f"expected at least 100, got {args.sim_transitions}")
 
 
 def _train_with_prior(args, data, bar):
