@@ -228,17 +228,28 @@ def run(args) -> int:
     else:
         report["datasize"] = _datasize(args, horizons, buckets)
     report["wall_seconds"] = round(time.perf_counter() - t_start, 1)
-    if args.csv:
-        save_or_keep(args.csv, lambda path: _write_csv(path, csv_rows), "--csv")
-    if args.plot and curves:
-        objects = {key: _object_of(f) for f in args.paths for key in (_label(f), f"{args.kind} {_label(f)}")}
-        save_or_keep(args.plot, lambda path: ev.plot_rmse(curves, path, title="position RMSE vs horizon",
-                                                          objects=objects), "--plot")
     if args.json:
         json.dump(report, sys.stdout, indent=1)
         print()
     else:
         _print_report(report)
+    # the files after the report: a write that still fails keeps its copy (named in the error) and loses
+    # neither the report nor the other file
+    writes = []
+    if args.csv:
+        writes.append(lambda: save_or_keep(args.csv, lambda path: _write_csv(path, csv_rows), "--csv"))
+    if args.plot and curves:
+        objects = {key: _object_of(f) for f in args.paths for key in (_label(f), f"{args.kind} {_label(f)}")}
+        writes.append(lambda: save_or_keep(args.plot, lambda path: ev.plot_rmse(
+            curves, path, title="position RMSE vs horizon", objects=objects), "--plot"))
+    failed = []
+    for write in writes:
+        try:
+            write()
+        except InputError as exc:
+            failed.append(exc)
+    if failed:
+        raise failed[0] if len(failed) == 1 else InputError("--csv, --plot", None, "; ".join(map(str, failed)))
     return 0
 
 
