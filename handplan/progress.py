@@ -19,6 +19,8 @@ class _Bar(tqdm):
         """An `update_to` for one stage of a longer task: the first report turns the bar to this stage
         (its name, unit and total), so one bar shows, say, a collection and then a training."""
         def report(done: int, total: int | None = None) -> None:
+            if self.disable:  # a bar that is not shown has no stage to turn to
+                return
             if self.unit != unit or self.desc.rstrip(": ") != desc:
                 self.set_description(desc, refresh=False)
                 self.unit = unit

@@ -180,3 +180,21 @@ def test_the_leave_one_object_out_example_matches_one_hand(rum_dir):
                    for w in line.split() if "testpaths_*" in w).rsplit("/", 1)[1]
     files = sorted(rum_dir.glob(pattern))
     assert len(files) >= 2 and {parse_rum_name(f).hand for f in files} == {"blue"}
+
+
+@pytest.mark.parametrize("shown", [True, False])
+def test_one_progress_bar_shows_each_stage_of_a_long_task(monkeypatch, shown):
+    """train --prior sim: the collection, then the training, on one bar; a hidden bar takes reports too."""
+    from handplan.progress import progress_bar
+
+    monkeypatch.setenv("HANDPLAN_PROGRESS", "1" if shown else "")
+    with progress_bar(desc="train nn", unit="epoch") as bar:
+        collect, train = bar.stage("sim prior: collect", "transition"), bar.stage("train nn", "epoch")
+        for done in (100, 200):
+            collect(done, 200)
+        if shown:
+            assert (bar.desc.rstrip(": "), bar.unit, bar.n, bar.total) == ("sim prior: collect", "transition", 200, 200)
+        train(1, 3)
+        train(3, 3)
+        if shown:
+            assert (bar.desc.rstrip(": "), bar.unit, bar.n, bar.total) == ("train nn", "epoch", 3, 3)
