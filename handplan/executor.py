@@ -77,7 +77,7 @@ from dataclasses import dataclass
 from multiprocessing.connection import wait as wait_for
 from typing import Any, Callable, Iterable, Iterator
 
-from handplan.argtypes import MAX_WORKERS, count
+from handplan.argtypes import count
 from handplan.errors import DependencyNotInstalled, HandplanError, InputError
 
 __all__ = ["Executor", "ExecutorSpec", "TaskError", "WorkerLost", "get_executor", "add_executor_arguments",
@@ -579,7 +579,8 @@ def add_executor_arguments(parser, default_workers: int | None = None) -> None:
     parser.add_argument("--executor", default="local", metavar="local|ray[=ADDRESS]",
                         help="where tasks run: a local process pool (default), a new local Ray instance (ray), "
                              "or a Ray cluster (ray=auto, ray=HOST:PORT, ray=ray://HOST:10001)")
-    parser.add_argument("--workers", type=count(1, MAX_WORKERS), default=default_workers, metavar="K",
+    # bounded when the executor is made: by this machine's CPUs, or the cluster's
+    parser.add_argument("--workers", type=count(1), default=default_workers, metavar="K",
                         help="parallel workers: local processes (default 1), or Ray tasks at once "
                              "(default: the cluster's CPUs)")
 

@@ -42,7 +42,6 @@ HUGE = [
     (["evaluate", "--cv", "leave-one-object-out", "--kind", "nn", "--paths", DATA, "--prior", "sim",
       "--sim-transitions", "1000000000000"], "--sim-transitions"),
     (["evaluate", "--model", "m.npz", "--paths", DATA, "--starts", "1000000000"], "--starts"),
-    (["evaluate", "--cv", "leave-one-path-out", "--kind", "knn", "--paths", DATA, "--workers", "100000"], "--workers"),
     (["hand", "emulate", "--seed", "-1"], "--seed"),
     (["hand", "emulate", "--duration", "nan"], "--duration"),
     (["hand", "emulate", "--duration", "-1"], "--duration"),

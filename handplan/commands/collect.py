@@ -100,7 +100,8 @@ def add_arguments(p) -> None:
     p.add_argument("--strategy", default="naive", choices=("naive", "shoot"), help="exploration strategy")
     p.add_argument("--actions", default="discrete", choices=("discrete", "continuous"), help="action set")
     p.add_argument("--seed", type=seed, default=0, metavar="N", help="run seed: same seed, same data (default 0)")
-    p.add_argument("--max-episode-steps", type=count(1, MAX_TRANSITIONS), default=1500, metavar="N",
+    # bounded with the rest of the collection's settings (CollectionConfig.validate)
+    p.add_argument("--max-episode-steps", type=count(1), default=1500, metavar="N",
                    help="step cap per episode (default 1500)")
     p.add_argument("--out", required=True,
                    help="output dataset (.npz); with several objects or hands a pattern with {object} and {hand}")
