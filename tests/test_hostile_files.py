@@ -475,7 +475,7 @@ def _plan_text(**fields) -> str:
             raw[f'"@{key}@"'] = value[4:]
             value = f"@{key}@"
         d[key] = value
-    text = json.dumps(d)
+    text = json.dumps(d).replace('"RAW:1e999"', "1e999")  # an infinite number inside a list
     for placeholder, value in raw.items():
         text = text.replace(placeholder, value)
     return text
@@ -501,6 +501,8 @@ HOSTILE_PLAN_FIELDS = {
     "error string": ("predicted_goal_error_mm", "small"),
     "length 1e999": ("path_length_mm", "RAW:1e999"),
     "angle error list": ("predicted_goal_angle_error", [0.1]),
+    "exact string": ("exact", "no"),
+    "states infinite": ("states", [[0.0] * 13, ["RAW:1e999"] + [0.0] * 12, [0.0] * 13, [0.0] * 13]),
 }
 
 

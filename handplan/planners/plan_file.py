@@ -180,7 +180,7 @@ class Plan:
         return cls(
             scenario=str(need("scenario")), object=str(need("object")), hand=d.get("hand", "blue"),
             model=str(need("model")), planner=str(need("planner")), states=states, actions=actions,
-            durations=durations, exact=bool(need("exact")), solve_time=_number(d, "solve_time", source, 0.0, lo=0.0),
+            durations=durations, exact=need("exact", bool), solve_time=_number(d, "solve_time", source, 0.0, lo=0.0),
             predicted_goal_error_mm=_number(d, "predicted_goal_error_mm", source, math.nan, lo=0.0),
             path_length_mm=_number(d, "path_length_mm", source, math.nan, lo=0.0), p_fail=pf,
             status=str(d.get("status", "exact" if d.get("exact") else "approximate")),
@@ -308,6 +308,6 @@ def _array(rows, source, key, width, allow_nan=False) -> np.ndarray:
         a = np.empty((0, width))
     if a.ndim != 2 or a.shape[1] != width:
         raise InputError(source, key, f"expected rows of {width} numbers, got shape {a.shape}")
-    if not allow_nan and not np.all(np.isfinite(a)):
-        raise InputError(source, key, "expected finite numbers")
+    if np.any(np.isinf(a)) or (not allow_nan and np.any(np.isnan(a))):
+        raise InputError(source, key, "expected finite numbers" + (" or null" if allow_nan else ""))
     return a
