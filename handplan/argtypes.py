@@ -30,8 +30,8 @@ MIN_SIM_TRANSITIONS, MAX_SIM_TRANSITIONS = 100, 1_000_000
 MAX_TRIALS = 1000
 #: runs per planner of `plan --benchmark`
 MAX_RUNS = 1000
-#: steps of one tracking run (10 Hz: more than a day)
-MAX_STEPS = 1_000_000
+#: steps of one tracking run (10 Hz: almost 3 hours; a scenario's controller.max_steps has the same bound)
+MAX_STEPS = 100_000
 #: cost evaluations of `calibrate` (each a simulated replay of the paths: seconds)
 MAX_BUDGET = 10_000
 #: CMA-ES candidates per generation

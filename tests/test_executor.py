@@ -341,7 +341,7 @@ def test_a_stopped_collect_with_workers_leaves_no_process_and_the_run_resumes(tm
     args = [sys.executable, "-m", "handplan.cli", "collect", "--object", "cyl35", "--transitions", "400",
             "--max-episode-steps", "100", "--chunk", "100", "--out", str(out)]
     # far more transitions than a test waits for: the run is cut while its workers are busy
-    proc = subprocess.Popen(args[:7] + ["100000000"] + args[8:] + ["--workers", "2"], start_new_session=True,
+    proc = subprocess.Popen(args[:7] + ["10000000"] + args[8:] + ["--workers", "2"], start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     partial = tmp_path / "x.npz.partial"
     deadline = time.monotonic() + 120
