@@ -3,9 +3,10 @@
 Every subcommand module defines `NAME`, `HELP`, a module docstring with shell
 examples (shown by `--help`), `add_arguments(parser)` and `run(args) -> int`;
 modules are found by name, listed in the order of `COMMANDS` first.
-`HandplanError`s become one line on stderr and exit code 2. Ctrl-C, SIGTERM and
-SIGHUP stop a command (`handplan.stopping`): one line on stderr saying what was
-kept, exit code 128 + the signal's number.
+`HandplanError`s and usage errors (a flag out of its bounds) become one line on
+stderr and exit code 2, returned by `main`. Ctrl-C, SIGTERM and SIGHUP stop a
+command (`handplan.stopping`): one line on stderr saying what was kept, exit
+code 128 + the signal's number.
 """
 
 from __future__ import annotations
@@ -68,8 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-    except SystemExit as exc:  # argparse's own ends: --help (0), a bad flag value (2, its one line said)
-        return exc.code if isinstance(exc.code, int) else 2
+    except SystemExit as exc:  # --help, --version, or a usage error (its one line already printed)
+        return int(exc.code or 0)
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2

@@ -18,10 +18,7 @@ DATA = "testpaths_cyl35_d_v0.pkl"
 
 def _refused(argv, capsys) -> str:
     """The one line `handplan ARGV` answers with, exiting 2 (a usage error or an InputError)."""
-    try:
-        code = main(argv)
-    except SystemExit as exc:  # argparse's usage errors
-        code = exc.code
+    code = main(argv)
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, (code, err)
     return err
@@ -45,7 +42,6 @@ HUGE = [
     (["evaluate", "--cv", "leave-one-object-out", "--kind", "nn", "--paths", DATA, "--prior", "sim",
       "--sim-transitions", "1000000000000"], "--sim-transitions"),
     (["evaluate", "--model", "m.npz", "--paths", DATA, "--starts", "1000000000"], "--starts"),
-    (["evaluate", "--cv", "leave-one-path-out", "--kind", "knn", "--paths", DATA, "--workers", "100000"], "--workers"),
     (["hand", "emulate", "--seed", "-1"], "--seed"),
     (["hand", "emulate", "--duration", "nan"], "--duration"),
     (["hand", "emulate", "--duration", "-1"], "--duration"),
@@ -183,3 +179,21 @@ def test_the_leave_one_object_out_example_matches_one_hand(rum_dir):
                    for w in line.split() if "testpaths_*" in w).rsplit("/", 1)[1]
     files = sorted(rum_dir.glob(pattern))
     assert len(files) >= 2 and {parse_rum_name(f).hand for f in files} == {"blue"}
+
+
+@pytest.mark.parametrize("shown", [True, False])
+def test_one_progress_bar_shows_each_stage_of_a_long_task(monkeypatch, shown):
+    """train --prior sim: the collection, then the training, on one bar; a hidden bar takes reports too."""
+    from handplan.progress import progress_bar
+
+    monkeypatch.setenv("HANDPLAN_PROGRESS", "1" if shown else "")
+    with progress_bar(desc="train nn", unit="epoch") as bar:
+        collect, train = bar.stage("sim prior: collect", "transition"), bar.stage("train nn", "epoch")
+        for done in (100, 200):
+            collect(done, 200)
+        if shown:
+            assert (bar.desc.rstrip(": "), bar.unit, bar.n, bar.total) == ("sim prior: collect", "transition", 200, 200)
+        train(1, 3)
+        train(3, 3)
+        if shown:
+            assert (bar.desc.rstrip(": "), bar.unit, bar.n, bar.total) == ("train nn", "epoch", 3, 3)

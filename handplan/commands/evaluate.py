@@ -56,8 +56,7 @@ from handplan import stopping
 from handplan.argtypes import (MAX_ENSEMBLE, MAX_EPOCHS, MAX_HORIZON, MAX_SIM_TRANSITIONS, MAX_STARTS,
                                MIN_SIM_TRANSITIONS, count, seed)
 from handplan.bench.anchors import bucket_label, parse_buckets, reference_gp, reference_gp_bucket, reference_key
-from handplan.commands.train import (add_on_off, load_training_data, object_feature_option, parse_index_list,
-                                     require_positive)
+from handplan.commands.train import add_on_off, load_training_data, object_feature_option, parse_index_list
 from handplan.commands.transfer import run_curve
 from handplan.data.dataset import load_any
 from handplan.data.paths import paths_from_file, starts_trained_on
@@ -144,7 +143,6 @@ def _horizons(text: str) -> list[int]:
 
 def _train_options(args) -> dict:
     opts = {"context": args.context}
-    require_positive(args, "--epochs", "--ensemble")
     if args.kind == "nn":
         opts.update(epochs=args.epochs, ensemble=args.ensemble, multistep=args.multistep)
     if args.object_features:
@@ -197,8 +195,6 @@ def run(args) -> int:
     buckets = parse_buckets(args.buckets)
     if (args.cv or args.datasize) and not args.kind:
         raise InputError("--kind", None, "--cv and --datasize train models: say which kind (nn, gp, local-gp, knn)")
-    if args.starts < 1:
-        raise InputError("--starts", None, "expected a positive count")
     if args.pool and not args.cv:
         raise InputError("--pool", None, "pooled training paths go with --cv")
     if args.csv and not args.cv:
@@ -277,17 +273,28 @@ def run(args) -> int:
     report["wall_seconds"] = round(time.perf_counter() - t_start, 1)
     if stopped is not None:
         report["stopped"] = f"by {stopping.signal_name(stopped.signum)}: {stopped.kept}"
-    if args.csv:
-        save_or_keep(args.csv, lambda path: _write_csv(path, csv_rows), "--csv")
-    if args.plot and curves:
-        objects = {key: _object_of(f) for f in args.paths for key in (_label(f), f"{args.kind} {_label(f)}")}
-        save_or_keep(args.plot, lambda path: ev.plot_rmse(curves, path, title="position RMSE vs horizon",
-                                                          objects=objects), "--plot")
     if args.json:
         json.dump(report, sys.stdout, indent=1)
         print()
     else:
         _print_report(report)
+    # the files after the report: a write that still fails keeps its copy (named in the error) and loses
+    # neither the report nor the other file
+    writes = []
+    if args.csv:
+        writes.append(lambda: save_or_keep(args.csv, lambda path: _write_csv(path, csv_rows), "--csv"))
+    if args.plot and curves:
+        objects = {key: _object_of(f) for f in args.paths for key in (_label(f), f"{args.kind} {_label(f)}")}
+        writes.append(lambda: save_or_keep(args.plot, lambda path: ev.plot_rmse(
+            curves, path, title="position RMSE vs horizon", objects=objects), "--plot"))
+    failed = []
+    for write in writes:
+        try:
+            write()
+        except InputError as exc:
+            failed.append(exc)
+    if failed:
+        raise failed[0] if len(failed) == 1 else InputError("--csv, --plot", None, "; ".join(map(str, failed)))
     if stopped is not None:
         raise stopped
     return 0
