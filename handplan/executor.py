@@ -83,7 +83,7 @@ from multiprocessing.connection import wait as wait_for
 from typing import Any, Callable, Iterable, Iterator
 
 from handplan import stopping
-from handplan.argtypes import MAX_WORKERS, count
+from handplan.argtypes import count
 from handplan.errors import DependencyNotInstalled, HandplanError, InputError
 
 __all__ = ["Executor", "ExecutorSpec", "TaskError", "WorkerLost", "get_executor", "add_executor_arguments",
