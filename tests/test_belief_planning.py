@@ -17,7 +17,7 @@ from handplan.geometry import CollisionChecker
 from handplan.objects import get_object
 from handplan.planners import plan
 from handplan.planners.belief import BeliefAdapter, BeliefRisk
-from handplan.scenario import Goal, Obstacle, RobustSpec, scenario_from_dict
+from handplan.scenario import Goal, RobustSpec, scenario_from_dict
 
 from scenario_fixtures import SMALL  # noqa: E402  (tests/ is on sys.path)
 

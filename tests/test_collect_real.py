@@ -343,7 +343,7 @@ def test_a_finished_run_puts_the_object_back_so_the_next_one_starts_with_a_grasp
 
 def test_the_look_before_a_grasp_counts_frames_so_a_slow_camera_still_sees_the_object(fast_emulator):
     region = GraspRegion.around(load_hand("blue").palm_center)
-    with open_for_tracking(port=fast_emulator.path, baud=1_000_000, camera="synthetic", calibration=FAST_CAL,
+    with open_for_tracking(port=fast_emulator.path, baud=1_000_000, camera="synthetic", calibration=QUICK_GRASP,
                            background_camera=True, require_object=False, latency_ms=LATENCY) as hand:
         observe = hand.observe
 
