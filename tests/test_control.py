@@ -505,3 +505,27 @@ def test_absurd_mppi_options_are_one_line_errors(sim_plan, options, key):
     with pytest.raises(InputError) as err:
         make_controller("mppi", SimModel("cyl35"), Reference.from_plan(p), sc, options=options)
     assert err.value.source == "controller.options" and err.value.field == key
+
+
+def test_a_spread_weight_makes_the_carrot_prefer_actions_the_members_agree_on(small_ensemble):
+    """`controller.options.spread`: distance to the carrot plus the weight times the predicted position
+    spread; 0 (the default) is the plain carrot, a large weight the most certain action."""
+    from handplan.dynamics import load_model
+
+    model = load_model(small_ensemble)
+    sc = scenario_from_dict(SMALL, "<small>")
+    _, first, row = scenario_start(sc)
+    reference = Reference(np.vstack([row[:2], row[:2] + [3.0, 0.0]]))
+    target = row[:2] + np.array([2.0, 1.0])
+    picks = {}
+    for weight in (0.0, 1e3):
+        ctrl = make_controller("carrot", model, reference, sc, options={"spread": weight})
+        ctrl.reset(row, first)
+        pos, std = ctrl.predictor.next_positions(row, DISCRETE_ACTIONS, with_std=True)
+        picks[weight] = (ctrl.choose(row, target).action, pos, std)
+    action, pos, std = picks[0.0]
+    assert np.array_equal(action, DISCRETE_ACTIONS[np.argmin(np.hypot(*(pos - target).T))])
+    action, pos, std = picks[1e3]
+    assert np.array_equal(action, DISCRETE_ACTIONS[np.argmin(np.hypot(*std.T))])
+    with pytest.raises(InputError, match="spread"):
+        make_controller("carrot", model, reference, sc, options={"spread": -1})

@@ -23,6 +23,13 @@ times in a row, brought the object less than half as much closer to the
 carrot as predicted is set aside, and the next best tried, until the object
 advances along the path (`misses` per action).
 
+`spread` (not in the reference; 0 by default) makes the carrot prefer actions
+the model is sure of: each candidate's distance to the carrot is increased by
+`spread` times its predicted position spread (the ensemble members' std of
+the next position, mm; a model with no one-step uncertainty adds nothing),
+so that of two actions landing about as close, the one whose outcome the
+members agree on wins.
+
 `paced` (not in the reference) keeps the carrot from running ahead of the
 plan's schedule: the carrot's base is the lesser of the object's progress and
 the step count, so an object ahead of time is held back to the plan's pace
@@ -47,8 +54,9 @@ class CarrotController:
     name = "carrot"
 
     def __init__(self, predictor: StepPredictor, reference: Reference, lookahead: int = 10, gate=None,
-                 goal=None, actions: np.ndarray = DISCRETE_ACTIONS, paced: bool = False):
+                 goal=None, actions: np.ndarray = DISCRETE_ACTIONS, paced: bool = False, spread: float = 0.0):
         self.paced = bool(paced)
+        self.spread = float(spread)
         self.predictor = predictor
         self.reference = reference
         self.lookahead = int(lookahead)
@@ -120,6 +128,9 @@ class CarrotController:
             roll = self.predictor.rollout_positions(row, held)
             d = np.min(np.hypot(roll[..., 0] - target[0], roll[..., 1] - target[1]), axis=1)
             self.lookaheads += 1
+        if self.spread and std is not None:
+            # after the look-ahead test, which asks whether any action comes closer at all
+            d = d + self.spread * np.nan_to_num(np.hypot(std[:, 0], std[:, 1]), nan=0.0)
         pf = None
         refused = 0
         if self.gate is not None:

@@ -163,12 +163,15 @@ def make_controller(kind: str, model, reference: Reference, scenario, gate=None,
 def _make(kind: str, model, reference: Reference, scenario, gate, opts: dict):
     cs = scenario.controller
     if kind == "carrot":
-        unknown = set(opts) - {"paced"}
+        unknown = set(opts) - {"paced", "spread"}
         if unknown:
             raise InputError("controller.options", ", ".join(sorted(unknown)),
-                             "unknown carrot option; expected paced")
+                             "unknown carrot option; expected paced or spread")
+        spread = opts.get("spread", 0.0)
+        if isinstance(spread, bool) or not isinstance(spread, (int, float)) or not 0.0 <= spread <= 1e3:
+            raise InputError("controller.options", "spread", f"expected a weight in [0, 1000], got {spread!r}")
         return CarrotController(StepPredictor(model), reference, lookahead=cs.lookahead, gate=gate, goal=scenario.goal,
-                                paced=bool(opts.get("paced", False)))
+                                paced=bool(opts.get("paced", False)), spread=float(spread))
     if kind == "mpc":
         return MPCController(model, reference, horizon=cs.horizon, gate=gate, goal=scenario.goal,
                              lookahead=cs.lookahead, **opts)
