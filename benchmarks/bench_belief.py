@@ -120,11 +120,13 @@ def main(argv=None) -> int:
     ap.add_argument("--time", type=float, default=20.0, help="planning budget per plan, s (default 20)")
     ap.add_argument("--collision", type=float, default=RobustSpec.collision, help="robust: P(collision) bound")
     ap.add_argument("--goal", type=float, default=RobustSpec.goal, help="robust: P(goal) required")
+    ap.add_argument("--feedback", type=int, help="robust: the belief restarts from its mean every this many steps "
+                                                 "(default: open loop)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", metavar="FILE", help="write every plan's row here")
     args = ap.parse_args(argv)
     model = args.model or str(trained_ensemble(args.transitions))
-    robust = RobustSpec(collision=args.collision, goal=args.goal)
+    robust = RobustSpec(collision=args.collision, goal=args.goal, feedback=args.feedback)
     names = [s.strip() for s in args.scenarios.split(",") if s.strip()]
     tasks = [(n, model, mode, seed, args.time, robust, args.trials, args.hand_noise)
              for n in names for seed in range(args.plans) for mode in ("naive", "robust")]

@@ -198,6 +198,7 @@ class RobustSpec:
     goal: float = 0.9  # at least this P(the object is inside the goal region) at the end
     drop: float | None = None  # at most this P(a drop) over the whole plan (the failure gate's); None: reported only
     samples: int = 64  # Gaussian samples per state for the collision and goal probabilities
+    feedback: int | None = None  # steps after which the tracker has corrected the belief (None: open loop)
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -586,13 +587,15 @@ def _robust(ctx: _Ctx, value) -> RobustSpec:
     """`planner.robust`: true (the default bounds) or a mapping of them."""
     if value is True:
         return RobustSpec()
-    d = ctx.mapping(value, "planner.robust", ("collision", "goal", "drop", "samples"))
+    d = ctx.mapping(value, "planner.robust", ("collision", "goal", "drop", "samples", "feedback"))
     kw: dict = {}
     for k in ("collision", "goal", "drop"):
         if d.get(k) is not None:
             kw[k] = ctx.number(d[k], f"planner.robust.{k}", lo=0.0, hi=1.0)
     if "samples" in d:
         kw["samples"] = ctx.integer(d["samples"], "planner.robust.samples", minimum=8, maximum=MAX_ROBUST_SAMPLES)
+    if d.get("feedback") is not None:
+        kw["feedback"] = ctx.integer(d["feedback"], "planner.robust.feedback", minimum=1, maximum=MAX_CONTROL_STEPS)
     return RobustSpec(**kw)
 
 

@@ -59,7 +59,7 @@ def test_the_belief_particles_are_the_members_rolled_out(small_ensemble):
 
     model = load_model(small_ensemble)
     adapter = BeliefAdapter(model)
-    assert adapter.members == 3 and adapter.size == 3 * len(model.features)
+    assert adapter.members == 3 and adapter.size == 3 * len(model.features) + 1  # the particles, their age
     sc = scenario_from_dict(SMALL, "<small>")
     from handplan.scenario_start import scenario_start
 
@@ -145,3 +145,29 @@ def test_with_the_deterministic_sim_a_robust_plan_is_todays_plan(tmp_path):
     (a, _), (b, summary) = out
     assert a["actions"] == b["actions"] and a["states"] == b["states"]
     assert summary["stats"]["belief"]["p_goal"] == 1.0 and summary["stats"]["belief"]["p_collision_max"] == 0.0
+
+
+def test_with_feedback_the_belief_restarts_from_its_mean_every_few_steps(small_ensemble):
+    """`feedback: L`: the tracker sees the object again, so the spread is what L steps can get wrong."""
+    from handplan.dynamics import load_model
+    from handplan.scenario_start import scenario_start
+
+    model = load_model(small_ensemble)
+    sc = scenario_from_dict(SMALL, "<small>")
+    hand, first, start_row = scenario_start(sc)
+    open_loop, tracked = BeliefAdapter(model), BeliefAdapter(model, feedback=5)
+    a_ms = open_loop.initial(hand, first, start_row)
+    b_ms = tracked.initial(hand, first, start_row)
+    action = np.array([1.0, -1.0])
+    for t in range(12):
+        a_ms, _ = open_loop.step(a_ms, action)
+        b_ms, _ = tracked.step(b_ms, action)
+        if t == 9:  # the belief after ten steps collapses before the eleventh
+            mean_then = tracked.mean(b_ms)
+    assert b_ms[-1] == 2 and a_ms[-1] == 12
+    again = model.step_members(np.repeat(mean_then[None, None], 3, axis=0), action[None], None)[:, 0]
+    again = model.step_members(again[:, None], action[None], None)[:, 0]
+    np.testing.assert_allclose(tracked.particles(b_ms), again)
+    assert np.trace(tracked.position_cov(b_ms)) < np.trace(open_loop.position_cov(a_ms))
+    spec = scenario_from_dict({**SMALL, "planner": {"robust": {"feedback": 20}}}, "<s>").planner.robust
+    assert spec.feedback == 20

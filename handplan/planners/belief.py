@@ -17,6 +17,12 @@ plans on the belief instead of the mean:
   estimated with a fixed set of `samples` standard-normal draws, so a plan is
   reproducible, and a state far from every obstacle (4 standard deviations
   beyond the broad phase's boxes) skips them.
+- **Feedback** (`feedback: L`): a plan is tracked in closed loop, and the
+  tracker sees the object again; with `feedback` set, the belief collapses
+  to its mean every L steps, so a state's spread is what the model can get
+  wrong in L steps (the tracking error), not what it gets wrong over the
+  whole plan open loop (the default, None: the plan's promise holds without
+  feedback).
 - **Drops**: the failure gate's P(fail) of each step accumulates into
   P(no drop over the plan) = prod(1 - p_t); with `drop` set, a step that
   takes the whole plan's P(drop) above it is invalid.
@@ -52,11 +58,12 @@ SAMPLE_SEED = 20201
 
 
 class BeliefAdapter(LearnedAdapter):
-    """An ensemble model's belief: the model state is the M members' particles, (M * k,) flat."""
+    """An ensemble model's belief: the model state is the M members' particles, (M * k,) flat, then the
+    steps since the belief was last collapsed to its mean (`feedback`)."""
 
     kind = "belief"
 
-    def __init__(self, model):
+    def __init__(self, model, feedback: int | None = None):
         hint = "belief-space planning steps an NN ensemble's members (train with --ensemble 3)"
         require(model, Capability.ROLLOUT_UNCERTAINTY, hint)
         if model.regressor.propagation != "members":
@@ -65,17 +72,18 @@ class BeliefAdapter(LearnedAdapter):
         super().__init__(model)
         self.members = int(model.regressor.ensemble)
         self.k = self.size
-        self.size = self.members * self.k
+        self.size = self.members * self.k + 1
         self.variance_scale = model.variance_scale
+        self.feedback = None if feedback is None else int(feedback)
 
     def particles(self, ms: np.ndarray) -> np.ndarray:
-        return ms.reshape(self.members, self.k)
+        return ms[:-1].reshape(self.members, self.k)
 
     def mean(self, ms: np.ndarray) -> np.ndarray:
         return self.particles(ms).mean(axis=0)
 
     def initial(self, hand, episode_row, start_row) -> np.ndarray:
-        return np.tile(super().initial(hand, episode_row, start_row), self.members)
+        return np.append(np.tile(super().initial(hand, episode_row, start_row), self.members), 0.0)
 
     def pose(self, ms) -> tuple[float, float, float]:
         return super().pose(self.mean(ms))
@@ -85,8 +93,12 @@ class BeliefAdapter(LearnedAdapter):
 
     def step(self, ms: np.ndarray, action: np.ndarray, key: int | None = None) -> tuple[np.ndarray, bool]:
         self.calls += self.members
-        nxt = self.model.step_members(self.particles(ms)[:, None, :], action[None, :], self.ctx)[:, 0]
-        return nxt.reshape(-1), True
+        parts, age = self.particles(ms), ms[-1]
+        if self.feedback is not None and age >= self.feedback:
+            # the tracker has seen the object again: the belief restarts from its mean
+            parts, age = np.repeat(parts.mean(axis=0)[None], self.members, axis=0), 0.0
+        nxt = self.model.step_members(parts[:, None, :], action[None, :], self.ctx)[:, 0]
+        return np.append(nxt.reshape(-1), age + 1.0), True
 
     def lookahead(self, ms: np.ndarray, actions: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
         # the steering heuristic looks ahead from the mean (it only ranks candidate actions)

@@ -72,7 +72,8 @@ def build_problem(scenario, model=None, *, planner_spec=None, gate="scenario", t
     sc = _resolve(scenario)
     adapter, label = resolve_model(model, sc)
     if (planner_spec or sc.planner).robust is not None and adapter.kind == "learned":
-        adapter = BeliefAdapter(adapter.model)  # the sim, deterministic, keeps its own
+        # the sim, deterministic, keeps its own
+        adapter = BeliefAdapter(adapter.model, feedback=(planner_spec or sc.planner).robust.feedback)
     if gate == "scenario":
         gate_obj = FailureGate.resolve(sc.gate)
         if threshold is None and sc.gate is not None:
