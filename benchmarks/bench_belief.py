@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from handplan.control.session import perturbed_hand
+from handplan.control.session import perturbed_hand, track_scenario
 from handplan.dynamics.hand_params import load_hand
 from handplan.geometry import CollisionChecker
 from handplan.planners import plan
@@ -70,9 +70,16 @@ def replay(sc, actions, hand_params, grasp_seed: int | None) -> dict:
     return {"goal": bool(sc.goal.satisfied(x, y, ang)), "touched": touched, "dropped": False, "failed": False}
 
 
+def tracked(sc, p, hand_params, grasp_seed: int | None) -> dict:
+    """The plan tracked in closed loop by the carrot with the sim as its model."""
+    result, fig = track_scenario(sc, p, "carrot", model="sim", hand_params=hand_params, seed=grasp_seed)
+    return {"goal": bool(fig["success"]), "touched": bool(fig.get("collision_steps", 0)),
+            "dropped": result.stop == "dropped", "failed": result.stop in ("dropped", "hand_stopped")}
+
+
 def run_plan(task) -> dict:
     """One plan (its own process) and its replays."""
-    name, model, mode, seed, budget, robust, trials, noise = task
+    name, model, mode, seed, budget, robust, trials, noise, closed = task
     sc = load_scenario(name)
     if mode == "robust":
         sc = dataclasses.replace(sc, planner=dataclasses.replace(sc.planner, robust=robust))
@@ -82,10 +89,12 @@ def run_plan(task) -> dict:
     if not p.exact:
         return row
     base = load_hand(sc.hand)
-    runs = [replay(sc, p.actions, None, None)]
+    run = (lambda params, grasp: tracked(sc, p, params, grasp)) if closed else \
+        (lambda params, grasp: replay(sc, p.actions, params, grasp))
+    runs = [run(None, None)]
     for t in range(trials):
         rng = np.random.default_rng([seed, t, 7])
-        runs.append(replay(sc, p.actions, perturbed_hand(base, noise, rng), int(rng.integers(0, 2**31 - 1))))
+        runs.append(run(perturbed_hand(base, noise, rng), int(rng.integers(0, 2**31 - 1))))
     row["nominal"] = runs[0]
     row["noisy"] = runs[1:]
     return row
@@ -122,13 +131,15 @@ def main(argv=None) -> int:
     ap.add_argument("--goal", type=float, default=RobustSpec.goal, help="robust: P(goal) required")
     ap.add_argument("--feedback", type=int, help="robust: the belief restarts from its mean every this many steps "
                                                  "(default: open loop)")
+    ap.add_argument("--track", action="store_true",
+                    help="replay by closed-loop carrot tracking (the sim as its model) instead of open loop")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", metavar="FILE", help="write every plan's row here")
     args = ap.parse_args(argv)
     model = args.model or str(trained_ensemble(args.transitions))
     robust = RobustSpec(collision=args.collision, goal=args.goal, feedback=args.feedback)
     names = [s.strip() for s in args.scenarios.split(",") if s.strip()]
-    tasks = [(n, model, mode, seed, args.time, robust, args.trials, args.hand_noise)
+    tasks = [(n, model, mode, seed, args.time, robust, args.trials, args.hand_noise, args.track)
              for n in names for seed in range(args.plans) for mode in ("naive", "robust")]
     with ProcessPoolExecutor(args.workers, max_tasks_per_child=1) as pool:
         rows = []
@@ -137,7 +148,8 @@ def main(argv=None) -> int:
             print(f"[{i + 1}/{len(tasks)}] {row['scenario']} {row['mode']} seed {row['seed']}: "
                   f"{'exact' if row['exact'] else 'no plan'}", file=sys.stderr, flush=True)
     print(f"model {model}; robust: P(collision) <= {robust.collision:g} per state, P(goal) >= {robust.goal:g}; "
-          f"{args.trials} perturbed hands per plan (hand noise {args.hand_noise:g}), open-loop replays")
+          f"{args.trials} perturbed hands per plan (hand noise {args.hand_noise:g}), "
+          + ("closed-loop carrot tracking" if args.track else "open-loop replays"))
     head = (f"{'scenario':<18} {'mode':<7} {'exact':>7} {'steps':>6} {'solve s':>8} {'goal nom':>9} "
             f"{'goal noisy':>11} {'touched':>8} {'failed':>7} {'claimed P(goal)':>16} {'max P(coll)':>12}")
     print(head)
