@@ -126,6 +126,8 @@ def _plan(args, scenario) -> int:
         result = plan(scenario, model=args.model, planner=args.planner, time=args.time, seed=args.seed,
                       controls=args.controls, progress=lambda t, b: bar.update_to(round(min(t, b), 1)),
                       robust=True if args.robust else None)
+        bar.update_to(round(min(result.solve_time, budget), 1))  # where the search ended, however quickly
+        bar.finish(f"{result.status} in {result.solve_time:.1f} s")
     if learned is not None:
         late = coverage_warnings(learned, path=result.positions)
         _warn(late)

@@ -343,6 +343,9 @@ def _planner(args):
                     keep_alive()
 
             p = plan(scenario, model=args.model, progress=progress)
+            # a plan found before the first report (every 0.2 s) still shows where the search ended
+            bar.update_to(round(min(p.solve_time, budget), 1))
+            bar.finish(f"{p.status} in {p.solve_time:.1f} s")
         if not p.exact:
             print(f"handplan track: no plan reaches the goal within {budget:g} s; following the closest one "
                   f"({p.predicted_goal_error_mm:.1f} mm short)", file=sys.stderr)
