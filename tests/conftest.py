@@ -44,15 +44,21 @@ def rum_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
-def small_nn(tmp_path_factory) -> Path:
-    """A small NN of cyl35 trained on a few thousand sim transitions."""
+def shoot_data(tmp_path_factory):
+    """3,000 sim transitions of cyl35 on the blue hand, shooting exploration: the one sim dataset
+    the model, control, planning and transfer tests share (collected once per session)."""
     from handplan.data.collection import CollectionConfig, collect
+
+    return collect(CollectionConfig(object="cyl35", transitions=3000, seed=3, strategy="shoot",
+                                    max_episode_steps=800), tmp_path_factory.mktemp("shoot") / "cyl35.npz")
+
+
+@pytest.fixture(scope="session")
+def small_nn(tmp_path_factory, shoot_data) -> Path:
+    """A small NN of cyl35 trained on `shoot_data`."""
     from handplan.dynamics.training import train_model
 
-    d = tmp_path_factory.mktemp("nn")
-    data = collect(CollectionConfig(object="cyl35", transitions=3000, seed=3, strategy="shoot",
-                                    max_episode_steps=800), d / "cyl35.npz")
-    model = train_model("nn", data, seed=0, epochs=10, hidden=(32, 32))
-    path = d / "cyl35_nn.npz"
+    model = train_model("nn", shoot_data, seed=0, epochs=10, hidden=(32, 32))
+    path = tmp_path_factory.mktemp("nn") / "cyl35_nn.npz"
     model.save(path)
     return path

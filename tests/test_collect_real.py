@@ -7,7 +7,6 @@ is under test, runs go at 20 Hz and grasp in fewer, larger steps (`quick`): the 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import re
@@ -24,17 +23,15 @@ from handplan.data.dataset import Dataset
 from handplan.data.rum import read_raw_episodes, read_validation_paths, write_validation_paths
 from handplan.data.transitions import STEP_FLAGS, Episode
 from handplan.errors import InputError
-from handplan.hardware.calibration import load_calibration, save_calibration
+from handplan.hardware.calibration import save_calibration
 from handplan.hardware.emulator import ServoEmulator
 from handplan.hardware.emulator_state import read_reset_request, reset_request_path
 from handplan.hardware.episodes import EndDetector, GraspRegion, is_drop, is_failure, observation_flags
 from handplan.hardware.resets import CommandReset, OperatorReset, ResetFailed, parse_reset
-from hardware_fixtures import LATENCY, wait_for  # noqa: E402  (tests/ is on sys.path)
+from hardware_fixtures import LATENCY, QUICK_GRASP, wait_for  # noqa: E402  (tests/ is on sys.path)
 
 ENV = dict(os.environ, OMP_NUM_THREADS="1")
 RUN_TIMEOUT = 240  # s: a loaded 2-core machine
-#: the default hand, grasping in fewer, larger steps
-QUICK_GRASP = dataclasses.replace(load_calibration(), grasp_step=0.01, grasp_period=0.05)
 QUICK_RATE = "20"
 
 

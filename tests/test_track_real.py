@@ -1,5 +1,8 @@
 """`handplan track --real` end to end without hardware: bytes to the servo emulator over a pty,
-marker images from the synthetic camera through the ArUco tracker."""
+marker images from the synthetic camera through the ArUco tracker.
+
+The first run is the user's, whole: 10 Hz and the default calibration. The others grasp in fewer,
+larger steps (`QUICK_GRASP`), and the one that tracks to the goal runs at 20 Hz: the same pipeline, sooner."""
 
 from __future__ import annotations
 
@@ -13,27 +16,38 @@ import numpy as np
 import pytest
 import yaml
 
+from handplan.cli import main
+from handplan.hardware.calibration import save_calibration
 from handplan.hardware.emulator import ServoEmulator
 from handplan.planners import plan
 from handplan.scenario import scenario_from_dict
-from hardware_fixtures import child_pids, wait_for  # noqa: E402  (tests/ is on sys.path)
+from hardware_fixtures import QUICK_GRASP, child_pids, wait_for  # noqa: E402  (tests/ is on sys.path)
 from scenario_fixtures import SMALL  # noqa: E402
 
 
 @pytest.fixture
-def emulator():
+def default_emulator():
+    """The emulated default hand, as `handplan hand emulate` runs it."""
     with ServoEmulator(baud=1_000_000, sim="cyl35", publish_state=True) as e:
         yield e
 
 
-def test_track_real_on_the_emulator_with_the_synthetic_camera(tmp_path, emulator):
+@pytest.fixture
+def emulator(tmp_path):
+    """The emulated hand grasping quickly; `quick` are the track options that use its calibration file."""
+    with ServoEmulator(baud=1_000_000, sim="cyl35", publish_state=True, calibration=QUICK_GRASP) as e:
+        e.quick = ["--calibration", str(save_calibration(QUICK_GRASP, tmp_path / "quick_grasp.yaml"))]
+        yield e
+
+
+def test_track_real_on_the_emulator_with_the_synthetic_camera(tmp_path, default_emulator):
     sc = scenario_from_dict(SMALL, "<small>")
     p = plan(sc, model="sim", seed=0)
     scen = tmp_path / "small.yaml"
     scen.write_text(yaml.safe_dump(SMALL))
     p.save(tmp_path / "plan.json")
     run = subprocess.run([sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan", str(tmp_path / "plan.json"),
-                          "--real", "--port", emulator.path, "--baud", "1000000", "--camera", "synthetic",
+                          "--real", "--port", default_emulator.path, "--baud", "1000000", "--camera", "synthetic",
                           "--model", "sim", "--json", "--out", str(tmp_path / "run.json")],
                          capture_output=True, text=True, timeout=300)
     assert run.returncode in (0, 1), run.stderr
@@ -45,7 +59,7 @@ def test_track_real_on_the_emulator_with_the_synthetic_camera(tmp_path, emulator
     assert np.isfinite(rows[:, :2]).all() and np.isfinite(rows[:, 11:13]).all()
     assert fig["stop"] == "goal", fig
     # torque is off once the command has exited
-    assert not any(s.torque_enabled for s in emulator.servos.values())
+    assert not any(s.torque_enabled for s in default_emulator.servos.values())
 
 
 def test_track_real_needs_a_port_and_a_camera(tmp_path):
@@ -56,12 +70,24 @@ def test_track_real_needs_a_port_and_a_camera(tmp_path):
     assert r.returncode == 2 and "--port" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_track_rate_is_checked_and_only_applies_with_real(tmp_path, capsys):
+    scen = tmp_path / "small.yaml"
+    scen.write_text(yaml.safe_dump(SMALL))
+    assert main(["track", str(scen), "--rate", "20"]) == 2
+    assert "only apply with --real" in capsys.readouterr().err
+    for bad in ("0", "51", "inf"):
+        assert main(["track", str(scen), "--real", "--port", "/dev/null", "--camera", "synthetic", "--rate", bad]) == 2
+        err = capsys.readouterr().err
+        assert "--rate: expected a control rate in [1, 50] Hz" in err and len(err.strip().splitlines()) == 1, err
+
+
 def test_track_real_without_a_plan_plans_from_its_own_grasp(tmp_path, emulator):
     scen = tmp_path / "small.yaml"
     scen.write_text(yaml.safe_dump(SMALL))
     run = subprocess.run([sys.executable, "-m", "handplan.cli", "track", str(scen), "--real", "--port", emulator.path,
                           "--baud", "1000000", "--camera", "synthetic", "--model", "sim", "--json",
-                          "--out", str(tmp_path / "run.json")], capture_output=True, text=True, timeout=300)
+                          "--out", str(tmp_path / "run.json"), *emulator.quick],
+                         capture_output=True, text=True, timeout=300)
     assert run.returncode in (0, 1), run.stderr
     fig = json.loads(run.stdout)
     assert fig["plan"] == "planned from the real grasp" and fig["stop"] == "goal", fig
@@ -79,7 +105,7 @@ def test_sigkill_of_track_real_leaves_the_hand_released(tmp_path, emulator):
     plan(sc, model="sim", seed=0).save(tmp_path / "plan.json")
     proc = subprocess.Popen([sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan",
                              str(tmp_path / "plan.json"), "--real", "--port", emulator.path, "--baud", "1000000",
-                             "--camera", "synthetic", "--model", "sim", "--max-steps", "100000"],
+                             "--camera", "synthetic", "--model", "sim", "--max-steps", "100000", *emulator.quick],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     servos = list(emulator.servos.values())
     try:
@@ -106,7 +132,7 @@ def test_a_servo_dying_mid_run_is_named_and_the_other_released(tmp_path, emulato
     plan(sc, model="sim", seed=0).save(tmp_path / "plan.json")
     proc = subprocess.Popen([sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan",
                              str(tmp_path / "plan.json"), "--real", "--port", emulator.path, "--baud", "1000000",
-                             "--camera", "synthetic", "--model", "sim", "--max-steps", "100000"],
+                             "--camera", "synthetic", "--model", "sim", "--max-steps", "100000", *emulator.quick],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert wait_for(lambda: emulator.phase == "held" and all(
@@ -131,7 +157,8 @@ def test_emulator_killed_mid_run_ends_track_real_in_one_line(tmp_path):
     scen = tmp_path / "small.yaml"
     scen.write_text(yaml.safe_dump(SMALL))
     plan(sc, model="sim", seed=0).save(tmp_path / "plan.json")
-    emu = subprocess.Popen([sys.executable, "-m", "handplan.cli", "hand", "emulate", "--baud", "1000000"],
+    quick = ["--calibration", str(save_calibration(QUICK_GRASP, tmp_path / "quick_grasp.yaml"))]
+    emu = subprocess.Popen([sys.executable, "-m", "handplan.cli", "hand", "emulate", "--baud", "1000000", *quick],
                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     track = None
     try:
@@ -139,7 +166,7 @@ def test_emulator_killed_mid_run_ends_track_real_in_one_line(tmp_path):
         state = emulator_state_provider(port)
         track = subprocess.Popen([sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan",
                                   str(tmp_path / "plan.json"), "--real", "--port", port, "--baud", "1000000",
-                                  "--camera", "synthetic", "--model", "sim", "--max-steps", "100000"],
+                                  "--camera", "synthetic", "--model", "sim", "--max-steps", "100000", *quick],
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         # driving: the fingers press the object
         assert wait_for(lambda: np.all(np.abs(state()[11:13]) > 5), timeout=120.0), track.poll()

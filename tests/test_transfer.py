@@ -34,8 +34,9 @@ def _mirrored(data: Dataset) -> Dataset:
 
 
 @pytest.fixture(scope="module")
-def pair(tmp_path_factory):
-    """A blue-hand base model, 300 transitions of another hand, and that hand's validation paths.
+def pair(tmp_path_factory, shoot_data):
+    """A blue-hand base model (on the shared `shoot_data`), 300 transitions of another hand, and that
+    hand's validation paths.
 
     The other hand is the red preset seated 6 mm off in x and y, with 30 % more load per force:
     a second copy of the hand, mounted and wired a little differently."""
@@ -46,9 +47,7 @@ def pair(tmp_path_factory):
     red = load_hand("red")
     other = dataclasses.replace(red, palm_center=(36.0, 31.0), load_scale=1.3 * red.load_scale, name="other")
     (d / "other.yaml").write_text(hand_yaml(other))
-    blue = collect(CollectionConfig(object="cyl35", transitions=3000, seed=2, strategy="shoot", max_episode_steps=800),
-                   d / "blue.npz")
-    base = train_model("nn", blue, seed=0, **SMALL_NN)
+    base = train_model("nn", shoot_data, seed=0, **SMALL_NN)
     base.save(d / "base.npz")
     new = collect(CollectionConfig(object="cyl35", hand=str(d / "other.yaml"), transitions=300, seed=4,
                                    max_episode_steps=800), d / "new.npz")
