@@ -79,6 +79,11 @@ def test_track_rate_is_checked_and_only_applies_with_real(tmp_path, capsys):
         assert main(["track", str(scen), "--real", "--port", "/dev/null", "--camera", "synthetic", "--rate", bad]) == 2
         err = capsys.readouterr().err
         assert "--rate: expected a control rate in [1, 50] Hz" in err and len(err.strip().splitlines()) == 1, err
+    # the controller is timed against the period of the rate asked for, before anything moves
+    assert main(["track", str(scen), "--real", "--port", "/dev/null", "--camera", "synthetic", "--rate", "50",
+                 "--controller", "mppi", "--model", "sim", "--option", "samples=32"]) == 2
+    err = capsys.readouterr().err
+    assert "more than the 20 ms control period" in err and "watchdog" in err, err
 
 
 def test_track_real_without_a_plan_plans_from_its_own_grasp(tmp_path, emulator):

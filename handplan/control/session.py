@@ -191,8 +191,9 @@ def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=
     """Track `plan` on `hand` (default: a simulated hand at the scenario's start, with `hand_params`
     and grasp `seed` when given, whose parameters change mid-run as `drift` says when given), in real
     time at `period` s a step when `realtime`. A given hand is grasped first unless `grasp` is False
-    (it already holds the object; `episode_start` is then its grasp row). `force` tracks a plan made for another scenario of the same object and
-    hand. Returns the run and its figures (`metrics.summarize`)."""
+    (it already holds the object; `episode_start` is then its grasp row). `force` tracks a plan made
+    for another scenario of the same object and hand. Returns the run and its figures
+    (`metrics.summarize`)."""
     if max_steps is not None and not 1 <= max_steps <= MAX_TRACK_STEPS:
         raise InputError("--max-steps", None, f"expected a count in [1, {MAX_TRACK_STEPS}], got {max_steps}")
     check_plan(plan, scenario, force=force)
