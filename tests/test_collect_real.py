@@ -78,8 +78,15 @@ def chunk_rows(partial) -> Dataset | None:
     return Dataset.concatenate([Dataset.load(c) for c in chunks]) if chunks else None
 
 
+def _interruptible() -> None:
+    # Ctrl-C's default action, as in a terminal: a suite started in the background (`pytest &` in a script)
+    # passes SIGINT on ignored, and the collector would never see the signal it is tested with
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def started(cmd, err_file):
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(err_file, "w"), text=True, env=ENV)
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(err_file, "w"), text=True, env=ENV,
+                            preexec_fn=_interruptible)
 
 
 def wait_mid_episode(proc, err_file, emu, episode: int = 2) -> None:
