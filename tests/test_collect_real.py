@@ -7,7 +7,6 @@ is under test, runs go at 20 Hz and grasp in fewer, larger steps (`quick`): the 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import re
@@ -27,20 +26,17 @@ from handplan.dynamics.hand_params import load_hand
 from handplan.data.rum import read_raw_episodes, read_validation_paths, write_validation_paths
 from handplan.data.transitions import STEP_FLAGS, Episode
 from handplan.errors import InputError
-from handplan.hardware.calibration import load_calibration, save_calibration
+from handplan.hardware.calibration import save_calibration
 from handplan.hardware.emulator import ServoEmulator
 from handplan.hardware.emulator_state import read_reset_request, reset_request_path
 from handplan.hardware.episodes import EndDetector, GraspRegion, is_drop, is_failure, observation_flags
-from handplan.hardware.calibration import load_calibration
 from handplan.hardware.real import open_for_tracking
 from handplan.hardware.resets import CommandReset, EmulatorReset, OperatorReset, ResetFailed, parse_reset
-from hardware_fixtures import LATENCY, wait_for  # noqa: E402  (tests/ is on sys.path)
+from hardware_fixtures import LATENCY, QUICK_GRASP, wait_for  # noqa: E402  (tests/ is on sys.path)
 
 ENV = dict(os.environ, OMP_NUM_THREADS="1")
 RUN_TIMEOUT = 240  # s: a loaded 2-core machine
 FAST_PERIOD = 0.05  # s: the library-level runs' control period (the emulator keeps up; the CLI runs at 0.1)
-#: the default hand, grasping in fewer, larger steps
-QUICK_GRASP = dataclasses.replace(load_calibration(), grasp_step=0.01, grasp_period=0.05)
 QUICK_RATE = "20"
 
 
@@ -87,8 +83,15 @@ def chunk_rows(partial) -> Dataset | None:
     return Dataset.concatenate([Dataset.load(c) for c in chunks]) if chunks else None
 
 
+def _interruptible() -> None:
+    # Ctrl-C's default action, as in a terminal: a suite started in the background (`pytest &` in a script)
+    # passes SIGINT on ignored, and the collector would never see the signal it is tested with
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def started(cmd, err_file):
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(err_file, "w"), text=True, env=ENV)
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(err_file, "w"), text=True, env=ENV,
+                            preexec_fn=_interruptible)
 
 
 def wait_mid_episode(proc, err_file, emu, episode: int = 2) -> None:
