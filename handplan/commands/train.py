@@ -46,7 +46,7 @@ import time
 from handplan import stopping
 from handplan.argtypes import (MAX_ENSEMBLE, MAX_EPOCHS, MAX_HORIZON, MAX_LAYER, MAX_LAYERS, MAX_NEIGHBOURS,
                                MAX_NN_PARAMETERS, MAX_SIM_TRANSITIONS, MAX_SMOOTH, MAX_WORKERS, MIN_SIM_TRANSITIONS,
-                               count, seed)
+                               count, number, seed)
 from handplan.data.dataset import Dataset, load_any
 from handplan.data.paths import paths_from_file
 from handplan.data.rum import parse_rum_name
@@ -110,7 +110,7 @@ def add_arguments(p) -> None:
                    help="--prior sim: read the sim data from FILE if it exists, else collect it into FILE")
     p.add_argument("--workers", type=count(1, MAX_WORKERS), default=1, metavar="K",
                    help="--prior sim: collection worker processes")
-    p.add_argument("--variance-scale", type=float, metavar="S",
+    p.add_argument("--variance-scale", type=number(above=0.0, what="a variance scale"), metavar="S",
                    help="store S as the model's calibration: its rollout covariances are multiplied by S "
                         "(fit it with evaluate --cv leave-one-object-out --uncertainty)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")

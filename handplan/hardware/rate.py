@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+from handplan.argtypes import number
 from handplan.errors import InputError
 from handplan.layout import CONTROL_PERIOD
 
@@ -18,7 +19,8 @@ RATE_LIMITS_HZ = (1.0, 50.0)  # one step a second to the servo bus's comfortable
 
 
 def add_rate_argument(group) -> None:
-    group.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, metavar="HZ",
+    group.add_argument("--rate", type=number(*RATE_LIMITS_HZ, what="a control rate in Hz"), default=DEFAULT_RATE_HZ,
+                       metavar="HZ",
                        help=f"control rate (default {DEFAULT_RATE_HZ:g}, the rate of the RUM data and the models; "
                             f"{RATE_LIMITS_HZ[0]:g} to {RATE_LIMITS_HZ[1]:g})")
 
