@@ -89,6 +89,14 @@ class LogProgress:
     def refresh(self) -> None:
         pass
 
+    def stage(self, desc: str, unit: str):
+        """`_Bar.stage`: the first report of a stage renames the task and restarts its count."""
+        def report(done: float, total: float | None = None) -> None:
+            if self.unit != unit or self.desc != desc:
+                self.desc, self.unit, self.n, self._tenths = desc, unit, 0, 0
+            self.update_to(done, total)
+        return report
+
     def finish(self, note: str | None = None) -> None:
         self._finished = True  # where the work ended: no time left to foretell
         if note:

@@ -172,7 +172,7 @@ def test_executor_flags_need_benchmark_and_valid_values(tmp_path, capsys):
         (["--workers", "2"], "only apply with --benchmark"),
         (["--executor", "ray"], "only apply with --benchmark"),
         ([*bench, "--executor", "dask"], "expected local, ray or ray=ADDRESS, got 'dask'"),
-        ([*bench, "--workers", "0"], "--workers: expected a whole number from 1 to 256, got '0'"),
+        ([*bench, "--workers", "0"], "--workers: expected a whole number of at least 1, got '0'"),
         # the model is checked before any executor starts
         ([*bench, "--executor", "ray", "--model", str(tmp_path / "missing.npz")], "model file not found"),
     ]

@@ -209,7 +209,7 @@ def test_repeated_signals_to_compare_on_a_pool_end_it_cleanly_with_no_process_le
 def test_a_hang_up_stops_a_sim_collection_keeping_every_finished_episode(tmp_path):
     out = tmp_path / "x.npz"
     partial = tmp_path / "x.npz.partial"
-    cmd = CLI + ["collect", "--object", "cyl35", "--transitions", "100000000", "--max-episode-steps", "100",
+    cmd = CLI + ["collect", "--object", "cyl35", "--transitions", "10000000", "--max-episode-steps", "100",
                  "--chunk", "300", "--workers", "2", "--out", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, HANDPLAN_PROGRESS="0"), start_new_session=True)

@@ -305,6 +305,7 @@ class _Run:
         self.metadata = config.metadata(load_hand(config.hand).to_dict())
         self.chunks = ChunkWriter(out, json.loads(json.dumps(self.metadata)), chunk_transitions)
         self.episodes, self.next_index = self.chunks.existing(resume)
+        self.episodes = _first_transitions(self.episodes, config.transitions)  # a resume asking for fewer
         self.done = sum(len(e) for e in self.episodes)
         self.last_index = self.next_index - 1  # the last episode index consumed
         self.failed_grasps = 0  # in a row
@@ -340,6 +341,17 @@ class _Run:
         save_or_keep(self.out, dataset.save)  # the chunks stay for --resume when this fails
         self.chunks.remove()
         return dataset
+
+
+def _first_transitions(episodes: list[Episode], n: int) -> list[Episode]:
+    """The episodes holding the first `n` transitions, the last one cut where they end."""
+    out, left = [], n
+    for ep in episodes:
+        if left <= 0:
+            break
+        out.append(ep if len(ep) <= left else ep.head(left))
+        left -= len(out[-1])
+    return out
 
 
 def _episode_tasks(runs: list[_Run]) -> Iterator[tuple[int, CollectionConfig, int]]:
