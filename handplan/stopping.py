@@ -195,11 +195,11 @@ def handle_signals(label: str = "handplan", keep: bool = False):
     finally:
         if keep:
             _state.finished = True
-            # the command has decided its exit status: a Ctrl-C or hang-up while the interpreter shuts
-            # down (where Python puts its handlers back to the default, death by the signal) changes nothing
+            # the command has decided its exit status and released what it held: a stop signal while the
+            # interpreter shuts down (where Python puts its handlers back to the default: death by the
+            # signal) changes nothing; SIGKILL still ends a shutdown that hangs
             for sig in replaced:
-                if sig != signal.SIGTERM:
-                    signal.signal(sig, signal.SIG_IGN)
+                signal.signal(sig, signal.SIG_IGN)
         else:
             for sig, previous in replaced.items():
                 if signal.getsignal(sig) is _on_signal:
