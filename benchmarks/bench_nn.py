@@ -99,20 +99,6 @@ def per_member_one_step(reg: NNRegressor):
     return step
 
 
-def reference_one_step(reg: NNRegressor, x: np.ndarray) -> np.ndarray:
-    """One sample through each member from the saved weights, plainly (x W + b, ReLU), averaged."""
-    arrays = reg.arrays()
-    layers = len(reg.hidden) + 1
-    outs = []
-    for m in range(reg.ensemble):
-        h = x
-        for i in range(1, layers + 1):
-            h = h @ arrays[f"W{i}"][m] + arrays[f"b{i}"][m]
-            h = np.maximum(h, 0.0) if i < layers else h
-        outs.append(h)
-    return np.mean(outs, axis=0)
-
-
 def untrained(ensemble: int, hidden=(200, 200)) -> NNRegressor:
     """A regressor with initial weights (timings do not depend on the values)."""
     reg = NNRegressor(hidden=hidden, ensemble=ensemble)
@@ -198,7 +184,7 @@ def main() -> None:
             f"fastest call {fastest * 1e6:.1f}; {REFERENCE_MS / med / 1e3:.0f}x faster than reference; {path}")
     base_med, base_fastest = one["per member"]
     gap = np.abs(reg.predict(x1) - per_member_one_step(reg)(x1)).max()
-    ref_gap = np.abs(reg.predict(x1[0]) - reference_one_step(reg, x1[0])).max()
+    ref_gap = np.abs(reg.predict(x1[0]) - reg.plain_forward(x1[0])).max()
     row("  baseline: members one by one, float64 (us)", f"{base_med * 1e6:.1f}", "", "",
         f"fastest call {base_fastest * 1e6:.1f}; stacked {base_med / one64[0]:.2f}x faster (median); "
         f"max |diff| {gap:.1e}, to the plain reference {ref_gap:.1e}")

@@ -122,19 +122,6 @@ def test_large_batches_use_float32(smooth_fit, ensemble_fit):
     np.testing.assert_allclose(std, exact_members.std(axis=0), rtol=1e-3, atol=F32_ATOL)
 
 
-def _plain_forward(reg: NNRegressor, x: np.ndarray) -> np.ndarray:
-    """One sample through each member from the saved weights (x W + b, ReLU), averaged."""
-    arrays, layers = reg.arrays(), len(reg.hidden) + 1
-    outs = []
-    for m in range(reg.ensemble):
-        h = x
-        for i in range(1, layers + 1):
-            h = h @ arrays[f"W{i}"][m] + arrays[f"b{i}"][m]
-            h = np.maximum(h, 0.0) if i < layers else h
-        outs.append(h)
-    return np.mean(outs, axis=0)
-
-
 @pytest.mark.parametrize("hidden, ensemble", [((64, 64), 3), ((200, 200), 1), ((16, 8, 12), 2), ((5,), 4)])
 def test_one_sample_with_the_members_stacked_is_the_plain_forward(hidden, ensemble):
     reg = NNRegressor(hidden=hidden, ensemble=ensemble)
@@ -142,7 +129,7 @@ def test_one_sample_with_the_members_stacked_is_the_plain_forward(hidden, ensemb
     reg._set_weights(weights, biases)
     xs = np.random.default_rng(0).standard_normal((5, 6)) * 2
     for x in xs:
-        np.testing.assert_allclose(reg.predict(x), _plain_forward(reg, x), rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(reg.predict(x), reg.plain_forward(x), rtol=1e-12, atol=1e-14)
     # the batch path in float64 agrees too, and a row alone gives what it gives in a batch
     exact = float64_copy(reg)
     np.testing.assert_allclose(np.array([reg.predict(x) for x in xs]), exact.predict(xs), rtol=1e-12, atol=1e-14)

@@ -633,6 +633,19 @@ class NNRegressor:
                     np.maximum(h, 0.0, out=h)
         return h
 
+    def plain_forward(self, x: np.ndarray) -> np.ndarray:
+        """One sample through each member from the saved weights, written plainly (x W + b, ReLU) and
+        averaged: what the fast one-sample path must equal (for checking it, not for speed)."""
+        arrays, layers = self.arrays(), len(self.hidden) + 1
+        outs = []
+        for m in range(self.ensemble):
+            h = np.asarray(x, dtype=np.float64)
+            for i in range(1, layers + 1):
+                h = h @ arrays[f"W{i}"][m] + arrays[f"b{i}"][m]
+                h = np.maximum(h, 0.0) if i < layers else h
+            outs.append(h)
+        return np.mean(outs, axis=0)
+
     def torch_forward(self, X: np.ndarray) -> np.ndarray:
         """The same computation as `predict` through the torch module, in
         float64 (for checking the numpy path)."""
