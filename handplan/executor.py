@@ -406,6 +406,19 @@ class _RayBackend:
 
 
 def _ray_connect(ray, address: str | None, workers: int | None) -> None:
+    """`ray.init`, keeping this process's signal handlers: Ray installs its own for SIGTERM (an exit),
+    which would replace the stop handlers (`handplan.stopping`) and outlive the executor."""
+    handlers = {sig: signal.getsignal(sig) for sig in stopping.STOP_SIGNALS}
+    try:
+        _ray_init(ray, address, workers)
+    finally:
+        if threading.current_thread() is threading.main_thread():
+            for sig, handler in handlers.items():
+                if handler is not None:
+                    signal.signal(sig, handler)
+
+
+def _ray_init(ray, address: str | None, workers: int | None) -> None:
     target = address or os.environ.get("RAY_ADDRESS") or None
     quiet = dict(log_to_driver=False, logging_level=logging.ERROR)
     if target is None or target == "local":

@@ -78,7 +78,7 @@ def test_track_rate_is_checked_and_only_applies_with_real(tmp_path, capsys):
     for bad in ("0", "51", "inf"):
         assert main(["track", str(scen), "--real", "--port", "/dev/null", "--camera", "synthetic", "--rate", bad]) == 2
         err = capsys.readouterr().err
-        assert "--rate: expected a control rate in [1, 50] Hz" in err and len(err.strip().splitlines()) == 1, err
+        assert "--rate: expected a control rate in Hz >= 1 and <= 50" in err and len(err.strip().splitlines()) == 1, err
     # the controller is timed against the period of the rate asked for, before anything moves
     assert main(["track", str(scen), "--real", "--port", "/dev/null", "--camera", "synthetic", "--rate", "50",
                  "--controller", "mppi", "--model", "sim", "--option", "samples=32"]) == 2
