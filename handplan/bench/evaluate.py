@@ -83,6 +83,20 @@ class RolloutErrors:
     #: per bucket, per window: squared Mahalanobis distances and log det of the scored steps (calibration)
     bucket_d2: dict[tuple, list] = field(default_factory=dict)
     bucket_logdet: dict[tuple, list] = field(default_factory=dict)
+    #: per bucket, per window: the index of its path among the paths `rollout_errors` was given
+    bucket_path: dict[tuple, np.ndarray] = field(default_factory=dict)
+
+    def of_paths(self, indices) -> "RolloutErrors":
+        """The bucket windows of the paths `indices` only (the same draws, none rolled out again)."""
+        out = RolloutErrors()
+        for b, paths in self.bucket_path.items():
+            keep = np.isin(paths, list(indices))
+            out.bucket_rmse[b], out.bucket_horizon[b] = self.bucket_rmse[b][keep], self.bucket_horizon[b][keep]
+            out.bucket_path[b] = paths[keep]
+            if b in self.bucket_d2:
+                out.bucket_d2[b] = [d for d, k in zip(self.bucket_d2[b], keep) if k]
+                out.bucket_logdet[b] = [d for d, k in zip(self.bucket_logdet[b], keep) if k]
+        return out
 
     def calibration(self, scale: float = 1.0) -> dict[tuple, dict]:
         """Per bucket with calibration scores: the mean share of real positions inside the predicted
@@ -111,6 +125,8 @@ class RolloutErrors:
             self.bucket_rmse[b] = np.concatenate([self.bucket_rmse.get(b, np.empty(0)), other.bucket_rmse[b]])
             self.bucket_horizon[b] = np.concatenate([self.bucket_horizon.get(b, np.empty(0, int)),
                                                      other.bucket_horizon[b]])
+            self.bucket_path[b] = np.concatenate([self.bucket_path.get(b, np.empty(0, int)),
+                                                  other.bucket_path.get(b, np.empty(0, int))])
         for b in other.bucket_d2:
             self.bucket_d2[b] = self.bucket_d2.get(b, []) + list(other.bucket_d2[b])
             self.bucket_logdet[b] = self.bucket_logdet.get(b, []) + list(other.bucket_logdet[b])
@@ -223,7 +239,7 @@ def rollout_errors(model, paths: Sequence[EvalPath], horizons=DEFAULT_HORIZONS, 
     rng = np.random.default_rng(seed)
     bucket_rng = np.random.default_rng([seed, 1])  # the per-horizon starts do not depend on the buckets
     out = RolloutErrors()
-    for path in paths:
+    for n, path in enumerate(paths):
         ref = smooth_positions(path.states[:, :2], smooth_window)
         m = len(path.states)
         startable = np.flatnonzero(np.isfinite(path.states).all(axis=1))  # a rollout starts from a whole state
@@ -232,6 +248,8 @@ def rollout_errors(model, paths: Sequence[EvalPath], horizons=DEFAULT_HORIZONS, 
                                                    distribution)
             out.bucket_rmse[tuple(b)] = np.concatenate([out.bucket_rmse.get(tuple(b), np.empty(0)), err])
             out.bucket_horizon[tuple(b)] = np.concatenate([out.bucket_horizon.get(tuple(b), np.empty(0, int)), hs])
+            out.bucket_path[tuple(b)] = np.concatenate([out.bucket_path.get(tuple(b), np.empty(0, int)),
+                                                        np.full(len(err), n)])
             if distribution is not None:
                 out.bucket_d2.setdefault(tuple(b), []).extend(d2s)
                 out.bucket_logdet.setdefault(tuple(b), []).extend(logdets)

@@ -225,7 +225,7 @@ def run(args) -> int:
             errs = ev.rollout_errors(model, paths, horizons, args.starts, args.seed, buckets=buckets,
                                      uncertainty=args.uncertainty)
             report["files"][f] = _file_report(errs, reference_key(f))
-            report["files"][f].update(_by_success(model, paths, horizons, buckets, args))
+            report["files"][f].update(_by_success(errs, paths))
             seen = starts_trained_on(getattr(model, "info", {}), (p.states[0] for p in paths))
             if seen:
                 report["files"][f]["trained_on_paths"] = seen
@@ -300,18 +300,15 @@ def run(args) -> int:
     return 0
 
 
-def _by_success(model, paths, horizons, buckets, args) -> dict:
-    """The file's successful and failed paths (its success flags) scored apart, when it has both."""
-    from handplan.bench import evaluate as ev
-
-    groups = {"successful": [p for p in paths if p.success is True], "failed": [p for p in paths if p.success is False]}
+def _by_success(errs, paths) -> dict:
+    """The file's successful and failed paths (its success flags) scored apart, on the same windows,
+    when it has both."""
+    groups = {"successful": [i for i, p in enumerate(paths) if p.success is True],
+              "failed": [i for i, p in enumerate(paths) if p.success is False]}
     if not all(groups.values()):
         return {}
-    out = {}
-    for label, group in groups.items():
-        errs = ev.rollout_errors(model, group, horizons, args.starts, args.seed, buckets=buckets)
-        out[label] = dict(errs.summary()["by_bucket"], paths=len(group))
-    return {"by_success": out}
+    return {"by_success": {label: dict(errs.of_paths(group).summary()["by_bucket"], paths=len(group))
+                           for label, group in groups.items()}}
 
 
 def _no_object_features(path):
