@@ -69,14 +69,14 @@ import json
 import sys
 import time
 
-from handplan.argtypes import MAX_BAUD, MAX_TRANSITIONS, MAX_VALIDATION_PATHS, count, number, seed
+from handplan.argtypes import MAX_BAUD, MAX_TRANSITIONS, MAX_VALIDATION_PATHS, add_rate_argument, count, number, seed
 from handplan.commands._collect_common import flag_values, rerun_collection, save_paths
 from handplan.data.dataset import Dataset
 from handplan.data.rum import read_validation_paths
 from handplan.dynamics.hand_params import PRESETS, cannot_hold, load_hand
 from handplan.errors import InputError
 from handplan.executor import ExecutorSpec, add_executor_arguments, executor_from_args
-from handplan.hardware.rate import DEFAULT_RATE_HZ, add_rate_argument
+from handplan.hardware.rate import DEFAULT_RATE_HZ
 from handplan.objects import get_object
 from handplan.outputs import check_output, save_or_keep
 

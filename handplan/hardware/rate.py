@@ -1,4 +1,5 @@
-"""The control rate of a run on the real hand (`--rate HZ` of `collect --real` and `track --real`).
+"""The control rate of a run on the real hand (`--rate HZ` of `collect --real` and `track --real`,
+`handplan.argtypes.add_rate_argument`).
 
 10 Hz is the rate of the RUM data and of every model trained on it (one step
 is one `CONTROL_PERIOD`); another rate runs the same pipeline with shorter or
@@ -10,19 +11,11 @@ from __future__ import annotations
 
 import math
 
-from handplan.argtypes import number
 from handplan.errors import InputError
 from handplan.layout import CONTROL_PERIOD
 
 DEFAULT_RATE_HZ = 1.0 / CONTROL_PERIOD
 RATE_LIMITS_HZ = (1.0, 50.0)  # one step a second to the servo bus's comfortable pace
-
-
-def add_rate_argument(group) -> None:
-    group.add_argument("--rate", type=number(*RATE_LIMITS_HZ, what="a control rate in Hz"), default=DEFAULT_RATE_HZ,
-                       metavar="HZ",
-                       help=f"control rate (default {DEFAULT_RATE_HZ:g}, the rate of the RUM data and the models; "
-                            f"{RATE_LIMITS_HZ[0]:g} to {RATE_LIMITS_HZ[1]:g})")
 
 
 def control_period(rate_hz: float) -> float:
