@@ -121,42 +121,41 @@ class BeliefRisk:
     """P(collision) and P(goal) of a position Gaussian, from fixed standard-normal draws."""
 
     def __init__(self, spec, checker, goal):
-        self.spec = spec
         self.checker = checker
         self.goal = goal
         self.z = np.random.default_rng(SAMPLE_SEED).standard_normal((int(spec.samples), 2))
 
-    def _points(self, x: float, y: float, cov: np.ndarray) -> np.ndarray | None:
-        """The draws placed on N((x, y), cov), or None when the spread is negligible."""
+    @staticmethod
+    def _spread(cov) -> tuple[float, np.ndarray | None]:
+        """(the largest standard deviation, a square root of `cov`); (0, None) for no or a non-finite one."""
         if cov is None or not np.all(np.isfinite(cov)):
-            return None
+            return 0.0, None
         w, v = np.linalg.eigh(0.5 * (cov + cov.T))
-        if w[-1] <= NEGLIGIBLE_STD ** 2:
-            return None
-        root = v * np.sqrt(np.clip(w, 0.0, None))
-        return np.array([x, y]) + self.z @ root.T
+        w = np.clip(w, 0.0, None)
+        return float(math.sqrt(w[-1])), v * np.sqrt(w)
 
     def max_std(self, cov) -> float:
-        if cov is None:
-            return 0.0
-        return float(math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (cov + cov.T))[-1]), 0.0)))
+        return self._spread(cov)[0]
+
+    def _points(self, x: float, y: float, root: np.ndarray) -> np.ndarray:
+        """The draws placed on the Gaussian of mean (x, y) and covariance root root^T."""
+        return np.array([x, y]) + self.z @ root.T
 
     def collision(self, x: float, y: float, a: float, cov) -> float:
         """P(the profile at a position drawn from N((x, y), cov), angle a, touches an obstacle)."""
         chk = self.checker
         if chk.empty:
             return 0.0
-        sd = self.max_std(cov)
+        sd, root = self._spread(cov)
         if sd <= NEGLIGIBLE_STD:
             return float(chk.collides(x, y, a))
         if not chk.near(x, y, FAR_STDS * sd):
             return 0.0
-        pts = self._points(x, y, cov)
-        return float(np.mean([chk.collides(px, py, a) for px, py in pts]))
+        return float(np.mean([chk.collides(px, py, a) for px, py in self._points(x, y, root)]))
 
     def goal_probability(self, x: float, y: float, a: float | None, cov) -> float:
         """P(a position drawn from N((x, y), cov), angle a, satisfies the goal)."""
-        pts = self._points(x, y, cov)
-        if pts is None:
+        sd, root = self._spread(cov)
+        if sd <= NEGLIGIBLE_STD:
             return float(self.goal.satisfied(x, y, a))
-        return float(np.mean([self.goal.satisfied(px, py, a) for px, py in pts]))
+        return float(np.mean([self.goal.satisfied(px, py, a) for px, py in self._points(x, y, root)]))

@@ -185,7 +185,6 @@ class PlanningProblem:
         #: belief-space planning (`handplan.planners.belief`): the bounds, and their probabilities
         self.robust = self.spec.robust
         self.risk = BeliefRisk(self.robust, self.checker, self.goal) if self.robust is not None else None
-        self._p_goal: dict[int, float] = {}
         self.rng = np.random.default_rng(self.spec.seed)
         self.interrupted = False
         self.propagations = 0
@@ -221,7 +220,7 @@ class PlanningProblem:
 
     def _reset_cache(self) -> None:
         self._gx, self._gy = self.goal.position
-        self._p_goal = {}
+        self._p_goal: dict[int, float] = {}  # P(goal) of the table entries asked about, by key
         self.best_key = 0  # the valid entry closest to the goal centre so far (position only)
         self.best_distance = math.inf
         self._last_key = -1
