@@ -620,3 +620,20 @@ def test_evaluate_reports_the_regions_of_a_model_file_and_refuses_one_without(sm
     assert main(["evaluate", "--model", str(tmp_path / "knn.npz"), *args]) == 2
     err = capsys.readouterr().err.strip()
     assert "no predictive distribution through a rollout" in err and len(err.splitlines()) == 1
+
+
+def test_a_stop_signal_between_the_guarded_fits_keeps_no_model(rum_dir):
+    """A choice made from fits cut short would say nothing true: a stop between them keeps none."""
+    import signal
+
+    from handplan import stopping
+    from handplan.bench.own_paths import guarded_model
+
+    own = paths_from_file(rum_dir / "testpaths_cyl35_d_v0.pkl")[:1]
+    others = paths_from_file(rum_dir / "testpaths_poly10_d_v0.pkl")[:2]
+    zero = train_model("knn", dataset_from_paths(others, {"object": None}))
+    with stopping.handle_signals("test"), stopping.polled():
+        signal.raise_signal(signal.SIGINT)  # recorded: the polled work checks between its units
+        with pytest.raises(stopping.StopRequested) as stop:
+            guarded_model("knn", others, own, {"object": None}, zero_shot=zero)
+    assert "nothing" in stop.value.kept and not stopping.stop_requested()

@@ -19,6 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
+from handplan import stopping
 from handplan.bench.evaluate import rollout_errors
 from handplan.data.paths import EvalPath
 from handplan.dynamics.training import dataset_from_paths, train_model
@@ -68,11 +69,21 @@ def guarded_model(kind: str, others: Sequence[EvalPath], own: Sequence[EvalPath]
         zero_shot = train_model(kind, dataset_from_paths(list(others), metadata), seed=seed, **options)
     if not own:
         return zero_shot, OwnPathsChoice("zero-shot", float("nan"), float("nan"), 0)
+    _check_stop()
     heads, tails = zip(*(split_path(p) for p in own))
     trial = train_model(kind, dataset_from_paths(list(others) + list(heads), metadata), seed=seed, **options)
+    _check_stop()
     z, p = tail_error(zero_shot, tails, seed), tail_error(trial, tails, seed)
     if not p < z:
         return zero_shot, OwnPathsChoice("zero-shot", z, p, len(tails))
     if pooled is None:
         pooled = train_model(kind, dataset_from_paths(list(others) + list(own), metadata), seed=seed, **options)
     return pooled, OwnPathsChoice("pooled", z, p, len(tails))
+
+
+def _check_stop() -> None:
+    """A stop signal between the fits ends the choice: a model chosen from fits cut short would say
+    nothing true about the own paths, so none is kept."""
+    if stopping.stop_requested():
+        raise stopping.StopRequested(stopping.last_signal(), kept="nothing: the choice between the zero-shot "
+                                                                  "and the pooled model was not made")
