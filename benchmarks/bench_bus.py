@@ -160,7 +160,7 @@ def bench_baud(baud: int, ticks: int) -> dict:
 
             real = run_loop(hand_tick, ticks)
             real["retries"] = hand.bus.stats["retries"]
-            stopped = hand.stop_reason
+            stopped = None if hand.stop_reason is None else str(hand.stop_reason)
     finally:
         proc.terminate()
         proc.wait(timeout=5)

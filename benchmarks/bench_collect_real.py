@@ -44,7 +44,7 @@ from handplan.bench import evaluate as ev
 from handplan.data.dataset import Dataset
 from handplan.data.paths import paths_from_file
 from handplan.hardware.emulator import ServoEmulator
-from handplan.hardware.episodes import is_drop
+from handplan.hardware.hand import StopReason
 from handplan.hardware.real_hand import open_real_hand
 from handplan.stopping import run_script
 
@@ -155,7 +155,7 @@ def drop_delays(data: Dataset, drops_unix: np.ndarray) -> dict:
         reason = ends.get(str(ep.episode_number)) or ""
         start, seen = ep.time_stamps[0], ep.time_stamps[-1] + PERIOD  # the observation after the last step
         inside = drops_unix[(drops_unix >= start) & (drops_unix <= seen + 1.0)]
-        if is_drop(reason):
+        if StopReason.parse(reason).is_drop:
             if len(inside):
                 delays.append((seen - inside[0]) / PERIOD)
             else:

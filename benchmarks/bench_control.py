@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import cProfile
-import json
 import os
 import pstats
 import statistics
@@ -46,7 +45,6 @@ NARROW = ("cyl30_slot_right", "cyl35_slot_left", "cyl35_press_fit", "poly6_slot_
 
 
 def nn_for(obj: str, transitions: int, epochs: int) -> Path:
-    from handplan.data.collection import CollectionConfig, collect
     from handplan.dynamics.training import train_model
 
     CACHE.mkdir(parents=True, exist_ok=True)

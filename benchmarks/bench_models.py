@@ -43,7 +43,6 @@ from pathlib import Path
 import numpy as np
 
 from handplan.bench import evaluate as ev
-from handplan.bench.anchors import reference_gp
 from handplan.data.collection import CollectionConfig, collect, replay_paths, validation_action_sequences
 from handplan.data.dataset import Dataset
 from handplan.data.paths import EvalPath, paths_from_file

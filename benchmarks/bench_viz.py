@@ -61,7 +61,7 @@ def control_loop(steps: int, rec=None, seed: int = 0) -> tuple[float, float]:
         if rec is not None:
             rec.log_step(k, row, action=action, reference=ref, predicted=predicted, predicted_std=std,
                          p_fail=0.01, compute_ms=ms)
-        if not hand.apply(action):
+        if not hand.apply(action).ok:
             hand.reset()
             hand.grasp()
         row = hand.observe()

@@ -43,7 +43,7 @@ def held_rows(sc, actions):
     hand = SimHand.holding(planar)
     rows = [hand.observe()]
     for a in actions:
-        assert hand.apply(a)
+        assert hand.apply(a).ok
         rows.append(hand.observe())
     return np.array(rows), first
 
@@ -181,7 +181,7 @@ def test_the_drifting_hand_changes_after_step_k_and_not_before(small):
         hand = SimHand.holding(planar) if drift is None else drifting_hand(planar, drift)
         rows = [hand.observe()]
         for a in actions:
-            assert hand.apply(a)
+            assert hand.apply(a).ok
             rows.append(hand.observe())
         return np.array(rows), hand
 

@@ -29,7 +29,8 @@ from handplan.errors import InputError
 from handplan.hardware.calibration import save_calibration
 from handplan.hardware.emulator import ServoEmulator
 from handplan.hardware.emulator_state import read_reset_request, reset_request_path
-from handplan.hardware.episodes import EndDetector, GraspRegion, is_drop, is_failure, observation_flags
+from handplan.hardware.episodes import EndDetector, GraspRegion, observation_flags
+from handplan.hardware.hand import StopReason
 from handplan.hardware.real import open_for_tracking
 from handplan.hardware.resets import CommandReset, EmulatorReset, OperatorReset, ResetFailed, parse_reset
 from hardware_fixtures import LATENCY, QUICK_GRASP, wait_for  # noqa: E402  (tests/ is on sys.path)
@@ -110,7 +111,9 @@ def assert_resumed_whole(final: Dataset, kept: Dataset, total: int) -> None:
     assert len(final) == total
     assert len(np.unique(final.time_stamps)) == total  # nothing recorded twice
     k = len(kept)
-    assert np.array_equal(final.states[:k], kept.states) and np.array_equal(final.time_stamps[:k], kept.time_stamps)
+    # (a step whose marker was not seen keeps its NaN: equal_nan)
+    assert np.array_equal(final.states[:k], kept.states, equal_nan=True)
+    assert np.array_equal(final.time_stamps[:k], kept.time_stamps)
     assert len(np.unique(final.episode)) == final.n_episodes
 
 
@@ -162,7 +165,8 @@ def test_drop_seen_within_two_steps_on_recorded_test_paths(tmp_path, emulator):
     assert [e.episode_number for e in eps] == [0, 1]
     assert eps[0].failed and not eps[1].failed  # opening the hand drops the object; the short move does not
     assert len(eps[1]) == 12 and np.all(eps[1].actions == [1.0, -1.0]) and len(eps[0]) < 150
-    assert is_drop(data.metadata["episode_ends"]["0"]) and data.metadata["episode_ends"]["1"].startswith("path_done")
+    ends = {k: StopReason.parse(v) for k, v in data.metadata["episode_ends"].items()}
+    assert ends["0"].is_drop and ends["1"].kind == "actions_done"
     # the end was seen at most two control steps after the emulated sim dropped the object
     assert len(emulator.drops) >= 1
     truth = emulator.drops[0] + offset
@@ -374,19 +378,26 @@ def test_end_detector_names_each_end():
     lost = held.copy()
     lost[:3] = np.nan
     assert d.check(lost) is None  # one frame without the marker is not yet an end
-    assert d.check(lost).startswith("object_lost")
+    assert d.check(lost).kind == "object_lost"
     d.start()
     out_of_reach = held.copy()
     out_of_reach[1] = 300.0
-    assert d.check(out_of_reach).startswith("outside_region")
+    assert d.check(out_of_reach).kind == "outside_region"
     slack = held.copy()
     slack[11:13] = (3.0, -4.0)
-    assert d.check(slack).startswith("loads_collapsed")
-    assert d.check(held, hand_reason="actuator_limit: actuator 1 at 0.900") .startswith("actuator_limit")
-    assert d.check(held, paused="servo of actuator 1 at 55 °C > 52 °C").startswith("temperature")
-    assert is_failure("loads_collapsed: x") and is_failure("overload: x") and not is_failure("temperature: x")
-    assert not is_failure("bus: x") and not is_failure("step_cap: 10 steps")
-    assert is_drop("object_lost: x") and not is_drop("actuator_limit: x")
+    assert d.check(slack).kind == "loads_collapsed"
+    limit = StopReason("actuator_limit", "actuator 1 at 0.900")
+    assert d.check(held, hand_reason=limit) == limit
+    assert d.check(held, paused="servo of actuator 1 at 55 °C > 52 °C").kind == "temperature"
+
+    def kind(k):
+        return StopReason.parse(f"{k}: x")
+
+    assert kind("loads_collapsed").is_failure and kind("overload").is_failure and not kind("temperature").is_failure
+    assert not kind("bus").is_failure and not kind("step_cap").is_failure
+    assert kind("object_lost").is_drop and not kind("actuator_limit").is_drop
+    with pytest.raises(ValueError, match="unknown stop kind 'object lost'"):
+        StopReason.parse("object lost: the runner's old spelling")  # one set of kinds: a typo cannot pass
 
 
 def test_observation_flags():

@@ -119,9 +119,9 @@ def test_runner_stops_on_a_drop_and_reports_it():
     sc = scenario()
     hand, first = start_hand(sc)
     result = run_closed_loop(hand, OpenBoth(), sc.goal, max_steps=2000, episode_start=first)
-    assert hand.failure_reason in ("dropped", "actuator_limit", "overload") and not result.reached
-    assert result.stop == ("dropped" if hand.failure_reason == "dropped" else "hand_stopped")
-    if hand.failure_reason != "dropped":  # which actuator, and how far past its limit
+    assert hand.stop_reason.kind in ("dropped", "actuator_limit", "overload") and not result.reached
+    assert result.stop == ("dropped" if hand.stop_reason.is_drop else "hand_stopped")
+    if not hand.stop_reason.is_drop:  # which actuator, and how far past its limit
         assert re.match(r"(overload: actuator [12] load \d+ > |actuator_limit: actuator [12] at )", result.reason)
     assert hand.dropped()
     assert result.steps < 2000 and len(result.rows) == result.steps + 1
@@ -138,7 +138,7 @@ def test_an_overload_says_which_actuator_and_by_how_much():
     sc = scenario()
     hand, first = start_hand(sc)
     result = run_closed_loop(hand, CloseBoth(), sc.goal, max_steps=2000, episode_start=first)
-    assert result.stop == "hand_stopped" and hand.failure_reason == "overload"
+    assert result.stop == "hand_stopped" and hand.stop_reason.kind == "overload"
     k = int(np.argmax(np.abs(result.rows[-1, 11:13])))
     load = re.match(r"overload: actuator ([12]) load (\d+) > 280$", result.reason)
     assert load and int(load[1]) == k + 1 and abs(int(load[2]) - abs(result.rows[-1, 11 + k])) <= 1

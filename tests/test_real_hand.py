@@ -132,7 +132,7 @@ def test_grasp_observe_and_apply_move_by_lambda_gamma(sim_emu):
         start = hand.command
         action = np.array([1.5, -1.0])
         for _ in range(10):
-            assert hand.apply(action)
+            assert hand.apply(action).ok
             hand.observe()
         expected = start + 10 * CAL.unit_angle * action
         np.testing.assert_allclose(hand.command, expected, atol=1e-12)
@@ -155,9 +155,13 @@ def test_angles_stay_in_the_limits(free_emu):
     cal = dataclasses.replace(CAL, unit_angle=0.05)
     with _open(free_emu, cal) as hand:
         hand.reset()
-        results = [hand.apply((-1.5, -1.0)) for _ in range(6)]
-        assert results[:3] == [True] * 3 and results[-1] is False
-        assert hand.stop_reason.startswith("actuator_limit: actuator 1") and hand.failure_reason == "actuator_limit"
+        sent = [hand.apply((-1.5, -1.0)) for _ in range(6)]
+        assert [s.ok for s in sent[:3]] == [True] * 3 and sent[-1].ok is False
+        np.testing.assert_allclose(sent[0].action, (-1.5, -1.0))  # inside the limits: sent as asked
+        # the move that hit the limit says what was sent: actuator 1 only to the limit, actuator 2 in full
+        last = next(s for s in sent if not s.ok)
+        assert -1.5 < last.action[0] <= 0 and last.action[1] == -1.0
+        assert str(hand.stop_reason).startswith("actuator_limit: actuator 1") and hand.stop_reason.kind == "actuator_limit"
         assert hand.dropped()
         lowest = cal.actuators[0].to_ticks(ANGLE_LIMITS[0])
         assert wait_for(lambda: free_emu.servo(1).get("goal_position") == lowest)
@@ -171,8 +175,8 @@ def test_move_refused_above_the_load_limit(free_emu):
         row = hand.observe()
         assert row[11] == 300
         goal = free_emu.servo(1).get("goal_position")
-        assert hand.apply((1, 1)) is False
-        assert hand.failure_reason == "overload" and "refused" in hand.stop_reason
+        assert hand.apply((1, 1)).ok is False
+        assert hand.stop_reason.kind == "overload" and "refused" in str(hand.stop_reason)
         assert hand.command[0] == CAL.open_angle
         time.sleep(0.05)
         assert free_emu.servo(1).get("goal_position") == goal
@@ -185,15 +189,17 @@ def test_pause_above_52_degrees_with_hysteresis(free_emu):
         start = hand.command
         free_emu.set_temperature(2, PAUSE_TEMPERATURE + 3)
         hand.observe()
-        assert hand.apply((1, 1)) is True and hand.paused  # holding still, not stopped
+        sent = hand.apply((1, 1))
+        assert sent.ok and sent.held and hand.paused  # holding still, not stopped
+        np.testing.assert_array_equal(sent.action, (0, 0))  # nothing was sent
         np.testing.assert_array_equal(hand.command, start)
         free_emu.set_temperature(2, PAUSE_TEMPERATURE - 2)  # cooler, but not below the hysteresis
         hand.observe()
-        assert hand.apply((1, 1)) and hand.paused
+        assert hand.apply((1, 1)).ok and hand.paused
         np.testing.assert_array_equal(hand.command, start)
         free_emu.set_temperature(2, 45)
         hand.observe()
-        assert hand.apply((1, 1)) and not hand.paused
+        assert hand.apply((1, 1)).ok and not hand.paused
         assert hand.command[0] > start[0] and not hand.dropped()
 
 
@@ -210,8 +216,8 @@ def test_watchdog_releases_torque_when_the_loop_stalls(free_emu):
         # ... and one that stalls loses it
         assert wait_for(lambda: _torque(free_emu) == [False, False], timeout=15.0)
         assert time.monotonic() - stalled > 2.0
-        assert hand.stop_reason.startswith("watchdog"), hand.stop_reason
-        assert hand.apply((1, 1)) is False
+        assert str(hand.stop_reason).startswith("watchdog"), hand.stop_reason
+        assert hand.apply((1, 1)).ok is False
 
 
 def test_bus_that_stops_answering_leaves_the_hand_safe(free_emu):
@@ -220,14 +226,14 @@ def test_bus_that_stops_answering_leaves_the_hand_safe(free_emu):
         free_emu.kill(2)
         row = hand.observe()
         assert np.all(np.isnan(row[11:13]))
-        assert hand.dropped() and hand.failure_reason == "bus"
-        assert "servo 2 stopped answering" in hand.stop_reason and "no answer" in hand.stop_reason
+        assert hand.dropped() and hand.stop_reason.kind == "bus"
+        assert "servo 2 stopped answering" in str(hand.stop_reason) and "no answer" in str(hand.stop_reason)
         # the other servo is released, and the one that died is named as not confirmed
         assert free_emu.servo(1).torque_enabled is False
-        assert "torque released on servo 1" in hand.stop_reason
-        assert hand.unreleased == [2] and "NOT confirmed on servo 2" in hand.stop_reason
-        assert "handplan hand release" in hand.stop_reason
-        assert hand.apply((1, 1)) is False
+        assert "torque released on servo 1" in str(hand.stop_reason)
+        assert hand.unreleased == [2] and "NOT confirmed on servo 2" in str(hand.stop_reason)
+        assert "handplan hand release" in str(hand.stop_reason)
+        assert hand.apply((1, 1)).ok is False
     # cut off from the host, the dead servo still stops by itself: its bus watchdog expires
     dead = free_emu.servo(2)
     assert wait_for(lambda: dead.bus_watchdog_tripped, timeout=10.0)
@@ -240,10 +246,10 @@ def test_emulator_killed_mid_run_is_a_bus_stop_in_one_line():
         hand.reset()
         emu.close()  # the line's other end is gone: termios/serial errors on every call
         row = hand.observe()
-        assert np.all(np.isnan(row[11:13])) and hand.failure_reason == "bus"
-        assert "port failed" in hand.stop_reason and "\n" not in hand.stop_reason
-        assert hand.unreleased == [1, 2] and "NOT confirmed on servo 1, 2" in hand.stop_reason
-        assert hand.apply((1, 1)) is False
+        assert np.all(np.isnan(row[11:13])) and hand.stop_reason.kind == "bus"
+        assert "port failed" in str(hand.stop_reason) and "\n" not in str(hand.stop_reason)
+        assert hand.unreleased == [1, 2] and "NOT confirmed on servo 1, 2" in str(hand.stop_reason)
+        assert hand.apply((1, 1)).ok is False
 
 
 def test_servo_bus_watchdogs_are_armed_while_driving(free_emu):
@@ -255,19 +261,19 @@ def test_servo_bus_watchdogs_are_armed_while_driving(free_emu):
         assert [free_emu.servo(i).get("bus_watchdog") for i in CAL.ids] == [0, 0]
         hand.reset()
         assert [free_emu.servo(i).get("bus_watchdog") for i in CAL.ids] == [100, 100]
-        assert hand.apply((0.5, 0.5))
+        assert hand.apply((0.5, 0.5)).ok
         # a servo whose watchdog expired refuses goals: after a silence long enough for that (half the
         # period), the next tick reads the watchdog too and sees it
         assert hand.bus.longest_silence(reset=True) < 1.0
         assert wait_for(lambda: hand.bus.longest_silence() > 1.0, timeout=10.0)
         free_emu.servo(2).set("bus_watchdog", BUS_WATCHDOG_ERROR)
         hand.observe()
-        assert hand.failure_reason == "watchdog" and "servo 2 stopped by its bus watchdog" in hand.stop_reason
+        assert hand.stop_reason.kind == "watchdog" and "servo 2 stopped by its bus watchdog" in str(hand.stop_reason)
         assert _torque(free_emu) == [False, False] and hand.unreleased == []
         # the next reset clears the expired watchdog before it writes goals, and arms it again
         hand.reset()
         assert [free_emu.servo(i).get("bus_watchdog") for i in CAL.ids] == [100, 100]
-        assert hand.apply((0.5, 0.5)) and _torque(free_emu) == [True, True]
+        assert hand.apply((0.5, 0.5)).ok and _torque(free_emu) == [True, True]
 
 
 def test_lost_replies_are_absorbed_by_retries():
@@ -276,7 +282,7 @@ def test_lost_replies_are_absorbed_by_retries():
             hand.reset()
             for _ in range(30):
                 hand.observe()
-                assert hand.apply((0.5, 0.5)), hand.stop_reason
+                assert hand.apply((0.5, 0.5)).ok, hand.stop_reason
         assert emu.stats["lost"] > 0
 
 
@@ -285,7 +291,7 @@ def test_hardware_error_during_a_run_stops_and_releases(free_emu):
         hand.reset()
         free_emu.set_temperature(1, 85)
         hand.observe()
-        assert hand.failure_reason == "servo_fault" and "overheating" in hand.stop_reason
+        assert hand.stop_reason.kind == "servo_fault" and "overheating" in str(hand.stop_reason)
         assert _torque(free_emu) == [False, False]
 
 
@@ -328,7 +334,7 @@ def test_pose_source_fills_the_row_and_a_lost_object_ends_the_episode(sim_emu):
         pose.valid = False
         for _ in range(3):
             assert np.all(np.isnan(hand.observe()[:11]))
-        assert hand.dropped() and hand.failure_reason == "dropped" and "object lost" in hand.stop_reason
+        assert hand.dropped() and hand.stop_reason.kind == "object_lost" and "the camera lost it" in str(hand.stop_reason)
     assert pose.closed
 
 
@@ -338,7 +344,7 @@ def test_camera_failure_stops_and_releases(free_emu):
         hand.reset()
         pose.broken = True
         row = hand.observe()
-        assert np.all(np.isnan(row[:11])) and hand.failure_reason == "camera"
+        assert np.all(np.isnan(row[:11])) and hand.stop_reason.kind == "camera"
         assert _torque(free_emu) == [False, False]
 
 
@@ -528,7 +534,7 @@ def test_closed_hand_refuses_work(free_emu):
     hand.close()  # idempotent
     with pytest.raises(HandplanError):
         hand.reset()
-    assert hand.apply((1, 1)) is False
+    assert hand.apply((1, 1)).ok is False
 
 
 def test_status_watch_into_a_pipe_that_closes_exits_quietly(free_emu):
@@ -688,16 +694,26 @@ _FORKS = textwrap.dedent("""
 
 
 def test_a_forked_child_does_not_keep_the_port_locked(free_emu):
-    from handplan.hardware.port_lock import PortLock
+    from handplan.hardware.port_lock import PortInUse, PortLock
 
     proc = subprocess.Popen([sys.executable, "-c", _FORKS, free_emu.path], stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "forked"
         proc.wait(timeout=30)
-        lock = PortLock(free_emu.path).acquire()
-        assert lock.held and not lock.stale
-        lock.release()
+        # the child closes its copy first thing after the fork, but it may not have run yet when its parent
+        # exits: wait for it (a child that kept the lock would hold it for as long as it waits on stdin)
+
+        def acquired() -> bool:
+            try:
+                lock = PortLock(free_emu.path).acquire()
+            except PortInUse:
+                return False
+            held = lock.held and not lock.stale
+            lock.release()
+            return held
+
+        assert wait_for(acquired, timeout=10.0)
     finally:
         proc.stdin.close()
         proc.kill()

@@ -184,4 +184,4 @@ def test_emulator_killed_mid_run_ends_track_real_in_one_line(tmp_path):
     assert "Traceback" not in err and "termios" not in err, err
     said = {1: out, 2: err}.get(track.returncode)
     assert said is not None, (track.returncode, err)
-    assert "port failed" in said or "no answer" in said or "object lost" in said, said
+    assert "port failed" in said or "no answer" in said or "object_lost" in said, said

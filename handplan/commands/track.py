@@ -271,7 +271,7 @@ def _track_from_its_grasp(args, scenario, controller, gate, hand, planned) -> in
             hand.reset()
             grasped_ok = hand.grasp()
         if not grasped_ok:
-            raise HandplanError(f"the grasp failed: {getattr(hand, 'stop_reason', None) or 'object not held'}")
+            raise HandplanError(f"the grasp failed: {hand.stop_reason or 'object not held'}")
         row = np.asarray(hand.observe(), dtype=float)
         if not np.isfinite(row[:2]).all():
             raise HandplanError("the camera does not see the object after the grasp: nothing to plan from")

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 from handplan.dynamics.planar_hand import ACTUATOR_FINGER
 from handplan.errors import InputError
+from handplan.hardware.hand import Applied
 from handplan.hardware.sim_hand import SimHand
 
 #: what a drift changes: tendon gain (a stretched tendon is softer), joint springs, dampers, pad
@@ -107,7 +108,7 @@ class DriftingSimHand(SimHand):
         super().reset(seed)
         self.applied, self.drifted = 0, False
 
-    def apply(self, action) -> bool:
+    def apply(self, action) -> Applied:
         if self.applied == self.drift.step and not self.drifted:
             self.sim.retune(drifted_hand(self.nominal, self.drift))
             self.drifted = True

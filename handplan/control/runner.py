@@ -33,8 +33,6 @@ from handplan.layout import CONTROL_PERIOD
 STALL_STEPS = 20
 
 STOPS = ("goal", "dropped", "hand_stopped", "plan_done", "step_cap", "lost_tracking", "interrupted")
-#: hand failure categories that mean the object fell (others stop the hand: limits, bus, watchdog...)
-DROP_CATEGORIES = ("dropped", "object lost")
 
 
 @dataclass
@@ -115,7 +113,7 @@ def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episo
                 if decision.done:
                     stop = "plan_done"
                     break
-                ok = hand.apply(decision.action)
+                sent = hand.apply(decision.action)
                 if realtime:
                     next_tick += period
                     delay = next_tick - time.monotonic()
@@ -132,7 +130,7 @@ def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episo
                 rows.append(row)
                 if watch is not None:
                     watch.update(row, step)
-                actions.append(np.asarray(decision.action, dtype=float))
+                actions.append(np.asarray(sent.action, dtype=float))
                 targets.append(_xy(decision.target))
                 predicted.append(_xy(decision.predicted))
                 p_fail.append(math.nan if decision.p_fail is None else decision.p_fail)
@@ -141,10 +139,10 @@ def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episo
                 refused += decision.refused
                 if on_step is not None:
                     on_step(step, row, decision, dt)
-                if not ok or hand.dropped():
-                    reason = getattr(hand, "stop_reason", None) or "the hand stopped"
-                    category = getattr(hand, "failure_reason", None) or reason.split(":")[0]
-                    stop = "dropped" if category in DROP_CATEGORIES else "hand_stopped"
+                if not sent.ok or hand.dropped():
+                    why = hand.stop_reason
+                    reason = str(why) if why is not None else "the hand stopped"
+                    stop = "dropped" if why is not None and why.is_drop else "hand_stopped"
                     break
                 if _at_goal(goal, row):
                     stop = "goal"

@@ -215,7 +215,7 @@ def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=
             # a given hand (the real one) starts open: grasp, and track from wherever that leaves the object
             hand.reset()
             if not hand.grasp():
-                why = getattr(hand, "stop_reason", None) or "the object was not held"
+                why = hand.stop_reason or "the object was not held"
                 raise HandplanError(f"the grasp failed: {why}")
             first = hand.observe()
         result = run_closed_loop(hand, ctrl, scenario.goal, max_steps=max_steps or max_steps_for(plan, scenario),

@@ -129,19 +129,19 @@ def _grasp_and_run(config: CollectionConfig, index: int) -> Episode | str:
     hand = SimHand(config.object, config.hand, seed=np.random.default_rng(hand_seed).integers(2**31))
     policy = ActionPolicy(config, np.random.default_rng(policy_seed))
     if not hand.grasp():
-        return hand.failure_reason or "dropped"
+        return hand.stop_reason.kind if hand.stop_reason is not None else "dropped"
     states, actions, nexts = [], [], []
     state = hand.observe()
     for _ in range(config.max_episode_steps):
         stopping.check_hurry()  # a second Ctrl-C drops the episode under way
         action = policy()
-        ok = hand.apply(action)
+        sent = hand.apply(action)
         nxt = hand.observe()
         states.append(state)
-        actions.append(action)
+        actions.append(sent.action)
         nexts.append(nxt)
         state = nxt
-        if not ok:
+        if not sent.ok:
             break
     n = len(states)
     return Episode(
@@ -481,12 +481,12 @@ def replay_paths(obj: str, hand, action_seqs, seed: int = 0) -> list[Episode]:
         states, nexts = [], []
         state = sim.observe()
         for a in actions:
-            ok = sim.apply(a)
+            sent = sim.apply(a)
             nxt = sim.observe()
             states.append(state)
             nexts.append(nxt)
             state = nxt
-            if not ok:
+            if not sent.ok:
                 break
         n = len(states)
         episodes.append(Episode(np.array(states), np.asarray(actions[:n], float), np.array(nexts),

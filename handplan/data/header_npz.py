@@ -20,7 +20,6 @@ import math
 import tokenize
 import zipfile
 import zlib
-from pathlib import Path
 from typing import Iterator
 
 import numpy as np

@@ -43,8 +43,9 @@ from handplan.data.transitions import STEP_FLAGS, Episode
 from handplan.dynamics.hand_params import load_hand
 from handplan.errors import HandplanError, InputError
 from handplan.hardware.episodes import (
-    EndDetector, GraspRegion, category, is_drop, is_failure, object_in_region, observation_flags,
+    EndDetector, GraspRegion, object_in_region, observation_flags,
 )
+from handplan.hardware.hand import StopReason
 from handplan.hardware.resets import Reset, ResetFailed, wait_until
 from handplan.hardware.safety import PAUSE_TEMPERATURE, RESUME_TEMPERATURE, uninterrupted
 from handplan.layout import CONTROL_PERIOD
@@ -154,7 +155,7 @@ class RealCollector:
             self.put_back()
 
     def episode(self, index: int, actions: Callable[[], np.ndarray] | Iterator,
-                max_steps: int) -> tuple[Episode | None, str]:
+                max_steps: int) -> tuple[Episode | None, StopReason]:
         """Act from the grasp until the end: (the recorded episode or None, why it ended).
 
         `actions`: a policy (called once per step) or an iterator of actions (a test path).
@@ -172,20 +173,21 @@ class RealCollector:
         self._status("collecting")
         while reason is None:
             if len(self._rows) >= max_steps:
-                reason = f"step_cap: {max_steps} steps"
+                reason = StopReason("step_cap", f"{max_steps} steps")
                 break
             try:
                 action = np.asarray(next_action(), dtype=float)
             except StopIteration:
-                reason = "path_done: the test path's actions ran out"
+                reason = StopReason("actions_done", "the test path's actions ran out")
                 break
-            ok = hand.apply(action)
-            if ok and hand.paused:  # held still for the heat: this action never ran
-                reason = f"temperature: {hand.pause_reason}"
+            sent = hand.apply(action)
+            if sent.held:  # held still for the heat: this action never ran
+                reason = StopReason("temperature", hand.pause_reason or "the servos are too hot")
                 break
-            if not ok and category(hand.stop_reason) != "actuator_limit":
-                reason = hand.stop_reason or "stopped: the hand refused the move"
+            if not sent.ok and (hand.stop_reason is None or hand.stop_reason.kind != "actuator_limit"):
+                reason = hand.stop_reason or StopReason("not_ready", "the hand refused the move")
                 break  # refused or faulted before moving: no transition to keep
+            action = sent.action
             tick += self.period
             delay = tick - time.monotonic()
             if delay > 0:
@@ -201,15 +203,15 @@ class RealCollector:
             self.stats.periods.append(t_next - t_state)
             if hand.last_status is not None:
                 self.stats.temperatures = tuple(hand.last_status.temperatures)
-            reason = (hand.stop_reason if not ok else
+            reason = (hand.stop_reason if not sent.ok else
                       self.detector.check(nxt, hand.stop_reason, hand.pause_reason if hand.paused else None))
             state, t_state, state_flags = nxt, t_next, next_flags
             if self.on_step:
                 self.on_step(self.stats)
-        episode = self.take_episode(index, failed=is_failure(reason))
+        episode = self.take_episode(index, failed=reason.is_failure)
         self.say(f"episode {index}: {len(episode) if episode else 0} steps, ended by {reason}")
-        self.stats.ends[category(reason)] += 1
-        if is_drop(reason):
+        self.stats.ends[reason.kind] += 1
+        if reason.is_drop:
             self.stats.drops += 1
         hand.release()  # never left gripping while the loop waits for what comes next
         return episode, reason
@@ -395,7 +397,7 @@ def collect_real(config: CollectionConfig, run: RealRun, out: str | Path, resume
                 policy = ActionPolicy(config, np.random.default_rng(episode_seed(config.seed, index).spawn(2)[1]))
                 collector.prepare()
                 ep, reason = collector.episode(index, policy, min(config.max_episode_steps, config.transitions - done))
-                ends[str(index)] = reason
+                ends[str(index)] = str(reason)
                 index += 1
                 if ep is not None:
                     episodes.append(ep)
@@ -473,8 +475,8 @@ def record_paths_real(action_seqs: list[np.ndarray], run: RealRun, out: str | Pa
             while index < len(action_seqs):
                 collector.prepare()
                 seq = np.asarray(action_seqs[index], dtype=float)
-                ep, reason = collector.episode(index, iter(seq), len(seq) + 1)  # ends "path_done"
-                ends[str(index)] = reason
+                ep, reason = collector.episode(index, iter(seq), len(seq) + 1)  # ends "actions_done"
+                ends[str(index)] = str(reason)
                 index += 1
                 if ep is not None:
                     episodes.append(ep)

@@ -10,9 +10,9 @@ names the end within two control steps of it:
 - the hand's own stops: an actuator limit, an overload, a bus or servo fault,
   the camera gone, the servos too hot (`RealHand.paused`)
 
-Reasons read "category: detail"; `DROP_CATEGORIES` are the ends where the
-object was lost, `FAILURE_CATEGORIES` add a limit hit: the episode's last
-transition is then a failure (as `SimHand` marks them).
+Ends are `StopReason`s, of the one set of kinds every hand uses
+(`handplan.hardware.hand`): a drop kind or a limit makes the episode's last
+transition a failure (as `SimHand` marks them).
 
 `observation_flags` tells what is wrong with one observation as
 `handplan.data.transitions.STEP_FLAGS` bits: late, missing (no servo
@@ -28,17 +28,12 @@ import numpy as np
 
 from handplan.data.transitions import STEP_FLAGS
 from handplan.errors import InputError
+from handplan.hardware.hand import StopReason
 
 #: both |loads| below this fraction of the grasp load: the fingers hold nothing
 LOAD_COLLAPSE = 0.15
 #: observations in a row without the object marker that end an episode
 LOST_STEPS = 2
-#: ends where the object was lost
-DROP_CATEGORIES = ("dropped", "object_lost", "outside_region", "loads_collapsed")
-#: ends whose last transition is a failure (the object lost, a limit reached)
-FAILURE_CATEGORIES = DROP_CATEGORIES + ("actuator_limit", "overload")
-#: ends that stop the hand but are not the object's doing (the step is not recorded as a failure)
-FAULT_CATEGORIES = ("bus", "servo_fault", "camera", "watchdog", "not_ready", "invalid_action")
 
 
 @dataclass(frozen=True)
@@ -73,18 +68,6 @@ class GraspRegion:
         return f"x {self.x[0]:g}..{self.x[1]:g} mm, y {self.y[0]:g}..{self.y[1]:g} mm"
 
 
-def category(reason: str | None) -> str | None:
-    return None if reason is None else reason.split(":", 1)[0]
-
-
-def is_failure(reason: str | None) -> bool:
-    return category(reason) in FAILURE_CATEGORIES
-
-
-def is_drop(reason: str | None) -> bool:
-    return category(reason) in DROP_CATEGORIES
-
-
 class EndDetector:
     """Names the end of an episode from the observations; `check` once per observed row."""
 
@@ -97,7 +80,8 @@ class EndDetector:
     def start(self) -> None:
         self._lost = 0
 
-    def check(self, row: np.ndarray, hand_reason: str | None = None, paused: str | None = None) -> str | None:
+    def check(self, row: np.ndarray, hand_reason: StopReason | None = None,
+              paused: str | None = None) -> StopReason | None:
         """Why the episode is over after observing `row`, or None.
 
         hand_reason: the hand's own stop (`RealHand.stop_reason`); paused: why
@@ -106,19 +90,19 @@ class EndDetector:
         if hand_reason is not None:
             return hand_reason
         if paused is not None:
-            return f"temperature: {paused}"
+            return StopReason("temperature", paused)
         x, y = float(row[0]), float(row[1])
         if not (math.isfinite(x) and math.isfinite(y)):
             self._lost += 1
             if self._lost >= self.lost_steps:
-                return f"object_lost: the object marker was not seen for {self._lost} steps"
+                return StopReason("object_lost", f"the object marker was not seen for {self._lost} steps")
         else:
             self._lost = 0
             if not self.region.contains(x, y):
-                return f"outside_region: the object at ({x:.0f}, {y:.0f}) mm left the grasp region ({self.region})"
+                return StopReason("outside_region", f"the object at ({x:.0f}, {y:.0f}) mm left the grasp region ({self.region})")
         loads = np.asarray(row[11:13], dtype=float)
         if np.all(np.isfinite(loads)) and np.all(np.abs(loads) < self.collapse):
-            return f"loads_collapsed: |loads| {abs(loads[0]):.0f}, {abs(loads[1]):.0f} < {self.collapse:.0f}"
+            return StopReason("loads_collapsed", f"|loads| {abs(loads[0]):.0f}, {abs(loads[1]):.0f} < {self.collapse:.0f}")
         return None
 
 

@@ -5,7 +5,7 @@
         hand.reset()                 # torque on, fingers to the open angle
         if hand.grasp():             # close until each |load| reaches the grasp load
             row = hand.observe()     # (13,) RUM row: pose from the camera, loads from the servos
-            ok = hand.apply((1, -1)) # each actuator moves by λ·γ
+            sent = hand.apply((1, -1))  # each actuator moves by λ·γ; sent.ok False once it stopped
     # leaving the block (any way, Ctrl-C and SIGTERM included) releases torque
 
 Every control tick costs one sync read (present current .. present
@@ -33,9 +33,9 @@ a servo found stopped by it (the host stalled) ends the episode ("watchdog:
 release was not confirmed.
 
 Faults during a run never raise out of `observe()`/`apply()`: `apply()`
-returns False, `dropped()` turns True, unreadable columns of `observe()` are
-NaN, and `stop_reason` says why ("category: detail"; `failure_reason` is the
-category). Problems found while opening (no port, a port another process
+returns an `Applied` that is not `ok`, `dropped()` turns True, unreadable
+columns of `observe()` are NaN, and `stop_reason` says why (a `StopReason`:
+its kind and the detail). Problems found while opening (no port, a port another process
 drives, wrong baud, a servo that does not answer, a bad calibration file, a
 release guardian that does not start) raise a one-line `HandplanError`
 before anything moves.
@@ -52,6 +52,7 @@ import numpy as np
 from handplan.errors import HandplanError, InputError
 from handplan.hardware.bus import CommunicationError, ServoBus, ServoFault
 from handplan.hardware.calibration import HandCalibration, load_calibration
+from handplan.hardware.hand import Applied, HandStatus, StopReason, as_action
 from handplan.hardware.control_table import (
     BUS_WATCHDOG_ERROR, BUS_WATCHDOG_MAX, BUS_WATCHDOG_UNIT_S, OPERATING_MODES, POSITION_MODES,
 )
@@ -76,15 +77,13 @@ _RESET_TIMEOUT = 5.0
 _SETTLE_TICKS = 3
 
 
-@dataclass
-class ServoStatus:
-    """One reading of both servos, in actuator order."""
+@dataclass(frozen=True)
+class ServoStatus(HandStatus):
+    """One reading of both servos, in actuator order: the `HandStatus` (angles, loads signed like the
+    RUM data, °C) and what only servos tell."""
 
-    ticks: np.ndarray  # (2,) present position, encoder ticks
-    angles: np.ndarray  # (2,) normalized actuator angles
-    loads: np.ndarray  # (2,) RUM load units, signed like the RUM data
-    temperatures: np.ndarray  # (2,) °C
-    stamp: float  # time.monotonic() of the reading
+    ticks: np.ndarray = None  # (2,) present position, encoder ticks
+    stamp: float = 0.0  # time.monotonic() of the reading
     watchdog_expired: tuple[int, ...] = ()  # ids of servos whose Bus Watchdog stopped them
 
 
@@ -102,7 +101,7 @@ class RealHand:
         self.object_name = object_name
         self.lost_frames = int(lost_frames)
         #: why the episode ended (safety stop, bus fault, object lost); None while running
-        self.stop_reason: str | None = None
+        self.stop_reason: StopReason | None = None
         self.last_status: ServoStatus | None = None
         self._ids = calibration.ids
         self._command = np.full(2, calibration.open_angle)
@@ -162,7 +161,7 @@ class RealHand:
                     break
                 time.sleep(0.02)
         except HandplanError as exc:
-            self._stop(f"reset_failed: {exc}", release=True)
+            self._stop("reset_failed", str(exc), release=True)
             raise
 
     def grasp(self) -> bool:
@@ -184,7 +183,7 @@ class RealHand:
             if status is None:
                 return False
             if (why := overload(status.loads)) is not None:
-                self._stop(f"grasp_failed: {why}", release=True)
+                self._stop("grasp_failed", f"overload: {why}", release=True)
                 return False
             closing = np.abs(status.loads) < cal.grasp_load
             if not closing.any():
@@ -192,7 +191,7 @@ class RealHand:
             command = command + cal.grasp_step * closing
             if command.max() > hi:
                 k = int(np.argmax(command))
-                self._stop(f"grasp_failed: actuator {k + 1} reached the closing limit {hi} before the grasp load "
+                self._stop("grasp_failed", f"actuator {k + 1} reached the closing limit {hi} before the grasp load "
                            f"{cal.grasp_load:g} (no object?)", release=True)
                 return False
             if not self._try_write(command):
@@ -201,7 +200,7 @@ class RealHand:
             next_tick += cal.grasp_period
             time.sleep(max(0.0, next_tick - time.monotonic()))
         else:
-            self._stop(f"grasp_failed: the grasp load was not reached in {max_steps} steps", release=True)
+            self._stop("grasp_failed", f"the grasp load was not reached in {max_steps} steps", release=True)
             return False
         for _ in range(_SETTLE_TICKS):
             self._watchdog.kick()
@@ -220,7 +219,7 @@ class RealHand:
                 reading = self.pose_source.read()
             except (HandplanError, OSError) as exc:
                 self._camera_dead = True
-                self._stop(f"camera: {exc}", release=True)
+                self._stop("camera", str(exc), release=True)
         if reading is not None:
             row[POSE_COLUMNS] = np.asarray(reading.values, dtype=float)[:11]
             if reading.valid:
@@ -228,50 +227,58 @@ class RealHand:
             else:
                 self._lost += 1
                 if self._grasped and self._lost >= self.lost_frames and self.stop_reason is None:
-                    self.stop_reason = f"dropped: object lost: {reading.reason or 'not seen'} ({self._lost} frames)"
+                    self.stop_reason = StopReason("object_lost", f"the camera lost it: {reading.reason or 'not seen'} "
+                                                               f"({self._lost} frames)")
         if not self._bus_dead and not self._closed:
             status = self._try_read()
             if status is not None:
                 row[11:13] = status.loads
         return row
 
-    def apply(self, action) -> bool:
-        """Move each actuator by λ·γ (γ clipped to ±1.5); False when the hand stopped or refused."""
+    def apply(self, action) -> Applied:
+        """Move each actuator by λ·γ (γ clipped to ±1.5, the angles to their limits) and say what was sent.
+
+        Not `ok` when the hand stopped or refused (`stop_reason` says why); `held` while it holds still
+        for the servos to cool (nothing moved).
+        """
         self._watchdog.kick()
+        still = np.zeros(2)
         if self.stop_reason is not None or self._closed:
-            return False
-        a = np.asarray(action, dtype=float).reshape(-1)
-        if a.shape != (2,) or not np.all(np.isfinite(a)):
-            self.stop_reason = f"invalid_action: {action!r}, expected two finite numbers"
-            return False
+            return Applied(still, False)
+        a = as_action(action, 2)
+        if a is None:
+            self.stop_reason = StopReason("invalid_action", f"{action!r}, expected two finite numbers")
+            return Applied(still, False)
         if not self._torque:
-            self.stop_reason = "not_ready: torque is off; reset() and grasp() before apply()"
-            return False
+            self.stop_reason = StopReason("not_ready", "torque is off; reset() and grasp() before apply()")
+            return Applied(still, False)
         a = np.clip(a, -ACTION_LIMIT, ACTION_LIMIT)
         status = self.last_status
         if status is None or time.monotonic() - status.stamp > _STATUS_MAX_AGE:
             status = self._try_read()
             if status is None:
-                return False
+                return Applied(still, False)
         if (why := overload(status.loads)) is not None:
-            self._stop(f"{why}: move refused, torque released", release=True)
-            return False
+            self._stop("overload", f"{why}: move refused, torque released", release=True)
+            return Applied(still, False)
         if self._temperature.update(status.temperatures):
             if self._temperature.paused_for > MAX_PAUSE_S:
-                self._stop(f"overheated: {self._temperature.reason} for {MAX_PAUSE_S:.0f} s", release=True)
-                return False
-            return True  # hold still while the servos cool
-        target = self._command + self.calibration.unit_angle * a
-        goal, hit = clip_angles(target)
+                self._stop("overheated", f"{self._temperature.reason} for {MAX_PAUSE_S:.0f} s", release=True)
+                return Applied(still, False)
+            return Applied(still, True, held=True)  # hold still while the servos cool
+        unit = self.calibration.unit_angle
+        goal, hit = clip_angles(self._command + unit * a)
         if not self._try_write(goal):
-            return False
+            return Applied(still, False)
+        if hit:  # the angle limit cut the move short: what was sent is the move to the limit
+            a = (goal - self._command) / unit
         self._command = goal
         if hit:
             k = hit[0]
             lo, hi = ANGLE_LIMITS
-            self._stop(f"actuator_limit: actuator {k + 1} at {goal[k]:.3f} (limits {lo}..{hi})")
-            return False
-        return True
+            self._stop("actuator_limit", f"actuator {k + 1} at {goal[k]:.3f} (limits {lo}..{hi})")
+            return Applied(a, False)
+        return Applied(a, True)
 
     def dropped(self) -> bool:
         return self.stop_reason is not None
@@ -326,13 +333,6 @@ class RealHand:
     # --- state ----------------------------------------------------------------
 
     @property
-    def failure_reason(self) -> str | None:
-        """The stop's category, as SimHand names them where they match: "dropped", "actuator_limit",
-        "overload", "overheated", "watchdog", "bus", "servo_fault", "camera", "grasp_failed", "reset_failed",
-        "invalid_action", "not_ready"; None while running."""
-        return None if self.stop_reason is None else self.stop_reason.split(":", 1)[0]
-
-    @property
     def paused(self) -> bool:
         """True while the hand holds still for the servos to cool."""
         return self._temperature.paused
@@ -376,7 +376,8 @@ class RealHand:
         loads = np.array([LOAD_SIGN[k] * cal.actuators[k].direction * current[k] * cal.load_per_unit
                           for k in range(2)])
         expired = tuple(i for i in self._ids if rows[i].get("bus_watchdog") == BUS_WATCHDOG_ERROR)
-        self.last_status = ServoStatus(ticks, angles, loads, temps, time.monotonic(), expired)
+        self.last_status = ServoStatus(angles, loads, temps, ticks=ticks, stamp=time.monotonic(),
+                                       watchdog_expired=expired)
         return self.last_status
 
     def _write_goals(self, angles: np.ndarray) -> None:
@@ -393,7 +394,7 @@ class RealHand:
             return None
         if status.watchdog_expired and self._torque:
             which = ", ".join(map(str, status.watchdog_expired))
-            self._stop(f"watchdog: servo {which} stopped by its bus watchdog (nothing heard from the host for "
+            self._stop("watchdog", f"servo {which} stopped by its bus watchdog (nothing heard from the host for "
                        f"{self._bus_watchdog * BUS_WATCHDOG_UNIT_S:.2f} s), torque released", release=True)
             return None
         return status
@@ -410,29 +411,29 @@ class RealHand:
         if isinstance(exc, CommunicationError):
             self._bus_dead = True
             who = f"servo {exc.servo_id} stopped answering: " if exc.servo_id is not None else ""
-            self._stop(f"bus: {who}{exc}", release=True, say_released=True)
+            self._stop("bus", f"{who}{exc}", release=True, say_released=True)
         else:
-            self._stop(f"servo_fault: {exc}", release=True, say_released=True)
+            self._stop("servo_fault", str(exc), release=True, say_released=True)
 
-    def _stop(self, reason: str, release: bool = False, say_released: bool = False) -> None:
+    def _stop(self, kind: str, detail: str, release: bool = False, say_released: bool = False) -> None:
         first = self.stop_reason is None
         if first:
-            self.stop_reason = reason  # before the release: whoever sees torque off finds the reason
+            self.stop_reason = StopReason(kind, detail)  # before the release: whoever sees torque off finds it
         if not release:
             return
         self.release()
         released = [i for i in self._ids if i not in self.unreleased]
         if say_released and released:
-            reason += f"; torque released on servo {', '.join(map(str, released))}"
+            detail += f"; torque released on servo {', '.join(map(str, released))}"
         if self.unreleased:
-            reason += (f"; release NOT confirmed on servo {', '.join(map(str, self.unreleased))}: its bus "
+            detail += (f"; release NOT confirmed on servo {', '.join(map(str, self.unreleased))}: its bus "
                        "watchdog stops it but it may still hold torque: power it off or run "
                        f"`handplan hand release --port {self.bus.port_name}`")
         if first:
-            self.stop_reason = reason
+            self.stop_reason = StopReason(kind, detail)
 
     def _on_watchdog(self, stalled: float) -> None:
-        self._stop(f"watchdog: no observe()/apply() for {stalled:.1f} s, torque released", release=True)
+        self._stop("watchdog", f"no observe()/apply() for {stalled:.1f} s, torque released", release=True)
 
     def _adopt_present_state(self) -> None:
         """Start from what the servos do now: their angles, and torque as it is (watched if on)."""

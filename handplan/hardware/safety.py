@@ -41,10 +41,10 @@ def clip_angles(target: np.ndarray) -> tuple[np.ndarray, list[int]]:
 
 
 def overload(loads: np.ndarray) -> str | None:
-    """Why a move must be refused at these loads, or None."""
+    """Why a move must be refused at these loads ("|loadK| = V > MAX"), or None."""
     for k, v in enumerate(np.abs(np.asarray(loads, dtype=float))):
         if v > MAX_LOAD:
-            return f"overload: |load{k + 1}| = {v:.0f} > {MAX_LOAD:.0f}"
+            return f"|load{k + 1}| = {v:.0f} > {MAX_LOAD:.0f}"
     return None
 
 
