@@ -1,4 +1,4 @@
-"""The closed loop: observe, decide, apply, log, at 10 Hz.
+"""The closed loop: observe, decide, apply, log, at 10 Hz (the one episode loop, `handplan.episode`).
 
 `run_closed_loop` drives any `Hand` with any `Controller` until the goal is
 reached, the object drops, the hand stops (actuator or load limit, a bus or
@@ -27,6 +27,8 @@ import numpy as np
 from handplan import stopping
 from handplan.control.base import Controller
 from handplan.control.reference import Progress
+from handplan.episode import HOLD, EpisodeRecord, episode_loop
+from handplan.hardware.hand import StopReason
 from handplan.layout import CONTROL_PERIOD
 
 #: steps without progress along the path after which a run at the step cap is called stalled
@@ -71,7 +73,7 @@ class TrackResult:
 def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episode_start=None,
                     realtime: bool = False, period: float = CONTROL_PERIOD, lost_limit: int = 10,
                     on_step=None, reference=None) -> TrackResult:
-    """Run `controller` on `hand` (already holding the object at the start).
+    """Run `controller` on `hand` (already holding the object at the start), in the one episode loop.
 
     `goal` has `satisfied(x, y, angle)` (a scenario's goal region).
     `on_step(step, row, decision, compute_s)` is called after every applied
@@ -79,76 +81,59 @@ def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episo
     `observe(prev_row, action, row)` method (one adapting its model online) is
     told every applied step. The hand is released when the run ends by an
     interruption or an exception. With the `reference` (a `Reference`) it
-    followed, a run ending at the step cap says where it got stuck.
+    followed, a run ending at the step cap says where it got stuck. A real
+    hand that holds still for its servos' heat is waited out (its own limit
+    on the pause ends the run).
     """
-    row = np.asarray(hand.observe(), dtype=float)
-    controller.reset(row, episode_start)
+    first = np.asarray(hand.observe(), dtype=float)
+    controller.reset(first, episode_start)
     observe = getattr(controller, "observe", None)
-    rows, actions, targets, predicted, p_fail, compute = [row], [], [], [], [], []
-    fallbacks = refused = 0
-    stop, reason = "step_cap", None
-    lost = 0
+    record = EpisodeRecord()
+    targets, predicted, p_fail, compute = [], [], [], []
+    counts = {"fallbacks": 0, "refused": 0, "lost": 0}
     watch = None if reference is None else _ProgressWatch(reference)
+    pending = {}  # the decision whose action is under way, and its compute time
+
+    def act(row, step):
+        if not np.isfinite(row[0]) or not np.isfinite(row[1]):
+            counts["lost"] += 1
+            if counts["lost"] >= lost_limit:
+                return StopReason("lost_tracking", f"object position not seen for {counts['lost']} steps")
+            return HOLD  # hold still until the tracker sees the object again
+        counts["lost"] = 0
+        t0 = time.perf_counter()
+        decision = controller.act(row, step)
+        pending["decision"], pending["dt"] = decision, time.perf_counter() - t0
+        return None if decision.done else decision.action
+
+    def after_step(step, prev, sent, row):
+        decision, dt = pending["decision"], pending["dt"]
+        if observe is not None:
+            # an adapting controller learns from the step (its time counts as the controller's)
+            t1 = time.perf_counter()
+            observe(prev, sent.action, row)
+            dt += time.perf_counter() - t1
+        if watch is not None:
+            watch.update(row, step)
+        targets.append(_xy(decision.target))
+        predicted.append(_xy(decision.predicted))
+        p_fail.append(math.nan if decision.p_fail is None else decision.p_fail)
+        compute.append(dt)
+        counts["fallbacks"] += int(decision.fallback)
+        counts["refused"] += decision.refused
+        if on_step is not None:
+            on_step(step, row, decision, dt)
+
+    def at_goal(row, late):
+        return StopReason("goal") if _at_goal(goal, row) else None
+
     t_start = time.perf_counter()
-    next_tick = time.monotonic()
     try:
-        if _at_goal(goal, row):
-            stop = "goal"
-        else:
-            for step in range(max_steps):
-                stopping.check_hurry()  # also where a Ctrl-C that a pymunk callback swallowed shows
-                if not np.isfinite(row[0]) or not np.isfinite(row[1]):
-                    lost += 1
-                    if lost >= lost_limit:
-                        stop, reason = "lost_tracking", f"object position not seen for {lost} steps"
-                        break
-                    # hold still until the tracker sees the object again
-                    row = _wait(hand, realtime, period, next_tick)
-                    next_tick += period
-                    continue
-                lost = 0
-                t0 = time.perf_counter()
-                decision = controller.act(row, step)
-                dt = time.perf_counter() - t0
-                if decision.done:
-                    stop = "plan_done"
-                    break
-                sent = hand.apply(decision.action)
-                if realtime:
-                    next_tick += period
-                    delay = next_tick - time.monotonic()
-                    if delay > 0:
-                        time.sleep(delay)
-                    else:
-                        next_tick = time.monotonic()
-                prev, row = row, np.asarray(hand.observe(), dtype=float)
-                if observe is not None:
-                    # an adapting controller learns from the step (its time counts as the controller's)
-                    t1 = time.perf_counter()
-                    observe(prev, decision.action, row)
-                    dt += time.perf_counter() - t1
-                rows.append(row)
-                if watch is not None:
-                    watch.update(row, step)
-                actions.append(np.asarray(sent.action, dtype=float))
-                targets.append(_xy(decision.target))
-                predicted.append(_xy(decision.predicted))
-                p_fail.append(math.nan if decision.p_fail is None else decision.p_fail)
-                compute.append(dt)
-                fallbacks += int(decision.fallback)
-                refused += decision.refused
-                if on_step is not None:
-                    on_step(step, row, decision, dt)
-                if not sent.ok or hand.dropped():
-                    why = hand.stop_reason
-                    reason = str(why) if why is not None else "the hand stopped"
-                    stop = "dropped" if why is not None and why.is_drop else "hand_stopped"
-                    break
-                if _at_goal(goal, row):
-                    stop = "goal"
-                    break
+        why = episode_loop(hand, act, max_steps=max_steps, period=period if realtime else None, record=record,
+                          on_observe=at_goal, on_step=after_step, wait_out_pauses=True)
+        stop, reason = _stop_of(why)
         if stop == "step_cap":
-            reason = _step_cap_reason(goal, rows, watch)
+            reason = _step_cap_reason(goal, [first, *record.next_states], watch)
     except KeyboardInterrupt as exc:
         stop = "interrupted"
         reason = stopping.signal_name(exc.signum) if isinstance(exc, stopping.StopRequested) else "Ctrl-C"
@@ -156,11 +141,23 @@ def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episo
     except BaseException:
         hand.release()
         raise
+    n = len(compute)  # the steps logged in full (an interruption may land between recording and logging)
     return TrackResult(
-        controller=controller.name, rows=np.array(rows), actions=np.array(actions).reshape(-1, 2),
-        targets=np.array(targets).reshape(-1, 2), predicted=np.array(predicted).reshape(-1, 2),
-        p_fail=np.array(p_fail, dtype=float), compute_s=np.array(compute, dtype=float), stop=stop,
-        reason=reason, fallbacks=fallbacks, refused=refused, wall_time=time.perf_counter() - t_start)
+        controller=controller.name, rows=np.array([first, *record.next_states[:n]]),
+        actions=np.array(record.actions[:n], dtype=float).reshape(-1, 2),
+        targets=np.array(targets[:n]).reshape(-1, 2), predicted=np.array(predicted[:n]).reshape(-1, 2),
+        p_fail=np.array(p_fail[:n], dtype=float), compute_s=np.array(compute[:n], dtype=float), stop=stop,
+        reason=reason, fallbacks=counts["fallbacks"], refused=counts["refused"],
+        wall_time=time.perf_counter() - t_start)
+
+
+def _stop_of(why: StopReason) -> tuple[str, str | None]:
+    """The run's stop (one of STOPS) and its reason, from the episode's end."""
+    if why.kind in ("goal", "step_cap", "lost_tracking", "interrupted"):
+        return why.kind, why.detail or None
+    if why.kind == "actions_done":
+        return "plan_done", None
+    return ("dropped" if why.is_drop else "hand_stopped"), str(why)
 
 
 class _ProgressWatch:
@@ -211,11 +208,3 @@ def _at_goal(goal, row) -> bool:
 
 def _xy(v) -> np.ndarray:
     return np.full(2, np.nan) if v is None else np.asarray(v, dtype=float)[:2]
-
-
-def _wait(hand, realtime: bool, period: float, next_tick: float) -> np.ndarray:
-    if realtime:
-        delay = next_tick + period - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-    return np.asarray(hand.observe(), dtype=float)

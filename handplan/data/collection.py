@@ -38,6 +38,7 @@ from handplan.data.dataset import Dataset
 from handplan.data.rum import atomic_write
 from handplan.data.transitions import Episode, new_episode_mask
 from handplan.dynamics.hand_params import cannot_hold, load_hand
+from handplan.episode import EpisodeRecord, episode_loop
 from handplan.errors import InputError, short_repr
 from handplan.executor import Executor, get_executor
 from handplan.files import read_text
@@ -130,23 +131,18 @@ def _grasp_and_run(config: CollectionConfig, index: int) -> Episode | str:
     policy = ActionPolicy(config, np.random.default_rng(policy_seed))
     if not hand.grasp():
         return hand.stop_reason.kind if hand.stop_reason is not None else "dropped"
-    states, actions, nexts = [], [], []
-    state = hand.observe()
-    for _ in range(config.max_episode_steps):
-        stopping.check_hurry()  # a second Ctrl-C drops the episode under way
-        action = policy()
-        sent = hand.apply(action)
-        nxt = hand.observe()
-        states.append(state)
-        actions.append(sent.action)
-        nexts.append(nxt)
-        state = nxt
-        if not sent.ok:
-            break
-    n = len(states)
+    return _sim_episode(hand, lambda state, step: policy(), config.max_episode_steps, index)
+
+
+def _sim_episode(hand: SimHand, act, max_steps: int, index: int) -> Episode:
+    """One episode of the sim in the episode loop, its time stamps at the control period from 0."""
+    record = EpisodeRecord()
+    why = episode_loop(hand, act, max_steps=max_steps, record=record)
+    n = len(record)
     return Episode(
-        states=np.array(states), actions=np.array(actions, dtype=float), next_states=np.array(nexts),
-        time_stamps=np.arange(n) * CONTROL_PERIOD, episode_number=index, failed=hand.dropped(),
+        states=np.array(record.states), actions=np.array(record.actions, dtype=float),
+        next_states=np.array(record.next_states), time_stamps=np.arange(n) * CONTROL_PERIOD,
+        episode_number=index, failed=why.is_failure,
     )
 
 
@@ -478,19 +474,8 @@ def replay_paths(obj: str, hand, action_seqs, seed: int = 0) -> list[Episode]:
         sim = SimHand(obj, hand, seed=hand_seed)
         if not sim.grasp():
             continue
-        states, nexts = [], []
-        state = sim.observe()
-        for a in actions:
-            sent = sim.apply(a)
-            nxt = sim.observe()
-            states.append(state)
-            nexts.append(nxt)
-            state = nxt
-            if not sent.ok:
-                break
-        n = len(states)
-        episodes.append(Episode(np.array(states), np.asarray(actions[:n], float), np.array(nexts),
-                                np.arange(n) * CONTROL_PERIOD, episode_number=i, failed=sim.dropped()))
+        seq = np.asarray(actions, dtype=float)
+        episodes.append(_sim_episode(sim, lambda state, step, seq=seq: seq[step], len(seq), i))
     return episodes
 
 

@@ -5,7 +5,7 @@ writer and dataset as sim collection (`handplan.data.collection`), run at the
 hand's control period (10 Hz) on a `RealHand`:
 
     hand.reset(); hand.grasp()             # torque on, open, close to the grasp load
-    observe -> action -> apply -> wait for the tick -> observe ...
+    observe -> action -> apply -> wait for the tick -> observe ...   (`handplan.episode`, the one loop)
     until the `EndDetector` names the end (drop, limit, fault, heat) or the step cap
     release (torque off) -> cool down if hot -> the `Reset` puts the object back
 
@@ -41,6 +41,7 @@ from handplan.data.collection import RUN_KEY, ActionPolicy, ChunkWriter, Collect
 from handplan.data.dataset import Dataset
 from handplan.data.transitions import STEP_FLAGS, Episode
 from handplan.dynamics.hand_params import load_hand
+from handplan.episode import EpisodeRecord, episode_loop
 from handplan.errors import HandplanError, InputError
 from handplan.hardware.episodes import (
     EndDetector, GraspRegion, object_in_region, observation_flags,
@@ -60,7 +61,6 @@ _STILL_MM = 2.0  # the object counts as put back once it moves less than this ov
 _STILL_FRAMES = 3
 _LOOK_FRAMES = 2 * _STILL_FRAMES  # observations the look before a grasp may take to see the object still
 _LOOK_TIMEOUT_S = 10.0  # however slow they are, the look ends after this
-_LATE_FRACTION = 0.5  # an observation this far past its tick (of the period) is late
 
 
 class CollectionPaused(HandplanError):
@@ -113,7 +113,8 @@ class RealCollector:
         self.cooldown_timeout_s = float(cooldown_timeout_s)
         self.detector = EndDetector(region, hand.calibration.grasp_load)
         self.stats = RunStats()
-        self._rows: list = []  # the episode under way: (state, action, next, stamp, flags)
+        self._record = EpisodeRecord()  # the episode under way
+        self._flags: list[int] = []  # its steps' STEP_FLAGS
 
     # --- one episode ---------------------------------------------------------------
 
@@ -161,53 +162,40 @@ class RealCollector:
         `actions`: a policy (called once per step) or an iterator of actions (a test path).
         """
         hand = self.hand
-        self._rows = []
+        self._record, self._flags = EpisodeRecord(), []
         self.detector.start()
         next_action = actions if callable(actions) else iter(actions).__next__
-        state = hand.observe()
-        t_state = time.time()
-        state_flags = observation_flags(state, self._pose_age(time.monotonic()) > self.period)
-        reason = self.detector.check(state, hand.stop_reason)  # (a pause is known at the first apply)
-        tick = time.monotonic()
-        self.say(f"episode {index}: grasped, collecting (at most {max_steps} steps)")
-        self._status("collecting")
-        while reason is None:
-            if len(self._rows) >= max_steps:
-                reason = StopReason("step_cap", f"{max_steps} steps")
-                break
+        seen = {"flags": 0, "previous": 0, "at": time.time()}  # the latest observation's STEP_FLAGS and time
+
+        def act(state, step):
             try:
-                action = np.asarray(next_action(), dtype=float)
+                return np.asarray(next_action(), dtype=float)
             except StopIteration:
-                reason = StopReason("actions_done", "the test path's actions ran out")
-                break
-            sent = hand.apply(action)
-            if sent.held:  # held still for the heat: this action never ran
-                reason = StopReason("temperature", hand.pause_reason or "the servos are too hot")
-                break
-            if not sent.ok and (hand.stop_reason is None or hand.stop_reason.kind != "actuator_limit"):
-                reason = hand.stop_reason or StopReason("not_ready", "the hand refused the move")
-                break  # refused or faulted before moving: no transition to keep
-            action = sent.action
-            tick += self.period
-            delay = tick - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            nxt = hand.observe()
-            t_next, now = time.time(), time.monotonic()
-            stalled = now - tick > _LATE_FRACTION * self.period
-            if stalled:
-                tick = now  # a stall is not made up by rushing the next steps
-            late = stalled or self._pose_age(now) > self.period
-            next_flags = observation_flags(nxt, late)
-            self._record(state, action, nxt, t_state, state_flags | next_flags)
-            self.stats.periods.append(t_next - t_state)
+                return StopReason("actions_done", "the test path's actions ran out")
+
+        def on_observe(row, late):
+            late = late or self._pose_age(time.monotonic()) > self.period
+            seen["previous"], seen["flags"], seen["at"] = seen["flags"], observation_flags(row, late), time.time()
             if hand.last_status is not None:
                 self.stats.temperatures = tuple(hand.last_status.temperatures)
-            reason = (hand.stop_reason if not sent.ok else
-                      self.detector.check(nxt, hand.stop_reason, hand.pause_reason if hand.paused else None))
-            state, t_state, state_flags = nxt, t_next, next_flags
+            # (the heat is not looked at here: a hand too hot holds still at its next apply, and the loop ends
+            # the episode then; its pause flag stays up until that apply, so it would end every episode at once)
+            return self.detector.check(row)
+
+        def on_step(step, state, sent, nxt):
+            flags = seen["previous"] | seen["flags"]  # what was wrong with either end of the step
+            self._flags.append(flags)
+            for name, bit in STEP_FLAGS.items():
+                if flags & bit:
+                    self.stats.flagged[name] += 1
+            self.stats.periods.append(seen["at"] - self._record.stamps[-1])
             if self.on_step:
                 self.on_step(self.stats)
+
+        self.say(f"episode {index}: grasped, collecting (at most {max_steps} steps)")
+        self._status("collecting")
+        reason = episode_loop(hand, act, max_steps=max_steps, period=self.period, record=self._record,
+                              on_observe=on_observe, on_step=on_step)
         episode = self.take_episode(index, failed=reason.is_failure)
         self.say(f"episode {index}: {len(episode) if episode else 0} steps, ended by {reason}")
         self.stats.ends[reason.kind] += 1
@@ -224,25 +212,20 @@ class RealCollector:
     @property
     def steps_under_way(self) -> int:
         """Transitions recorded in the episode under way."""
-        return len(self._rows)
+        return len(self._flags)
 
     def take_episode(self, index: int, failed: bool = False) -> Episode | None:
         """The steps recorded so far as episode `index` (None when there are none); forgets them."""
-        rows, self._rows = self._rows, []
-        if not rows:
+        record, flags = self._record, self._flags
+        self._record, self._flags = EpisodeRecord(), []
+        n = len(flags)  # the steps recorded in full (an interruption may land between the two)
+        if not n:
             return None
-        states, actions, nexts, stamps, flags = (np.array(c) for c in zip(*rows))
-        self.stats.transitions += len(rows)
+        self.stats.transitions += n
         self.stats.episodes += 1
-        return Episode(states, actions, nexts, stamps, episode_number=index, failed=failed,
-                       step_flags=flags.astype(np.uint8))
-
-    def _record(self, state, action, nxt, stamp, flags) -> None:
-        self._rows.append((np.array(state, dtype=float), np.array(action, dtype=float), np.array(nxt, dtype=float),
-                           stamp, flags))
-        for name, bit in STEP_FLAGS.items():
-            if flags & bit:
-                self.stats.flagged[name] += 1
+        return Episode(np.array(record.states[:n]), np.array(record.actions[:n], dtype=float),
+                       np.array(record.next_states[:n]), np.array(record.stamps[:n]), episode_number=index,
+                       failed=failed, step_flags=np.array(flags, dtype=np.uint8))
 
     # --- between episodes ---------------------------------------------------------
 

@@ -15,6 +15,7 @@ stopped; not the object's doing). The episode loop adds its own ends
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -69,22 +70,41 @@ class StopReason:
 
 @dataclass(frozen=True)
 class Applied:
-    """What `Hand.apply` did: the action sent (clipped to the actuators' range; zeros when the hand
-    held still or refused) and whether the hand goes on (False: it stopped, its `stop_reason` says why)."""
+    """What `Hand.apply` did.
+
+    action: what the actuators were sent (clipped to their range; zeros when nothing was sent).
+    sent: whether it reached them (False: refused, faulted, or held still).
+    ok: whether the hand goes on (False: it stopped, its `stop_reason` says why; a move that ended in a
+    drop or at a limit was sent and is not ok).
+    """
 
     action: np.ndarray
+    sent: bool
     ok: bool
-    #: True when the hand held still instead (paused for the heat): the action never ran
-    held: bool = False
+
+    @property
+    def held(self) -> bool:
+        """The hand holds still instead (a real hand paused for its servos' heat): the action never ran."""
+        return self.ok and not self.sent
 
 
-def as_action(action, d: int) -> np.ndarray | None:
-    """`action` as d finite floats, or None when it is not one (a hand refuses it as "invalid_action")."""
+def action_to_send(action, d: int, limit: float) -> np.ndarray | None:
+    """`action` as the d floats to send, clipped to ±limit (an action inside is sent as given), or None when
+    it is not d finite numbers (a hand refuses it: "invalid_action").
+
+    Checked on Python floats: numpy's checks cost more than the rest of a sim step's bookkeeping.
+    """
     try:
-        a = np.asarray(action, dtype=float).reshape(-1)
+        a = np.asarray(action, dtype=float)
     except (TypeError, ValueError):
         return None
-    return a if a.shape == (d,) and np.all(np.isfinite(a)) else None
+    if a.size != d:
+        return None
+    a = a.reshape(d)
+    values = a.tolist()
+    if not all(math.isfinite(v) for v in values):
+        return None
+    return np.clip(a, -limit, limit) if max(map(abs, values)) > limit else a
 
 
 @dataclass(frozen=True)

@@ -52,7 +52,7 @@ import numpy as np
 from handplan.errors import HandplanError, InputError
 from handplan.hardware.bus import CommunicationError, ServoBus, ServoFault
 from handplan.hardware.calibration import HandCalibration, load_calibration
-from handplan.hardware.hand import Applied, HandStatus, StopReason, as_action
+from handplan.hardware.hand import Applied, HandStatus, StopReason, action_to_send
 from handplan.hardware.control_table import (
     BUS_WATCHDOG_ERROR, BUS_WATCHDOG_MAX, BUS_WATCHDOG_UNIT_S, OPERATING_MODES, POSITION_MODES,
 )
@@ -244,32 +244,31 @@ class RealHand:
         self._watchdog.kick()
         still = np.zeros(2)
         if self.stop_reason is not None or self._closed:
-            return Applied(still, False)
-        a = as_action(action, 2)
+            return Applied(still, False, False)
+        a = action_to_send(action, 2, ACTION_LIMIT)
         if a is None:
             self.stop_reason = StopReason("invalid_action", f"{action!r}, expected two finite numbers")
-            return Applied(still, False)
+            return Applied(still, False, False)
         if not self._torque:
             self.stop_reason = StopReason("not_ready", "torque is off; reset() and grasp() before apply()")
-            return Applied(still, False)
-        a = np.clip(a, -ACTION_LIMIT, ACTION_LIMIT)
+            return Applied(still, False, False)
         status = self.last_status
         if status is None or time.monotonic() - status.stamp > _STATUS_MAX_AGE:
             status = self._try_read()
             if status is None:
-                return Applied(still, False)
+                return Applied(still, False, False)
         if (why := overload(status.loads)) is not None:
             self._stop("overload", f"{why}: move refused, torque released", release=True)
-            return Applied(still, False)
+            return Applied(still, False, False)
         if self._temperature.update(status.temperatures):
             if self._temperature.paused_for > MAX_PAUSE_S:
                 self._stop("overheated", f"{self._temperature.reason} for {MAX_PAUSE_S:.0f} s", release=True)
-                return Applied(still, False)
-            return Applied(still, True, held=True)  # hold still while the servos cool
+                return Applied(still, False, False)
+            return Applied(still, False, True)  # hold still while the servos cool
         unit = self.calibration.unit_angle
         goal, hit = clip_angles(self._command + unit * a)
         if not self._try_write(goal):
-            return Applied(still, False)
+            return Applied(still, False, False)
         if hit:  # the angle limit cut the move short: what was sent is the move to the limit
             a = (goal - self._command) / unit
         self._command = goal
@@ -277,8 +276,8 @@ class RealHand:
             k = hit[0]
             lo, hi = ANGLE_LIMITS
             self._stop("actuator_limit", f"actuator {k + 1} at {goal[k]:.3f} (limits {lo}..{hi})")
-            return Applied(a, False)
-        return Applied(a, True)
+            return Applied(a, True, False)
+        return Applied(a, True, True)
 
     def dropped(self) -> bool:
         return self.stop_reason is not None

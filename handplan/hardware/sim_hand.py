@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from handplan.dynamics.planar_hand import PlanarHand
-from handplan.hardware.hand import Applied, HandStatus, StopReason, as_action
+from handplan.hardware.hand import Applied, HandStatus, StopReason, action_to_send
 from handplan.layout import ACTION_LIMIT
 
 
@@ -54,14 +54,12 @@ class SimHand:
     def apply(self, action) -> Applied:
         d = len(self.sim.phi)
         if self.stop_reason is not None:
-            return Applied(np.zeros(d), False)
-        a = as_action(action, d)
+            return Applied(np.zeros(d), False, False)
+        a = action_to_send(action, d, ACTION_LIMIT)
         if a is None:
             self._refused = StopReason("invalid_action", f"{action!r}, expected {d} finite numbers")
-            return Applied(np.zeros(d), False)
-        if np.any(np.abs(a) > ACTION_LIMIT):  # (a copy only when needed: in-range actions are sent as given)
-            a = np.clip(a, -ACTION_LIMIT, ACTION_LIMIT)
-        return Applied(a, self.sim.step(a).ok)
+            return Applied(np.zeros(d), False, False)
+        return Applied(a, True, self.sim.step(a).ok)
 
     def dropped(self) -> bool:
         return self.stop_reason is not None
