@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from handplan.control.session import perturbed_hand, track_scenario
-from handplan.dynamics.hand_params import load_hand
+from handplan.sim.hand_params import load_hand
 from handplan.geometry import CollisionChecker
 from handplan.planners import plan
 from handplan.scenario import RobustSpec, load_scenario
@@ -43,7 +43,7 @@ CACHE = Path("/tmp/handplan_bench")
 
 
 def trained_ensemble(transitions: int, seed: int = 0) -> Path:
-    from handplan.data.collection import CollectionConfig, collect
+    from handplan.collection.sim import CollectionConfig, collect
     from handplan.dynamics.training import train_model
 
     CACHE.mkdir(parents=True, exist_ok=True)

@@ -40,7 +40,7 @@ TARGET_REDUCTION = 2.0
 
 def main() -> None:
     from handplan.calibration.fit import calibrate, read_paths, save_calibrated_hand, split_paths, to_sim_frame
-    from handplan.dynamics.hand_params import load_hand
+    from handplan.sim.hand_params import load_hand
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     default_rum = Path(__file__).resolve().parents[2] / "shared/data/rum/validation"

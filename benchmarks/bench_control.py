@@ -62,7 +62,7 @@ def nn_for(obj: str, transitions: int, epochs: int) -> Path:
 
 
 def data_for(obj: str, transitions: int) -> Path:
-    from handplan.data.collection import CollectionConfig, collect
+    from handplan.collection.sim import CollectionConfig, collect
 
     data_path = CACHE / f"ctl_{obj}_shoot_{transitions}.npz"
     if not data_path.exists():

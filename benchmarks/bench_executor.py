@@ -27,7 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from handplan.data.collection import CollectionConfig, collect, run_episode
+from handplan.collection.sim import CollectionConfig, collect, run_episode
 from handplan.executor import get_executor
 from handplan.stopping import run_script
 

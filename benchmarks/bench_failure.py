@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from handplan.data.collection import CollectionConfig, collect
+from handplan.collection.sim import CollectionConfig, collect
 from handplan.failure import (CLASSIFIER_NAMES, CLASSIFIERS, FailureGate, compare_classifiers, format_table,
                               load_labelled, prepare_splits, select)
 from handplan.failure.compare import GATE_BUDGET

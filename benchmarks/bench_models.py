@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from handplan.bench import evaluate as ev
-from handplan.data.collection import CollectionConfig, collect, replay_paths, validation_action_sequences
+from handplan.collection.sim import CollectionConfig, collect, replay_paths, validation_action_sequences
 from handplan.data.dataset import Dataset
 from handplan.data.paths import EvalPath, paths_from_file
 from handplan.dynamics.training import dataset_from_paths, train_model

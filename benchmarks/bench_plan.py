@@ -44,7 +44,7 @@ def nn_model(args) -> str:
     """The NN of cyl35: --model, else the cached one, else trained now."""
     if args.model:
         return args.model
-    from handplan.data.collection import CollectionConfig, collect
+    from handplan.collection.sim import CollectionConfig, collect
     from handplan.data.dataset import Dataset
     from handplan.dynamics.training import train_model
 
@@ -132,7 +132,7 @@ def propagation_overhead(scenario_path: str, model, calls: int = 3000) -> dict:
 
 def sim_costs() -> dict:
     """Median cost (µs) of one PlanarHand step and one exact restore (cyl35)."""
-    from handplan.dynamics.planar_hand import PlanarHand
+    from handplan.sim.planar_hand import PlanarHand
 
     h = PlanarHand("cyl35", "blue", seed=0)
     h.grasp()

@@ -59,7 +59,7 @@ def real_dataset(paths_by_object: dict[str, list]) -> Dataset:
 
 def sim_dataset(obj: str, transitions: int, cache: Path, workers: int, seed: int = 0) -> tuple[Dataset, float]:
     """Sim data of the object's profile (naive strategy, blue preset), cached; (data, seconds to collect)."""
-    from handplan.data.collection import CollectionConfig, collect
+    from handplan.collection.sim import CollectionConfig, collect
 
     out = cache / f"sim_{obj}_{transitions}_{seed}.npz"
     if out.is_file():

@@ -34,9 +34,9 @@ from pathlib import Path
 import numpy as np
 import pymunk
 
-from handplan.data.collection import CollectionConfig, collect, collection_rate, run_episode
-from handplan.dynamics.hand_params import PRESETS, _preset, load_hand
-from handplan.dynamics.planar_hand import _FAILURES, _LOAD_SIGN, _MARKER_FRACTION, ACTUATOR_FINGER, PlanarHand
+from handplan.collection.sim import CollectionConfig, collect, collection_rate, run_episode
+from handplan.sim.hand_params import PRESETS, _preset, load_hand
+from handplan.sim.planar_hand import _FAILURES, _LOAD_SIGN, _MARKER_FRACTION, ACTUATOR_FINGER, PlanarHand
 from handplan.hardware import sim_hand
 from handplan.layout import STATE_DIM
 from handplan.stopping import run_script

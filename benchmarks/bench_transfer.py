@@ -79,7 +79,7 @@ def real_part(args) -> None:
 
 
 def sim_part(args) -> None:
-    from handplan.data.collection import CollectionConfig, collect, replay_paths, validation_action_sequences
+    from handplan.collection.sim import CollectionConfig, collect, replay_paths, validation_action_sequences
     from handplan.data.dataset import Dataset
     from handplan.dynamics.training import train_model
     from handplan.bench.transfer import transfer_curve

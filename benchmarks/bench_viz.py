@@ -89,7 +89,7 @@ def collection_size(transitions: int | None, data: str | None, tmp: Path) -> tup
     if data:
         dataset = load_any(data)
     else:
-        from handplan.data.collection import CollectionConfig, collect
+        from handplan.collection.sim import CollectionConfig, collect
 
         dataset = collect(CollectionConfig(object="cyl35", transitions=transitions, seed=0), tmp / "bench.npz")
     path = tmp / "collection.rrd"

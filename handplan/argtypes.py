@@ -15,7 +15,7 @@ import argparse
 import math
 
 from handplan.errors import short_repr
-from handplan.hardware.rate import DEFAULT_RATE_HZ, RATE_LIMITS_HZ
+from handplan.rate import DEFAULT_RATE_HZ, RATE_LIMITS_HZ
 
 #: the largest seed (numpy, torch and the emulator's dice all take 32-bit seeds)
 MAX_SEED = 2**32 - 1
@@ -106,7 +106,7 @@ seed.__name__ = "seed"
 
 
 def add_rate_argument(group) -> None:
-    """`--rate HZ` of the real-hand runs (`handplan.hardware.rate`), bounded as the hand takes it."""
+    """`--rate HZ` of the real-hand runs (`handplan.rate`), bounded as the hand takes it."""
     group.add_argument("--rate", type=number(*RATE_LIMITS_HZ, what="a control rate in Hz"), default=DEFAULT_RATE_HZ,
                        metavar="HZ",
                        help=f"control rate (default {DEFAULT_RATE_HZ:g}, the rate of the RUM data and the models; "

@@ -64,7 +64,7 @@ from pathlib import Path
 
 import numpy as np
 
-from handplan.dynamics.hand_params import PRESETS, load_hand
+from handplan.sim.hand_params import PRESETS, load_hand
 from handplan.errors import InputError, shown
 from handplan.files import read_text
 from handplan.geometry import CollisionChecker

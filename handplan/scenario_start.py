@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from handplan.dynamics.hand_params import cannot_hold, load_hand
-from handplan.dynamics.planar_hand import PlanarHand
+from handplan.sim.hand_params import cannot_hold, load_hand
+from handplan.sim.planar_hand import PlanarHand
 from handplan.errors import InputError
 from handplan.scenario import MAX_SEED
 

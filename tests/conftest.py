@@ -47,7 +47,7 @@ def rum_dir() -> Path:
 def shoot_data(tmp_path_factory):
     """3,000 sim transitions of cyl35 on the blue hand, shooting exploration: the one sim dataset
     the model, control, planning and transfer tests share (collected once per session)."""
-    from handplan.data.collection import CollectionConfig, collect
+    from handplan.collection.sim import CollectionConfig, collect
 
     return collect(CollectionConfig(object="cyl35", transitions=3000, seed=3, strategy="shoot",
                                     max_episode_steps=800), tmp_path_factory.mktemp("shoot") / "cyl35.npz")

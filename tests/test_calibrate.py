@@ -14,11 +14,11 @@ from handplan.calibration.fit import (calibrate, calibrated_object, hand_yaml, r
                                       split_paths, to_sim_frame)
 from handplan.calibration.parameters import PARAMETERS, ParameterSpace, parse_parameters
 from handplan.calibration.search import cmaes, nelder_mead
-from handplan.data.collection import replay_paths
+from handplan.collection.sim import replay_paths
 from handplan.data.dataset import Dataset
-from handplan.dynamics.hand_params import load_hand
+from handplan.sim.hand_params import load_hand
 from handplan.dynamics.model import SimModel
-from handplan.dynamics.planar_hand import PlanarHand
+from handplan.sim.planar_hand import PlanarHand
 from handplan.dynamics.transfer import episode_paths
 from handplan.errors import InputError
 

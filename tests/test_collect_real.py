@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 
 from handplan.cli import main
-from handplan.data.collection import CollectionConfig
+from handplan.collection.sim import CollectionConfig
 from handplan.data.dataset import Dataset
-from handplan.data.real_collection import RealCollector, RealRun, collect_real
-from handplan.dynamics.hand_params import load_hand
+from handplan.collection.real import RealCollector, RealRun, collect_real
+from handplan.sim.hand_params import load_hand
 from handplan.data.rum import read_raw_episodes, read_validation_paths, write_validation_paths
 from handplan.data.transitions import STEP_FLAGS, Episode
 from handplan.errors import InputError

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from handplan.cli import main
-from handplan.data.collection import CollectionConfig, collect, run_episode
+from handplan.collection.sim import CollectionConfig, collect, run_episode
 from handplan.data.dataset import Dataset
 from handplan.layout import DISCRETE_ACTIONS
 

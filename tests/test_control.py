@@ -403,7 +403,8 @@ def test_track_says_when_a_controller_cannot_keep_the_control_period(tmp_path, s
     scen.write_text(yaml.safe_dump(SMALL))
     p.save(tmp_path / "plan.json")
     cmd = [sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan", str(tmp_path / "plan.json"),
-           "--controller", "mppi", "--option", "samples=64"]
+           "--controller", "mppi", "--option", "samples=400"]
+    # 400 samples of sim rollouts: several times the period even on a fast machine
     sim = subprocess.run(cmd + ["--max-steps", "2"], capture_output=True, text=True, timeout=300)
     assert sim.returncode in (0, 1), sim.stderr
     assert "warning: mppi takes" in sim.stderr and "100 ms control period" in sim.stderr
@@ -482,7 +483,7 @@ def test_track_cli_refuses_a_plan_of_another_scenario_unless_forced(tmp_path, si
 def test_hand_noise_that_could_make_a_parameter_negative_is_refused_before_any_run():
     from handplan.bench.compare import run_compare
     from handplan.control.session import MAX_HAND_NOISE, perturbed_hand
-    from handplan.dynamics.hand_params import load_hand
+    from handplan.sim.hand_params import load_hand
 
     sc = scenario_from_dict(SMALL, "small.yaml")
     with pytest.raises(InputError, match=r"\[0, 0.3\]") as err:

@@ -1,8 +1,8 @@
-"""The one episode loop (`handplan.episode`) on the sim hand: what it records and why it ends."""
+"""The one episode loop (`handplan.hardware.loop`) on the sim hand: what it records and why it ends."""
 
 import numpy as np
 
-from handplan.episode import HOLD, EpisodeRecord, Ticker, episode_loop
+from handplan.hardware.loop import HOLD, EpisodeRecord, Ticker, episode_loop
 from handplan.hardware.hand import StopReason
 from handplan.hardware.sim_hand import SimHand
 

@@ -9,7 +9,7 @@ import pytest
 from handplan.bench import evaluate as ev
 from handplan.bench.anchors import reference_gp, reference_gp_bucket, reference_key
 from handplan.cli import main
-from handplan.data.paths import EvalPath, paths_from_file
+from handplan.data.paths import EvalPath, paths_from_file, smooth_positions
 from handplan.dynamics import load_model
 from handplan.dynamics.uncertainty import fit_variance_scale, region_scores, window_coverage, window_nll
 
@@ -46,7 +46,7 @@ def test_steps_with_a_lost_marker_are_neither_starts_nor_scored_and_do_not_sprea
     path = _line_path()
     lost = np.arange(150, 160)
     path.states[lost, :2] = np.nan  # the tracker lost the object for 1 s
-    ref = ev.smooth_positions(path.states[:, :2])
+    ref = smooth_positions(path.states[:, :2])
     assert np.isnan(ref[lost]).all() and np.isfinite(np.delete(ref, lost, axis=0)).all()
     # a straight line stays itself through the smoothing, the gap bridged
     assert np.allclose(np.delete(ref, lost, axis=0)[30:-30, 0], np.delete(path.states[:, 0], lost)[30:-30])

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from handplan.data.collection import CollectionConfig, collect, collect_many
+from handplan.collection.sim import CollectionConfig, collect, collect_many
 from handplan.errors import InputError
 from handplan.executor import ExecutorSpec, TaskError, WorkerLost, get_executor
 
@@ -77,7 +77,7 @@ def small_config(**kw):
 def compare_trial(shared, task):
     """One trial of a small compare: a controller on a perturbed hand and grasp, tracking a shared plan."""
     from handplan.control import perturbed_hand, track_scenario
-    from handplan.dynamics.hand_params import load_hand
+    from handplan.sim.hand_params import load_hand
 
     scenario, plan = shared
     controller, trial = task

@@ -8,7 +8,7 @@ import pickle
 import numpy as np
 import pytest
 
-from handplan.data.collection import CollectionConfig, collect
+from handplan.collection.sim import CollectionConfig, collect
 from handplan.data.dataset import Dataset
 from handplan.data.rum import ClassifierData
 from handplan.errors import InputError

@@ -5,7 +5,7 @@ import pytest
 
 from handplan.bench.fidelity import format_table, real_action_effects, sim_action_effects
 from handplan.data.rum import read_validation_paths
-from handplan.dynamics.planar_hand import PlanarHand
+from handplan.sim.planar_hand import PlanarHand
 from handplan.layout import DISCRETE_ACTIONS
 
 LATERAL = {(-1.0, 1.0): +1, (1.0, -1.0): -1}

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import yaml
 
-from handplan.dynamics.hand_params import hand_from_dict, load_hand, save_hand
+from handplan.sim.hand_params import hand_from_dict, load_hand, save_hand
 from handplan.errors import InputError
 
 from scenario_fixtures import number_paths, with_value  # noqa: E402  (tests/ is on sys.path)

@@ -7,8 +7,8 @@ import pytest
 
 from handplan.bench import evaluate as ev
 from handplan.cli import main
-from handplan.data.collection import CollectionConfig, collect, run_episode
-from handplan.data.paths import EvalPath, paths_from_file
+from handplan.collection.sim import CollectionConfig, collect, run_episode
+from handplan.data.paths import EvalPath, paths_from_file, smooth_positions
 from handplan.dynamics import LearnedModel, SimModel, TransitionModel, load_model
 from handplan.dynamics.nn import NNRegressor
 from handplan.dynamics.training import dataset_from_paths, train_model
@@ -170,7 +170,7 @@ def test_smoothing_matches_the_evaluation_reference_and_spares_the_drop(rum_dir)
     data.failed[-1] = True
     smooth = smooth_trajectories(data)
     m = len(data) - 1  # transitions before the drop
-    ref = ev.smooth_positions(path.states[:m + 1, :2])
+    ref = smooth_positions(path.states[:m + 1, :2])
     np.testing.assert_allclose(smooth.next_states[:m, :2], ref[1:], atol=1e-12)
     assert np.abs(smooth.states[:, :2] - data.states[:, :2]).max() > 0.1  # it did smooth
     np.testing.assert_array_equal(smooth.next_states[-1], data.next_states[-1])  # the drop kept raw

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from handplan.cli import main
-from handplan.data.rum import atomic_write
+from handplan.outputs import atomic_write
 from handplan.errors import InputError
 from handplan.outputs import check_output, check_output_folder, save_or_keep
 

@@ -9,8 +9,8 @@ import numpy as np
 import pymunk
 import pytest
 
-from handplan.dynamics.hand_params import load_hand
-from handplan.dynamics.planar_hand import PlanarHand
+from handplan.sim.hand_params import load_hand
+from handplan.sim.planar_hand import PlanarHand
 from handplan.layout import STATE_DIM
 from handplan.objects import OBJECT_NAMES
 

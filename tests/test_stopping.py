@@ -236,7 +236,7 @@ def test_a_hang_up_stops_a_sim_collection_keeping_every_finished_episode(tmp_pat
 # ---------------------------------------------------------------- train, evaluate --cv
 
 def test_a_stop_signal_ends_an_nn_training_after_the_epoch_under_way(tmp_path):
-    from handplan.data.collection import CollectionConfig, collect
+    from handplan.collection.sim import CollectionConfig, collect
     from handplan.dynamics.training import train_model
 
     data = collect(CollectionConfig(object="cyl35", transitions=600, seed=3, max_episode_steps=200), tmp_path / "d.npz")

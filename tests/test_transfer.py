@@ -12,7 +12,7 @@ import pytest
 
 from handplan.bench.evaluate import rollout_errors
 from handplan.bench.transfer import transfer_curve
-from handplan.data.collection import CollectionConfig, collect, replay_paths, validation_action_sequences
+from handplan.collection.sim import CollectionConfig, collect, replay_paths, validation_action_sequences
 from handplan.data.dataset import Dataset
 from handplan.dynamics.loading import load_model
 from handplan.dynamics.training import train_model
@@ -41,7 +41,7 @@ def pair(tmp_path_factory, shoot_data):
     The other hand is the red preset seated 6 mm off in x and y, with 30 % more load per force:
     a second copy of the hand, mounted and wired a little differently."""
     from handplan.calibration.fit import hand_yaml
-    from handplan.dynamics.hand_params import load_hand
+    from handplan.sim.hand_params import load_hand
 
     d = tmp_path_factory.mktemp("transfer")
     red = load_hand("red")

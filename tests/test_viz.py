@@ -58,7 +58,7 @@ def test_fingers_drawn_from_markers_match_the_simulated_links(sim_rows):
 
 
 def test_outline_placed_at_pose_and_missing_markers_give_nan():
-    from handplan.dynamics.hand_params import load_hand
+    from handplan.sim.hand_params import load_hand
     from handplan.objects import get_object
 
     sq = G.drawing_outline(get_object("sqr30"))

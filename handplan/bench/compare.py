@@ -40,8 +40,8 @@ from handplan.control import (CONTROLLERS, available_controllers, controller_mod
 from handplan.control.adaptation import AdaptSettings
 from handplan.control.drift import parse_drift
 from handplan.control.session import MAX_HAND_NOISE
-from handplan.data.rum import atomic_write
-from handplan.dynamics.hand_params import load_hand
+from handplan.outputs import atomic_write
+from handplan.sim.hand_params import load_hand
 from handplan.errors import InputError
 from handplan.executor import get_executor
 from handplan.failure import FailureGate

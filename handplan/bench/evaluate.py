@@ -30,45 +30,37 @@ from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
-from scipy.ndimage import median_filter, uniform_filter1d
 
 from handplan import stopping
-from handplan.bench.anchors import HORIZON_BUCKETS, REFERENCE_BUCKETS, REFERENCE_GP_RMSE, bucket_label
+from handplan.bench.anchors import (
+    HORIZON_BUCKETS,
+    REFERENCE_BUCKETS,
+    REFERENCE_GP_RMSE,
+    bucket_label,
+)
 from handplan.data.dataset import Dataset
-from handplan.data.paths import EvalPath
-from handplan.data.rum import atomic_write, parse_rum_name
-from handplan.dynamics.priors import DEFAULT_PRIOR_METHOD, SIM_PRIOR_TRANSITIONS, sim_prior_model
+from handplan.data.paths import SMOOTH_WINDOW, EvalPath, smooth_positions
+from handplan.data.rum import parse_rum_name
+from handplan.dynamics.on_paths import model_distribution, model_positions
+from handplan.dynamics.priors import (
+    DEFAULT_PRIOR_METHOD,
+    SIM_PRIOR_TRANSITIONS,
+    sim_prior_model,
+)
 from handplan.dynamics.training import applied_choices, dataset_from_paths, train_model
-from handplan.dynamics.uncertainty import (Capability, fit_variance_scale, region_scores, require, window_coverage,
-                                           window_nll)
+from handplan.dynamics.uncertainty import (
+    fit_variance_scale,
+    region_scores,
+    window_coverage,
+    window_nll,
+)
 from handplan.errors import InputError
+from handplan.outputs import atomic_write
 
 DEFAULT_HORIZONS = (10, 50, 100, 200, 400)
 DEFAULT_BUCKETS = REFERENCE_BUCKETS
-SMOOTH_WINDOW = 21  # steps: about 2 s at 10 Hz
 LENGTH_BINS = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0, np.inf)  # mm of real path covered in the window
 COVERAGE_LEVELS = (0.5, 0.9)  # probabilities of the predicted position regions scored
-
-
-def smooth_positions(xy: np.ndarray, window: int = SMOOTH_WINDOW) -> np.ndarray:
-    """(M, 2) positions smoothed by a centred moving median, then a moving mean.
-
-    Steps without a position (NaN: the tracker lost a marker) are bridged linearly for the filters, so
-    they do not spread over whole windows, and stay NaN in the result: they are not scored."""
-    if window <= 1 or len(xy) < 3:
-        return xy.copy()
-    lost = ~np.isfinite(xy)
-    filled = xy.copy()
-    for c in range(xy.shape[1]):
-        have = np.flatnonzero(~lost[:, c])
-        if len(have) == 0:
-            return np.full_like(xy, np.nan)
-        if len(have) < len(xy):
-            filled[:, c] = np.interp(np.arange(len(xy)), have, xy[have, c])
-    med = median_filter(filled, size=(window, 1), mode="nearest")
-    out = uniform_filter1d(med, size=window, axis=0, mode="nearest")
-    out[lost] = np.nan
-    return out
 
 
 @dataclass
@@ -161,31 +153,6 @@ class RolloutErrors:
                     "samples": int(len(v)), "mean_horizon": float(np.mean(self.bucket_horizon[b])),
                     **calibration.get(b, {})}
         return {"by_bucket": by_bucket, "by_horizon": rows, "by_length_mm": by_length}
-
-
-def model_distribution(model) -> Callable[[EvalPath, np.ndarray, int], tuple[np.ndarray, np.ndarray]]:
-    """Predicted positions (B, H, 2) and their covariances (B, H, 2, 2) of `model`'s `rollout_dist`
-    from path states `idx` for H steps (the positions are `model_positions`' own)."""
-    require(model, Capability.ROLLOUT_UNCERTAINTY, "calibration needs a predictive distribution")
-
-    def predict(path: EvalPath, idx: np.ndarray, h: int):
-        acts = np.stack([path.actions[i:i + h] for i in idx])
-        ep_start = np.repeat(path.start[None], len(idx), axis=0)
-        dist = model.rollout_dist(path.states[idx], acts, ep_start)
-        return dist.mean[:, 1:, :2], dist.position_cov()[:, 1:]
-
-    return predict
-
-
-def model_positions(model) -> Callable[[EvalPath, np.ndarray, int], np.ndarray]:
-    """Predicted positions (B, H, 2) of `model` rolled out from path states `idx` for H steps."""
-
-    def predict(path: EvalPath, idx: np.ndarray, h: int) -> np.ndarray:
-        acts = np.stack([path.actions[i:i + h] for i in idx])
-        ep_start = np.repeat(path.start[None], len(idx), axis=0)
-        return model.rollout_batch(path.states[idx], acts, ep_start)[:, 1:, :2]
-
-    return predict
 
 
 def constant_velocity_positions(path: EvalPath, idx: np.ndarray, h: int) -> np.ndarray:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from handplan.data.rum import read_validation_paths
-from handplan.dynamics.planar_hand import PlanarHand
+from handplan.sim.planar_hand import PlanarHand
 from handplan.layout import COLUMN_INDEX, DISCRETE_ACTIONS
 
 EFFECT_COLUMNS = ("x", "y", "load1", "load2")

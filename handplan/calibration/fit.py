@@ -36,7 +36,7 @@ from handplan.calibration.parameters import ParameterSpace, parse_parameters
 from handplan.calibration.search import DEFAULT_SIGMA, METHODS, cmaes, nelder_mead, pick_method
 from handplan.data.dataset import Dataset, load_any
 from handplan.data.rum import split_hand
-from handplan.dynamics.hand_params import HandParams, load_hand
+from handplan.sim.hand_params import HandParams, load_hand
 from handplan.dynamics.transfer import HandFrame, episode_paths, hand_centre, lateral_direction
 from handplan.errors import InputError
 from handplan.files import read_text

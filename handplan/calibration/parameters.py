@@ -18,7 +18,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from handplan.dynamics.hand_params import FingerParams, HandParams
+from handplan.sim.hand_params import FingerParams, HandParams
 from handplan.errors import InputError
 
 

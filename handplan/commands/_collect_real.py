@@ -9,13 +9,13 @@ import time
 from pathlib import Path
 
 from handplan.commands._collect_common import flag_values, rerun_collection, save_paths
-from handplan.data.collection import CollectionConfig, validation_action_sequences
+from handplan.collection.sim import CollectionConfig, validation_action_sequences
 from handplan.data.dataset import Dataset
-from handplan.data.real_collection import CollectionPaused, RealRun, collect_real, record_paths_real
+from handplan.collection.real import CollectionPaused, RealRun, collect_real, record_paths_real
 from handplan.data.rum import read_validation_paths
 from handplan.errors import InputError
 from handplan.hardware.episodes import GraspRegion
-from handplan.hardware.rate import control_period
+from handplan.rate import control_period
 from handplan.hardware.real import open_for_tracking
 from handplan.hardware.resets import checked_timeout, parse_reset
 from handplan.objects import get_object

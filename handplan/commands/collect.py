@@ -73,10 +73,10 @@ from handplan.argtypes import MAX_BAUD, MAX_TRANSITIONS, MAX_VALIDATION_PATHS, a
 from handplan.commands._collect_common import flag_values, rerun_collection, save_paths
 from handplan.data.dataset import Dataset
 from handplan.data.rum import read_validation_paths
-from handplan.dynamics.hand_params import PRESETS, cannot_hold, load_hand
+from handplan.sim.hand_params import PRESETS, cannot_hold, load_hand
 from handplan.errors import InputError
 from handplan.executor import ExecutorSpec, add_executor_arguments, executor_from_args
-from handplan.hardware.rate import DEFAULT_RATE_HZ
+from handplan.rate import DEFAULT_RATE_HZ
 from handplan.objects import get_object
 from handplan.outputs import check_output, save_or_keep
 
@@ -176,7 +176,7 @@ def run(args) -> int:
     from handplan.progress import progress_bar
 
     from handplan.commands._collect_real import run_real
-    from handplan.data.collection import CollectionConfig, collect_many
+    from handplan.collection.sim import CollectionConfig, collect_many
 
     validation = args.transitions is None
     if not (args.out.endswith(".npz") or (validation and args.out.endswith(".pkl"))):
@@ -245,7 +245,7 @@ def _where(rerun: dict) -> str:
 
 def _validation_paths(args, pair: dict, label: str | None) -> dict:
     """Replay the validation action sequences for one (object, hand) pair; its summary."""
-    from handplan.data.collection import replay_paths, validation_action_sequences
+    from handplan.collection.sim import replay_paths, validation_action_sequences
 
     if args.replay:
         seqs = read_validation_paths(args.replay).action_seqs

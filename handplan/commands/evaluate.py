@@ -60,7 +60,8 @@ from handplan.commands.train import add_on_off, load_training_data, object_featu
 from handplan.commands.transfer import run_curve
 from handplan.data.dataset import load_any
 from handplan.data.paths import paths_from_file, starts_trained_on
-from handplan.data.rum import atomic_write, parse_rum_name, resolve_rum_path
+from handplan.data.rum import parse_rum_name, resolve_rum_path
+from handplan.outputs import atomic_write
 from handplan.dynamics.loading import load_model
 from handplan.dynamics.model import LearnedModel
 from handplan.dynamics.uncertainty import Capability, require

@@ -53,10 +53,10 @@ from handplan.argtypes import MAX_BAUD, MAX_STEPS, add_rate_argument, count, num
 from handplan.control import check_plan, controller_model, controller_unavailable, step_time, track_scenario
 from handplan.control.adaptation import adapt_options, add_adapt_arguments
 from handplan.control.drift import add_drift_argument, parse_drift
-from handplan.data.rum import atomic_write
+from handplan.outputs import atomic_write
 from handplan.dynamics.coverage import coverage_warnings
 from handplan.errors import HandplanError, InputError
-from handplan.hardware.rate import DEFAULT_RATE_HZ, control_period
+from handplan.rate import DEFAULT_RATE_HZ, control_period
 from handplan.jsonable import finite, summary_default
 from handplan.layout import CONTROL_PERIOD
 from handplan.outputs import check_output, save_or_keep

@@ -14,7 +14,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from handplan.dynamics.planar_hand import ACTUATOR_FINGER
+from handplan.sim.planar_hand import ACTUATOR_FINGER
 from handplan.errors import InputError
 from handplan.hardware.hand import Applied
 from handplan.hardware.sim_hand import SimHand

@@ -1,4 +1,4 @@
-"""The closed loop: observe, decide, apply, log, at 10 Hz (the one episode loop, `handplan.episode`).
+"""The closed loop: observe, decide, apply, log, at 10 Hz (the one episode loop, `handplan.hardware.loop`).
 
 `run_closed_loop` drives any `Hand` with any `Controller` until the goal is
 reached, the object drops, the hand stops (actuator or load limit, a bus or
@@ -27,7 +27,7 @@ import numpy as np
 from handplan import stopping
 from handplan.control.base import Controller
 from handplan.control.reference import Progress
-from handplan.episode import HOLD, EpisodeRecord, episode_loop
+from handplan.hardware.loop import HOLD, EpisodeRecord, episode_loop
 from handplan.hardware.hand import StopReason
 from handplan.layout import CONTROL_PERIOD
 

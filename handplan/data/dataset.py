@@ -39,6 +39,7 @@ from handplan.data.transitions import Episode, STEP_FLAGS, episode_to_transition
 from handplan.errors import InputError, short_repr
 from handplan.files import open_regular
 from handplan.jsonable import json_default
+from handplan.outputs import atomic_write
 from handplan.layout import ACTION_DIM, CONTROL_PERIOD, DISCRETE_ACTIONS, STATE_DIM
 
 __all__ = ["Dataset", "load_any", "FORMAT_VERSION", "ACTION_MODES", "ARRAYS", "OPTIONAL_ARRAYS"]
@@ -260,7 +261,7 @@ class Dataset:
         except (TypeError, ValueError) as exc:
             raise InputError(path, "metadata", f"cannot be stored as JSON ({exc})") from None
         arrays = {name: getattr(self, name) for name in ARRAYS} | self._optional()
-        rum.atomic_write(path, lambda f: np.savez(f, metadata=np.array(text), **arrays))
+        atomic_write(path, lambda f: np.savez(f, metadata=np.array(text), **arrays))
         self.metadata = meta
 
     @classmethod

@@ -11,9 +11,13 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+from scipy.ndimage import median_filter, uniform_filter1d
 
 from handplan.data.dataset import load_any
 from handplan.data.rum import parse_rum_name, read_validation_paths
+
+#: the reference smooths real paths over about 2 s (21 steps at 10 Hz) before scoring against them
+SMOOTH_WINDOW = 21
 
 @dataclass
 class EvalPath:
@@ -71,3 +75,24 @@ def starts_trained_on(info: dict, starts) -> list[int]:
     `info` says it was trained on (`trained_on_episodes`)."""
     seen = set(info.get("trained_on_episodes") or ())
     return [i for i, row in enumerate(starts) if start_fingerprint(row) in seen] if seen else []
+
+
+def smooth_positions(xy: np.ndarray, window: int = SMOOTH_WINDOW) -> np.ndarray:
+    """(M, 2) positions smoothed by a centred moving median, then a moving mean.
+
+    Steps without a position (NaN: the tracker lost a marker) are bridged linearly for the filters, so
+    they do not spread over whole windows, and stay NaN in the result: they are not scored."""
+    if window <= 1 or len(xy) < 3:
+        return xy.copy()
+    lost = ~np.isfinite(xy)
+    filled = xy.copy()
+    for c in range(xy.shape[1]):
+        have = np.flatnonzero(~lost[:, c])
+        if len(have) == 0:
+            return np.full_like(xy, np.nan)
+        if len(have) < len(xy):
+            filled[:, c] = np.interp(np.arange(len(xy)), have, xy[have, c])
+    med = median_filter(filled, size=(window, 1), mode="nearest")
+    out = uniform_filter1d(med, size=window, axis=0, mode="nearest")
+    out[lost] = np.nan
+    return out

@@ -41,13 +41,13 @@ from handplan.data.safe_pickle import RestrictedUnpickler
 from handplan.data.transitions import Episode, float_matrix, real_array
 from handplan.errors import InputError, short_repr
 from handplan.layout import ACTION_DIM, CONTROL_PERIOD, STATE_DIM
-from handplan.outputs import atomic_write  # noqa: F401  (its home was here; callers import it from outputs)
+from handplan.outputs import atomic_write
 
 __all__ = [
     "RestrictedUnpickler", "load_pickle", "ValidationPaths", "read_validation_paths",
     "parse_validation_paths", "write_validation_paths", "read_raw_episodes", "parse_raw_episodes", "write_raw_episodes",
     "ClassifierData", "read_classifier_file", "parse_classifier_data", "RumName",
-    "parse_rum_name", "split_hand", "rum_kind", "atomic_write", "HANDS",
+    "parse_rum_name", "split_hand", "rum_kind", "HANDS",
     "resolve_rum_path", "rum_search_dirs", "RUM_DIR_ENV",
 ]
 

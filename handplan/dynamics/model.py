@@ -28,9 +28,10 @@ from typing import Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from handplan.data.rum import atomic_write, split_hand
+from handplan.data.rum import split_hand
+from handplan.outputs import atomic_write
 from handplan.data.transitions import fail_labels, initial_state_context
-from handplan.dynamics.planar_hand import PlanarHand
+from handplan.sim.planar_hand import PlanarHand
 from handplan.dynamics.regressor import get_regressor_class
 from handplan.dynamics.uncertainty import Capability, RolloutDistribution, require
 from handplan.errors import InputError, short_repr

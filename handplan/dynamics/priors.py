@@ -1,7 +1,7 @@
 """The simulator as a prior for a new object: sim data of its profile, a model of it, adapted to real paths.
 
 `sim_prior_model(obj, real)` collects `transitions` simulated transitions of
-the object's profile on the pymunk hand (`handplan.data.collection`, naive
+the object's profile on the pymunk hand (`handplan.collection.sim`, naive
 strategy), trains an nn on them in the features the real data has (x, y,
 load1, load2), and adapts that model to the real transitions with
 `handplan.dynamics.transfer.transfer` (the sim and the real rows differ in
@@ -17,7 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from handplan.data.collection import CollectionConfig, collect
+from handplan.collection.sim import CollectionConfig, collect
 from handplan.data.dataset import Dataset
 from handplan.dynamics.training import train_model
 from handplan.dynamics.transfer import transfer

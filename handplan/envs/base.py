@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from handplan.dynamics.hand_params import load_hand
+from handplan.sim.hand_params import load_hand
 from handplan.envs.observation import ObservationLayout, parse_columns
 from handplan.envs.render import FrameRenderer
 from handplan.envs.task import EnvOptionError, GoalTask, build_task

@@ -25,7 +25,7 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 
-from handplan.dynamics.hand_params import load_hand
+from handplan.sim.hand_params import load_hand
 from handplan.errors import HandplanError, InputError
 from handplan.objects import get_object
 from handplan.scenario import Goal, Scenario, StartSpec, Workspace, load_scenario

@@ -1,7 +1,7 @@
 """Ground truth for the gate: which actions actually drop the object in the sim.
 
 `probe_actions` runs exploration episodes on the planar hand (the same
-policy as `handplan.data.collection`), saves the full simulator state at
+policy as `handplan.collection.sim`), saves the full simulator state at
 probe points (every `stride` steps, and every one of the last
 `near_failure` steps before a drop), and from each probe point applies each
 candidate action, held for `horizon` steps, from the restored state. A
@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from handplan.data.collection import ActionPolicy, CollectionConfig, episode_seed
-from handplan.dynamics.planar_hand import PlanarHand
+from handplan.collection.sim import ActionPolicy, CollectionConfig, episode_seed
+from handplan.sim.planar_hand import PlanarHand
 from handplan.layout import DISCRETE_ACTIONS, STATE_DIM
 
 __all__ = ["ProbeResult", "probe_actions"]

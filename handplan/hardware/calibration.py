@@ -25,7 +25,7 @@ from pathlib import Path
 
 import yaml
 
-from handplan.data.rum import atomic_write
+from handplan.outputs import atomic_write
 from handplan.errors import InputError
 from handplan.hardware.safety import ANGLE_LIMITS, MAX_LOAD
 from handplan.yamlfile import read_yaml

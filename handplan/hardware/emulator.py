@@ -55,8 +55,8 @@ import tty
 
 import numpy as np
 
-from handplan.dynamics.hand_params import load_hand
-from handplan.dynamics.planar_hand import PlanarHand
+from handplan.sim.hand_params import load_hand
+from handplan.sim.planar_hand import PlanarHand
 from handplan.errors import InputError
 from handplan.hardware import protocol
 from handplan.hardware.bus import check_baud

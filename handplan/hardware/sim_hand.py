@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from handplan.dynamics.planar_hand import PlanarHand
+from handplan.sim.planar_hand import PlanarHand
 from handplan.hardware.hand import Applied, HandStatus, StopReason, action_to_send
 from handplan.layout import ACTION_LIMIT
 

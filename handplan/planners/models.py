@@ -33,7 +33,7 @@ import numpy as np
 
 from handplan.dynamics.loading import load_model
 from handplan.dynamics.model import SimModel
-from handplan.dynamics.planar_hand import PlanarHand
+from handplan.sim.planar_hand import PlanarHand
 from handplan.dynamics.uncertainty import Capability
 from handplan.errors import InputError
 from handplan.layout import COLUMN_INDEX, STATE_DIM

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from handplan.data.rum import atomic_write
+from handplan.outputs import atomic_write
 from handplan.errors import InputError, short_repr
 from handplan.argtypes import MAX_SEED
 from handplan.files import read_text

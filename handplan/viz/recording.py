@@ -18,7 +18,7 @@ import uuid
 
 import numpy as np
 
-from handplan.dynamics.hand_params import load_hand
+from handplan.sim.hand_params import load_hand
 from handplan.errors import DependencyNotInstalled, HandplanError
 from handplan.layout import STATE_DIM
 from handplan.objects import get_object

@@ -14,15 +14,15 @@ from pathlib import Path
 
 import numpy as np
 
-from handplan.bench.evaluate import model_positions, smooth_positions
 from handplan.data.dataset import Dataset
-from handplan.data.paths import paths_from_file
+from handplan.data.paths import paths_from_file, smooth_positions
 from handplan.data.rum import parse_rum_name, read_validation_paths
-from handplan.dynamics.hand_params import load_hand
+from handplan.dynamics.on_paths import model_positions
 from handplan.dynamics.uncertainty import Capability
 from handplan.errors import HandplanError
 from handplan.layout import STATE_DIM
 from handplan.objects import get_object
+from handplan.sim.hand_params import load_hand
 from handplan.viz import entities as E
 from handplan.viz import geometry as G
 from handplan.viz.recording import open_recording

@@ -29,7 +29,7 @@ import pymunk
 from pymunk._chipmunk import ffi as _ffi
 from pymunk._chipmunk import lib as _cp
 
-from handplan.dynamics.hand_params import HandParams, load_hand
+from handplan.sim.hand_params import HandParams, load_hand
 from handplan.errors import InputError
 from handplan.layout import STATE_DIM
 from handplan.objects import get_object

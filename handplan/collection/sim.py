@@ -35,10 +35,10 @@ import numpy as np
 
 from handplan import stopping
 from handplan.data.dataset import Dataset
-from handplan.data.rum import atomic_write
+from handplan.outputs import atomic_write
 from handplan.data.transitions import Episode, new_episode_mask
-from handplan.dynamics.hand_params import cannot_hold, load_hand
-from handplan.episode import EpisodeRecord, episode_loop
+from handplan.sim.hand_params import cannot_hold, load_hand
+from handplan.hardware.loop import EpisodeRecord, episode_loop
 from handplan.errors import InputError, short_repr
 from handplan.executor import Executor, get_executor
 from handplan.files import read_text

@@ -1,11 +1,11 @@
 """Collecting transitions on the real hand, unattended: grasp, act, detect the end, release, reset, again.
 
 The same strategies (`naive`, `shoot`; discrete or continuous actions), chunk
-writer and dataset as sim collection (`handplan.data.collection`), run at the
+writer and dataset as sim collection (`handplan.collection.sim`), run at the
 hand's control period (10 Hz) on a `RealHand`:
 
     hand.reset(); hand.grasp()             # torque on, open, close to the grasp load
-    observe -> action -> apply -> wait for the tick -> observe ...   (`handplan.episode`, the one loop)
+    observe -> action -> apply -> wait for the tick -> observe ...   (`handplan.hardware.loop`, the one loop)
     until the `EndDetector` names the end (drop, limit, fault, heat) or the step cap
     release (torque off) -> cool down if hot -> the `Reset` puts the object back
 
@@ -37,11 +37,11 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from handplan.data.collection import RUN_KEY, ActionPolicy, ChunkWriter, CollectionConfig, episode_seed
+from handplan.collection.sim import RUN_KEY, ActionPolicy, ChunkWriter, CollectionConfig, episode_seed
 from handplan.data.dataset import Dataset
 from handplan.data.transitions import STEP_FLAGS, Episode
-from handplan.dynamics.hand_params import load_hand
-from handplan.episode import EpisodeRecord, episode_loop
+from handplan.sim.hand_params import load_hand
+from handplan.hardware.loop import EpisodeRecord, episode_loop
 from handplan.errors import HandplanError, InputError
 from handplan.hardware.episodes import (
     EndDetector, GraspRegion, object_in_region, observation_flags,

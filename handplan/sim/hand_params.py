@@ -18,7 +18,7 @@ from pathlib import Path
 
 import yaml
 
-from handplan.data.rum import atomic_write
+from handplan.outputs import atomic_write
 from handplan.errors import InputError, shown
 from handplan.yamlfile import load_yaml, read_yaml
 

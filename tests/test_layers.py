@@ -1,0 +1,86 @@
+"""The package's layers: a module imports only from its own layer or those below (lazy imports too).
+
+Lowest first. A new module or package must be placed here; an import that goes up a layer fails with
+the file and line, which is where the design went wrong (move the code down, or pass it in).
+"""
+
+import ast
+from pathlib import Path
+
+import handplan
+
+LAYERS = [
+    # the ground every layer stands on: errors, files and formats of output, units, the stop signals
+    {"handplan", "errors", "files", "layout", "geometry", "jsonable", "outputs", "progress", "stopping", "yamlfile",
+     "rate", "argtypes", "executor"},
+    {"objects"},  # object profiles
+    {"sim"},  # the pymunk planar hand and its parameters
+    {"data"},  # file formats, datasets, paths
+    {"hardware"},  # the Hand protocol and its hands (sim, real, emulated), the one episode loop
+    {"scenario", "scenario_start"},
+    {"collection"},  # autonomous data collection on any hand
+    {"dynamics"},  # learned transition models (the sim prior collects sim data)
+    {"failure"},  # failure classifiers and the gate
+    {"control", "planners"},
+    {"viz"},
+    {"bench", "envs"},
+    {"calibration"},  # fits the sim to real paths, scored by the evaluation protocol
+    {"commands"},
+    {"cli"},
+]
+ROOT = Path(handplan.__file__).parent
+
+
+def layer_of(unit: str) -> int:
+    for i, names in enumerate(LAYERS):
+        if unit in names:
+            return i
+    raise AssertionError(f"handplan.{unit} is in no layer: add it to tests/test_layers.py::LAYERS")
+
+
+def unit_of_module(path: Path) -> str:
+    rel = path.relative_to(ROOT).parts
+    if len(rel) > 1:
+        return rel[0]
+    return "handplan" if rel[0] == "__init__.py" else rel[0].removesuffix(".py")
+
+
+def imported_units(tree: ast.AST):
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names = [node.module]
+        elif isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        else:
+            continue
+        for name in names:
+            parts = name.split(".")
+            if parts[0] == "handplan":
+                yield node.lineno, parts[1] if len(parts) > 1 else "handplan"
+
+
+def upward_imports() -> list[str]:
+    found = []
+    for path in sorted(ROOT.rglob("*.py")):
+        unit = unit_of_module(path)
+        here = layer_of(unit)
+        for line, target in imported_units(ast.parse(path.read_text(), str(path))):
+            if target != unit and layer_of(target) > here:
+                found.append(f"{path.relative_to(ROOT.parent)}:{line}: {unit} (layer {here}) imports {target} "
+                             f"(layer {layer_of(target)})")
+    return found
+
+
+def test_no_module_imports_from_a_layer_above_its_own():
+    assert upward_imports() == []
+
+
+def test_every_package_and_module_has_a_layer():
+    units = {unit_of_module(p) for p in ROOT.rglob("*.py")}
+    for unit in units:
+        layer_of(unit)
+
+
+def test_the_check_sees_a_lazy_upward_import():
+    tree = ast.parse("def f():\n    from handplan.commands import track\n")
+    assert [(2, "commands")] == list(imported_units(tree)) and layer_of("commands") > layer_of("data")
