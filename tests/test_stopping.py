@@ -283,7 +283,7 @@ def test_evaluate_cv_stopped_by_ctrl_c_reports_the_folds_that_finished(rum_dir):
 # ---------------------------------------------------------------- the real hand (the servo emulator)
 
 @pytest.mark.parametrize("sig, count", [(signal.SIGINT, 5), (signal.SIGTERM, 2)], ids=["5 SIGINT", "2 SIGTERM"])
-def test_repeated_signals_during_a_real_collection_stop_it_cleanly_with_torque_off(tmp_path, emulator, sig, count):
+def test_repeated_signals_during_a_real_collection_stop_it_cleanly_with_torque_off(tmp_path, emulator, sig, count):  # noqa: F811 (the fixture)
     out = tmp_path / "real.npz"
     err_file = tmp_path / "err.txt"
     cmd = collect_real_cmd(emulator, out, "--transitions", "45", "--max-episode-steps", "12", "--chunk", "10")
