@@ -12,6 +12,7 @@ import pytest
 
 from handplan.control import make_controller, run_closed_loop, track_scenario
 from handplan.control.base import Decision
+from handplan.control.mppi import MPPIController
 from handplan.control.metrics import distance_to_polyline, nearest_point_rmse, time_indexed_rmse
 from handplan.control.reference import Progress, Reference
 from handplan.control.session import controller_model
@@ -529,3 +530,168 @@ def test_a_spread_weight_makes_the_carrot_prefer_actions_the_members_agree_on(sm
     assert np.array_equal(action, DISCRETE_ACTIONS[np.argmin(np.hypot(*std.T))])
     with pytest.raises(InputError, match="spread"):
         make_controller("carrot", model, reference, sc, options={"spread": -1})
+
+
+def _mpc_states(sim_plan, model, n=6):
+    """A few rows along the sim plan with the model's episode start, and a plan's reference."""
+    sc, p = sim_plan
+    rows = np.array(p.states)
+    return sc, Reference.from_plan(p), rows[np.linspace(0, len(rows) - 2, n).astype(int)], rows[0]
+
+
+def test_the_mpc_horizon_from_the_numpy_jacobian_is_the_casadi_one(sim_plan, small_nn):
+    """`jacobian: numpy` rolls the horizon out and differentiates it as the CasADi graph does (an online
+    residual included), and so gives the CasADi MPC's actions along a run."""
+    from handplan.control.adaptation import OnlineResidual
+    from handplan.dynamics import load_model
+
+    model = load_model(small_nn)
+    sc, ref, rows, first = _mpc_states(sim_plan, model)
+    ctrl = {j: make_controller("mpc", model, ref, sc, options={"jacobian": j}) for j in ("numpy", "casadi")}
+    assert ctrl["numpy"].numpy and not ctrl["casadi"].numpy and ctrl["casadi"].rollout_fn is not None
+    assert make_controller("mpc", model, ref, sc).numpy  # auto: numpy, which an NN declares
+    rng = np.random.default_rng(2)
+    for c in ctrl.values():
+        c.reset(rows[0], first)
+    U = rng.uniform(-1.5, 1.5, (ctrl["numpy"].N, 2))
+    for theta in (None, rng.normal(0, 0.01, (len(model.features) + 3, len(model.features)))):
+        for c in ctrl.values():
+            if theta is not None:
+                k = len(model.features)
+                residual = OnlineResidual(np.ones(k + 2), np.ones(k))
+                residual.theta = theta
+                c.predictor.adapter = residual
+        for row in rows:
+            f0 = row[ctrl["numpy"].fidx]
+            (Ta, Ja), (Tb, Jb) = ctrl["numpy"].horizon(f0, U), ctrl["casadi"].horizon(f0, U)
+            np.testing.assert_allclose(Ta, Tb, rtol=1e-12, atol=1e-9)
+            np.testing.assert_allclose(Ja, Jb, rtol=1e-9, atol=1e-9)
+    for c in ctrl.values():
+        c.predictor.adapter = None
+        c.reset(rows[0], first)
+    for step, row in enumerate(rows):
+        a, b = ctrl["numpy"].act(row, step), ctrl["casadi"].act(row, step)
+        np.testing.assert_allclose(a.action, b.action, atol=1e-8)
+    with pytest.raises(InputError, match="jacobian"):
+        make_controller("mpc", model, ref, sc, options={"jacobian": "symbolic"})
+
+
+def test_the_mpc_spread_term_is_the_members_variance_and_steers_toward_agreement(sim_plan, small_ensemble, small_nn):
+    """`spread: W` adds W * sum_k w_k trace Cov_m[p_k] of the members' own rollouts (rollout_dist's
+    member spread); W = 0 is the MPC without it, and the solution with a large W has less spread."""
+    from handplan.dynamics import load_model
+
+    model = load_model(small_ensemble)
+    sc, ref, rows, first = _mpc_states(sim_plan, model)
+    ctrl = make_controller("mpc", model, ref, sc, options={"spread": 2.5})
+    ctrl.reset(rows[0], first)
+    assert ctrl.members == 3
+    N = ctrl.N
+    U = np.random.default_rng(5).uniform(-1.5, 1.5, (N, 2))
+    w = np.ones(N)
+    w[-1] = ctrl.opts["terminal"]
+    row = rows[2]
+    r, J = ctrl._spread_residuals(row[ctrl.fidx], U, w)
+    dist = model.rollout_dist(row[None, :13], U[None], first[None], raw=True)
+    trace = np.trace(dist.position_cov()[0, 1:], axis1=1, axis2=2)
+    assert np.isclose(np.sum(r ** 2), 2.5 * (w @ trace), rtol=1e-9)
+    assert J.shape == (3 * N * 2, 2 * N)
+
+    def spread_of(plan_actions, start):
+        d = model.rollout_dist(start[None, :13], plan_actions[None], first[None], raw=True)
+        return float(np.trace(d.position_cov()[0, 1:], axis1=1, axis2=2).sum())
+
+    runs = {}
+    for weight in (0.0, 1e4):
+        c = make_controller("mpc", model, ref, sc, options={"spread": weight})
+        c.reset(rows[0], first)
+        acts = [c.act(rw, k).action for k, rw in enumerate(rows)]
+        runs[weight] = (np.array(acts), spread_of(c.u_guess, rows[-1]), c.members)
+    plain = make_controller("mpc", model, ref, sc)
+    plain.reset(rows[0], first)
+    np.testing.assert_array_equal(runs[0.0][0], [plain.act(rw, k).action for k, rw in enumerate(rows)])
+    assert runs[0.0][2] == 0 and runs[1e4][2] == 3
+    assert runs[1e4][1] < runs[0.0][1]
+    # a single net is sure of everything: no term; members need the numpy Jacobian
+    single = make_controller("mpc", load_model(small_nn), ref, sc, options={"spread": 5.0})
+    assert single.members == 0
+    with pytest.raises(InputError, match="spread") as err:
+        make_controller("mpc", model, ref, sc, options={"spread": 1.0, "jacobian": "casadi"})
+    assert err.value.field == "spread"
+
+
+def test_mppi_member_draws_and_spread_leave_the_sim_mppi_unchanged(sim_plan):
+    """With the deterministic sim the risk options are today's MPPI, action for action."""
+    from handplan.dynamics.model import SimModel
+
+    sc, p = sim_plan
+    _, first, row = scenario_start(sc)
+    ref = Reference.from_plan(p)
+    runs = []
+    for opts in ({}, {"members": "sample", "spread": 50.0}, {"members": "step"}):
+        ctrl = MPPIController(SimModel("cyl35"), ref, horizon=4, goal=sc.goal, samples=4, **opts)
+        ctrl.reset(row, first)
+        assert not ctrl.uncertain
+        runs.append([ctrl.act(row, step).action for step in range(2)])
+    np.testing.assert_array_equal(runs[0], runs[1])
+    np.testing.assert_array_equal(runs[0], runs[2])
+
+
+def test_mppi_samples_roll_through_their_drawn_members(sim_plan, small_ensemble, small_nn):
+    """`members: sample`: each sample's path is its member's own rollout; `step`: every step one
+    member's prediction from where the sample is; the spread is the members' one-step variance there."""
+    from handplan.dynamics import load_model
+
+    model = load_model(small_ensemble)
+    sc, p = sim_plan
+    _, first, row = scenario_start(sc)
+    ref = Reference.from_plan(p)
+    ctrl = MPPIController(model, ref, horizon=6, goal=sc.goal, members="sample", samples=9)
+    ctrl.reset(row, first)
+    pred = ctrl.predictor
+    seq = np.random.default_rng(1).uniform(-1.5, 1.5, (9, 6, 2))
+    draws = ctrl._draws(9)
+    assert np.array_equal(np.bincount(draws[:, 0], minlength=3), [3, 3, 3]) and (draws == draws[:, :1]).all()
+    pos, var = pred.rollout_spread(row, seq, draws)
+    dist = model.rollout_dist(np.repeat(row[None, :13], 9, axis=0), seq, np.repeat(first[None], 9, axis=0), raw=True)
+    xy = [dist.features.index("x"), dist.features.index("y")]
+    np.testing.assert_allclose(pos, dist.samples[np.arange(9), draws[:, 0]][:, 1:, xy], rtol=1e-9, atol=1e-9)
+    # the variance of step t is that of the members' one step from the state sample k is in
+    states = np.concatenate([row[pred.fidx][None].repeat(9, 0)[:, None],
+                             dist.samples[np.arange(9), draws[:, 0]][:, 1:-1]], axis=1)
+    for t in range(6):
+        each = model.predict_member_features(states[:, t], seq[:, t], pred.ctx)
+        np.testing.assert_allclose(var[:, t], np.var(each[:, :, xy], axis=0).sum(axis=1), rtol=1e-9, atol=1e-12)
+    # per step: every position one of the members' predictions from the previous one
+    step_draws = MPPIController(model, ref, horizon=6, goal=sc.goal, members="step", samples=9)._draws(9)
+    pos, _ = pred.rollout_spread(row, seq, step_draws)
+    assert not (step_draws == step_draws[:, :1]).all()
+    f = row[pred.fidx][None].repeat(9, 0)
+    for t in range(6):
+        each = model.predict_member_features(f, seq[:, t], pred.ctx)
+        f = each[step_draws[:, t], np.arange(9)]
+        np.testing.assert_allclose(pos[:, t], f[:, xy], rtol=1e-12)
+    # a single net is its own only member; a bad choice is a one-line error
+    single = MPPIController(load_model(small_nn), ref, horizon=6, goal=sc.goal, members="sample")
+    assert single.draw == "mean" and not single.uncertain
+    with pytest.raises(InputError) as err:
+        MPPIController(model, ref, members="all")
+    assert err.value.field == "members"
+
+
+def test_an_mppi_spread_weight_picks_plans_the_members_agree_on(sim_plan, small_ensemble):
+    from handplan.dynamics import load_model
+
+    model = load_model(small_ensemble)
+    sc, p = sim_plan
+    _, first, row = scenario_start(sc)
+    ref = Reference.from_plan(p)
+    spread = {}
+    for weight in (0.0, 1e4):
+        ctrl = MPPIController(model, ref, horizon=8, goal=sc.goal, spread=weight)
+        ctrl.reset(row, first)
+        assert ctrl.uncertain == (weight > 0)
+        ctrl.act(row, 0)
+        _, var = ctrl.predictor.rollout_spread(row, ctrl.plan[None])
+        spread[weight] = float(var.sum())
+    assert spread[1e4] < 0.8 * spread[0.0]

@@ -574,13 +574,57 @@ def test_models_declare_their_capabilities_and_refuse_what_they_lack(small_model
     point = RolloutDistribution.point(rows, sim.features)
     assert point.cov.shape == (2, 6, 13, 13) and not point.cov.any() and point.mean is rows
     single = _member_model(small_models["nn"], 0)
-    assert single.capabilities == {Capability.FEATURE_STEP, Capability.CASADI}
+    assert single.capabilities == {Capability.FEATURE_STEP, Capability.CASADI, Capability.JACOBIAN}
     with pytest.raises(CapabilityError, match=r"learned \(nn\) model has no predictive distribution.*ensemble"):
         single.rollout_dist(starts, acts, es)
     knn = small_models["knn"]
     assert Capability.STEP_UNCERTAINTY in knn.capabilities and Capability.ROLLOUT_UNCERTAINTY not in knn.capabilities
     with pytest.raises(CapabilityError, match="differentiable"):
         knn.to_casadi()
+
+
+def test_the_numpy_step_jacobian_is_the_casadi_graph_and_each_members_own(small_models, sim_paths):
+    """`step_jacobian`: the step of `to_casadi` and its Jacobian, the members' mean and each member on
+    its own state (as `step_members` steps them), against CasADi's and central differences."""
+    import casadi as ca
+
+    model = small_models["nn"]
+    assert Capability.JACOBIAN in model.capabilities and Capability.JACOBIAN not in small_models["knn"].capabilities
+    k = len(model.features)
+    ctx_idx = [COLUMN_INDEX[c] for c in model.context]
+    step = model.to_casadi("SX")
+    f, u, c = ca.SX.sym("f", k), ca.SX.sym("u", 2), ca.SX.sym("c", len(ctx_idx))
+    out = step(f, u, c) if ctx_idx else step(f, u)
+    graph = ca.Function("g", [f, u, c], [out, ca.jacobian(out, f), ca.jacobian(out, u)])
+    path = sim_paths[0]
+    ctx = path.start[ctx_idx]
+    rng = np.random.default_rng(4)
+    for i in range(0, 120, 20):
+        feats = path.states[i][[COLUMN_INDEX[n] for n in model.features]]
+        action = rng.uniform(-1.5, 1.5, 2)
+        nxt, A, B = model.step_jacobian(feats, action, ctx)
+        want = [np.asarray(v) for v in graph(feats, action, ctx)]
+        np.testing.assert_allclose(nxt, want[0].ravel(), rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(A, want[1], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(B, want[2], rtol=1e-9, atol=1e-9)
+        # the members, each from its own state: the values step_members gives, the Jacobians by differences
+        parts = feats + rng.normal(0, 0.3, (3, k))
+        each, Am, Bm = model.step_jacobian(parts, action, ctx, members=True)
+        np.testing.assert_allclose(each, model.step_members(parts[:, None], action[None], ctx[None])[:, 0],
+                                   rtol=1e-12, atol=1e-9)
+        eps = 1e-6
+        for j in range(k + 2):
+            dp, dm = parts.copy(), parts.copy()
+            up, um = action.copy(), action.copy()
+            if j < k:
+                dp[:, j] += eps
+                dm[:, j] -= eps
+            else:
+                up[j - k] += eps
+                um[j - k] -= eps
+            diff = (model.step_jacobian(dp, up, ctx, members=True)[0]
+                    - model.step_jacobian(dm, um, ctx, members=True)[0]) / (2 * eps)
+            np.testing.assert_allclose(diff, (Am[:, :, j] if j < k else Bm[:, :, j - k]), rtol=1e-5, atol=1e-6)
 
 
 def test_calibration_scores_ride_on_the_same_rollouts(small_models, sim_paths):

@@ -285,7 +285,7 @@ def test_ensemble_uncertainty(ensemble_fit, smooth_fit):
 
     # a single network claims no uncertainty, and says so when asked
     assert not smooth_fit.has_uncertainty
-    assert smooth_fit.capabilities == {Capability.CASADI}
+    assert smooth_fit.capabilities == {Capability.CASADI, Capability.JACOBIAN}
     with pytest.raises(CapabilityError, match="single network"):
         smooth_fit.predict_dist(inside[:, :1].repeat(4, axis=1))
 

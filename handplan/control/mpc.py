@@ -8,14 +8,36 @@ with f_{k+1} = step(f_k, u_k, context) the model's features, p_k their object
 position and r_k the next N points of the reference from where the object
 has got to, held to the plan's schedule (`paced`, the default: never from a
 point further than the step count; the goal centre past the path's end; the
-terminal point weighted `terminal` times). The model enters as the CasADi `Function` of its NN
-weights (`LearnedModel.to_casadi("MX")`): one CasADi function rolls the
-horizon out and gives the trajectory's Jacobian with respect to all N
-actions, and each step runs `iterations` Gauss-Newton SQP iterations
-(real-time iteration, warm-started from the last solution shifted by one
-step), each a box-constrained QP solved by CasADi's `qrqp`. With ReLU layers
-the step is piecewise linear, so the Gauss-Newton Hessian is the exact one
-of the tracking terms.
+terminal point weighted `terminal` times). Each step runs `iterations`
+Gauss-Newton SQP iterations (real-time iteration, warm-started from the last
+solution shifted by one step), each a box-constrained QP solved by CasADi's
+`qrqp`, on the horizon's rollout and its Jacobian with respect to all N
+actions. With ReLU layers the step is piecewise linear, so the Gauss-Newton
+Hessian is the exact one of the tracking terms.
+
+The rollout and its Jacobian come from one of two forms of the same step
+(option `jacobian`): "numpy", the model's `step_jacobian` (a ReLU net's
+Jacobian is its weight matrices masked by the active units, chained along
+the horizon: dp_t/du_s = A_{t-1} ... A_{s+1} B_s), or "casadi", one CasADi
+function of the model's `to_casadi("MX")` graph rolling the horizon out and
+differentiating it. "auto" (the default) takes numpy where the model
+declares it (`Capability.JACOBIAN`, an NN): the same solution in a fraction
+of the time (benchmarks/bench_mpc.py).
+
+`spread` (0 by default: no term, today's MPC) penalises the ensemble's
+predicted spread along the horizon: every member rolls the same actions out
+under its own dynamics (the member rollouts of the model's `rollout_dist`),
+and the cost adds
+
+    spread * sum_k  w_k  trace Cov_m[p_k^m]
+
+the members' position variance (mm^2, population) at each step, weighted as
+the tracking terms. It is a least-squares term (each member's deviation from
+the members' mean), so Gauss-Newton takes it as it takes the tracking: with
+`spread` 1 the two together are the expected tracking cost over the members
+(the bias of the mean path plus the members' variance about it). A model
+without uncertainty (a single net) adds nothing; the term needs members
+(an NN ensemble) and the numpy Jacobian.
 
 The failure gate's classifiers are not differentiable, so the risk term uses
 a surrogate: a logistic model of the gate's P(fail) in (features, action),
@@ -37,10 +59,12 @@ from handplan.errors import InputError
 from handplan.layout import ACTION_LIMIT, COLUMN_INDEX
 
 DEFAULTS = {"paced": True, "effort": 1e-3, "smooth": 1e-2, "terminal": 3.0, "risk": 5.0, "iterations": 1,
-            "damping": 1e-4}
+            "damping": 1e-4, "spread": 0.0, "jacobian": "auto"}
 #: the numbers' ranges: wide, but every solve stays small and finite
 RANGES = {"effort": (0.0, 1e6), "smooth": (0.0, 1e6), "terminal": (0.0, 1e6), "risk": (0.0, 1e6),
-          "iterations": (1, 100), "damping": (0.0, 1e6)}
+          "iterations": (1, 100), "damping": (0.0, 1e6), "spread": (0.0, 1e6)}
+#: the forms of the step the horizon's Jacobian can come from
+JACOBIANS = ("auto", "numpy", "casadi")
 
 
 class MPCController:
@@ -60,6 +84,8 @@ class MPCController:
             raise InputError("controller", "mpc", f"the CasADi MPC needs a differentiable model (an NN); "
                                                   f"this is a {model_kind(model)} model: "
                                                   "use --controller mppi or carrot")
+        self.numpy = self._numpy_jacobian(model, self.opts["jacobian"])
+        self.members = self._spread_members(model, self.opts["spread"], self.numpy)
         feats = list(model.features)
         self.k, self.c = len(feats), len(getattr(model, "context", []) or [])
         self.ix, self.iy = feats.index("x"), feats.index("y")
@@ -70,12 +96,46 @@ class MPCController:
         self.u_guess = np.zeros((self.N, 2))
         self.solves = self.failures = 0
 
+    @staticmethod
+    def _numpy_jacobian(model, choice) -> bool:
+        """Whether the horizon's Jacobian comes from the model's numpy `step_jacobian` (else CasADi)."""
+        if choice not in JACOBIANS:
+            raise InputError("controller.options", "jacobian", f"expected one of {', '.join(JACOBIANS)}, got {choice!r}")
+        has = Capability.JACOBIAN in model.capabilities
+        if choice == "numpy" and not has:
+            raise InputError("controller.options", "jacobian", f"a {model_kind(model)} model has no numpy Jacobian "
+                                                               "of its step: use jacobian: casadi (or auto)")
+        return has if choice == "auto" else choice == "numpy"
+
+    @staticmethod
+    def _spread_members(model, weight: float, numpy: bool) -> int:
+        """The ensemble members the spread term rolls out (0: no term)."""
+        caps = model.capabilities
+        if not weight or Capability.STEP_UNCERTAINTY not in caps:
+            return 0  # nothing asked, or a model sure of everything (a single net): no term
+        if Capability.ROLLOUT_UNCERTAINTY not in caps or model.regressor.propagation != "members" or not numpy:
+            raise InputError("controller.options", "spread", f"the MPC's spread term rolls out an NN ensemble's "
+                                                             f"members through their numpy Jacobians; this is a "
+                                                             f"{model_kind(model)} model"
+                                                             + ("" if numpy else " with jacobian: casadi"))
+        return int(model.regressor.ensemble)
+
     # ---- the horizon's rollout and Jacobian, and the QP, built once
 
     def _build(self) -> None:
         import casadi as ca
 
         N, k, c = self.N, self.k, self.c
+        n = 2 * N
+        self.qp = ca.conic("mpc_qp", "qrqp", {"h": ca.Sparsity.dense(n, n)},
+                           {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False})
+        # the smoothness residuals u_k - u_{k-1} as a matrix on vec(U) (u_{-1} enters as a constant)
+        D = np.eye(n)
+        D[2:, :-2] -= np.eye(n - 2)
+        self._D = D
+        self.rollout_fn = None
+        if self.numpy:
+            return
         step = self.predictor.casadi_step("MX")  # the model's step plus the online correction theta (zero without)
         theta = ca.MX.sym("theta", step.size1_in(step.n_in() - 1))
         U = ca.MX.sym("U", 2, N)
@@ -88,13 +148,40 @@ class MPCController:
         T = ca.horzcat(*traj)  # (k, N): the features after each step
         ins = [f0, U] + ([ctx] if c else []) + [theta]
         self.rollout_fn = ca.Function("horizon", ins, [T, ca.jacobian(ca.vec(T), ca.vec(U))])
-        n = 2 * N
-        self.qp = ca.conic("mpc_qp", "qrqp", {"h": ca.Sparsity.dense(n, n)},
-                           {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False})
-        # the smoothness residuals u_k - u_{k-1} as a matrix on vec(U) (u_{-1} enters as a constant)
-        D = np.eye(n)
-        D[2:, :-2] -= np.eye(n - 2)
-        self._D = D
+
+    def horizon(self, f0: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The features after each of the N steps of actions U (N, 2) from f0, (k, N), and their
+        Jacobian (k N, 2 N): rows vec of those (feature-major per step), columns vec(U) (u_0x,
+        u_0y, u_1x, ...)."""
+        N, k = self.N, self.k
+        if not self.numpy:
+            args = [f0, U.T] + ([self.ctx.ravel()] if self.c else []) + [self.predictor.casadi_theta()]
+            T, J = self.rollout_fn(*args)
+            return np.asarray(T).reshape(k, N, order="F"), np.asarray(J)
+        T, J = np.empty((k, N)), np.empty((k * N, 2 * N))
+        G = np.zeros((k, 2 * N))  # d features / d vec(U) after the steps so far
+        f = f0
+        for t in range(N):
+            f, A, B = self.predictor.step_jacobian(f, U[t])
+            G = A @ G
+            G[:, 2 * t:2 * t + 2] += B
+            T[:, t], J[t * k:(t + 1) * k] = f, G
+        return T, J
+
+    def member_positions(self, f0: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every member's object positions (M, N, 2) along its own rollout of U from f0, and their
+        Jacobians (M, N, 2, 2 N) on vec(U)."""
+        M, N, k = self.members, self.N, self.k
+        f = np.repeat(np.asarray(f0, dtype=float)[None], M, axis=0)
+        G = np.zeros((M, k, 2 * N))
+        pos, jac = np.empty((M, N, 2)), np.empty((M, N, 2, 2 * N))
+        xy = [self.ix, self.iy]
+        for t in range(N):
+            f, A, B = self.predictor.step_jacobian(f, U[t], members=True)
+            G = A @ G
+            G[:, :, 2 * t:2 * t + 2] += B
+            pos[:, t], jac[:, t] = f[:, xy], G[:, xy]
+        return pos, jac
 
     # ---- the risk surrogate
 
@@ -179,10 +266,7 @@ class MPCController:
     def _gauss_newton_step(self, f0, U, refs, u_prev) -> np.ndarray | None:
         """One Gauss-Newton SQP step dU (N, 2) from U, or None when the QP fails."""
         N, k, o = self.N, self.k, self.opts
-        args = [f0, U.T] + ([self.ctx.ravel()] if self.c else []) + [self.predictor.casadi_theta()]
-        T, J = self.rollout_fn(*args)
-        T = np.asarray(T).reshape(k, N, order="F")  # column t = features after step t
-        J = np.asarray(J)  # (k N, 2 N): rows vec(T) (feature-major per step), columns vec(U)
+        T, J = self.horizon(f0, U)  # column t of T = features after step t
         rows_x = np.arange(N) * k + self.ix
         rows_y = np.arange(N) * k + self.iy
         w = np.ones(N)
@@ -194,8 +278,13 @@ class MPCController:
         se, ss = np.sqrt(o["effort"]), np.sqrt(o["smooth"])
         prev = np.zeros(2 * N)
         prev[:2] = u_prev
-        r = np.concatenate([r_track, se * u, ss * (self._D @ u - prev)])
-        Jr = np.vstack([J_track, se * np.eye(2 * N), ss * self._D])
+        r = [r_track, se * u, ss * (self._D @ u - prev)]
+        Jr = [J_track, se * np.eye(2 * N), ss * self._D]
+        if self.members:
+            r_spread, J_spread = self._spread_residuals(f0, U, w)
+            r.append(r_spread)
+            Jr.append(J_spread)
+        r, Jr = np.concatenate(r), np.vstack(Jr)
         H = Jr.T @ Jr + o["damping"] * np.eye(2 * N)
         g = Jr.T @ r
         if self._risk_w is not None and o["risk"] > 0:
@@ -205,6 +294,14 @@ class MPCController:
         if not self.qp.stats().get("success", False):
             return None
         return np.asarray(sol["x"]).reshape(N, 2)
+
+    def _spread_residuals(self, f0, U, w) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals whose sum of squares is spread * sum_k w_k trace Cov_m[p_k^m], and their Jacobian."""
+        pos, jac = self.member_positions(f0, U)
+        scale = np.sqrt(self.opts["spread"] * w / self.members)[None, :, None]  # (1, N, 1)
+        r = scale * (pos - pos.mean(axis=0))
+        Jm = scale[..., None] * (jac - jac.mean(axis=0))
+        return r.ravel(), Jm.reshape(-1, 2 * self.N)
 
     def _risk_terms(self, f0, T, J, U):
         """Gradient and Gauss-Newton Hessian of risk * sum_k sigma(s_k) on vec(U)."""

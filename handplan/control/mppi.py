@@ -12,6 +12,22 @@ first action (refused first actions cost infinity). Continuous actions take
 the exponentially weighted mean (temperature `lam`); discrete actions the
 best sequence.
 
+Risk from the model's uncertainty (neither in the reference; off by default,
+which is exactly the plain MPPI). `members: sample` rolls each sample
+through one ensemble member, drawn per sample (each member taking an equal
+share of the samples), `members: step` draws a member for every sample and
+step, instead of stepping the members' mean: the weighted mean over the
+samples is then an average over the model's hypotheses as well as over the
+actions, and a sequence that only works under the mean model is not
+trusted for it. `spread: W` adds W times the members' disagreement along
+each sample, sum_t w_t trace Cov[p_{t+1} | state_t] (mm^2: the variance of
+the one-step prediction from each state the sample visits, weighted as the
+tracking terms), so of two sequences about as close to the reference the one
+through states the members agree on wins. With the sim (deterministic,
+no uncertainty declared) both change nothing: the actions are today's. With
+`actions: discrete` the best single sequence is taken, and member draws
+make its cost one member's: prefer `spread` there.
+
 A model without a fast feature step (the pymunk hand as `SimModel`) costs a
 full simulator step per sample and horizon step, so there the default is
 `SIM_SAMPLES` samples instead of 128; `workers: K` spreads its rollouts
@@ -26,19 +42,23 @@ import numpy as np
 from handplan.control.base import Decision, checked_options
 from handplan.control.predictor import StepPredictor
 from handplan.control.reference import Progress, Reference
+from handplan.dynamics.uncertainty import model_kind
 from handplan.errors import InputError
 from handplan.executor import get_executor
 from handplan.layout import ACTION_LIMIT, DISCRETE_ACTIONS
 from handplan.scenario import MAX_SEED
 
 DEFAULTS = {"paced": True, "samples": 128, "sigma": 0.6, "lam": 0.05, "effort": 1e-3, "smooth": 1e-2,
-            "terminal": 3.0, "risk": 5.0, "switch": 0.15, "actions": "continuous", "seed": 0, "workers": 1}
+            "terminal": 3.0, "risk": 5.0, "switch": 0.15, "actions": "continuous", "seed": 0, "workers": 1,
+            "spread": 0.0, "members": "mean"}
+#: what steps each sample: the members' mean, a member drawn per sample, or one drawn per step
+MEMBER_DRAWS = ("mean", "sample", "step")
 #: default samples with a model that steps a simulator (StepPredictor.is_fast false)
 SIM_SAMPLES = 8
 #: the numbers' ranges: wide, but every step's sampling stays small and finite
 RANGES = {"samples": (1, 10_000), "sigma": (0.0, 10.0), "lam": (1e-9, 1e6), "effort": (0.0, 1e6),
           "smooth": (0.0, 1e6), "terminal": (0.0, 1e6), "risk": (0.0, 1e6), "switch": (0.0, 1.0),
-          "seed": (0, MAX_SEED), "workers": (1, 64)}
+          "seed": (0, MAX_SEED), "workers": (1, 64), "spread": (0.0, 1e6)}
 
 
 class MPPIController:
@@ -52,6 +72,9 @@ class MPPIController:
             raise InputError("controller.options", "actions",
                              f"expected continuous or discrete, got {self.opts['actions']!r}")
         self.discrete = self.opts["actions"] == "discrete"
+        if self.opts["members"] not in MEMBER_DRAWS:
+            raise InputError("controller.options", "members",
+                             f"expected {', '.join(MEMBER_DRAWS)}, got {self.opts['members']!r}")
         workers = self.opts["workers"]
         if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
             raise InputError("controller.options", "workers", f"expected a positive count, got {workers!r}")
@@ -59,11 +82,20 @@ class MPPIController:
         if workers > 1 and StepPredictor.pools(model):
             self._pool = get_executor("local", workers)
         self.predictor = StepPredictor(model, executor=self._pool)
+        self.n_members = self.predictor.members()
+        if self.opts["members"] != "mean" and self.predictor.has_std and self.n_members < 2:
+            raise InputError("controller.options", "members", f"member draws need an NN ensemble; this is a "
+                                                              f"{model_kind(model)} model (use spread alone)")
+        # a deterministic model is its own only member: draws and spread leave today's MPPI
+        self.draw = self.opts["members"] if self.n_members > 1 else "mean"
+        self.uncertain = self.predictor.has_std and (self.opts["spread"] > 0 or self.draw != "mean")
         self.reference = reference
         self.N = int(horizon)
         self.gate = gate
         self.goal_centre = None if goal is None else np.asarray(goal.position, dtype=float)
         self.rng = np.random.default_rng(int(self.opts["seed"]))
+        # the member draws have their own stream: the action samples stay those of the plain MPPI
+        self.member_rng = np.random.default_rng([int(self.opts["seed"]), 1])
         self.reset(None)
 
     def close(self) -> None:
@@ -106,6 +138,16 @@ class MPPIController:
         idx[0] = base
         return DISCRETE_ACTIONS[idx], idx
 
+    def _draws(self, K: int) -> np.ndarray | None:
+        """(K, N) the member stepping each sample at each step (None: the members' mean)."""
+        M, N = self.n_members, self.N
+        if self.draw == "sample":
+            per_sample = self.member_rng.permutation(np.arange(K) % M)  # every member an equal share
+            return np.repeat(per_sample[:, None], N, axis=1)
+        if self.draw == "step":
+            return self.member_rng.integers(0, M, (K, N))
+        return None
+
     def act(self, row, step: int) -> Decision:
         row = np.asarray(row, dtype=float)
         o = self.opts
@@ -114,11 +156,16 @@ class MPPIController:
             i = min(i, step)  # the references follow the plan's schedule, never run ahead of it
         refs = self._refs(i)
         seq, idx = self._samples()
-        pos = self.predictor.rollout_positions(row, seq)  # (K, N, 2)
         w = np.ones(self.N)
         w[-1] = o["terminal"]
+        if self.uncertain:
+            pos, var = self.predictor.rollout_spread(row, seq, self._draws(len(seq)))
+        else:
+            pos, var = self.predictor.rollout_positions(row, seq), None  # (K, N, 2)
         err = np.sum((pos - refs[None]) ** 2, axis=2)
         cost = err @ w
+        if var is not None and o["spread"]:
+            cost += o["spread"] * (var @ w)
         cost += o["effort"] * np.sum(seq ** 2, axis=(1, 2))
         du = np.diff(np.concatenate([np.repeat(self.u_prev[None, None], len(seq), axis=0), seq], axis=1), axis=1)
         cost += o["smooth"] * np.sum(du ** 2, axis=(1, 2))

@@ -11,7 +11,8 @@ model is wrapped the same way:
 
 `next_positions` answers the carrot's question (one step, C candidates),
 `rollout_positions` the sampling MPC's (K sequences of H steps),
-`casadi_step` the CasADi MPC's (the step as a CasADi function).
+`casadi_step` the CasADi MPC's (the step as a CasADi function; `step_jacobian` the same
+step and its Jacobian in numpy).
 
 A simulator steps every sequence in turn; given an executor
 (`handplan.executor`) with several workers, `rollout_positions` splits the
@@ -166,6 +167,44 @@ class StepPredictor:
             pos = pos + np.cumsum(np.stack(steps, axis=1), axis=1)
         return pos
 
+    def rollout_spread(self, row: np.ndarray, sequences: np.ndarray,
+                       draws: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (K, H, 2) along K action sequences (K, H, 2) from `row`, every step taken by the
+        model's mean or, with `draws` (K, H) member indices, sample k's step t by member
+        draws[k, t] (an ensemble's own dynamics); and the members' disagreement at each step,
+        (K, H): the variance (mm^2, the trace of the position covariance) of the model's one-step
+        prediction from the state the sample is in. Zero for a model without uncertainty; draws
+        need an ensemble (`members`)."""
+        seq = np.asarray(sequences, dtype=float)
+        K, H = seq.shape[:2]
+        if not self.has_std:
+            return self.rollout_positions(row, seq), np.zeros((K, H))
+        if draws is not None and self.members() < 2:
+            raise InputError("model", None, f"member draws need an NN ensemble; this is a {self.kind} model")
+        pos, var = np.empty((K, H, 2)), np.empty((K, H))
+        f = np.repeat(self.features_of(row), K, axis=0)
+        xy, picked = [self.ix, self.iy], np.arange(K)
+        for t in range(H):
+            if draws is None:
+                nxt, sd = self._step(f, seq[:, t], with_std=True)
+                var[:, t] = np.sum(sd[:, xy] ** 2, axis=1)
+            else:
+                each = self.model.predict_member_features(f, seq[:, t], self.ctx)
+                if self.adapter is not None:
+                    each = each + self.adapter.correction(f, seq[:, t])
+                var[:, t] = np.sum(np.var(each[:, :, xy], axis=0), axis=1)
+                nxt = each[draws[:, t], picked]
+            f = nxt
+            pos[:, t] = f[:, xy]
+        return pos, var
+
+    def members(self) -> int:
+        """The ensemble members a rollout can draw from (1: a model without members)."""
+        caps = self.model.capabilities
+        if self.fast and Capability.ROLLOUT_UNCERTAINTY in caps and self.model.regressor.propagation == "members":
+            return int(self.model.regressor.ensemble)
+        return 1
+
     def observe(self, prev_row: np.ndarray, action, row: np.ndarray) -> None:
         """One applied step: `action` from `prev_row` led to `row`. Teaches the residual (if any)
         the model's error on it; steps with unseen features (a lost camera frame) are skipped."""
@@ -207,6 +246,19 @@ class StepPredictor:
         nxt = base + ca.mtimes(T.T, ca.vertcat(f, u, 1))
         ins = [f, u] + ([ctx] if c else []) + [theta]
         return ca.Function("adapted_step", ins, [nxt])
+
+    def step_jacobian(self, feats: np.ndarray, action: np.ndarray, members: bool = False):
+        """`casadi_step` in numpy, with its Jacobian (models declaring `Capability.JACOBIAN`): (k,)
+        features, (2,) action -> next features (k,), d next / d features (k, k), d next / d action
+        (k, 2), the online correction included; with `members`, every ensemble member on its own
+        (M, k) features -> (M, k), (M, k, k), (M, k, 2)."""
+        ctx = None if self.ctx is None else self.ctx[0]
+        nxt, A, B = self.model.step_jacobian(feats, action, ctx, members=members)
+        if self.adapter is not None:
+            t, k = self.adapter.theta, len(self.fidx)
+            nxt = nxt + feats @ t[:k] + action @ t[k:k + ACTION_DIM] + t[-1]
+            A, B = A + t[:k].T, B + t[k:k + ACTION_DIM].T
+        return nxt, A, B
 
     def casadi_theta(self) -> np.ndarray:
         k = len(self.fidx)

@@ -254,6 +254,16 @@ class LearnedModel:
             return np.clip(feats + mu * n["y_std"] + n["y_mean"], n["f_low"], n["f_high"]), sd * n["y_std"]
         return np.clip(feats + self.regressor.predict(x) * n["y_std"] + n["y_mean"], n["f_low"], n["f_high"])
 
+    def predict_member_features(self, feats: np.ndarray, actions: np.ndarray,
+                                ctx: np.ndarray | None = None) -> np.ndarray:
+        """Every ensemble member's step from the same (B, k) features: (M, B, k), each clipped to the
+        box as `predict_features` is (whose mean it is not: the mean of clipped steps), computed in
+        the regressor's `inference_dtype(B)` as `predict` is."""
+        n = self.norm
+        parts = [feats, actions] if ctx is None else [feats, actions, np.broadcast_to(ctx, (len(feats), ctx.shape[-1]))]
+        x = (np.concatenate(parts, axis=1) - n["x_mean"]) / n["x_std"]
+        return np.clip(feats + self.regressor.predict_members(x) * n["y_std"] + n["y_mean"], n["f_low"], n["f_high"])
+
     def step_members(self, particles: np.ndarray, actions: np.ndarray, ctx: np.ndarray | None = None) -> np.ndarray:
         """An ensemble's particles one step on, each under its own member (one step of `rollout_dist`'s
         member rollouts): (M, B, k) features, (B, 2) actions [, (B or 1, c) context] -> (M, B, k)."""
@@ -442,6 +452,35 @@ class LearnedModel:
         nxt = f + net(xn) * ca.DM(n["y_std"]) + ca.DM(n["y_mean"])
         inputs, names = ([f, u, ctx], ["features", "action", "context"]) if c else ([f, u], ["features", "action"])
         return ca.Function("step", inputs, [nxt], names, ["next_features"])
+
+    def step_jacobian(self, feats: np.ndarray, action: np.ndarray, ctx: np.ndarray | None = None,
+                      members: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The step of `to_casadi` (no box clip) and its Jacobian, in numpy.
+
+        Mean: (k,) features, (2,) action [, (c,) context] -> next features (k,), d next / d features
+        (k, k), d next / d action (k, 2). With `members`, each ensemble member on its own state:
+        (M, k) features -> (M, k), (M, k, k), (M, k, 2)."""
+        reg = self.regressor
+        if Capability.JACOBIAN not in reg.capabilities:  # the regressor's own: cheaper than the union
+            require(self, Capability.JACOBIAN, "use the CasADi form (to_casadi)")
+        n, k = self.norm, len(self.features)
+        f = np.asarray(feats, dtype=float).reshape(-1, k)
+        rows = len(f)
+        parts = [f, np.broadcast_to(np.asarray(action, dtype=float), (rows, ACTION_DIM))]
+        if len(self.context):
+            parts.append(np.broadcast_to(np.asarray(ctx, dtype=float).ravel(), (rows, len(self.context))))
+        if self.object_features:  # the object is a constant of the step
+            parts.append(np.broadcast_to(self.object_profile, (rows, self.object_profile.shape[1])))
+        x = (np.concatenate(parts, axis=1) - n["x_mean"]) / n["x_std"]
+        M = reg.ensemble
+        y, J = reg.each_jacobian(x if members or M == 1 else np.repeat(x, M, axis=0))
+        if not members and M > 1:
+            y, J = y.mean(axis=0, keepdims=True), J.mean(axis=0, keepdims=True)
+        nxt = f + y * n["y_std"] + n["y_mean"]
+        d = J * (n["y_std"][:, None] / n["x_std"][None, :])  # d (next - features) / d raw inputs
+        A = d[:, :, :k] + np.eye(k)
+        B = d[:, :, k:k + ACTION_DIM]
+        return (nxt, A, B) if members else (nxt[0], A[0], B[0])
 
     # ---- persistence
 

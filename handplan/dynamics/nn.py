@@ -312,10 +312,12 @@ class NNRegressor:
 
     @property
     def capabilities(self) -> frozenset:
-        """The CasADi form always; one-step and rollout uncertainty for an ensemble of >= 2."""
+        """The CasADi form and the numpy Jacobian always; one-step and rollout uncertainty for an
+        ensemble of >= 2."""
         if self.ensemble >= 2:
-            return frozenset({Capability.CASADI, Capability.STEP_UNCERTAINTY, Capability.ROLLOUT_UNCERTAINTY})
-        return frozenset({Capability.CASADI})
+            return frozenset({Capability.CASADI, Capability.JACOBIAN, Capability.STEP_UNCERTAINTY,
+                              Capability.ROLLOUT_UNCERTAINTY})
+        return frozenset({Capability.CASADI, Capability.JACOBIAN})
 
     #: how a rollout carries the uncertainty: every member rolled out on its own (`predict_each`)
     propagation = "members"
@@ -380,6 +382,7 @@ class NNRegressor:
                                  f"ensemble={M}, sizes {sizes_in[i]}->{fan_out}")
         self._W = [np.ascontiguousarray(W, dtype=np.float64) for W in weights]
         self._b = [np.ascontiguousarray(b, dtype=np.float64) for b in biases]
+        self._W_t = [np.ascontiguousarray(W.transpose(0, 2, 1)) for W in self._W]  # (M, out, in): the Jacobian's
         self.d_in = int(self._W[0].shape[1])
         self.d_out = int(self._W[-1].shape[2])
         self._build_fast_path()
@@ -632,6 +635,37 @@ class NNRegressor:
                 if i < last:
                     np.maximum(h, 0.0, out=h)
         return h
+
+    def each_jacobian(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(M, d_in) one input per member -> every member's output (M, d_out) on its own input and
+        its Jacobian (M, d_out, d_in) there (float64). A ReLU net is linear where no unit changes
+        sign: the Jacobian is the output layer's weights times, for each hidden layer from the
+        last, its weights restricted to its active units (reverse order: d_out rows throughout,
+        the narrowest side; only the active units' rows are multiplied, under half of them at a
+        typical state of the 2 x 200 nets)."""
+        self._require_fitted()
+        X = np.asarray(X, dtype=np.float64)
+        if X.shape != (self.ensemble, self.d_in):
+            raise ValueError(f"X must have shape ({self.ensemble}, {self.d_in}), got {X.shape}")
+        Y, J = np.empty((self.ensemble, self.d_out)), np.empty((self.ensemble, self.d_out, self.d_in))
+        with _ONE_BLAS:
+            for m in range(self.ensemble):
+                Y[m], J[m] = self._member_jacobian(X[m], m)
+        return Y, J
+
+    def _member_jacobian(self, x: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+        h, active = x, []
+        for W, b in zip(self._W[:-1], self._b[:-1]):
+            z = h @ W[m] + b[m]
+            on = np.flatnonzero(z > 0.0)
+            h = np.zeros_like(z)
+            h[on] = z[on]
+            active.append(on)
+        y = h @ self._W[-1][m] + self._b[-1][m]
+        J = self._W_t[-1][m]
+        for Wt, on in zip(reversed(self._W_t[:-1]), reversed(active)):
+            J = J[:, on] @ Wt[m][on]
+        return y, J
 
     def plain_forward(self, x: np.ndarray) -> np.ndarray:
         """One sample through each member from the saved weights, written plainly (x W + b, ReLU) and

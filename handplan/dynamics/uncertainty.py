@@ -11,7 +11,10 @@ names its `features`. What it can do beyond the mean it declares in
 - `ROLLOUT_UNCERTAINTY`: `rollout_dist`, a `RolloutDistribution` through a
   rollout (an NN ensemble: its members' rollouts; the GP kinds: moment
   matching through the GP);
-- `CASADI`: `to_casadi`, a CasADi Function of the same step (the CasADi MPC).
+- `CASADI`: `to_casadi`, a CasADi Function of the same step (the CasADi MPC);
+- `JACOBIAN`: `step_jacobian`, the same step (no box clip, as `to_casadi`) and its Jacobian in
+  numpy, for the mean and for each ensemble member (a ReLU net is piecewise linear: its Jacobian
+  is the product of its weight matrices masked by the active units; the MPC's fast path).
 
 The simulator is deterministic and declares none of them; a planner that
 wants a distribution from any model takes `RolloutDistribution.point` of its
@@ -45,6 +48,7 @@ class Capability(enum.Enum):
     STEP_UNCERTAINTY = "one-step predictive uncertainty (predict_dist)"
     ROLLOUT_UNCERTAINTY = "predictive distribution through a rollout (rollout_dist)"
     CASADI = "differentiable CasADi form of its step (to_casadi)"
+    JACOBIAN = "numpy Jacobian of its step, of the mean and of each member (step_jacobian)"
 
 
 NONE: frozenset = frozenset()
