@@ -3,11 +3,20 @@
 Builds the MPC for the cyl35 NN of the control benchmark (trained on sim data and cached by
 benchmarks/bench_control.py, or --model), plans cyl35_slot_left with it, then times `act` along
 the plan's states: median, 95th percentile and fastest call (the speed on uncontended cores when
-other processes share the machine), against the target of 30 ms per solve, for each horizon and
-iteration count asked; the carrot step on the same states is the baseline.
+other processes share the machine), against the target of 10 ms per solve, for each horizon and
+iteration count asked, with the horizon's Jacobian from the CasADi graph (the baseline, as before)
+and from the model's numpy `step_jacobian` (the default), called in alternation on the same
+states; the carrot step on the same states is the floor. Then the plan is tracked in closed loop
+on the simulated hand (the nominal hand and `--trials` perturbed ones, `--hand-noise`) with both,
+for the tracking error and success side by side: the two must solve the same problem.
+
+`--ensemble MODEL` (an NN ensemble, e.g. the 3-member one `--train-ensemble` caches) adds the
+spread term (`spread: W` for each W of `--spreads`): solve time, tracking, and the members'
+position variance along each step's solution (mm^2, summed over the horizon), against W = 0.
 
     python benchmarks/bench_mpc.py
     python benchmarks/bench_mpc.py --horizons 10,15,20 --iterations 1,2
+    python benchmarks/bench_mpc.py --train-ensemble --spreads 100,1000 --trials 2
 """
 
 from __future__ import annotations
@@ -21,7 +30,8 @@ import numpy as np
 
 from handplan.stopping import run_script
 
-TARGET_MS = 30.0
+TARGET_MS = 10.0
+ENSEMBLE = "/tmp/handplan_bench/ctl_cyl35_nn3_shoot100k_e60.npz"
 
 
 def main() -> None:
@@ -31,6 +41,12 @@ def main() -> None:
     ap.add_argument("--horizons", default="10,20")
     ap.add_argument("--iterations", default="1,2")
     ap.add_argument("--calls", type=int, default=150)
+    ap.add_argument("--trials", type=int, default=2, help="perturbed hands tracked besides the nominal one")
+    ap.add_argument("--hand-noise", type=float, default=0.05)
+    ap.add_argument("--ensemble", help="an NN ensemble model file: time and track the spread term with it")
+    ap.add_argument("--train-ensemble", action="store_true",
+                    help=f"train (or reuse) the 3-member ensemble of the control benchmark's data at {ENSEMBLE}")
+    ap.add_argument("--spreads", default="100,1000", help="comma-separated spread weights (with an ensemble)")
     args = ap.parse_args()
 
     from handplan.control import make_controller
@@ -49,26 +65,103 @@ def main() -> None:
     rows[:, 11:13] = np.nan_to_num(rows[:, 11:13])
     idx = np.linspace(0, len(rows) - 2, args.calls).astype(int)
 
-    def timed(ctrl):
-        ctrl.reset(rows[0], rows[0])
-        times = []
+    def timed(*ctrls):
+        """Each controller's call times (ms) along the plan's states, the controllers called in turn."""
+        for c in ctrls:
+            c.reset(rows[0], rows[0])
+        times = [[] for _ in ctrls]
         for k, i in enumerate(idx):
-            t0 = time.perf_counter()
-            ctrl.act(rows[i], k)
-            times.append(time.perf_counter() - t0)
-        t = np.array(times[5:]) * 1e3
-        return np.median(t), np.percentile(t, 95), t.min()
+            for c, t in zip(ctrls, times):
+                t0 = time.perf_counter()
+                c.act(rows[i], k)
+                t.append(time.perf_counter() - t0)
+        return [np.array(t[5:]) * 1e3 for t in times]
 
-    carrot = timed(make_controller("carrot", model, ref, sc))
-    print(f"{'controller':<28}{'median ms':>10}{'p95 ms':>9}{'fastest':>9}   target")
-    print(f"{'carrot (baseline)':<28}{carrot[0]:>10.2f}{carrot[1]:>9.2f}{carrot[2]:>9.2f}")
+    def line(label, t, target=True):
+        ok = ("ok" if np.median(t) <= TARGET_MS else "MISSES TARGET") if target else ""
+        print(f"{label:<40}{np.median(t):>10.2f}{np.percentile(t, 95):>9.2f}{t.min():>9.2f}   "
+              + (f"<= {TARGET_MS:.0f} ms {ok}" if target else ""))
+
+    def with_horizon(n):
+        return sc.__class__(**{**sc.__dict__, "controller": sc.controller.__class__(
+            **{**sc.controller.__dict__, "horizon": n})})
+
+    (carrot,) = timed(make_controller("carrot", model, ref, sc))
+    print(f"{'controller':<40}{'median ms':>10}{'p95 ms':>9}{'fastest':>9}   target")
+    line("carrot (floor)", carrot, target=False)
     for N in (int(v) for v in args.horizons.split(",")):
         for it in (int(v) for v in args.iterations.split(",")):
-            sc_n = sc.__class__(**{**sc.__dict__, "controller": sc.controller.__class__(
-                **{**sc.controller.__dict__, "horizon": N})})
-            med, p95, fast = timed(make_controller("mpc", model, ref, sc_n, options={"iterations": it}))
-            ok = "ok" if med <= TARGET_MS else "MISSES TARGET"
-            print(f"{f'mpc N={N}, {it} GN iteration(s)':<28}{med:>10.2f}{p95:>9.2f}{fast:>9.2f}   <= {TARGET_MS:.0f} ms {ok}")
+            sc_n = with_horizon(N)
+            old, new = timed(*(make_controller("mpc", model, ref, sc_n, options={"iterations": it, "jacobian": j})
+                               for j in ("casadi", "numpy")))
+            line(f"mpc N={N}, {it} GN it., CasADi (before)", old)
+            line(f"mpc N={N}, {it} GN it., numpy (after)", new)
+            print(f"{'':<40}{np.median(old) / np.median(new):>9.1f}x faster (median)")
+
+    print(f"\nclosed loop on the simulated hand, {args.scenario}, plan of {p.steps} steps, nominal hand and "
+          f"{args.trials} perturbed ({args.hand_noise:g}):")
+    print(f"{'':<34}{'reached':>8}{'RMSE mm (time)':>16}{'RMSE mm (nearest)':>19}{'solve ms':>10}")
+    track_rows(sc, p, args.model, {"casadi (before)": {"jacobian": "casadi"}, "numpy (after)": {"jacobian": "numpy"}},
+               args.trials, args.hand_noise)
+
+    ensemble = ENSEMBLE if args.train_ensemble else args.ensemble
+    if ensemble is None:
+        return
+    if args.train_ensemble and not Path(ENSEMBLE).exists():
+        train_ensemble()
+    emodel = load_model(ensemble)
+    spreads = [float(v) for v in args.spreads.split(",")]
+    print(f"\nspread term, {ensemble} ({emodel.regressor.ensemble} members), N={sc.controller.horizon}:")
+    print(f"{'controller':<40}{'median ms':>10}{'p95 ms':>9}{'fastest':>9}   target   members' variance mm^2")
+    ctrls = [make_controller("mpc", emodel, ref, sc, options={"spread": w}) for w in [0.0] + spreads]
+    for c in ctrls:
+        c.reset(rows[0], rows[0])
+    times = [[] for _ in ctrls]
+    variance = [[] for _ in ctrls]
+    for k, i in enumerate(idx):
+        for c, t, v in zip(ctrls, times, variance):
+            t0 = time.perf_counter()
+            c.act(rows[i], k)
+            t.append(time.perf_counter() - t0)
+            d = emodel.rollout_dist(rows[i][None, :13], c.u_guess[None], rows[0][None], raw=True)
+            v.append(float(np.trace(d.position_cov()[0, 1:], axis1=1, axis2=2).sum()))
+    for w, t, v in zip([0.0] + spreads, times, variance):
+        t = np.array(t[5:]) * 1e3
+        print(f"{f'mpc spread={w:g}':<40}{np.median(t):>10.2f}{np.percentile(t, 95):>9.2f}{t.min():>9.2f}   "
+              f"<= {TARGET_MS:.0f} ms {'ok' if np.median(t) <= TARGET_MS else 'MISSES TARGET'}   {np.mean(v):.4f}")
+    print(f"{'':<34}{'reached':>8}{'RMSE mm (time)':>16}{'RMSE mm (nearest)':>19}{'solve ms':>10}")
+    track_rows(sc, p, ensemble, {f"spread={w:g}": {"spread": w} for w in [0.0] + spreads}, args.trials,
+               args.hand_noise)
+
+
+def track_rows(sc, p, model, settings: dict, trials: int, noise: float) -> None:
+    """Track plan `p` with the MPC under each of `settings` (label -> options) on the nominal hand and
+    `trials` perturbed ones (the same hands for every setting); one line of figures per setting."""
+    from handplan.control import perturbed_hand, track_scenario
+    from handplan.dynamics.hand_params import load_hand
+
+    hands = [None] + [perturbed_hand(load_hand(sc.hand), noise, np.random.default_rng(100 + t)) for t in range(trials)]
+    for label, opts in settings.items():
+        figs = [track_scenario(sc, p, "mpc", model=model, hand_params=h, seed=t, options=opts)[1]
+                for t, h in enumerate(hands)]
+        reached = sum(f["reached"] for f in figs)
+        print(f"{label:<34}{f'{reached}/{len(figs)}':>8}{np.mean([f['rmse_time_mm'] for f in figs]):>16.3f}"
+              f"{np.mean([f['rmse_nearest_mm'] for f in figs]):>19.3f}"
+              f"{np.mean([f['compute_mean_ms'] for f in figs]):>10.2f}")
+
+
+def train_ensemble() -> None:
+    """The 3-member 2 x 200 ensemble on the control benchmark's cyl35 data (cached)."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from bench_control import data_for
+    from handplan.data.dataset import Dataset
+    from handplan.dynamics.training import train_model
+
+    t0 = time.perf_counter()
+    model = train_model("nn", Dataset.load(data_for("cyl35", 100_000)), seed=0, epochs=60, hidden=(200, 200),
+                        ensemble=3)
+    model.save(ENSEMBLE)
+    print(f"  trained the ensemble in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
 
 
 if __name__ == "__main__":
