@@ -574,6 +574,13 @@ def test_the_mpc_horizon_from_the_numpy_jacobian_is_the_casadi_one(sim_plan, sma
         np.testing.assert_allclose(a.action, b.action, atol=1e-8)
     with pytest.raises(InputError, match="jacobian"):
         make_controller("mpc", model, ref, sc, options={"jacobian": "symbolic"})
+    # a model without the numpy form (a transferred one: its map is not the net's) is differentiated by CasADi
+    from handplan.dynamics.transfer import TransferredModel
+
+    moved = TransferredModel(model.regressor, model.features, model.context, model.norm)
+    assert not make_controller("mpc", moved, ref, sc).numpy
+    with pytest.raises(InputError, match="no numpy Jacobian"):
+        make_controller("mpc", moved, ref, sc, options={"jacobian": "numpy"})
 
 
 def test_the_mpc_spread_term_is_the_members_variance_and_steers_toward_agreement(sim_plan, small_ensemble, small_nn):
@@ -637,7 +644,7 @@ def test_mppi_member_draws_and_spread_leave_the_sim_mppi_unchanged(sim_plan):
     np.testing.assert_array_equal(runs[0], runs[2])
 
 
-def test_mppi_samples_roll_through_their_drawn_members(sim_plan, small_ensemble, small_nn):
+def test_mppi_samples_roll_through_their_drawn_members(sim_plan, small_ensemble, small_nn, shoot_data):
     """`members: sample`: each sample's path is its member's own rollout; `step`: every step one
     member's prediction from where the sample is; the spread is the members' one-step variance there."""
     from handplan.dynamics import load_model
@@ -676,6 +683,14 @@ def test_mppi_samples_roll_through_their_drawn_members(sim_plan, small_ensemble,
     assert single.draw == "mean" and not single.uncertain
     with pytest.raises(InputError) as err:
         MPPIController(model, ref, members="all")
+    assert err.value.field == "members"
+    # a model with a spread but no members (k-NN): the spread term, not draws
+    from handplan.dynamics.training import train_model
+
+    knn = train_model("knn", shoot_data, seed=0)
+    assert MPPIController(knn, ref, horizon=6, goal=sc.goal, spread=1.0).uncertain
+    with pytest.raises(InputError, match="member draws need an NN ensemble") as err:
+        MPPIController(knn, ref, members="step")
     assert err.value.field == "members"
 
 

@@ -625,6 +625,13 @@ def test_the_numpy_step_jacobian_is_the_casadi_graph_and_each_members_own(small_
             diff = (model.step_jacobian(dp, up, ctx, members=True)[0]
                     - model.step_jacobian(dm, um, ctx, members=True)[0]) / (2 * eps)
             np.testing.assert_allclose(diff, (Am[:, :, j] if j < k else Bm[:, :, j - k]), rtol=1e-5, atol=1e-6)
+    # a model whose step is more than its net (a transferred model's map) does not claim the net's
+    from handplan.dynamics.transfer import TransferredModel
+
+    moved = TransferredModel(model.regressor, model.features, model.context, model.norm, scale=np.full(k, 1.1))
+    assert Capability.CASADI in moved.capabilities and Capability.JACOBIAN not in moved.capabilities
+    with pytest.raises(CapabilityError, match="numpy Jacobian"):
+        moved.step_jacobian(feats, action, ctx)
 
 
 def test_calibration_scores_ride_on_the_same_rollouts(small_models, sim_paths):

@@ -460,10 +460,8 @@ class LearnedModel:
         Mean: (k,) features, (2,) action [, (c,) context] -> next features (k,), d next / d features
         (k, k), d next / d action (k, 2). With `members`, each ensemble member on its own state:
         (M, k) features -> (M, k), (M, k, k), (M, k, 2)."""
-        reg = self.regressor
-        if Capability.JACOBIAN not in reg.capabilities:  # the regressor's own: cheaper than the union
-            require(self, Capability.JACOBIAN, "use the CasADi form (to_casadi)")
-        n, k = self.norm, len(self.features)
+        require(self, Capability.JACOBIAN, "use the CasADi form (to_casadi)")  # a subclass's map is not in it
+        n, k, reg = self.norm, len(self.features), self.regressor
         f = np.asarray(feats, dtype=float).reshape(-1, k)
         rows = len(f)
         parts = [f, np.broadcast_to(np.asarray(action, dtype=float), (rows, ACTION_DIM))]
