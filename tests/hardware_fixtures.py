@@ -10,8 +10,9 @@ from handplan.hardware.calibration import load_calibration
 FAST = 1_000_000
 #: ms of reply wait beyond the wire time: room for a loaded machine (the in-process emulator shares the GIL)
 LATENCY = 50.0
-#: the default hand, grasping in fewer, larger steps (about 1 s instead of 4): where the grasp is not under test
-QUICK_GRASP = dataclasses.replace(load_calibration(), grasp_step=0.01, grasp_period=0.05)
+#: the default hand, grasping in fewer, larger steps closer together (about 0.3 s instead of 4, the same grasp
+#: load reached and held): where the grasp is not under test
+QUICK_GRASP = dataclasses.replace(load_calibration(), grasp_step=0.01, grasp_period=0.02)
 
 
 def wait_for(cond, timeout: float = 3.0) -> bool:

@@ -3,7 +3,7 @@ the synthetic camera through the ArUco tracker and the emulated reset (in the co
 faults included. Every run is short: a few episodes of a few seconds.
 
 One run is the user's, whole: 10 Hz and the default calibration. Where neither the rate nor the grasp
-is under test, runs go at 20 Hz and grasp in fewer, larger steps (`quick`): the same pipeline, sooner."""
+is under test, runs go at 40 Hz and grasp in fewer, larger steps (`quick`): the same pipeline, sooner."""
 
 from __future__ import annotations
 
@@ -37,8 +37,8 @@ from hardware_fixtures import LATENCY, QUICK_GRASP, wait_for  # noqa: E402  (tes
 
 ENV = dict(os.environ, OMP_NUM_THREADS="1")
 RUN_TIMEOUT = 240  # s: a loaded 2-core machine
-FAST_PERIOD = 0.05  # s: the library-level runs' control period (the emulator keeps up; the CLI runs at 0.1)
-QUICK_RATE = "20"
+FAST_PERIOD = 0.025  # s: the library-level runs' control period (the user's CLI run is at 0.1)
+QUICK_RATE = "40"
 
 
 def _emulator(calibration=None):
@@ -143,9 +143,7 @@ def test_collect_real_unattended_with_emulated_resets_and_lost_replies(tmp_path,
     assert torque_off(default_emulator)
     assert not out.with_name(out.name + ".partial").exists()
     raw = tmp_path / "raw_t42_cyl35_d.obj"
-    e = subprocess.run([sys.executable, "-m", "handplan.cli", "data", "export", str(out), "--out", str(raw)],
-                       capture_output=True, text=True, timeout=120, env=ENV)
-    assert e.returncode == 0, e.stderr
+    assert main(["data", "export", str(out), "--out", str(raw)]) == 0
     episodes = read_raw_episodes(raw)
     assert sum(len(ep) for ep in episodes) == 60
     assert np.allclose(episodes[0].time_stamps, data.time_stamps[:len(episodes[0])])
@@ -158,7 +156,7 @@ def test_drop_seen_within_two_steps_on_recorded_test_paths(tmp_path, emulator):
     write_validation_paths(paths, [opening, lateral], "cyl35")
     out = tmp_path / "paths.npz"
     offset = time.time() - time.monotonic()  # the emulator's clock (monotonic) to the recorded one (Unix)
-    r = run(collect(emulator, out, "--replay", str(paths), "--json", rate="10"))
+    r = run(collect(emulator, out, "--replay", str(paths), "--json"))
     assert r.returncode == 0, r.stderr
     data = Dataset.load(out)
     eps = list(data.episodes())
@@ -169,9 +167,10 @@ def test_drop_seen_within_two_steps_on_recorded_test_paths(tmp_path, emulator):
     assert ends["0"].is_drop and ends["1"].kind == "actions_done"
     # the end was seen at most two control steps after the emulated sim dropped the object
     assert len(emulator.drops) >= 1
+    period = 1.0 / float(QUICK_RATE)
     truth = emulator.drops[0] + offset
-    seen = eps[0].time_stamps[-1] + 0.1  # the observation after the last step
-    assert seen - truth <= 2 * 0.1 + 0.05, (seen - truth, data.metadata["episode_ends"]["0"])
+    seen = eps[0].time_stamps[-1] + period  # the observation after the last step
+    assert seen - truth <= 2 * period + 0.05, (seen - truth, data.metadata["episode_ends"]["0"])
     assert torque_off(emulator)
     # the same paths as a RUM validation file, as `evaluate --paths` reads them
     pkl = tmp_path / "testpaths_cyl35_emulated.pkl"
@@ -299,7 +298,7 @@ def test_the_camera_losing_the_object_and_hot_servos_end_episodes_and_the_run_go
     assert len(data) == 50
     lost = data.step_flags & STEP_FLAGS["marker_lost"] != 0
     assert lost.any() and np.isnan(data.next_states[lost, 0]).any()  # flagged, and NaN: never filled in
-    # --rate 20: steps closer together than 10 Hz allows (a loaded machine stretches some, never shortens them)
+    # --rate 40: steps closer together than 10 Hz allows (a loaded machine stretches some, never shortens them)
     gaps = np.concatenate([np.diff(ep.time_stamps) for ep in data.episodes()])
     assert gaps.min() < 0.09, np.median(gaps)
 

@@ -396,26 +396,27 @@ def test_compare_checks_the_controllers_against_the_model_first(small_nn):
         run_compare([slow], ["carrot", "mpc"], trials=1, paths=1, model="sim")
 
 
-def test_track_says_when_a_controller_cannot_keep_the_control_period(tmp_path, sim_plan):
+def test_track_says_when_a_controller_cannot_keep_the_control_period(tmp_path, sim_plan, capsys):
     import yaml
+
+    from handplan.cli import main
 
     sc, p = sim_plan
     scen = tmp_path / "small.yaml"
     scen.write_text(yaml.safe_dump(SMALL))
     p.save(tmp_path / "plan.json")
-    cmd = [sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan", str(tmp_path / "plan.json"),
-           "--controller", "mppi", "--option", "samples=400"]
-    # 400 samples of sim rollouts: several times the period even on a fast machine
-    sim = subprocess.run(cmd + ["--max-steps", "2"], capture_output=True, text=True, timeout=300)
-    assert sim.returncode in (0, 1), sim.stderr
-    assert "warning: mppi takes" in sim.stderr and "100 ms control period" in sim.stderr
+    cmd = ["track", str(scen), "--plan", str(tmp_path / "plan.json"), "--controller", "mppi", "--option", "samples=300"]
+    # 300 samples of sim rollouts: a few times the period even on a fast machine
+    assert main(cmd + ["--max-steps", "2"]) in (0, 1)
+    err = capsys.readouterr().err
+    assert "warning: mppi takes" in err and "100 ms control period" in err, err
     # on the real hand it is refused before the port is opened (this one does not exist)
-    real = subprocess.run(cmd + ["--real", "--port", str(tmp_path / "no-such-port")], capture_output=True,
-                          text=True, timeout=300)
-    assert real.returncode == 2 and "watchdog would stop it" in real.stderr
-    assert "Traceback" not in real.stderr and len(real.stderr.strip().splitlines()) == 1
-    fast = subprocess.run(cmd[:-4] + ["--max-steps", "2"], capture_output=True, text=True, timeout=300)
-    assert "warning" not in fast.stderr  # the carrot keeps it
+    assert main(cmd + ["--real", "--port", str(tmp_path / "no-such-port")]) == 2
+    err = capsys.readouterr().err
+    assert "watchdog would stop it" in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    main(cmd[:-4] + ["--max-steps", "2"])
+    assert "warning" not in capsys.readouterr().err  # the carrot keeps it
 
 
 def test_track_and_compare_show_progress_on_stderr(tmp_path, sim_plan):

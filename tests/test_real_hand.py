@@ -28,10 +28,10 @@ from handplan.hardware.hand import Hand
 from handplan.hardware.pose import PoseReading
 from handplan.hardware.real_hand import open_real_hand
 from handplan.hardware.safety import ANGLE_LIMITS, PAUSE_TEMPERATURE
-from hardware_fixtures import FAST, LATENCY, child_pids, wait_for  # noqa: E402  (tests/ is on sys.path)
+from hardware_fixtures import FAST, LATENCY, QUICK_GRASP, child_pids, wait_for  # noqa: E402  (tests/ is on sys.path)
 
 #: the default hand, grasping in fewer, larger steps to keep tests short
-CAL = dataclasses.replace(load_calibration(), grasp_step=0.01, grasp_period=0.05)
+CAL = QUICK_GRASP
 
 
 def _torque(emu) -> list[bool]:

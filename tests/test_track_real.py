@@ -2,7 +2,7 @@
 marker images from the synthetic camera through the ArUco tracker.
 
 The first run is the user's, whole: 10 Hz and the default calibration. The others grasp in fewer,
-larger steps (`QUICK_GRASP`), and the one that tracks to the goal runs at 20 Hz: the same pipeline, sooner."""
+larger steps (`QUICK_GRASP`) and run at 20 Hz: the same pipeline, sooner."""
 
 from __future__ import annotations
 
@@ -24,6 +24,8 @@ from handplan.scenario import scenario_from_dict
 from hardware_fixtures import QUICK_GRASP, child_pids, wait_for  # noqa: E402  (tests/ is on sys.path)
 from scenario_fixtures import SMALL  # noqa: E402
 
+QUICK_RATE = "20"  # Hz: the runs where the rate is not under test
+
 
 @pytest.fixture
 def default_emulator():
@@ -36,7 +38,8 @@ def default_emulator():
 def emulator(tmp_path):
     """The emulated hand grasping quickly; `quick` are the track options that use its calibration file."""
     with ServoEmulator(baud=1_000_000, sim="cyl35", publish_state=True, calibration=QUICK_GRASP) as e:
-        e.quick = ["--calibration", str(save_calibration(QUICK_GRASP, tmp_path / "quick_grasp.yaml"))]
+        e.quick = ["--calibration", str(save_calibration(QUICK_GRASP, tmp_path / "quick_grasp.yaml")),
+                   "--rate", QUICK_RATE]
         yield e
 
 
