@@ -17,7 +17,11 @@ from handplan.errors import InputError
 from handplan.layout import COLUMN_INDEX
 from model_files import damaged_copy  # noqa: E402  (tests/ is on sys.path)
 
-FAST = {"nn": {"epochs": 30}, "gp": {}, "local-gp": {}, "knn": {}}
+# small models (the NN 2 x 64, not the reference's 2 x 200; the GPs with fewer neighbours and hyperparameter
+# neighbourhoods): the same code, fitted in a second instead of 30. `models`' tests check shapes, files and NaN
+# columns; the accuracy one (the NN and the k-NN against constant velocity) passes by ten times with them
+FAST = {"nn": {"epochs": 30, "hidden": (64, 64)}, "gp": {"k1": 300, "k2": 30, "n_hyper_neighbourhoods": 4},
+        "local-gp": {"k2": 30, "n_hyper_neighbourhoods": 4}, "knn": {}}
 
 
 @pytest.fixture(scope="session")
@@ -236,20 +240,15 @@ def test_real_data_defaults_are_recorded_and_sim_data_keeps_its_own(rum_dir, sim
         train_model("knn", sim_data, smooth=-1)
 
 
-def test_train_holdout_paths_keeps_those_paths_out(rum_dir, tmp_path):
+def test_train_holdout_paths_keeps_those_paths_out(rum_dir, tmp_path, capsys):
     """`--holdout-paths` on a RUM validation file trains on the other paths only."""
-    import json
-    import subprocess
-    import sys
 
     f = rum_dir / "testpaths_cyl35_d_v0.pkl"
     paths = paths_from_file(f)
     out = []
     for extra in ([], ["--holdout-paths", "0"]):
-        r = subprocess.run([sys.executable, "-m", "handplan.cli", "train", "knn", "--data", str(f), "--out",
-                            str(tmp_path / "m.npz"), "--json", *extra], capture_output=True, text=True, timeout=300)
-        assert r.returncode == 0, r.stderr
-        out.append(json.loads(r.stdout)["transitions"])
+        assert main(["train", "knn", "--data", str(f), "--out", str(tmp_path / "m.npz"), "--json", *extra]) == 0
+        out.append(json.loads(capsys.readouterr().out)["transitions"])
     held = len(paths[0].states) - 1
     assert out[1] < out[0] and out[0] - out[1] >= 0.5 * held
 
