@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from handplan.bench.evaluate import rollout_errors
 from handplan.bench.transfer import transfer_curve
+from handplan.cli import main
 from handplan.collection.sim import CollectionConfig, collect, replay_paths, validation_action_sequences
 from handplan.data.dataset import Dataset
 from handplan.dynamics.loading import load_model
@@ -172,40 +172,36 @@ def test_too_few_transitions_another_object_or_feature_set_are_refused(pair):
         transfer(transfer(base, new, "align"), new, "align")
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "handplan.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=120)
+def _cli(capsys, *args) -> SimpleNamespace:
+    """`handplan ARGS` in this process: its exit status and what it printed."""
+    code = main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return SimpleNamespace(returncode=code, stdout=out, stderr=err)
 
 
-def test_cli_transfers_and_the_model_evaluates(pair, tmp_path):
+def test_cli_transfers_and_the_model_evaluates(pair, tmp_path, capsys):
     d = pair["dir"]
-    r = _cli("transfer", "--base", d / "base.npz", "--data", d / "new.npz", "--method", "align",
+    r = _cli(capsys, "transfer", "--base", d / "base.npz", "--data", d / "new.npz", "--method", "align",
              "--out", tmp_path / "x.npz", "--json")
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
     assert summary["transitions"] == 300 and summary["mirrored"] is False
-    r = _cli("evaluate", "--model", tmp_path / "x.npz", "--paths", d / "val.npz", "--horizons", "10", "--json")
+    r = _cli(capsys, "evaluate", "--model", tmp_path / "x.npz", "--paths", d / "val.npz", "--horizons", "10", "--json")
     assert r.returncode == 0, r.stderr
-    r = _cli("transfer", "--base", d / "base.npz", "--data", d / "new.npz", "--budget", "10",
+    r = _cli(capsys, "transfer", "--base", d / "base.npz", "--data", d / "new.npz", "--budget", "10",
              "--out", tmp_path / "y.npz")
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "needs at least" in r.stderr
-    r = _cli("transfer", "--base", d / "new.npz", "--data", d / "new.npz", "--out", tmp_path / "z.npz")
+    r = _cli(capsys, "transfer", "--base", d / "new.npz", "--data", d / "new.npz", "--out", tmp_path / "z.npz")
     assert r.returncode == 2 and "not a handplan model" in r.stderr
 
 
-def test_evaluate_reports_the_transfer_curve(pair):
-    import subprocess
-    import sys
-
+def test_evaluate_reports_the_transfer_curve(pair, capsys):
     d = pair["dir"]
-    r = subprocess.run([sys.executable, "-m", "handplan.cli", "evaluate", "--transfer-from", str(d / "base.npz"),
-                        "--paths", str(d / "val.npz"), "--data", str(d / "new.npz"), "--budgets", "0,300",
-                        "--horizons", "20", "--starts", "5", "--json"], capture_output=True, text=True, timeout=600)
+    r = _cli(capsys, "evaluate", "--transfer-from", d / "base.npz", "--paths", d / "val.npz", "--data", d / "new.npz",
+             "--budgets", "0,300", "--horizons", "20", "--starts", "5", "--json")
     assert r.returncode == 0, r.stderr
     med = json.loads(r.stdout)["median_rmse"]
     assert set(med["align"]) == {"0", "300"} and med["align"]["300"]["20"] > 0
-    bad = subprocess.run([sys.executable, "-m", "handplan.cli", "evaluate", "--transfer-from", str(d / "base.npz"),
-                          "--model", str(d / "base.npz"), "--paths", str(d / "val.npz")],
-                         capture_output=True, text=True, timeout=120)
+    bad = _cli(capsys, "evaluate", "--transfer-from", d / "base.npz", "--model", d / "base.npz", "--paths", d / "val.npz")
     assert bad.returncode == 2 and "exactly one of" in bad.stderr
