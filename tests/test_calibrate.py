@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -21,6 +19,8 @@ from handplan.dynamics.model import SimModel
 from handplan.sim.planar_hand import PlanarHand
 from handplan.dynamics.transfer import episode_paths
 from handplan.errors import InputError
+
+from cli_runs import run_cli  # noqa: E402  (tests/ is on sys.path)
 
 #: the hidden hand: blue, its actuators 25 % faster, its loads 20 % smaller per force, its tendons 30 % softer
 TRUTH = {"unit_angle": 1.25, "load_scale": 0.8, "tendon_gain": 0.7}
@@ -147,15 +147,10 @@ def test_paths_of_several_objects_or_hands_are_refused(recorded, tmp_path):
         read_paths([str(recorded["dir"] / "paths.npz"), str(tmp_path / "red.npz")])
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "handplan.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=120)
-
-
-def test_cli_calibrates_and_refuses_bad_input(recorded, tmp_path):
+def test_cli_calibrates_and_refuses_bad_input(recorded, tmp_path, capsys):
     paths = recorded["dir"] / "paths.npz"
     out = tmp_path / "cal.yaml"
-    r = _cli("calibrate", "--paths", paths, "--params", "unit_angle", "--budget", "3", "--windows", "20,40",
+    r = run_cli(capsys, "calibrate", "--paths", paths, "--params", "unit_angle", "--budget", "3", "--windows", "20,40",
              "--stride", "40", "--horizons", "20", "--starts", "2", "--workers", "1", "--balance", "--out", out,
              "--json")
     assert r.returncode == 0, r.stderr
@@ -166,13 +161,13 @@ def test_cli_calibrates_and_refuses_bad_input(recorded, tmp_path):
     # a hand calibrated on cyl35 is not refitted on another object's paths
     data = recorded["data"]
     dataclasses.replace(data, metadata=dict(data.metadata, object="cyl30")).save(tmp_path / "cyl30.npz")
-    r = _cli("calibrate", "--paths", tmp_path / "cyl30.npz", "--hand", out, "--budget", "2",
+    r = run_cli(capsys, "calibrate", "--paths", tmp_path / "cyl30.npz", "--hand", out, "--budget", "2",
              "--out", tmp_path / "b.yaml")
     assert r.returncode == 2 and "calibrated on cyl35" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
-    r = _cli("calibrate", "--paths", paths, "--budget", "0", "--out", tmp_path / "c.yaml")
+    r = run_cli(capsys, "calibrate", "--paths", paths, "--budget", "0", "--out", tmp_path / "c.yaml")
     assert r.returncode == 2 and "--budget" in r.stderr
-    r = _cli("calibrate", "--paths", paths, "--windows", "500", "--out", tmp_path / "d.yaml")
+    r = run_cli(capsys, "calibrate", "--paths", paths, "--windows", "500", "--out", tmp_path / "d.yaml")
     assert r.returncode == 2 and "windows" in r.stderr
 
 

@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from handplan.bench.evaluate import rollout_errors
 from handplan.bench.transfer import transfer_curve
-from handplan.cli import main
 from handplan.collection.sim import CollectionConfig, collect, replay_paths, validation_action_sequences
 from handplan.data.dataset import Dataset
 from handplan.dynamics.loading import load_model
@@ -19,6 +17,8 @@ from handplan.dynamics.training import train_model
 from handplan.dynamics.transfer import (HandFrame, TransferredModel, episode_paths, hand_centre,
                                         lateral_direction, transfer)
 from handplan.errors import InputError
+
+from cli_runs import run_cli  # noqa: E402  (tests/ is on sys.path)
 
 H = (50,)
 SMALL_NN = {"epochs": 30, "hidden": (64, 64), "threads": 1}
@@ -172,36 +172,29 @@ def test_too_few_transitions_another_object_or_feature_set_are_refused(pair):
         transfer(transfer(base, new, "align"), new, "align")
 
 
-def _cli(capsys, *args) -> SimpleNamespace:
-    """`handplan ARGS` in this process: its exit status and what it printed."""
-    code = main([str(a) for a in args])
-    out, err = capsys.readouterr()
-    return SimpleNamespace(returncode=code, stdout=out, stderr=err)
-
-
 def test_cli_transfers_and_the_model_evaluates(pair, tmp_path, capsys):
     d = pair["dir"]
-    r = _cli(capsys, "transfer", "--base", d / "base.npz", "--data", d / "new.npz", "--method", "align",
+    r = run_cli(capsys, "transfer", "--base", d / "base.npz", "--data", d / "new.npz", "--method", "align",
              "--out", tmp_path / "x.npz", "--json")
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
     assert summary["transitions"] == 300 and summary["mirrored"] is False
-    r = _cli(capsys, "evaluate", "--model", tmp_path / "x.npz", "--paths", d / "val.npz", "--horizons", "10", "--json")
+    r = run_cli(capsys, "evaluate", "--model", tmp_path / "x.npz", "--paths", d / "val.npz", "--horizons", "10", "--json")
     assert r.returncode == 0, r.stderr
-    r = _cli(capsys, "transfer", "--base", d / "base.npz", "--data", d / "new.npz", "--budget", "10",
+    r = run_cli(capsys, "transfer", "--base", d / "base.npz", "--data", d / "new.npz", "--budget", "10",
              "--out", tmp_path / "y.npz")
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "needs at least" in r.stderr
-    r = _cli(capsys, "transfer", "--base", d / "new.npz", "--data", d / "new.npz", "--out", tmp_path / "z.npz")
+    r = run_cli(capsys, "transfer", "--base", d / "new.npz", "--data", d / "new.npz", "--out", tmp_path / "z.npz")
     assert r.returncode == 2 and "not a handplan model" in r.stderr
 
 
 def test_evaluate_reports_the_transfer_curve(pair, capsys):
     d = pair["dir"]
-    r = _cli(capsys, "evaluate", "--transfer-from", d / "base.npz", "--paths", d / "val.npz", "--data", d / "new.npz",
+    r = run_cli(capsys, "evaluate", "--transfer-from", d / "base.npz", "--paths", d / "val.npz", "--data", d / "new.npz",
              "--budgets", "0,300", "--horizons", "20", "--starts", "5", "--json")
     assert r.returncode == 0, r.stderr
     med = json.loads(r.stdout)["median_rmse"]
     assert set(med["align"]) == {"0", "300"} and med["align"]["300"]["20"] > 0
-    bad = _cli(capsys, "evaluate", "--transfer-from", d / "base.npz", "--model", d / "base.npz", "--paths", d / "val.npz")
+    bad = run_cli(capsys, "evaluate", "--transfer-from", d / "base.npz", "--model", d / "base.npz", "--paths", d / "val.npz")
     assert bad.returncode == 2 and "exactly one of" in bad.stderr
