@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -23,7 +21,8 @@ from handplan.planners import plan
 from handplan.scenario import Goal, load_scenario, resolve_scenario_path, scenario_from_dict
 from handplan.scenario_start import scenario_start
 
-from scenario_fixtures import SMALL  # noqa: E402  (tests/ is on sys.path)
+from cli_runs import run_cli  # noqa: E402  (tests/ is on sys.path)
+from scenario_fixtures import SMALL  # noqa: E402
 
 
 def scenario(**changes):
@@ -234,23 +233,20 @@ def test_compare_writes_markdown_csv_json_and_plot(tmp_path):
     assert open(out["png"], "rb").read(8) == b"\x89PNG\r\n\x1a\n"
 
 
-def test_track_cli_json_and_exit_status(tmp_path, sim_plan):
+def test_track_cli_json_and_exit_status(tmp_path, sim_plan, capsys):
     sc, p = sim_plan
     import yaml
 
     scen = tmp_path / "small.yaml"
     scen.write_text(yaml.safe_dump(SMALL))
     p.save(tmp_path / "plan.json")
-    run = subprocess.run([sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan",
-                          str(tmp_path / "plan.json"), "--json", "--out", str(tmp_path / "run.json")],
-                         capture_output=True, text=True, timeout=300)
+    run = run_cli(capsys, "track", scen, "--plan", tmp_path / "plan.json", "--json", "--out", tmp_path / "run.json")
     assert run.returncode == 0, run.stderr
     fig = json.loads(run.stdout)
     assert fig["controller"] == "carrot" and fig["stop"] == "goal"
     doc = json.load(open(tmp_path / "run.json"))
     assert len(doc["rows"]) == fig["steps"] + 1
-    bad = subprocess.run([sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan",
-                          str(tmp_path / "missing.json")], capture_output=True, text=True, timeout=120)
+    bad = run_cli(capsys, "track", scen, "--plan", tmp_path / "missing.json")
     assert bad.returncode == 2 and "plan file not found" in bad.stderr and "Traceback" not in bad.stderr
 
 
@@ -419,25 +415,21 @@ def test_track_says_when_a_controller_cannot_keep_the_control_period(tmp_path, s
     assert "warning" not in capsys.readouterr().err  # the carrot keeps it
 
 
-def test_track_and_compare_show_progress_on_stderr(tmp_path, sim_plan):
-    import os
-
+def test_track_and_compare_show_progress_on_stderr(tmp_path, sim_plan, capsys, monkeypatch):
     import yaml
 
     sc, p = sim_plan
     scen = tmp_path / "small.yaml"
     scen.write_text(yaml.safe_dump(SMALL))
     p.save(tmp_path / "plan.json")
-    env = dict(os.environ, HANDPLAN_PROGRESS="1")
-    track = subprocess.run([sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan",
-                            str(tmp_path / "plan.json"), "--json"], capture_output=True, text=True, timeout=300, env=env)
+    monkeypatch.setenv("HANDPLAN_PROGRESS", "1")
+    track = run_cli(capsys, "track", scen, "--plan", tmp_path / "plan.json", "--json")
     assert track.returncode == 0, track.stderr
     steps = json.loads(track.stdout)["steps"]
     last = track.stderr.strip().splitlines()[-1]  # the bar ends where the run did, saying why
     assert last.startswith("track carrot: 100%") and f"{steps}.0/{steps}.0" in last and "goal" in last
-    compare = subprocess.run([sys.executable, "-m", "handplan.cli", "compare", str(scen), "--controllers", "open-loop",
-                              "--trials", "2", "--paths", "1", "--out", str(tmp_path / "cmp"), "--json"],
-                             capture_output=True, text=True, timeout=300, env=env)
+    compare = run_cli(capsys, "compare", scen, "--controllers", "open-loop", "--trials", "2", "--paths", "1",
+                      "--out", tmp_path / "cmp", "--json")
     assert compare.returncode == 0, compare.stderr
     assert "compare" in compare.stderr and "2.00/2.00" in compare.stderr
 
@@ -465,19 +457,18 @@ def test_mppi_on_the_sim_spreads_its_rollouts_over_a_pool_with_the_same_result(s
         MPPIController(SimModel("cyl35"), ref, workers=0)
 
 
-def test_track_cli_refuses_a_plan_of_another_scenario_unless_forced(tmp_path, sim_plan):
+def test_track_cli_refuses_a_plan_of_another_scenario_unless_forced(tmp_path, sim_plan, capsys):
     import yaml
 
     sc, p = sim_plan
     scen = tmp_path / "other.yaml"
     scen.write_text(yaml.safe_dump({**SMALL, "name": "other"}))
     p.save(tmp_path / "plan.json")
-    cmd = [sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan", str(tmp_path / "plan.json")]
-    refused = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    cmd = ["track", scen, "--plan", tmp_path / "plan.json"]
+    refused = run_cli(capsys, *cmd)
     assert refused.returncode == 2 and "made for scenario small, not other" in refused.stderr
     assert "--force" in refused.stderr and "Traceback" not in refused.stderr
-    forced = subprocess.run(cmd + ["--force", "--max-steps", "2", "--json"], capture_output=True, text=True,
-                            timeout=300)
+    forced = run_cli(capsys, *cmd, "--force", "--max-steps", "2", "--json")
     assert forced.returncode in (0, 1), forced.stderr
     assert json.loads(forced.stdout)["steps"] == 2
 
