@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -21,7 +19,8 @@ from handplan.planners import plan
 from handplan.scenario import scenario_from_dict
 from handplan.scenario_start import scenario_start
 
-from scenario_fixtures import SMALL  # noqa: E402  (tests/ is on sys.path)
+from cli_runs import run_cli  # noqa: E402  (tests/ is on sys.path)
+from scenario_fixtures import SMALL  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -209,30 +208,28 @@ def test_drift_text_is_checked():
             parse_drift(bad)
 
 
-def test_track_with_adapt_runs_end_to_end(tmp_path, small, small_nn):
+def test_track_with_adapt_runs_end_to_end(tmp_path, small, small_nn, capsys):
     import yaml
 
     sc, p = small
     scen = tmp_path / "small.yaml"
     scen.write_text(yaml.safe_dump(SMALL))
     p.save(tmp_path / "plan.json")
-    base = [sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan", str(tmp_path / "plan.json"),
-            "--model", str(small_nn)]
-    run = subprocess.run(base + ["--adapt", "--adapt-window", "30", "--drift", "20:-0.4", "--json"],
-                         capture_output=True, text=True, timeout=300)
+    base = ["track", scen, "--plan", tmp_path / "plan.json", "--model", small_nn]
+    run = run_cli(capsys, *base, "--adapt", "--adapt-window", "30", "--drift", "20:-0.4", "--json")
     assert run.returncode in (0, 1), run.stderr
     fig = json.loads(run.stdout)
     a = fig["adaptation"]
     assert a["updates"] == fig["steps"] and a["settings"]["window"] == 30
     assert a["pred_error_base_mm"] > 0 and math.isfinite(a["pred_error_corrected_mm"])
     assert fig["drift"] == "20:-0.4:tendon" and math.isfinite(fig["pred_error_after_drift_mm"])
-    text = subprocess.run(base + ["--adapt"], capture_output=True, text=True, timeout=300)
+    text = run_cli(capsys, *base, "--adapt")
     assert "adaptation:" in text.stdout and "re-identifications" in text.stdout, text.stderr
     for bad, why in ((["--adapt-window", "30"], "only applies with --adapt"),
                      (["--adapt", "--adapt-forgetting", "2"], "forgetting"),
                      (["--drift", "20:-3"], "FRACTION"),
                      (["--adapt", "--controller", "open-loop"], "no model to adapt")):
-        r = subprocess.run(base + bad, capture_output=True, text=True, timeout=120)
+        r = run_cli(capsys, *base, *bad)
         assert r.returncode == 2 and why in r.stderr and "Traceback" not in r.stderr, (bad, r.stderr)
 
 
