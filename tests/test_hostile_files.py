@@ -17,7 +17,8 @@ from numpy._core import multiarray
 
 from handplan.data.safe_pickle import PickleLimits, load_pickle
 from handplan.errors import InputError, UnsafePickleError
-from model_files import damaged_copy  # noqa: E402  (tests/ is on sys.path)
+from cli_runs import run_cli  # noqa: E402  (tests/ is on sys.path)
+from model_files import damaged_copy  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -99,12 +100,14 @@ def test_array_state_is_set_only_once(tmp_path):
 
 
 def _cli(*args, timeout=120) -> subprocess.CompletedProcess:
+    """The command in a process of its own: for the files that could crash or hang a reader whose guard failed
+    (the others run in-process, `run_cli`)."""
     env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
     return subprocess.run([sys.executable, "-m", "handplan.cli", *args], capture_output=True, text=True,
                           timeout=timeout, env=env, cwd=REPO)
 
 
-def _assert_one_line_refusal(proc: subprocess.CompletedProcess, path: Path) -> None:
+def _assert_one_line_refusal(proc, path: Path) -> None:
     assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])  # negative: killed by a signal
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and str(path) in lines[0], proc.stderr[-2000:]
@@ -120,7 +123,7 @@ def sim_model_file(tmp_path_factory) -> Path:
 
 
 @pytest.mark.parametrize("command", ["data", "train", "evaluate", "classify", "collect", "view"])
-def test_cli_readers_refuse_an_object_array_pickle(tmp_path, command, sim_model_file):
+def test_cli_readers_refuse_an_object_array_pickle(tmp_path, command, sim_model_file, capsys):
     path = _write(tmp_path / "testpaths_cyl35_d_v0.pkl", HOSTILE["ndarray_object"])
     argv = {
         "data": ["data", "info", str(path)],
@@ -130,7 +133,7 @@ def test_cli_readers_refuse_an_object_array_pickle(tmp_path, command, sim_model_
         "collect": ["collect", "--object", "cyl35", "--replay", str(path), "--out", str(tmp_path / "d.npz")],
         "view": ["view", "--paths", str(path), "--out", str(tmp_path / "v.rrd")],
     }[command]
-    proc = _cli(*argv)
+    proc = run_cli(capsys, *argv)  # refused in Python before any array is built: in this process
     _assert_one_line_refusal(proc, path)
     assert "refused dtype object" in proc.stderr
 
@@ -341,7 +344,7 @@ def test_oversized_files_are_refused_before_reading(tmp_path):
 # ---------------------------------------------------------------------- model files given to the CLI
 
 @pytest.mark.parametrize("command", ["plan", "track", "evaluate"])
-def test_cli_refuses_a_damaged_model(tmp_path, sim_model_file, rum_dir, command):
+def test_cli_refuses_a_damaged_model(tmp_path, sim_model_file, rum_dir, command, capsys):
     path = damaged_copy(sim_model_file, tmp_path / "damaged_model.npz", lambda h, a: h.pop("hand"))
     scenario = REPO / "scenarios" / "cyl35_slot_left.yaml"
     argv = {
@@ -349,13 +352,13 @@ def test_cli_refuses_a_damaged_model(tmp_path, sim_model_file, rum_dir, command)
         "track": ["track", str(scenario), "--model", str(path), "--controller", "open-loop"],
         "evaluate": ["evaluate", "--model", str(path), "--paths", str(rum_dir / "testpaths_cyl35_d_v0.pkl")],
     }[command]
-    proc = _cli(*argv)
+    proc = run_cli(capsys, *argv)
     _assert_one_line_refusal(proc, path)
     assert "hand: expected hand parameters" in proc.stderr
 
 
-def test_cli_says_a_model_directory_is_a_directory(tmp_path):
-    proc = _cli("evaluate", "--model", str(tmp_path), "--paths", str(tmp_path))
+def test_cli_says_a_model_directory_is_a_directory(tmp_path, capsys):
+    proc = run_cli(capsys, "evaluate", "--model", tmp_path, "--paths", tmp_path)
     _assert_one_line_refusal(proc, tmp_path)
     assert "is a directory" in proc.stderr
 
