@@ -6,8 +6,6 @@ import json
 import os
 import signal
 import sqlite3
-import subprocess
-import sys
 import threading
 import time
 
@@ -19,7 +17,8 @@ from handplan.layout import ACTION_LIMIT, DISCRETE_ACTIONS
 from handplan.planners import PLAN_VERSION, Plan, check_plan_states, load_plan, plan, verify_plan
 from handplan.scenario import scenario_from_dict
 
-from scenario_fixtures import SMALL  # noqa: E402  (tests/ is on sys.path)
+from cli_runs import run_cli  # noqa: E402  (tests/ is on sys.path)
+from scenario_fixtures import SMALL  # noqa: E402
 
 # the goal sits in a closed room: no plan can reach it
 ROOM = {
@@ -233,30 +232,25 @@ def test_load_plan_errors(tmp_path):
 
 # ------------------------------------------------------------------ command line and benchmark
 
-def cli(*args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "handplan.cli", "plan", *map(str, args)], capture_output=True,
-                          text=True, timeout=timeout)
-
-
-def test_cli_plan_json_and_out(small_nn, tmp_path):
+def test_cli_plan_json_and_out(small_nn, tmp_path, capsys):
     sc_path = write_yaml(tmp_path, SMALL, "small")
     out = tmp_path / "p.json"
-    r = cli(sc_path, "--model", small_nn, "--time", 15, "--out", out, "--json", "--verify")
+    r = run_cli(capsys, "plan", sc_path, "--model", small_nn, "--time", 15, "--out", out, "--json", "--verify")
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
     assert summary["exact"] and summary["out"] == str(out) and "verify" in summary
     assert load_plan(out).exact
 
 
-def test_cli_no_solution_exit_1_and_approximate(small_nn, tmp_path):
+def test_cli_no_solution_exit_1_and_approximate(small_nn, tmp_path, capsys):
     sc_path = write_yaml(tmp_path, ROOM, "room")
     out = tmp_path / "best.json"
-    r = cli(sc_path, "--model", small_nn, "--time", 0.5, "--out", out)
+    r = run_cli(capsys, "plan", sc_path, "--model", small_nn, "--time", 0.5, "--out", out)
     assert r.returncode == 1 and "no solution within budget" in r.stdout and not out.exists()
-    r = cli(sc_path, "--model", small_nn, "--time", 0.5, "--out", out, "--approximate")
+    r = run_cli(capsys, "plan", sc_path, "--model", small_nn, "--time", 0.5, "--out", out, "--approximate")
     assert r.returncode == 1 and out.exists() and "not a solution" in r.stdout
     assert not load_plan(out).exact
-    r = cli(sc_path, "--model", tmp_path / "missing.npz")
+    r = run_cli(capsys, "plan", sc_path, "--model", tmp_path / "missing.npz")
     assert r.returncode == 2 and "model file not found" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
