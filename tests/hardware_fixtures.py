@@ -13,6 +13,9 @@ LATENCY = 50.0
 #: the default hand, grasping in fewer, larger steps closer together (about 0.3 s instead of 4, the same grasp
 #: load reached and held): where the grasp is not under test
 QUICK_GRASP = dataclasses.replace(load_calibration(), grasp_step=0.01, grasp_period=0.02)
+#: s the emulated hand stands open before the object is offered again, where the reset's pace is not under
+#: test (the emulator's own default is 0.5: a person putting the object back)
+QUICK_REOFFER_S = 0.1
 
 
 def wait_for(cond, timeout: float = 3.0) -> bool:

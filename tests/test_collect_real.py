@@ -33,7 +33,7 @@ from handplan.hardware.episodes import EndDetector, GraspRegion, observation_fla
 from handplan.hardware.hand import StopReason
 from handplan.hardware.real import open_for_tracking
 from handplan.hardware.resets import CommandReset, EmulatorReset, OperatorReset, ResetFailed, parse_reset
-from hardware_fixtures import LATENCY, QUICK_GRASP, wait_for  # noqa: E402  (tests/ is on sys.path)
+from hardware_fixtures import LATENCY, QUICK_GRASP, QUICK_REOFFER_S, wait_for  # noqa: E402  (tests/ is on sys.path)
 
 ENV = dict(os.environ, OMP_NUM_THREADS="1")
 RUN_TIMEOUT = 240  # s: a loaded 2-core machine
@@ -41,16 +41,17 @@ FAST_PERIOD = 0.025  # s: the library-level runs' control period (the user's CLI
 QUICK_RATE = "40"
 
 
-def _emulator(calibration=None):
+def _emulator(calibration=None, **options):
     # request: a dropped object stays dropped until the collector's reset asks for it
     return ServoEmulator(baud=1_000_000, sim="cyl35", reoffer="request", faults="lost=0.02,seed=3",
-                         calibration=calibration)
+                         calibration=calibration, **options)
 
 
 @pytest.fixture
 def emulator(tmp_path):
-    """The emulated hand grasping quickly, and its calibration file for the collector."""
-    with _emulator(QUICK_GRASP) as e:
+    """The emulated hand grasping quickly and offering the object back soon, and its calibration file for
+    the collector."""
+    with _emulator(QUICK_GRASP, reoffer_open_s=QUICK_REOFFER_S) as e:
         e.calibration_file = save_calibration(QUICK_GRASP, tmp_path / "quick_grasp.yaml")
         yield e
 
@@ -306,7 +307,7 @@ def test_the_camera_losing_the_object_and_hot_servos_end_episodes_and_the_run_go
 @pytest.fixture
 def fast_emulator():
     """The emulator of `emulator`, with the quickly grasping hand (library-level runs)."""
-    with _emulator(QUICK_GRASP) as e:
+    with _emulator(QUICK_GRASP, reoffer_open_s=QUICK_REOFFER_S) as e:
         yield e
 
 

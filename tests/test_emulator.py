@@ -64,6 +64,14 @@ def test_emulate_command_bad_input_is_one_line(capsys):
     assert len(err) == 2 and "lost=7" in err[0] and "nothing" in err[1]
 
 
+def test_the_time_the_hand_stands_open_before_a_reoffer_is_checked():
+    for bad in (0.0, -1.0, float("nan"), 11.0):
+        with pytest.raises(InputError, match="reoffer_open_s: expected seconds in"):
+            ServoEmulator(sim="cyl35", reoffer_open_s=bad)
+    with ServoEmulator(sim="cyl35", reoffer_open_s=0.1, publish_state=False) as emu:
+        assert emu.reoffer_open_s == 0.1
+
+
 def test_position_follows_the_goal_at_the_velocity_limit():
     with ServoEmulator(baud=FAST, sim=None, publish_state=False) as emu:
         s = emu.servo(1)

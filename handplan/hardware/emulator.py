@@ -92,10 +92,15 @@ class ServoEmulator:
     def __init__(self, ids=None, *, baud: int = 57600, sim: str | None = "cyl35", hand=None,
                  calibration: str | HandCalibration | None = None, faults: str | FaultPlan | None = None,
                  seed: int = 0, heating: float = 0.002, cooling: float = 0.02, ambient: float = 30.0,
-                 publish_state: bool = True, link: str | None = None, reoffer: str = "auto"):
+                 publish_state: bool = True, link: str | None = None, reoffer: str = "auto",
+                 reoffer_open_s: float = REOFFER_OPEN_S):
         if reoffer not in REOFFER_MODES:
             raise InputError("--reoffer", None, f"expected one of {', '.join(REOFFER_MODES)}, got {reoffer!r}")
+        if not 0.0 < reoffer_open_s <= 10.0:
+            raise InputError("reoffer_open_s", None, f"expected seconds in (0, 10], got {reoffer_open_s}")
         self.reoffer = reoffer
+        #: s the hand stands open before the object is offered again (shorter in tests of what comes after)
+        self.reoffer_open_s = float(reoffer_open_s)
         #: time.monotonic() of every drop of the object, in order
         self.drops: list[float] = []
         self._reset_handled = self._reset_wanted = 0
@@ -447,7 +452,7 @@ class ServoEmulator:
         is_open = all(a.to_angle(s.position) <= self.calibration.open_angle + OPEN_MARGIN
                       for _, a, s in acts if s is not None)
         self._open_for = self._open_for + dt if is_open else 0.0
-        if self._open_for >= REOFFER_OPEN_S and (self.reoffer == "auto" or self._reset_requested()):
+        if self._open_for >= self.reoffer_open_s and (self.reoffer == "auto" or self._reset_requested()):
             self._new_sim()
             self._answer_resets()
 
