@@ -204,7 +204,7 @@ def test_unknown_environment_id_is_gymnasiums_clear_error():
 
 @pytest.mark.slow
 def test_ppo_improves_the_return_over_random():
-    """A short PPO run (about 25 s) reaches the pocket's goal; random actions hardly move the object."""
+    """A short PPO run (5,120 steps, about 10 s) reaches the pocket's goal; random actions hardly move the object."""
     sb3 = pytest.importorskip("stable_baselines3", reason="stable-baselines3 is not installed (pip install "
                                                           "'handplan[rl]')")
     import torch
@@ -226,9 +226,9 @@ def test_ppo_improves_the_return_over_random():
                 done = terminated or truncated
         return total / episodes
 
-    agent = sb3.PPO("MlpPolicy", make(), seed=0, n_steps=1024, batch_size=128, device="cpu", verbose=0,
+    agent = sb3.PPO("MlpPolicy", make(), seed=0, n_steps=512, batch_size=128, device="cpu", verbose=0,
                     policy_kwargs={"net_arch": [64, 64]})
-    agent.learn(10_240)
+    agent.learn(5_120)
     rng = np.random.default_rng(0)
     random_return = mean_return(lambda obs: int(rng.integers(8)))
     ppo_return = mean_return(lambda obs: int(agent.predict(obs, deterministic=True)[0]))
