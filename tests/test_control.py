@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import re
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -233,20 +235,24 @@ def test_compare_writes_markdown_csv_json_and_plot(tmp_path):
     assert open(out["png"], "rb").read(8) == b"\x89PNG\r\n\x1a\n"
 
 
-def test_track_cli_json_and_exit_status(tmp_path, sim_plan, capsys):
+def test_track_cli_json_and_exit_status(tmp_path, sim_plan):
     sc, p = sim_plan
     import yaml
 
     scen = tmp_path / "small.yaml"
     scen.write_text(yaml.safe_dump(SMALL))
     p.save(tmp_path / "plan.json")
-    run = run_cli(capsys, "track", scen, "--plan", tmp_path / "plan.json", "--json", "--out", tmp_path / "run.json")
+    # the exit status of the process itself: a subprocess
+    run = subprocess.run([sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan",
+                          str(tmp_path / "plan.json"), "--json", "--out", str(tmp_path / "run.json")],
+                         capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     fig = json.loads(run.stdout)
     assert fig["controller"] == "carrot" and fig["stop"] == "goal"
     doc = json.load(open(tmp_path / "run.json"))
     assert len(doc["rows"]) == fig["steps"] + 1
-    bad = run_cli(capsys, "track", scen, "--plan", tmp_path / "missing.json")
+    bad = subprocess.run([sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan",
+                          str(tmp_path / "missing.json")], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "plan file not found" in bad.stderr and "Traceback" not in bad.stderr
 
 

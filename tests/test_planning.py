@@ -6,6 +6,8 @@ import json
 import os
 import signal
 import sqlite3
+import subprocess
+import sys
 import threading
 import time
 
@@ -242,15 +244,21 @@ def test_cli_plan_json_and_out(small_nn, tmp_path, capsys):
     assert load_plan(out).exact
 
 
-def test_cli_no_solution_exit_1_and_approximate(small_nn, tmp_path, capsys):
+def cli(*args, timeout=120):
+    """`handplan plan ARGS` in a process of its own: for the tests of its exit status."""
+    return subprocess.run([sys.executable, "-m", "handplan.cli", "plan", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_cli_no_solution_exit_1_and_approximate(small_nn, tmp_path):
     sc_path = write_yaml(tmp_path, ROOM, "room")
     out = tmp_path / "best.json"
-    r = run_cli(capsys, "plan", sc_path, "--model", small_nn, "--time", 0.5, "--out", out)
+    r = cli(sc_path, "--model", small_nn, "--time", 0.5, "--out", out)
     assert r.returncode == 1 and "no solution within budget" in r.stdout and not out.exists()
-    r = run_cli(capsys, "plan", sc_path, "--model", small_nn, "--time", 0.5, "--out", out, "--approximate")
+    r = cli(sc_path, "--model", small_nn, "--time", 0.5, "--out", out, "--approximate")
     assert r.returncode == 1 and out.exists() and "not a solution" in r.stdout
     assert not load_plan(out).exact
-    r = run_cli(capsys, "plan", sc_path, "--model", tmp_path / "missing.npz")
+    r = cli(sc_path, "--model", tmp_path / "missing.npz")
     assert r.returncode == 2 and "model file not found" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
