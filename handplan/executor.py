@@ -48,7 +48,7 @@ global state the parent changed at run time, and results are plain data
 
 Wiring a command (`collect` does it this way):
 
-    from handplan.executor import add_executor_arguments, executor_from_args
+    from handplan.commands._flags import add_executor_arguments, executor_from_args
 
     def add_arguments(p):
         ...
@@ -83,11 +83,10 @@ from multiprocessing.connection import wait as wait_for
 from typing import Any, Callable, Iterable, Iterator
 
 from handplan import stopping
-from handplan.argtypes import count
 from handplan.errors import DependencyNotInstalled, HandplanError, InputError
 
-__all__ = ["Executor", "ExecutorSpec", "TaskError", "WorkerLost", "get_executor", "add_executor_arguments",
-           "executor_from_args", "EXECUTOR_KINDS", "DEFAULT_RETRIES", "RAY_INSTALL"]
+__all__ = ["Executor", "ExecutorSpec", "TaskError", "WorkerLost", "get_executor",
+           "EXECUTOR_KINDS", "DEFAULT_RETRIES", "RAY_INSTALL"]
 
 EXECUTOR_KINDS = ("local", "ray")
 DEFAULT_RETRIES = 3
@@ -617,19 +616,3 @@ def get_executor(spec: str | ExecutorSpec = "local", workers: int | None = None,
     else:
         backend = _RayBackend(spec.address, workers)
     return Executor(backend, spec, retries)
-
-
-def add_executor_arguments(parser, default_workers: int | None = None) -> None:
-    """`--executor` and `--workers`, the same on every command that fans out."""
-    parser.add_argument("--executor", default="local", metavar="local|ray[=ADDRESS]",
-                        help="where tasks run: a local process pool (default), a new local Ray instance (ray), "
-                             "or a Ray cluster (ray=auto, ray=HOST:PORT, ray=ray://HOST:10001)")
-    # bounded when the executor is made: by this machine's CPUs, or the cluster's
-    parser.add_argument("--workers", type=count(1), default=default_workers, metavar="K",
-                        help="parallel workers: local processes (default 1), or Ray tasks at once "
-                             "(default: the cluster's CPUs)")
-
-
-def executor_from_args(args, retries: int = DEFAULT_RETRIES) -> Executor:
-    """The executor `--executor` and `--workers` ask for (one-line errors for bad values)."""
-    return get_executor(getattr(args, "executor", "local") or "local", getattr(args, "workers", None), retries)

@@ -49,17 +49,33 @@ import sys
 import numpy as np
 import yaml
 
-from handplan.argtypes import MAX_BAUD, MAX_STEPS, add_rate_argument, count, number, seed
-from handplan.control import check_plan, controller_model, controller_unavailable, step_time, track_scenario
-from handplan.control.adaptation import adapt_options, add_adapt_arguments
-from handplan.control.drift import add_drift_argument, parse_drift
-from handplan.outputs import atomic_write
+from handplan.argtypes import (
+    MAX_BAUD,
+    MAX_STEPS,
+    add_rate_argument,
+    count,
+    number,
+    seed,
+)
+from handplan.commands._flags import (
+    adapt_options,
+    add_adapt_arguments,
+    add_drift_argument,
+)
+from handplan.control import (
+    check_plan,
+    controller_model,
+    controller_unavailable,
+    step_time,
+    track_scenario,
+)
+from handplan.control.drift import parse_drift
 from handplan.dynamics.coverage import coverage_warnings
 from handplan.errors import HandplanError, InputError
-from handplan.rate import DEFAULT_RATE_HZ, control_period
 from handplan.jsonable import finite, summary_default
 from handplan.layout import CONTROL_PERIOD
-from handplan.outputs import check_output, save_or_keep
+from handplan.outputs import atomic_write, check_output, save_or_keep
+from handplan.rate import DEFAULT_RATE_HZ, control_period
 from handplan.scenario import StartSpec, load_scenario
 from handplan.yamlfile import load_yaml
 
@@ -325,11 +341,10 @@ def _gate(args, scenario):
 def _planner(args):
     """`planned(scenario, keep_alive=None)`: the plan to follow, --plan, else planned now (`keep_alive()` is
     called with every progress report, about every 0.2 s: a real hand's watchdog is fed that way)."""
-    from handplan.progress import progress_bar
-
     # planning (handplan.planners: OMPL, and scipy through the failure gate: ~0.7 s) is imported here, when a
     # run starts and before any hand is opened, not by `handplan --help`
     from handplan.planners import load_plan, plan
+    from handplan.progress import progress_bar
 
     def planned(scenario, keep_alive=None):
         if args.plan:
@@ -355,9 +370,8 @@ def _planner(args):
 
 
 def _real_hand(args, scenario):
-    from handplan.progress import progress_bar
-
     from handplan.hardware.real import open_for_tracking
+    from handplan.progress import progress_bar
 
     with progress_bar(desc="track: pre-flight checks (camera, markers, servos)", unit="s"):
         return open_for_tracking(port=args.port, baud=args.baud, camera=args.camera, intrinsics=args.intrinsics,

@@ -60,7 +60,6 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
-from handplan.argtypes import MAX_STEPS, count, number
 from handplan.control.predictor import ROW_FEATURES, StepPredictor
 from handplan.errors import InputError
 from handplan.layout import ACTION_DIM
@@ -298,36 +297,3 @@ class AdaptiveController:
         if name == "inner":
             raise AttributeError(name)
         return getattr(self.inner, name)
-
-
-# ---- the commands' flags (track, compare)
-
-_FLAGS = (("window", "N", "steps the residual is fitted on"),
-          ("forgetting", "F", "weight of a step relative to the next, in (0, 1]"),
-          ("threshold", "X", "re-identify when the recent one-step error exceeds X times its usual level"),
-          ("terms", "bias|linear", "what the residual is: a constant per feature, or affine in features and action"))
-
-
-def add_adapt_arguments(p, flag: bool = True) -> None:
-    """--adapt (when `flag`) and the flags tuning it."""
-    d = AdaptSettings()
-    g = p.add_argument_group("online adaptation")
-    if flag:
-        g.add_argument("--adapt", action="store_true",
-                       help="correct the controller's model online from the observed steps (a residual on its "
-                            "one-step predictions, re-identified when its error jumps)")
-    for name, metavar, text in _FLAGS:
-        kind = {"window": count(1, MAX_STEPS), "terms": str}.get(name, number())
-        g.add_argument(f"--adapt-{name}", type=kind, metavar=metavar, help=f"{text} (default {getattr(d, name)})")
-
-
-def adapt_options(args, enabled: bool, what: str = "--adapt") -> dict | None:
-    """The adaptation settings the flags give (a mapping for `controller.options.adapt`), None when
-    not `enabled`; a tuning flag without adaptation is an error."""
-    given = {name: getattr(args, f"adapt_{name}") for name, _, _ in _FLAGS
-             if getattr(args, f"adapt_{name}", None) is not None}
-    if given and not enabled:
-        raise InputError(f"--adapt-{next(iter(given))}", None, f"only applies with {what}")
-    if not enabled:
-        return None
-    return AdaptSettings.from_options(given, "--adapt").to_dict()

@@ -116,14 +116,6 @@ class DriftingSimHand(SimHand):
         return super().apply(action)
 
 
-def add_drift_argument(p, whose: str = "the simulated hand's") -> None:
-    """--drift STEP:FRACTION[:PARAM,...] (track, compare)."""
-    p.add_argument("--drift", metavar="STEP:FRACTION[:PARAM,...]",
-                   help=f"{whose} parameters change at applied step STEP by 1 + FRACTION, e.g. 60:-0.5 (tendon "
-                        "gains halved) or 60:1:stiffness,damping; PARAM in tendon, stiffness, damping, friction, "
-                        "optionally ending in 1 or 2 (that actuator's finger only); default tendon")
-
-
 def drifting_hand(planar_hand, drift: Drift):
     """A `Hand` around `planar_hand` (holding its object) whose parameters drift as `drift` says."""
     return DriftingSimHand.holding(planar_hand, drift)
