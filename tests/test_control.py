@@ -248,7 +248,24 @@ def test_track_cli_json_and_exit_status(tmp_path, sim_plan):
     fig = json.loads(run.stdout)
     assert fig["controller"] == "carrot" and fig["stop"] == "goal"
     doc = json.load(open(tmp_path / "run.json"))
-    assert len(doc["rows"]) == fig["steps"] + 1
+    assert len(doc["rows"]) == fig["steps"] + 1 and doc["object"] == sc.profile().name
+    # a run is data: one episode of its steps, which `data info` (and train, classify, view) read
+    from handplan.data.dataset import load_any
+
+    data = load_any(tmp_path / "run.json")
+    assert len(data) == fig["steps"] and data.n_episodes == 1 and not data.failed.any()
+    np.testing.assert_allclose(data.states[0, :2], doc["rows"][0][:2])
+    np.testing.assert_allclose(data.next_states[-1, :2], doc["rows"][-1][:2])
+    np.testing.assert_allclose(data.actions, doc["actions"])
+    info = subprocess.run([sys.executable, "-m", "handplan.cli", "data", "info", str(tmp_path / "run.json"), "--json"],
+                          capture_output=True, text=True, timeout=120)
+    assert info.returncode == 0 and json.loads(info.stdout)["transitions"] == fig["steps"], info.stderr
+    doc["p_fail"] = doc["p_fail"][:-1]  # one step short
+    (tmp_path / "cut.json").write_text(json.dumps(doc))
+    cut = subprocess.run([sys.executable, "-m", "handplan.cli", "data", "info", str(tmp_path / "cut.json")],
+                         capture_output=True, text=True, timeout=120)
+    assert cut.returncode == 2 and "cut.json" in cut.stderr and "p_fail" in cut.stderr
+    assert f"expected {fig['steps']} entries" in cut.stderr and "Traceback" not in cut.stderr
     bad = subprocess.run([sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan",
                           str(tmp_path / "missing.json")], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "plan file not found" in bad.stderr and "Traceback" not in bad.stderr

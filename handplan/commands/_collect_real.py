@@ -8,24 +8,19 @@ import sys
 import time
 from pathlib import Path
 
-from handplan.collection.real import (
-    CollectionPaused,
-    RealRun,
-    collect_real,
-    record_paths_real,
-)
-from handplan.collection.sim import CollectionConfig, validation_action_sequences
 from handplan.commands._collect_common import flag_values, rerun_collection, save_paths
+from handplan.collection.sim import CollectionConfig, validation_action_sequences
 from handplan.data.dataset import Dataset
+from handplan.collection.real import CollectionPaused, RealRun, collect_real, record_paths_real
 from handplan.data.rum import read_validation_paths
 from handplan.errors import InputError
 from handplan.hardware.episodes import GraspRegion
+from handplan.rate import control_period
 from handplan.hardware.real import open_for_tracking
 from handplan.hardware.resets import checked_timeout, parse_reset
 from handplan.objects import get_object
 from handplan.outputs import check_output, save_or_keep
 from handplan.progress import progress_bar
-from handplan.rate import control_period
 
 # handplan.viz (rerun logging: scipy, about 0.3 s) is imported where it is used, with --rerun: `handplan --help`
 # imports this module (through handplan.commands.collect) to build the parser

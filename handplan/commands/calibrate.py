@@ -51,9 +51,9 @@ import sys
 
 from handplan import stopping
 from handplan.argtypes import MAX_BUDGET, MAX_POPSIZE, MAX_STARTS, count, number, seed
-from handplan.commands._flags import add_executor_arguments
 from handplan.commands.train import parse_index_list
 from handplan.errors import InputError
+from handplan.commands._flags import add_executor_arguments
 from handplan.jsonable import finite
 from handplan.outputs import check_output, save_or_keep
 
@@ -102,15 +102,10 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from handplan.calibration.fit import (
-        calibrate,
-        calibrated_object,
-        read_paths,
-        save_calibrated_hand,
-        split_paths,
-        to_sim_frame,
-    )
     from handplan.progress import progress_bar
+
+    from handplan.calibration.fit import (calibrate, calibrated_object, read_paths, save_calibrated_hand, split_paths,
+                                          to_sim_frame)
 
     if args.workers < 1:
         raise InputError("--workers", None, f"expected a positive count, got {args.workers}")

@@ -84,20 +84,11 @@ def _out_path(out: str, obj: str, several: bool) -> Path:
 
 
 def run(args) -> int:
-    from handplan.failure.classifier import (
-        DEFAULT_THRESHOLD,
-        GP_MAX_POINTS,
-        parse_classifier_names,
-    )
-    from handplan.failure.compare import (
-        compare_classifiers,
-        format_table,
-        prepare_splits,
-        select,
-        split_warning,
-    )
-    from handplan.failure.labels import DEFAULT_K_BEFORE, load_labelled
     from handplan.progress import progress_bar
+
+    from handplan.failure.classifier import DEFAULT_THRESHOLD, GP_MAX_POINTS, parse_classifier_names
+    from handplan.failure.compare import compare_classifiers, format_table, prepare_splits, select, split_warning
+    from handplan.failure.labels import DEFAULT_K_BEFORE, load_labelled
 
     names = parse_classifier_names(args.classifiers)
     features = [f.strip() for f in args.features.split(",") if f.strip()] if args.features else None

@@ -69,25 +69,17 @@ import json
 import sys
 import time
 
-from handplan.argtypes import (
-    MAX_BAUD,
-    MAX_TRANSITIONS,
-    MAX_VALIDATION_PATHS,
-    add_rate_argument,
-    count,
-    number,
-    seed,
-)
+from handplan.argtypes import MAX_BAUD, MAX_TRANSITIONS, MAX_VALIDATION_PATHS, add_rate_argument, count, number, seed
 from handplan.commands._collect_common import flag_values, rerun_collection, save_paths
-from handplan.commands._flags import add_executor_arguments, executor_from_args
 from handplan.data.dataset import Dataset
 from handplan.data.rum import read_validation_paths
+from handplan.sim.hand_params import PRESETS, cannot_hold, load_hand
 from handplan.errors import InputError
+from handplan.commands._flags import add_executor_arguments, executor_from_args
 from handplan.executor import ExecutorSpec
+from handplan.rate import DEFAULT_RATE_HZ
 from handplan.objects import get_object
 from handplan.outputs import check_output, save_or_keep
-from handplan.rate import DEFAULT_RATE_HZ
-from handplan.sim.hand_params import PRESETS, cannot_hold, load_hand
 
 # handplan.viz (rerun logging: scipy, about 0.3 s) is imported by the functions that use it, with --rerun:
 # `handplan --help` builds every command's parser and pays for what command modules import at the top
@@ -182,9 +174,10 @@ def _pairs(args) -> list[dict]:
 
 
 def run(args) -> int:
-    from handplan.collection.sim import CollectionConfig, collect_many
-    from handplan.commands._collect_real import run_real
     from handplan.progress import progress_bar
+
+    from handplan.commands._collect_real import run_real
+    from handplan.collection.sim import CollectionConfig, collect_many
 
     validation = args.transitions is None
     if not (args.out.endswith(".npz") or (validation and args.out.endswith(".pkl"))):

@@ -48,14 +48,10 @@ import sys
 from pathlib import Path
 
 from handplan import stopping
+
 from handplan.argtypes import MAX_TRIALS, count, number, seed
-from handplan.commands._flags import (
-    adapt_options,
-    add_adapt_arguments,
-    add_drift_argument,
-    add_executor_arguments,
-    executor_from_args,
-)
+from handplan.commands._flags import (adapt_options, add_adapt_arguments, add_drift_argument, add_executor_arguments,
+                                      executor_from_args)
 from handplan.control.drift import parse_drift
 from handplan.errors import InputError
 from handplan.jsonable import finite
@@ -104,17 +100,10 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from handplan.bench.compare import (
-        RESUME_FILE,
-        cost_line,
-        format_markdown,
-        load_resume,
-        parse_controllers,
-        resolve_controllers,
-        run_compare,
-        write_outputs,
-    )
     from handplan.progress import progress_bar
+
+    from handplan.bench.compare import (RESUME_FILE, cost_line, format_markdown, load_resume, parse_controllers,
+                                        resolve_controllers, run_compare, write_outputs)
 
     controllers = None if args.controllers is None else parse_controllers(args.controllers)
     drift = None if args.drift is None else parse_drift(args.drift)

@@ -53,39 +53,21 @@ import json
 import sys
 
 from handplan import stopping
-from handplan.argtypes import (
-    MAX_ENSEMBLE,
-    MAX_EPOCHS,
-    MAX_HORIZON,
-    MAX_SIM_TRANSITIONS,
-    MAX_STARTS,
-    MIN_SIM_TRANSITIONS,
-    count,
-    seed,
-)
-from handplan.bench.anchors import (
-    bucket_label,
-    parse_buckets,
-    reference_gp,
-    reference_gp_bucket,
-    reference_key,
-)
-from handplan.commands._flags import add_executor_arguments, executor_from_args
-from handplan.commands.train import (
-    add_on_off,
-    load_training_data,
-    object_feature_option,
-    parse_index_list,
-)
+from handplan.argtypes import (MAX_ENSEMBLE, MAX_EPOCHS, MAX_HORIZON, MAX_SIM_TRANSITIONS, MAX_STARTS,
+                               MIN_SIM_TRANSITIONS, count, seed)
+from handplan.bench.anchors import bucket_label, parse_buckets, reference_gp, reference_gp_bucket, reference_key
+from handplan.commands.train import add_on_off, load_training_data, object_feature_option, parse_index_list
 from handplan.commands.transfer import run_curve
 from handplan.data.dataset import load_any
 from handplan.data.paths import paths_from_file, starts_trained_on
 from handplan.data.rum import parse_rum_name, resolve_rum_path
+from handplan.outputs import atomic_write
 from handplan.dynamics.loading import load_model
 from handplan.dynamics.model import LearnedModel
 from handplan.dynamics.uncertainty import Capability, require
 from handplan.errors import InputError
-from handplan.outputs import atomic_write, check_output, save_or_keep
+from handplan.commands._flags import add_executor_arguments, executor_from_args
+from handplan.outputs import check_output, save_or_keep
 
 # handplan.bench.evaluate (scipy, about 0.25 s), handplan.bench.compare and handplan.viz are imported by the
 # functions that use them: `handplan --help` builds every command's parser and pays for what command modules
@@ -191,11 +173,13 @@ def _cv_metadata(f: str) -> dict:
 
 
 def run(args) -> int:
+    from handplan.progress import progress_bar
+
+    from handplan.dynamics.training import applied_choices
+
     import time
 
     from handplan.bench import evaluate as ev
-    from handplan.dynamics.training import applied_choices
-    from handplan.progress import progress_bar
 
     for flag, path in (("--plot", args.plot), ("--csv", args.csv)):
         if path:
@@ -343,10 +327,11 @@ def _target_paths(args) -> list[int]:
 
 def _leave_one_object_out(args, horizons, buckets, target_paths, report, curves) -> list[dict]:
     """Each file held out in turn: trained on the other files (+ K of its own paths), tested on the rest."""
+    from handplan.progress import progress_bar
+
     from pathlib import Path
 
     from handplan.bench import evaluate as ev
-    from handplan.progress import progress_bar
 
     if len(args.paths) < 2:
         raise InputError("--paths", None, "leave-one-object-out needs at least two files (objects)")
@@ -466,10 +451,11 @@ def _pooled_paths(pool_files, cv_files) -> tuple:
 
 
 def _datasize(args, horizons, buckets) -> dict:
+    from handplan.dynamics.training import train_model
+
     import numpy as np
 
     from handplan.bench import evaluate as ev
-    from handplan.dynamics.training import train_model
 
     if not args.data:
         raise InputError("--data", None, "--datasize needs training data (--data FILE...)")

@@ -221,11 +221,7 @@ def _ping(args) -> int:
 
 def _read_status(bus, cal, ids) -> list[dict]:
     from handplan.hardware.bus import CommunicationError
-    from handplan.hardware.control_table import (
-        BUS_WATCHDOG_ERROR,
-        BUS_WATCHDOG_UNIT_S,
-        hardware_error_names,
-    )
+    from handplan.hardware.control_table import BUS_WATCHDOG_ERROR, BUS_WATCHDOG_UNIT_S, hardware_error_names
     from handplan.hardware.real_hand import LOAD_SIGN, TICK_BLOCK
 
     acts = {a.id: (k, a) for k, a in enumerate(cal.actuators)}

@@ -41,10 +41,10 @@ import json
 import sys
 
 from handplan.argtypes import MAX_RUNS, count, number, seed
-from handplan.commands._flags import add_executor_arguments, executor_from_args
 from handplan.dynamics import load_model
 from handplan.dynamics.coverage import coverage_warnings
 from handplan.errors import InputError
+from handplan.commands._flags import add_executor_arguments, executor_from_args
 from handplan.executor import checked_spec
 from handplan.jsonable import summary_default
 from handplan.outputs import check_output, save_or_keep
@@ -112,8 +112,9 @@ def run(args) -> int:
 
 
 def _plan(args, scenario) -> int:
-    from handplan.planners import plan, verify_plan
     from handplan.progress import progress_bar
+
+    from handplan.planners import plan, verify_plan
 
     budget = args.time if args.time is not None else scenario.planner.time
     spec = args.model or scenario.model
@@ -224,13 +225,9 @@ def _rerun(target: str, result, scenario) -> dict:
 
 
 def _benchmark(args, scenario) -> int:
-    from handplan.planners.benchmark import (
-        format_table,
-        parse_planners,
-        prepare_benchmark,
-        run_prepared,
-    )
     from handplan.progress import progress_bar
+
+    from handplan.planners.benchmark import format_table, parse_planners, prepare_benchmark, run_prepared
 
     if args.runs < 1:
         raise InputError("--runs", None, f"expected a positive count, got {args.runs}")

@@ -40,43 +40,26 @@ tracking), 2 on bad input, 130 when interrupted.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 import math
 import sys
 
-import numpy as np
 import yaml
 
-from handplan.argtypes import (
-    MAX_BAUD,
-    MAX_STEPS,
-    add_rate_argument,
-    count,
-    number,
-    seed,
-)
-from handplan.commands._flags import (
-    adapt_options,
-    add_adapt_arguments,
-    add_drift_argument,
-)
-from handplan.control import (
-    check_plan,
-    controller_model,
-    controller_unavailable,
-    step_time,
-    track_scenario,
-)
+from handplan.argtypes import MAX_BAUD, MAX_STEPS, add_rate_argument, count, number, seed
+from handplan.control import (check_plan, controller_model, controller_unavailable, start_from_grasp, step_time,
+                              track_scenario)
+from handplan.commands._flags import adapt_options, add_adapt_arguments, add_drift_argument
 from handplan.control.drift import parse_drift
+from handplan.data.run_file import write_run
 from handplan.dynamics.coverage import coverage_warnings
-from handplan.errors import HandplanError, InputError
+from handplan.errors import InputError
+from handplan.rate import DEFAULT_RATE_HZ, control_period
 from handplan.jsonable import finite, summary_default
 from handplan.layout import CONTROL_PERIOD
-from handplan.outputs import atomic_write, check_output, save_or_keep
-from handplan.rate import DEFAULT_RATE_HZ, control_period
-from handplan.scenario import StartSpec, load_scenario
+from handplan.outputs import check_output, save_or_keep
+from handplan.scenario import load_scenario
 from handplan.yamlfile import load_yaml
 
 # planning, the failure gate, rerun logging, the real hand and the progress bar are imported by the functions
@@ -255,7 +238,8 @@ def _report(args, scenario, result, figures, plan_label: str) -> int:
     figures["plan"] = plan_label
     figures["rerun"] = args.rerun
     if args.out:
-        _write_run(args.out, result, figures)
+        run = result.to_run(figures, scenario.profile().name, str(scenario.hand))
+        save_or_keep(args.out, lambda p: write_run(p, run))
     if args.json:
         json.dump(finite(figures), sys.stdout, default=summary_default)
         print()
@@ -284,15 +268,7 @@ def _track_from_its_grasp(args, scenario, controller, gate, hand, planned) -> in
 
     with hand:
         with progress_bar(desc="track: grasping", unit="s"):
-            hand.reset()
-            grasped_ok = hand.grasp()
-        if not grasped_ok:
-            raise HandplanError(f"the grasp failed: {hand.stop_reason or 'object not held'}")
-        row = np.asarray(hand.observe(), dtype=float)
-        if not np.isfinite(row[:2]).all():
-            raise HandplanError("the camera does not see the object after the grasp: nothing to plan from")
-        start = np.where(np.isfinite(row[:13]), row[:13], 0.0)
-        grasped = dataclasses.replace(scenario, start=StartSpec(kind="state", state=start))
+            grasped, row = start_from_grasp(hand, scenario)
         plan = planned(grasped, keep_alive=hand.observe)
         _warn_coverage(args.controller_model, goal=scenario.goal.position, path=plan.positions)
         if plan.status == "interrupted":
@@ -341,10 +317,11 @@ def _gate(args, scenario):
 def _planner(args):
     """`planned(scenario, keep_alive=None)`: the plan to follow, --plan, else planned now (`keep_alive()` is
     called with every progress report, about every 0.2 s: a real hand's watchdog is fed that way)."""
+    from handplan.progress import progress_bar
+
     # planning (handplan.planners: OMPL, and scipy through the failure gate: ~0.7 s) is imported here, when a
     # run starts and before any hand is opened, not by `handplan --help`
     from handplan.planners import load_plan, plan
-    from handplan.progress import progress_bar
 
     def planned(scenario, keep_alive=None):
         if args.plan:
@@ -370,24 +347,13 @@ def _planner(args):
 
 
 def _real_hand(args, scenario):
-    from handplan.hardware.real import open_for_tracking
     from handplan.progress import progress_bar
+
+    from handplan.hardware.real import open_for_tracking
 
     with progress_bar(desc="track: pre-flight checks (camera, markers, servos)", unit="s"):
         return open_for_tracking(port=args.port, baud=args.baud, camera=args.camera, intrinsics=args.intrinsics,
                                  calibration=args.calibration, object_name=scenario.profile().name)
-
-
-def _write_run(path, result, figures) -> None:
-    def rows(a):
-        return [[None if not math.isfinite(v) else float(v) for v in r] for r in a]
-
-    doc = {"format": "handplan-track", "version": 1, "figures": figures, "rows": rows(result.rows),
-           "actions": rows(result.actions), "targets": rows(result.targets), "predicted": rows(result.predicted),
-           "p_fail": [None if not math.isfinite(v) else float(v) for v in result.p_fail],
-           "compute_ms": [float(v) * 1e3 for v in result.compute_s]}
-    text = json.dumps(finite(doc), default=summary_default)
-    save_or_keep(path, lambda p: atomic_write(p, lambda f: f.write(text.encode("utf-8"))))
 
 
 def _print(f, scenario) -> None:

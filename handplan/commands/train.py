@@ -44,22 +44,9 @@ import sys
 import time
 
 from handplan import stopping
-from handplan.argtypes import (
-    MAX_ENSEMBLE,
-    MAX_EPOCHS,
-    MAX_HORIZON,
-    MAX_LAYER,
-    MAX_LAYERS,
-    MAX_NEIGHBOURS,
-    MAX_NN_PARAMETERS,
-    MAX_SIM_TRANSITIONS,
-    MAX_SMOOTH,
-    MAX_WORKERS,
-    MIN_SIM_TRANSITIONS,
-    count,
-    number,
-    seed,
-)
+from handplan.argtypes import (MAX_ENSEMBLE, MAX_EPOCHS, MAX_HORIZON, MAX_LAYER, MAX_LAYERS, MAX_NEIGHBOURS,
+                               MAX_NN_PARAMETERS, MAX_SIM_TRANSITIONS, MAX_SMOOTH, MAX_WORKERS, MIN_SIM_TRANSITIONS,
+                               count, number, seed)
 from handplan.data.dataset import Dataset, load_any
 from handplan.data.paths import paths_from_file
 from handplan.data.rum import parse_rum_name
@@ -221,11 +208,7 @@ def _check_prior_options(args) -> None:
 
 def _train_with_prior(args, data, bar):
     """--prior sim: the sim model of the object, adapted to the real data."""
-    from handplan.dynamics.priors import (
-        DEFAULT_PRIOR_METHOD,
-        SIM_PRIOR_TRANSITIONS,
-        sim_prior_model,
-    )
+    from handplan.dynamics.priors import DEFAULT_PRIOR_METHOD, SIM_PRIOR_TRANSITIONS, sim_prior_model
 
     obj = args.object or data.metadata.get("object")
     if not obj:
@@ -263,9 +246,10 @@ def _train_with_own(args, features, bar):
 
 
 def run(args) -> int:
+    from handplan.progress import progress_bar
+
     from handplan.dynamics.training import record_training_data, train_model
     from handplan.dynamics.uncertainty import Capability, require
-    from handplan.progress import progress_bar
 
     out = check_output(args.out)  # before the training, not after it
     _check_prior_options(args)

@@ -94,10 +94,11 @@ def run(args) -> int:
 
 
 def _transfer(args) -> int:
-    import time
+    from handplan.progress import progress_bar
 
     from handplan.dynamics.training import record_training_data
-    from handplan.progress import progress_bar
+
+    import time
 
     base = load_model(args.base)
     data = load_training_data(args.data)
@@ -136,8 +137,9 @@ def run_curve(base_file, paths_file, budgets: str, horizons: str, methods: str |
               scratch: bool = True, starts: int = 50, seed: int = 0, frame: str = "auto", residual: str = "nn",
               as_json: bool = False, buckets: str = "100-199,200-399") -> int:
     """Measure and print the transfer curve (`handplan transfer --curve`, `handplan evaluate --transfer-from`)."""
-    from handplan.bench.transfer import transfer_curve
     from handplan.progress import progress_bar
+
+    from handplan.bench.transfer import transfer_curve
 
     base = load_model(base_file)
     budget_list = parse_index_list(budgets, "--budgets") or []

@@ -100,6 +100,7 @@ def _open(path: str, as_json: bool) -> int:
 
 def _replay(args) -> int:
     from handplan.progress import progress_bar
+
     from handplan.viz.runs import record_collection, record_validation_paths
     from handplan.viz.target import display_available, no_display_message, parse_target
     from handplan.viz.viewer import NO_DISPLAY_EXIT

@@ -17,10 +17,10 @@ from handplan.control.adaptation import AdaptSettings, OnlineResidual
 from handplan.control.drift import Drift, drifting_hand, parse_drift
 from handplan.control.runner import TrackResult, run_closed_loop
 from handplan.control.session import (CONTROLLERS, available_controllers, check_plan, controller_model,
-                                      controller_unavailable, make_controller, perturbed_hand, step_time,
-                                      track_scenario)
+                                      controller_unavailable, make_controller, perturbed_hand, start_from_grasp,
+                                      step_time, track_scenario)
 
 __all__ = ["CONTROLLERS", "available_controllers", "controller_unavailable", "step_time", "AdaptSettings",
            "Drift", "OnlineResidual", "TrackResult", "drifting_hand",
            "parse_drift", "check_plan", "controller_model", "make_controller",
-           "perturbed_hand", "run_closed_loop", "track_scenario"]
+           "perturbed_hand", "run_closed_loop", "start_from_grasp", "track_scenario"]

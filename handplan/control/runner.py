@@ -27,6 +27,7 @@ import numpy as np
 from handplan import stopping
 from handplan.control.base import Controller
 from handplan.control.reference import Progress
+from handplan.data.run_file import TrackedRun
 from handplan.hardware.loop import HOLD, EpisodeRecord, episode_loop
 from handplan.hardware.hand import StopReason
 from handplan.layout import CONTROL_PERIOD
@@ -68,6 +69,12 @@ class TrackResult:
     @property
     def dropped(self) -> bool:
         return self.stop == "dropped"
+
+    def to_run(self, figures: dict, object_name: str | None = None, hand: str | None = None) -> TrackedRun:
+        """The run as its file's content (`handplan.data.run_file`)."""
+        return TrackedRun(object=object_name, hand=hand, figures=figures, rows=self.rows, actions=self.actions,
+                          targets=self.targets, predicted=self.predicted, p_fail=self.p_fail,
+                          compute_ms=np.asarray(self.compute_s, dtype=float) * 1e3)
 
 
 def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episode_start=None,

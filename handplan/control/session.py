@@ -9,7 +9,8 @@
 online adaptation and stall recovery as options); `check_plan` refuses a
 plan made for another object or hand, and (unless forced) another
 scenario; `controller_unavailable` says why a controller cannot run with a
-model, `step_time` whether it keeps the control period. The simulated hand
+model, `step_time` whether it keeps the control period; `start_from_grasp` starts a
+scenario where a real hand's grasp left the object. The simulated hand
 can stand in for other prints (`perturbed_hand`) and for a hand that
 changes mid-run (`handplan.control.drift`).
 """
@@ -40,8 +41,8 @@ from handplan.dynamics.model import SimModel
 from handplan.dynamics.uncertainty import Capability, model_kind
 from handplan.errors import HandplanError, InputError
 from handplan.hardware.sim_hand import SimHand
-from handplan.layout import CONTROL_PERIOD
-from handplan.scenario import MAX_TRACK_STEPS
+from handplan.layout import CONTROL_PERIOD, STATE_DIM
+from handplan.scenario import MAX_TRACK_STEPS, StartSpec
 from handplan.scenario_start import scenario_start
 
 CONTROLLERS = ("carrot", "mpc", "mppi", "open-loop")
@@ -180,6 +181,21 @@ def _make(kind: str, model, reference: Reference, scenario, gate, opts: dict):
     if kind == "open-loop":
         return OpenLoopController(reference)
     raise InputError("--controller", None, f"unknown controller {kind!r}; expected one of {', '.join(CONTROLLERS)}")
+
+
+def start_from_grasp(hand, scenario):
+    """Reset and grasp with `hand` (a real one, where the sim's grasp is not where the object is),
+    and the scenario started from the state the grasp left: (that scenario, the observed row).
+    A grasp that fails, or an object the camera does not see after it, is an error: nothing to
+    plan from."""
+    hand.reset()
+    if not hand.grasp():
+        raise HandplanError(f"the grasp failed: {hand.stop_reason or 'object not held'}")
+    row = np.asarray(hand.observe(), dtype=float)
+    if not np.isfinite(row[:2]).all():
+        raise HandplanError("the camera does not see the object after the grasp: nothing to plan from")
+    start = np.where(np.isfinite(row[:STATE_DIM]), row[:STATE_DIM], 0.0)
+    return dataclasses.replace(scenario, start=StartSpec(kind="state", state=start)), row
 
 
 def max_steps_for(plan, scenario) -> int:

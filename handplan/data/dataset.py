@@ -34,6 +34,7 @@ from typing import Any, Iterable, Iterator, Sequence
 import numpy as np
 
 from handplan.data import rum
+from handplan.data.run_file import read_run, run_episode
 from handplan.data.header_npz import open_npz, read_member
 from handplan.data.transitions import Episode, STEP_FLAGS, episode_to_transitions, new_episode_mask
 from handplan.errors import InputError, short_repr
@@ -349,8 +350,9 @@ _NPY_MAGIC = b"\x93NUMPY"
 
 
 def load_any(path) -> Dataset:
-    """A Dataset from a handplan .npz, a RUM raw-episodes file or a RUM
-    validation-paths file, told apart by content.
+    """A Dataset from a handplan .npz, a RUM raw-episodes file, a RUM
+    validation-paths file or a tracked run (`handplan.data.run_file`), told
+    apart by content.
 
     Validation path i becomes episode i: transitions (state_paths[i][k],
     action_seqs[i][k]) -> state_paths[i][k+1]; an unsuccessful path's last
@@ -367,6 +369,8 @@ def load_any(path) -> Dataset:
         raise InputError(source, None, "not a handplan dataset (a single .npy array, expected an .npz archive)")
     if path.suffix == ".npz":
         raise InputError(source, None, "not a handplan dataset (not a zip/.npz archive)")
+    if head.lstrip().startswith(b"{"):
+        return _run_dataset(path)
 
     obj = rum.load_pickle(path)
     kind = rum.rum_kind(obj)
@@ -392,6 +396,16 @@ def load_any(path) -> Dataset:
         "source": path.name,
         "rum_kind": kind,
     }
+    return Dataset.from_episodes(episodes, metadata)
+
+
+def _run_dataset(path: Path) -> Dataset:
+    """A `handplan track --out` run file as a dataset of its one episode."""
+    run = read_run(path)
+    episodes = [run_episode(run)]
+    metadata = {"object": run.object, "hand": {"name": run.hand} if run.hand else {},
+                "action_mode": _guess_action_mode(episodes), "strategy": "track", "source": path.name,
+                "controller": run.figures.get("controller")}
     return Dataset.from_episodes(episodes, metadata)
 
 
