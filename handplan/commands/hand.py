@@ -343,9 +343,8 @@ def _ask(prompt: str) -> None:
 
 
 def _calibrate(args) -> int:
-    from handplan.hardware.bus import CommunicationError
-    from handplan.hardware.calibration import calibration_from_dict, save_calibration
-    from handplan.hardware.real_hand import no_servo_error
+    from handplan.hardware.calibration import save_calibration
+    from handplan.hardware.servo_calibration import calibration_from_ends, read_ends_by_hand
 
     check_output(args.out)  # before the fingers are moved by hand, not after
     base = _calibration(args.base)
@@ -359,34 +358,11 @@ def _calibrate(args) -> int:
         opened = _ticks_pair(args.open_ticks, "--open-ticks")
         closed = _ticks_pair(args.closed_ticks, "--closed-ticks")
     else:
-        opened, closed = [0, 0], [0, 0]
-        side = ("+x", "-x")
         with _open_bus(args) as bus:
-            for i in ids:
-                try:
-                    bus.ping(i)
-                except CommunicationError:
-                    raise no_servo_error(bus, ids) if i == ids[0] else InputError(
-                        "--ids", None, f"servo {i} does not answer on {args.port}") from None
-            bus.torque_off(ids)  # so the fingers can be moved by hand
-            for k, i in enumerate(ids):
-                for label, store in (("OPEN (tendon slack)", opened), ("CLOSED (fully flexed)", closed)):
-                    _ask(f"actuator {k + 1} (servo {i}, the {side[k]} finger): move it fully {label}, "
-                         "then press Enter ")
-                    store[k] = bus.read(i, "present_position", check_alert=False)
-                    print(f"  servo {i}: {store[k]} ticks", file=sys.stderr)
-    actuators = []
-    for k, i in enumerate(ids):
-        span = abs(closed[k] - opened[k])
-        if span < 100:
-            raise InputError("calibrate", f"actuator {k + 1}", f"open ({opened[k]}) and closed ({closed[k]}) "
-                             f"are only {span} ticks apart: did the finger move?")
-        actuators.append({"id": i, "direction": 1 if closed[k] > opened[k] else -1,
-                          "min_ticks": min(opened[k], closed[k]), "max_ticks": max(opened[k], closed[k])})
-    data = base.to_dict()
-    data["actuators"] = actuators
-    cal = calibration_from_dict(data, args.out)
+            opened, closed = read_ends_by_hand(bus, ids, _ask, lambda line: print(line, file=sys.stderr))
+    cal = calibration_from_ends(base, ids, opened, closed)
     path = save_or_keep(args.out, lambda p: save_calibration(cal, p))
+    actuators = [cal.to_dict()["actuators"][k] for k in range(len(ids))]
     summary = {"out": str(path), "actuators": actuators}
     _emit(args, summary, [f"actuator {k + 1}: servo {a['id']}, direction {a['direction']:+d}, ticks "
                           f"{a['min_ticks']}..{a['max_ticks']}" for k, a in enumerate(actuators)]

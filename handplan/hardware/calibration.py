@@ -32,7 +32,7 @@ from handplan.yamlfile import read_yaml
 
 DEFAULT_NAME = "t42_calibration.yaml"
 _TICK_RANGE = (0, 4095)
-_MIN_SPAN = 100  # ticks: a smaller open-to-closed span is a calibration mistake
+MIN_SPAN = 100  # ticks: a smaller open-to-closed span is a calibration mistake
 
 
 @dataclass(frozen=True)
@@ -163,9 +163,9 @@ def _actuator(a, source: str, where: str) -> ActuatorCalibration:
     for key in ("min_ticks", "max_ticks"):
         if not _TICK_RANGE[0] <= vals[key] <= _TICK_RANGE[1]:
             raise InputError(source, f"{where}.{key}", f"expected 0..4095 encoder ticks, got {vals[key]}")
-    if vals["max_ticks"] - vals["min_ticks"] < _MIN_SPAN:
+    if vals["max_ticks"] - vals["min_ticks"] < MIN_SPAN:
         raise InputError(source, f"{where}.max_ticks",
-                         f"must exceed min_ticks by at least {_MIN_SPAN} ticks "
+                         f"must exceed min_ticks by at least {MIN_SPAN} ticks "
                          f"(got {vals['min_ticks']}..{vals['max_ticks']})")
     return ActuatorCalibration(**vals)
 
