@@ -18,7 +18,7 @@ import sys
 
 import handplan.commands
 from handplan import __version__
-from handplan.errors import HandplanError
+from handplan.errors import HandplanError, InputError
 from handplan.outputs import quiet_stdout
 from handplan.stopping import StopRequested, handle_signals, stopped_status
 
@@ -57,8 +57,28 @@ def build_parser() -> argparse.ArgumentParser:
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
         module.add_arguments(p)
-        p.set_defaults(_run=module.run)
+        p.set_defaults(_run=module.run, _flags=_flags_by_parameter(p))
     return parser
+
+
+def _flags_by_parameter(parser) -> dict[str, str]:
+    """{parameter name: its flag} of a command (`holdout_paths` -> `--holdout-paths`): a library
+    error names the parameter, the command's message the flag the user typed."""
+    flags = {}
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):  # `hand emulate`, `data info`: their flags too
+            for sub in action.choices.values():
+                flags.update(_flags_by_parameter(sub))
+        longs = [o for o in action.option_strings if o.startswith("--")]
+        if longs:
+            flags[action.dest] = longs[0]
+    return flags
+
+
+def _flagged(exc: HandplanError, flags: dict[str, str]) -> HandplanError:
+    if isinstance(exc, InputError) and exc.source in flags:
+        return exc.with_source(flags[exc.source])
+    return exc
 
 
 def _version() -> str:
@@ -81,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
             sys.stdout.flush()  # a reader that left (`| head`) is seen here, not in the interpreter's last flush
             return code
         except HandplanError as exc:
-            print(f"handplan {args.command}: error: {exc}", file=sys.stderr)
+            print(f"handplan {args.command}: error: {_flagged(exc, args._flags)}", file=sys.stderr)
             return 2
         except StopRequested as exc:
             return stopped_status(f"handplan {args.command}", exc)

@@ -33,8 +33,9 @@ def short_repr(value, limit: int = 60) -> str:
 
 
 class InputError(HandplanError):
-    """Bad input: names the source (file or flag), the field and what was expected.
-    The message is one line, `problem` at most `MAX_PROBLEM_CHARS` long."""
+    """Bad input: names the source (a file, or the parameter: the library says `workers`, and the
+    CLI shows the flag it came from, `--workers`), the field and what was expected. The message is
+    one line, `problem` at most `MAX_PROBLEM_CHARS` long."""
 
     def __init__(self, source: str, field: str | None, problem: str):
         self.source = str(source).replace("\n", "\\n")
@@ -43,6 +44,12 @@ class InputError(HandplanError):
         field = self.field
         where = self.source if not field else f"{self.source}: {field}"
         super().__init__(f"{where}: {problem}")
+
+    def with_source(self, source: str) -> "InputError":
+        """The same error naming another source: the CLI names the flag a library parameter came from."""
+        other = InputError(source, self.field, self.problem)
+        other.__cause__, other.__traceback__ = self.__cause__, self.__traceback__
+        return other
 
 
 def shown(value, width: int = 60) -> str:

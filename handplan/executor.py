@@ -128,7 +128,7 @@ class ExecutorSpec:
     address: str | None = None
 
     @classmethod
-    def parse(cls, text: str, source: str = "--executor") -> "ExecutorSpec":
+    def parse(cls, text: str, source: str = "executor") -> "ExecutorSpec":
         raw = str(text).strip()
         kind, sep, address = raw.partition("=")
         kind, address = kind.strip().lower(), address.strip()
@@ -431,7 +431,7 @@ def _ray_init(ray, address: str | None, workers: int | None) -> None:
     try:
         ray.init(address=target, **quiet)
     except Exception as exc:  # noqa: BLE001 - the cluster went away since the probe
-        raise InputError("--executor", None, f"cannot connect to the Ray cluster at {target}: "
+        raise InputError("executor", None, f"cannot connect to the Ray cluster at {target}: "
                                              f"{_first_line(str(exc))}") from None
 
 
@@ -450,12 +450,12 @@ def _probe_cluster(target: str) -> None:
         probe = subprocess.run([sys.executable, "-c", _PROBE, target], capture_output=True, text=True,
                                timeout=timeout, stdin=subprocess.DEVNULL)
     except subprocess.TimeoutExpired:
-        raise InputError("--executor", None, f"no Ray cluster answered at {target} within {timeout:g} s "
+        raise InputError("executor", None, f"no Ray cluster answered at {target} within {timeout:g} s "
                                              "(check the address: the head node's GCS port, usually 6379)") from None
     if probe.returncode != 0:
         lines = [ln.strip() for ln in probe.stderr.splitlines() if ln.strip() and not ln.startswith((" ", "["))]
         reason = lines[-1] if lines else f"exit status {probe.returncode}"
-        raise InputError("--executor", None, f"cannot connect to the Ray cluster at {target}: {reason}")
+        raise InputError("executor", None, f"cannot connect to the Ray cluster at {target}: {reason}")
 
 
 def _first_line(text: str) -> str:
@@ -473,7 +473,7 @@ def _check_reachable(target: str) -> None:
         socket.create_connection((host, port), timeout=5.0).close()
     except OSError as exc:
         reason = exc.strerror or type(exc).__name__
-        raise InputError("--executor", None, f"cannot reach a Ray cluster at {target}: {reason} "
+        raise InputError("executor", None, f"cannot reach a Ray cluster at {target}: {reason} "
                                              f"(start one with `ray start --head`, or check the address)") from None
 
 
@@ -483,7 +483,7 @@ def _host_port(target: str) -> tuple[str, int]:
     if not sep:
         return rest, RAY_DEFAULT_PORT
     if not port.isdigit() or not host:
-        raise InputError("--executor", None, f"expected ray=HOST:PORT, got ray={target}")
+        raise InputError("executor", None, f"expected ray=HOST:PORT, got ray={target}")
     return host.strip("[]"), int(port)
 
 
@@ -587,10 +587,10 @@ def checked_spec(spec: str | ExecutorSpec = "local", workers: int | None = None)
     """The executor spec, with `workers` checked: one-line errors before anything starts."""
     spec = spec if isinstance(spec, ExecutorSpec) else ExecutorSpec.parse(spec)
     if workers is not None and int(workers) < 1:
-        raise InputError("--workers", None, f"expected a positive count, got {workers}")
+        raise InputError("workers", None, f"expected a positive count, got {workers}")
     most = max_local_workers()
     if spec.kind == "local" and workers is not None and int(workers) > most:
-        raise InputError("--workers", None, f"at most {most} local processes on this machine ({os.cpu_count()} "
+        raise InputError("workers", None, f"at most {most} local processes on this machine ({os.cpu_count()} "
                                             f"CPUs), got {workers}; use --executor ray for a cluster")
     return spec
 

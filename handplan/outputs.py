@@ -132,7 +132,7 @@ def atomic_write(path, write: Callable[[BinaryIO], Any]) -> None:
         raise
 
 
-def check_output(path, source: str = "--out") -> Path:
+def check_output(path, source: str = "out") -> Path:
     """`path` as a Path when a file can be written there; else InputError naming `source`."""
     text = str(path).strip() if path is not None else ""
     if not text:
@@ -159,7 +159,7 @@ def check_output(path, source: str = "--out") -> Path:
     return p
 
 
-def check_output_folder(path, source: str = "--out") -> Path:
+def check_output_folder(path, source: str = "out") -> Path:
     """`path` as a Path when it is (or can be made) a folder to write files in; else InputError."""
     text = str(path).strip() if path is not None else ""
     if not text:
@@ -179,7 +179,7 @@ def check_output_folder(path, source: str = "--out") -> Path:
     return p
 
 
-def check_link(path, source: str = "--link") -> Path:
+def check_link(path, source: str = "link") -> Path:
     """`path` as a Path when a symlink can be made there: in an existing folder of the user's, where
     nothing but an old symlink is (it is replaced); else InputError naming `source`."""
     text = str(path).strip() if path is not None else ""
@@ -213,7 +213,7 @@ def _fallback(path: Path) -> Path | None:
     return None
 
 
-def save_or_keep(path, save: Callable[[Path], object], source: str = "--out") -> Path:
+def save_or_keep(path, save: Callable[[Path], object], source: str = "out") -> Path:
     """`save(path)`; when that fails, `save(fallback)` and an InputError naming both files.
 
     For the end of a finished run: its results are never lost to an output

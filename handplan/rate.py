@@ -22,5 +22,5 @@ def control_period(rate_hz: float) -> float:
     """Seconds per control step at `rate_hz`; a one-line error outside `RATE_LIMITS_HZ`."""
     lo, hi = RATE_LIMITS_HZ
     if not (math.isfinite(rate_hz) and lo <= rate_hz <= hi):
-        raise InputError("--rate", None, f"expected a control rate in [{lo:g}, {hi:g}] Hz, got {rate_hz:g}")
+        raise InputError("rate", None, f"expected a control rate in [{lo:g}, {hi:g}] Hz, got {rate_hz:g}")
     return 1.0 / rate_hz

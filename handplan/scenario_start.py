@@ -24,7 +24,7 @@ def scenario_start(scenario, hand_params=None, seed: int | None = None):
     """
     sc = scenario
     if seed is not None and not 0 <= seed <= MAX_SEED:
-        raise InputError("--seed", None, f"expected a grasp seed in [0, {MAX_SEED}], got {seed}")
+        raise InputError("seed", None, f"expected a grasp seed in [0, {MAX_SEED}], got {seed}")
     hand = PlanarHand(sc.profile(), sc.hand if hand_params is None else hand_params,
                       seed=sc.start.seed if seed is None else seed, walls=sc.sim_walls())
     if sc.start.kind == "state":

@@ -411,11 +411,11 @@ def test_observation_flags():
 def test_grasp_region_and_reset_specs_are_checked():
     assert GraspRegion.parse("-60,120,65,185").contains(0.0, 100.0)
     for bad in ("1,2,3", "5,1,0,10", "a,b,c,d"):
-        with pytest.raises(InputError, match="--grasp-region"):
+        with pytest.raises(InputError, match="grasp_region"):
             GraspRegion.parse(bad)
-    with pytest.raises(InputError, match="--reset"):
+    with pytest.raises(InputError, match="reset"):
         parse_reset("robot", "/dev/null")
-    with pytest.raises(InputError, match="--reset"):
+    with pytest.raises(InputError, match="reset"):
         parse_reset("command:  ", "/dev/null")
     assert parse_reset(None, "/dev/null").name == "operator"
 
@@ -488,9 +488,9 @@ def test_a_reset_commands_output_is_quoted_on_one_printable_bounded_line():
 
 def test_reset_timeouts_must_be_finite_positive_seconds():
     for bad in (float("nan"), float("inf"), 0.0, -1.0, 1e9):
-        with pytest.raises(InputError, match="--reset-timeout"):
+        with pytest.raises(InputError, match="reset_timeout"):
             parse_reset("command:true", "/dev/null", bad)
-        with pytest.raises(InputError, match="--reset-timeout"):
+        with pytest.raises(InputError, match="reset_timeout"):
             parse_reset("emulator", "/dev/null", bad)
 
 

@@ -403,7 +403,7 @@ def test_compare_checks_the_controllers_against_the_model_first(small_nn):
     sc = scenario()
     assert resolve_controllers(None, sc, "sim") == ["carrot", "mppi", "open-loop"]
     assert resolve_controllers(None, sc, str(small_nn)) == ["carrot", "mpc", "mppi", "open-loop"]
-    with pytest.raises(InputError, match=r"--controllers: mpc\+gate: mpc needs a differentiable model"):
+    with pytest.raises(InputError, match=r"controllers: mpc\+gate: mpc needs a differentiable model"):
         resolve_controllers(["carrot", "mpc+gate"], sc, "sim")
     # no plan is made: the check comes first, however long the planning budget
     slow = scenario(planner={"time": 3600})
@@ -506,7 +506,7 @@ def test_hand_noise_that_could_make_a_parameter_negative_is_refused_before_any_r
     sc = scenario_from_dict(SMALL, "small.yaml")
     with pytest.raises(InputError, match=r"\[0, 0.3\]") as err:
         run_compare([sc], ["carrot"], trials=1, paths=1, hand_noise=0.5)
-    assert err.value.source == "--hand-noise"
+    assert err.value.source == "hand_noise"
     rng = np.random.default_rng(0)
     for _ in range(200):  # the largest noise allowed keeps every scaled parameter positive
         hand = perturbed_hand(load_hand("blue"), MAX_HAND_NOISE, rng)

@@ -32,7 +32,7 @@ def test_fault_syntax():
     for bad, where in (("lost=2", "lost=2"), ("melt=1", "melt=1"), ("dead=x@1", "dead=x@1"), ("crc", "crc")):
         with pytest.raises(InputError) as exc:
             parse_faults(bad)
-        assert exc.value.source == "--faults" and exc.value.field == where
+        assert exc.value.source == "faults" and exc.value.field == where
 
 
 def test_emulate_command_prints_the_pty_then_serves_until_sigterm(tmp_path):

@@ -358,6 +358,6 @@ def test_a_local_pool_of_absurd_size_is_refused_before_any_process_starts():
 
     with pytest.raises(InputError, match="at most") as err:
         get_executor("local", 10**6)
-    assert err.value.source == "--workers"
+    assert err.value.source == "workers"  # the parameter; the CLI names its flag
     with get_executor("local", max_local_workers()) as ex:  # the largest pool is allowed (nothing starts yet)
         assert ex.workers == max_local_workers()

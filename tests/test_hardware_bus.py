@@ -203,9 +203,9 @@ def test_port_problems_are_one_line_input_errors(tmp_path):
     plain.write_text("")
     with pytest.raises(InputError, match="not a serial port"):
         ServoBus(str(plain)).open()
-    with pytest.raises(InputError, match="--baud"):
+    with pytest.raises(InputError, match="^baud: "):
         ServoBus("/dev/ttyUSB0", 12345)
-    with pytest.raises(InputError, match="--port"):
+    with pytest.raises(InputError, match="^port: "):
         ServoBus("")
     denied = open_error("/dev/ttyUSB0", serial.SerialException(errno.EACCES, "could not open port: Permission denied"))
     assert "permission denied" in str(denied) and "dialout" in str(denied)

@@ -84,3 +84,18 @@ def test_every_package_and_module_has_a_layer():
 def test_the_check_sees_a_lazy_upward_import():
     tree = ast.parse("def f():\n    from handplan.commands import track\n")
     assert [(2, "commands")] == list(imported_units(tree)) and layer_of("commands") > layer_of("data")
+
+
+def test_the_library_names_its_parameters_and_only_commands_name_flags():
+    """A library error names the parameter (`workers`); the CLI shows the flag it came from
+    (`--workers`, handplan.cli), so the library reads right when called from Python too."""
+    flagged = []
+    for path in sorted(ROOT.rglob("*.py")):
+        if unit_of_module(path) in ("commands", "cli", "argtypes"):
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if (isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", "")).endswith("Error")
+                    and node.args and isinstance(node.args[0], ast.Constant)
+                    and str(node.args[0].value).startswith("--")):
+                flagged.append(f"{path.relative_to(ROOT.parent)}:{node.lineno}: {node.args[0].value}")
+    assert not flagged, "\n".join(flagged)

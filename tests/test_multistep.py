@@ -69,9 +69,9 @@ def test_finetuning_on_rollouts_lowers_the_rollout_error_of_an_underfitted_model
 
 def test_multistep_is_refused_for_other_kinds_and_out_of_range():
     data = Dataset.from_episodes(_episodes(2, 40, seed=3), {"object": "cyl35"})
-    with pytest.raises(InputError, match="--multistep.*nn"):
+    with pytest.raises(InputError, match="multistep.*nn"):
         train_model("knn", data, multistep=10, smooth=0, mirror=False)
-    with pytest.raises(InputError, match="--multistep.*0 \\(none\\) to"):
+    with pytest.raises(InputError, match="multistep.*0 \\(none\\) to"):
         train_model("nn", data, multistep=-1, smooth=0, mirror=False)
 
 

@@ -65,7 +65,7 @@ def mean_horizon(bucket: tuple[int, int]) -> int:
     return (bucket[0] + bucket[1] + 1) // 2
 
 
-def parse_buckets(text: str, source: str = "--buckets") -> list[tuple[int, int]]:
+def parse_buckets(text: str, source: str = "buckets") -> list[tuple[int, int]]:
     """"100-199,200-399" -> [(100, 199), (200, 399)]; "none" -> []."""
     if text.strip().lower() == "none":
         return []

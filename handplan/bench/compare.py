@@ -94,17 +94,17 @@ def _split(name: str) -> tuple[str, set[str]]:
 def parse_controllers(text: str) -> list[str]:
     names = [c.strip() for c in str(text).split(",") if c.strip()]
     if not names:
-        raise InputError("--controllers", None, "expected a comma-separated list")
+        raise InputError("controllers", None, "expected a comma-separated list")
     for n in names:
         base, flags = _split(n)
         if base not in CONTROLLERS and base not in VARIANTS:
-            raise InputError("--controllers", None, f"unknown controller {n!r}; expected "
+            raise InputError("controllers", None, f"unknown controller {n!r}; expected "
                                                     f"{', '.join(CONTROLLERS + tuple(VARIANTS))}, optionally "
                                                     f"with {' and '.join(SUFFIXES)}")
         if base == "open-loop" and "recover" in flags:
-            raise InputError("--controllers", None, "open-loop has nothing to recover: drop +recover")
+            raise InputError("controllers", None, "open-loop has nothing to recover: drop +recover")
         if base == "open-loop" and "adapt" in flags:
-            raise InputError("--controllers", None, "open-loop predicts nothing to adapt: drop +adapt")
+            raise InputError("controllers", None, "open-loop predicts nothing to adapt: drop +adapt")
     return names
 
 
@@ -121,7 +121,7 @@ def resolve_controllers(names, scenario, model=None) -> list[str]:
         why = controller_unavailable(kind, m)
         if why is not None:
             runnable = ",".join(available_controllers(m))
-            raise InputError("--controllers", n, f"{why} (the controllers' model for {scenario.name} is {label}); "
+            raise InputError("controllers", n, f"{why} (the controllers' model for {scenario.name} is {label}); "
                                                  f"drop it (e.g. --controllers {runnable}) or pass --model NN")
     return list(names)
 
@@ -167,9 +167,9 @@ def run_compare(scenarios, controllers, trials: int = 10, paths: int = 10, model
     run: FILE_<scenario>_<controller>_p<k>_t<j>.rrd, or one named recording per run in a viewer.
     """
     if trials < 1 or paths < 1:
-        raise InputError("--trials/--paths", None, "expected positive counts")
+        raise InputError("trials", None, "expected positive counts of trials and paths")
     if not 0 <= hand_noise <= MAX_HAND_NOISE:
-        raise InputError("--hand-noise", None, f"expected a fraction in [0, {MAX_HAND_NOISE:g}] (every scaled "
+        raise InputError("hand_noise", None, f"expected a fraction in [0, {MAX_HAND_NOISE:g}] (every scaled "
                                                f"parameter stays positive), got {hand_noise:g}")
     drift = None if drift is None else parse_drift(drift)
     adapt = True if adapt is None else AdaptSettings.from_options(adapt, "adapt").to_dict()

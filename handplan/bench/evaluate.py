@@ -342,14 +342,14 @@ def train_for_paths(kind: str, paths, objects: Sequence[str | None], target: str
     paths among `paths`; the other objects' are not used)."""
     if prior == "sim":
         if not target:
-            raise InputError("--prior", None, "the sim prior needs the tested object's profile")
+            raise InputError("prior", None, "the sim prior needs the tested object's profile")
         own = [p for p, o in zip(paths, objects) if o == target]
         real = dataset_from_paths(own, {"object": target}) if own else None
         nn_options = {k: v for k, v in options.items() if k in ("epochs", "ensemble", "hidden") and v is not None}
         return sim_prior_model(target, real, transitions=sim_transitions or SIM_PRIOR_TRANSITIONS,
                                method=prior_method or DEFAULT_PRIOR_METHOD, seed=seed, **nn_options)
     if prior is not None:
-        raise InputError("--prior", None, f"expected sim, got {prior!r}")
+        raise InputError("prior", None, f"expected sim, got {prior!r}")
     if any(not o for o in objects):
         raise InputError("paths", "object", "object features need every path's object (RUM validation files)")
     groups: dict[str, list] = {}

@@ -102,7 +102,7 @@ class TransferCurve:
         return out
 
 
-def check_no_held_out(adapt_data, held_out, source: str = "--data") -> None:
+def check_no_held_out(adapt_data, held_out, source: str = "data") -> None:
     """Refuse new-hand data holding a path the curve tests on (most of its states recorded in it)."""
     seen = {row.tobytes() for row in np.round(np.asarray(adapt_data.states[:, :13], float), 9)}
     for j, p in enumerate(held_out):
@@ -124,7 +124,7 @@ def _episodes_from(dataset, order: Sequence[int]):
 
 def transfer_curve(base, paths, budgets: Sequence[int] = DEFAULT_BUDGETS, methods: Sequence[str] = (DEFAULT_METHOD,),
                    *, adapt_data=None, horizons: Sequence[int] = (100,), buckets: Sequence[tuple[int, int]] = (),
-                   scratch: bool = True, data_source: str = "--data",
+                   scratch: bool = True, data_source: str = "data",
                    reference: bool = True, kind: str = "nn", starts_per_path: int = 50, seed: int = 0,
                    frame: str = "auto", residual_kind: str = "nn", threads: int | None = None,
                    train_options: dict | None = None,
@@ -141,11 +141,11 @@ def transfer_curve(base, paths, budgets: Sequence[int] = DEFAULT_BUDGETS, method
     check_base(base, paths.metadata.get("object"))
     bad = [m for m in methods if m not in METHODS]
     if bad:
-        raise InputError("--methods", None, f"unknown method {bad[0]!r}; expected some of {', '.join(METHODS)}")
+        raise InputError("methods", None, f"unknown method {bad[0]!r}; expected some of {', '.join(METHODS)}")
     held_out = episode_paths(paths)
     n_paths = len(held_out)
     if n_paths < 2:
-        raise InputError("--paths", None, "a transfer curve needs at least two new-hand paths (one held out)")
+        raise InputError("paths", None, "a transfer curve needs at least two new-hand paths (one held out)")
     if adapt_data is not None:
         check_no_held_out(adapt_data, held_out, data_source)
     simulated = is_simulated(paths)

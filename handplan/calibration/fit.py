@@ -89,15 +89,15 @@ class CalibrationResult:
 def read_paths(files: Sequence[str]):
     """One Dataset of the paths in `files` (episodes as paths); they must be of one object and one hand."""
     if not files:
-        raise InputError("--paths", None, "give at least one file of real paths")
+        raise InputError("paths", None, "give at least one file of real paths")
     parts = [load_any(f) for f in files]
     objects = {_object_of(p) for p in parts}
     if len(objects) > 1 or None in objects:
         named = ", ".join(f"{f}: {_object_of(p) or '?'}" for f, p in zip(files, parts))
-        raise InputError("--paths", "object", f"the paths must all be of one known object ({named})")
+        raise InputError("paths", "object", f"the paths must all be of one known object ({named})")
     hands = {_hand_of(p) for p in parts} - {None}
     if len(hands) > 1:
-        raise InputError("--paths", "hand", f"the paths are of several hands ({', '.join(sorted(hands))}): "
+        raise InputError("paths", "hand", f"the paths are of several hands ({', '.join(sorted(hands))}): "
                                             "calibrate one hand at a time")
     data = parts[0] if len(parts) == 1 else Dataset.concatenate(parts)
     data.metadata["object"] = objects.pop()
@@ -121,7 +121,7 @@ def to_sim_frame(dataset, frame: str = "auto"):
     """`dataset` in the sim's frame, and whether it was mirrored: "auto" mirrors a recording in which
     action (-1, 1) moves the object towards -x, "mirror" always, "none" never."""
     if frame not in ("auto", "mirror", "none"):
-        raise InputError("--frame", None, f"expected auto, mirror or none, got {frame!r}")
+        raise InputError("frame", None, f"expected auto, mirror or none, got {frame!r}")
     mirror = frame == "mirror" or (frame == "auto" and lateral_direction(dataset) < 0)
     if not mirror:
         return dataset, False
@@ -139,10 +139,10 @@ def split_paths(dataset, holdout: Sequence[int] | None):
         holdout = [len(paths) - 1] if len(paths) > 1 else []
     bad = [i for i in holdout if not 0 <= i < len(paths)]
     if bad:
-        raise InputError("--holdout-paths", None, f"the paths have {len(paths)} paths; no path {bad[0]}")
+        raise InputError("holdout_paths", None, f"the paths have {len(paths)} paths; no path {bad[0]}")
     train = [p for i, p in enumerate(paths) if i not in holdout]
     if not train:
-        raise InputError("--holdout-paths", None, "every path is held out: nothing left to fit on")
+        raise InputError("holdout_paths", None, "every path is held out: nothing left to fit on")
     return train, [paths[i] for i in holdout]
 
 
@@ -215,25 +215,25 @@ def calibrate(paths, obj, start="blue", parameters=None, *, holdout=(), budget: 
     (`handplan.stopping`) ends the search between generations: the result is the best hand so far,
     scored as usual, with `stopped` set.
     """
-    obj = get_object(obj, "--paths").name if not hasattr(obj, "convex_parts") else obj
+    obj = get_object(obj, "paths").name if not hasattr(obj, "convex_parts") else obj
     start_hand = load_hand(start)
     space = ParameterSpace(start_hand, tuple(parse_parameters(parameters)))
     if budget < 1:
-        raise InputError("--budget", None, f"expected a positive number of evaluations, got {budget}")
+        raise InputError("budget", None, f"expected a positive number of evaluations, got {budget}")
     if method != "auto" and method not in METHODS:
-        raise InputError("--method", None, f"expected auto or one of {', '.join(METHODS)}, got {method!r}")
+        raise InputError("method", None, f"expected auto or one of {', '.join(METHODS)}, got {method!r}")
     method = pick_method(method, space.dim)
     if not 0.0 < sigma <= 0.5:
-        raise InputError("--sigma", None, f"expected a step in (0, 0.5] of the unit box, got {sigma}")
+        raise InputError("sigma", None, f"expected a step in (0, 0.5] of the unit box, got {sigma}")
     if popsize is not None and popsize < 2:
-        raise InputError("--popsize", None, f"expected at least 2 candidates per generation, got {popsize}")
+        raise InputError("popsize", None, f"expected at least 2 candidates per generation, got {popsize}")
     horizons = [int(horizon)] if np.isscalar(horizon) else [int(h) for h in horizon]
     if not horizons or min(horizons) < 1 or stride < 1:
-        raise InputError("--windows", None, "expected positive window lengths and stride")
+        raise InputError("windows", None, "expected positive window lengths and stride")
     windows = make_window_sets(paths, horizons, stride)
     n_windows = sum(len(w) for w in windows)
     if n_windows < MIN_WINDOWS or not len(windows[0]):
-        raise InputError("--paths", None, f"{n_windows} windows of {', '.join(map(str, horizons))} steps in the "
+        raise InputError("paths", None, f"{n_windows} windows of {', '.join(map(str, horizons))} steps in the "
                                           f"training paths; need at least {MIN_WINDOWS} (more or longer paths, "
                                           "or shorter --windows)")
     x0 = space.start_unit()

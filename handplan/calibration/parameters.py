@@ -172,10 +172,10 @@ def parse_parameters(spec: str | Sequence[str] | None) -> list[Parameter]:
     names = [s.strip() for s in (spec.split(",") if isinstance(spec, str) else spec) if s.strip()]
     unknown = [n for n in names if n not in PARAMETERS]
     if unknown:
-        raise InputError("--params", None, f"unknown parameter {unknown[0]!r}; expected some of "
+        raise InputError("params", None, f"unknown parameter {unknown[0]!r}; expected some of "
                                            f"{', '.join(PARAMETERS)} (or all)")
     if not names:
-        raise InputError("--params", None, "name at least one parameter")
+        raise InputError("params", None, "name at least one parameter")
     return [PARAMETERS[n] for n in PARAMETERS if n in names]
 
 

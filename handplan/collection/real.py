@@ -107,7 +107,7 @@ class RealCollector:
                  say: Callable[[str], None] = print, on_step: Callable[[RunStats], None] | None = None,
                  cooldown_timeout_s: float = COOLDOWN_TIMEOUT_S):
         if not 0.0 < period <= 1.0:
-            raise InputError("--period", None, f"expected 0 < period <= 1 s, got {period}")
+            raise InputError("period", None, f"expected 0 < period <= 1 s, got {period}")
         self.hand, self.reset, self.region, self.period = hand, reset, region, float(period)
         self.say, self.on_step = say, on_step
         self.cooldown_timeout_s = float(cooldown_timeout_s)
@@ -124,12 +124,12 @@ class RealCollector:
         while time.monotonic() < end:
             reading = self.hand.pose_source.read() if self.hand.pose_source is not None else None
             if reading is None:
-                raise InputError("--camera", None, "collecting needs the camera: the object's pose is the data")
+                raise InputError("camera", None, "collecting needs the camera: the object's pose is the data")
             why = reading.reason or ""
             if reading.valid or "base" not in why:
                 return
             time.sleep(self.period)
-        raise InputError("--camera", "markers", f"the camera does not see the hand ({why}); check the view")
+        raise InputError("camera", "markers", f"the camera does not see the hand ({why}); check the view")
 
     def prepare(self) -> None:
         """Cool, open, grasp: the hand holds the object when this returns (CollectionPaused when it cannot)."""
@@ -480,7 +480,7 @@ def record_paths_real(action_seqs: list[np.ndarray], run: RealRun, out: str | Pa
 
 def _prepared_out(out, chunk_transitions: int) -> Path:
     if chunk_transitions < 1:
-        raise InputError("--chunk", None, f"expected a positive count, got {chunk_transitions}")
+        raise InputError("chunk", None, f"expected a positive count, got {chunk_transitions}")
     out = Path(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -71,13 +71,13 @@ class CollectionConfig:
 
     def validate(self) -> None:
         if self.strategy not in STRATEGIES:
-            raise InputError("--strategy", None, f"expected one of {', '.join(STRATEGIES)}, got {self.strategy!r}")
+            raise InputError("strategy", None, f"expected one of {', '.join(STRATEGIES)}, got {self.strategy!r}")
         if self.actions not in ACTION_MODES:
-            raise InputError("--actions", None, f"expected one of {', '.join(ACTION_MODES)}, got {self.actions!r}")
+            raise InputError("actions", None, f"expected one of {', '.join(ACTION_MODES)}, got {self.actions!r}")
         if self.transitions <= 0:
-            raise InputError("--transitions", None, f"expected a positive count, got {self.transitions}")
+            raise InputError("transitions", None, f"expected a positive count, got {self.transitions}")
         if not 1 <= self.max_episode_steps <= MAX_EPISODE_STEPS:
-            raise InputError("--max-episode-steps", None,
+            raise InputError("max_episode_steps", None,
                              f"expected a count in [1, {MAX_EPISODE_STEPS}], got {self.max_episode_steps}")
 
     def metadata(self, hand_params: dict) -> dict:
@@ -390,12 +390,12 @@ def collect_many(configs: list[CollectionConfig], outs: list[str | Path], worker
     for config in configs:
         config.validate()
     if workers is not None and workers < 1:
-        raise InputError("--workers", None, f"expected a positive count, got {workers}")
+        raise InputError("workers", None, f"expected a positive count, got {workers}")
     if chunk_transitions < 1:
-        raise InputError("--chunk", None, f"expected a positive count, got {chunk_transitions}")
+        raise InputError("chunk", None, f"expected a positive count, got {chunk_transitions}")
     outs = [Path(o) for o in outs]
     if len({o.resolve() for o in outs}) != len(outs):
-        raise InputError("--out", None, "two collections would write the same file")
+        raise InputError("out", None, "two collections would write the same file")
     for out in outs:
         check_output(out)
         try:

@@ -38,7 +38,7 @@ class Drift:
         return f"{self.step}:{self.fraction:g}:{','.join(self.params)}"
 
 
-def parse_drift(text, source: str = "--drift") -> Drift:
+def parse_drift(text, source: str = "drift") -> Drift:
     """`STEP:FRACTION[:PARAM,...]`, e.g. `40:-0.3` (both tendon gains 30 % lower from step 40),
     `40:-0.3:tendon,friction` or `40:-0.5:tendon1` (actuator 1's tendon only)."""
     if isinstance(text, Drift):

@@ -180,7 +180,7 @@ def _make(kind: str, model, reference: Reference, scenario, gate, opts: dict):
         return MPPIController(model, reference, horizon=cs.horizon, gate=gate, goal=scenario.goal, **opts)
     if kind == "open-loop":
         return OpenLoopController(reference)
-    raise InputError("--controller", None, f"unknown controller {kind!r}; expected one of {', '.join(CONTROLLERS)}")
+    raise InputError("controller", None, f"unknown controller {kind!r}; expected one of {', '.join(CONTROLLERS)}")
 
 
 def start_from_grasp(hand, scenario):
@@ -215,14 +215,14 @@ def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=
     for another scenario of the same object and hand. Returns the run and its figures
     (`metrics.summarize`)."""
     if max_steps is not None and not 1 <= max_steps <= MAX_TRACK_STEPS:
-        raise InputError("--max-steps", None, f"expected a count in [1, {MAX_TRACK_STEPS}], got {max_steps}")
+        raise InputError("max_steps", None, f"expected a count in [1, {MAX_TRACK_STEPS}], got {max_steps}")
     check_plan(plan, scenario, force=force)
     reference = Reference.from_plan(plan)
     ctrl = make_controller(controller, controller_model(model, scenario), reference, scenario, gate, options)
     grasp_first = hand is not None and grasp
     first = episode_start
     if drift is not None and hand is not None:
-        raise InputError("--drift", None, "only the simulated hand drifts on demand (not with --real)")
+        raise InputError("drift", None, "only the simulated hand drifts on demand (not with --real)")
     if hand is None:
         planar, first, _ = scenario_start(scenario, hand_params=hand_params, seed=seed)
         hand = SimHand.holding(planar) if drift is None else drifting_hand(planar, drift)

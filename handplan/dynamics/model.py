@@ -149,7 +149,7 @@ class LearnedModel:
 
         Only for a model trained with object features; the weights are shared, not copied."""
         if not self.object_features:
-            raise InputError("--object", None, "this model was trained on one object (no object features): "
+            raise InputError("object", None, "this model was trained on one object (no object features): "
                                                "train with --object-features to predict for another profile")
 
         profile = get_object(obj)

@@ -40,7 +40,7 @@ def sim_data(obj, transitions: int = SIM_PRIOR_TRANSITIONS, *, hand="blue", out:
              seed: int = 0, workers: int = 1, progress=None):
     """Sim transitions of `obj`'s profile: read from `out` when it holds them, else collected (into `out`;
     `progress(done, total)` in transitions while collecting)."""
-    name = get_object(obj, "--object").name
+    name = get_object(obj, "object").name
     if out is not None and Path(out).is_file():
         data = Dataset.load(out)
         if data.metadata.get("object") != name:
@@ -65,7 +65,7 @@ def sim_prior_model(obj, real=None, *, transitions: int = SIM_PRIOR_TRANSITIONS,
     """An nn of the sim of `obj`, adapted to the real Dataset `real` (None: the sim model alone).
     `progress(done, total)`: the training's epochs; `sim_progress`: the sim collection's transitions."""
     if method not in PRIOR_METHODS:
-        raise InputError("--prior-method", None, f"expected one of {', '.join(PRIOR_METHODS)}, got {method!r}")
+        raise InputError("prior_method", None, f"expected one of {', '.join(PRIOR_METHODS)}, got {method!r}")
     t0 = time.perf_counter()
     sim = sim_data(obj, transitions, hand=hand, out=sim_out, seed=seed, workers=workers, progress=sim_progress)
     t1 = time.perf_counter()
@@ -77,6 +77,6 @@ def sim_prior_model(obj, real=None, *, transitions: int = SIM_PRIOR_TRANSITIONS,
         model.info["prior"] = dict(prior, method=None)
         return model
     real.metadata["object"] = sim.metadata.get("object")  # the profile the sim was given is the real object's
-    model = transfer(model, real, method, seed=seed, progress=progress, source="--data")
+    model = transfer(model, real, method, seed=seed, progress=progress, source="data")
     model.info["prior"] = dict(prior, method=method, adapt_seconds=round(time.perf_counter() - t2, 2))
     return model

@@ -261,7 +261,7 @@ def _object_feature_names(object_features) -> tuple[str, ...]:
     names = tuple(object_features or ())
     bad = [n for n in names if n not in PROFILE_DESCRIPTOR]
     if bad:
-        raise InputError("--object-features", None, f"unknown descriptor entry {bad[0]!r}; expected names from "
+        raise InputError("object_features", None, f"unknown descriptor entry {bad[0]!r}; expected names from "
                                                     f"{', '.join(PROFILE_DESCRIPTOR)}")
     return names
 
@@ -308,9 +308,9 @@ def train_model(kind: str, dataset, features: Sequence[str] | None = None, conte
     if multistep is None:
         multistep = REAL_MULTISTEP if real and kind == "nn" else 0
     if not 0 <= int(multistep) <= MAX_MULTISTEP:
-        raise InputError("--multistep", None, f"expected 0 (none) to {MAX_MULTISTEP} rollout steps, got {multistep}")
+        raise InputError("multistep", None, f"expected 0 (none) to {MAX_MULTISTEP} rollout steps, got {multistep}")
     if multistep and kind != "nn":
-        raise InputError("--multistep", None, f"multi-step fine-tuning is for nn models, not {kind}")
+        raise InputError("multistep", None, f"multi-step fine-tuning is for nn models, not {kind}")
     reg = build_regressor(kind, **options)
     if mirror is None:
         mirror = real and "angle" not in feats and dataset.n_episodes < MIRROR_MAX_EPISODES

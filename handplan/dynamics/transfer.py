@@ -386,7 +386,7 @@ def first_transitions(dataset, n: int | None):
     if n is None or n >= len(dataset):
         return dataset
     if n < 0:
-        raise InputError("--budget", None, f"expected a non-negative count, got {n}")
+        raise InputError("budget", None, f"expected a non-negative count, got {n}")
     return dataset.subset(np.arange(n))
 
 
@@ -473,7 +473,7 @@ def choose_frame(base: LearnedModel, data: NewHandData, dataset=None, frame: str
     predicts the new hand's recorded transitions better, one step at a time over all of them
     (`frame_scores`). The returned info says which frame and why."""
     if frame not in ("auto", "mirror", "none"):
-        raise InputError("--frame", None, f"expected auto, mirror or none, got {frame!r}")
+        raise InputError("frame", None, f"expected auto, mirror or none, got {frame!r}")
     c_base = base.info.get("mirror_centre_mm") or base.info.get("hand_centre_mm")
     c_base = float(c_base) if c_base is not None else data.centre
     if frame != "auto":
@@ -573,7 +573,7 @@ def fine_tune(model: TransferredModel, data: NewHandData, *, epochs: int = 300, 
               seed: int = 0, threads: int | None = None, progress=None) -> TransferredModel:
     """The base network trained further on the new data, in the base frame and normalisation."""
     if getattr(model.regressor, "name", None) != "nn":
-        raise InputError("--base", None, f"finetune needs an nn base model, this one is {model.regressor.name}; "
+        raise InputError("base", None, f"finetune needs an nn base model, this one is {model.regressor.name}; "
                                          "use --method align or residual")
     _, z, u, zc, z1 = _one_step_arrays(model, data)
     n = model.norm
@@ -594,7 +594,7 @@ def fit_residual(model: TransferredModel, data: NewHandData, kind: str = "nn", *
                  threads: int | None = None, progress=None) -> TransferredModel:
     """A regressor of `model`'s one-step error on the new data, added to its steps."""
     if kind not in RESIDUAL_KINDS:
-        raise InputError("--residual", None, f"expected one of {', '.join(RESIDUAL_KINDS)}, got {kind!r}")
+        raise InputError("residual", None, f"expected one of {', '.join(RESIDUAL_KINDS)}, got {kind!r}")
     rows = np.flatnonzero(data.usable)
     fidx = model._fidx
     f, u = data.states[rows][:, fidx], data.actions[rows]
@@ -628,7 +628,7 @@ def _widen_box(model: TransferredModel, data: NewHandData) -> TransferredModel:
                               high=np.maximum(model.high, hi + BOX_MARGIN * span))
 
 
-def check_base(base, new_object: str | None = None, source: str = "--base") -> LearnedModel:
+def check_base(base, new_object: str | None = None, source: str = "base") -> LearnedModel:
     """A base model transfer can adapt: a learned model (not the sim, not already transferred) of the same object."""
     if not isinstance(base, LearnedModel) or isinstance(base, TransferredModel):
         raise InputError(source, None, f"cannot adapt a {getattr(base, 'kind', type(base).__name__)} model: "
@@ -647,7 +647,7 @@ def transfer(base, dataset, method: str = DEFAULT_METHOD, *, budget: int | None 
              threads: int | None = None, progress=None, source: str = "data") -> TransferredModel:
     """Adapt `base` (a LearnedModel) to the hand that recorded `dataset` (its first `budget` transitions)."""
     if method not in METHODS:
-        raise InputError("--method", None, f"expected one of {', '.join(METHODS)}, got {method!r}")
+        raise InputError("method", None, f"expected one of {', '.join(METHODS)}, got {method!r}")
     base = check_base(base, dataset.metadata.get("object"))
     dataset = first_transitions(dataset, budget)
     data = prepare_new_data(dataset, base.features, smooth=smooth, symmetric=symmetric, source=source)

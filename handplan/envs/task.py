@@ -178,7 +178,7 @@ def _hand(env_id: str, value):
     try:
         load_hand(value)
     except InputError as exc:
-        raise EnvOptionError(env_id, "hand", exc.problem if exc.source == "--hand" else str(exc)) from None
+        raise EnvOptionError(env_id, "hand", exc.problem if exc.source == "hand" else str(exc)) from None
     return value
 
 

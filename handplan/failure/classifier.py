@@ -182,7 +182,7 @@ CLASSIFIERS: dict[str, ClassifierSpec] = {s.name: s for s in (
 CLASSIFIER_NAMES: tuple[str, ...] = tuple(CLASSIFIERS)
 
 
-def parse_classifier_names(text: str | None, flag: str = "--classifiers") -> list[str]:
+def parse_classifier_names(text: str | None, flag: str = "classifiers") -> list[str]:
     """"all" (or None) -> all eight, else a comma-separated list of names."""
     if not text or text.strip() == "all":
         return list(CLASSIFIER_NAMES)

@@ -143,12 +143,12 @@ def select(results: Sequence[FailureClassifier], how: str = "best", tolerance: f
     noise of a few hundred held-out rows) the ones meeting the gate's time
     budget are preferred, then the lowest Brier score (best probabilities)."""
     if not results:
-        raise InputError("--select", None, "no classifiers were trained")
+        raise InputError("select", None, "no classifiers were trained")
     if how != "best":
         for r in results:
             if r.name == how:
                 return r
-        raise InputError("--select", None, f"{how!r} was not trained; trained: {', '.join(r.name for r in results)}")
+        raise InputError("select", None, f"{how!r} was not trained; trained: {', '.join(r.name for r in results)}")
     top = max(r.metrics["balanced_accuracy"] for r in results)
     near = [r for r in results if r.metrics["balanced_accuracy"] >= top - tolerance]
     fast = [r for r in near if r.metrics.get("query_us", 0.0) <= GATE_BUDGET * 1e6]

@@ -137,7 +137,7 @@ def from_dataset(dataset, features: Sequence[str] | None = None, k_before: int =
     source = source or str(dataset.metadata.get("source") or "dataset")
     obj = dataset.metadata.get("object")
     if not isinstance(k_before, (int, np.integer)) or isinstance(k_before, bool) or k_before < 0:
-        raise InputError("--k-before", None, f"expected a count >= 0, got {k_before!r}")
+        raise InputError("k_before", None, f"expected a count >= 0, got {k_before!r}")
     features = _check_features(features, source) if features else default_features_for(obj)
     labels = fail_labels(dataset, int(k_before))
     X = np.hstack([dataset.states[:, feature_indices(features)], dataset.actions])

@@ -118,23 +118,23 @@ def open_error(port: str, exc: BaseException) -> InputError:
     code = getattr(exc, "errno", None)
     text = str(exc)
     if code == errno.ENOENT or "No such file" in text:
-        return InputError("--port", None, f"{port}: no such device (is the adapter plugged in?)")
+        return InputError("port", None, f"{port}: no such device (is the adapter plugged in?)")
     if code == errno.EACCES or "Permission denied" in text:
-        return InputError("--port", None, f"{port}: permission denied (add your user to the 'dialout' group)")
+        return InputError("port", None, f"{port}: permission denied (add your user to the 'dialout' group)")
     if code == errno.EBUSY or "busy" in text.lower():
-        return InputError("--port", None, f"{port}: device busy (another program holds it)")
+        return InputError("port", None, f"{port}: device busy (another program holds it)")
     if code == errno.EISDIR or "Inappropriate ioctl" in text or "Is a directory" in text:
-        return InputError("--port", None, f"{port}: not a serial port")
-    return InputError("--port", None, f"{port}: cannot open: {text}")
+        return InputError("port", None, f"{port}: not a serial port")
+    return InputError("port", None, f"{port}: cannot open: {text}")
 
 
 def check_baud(baud) -> int:
     try:
         b = int(baud)
     except (TypeError, ValueError):
-        raise InputError("--baud", None, f"expected a number, got {baud!r}") from None
+        raise InputError("baud", None, f"expected a number, got {baud!r}") from None
     if b not in SUPPORTED_BAUDS:
-        raise InputError("--baud", None, f"{b} is not a Dynamixel baud rate; expected one of "
+        raise InputError("baud", None, f"{b} is not a Dynamixel baud rate; expected one of "
                                          + ", ".join(str(x) for x in SUPPORTED_BAUDS))
     return b
 
@@ -149,7 +149,7 @@ class ServoBus:
     def __init__(self, port: str, baud: int = 57600, *, retries: int = DEFAULT_RETRIES,
                  latency_ms: float = DEFAULT_LATENCY_MS, table: dict[str, Register] = XM430):
         if not port:
-            raise InputError("--port", None, "no serial port given (e.g. /dev/ttyUSB0)")
+            raise InputError("port", None, "no serial port given (e.g. /dev/ttyUSB0)")
         self.port_name = str(port)
         self.baud = check_baud(baud)
         if retries < 0:

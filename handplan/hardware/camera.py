@@ -467,5 +467,5 @@ def open_camera(spec: str | int, **live_options) -> FrameSource:
         return ImageFolder(path)
     if path.is_file():
         return VideoFile(path)
-    raise InputError("--camera", None,
+    raise InputError("camera", None,
                      f"{spec!r} is not a camera index, a video file, an image folder or 'synthetic'")

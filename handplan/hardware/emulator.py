@@ -94,7 +94,7 @@ class ServoEmulator:
                  seed: int = 0, heating: float = 0.002, cooling: float = 0.02, ambient: float = 30.0,
                  publish_state: bool = True, link: str | None = None, reoffer: str = "auto"):
         if reoffer not in REOFFER_MODES:
-            raise InputError("--reoffer", None, f"expected one of {', '.join(REOFFER_MODES)}, got {reoffer!r}")
+            raise InputError("reoffer", None, f"expected one of {', '.join(REOFFER_MODES)}, got {reoffer!r}")
         self.reoffer = reoffer
         #: time.monotonic() of every drop of the object, in order
         self.drops: list[float] = []
@@ -105,7 +105,7 @@ class ServoEmulator:
         self.calibration = calibration if isinstance(calibration, HandCalibration) else load_calibration(calibration)
         ids = tuple(int(i) for i in (ids or self.calibration.ids))
         if len(set(ids)) != len(ids) or not all(0 <= i <= protocol.MAX_ID for i in ids):
-            raise InputError("--ids", None, f"expected distinct servo ids 0..252, got {ids}")
+            raise InputError("ids", None, f"expected distinct servo ids 0..252, got {ids}")
         self.baud = check_baud(baud)
         self.faults = faults if isinstance(faults, FaultPlan) else parse_faults(faults)
         self.heating, self.cooling = float(heating), float(cooling)
@@ -193,7 +193,7 @@ class ServoEmulator:
         if os.path.islink(link):
             os.unlink(link)
         elif os.path.exists(link):
-            raise InputError("--link", None, f"{link} exists and is not a symlink")
+            raise InputError("link", None, f"{link} exists and is not a symlink")
         os.symlink(self.path, link)
         self._link = link
 

@@ -35,7 +35,7 @@ class FaultPlan:
         return bool(self.lost or self.crc or self.dead or self.overheat)
 
 
-def parse_faults(text: str | None, source: str = "--faults") -> FaultPlan:
+def parse_faults(text: str | None, source: str = "faults") -> FaultPlan:
     plan = FaultPlan()
     if not text:
         return plan

@@ -117,7 +117,7 @@ def request_reset(port: str) -> int:
     """Ask the emulator on `port` to offer the object again; the request's number."""
     path = reset_request_path(port)
     if not state_path(port).exists():
-        raise InputError("--port", None, f"{port}: no emulator state ({state_path(port)} missing); is "
+        raise InputError("port", None, f"{port}: no emulator state ({state_path(port)} missing); is "
                                          "`handplan hand emulate` running with a simulated object?")
     number = read_reset_request(path) + 1
     tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
@@ -155,7 +155,7 @@ def emulator_state_provider(port: str) -> Callable[[], np.ndarray]:
     try:
         file = open(os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC), "rb", buffering=0)
     except FileNotFoundError:
-        raise InputError("--port", None, f"{port}: no emulated hand state ({path} missing); is "
+        raise InputError("port", None, f"{port}: no emulated hand state ({path} missing); is "
                                          "`handplan hand emulate` running with a simulated object?") from None
 
     def read() -> np.ndarray:

@@ -54,7 +54,7 @@ class GraspRegion:
         return cls((cx - 90.0, cx + 90.0), (cy + 40.0, cy + 160.0))
 
     @classmethod
-    def parse(cls, text: str, source: str = "--grasp-region") -> "GraspRegion":
+    def parse(cls, text: str, source: str = "grasp_region") -> "GraspRegion":
         parts = [p.strip() for p in str(text).split(",")]
         try:
             x0, x1, y0, y1 = (float(p) for p in parts)

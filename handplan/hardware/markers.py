@@ -573,15 +573,15 @@ def open_pose_source(camera: str | int, intrinsics: str | Path | Intrinsics | No
         intrinsics = load_intrinsics(intrinsics)
     if isinstance(camera, str) and camera.strip().lower() == "synthetic":
         if state_provider is None:
-            raise InputError("--camera", None, "the synthetic camera renders the simulated state; "
+            raise InputError("camera", None, "the synthetic camera renders the simulated state; "
                                                "it needs a state provider (a simulated hand)")
         frames = SyntheticCamera(state_provider, intrinsics=intrinsics, layout=layout, **synthetic_options)
         return MarkerTracker(frames, frames.intrinsics, layout)
     if synthetic_options:
-        raise InputError("--camera", None,
+        raise InputError("camera", None,
                          f"options {', '.join(sorted(synthetic_options))} only apply to the synthetic camera")
     if intrinsics is None:
-        raise InputError("--intrinsics", None,
+        raise InputError("intrinsics", None,
                          "a real camera or recording needs its intrinsics file (fx, fy, cx, cy, distortion)")
     frames = open_camera(camera)
     try:

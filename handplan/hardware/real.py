@@ -26,7 +26,7 @@ def open_for_tracking(port: str, baud: int = 57600, camera=None, intrinsics=None
                       object_name: str = "cyl35", background_camera: bool = False, require_object: bool = True,
                       latency_ms: float = 16.0):
     if camera is None:
-        raise InputError("--camera", None, "tracking needs a camera: a device index, a video file, an image "
+        raise InputError("camera", None, "tracking needs a camera: a device index, a video file, an image "
                                            "folder, or synthetic (with `handplan hand emulate`)")
     provider = None
     if str(camera).strip().lower() == "synthetic":

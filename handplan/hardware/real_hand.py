@@ -450,9 +450,9 @@ def no_servo_error(bus: ServoBus, ids) -> InputError:
     """The one-line error when none of `ids` answers: with the baud rate they answer at, if any."""
     other = bus.probe_baud(ids[0])
     if other is not None:
-        return InputError("--baud", None, f"no servo answers at {bus.baud} baud on {bus.port_name}, but servo "
+        return InputError("baud", None, f"no servo answers at {bus.baud} baud on {bus.port_name}, but servo "
                                           f"{ids[0]} answers at {other}: use --baud {other}")
-    return InputError("--port", None, f"{bus.port_name}: no servo answers (ids {', '.join(map(str, ids))} at "
+    return InputError("port", None, f"{bus.port_name}: no servo answers (ids {', '.join(map(str, ids))} at "
                                       f"{bus.baud} baud): check power, cable, port and baud")
 
 

@@ -105,7 +105,7 @@ class OperatorReset:
                 return  # Enter: the operator says it is there (the grasp will tell)
 
 
-def checked_timeout(timeout_s, source: str = "--reset-timeout") -> float:
+def checked_timeout(timeout_s, source: str = "reset_timeout") -> float:
     """A reset's timeout in seconds: finite, positive, at most a day (one-line InputError otherwise)."""
     t = float(timeout_s)
     if not (math.isfinite(t) and 0.0 < t <= MAX_TIMEOUT_S):
@@ -124,7 +124,7 @@ def quoted_output(raw: bytes, limit: int = _OUTPUT_TAIL) -> str:
 class CommandReset:
     def __init__(self, command: str, timeout_s: float = DEFAULT_TIMEOUT_S):
         if not command.strip():
-            raise InputError("--reset", None, "command: needs a command, e.g. command:'./put_back.sh'")
+            raise InputError("reset", None, "command: needs a command, e.g. command:'./put_back.sh'")
         self.command = command
         self.timeout_s = checked_timeout(timeout_s)
         self.name = f"command {command!r}"
@@ -251,7 +251,7 @@ def parse_reset(spec: str | None, port: str, timeout_s: float = DEFAULT_TIMEOUT_
         return EmulatorReset(port, timeout_s=min(checked_timeout(timeout_s), DEFAULT_TIMEOUT_S))
     if spec.startswith("command:"):
         return CommandReset(spec[len("command:"):], timeout_s)
-    raise InputError("--reset", None, f"expected one of {', '.join(RESET_KINDS)}, got {spec!r}")
+    raise InputError("reset", None, f"expected one of {', '.join(RESET_KINDS)}, got {spec!r}")
 
 
 def wait_until(ready: Callable[[], bool], timeout_s: float, stop: Callable[[], bool], poll_s: float) -> bool:

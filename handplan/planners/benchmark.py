@@ -55,7 +55,7 @@ def parse_planners(text: str | None) -> tuple[str, ...]:
     names = tuple(t.strip() for t in text.split(",") if t.strip())
     bad = [n for n in names if n not in PLANNERS]
     if bad or not names:
-        raise InputError("--planners", None, f"unknown planner {bad[0] if bad else text!r}; expected a comma-separated "
+        raise InputError("planners", None, f"unknown planner {bad[0] if bad else text!r}; expected a comma-separated "
                                              f"list of {', '.join(PLANNERS)}")
     return names
 
@@ -95,24 +95,24 @@ def prepare_benchmark(scenario, model=None, planners=DEFAULT_PLANNERS, runs: int
     worker starts."""
     sc = _resolve(scenario)
     if runs < 1:
-        raise InputError("--runs", None, f"expected a positive count, got {runs}")
+        raise InputError("runs", None, f"expected a positive count, got {runs}")
     spec = sc.planner
     if time is not None:
         if not time > 0:
-            raise InputError("--time", None, f"expected a positive number of seconds, got {time}")
+            raise InputError("time", None, f"expected a positive number of seconds, got {time}")
         spec = dataclasses.replace(spec, time=float(time))
     if seed is not None:
         spec = dataclasses.replace(spec, seed=int(seed))
     if controls is not None:
         if controls not in ("discrete", "continuous"):
-            raise InputError("--controls", None, f"expected discrete or continuous, got {controls!r}")
+            raise InputError("controls", None, f"expected discrete or continuous, got {controls!r}")
         spec = dataclasses.replace(spec, controls=controls)
     planners = tuple(planners)
     if not planners:
-        raise InputError("--planners", None, "expected at least one planner")
+        raise InputError("planners", None, "expected at least one planner")
     for name in planners:
         if name not in PLANNERS:
-            raise InputError("--planners", None, f"unknown planner {name!r}; expected one of {', '.join(PLANNERS)}")
+            raise InputError("planners", None, f"unknown planner {name!r}; expected one of {', '.join(PLANNERS)}")
     if model is not None and not isinstance(model, (str, Path)):
         raise InputError("model", None, "the benchmark plans every run in a fresh process: pass a model file or sim, "
                                         "not a model object")
@@ -163,7 +163,7 @@ def run_prepared(job: BenchmarkJob, executor=None, log: str | Path | None = None
     seconds = _time.perf_counter() - t0
     if log is not None:
         text = merge_logs(job, results, executor_name, workers, started, seconds).encode()
-        save_or_keep(log, lambda path: atomic_write(path, lambda f: f.write(text)), "--log")
+        save_or_keep(log, lambda path: atomic_write(path, lambda f: f.write(text)), "log")
     budget = float(job.spec.time)
     planners = {}
     for name in job.planners:

@@ -109,15 +109,15 @@ def plan(scenario, model=None, planner: str | None = None, time: float | None = 
     changes = {}
     if planner is not None:
         if planner not in PLANNERS:
-            raise InputError("--planner", None, f"unknown planner {planner!r}; expected one of {', '.join(PLANNERS)}")
+            raise InputError("planner", None, f"unknown planner {planner!r}; expected one of {', '.join(PLANNERS)}")
         changes["name"] = planner
     if time is not None:
         if not 0 < time <= MAX_PLAN_TIME:
-            raise InputError("--time", None, f"expected a number of seconds in (0, {MAX_PLAN_TIME:g}], got {time}")
+            raise InputError("time", None, f"expected a number of seconds in (0, {MAX_PLAN_TIME:g}], got {time}")
         changes["time"] = float(time)
     if seed is not None:
         if not 0 <= seed <= MAX_SEED:
-            raise InputError("--seed", None, f"expected an integer in [0, {MAX_SEED}], got {seed}")
+            raise InputError("seed", None, f"expected an integer in [0, {MAX_SEED}], got {seed}")
         changes["seed"] = int(seed)
     if controls is not None:
         changes["controls"] = controls

@@ -556,7 +556,7 @@ class OmplSetup:
         elif name == "sst":
             planner = SST(si, p, **options)
         else:
-            raise InputError("--planner", None, f"unknown planner {name!r}; expected one of rrt, kpiece, est, sst")
+            raise InputError("planner", None, f"unknown planner {name!r}; expected one of rrt, kpiece, est, sst")
         return planner
 
     def close(self) -> None:

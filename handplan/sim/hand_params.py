@@ -271,7 +271,7 @@ def load_hand(spec: str | Path | dict | HandParams | None = None) -> HandParams:
         return _preset(text_spec)
     path = Path(text_spec)
     if not path.suffix and not path.exists():
-        raise InputError("--hand", None, f"unknown hand {text_spec!r}; expected a preset ({', '.join(PRESETS)}) or a YAML file")
+        raise InputError("hand", None, f"unknown hand {text_spec!r}; expected a preset ({', '.join(PRESETS)}) or a YAML file")
     if not path.is_file():
         raise InputError(path, None, "hand file not found")
     try:

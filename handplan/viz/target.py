@@ -46,7 +46,7 @@ def no_display_message(path: str | None = None) -> str:
             f"`handplan view {what} --summary` lists what it holds")
 
 
-def connect_url(addr: str | None, source: str = "--rerun") -> str:
+def connect_url(addr: str | None, source: str = "rerun") -> str:
     """A rerun gRPC URL from `connect=ADDR`: a full rerun URL, HOST:PORT, or a bare PORT."""
     if not addr:
         return DEFAULT_URL
@@ -101,7 +101,7 @@ def _check_listening(url: str, source: str) -> None:
                                        "viewer (gRPC); check the address, or save with --rerun FILE.rrd")
 
 
-def parse_target(text: str, source: str = "--rerun") -> Target:
+def parse_target(text: str, source: str = "rerun") -> Target:
     """Check a recording target; InputError names what was expected."""
     if not isinstance(text, str) or not text.strip():
         raise InputError(source, None, f"expected {TARGET_HELP}")
