@@ -51,17 +51,14 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 from handplan import stopping
 from handplan.argtypes import (MAX_ENSEMBLE, MAX_EPOCHS, MAX_HORIZON, MAX_SIM_TRANSITIONS, MAX_STARTS,
                                MIN_SIM_TRANSITIONS, count, seed)
-from handplan.bench.anchors import bucket_label, parse_buckets, reference_gp, reference_gp_bucket, reference_key
+from handplan.bench.anchors import parse_buckets
 from handplan.commands.train import add_on_off, load_training_data, object_feature_option, parse_index_list
 from handplan.commands.transfer import run_curve
-from handplan.data.dataset import load_any
-from handplan.data.paths import paths_from_file, starts_trained_on
-from handplan.data.rum import parse_rum_name, resolve_rum_path
-from handplan.outputs import atomic_write
 from handplan.dynamics.loading import load_model
 from handplan.dynamics.model import LearnedModel
 from handplan.dynamics.uncertainty import Capability, require
@@ -159,27 +156,12 @@ def _train_options(args) -> dict:
     return opts
 
 
-def _object_of(path: str) -> str | None:
-    parsed = parse_rum_name(path)
-    if parsed is None:
-        return None
-    return parsed.object if parsed.hand == "blue" else f"{parsed.object}_{parsed.hand}"
-
-
-def _cv_metadata(f: str) -> dict:
-    # a dataset file's own metadata says whether it is simulated (training defaults differ)
-    obj = _object_of(f)
-    return {"object": obj} if obj else {"object": None, **_file_metadata(f)}
-
-
 def run(args) -> int:
-    from handplan.progress import progress_bar
-
-    from handplan.dynamics.training import applied_choices
-
     import time
 
-    from handplan.bench import evaluate as ev
+    from handplan.progress import progress_bar
+
+    from handplan.bench import report as rp
 
     for flag, path in (("--plot", args.plot), ("--csv", args.csv)):
         if path:
@@ -207,70 +189,36 @@ def run(args) -> int:
                                                 "(--ensemble >= 2, no --prior) or a GP kind")
     target_paths = _target_paths(args)
     _check_rerun(args)
-    report = {"units": "median position RMSE, mm; horizons in steps at 10 Hz", "horizons": horizons,
-              "buckets": [list(b) for b in buckets], "files": {}}
-    curves = {}
-    csv_rows = []
     stopped = None  # the StopRequested that ended a cross-validation: what finished is reported
     t_start = time.perf_counter()
-    if args.model:
-        model = load_model(args.model)
-        if args.object:
-            model = model.with_object(args.object) if isinstance(model, LearnedModel) else \
-                _no_object_features(args.model)
-        report["training"] = applied_choices(model)
-        if args.uncertainty:
-            require(model, Capability.ROLLOUT_UNCERTAINTY, "--uncertainty needs an NN ensemble or a GP kind")
-        for f in args.paths:
-            paths = paths_from_file(f)
-            errs = ev.rollout_errors(model, paths, horizons, args.starts, args.seed, buckets=buckets,
-                                     uncertainty=args.uncertainty)
-            report["files"][f] = _file_report(errs, reference_key(f))
-            report["files"][f].update(_by_success(errs, paths))
-            seen = starts_trained_on(getattr(model, "info", {}), (p.states[0] for p in paths))
-            if seen:
-                report["files"][f]["trained_on_paths"] = seen
-                print(f"handplan evaluate: warning: {args.model} was trained on {len(seen)} of the {len(paths)} "
-                      f"paths of {f} ({', '.join(map(str, seen[:10]))}{', ...' if len(seen) > 10 else ''}): "
-                      "not a held-out score", file=sys.stderr)
-            curves[_label(f)] = errs
-        if args.rerun:
-            report["rerun"] = _rerun(args, model, horizons)
-    elif args.cv == "leave-one-path-out":
-        pooled = _pooled_paths(args.pool, args.paths)
-        report["pooling"] = {"files": list(args.pool), "paths": len(pooled)}
-        for f in args.paths:
-            paths = paths_from_file(f)
-            setup = ev.FoldSetup(paths, args.kind, _cv_metadata(f), _train_options(args), tuple(horizons),
-                                 args.starts, args.seed, pooled, tuple(buckets), args.uncertainty)
-            try:
-                with executor_from_args(args) as ex, \
-                        progress_bar(total=len(paths), desc=f"cv {_label(f)}", unit="path") as bar:
-                    errs, per_path = ev.leave_one_path_out_on(ex, setup, progress=bar.update_to)
-            except stopping.StopRequested as exc:
-                if exc.partial is None:
-                    raise
-                stopped, (errs, per_path) = exc, exc.partial
-                exc.kept = f"the report of the {len(per_path)} finished folds of {len(paths)} of {f}"
-                if not per_path:
-                    raise
-            key = reference_key(f)
-            report["files"][f] = dict(_file_report(errs, key), **_training_facts(per_path), per_path=per_path)
-            curves[f"{args.kind} {_label(f)}"] = errs
-            csv_rows += [_csv_row("leave-one-path-out", f, key, "fold", row["path"], 0, row, buckets)
-                         for row in per_path]
-            csv_rows.append(_csv_row("leave-one-path-out", f, key, "object", "", 0, report["files"][f], buckets))
-            if stopped is not None:
-                break
-    elif args.cv == "leave-one-object-out":
-        try:
-            csv_rows = _leave_one_object_out(args, horizons, buckets, target_paths, report, curves)
-        except stopping.StopRequested as exc:
-            if exc.partial is None:
-                raise
-            stopped, csv_rows = exc, exc.partial
-    else:
-        report["datasize"] = _datasize(args, horizons, buckets)
+    common = dict(horizons=horizons, buckets=buckets, starts=args.starts, seed=args.seed)
+    try:
+        if args.model:
+            model = _model(args)
+            out = rp.model_report(model, args.model, args.paths, uncertainty=args.uncertainty, **common)
+            if args.rerun:
+                out.doc["rerun"] = _rerun(args, model, horizons)
+        elif args.cv:
+            fold_args = dict(kind=args.kind, train_options=_train_options(args), pool=args.pool,
+                             uncertainty=args.uncertainty, bars=progress_bar, **common)
+            with executor_from_args(args) as ex:
+                if args.cv == "leave-one-path-out":
+                    out = rp.path_cv_report(ex, args.paths, **fold_args)
+                else:
+                    out = rp.object_cv_report(ex, args.paths, target_paths=target_paths, **fold_args)
+        else:
+            if not args.data:
+                raise InputError("--data", None, "--datasize needs training data (--data FILE...)")
+            out = rp.datasize_report(args.kind, load_training_data(args.data), args.paths,
+                                     parse_index_list(args.datasize, "--datasize"),
+                                     train_options=_train_options(args), **common)
+    except stopping.StopRequested as exc:
+        if exc.partial is None or not isinstance(exc.partial, rp.Report):
+            raise
+        stopped, out = exc, exc.partial
+    for line in out.warnings:
+        print(f"handplan evaluate: warning: {line}", file=sys.stderr)
+    report = out.doc
     report["wall_seconds"] = round(time.perf_counter() - t_start, 1)
     if stopped is not None:
         report["stopped"] = f"by {stopping.signal_name(stopped.signum)}: {stopped.kept}"
@@ -283,11 +231,14 @@ def run(args) -> int:
     # neither the report nor the other file
     writes = []
     if args.csv:
-        writes.append(lambda: save_or_keep(args.csv, lambda path: _write_csv(path, csv_rows), "--csv"))
-    if args.plot and curves:
-        objects = {key: _object_of(f) for f in args.paths for key in (_label(f), f"{args.kind} {_label(f)}")}
-        writes.append(lambda: save_or_keep(args.plot, lambda path: ev.plot_rmse(
-            curves, path, title="position RMSE vs horizon", objects=objects), "--plot"))
+        writes.append(lambda: save_or_keep(args.csv, lambda path: rp.write_csv(path, out.csv_rows), "--csv"))
+    if args.plot and out.curves:
+        from handplan.bench.evaluate import plot_rmse
+
+        objects = {key: rp.file_object(f) for f in args.paths
+                   for key in (rp.file_label(f), f"{args.kind} {rp.file_label(f)}")}
+        writes.append(lambda: save_or_keep(args.plot, lambda path: plot_rmse(
+            out.curves, path, title="position RMSE vs horizon", objects=objects), "--plot"))
     failed = []
     for write in writes:
         try:
@@ -301,19 +252,17 @@ def run(args) -> int:
     return 0
 
 
-def _by_success(errs, paths) -> dict:
-    """The file's successful and failed paths (its success flags) scored apart, on the same windows,
-    when it has both."""
-    groups = {"successful": [i for i, p in enumerate(paths) if p.success is True],
-              "failed": [i for i, p in enumerate(paths) if p.success is False]}
-    if not all(groups.values()):
-        return {}
-    return {"by_success": {label: dict(errs.of_paths(group).summary()["by_bucket"], paths=len(group))
-                           for label, group in groups.items()}}
-
-
-def _no_object_features(path):
-    raise InputError("--object", None, f"{path} is not a model with object features")
+def _model(args):
+    """--model, for --object's profile when given; it must say what its rollouts' spread is with
+    --uncertainty."""
+    model = load_model(args.model)
+    if args.object:
+        if not isinstance(model, LearnedModel):
+            raise InputError("--object", None, f"{args.model} is not a model with object features")
+        model = model.with_object(args.object)
+    if args.uncertainty:
+        require(model, Capability.ROLLOUT_UNCERTAINTY, "--uncertainty needs an NN ensemble or a GP kind")
+    return model
 
 
 def _target_paths(args) -> list[int]:
@@ -323,185 +272,6 @@ def _target_paths(args) -> list[int]:
     if ks != [0] and args.cv != "leave-one-object-out":
         raise InputError("--target-paths", None, "goes with --cv leave-one-object-out")
     return sorted(set(ks))
-
-
-def _leave_one_object_out(args, horizons, buckets, target_paths, report, curves) -> list[dict]:
-    """Each file held out in turn: trained on the other files (+ K of its own paths), tested on the rest."""
-    from handplan.progress import progress_bar
-
-    from pathlib import Path
-
-    from handplan.bench import evaluate as ev
-
-    if len(args.paths) < 2:
-        raise InputError("--paths", None, "leave-one-object-out needs at least two files (objects)")
-    if len({Path(f).resolve() for f in args.paths}) != len(args.paths):
-        raise InputError("--paths", None, "a file is given twice: it would be trained and tested on")
-    objects = [(_label(f), paths_from_file(f)) for f in args.paths]  # each file's own error first
-    # a dataset file names no hand: only RUM files of different hands are refused
-    hands = {parse_rum_name(f).hand for f in args.paths if parse_rum_name(f) is not None}
-    if len(hands) > 1:
-        raise InputError("--paths", None, f"RUM files of several hands ({', '.join(sorted(hands))}): "
-                                          "leave-one-object-out compares objects on one hand")
-    for f, (_, paths) in zip(args.paths, objects):
-        if max(target_paths) >= len(paths):
-            raise InputError("--target-paths", None, f"{f} has {len(paths)} paths: training on "
-                                                     f"{max(target_paths)} of them leaves none to test on")
-    pooled = _pooled_paths(args.pool, args.paths)
-    report["pooling"] = {"files": list(args.pool), "paths": len(pooled), "other_objects": len(args.paths) - 1}
-    meta = {"object": None, **(_file_metadata(args.paths[0]) if reference_key(args.paths[0]) is None else {})}
-    setup = ev.ObjectFoldSetup(objects, args.kind, meta, _train_options(args), tuple(horizons), args.starts,
-                               args.seed, tuple(buckets), pooled, args.uncertainty)
-    tasks = ev.object_fold_tasks(setup, target_paths)
-    stopped = None
-    try:
-        with executor_from_args(args) as ex, progress_bar(total=len(tasks), desc="cv objects", unit="fold") as bar:
-            results = ev.leave_one_object_out_on(ex, setup, tasks, progress=bar.update_to)
-    except stopping.StopRequested as exc:
-        if not exc.partial:
-            raise
-        stopped, results = exc, exc.partial
-        exc.kept = f"the report of the {len(results)} finished folds of {len(tasks)}"
-    report["target_paths"] = target_paths
-    rows = []
-    all_facts = []
-    for i, f in enumerate(args.paths):
-        key = reference_key(f)
-        by_k = {}
-        for k in target_paths:
-            r = results.get((i, k))
-            if r is None:
-                continue
-            facts = _fold_summary(r)
-            entry = dict(_file_report(r.errors, key), **facts, trained_on_own=list(r.trained_on),
-                         tested_on=list(r.tested_on))
-            by_k[str(k)] = entry
-            all_facts.append(facts)
-            rows.append(_csv_row("leave-one-object-out", f, key, "object", ";".join(r.tested_on), k, entry, buckets))
-            if k == target_paths[0]:
-                curves[f"{args.kind} {_label(f)} (K={k})"] = r.errors
-        report["files"][f] = {"object": key, "by_target_paths": by_k}
-    report.update(_training_facts(all_facts))
-    if args.uncertainty:
-        # the calibration a model of all these objects would store (train --variance-scale)
-        pooled_errs = ev.RolloutErrors()
-        for (i, k), r in results.items():
-            if k == target_paths[0]:
-                pooled_errs.extend(r.errors)
-        report["variance_scale"] = {"target_paths": target_paths[0], "fitted": pooled_errs.fit_variance_scale()}
-    if stopped is not None:
-        stopped.partial = rows  # the caller reports what finished, then stops
-        raise stopped
-    return rows
-
-
-def _fold_summary(r) -> dict:
-    return {"transitions": r.transitions, "fit_seconds": round(r.fit_seconds, 2), "training": r.choices}
-
-
-def _training_facts(rows: list[dict]) -> dict:
-    """The training choices shared by every fold (those that differ listed as such), transitions, fit time."""
-    if not rows:
-        return {}
-    choices = [{k: v for k, v in r["training"].items() if k != "transitions"} for r in rows]
-    shared = {k: v for k, v in choices[0].items() if all(c.get(k) == v for c in choices)}
-    varies = sorted({k for c in choices for k in c} - set(shared))
-    out = {"training": dict(shared, **({"varies_by_fold": varies} if varies else {})),
-           "training_transitions": [r["transitions"] for r in rows],
-           "fit_seconds": round(sum(r["fit_seconds"] for r in rows), 1)}
-    return out
-
-
-def _csv_row(cv: str, f: str, key, scope: str, tested: str, k: int, rep: dict, buckets) -> dict:
-    row = {"cv": cv, "file": f, "object": key or "", "scope": scope, "tested_on": tested, "target_paths": k,
-           "transitions": rep.get("transitions", "") if scope == "fold" else
-           sum(rep.get("training_transitions", [rep.get("transitions", 0)])),
-           "fit_seconds": rep.get("fit_seconds", "")}
-    for b in buckets:
-        label = bucket_label(b)
-        cell = rep.get("by_bucket", {}).get(label)
-        med = cell["median"] if isinstance(cell, dict) else cell
-        ref = reference_gp_bucket(key, b)
-        row[f"median_{label}"] = "" if med is None else round(med, 3)
-        row[f"reference_gp_{label}"] = "" if ref is None else ref
-        row[f"ratio_{label}"] = "" if med is None or ref is None else round(med / ref, 3)
-    return row
-
-
-def _write_csv(path: str, rows: list[dict]) -> None:
-    from handplan.bench.compare import format_csv
-
-    atomic_write(path, lambda f: f.write(format_csv(rows).encode()))
-
-
-def _pooled_paths(pool_files, cv_files) -> tuple:
-    """The paths of the --pool files; a file also cross-validated would train on its held-out paths."""
-    cv = {resolve_rum_path(f).resolve() for f in cv_files}
-    hands = {getattr(parse_rum_name(f), "hand", None) for f in cv_files}
-    pooled = []
-    for f in pool_files:
-        if resolve_rum_path(f).resolve() in cv:
-            raise InputError(f, "--pool", "this file is also cross-validated: its held-out paths would be trained on")
-        hand = getattr(parse_rum_name(f), "hand", None)
-        if hand not in hands:
-            raise InputError(f, "--pool", f"recorded on hand {hand or 'unknown'}, the --paths on "
-                                          f"{', '.join(sorted(str(h) for h in hands))}: pool paths of the same hand")
-        pooled += paths_from_file(f)
-    return tuple(pooled)
-
-
-def _datasize(args, horizons, buckets) -> dict:
-    from handplan.dynamics.training import train_model
-
-    import numpy as np
-
-    from handplan.bench import evaluate as ev
-
-    if not args.data:
-        raise InputError("--data", None, "--datasize needs training data (--data FILE...)")
-    sizes = parse_index_list(args.datasize, "--datasize")
-    data = load_training_data(args.data)
-    paths = [p for f in args.paths for p in paths_from_file(f)]
-    out = {}
-    n_episodes = data.n_episodes
-    rng = np.random.default_rng(args.seed)
-    order = rng.permutation(n_episodes)
-    for n in sizes:
-        # whole episodes, in a fixed random order, until n transitions (contexts stay meaningful)
-        lengths = np.bincount(data.episode, minlength=n_episodes)
-        take = order[: int(np.searchsorted(np.cumsum(lengths[order]), n) + 1)]
-        rows = np.flatnonzero(np.isin(data.episode, take))[:n]
-        model = train_model(args.kind, data.subset(rows), seed=args.seed, **_train_options(args))
-        errs = ev.rollout_errors(model, paths, horizons, args.starts, args.seed, buckets=buckets)
-        out[str(len(rows))] = {**{bucket_label(b): v for b, v in errs.bucket_median().items()},
-                               **{str(h): v for h, v in errs.median().items()}}
-    return out
-
-
-def _file_metadata(path: str) -> dict:
-    meta = load_any(path).metadata
-    return {k: meta[k] for k in ("object", "strategy") if meta.get(k) is not None}
-
-
-def _label(path: str) -> str:
-    from pathlib import Path
-
-    return Path(path).stem
-
-
-def _file_report(errs, key) -> dict:
-    """The summary of one file's errors, the reference GP's figure (and our ratio to it) beside each
-    bucket, and beside a horizon only at a bucket's mean horizon."""
-    summary = errs.summary()
-    for label, row in summary["by_bucket"].items():
-        lo, hi = (int(v) for v in label.split("-"))
-        ref = reference_gp_bucket(key, (lo, hi))
-        row["reference_gp"] = ref
-        row["ratio_to_reference"] = None if ref is None else row["median"] / ref
-    for h, row in summary["by_horizon"].items():
-        row["reference_gp"] = reference_gp(key, int(h))
-    summary["object"] = key
-    return summary
 
 
 def _print_report(report: dict) -> None:
@@ -579,7 +349,7 @@ def _rerun(args, model, horizons) -> dict:
     """The model's predictions and rollouts against the real paths, to rerun."""
     from handplan.viz import record_evaluation
 
-    summary = record_evaluation(model, args.paths, horizons, args.rerun, name=f"evaluate {_label(args.model)}")
+    summary = record_evaluation(model, args.paths, horizons, args.rerun, name=f"evaluate {Path(args.model).stem}")
     where = f"wrote {summary['file']}" if "file" in summary else f"sent to the viewer ({summary['target']})"
     print(f"handplan evaluate: rerun: {where}: {summary['paths']} paths, {summary['rollouts']} rollouts of "
           f"{summary['rollout_period']} steps", file=sys.stderr)
