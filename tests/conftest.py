@@ -73,3 +73,14 @@ def small_ensemble(shoot_data, tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("ensemble") / "cyl35_ensemble.npz"
     model.save(path)
     return path
+
+
+@pytest.fixture(scope="session")
+def small_local_gp(shoot_data, tmp_path_factory) -> Path:
+    """A local GP of cyl35 on `shoot_data` (a model that propagates its uncertainty by moments)."""
+    from handplan.dynamics.training import train_model
+
+    model = train_model("local-gp", shoot_data, seed=0)
+    path = tmp_path_factory.mktemp("local_gp") / "cyl35_local_gp.npz"
+    model.save(path)
+    return path

@@ -16,7 +16,7 @@ from handplan.errors import InputError
 from handplan.geometry import CollisionChecker
 from handplan.objects import get_object
 from handplan.planners import plan
-from handplan.planners.belief import BeliefAdapter, BeliefRisk
+from handplan.planners.belief import BeliefAdapter, BeliefRisk, MomentBeliefAdapter, belief_adapter
 from handplan.scenario import Goal, RobustSpec, scenario_from_dict
 
 from scenario_fixtures import SMALL  # noqa: E402  (tests/ is on sys.path)
@@ -115,6 +115,48 @@ def test_an_unreachable_goal_probability_gives_no_exact_plan(small_ensemble):
                             "<small certain>")
     p = plan(sc, model=str(small_ensemble), time=1.5)
     assert not p.exact and p.stats["belief"]["p_goal"] < 1.0
+
+
+def test_a_gp_belief_is_its_rollouts_moments(small_local_gp):
+    """A GP kind's belief steps its mean as the model does and its covariance by moment matching:
+    along any actions, the belief is the model's own `rollout_dist` (mean path and covariances)."""
+    from handplan.dynamics import load_model
+    from handplan.scenario_start import scenario_start
+
+    model = load_model(small_local_gp)
+    adapter = belief_adapter(model)
+    assert isinstance(adapter, MomentBeliefAdapter) and adapter.size == 4 + 16 + 1  # mean, covariance, age
+    hand, first, start_row = scenario_start(scenario_from_dict(SMALL, "<small>"))
+    ms = adapter.initial(hand, first, start_row)
+    actions = np.array([[1.0, -1.0]] * 5 + [[1.5, 0.0]] * 5)
+    dist = model.rollout_dist(start_row[None], actions[None], first[None])
+    xy = [dist.features.index("x"), dist.features.index("y")]
+    for t, a in enumerate(actions, start=1):
+        ms, ok = adapter.step(ms, a)
+        assert ok
+        np.testing.assert_allclose(adapter.pose(ms)[:2], dist.mean[0, t, :2], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(adapter.position_cov(ms), dist.cov[0, t][np.ix_(xy, xy)], rtol=1e-7, atol=1e-12)
+    cov = adapter.position_cov(ms)
+    assert np.all(np.linalg.eigvalsh(cov) > 0) and np.trace(cov) > np.trace(dist.cov[0, 1][np.ix_(xy, xy)])
+    # with feedback the covariance restarts from zero every 3 steps: the 4th step's is one step's
+    tracked = belief_adapter(model, feedback=3)
+    ms = tracked.initial(hand, first, start_row)
+    for a in actions[:3]:
+        ms, _ = tracked.step(ms, a)
+    mean3 = tracked.mean(ms).copy()
+    ms, _ = tracked.step(ms, actions[3])
+    one = model.step_covariance(mean3[None], actions[3][None], np.zeros((1, 4, 4)))[0]
+    np.testing.assert_allclose(tracked.position_cov(ms), one[np.ix_(xy, xy)], rtol=1e-12)
+    assert np.trace(tracked.position_cov(ms)) < np.trace(dist.cov[0, 4][np.ix_(xy, xy)])
+
+
+def test_a_robust_plan_with_a_gp_keeps_its_bounds(small_local_gp):
+    sc = scenario_from_dict({**SMALL, "planner": {**SMALL["planner"], "robust": {"collision": 0.05, "goal": 0.4}}},
+                            "<small robust gp>")
+    p = plan(sc, model=str(small_local_gp), time=20)
+    belief = p.stats["belief"]
+    assert p.exact and belief["p_goal"] >= 0.4 and belief["p_collision_max"] <= 0.05
+    assert belief["model"] == "belief"
 
 
 def test_a_model_without_a_distribution_is_refused_for_belief_planning(small_nn):

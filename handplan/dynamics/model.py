@@ -33,7 +33,7 @@ from handplan.outputs import atomic_write
 from handplan.data.transitions import fail_labels, initial_state_context
 from handplan.sim.planar_hand import PlanarHand
 from handplan.dynamics.regressor import get_regressor_class
-from handplan.dynamics.uncertainty import Capability, RolloutDistribution, require
+from handplan.dynamics.uncertainty import Capability, CapabilityError, RolloutDistribution, model_kind, require
 from handplan.errors import InputError, short_repr
 from handplan.layout import ACTION_DIM, COLUMN_INDEX, STATE_COLUMNS, STATE_DIM, wrap_angle
 from handplan.objects import OBJECT_NAMES, PROFILE_DESCRIPTOR, get_object, profile_descriptor
@@ -412,19 +412,28 @@ class LearnedModel:
 
     def _moment_covariances(self, path, a, ctx) -> np.ndarray:
         """(B, H + 1, k, k) covariances along the mean feature path (B, H + 1, k) by moment matching."""
-        n, reg = self.norm, self.regressor
         (B, H), k = a.shape[:2], len(self.features)
-        xs, ys = n["x_std"], n["y_std"]
-        in_scale = np.outer(xs[:k], xs[:k])
         cov = np.zeros((B, H + 1, k, k))
-        S_in = np.zeros((B, reg.d_in, reg.d_in))
         for t in range(H):
-            S_in[:, :k, :k] = cov[:, t] / in_scale
-            _, cov_y, cross_y = reg.predict_moments(self._step_inputs(path[:, t], a[:, t], ctx), S_in)
-            cov_delta = cov_y * np.outer(ys, ys)
-            cross = cross_y[:, :k, :] * xs[:k][None, :, None] * ys[None, None, :]  # Cov[f, delta]
-            cov[:, t + 1] = cov[:, t] + cov_delta + cross + cross.transpose(0, 2, 1)
+            cov[:, t + 1] = self.step_covariance(path[:, t], a[:, t], cov[:, t], ctx)
         return cov
+
+    def step_covariance(self, feats, actions, cov, ctx=None) -> np.ndarray:
+        """One step of moment matching (a GP kind, `propagation == "moments"`): the covariance
+        (B, k, k) of the next features given features ~ N(feats (B, k), cov (B, k, k)) and actions
+        (B, 2), the step's own variance and its cross-covariance with the input included."""
+        n, reg = self.norm, self.regressor
+        if reg.propagation != "moments":
+            raise CapabilityError("model", None, f"a {model_kind(self)} model does not propagate its uncertainty "
+                                                 "by moments")
+        k = len(self.features)
+        xs, ys = n["x_std"], n["y_std"]
+        S_in = np.zeros((len(feats), reg.d_in, reg.d_in))
+        S_in[:, :k, :k] = cov / np.outer(xs[:k], xs[:k])
+        _, cov_y, cross_y = reg.predict_moments(self._step_inputs(feats, actions, ctx), S_in)
+        cov_delta = cov_y * np.outer(ys, ys)
+        cross = cross_y[:, :k, :] * xs[:k][None, :, None] * ys[None, None, :]  # Cov[f, delta]
+        return cov + cov_delta + cross + cross.transpose(0, 2, 1)
 
     def rollout(self, start_state, actions, episode_start=None) -> np.ndarray:
         a = _actions(actions)

@@ -3,13 +3,17 @@
 `planner: {robust: {collision: 0.05, goal: 0.9, drop: 0.1}}` (or `plan --robust`)
 plans on the belief instead of the mean:
 
-- **The belief** of a planner state is the ensemble's particles: one state
-  per member, each member stepping its own particle (per-member rollouts, the
-  spread that compounds along a path, as the model's `rollout_dist` gives
-  it). Its position is a Gaussian: the particles' mean, and their covariance
-  times the model's calibrated variance scale (fitted on real paths, stored
-  in the model file; 1 when none was fitted). The planner's own state (the
-  mean pose and loads) is what OMPL's distances and projections see.
+- **The belief** of a planner state is, for an NN ensemble, its particles:
+  one state per member, each member stepping its own particle (per-member
+  rollouts, the spread that compounds along a path, as the model's
+  `rollout_dist` gives it); for a GP kind, the Gaussian of the features,
+  its covariance propagated by exact moment matching through the GP (the
+  reference group's uncertainty propagation) along the mean path. Its
+  position is a Gaussian: the particles' mean and covariance, or the
+  moments' position block, times the model's calibrated variance scale
+  (fitted on real paths, stored in the model file; 1 when none was fitted).
+  The planner's own state (the mean pose and loads) is what OMPL's
+  distances and projections see.
 - **Chance constraints on the position Gaussian**: a step is valid only when
   P(the object's profile, placed at a position drawn from the Gaussian,
   touches an obstacle) is at most `collision`; the goal is reached only when
@@ -57,48 +61,32 @@ FAR_STDS = 4.0
 SAMPLE_SEED = 20201
 
 
-class BeliefAdapter(LearnedAdapter):
-    """An ensemble model's belief: the model state is the M members' particles, (M * k,) flat, then the
-    steps since the belief was last collapsed to its mean (`feedback`)."""
+class _Belief(LearnedAdapter):
+    """A belief as the planner's model state: what OMPL sees (pose, loads, rows, the steering
+    look-ahead) is its mean; `position_cov` its position covariance (mm^2), scaled by the model's
+    calibrated variance scale. The last entry of the state counts the steps since the belief was
+    last collapsed to its mean (`feedback`)."""
 
     kind = "belief"
 
     def __init__(self, model, feedback: int | None = None):
-        hint = "belief-space planning steps an NN ensemble's members (train with --ensemble 3)"
-        require(model, Capability.ROLLOUT_UNCERTAINTY, hint)
-        if model.regressor.propagation != "members":
-            raise CapabilityError("model", None, f"a {model_kind(model)} model propagates its uncertainty by "
-                                                 f"{model.regressor.propagation}: {hint}")
         super().__init__(model)
-        self.members = int(model.regressor.ensemble)
         self.k = self.size
-        self.size = self.members * self.k + 1
         self.variance_scale = model.variance_scale
         self.feedback = None if feedback is None else int(feedback)
 
-    def particles(self, ms: np.ndarray) -> np.ndarray:
-        return ms[:-1].reshape(self.members, self.k)
-
     def mean(self, ms: np.ndarray) -> np.ndarray:
-        return self.particles(ms).mean(axis=0)
+        raise NotImplementedError
 
-    def initial(self, hand, episode_row, start_row) -> np.ndarray:
-        return np.append(np.tile(super().initial(hand, episode_row, start_row), self.members), 0.0)
+    def _collapse(self, age: float) -> bool:
+        """Whether the tracker has seen the object again (the belief restarts from its mean)."""
+        return self.feedback is not None and age >= self.feedback
 
     def pose(self, ms) -> tuple[float, float, float]:
         return super().pose(self.mean(ms))
 
     def hidden(self, ms: np.ndarray) -> tuple[float, float]:
         return super().hidden(self.mean(ms))
-
-    def step(self, ms: np.ndarray, action: np.ndarray, key: int | None = None) -> tuple[np.ndarray, bool]:
-        self.calls += self.members
-        parts, age = self.particles(ms), ms[-1]
-        if self.feedback is not None and age >= self.feedback:
-            # the tracker has seen the object again: the belief restarts from its mean
-            parts, age = np.repeat(parts.mean(axis=0)[None], self.members, axis=0), 0.0
-        nxt = self.model.step_members(parts[:, None, :], action[None, :], self.ctx)[:, 0]
-        return np.append(nxt.reshape(-1), age + 1.0), True
 
     def lookahead(self, ms: np.ndarray, actions: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
         # the steering heuristic looks ahead from the mean (it only ranks candidate actions)
@@ -110,11 +98,88 @@ class BeliefAdapter(LearnedAdapter):
     def rows(self, mstates: np.ndarray) -> np.ndarray:
         return super().rows(np.array([self.mean(ms) for ms in mstates]).reshape(len(mstates), self.k))
 
+
+class BeliefAdapter(_Belief):
+    """An NN ensemble's belief: the model state is the M members' particles, (M * k,) flat, then the
+    steps since the last collapse."""
+
+    def __init__(self, model, feedback: int | None = None):
+        super().__init__(model, feedback)
+        self.members = int(model.regressor.ensemble)
+        self.size = self.members * self.k + 1
+
+    def particles(self, ms: np.ndarray) -> np.ndarray:
+        return ms[:-1].reshape(self.members, self.k)
+
+    def mean(self, ms: np.ndarray) -> np.ndarray:
+        return self.particles(ms).mean(axis=0)
+
+    def initial(self, hand, episode_row, start_row) -> np.ndarray:
+        return np.append(np.tile(LearnedAdapter.initial(self, hand, episode_row, start_row), self.members), 0.0)
+
+    def step(self, ms: np.ndarray, action: np.ndarray, key: int | None = None) -> tuple[np.ndarray, bool]:
+        self.calls += self.members
+        parts, age = self.particles(ms), ms[-1]
+        if self._collapse(age):
+            parts, age = np.repeat(parts.mean(axis=0)[None], self.members, axis=0), 0.0
+        nxt = self.model.step_members(parts[:, None, :], action[None, :], self.ctx)[:, 0]
+        return np.append(nxt.reshape(-1), age + 1.0), True
+
     def position_cov(self, ms: np.ndarray) -> np.ndarray:
         """(2, 2) covariance of the object position (mm^2): the particles' spread (population), scaled."""
         p = self.particles(ms)[:, [self.ix, self.iy]]
         dev = p - p.mean(axis=0)
         return self.variance_scale * (dev.T @ dev) / self.members
+
+
+class MomentBeliefAdapter(_Belief):
+    """A GP kind's belief: the model state is the Gaussian of the features, its mean (k,) and
+    covariance (k * k,) flat, then the steps since the last collapse. The mean steps as the model's
+    mean does (the mean plan is today's); the covariance by exact moment matching through the GP
+    (`LearnedModel.step_covariance`), as the GP kinds' rollouts propagate it."""
+
+    def __init__(self, model, feedback: int | None = None):
+        super().__init__(model, feedback)
+        self.size = self.k + self.k * self.k + 1
+
+    def mean(self, ms: np.ndarray) -> np.ndarray:
+        return ms[:self.k]
+
+    def covariance(self, ms: np.ndarray) -> np.ndarray:
+        return ms[self.k:-1].reshape(self.k, self.k)
+
+    def initial(self, hand, episode_row, start_row) -> np.ndarray:
+        f = LearnedAdapter.initial(self, hand, episode_row, start_row)
+        return np.concatenate([f, np.zeros(self.k * self.k), [0.0]])  # the start is known
+
+    def step(self, ms: np.ndarray, action: np.ndarray, key: int | None = None) -> tuple[np.ndarray, bool]:
+        f, cov, age = self.mean(ms), self.covariance(ms), ms[-1]
+        if self._collapse(age):
+            cov, age = np.zeros_like(cov), 0.0
+        nxt, ok = LearnedAdapter.step(self, f, action)
+        cov_next = self.model.step_covariance(f[None], action[None], cov[None], self.ctx)[0]
+        return np.concatenate([nxt, cov_next.reshape(-1), [age + 1.0]]), ok
+
+    def position_cov(self, ms: np.ndarray) -> np.ndarray:
+        """(2, 2) covariance of the object position (mm^2), scaled."""
+        xy = [self.ix, self.iy]
+        return self.variance_scale * self.covariance(ms)[np.ix_(xy, xy)]
+
+
+#: the belief each way a model propagates its uncertainty
+BELIEFS = {"members": BeliefAdapter, "moments": MomentBeliefAdapter}
+
+
+def belief_adapter(model, feedback: int | None = None) -> _Belief:
+    """The belief of `model`: an NN ensemble's members, or a GP kind's moments."""
+    require(model, Capability.ROLLOUT_UNCERTAINTY, "belief-space planning needs a model that knows its "
+                                                   "uncertainty: an NN ensemble (train with --ensemble 3) or a GP kind")
+    kind = BELIEFS.get(model.regressor.propagation)
+    if kind is None:
+        raise CapabilityError("model", None, f"a {model_kind(model)} model propagates its uncertainty by "
+                                             f"{model.regressor.propagation}: belief-space planning steps an "
+                                             "NN ensemble's members or a GP's moments")
+    return kind(model, feedback)
 
 
 class BeliefRisk:

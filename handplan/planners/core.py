@@ -23,7 +23,7 @@ from handplan.errors import InputError
 from handplan.failure import FailureGate
 from handplan.geometry import CollisionChecker
 from handplan.layout import CONTROL_PERIOD
-from handplan.planners.belief import BeliefAdapter
+from handplan.planners.belief import belief_adapter
 from handplan.planners.models import resolve_model
 from handplan.planners.plan_file import Plan, PlanTree
 from handplan.planners.problem import OmplSetup, PlanningProblem, seed_ompl
@@ -73,7 +73,7 @@ def build_problem(scenario, model=None, *, planner_spec=None, gate="scenario", t
     adapter, label = resolve_model(model, sc)
     if (planner_spec or sc.planner).robust is not None and adapter.kind == "learned":
         # the sim, deterministic, keeps its own
-        adapter = BeliefAdapter(adapter.model, feedback=(planner_spec or sc.planner).robust.feedback)
+        adapter = belief_adapter(adapter.model, feedback=(planner_spec or sc.planner).robust.feedback)
     if gate == "scenario":
         gate_obj = FailureGate.resolve(sc.gate)
         if threshold is None and sc.gate is not None:
