@@ -43,7 +43,7 @@ import numpy as np
 from handplan.bench import evaluate as ev
 from handplan.data.dataset import Dataset
 from handplan.data.paths import paths_from_file
-from handplan.hardware.emulator import ServoEmulator
+from handplan.emulator.server import ServoEmulator
 from handplan.hardware.hand import StopReason
 from handplan.hardware.real_hand import open_real_hand
 from handplan.stopping import run_script

@@ -29,7 +29,7 @@ from handplan.hardware.camera import Intrinsics  # noqa: E402
 from handplan.hardware.marker_layout import MARKER_NAMES, square_corners  # noqa: E402
 from handplan.hardware.markers import MarkerTracker  # noqa: E402
 from handplan.layout import wrap_angle  # noqa: E402
-from handplan.hardware.synthetic_camera import DEFAULT_INTRINSICS, SyntheticCamera  # noqa: E402
+from handplan.emulator.camera import DEFAULT_INTRINSICS, SyntheticCamera  # noqa: E402
 from handplan.stopping import run_script
 
 cv2.setNumThreads(1)

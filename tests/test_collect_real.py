@@ -27,12 +27,14 @@ from handplan.data.rum import read_raw_episodes, read_validation_paths, write_va
 from handplan.data.transitions import STEP_FLAGS, Episode
 from handplan.errors import InputError
 from handplan.hardware.calibration import save_calibration
-from handplan.hardware.emulator import ServoEmulator
-from handplan.hardware.emulator_state import read_reset_request, reset_request_path
+from handplan.emulator.server import ServoEmulator
+from handplan.emulator.state import read_reset_request, reset_request_path
 from handplan.hardware.episodes import EndDetector, GraspRegion, observation_flags
 from handplan.hardware.hand import StopReason
 from handplan.hardware.real import open_for_tracking
-from handplan.hardware.resets import CommandReset, EmulatorReset, OperatorReset, ResetFailed, parse_reset
+from handplan.commands._flags import real_camera, real_reset
+from handplan.emulator.reset import EmulatorReset
+from handplan.hardware.resets import CommandReset, OperatorReset, ResetFailed, parse_reset
 from hardware_fixtures import LATENCY, QUICK_GRASP, wait_for  # noqa: E402  (tests/ is on sys.path)
 
 ENV = dict(os.environ, OMP_NUM_THREADS="1")
@@ -313,7 +315,7 @@ def fast_emulator():
 
 def _library_run(emu) -> RealRun:
     """`collect --real --camera synthetic --reset emulator` on `fast_emulator`, at a faster control rate."""
-    return RealRun(hand=lambda: open_for_tracking(port=emu.path, baud=1_000_000, camera="synthetic",
+    return RealRun(hand=lambda: open_for_tracking(port=emu.path, baud=1_000_000, camera=real_camera("synthetic", emu.path),
                                                   calibration=QUICK_GRASP, background_camera=True, require_object=False,
                                                   latency_ms=LATENCY),
                    reset=EmulatorReset(emu.path), period=FAST_PERIOD)
@@ -350,7 +352,7 @@ def test_a_finished_run_puts_the_object_back_so_the_next_one_starts_with_a_grasp
 
 def test_the_look_before_a_grasp_counts_frames_so_a_slow_camera_still_sees_the_object(fast_emulator):
     region = GraspRegion.around(load_hand("blue").palm_center)
-    with open_for_tracking(port=fast_emulator.path, baud=1_000_000, camera="synthetic", calibration=QUICK_GRASP,
+    with open_for_tracking(port=fast_emulator.path, baud=1_000_000, camera=real_camera("synthetic", fast_emulator.path), calibration=QUICK_GRASP,
                            background_camera=True, require_object=False, latency_ms=LATENCY) as hand:
         observe = hand.observe
 
@@ -414,10 +416,13 @@ def test_grasp_region_and_reset_specs_are_checked():
         with pytest.raises(InputError, match="grasp_region"):
             GraspRegion.parse(bad)
     with pytest.raises(InputError, match="reset"):
-        parse_reset("robot", "/dev/null")
+        parse_reset("robot")
     with pytest.raises(InputError, match="reset"):
-        parse_reset("command:  ", "/dev/null")
-    assert parse_reset(None, "/dev/null").name == "operator"
+        parse_reset("command:  ")
+    assert parse_reset(None).name == "operator"
+    with pytest.raises(InputError, match="reset"):
+        parse_reset("emulator")  # the hardware package knows no emulator: the command names it
+    assert real_reset("emulator", "/dev/null", 5.0).name == "emulator"
 
 
 def test_a_reset_command_must_exit_zero_in_time():
@@ -489,9 +494,9 @@ def test_a_reset_commands_output_is_quoted_on_one_printable_bounded_line():
 def test_reset_timeouts_must_be_finite_positive_seconds():
     for bad in (float("nan"), float("inf"), 0.0, -1.0, 1e9):
         with pytest.raises(InputError, match="reset_timeout"):
-            parse_reset("command:true", "/dev/null", bad)
+            parse_reset("command:true", bad)
         with pytest.raises(InputError, match="reset_timeout"):
-            parse_reset("emulator", "/dev/null", bad)
+            real_reset("emulator", "/dev/null", bad)
 
 
 def test_the_operator_reset_stops_at_once_when_standard_input_is_closed():

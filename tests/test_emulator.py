@@ -17,9 +17,9 @@ from handplan.errors import InputError
 from handplan.hardware.bus import ServoBus
 from handplan.hardware.calibration import load_calibration
 from handplan.hardware.control_table import XM430_MODEL
-from handplan.hardware.emulator import ServoEmulator
-from handplan.hardware.emulator_faults import parse_faults
-from handplan.hardware.emulator_state import emulator_state_provider
+from handplan.emulator.server import ServoEmulator
+from handplan.emulator.faults import parse_faults
+from handplan.emulator.state import emulator_state_provider
 from hardware_fixtures import FAST, LATENCY, wait_for  # noqa: E402  (tests/ is on sys.path)
 
 
@@ -148,8 +148,8 @@ def test_state_provider_gives_the_sim_row_to_another_reader():
 _TRUNCATES = textwrap.dedent("""
     import os, time
     import numpy as np
-    from handplan.hardware.emulator import ServoEmulator
-    from handplan.hardware.emulator_state import emulator_state_provider, state_path
+    from handplan.emulator.server import ServoEmulator
+    from handplan.emulator.state import emulator_state_provider, state_path
     with ServoEmulator(baud=1000000, sim=None) as emu:
         provider = emulator_state_provider(emu.path)
         published = lambda: np.all(np.isfinite(provider()[11:13]))  # free servos: the loads only
@@ -216,7 +216,7 @@ def test_state_file_is_private_and_never_follows_a_planted_link(tmp_path, monkey
     import tempfile
 
     from handplan.errors import HandplanError
-    from handplan.hardware.emulator_state import StatePublisher, state_dir, state_path
+    from handplan.emulator.state import StatePublisher, state_dir, state_path
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # a temp folder of the test's own
     victim = tmp_path / "victim.txt"

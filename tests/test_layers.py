@@ -16,7 +16,8 @@ LAYERS = [
     {"objects"},  # object profiles
     {"sim"},  # the pymunk planar hand and its parameters
     {"data"},  # file formats, datasets, paths
-    {"hardware"},  # the Hand protocol and its hands (sim, real, emulated), the one episode loop
+    {"hardware"},  # the Hand protocol and its hands (sim, real), the one episode loop, servo bus, vision
+    {"emulator"},  # the servo emulator, its synthetic camera and reset: production code below never imports it
     {"scenario", "scenario_start"},
     {"collection"},  # autonomous data collection on any hand
     {"dynamics"},  # learned transition models (the sim prior collects sim data)

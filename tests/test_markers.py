@@ -18,7 +18,7 @@ from handplan.hardware.marker_layout import (MarkerLayout, MarkerSpec, load_mark
                                             square_corners)
 from handplan.hardware.markers import MarkerTracker, edge_refined_corners, open_pose_source  # noqa: E402
 from handplan.hardware.pose import PoseSource  # noqa: E402
-from handplan.hardware.synthetic_camera import DEFAULT_INTRINSICS, SyntheticCamera  # noqa: E402
+from handplan.emulator.camera import synthetic_pose_source, DEFAULT_INTRINSICS, SyntheticCamera  # noqa: E402
 
 cv2.setNumThreads(1)
 
@@ -321,8 +321,8 @@ def test_camera_specs_that_are_not_sources(tmp_path):
         open_camera(str(tmp_path / ""))  # a folder holding no images
     with pytest.raises(InputError, match="needs its intrinsics"):
         open_pose_source("0")
-    with pytest.raises(InputError, match="state provider"):
-        open_pose_source("synthetic")
+    with pytest.raises(InputError, match="synthetic_pose_source"):
+        open_pose_source("synthetic")  # the emulator's camera is opened by the emulator package
 
 
 def test_synthetic_pose_source_tracks_the_simulated_hand():
@@ -330,7 +330,7 @@ def test_synthetic_pose_source_tracks_the_simulated_hand():
 
     hand = SimHand("cyl35", seed=0)
     assert hand.grasp()
-    with open_pose_source("synthetic", state_provider=hand.observe, obj="cyl35") as tracker:
+    with synthetic_pose_source(hand.observe, obj="cyl35") as tracker:
         tracker.wait_for_markers(timeout=1.0, require_fingers=True)
         for _ in range(3):
             hand.apply((-1.0, 1.0))

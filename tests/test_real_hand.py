@@ -23,7 +23,7 @@ from handplan.errors import HandplanError, InputError
 from handplan.hardware.calibration import (
     ActuatorCalibration, calibration_from_dict, load_calibration, save_calibration,
 )
-from handplan.hardware.emulator import ServoEmulator
+from handplan.emulator.server import ServoEmulator
 from handplan.hardware.hand import Hand
 from handplan.hardware.pose import PoseReading
 from handplan.hardware.real_hand import open_real_hand

@@ -18,7 +18,7 @@ import yaml
 
 from handplan.cli import main
 from handplan.hardware.calibration import save_calibration
-from handplan.hardware.emulator import ServoEmulator
+from handplan.emulator.server import ServoEmulator
 from handplan.planners import plan
 from handplan.scenario import scenario_from_dict
 from hardware_fixtures import QUICK_GRASP, child_pids, wait_for  # noqa: E402  (tests/ is on sys.path)
@@ -156,7 +156,7 @@ def test_a_servo_dying_mid_run_is_named_and_the_other_released(tmp_path, emulato
 
 
 def test_emulator_killed_mid_run_ends_track_real_in_one_line(tmp_path):
-    from handplan.hardware.emulator_state import emulator_state_provider
+    from handplan.emulator.state import emulator_state_provider
 
     sc = scenario_from_dict(SMALL, "<small>")
     scen = tmp_path / "small.yaml"

@@ -16,8 +16,9 @@ from handplan.data.rum import read_validation_paths
 from handplan.errors import InputError
 from handplan.hardware.episodes import GraspRegion
 from handplan.rate import control_period
+from handplan.commands._flags import real_camera, real_reset
 from handplan.hardware.real import open_for_tracking
-from handplan.hardware.resets import checked_timeout, parse_reset
+from handplan.hardware.resets import checked_timeout
 from handplan.objects import get_object
 from handplan.outputs import check_output, save_or_keep
 from handplan.progress import progress_bar
@@ -55,7 +56,7 @@ def _checked(args) -> str:
 
 def run_real(args) -> int:
     obj = _checked(args)
-    reset = parse_reset(args.reset, args.port, args.reset_timeout)
+    reset = real_reset(args.reset, args.port, args.reset_timeout)
     region = GraspRegion.parse(args.grasp_region) if args.grasp_region else None
     if args.rerun:
         from handplan.viz.target import parse_target
@@ -63,7 +64,8 @@ def run_real(args) -> int:
         parse_target(args.rerun)
 
     def open_hand():
-        return open_for_tracking(port=args.port, baud=args.baud, camera=args.camera, intrinsics=args.intrinsics,
+        return open_for_tracking(port=args.port, baud=args.baud, camera=real_camera(args.camera, args.port),
+                                 intrinsics=args.intrinsics,
                                  calibration=args.calibration, object_name=obj,
                                  background_camera=True, require_object=False, latency_ms=args.latency_ms)
 

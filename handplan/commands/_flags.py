@@ -1,5 +1,7 @@
 """Flags several commands share, and what they turn into: online adaptation (track, compare), the
-sim's drift (track, compare), the executor (collect, compare, evaluate, plan, calibrate)."""
+sim's drift (track, compare), the executor (collect, compare, evaluate, plan, calibrate), the real
+hand's camera and reset (track --real, collect --real: `synthetic` and `emulator` are the
+emulator's, which the library below never imports)."""
 
 from __future__ import annotations
 
@@ -62,3 +64,24 @@ def add_executor_arguments(parser, default_workers: int | None = None) -> None:
 def executor_from_args(args, retries: int = DEFAULT_RETRIES) -> Executor:
     """The executor `--executor` and `--workers` ask for (one-line errors for bad values)."""
     return get_executor(getattr(args, "executor", "local") or "local", getattr(args, "workers", None), retries)
+
+
+def real_camera(camera, port: str):
+    """What --camera names, for `hardware.real.open_for_tracking`: a device, video or image folder as
+    given, or for `synthetic` the emulator's synthetic camera on `port`, opened now (each call a new
+    one)."""
+    if isinstance(camera, str) and camera.strip().lower() == "synthetic":
+        # the hardware stack (OpenCV through the camera) only when a real hand is opened
+        from handplan.emulator.camera import synthetic_pose_source
+        from handplan.emulator.state import emulator_state_provider
+
+        return synthetic_pose_source(emulator_state_provider(port))
+    return camera
+
+
+def real_reset(spec: str | None, port: str, timeout_s: float):
+    """What --reset names (operator, command:CMD, or the emulator's on `port`)."""
+    from handplan.emulator.reset import emulator_resets
+    from handplan.hardware.resets import parse_reset
+
+    return parse_reset(spec, timeout_s, named=emulator_resets(port))

@@ -142,8 +142,8 @@ def _emit(args, summary: dict, lines: list[str]) -> None:
 
 
 def _emulate(args) -> int:
-    from handplan.hardware.emulator import ServoEmulator
-    from handplan.hardware.emulator_faults import parse_faults
+    from handplan.emulator.server import ServoEmulator
+    from handplan.emulator.faults import parse_faults
 
     sim = None if str(args.sim).lower() in ("none", "off", "") else args.sim
     if sim is not None:

@@ -50,7 +50,7 @@ import yaml
 from handplan.argtypes import MAX_BAUD, MAX_STEPS, add_rate_argument, count, number, seed
 from handplan.control import (check_plan, controller_model, controller_unavailable, start_from_grasp, step_time,
                               track_scenario)
-from handplan.commands._flags import adapt_options, add_adapt_arguments, add_drift_argument
+from handplan.commands._flags import adapt_options, add_adapt_arguments, add_drift_argument, real_camera
 from handplan.control.drift import parse_drift
 from handplan.data.run_file import write_run
 from handplan.dynamics.coverage import coverage_warnings
@@ -352,8 +352,9 @@ def _real_hand(args, scenario):
     from handplan.hardware.real import open_for_tracking
 
     with progress_bar(desc="track: pre-flight checks (camera, markers, servos)", unit="s"):
-        return open_for_tracking(port=args.port, baud=args.baud, camera=args.camera, intrinsics=args.intrinsics,
-                                 calibration=args.calibration, object_name=scenario.profile().name)
+        return open_for_tracking(port=args.port, baud=args.baud, camera=real_camera(args.camera, args.port),
+                                 intrinsics=args.intrinsics, calibration=args.calibration,
+                                 object_name=scenario.profile().name)
 
 
 def _print(f, scenario) -> None:

@@ -1,4 +1,7 @@
-"""Hands behind one protocol: the simulated hand here, the real Dynamixel hand later."""
+"""Hands behind one protocol (`hand`): the simulated hand (`sim_hand`) and the real Dynamixel hand
+(`real_hand` over the servo bus `bus`, its safety layer, calibration and release guardian; the camera
+and marker tracking in `camera` and `markers`), and the one episode loop (`loop`). The emulator of
+the real hand is the package above, `handplan.emulator`."""
 
 import importlib
 

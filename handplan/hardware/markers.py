@@ -55,7 +55,6 @@ from handplan.hardware.camera import (FrameSource, Intrinsics, import_cv2, load_
 from handplan.hardware.marker_layout import (FINGER_NAMES, MarkerLayout, MarkerSpec, aruco_dictionary,
                                             load_marker_layout, square_corners, validate_layout)
 from handplan.hardware.pose import PoseReading
-from handplan.hardware.synthetic_camera import SyntheticCamera
 from handplan.layout import wrap_angle
 
 
@@ -556,30 +555,16 @@ def _empty_reading(reason: str, stamp: float) -> PoseReading:
 
 
 def open_pose_source(camera: str | int, intrinsics: str | Path | Intrinsics | None = None,
-                     state_provider=None, layout: str | Path | MarkerLayout | None = None,
-                     **synthetic_options) -> MarkerTracker:
-    """A marker tracker over the camera a `--camera` value names.
-
-    camera: "synthetic" (renders the markers from `state_provider()`, a callable
-    returning the current (13,) RUM row: the sim run through the real pipeline),
-    a device index ("0"), a video file or an image folder. Real cameras need
-    `intrinsics` (a file or an `Intrinsics`); the synthetic camera brings its own
-    unless given. `synthetic_options` go to `SyntheticCamera` (noise, tilt_deg, obj...).
-    """
-    if isinstance(layout, (str, Path)):
-        layout = load_marker_layout(layout)
-    layout = validate_layout(layout or MarkerLayout())
+                     layout: str | Path | MarkerLayout | None = None) -> MarkerTracker:
+    """A marker tracker over the camera a `--camera` value names: a device index ("0"), a video
+    file or an image folder, with its `intrinsics` (a file or an `Intrinsics`). The emulator's
+    synthetic camera is `handplan.emulator.camera.synthetic_pose_source`."""
+    layout = checked_layout(layout)
     if isinstance(intrinsics, (str, Path)):
         intrinsics = load_intrinsics(intrinsics)
     if isinstance(camera, str) and camera.strip().lower() == "synthetic":
-        if state_provider is None:
-            raise InputError("camera", None, "the synthetic camera renders the simulated state; "
-                                               "it needs a state provider (a simulated hand)")
-        frames = SyntheticCamera(state_provider, intrinsics=intrinsics, layout=layout, **synthetic_options)
-        return MarkerTracker(frames, frames.intrinsics, layout)
-    if synthetic_options:
-        raise InputError("camera", None,
-                         f"options {', '.join(sorted(synthetic_options))} only apply to the synthetic camera")
+        raise InputError("camera", None, "the synthetic camera renders the emulator's simulated state: "
+                                         "open it with handplan.emulator.camera.synthetic_pose_source")
     if intrinsics is None:
         raise InputError("intrinsics", None,
                          "a real camera or recording needs its intrinsics file (fx, fy, cx, cy, distortion)")
@@ -589,3 +574,10 @@ def open_pose_source(camera: str | int, intrinsics: str | Path | Intrinsics | No
     except HandplanError:
         frames.close()
         raise
+
+
+def checked_layout(layout: str | Path | MarkerLayout | None = None) -> MarkerLayout:
+    """A marker layout from a file, a `MarkerLayout` or the default, checked."""
+    if isinstance(layout, (str, Path)):
+        layout = load_marker_layout(layout)
+    return validate_layout(layout or MarkerLayout())

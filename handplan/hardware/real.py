@@ -1,8 +1,8 @@
 """The real hand as `handplan track --real` opens it: servos, camera and markers together.
 
 `open_for_tracking` checks everything before anything moves: the camera (a
-device index, a video, an image folder, or `synthetic`: markers rendered from
-the state that `handplan hand emulate` publishes for its pty), the markers
+device index, a video, an image folder, or a pose source already open: the
+emulator's synthetic camera, `handplan.emulator.camera`), the markers
 seen at least once, then the port and both servos. The result is a
 `RealHand`; leaving its `with` block (or any exit of the process) releases
 the torque. `background_camera=True` reads the camera in its own thread
@@ -14,8 +14,7 @@ it back first), the camera still has to deliver frames.
 from __future__ import annotations
 
 from handplan.errors import InputError
-from handplan.hardware.emulator_state import emulator_state_provider
-from handplan.hardware.markers import open_pose_source
+from handplan.hardware.markers import MarkerTracker, open_pose_source
 from handplan.hardware.pose_reader import BackgroundPoseSource
 from handplan.hardware.real_hand import open_real_hand
 
@@ -28,10 +27,7 @@ def open_for_tracking(port: str, baud: int = 57600, camera=None, intrinsics=None
     if camera is None:
         raise InputError("camera", None, "tracking needs a camera: a device index, a video file, an image "
                                            "folder, or synthetic (with `handplan hand emulate`)")
-    provider = None
-    if str(camera).strip().lower() == "synthetic":
-        provider = emulator_state_provider(port)
-    source = open_pose_source(camera, intrinsics, state_provider=provider)
+    source = camera if isinstance(camera, MarkerTracker) else open_pose_source(camera, intrinsics)
     try:
         if require_object:
             source.wait_for_markers(MARKER_TIMEOUT_S)

@@ -10,7 +10,8 @@ ends once the object is back where the hand can grasp it:
   in its own process group, ended when CMD exits or times out (whatever it
   left running goes with it) and when the collector dies, even by SIGKILL;
 - `emulator`: ask `handplan hand emulate` on the hand's port to offer the
-  object again (`emulator_state.request_reset`), then wait for it to be seen.
+  object again, then wait for it to be seen (`handplan.emulator.reset`: the
+  command passes it in, `named`; this package never imports the emulator).
 
 A reset that fails raises `ResetFailed` with what went wrong; the collector
 pauses on it (finished episodes are on disk) instead of grasping at nothing.
@@ -32,9 +33,8 @@ import time
 from typing import Callable, Protocol
 
 from handplan.errors import HandplanError, InputError
-from handplan.hardware.emulator_state import request_reset, reset_answered
 
-RESET_KINDS = ("operator", "command:CMD", "emulator")
+RESET_KINDS = ("operator", "command:CMD")  # and what `parse_reset(named=...)` adds
 DEFAULT_TIMEOUT_S = 60.0
 MAX_TIMEOUT_S = 86_400.0
 _OUTPUT_TAIL = 300  # characters of a failed command's output quoted in the message
@@ -220,38 +220,19 @@ def _tail(f) -> bytes:
     return f.read()
 
 
-class EmulatorReset:
-    name = "emulator"
-
-    def __init__(self, port: str, timeout_s: float = 20.0):
-        self.port = port
-        self.timeout_s = float(timeout_s)
-
-    def __call__(self, wait_for_object: ObjectWait, say: Callable[[str], None]) -> None:
-        try:
-            number = request_reset(self.port)
-        except InputError as exc:
-            raise ResetFailed(str(exc)) from None
-        say("waiting for the emulator to offer the object again")
-        end = time.monotonic() + self.timeout_s
-        # the emulator's answer first: the object seen right after the release may be the one falling away
-        if not wait_until(lambda: reset_answered(self.port) >= number, self.timeout_s, lambda: False, 0.05):
-            raise ResetFailed(f"the emulator on {self.port} did not offer the object within {self.timeout_s:g} s")
-        if not wait_for_object(max(end - time.monotonic(), 1.0), lambda: False):
-            raise ResetFailed(f"the emulator on {self.port} did not offer the object within {self.timeout_s:g} s")
-
-
-def parse_reset(spec: str | None, port: str, timeout_s: float = DEFAULT_TIMEOUT_S) -> Reset:
-    """The reset a `--reset` value names."""
+def parse_reset(spec: str | None, timeout_s: float = DEFAULT_TIMEOUT_S,
+                named: dict[str, Callable[[float], Reset]] | None = None) -> Reset:
+    """The reset a `--reset` value names; `named` adds resets made elsewhere, each from the timeout
+    (the emulator's: `handplan.emulator.reset`)."""
     spec = (spec or "operator").strip()
     checked_timeout(timeout_s)
     if spec == "operator":
         return OperatorReset()
-    if spec == "emulator":
-        return EmulatorReset(port, timeout_s=min(checked_timeout(timeout_s), DEFAULT_TIMEOUT_S))
+    if spec in (named or {}):
+        return named[spec](timeout_s)
     if spec.startswith("command:"):
         return CommandReset(spec[len("command:"):], timeout_s)
-    raise InputError("reset", None, f"expected one of {', '.join(RESET_KINDS)}, got {spec!r}")
+    raise InputError("reset", None, f"expected one of {', '.join(RESET_KINDS + tuple(named or ()))}, got {spec!r}")
 
 
 def wait_until(ready: Callable[[], bool], timeout_s: float, stop: Callable[[], bool], poll_s: float) -> bool:

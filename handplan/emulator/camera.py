@@ -10,7 +10,7 @@ corners, pose from pixels), so its errors and failure modes are exercised::
     hand = SimHand("cyl35"); hand.grasp()
     camera = SyntheticCamera(hand.observe, obj="cyl35")
     tracker = MarkerTracker(camera, camera.intrinsics, camera.layout)
-    # or, as `--camera synthetic` does: open_pose_source("synthetic", state_provider=hand.observe)
+    # or, as `--camera synthetic` does: synthetic_pose_source(hand.observe)
 
 `provider` is called from the thread that reads the tracker; it should return
 a copy of the current row (a `Hand.observe()` does).
@@ -34,6 +34,7 @@ import numpy as np
 
 from handplan.errors import InputError
 from handplan.hardware.camera import Frame, Intrinsics, import_cv2, undistort_points
+from handplan.hardware.markers import MarkerTracker, checked_layout
 from handplan.hardware.marker_layout import FINGER_NAMES, MARKER_NAMES, MarkerLayout, square_corners, validate_layout
 from handplan.objects import get_object
 
@@ -260,3 +261,14 @@ class SyntheticCamera:
         pts = np.stack([xs.ravel(), ys.ravel()], axis=1)
         ideal = undistort_points(pts, k, to_pixels=True).astype(np.float32).reshape(self.height, self.width, 2)
         return ideal[..., 0].copy(), ideal[..., 1].copy()
+
+
+def synthetic_pose_source(state_provider: Callable[[], np.ndarray], intrinsics: Intrinsics | None = None,
+                          layout=None, **options) -> MarkerTracker:
+    """A marker tracker over a `SyntheticCamera` rendering `state_provider()` (the emulator's
+    state: `handplan.emulator.state.emulator_state_provider(port)`, or a simulated hand's
+    `observe`): the sim run through the real tracking pipeline. `options` go to the camera
+    (noise, tilt_deg, obj...)."""
+    layout = checked_layout(layout)
+    frames = SyntheticCamera(state_provider, intrinsics=intrinsics, layout=layout, **options)
+    return MarkerTracker(frames, frames.intrinsics, layout)

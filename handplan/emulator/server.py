@@ -40,7 +40,7 @@ an actuator closes past the open angle.
         emu.servos[1].torque_enabled, emu.state_row()
 
 The sim's RUM row is also published for other processes
-(`handplan.hardware.emulator_state.emulator_state_provider(emu.path)`).
+(`handplan.emulator.state.emulator_state_provider(emu.path)`).
 """
 
 from __future__ import annotations
@@ -61,9 +61,9 @@ from handplan.errors import InputError
 from handplan.hardware import protocol
 from handplan.hardware.bus import check_baud
 from handplan.hardware.calibration import HandCalibration, load_calibration
-from handplan.hardware.emulated_servo import EmulatedServo
-from handplan.hardware.emulator_faults import OVERHEAT_RATE, FaultPlan, parse_faults
-from handplan.hardware.emulator_state import (
+from handplan.emulator.servo import EmulatedServo
+from handplan.emulator.faults import OVERHEAT_RATE, FaultPlan, parse_faults
+from handplan.emulator.state import (
     StatePublisher, read_reset_request, reset_answer_path, reset_request_path, write_reset_answer,
 )
 from handplan.layout import STATE_DIM
