@@ -8,8 +8,8 @@ every controller runs on the same perturbed hand and start, so they are
 compared on equal terms. A controller name may end in `+gate` to run it with
 the failure gate (the scenario's, or the one given), `+recover` to add
 stall recovery (`handplan.control.recovery`) and `+adapt` to correct its
-model online (`handplan.control.adaptation`); `carrot-paced` is the carrot
-held to the plan's schedule (`paced: true`). With a `drift`
+model online (`handplan.control.adaptation`); `carrot-unpaced` is the
+reference's carrot (`paced: false`; `carrot-paced` the default, named). With a `drift`
 (`handplan.control.drift.Drift`) every simulated hand's parameters change
 mid-run, the same way for every controller.
 
@@ -77,7 +77,8 @@ class CompareResult:
     stopped: bool = False  # a stop signal ended it before every run was done (handplan.stopping)
 
 
-VARIANTS = {"carrot-paced": ("carrot", {"paced": True})}  # named controller settings
+# named controller settings: the carrot is paced by default; unpaced it is the reference's
+VARIANTS = {"carrot-paced": ("carrot", {"paced": True}), "carrot-unpaced": ("carrot", {"paced": False})}
 #: with the failure gate; with stall recovery (control/recovery.py); with online adaptation (control/adaptation.py)
 SUFFIXES = ("+gate", "+recover", "+adapt")
 

@@ -30,10 +30,11 @@ the next position, mm; a model with no one-step uncertainty adds nothing),
 so that of two actions landing about as close, the one whose outcome the
 members agree on wins.
 
-`paced` (not in the reference) keeps the carrot from running ahead of the
-plan's schedule: the carrot's base is the lesser of the object's progress and
-the step count, so an object ahead of time is held back to the plan's pace
-(which is what the time-indexed tracking error scores).
+`paced` (the default; not in the reference, whose carrot is `paced: false`)
+keeps the carrot from running ahead of the plan's schedule: the carrot's base
+is the lesser of the object's progress and the step count, so an object ahead
+of time is held back to the plan's pace (which is what the time-indexed
+tracking error scores), as the MPC and MPPI are held by default.
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ class CarrotController:
     name = "carrot"
 
     def __init__(self, predictor: StepPredictor, reference: Reference, lookahead: int = 10, gate=None,
-                 goal=None, actions: np.ndarray = DISCRETE_ACTIONS, paced: bool = False, spread: float = 0.0):
+                 goal=None, actions: np.ndarray = DISCRETE_ACTIONS, paced: bool = True, spread: float = 0.0):
         self.paced = bool(paced)
         self.spread = float(spread)
         self.predictor = predictor

@@ -79,7 +79,8 @@ class MPCController:
         self.gate = gate
         self.goal_centre = None if goal is None else np.asarray(goal.position, dtype=float)
         self.predictor = StepPredictor(model)
-        self.fallback = CarrotController(self.predictor, reference, lookahead=lookahead, gate=gate, goal=goal)
+        self.fallback = CarrotController(self.predictor, reference, lookahead=lookahead, gate=gate, goal=goal,
+                                         paced=bool(self.opts["paced"]))
         if Capability.CASADI not in model.capabilities:
             raise InputError("controller", "mpc", f"the CasADi MPC needs a differentiable model (an NN); "
                                                   f"this is a {model_kind(model)} model: "

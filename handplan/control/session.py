@@ -172,7 +172,7 @@ def _make(kind: str, model, reference: Reference, scenario, gate, opts: dict):
         if isinstance(spread, bool) or not isinstance(spread, (int, float)) or not 0.0 <= spread <= 1e3:
             raise InputError("controller.options", "spread", f"expected a weight in [0, 1000], got {spread!r}")
         return CarrotController(StepPredictor(model), reference, lookahead=cs.lookahead, gate=gate, goal=scenario.goal,
-                                paced=bool(opts.get("paced", False)), spread=float(spread))
+                                paced=bool(opts.get("paced", True)), spread=float(spread))
     if kind == "mpc":
         return MPCController(model, reference, horizon=cs.horizon, gate=gate, goal=scenario.goal,
                              lookahead=cs.lookahead, **opts)
