@@ -1,4 +1,9 @@
-"""Hand parameters of the planar Model T42: presets and user YAML files.
+"""Hand parameters of the planar hands (the Model T42, the Model-O): presets and user YAML files.
+
+A hand has d >= 2 fingers (`fingers`), each on one side of the palm (`finger_sides`: -1 the -x
+side, +1 the +x side, both sides used) and each pulled by one actuator (`actuator_fingers`:
+actuator k drives finger `actuator_fingers[k]`). The defaults are the T42's: finger 0 on -x,
+finger 1 on +x, actuator 1 on the +x finger.
 
 Units inside the simulator are mm, kg and s, so forces are in mN and torques in
 mN·mm. The YAML files use the same units; every field is documented in
@@ -20,9 +25,10 @@ import yaml
 
 from handplan.data.rum import atomic_write
 from handplan.errors import InputError, shown
+from handplan.layout import MAX_FINGERS
 from handplan.yamlfile import load_yaml, read_yaml
 
-PRESETS = ("blue", "red")
+PRESETS = ("blue", "red", "model_o")
 
 
 @dataclass(frozen=True)
@@ -49,7 +55,9 @@ class HandParams:
     name: str = "blue"
     base_separation: float = 62.0  # mm between the proximal joint axes
     palm_center: tuple[float, float] = (30.0, 25.0)  # hand-frame position of the palm centre (mm)
-    fingers: tuple[FingerParams, FingerParams] = (FingerParams(), FingerParams())  # (-x finger, +x finger)
+    fingers: tuple[FingerParams, ...] = (FingerParams(), FingerParams())  # the T42's: (-x finger, +x finger)
+    finger_sides: tuple[float, ...] = (-1.0, 1.0)  # per finger: the palm side of its base (-1: -x, +1: +x)
+    actuator_fingers: tuple[int, ...] = (1, 0)  # actuator k pulls finger actuator_fingers[k]
     actuator_travel: float = 40.0  # mm of tendon pulled over the normalized actuator range [0, 1]
     unit_angle: float = 3.5e-4  # λ: normalized actuator move per unit action per step
     open_angle: float = 0.3  # normalized actuator angle of the open hand (tendons just taut)
@@ -67,6 +75,11 @@ class HandParams:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    @property
+    def n_fingers(self) -> int:
+        """d: the number of fingers, of actuators, of loads and of action entries."""
+        return len(self.fingers)
 
 
 _FINGER_FIELDS = {f.name for f in dataclasses.fields(FingerParams)}
@@ -163,9 +176,10 @@ def _check_finger(f: FingerParams, source: str, prefix: str) -> None:
 def hand_from_dict(data: dict, source: str = "<hand>") -> HandParams:
     """Build HandParams from a mapping; missing keys take the blue preset's values.
 
-    `finger` applies to both fingers, `fingers: [{...}, {...}]` sets them one by one
-    (the -x finger first). Every number must lie in its field's range
-    (`HAND_RANGES`, `FINGER_RANGES`).
+    `finger` applies to every finger, `fingers: [{...}, {...}, ...]` sets them one by one
+    (the T42's -x finger first); a hand of other than two fingers also names each finger's
+    palm side (`finger_sides`) and each actuator's finger (`actuator_fingers`). Every number
+    must lie in its field's range (`HAND_RANGES`, `FINGER_RANGES`).
     """
     if not isinstance(data, dict):
         raise InputError(source, None, "expected a YAML mapping of hand parameters")
@@ -175,15 +189,21 @@ def hand_from_dict(data: dict, source: str = "<hand>") -> HandParams:
     if unknown:
         raise InputError(source, unknown[0], f"unknown key; expected one of {', '.join(sorted(allowed))}")
     values: dict = {}
-    fingers = list(base.fingers)
-    if "finger" in data:
-        common = _finger_from_dict(data["finger"], source, "finger", base.fingers[0])
-        fingers = [common, common]
+    count = len(base.fingers)
     if "fingers" in data:
         raw = data["fingers"]
-        if not isinstance(raw, list) or len(raw) != 2:
-            raise InputError(source, "fingers", "expected a list of two finger mappings (-x finger, +x finger)")
-        fingers = [_finger_from_dict(r, source, f"fingers[{i}]", fingers[i]) for i, r in enumerate(raw)]
+        if not isinstance(raw, list) or not 2 <= len(raw) <= MAX_FINGERS:
+            raise InputError(source, "fingers", f"expected a list of 2 to {MAX_FINGERS} finger mappings "
+                                                "(the T42's: -x finger, +x finger)")
+        count = len(raw)
+    elif isinstance(data.get("finger_sides"), list):
+        count = len(data["finger_sides"])
+    fingers = [base.fingers[min(i, len(base.fingers) - 1)] for i in range(count)]
+    if "finger" in data:
+        common = _finger_from_dict(data["finger"], source, "finger", base.fingers[0])
+        fingers = [common] * count
+    if "fingers" in data:
+        fingers = [_finger_from_dict(r, source, f"fingers[{i}]", fingers[i]) for i, r in enumerate(data["fingers"])]
     values["fingers"] = tuple(fingers)
     for key, value in data.items():
         if key in ("finger", "fingers"):
@@ -193,6 +213,10 @@ def hand_from_dict(data: dict, source: str = "<hand>") -> HandParams:
             if not isinstance(value, str) or not value.strip():
                 raise InputError(source, key, "expected a non-empty string")
             values[key] = value
+        elif key == "finger_sides":
+            values[key] = _sides(value, source, count)
+        elif key == "actuator_fingers":
+            values[key] = _actuator_fingers(value, source, count)
         elif isinstance(default, tuple):
             values[key] = _values(value, source, key, (len(default),), HAND_RANGES[key])
         else:
@@ -202,7 +226,33 @@ def hand_from_dict(data: dict, source: str = "<hand>") -> HandParams:
     return hand
 
 
+def _sides(value, source: str, count: int) -> tuple[float, ...]:
+    """Each finger's palm side, -1 or +1, both sides used."""
+    if not isinstance(value, list) or len(value) != count or \
+            any(isinstance(v, bool) or v not in (-1, 1) for v in value):
+        raise InputError(source, "finger_sides", f"expected a list of {count} sides, each -1 (the -x side of the "
+                                                 f"palm) or 1 (+x), got {shown(value, 40)}")
+    if len(set(value)) < 2:
+        raise InputError(source, "finger_sides", "expected fingers on both sides of the palm (an object is held "
+                                                 "between them)")
+    return tuple(float(v) for v in value)
+
+
+def _actuator_fingers(value, source: str, count: int) -> tuple[int, ...]:
+    """Actuator k's finger, each finger pulled by one actuator."""
+    if not isinstance(value, list) or sorted(value) != list(range(count)) or \
+            any(isinstance(v, bool) or not isinstance(v, int) for v in value):
+        raise InputError(source, "actuator_fingers", f"expected a list of the finger indices 0..{count - 1}, each "
+                                                     f"once (actuator k pulls the finger at entry k), got "
+                                                     f"{shown(value, 40)}")
+    return tuple(value)
+
+
 def _check_hand(h: HandParams, source: str) -> None:
+    for key in ("finger_sides", "actuator_fingers"):
+        if len(getattr(h, key)) != h.n_fingers:
+            raise InputError(source, key, f"expected {h.n_fingers} entries, one per finger (the hand has "
+                                          f"{h.n_fingers} fingers)")
     lo, hi = h.actuator_limits
     if not lo < hi:
         raise InputError(source, "actuator_limits", "expected [low, high] with 0 <= low < high <= 1")
@@ -225,7 +275,9 @@ _GRASP_FAILURES = {
 
 
 def changed_fields(hand: HandParams, reference: HandParams) -> list[str]:
-    """The fields (`finger.` ones named once for both fingers) where `hand` differs from `reference`."""
+    """The fields (`finger.` ones named once for every finger) where `hand` differs from `reference`."""
+    if hand.n_fingers != reference.n_fingers:
+        return [f.name for f in dataclasses.fields(HandParams) if f.name != "name"]
     out = [f.name for f in dataclasses.fields(HandParams)
            if f.name not in ("name", "fingers") and getattr(hand, f.name) != getattr(reference, f.name)]
     for f in dataclasses.fields(FingerParams):
@@ -259,7 +311,7 @@ def cannot_hold(spec, obj: str, reason: str | None, tries: int) -> InputError:
 
 
 def load_hand(spec: str | Path | dict | HandParams | None = None) -> HandParams:
-    """A preset name (`blue`, `red`), a YAML file path, a mapping, or HandParams (None: blue)."""
+    """A preset name (`blue`, `red`, `model_o`), a YAML file path, a mapping, or HandParams (None: blue)."""
     if spec is None:
         spec = "blue"
     if isinstance(spec, HandParams):

@@ -1,4 +1,5 @@
-"""The planar Model T42: two tendon-driven, spring-jointed fingers in pymunk.
+"""The planar hand: d tendon-driven, spring-jointed fingers in pymunk (the Model T42, d = 2; the
+Model-O, d = 3).
 
 Frame and units: the hand frame of the RUM data (x to the right, y out of the
 palm), millimetres, kilograms, seconds; forces in mN. The object is held
@@ -8,14 +9,22 @@ Underactuation follows the reference model: each tendon carries a force
 f = Q·φ, φ the tendon's stretch (actuator pull minus the length the finger's
 joints take up, R·(q - q_rest)), and drives its two joints with torques
 τ = R·f - K·(q - q_rest) - D·q̇, R the tendon's moment arms at the two joints
-(the 4x2 distribution matrix, one column per tendon). The springs and
+(the 2d x d distribution matrix, one column per tendon). The springs and
 dampers are pymunk constraints; the tendon torques are applied every
 physics substep.
 
-Actuator 1 drives the +x finger and actuator 2 the -x finger, as on the
-real hand: action (-1, 1) moves the object towards +x. Loads are signed like
-the real servos' (load1 positive, load2 negative when pulling). Markers
-f1..f4 are the -x proximal, +x proximal, -x distal and +x distal links.
+Each finger stands on one side of the palm (`HandParams.finger_sides`) and
+flexes towards the other; fingers on one side sit side by side in depth
+(the Model-O's two fingers opposing its thumb), so they pass each other in
+the plane and all touch the object. Actuator k pulls finger
+`HandParams.actuator_fingers[k]`. On the T42, as on the real hand, actuator
+1 drives the +x finger and actuator 2 the -x finger: action (-1, 1) moves
+the object towards +x. Loads are signed like the real servos' (positive on
+a +x finger's actuator, negative on a -x finger's when pulling). Markers
+f1..fd are the fingers' proximal links, f(d+1)..f(2d) their distal links
+(the T42's f1..f4: -x proximal, +x proximal, -x distal, +x distal). The
+object counts as dropped once one side of the palm has had no finger on it
+for `drop_no_contact_steps` steps.
 """
 
 from __future__ import annotations
@@ -31,16 +40,16 @@ from pymunk._chipmunk import lib as _cp
 
 from handplan.dynamics.hand_params import HandParams, load_hand
 from handplan.errors import InputError
-from handplan.layout import STATE_DIM
+from handplan.layout import hand_layout
 from handplan.objects import get_object
 
 # collision categories
 _PALM, _LINK, _OBJECT, _WALL = 0b0001, 0b0010, 0b0100, 0b1000
-#: actuator k drives finger ACTUATOR_FINGER[k] (finger 0 is the -x finger)
-ACTUATOR_FINGER = (1, 0)
-_LOAD_SIGN = (1.0, -1.0)
-#: flexion is clockwise for the -x finger, counter-clockwise for the +x finger
-_FLEX_SIGN = (-1.0, 1.0)
+#: the T42's: actuator k drives finger ACTUATOR_FINGER[k] (finger 0 is the -x finger); a hand's own
+#: are its `HandParams.actuator_fingers`
+ACTUATOR_FINGER = HandParams().actuator_fingers
+#: the T42's load signs, per actuator: its finger's palm side (a -x finger's servo is mirrored)
+_LOAD_SIGN = tuple(HandParams().finger_sides[f] for f in ACTUATOR_FINGER)
 #: marker positions as fractions along (proximal, distal) link length
 _MARKER_FRACTION = (0.7, 0.25)
 _GRASP_RATE = 0.004  # normalized closing per control step during the grasp
@@ -76,14 +85,14 @@ class StepResult:
 
 
 class PlanarHand:
-    """A pymunk Model T42 holding one object.
+    """A pymunk hand of d fingers (the Model T42 by default) holding one object.
 
     Typical use::
 
         hand = PlanarHand("cyl35", "blue", seed=0)
         hand.grasp()
         ok = hand.step((-1, 1))
-        row = hand.observe()          # (13,) RUM layout
+        row = hand.observe()          # (13,) RUM layout (`self.layout`: a hand of d fingers')
         snap = hand.get_state(); ...; hand.set_state(snap)
     """
 
@@ -91,6 +100,7 @@ class PlanarHand:
                  control_period: float = 0.1, walls=()):
         self.object = obj if hasattr(obj, "convex_parts") else get_object(str(obj))
         self.params = load_hand(hand)
+        self.layout = hand_layout(self.params.n_fingers)
         self.control_period = control_period
         # solid obstacles (convex polygons, mm, hand frame) that the object bumps into
         self.walls = tuple(np.asarray(w, dtype=float).reshape(-1, 2) for w in walls)
@@ -122,16 +132,17 @@ class PlanarHand:
         self.links: list[tuple[pymunk.Body, pymunk.Body]] = []
         self._link_shapes: list[list[pymunk.Shape]] = []
         self._bases: list[tuple[float, float]] = []
-        for i, (side, fp) in enumerate(zip((-1.0, 1.0), p.fingers)):
+        for i, (side, fp) in enumerate(zip(p.finger_sides, p.fingers)):
             base = (cx + side * p.base_separation / 2.0, cy)
-            sign = _FLEX_SIGN[i]
+            sign = side  # flexion: clockwise on the -x side, counter-clockwise on the +x side
+            group = 1 if side < 0 else 2  # fingers on one side sit side by side in depth: they pass each other
             a_prox = sign * fp.rest_angles[0]
             a_dist = a_prox + sign * fp.rest_angles[1]
-            prox = self._make_link(fp.proximal_length, fp.link_width, fp.link_mass[0], fp.pad_friction, i + 1)
+            prox = self._make_link(fp.proximal_length, fp.link_width, fp.link_mass[0], fp.pad_friction, group)
             prox.angle = a_prox  # angle first: pymunk rotates a body about its centre of gravity
             prox.position = base
             tip = prox.local_to_world((0.0, fp.proximal_length))
-            dist = self._make_link(fp.distal_length, fp.link_width, fp.link_mass[1], fp.pad_friction, i + 1)
+            dist = self._make_link(fp.distal_length, fp.link_width, fp.link_mass[1], fp.pad_friction, group)
             dist.angle = a_dist
             dist.position = tip
             space.add(prox, *prox.shapes, dist, *dist.shapes)
@@ -143,9 +154,13 @@ class PlanarHand:
         self._add_constraints()
         self.body = self._make_object()
         space.add(self.body, *self.body.shapes)
-        self.phi = np.full(2, self.params.open_angle)  # normalized actuator angles, actuator order
-        self._guide = np.zeros(2)  # mm: where each tendon sits in its guide (finger order; with friction)
-        self._no_contact = np.zeros(2, dtype=int)
+        d = p.n_fingers
+        self.phi = np.full(d, self.params.open_angle)  # normalized actuator angles, actuator order
+        self._guide = np.zeros(d)  # mm: where each tendon sits in its guide (finger order; with friction)
+        self._no_contact = np.zeros(2, dtype=int)  # per palm side (-x, +x): steps without a finger on the object
+        # the fingers of each palm side, for the drop rule (None on a hand of one finger a side)
+        self._side_fingers = None if d == 2 else tuple(
+            tuple(i for i, s in enumerate(p.finger_sides) if s == side) for side in (-1.0, 1.0))
         self.steps = 0
         self.failure: str | None = None
         self._tendon_cache = None  # (params, table) of `_tendon_table`, for these bodies
@@ -175,8 +190,8 @@ class PlanarHand:
         """Joints, springs and limits, anchored in local coordinates."""
         static = self.space.static_body
         made = []
-        for i, ((prox, dist), fp, base) in enumerate(zip(self.links, self.params.fingers, self._bases)):
-            sign = _FLEX_SIGN[i]
+        for (prox, dist), fp, base, sign in zip(self.links, self.params.fingers, self._bases,
+                                                self.params.finger_sides):
             made.append(pymunk.PivotJoint(static, prox, base, (0.0, 0.0)))
             made.append(pymunk.PivotJoint(prox, dist, (0.0, fp.proximal_length), (0.0, 0.0)))
             for j, (parent, child) in enumerate(((static, prox), (prox, dist))):
@@ -224,17 +239,17 @@ class PlanarHand:
     # --- tendon mechanics ---------------------------------------------------
 
     def joint_angles(self) -> np.ndarray:
-        """(2, 2) joint flexion angles q: rows the -x and +x fingers, columns proximal, distal."""
-        q = np.empty((2, 2))
+        """(d, 2) joint flexion angles q: rows the fingers (the T42's -x, +x), columns proximal, distal."""
+        q = np.empty((self.params.n_fingers, 2))
         for i, (prox, dist) in enumerate(self.links):
-            s = _FLEX_SIGN[i]
+            s = self.params.finger_sides[i]
             q[i, 0] = s * prox.angle
             q[i, 1] = s * (dist.angle - prox.angle)
         return q
 
     def _taken_up(self, finger: int) -> float:
         """Tendon length (mm) finger `finger`'s joints take up relative to the rest pose."""
-        return _taken_up(self._tendon_table()[ACTUATOR_FINGER.index(finger)])
+        return _taken_up(self._tendon_table()[self.params.actuator_fingers.index(finger)])
 
     @staticmethod
     def _friction_band(fp) -> float:
@@ -249,10 +264,10 @@ class PlanarHand:
         if cache is not None and cache[0] is self.params:
             return cache[1]
         rows = []
-        for finger in ACTUATOR_FINGER:
+        for finger in self.params.actuator_fingers:
             fp = self.params.fingers[finger]
             prox, dist = self.links[finger]
-            rows.append(_TendonRow(finger, prox._body, dist._body, _FLEX_SIGN[finger], fp.rest_angles[0],
+            rows.append(_TendonRow(finger, prox._body, dist._body, self.params.finger_sides[finger], fp.rest_angles[0],
                                    fp.rest_angles[1], fp.tendon_radii[0], fp.tendon_radii[1], fp.tendon_gain,
                                    fp.tendon_friction > 0.0, 2.0 * fp.tendon_gain, self._friction_band(fp), fp.spool))
         self._tendon_cache = (self.params, tuple(rows))
@@ -264,18 +279,18 @@ class PlanarHand:
         return [(phi - p.open_angle) * p.actuator_travel * row.spool for phi, row in zip(self.phi.tolist(), table)]
 
     def _forces(self, slide: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """(2,) tendon forces (mN) at the fingers and (2,) at the servos, in finger order. `slide`
+        """(d,) tendon forces (mN) at the fingers and (d,) at the servos, in finger order. `slide`
         (once per physics substep): first move each tendon through its guide where the forces either
         side differ by more than its friction; within the friction band it sticks (the hysteresis of
         a tendon-driven finger)."""
-        at_finger, at_servo = np.empty(2), np.empty(2)
+        at_finger, at_servo = np.empty(self.params.n_fingers), np.empty(self.params.n_fingers)
         table = self._tendon_table()
         for row, pull in zip(table, self._pulls(table)):
             at_finger[row.finger], at_servo[row.finger] = _tendon_forces(row, pull, self._guide, slide)
         return at_finger, at_servo
 
     def tendon_forces(self) -> np.ndarray:
-        """(2,) tendon forces (mN) on the fingers, in finger order (-x finger, +x finger)."""
+        """(d,) tendon forces (mN) on the fingers, in finger order (the T42's: -x finger, +x finger)."""
         return self._forces()[0]
 
     def _substeps(self, count: int, dt: float) -> None:
@@ -326,18 +341,19 @@ class PlanarHand:
     # --- observation --------------------------------------------------------
 
     def loads(self) -> np.ndarray:
-        """(2,) signed servo loads in actuator order (load1, load2): the servos feel the tendon forces
+        """(d,) signed servo loads in actuator order (load1, load2, ...): the servos feel the tendon forces
         on their side of the guides."""
         return np.array(self._load_values())
 
     def _load_values(self) -> list[float]:
         table, scale, guide = self._tendon_table(), self.params.load_scale, self._guide
-        return [sign * scale * _tendon_forces(row, pull, guide, False)[1]
-                for sign, row, pull in zip(_LOAD_SIGN, table, self._pulls(table))]
+        return [row.sign * scale * _tendon_forces(row, pull, guide, False)[1]
+                for row, pull in zip(table, self._pulls(table))]
 
     def markers(self) -> np.ndarray:
-        """(4, 2) finger marker positions in m: -x proximal, +x proximal, -x distal, +x distal."""
-        return np.array(self._marker_values()).reshape(4, 2)
+        """(2d, 2) finger marker positions in m: the proximal links', then the distal links' (the T42's:
+        -x proximal, +x proximal, -x distal, +x distal)."""
+        return np.array(self._marker_values()).reshape(-1, 2)
 
     def _marker_values(self) -> list[float]:
         out = []
@@ -347,18 +363,21 @@ class PlanarHand:
         return out
 
     def observe(self) -> np.ndarray:
-        """(13,) the RUM-layout state row."""
+        """The state row in `self.layout`: (13,) the RUM layout on the T42."""
         body = self.body._body
         pos, angle = _cp_position(body), _cp_angle(body)
+        if self.layout.actuator_angles is None:
+            return np.array([pos.x, pos.y, math.atan2(math.sin(angle), math.cos(angle)),
+                             *self._marker_values(), *self._load_values()])
         return np.array([pos.x, pos.y, math.atan2(math.sin(angle), math.cos(angle)),
-                         *self._marker_values(), *self._load_values()])
+                         *self._marker_values(), *self._load_values(), *self.phi.tolist()])
 
     def contacts(self) -> np.ndarray:
-        """(2,) bool: is the object touching finger i's links (-x, +x)."""
+        """(d,) bool: is the object touching finger i's links (the T42's: -x, +x)."""
         return np.array(self._touching())
 
     def _touching(self) -> list[bool]:
-        touching = [False, False]
+        touching = [False] * self.params.n_fingers
         finger_of, body_a, body_b = self._arbiter_scratch
         visit = _ffi.new_handle((finger_of, body_a, body_b, touching))
         _cp_each_arbiter(self.body._body, _mark_touching_finger, visit)
@@ -367,7 +386,7 @@ class PlanarHand:
     # --- control --------------------------------------------------------------
 
     def grasp(self, max_steps: int = _GRASP_MAX_STEPS) -> bool:
-        """Close both actuators until each reaches the grasp load, as the real hand does.
+        """Close every actuator until each reaches the grasp load, as the real hand does.
 
         The object is held in place (kinematic) while the fingers close, then
         released and left to settle. Returns True when the hand holds it.
@@ -427,10 +446,10 @@ class PlanarHand:
             self._advance_debt -= dt
 
     def step(self, action) -> StepResult:
-        """Apply action γ = (γ1, γ2) for one 10 Hz step: each actuator moves by λ·γi."""
+        """Apply action γ = (γ1, .., γd) for one 10 Hz step: each actuator moves by λ·γi."""
         if self.failure is not None:
             return StepResult(False, self.failure)
-        a = np.asarray(action, dtype=float).reshape(2)
+        a = np.asarray(action, dtype=float).reshape(self.params.n_fingers)
         self.phi = self.phi + self.params.unit_angle * a
         self._physics(self.control_period)
         self.steps += 1
@@ -446,7 +465,10 @@ class PlanarHand:
         if any(abs(v) > p.max_load for v in self._load_values()):
             self.failure = "overload"
             return
-        no_contact = [0 if touching else n + 1 for touching, n in zip(self._touching(), self._no_contact.tolist())]
+        held = self._touching()
+        if self._side_fingers is not None:  # a side is held while any of its fingers touches
+            held = [any(held[i] for i in fingers) for fingers in self._side_fingers]
+        no_contact = [0 if touching else n + 1 for touching, n in zip(held, self._no_contact.tolist())]
         self._no_contact = np.array(no_contact)
         cx, cy = p.palm_center
         pos = _cp_position(self.body._body)
@@ -517,12 +539,12 @@ class PlanarHand:
             _cp_set_position(body, (x, y))
             _cp_set_velocity(body, (vx, vy))
             _cp_set_angular_velocity(body, w)
-        n = 6 * len(self._bodies())
-        self.phi = s[n:n + 2].copy()
-        self._no_contact = s[n + 2:n + 4].astype(int)
-        self.steps = int(s[n + 4])
-        self.failure = _FAILURES[int(s[n + 5])]
-        self._guide = s[n + 6:n + 8].copy()
+        n, d = 6 * len(self._bodies()), self.params.n_fingers
+        self.phi = s[n:n + d].copy()
+        self._no_contact = s[n + d:n + d + 2].astype(int)
+        self.steps = int(s[n + d + 2])
+        self.failure = _FAILURES[int(s[n + d + 3])]
+        self._guide = s[n + d + 4:n + 2 * d + 4].copy()
 
     def set_from_observation(self, row: np.ndarray, settle: bool = True, moving=None) -> np.ndarray:
         """Rebuild a resting simulator state from a RUM row; returns the rebuilt state's row.
@@ -549,22 +571,27 @@ class PlanarHand:
         where. For a row this hand produced at rest both ways give the row
         back (within 0.1 mm).
 
-        `moving` (2,), per actuator: +1 if it was pulling in (closing) when the
+        A row of a hand of d fingers (`self.layout`) carries its actuator angles too; the loads
+        decide them here all the same, as on the T42 (the angles a row says need not hold the
+        object in this sim).
+
+        `moving` (d,), per actuator: +1 if it was pulling in (closing) when the
         row was taken, -1 releasing, 0 unknown. With tendon friction the
         servo's load is then the finger's force plus, minus or (0) equal to
         the friction, and the tendon sits at that edge of its friction band.
         """
-        p = self.params
+        p, layout = self.params, self.layout
+        d = p.n_fingers
         row = np.asarray(row, dtype=float)
-        direction = np.zeros(2) if moving is None else np.sign(np.asarray(moving, dtype=float).reshape(2))
-        if row.ndim != 1 or len(row) < STATE_DIM or not np.all(np.isfinite(row[:2])):
-            raise InputError("state", "x, y", f"expected a RUM row with a finite object position, got "
-                                              f"{np.array2string(row[:2], precision=3)}")
+        direction = np.zeros(d) if moving is None else np.sign(np.asarray(moving, dtype=float).reshape(d))
+        if row.ndim != 1 or len(row) < layout.state_dim or not np.all(np.isfinite(row[:2])):
+            raise InputError("state", "x, y", f"expected a state row of {layout.state_dim}+ columns with a finite "
+                                              f"object position, got {np.array2string(row[:2], precision=3)}")
 
         def pull_for(forces):
             """The actuator angles at which the servos feel `forces` (mN), the fingers as they are;
             each tendon at the edge of its friction band that `moving` says."""
-            for k, finger in enumerate(ACTUATOR_FINGER):
+            for k, finger in enumerate(p.actuator_fingers):
                 fp = p.fingers[finger]
                 taken = self._taken_up(finger)
                 # pulling, the servo feels more than the finger gets; releasing, less
@@ -588,19 +615,19 @@ class PlanarHand:
                     break
 
         self._build()
-        marks = row[3:11].reshape(4, 2) * 1000.0
+        marks = row[layout.markers].reshape(2 * d, 2) * 1000.0
         for i, ((prox, dist), fp, base) in enumerate(zip(self.links, p.fingers, self._bases)):
-            if np.all(np.isfinite(marks[[i, 2 + i]])):
-                d = marks[i] - np.asarray(base)
-                prox.angle = math.atan2(-d[0], d[1])  # angle first, see set_state
+            if np.all(np.isfinite(marks[[i, d + i]])):
+                r = marks[i] - np.asarray(base)
+                prox.angle = math.atan2(-r[0], r[1])  # angle first, see set_state
                 prox.position = base
                 tip = prox.local_to_world((0.0, fp.proximal_length))
-                e = marks[2 + i] - np.asarray(tip)
+                e = marks[d + i] - np.asarray(tip)
                 dist.angle = math.atan2(-e[0], e[1])
                 dist.position = tip
         self.body.angle = float(row[2]) if np.isfinite(row[2]) else 0.0
         self.body.position = (float(row[0]), float(row[1]))
-        forces = np.array([abs(v) / p.load_scale if np.isfinite(v) else 0.0 for v in row[11:13]])
+        forces = np.array([abs(v) / p.load_scale if np.isfinite(v) else 0.0 for v in row[layout.loads]])
         pull_for(forces)
         self.space.reindex_shapes_for_body(self.body)
         for prox, dist in self.links:
@@ -613,13 +640,14 @@ class PlanarHand:
                 # servo loads carry gearbox friction: a pair the sim's grip cannot balance is
                 # tried again with both tendons at their mean
                 self.set_state(start)
-                close_and_release(np.full(2, forces.mean()))
+                close_and_release(np.full(d, forces.mean()))
         self.steps = 0
         return self.observe()
 
     @property
     def state_size(self) -> int:
-        return 6 * 5 + 8
+        d = self.params.n_fingers
+        return 6 * (2 * d + 1) + 2 * d + 4
 
 
 _FAILURES = (None, "dropped", "actuator_limit", "overload")
