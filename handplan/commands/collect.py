@@ -17,11 +17,18 @@ examples:
   handplan collect --object cyl35,sqr30,tri50 --hand blue,red --transitions 300000 --workers 2 \\
       --out 'data/{object}_{hand}.npz'
   handplan collect --object cyl35 --transitions 300000 --executor ray=auto --out data/cyl35.npz
+  handplan collect --object cyl35 --hand model_o --strategy shoot --transitions 20000 --out data/cyl35_model_o.npz
 
 Several objects and hands (comma-separated, or repeated after the flag)
 collect one dataset per pair in one call, their episodes spread over the
 same workers; --out then names them with {object} and {hand}. A pair's
 dataset is the one a call for that pair alone would write.
+
+A hand of d fingers (--hand model_o: d = 3) acts in R^d: discrete actions
+are every actuator in {-1, 0, +1} but all at rest (the T42 keeps the RUM's
+eight), continuous ones uniform in [-1.5, 1.5]^d; its states carry d loads
+and d actuator angles (`handplan.layout.hand_layout`), and the dataset's
+metadata names the hand and its layout.
 
 --executor picks where episodes run: a local process pool of --workers
 processes (the default), a new local Ray instance (`ray`), or a Ray cluster
@@ -77,6 +84,7 @@ from handplan.dynamics.hand_params import PRESETS, cannot_hold, load_hand
 from handplan.errors import InputError
 from handplan.executor import ExecutorSpec, add_executor_arguments, executor_from_args
 from handplan.hardware.rate import DEFAULT_RATE_HZ
+from handplan.layout import hand_layout
 from handplan.objects import get_object
 from handplan.outputs import check_output, save_or_keep
 
@@ -91,7 +99,8 @@ def add_arguments(p) -> None:
     p.add_argument("--object", required=True, nargs="+", metavar="OBJECT",
                    help="object name (cyl35, sqr30, ...) or a YAML profile file; several: one dataset each")
     p.add_argument("--hand", default=["blue"], nargs="+", metavar="HAND",
-                   help="hand preset (blue, red) or a hand YAML file (default: blue); several: one dataset each")
+                   help="hand preset (blue, red: Model T42s; model_o: the three-finger Model-O) or a hand YAML "
+                        "file (default: blue); several: one dataset each")
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--transitions", type=count(1, MAX_TRANSITIONS), metavar="N",
                       help=f"number of transitions to collect (at most {MAX_TRANSITIONS:,})")
@@ -247,20 +256,27 @@ def _validation_paths(args, pair: dict, label: str | None) -> dict:
     """Replay the validation action sequences for one (object, hand) pair; its summary."""
     from handplan.data.collection import replay_paths, validation_action_sequences
 
+    object_spec, hand_spec, out = pair["object_spec"], pair["hand_spec"], pair["out"]
+    hand = load_hand(hand_spec)
+    if hand.n_fingers != 2 and out.endswith(".pkl"):
+        raise InputError("--out", None, f"a .pkl is the T42's RUM validation format; {pair['hand']}'s paths "
+                                        f"({hand.n_fingers} fingers) go to a .npz")
     if args.replay:
         seqs = read_validation_paths(args.replay).action_seqs
         source = args.replay
+        if hand.n_fingers != 2:
+            raise InputError(args.replay, None, f"holds T42 actions (2 per step); {pair['hand']} has "
+                                                f"{hand.n_fingers} actuators")
     else:
         if args.validation_paths < 1:
             raise InputError("--validation-paths", None, f"expected a positive count, got {args.validation_paths}")
-        seqs = validation_action_sequences(args.validation_paths, args.seed)
+        seqs = validation_action_sequences(args.validation_paths, args.seed, hand=hand)
         source = f"{args.validation_paths} fixed sequences, seed {args.seed}"
-    object_spec, hand_spec, out = pair["object_spec"], pair["hand_spec"], pair["out"]
     episodes = replay_paths(object_spec, hand_spec, seqs, args.seed)
     if not episodes:
         raise cannot_hold(hand_spec, pair["object"], None, len(seqs))
-    meta = {"object": object_spec, "hand": load_hand(hand_spec).to_dict(), "strategy": "validation", "seed": args.seed,
-            "action_mode": "discrete", "replayed": source}
+    meta = {"object": object_spec, "hand": hand.to_dict(), "strategy": "validation", "seed": args.seed,
+            "action_mode": "discrete", "replayed": source, "layout": hand_layout(hand.n_fingers).to_dict()}
     data = Dataset.from_episodes(episodes, meta)
     save_or_keep(out, lambda path: save_paths(data, path))
     summary = data.summary()

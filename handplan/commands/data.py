@@ -20,6 +20,7 @@ import json
 from pathlib import Path
 
 from handplan.data import Dataset, load_any, write_raw_episodes
+from handplan.data.dataset import hand_label
 from handplan.errors import DependencyNotInstalled, InputError
 from handplan.outputs import atomic_write, check_output
 
@@ -87,10 +88,12 @@ def format_summary(s: dict, title: str | None = None) -> str:
     """`Dataset.summary()` as an aligned two-column table."""
     rate = "-" if s["failure_rate"] is None else f"{100 * s['failure_rate']:.3g} % of transitions"
     length = "-" if s["mean_episode_length"] is None else f"{s['mean_episode_length']:.1f} steps"
+    fingers = s.get("fingers", 2)
+    hand = f"{s['hand'] or 'unnamed'} ({fingers} fingers)" if s["hand"] or fingers != 2 else s["hand"]
     rows = [
         ("file", title),
         ("object", s["object"]),
-        ("hand", s["hand"]),
+        ("hand", hand),
         ("action mode", s["action_mode"]),
         ("strategy", s["strategy"]),
         ("transitions", s["transitions"]),
@@ -100,8 +103,7 @@ def format_summary(s: dict, title: str | None = None) -> str:
         ("mean episode length", length),
         ("x range", _range(s, "x", "mm")),
         ("y range", _range(s, "y", "mm")),
-        ("load1 range", _range(s, "load1")),
-        ("load2 range", _range(s, "load2")),
+        *((f"load{k} range", _range(s, f"load{k}")) for k in range(1, fingers + 1)),
         ("rows with NaN", s["nan_rows"]),
     ]
     if s.get("flagged_steps") is not None:  # recorded on the real hand
@@ -151,7 +153,8 @@ def plot_datasets(datasets: list[tuple[str, Dataset]], out: Path, title: str | N
         drops = ds.states[ds.failed]
         if len(drops):
             ax_xy.scatter(drops[:, 0], drops[:, 1], marker="x", s=60, color=colour, linewidths=2, zorder=3)
-        ax_load.scatter(s[:, 11], s[:, 12], s=2, alpha=0.4, color=colour, rasterized=True, linewidths=0)
+        first = ds.layout.loads.start  # load1 and load2 (a hand of more fingers has more)
+        ax_load.scatter(s[:, first], s[:, first + 1], s=2, alpha=0.4, color=colour, rasterized=True, linewidths=0)
     ax_xy.set(xlabel="x [mm]", ylabel="y [mm]", title="object position (x = drop)")
     ax_xy.set_aspect("equal", adjustable="datalim")
     ax_load.set(xlabel="load1 [servo units]", ylabel="load2 [servo units]", title="actuator loads")
@@ -170,6 +173,9 @@ def plot_datasets(datasets: list[tuple[str, Dataset]], out: Path, title: str | N
 def _export(args) -> int:
     out = check_output(args.out)
     ds = load_any(args.file)
+    if out.suffix != ".npz" and ds.layout.fingers != 2:
+        raise InputError(str(out), None, f"RUM raw episodes are the T42's format; {hand_label(ds.metadata)}'s "
+                                         "data exports to a .npz")
     if out.suffix == ".npz":
         ds.save(out)
         kind = "handplan dataset"

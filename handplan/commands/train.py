@@ -47,7 +47,7 @@ from handplan import stopping
 from handplan.argtypes import (MAX_ENSEMBLE, MAX_EPOCHS, MAX_HORIZON, MAX_LAYER, MAX_LAYERS, MAX_NEIGHBOURS,
                                MAX_NN_PARAMETERS, MAX_SIM_TRANSITIONS, MAX_SMOOTH, MAX_WORKERS, MIN_SIM_TRANSITIONS,
                                count, number, seed)
-from handplan.data.dataset import Dataset, load_any
+from handplan.data.dataset import Dataset, check_one_hand, hand_label, load_any
 from handplan.data.paths import paths_from_file
 from handplan.data.rum import parse_rum_name
 from handplan.dynamics.training import REAL_NN_ENSEMBLE
@@ -179,6 +179,10 @@ def load_training_data(files, holdout=None):
                                                    else f"{parsed.object}_{parsed.hand}"}))
         else:
             parts.append(load_any(f))
+    check_one_hand(list(zip(map(str, files), parts)))
+    if parts[0].layout.fingers != 2:
+        raise InputError(str(files[0]), "metadata.hand", f"is data of {hand_label(parts[0].metadata)}: the models "
+                                                         "learn the two-finger T42 so far")
     return parts[0] if len(parts) == 1 else Dataset.concatenate(parts)
 
 

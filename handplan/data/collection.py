@@ -8,6 +8,11 @@ and the hand regrasps for the next one. Exploration strategies:
   (a lateral action held for 100-500 steps), then continues as `naive`,
   which reaches the edges of the workspace that random walks rarely visit.
 
+A hand of d fingers acts in R^d: its discrete actions are
+`handplan.layout.discrete_actions(d)` (the RUM's eight on the T42), its
+continuous ones uniform in [-1.5, 1.5]^d, and a lateral push closes the
+fingers of one palm side while opening the other's.
+
 Episode i is generated from its own seed (the run seed and i), so a run is
 the same whatever the number of workers and whichever executor runs them
 (a local process pool or Ray, `handplan.executor`); a worker that dies has
@@ -37,12 +42,12 @@ from handplan import stopping
 from handplan.data.dataset import Dataset
 from handplan.data.rum import atomic_write
 from handplan.data.transitions import Episode, new_episode_mask
-from handplan.dynamics.hand_params import cannot_hold, load_hand
+from handplan.dynamics.hand_params import HandParams, cannot_hold, load_hand
 from handplan.errors import InputError, short_repr
 from handplan.executor import Executor, get_executor
 from handplan.files import read_text
 from handplan.hardware.sim_hand import SimHand
-from handplan.layout import ACTION_LIMIT, CONTROL_PERIOD, DISCRETE_ACTIONS
+from handplan.layout import ACTION_LIMIT, CONTROL_PERIOD, discrete_actions, hand_layout
 from handplan.outputs import check_output, save_or_keep
 
 STRATEGIES = ("naive", "shoot")
@@ -52,7 +57,13 @@ ACTION_MODES = ("discrete", "continuous")
 MAX_FAILED_GRASPS = 20
 #: steps one episode may last (the object usually drops within a few thousand)
 MAX_EPISODE_STEPS = 100_000
-_LATERAL = np.array([(-1.0, 1.0), (1.0, -1.0)])
+
+
+def lateral_actions(hand: HandParams) -> np.ndarray:
+    """(2, d): the pushes towards +x and towards -x, each actuator closing (+1) where its finger stands
+    on the pushing side and opening (-1) on the other (the T42's (-1, 1) and (1, -1))."""
+    towards_plus = np.array([-hand.finger_sides[f] for f in hand.actuator_fingers], dtype=float)
+    return np.array([towards_plus, -towards_plus])
 
 
 @dataclass(frozen=True)
@@ -82,25 +93,28 @@ class CollectionConfig:
     def metadata(self, hand_params: dict) -> dict:
         meta = asdict(self)
         meta["hand_spec"] = meta.pop("hand")
-        meta.update(object=self.object, hand=hand_params, action_mode=self.actions, strategy=self.strategy)
+        meta.update(object=self.object, hand=hand_params, action_mode=self.actions, strategy=self.strategy,
+                    layout=hand_layout(len(hand_params["fingers"])).to_dict())
         return meta
 
 
 class ActionPolicy:
     """The exploration policy of one episode: yields an action per step."""
 
-    def __init__(self, config: CollectionConfig, rng: np.random.Generator):
+    def __init__(self, config: CollectionConfig, rng: np.random.Generator, hand: HandParams | None = None):
         self.cfg, self.rng = config, rng
+        hand = hand if hand is not None else load_hand(config.hand)
+        self._actions, self._dim = discrete_actions(hand.n_fingers), hand.n_fingers
         self._queue: list[np.ndarray] = []
         if config.strategy == "shoot" and rng.random() < config.shoot_probability:
-            side = _LATERAL[rng.integers(2)]
+            side = lateral_actions(hand)[rng.integers(2)]
             self._queue = [side] * int(rng.integers(config.shoot_steps[0], config.shoot_steps[1] + 1))
         self._queue.reverse()  # pop() from the end
 
     def _random_action(self) -> np.ndarray:
         if self.cfg.actions == "discrete":
-            return DISCRETE_ACTIONS[self.rng.integers(len(DISCRETE_ACTIONS))]
-        return self.rng.uniform(-ACTION_LIMIT, ACTION_LIMIT, size=2)
+            return self._actions[self.rng.integers(len(self._actions))]
+        return self.rng.uniform(-ACTION_LIMIT, ACTION_LIMIT, size=self._dim)
 
     def __call__(self) -> np.ndarray:
         if not self._queue:
@@ -127,7 +141,7 @@ def _grasp_and_run(config: CollectionConfig, index: int) -> Episode | str:
     """Episode `index`, or why its grasp failed ("dropped", "actuator_limit", "overload")."""
     hand_seed, policy_seed = episode_seed(config.seed, index).spawn(2)
     hand = SimHand(config.object, config.hand, seed=np.random.default_rng(hand_seed).integers(2**31))
-    policy = ActionPolicy(config, np.random.default_rng(policy_seed))
+    policy = ActionPolicy(config, np.random.default_rng(policy_seed), hand.params)
     if not hand.grasp():
         return hand.stop_reason.kind if hand.stop_reason is not None else "dropped"
     states, actions, nexts = [], [], []
@@ -147,6 +161,7 @@ def _grasp_and_run(config: CollectionConfig, index: int) -> Episode | str:
     return Episode(
         states=np.array(states), actions=np.array(actions, dtype=float), next_states=np.array(nexts),
         time_stamps=np.arange(n) * CONTROL_PERIOD, episode_number=index, failed=hand.dropped(),
+        layout=hand_layout(hand.params.n_fingers),
     )
 
 
@@ -450,21 +465,26 @@ def collect_many(configs: list[CollectionConfig], outs: list[str | Path], worker
     return [run.finish() for run in runs]
 
 
-def validation_action_sequences(count: int, seed: int = 0, segments: tuple[int, int] = (2, 5)) -> list[np.ndarray]:
+def validation_action_sequences(count: int, seed: int = 0, segments: tuple[int, int] = (2, 5),
+                                hand=None) -> list[np.ndarray]:
     """Fixed action sequences for sim validation paths, shaped like the real ones:
     a few segments, mostly lateral moves held for hundreds of steps, with
-    shorter closing/opening moves between them (long ones would drop the object)."""
+    shorter closing/opening moves between them (long ones would drop the object).
+    In the discrete actions of `hand` (None: the T42's)."""
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 7919]))
-    lateral = np.array([tuple(a) in {(-1.0, 1.0), (1.0, -1.0)} for a in DISCRETE_ACTIONS])
+    params = load_hand(hand)
+    actions = discrete_actions(params.n_fingers)
+    pushes = {tuple(a) for a in lateral_actions(params)}
+    lateral = np.array([tuple(a) in pushes for a in actions])
     weights = np.where(lateral, 4.0, 1.0)
     weights /= weights.sum()
     out = []
     for _ in range(count):
         parts = []
         for _ in range(int(rng.integers(segments[0], segments[1] + 1))):
-            k = rng.choice(len(DISCRETE_ACTIONS), p=weights)
+            k = rng.choice(len(actions), p=weights)
             steps = rng.integers(100, 401) if lateral[k] else rng.integers(20, 101)
-            parts.append(np.repeat(DISCRETE_ACTIONS[k][None], int(steps), axis=0))
+            parts.append(np.repeat(actions[k][None], int(steps), axis=0))
         out.append(np.vstack(parts))
     return out
 
@@ -490,7 +510,8 @@ def replay_paths(obj: str, hand, action_seqs, seed: int = 0) -> list[Episode]:
                 break
         n = len(states)
         episodes.append(Episode(np.array(states), np.asarray(actions[:n], float), np.array(nexts),
-                                np.arange(n) * CONTROL_PERIOD, episode_number=i, failed=sim.dropped()))
+                                np.arange(n) * CONTROL_PERIOD, episode_number=i, failed=sim.dropped(),
+                                layout=hand_layout(sim.params.n_fingers)))
     return episodes
 
 

@@ -2,15 +2,18 @@
 
 Arrays (N transitions, rows grouped by episode in contiguous blocks):
 
-    states       (N, 13) float64   RUM layout (`handplan.layout`)
-    actions      (N, 2)  float64
+    states       (N, 13) float64   RUM layout (`handplan.layout`); a hand of d
+                                   fingers: (N, D) in `hand_layout(d)`
+    actions      (N, 2)  float64   (N, d)
     next_states  (N, 13) float64
     failed       (N,)    bool      True on the transition where the object dropped
                                    (always the last of its episode)
     episode      (N,)    int64     episode id of each row
     metadata     ()      unicode   JSON: object, hand (dict), action_mode
                                    ("discrete" | "continuous"), strategy, seed,
-                                   version (format version), created, extras
+                                   version (format version), created, extras;
+                                   layout ({"fingers": d, "columns": [...]}:
+                                   the hand's state columns; absent: the T42's)
 
 Recorded on the real hand, also (optional; absent in sim datasets):
 
@@ -39,9 +42,9 @@ from handplan.data.transitions import Episode, STEP_FLAGS, episode_to_transition
 from handplan.errors import InputError, short_repr
 from handplan.files import open_regular
 from handplan.jsonable import json_default
-from handplan.layout import ACTION_DIM, CONTROL_PERIOD, DISCRETE_ACTIONS, STATE_DIM
+from handplan.layout import CONTROL_PERIOD, DISCRETE_ACTIONS, MAX_FINGERS, T42_LAYOUT, StateLayout, hand_layout
 
-__all__ = ["Dataset", "load_any", "FORMAT_VERSION", "ACTION_MODES", "ARRAYS", "OPTIONAL_ARRAYS"]
+__all__ = ["Dataset", "load_any", "check_one_hand", "hand_label", "layout_of", "FORMAT_VERSION", "ACTION_MODES", "ARRAYS", "OPTIONAL_ARRAYS"]
 
 #: version of the .npz layout this module writes and the newest it reads
 FORMAT_VERSION = 1
@@ -59,17 +62,18 @@ def _shape_text(shape) -> str:
     return "(" + ", ".join(str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
 
 
-def _checked_arrays(source: str, arrays: dict[str, Any]) -> dict[str, np.ndarray]:
-    """Coerce and check the five arrays; InputError(source, name, ...) on the
-    first problem. Returns them with canonical dtypes."""
+def _checked_arrays(source: str, arrays: dict[str, Any], layout: StateLayout = T42_LAYOUT) -> dict[str, np.ndarray]:
+    """Coerce and check the five arrays against the hand's `layout`; InputError(source, name, ...)
+    on the first problem. Returns them with canonical dtypes."""
     out: dict[str, np.ndarray] = {}
     states = np.asarray(arrays["states"])
-    if states.ndim != 2 or states.shape[1] != STATE_DIM:
-        raise InputError(source, "states", f"expected shape (N, {STATE_DIM}), got {_shape_text(states.shape)}")
+    width, hand = layout.state_dim, f" (a hand of {layout.fingers} fingers)" if layout != T42_LAYOUT else ""
+    if states.ndim != 2 or states.shape[1] != width:
+        raise InputError(source, "states", f"expected shape (N, {width}){hand}, got {_shape_text(states.shape)}")
     n = len(states)
     want = {
-        "states": ((n, STATE_DIM), "f"), "actions": ((n, ACTION_DIM), "f"),
-        "next_states": ((n, STATE_DIM), "f"), "failed": ((n,), "b"), "episode": ((n,), "i"),
+        "states": ((n, width), "f"), "actions": ((n, layout.action_dim), "f"),
+        "next_states": ((n, width), "f"), "failed": ((n,), "b"), "episode": ((n,), "i"),
     }
     for name, (shape, kind) in want.items():
         arr = np.asarray(arrays[name])
@@ -139,6 +143,37 @@ def _normalised_metadata(source: str, metadata: dict | None) -> dict:
     return meta
 
 
+def layout_of(source: str, metadata: dict | None) -> StateLayout:
+    """The state layout a dataset's metadata names (`layout`; none: the T42's RUM layout), checked
+    against its hand's fingers."""
+    meta = metadata or {}
+    raw = meta.get("layout")
+    if raw is None:
+        layout = T42_LAYOUT
+    else:
+        fingers = raw.get("fingers") if isinstance(raw, dict) else None
+        if isinstance(fingers, bool) or not isinstance(fingers, int) or not 2 <= fingers <= MAX_FINGERS:
+            raise InputError(source, "metadata.layout.fingers", f"expected a finger count in [2, {MAX_FINGERS}], "
+                                                                f"got {short_repr(fingers)}")
+        layout = hand_layout(fingers)
+        if raw.get("columns") != list(layout.columns):
+            raise InputError(source, "metadata.layout.columns", f"expected the {fingers}-finger layout "
+                                                                f"{', '.join(layout.columns)}; got {short_repr(raw.get('columns'))}")
+    hand = meta.get("hand")
+    named = hand.get("fingers") if isinstance(hand, dict) else None
+    if isinstance(named, list) and len(named) != layout.fingers:
+        raise InputError(source, "metadata.hand.fingers", f"the hand has {len(named)} fingers but the layout is "
+                                                          f"of {layout.fingers}")
+    return layout
+
+
+def hand_label(metadata: dict) -> str:
+    """Which hand a dataset's metadata names, with its fingers: "blue (2 fingers)"."""
+    hand = metadata.get("hand")
+    name = hand.get("name") if isinstance(hand, dict) else None
+    return f"{name or 'unnamed hand'} ({layout_of('dataset', metadata).fingers} fingers)"
+
+
 @dataclass
 class Dataset:
     """N transitions grouped into episodes (see the module docstring for
@@ -154,7 +189,8 @@ class Dataset:
     step_flags: np.ndarray | None = None
 
     def __post_init__(self):
-        checked = _checked_arrays("dataset", {name: getattr(self, name) for name in ARRAYS})
+        self.layout = layout_of("dataset", self.metadata)
+        checked = _checked_arrays("dataset", {name: getattr(self, name) for name in ARRAYS}, self.layout)
         for name, arr in checked.items():
             setattr(self, name, arr)
         for name, kind in OPTIONAL_ARRAYS.items():
@@ -177,12 +213,18 @@ class Dataset:
 
     @classmethod
     def from_episodes(cls, episodes: Iterable[Episode], metadata: dict | None = None) -> "Dataset":
-        """Flatten episodes (columns past the 13 RUM ones are dropped). Episode
-        numbers are kept when unique, else renumbered 0, 1, ... Recorded
-        episodes (all with `step_flags`) keep their time stamps and flags."""
+        """Flatten episodes (columns past the layout's, the 13 RUM ones on the T42, are dropped).
+        Episode numbers are kept when unique, else renumbered 0, 1, ... Recorded
+        episodes (all with `step_flags`) keep their time stamps and flags. The
+        episodes' layout is the one `metadata` names."""
         episodes = list(episodes)
+        layout = layout_of("dataset", metadata)
+        for ep in episodes:
+            if ep.layout != layout:
+                raise InputError(f"episode {ep.episode_number}", "layout",
+                                 f"a hand of {ep.layout.fingers} fingers in a dataset of {layout.fingers}")
         numbers = [ep.episode_number for ep in episodes]
-        arrays = episode_to_transitions(episodes, columns=STATE_DIM)
+        arrays = episode_to_transitions(episodes, columns=layout.state_dim, actions=layout.action_dim)
         if len(set(numbers)) != len(numbers):
             arrays["episode"] = np.repeat(np.arange(len(episodes), dtype=np.int64), [len(ep) for ep in episodes])
         if episodes and all(ep.step_flags is not None for ep in episodes):
@@ -194,10 +236,13 @@ class Dataset:
     def concatenate(cls, datasets: Sequence["Dataset"]) -> "Dataset":
         """One dataset of all rows, in order. Episode ids are renumbered
         0, 1, ... so they stay unique; metadata fields the parts disagree on
-        become None, and `parts` lists each part's object/strategy/size."""
+        become None, and `parts` lists each part's object/strategy/size. Parts
+        of hands of different layouts (finger counts) are refused: their rows
+        do not mean the same."""
         datasets = list(datasets)
         if not datasets:
             raise InputError("concatenate", None, "expected at least one dataset")
+        check_one_hand([(f"part {k + 1}", ds) for k, ds in enumerate(datasets)])
         episode_ids, offset = [], 0
         for ds in datasets:
             # the k-th episode block of this part becomes episode offset + k
@@ -243,7 +288,7 @@ class Dataset:
                 time_stamps=(np.arange(b - a) * CONTROL_PERIOD if self.time_stamps is None
                              else self.time_stamps[a:b]),
                 episode_number=int(self.episode[a]), failed=bool(self.failed[b - 1]),
-                step_flags=None if self.step_flags is None else self.step_flags[a:b],
+                step_flags=None if self.step_flags is None else self.step_flags[a:b], layout=self.layout,
             )
 
     # ------------------------------------------------------------------ files
@@ -280,7 +325,7 @@ class Dataset:
                 raise InputError(source, missing[0], "missing array")
             arrays = {name: read_member(npz, source, name) for name in ARRAYS}
             optional = {name: read_member(npz, source, name) for name in OPTIONAL_ARRAYS if name in files}
-        checked = _checked_arrays(source, arrays)
+        checked = _checked_arrays(source, arrays, layout_of(source, meta))
         for name, value in optional.items():
             checked[name] = _checked_optional(source, name, OPTIONAL_ARRAYS[name], value, len(checked["states"]))
         return cls(metadata=_normalised_metadata(source, meta), **checked)
@@ -294,9 +339,11 @@ class Dataset:
         n, n_ep, n_fail = len(self), self.n_episodes, int(self.failed.sum())
         both = np.concatenate([self.states, self.next_states])
         hand = self.metadata.get("hand") or {}
+        layout = self.layout
         out: dict[str, Any] = {
             "object": self.metadata.get("object"),
             "hand": hand.get("name") if isinstance(hand, dict) else None,
+            "fingers": layout.fingers,
             "action_mode": self.metadata.get("action_mode"),
             "strategy": self.metadata.get("strategy"),
             "transitions": n,
@@ -305,7 +352,8 @@ class Dataset:
             "failure_rate": n_fail / n if n else None,
             "mean_episode_length": n / n_ep if n_ep else None,
         }
-        for name, col in (("x", 0), ("y", 1), ("load1", 11), ("load2", 12)):
+        loads = range(layout.loads.start, layout.loads.stop)
+        for name, col in (("x", 0), ("y", 1), *((layout.columns[c], c) for c in loads)):
             values = both[:, col]
             values = values[~np.isnan(values)]
             out[f"{name}_min"] = float(values.min()) if len(values) else None
@@ -314,6 +362,17 @@ class Dataset:
         if self.step_flags is not None:
             out["flagged_steps"] = {name: int((self.step_flags & bit != 0).sum()) for name, bit in STEP_FLAGS.items()}
         return out
+
+
+def check_one_hand(parts: Sequence[tuple[str, "Dataset"]]) -> None:
+    """One line refusing data of hands of different layouts in one set: (label, dataset) pairs,
+    the label naming each (its file)."""
+    first_label, first = parts[0]
+    for label, ds in parts[1:]:
+        if ds.layout != first.layout:
+            raise InputError(label, "metadata.hand", f"is data of {hand_label(ds.metadata)} but {first_label} is of "
+                                                     f"{hand_label(first.metadata)}: one data set holds one hand's "
+                                                     "data")
 
 
 def _read_metadata(source: str, arr: np.ndarray) -> dict:

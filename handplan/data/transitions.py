@@ -5,8 +5,9 @@ row k is the transition `(states[k], actions[k]) -> next_states[k]`. A
 `Dataset` (see `handplan.data.dataset`) is many episodes flattened into
 transition rows with an episode id per row; the helpers here work on both.
 
-States are RUM-layout rows (`handplan.layout`); raw files may carry extra
-trailing columns, which episodes keep and never interpret. Readers keep NaN
+States are rows in their hand's layout (`handplan.layout`: the RUM one for
+the T42, `hand_layout(d)` for a hand of d fingers); raw files may carry
+extra trailing columns, which episodes keep and never interpret. Readers keep NaN
 (lost markers) as they are; `drop_nan_transitions` removes them on request.
 """
 
@@ -18,7 +19,8 @@ from typing import TYPE_CHECKING, Iterable, Sequence
 import numpy as np
 
 from handplan.errors import InputError
-from handplan.layout import ACTION_DIM, CONTROL_PERIOD, STATE_COLUMNS, STATE_DIM, column_indices
+from handplan.layout import ACTION_DIM, CONTROL_PERIOD, STATE_COLUMNS, STATE_DIM, T42_LAYOUT, StateLayout, \
+    column_indices
 
 #: bits of `Episode.step_flags`: a step recorded on the real hand that is not what it seems
 STEP_FLAGS = {
@@ -36,7 +38,8 @@ class Episode:
     """One grasp as N consecutive transitions.
 
     states:       (N, D) float, D >= 13, RUM layout then any unknown columns
-    actions:      (N, 2) float
+                  (a hand of d fingers: D >= `layout.state_dim`)
+    actions:      (N, d) float, d = 2 on the T42
     next_states:  (N, D) float
     time_stamps:  (N,) float, seconds
     episode_number: the id the source gave this episode
@@ -45,6 +48,7 @@ class Episode:
     step_flags:   (N,) uint8 or None: what went wrong on each step of a recorded
                   episode (`STEP_FLAGS`: late, missing, marker lost); None for
                   episodes that cannot go wrong that way (the sim)
+    layout:       the hand's state layout (the T42's RUM one by default)
     """
 
     states: np.ndarray
@@ -54,13 +58,15 @@ class Episode:
     episode_number: int = 0
     failed: bool = False
     step_flags: np.ndarray | None = None
+    layout: StateLayout = T42_LAYOUT
 
     def __post_init__(self):
         source = f"episode {self.episode_number}"
-        self.states = float_matrix(self.states, source, "states", min_cols=STATE_DIM)
+        width = self.layout.state_dim
+        self.states = float_matrix(self.states, source, "states", min_cols=width)
         n = len(self.states)
-        self.next_states = float_matrix(self.next_states, source, "next_states", min_cols=STATE_DIM, rows=n)
-        self.actions = float_matrix(self.actions, source, "actions", cols=ACTION_DIM, rows=n)
+        self.next_states = float_matrix(self.next_states, source, "next_states", min_cols=width, rows=n)
+        self.actions = float_matrix(self.actions, source, "actions", cols=self.layout.action_dim, rows=n)
         if self.time_stamps is None:
             self.time_stamps = np.arange(n, dtype=float) * CONTROL_PERIOD
         self.time_stamps = np.asarray(self.time_stamps, dtype=float).reshape(-1)
@@ -113,10 +119,11 @@ def float_matrix(value, source: str, field: str, *, cols: int | None = None,
     return arr
 
 
-def episode_to_transitions(episodes: Iterable[Episode], columns: int = STATE_DIM) -> dict[str, np.ndarray]:
+def episode_to_transitions(episodes: Iterable[Episode], columns: int = STATE_DIM,
+                           actions: int = ACTION_DIM) -> dict[str, np.ndarray]:
     """Flatten episodes into transition arrays.
 
-    Returns a dict of `states (N, columns)`, `actions (N, 2)`,
+    Returns a dict of `states (N, columns)`, `actions (N, actions)`,
     `next_states (N, columns)`, `failed (N,) bool` (True only on the last
     row of a failed episode) and `episode (N,) int64` (the episode numbers).
     Columns past `columns` are dropped (the handplan dataset keeps the 13
@@ -134,7 +141,7 @@ def episode_to_transitions(episodes: Iterable[Episode], columns: int = STATE_DIM
         parts["failed"].append(failed)
         parts["episode"].append(np.full(n, ep.episode_number, dtype=np.int64))
     empty = {
-        "states": np.zeros((0, columns)), "actions": np.zeros((0, ACTION_DIM)),
+        "states": np.zeros((0, columns)), "actions": np.zeros((0, actions)),
         "next_states": np.zeros((0, columns)), "failed": np.zeros(0, dtype=bool),
         "episode": np.zeros(0, dtype=np.int64),
     }
