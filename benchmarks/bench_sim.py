@@ -14,8 +14,13 @@ are measured in alternation, best of `--rounds`, in wall time and in this
 process's CPU time (the figure a shared machine disturbs least), with the
 Python calls per transition, which the load does not move at all.
 
+A hand of three fingers (the Model-O, `--hand model_o`) beside the T42's
+two: stepping and whole collection episodes per core, d = 2 and d = 3
+measured in alternation in the same run (`--fingers-only` runs just that).
+
     python benchmarks/bench_sim.py                       # 300,000 transitions, 2 workers
     python benchmarks/bench_sim.py --transitions 50000 --workers 1
+    python benchmarks/bench_sim.py --fingers-only --rounds 3
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ from pathlib import Path
 import numpy as np
 import pymunk
 
-from handplan.data.collection import CollectionConfig, collect, collection_rate, run_episode
+from handplan.data.collection import CollectionConfig, collect, collection_rate, lateral_actions, run_episode
 from handplan.dynamics.hand_params import PRESETS, _preset, load_hand
 from handplan.dynamics.planar_hand import _FAILURES, _LOAD_SIGN, _MARKER_FRACTION, ACTUATOR_FINGER, PlanarHand
 from handplan.hardware import sim_hand
@@ -235,13 +240,15 @@ def same_rows(obj: str, steps: int = 200, tendon_friction: float = 0.0) -> bool:
 
 def _stepping(hand, steps):
     """`steps` transitions from the hand's grasp, 100 at a time (each from the grasped state), stepped
-    and observed as a collection does."""
+    and observed as a collection does: lateral pushes, one way then the other (the T42's (-1, 1),
+    (1, -1))."""
     assert hand.grasp()
     start = hand.get_state()
+    pushes = tuple(tuple(a) for a in lateral_actions(hand.params))
     done = 0
     while done < steps:
         hand.set_state(start)
-        for action in ((-1, 1), (1, -1)) * 50:
+        for action in pushes * 50:
             hand.step(action)
             hand.observe()
             done += 1
@@ -293,6 +300,46 @@ def rates(run, rounds):
     return best
 
 
+def rates_by_hand(run, hands, rounds):
+    """{hand preset: (best transitions/s of wall time, best of this process's CPU time)}, the hands
+    measured in alternation."""
+    best = {hand: [0.0, 0.0] for hand in hands}
+    for _ in range(rounds):
+        for hand, b in best.items():
+            wall, cpu = time.perf_counter(), time.process_time()
+            done = run(hand)
+            b[0] = max(b[0], done / (time.perf_counter() - wall))
+            b[1] = max(b[1], done / (time.process_time() - cpu))
+    return best
+
+
+def _hand_episodes(obj, hand, transitions):
+    """Transitions of a collection's episodes (`run_episode`) on `hand` until `transitions`."""
+    done, index = 0, 0
+    while done < transitions:
+        episode = run_episode(CollectionConfig(object=obj, hand=hand, seed=1), index)
+        done += 0 if episode is None else len(episode)
+        index += 1
+    return done
+
+
+def fingers_table(objects, rounds):
+    """The sim's rate per core for d = 2 (blue) beside d = 3 (model_o), measured in alternation."""
+    hands = ("blue", "model_o")
+    print(f"\n{'d = 2 (blue) vs d = 3 (model_o), per core':48s} {'wall tr/s':>12s} {'CPU tr/s':>12s}"
+          f"   best of {rounds} alternating rounds")
+    for obj in objects:
+        for label, run in ((f"stepping + observing, {obj}", lambda h: _stepping(PlanarHand(obj, h, seed=0), 3000)),
+                           (f"collection's episodes (run_episode), {obj}", lambda h: _hand_episodes(obj, h, 3000))):
+            measured = rates_by_hand(run, hands, rounds)
+            for hand in hands:
+                d = load_hand(hand).n_fingers
+                wall, cpu = measured[hand]
+                ratio = "" if hand == hands[0] else \
+                    f"   {wall / measured[hands[0]][0]:.2f}x d = 2's (wall), {cpu / measured[hands[0]][1]:.2f}x (CPU)"
+                print(f"{f'  d = {d}, {label}':48s} {wall:12.0f} {cpu:12.0f}{ratio}")
+
+
 def python_calls_per_step(hand_class, obj, steps=200):
     """Python-level function calls (cProfile's count, C functions included) per stepped and observed
     transition: a figure the machine's load does not move."""
@@ -308,7 +355,13 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--object", default="cyl35")
     ap.add_argument("--rounds", type=int, default=5, help="alternating measurements of the stepping rates")
+    ap.add_argument("--fingers-only", action="store_true", help="only the d = 2 vs d = 3 rates")
     args = ap.parse_args()
+    if args.fingers_only:
+        print(f"load: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (1-minute average)")
+        fingers_table(dict.fromkeys((args.object, "cre55")), args.rounds)
+        print(f"load: {os.getloadavg()[0]:.1f}")
+        return
 
     print(f"load: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (1-minute average)")
     print(f"{'measure':48s} {'handplan':>12s} {'reference':>12s} {'target':>10s}")
@@ -330,6 +383,7 @@ def main() -> None:
     calls = {cls: python_calls_per_step(cls, args.object) for cls in (PlanarHand, WrapperHand)}
     print(f"{'Python calls per transition':48s} {calls[PlanarHand]:12.0f} {calls[WrapperHand]:12.0f} (baseline)")
     print(f"same rows as the baseline: {same_rows(args.object) and same_rows(args.object, 200, 1500.0)}")
+    fingers_table(dict.fromkeys((args.object, "cre55")), args.rounds)
 
     with tempfile.TemporaryDirectory() as tmp:
         config = CollectionConfig(object=args.object, transitions=args.transitions, seed=0)

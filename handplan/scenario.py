@@ -401,15 +401,24 @@ def _hand(ctx: _Ctx, value) -> str:
         return "blue"
     s = ctx.string(value, "hand")
     if s in PRESETS:
+        _two_fingers(ctx, load_hand(s), s)
         return s
     if not s.lower().endswith((".yaml", ".yml")) and "/" not in s:
         ctx.fail("hand", f"unknown hand {s!r}; expected a preset ({', '.join(PRESETS)}) or a hand YAML file")
     p = ctx.file(s, "hand", "hand")
     try:
-        load_hand(str(p))
+        hand = load_hand(str(p))
     except InputError as exc:
         ctx.fail("hand", f"bad hand file: {exc}")
+    _two_fingers(ctx, hand, s)
     return str(p)
+
+
+def _two_fingers(ctx: _Ctx, hand, name: str) -> None:
+    """Scenarios plan and track hands of two fingers so far (a hand of d fingers collects data)."""
+    if hand.n_fingers != 2:
+        ctx.fail("hand", f"{name} has {hand.n_fingers} fingers: scenarios plan and track the two-finger T42 so far "
+                         "(`handplan collect --hand` takes it)")
 
 
 def _start(ctx: _Ctx, value) -> StartSpec:

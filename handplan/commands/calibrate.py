@@ -52,6 +52,7 @@ import sys
 from handplan import stopping
 from handplan.argtypes import MAX_BUDGET, MAX_POPSIZE, MAX_STARTS, count, number, seed
 from handplan.commands.train import parse_index_list
+from handplan.dynamics.hand_params import two_finger_hand
 from handplan.errors import InputError
 from handplan.executor import add_executor_arguments
 from handplan.jsonable import finite
@@ -120,6 +121,7 @@ def run(args) -> int:
     horizons = parse_index_list(args.horizons, "--horizons") or []
     if not horizons or min(horizons) < 1:
         raise InputError("--horizons", None, "expected positive step counts, e.g. 100,400")
+    two_finger_hand(args.hand, "--hand", "calibration")
     data = read_paths(args.paths)
     obj = data.metadata["object"]
     fitted_on = calibrated_object(args.hand)

@@ -36,6 +36,7 @@ import sys
 import time
 
 from handplan.argtypes import MAX_BAUD, count, number, seed
+from handplan.dynamics.hand_params import two_finger_hand
 from handplan.errors import InputError
 from handplan.objects import get_object
 from handplan.outputs import check_link, check_output, quiet_stdout, save_or_keep
@@ -148,6 +149,8 @@ def _emulate(args) -> int:
     sim = None if str(args.sim).lower() in ("none", "off", "") else args.sim
     if sim is not None:
         get_object(sim)  # an unknown object is a one-line error before the pty exists
+    if args.hand:
+        two_finger_hand(args.hand, "--hand", "the servo emulator")
     calibration = _calibration(args.calibration)
     ids = _ids(args.ids) or calibration.ids
     faults = parse_faults(args.faults)

@@ -286,6 +286,16 @@ def changed_fields(hand: HandParams, reference: HandParams) -> list[str]:
     return out
 
 
+def two_finger_hand(spec, flag: str, what: str) -> HandParams:
+    """The hand `spec` names, or a one-line InputError on `flag` if it has other than two fingers: `what`
+    (a tool) works with the T42 only so far."""
+    hand = load_hand(spec)
+    if hand.n_fingers != 2:
+        raise InputError(flag, None, f"{hand.name} has {hand.n_fingers} fingers: {what} works with the two-finger "
+                                     "T42 so far")
+    return hand
+
+
 def cannot_hold(spec, obj: str, reason: str | None, tries: int) -> InputError:
     """The error for a hand whose grasp keeps failing: its parameters cannot hold the object.
 
@@ -363,4 +373,4 @@ def save_hand(hand: HandParams, path: str | Path) -> None:
 
 
 __all__ = ["FingerParams", "HandParams", "PRESETS", "HAND_RANGES", "FINGER_RANGES", "hand_from_dict", "load_hand",
-           "save_hand", "changed_fields", "cannot_hold"]
+           "save_hand", "changed_fields", "cannot_hold", "two_finger_hand"]

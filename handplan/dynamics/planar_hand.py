@@ -101,6 +101,7 @@ class PlanarHand:
         self.object = obj if hasattr(obj, "convex_parts") else get_object(str(obj))
         self.params = load_hand(hand)
         self.layout = hand_layout(self.params.n_fingers)
+        self._observes_actuators = self.layout.actuator_angles is not None  # not the T42's RUM rows
         self.control_period = control_period
         # solid obstacles (convex polygons, mm, hand frame) that the object bumps into
         self.walls = tuple(np.asarray(w, dtype=float).reshape(-1, 2) for w in walls)
@@ -366,7 +367,7 @@ class PlanarHand:
         """The state row in `self.layout`: (13,) the RUM layout on the T42."""
         body = self.body._body
         pos, angle = _cp_position(body), _cp_angle(body)
-        if self.layout.actuator_angles is None:
+        if not self._observes_actuators:
             return np.array([pos.x, pos.y, math.atan2(math.sin(angle), math.cos(angle)),
                              *self._marker_values(), *self._load_values()])
         return np.array([pos.x, pos.y, math.atan2(math.sin(angle), math.cos(angle)),

@@ -1,0 +1,185 @@
+"""The three-finger Model-O in the planar sim, and data that names its hand."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from handplan.cli import main as cli_main
+from handplan.data.collection import CollectionConfig, collect, lateral_actions, run_episode
+from handplan.data.dataset import Dataset
+from handplan.dynamics.hand_params import hand_from_dict, load_hand
+from handplan.dynamics.planar_hand import PlanarHand
+from handplan.errors import InputError
+from handplan.layout import DISCRETE_ACTIONS, STATE_COLUMNS, discrete_actions, hand_layout
+
+
+def test_the_model_o_preset_is_three_fingers_two_opposing_the_thumb():
+    hand = load_hand("model_o")
+    assert hand.n_fingers == 3
+    assert sorted(hand.finger_sides) == [-1.0, -1.0, 1.0]
+    assert sorted(hand.actuator_fingers) == [0, 1, 2]
+    thumb = hand.finger_sides.index(1.0)
+    assert hand.actuator_fingers[0] == thumb  # actuator 1 pulls the thumb, as on the T42 the +x finger
+    # the same tendon model on every finger: moment arms R, gain Q, springs K
+    for f in hand.fingers:
+        assert f.tendon_radii == (10.0, 5.0) and f.tendon_gain > 0 and min(f.stiffness) > 0
+
+
+@pytest.mark.parametrize("data, field", [
+    ({"fingers": [{}, {}, {}]}, "finger_sides"),
+    ({"fingers": [{}, {}, {}], "finger_sides": [-1, -1, -1], "actuator_fingers": [0, 1, 2]}, "finger_sides"),
+    ({"fingers": [{}, {}, {}], "finger_sides": [-1, 1, 0], "actuator_fingers": [0, 1, 2]}, "finger_sides"),
+    ({"fingers": [{}, {}, {}], "finger_sides": [-1, 1, -1], "actuator_fingers": [0, 1, 1]}, "actuator_fingers"),
+    ({"fingers": [{}, {}, {}], "finger_sides": [-1, 1, -1]}, "actuator_fingers"),
+    ({"fingers": [{}]}, "fingers"),
+])
+def test_a_hand_of_d_fingers_names_each_fingers_side_and_actuator(data, field):
+    with pytest.raises(InputError) as err:
+        hand_from_dict(data, "my_hand.yaml")
+    text = str(err.value)
+    assert "my_hand.yaml" in text and field in text and "\n" not in text
+
+
+def test_a_common_finger_serves_every_finger_of_a_hand_of_three():
+    hand = hand_from_dict({"finger": {"pad_friction": 1.5}, "finger_sides": [-1, 1, 1],
+                           "actuator_fingers": [2, 1, 0]})
+    assert hand.n_fingers == 3 and all(f.pad_friction == 1.5 for f in hand.fingers)
+
+
+def test_the_model_o_grasps_holds_and_observes_its_three_fingers():
+    layout = hand_layout(3)
+    for name in ("cyl35", "sqr30", "tri50", "cre55"):
+        hand = PlanarHand(name, "model_o", seed=1)
+        assert hand.layout == layout
+        assert hand.grasp(), f"{name}: grasp failed ({hand.failure})"
+        for step in range(100):
+            assert hand.step((0.0, 0.0, 0.0)).ok, f"{name}: dropped after {step} still steps"
+        row = hand.observe()
+        assert row.shape == (layout.state_dim,) == (21,)
+        assert hand.contacts().all()
+        loads = row[layout.loads]
+        assert loads[0] > 0 > max(loads[1:])  # the thumb's servo signed like the T42's +x one, the pair's mirrored
+        np.testing.assert_array_equal(row[layout.actuator_angles], hand.phi)
+        assert np.all(np.abs(row[layout.markers]) < 0.3)  # markers in metres
+
+
+def test_model_o_lateral_pushes_move_the_object_both_ways_and_one_finger_of_the_pair_may_let_go():
+    hand = PlanarHand("cyl35", "model_o", seed=0)
+    assert hand.grasp()
+    start = hand.get_state()
+    x0 = hand.observe()[0]
+    moved = []
+    for push in lateral_actions(hand.params):  # towards +x: the thumb opens, the pair closes
+        hand.set_state(start)
+        for _ in range(100):
+            assert hand.step(push).ok
+        moved.append(hand.observe()[0] - x0)
+    assert moved[0] > 5.0 and moved[1] < -5.0
+    # one finger of the pair opening: the object stays held by the other one and the thumb
+    pair = [k for k, f in enumerate(hand.params.actuator_fingers) if hand.params.finger_sides[f] < 0]
+    hand.set_state(start)
+    opening = np.zeros(3)
+    opening[pair[0]] = -1.0
+    for _ in range(200):
+        assert hand.step(opening).ok
+    touching = hand.contacts()
+    assert not touching[hand.params.actuator_fingers[pair[0]]] and touching.sum() == 2
+    # every actuator opening: dropped
+    hand.set_state(start)
+    for _ in range(400):
+        if not hand.step((-1.0, -1.0, -1.0)).ok:
+            break
+    assert hand.failure == "dropped"
+
+
+def test_model_o_state_restore_is_exact_and_a_row_is_rebuilt():
+    hand = PlanarHand("sqr30", "model_o", seed=2)
+    assert hand.grasp()
+    for _ in range(20):
+        hand.step((0.5, 1.0, -1.0))
+    snapshot = hand.get_state()
+    assert snapshot.shape == (hand.state_size,)
+    runs = []
+    for _ in range(2):
+        hand.set_state(snapshot)
+        runs.append(np.array([(hand.step((-1.0, 1.0, 1.0)), hand.observe())[1] for _ in range(15)]))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    for _ in range(10):  # at rest
+        hand.step((0.0, 0.0, 0.0))
+    row = hand.observe()
+    rebuilt = PlanarHand("sqr30", "model_o", seed=9).set_from_observation(row)
+    assert np.hypot(*(rebuilt[:2] - row[:2])) < 0.5
+    layout = hand.layout
+    np.testing.assert_allclose(rebuilt[layout.loads], row[layout.loads], atol=1.0)
+
+
+def test_discrete_actions_of_d_fingers_are_every_actuator_in_minus_one_zero_one_but_all_zero():
+    np.testing.assert_array_equal(discrete_actions(2), DISCRETE_ACTIONS)  # the T42 keeps the RUM's eight
+    three = discrete_actions(3)
+    assert three.shape == (26, 3)
+    assert len({tuple(a) for a in three}) == 26 and np.abs(three).sum(axis=1).min() > 0
+    assert set(np.unique(three)) == {-1.0, 0.0, 1.0}
+    assert hand_layout(2).columns == STATE_COLUMNS
+
+
+@pytest.mark.parametrize("strategy, actions", [("naive", "discrete"), ("shoot", "discrete"),
+                                               ("naive", "continuous"), ("shoot", "continuous")])
+def test_model_o_collection_acts_in_r3(strategy, actions):
+    config = CollectionConfig(object="cyl35", hand="model_o", strategy=strategy, actions=actions, seed=4,
+                              max_episode_steps=300, shoot_probability=1.0 if strategy == "shoot" else 0.5,
+                              shoot_steps=(100, 100))
+    episode = run_episode(config, 0)
+    assert episode.actions.shape[1] == 3 and episode.states.shape[1] == 21
+    if actions == "discrete":
+        allowed = {tuple(a) for a in discrete_actions(3)}
+        assert {tuple(a) for a in episode.actions} <= allowed
+    else:
+        explored = episode.actions[100:] if strategy == "shoot" else episode.actions
+        assert np.abs(explored).max() <= 1.5 and len(np.unique(explored[:, 2])) > 1
+    if strategy == "shoot":  # the episode opens with a push to one side, held
+        assert tuple(episode.actions[0]) in {tuple(a) for a in lateral_actions(load_hand("model_o"))}
+        assert (episode.actions[:100] == episode.actions[0]).all()
+    # the actuator angle columns are where the actions moved the actuators
+    layout = hand_layout(3)
+    step = load_hand("model_o").unit_angle * episode.actions[:-1]
+    np.testing.assert_allclose(episode.next_states[:-1, layout.actuator_angles] - episode.states[:-1, layout.actuator_angles],
+                               step, atol=1e-12)
+
+
+def test_model_o_data_names_its_hand_and_mixing_hands_is_refused(tmp_path, capsys):
+    model_o = collect(CollectionConfig(object="cyl35", hand="model_o", transitions=400, seed=1),
+                      tmp_path / "model_o.npz")
+    blue = collect(CollectionConfig(object="cyl35", hand="blue", transitions=200, seed=1), tmp_path / "blue.npz")
+    loaded = Dataset.load(tmp_path / "model_o.npz")
+    assert loaded.layout == hand_layout(3) and loaded.metadata["hand"]["name"] == "model_o"
+    assert loaded.metadata["layout"] == hand_layout(3).to_dict()
+    np.testing.assert_array_equal(loaded.states, model_o.states)
+    assert loaded.actions.shape == (400, 3) and blue.actions.shape == (200, 2) and blue.states.shape == (200, 13)
+
+    assert cli_main(["data", "info", str(tmp_path / "model_o.npz"), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["hand"] == "model_o" and summary["fingers"] == 3 and summary["load3_max"] <= 0
+    assert cli_main(["data", "info", str(tmp_path / "model_o.npz")]) == 0
+    assert "model_o (3 fingers)" in capsys.readouterr().out
+
+    with pytest.raises(InputError) as err:
+        Dataset.concatenate([blue, model_o])
+    assert "model_o (3 fingers)" in str(err.value) and "blue (2 fingers)" in str(err.value)
+    code = cli_main(["train", "nn", "--data", str(tmp_path / "blue.npz"), str(tmp_path / "model_o.npz"),
+                     "--out", str(tmp_path / "m.npz")])
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert code != 0 and len(lines) == 1 and "model_o.npz" in lines[0] and "one hand's data" in lines[0]
+    assert not (tmp_path / "m.npz").exists()
+
+
+def test_a_dataset_whose_rows_do_not_fit_its_named_hand_is_refused(tmp_path):
+    data = collect(CollectionConfig(object="cyl35", hand="blue", transitions=50, seed=1), tmp_path / "blue.npz")
+    meta = dict(data.metadata, layout=hand_layout(3).to_dict())
+    with pytest.raises(InputError, match=r"expected shape \(N, 21\) \(a hand of 3 fingers\)"):
+        Dataset(data.states, data.actions, data.next_states, data.failed, data.episode, meta)
+    meta["layout"] = {"fingers": 3, "columns": list(STATE_COLUMNS)}
+    with pytest.raises(InputError, match="metadata.layout.columns"):
+        Dataset(data.states, data.actions, data.next_states, data.failed, data.episode, meta)
