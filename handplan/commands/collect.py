@@ -80,7 +80,7 @@ from handplan.argtypes import MAX_BAUD, MAX_TRANSITIONS, MAX_VALIDATION_PATHS, a
 from handplan.commands._collect_common import flag_values, rerun_collection, save_paths
 from handplan.data.dataset import Dataset
 from handplan.data.rum import read_validation_paths
-from handplan.dynamics.hand_params import PRESETS, cannot_hold, load_hand
+from handplan.dynamics.hand_params import PRESETS, cannot_hold, load_hand, two_finger_hand
 from handplan.errors import InputError
 from handplan.executor import ExecutorSpec, add_executor_arguments, executor_from_args
 from handplan.hardware.rate import DEFAULT_RATE_HZ
@@ -200,6 +200,8 @@ def run(args) -> int:
         from handplan.viz.target import parse_target
 
         parse_target(args.rerun)  # a bad target fails before collecting, not after
+        for hand in flag_values(args.hand):
+            two_finger_hand(hand, "--rerun", "the rerun recording")
     if args.workers is not None and args.workers < 1:
         raise InputError("--workers", None, f"expected a positive count, got {args.workers}")
     pairs = _pairs(args)

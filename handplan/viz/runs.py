@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 
 from handplan.bench.evaluate import model_positions, smooth_positions
-from handplan.data.dataset import Dataset
+from handplan.data.dataset import Dataset, hand_label
 from handplan.data.paths import paths_from_file
 from handplan.data.rum import parse_rum_name, read_validation_paths
 from handplan.dynamics.hand_params import load_hand
 from handplan.dynamics.uncertainty import Capability
-from handplan.errors import HandplanError
+from handplan.errors import HandplanError, InputError
 from handplan.layout import STATE_DIM
 from handplan.objects import get_object
 from handplan.viz import entities as E
@@ -112,6 +112,9 @@ def record_collection(dataset, target, name: str | None = None, progress=None) -
     """A collection: every episode (hand, object, loads, actions), all episode paths and the
     workspace coverage (visited 2 mm cells, coloured by visits). progress(done, total) in steps."""
     meta = dataset.metadata
+    if dataset.layout.fingers != 2:
+        raise InputError(name or "data", "metadata.hand", f"is data of {hand_label(meta)}: the rerun recording "
+                                                          "draws the two-finger T42 so far")
     obj = meta.get("object") or "cyl35"
     hand = meta.get("hand") or "blue"
     episodes = []
