@@ -145,8 +145,8 @@ def test_model_o_collection_acts_in_r3(strategy, actions):
     # the actuator angle columns are where the actions moved the actuators
     layout = hand_layout(3)
     step = load_hand("model_o").unit_angle * episode.actions[:-1]
-    np.testing.assert_allclose(episode.next_states[:-1, layout.actuator_angles] - episode.states[:-1, layout.actuator_angles],
-                               step, atol=1e-12)
+    angles = layout.actuator_angles
+    np.testing.assert_allclose(episode.next_states[:-1, angles] - episode.states[:-1, angles], step, atol=1e-12)
 
 
 def test_model_o_data_names_its_hand_and_mixing_hands_is_refused(tmp_path, capsys):

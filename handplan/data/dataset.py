@@ -44,7 +44,8 @@ from handplan.files import open_regular
 from handplan.jsonable import json_default
 from handplan.layout import CONTROL_PERIOD, DISCRETE_ACTIONS, MAX_FINGERS, T42_LAYOUT, StateLayout, hand_layout
 
-__all__ = ["Dataset", "load_any", "check_one_hand", "hand_label", "layout_of", "FORMAT_VERSION", "ACTION_MODES", "ARRAYS", "OPTIONAL_ARRAYS"]
+__all__ = ["Dataset", "load_any", "check_one_hand", "hand_label", "layout_of", "FORMAT_VERSION", "ACTION_MODES",
+           "ARRAYS", "OPTIONAL_ARRAYS"]
 
 #: version of the .npz layout this module writes and the newest it reads
 FORMAT_VERSION = 1
@@ -157,8 +158,9 @@ def layout_of(source: str, metadata: dict | None) -> StateLayout:
                                                                 f"got {short_repr(fingers)}")
         layout = hand_layout(fingers)
         if raw.get("columns") != list(layout.columns):
-            raise InputError(source, "metadata.layout.columns", f"expected the {fingers}-finger layout "
-                                                                f"{', '.join(layout.columns)}; got {short_repr(raw.get('columns'))}")
+            raise InputError(source, "metadata.layout.columns",
+                             f"expected the {fingers}-finger layout {', '.join(layout.columns)}; got "
+                             f"{short_repr(raw.get('columns'))}")
     hand = meta.get("hand")
     named = hand.get("fingers") if isinstance(hand, dict) else None
     if isinstance(named, list) and len(named) != layout.fingers:

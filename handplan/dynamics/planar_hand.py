@@ -92,7 +92,7 @@ class PlanarHand:
         hand = PlanarHand("cyl35", "blue", seed=0)
         hand.grasp()
         ok = hand.step((-1, 1))
-        row = hand.observe()          # (13,) RUM layout (`self.layout`: a hand of d fingers')
+        row = hand.observe()          # (13,) RUM layout; a hand of d fingers: in `hand.layout`
         snap = hand.get_state(); ...; hand.set_state(snap)
     """
 
@@ -133,7 +133,7 @@ class PlanarHand:
         self.links: list[tuple[pymunk.Body, pymunk.Body]] = []
         self._link_shapes: list[list[pymunk.Shape]] = []
         self._bases: list[tuple[float, float]] = []
-        for i, (side, fp) in enumerate(zip(p.finger_sides, p.fingers)):
+        for side, fp in zip(p.finger_sides, p.fingers):
             base = (cx + side * p.base_separation / 2.0, cy)
             sign = side  # flexion: clockwise on the -x side, counter-clockwise on the +x side
             group = 1 if side < 0 else 2  # fingers on one side sit side by side in depth: they pass each other
