@@ -287,27 +287,14 @@ def _collected(hand_class, obj, transitions):
     return done
 
 
-def rates(run, rounds):
-    """{hand class: (best transitions/s of wall time, best of this process's CPU time)}, the classes
-    measured in alternation."""
-    best = {PlanarHand: [0.0, 0.0], WrapperHand: [0.0, 0.0]}
+def rates(run, rounds, candidates=(PlanarHand, WrapperHand)):
+    """{candidate (a hand class, or a hand preset): (best transitions/s of wall time, best of this
+    process's CPU time)}, the candidates measured in alternation."""
+    best = {candidate: [0.0, 0.0] for candidate in candidates}
     for _ in range(rounds):
-        for cls, b in best.items():
+        for candidate, b in best.items():
             wall, cpu = time.perf_counter(), time.process_time()
-            done = run(cls)
-            b[0] = max(b[0], done / (time.perf_counter() - wall))
-            b[1] = max(b[1], done / (time.process_time() - cpu))
-    return best
-
-
-def rates_by_hand(run, hands, rounds):
-    """{hand preset: (best transitions/s of wall time, best of this process's CPU time)}, the hands
-    measured in alternation."""
-    best = {hand: [0.0, 0.0] for hand in hands}
-    for _ in range(rounds):
-        for hand, b in best.items():
-            wall, cpu = time.perf_counter(), time.process_time()
-            done = run(hand)
+            done = run(candidate)
             b[0] = max(b[0], done / (time.perf_counter() - wall))
             b[1] = max(b[1], done / (time.process_time() - cpu))
     return best
@@ -326,18 +313,18 @@ def _hand_episodes(obj, hand, transitions):
 def fingers_table(objects, rounds):
     """The sim's rate per core for d = 2 (blue) beside d = 3 (model_o), measured in alternation."""
     hands = ("blue", "model_o")
-    print(f"\n{'d = 2 (blue) vs d = 3 (model_o), per core':48s} {'wall tr/s':>12s} {'CPU tr/s':>12s}"
+    print(f"\n{'d = 2 (blue) vs d = 3 (model_o), per core':52s} {'wall tr/s':>12s} {'CPU tr/s':>12s}"
           f"   best of {rounds} alternating rounds")
     for obj in objects:
         for label, run in ((f"stepping + observing, {obj}", lambda h: _stepping(PlanarHand(obj, h, seed=0), 3000)),
                            (f"collection's episodes (run_episode), {obj}", lambda h: _hand_episodes(obj, h, 3000))):
-            measured = rates_by_hand(run, hands, rounds)
+            measured = rates(run, rounds, hands)
             for hand in hands:
                 d = load_hand(hand).n_fingers
                 wall, cpu = measured[hand]
                 ratio = "" if hand == hands[0] else \
                     f"   {wall / measured[hands[0]][0]:.2f}x d = 2's (wall), {cpu / measured[hands[0]][1]:.2f}x (CPU)"
-                print(f"{f'  d = {d}, {label}':48s} {wall:12.0f} {cpu:12.0f}{ratio}")
+                print(f"{f'  d = {d}, {label}':52s} {wall:12.0f} {cpu:12.0f}{ratio}")
 
 
 def python_calls_per_step(hand_class, obj, steps=200):
