@@ -183,3 +183,71 @@ def test_a_dataset_whose_rows_do_not_fit_its_named_hand_is_refused(tmp_path):
     meta["layout"] = {"fingers": 3, "columns": list(STATE_COLUMNS)}
     with pytest.raises(InputError, match="metadata.layout.columns"):
         Dataset(data.states, data.actions, data.next_states, data.failed, data.episode, meta)
+
+
+@pytest.fixture(scope="module")
+def model_o_data(tmp_path_factory):
+    """A short Model-O collection and two validation paths of the same hand, a T42 collection beside."""
+    root = tmp_path_factory.mktemp("model_o_data")
+    collect(CollectionConfig(object="cyl35", hand="model_o", transitions=1500, seed=2), root / "train.npz")
+    assert cli_main(["collect", "--object", "cyl35", "--hand", "model_o", "--validation-paths", "2",
+                     "--out", str(root / "val.npz")]) == 0
+    collect(CollectionConfig(object="cyl35", hand="blue", transitions=300, seed=2), root / "t42.npz")
+    return root
+
+
+@pytest.mark.parametrize("kind, extra", [("nn", ["--epochs", "3", "--ensemble", "2", "--hidden", "32,32"]),
+                                         ("knn", []), ("local-gp", ["--k2", "30"])])
+def test_model_o_models_train_save_load_and_evaluate_on_its_own_paths(model_o_data, tmp_path, capsys, kind, extra):
+    from handplan.dynamics import load_model
+
+    out = tmp_path / f"{kind}.npz"
+    assert cli_main(["train", kind, "--data", str(model_o_data / "train.npz"), "--out", str(out), "--json",
+                     *extra]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["features"] == ["x", "y", "load1", "load2", "load3"]
+    model = load_model(out)
+    assert model.layout == hand_layout(3)
+    data = Dataset.load(model_o_data / "train.npz")
+    nxt = model.predict(data.states[:4], data.actions[:4])
+    assert nxt.shape == (4, 21) and np.isfinite(nxt[:, [0, 1, 15, 16, 17]]).all()
+    assert np.isnan(nxt[:, 2]).all()  # the angle of a round object is not modelled
+    path = model.rollout(data.states[0], data.actions[:25])
+    assert path.shape == (26, 21) and np.abs(path[-1, :2] - data.states[0, :2]).max() < 30
+    with pytest.raises(InputError, match=r"expected shape \(4, 3\)"):
+        model.predict(data.states[:4], data.actions[:4, :2])
+
+    assert cli_main(["evaluate", "--model", str(out), "--paths", str(model_o_data / "val.npz"),
+                     "--horizons", "10,50", "--starts", "20", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    by_h = report["files"][str(model_o_data / "val.npz")]["by_horizon"]
+    assert by_h["10"]["samples"] > 0 and 0 < by_h["10"]["median"] < by_h["50"]["median"] + 1e-9 < 20
+
+
+def test_model_o_models_refuse_another_hands_paths_features_and_options(model_o_data, tmp_path, capsys):
+    out = tmp_path / "knn.npz"
+    assert cli_main(["train", "knn", "--data", str(model_o_data / "train.npz"), "--out", str(out)]) == 0
+    capsys.readouterr()
+    cases = [
+        (["evaluate", "--model", str(out), "--paths", str(model_o_data / "t42.npz"), "--horizons", "10"],
+         "paths of a hand of 2 fingers"),
+        (["train", "nn", "--data", str(model_o_data / "train.npz"), "--features", "x,y,load4",
+          "--out", str(tmp_path / "x.npz")], "up to load3"),
+        (["train", "nn", "--data", str(model_o_data / "train.npz"), "--mirror", "--out", str(tmp_path / "x.npz")],
+         "no mirror image"),
+        (["train", "nn", "--data", str(model_o_data / "train.npz"), "--prior", "sim",
+          "--out", str(tmp_path / "x.npz")], "--prior works with the two-finger T42"),
+    ]
+    for argv, expected in cases:
+        assert cli_main(argv) == 2, argv
+        lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+        assert len(lines) == 1 and expected in lines[0], lines
+    assert not (tmp_path / "x.npz").exists()
+
+
+def test_model_o_leave_one_path_out_trains_on_its_own_hands_paths(model_o_data, capsys):
+    assert cli_main(["evaluate", "--cv", "leave-one-path-out", "--kind", "knn", "--paths",
+                     str(model_o_data / "val.npz"), "--horizons", "10", "--starts", "10", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    per_path = report["files"][str(model_o_data / "val.npz")]["per_path"]
+    assert len(per_path) == 2

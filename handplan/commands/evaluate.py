@@ -171,6 +171,14 @@ def _cv_metadata(f: str) -> dict:
     return {"object": obj} if obj else {"object": None, **_file_metadata(f)}
 
 
+def _check_hand(model, model_file, paths, source) -> None:
+    """Refuse, in one line, paths of a hand other than the model's (finger count)."""
+    for p in paths:
+        if p.layout != model.layout:
+            raise InputError(source, "layout", f"paths of a hand of {p.layout.fingers} fingers; {model_file} "
+                                               f"models a hand of {model.layout.fingers}")
+
+
 def run(args) -> int:
     from handplan.progress import progress_bar
 
@@ -222,6 +230,7 @@ def run(args) -> int:
             require(model, Capability.ROLLOUT_UNCERTAINTY, "--uncertainty needs an NN ensemble or a GP kind")
         for f in args.paths:
             paths = paths_from_file(f)
+            _check_hand(model, args.model, paths, f)
             errs = ev.rollout_errors(model, paths, horizons, args.starts, args.seed, buckets=buckets,
                                      uncertainty=args.uncertainty)
             report["files"][f] = _file_report(errs, reference_key(f))

@@ -52,7 +52,6 @@ from handplan.data.paths import paths_from_file
 from handplan.data.rum import parse_rum_name
 from handplan.dynamics.training import REAL_NN_ENSEMBLE
 from handplan.errors import InputError, short_repr
-from handplan.layout import COLUMN_INDEX
 from handplan.outputs import check_output, save_or_keep
 
 # training, the sim prior and the progress bar are imported by the functions that use them: `handplan --help`
@@ -180,9 +179,6 @@ def load_training_data(files, holdout=None):
         else:
             parts.append(load_any(f))
     check_one_hand(list(zip(map(str, files), parts)))
-    if parts[0].layout.fingers != 2:
-        raise InputError(str(files[0]), "metadata.hand", f"is data of {hand_label(parts[0].metadata)}: the models "
-                                                         "learn the two-finger T42 so far")
     return parts[0] if len(parts) == 1 else Dataset.concatenate(parts)
 
 
@@ -267,9 +263,17 @@ def run(args) -> int:
     data = load_training_data(args.data, holdout)
     features = [f.strip() for f in args.features.split(",")] if args.features else None
     if features:
-        unknown = [f for f in features if f not in COLUMN_INDEX]
+        unknown = [f for f in features if f not in data.layout.columns]
         if unknown:
-            raise InputError("--features", None, f"unknown column {unknown[0]!r}; expected names like x,y,angle,load1,load2")
+            raise InputError("--features", None, f"unknown column {unknown[0]!r}; expected names like x,y,angle,load1,load2"
+                                                 + ("" if data.layout.fingers == 2 else
+                                                    f" (a hand of {data.layout.fingers} fingers: up to "
+                                                    f"load{data.layout.fingers})"))
+    if data.layout.fingers != 2:
+        for flag, value in (("--prior", args.prior), ("--own", args.own)):
+            if value:
+                raise InputError(flag, None, f"{hand_label(data.metadata)}: {flag} works with the two-finger T42 "
+                                             "so far")
     t0 = time.perf_counter()
     if args.own:
         _check_own_options(args)

@@ -14,16 +14,19 @@ import numpy as np
 
 from handplan.data.dataset import load_any
 from handplan.data.rum import parse_rum_name, read_validation_paths
+from handplan.layout import T42_LAYOUT, StateLayout
 
 @dataclass
 class EvalPath:
-    """One validation path: states (M, 13), actions (N >= M - 1, 2); `success` the file's flag (False
-    where the object dropped before the path's end; None when the file has none)."""
+    """One validation path: states (M, 13), actions (N >= M - 1, 2) (a hand of d fingers: the
+    columns of its `layout`, d actions); `success` the file's flag (False where the object dropped
+    before the path's end; None when the file has none)."""
 
     states: np.ndarray
     actions: np.ndarray
     name: str = ""
     success: bool | None = None
+    layout: StateLayout = T42_LAYOUT
 
     @property
     def start(self) -> np.ndarray:
@@ -41,8 +44,9 @@ def paths_from_file(path, only: Sequence[int] | None = None) -> list[EvalPath]:
     else:
         out = []
         for i, ep in enumerate(load_any(path).episodes()):
-            states = np.vstack([ep.states[:, :13], ep.next_states[-1:, :13]])
-            out.append(EvalPath(states, ep.actions, f"{name}[{i}]"))
+            width = ep.layout.state_dim  # the RUM 13 on the T42
+            states = np.vstack([ep.states[:, :width], ep.next_states[-1:, :width]])
+            out.append(EvalPath(states, ep.actions, f"{name}[{i}]", layout=ep.layout))
     if only is not None:
         out = [out[i] for i in only]
     return out

@@ -182,10 +182,11 @@ def select_features(states: np.ndarray, names: Sequence[str]) -> np.ndarray:
     return states[:, idx]
 
 
-def default_features(circular: bool) -> list[str]:
-    """The features the reference models used: position and loads, plus the
-    angle for objects whose orientation is observable (not circular)."""
-    names = ["x", "y", "load1", "load2"]
+def default_features(circular: bool, fingers: int = 2) -> list[str]:
+    """The features the reference models used: position and loads (one per
+    actuator of a hand of `fingers` fingers), plus the angle for objects whose
+    orientation is observable (not circular)."""
+    names = ["x", "y", *(f"load{k}" for k in range(1, fingers + 1))]
     if not circular:
         names.insert(2, "angle")
     return names

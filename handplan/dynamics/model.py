@@ -34,7 +34,8 @@ from handplan.dynamics.planar_hand import PlanarHand
 from handplan.dynamics.regressor import get_regressor_class
 from handplan.dynamics.uncertainty import Capability, RolloutDistribution, require
 from handplan.errors import InputError, short_repr
-from handplan.layout import ACTION_DIM, COLUMN_INDEX, STATE_COLUMNS, STATE_DIM, wrap_angle
+from handplan.layout import (ACTION_DIM, COLUMN_INDEX, MAX_FINGERS, STATE_COLUMNS, STATE_DIM, T42_LAYOUT,
+                             StateLayout, hand_layout, wrap_angle)
 from handplan.objects import OBJECT_NAMES, PROFILE_DESCRIPTOR, get_object, profile_descriptor
 
 MODEL_FORMAT = "handplan-model"
@@ -49,6 +50,8 @@ _ANGLE = COLUMN_INDEX["angle"]
 class TransitionModel(Protocol):
     kind: str
     features: list[str]
+    #: the hand's state layout: its rows' columns and its action size (the T42's RUM one, d = 2)
+    layout: StateLayout
     #: what the model can do beyond the mean (`Capability`); each comes with its method:
     #: FEATURE_STEP `predict_features`, STEP_UNCERTAINTY `predict_dist`, ROLLOUT_UNCERTAINTY
     #: `rollout_dist`, CASADI `to_casadi`
@@ -69,21 +72,22 @@ class TransitionModel(Protocol):
     def save(self, path: str | Path) -> None: ...
 
 
-def _rows(states, source="states") -> np.ndarray:
+def _rows(states, source="states", width: int = STATE_DIM) -> np.ndarray:
     s = np.asarray(states, dtype=float)
     if s.ndim == 1:
         s = s[None]
-    if s.ndim != 2 or s.shape[1] < STATE_DIM:
-        raise InputError(source, None, f"expected rows of at least {STATE_DIM} RUM columns, got shape {s.shape}")
+    if s.ndim != 2 or s.shape[1] < width:
+        what = "RUM columns" if width == STATE_DIM else "state columns"
+        raise InputError(source, None, f"expected rows of at least {width} {what}, got shape {s.shape}")
     return s
 
 
-def _actions(actions, n: int | None = None) -> np.ndarray:
+def _actions(actions, n: int | None = None, dim: int = ACTION_DIM) -> np.ndarray:
     a = np.asarray(actions, dtype=float)
     if a.ndim == 1:
         a = a[None]
-    if a.ndim != 2 or a.shape[1] != ACTION_DIM or (n is not None and len(a) != n):
-        raise InputError("actions", None, f"expected shape ({n if n is not None else 'B'}, 2), got {a.shape}")
+    if a.ndim != 2 or a.shape[1] != dim or (n is not None and len(a) != n):
+        raise InputError("actions", None, f"expected shape ({n if n is not None else 'B'}, {dim}), got {a.shape}")
     return a
 
 
@@ -102,21 +106,27 @@ class LearnedModel:
               and predicts for the object whose descriptor `object_profile`
               holds: its training object by default, any other profile
               through `with_object`.
+    layout:   the hand's state layout (`handplan.layout.hand_layout`): rows
+              and actions of a hand of d fingers; the T42's by default
     """
 
     kind = "learned"
 
     def __init__(self, regressor, features: Sequence[str], context: Sequence[str] = (),
                  norm: dict[str, np.ndarray] | None = None, info: dict | None = None,
-                 object_features: Sequence[str] = (), object_profile: np.ndarray | None = None):
+                 object_features: Sequence[str] = (), object_profile: np.ndarray | None = None,
+                 layout: StateLayout = T42_LAYOUT):
         self.regressor = regressor
+        self.layout = layout
+        self._width, self._action_dim = layout.state_dim, layout.action_dim
+        index = COLUMN_INDEX if layout == T42_LAYOUT else {c: i for i, c in enumerate(layout.columns)}
         self.features = list(features)
         self.context = list(context)
         self.object_features = list(object_features)
         self.object_profile = (None if object_profile is None
                                else np.asarray(object_profile, dtype=float).reshape(1, -1))
-        self._fidx = np.array([COLUMN_INDEX[f] for f in self.features])
-        self._cidx = np.array([COLUMN_INDEX[f] for f in self.context], dtype=int)
+        self._fidx = np.array([index[f] for f in self.features])
+        self._cidx = np.array([index[f] for f in self.context], dtype=int)
         self._angle_out = [i for i, f in enumerate(self.features) if f == "angle"]
         self.norm = norm or {}
         self.info = dict(info or {})
@@ -136,6 +146,11 @@ class LearnedModel:
     def capabilities(self) -> frozenset:
         """The feature-space step, and what the regressor offers (uncertainty, a CasADi form)."""
         return frozenset({Capability.FEATURE_STEP}) | self.regressor.capabilities
+
+    @property
+    def feature_columns(self) -> np.ndarray:
+        """The features' column indices in the rows of the model's layout."""
+        return self._fidx
 
     @property
     def variance_scale(self) -> float:
@@ -182,7 +197,7 @@ class LearnedModel:
         With `object_features`, `row_objects` names each row's object (N,); the model keeps the
         descriptor of the dataset's object (or of the first row's when the rows mix objects).
         `should_stop`: for a regressor trained in epochs, ends its training early when true."""
-        model = cls(regressor, features, context, object_features=object_features)
+        model = cls(regressor, features, context, object_features=object_features, layout=dataset.layout)
         if model.object_features and (row_objects is None or len(row_objects) != len(dataset)):
             raise InputError(source, "object", "object features need each training row's object")
         X, Y = model.training_arrays(dataset, row_objects, source)
@@ -260,7 +275,7 @@ class LearnedModel:
         n = self.norm
         M, B = particles.shape[:2]
         ctx_rows = None if ctx is None else np.broadcast_to(ctx, (B, ctx.shape[-1]))
-        x = self._step_inputs(particles, np.broadcast_to(np.asarray(actions, dtype=float), (M, B, ACTION_DIM)),
+        x = self._step_inputs(particles, np.broadcast_to(np.asarray(actions, dtype=float), (M, B, self._action_dim)),
                               ctx_rows)
         return np.clip(particles + self.regressor.predict_each(x) * n["y_std"] + n["y_mean"], n["f_low"], n["f_high"])
 
@@ -280,27 +295,27 @@ class LearnedModel:
             raise InputError("episode_start", None,
                              f"this model uses the episode's first state as context ({', '.join(self.context)}); "
                              "pass episode_start")
-        es = _rows(episode_start, "episode_start")
+        es = _rows(episode_start, "episode_start", self._width)
         return es[:, self._cidx]
 
     def _to_rows(self, feats, like_rows: np.ndarray) -> np.ndarray:
-        out = np.full((len(feats), max(STATE_DIM, like_rows.shape[1])), np.nan)
+        out = np.full((len(feats), max(self._width, like_rows.shape[1])), np.nan)
         out[:, self._fidx] = feats
         for j in self._angle_out:
             out[:, self._fidx[j]] = wrap_angle(out[:, self._fidx[j]])
         return out
 
     def predict(self, states, actions, episode_start=None) -> np.ndarray:
-        s = _rows(states)
-        a = _actions(actions, len(s))
+        s = _rows(states, width=self._width)
+        a = _actions(actions, len(s), self._action_dim)
         nxt = self.predict_features(s[:, self._fidx], a, self._context_features(episode_start, len(s)))
         return self._to_rows(nxt, s)
 
     def predict_dist(self, states, actions, episode_start=None) -> tuple[np.ndarray, np.ndarray]:
         """Mean rows and std rows (NaN where unmodelled); needs a regressor with uncertainty."""
         require(self, Capability.STEP_UNCERTAINTY)
-        s = _rows(states)
-        a = _actions(actions, len(s))
+        s = _rows(states, width=self._width)
+        a = _actions(actions, len(s), self._action_dim)
         mu, sd = self.predict_features(s[:, self._fidx], a, self._context_features(episode_start, len(s)),
                                        with_std=True)
         std_rows = np.full_like(self._to_rows(mu, s), np.nan)
@@ -309,10 +324,10 @@ class LearnedModel:
 
     def _batch_inputs(self, starts, actions, episode_start):
         """Checked rollout inputs: rows (B, 13+), actions (B, H, 2), context (B or 1, c) or None."""
-        s = _rows(starts)
+        s = _rows(starts, width=self._width)
         a = np.asarray(actions, dtype=float)
-        if a.ndim != 3 or a.shape[0] != len(s) or a.shape[2] != ACTION_DIM:
-            raise InputError("actions", None, f"expected shape ({len(s)}, H, 2), got {a.shape}")
+        if a.ndim != 3 or a.shape[0] != len(s) or a.shape[2] != self._action_dim:
+            raise InputError("actions", None, f"expected shape ({len(s)}, H, {self._action_dim}), got {a.shape}")
         return s, a, self._context_features(episode_start, len(s))
 
     def _feature_rollout(self, s, a, ctx) -> np.ndarray:
@@ -326,8 +341,9 @@ class LearnedModel:
         return path
 
     def _path_rows(self, s, path) -> np.ndarray:
-        out = np.full((len(s), path.shape[1], STATE_DIM), np.nan)
-        out[:, 0, :STATE_DIM] = s[:, :STATE_DIM]
+        width = self._width
+        out = np.full((len(s), path.shape[1], width), np.nan)
+        out[:, 0, :width] = s[:, :width]
         out[:, 1:, self._fidx] = path[:, 1:]
         for j in self._angle_out:
             out[:, 1:, self._fidx[j]] = wrap_angle(out[:, 1:, self._fidx[j]])
@@ -391,7 +407,7 @@ class LearnedModel:
             if particles is None:  # member m steps path m
                 f = self.step_members(f, a[:, t], ctx_rows)
             else:  # every particle through every member, then each keeps the one it drew
-                x = self._step_inputs(f, np.broadcast_to(a[:, t], (P, B, ACTION_DIM)), ctx_rows)
+                x = self._step_inputs(f, np.broadcast_to(a[:, t], (P, B, self._action_dim)), ctx_rows)
                 every = reg.predict_each(np.broadcast_to(x.reshape(1, P * B, -1), (M, P * B, x.shape[-1])))
                 pick = rng.integers(0, M, size=P * B)
                 dy = every[pick, np.arange(P * B)].reshape(P, B, -1)
@@ -416,9 +432,9 @@ class LearnedModel:
         return cov
 
     def rollout(self, start_state, actions, episode_start=None) -> np.ndarray:
-        a = _actions(actions)
-        es = None if episode_start is None else _rows(episode_start, "episode_start")
-        return self.rollout_batch(_rows(start_state)[:1], a[None], es)[0]
+        a = _actions(actions, dim=self._action_dim)
+        es = None if episode_start is None else _rows(episode_start, "episode_start", self._width)
+        return self.rollout_batch(_rows(start_state, width=self._width)[:1], a[None], es)[0]
 
     def to_casadi(self, kind: str = "SX"):
         """A CasADi Function of one step in feature space: (features, action[, context]) -> next features.
@@ -432,7 +448,7 @@ class LearnedModel:
         net = self.regressor.to_casadi(kind)
         sym = {"SX": ca.SX, "MX": ca.MX}[kind]
         f = sym.sym("features", k)
-        u = sym.sym("action", ACTION_DIM)
+        u = sym.sym("action", self._action_dim)
         ctx = sym.sym("context", c)
         n = self.norm
         x = ca.vertcat(f, u, ctx) if c else ca.vertcat(f, u)
@@ -451,6 +467,7 @@ class LearnedModel:
             "context": self.context, "regressor_config": self.regressor.config(), "info": self.info,
             **({"object_features": self.object_features, "object_profile": self.object_profile[0].tolist()}
                if self.object_features else {}),
+            **({"layout": self.layout.to_dict()} if self.layout != T42_LAYOUT else {}),  # a T42 file as before
         }
 
     def save(self, path) -> None:
@@ -461,9 +478,27 @@ class LearnedModel:
     @classmethod
     def from_saved(cls, header: dict, arrays: dict, source: str) -> "LearnedModel":
         names, profile = _saved_object_inputs(header, source)
-        reg, features, context, norm = saved_learned_parts(header, arrays, source, object_inputs=len(names))
+        layout = saved_layout(header, source)
+        reg, features, context, norm = saved_learned_parts(header, arrays, source, object_inputs=len(names),
+                                                           layout=layout)
         return cls(reg, features, context, norm, saved_info(header, source), object_features=names,
-                   object_profile=profile)
+                   object_profile=profile, layout=layout)
+
+
+def saved_layout(header: dict, source: str) -> StateLayout:
+    """The state layout a model header names (none: the T42's)."""
+    raw = header.get("layout")
+    if raw is None:
+        return T42_LAYOUT
+    fingers = raw.get("fingers") if isinstance(raw, dict) else None
+    if isinstance(fingers, bool) or not isinstance(fingers, int) or not 2 <= fingers <= MAX_FINGERS:
+        raise InputError(source, "layout.fingers", f"expected a finger count in [2, {MAX_FINGERS}], "
+                                                   f"got {short_repr(fingers)}")
+    layout = hand_layout(fingers)
+    if raw.get("columns") != list(layout.columns):
+        raise InputError(source, "layout.columns", f"expected the {fingers}-finger layout's columns, got "
+                                                   f"{short_repr(raw.get('columns'))}")
+    return layout
 
 
 def saved_info(header: dict, source: str) -> dict:
@@ -556,6 +591,7 @@ class SimModel:
     def __init__(self, obj="cyl35", hand="blue", walls=()):
         # `walls`: solid obstacles the object meets (a scenario's `walls: solid`), as in its sim
         self.hand = PlanarHand(obj, hand, seed=0, walls=walls)
+        self.layout = self.hand.layout
         self.object_name = self.hand.object.name
         self.features = list(STATE_COLUMNS)
         self._hand_spec = hand if isinstance(hand, str) else None
@@ -687,11 +723,12 @@ class SimModel:
 _NORM_ARRAYS = {"x_mean": "in", "x_std": "in", "y_mean": "out", "y_std": "out", "f_low": "out", "f_high": "out"}
 
 
-def _saved_columns(header: dict, key: str, source: str, *, empty_ok: bool) -> list[str]:
+def _saved_columns(header: dict, key: str, source: str, *, empty_ok: bool,
+                   columns: Sequence[str] = STATE_COLUMNS) -> list[str]:
     value = header.get(key)
-    if (not isinstance(value, list) or not all(isinstance(c, str) and c in COLUMN_INDEX for c in value)
+    if (not isinstance(value, list) or not all(isinstance(c, str) and c in columns for c in value)
             or len(set(value)) != len(value) or (not value and not empty_ok)):
-        raise InputError(source, key, f"expected a list of distinct state columns ({', '.join(STATE_COLUMNS)}), "
+        raise InputError(source, key, f"expected a list of distinct state columns ({', '.join(columns)}), "
                                       f"got {short_repr(value)}")
     return value
 
@@ -735,15 +772,16 @@ def saved_vectors(arrays: dict[str, np.ndarray], source: str, sizes: dict[str, i
 
 
 def saved_learned_parts(header: dict, arrays: dict[str, np.ndarray], source: str, prefix: str = "",
-                        object_inputs: int = 0):
+                        object_inputs: int = 0, layout: StateLayout = T42_LAYOUT):
     """(regressor, features, context, norm) of a saved learned model, checked
     against each other: the columns named, every normalisation array of the
     size the features and context need (standard deviations positive), and a
     regressor mapping exactly those inputs to those outputs."""
-    features = _saved_columns(header, "features", source, empty_ok=False)
-    context = _saved_columns(header, "context", source, empty_ok=True)
-    sizes = {"in": len(features) + ACTION_DIM + len(context) + object_inputs, "out": len(features)}
-    why = f"{len(features)} features, {ACTION_DIM} action columns and {len(context)} context columns"
+    features = _saved_columns(header, "features", source, empty_ok=False, columns=layout.columns)
+    context = _saved_columns(header, "context", source, empty_ok=True, columns=layout.columns)
+    actions = layout.action_dim
+    sizes = {"in": len(features) + actions + len(context) + object_inputs, "out": len(features)}
+    why = f"{len(features)} features, {actions} action columns and {len(context)} context columns"
     if object_inputs:
         why += f" and {object_inputs} object inputs"
     vectors = saved_vectors(arrays, source, {f"{prefix}norm/{key}": sizes[size] for key, size in _NORM_ARRAYS.items()},

@@ -25,7 +25,6 @@ import numpy as np
 
 from handplan.data.transitions import new_episode_mask
 from handplan.dynamics.model import usable_rows
-from handplan.layout import COLUMN_INDEX
 
 #: rollout steps per training window
 MULTISTEP_HORIZON = 30
@@ -60,7 +59,7 @@ def window_starts(episode: np.ndarray, usable: np.ndarray, horizon: int, stride:
 
 
 def rollout_windows(model, dataset, horizon: int, stride: int, row_objects=None):
-    """Training windows of `dataset` for `model`: the first features (W, k), the actions (W, H, 2),
+    """Training windows of `dataset` for `model`: the first features (W, k), the actions (W, H, d),
     the inputs after the action (W, e; context and object descriptor, constant along an episode)
     and the target features of the next H states (W, H, k)."""
     k = len(model.features)
@@ -68,9 +67,9 @@ def rollout_windows(model, dataset, horizon: int, stride: int, row_objects=None)
     _, usable = usable_rows(dataset, X, Y)
     t0 = window_starts(dataset.episode, usable, horizon, stride)
     steps = t0[:, None] + np.arange(horizon)[None, :]
-    columns = [COLUMN_INDEX[f] for f in model.features]
-    targets = dataset.next_states[:, columns][steps]
-    return X[t0, :k], X[steps, k:k + 2], X[t0, k + 2:], targets
+    a = model.layout.action_dim
+    targets = dataset.next_states[:, model.feature_columns][steps]
+    return X[t0, :k], X[steps, k:k + a], X[t0, k + a:], targets
 
 
 def multistep_finetune(model, dataset, horizon: int = MULTISTEP_HORIZON, *, stride: int = MULTISTEP_STRIDE,

@@ -56,16 +56,16 @@ from handplan.dynamics.model import LearnedModel
 from handplan.dynamics.multistep import multistep_finetune
 from handplan.dynamics.regressor import get_regressor_class
 from handplan.errors import InputError
-from handplan.layout import COLUMN_INDEX, wrap_angle
+from handplan.layout import COLUMN_INDEX, T42_LAYOUT, wrap_angle
 from handplan.objects import OBJECT_NAMES, PROFILE_DESCRIPTOR, get_object
 
 #: model kinds of `handplan train` and the regressor each one builds
 KINDS = {"nn": "nn", "gp": "gp", "local-gp": "local_gp", "knn": "knn"}
 
 
-def default_features(object_name: str | None, real: bool = False) -> list[str]:
-    """x, y, load1, load2, plus angle when the object's orientation is observable
-    and the data is simulated.
+def default_features(object_name: str | None, real: bool = False, fingers: int = 2) -> list[str]:
+    """x, y, load1, load2 (a hand of d fingers: load1 .. loadd), plus angle when the object's
+    orientation is observable and the data is simulated.
 
     On real data the angle is left out: every recorded grasp holds the object
     at its own orientation (the tri50 paths span disjoint angle ranges), so
@@ -79,7 +79,7 @@ def default_features(object_name: str | None, real: bool = False) -> list[str]:
         name = split_hand(str(object_name))[0]
         if name in OBJECT_NAMES:
             circular = get_object(name).circular
-    return transition_default_features(circular)
+    return transition_default_features(circular, fingers)
 
 
 #: sim-collection strategies (`handplan collect`): data recorded by them is simulated
@@ -299,7 +299,12 @@ def train_model(kind: str, dataset, features: Sequence[str] | None = None, conte
         smooth = REAL_SMOOTH_WINDOW if real else 0
     if smooth < 0:
         raise InputError("smooth", None, f"expected a window of 0 (none) or more steps, got {smooth}")
-    feats = list(features) if features else default_features(dataset.metadata.get("object"), real)
+    fingers = dataset.layout.fingers
+    feats = list(features) if features else default_features(dataset.metadata.get("object"), real, fingers)
+    unknown = [f for f in feats if f not in dataset.layout.columns]
+    if unknown:
+        raise InputError("--features", None, f"unknown column {unknown[0]!r} for a hand of {fingers} fingers; "
+                                             f"expected names from {', '.join(dataset.layout.columns)}")
     if kind == "nn" and real:
         if options.get("hidden") is None:
             options["hidden"] = REAL_NN_HIDDEN
@@ -313,7 +318,10 @@ def train_model(kind: str, dataset, features: Sequence[str] | None = None, conte
         raise InputError("--multistep", None, f"multi-step fine-tuning is for nn models, not {kind}")
     reg = build_regressor(kind, **options)
     if mirror is None:
-        mirror = real and "angle" not in feats and dataset.n_episodes < MIRROR_MAX_EPISODES
+        mirror = real and "angle" not in feats and dataset.n_episodes < MIRROR_MAX_EPISODES and fingers == 2
+    if mirror and fingers != 2:
+        raise InputError("mirror", None, f"a hand of {fingers} fingers has no mirror image here (the T42's swaps "
+                                         "its two fingers)")
     if mirror and "angle" in feats:
         raise InputError("mirror", None, "mirroring cannot be used with the angle feature (its mirror image "
                                          "depends on the object's symmetry)")
@@ -373,14 +381,24 @@ def record_training_data(model, files: Sequence[str], dataset, base=None) -> Non
 
 
 def dataset_from_paths(paths, metadata: dict | None = None):
-    """A Dataset from evaluation paths (states (M, 13), actions (N, 2)): transitions k -> k + 1."""
+    """A Dataset from evaluation paths (states (M, 13), actions (N, 2); a hand of d fingers: its
+    layout's columns, d actions): transitions k -> k + 1. The paths must be of one hand."""
+    layouts = {p.layout for p in paths}
+    if len(layouts) > 1:
+        raise InputError("paths", None, "paths of hands of " + " and ".join(
+            str(n) for n in sorted(lay.fingers for lay in layouts)) + " fingers: expected one hand's paths")
+    layout = layouts.pop() if layouts else T42_LAYOUT
+    width = layout.state_dim
     episodes = []
     for i, p in enumerate(paths):
         m = len(p.states)
         if m < 2:
             continue
-        episodes.append(Episode(p.states[:-1, :13], np.asarray(p.actions[:m - 1], float), p.states[1:, :13],
-                                None, episode_number=i, failed=False))
+        episodes.append(Episode(p.states[:-1, :width], np.asarray(p.actions[:m - 1], float), p.states[1:, :width],
+                                None, episode_number=i, failed=False, layout=layout))
     if not episodes:
         raise InputError("paths", None, "no path with at least two states to train on")
-    return Dataset.from_episodes(episodes, dict(metadata or {}))
+    metadata = dict(metadata or {})
+    if layout != T42_LAYOUT:
+        metadata["layout"] = layout.to_dict()
+    return Dataset.from_episodes(episodes, metadata)
