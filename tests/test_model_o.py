@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from handplan.cli import main as cli_main
-from handplan.data.collection import CollectionConfig, collect, lateral_actions, run_episode
+from handplan.collection.sim import CollectionConfig, collect, lateral_actions, run_episode
 from handplan.data.dataset import Dataset
-from handplan.dynamics.hand_params import hand_from_dict, load_hand
-from handplan.dynamics.planar_hand import PlanarHand
+from handplan.sim.hand_params import hand_from_dict, load_hand
+from handplan.sim.planar_hand import PlanarHand
 from handplan.errors import InputError
 from handplan.layout import DISCRETE_ACTIONS, STATE_COLUMNS, discrete_actions, hand_layout
 

@@ -36,7 +36,7 @@ import sys
 import time
 
 from handplan.argtypes import MAX_BAUD, count, number, seed
-from handplan.dynamics.hand_params import two_finger_hand
+from handplan.sim.hand_params import two_finger_hand
 from handplan.errors import InputError
 from handplan.objects import get_object
 from handplan.outputs import check_link, check_output, quiet_stdout, save_or_keep
@@ -224,7 +224,11 @@ def _ping(args) -> int:
 
 def _read_status(bus, cal, ids) -> list[dict]:
     from handplan.hardware.bus import CommunicationError
-    from handplan.hardware.control_table import BUS_WATCHDOG_ERROR, BUS_WATCHDOG_UNIT_S, hardware_error_names
+    from handplan.hardware.control_table import (
+        BUS_WATCHDOG_ERROR,
+        BUS_WATCHDOG_UNIT_S,
+        hardware_error_names,
+    )
     from handplan.hardware.real_hand import LOAD_SIGN, TICK_BLOCK
 
     acts = {a.id: (k, a) for k, a in enumerate(cal.actuators)}

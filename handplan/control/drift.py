@@ -14,7 +14,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from handplan.dynamics.planar_hand import ACTUATOR_FINGER
+from handplan.sim.planar_hand import ACTUATOR_FINGER
 from handplan.errors import InputError
 from handplan.hardware.hand import Applied
 from handplan.hardware.sim_hand import SimHand
@@ -114,14 +114,6 @@ class DriftingSimHand(SimHand):
             self.drifted = True
         self.applied += 1
         return super().apply(action)
-
-
-def add_drift_argument(p, whose: str = "the simulated hand's") -> None:
-    """--drift STEP:FRACTION[:PARAM,...] (track, compare)."""
-    p.add_argument("--drift", metavar="STEP:FRACTION[:PARAM,...]",
-                   help=f"{whose} parameters change at applied step STEP by 1 + FRACTION, e.g. 60:-0.5 (tendon "
-                        "gains halved) or 60:1:stiffness,damping; PARAM in tendon, stiffness, damping, friction, "
-                        "optionally ending in 1 or 2 (that actuator's finger only); default tendon")
 
 
 def drifting_hand(planar_hand, drift: Drift):

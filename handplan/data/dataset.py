@@ -43,6 +43,7 @@ from handplan.errors import InputError, short_repr
 from handplan.files import open_regular
 from handplan.jsonable import json_default
 from handplan.layout import CONTROL_PERIOD, DISCRETE_ACTIONS, MAX_FINGERS, T42_LAYOUT, StateLayout, hand_layout
+from handplan.outputs import atomic_write
 
 __all__ = ["Dataset", "load_any", "check_one_hand", "hand_label", "layout_of", "FORMAT_VERSION", "ACTION_MODES",
            "ARRAYS", "OPTIONAL_ARRAYS"]
@@ -307,7 +308,7 @@ class Dataset:
         except (TypeError, ValueError) as exc:
             raise InputError(path, "metadata", f"cannot be stored as JSON ({exc})") from None
         arrays = {name: getattr(self, name) for name in ARRAYS} | self._optional()
-        rum.atomic_write(path, lambda f: np.savez(f, metadata=np.array(text), **arrays))
+        atomic_write(path, lambda f: np.savez(f, metadata=np.array(text), **arrays))
         self.metadata = meta
 
     @classmethod

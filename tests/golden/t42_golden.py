@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from handplan.data.collection import CollectionConfig, collect, run_episode
+from handplan.collection.sim import CollectionConfig, collect, run_episode
 from handplan.data.dataset import ARRAYS
-from handplan.dynamics.hand_params import load_hand
-from handplan.dynamics.planar_hand import PlanarHand
+from handplan.sim.hand_params import load_hand
+from handplan.sim.planar_hand import PlanarHand
 
 GOLDEN = Path(__file__).with_name("t42_golden.npz")
 #: (object, hand, strategy, actions) of the collection episodes
