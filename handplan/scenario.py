@@ -68,7 +68,7 @@ from handplan.sim.hand_params import PRESETS, load_hand
 from handplan.errors import InputError, shown
 from handplan.files import read_text
 from handplan.geometry import CollisionChecker
-from handplan.layout import ACTION_LIMIT, STATE_DIM
+from handplan.layout import ACTION_LIMIT, T42_LAYOUT, StateLayout, hand_layout
 from handplan.objects import OBJECT_NAMES, convex_decomposition, get_object, is_simple, polygon_area
 from handplan.yamlfile import load_yaml
 
@@ -401,7 +401,6 @@ def _hand(ctx: _Ctx, value) -> str:
         return "blue"
     s = ctx.string(value, "hand")
     if s in PRESETS:
-        _two_fingers(ctx, load_hand(s), s)
         return s
     if not s.lower().endswith((".yaml", ".yml")) and "/" not in s:
         ctx.fail("hand", f"unknown hand {s!r}; expected a preset ({', '.join(PRESETS)}) or a hand YAML file")
@@ -410,18 +409,10 @@ def _hand(ctx: _Ctx, value) -> str:
         hand = load_hand(str(p))
     except InputError as exc:
         ctx.fail("hand", f"bad hand file: {exc}")
-    _two_fingers(ctx, hand, s)
     return str(p)
 
 
-def _two_fingers(ctx: _Ctx, hand, name: str) -> None:
-    """Scenarios plan and track hands of two fingers so far (a hand of d fingers collects data)."""
-    if hand.n_fingers != 2:
-        ctx.fail("hand", f"{name} has {hand.n_fingers} fingers: scenarios plan and track the two-finger T42 so far "
-                         "(`handplan collect --hand` takes it)")
-
-
-def _start(ctx: _Ctx, value) -> StartSpec:
+def _start(ctx: _Ctx, value, layout: StateLayout = T42_LAYOUT) -> StartSpec:
     if value is None or value == "grasp":
         return StartSpec()
     if isinstance(value, str):
@@ -430,8 +421,10 @@ def _start(ctx: _Ctx, value) -> StartSpec:
     if "state" in d:
         if "grasp" in d or "moves" in d:
             ctx.fail("start", "expected either 'state' or 'grasp' (with 'moves'), not both")
-        row = ctx.numbers(d["state"], "start.state", STATE_DIM,
-                          "13 numbers (a RUM row: x y angle, 8 finger markers in m, load1 load2)")
+        what = ("13 numbers (a RUM row: x y angle, 8 finger markers in m, load1 load2)" if layout == T42_LAYOUT
+                else f"{layout.state_dim} numbers (a row of the {layout.fingers}-finger layout: "
+                     f"{' '.join(layout.columns)})")
+        row = ctx.numbers(d["state"], "start.state", layout.state_dim, what)
         return StartSpec(kind="state", state=np.array(row))
     seed = 0
     g = d.get("grasp", True)
@@ -640,7 +633,7 @@ def scenario_from_dict(data, source: str = "<scenario>", base: Path | str | None
         ctx.fail("description", f"expected a string, got {_show(description)}")
     obj_spec, profile = _object(ctx, d["object"])
     hand = _hand(ctx, d.get("hand"))
-    start = _start(ctx, d.get("start"))
+    start = _start(ctx, d.get("start"), hand_layout(load_hand(hand).n_fingers))
     goal = _goal(ctx, d["goal"], profile.circular)
     workspace = _workspace(ctx, d.get("workspace"))
     obstacles = _obstacles(ctx, d.get("obstacles"))

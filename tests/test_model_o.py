@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +15,8 @@ from handplan.sim.hand_params import hand_from_dict, load_hand
 from handplan.sim.planar_hand import PlanarHand
 from handplan.errors import InputError
 from handplan.layout import DISCRETE_ACTIONS, STATE_COLUMNS, discrete_actions, hand_layout
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
 
 def test_the_model_o_preset_is_three_fingers_two_opposing_the_thumb():
@@ -251,3 +254,103 @@ def test_model_o_leave_one_path_out_trains_on_its_own_hands_paths(model_o_data, 
     report = json.loads(capsys.readouterr().out)
     per_path = report["files"][str(model_o_data / "val.npz")]["per_path"]
     assert len(per_path) == 2
+
+
+MODEL_O_SCENARIOS = ("model_o_cyl35_pocket", "model_o_cyl35_slot_right", "model_o_sqr30_tilt",
+                     "model_o_cyl35_post_left")
+
+
+def test_the_shipped_model_o_scenarios_load_as_three_finger_problems():
+    from handplan.scenario import load_scenario
+
+    for name in MODEL_O_SCENARIOS:
+        sc = load_scenario(SCENARIOS / f"{name}.yaml")
+        assert load_hand(sc.hand).n_fingers == 3 and sc.name == name
+    tilt = load_scenario(SCENARIOS / "model_o_sqr30_tilt.yaml")
+    post = load_scenario(SCENARIOS / "model_o_cyl35_post_left.yaml")
+    assert tilt.goal.angle is not None and post.obstacles
+
+
+def test_a_model_o_scenario_plans_with_three_actuators_and_carrot_and_mppi_track_it(tmp_path, capsys):
+    scenario = str(SCENARIOS / "model_o_cyl35_pocket.yaml")
+    plan_file = tmp_path / "plan.json"
+    assert cli_main(["plan", scenario, "--time", "10", "--out", str(plan_file), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["exact"] is True
+    saved = json.loads(plan_file.read_text())
+    assert saved["fingers"] == 3 and len(saved["states"][0]) == 21
+    actions = np.array(saved["actions"])
+    assert actions.shape[1] == 3 and {tuple(a) for a in actions} <= {tuple(a) for a in discrete_actions(3)}
+    for controller, extra in (("carrot", []), ("mppi", ["--option", "samples=6"])):
+        run = tmp_path / f"{controller}.json"
+        assert cli_main(["track", scenario, "--plan", str(plan_file), "--controller", controller, "--json",
+                         "--out", str(run), *extra]) == 0
+        figures = json.loads(capsys.readouterr().out)
+        assert figures["success"] is True and figures["goal_error_mm"] <= 2.0, (controller, figures)
+        recorded = json.loads(run.read_text())
+        assert np.array(recorded["actions"]).shape[1] == 3 and len(recorded["rows"][0]) == 21
+
+
+def test_a_model_o_plan_on_a_learned_model_and_another_hands_model_refused(model_o_data, tmp_path, capsys):
+    scenario = str(SCENARIOS / "model_o_cyl35_pocket.yaml")
+    model = tmp_path / "knn.npz"
+    assert cli_main(["train", "knn", "--data", str(model_o_data / "train.npz"), "--out", str(model)]) == 0
+    t42 = tmp_path / "t42.npz"
+    assert cli_main(["train", "knn", "--data", str(model_o_data / "t42.npz"), "--out", str(t42)]) == 0
+    capsys.readouterr()
+    assert cli_main(["plan", scenario, "--model", str(model), "--time", "3", "--out", str(tmp_path / "p.json"),
+                     "--approximate", "--json"]) in (0, 1)
+    capsys.readouterr()
+    saved = json.loads((tmp_path / "p.json").read_text())
+    assert np.array(saved["actions"]).shape[1] == 3
+    assert cli_main(["plan", scenario, "--model", str(t42), "--time", "3", "--out", str(tmp_path / "q.json")]) == 2
+    errors = [ln for ln in capsys.readouterr().err.splitlines() if "error:" in ln]
+    assert len(errors) == 1 and "a hand of 2 fingers" in errors[0] and "model_o has 3" in errors[0], errors
+
+
+def _model_o_failure_data(path):
+    """A Model-O dataset with failing episodes: wandering episodes, and episodes that push the object
+    to one side and then open every finger (the Model-O rarely drops under random exploration)."""
+    from handplan.collection.sim import _sim_episode
+    from handplan.hardware.sim_hand import SimHand
+
+    config = CollectionConfig(object="cyl35", hand="model_o", seed=7, max_episode_steps=250)
+    episodes = [run_episode(config, i) for i in range(6)]
+    rng = np.random.default_rng(0)
+    for i in range(6):
+        hand = SimHand("cyl35", "model_o", seed=100 + i)
+        assert hand.grasp()
+        side = np.array([1.0, -1.0, -1.0]) if i % 2 else np.array([-1.0, 1.0, 1.0])
+        push = int(rng.integers(40, 120))
+        episodes.append(_sim_episode(hand, lambda s, t, side=side, push=push: side if t < push else -np.ones(3),
+                                     400, 6 + i))
+    data = Dataset.from_episodes(episodes, config.metadata(load_hand("model_o").to_dict()))
+    data.save(path)
+    return data
+
+
+def test_model_o_failure_classifiers_and_the_gate_take_three_actions(tmp_path, capsys):
+    from handplan.failure.classifier import FailureClassifier
+
+    data = _model_o_failure_data(tmp_path / "fail.npz")
+    assert data.failed.any() and data.actions.shape[1] == 3
+    out = tmp_path / "gate.npz"
+    assert cli_main(["classify", "--data", str(tmp_path / "fail.npz"), "--classifiers", "knn,decision-tree",
+                     "--out", str(out), "--json"]) == 0
+    capsys.readouterr()
+    gate = FailureClassifier.load(out)
+    assert gate.inputs == ["x", "y", "load1", "load2", "load3", "a1", "a2", "a3"]
+    p = gate.p_fail(data.states[:5], data.actions[:5])
+    assert p.shape == (5,) and ((0 <= p) & (p <= 1)).all()
+    # opening every finger is riskier than closing them, from the same held states
+    held = data.states[data.episode == data.episode[0]][:50]
+    assert gate.p_fail(held, -np.ones(3)).mean() >= gate.p_fail(held, np.ones(3)).mean()
+    with pytest.raises(InputError, match=r"expected shape \(B, 3\)"):
+        gate.p_fail(data.states[:2], data.actions[:2, :2])
+    # the gate on a Model-O run: every applied action's P(fail) recorded
+    scenario = str(SCENARIOS / "model_o_cyl35_pocket.yaml")
+    assert cli_main(["plan", scenario, "--time", "10", "--out", str(tmp_path / "p.json")]) == 0
+    capsys.readouterr()
+    assert cli_main(["track", scenario, "--plan", str(tmp_path / "p.json"), "--gate", str(out), "--json"]) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert figures["p_fail_max"] is not None and 0 <= figures["p_fail_max"] <= 1 and figures["success"], figures

@@ -43,7 +43,7 @@ import numpy as np
 from handplan.control.base import Decision
 from handplan.control.predictor import StepPredictor
 from handplan.control.reference import Progress, Reference
-from handplan.layout import DISCRETE_ACTIONS
+from handplan.layout import discrete_actions
 
 
 #: promised-but-undelivered steps in a row after which an action is set aside until the object advances
@@ -54,7 +54,7 @@ class CarrotController:
     name = "carrot"
 
     def __init__(self, predictor: StepPredictor, reference: Reference, lookahead: int = 10, gate=None,
-                 goal=None, actions: np.ndarray = DISCRETE_ACTIONS, paced: bool = False, spread: float = 0.0):
+                 goal=None, actions: np.ndarray | None = None, paced: bool = False, spread: float = 0.0):
         self.paced = bool(paced)
         self.spread = float(spread)
         self.predictor = predictor
@@ -62,7 +62,9 @@ class CarrotController:
         self.lookahead = int(lookahead)
         self.gate = gate
         self.goal_centre = None if goal is None else np.asarray(goal.position, dtype=float)
-        self.actions = np.asarray(actions, dtype=float)
+        # the discrete set of the model's hand by default: the RUM's eight on the T42
+        self.actions = np.asarray(discrete_actions(predictor.layout.fingers) if actions is None else actions,
+                                  dtype=float)
         self.progress = Progress(reference)
         self.lookaheads = 0  # steps chosen by the held rollouts (no single step came closer)
         self.misses = np.zeros(len(self.actions), dtype=int)  # per action: promised progress not delivered

@@ -56,7 +56,7 @@ from handplan.control.predictor import StepPredictor
 from handplan.control.reference import Progress, Reference
 from handplan.dynamics.uncertainty import Capability, model_kind
 from handplan.errors import InputError
-from handplan.layout import ACTION_LIMIT, COLUMN_INDEX
+from handplan.layout import ACTION_LIMIT
 
 DEFAULTS = {"paced": True, "effort": 1e-3, "smooth": 1e-2, "terminal": 3.0, "risk": 5.0, "iterations": 1,
             "damping": 1e-4, "spread": 0.0, "jacobian": "auto"}
@@ -89,11 +89,13 @@ class MPCController:
         feats = list(model.features)
         self.k, self.c = len(feats), len(getattr(model, "context", []) or [])
         self.ix, self.iy = feats.index("x"), feats.index("y")
-        self.fidx = np.array([COLUMN_INDEX[f] for f in feats])
+        self.fidx = np.array([self.predictor._index[f] for f in feats])
+        #: actions per step: the hand's actuators (2 on the T42)
+        self.m = self.predictor.action_dim
         self._risk_w = None  # surrogate (weights, bias, mean, std) once fitted
         self._build()
         self.progress = Progress(reference)
-        self.u_guess = np.zeros((self.N, 2))
+        self.u_guess = np.zeros((self.N, self.m))
         self.solves = self.failures = 0
 
     @staticmethod
@@ -125,20 +127,20 @@ class MPCController:
     def _build(self) -> None:
         import casadi as ca
 
-        N, k, c = self.N, self.k, self.c
-        n = 2 * N
+        N, k, c, m = self.N, self.k, self.c, self.m
+        n = m * N
         self.qp = ca.conic("mpc_qp", "qrqp", {"h": ca.Sparsity.dense(n, n)},
                            {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False})
         # the smoothness residuals u_k - u_{k-1} as a matrix on vec(U) (u_{-1} enters as a constant)
         D = np.eye(n)
-        D[2:, :-2] -= np.eye(n - 2)
+        D[m:, :-m] -= np.eye(n - m)
         self._D = D
         self.rollout_fn = None
         if self.numpy:
             return
         step = self.predictor.casadi_step("MX")  # the model's step plus the online correction theta (zero without)
         theta = ca.MX.sym("theta", step.size1_in(step.n_in() - 1))
-        U = ca.MX.sym("U", 2, N)
+        U = ca.MX.sym("U", m, N)
         f0 = ca.MX.sym("f0", k)
         ctx = ca.MX.sym("ctx", c) if c else None
         f, traj = f0, []
@@ -153,33 +155,33 @@ class MPCController:
         """The features after each of the N steps of actions U (N, 2) from f0, (k, N), and their
         Jacobian (k N, 2 N): rows vec of those (feature-major per step), columns vec(U) (u_0x,
         u_0y, u_1x, ...)."""
-        N, k = self.N, self.k
+        N, k, m = self.N, self.k, self.m
         if not self.numpy:
             args = [f0, U.T] + ([self.ctx.ravel()] if self.c else []) + [self.predictor.casadi_theta()]
             T, J = self.rollout_fn(*args)
             return np.asarray(T).reshape(k, N, order="F"), np.asarray(J)
-        T, J = np.empty((k, N)), np.empty((k * N, 2 * N))
-        G = np.zeros((k, 2 * N))  # d features / d vec(U) after the steps so far
+        T, J = np.empty((k, N)), np.empty((k * N, m * N))
+        G = np.zeros((k, m * N))  # d features / d vec(U) after the steps so far
         f = f0
         for t in range(N):
             f, A, B = self.predictor.step_jacobian(f, U[t])
             G = A @ G
-            G[:, 2 * t:2 * t + 2] += B
+            G[:, m * t:m * t + m] += B
             T[:, t], J[t * k:(t + 1) * k] = f, G
         return T, J
 
     def member_positions(self, f0: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Every member's object positions (M, N, 2) along its own rollout of U from f0, and their
         Jacobians (M, N, 2, 2 N) on vec(U)."""
-        M, N, k = self.members, self.N, self.k
+        M, N, k, m = self.members, self.N, self.k, self.m
         f = np.repeat(np.asarray(f0, dtype=float)[None], M, axis=0)
-        G = np.zeros((M, k, 2 * N))
-        pos, jac = np.empty((M, N, 2)), np.empty((M, N, 2, 2 * N))
+        G = np.zeros((M, k, m * N))
+        pos, jac = np.empty((M, N, 2)), np.empty((M, N, 2, m * N))
         xy = [self.ix, self.iy]
         for t in range(N):
             f, A, B = self.predictor.step_jacobian(f, U[t], members=True)
             G = A @ G
-            G[:, :, 2 * t:2 * t + 2] += B
+            G[:, :, m * t:m * t + m] += B
             pos[:, t], jac[:, t] = f[:, xy], G[:, xy]
         return pos, jac
 
@@ -195,11 +197,11 @@ class MPCController:
         pick = rng.integers(0, len(pts), n)
         rows[:, 0] = pts[pick, 0] + rng.normal(0, 1.0, n)
         rows[:, 1] = pts[pick, 1] + rng.normal(0, 1.0, n)
-        for col in ("load1", "load2"):
-            j = COLUMN_INDEX[col]
+        loads = self.predictor.layout.loads
+        for j in range(loads.start, loads.stop):
             if np.isfinite(rows[0, j]):
                 rows[:, j] = rows[:, j] + rng.normal(0, 0.2 * abs(rows[0, j]) + 5.0, n)
-        acts = rng.uniform(-ACTION_LIMIT, ACTION_LIMIT, (n, 2))
+        acts = rng.uniform(-ACTION_LIMIT, ACTION_LIMIT, (n, self.m))
         p = np.clip(np.asarray(self.gate.p_fail(rows, acts), dtype=float), 1e-4, 1 - 1e-4)
         Z = np.column_stack([rows[:, self.fidx], acts])
         mu, sd = Z.mean(axis=0), Z.std(axis=0)
@@ -217,7 +219,7 @@ class MPCController:
         self.fallback.reset(row, es)
         self.ctx = self.predictor.ctx
         self.progress = Progress(self.reference)
-        self.u_guess = np.zeros((self.N, 2))
+        self.u_guess = np.zeros((self.N, self.m))
         if self.gate is not None:
             self._fit_risk(row)
 
@@ -233,7 +235,7 @@ class MPCController:
         f0 = row[self.fidx]
         if not np.all(np.isfinite(f0)):
             return self.fallback.act(row, step)
-        u_prev = self.u_guess[0] if step else np.zeros(2)
+        u_prev = self.u_guess[0] if step else np.zeros(self.m)
         U = np.vstack([self.u_guess[1:], self.u_guess[-1:]])
         self.solves += 1
         ok = True
@@ -245,7 +247,7 @@ class MPCController:
             U = np.clip(U + dU, -ACTION_LIMIT, ACTION_LIMIT)
         if not ok or not np.all(np.isfinite(U)):
             self.failures += 1
-            self.u_guess = np.zeros((self.N, 2))
+            self.u_guess = np.zeros((self.N, self.m))
             d = self.fallback.act(row, step)
             d.fallback = True
             return d
@@ -264,8 +266,9 @@ class MPCController:
                         p_fail=pf)
 
     def _gauss_newton_step(self, f0, U, refs, u_prev) -> np.ndarray | None:
-        """One Gauss-Newton SQP step dU (N, 2) from U, or None when the QP fails."""
-        N, k, o = self.N, self.k, self.opts
+        """One Gauss-Newton SQP step dU (N, m) from U (m actions a step, 2 on the T42), or None when the
+        QP fails."""
+        N, k, o, m = self.N, self.k, self.opts, self.m
         T, J = self.horizon(f0, U)  # column t of T = features after step t
         rows_x = np.arange(N) * k + self.ix
         rows_y = np.arange(N) * k + self.iy
@@ -276,16 +279,16 @@ class MPCController:
         r_track = np.concatenate([sw * (T[self.ix] - refs[:, 0]), sw * (T[self.iy] - refs[:, 1])])
         J_track = np.vstack([sw[:, None] * J[rows_x], sw[:, None] * J[rows_y]])
         se, ss = np.sqrt(o["effort"]), np.sqrt(o["smooth"])
-        prev = np.zeros(2 * N)
-        prev[:2] = u_prev
+        prev = np.zeros(m * N)
+        prev[:m] = u_prev
         r = [r_track, se * u, ss * (self._D @ u - prev)]
-        Jr = [J_track, se * np.eye(2 * N), ss * self._D]
+        Jr = [J_track, se * np.eye(m * N), ss * self._D]
         if self.members:
             r_spread, J_spread = self._spread_residuals(f0, U, w)
             r.append(r_spread)
             Jr.append(J_spread)
         r, Jr = np.concatenate(r), np.vstack(Jr)
-        H = Jr.T @ Jr + o["damping"] * np.eye(2 * N)
+        H = Jr.T @ Jr + o["damping"] * np.eye(m * N)
         g = Jr.T @ r
         if self._risk_w is not None and o["risk"] > 0:
             gr, Hr = self._risk_terms(f0, T, J, U)
@@ -293,7 +296,7 @@ class MPCController:
         sol = self.qp(h=H, g=g, lbx=-ACTION_LIMIT - u, ubx=ACTION_LIMIT - u)
         if not self.qp.stats().get("success", False):
             return None
-        return np.asarray(sol["x"]).reshape(N, 2)
+        return np.asarray(sol["x"]).reshape(N, m)
 
     def _spread_residuals(self, f0, U, w) -> tuple[np.ndarray, np.ndarray]:
         """Residuals whose sum of squares is spread * sum_k w_k trace Cov_m[p_k^m], and their Jacobian."""
@@ -301,11 +304,11 @@ class MPCController:
         scale = np.sqrt(self.opts["spread"] * w / self.members)[None, :, None]  # (1, N, 1)
         r = scale * (pos - pos.mean(axis=0))
         Jm = scale[..., None] * (jac - jac.mean(axis=0))
-        return r.ravel(), Jm.reshape(-1, 2 * self.N)
+        return r.ravel(), Jm.reshape(-1, self.m * self.N)
 
     def _risk_terms(self, f0, T, J, U):
         """Gradient and Gauss-Newton Hessian of risk * sum_k sigma(s_k) on vec(U)."""
-        N, k = self.N, self.k
+        N, k, m = self.N, self.k, self.m
         a, b, mu, sd = self._risk_w
         af, au = a[:k] / sd[:k], a[k:] / sd[k:]
         # the features before step t: f0, then the trajectory's columns 0..N-2
@@ -313,9 +316,9 @@ class MPCController:
         s = af @ (F_before - mu[:k, None]) + au @ ((U.T - mu[k:, None])) + b
         sig = 1.0 / (1.0 + np.exp(-s))
         ds = sig * (1.0 - sig) * self.opts["risk"]
-        grads = np.zeros((N, 2 * N))
+        grads = np.zeros((N, m * N))
         for t in range(N):
-            grads[t, 2 * t:2 * t + 2] = au
+            grads[t, m * t:m * t + m] = au
             if t:
                 grads[t] += af @ J[(t - 1) * k:t * k]
         g = grads.T @ ds

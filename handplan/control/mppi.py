@@ -45,7 +45,7 @@ from handplan.control.reference import Progress, Reference
 from handplan.dynamics.uncertainty import model_kind
 from handplan.errors import InputError
 from handplan.executor import get_executor
-from handplan.layout import ACTION_LIMIT, DISCRETE_ACTIONS
+from handplan.layout import ACTION_LIMIT, discrete_actions
 from handplan.scenario import MAX_SEED
 
 DEFAULTS = {"paced": True, "samples": 128, "sigma": 0.6, "lam": 0.05, "effort": 1e-3, "smooth": 1e-2,
@@ -82,6 +82,9 @@ class MPPIController:
         if workers > 1 and StepPredictor.pools(model):
             self._pool = get_executor("local", workers)
         self.predictor = StepPredictor(model, executor=self._pool)
+        #: the hand's actions: d per step, the discrete set of d actuators (the RUM's eight on the T42)
+        self.action_dim = self.predictor.action_dim
+        self.actions = discrete_actions(self.predictor.layout.fingers)
         self.n_members = self.predictor.members()
         if self.opts["members"] != "mean" and self.predictor.has_std and self.n_members < 2:
             raise InputError("controller.options", "members", f"member draws need an NN ensemble; this is a "
@@ -108,10 +111,10 @@ class MPPIController:
     def reset(self, row, episode_start=None) -> None:
         self.progress = Progress(self.reference)
         self.predictor.set_episode_start(episode_start if episode_start is not None else row)
-        self.plan = np.zeros((self.N, 2), dtype=float) if not self.discrete else np.repeat(
-            DISCRETE_ACTIONS[:1], self.N, axis=0)
+        self.plan = np.zeros((self.N, self.action_dim), dtype=float) if not self.discrete else np.repeat(
+            self.actions[:1], self.N, axis=0)
         self._plan_idx = np.zeros(self.N, dtype=int)
-        self.u_prev = np.zeros(2)
+        self.u_prev = np.zeros(self.action_dim)
 
     def _refs(self, i: int) -> np.ndarray:
         return self.reference.window(i, self.N, beyond=self.goal_centre)
@@ -120,23 +123,23 @@ class MPPIController:
         K, N, o = int(self.opts["samples"]), self.N, self.opts
         if not self.discrete:
             base = np.vstack([self.plan[1:], self.plan[-1:]])
-            seq = base[None] + self.rng.normal(0.0, o["sigma"], (K, N, 2))
+            seq = base[None] + self.rng.normal(0.0, o["sigma"], (K, N, self.action_dim))
             seq[0] = base  # the shifted previous plan is always a candidate
             return np.clip(seq, -ACTION_LIMIT, ACTION_LIMIT), None
         base = np.concatenate([self._plan_idx[1:], self._plan_idx[-1:]])
         idx = np.repeat(base[None], K, axis=0)
         switch = self.rng.random((K, N)) < o["switch"]
         switch[1:, 0] = True  # every sample but the first tries another first action...
-        first = np.arange(K - 1) % len(DISCRETE_ACTIONS)  # ...spread over all eight
+        first = np.arange(K - 1) % len(self.actions)  # ...spread over all of them (the T42's eight)
         idx[1:, 0] = first
-        rand = self.rng.integers(0, len(DISCRETE_ACTIONS), (K, N))
+        rand = self.rng.integers(0, len(self.actions), (K, N))
         idx[:, 1:] = np.where(switch[:, 1:], rand[:, 1:], idx[:, 1:])
         # a switch holds: later steps follow the previous one unless they switch again
         for t in range(1, N):
             keep = ~switch[:, t]
             idx[keep, t] = idx[keep, t - 1]
         idx[0] = base
-        return DISCRETE_ACTIONS[idx], idx
+        return self.actions[idx], idx
 
     def _draws(self, K: int) -> np.ndarray | None:
         """(K, N) the member stepping each sample at each step (None: the members' mean)."""

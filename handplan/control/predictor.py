@@ -65,9 +65,13 @@ class StepPredictor:
         self.has_std = self.fast and Capability.STEP_UNCERTAINTY in model.capabilities
         self.kind = getattr(model, "kind", type(model).__name__)
         self.adapter = None
+        #: the hand's rows and actions (`TransitionModel.layout`): the RUM 13 columns and 2 actions on the T42
+        self.layout = model.layout
+        self._width, self.action_dim = self.layout.state_dim, self.layout.action_dim
+        self._index = {c: i for i, c in enumerate(self.layout.columns)}
         if self.fast:
             feats = list(model.features)
-            self.fidx = np.array([COLUMN_INDEX[f] for f in feats])
+            self.fidx = np.array([self._index[f] for f in feats])
             self.ix, self.iy = feats.index("x"), feats.index("y")
         self.set_episode_start(episode_start)
 
@@ -85,6 +89,9 @@ class StepPredictor:
     def adapt(self, residual) -> None:
         """Correct every prediction from now on with `residual` (an `OnlineResidual`), fitted in
         the model's feature space, or on its ROW_FEATURES for a model without one."""
+        if self.action_dim != ACTION_DIM:
+            raise InputError("adapt", None, f"online adaptation corrects the two-finger T42 so far; this model is "
+                                            f"of a hand of {self.layout.fingers} fingers")
         if not self.fast:
             self.aidx = np.array([COLUMN_INDEX[f] for f in ROW_FEATURES])
         k = len(self.fidx) if self.fast else len(self.aidx)
@@ -99,7 +106,7 @@ class StepPredictor:
         if self.fast and getattr(self.model, "context", None):
             if row is None:
                 return
-            cidx = [COLUMN_INDEX[c] for c in self.model.context]
+            cidx = [self._index[c] for c in self.model.context]
             self.ctx = self.episode_start[:, cidx]
 
     def features_of(self, row: np.ndarray) -> np.ndarray:
@@ -125,7 +132,7 @@ class StepPredictor:
     def next_positions(self, row: np.ndarray, actions: np.ndarray, with_std: bool = False):
         """(C, 2) predicted object positions after one step of each action from `row`
         (and (C, 2) std where the model has uncertainty and `with_std`)."""
-        actions = np.asarray(actions, dtype=float).reshape(-1, 2)
+        actions = np.asarray(actions, dtype=float).reshape(-1, self.action_dim)
         if self.fast:
             f = np.repeat(self.features_of(row), len(actions), axis=0)
             nxt, sd = self._step(f, actions, with_std and self.has_std)
@@ -133,7 +140,7 @@ class StepPredictor:
             if sd is not None:
                 return pos, sd[:, [self.ix, self.iy]]
         else:
-            rows = np.repeat(np.asarray(row, dtype=float)[None, :STATE_DIM], len(actions), axis=0)
+            rows = np.repeat(np.asarray(row, dtype=float)[None, :self._width], len(actions), axis=0)
             es = None if self.episode_start is None else np.repeat(self.episode_start, len(actions), axis=0)
             pos = self.model.predict(rows, actions, es)[:, [_X, _Y]]
             if self.adapter is not None:
@@ -152,12 +159,12 @@ class StepPredictor:
                 out[:, t, 0], out[:, t, 1] = f[:, self.ix], f[:, self.iy]
             return out
         if self.executor is not None:
-            start = np.asarray(row, dtype=float)[:STATE_DIM]
+            start = np.asarray(row, dtype=float)[:self._width]
             chunks = [c for c in np.array_split(seq, self.executor.workers) if len(c)]
             traj = np.concatenate(list(self.executor.map(
                 rollout_chunk, [(start, self.episode_start, c) for c in chunks], shared=self.model.header())))
         else:
-            rows = np.repeat(np.asarray(row, dtype=float)[None, :STATE_DIM], K, axis=0)
+            rows = np.repeat(np.asarray(row, dtype=float)[None, :self._width], K, axis=0)
             es = None if self.episode_start is None else np.repeat(self.episode_start, K, axis=0)
             traj = self.model.rollout_batch(rows, seq, es)  # (K, H + 1, 13)
         pos = traj[:, 1:, :][:, :, [_X, _Y]]
@@ -238,10 +245,10 @@ class StepPredictor:
         step = self.model.to_casadi(kind)
         k, c = len(self.fidx), len(getattr(self.model, "context", []) or [])
         sym = {"SX": ca.SX, "MX": ca.MX}[kind]
-        f, u = sym.sym("features", k), sym.sym("action", ACTION_DIM)
+        f, u = sym.sym("features", k), sym.sym("action", self.action_dim)
         ctx = sym.sym("context", c) if c else None
-        theta = sym.sym("theta", (k + ACTION_DIM + 1) * k)
-        T = ca.reshape(theta, k + ACTION_DIM + 1, k)
+        theta = sym.sym("theta", (k + self.action_dim + 1) * k)
+        T = ca.reshape(theta, k + self.action_dim + 1, k)
         base = step(f, u, ctx) if c else step(f, u)
         nxt = base + ca.mtimes(T.T, ca.vertcat(f, u, 1))
         ins = [f, u] + ([ctx] if c else []) + [theta]
@@ -263,5 +270,5 @@ class StepPredictor:
     def casadi_theta(self) -> np.ndarray:
         k = len(self.fidx)
         if self.adapter is None:
-            return np.zeros((k + ACTION_DIM + 1) * k)
+            return np.zeros((k + self.action_dim + 1) * k)
         return self.adapter.theta.ravel(order="F")

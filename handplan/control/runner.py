@@ -142,9 +142,10 @@ def run_closed_loop(hand, controller: Controller, goal, *, max_steps: int, episo
         hand.release()
         raise
     n = len(compute)  # the steps logged in full (an interruption may land between recording and logging)
+    action_dim = len(record.actions[0]) if n else 2  # d actions a step on a hand of d fingers
     return TrackResult(
         controller=controller.name, rows=np.array([first, *record.next_states[:n]]),
-        actions=np.array(record.actions[:n], dtype=float).reshape(-1, 2),
+        actions=np.array(record.actions[:n], dtype=float).reshape(-1, action_dim),
         targets=np.array(targets[:n]).reshape(-1, 2), predicted=np.array(predicted[:n]).reshape(-1, 2),
         p_fail=np.array(p_fail[:n], dtype=float), compute_s=np.array(compute[:n], dtype=float), stop=stop,
         reason=reason, fallbacks=counts["fallbacks"], refused=counts["refused"],

@@ -481,7 +481,7 @@ class LearnedModel:
         n, k, reg = self.norm, len(self.features), self.regressor
         f = np.asarray(feats, dtype=float).reshape(-1, k)
         rows = len(f)
-        parts = [f, np.broadcast_to(np.asarray(action, dtype=float), (rows, ACTION_DIM))]
+        parts = [f, np.broadcast_to(np.asarray(action, dtype=float), (rows, self._action_dim))]
         if len(self.context):
             parts.append(np.broadcast_to(np.asarray(ctx, dtype=float).ravel(), (rows, len(self.context))))
         if self.object_features:  # the object is a constant of the step
@@ -494,7 +494,7 @@ class LearnedModel:
         nxt = f + y * n["y_std"] + n["y_mean"]
         d = J * (n["y_std"][:, None] / n["x_std"][None, :])  # d (next - features) / d raw inputs
         A = d[:, :, :k] + np.eye(k)
-        B = d[:, :, k:k + ACTION_DIM]
+        B = d[:, :, k:k + self._action_dim]
         return (nxt, A, B) if members else (nxt[0], A[0], B[0])
 
     # ---- persistence
@@ -630,8 +630,10 @@ class SimModel:
         # `walls`: solid obstacles the object meets (a scenario's `walls: solid`), as in its sim
         self.hand = PlanarHand(obj, hand, seed=0, walls=walls)
         self.layout = self.hand.layout
+        #: rows (the RUM 13 columns on the T42) and actions (2 on the T42) of the hand's layout
+        self._width, self._action_dim = self.layout.state_dim, self.layout.action_dim
         self.object_name = self.hand.object.name
-        self.features = list(STATE_COLUMNS)
+        self.features = list(self.layout.columns)
         self._hand_spec = hand if isinstance(hand, str) else None
         self._settled: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         self.last_failures: list[str | None] = []
@@ -640,10 +642,10 @@ class SimModel:
         """Put the hand in the settled state rebuilt from `row`, its actuators `moving` as the signs
         say (+1 pulling in, -1 releasing: where tendon friction leaves the finger forces); returns
         the offset (13,) that anchors the sim's rows on the row (0 where the row has NaN)."""
-        row = np.asarray(row[:STATE_DIM], dtype=float)
-        moving = np.sign(np.asarray(moving, dtype=float).reshape(ACTION_DIM))
+        row = np.asarray(row[:self._width], dtype=float)
+        moving = np.sign(np.asarray(moving, dtype=float).reshape(self._action_dim))
         if not any(f.tendon_friction > 0.0 for f in self.hand.params.fingers):
-            moving = np.zeros(ACTION_DIM)  # it makes no difference: one settled state per row
+            moving = np.zeros(self._action_dim)  # it makes no difference: one settled state per row
         key = row.tobytes() + moving.tobytes()
         if key not in self._settled:
             settled = self.hand.set_from_observation(row, moving=moving)
@@ -663,9 +665,9 @@ class SimModel:
         return out
 
     def predict(self, states, actions, episode_start=None) -> np.ndarray:
-        s = _rows(states)
-        a = _actions(actions, len(s))
-        out = np.empty((len(s), STATE_DIM))
+        s = _rows(states, width=self._width)
+        a = _actions(actions, len(s), self._action_dim)
+        out = np.empty((len(s), self._width))
         self.last_failures = []
         for i in range(len(s)):
             offset = self._start(s[i], a[i])  # the hand moving as the action moves it
@@ -689,9 +691,9 @@ class SimModel:
         if previous_action is not None:
             moving = previous_action
         else:
-            moving = actions[0] if len(actions) else np.zeros(ACTION_DIM)
-        offset = self._start(_rows(start_state)[0], moving)
-        out = np.empty((len(actions) + 1, STATE_DIM))
+            moving = actions[0] if len(actions) else np.zeros(self._action_dim)
+        offset = self._start(_rows(start_state, width=self._width)[0], moving)
+        out = np.empty((len(actions) + 1, self._width))
         out[0] = self.hand.observe()
         lag = self.hand.params.drop_no_contact_steps
         for t in range(len(actions)):
@@ -711,22 +713,22 @@ class SimModel:
     def rollout(self, start_state, actions, episode_start=None, previous_action=None) -> np.ndarray:
         """Rows (H + 1, 13) from `start_state` under `actions`; `previous_action`, the action that led
         to the start, says how the actuators were moving (tendon friction); default the first action."""
-        out = self._rollout(start_state, _actions(actions), previous_action)
+        out = self._rollout(start_state, _actions(actions, dim=self._action_dim), previous_action)
         self.last_failures = [self.hand.failure]
         return out
 
     def rollout_batch(self, starts, actions, episode_start=None) -> np.ndarray:
         """(B, 13) starts, (B, H, 2) actions -> (B, H + 1, 13)."""
-        s = _rows(starts)
+        s = _rows(starts, width=self._width)
         a = np.asarray(actions, dtype=float)
-        if a.ndim != 3 or a.shape[0] != len(s) or a.shape[2] != ACTION_DIM:
-            raise InputError("actions", None, f"expected shape ({len(s)}, H, 2), got {a.shape}")
+        if a.ndim != 3 or a.shape[0] != len(s) or a.shape[2] != self._action_dim:
+            raise InputError("actions", None, f"expected shape ({len(s)}, H, {self._action_dim}), got {a.shape}")
         out, failures = [], []
         for i in range(len(s)):
             out.append(self._rollout(s[i], a[i]))
             failures.append(self.hand.failure)
         self.last_failures = failures
-        return np.stack(out) if out else np.zeros((0, a.shape[1] + 1, STATE_DIM))
+        return np.stack(out) if out else np.zeros((0, a.shape[1] + 1, self._width))
 
     def header(self) -> dict:
         """What rebuilds this model (`from_saved(header, {}, source)`): object, hand, walls, as the

@@ -58,9 +58,9 @@ from handplan.data.header_npz import check_finite, read_header_npz
 from handplan.errors import InputError
 from handplan.failure.compiled import (Calibration, CompiledModel, ModelFormatError, compile_calibration,
                                        compile_estimator, model_from_arrays)
-from handplan.failure.labels import ACTION_INPUTS, FailureData, check_contrast
+from handplan.failure.labels import FailureData, action_inputs, check_contrast
 from handplan.jsonable import json_default
-from handplan.layout import ACTION_DIM, STATE_DIM, column_indices
+from handplan.layout import MAX_FINGERS, T42_LAYOUT, column_indices, hand_layout
 from handplan.outputs import atomic_write
 
 __all__ = [
@@ -218,16 +218,26 @@ class FailureClassifier:
         self.metrics = dict(metrics or {})
         self.info = dict(info or {})
         self.estimator = estimator
-        d = len(self.features) + ACTION_DIM
+        #: the hand's layout (rows of d fingers, d actions; the T42's RUM one unless `info` says otherwise)
+        self.layout = hand_layout(self._fingers(self.info.get("fingers", 2)))
+        self.action_dim = self.layout.action_dim
+        d = len(self.features) + self.action_dim
         if self.mean.shape != (d,) or self.scale.shape != (d,) or model.n_inputs != d:
             raise ModelFormatError(f"{name}: scaler or model width does not match {d} inputs")
         if not np.all(self.scale > 0):
             raise ModelFormatError(f"{name}: scaler has non-positive scales")
-        self._idx = np.asarray(column_indices(self.features))
+        self._idx = np.asarray(column_indices(self.features) if self.layout == T42_LAYOUT
+                               else [self.layout.columns.index(f) for f in self.features])
+
+    @staticmethod
+    def _fingers(value) -> int:
+        if isinstance(value, bool) or not isinstance(value, int) or not 2 <= value <= MAX_FINGERS:
+            raise ModelFormatError(f"info.fingers: expected a finger count in [2, {MAX_FINGERS}], got {value!r}")
+        return value
 
     @property
     def inputs(self) -> list[str]:
-        return self.features + list(ACTION_INPUTS)
+        return self.features + list(action_inputs(self.action_dim))
 
     @property
     def object(self) -> str | None:
@@ -241,18 +251,19 @@ class FailureClassifier:
             s = s[None, :]
         if a.ndim == 1:
             a = a[None, :]
-        if s.ndim != 2 or s.shape[1] < STATE_DIM:
-            raise InputError("p_fail", "states", f"expected shape (B, {STATE_DIM}), got {np.shape(states)}")
-        if a.ndim != 2 or a.shape[1] != ACTION_DIM:
-            raise InputError("p_fail", "actions", f"expected shape (B, {ACTION_DIM}), got {np.shape(actions)}")
+        width, m = self.layout.state_dim, self.action_dim
+        if s.ndim != 2 or s.shape[1] < width:
+            raise InputError("p_fail", "states", f"expected shape (B, {width}), got {np.shape(states)}")
+        if a.ndim != 2 or a.shape[1] != m:
+            raise InputError("p_fail", "actions", f"expected shape (B, {m}), got {np.shape(actions)}")
         if len(a) != len(s):
             if len(a) == 1:
-                a = np.broadcast_to(a, (len(s), ACTION_DIM))
+                a = np.broadcast_to(a, (len(s), m))
             elif len(s) == 1:
                 s = np.broadcast_to(s, (len(a), s.shape[1]))
             else:
                 raise InputError("p_fail", "actions", f"{len(a)} actions for {len(s)} states")
-        X = np.empty((len(s), len(self._idx) + ACTION_DIM))
+        X = np.empty((len(s), len(self._idx) + m))
         X[:, :len(self._idx)] = s[:, self._idx]
         X[:, len(self._idx):] = a
         return X
@@ -326,7 +337,13 @@ class FailureClassifier:
             model = model_from_arrays(header["model_kind"], header["model_params"], model_arrays)
             calibration = Calibration.from_saved(header.get("calibration") or {}, arrays)
             features = header["features"]
-            column_indices(features)
+            if not isinstance(header.get("info") or {}, dict):
+                raise ModelFormatError("info: expected a mapping")
+            layout = hand_layout(cls._fingers((header.get("info") or {}).get("fingers", 2)))
+            unknown = [f for f in features if f not in layout.columns] if isinstance(features, list) else None
+            if unknown is None or unknown:
+                raise InputError(source, "features", f"expected state columns of a hand of {layout.fingers} fingers "
+                                                     f"({', '.join(layout.columns)}), got {features!r}")
             clf = cls(header["classifier"], features, arrays["scale_mean"], arrays["scale_std"], model,
                       calibration, float(header.get("threshold", DEFAULT_THRESHOLD)), header.get("metrics"),
                       header.get("info"))
@@ -386,6 +403,8 @@ def train_classifier(name: str, train: FailureData, seed: int = 0, calibration: 
     X, y, groups = train.X, train.y.astype(int), train.groups
     info: dict[str, Any] = {"object": train.object, "k_before": train.k_before, "source": train.source,
                             "train_rows": int(len(y)), "train_failures": int(y.sum()), "seed": int(seed)}
+    if train.fingers != 2:
+        info["fingers"] = int(train.fingers)  # a hand of d fingers: its rows and d actions (the T42's: none)
     rng = np.random.default_rng(seed)
     if name == "gp" and len(y) > gp_max_points:
         # exact Laplace GPC costs O(n^3) per optimiser step: a stratified random subset
@@ -455,9 +474,9 @@ def query_time(clf: FailureClassifier, batch: int = 8, repeats: int = 300, seed:
     """Seconds per state-action of `clf.p_fail` on batches of `batch` RUM rows
     (median over `repeats` calls)."""
     rng = np.random.default_rng(seed)
-    states = rng.normal(size=(batch, STATE_DIM))
+    states = rng.normal(size=(batch, clf.layout.state_dim))
     states[:, clf._idx] = clf.mean[:len(clf._idx)] + clf.scale[:len(clf._idx)] * rng.normal(size=(batch, len(clf._idx)))
-    actions = rng.uniform(-1.5, 1.5, size=(batch, ACTION_DIM))
+    actions = rng.uniform(-1.5, 1.5, size=(batch, clf.action_dim))
     for _ in range(5):
         clf.p_fail(states, actions)
     times = []

@@ -41,13 +41,18 @@ from handplan.layout import STATE_COLUMNS
 from handplan.objects import get_object
 
 __all__ = [
-    "ACTION_INPUTS", "DEFAULT_K_BEFORE", "FailureData", "LabelledFile", "default_features_for",
+    "ACTION_INPUTS", "action_inputs", "DEFAULT_K_BEFORE", "FailureData", "LabelledFile", "default_features_for",
     "from_dataset", "from_classifier_data", "load_labelled", "check_contrast", "balanced_split",
     "balance", "merge",
 ]
 
 #: names of the two action inputs that follow the state features
 ACTION_INPUTS = ("a1", "a2")
+
+
+def action_inputs(fingers: int = 2) -> tuple[str, ...]:
+    """The action input names of a hand of `fingers` fingers (one per actuator): a1, a2 on the T42."""
+    return ACTION_INPUTS if fingers == 2 else tuple(f"a{k}" for k in range(1, fingers + 1))
 #: label the failing transition and this many before it (see the module docstring
 #: and benchmarks/bench_failure.py for the measurement behind 5)
 DEFAULT_K_BEFORE = 5
@@ -70,13 +75,14 @@ class FailureData:
     source: str = "<memory>"
     k_before: int | None = None
     info: dict = field(default_factory=dict)
+    fingers: int = 2  # the hand's: one action input per actuator
 
     def __post_init__(self):
         self.X = np.asarray(self.X, dtype=float)
         self.y = np.asarray(self.y).astype(bool).reshape(-1)
         self.groups = np.asarray(self.groups, dtype=np.int64).reshape(-1)
         self.features = list(self.features)
-        d = len(self.features) + len(ACTION_INPUTS)
+        d = len(self.features) + self.fingers
         if self.X.ndim != 2 or self.X.shape[1] != d:
             raise InputError(self.source, "features",
                              f"expected {d} columns ({', '.join(self.inputs)}), got shape {self.X.shape}")
@@ -88,7 +94,7 @@ class FailureData:
 
     @property
     def inputs(self) -> list[str]:
-        return list(self.features) + list(ACTION_INPUTS)
+        return list(self.features) + list(action_inputs(self.fingers))
 
     @property
     def n_fail(self) -> int:
@@ -101,12 +107,12 @@ class FailureData:
     def subset(self, rows) -> "FailureData":
         rows = np.asarray(rows)
         return FailureData(self.X[rows], self.y[rows], self.groups[rows], self.features, self.object,
-                           self.source, self.k_before, dict(self.info))
+                           self.source, self.k_before, dict(self.info), self.fingers)
 
 
-def default_features_for(object_name: str | None) -> list[str]:
-    """x, y, load1, load2, with the angle inserted after y for objects that
-    are not circular. Unknown objects are treated as circular (no angle)."""
+def default_features_for(object_name: str | None, fingers: int = 2) -> list[str]:
+    """x, y, load1, load2 (a hand of d fingers: load1 .. loadd), with the angle inserted after y for
+    objects that are not circular. Unknown objects are treated as circular (no angle)."""
     circular = True
     if object_name:
         base, _ = split_hand(object_name)
@@ -114,14 +120,14 @@ def default_features_for(object_name: str | None) -> list[str]:
             circular = bool(get_object(base).circular)
         except InputError:
             circular = True
-    return default_features(circular)
+    return default_features(circular, fingers)
 
 
-def _check_features(features: Sequence[str], source: str) -> list[str]:
+def _check_features(features: Sequence[str], source: str, columns: Sequence[str] = STATE_COLUMNS) -> list[str]:
     features = [f.strip() for f in features]
-    bad = [f for f in features if f not in STATE_COLUMNS]
+    bad = [f for f in features if f not in columns]
     if bad:
-        raise InputError(source, "features", f"unknown state column {bad[0]!r}; valid ones are {', '.join(STATE_COLUMNS)}")
+        raise InputError(source, "features", f"unknown state column {bad[0]!r}; valid ones are {', '.join(columns)}")
     if len(set(features)) != len(features):
         raise InputError(source, "features", "a feature is listed twice")
     if not features:
@@ -138,13 +144,17 @@ def from_dataset(dataset, features: Sequence[str] | None = None, k_before: int =
     obj = dataset.metadata.get("object")
     if not isinstance(k_before, (int, np.integer)) or isinstance(k_before, bool) or k_before < 0:
         raise InputError("--k-before", None, f"expected a count >= 0, got {k_before!r}")
-    features = _check_features(features, source) if features else default_features_for(obj)
+    layout = dataset.layout
+    features = (_check_features(features, source, layout.columns) if features
+                else default_features_for(obj, layout.fingers))
     labels = fail_labels(dataset, int(k_before))
-    X = np.hstack([dataset.states[:, feature_indices(features)], dataset.actions])
+    idx = feature_indices(features) if layout.fingers == 2 else [layout.columns.index(f) for f in features]
+    X = np.hstack([dataset.states[:, idx], dataset.actions])
     keep = np.isfinite(X).all(axis=1)
     info = {"transitions": len(dataset), "episodes": int(dataset.n_episodes), "failed_episodes": int(dataset.failed.sum()),
             "dropped_nan": int((~keep).sum())}
-    return FailureData(X[keep], labels[keep], dataset.episode[keep], features, obj, source, int(k_before), info)
+    return FailureData(X[keep], labels[keep], dataset.episode[keep], features, obj, source, int(k_before), info,
+                       layout.fingers)
 
 
 def from_classifier_data(data, features: Sequence[str] | None = None, object_name: str | None = None

@@ -189,7 +189,7 @@ def _make_plan(problem, sc, label, spec, end_key, exact, solve_time, stats) -> P
     keys = tab.chain(end_key)
     ms = tab.mstate[keys]
     states = problem.adapter.rows(ms)
-    actions = tab.aux[keys[1:], 5:7].copy()
+    actions = tab.aux[keys[1:], 5:].copy()
     restored = [i for i, k in enumerate(keys[1:]) if tab.restored[k]] if problem.adapter.kind == "sim" else []
     aux = tab.aux[keys]
     seg = []

@@ -36,9 +36,9 @@ from handplan.dynamics.model import SimModel
 from handplan.sim.planar_hand import PlanarHand
 from handplan.dynamics.uncertainty import Capability
 from handplan.errors import InputError
-from handplan.layout import COLUMN_INDEX, STATE_DIM
+from handplan.planners.space import grip_pair, load_signs
+from handplan.sim.hand_params import load_hand
 
-_OBJECT_BODY = 4  # the object is the fifth body of PlanarHand.get_state()
 
 
 # ---------------------------------------------------------------------------- adapters
@@ -54,6 +54,9 @@ class SimAdapter:
         self.model = model
         self.hand = model.hand
         self.size = self.hand.state_size
+        self.fingers = self.hand.params.n_fingers
+        self.signs = load_signs(self.hand.params)
+        self._obj = 6 * 2 * self.fingers  # the object follows the 2d finger links in PlanarHand.get_state()
         #: the table key of the state the hand holds right now (no restore needed), or None
         self.held = None
         self.calls = 0  # one-step predictions made (steps and look-ahead steps)
@@ -69,9 +72,8 @@ class SimAdapter:
         self._cold = True
         return hand.get_state()
 
-    @staticmethod
-    def pose(ms) -> tuple[float, float, float]:
-        k = 6 * _OBJECT_BODY
+    def pose(self, ms) -> tuple[float, float, float]:
+        k = self._obj
         a = float(ms[k + 2])
         return float(ms[k]), float(ms[k + 1]), math.atan2(math.sin(a), math.cos(a))
 
@@ -94,9 +96,9 @@ class SimAdapter:
         return None
 
     def hidden(self, ms: np.ndarray) -> tuple[float, float]:
-        """(load1, load2) of `ms`, which the hand must hold (right after `step`)."""
-        l1, l2 = self.hand.loads()
-        return float(l1), float(l2)
+        """(load1, load2) of `ms`, which the hand must hold (right after `step`); a hand of d fingers:
+        its two sides' (`grip_pair`)."""
+        return grip_pair(self.hand.loads(), self.signs)
 
     def lookahead(self, ms: np.ndarray, actions: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
         """(C, 2) positions after holding each action `steps` steps, (C,) ok flags.
@@ -129,16 +131,16 @@ class SimAdapter:
         hand = self._scout
         try:
             bodies = hand._bodies()
-            n = 6 * len(bodies)
+            n, d = 6 * len(bodies), self.fingers
             for k, b in enumerate(bodies):
                 x, y, a, vx, vy, w = ms[6 * k: 6 * k + 6]
                 b.angle = a
                 b.position = (x, y)
                 b.velocity = (vx, vy)
                 b.angular_velocity = w
-            hand.phi = np.array(ms[n:n + 2], dtype=float)
-            hand._no_contact = ms[n + 2:n + 4].astype(int)
-            hand.steps = int(ms[n + 4])
+            hand.phi = np.array(ms[n:n + d], dtype=float)
+            hand._no_contact = ms[n + d:n + d + 2].astype(int)
+            hand.steps = int(ms[n + d + 2])
             hand.failure = None
             space = hand.space
             for b in bodies:
@@ -154,7 +156,7 @@ class SimAdapter:
         return self.hand.observe()
 
     def rows(self, mstates: np.ndarray) -> np.ndarray:
-        out = np.empty((len(mstates), STATE_DIM))
+        out = np.empty((len(mstates), self.hand.layout.state_dim))
         for i, ms in enumerate(mstates):
             self.hand.set_state(ms)
             out[i] = self.hand.observe()
@@ -170,7 +172,7 @@ class LearnedAdapter:
 
     restored_last = False  # no simulator state to restore
 
-    def __init__(self, model):
+    def __init__(self, model, signs: tuple[float, ...] = (1.0, -1.0)):
         self.model = model
         feats = list(model.features)
         for need in ("x", "y"):
@@ -179,12 +181,18 @@ class LearnedAdapter:
                                                 f"({', '.join(feats)}) lack {need!r}")
         self.features = feats
         self.size = len(feats)
-        self._fidx = np.array([COLUMN_INDEX[f] for f in feats])
-        self._cidx = np.array([COLUMN_INDEX[f] for f in model.context], dtype=int)
+        self.layout = model.layout
+        index = {c: i for i, c in enumerate(self.layout.columns)}
+        self._width = self.layout.state_dim
+        self._angle_col = index["angle"]
+        self._fidx = np.array([index[f] for f in feats])
+        self._cidx = np.array([index[f] for f in model.context], dtype=int)
         self.ix, self.iy = feats.index("x"), feats.index("y")
         self.ia = feats.index("angle") if "angle" in feats else None
         self.has_angle = self.ia is not None
-        self.il = (feats.index("load1"), feats.index("load2")) if {"load1", "load2"} <= set(feats) else None
+        loads = [f"load{k}" for k in range(1, self.layout.fingers + 1)]
+        self.il = [feats.index(c) for c in loads] if set(loads) <= set(feats) else None
+        self.signs = tuple(signs)
         self.has_hidden = self.il is not None
         self.ctx = None
         self._angle0 = 0.0
@@ -196,7 +204,7 @@ class LearnedAdapter:
     def initial(self, hand, episode_row, start_row) -> np.ndarray:
         if len(self._cidx):
             self.ctx = np.asarray(episode_row, dtype=float)[self._cidx][None, :].copy()
-        a = float(start_row[COLUMN_INDEX["angle"]])
+        a = float(start_row[self._angle_col])
         self._angle0 = a if math.isfinite(a) else 0.0
         return np.asarray(start_row, dtype=float)[self._fidx].copy()
 
@@ -213,7 +221,9 @@ class LearnedAdapter:
     def hidden(self, ms: np.ndarray) -> tuple[float, float]:
         if self.il is None:
             return 0.0, 0.0
-        return float(ms[self.il[0]]), float(ms[self.il[1]])
+        if len(self.il) == 2:
+            return float(ms[self.il[0]]), float(ms[self.il[1]])
+        return grip_pair(ms[self.il], self.signs)
 
     def step(self, ms: np.ndarray, action: np.ndarray, key: int | None = None) -> tuple[np.ndarray, bool]:
         self.calls += 1
@@ -230,17 +240,17 @@ class LearnedAdapter:
         return pos, np.isfinite(pos).all(axis=1)
 
     def row(self, ms: np.ndarray, key: int | None = None) -> np.ndarray:
-        out = np.full(STATE_DIM, np.nan)
+        out = np.full(self._width, np.nan)
         out[self._fidx] = ms
         if self.ia is None:
-            out[COLUMN_INDEX["angle"]] = self._angle0
+            out[self._angle_col] = self._angle0
         return out
 
     def rows(self, mstates: np.ndarray) -> np.ndarray:
-        out = np.full((len(mstates), STATE_DIM), np.nan)
+        out = np.full((len(mstates), self._width), np.nan)
         out[:, self._fidx] = mstates
         if self.ia is None:
-            out[:, COLUMN_INDEX["angle"]] = self._angle0
+            out[:, self._angle_col] = self._angle0
         return out
 
 
@@ -262,11 +272,15 @@ def resolve_model(spec, scenario):
     else:
         model = spec
         label = getattr(spec, "kind", type(spec).__name__)
+    hand = load_hand(scenario.hand)
     if isinstance(model, SimModel) or getattr(model, "kind", None) == "sim":
         if model.hand.object.name != scenario.profile().name:
             raise InputError(label, None, f"this is the simulator of {model.hand.object.name}, but the scenario's "
                                           f"object is {scenario.profile().name}")
         return SimAdapter(model), label
+    if model.layout.fingers != hand.n_fingers:
+        raise InputError(label, None, f"this model is of a hand of {model.layout.fingers} fingers, but the "
+                                      f"scenario's hand {scenario.hand} has {hand.n_fingers}")
     if Capability.FEATURE_STEP in model.capabilities:
-        return LearnedAdapter(model), label
+        return LearnedAdapter(model, load_signs(hand)), label
     raise InputError(label, None, "the planner needs a SimModel or a learned model (with predict_features)")

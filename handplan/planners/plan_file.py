@@ -41,7 +41,7 @@ from handplan.errors import InputError, short_repr
 from handplan.argtypes import MAX_SEED
 from handplan.files import read_text
 from handplan.jsonable import json_default
-from handplan.layout import CONTROL_PERIOD, STATE_DIM
+from handplan.layout import CONTROL_PERIOD, MAX_FINGERS, hand_layout
 
 PLAN_FORMAT = "handplan-plan"
 PLAN_VERSION = 1
@@ -68,8 +68,8 @@ class Plan:
     hand: str | dict
     model: str
     planner: str
-    states: np.ndarray  # (N + 1, 13) RUM rows, NaN where not modelled
-    actions: np.ndarray  # (N, 2), one per 0.1 s step
+    states: np.ndarray  # (N + 1, 13) RUM rows, NaN where not modelled (a hand of d fingers: its layout's rows)
+    actions: np.ndarray  # (N, 2), one per 0.1 s step (a hand of d fingers: (N, d))
     durations: np.ndarray  # (N,) seconds
     exact: bool
     solve_time: float
@@ -95,6 +95,11 @@ class Plan:
     @property
     def steps(self) -> int:
         return int(len(self.actions))
+
+    @property
+    def fingers(self) -> int:
+        """The hand's finger count: its actions' size."""
+        return int(self.actions.shape[1])
 
     @property
     def positions(self) -> np.ndarray:
@@ -129,7 +134,7 @@ class Plan:
         return {
             "format": PLAN_FORMAT, "version": PLAN_VERSION,
             "scenario": self.scenario, "scenario_file": self.scenario_file, "object": self.object,
-            "hand": self.hand, "model": self.model, "model_kind": self.model_kind, "planner": self.planner,
+            "hand": self.hand, **({"fingers": self.fingers} if self.fingers != 2 else {}), "model": self.model, "model_kind": self.model_kind, "planner": self.planner,
             "controls": self.controls, "seed": self.seed, "time_budget": self.time_budget,
             "status": self.status, "exact": bool(self.exact), "solve_time": float(self.solve_time),
             "goal": self.goal,
@@ -165,8 +170,12 @@ class Plan:
                                               f"got {type(v).__name__}")
             return v
 
-        states = _array(need("states", list), source, "states", STATE_DIM, allow_nan=True)
-        actions = _array(need("actions", list), source, "actions", 2)
+        fingers = d.get("fingers", 2)
+        if isinstance(fingers, bool) or not isinstance(fingers, int) or not 2 <= fingers <= MAX_FINGERS:
+            raise InputError(source, "fingers", f"expected a finger count in [2, {MAX_FINGERS}], got {fingers!r}")
+        layout = hand_layout(fingers)
+        states = _array(need("states", list), source, "states", layout.state_dim, allow_nan=True)
+        actions = _array(need("actions", list), source, "actions", layout.action_dim)
         if len(states) != len(actions) + 1:
             raise InputError(source, "states", f"expected one more state than actions ({len(actions) + 1}), "
                                                f"got {len(states)}")

@@ -50,10 +50,11 @@ from ompl import util as ou
 
 from handplan.errors import InputError
 from handplan.geometry import CollisionChecker
-from handplan.layout import ACTION_LIMIT, CONTROL_PERIOD, DISCRETE_ACTIONS, wrap_angle
+from handplan.layout import ACTION_LIMIT, CONTROL_PERIOD, discrete_actions, hand_layout, wrap_angle
 from handplan.planners.belief import BeliefRisk
-from handplan.planners.space import KEY, KEY_MAX, KEY_SCALE, LOAD_BOUND, LOAD_SCALE
+from handplan.planners.space import KEY, KEY_MAX, KEY_SCALE, LOAD_BOUND, LOAD_SCALE, grip_pair, load_signs
 from handplan.planners.sst import SST
+from handplan.sim.hand_params import load_hand
 
 GRIP_CELL = 10.0  # load units per projection cell along the grip
 TYPICAL_SPEED = 0.1  # mm per 0.1 s step: how fast the fingers roll an object sideways
@@ -80,11 +81,11 @@ def seed_ompl(seed: int) -> bool:
 class NodeTable:
     """Every propagated step: model state, parent, pose, action, validity, p_fail."""
 
-    def __init__(self, size: int, capacity: int = 16384):
+    def __init__(self, size: int, capacity: int = 16384, action_dim: int = 2):
         self.size = size
         self._cap = capacity
         self.mstate = np.empty((capacity, size))
-        self.aux = np.empty((capacity, 7))  # x, y, angle, load1, load2, g1, g2
+        self.aux = np.empty((capacity, 5 + action_dim))  # x, y, angle, load1, load2, g1 .. gd
         self.parent: list[int] = []
         self.valid: list[bool] = []
         self.pfail: list[float] = []
@@ -104,7 +105,9 @@ class NodeTable:
         if n == self._cap:
             self._grow()
         self.mstate[n] = ms
-        self.aux[n] = (x, y, a, l1, l2, action[0], action[1])
+        aux = self.aux[n]
+        aux[0], aux[1], aux[2], aux[3], aux[4] = x, y, a, l1, l2
+        aux[5:] = action
         self.parent.append(parent)
         self.valid.append(valid)
         self.pfail.append(pfail)
@@ -178,10 +181,16 @@ class PlanningProblem:
         lo, hi = self.spec.steps
         self.typical_motion = TYPICAL_SPEED * 0.5 * (lo + hi)
         self.cell_size = float(cell_size) if cell_size is not None else 0.25 * self.typical_motion
-        self._actions = [np.array(a, dtype=float) for a in DISCRETE_ACTIONS]
-        self._cands = np.array(DISCRETE_ACTIONS, dtype=float)
-        self._inv_plain = 8.0 / (1.0 - self.steer_all) if self.steer_all < 1.0 else 0.0
-        self.table = NodeTable(adapter.size)
+        hand = load_hand(scenario.hand)
+        #: the hand's rows and actions (d actuators), and each actuator's load sign (`grip_pair`)
+        self.layout, self.signs = hand_layout(hand.n_fingers), load_signs(hand)
+        self.action_dim = self.layout.action_dim
+        actions = discrete_actions(hand.n_fingers)
+        self._actions = [np.array(a, dtype=float) for a in actions]
+        self._cands = np.array(actions, dtype=float)
+        self._n_plain = len(actions)
+        self._inv_plain = float(self._n_plain) / (1.0 - self.steer_all) if self.steer_all < 1.0 else 0.0
+        self.table = NodeTable(adapter.size, action_dim=self.action_dim)
         #: belief-space planning (`handplan.planners.belief`): the bounds, and their probabilities
         self.robust = self.spec.robust
         self.risk = BeliefRisk(self.robust, self.checker, self.goal) if self.robust is not None else None
@@ -197,7 +206,7 @@ class PlanningProblem:
         sc = self.scenario
         ms = self.adapter.initial(hand, episode_row, start_row)
         x, y, a = self.adapter.pose(ms)
-        l1, l2 = float(start_row[11]), float(start_row[12])
+        l1, l2 = grip_pair(np.asarray(start_row, dtype=float)[self.layout.loads], self.signs)
         if not sc.workspace.contains(x, y):
             raise InputError(sc.source, "start", f"the start ({x:.1f}, {y:.1f}) mm lies outside the workspace "
                                                  f"x {list(sc.workspace.x)}, y {list(sc.workspace.y)}")
@@ -206,7 +215,7 @@ class PlanningProblem:
             raise InputError(sc.source, "start", f"the object's profile at the start ({x:.1f}, {y:.1f}) overlaps "
                                                  f"obstacle {sc.obstacles[hit].name!r}")
         self.table.truncate(0)
-        self.table.add(-1, ms, x, y, a, l1, l2, (0.0, 0.0), True, 0.0, True, MODE_ACTION)
+        self.table.add(-1, ms, x, y, a, l1, l2, np.zeros(self.action_dim), True, 0.0, True, MODE_ACTION)
         if self.gate is not None:
             self.table.rows[0] = np.asarray(start_row, dtype=float)
         self.start_row = np.asarray(start_row, dtype=float)
@@ -306,16 +315,18 @@ class PlanningProblem:
                 if mode == MODE_GOAL:
                     target = self.goal.position
                 else:
-                    k = 3 if self.continuous else 1
+                    k = 1 + self.action_dim if self.continuous else 1
                     target = (control[k], control[k + 1])
-                extra = (control[1], control[2]) if self.continuous else None
+                extra = [control[i] for i in range(1, 1 + self.action_dim)] if self.continuous else None
                 action = self._steer(key, ms, target, mode == MODE_GOAL, extra)
         else:
             if self.continuous:
-                action = self._last_action if cont else np.array((control[1], control[2]))
+                action = self._last_action if cont else np.array(
+                    [control[i] for i in range(1, 1 + self.action_dim)])
             else:
                 i = int((c0 - self.steer_all) * self._inv_plain)
-                action = self._actions[i if i < 8 else 7]
+                last = self._n_plain - 1
+                action = self._actions[i if i < last + 1 else last]
         pf = 0.0
         if self.gate is not None:
             row = tab.rows.get(key)
@@ -412,14 +423,14 @@ class PlanningProblem:
         control[0] = rng.random()
         k = 1
         if self.continuous:
-            control[1] = rng.uniform(-ACTION_LIMIT, ACTION_LIMIT)
-            control[2] = rng.uniform(-ACTION_LIMIT, ACTION_LIMIT)
-            k = 3
+            for i in range(1, 1 + self.action_dim):
+                control[i] = rng.uniform(-ACTION_LIMIT, ACTION_LIMIT)
+            k = 1 + self.action_dim
         control[k] = rng.uniform(*self.wx)
         control[k + 1] = rng.uniform(*self.wy)
 
     def control_dim(self) -> int:
-        return 5 if self.continuous else 3
+        return 3 + self.action_dim if self.continuous else 3
 
     # ------------------------------------------------------------------ best nodes
 
@@ -503,10 +514,10 @@ class OmplSetup:
         cb.setHigh(0, 1.0 - 1e-12)
         k = 1
         if p.continuous:
-            for i in (1, 2):
+            for i in range(1, 1 + p.action_dim):
                 cb.setLow(i, -ACTION_LIMIT)
                 cb.setHigh(i, ACTION_LIMIT)
-            k = 3
+            k = 1 + p.action_dim
         cb.setLow(k, p.wx[0])
         cb.setHigh(k, p.wx[1])
         cb.setLow(k + 1, p.wy[0])
