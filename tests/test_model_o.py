@@ -354,3 +354,39 @@ def test_model_o_failure_classifiers_and_the_gate_take_three_actions(tmp_path, c
     assert cli_main(["track", scenario, "--plan", str(tmp_path / "p.json"), "--gate", str(out), "--json"]) == 0
     figures = json.loads(capsys.readouterr().out)
     assert figures["p_fail_max"] is not None and 0 <= figures["p_fail_max"] <= 1 and figures["success"], figures
+
+
+def test_the_gymnasium_envs_take_a_model_o_scenario_with_actions_in_r3(model_o_data, tmp_path):
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+
+    import handplan.envs  # noqa: F401  (registers the environments)
+
+    env = gym.make("handplan/PlanarT42-v0", scenario="model_o_cyl35_pocket")
+    assert env.action_space == gym.spaces.Discrete(26) and env.observation_space.shape == (21,)
+    check_env(env.unwrapped)
+    runs = []
+    for _ in range(2):  # seeded: the same episode twice
+        obs, _ = env.reset(seed=3)
+        seen = [obs]
+        for k in (0, 5, 25):
+            obs, *_ = env.step(k)
+            seen.append(obs)
+        runs.append(np.array(seen))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    cont = gym.make("handplan/PlanarT42-v0", scenario="model_o_cyl35_pocket", actions="continuous",
+                    observation="x,y,load3,act3", render_mode="rgb_array")
+    assert cont.action_space.shape == (3,)
+    obs, _ = cont.reset(seed=0)
+    before = obs.copy()
+    for _ in range(10):
+        obs, *_ = cont.step(np.array([0.0, 0.0, 1.5], dtype=np.float32))  # the third actuator alone
+    assert obs[3] > before[3] and cont.render().ndim == 3
+    with pytest.raises(gym.error.InvalidAction, match=r"\(g1 \.\. g3\)"):
+        cont.step(np.zeros(2, dtype=np.float32))
+    model = tmp_path / "knn.npz"
+    assert cli_main(["train", "knn", "--data", str(model_o_data / "train.npz"), "--out", str(model)]) == 0
+    learned = gym.make("handplan/ModelT42-v0", scenario="model_o_cyl35_pocket", model=str(model))
+    obs, _ = learned.reset(seed=0)
+    obs, reward, *_ = learned.step(0)
+    assert obs.shape == (5,) and np.isfinite(obs).all() and np.isfinite(reward)

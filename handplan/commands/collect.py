@@ -199,6 +199,8 @@ def run(args) -> int:
     if not (args.out.endswith(".npz") or (validation and args.out.endswith(".pkl"))):
         raise InputError("--out", None, f"expected a .npz path (or .pkl for validation paths), got {args.out!r}")
     if args.real:
+        for hand in flag_values(args.hand):
+            two_finger_hand(hand, "--real", "the real hand (its driver, safety layer and servo emulator)")
         return run_real(args)
     if args.port or args.camera or args.intrinsics or args.calibration or args.grasp_region or \
             args.reset != "operator" or args.rate != DEFAULT_RATE_HZ:

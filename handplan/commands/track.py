@@ -77,6 +77,7 @@ from handplan.layout import CONTROL_PERIOD
 from handplan.outputs import atomic_write, check_output, save_or_keep
 from handplan.rate import DEFAULT_RATE_HZ, control_period
 from handplan.scenario import StartSpec, load_scenario
+from handplan.sim.hand_params import two_finger_hand
 from handplan.yamlfile import load_yaml
 
 # planning, the failure gate, rerun logging, the real hand and the progress bar are imported by the functions
@@ -140,6 +141,8 @@ def run(args) -> int:
     args.drift = None if args.drift is None else parse_drift(args.drift)
     args.adapt_settings = adapt_options(args, args.adapt)
     scenario = load_scenario(args.scenario)
+    if args.real:
+        two_finger_hand(scenario.hand, "--real", "the real hand (its driver, safety layer and servo emulator)")
     args.open_recording = _recorder(args.rerun)
     controller = args.controller or scenario.controller.type
     gate = _gate(args, scenario)

@@ -22,7 +22,7 @@ from handplan.sim.hand_params import load_hand
 from handplan.envs.observation import ObservationLayout, parse_columns
 from handplan.envs.render import FrameRenderer
 from handplan.envs.task import EnvOptionError, GoalTask, build_task
-from handplan.layout import ACTION_LIMIT, DISCRETE_ACTIONS
+from handplan.layout import ACTION_LIMIT, discrete_actions, hand_layout
 
 ACTION_SETS = ("discrete", "continuous")
 #: options every handplan environment takes (see `handplan.envs`)
@@ -57,16 +57,20 @@ class HandEnv(gym.Env):
         self.task: GoalTask = build_task(self.env_id, opt["scenario"], opt["object"], opt["hand"], opt["goal"],
                                          opt["goal_tolerance"], opt["reward"])
         self.action_mode = opt["actions"]
+        #: the hand's state columns and actions (a hand of d fingers: d actuators)
+        self.hand_layout = hand_layout(load_hand(self.task.scenario.hand).n_fingers)
+        self._actions = discrete_actions(self.hand_layout.fingers)
         if self.action_mode == "discrete":
-            self.action_space = spaces.Discrete(len(DISCRETE_ACTIONS))
+            self.action_space = spaces.Discrete(len(self._actions))
         else:
-            self.action_space = spaces.Box(-ACTION_LIMIT, ACTION_LIMIT, shape=(2,), dtype=np.float32)
+            self.action_space = spaces.Box(-ACTION_LIMIT, ACTION_LIMIT, shape=(self.hand_layout.action_dim,),
+                                           dtype=np.float32)
         try:
             columns = parse_columns(opt["observation"] if opt["observation"] is not None else self._default_columns(),
-                                    self._observable_columns())
+                                    self._observable_columns(), self.hand_layout.columns)
         except ValueError as exc:
             raise EnvOptionError(self.env_id, "observation", str(exc)) from None
-        self.layout = ObservationLayout(columns, bool(opt["goal_in_observation"]))
+        self.layout = ObservationLayout(columns, bool(opt["goal_in_observation"]), self.hand_layout.columns)
         self.observation_space = self.layout.space
         self.random_start = bool(opt["random_start"])
         self._fixed_start = None
@@ -95,15 +99,19 @@ class HandEnv(gym.Env):
     # ---- the Gymnasium API
 
     def action_vector(self, action) -> np.ndarray:
-        """The (γ1, γ2) an action of this environment's action space stands for."""
+        """The (γ1, γ2) (a hand of d fingers: (γ1 .. γd)) an action of this environment's action space
+        stands for."""
         if self.action_mode == "discrete":
             k = int(np.asarray(action).reshape(()))
-            if not 0 <= k < len(DISCRETE_ACTIONS):
-                raise gym.error.InvalidAction(f"{self.env_id}: expected a discrete action in 0..7, got {action!r}")
-            return DISCRETE_ACTIONS[k]
+            if not 0 <= k < len(self._actions):
+                raise gym.error.InvalidAction(f"{self.env_id}: expected a discrete action in 0..{len(self._actions) - 1}, "
+                                              f"got {action!r}")
+            return self._actions[k]
         a = np.asarray(action, dtype=float).reshape(-1)
-        if a.shape != (2,) or not np.all(np.isfinite(a)):
-            raise gym.error.InvalidAction(f"{self.env_id}: expected a continuous action (g1, g2), got {action!r}")
+        d = self.hand_layout.action_dim
+        if a.shape != (d,) or not np.all(np.isfinite(a)):
+            names = "(g1, g2)" if d == 2 else f"(g1 .. g{d})"
+            raise gym.error.InvalidAction(f"{self.env_id}: expected a continuous action {names}, got {action!r}")
         return np.clip(a, -ACTION_LIMIT, ACTION_LIMIT)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -159,7 +167,8 @@ class HandEnv(gym.Env):
 
     @property
     def state(self) -> np.ndarray:
-        """The current RUM row (13 columns; NaN where a model does not predict)."""
+        """The current RUM row (13 columns, a hand of d fingers: its layout's; NaN where a model does not
+        predict)."""
         return np.array(self._row, dtype=float)
 
     @property

@@ -16,7 +16,7 @@ import math
 import numpy as np
 from gymnasium import spaces
 
-from handplan.layout import COLUMN_INDEX, STATE_COLUMNS
+from handplan.layout import STATE_COLUMNS
 
 #: (low, high) of each RUM column: positions within 400 mm of the hand frame's origin, markers
 #: within 0.5 m, loads beyond any the servos report (the hands fail above about 300)
@@ -27,15 +27,28 @@ COLUMN_BOUNDS = {
 }
 
 
+def column_bounds(name: str) -> tuple[float, float]:
+    """(low, high) of a state column of any hand's layout (markers f1x.., loads load1.., the normalized
+    actuator angles act1.. of a hand of d fingers)."""
+    if name in COLUMN_BOUNDS:
+        return COLUMN_BOUNDS[name]
+    if name.startswith("load"):
+        return (-1000.0, 1000.0)
+    if name.startswith("act"):
+        return (-1.0, 2.0)
+    return (-0.5, 0.5)  # a finger marker (m)
+
+
 class ObservationLayout:
     """Columns picked from a RUM row (+ the goal), their Box space, and the picking itself."""
 
-    def __init__(self, columns: list[str], goal_in_observation: bool = False):
+    def __init__(self, columns: list[str], goal_in_observation: bool = False, layout_columns=STATE_COLUMNS):
         self.columns = list(columns)
         self.goal_in_observation = bool(goal_in_observation)
-        self._idx = np.array([COLUMN_INDEX[c] for c in self.columns], dtype=int)
-        low = [COLUMN_BOUNDS[c][0] for c in self.columns]
-        high = [COLUMN_BOUNDS[c][1] for c in self.columns]
+        index = {c: i for i, c in enumerate(layout_columns)}
+        self._idx = np.array([index[c] for c in self.columns], dtype=int)
+        low = [column_bounds(c)[0] for c in self.columns]
+        high = [column_bounds(c)[1] for c in self.columns]
         if self.goal_in_observation:
             low += [COLUMN_BOUNDS["x"][0], COLUMN_BOUNDS["y"][0]]
             high += [COLUMN_BOUNDS["x"][1], COLUMN_BOUNDS["y"][1]]
@@ -56,13 +69,14 @@ class ObservationLayout:
         return np.clip(values, self.low, self.high).astype(np.float32)
 
 
-def parse_columns(value, allowed: list[str] | None = None) -> list[str]:
-    """`rum` (all 13 columns), a comma-separated string or a list of column names.
+def parse_columns(value, allowed: list[str] | None = None, layout_columns=STATE_COLUMNS) -> list[str]:
+    """`rum` (all 13 columns; a hand of d fingers: all of its layout's), a comma-separated string or a
+    list of column names of the hand's layout (`layout_columns`).
 
     Raises ValueError naming the offending column (callers turn it into an option error).
     """
     if value is None or (isinstance(value, str) and value.strip().lower() == "rum"):
-        names = list(STATE_COLUMNS)
+        names = list(layout_columns)
     elif isinstance(value, str):
         names = [c.strip() for c in value.split(",") if c.strip()]
     elif isinstance(value, (list, tuple)) and all(isinstance(c, str) for c in value):
@@ -72,8 +86,8 @@ def parse_columns(value, allowed: list[str] | None = None) -> list[str]:
     if not names:
         raise ValueError("expected at least one column")
     for c in names:
-        if c not in COLUMN_INDEX:
-            raise ValueError(f"unknown column {c!r}; expected 'rum' or columns of {', '.join(STATE_COLUMNS)}")
+        if c not in layout_columns:
+            raise ValueError(f"unknown column {c!r}; expected 'rum' or columns of {', '.join(layout_columns)}")
         if allowed is not None and c not in allowed:
             raise ValueError(f"column {c!r} is not predicted by the model (it predicts {', '.join(allowed)})")
     if len(set(names)) != len(names):

@@ -17,17 +17,18 @@ CIRCLE_SEGMENTS = 48
 
 
 def finger_bases(hand) -> np.ndarray:
-    """(2, 2) proximal joint positions (mm) of the -x and +x fingers."""
+    """(d, 2) proximal joint positions (mm) of the hand's fingers, in finger order (the T42: the -x
+    finger, then the +x one); fingers on one side share their base (they sit side by side in depth)."""
     cx, cy = hand.palm_center
     half = hand.base_separation / 2.0
-    return np.array([[cx - half, cy], [cx + half, cy]])
+    return np.array([[cx + side * half, cy] for side in hand.finger_sides])
 
 
 def palm_strip(hand) -> np.ndarray:
     """(2, 2) the palm, drawn as a line through both proximal joints, a link width beyond each."""
     bases = finger_bases(hand)
     w = max(f.link_width for f in hand.fingers)
-    return np.array([bases[0] - (w, 0.0), bases[1] + (w, 0.0)])
+    return np.array([bases[np.argmin(bases[:, 0])] - (w, 0.0), bases[np.argmax(bases[:, 0])] + (w, 0.0)])
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -37,21 +38,23 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 
 def finger_polylines(rows: np.ndarray, hand) -> np.ndarray:
-    """(N, 2, 3, 2) each finger as base -> knuckle -> tip (mm), from the rows' markers.
+    """(N, d, 3, 2) each finger as base -> knuckle -> tip (mm), from the rows' markers.
 
     A marker lies on its link's centre line (f1, f2 proximal, f3, f4 distal;
-    -x finger first), so each link points from its joint through its marker and
+    -x finger first; a hand of d fingers: f1..fd proximal, f(d+1)..f(2d) distal,
+    in finger order), so each link points from its joint through its marker and
     is as long as the hand parameters say. Works for sim and real rows alike;
     a finger whose markers are missing comes out NaN.
     """
     rows = np.asarray(rows, dtype=float)
-    marks = rows[:, 3:11].reshape(-1, 4, 2) * 1000.0  # m -> mm
+    d = len(hand.fingers)
+    marks = rows[:, 3:3 + 4 * d].reshape(-1, 2 * d, 2) * 1000.0  # m -> mm
     bases = finger_bases(hand)
-    out = np.empty((len(rows), 2, 3, 2))
+    out = np.empty((len(rows), d, 3, 2))
     for i, fp in enumerate(hand.fingers):
         base = bases[i]
         knuckle = base + fp.proximal_length * _unit(marks[:, i] - base)
-        tip = knuckle + fp.distal_length * _unit(marks[:, 2 + i] - knuckle)
+        tip = knuckle + fp.distal_length * _unit(marks[:, d + i] - knuckle)
         out[:, i, 0] = base
         out[:, i, 1] = knuckle
         out[:, i, 2] = tip
