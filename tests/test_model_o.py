@@ -390,3 +390,44 @@ def test_the_gymnasium_envs_take_a_model_o_scenario_with_actions_in_r3(model_o_d
     obs, _ = learned.reset(seed=0)
     obs, reward, *_ = learned.step(0)
     assert obs.shape == (5,) and np.isfinite(obs).all() and np.isfinite(reward)
+
+
+def _strips_per_row(rrd, entity: str) -> set[int]:
+    """How many line strips (or points) each logged row of `entity` holds in a recording."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(Path(rrd))
+    counts = set()
+    for chunk in reader.stream(store=reader.recordings()[0]):
+        if chunk.entity_path.lstrip("/") != entity or chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        column = next(n for n in batch.schema.names if n.endswith((":strips", ":positions")))
+        counts |= {len(v) for v in batch.column(column).to_pylist() if v is not None}
+    return counts
+
+
+def test_rerun_recordings_of_the_model_o_draw_its_three_fingers_and_log_its_third_actuator(tmp_path, capsys):
+    from handplan.viz import entities as E
+    from handplan.viz.reading import read_summary
+
+    rrd = tmp_path / "collect.rrd"
+    assert cli_main(["collect", "--object", "cyl35", "--hand", "model_o", "--transitions", "200",
+                     "--max-episode-steps", "100", "--out", str(tmp_path / "c.npz"), "--rerun", str(rrd)]) == 0
+    data = Dataset.load(tmp_path / "c.npz")
+    s = read_summary(rrd)
+    rows = len(data) + data.n_episodes
+    for entity in (E.FINGERS, E.MARKERS, E.load_series(2), *E.LOAD):
+        assert s.steps(entity) == rows, entity
+    assert s.steps(E.command_series(2)) == len(data)
+    assert _strips_per_row(rrd, E.FINGERS) == {3} and _strips_per_row(rrd, E.MARKERS) == {6}
+
+    plan_file = tmp_path / "plan.json"
+    scenario = str(SCENARIOS / "model_o_cyl35_pocket.yaml")
+    assert cli_main(["plan", scenario, "--time", "10", "--out", str(plan_file)]) == 0
+    run = tmp_path / "track.rrd"
+    assert cli_main(["track", scenario, "--plan", str(plan_file), "--rerun", str(run), "--json"]) == 0
+    steps = json.loads(capsys.readouterr().out.splitlines()[-1])["steps"]
+    t = read_summary(run)
+    assert t.steps(E.load_series(2)) >= steps and t.steps(E.command_series(2)) == steps
+    assert _strips_per_row(run, E.FINGERS) == {3}

@@ -210,8 +210,6 @@ def run(args) -> int:
         from handplan.viz.target import parse_target
 
         parse_target(args.rerun)  # a bad target fails before collecting, not after
-        for hand in flag_values(args.hand):
-            two_finger_hand(hand, "--rerun", "the rerun recording")
     if args.workers is not None and args.workers < 1:
         raise InputError("--workers", None, f"expected a positive count, got {args.workers}")
     pairs = _pairs(args)

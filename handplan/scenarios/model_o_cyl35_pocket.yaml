@@ -1,4 +1,4 @@
-# Model-O (three fingers: a thumb on -x, a pair side by side on +x), peg-in-hole, the plain case:
+# Model-O (three fingers: a pair side by side in depth on -x, the thumb on +x), peg-in-hole, the plain case:
 # a pocket right under the grasped cylinder (2.5 mm clearance each side); close the hand to press
 # the cylinder in.
 name: model_o_cyl35_pocket

@@ -1,5 +1,5 @@
 # Model-O, an obstacle: a post stands below the straight line from the grasp to the goal, down and
-# to the left; the cylinder must roll left high above the post (the thumb releases, the pair pulls)
+# to the left; the cylinder must roll left high above the post (the thumb pulls, the pair releases)
 # and only then come down beside it.
 name: model_o_cyl35_post_left
 description: Model-O, cylinder 35 mm - roll left over a post, then down beside it

@@ -1,5 +1,5 @@
 # Model-O, peg-in-hole: a slot on the right whose left wall sits under the grasped cylinder; roll
-# the cylinder right over that wall (the thumb pulls, the pair releases), then close down into the
+# the cylinder right over that wall (the pair pulls, the thumb releases), then close down into the
 # slot (2.5 mm clearance each side).
 name: model_o_cyl35_slot_right
 description: Model-O, cylinder 35 mm - roll right over a wall, then close down into a slot

@@ -44,6 +44,25 @@ POSITION_PREDICTED = ("position/x_predicted", "position/y_predicted")
 POSITION_REFERENCE = ("position/x_reference", "position/y_reference")
 COMMAND = ("actuators/command1", "actuators/command2")
 ACTUATOR_ANGLE = ("actuators/angle1", "actuators/angle2")
+#: the series of actuator j (0-based) of a hand of d fingers: the T42's two above, then load3, ...
+
+
+def load_series(j: int) -> str:
+    return LOAD[j] if j < len(LOAD) else f"loads/load{j + 1}"
+
+
+def load_predicted_series(j: int) -> str:
+    return LOAD_PREDICTED[j] if j < len(LOAD_PREDICTED) else f"loads/load{j + 1}_predicted"
+
+
+def command_series(j: int) -> str:
+    return COMMAND[j] if j < len(COMMAND) else f"actuators/command{j + 1}"
+
+
+def actuator_angle_series(j: int) -> str:
+    return ACTUATOR_ANGLE[j] if j < len(ACTUATOR_ANGLE) else f"actuators/angle{j + 1}"
+
+
 TRACKING_ERROR = "errors/tracking"
 PREDICTION_ERROR = "errors/prediction"
 ROLLOUT_ERROR = "errors/rollout"
@@ -86,3 +105,12 @@ SERIES_NAMES = {
     TRACKING_ERROR: "to reference (mm)", PREDICTION_ERROR: "one-step prediction (mm)",
     ROLLOUT_ERROR: "rollout (mm)", P_FAIL: "P(fail) of the action", COMPUTE_MS: "controller (ms)",
 }
+
+#: actuators 3 .. 6 of a hand of more fingers: their series' colours and names
+_MORE = ((60, 170, 90), (170, 90, 200), (200, 80, 80), (120, 120, 120))
+for _j, _c in enumerate(_MORE, start=2):
+    _light = tuple(min(255, v + 70) for v in _c)
+    COLOURS.update({load_series(_j): _c, load_predicted_series(_j): _light, command_series(_j): _c,
+                    actuator_angle_series(_j): _light})
+    SERIES_NAMES.update({load_series(_j): f"load{_j + 1}", load_predicted_series(_j): f"load{_j + 1} predicted",
+                         command_series(_j): f"γ{_j + 1}", actuator_angle_series(_j): f"actuator {_j + 1}"})

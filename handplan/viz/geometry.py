@@ -61,9 +61,9 @@ def finger_polylines(rows: np.ndarray, hand) -> np.ndarray:
     return out
 
 
-def marker_points(rows: np.ndarray) -> np.ndarray:
-    """(N, 4, 2) the finger markers f1..f4 in mm."""
-    return np.asarray(rows, dtype=float)[:, 3:11].reshape(-1, 4, 2) * 1000.0
+def marker_points(rows: np.ndarray, fingers: int = 2) -> np.ndarray:
+    """(N, 4, 2) the finger markers f1..f4 in mm (a hand of d fingers: (N, 2d, 2), f1..f(2d))."""
+    return np.asarray(rows, dtype=float)[:, 3:3 + 4 * fingers].reshape(-1, 2 * fingers, 2) * 1000.0
 
 
 def drawing_outline(profile) -> np.ndarray:

@@ -20,7 +20,7 @@ import numpy as np
 
 from handplan.sim.hand_params import load_hand
 from handplan.errors import DependencyNotInstalled, HandplanError
-from handplan.layout import STATE_DIM
+from handplan.layout import T42_LAYOUT, StateLayout, hand_layout
 from handplan.objects import get_object
 from handplan.viz import entities as E
 from handplan.viz import geometry as G
@@ -85,19 +85,21 @@ def _strip_array(strips: np.ndarray):
 class _StepBuffer:
     """Preallocated columns of the steps not yet sent."""
 
-    def __init__(self, capacity: int):
+    def __init__(self, capacity: int, layout: StateLayout = T42_LAYOUT):
         self.capacity = capacity
+        self.layout = layout
+        width, d = layout.state_dim, layout.action_dim
         self.n = 0
         self.step = np.empty(capacity, dtype=np.int64)
         self.wall = np.empty(capacity)
-        self.row = np.empty((capacity, STATE_DIM))
-        self.action = np.empty((capacity, 2))
+        self.row = np.empty((capacity, width))
+        self.action = np.empty((capacity, d))
         self.reference = np.empty((capacity, 2))
-        self.predicted = np.empty((capacity, STATE_DIM))
+        self.predicted = np.empty((capacity, width))
         self.predicted_std = np.empty((capacity, 2))
         self.p_fail = np.empty(capacity)
         self.compute_ms = np.empty(capacity)
-        self.actuators = np.empty((capacity, 2))
+        self.actuators = np.empty((capacity, d))
         self.predicted_path: np.ndarray | None = None  # (capacity, H, 2) once a trajectory is given
 
     def columns(self) -> dict:
@@ -124,14 +126,15 @@ class Recording:
         self.name = name
         self._rr = import_rerun()
         self._hand = None
+        self._layout = T42_LAYOUT  # the hand's rows and actions (a hand of d fingers: `hand_layout(d)`)
         self._profile = None
         self._outline = None
         self.set_hand(hand)
         self.set_object(object)
-        self._buf = _StepBuffer(self.FLUSH_STEPS)
+        self._buf = _StepBuffer(self.FLUSH_STEPS, self._layout)
         self._flush_seconds = self.FILE_FLUSH_SECONDS if target.kind == "file" else self.FLUSH_SECONDS
         self._last_flush = time.time()
-        self._carry_pred = np.full(STATE_DIM, np.nan)  # the prediction made at the last sent step
+        self._carry_pred = np.full(self._layout.state_dim, np.nan)  # the prediction made at the last sent step
         self._styled: set[str] = set()
         self.steps_logged = 0
         self.closed = False
@@ -145,6 +148,14 @@ class Recording:
         if isinstance(hand, dict):
             hand = json.loads(json.dumps(hand))  # tuples (as HandParams.to_dict gives them) -> lists
         self._hand = load_hand(hand)
+        layout = hand_layout(self._hand.n_fingers)
+        if layout != self._layout:
+            self._layout = layout
+            buf = getattr(self, "_buf", None)
+            if buf is not None:  # rows of another width from now on: what is buffered goes first
+                self.flush()
+                self._buf = _StepBuffer(self.FLUSH_STEPS, layout)
+                self._carry_pred = np.full(layout.state_dim, np.nan)
 
     def set_object(self, obj) -> None:
         """The object's profile (name, file or ObjectProfile) to draw its outline with."""
@@ -298,14 +309,15 @@ class Recording:
         now = time.time()
         b.step[i] = step
         b.wall[i] = now
-        b.row[i] = row[:STATE_DIM]
-        b.action[i] = _NAN2 if action is None else action
+        width = b.layout.state_dim
+        b.row[i] = row[:width]
+        b.action[i] = math.nan if action is None else action
         b.reference[i] = _NAN2 if reference is None else reference[:2]
         if predicted is None:
             b.predicted[i] = np.nan
             if b.predicted_path is not None:
                 b.predicted_path[i] = np.nan
-        elif b.predicted_path is None and len(predicted) == STATE_DIM and np.ndim(predicted) == 1:
+        elif b.predicted_path is None and len(predicted) == width and np.ndim(predicted) == 1:
             b.predicted[i] = predicted  # the common case: one predicted row
         else:
             self._put_prediction(i, predicted)
@@ -317,7 +329,7 @@ class Recording:
             b.predicted_std[i] = np.asarray(predicted_std, dtype=float)[0, :2]
         b.p_fail[i] = math.nan if p_fail is None else p_fail
         b.compute_ms[i] = math.nan if compute_ms is None else compute_ms
-        b.actuators[i] = _NAN2 if actuators is None else actuators
+        b.actuators[i] = math.nan if actuators is None else actuators
         b.n = i + 1
         if b.n == b.capacity or now - self._last_flush >= self._flush_seconds:
             self.flush()
@@ -327,7 +339,8 @@ class Recording:
         p = np.asarray(predicted, dtype=float)
         first = p if p.ndim == 1 else p[0]
         b.predicted[i] = np.nan
-        b.predicted[i, : min(len(first), STATE_DIM)] = first[:STATE_DIM]
+        width = b.layout.state_dim
+        b.predicted[i, : min(len(first), width)] = first[:width]
         if p.ndim == 2:
             if b.predicted_path is None:
                 b.predicted_path = np.full((b.capacity, len(p), 2), np.nan)
@@ -364,7 +377,9 @@ class Recording:
         """
         rr = self._rr
         steps = np.asarray(steps, dtype=np.int64)
-        rows = np.asarray(rows, dtype=float)[:, :STATE_DIM]
+        layout = self._layout
+        d, load0 = layout.fingers, layout.loads.start
+        rows = np.asarray(rows, dtype=float)[:, :layout.state_dim]
         n = len(steps)
         if n == 0:
             return
@@ -404,24 +419,25 @@ class Recording:
                 if turn.any():
                     radius = 0.8 * self._profile.bounding_radius
                     self._strips(E.HEADING, index(turn), G.headings_at(radius, rows[turn, :3]).astype(np.float32))
-        fingers_ok = drawn & np.all(np.isfinite(rows[:, 3:11]), axis=1)
+        fingers_ok = drawn & np.all(np.isfinite(rows[:, layout.markers]), axis=1)
         if fingers_ok.any():
             k = int(fingers_ok.sum())
             poly = G.finger_polylines(rows[fingers_ok], self.hand).astype(np.float32)
-            self._strips(E.FINGERS, index(fingers_ok), poly.reshape(2 * k, 3, 2), per_step=2)
-            self._points(E.MARKERS, index(fingers_ok), G.marker_points(rows[fingers_ok]).reshape(4 * k, 2),
-                         per_step=4)
+            self._strips(E.FINGERS, index(fingers_ok), poly.reshape(d * k, 3, 2), per_step=d)
+            self._points(E.MARKERS, index(fingers_ok),
+                         G.marker_points(rows[fingers_ok], d).reshape(2 * d * k, 2), per_step=2 * d)
         for j in range(2):
             scalars(E.POSITION[j], rows[:, j])
-            scalars(E.LOAD[j], rows[:, 11 + j])
+        for j in range(d):
+            scalars(E.load_series(j), rows[:, load0 + j])
         if actions is not None:
             actions = np.asarray(actions, dtype=float)
-            for j in range(2):
-                scalars(E.COMMAND[j], actions[:, j])
+            for j in range(min(d, actions.shape[1])):
+                scalars(E.command_series(j), actions[:, j])
         if actuators is not None:
             actuators = np.asarray(actuators, dtype=float)
-            for j in range(2):
-                scalars(E.ACTUATOR_ANGLE[j], actuators[:, j])
+            for j in range(min(d, actuators.shape[1])):
+                scalars(E.actuator_angle_series(j), actuators[:, j])
         if p_fail is not None:
             scalars(E.P_FAIL, p_fail)
         if compute_ms is not None:
@@ -446,8 +462,8 @@ class Recording:
                 for j in range(2):
                     scalars(E.POSITION_PREDICTED[j], earlier[:, j])
                 scalars(E.PREDICTION_ERROR, np.hypot(*(rows[:, :2] - earlier[:, :2]).T))
-                for j in range(2):
-                    scalars(E.LOAD_PREDICTED[j], earlier[:, 11 + j])
+                for j in range(d):
+                    scalars(E.load_predicted_series(j), earlier[:, load0 + j])
             if predicted_std is not None:
                 std = np.asarray(predicted_std, dtype=float)
                 ok_std = ok & np.all(np.isfinite(std), axis=1)

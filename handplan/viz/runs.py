@@ -14,13 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from handplan.data.dataset import Dataset, hand_label
+from handplan.data.dataset import Dataset
 from handplan.data.paths import paths_from_file, smooth_positions
 from handplan.data.rum import parse_rum_name, read_validation_paths
 from handplan.dynamics.on_paths import model_positions
 from handplan.dynamics.uncertainty import Capability
-from handplan.errors import HandplanError, InputError
-from handplan.layout import STATE_DIM
+from handplan.errors import HandplanError
+from handplan.layout import STATE_DIM, T42_LAYOUT, StateLayout
 from handplan.objects import get_object
 from handplan.sim.hand_params import load_hand
 from handplan.viz import entities as E
@@ -50,19 +50,21 @@ def record_plan(plan, scenario, target) -> dict:
 
 # ---------------------------------------------------------------------------- episodes and paths
 
-def _episode_rows(episodes) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[int, int, bool]]]:
+def _episode_rows(episodes, layout: StateLayout = T42_LAYOUT
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[int, int, bool]]]:
     """Rows (states then the final next state) and actions of every episode, one after the other.
 
-    Returns rows (T, 13), actions (T, 2) (NaN on each episode's last row), episode ids (T,), and
-    per episode (first row, rows, failed)."""
+    Returns rows (T, 13), actions (T, 2) (a hand of d fingers: its `layout`'s rows, d actions; NaN on
+    each episode's last row), episode ids (T,), and per episode (first row, rows, failed)."""
     rows, actions, ids, spans = [], [], [], []
     first = 0
+    width, d = layout.state_dim, layout.action_dim
     for i, (states, acts, failed) in enumerate(episodes):
-        states = np.asarray(states, dtype=float)[:, :STATE_DIM]
+        states = np.asarray(states, dtype=float)[:, :width]
         n = len(states)
         if n == 0:
             continue
-        a = np.full((n, 2), np.nan)
+        a = np.full((n, d), np.nan)
         k = min(len(acts), n - 1) if n > 1 else 0
         a[:k] = np.asarray(acts, dtype=float)[:k]
         rows.append(states)
@@ -71,7 +73,7 @@ def _episode_rows(episodes) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tu
         spans.append((first, n, bool(failed)))
         first += n
     if not rows:
-        return np.empty((0, STATE_DIM)), np.empty((0, 2)), np.empty(0, dtype=np.int64), []
+        return np.empty((0, width)), np.empty((0, d)), np.empty(0, dtype=np.int64), []
     return np.vstack(rows), np.vstack(actions), np.concatenate(ids), spans
 
 
@@ -112,16 +114,13 @@ def record_collection(dataset, target, name: str | None = None, progress=None) -
     """A collection: every episode (hand, object, loads, actions), all episode paths and the
     workspace coverage (visited 2 mm cells, coloured by visits). progress(done, total) in steps."""
     meta = dataset.metadata
-    if dataset.layout.fingers != 2:
-        raise InputError(name or "data", "metadata.hand", f"is data of {hand_label(meta)}: the rerun recording "
-                                                          "draws the two-finger T42 so far")
     obj = meta.get("object") or "cyl35"
     hand = meta.get("hand") or "blue"
-    episodes = []
+    layout, episodes = dataset.layout, []
     for ep in dataset.episodes():
-        states = np.vstack([ep.states[:, :STATE_DIM], ep.next_states[-1:, :STATE_DIM]])
+        states = np.vstack([ep.states[:, :layout.state_dim], ep.next_states[-1:, :layout.state_dim]])
         episodes.append((states, ep.actions, ep.failed))
-    rows, actions, ids, spans = _episode_rows(episodes)
+    rows, actions, ids, spans = _episode_rows(episodes, layout)
     label = name or f"collect {Path(str(obj)).stem}"
     with open_recording(target, name=label, hand=hand, kind="collect", object=_object_or_none(obj)) as rec:
         _log_episodes(rec, rows, actions, ids, spans, "episode", coverage=True, progress=progress)
