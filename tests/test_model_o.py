@@ -431,3 +431,32 @@ def test_rerun_recordings_of_the_model_o_draw_its_three_fingers_and_log_its_thir
     t = read_summary(run)
     assert t.steps(E.load_series(2)) >= steps and t.steps(E.command_series(2)) == steps
     assert _strips_per_row(run, E.FINGERS) == {3}
+
+
+@pytest.mark.parametrize("planner, controls", [("kpiece", "discrete"), ("est", "discrete"), ("sst", "discrete"),
+                                               ("rrt", "continuous")])
+def test_every_planner_and_continuous_controls_plan_a_model_o_scenario(tmp_path, capsys, planner, controls):
+    out = tmp_path / "plan.json"
+    assert cli_main(["plan", str(SCENARIOS / "model_o_cyl35_pocket.yaml"), "--planner", planner, "--controls",
+                     controls, "--time", "15", "--out", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["exact"] is True
+    actions = np.array(json.loads(out.read_text())["actions"])
+    assert actions.shape[1] == 3 and np.abs(actions).max() <= 1.5
+    if controls == "continuous":  # not only the discrete set's values
+        assert not {tuple(a) for a in actions} <= {tuple(a) for a in discrete_actions(3)}
+
+
+def test_compare_runs_a_model_o_scenario_and_transfer_refuses_it_in_one_line(model_o_data, tmp_path, capsys):
+    out = tmp_path / "compare"
+    assert cli_main(["compare", str(SCENARIOS / "model_o_cyl35_pocket.yaml"), "--controllers", "carrot",
+                     "--trials", "1", "--paths", "1", "--out", str(out), "--json"]) == 0
+    table = json.loads(capsys.readouterr().out)
+    text = json.dumps(table)
+    assert "model_o_cyl35_pocket" in text and (out / "compare.md").is_file()
+    model = tmp_path / "knn.npz"
+    assert cli_main(["train", "knn", "--data", str(model_o_data / "train.npz"), "--out", str(model)]) == 0
+    capsys.readouterr()
+    assert cli_main(["transfer", "--base", str(model), "--data", str(model_o_data / "train.npz"),
+                     "--out", str(tmp_path / "t.npz")]) == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "transfer works with the two-finger T42 so far" in lines[0]

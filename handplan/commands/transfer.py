@@ -101,6 +101,7 @@ def _transfer(args) -> int:
 
     base = load_model(args.base)
     data = load_training_data(args.data)
+    two_fingers_only(((args.base, base.layout), (args.data[0], data.layout)))
     t0 = time.perf_counter()
     with progress_bar(desc=f"transfer {args.method}", unit="epoch") as bar:
         model = transfer(base, data, args.method, budget=args.budget, frame=args.frame, residual_kind=args.residual,
@@ -132,6 +133,14 @@ def _curve(args) -> int:
                      residual=args.residual, as_json=args.json, buckets=args.buckets)
 
 
+def two_fingers_only(sources) -> None:
+    """Refuse, in one line, a model or data (source, layout) of a hand of other than two fingers."""
+    for source, layout in sources:
+        if layout.fingers != 2:
+            raise InputError(str(source), "layout", f"a hand of {layout.fingers} fingers: transfer works with the "
+                                                    "two-finger T42 so far")
+
+
 def run_curve(base_file, paths_file, budgets: str, horizons: str, methods: str | None, data=None, *,
               scratch: bool = True, starts: int = 50, seed: int = 0, frame: str = "auto", residual: str = "nn",
               as_json: bool = False, buckets: str = "100-199,200-399") -> int:
@@ -149,6 +158,7 @@ def run_curve(base_file, paths_file, budgets: str, horizons: str, methods: str |
     bucket_list = parse_buckets(buckets)
     method_list = [m.strip() for m in methods.split(",") if m.strip()] if methods else [DEFAULT_METHOD]
     paths = load_any(paths_file)
+    two_fingers_only(((base_file, base.layout), (paths_file, paths.layout)))
     seen = starts_trained_on(getattr(base, "info", {}), (ep.states[0] for ep in paths.episodes()))
     if seen:
         raise InputError(paths_file, None, f"{base_file} was trained on {len(seen)} of these paths "
