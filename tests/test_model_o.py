@@ -240,12 +240,17 @@ def test_model_o_models_refuse_another_hands_paths_features_and_options(model_o_
          "no mirror image"),
         (["train", "nn", "--data", str(model_o_data / "train.npz"), "--prior", "sim",
           "--out", str(tmp_path / "x.npz")], "--prior works with the two-finger T42"),
+        (["calibrate", "--paths", str(model_o_data / "val.npz"), "--out", str(tmp_path / "x.yaml")],
+         "calibration works with the two-finger T42 so far"),
+        (["track", str(SCENARIOS / "model_o_cyl35_pocket.yaml"), "--real", "--port", "/dev/null"],
+         "the real hand (its driver, safety layer and servo emulator) works with the two-finger T42 so far"),
+        (["hand", "emulate", "--hand", "model_o"], "the servo emulator works with the two-finger T42 so far"),
     ]
     for argv, expected in cases:
         assert cli_main(argv) == 2, argv
         lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
         assert len(lines) == 1 and expected in lines[0], lines
-    assert not (tmp_path / "x.npz").exists()
+    assert not (tmp_path / "x.npz").exists() and not (tmp_path / "x.yaml").exists()
 
 
 def test_model_o_leave_one_path_out_trains_on_its_own_hands_paths(model_o_data, capsys):

@@ -128,6 +128,10 @@ def run(args) -> int:
         raise InputError("--horizons", None, "expected positive step counts, e.g. 100,400")
     two_finger_hand(args.hand, "--hand", "calibration")
     data = read_paths(args.paths)
+    if data.layout.fingers != 2:
+        raise InputError(str(args.paths[0]) if isinstance(args.paths, list) else str(args.paths), "layout",
+                         f"paths of a hand of {data.layout.fingers} fingers: calibration works with the two-finger "
+                         "T42 so far")
     obj = data.metadata["object"]
     fitted_on = calibrated_object(args.hand)
     if fitted_on and fitted_on != obj:
