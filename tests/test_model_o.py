@@ -465,3 +465,21 @@ def test_compare_runs_a_model_o_scenario_and_transfer_refuses_it_in_one_line(mod
                      "--out", str(tmp_path / "t.npz")]) == 2
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert len(lines) == 1 and "transfer works with the two-finger T42 so far" in lines[0]
+
+
+def test_the_casadi_mpc_steers_the_model_o_with_three_actions_from_a_model_o_net(model_o_data, tmp_path, capsys):
+    net = tmp_path / "nn.npz"
+    assert cli_main(["train", "nn", "--data", str(model_o_data / "train.npz"), "--epochs", "20", "--hidden", "32,32",
+                     "--out", str(net)]) == 0
+    scenario = str(SCENARIOS / "model_o_cyl35_pocket.yaml")
+    assert cli_main(["plan", scenario, "--time", "10", "--out", str(tmp_path / "plan.json")]) == 0
+    capsys.readouterr()
+    run = tmp_path / "run.json"
+    code = cli_main(["track", scenario, "--plan", str(tmp_path / "plan.json"), "--controller", "mpc", "--model",
+                     str(net), "--max-steps", "20", "--out", str(run), "--json"])
+    assert code in (0, 1)
+    figures = json.loads(capsys.readouterr().out.splitlines()[-1])
+    actions = np.array(json.loads(run.read_text())["actions"])
+    assert actions.shape == (figures["steps"], 3) and figures["steps"] > 0
+    assert figures["fallbacks"] < figures["steps"]  # the QP solved: not every step fell back to the carrot
+    assert len({tuple(np.round(a, 6)) for a in actions}) > 1 and np.abs(actions).max() <= 1.5
