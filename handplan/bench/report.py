@@ -154,6 +154,14 @@ def pooled_paths(pool_files, cv_files) -> tuple:
     return tuple(pooled)
 
 
+def check_hand(model, model_name: str, paths, source: str) -> None:
+    """Refuse, in one line, paths of a hand other than the model's (finger count)."""
+    for p in paths:
+        if p.layout != model.layout:
+            raise InputError(source, "layout", f"paths of a hand of {p.layout.fingers} fingers; {model_name} "
+                                               f"models a hand of {model.layout.fingers}")
+
+
 # ---- the four reports
 
 def model_report(model, model_name: str, files: Sequence[str], horizons, buckets, starts: int, seed: int,
@@ -163,6 +171,7 @@ def model_report(model, model_name: str, files: Sequence[str], horizons, buckets
     out.doc["training"] = applied_choices(model)
     for f in files:
         paths = paths_from_file(f)
+        check_hand(model, model_name, paths, f)
         errs = ev.rollout_errors(model, paths, horizons, starts, seed, buckets=buckets, uncertainty=uncertainty)
         out.doc["files"][f] = dict(file_report(errs, reference_key(f)), **by_success(errs, paths))
         seen = starts_trained_on(getattr(model, "info", {}), (p.states[0] for p in paths))
