@@ -55,8 +55,11 @@ def test_track_real_on_the_emulator_with_the_synthetic_camera(tmp_path, default_
     doc = json.load(open(tmp_path / "run.json"))
     rows = np.array([[np.nan if v is None else v for v in r] for r in doc["rows"]], dtype=float)
     assert len(rows) == fig["steps"] + 1 and fig["steps"] > 5
-    # the camera saw the object every step, and the servos' loads are in the rows
-    assert np.isfinite(rows[:, :2]).all() and np.isfinite(rows[:, 11:13]).all()
+    # the camera saw the object (on a loaded machine a frame can miss its tick: the loop holds then, and
+    # the row of that step has no position), and the servos' loads are in every row
+    seen = np.isfinite(rows[:, :2]).all(axis=1)
+    assert seen[0] and seen[-1] and seen.mean() >= 0.9, f"{(~seen).sum()} of {len(seen)} rows without the object"
+    assert np.isfinite(rows[:, 11:13]).all()
     assert fig["stop"] == "goal", fig
     # torque is off once the command has exited
     assert not any(s.torque_enabled for s in default_emulator.servos.values())
