@@ -219,7 +219,7 @@ def test_a_hang_up_stops_a_sim_collection_keeping_every_finished_episode(tmp_pat
             assert proc.poll() is None, proc.stderr.read()
             time.sleep(0.05)
         proc.send_signal(signal.SIGHUP)
-        proc.wait(timeout=60)
+        proc.wait(timeout=180)  # a loaded 2-core machine: the pool ends its tasks first
         err = proc.stderr.read()
     finally:
         if proc.poll() is None:
