@@ -450,7 +450,8 @@ def test_track_and_compare_show_progress_on_stderr(tmp_path, sim_plan):
     assert track.returncode == 0, track.stderr
     steps = json.loads(track.stdout)["steps"]
     last = track.stderr.strip().splitlines()[-1]  # the bar ends where the run did, saying why
-    assert last.startswith("track carrot: 100%") and f"{steps}.0/{steps}.0" in last and "goal" in last
+    assert last.startswith("track carrot: 100%") and "goal" in last
+    assert re.search(rf"\b{steps}(\.0)?/{steps}(\.0)?\b", last), last  # at the step the run ended
     compare = subprocess.run([sys.executable, "-m", "handplan.cli", "compare", str(scen), "--controllers", "open-loop",
                               "--trials", "2", "--paths", "1", "--out", str(tmp_path / "cmp"), "--json"],
                              capture_output=True, text=True, timeout=300, env=env)

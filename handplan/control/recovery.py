@@ -5,7 +5,8 @@ rarely visited; a controller trusting it then repeats actions that move
 nothing, until the step cap, while the plan's own actions (what open loop
 does) would have carried on. `StallRecovery` wraps any controller: when the
 object's progress along the reference has not advanced for `stall_steps`
-steps, it applies the plan's actions from where the object has got to, open
+steps (steps with the object ahead of the plan's schedule do not count: a
+paced controller holds it there on purpose), it applies the plan's actions from where the object has got to, open
 loop, for `replay_steps` steps, then hands control back. Each recovery is
 counted. Not part of the reference's carrot: enable it per run
 (`controller.options: {recover: true}`, or `+recover` in `compare`).
@@ -43,8 +44,8 @@ class StallRecovery:
         i = self.progress.update(np.asarray(row)[:2])
         if i > self._best:
             self._best, self._since = i, 0
-        else:
-            self._since += 1
+        elif i <= step:
+            self._since += 1  # an object ahead of the plan's schedule may be waiting for it (a paced carrot)
         if not self._replay and self._since >= self.stall_steps and i < self.reference.last:
             last = len(self.reference.actions) - 1
             self._replay = [min(i + k, last) for k in range(self.replay_steps)]
