@@ -74,13 +74,16 @@ from handplan.yamlfile import load_yaml
 
 __all__ = [
     "Scenario", "Goal", "Obstacle", "StartSpec", "Workspace", "GateSpec", "PlannerSpec", "ControllerSpec",
-    "load_scenario", "scenario_from_dict", "shipped_scenarios", "resolve_scenario_path", "SCENARIO_DIR",
+    "load_scenario", "scenario_from_dict", "shipped_scenarios", "drop_prone_scenarios", "DROP_PRONE_DIR", "resolve_scenario_path", "SCENARIO_DIR",
     "PLANNER_NAMES", "CONTROLLER_TYPES", "RobustSpec",
 ]
 
 #: the folder of shipped scenarios: package data, so an installed wheel has them too
 #: (a source checkout links `scenarios/` at the top to it)
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+#: the drop-prone set (`benchmarks/bench_drop_prone.py`): tasks where a plan on the model's mean is risky;
+#: kept apart from the ready peg-in-hole scenarios, which `shipped_scenarios` lists
+DROP_PRONE_DIR = SCENARIO_DIR / "drop_prone"
 PLANNER_NAMES = ("rrt", "kpiece", "est", "sst")
 CONTROL_SETS = ("discrete", "continuous")
 CONTROLLER_TYPES = ("carrot", "mpc", "mppi", "open-loop")
@@ -718,3 +721,10 @@ def shipped_scenarios() -> list[Path]:
     if not SCENARIO_DIR.is_dir():
         return []
     return sorted(SCENARIO_DIR.glob("*.yaml"))
+
+
+def drop_prone_scenarios() -> list[Path]:
+    """The drop-prone benchmark's scenarios (`scenarios/drop_prone/`), sorted by name."""
+    if not DROP_PRONE_DIR.is_dir():
+        return []
+    return sorted(DROP_PRONE_DIR.glob("*.yaml"))
