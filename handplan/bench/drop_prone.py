@@ -1,0 +1,254 @@
+"""The drop-prone benchmark: does planning and control that know where the model is unsure, and the
+failure gate, keep the object in the hand where a plan on the model's mean is risky?
+
+The scenarios are `scenarios/drop_prone/` (`handplan.scenario.drop_prone_scenarios`): ends of the
+grasp's reach, the hand opened high, a narrow gap, a tight deep pocket, orientation goals of an
+elongated object, concave objects, regions the sim data rarely visits. For each object:
+
+- a learned NN ensemble (`ensemble` members of `hidden` units) trained on a fixed, modest sim
+  dataset (`transitions` shoot transitions, `seed`), its variance scale fitted so that the 90 %
+  position regions hold over `calibration_bucket` steps (the horizon the tracker's feedback leaves
+  the planner's belief, `feedback`) on `calibration_paths` sim validation paths;
+- a failure classifier (the gate) trained on sim data: a long-hold collection (`gate_transitions`,
+  actions held 40-200 steps, where drops are common) pooled with the shoot data, the best of
+  `gate_classifiers` by balanced accuracy on a held-out split.
+
+Both are cached under a folder (the file names carry every setting), so a rerun only plans and runs.
+
+Rows (`ROWS`), each a plan kind and a `handplan compare` controller name: the mean plan (today's
+planner on the ensemble's mean) tracked by the carrot, with and without the gate; the robust plan
+(`planner.robust`: chance constraints on the belief, the gate's P(drop) along the path) tracked by
+the carrot, and by MPPI rolling each sample through one ensemble member (`members: sample`) with the
+gate. Every run is one of `handplan.bench.compare`'s (`run_compare` with the plans given): the sim
+hand's parameters perturbed by `hand_noise`, the grasp jittered, the same hands for every row.
+Figures per row over every scenario: success (goal reached, no drop, no obstacle touched), drops,
+runs that touched an obstacle, planning time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from handplan.bench.compare import run_compare
+from handplan.bench.evaluate import rollout_errors
+from handplan.collection.sim import CollectionConfig, collect, replay_paths, validation_action_sequences
+from handplan.data.dataset import Dataset
+from handplan.data.paths import EvalPath
+from handplan.dynamics.training import train_model
+from handplan.errors import InputError
+from handplan.failure.compare import compare_classifiers, prepare_splits, select
+from handplan.failure.labels import load_labelled
+from handplan.planners import plan
+from handplan.scenario import GateSpec, RobustSpec
+
+__all__ = ["Row", "ROWS", "DropProneConfig", "benchmark_scenario", "format_cells", "ensemble_for", "gate_for", "make_plans", "run_cell", "summarize",
+           "format_table", "DEFAULT_ROBUST", "plan_task"]
+
+
+@dataclass(frozen=True)
+class Row:
+    """One configuration of the benchmark: how the plans are made and which controller tracks them."""
+
+    label: str
+    plan: str  # "mean" | "robust"
+    controller: str  # a `handplan compare` controller name (with +gate)
+    options: dict = field(default_factory=dict)  # the controller's options
+
+
+ROWS = (
+    Row("mean plan + carrot", "mean", "carrot"),
+    Row("mean plan + carrot + gate", "mean", "carrot+gate"),
+    Row("robust plan + carrot", "robust", "carrot"),
+    Row("robust plan + MPPI members=sample + gate", "robust", "mppi+gate", {"members": "sample"}),
+)
+
+#: the robust planner's bounds: at most 5 % P(touch) per state, 90 % P(goal), the belief restarting
+#: from its mean every 20 steps (the tracker sees the object), at most 30 % P(drop) over the plan
+DEFAULT_ROBUST = RobustSpec(collision=0.05, goal=0.9, drop=None, feedback=20)
+
+
+@dataclass(frozen=True)
+class DropProneConfig:
+    """What the models and the gate are trained on (every field is in the cached files' names)."""
+
+    transitions: int = 20_000  # shoot transitions per object, for the ensemble
+    seed: int = 0
+    epochs: int = 60
+    hidden: tuple[int, ...] = (200, 200)
+    ensemble: int = 3
+    calibration_paths: int = 10  # sim validation paths the variance scale is fitted on
+    calibration_bucket: tuple[int, int] = (10, 30)  # rollout horizons (steps) it is fitted over
+    gate_transitions: int = 40_000  # long-hold transitions per object, for the gate
+    gate_classifiers: tuple[str, ...] = ("random-forest", "knn", "adaboost")
+    workers: int = 2  # collection processes
+
+    def tag(self) -> str:
+        return (f"s{self.seed}_nn{self.ensemble}x{'-'.join(map(str, self.hidden))}_e{self.epochs}"
+                f"_cal{self.calibration_paths}-{self.calibration_bucket[0]}-{self.calibration_bucket[1]}")
+
+
+def _log(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def shoot_data(obj: str, cache: Path, config: DropProneConfig) -> Path:
+    path = cache / f"{obj}_shoot_{config.transitions}_s{config.seed}.npz"
+    if not path.exists():
+        t0 = time.perf_counter()
+        collect(CollectionConfig(object=obj, transitions=config.transitions, seed=config.seed, strategy="shoot"),
+                path, workers=config.workers)
+        _log(f"  collected {path.name} in {time.perf_counter() - t0:.0f} s")
+    return path
+
+
+def ensemble_for(obj: str, cache: Path, config: DropProneConfig) -> Path:
+    """The object's NN ensemble, trained on its shoot data and calibrated on sim validation paths (cached)."""
+    cache.mkdir(parents=True, exist_ok=True)
+    path = cache / f"{obj}_ensemble_{config.transitions}_{config.tag()}.npz"
+    if path.exists():
+        return path
+    data = Dataset.load(shoot_data(obj, cache, config))
+    t0 = time.perf_counter()
+    model = train_model("nn", data, seed=config.seed, epochs=config.epochs, hidden=tuple(config.hidden),
+                        ensemble=config.ensemble)
+    episodes = replay_paths(obj, "blue", validation_action_sequences(config.calibration_paths, seed=123 + config.seed),
+                            seed=123 + config.seed)
+    paths = [EvalPath(np.vstack([e.states, e.next_states[-1:]]), e.actions, f"val{i}") for i, e in enumerate(episodes)]
+    errors = rollout_errors(model, paths, horizons=(config.calibration_bucket[1],), starts_per_path=50,
+                            seed=config.seed, buckets=[tuple(config.calibration_bucket)], uncertainty=True)
+    scale = errors.fit_variance_scale()
+    if not (math.isfinite(scale) and scale > 0):
+        raise InputError(str(path), "variance_scale", f"the fitted variance scale is {scale!r}; expected a positive "
+                                                      "number (too few calibration windows?)")
+    model.info["variance_scale"] = float(scale)
+    model.save(path)
+    _log(f"  trained {path.name} in {time.perf_counter() - t0:.0f} s (variance scale {scale:.3g})")
+    return path
+
+
+def gate_for(obj: str, cache: Path, config: DropProneConfig) -> Path:
+    """The object's failure classifier, trained on long-hold sim data pooled with the shoot data (cached)."""
+    cache.mkdir(parents=True, exist_ok=True)
+    names = "-".join(config.gate_classifiers)
+    path = cache / f"{obj}_gate_{config.gate_transitions}_{config.transitions}_s{config.seed}_{names}.npz"
+    if path.exists():
+        return path
+    holds = cache / f"{obj}_hold40-200_{config.gate_transitions}_s{config.seed}.npz"
+    if not holds.exists():
+        collect(CollectionConfig(object=obj, transitions=config.gate_transitions, seed=config.seed + 1,
+                                 hold_steps=(40, 200)), holds, workers=config.workers)
+    t0 = time.perf_counter()
+    files = [load_labelled(holds), load_labelled(shoot_data(obj, cache, config))]
+    split = prepare_splits(files, seed=config.seed)[0]
+    best = select(compare_classifiers(split, list(config.gate_classifiers), seed=config.seed, timing=False))
+    best.save(path)
+    _log(f"  trained {path.name}: {best.name}, balanced accuracy {100 * best.metrics['balanced_accuracy']:.1f} % "
+         f"on {len(split.test)} held-out rows ({split.test.n_fail} failing), {time.perf_counter() - t0:.0f} s")
+    return path
+
+
+def benchmark_scenario(sc, model: Path, gate: Path):
+    """The scenario with the benchmark's model (plans, controllers) and gate."""
+    return dataclasses.replace(sc, model=str(model), gate=GateSpec(file=Path(gate)))
+
+
+def make_plans(sc, kind: str, paths: int, robust: RobustSpec = DEFAULT_ROBUST, plan_time: float | None = None,
+               seed: int | None = None, plan_gate: bool = False, executor=None) -> list:
+    """`paths` plans of the scenario with its model (seeds seed, seed + 1, ...; default the scenario's):
+    `kind` "mean" plans on the model's mean (today's planner), "robust" in belief space under `robust`.
+    `plan_gate`: the planner also refuses the actions the scenario's gate refuses (and a robust plan
+    accumulates its P(drop)). With an `executor` the plans are made in its workers."""
+    if kind not in ("mean", "robust"):
+        raise InputError("plan", None, f"expected mean or robust, got {kind!r}")
+    first = sc.planner.seed if seed is None else seed
+    setup = _PlanSetup(sc, kind, robust, plan_time, plan_gate)
+    tasks = [first + k for k in range(paths)]
+    if executor is None:
+        return [plan_task(setup, t) for t in tasks]
+    return list(executor.map(plan_task, tasks, shared=setup))
+
+
+@dataclass(frozen=True)
+class _PlanSetup:
+    scenario: object
+    kind: str
+    robust: RobustSpec
+    plan_time: float | None
+    plan_gate: bool
+
+
+def plan_task(setup: _PlanSetup, seed: int):
+    """One plan of `make_plans` (an executor task)."""
+    sc = setup.scenario
+    if setup.kind == "robust":
+        sc = dataclasses.replace(sc, planner=dataclasses.replace(sc.planner, robust=setup.robust))
+    return plan(sc, seed=seed, time=setup.plan_time, gate="scenario" if setup.plan_gate else None,
+                handle_interrupt=False)
+
+
+def run_cell(sc, row: Row, plans: list, trials: int, hand_noise: float = 0.1, seed: int = 0, executor=None) -> dict:
+    """One cell: the row's controller on each of `plans` (made for `sc`, see `make_plans`), `trials` runs of
+    each on perturbed hands (`run_compare`). Returns the cell's figures and its runs."""
+    kind = row.controller.split("+")[0]
+    if row.options:
+        sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, type=kind, options=dict(row.options)))
+    res = run_compare([sc], [row.controller], trials=trials, paths=len(plans), model=sc.model,
+                      gate_file=None if sc.gate is None else str(sc.gate.file), hand_noise=hand_noise, seed=seed,
+                      executor=executor, plans={sc.name: list(plans)})
+    runs = res.runs
+    return {"scenario": sc.name, "row": row.label, "runs": len(runs),
+            "success": int(sum(bool(r["success"]) for r in runs)),
+            "reached": int(sum(bool(r["reached"]) for r in runs)),
+            "drops": int(sum(bool(r["dropped"]) for r in runs)),
+            "contacts": int(sum(int(r.get("collision_steps", 0)) > 0 for r in runs)),
+            "hand_stops": int(sum(r["stop"] == "hand_stopped" for r in runs)),
+            "plans_exact": int(sum(bool(p.exact) for p in plans)), "plans": len(plans),
+            "plan_time_s": float(np.mean([p.solve_time for p in plans])),
+            "stops": [str(r["stop"]) for r in runs]}
+
+
+def summarize(cells: list[dict], rows=ROWS) -> list[dict]:
+    """Per row, over every scenario: runs, success %, drops, runs touching an obstacle, planning time."""
+    out = []
+    for row in rows:
+        cs = [c for c in cells if c["row"] == row.label]
+        runs = sum(c["runs"] for c in cs)
+        if not runs:
+            continue
+        out.append({"row": row.label, "scenarios": len(cs), "runs": runs,
+                    "success_pct": 100.0 * sum(c["success"] for c in cs) / runs,
+                    "drops": sum(c["drops"] for c in cs), "contacts": sum(c["contacts"] for c in cs),
+                    "hand_stops": sum(c["hand_stops"] for c in cs),
+                    "plans_exact": f"{sum(c['plans_exact'] for c in cs)}/{sum(c['plans'] for c in cs)}",
+                    "plan_time_s": float(np.mean([c["plan_time_s"] for c in cs]))})
+    return out
+
+
+def format_table(summary: list[dict]) -> str:
+    head = "| configuration | runs | success % | drops | obstacle contacts | hand stops | exact plans | plan time (s) |"
+    lines = [head, "|---|---|---|---|---|---|---|---|"]
+    for s in summary:
+        lines.append(f"| {s['row']} | {s['runs']} | {s['success_pct']:.0f} | {s['drops']} | {s['contacts']} | "
+                     f"{s['hand_stops']} | {s['plans_exact']} | {s['plan_time_s']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def format_cells(cells: list[dict], rows=ROWS) -> str:
+    """Per scenario: success / drops / contacts of each row."""
+    names = list(dict.fromkeys(c["scenario"] for c in cells))
+    short = {r.label: f"R{i + 1}" for i, r in enumerate(rows)}
+    head = "| scenario | " + " | ".join(f"{short[r.label]} ok/drop/touch" for r in rows) + " |"
+    lines = ["  ".join(f"{v} = {k}" for k, v in short.items()), head, "|---|" + "---|" * len(rows)]
+    for n in names:
+        cs = {c["row"]: c for c in cells if c["scenario"] == n}
+        vals = [f"{cs[r.label]['success']}/{cs[r.label]['drops']}/{cs[r.label]['contacts']} of {cs[r.label]['runs']}"
+                if r.label in cs else "-" for r in rows]
+        lines.append(f"| {n} | " + " | ".join(vals) + " |")
+    return "\n".join(lines) + "\n"
