@@ -10,7 +10,7 @@ elongated object, concave objects, regions the sim data rarely visits. For each 
   position regions hold over `calibration_bucket` steps (the horizon the tracker's feedback leaves
   the planner's belief, `feedback`) on `calibration_paths` sim validation paths;
 - a failure classifier (the gate) trained on sim data: a long-hold collection (`gate_transitions`,
-  actions held 40-200 steps, where drops are common) pooled with the shoot data, the best of
+  actions held 40-200 steps, where drops are common) pooled with the shoot data (when it has any drop), the best of
   `gate_classifiers` by balanced accuracy on a held-out split.
 
 Both are cached under a folder (the file names carry every setting), so a rerun only plans and runs.
@@ -145,7 +145,10 @@ def gate_for(obj: str, cache: Path, config: DropProneConfig) -> Path:
         collect(CollectionConfig(object=obj, transitions=config.gate_transitions, seed=config.seed + 1,
                                  hold_steps=(40, 200)), holds, workers=config.workers)
     t0 = time.perf_counter()
-    files = [load_labelled(holds), load_labelled(shoot_data(obj, cache, config))]
+    files = [load_labelled(holds)]
+    shoot = shoot_data(obj, cache, config)
+    if Dataset.load(shoot).failed.any():  # a short shoot collection may hold no drop at all
+        files.append(load_labelled(shoot))
     split = prepare_splits(files, seed=config.seed)[0]
     best = select(compare_classifiers(split, list(config.gate_classifiers), seed=config.seed, timing=False))
     best.save(path)

@@ -1,0 +1,76 @@
+"""The drop-prone scenarios and the benchmark's pieces (handplan.bench.drop_prone) on a tiny config."""
+
+import dataclasses
+
+import pytest
+
+from handplan.bench.drop_prone import (ROWS, DropProneConfig, benchmark_scenario, ensemble_for, format_cells,
+                                       format_table, gate_for, make_plans, run_cell, summarize)
+from handplan.dynamics import load_model
+from handplan.failure import FailureGate
+from handplan.planners import plan
+from handplan.scenario import DROP_PRONE_DIR, SCENARIO_DIR, drop_prone_scenarios, load_scenario, shipped_scenarios
+
+TINY = DropProneConfig(transitions=2000, epochs=3, hidden=(16, 16), calibration_paths=2, gate_transitions=6000,
+                       gate_classifiers=("decision-tree",), workers=1)
+
+
+def test_drop_prone_scenarios_load_and_stay_apart_from_the_shipped_ones():
+    files = drop_prone_scenarios()
+    assert len(files) >= 8
+    assert all(f.parent == DROP_PRONE_DIR for f in files)
+    assert not set(files) & set(shipped_scenarios())  # scenarios/*.yaml does not see them
+    assert all(f.parent == SCENARIO_DIR for f in shipped_scenarios())
+    scenarios = [load_scenario(f) for f in files]
+    assert len({s.name for s in scenarios}) == len(files)
+    assert len({s.profile().name for s in scenarios}) >= 3  # round, elongated and concave objects
+    assert any(s.goal.angle is not None for s in scenarios)  # orientation goals
+
+
+def test_a_drop_prone_scenario_plans_with_the_sim():
+    sc = load_scenario(DROP_PRONE_DIR / "cyl35_deep_pocket.yaml")
+    p = plan(sc, model="sim", time=20, handle_interrupt=False)
+    assert p.exact and p.steps > 0
+    assert sc.goal.satisfied(*p.positions[-1][:2])
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("drop_prone")
+    model, gate = ensemble_for("cyl35", cache, TINY), gate_for("cyl35", cache, TINY)
+    return cache, model, gate
+
+
+def test_models_and_gate_are_cached(tiny):
+    cache, model, gate = tiny
+    m = load_model(model)
+    assert m.variance_scale > 0 and m.info["variance_scale"] == m.variance_scale  # fitted, stored in the file
+    assert FailureGate.load(gate).classifier.name == "decision-tree"
+    stamps = model.stat().st_mtime_ns, gate.stat().st_mtime_ns
+    assert (ensemble_for("cyl35", cache, TINY), gate_for("cyl35", cache, TINY)) == (model, gate)
+    assert (model.stat().st_mtime_ns, gate.stat().st_mtime_ns) == stamps  # a rerun trains nothing
+    other = dataclasses.replace(TINY, epochs=4)
+    assert ensemble_for("cyl35", cache, other) != model  # another setting, another file
+
+
+def test_the_cell_runner_on_one_trial(tiny):
+    _, model, gate = tiny
+    sc = benchmark_scenario(load_scenario(DROP_PRONE_DIR / "cyl35_deep_pocket.yaml"), model, gate)
+    assert sc.model == str(model) and sc.gate.file == gate
+    cells = []
+    for row in (ROWS[1], ROWS[3]):  # the carrot with the gate on a mean plan; MPPI through members on a robust one
+        plans = make_plans(sc, row.plan, 1, plan_time=2.0)
+        assert len(plans) == 1 and plans[0].steps > 0
+        if row.plan == "robust":
+            assert plans[0].stats["belief"]["bounds"]["feedback"] == 20
+        cell = run_cell(sc, row, plans, trials=1, hand_noise=0.05)
+        assert cell["runs"] == 1 and cell["row"] == row.label and cell["scenario"] == sc.name
+        assert 0 <= cell["success"] <= cell["reached"] <= 1
+        assert cell["drops"] + cell["hand_stops"] <= 1 and len(cell["stops"]) == 1
+        if cell["success"]:
+            assert cell["contacts"] == 0 and cell["drops"] == 0
+        cells.append(cell)
+    summary = summarize(cells)
+    assert [s["row"] for s in summary] == [ROWS[1].label, ROWS[3].label]
+    assert all(s["runs"] == 1 for s in summary)
+    assert ROWS[1].label in format_table(summary) and sc.name in format_cells(cells)
