@@ -33,6 +33,10 @@ def test_wheel_holds_the_scenarios_and_presets(wheel):
     assert "cyl35_pocket.yaml" in shipped
     for name in shipped:
         assert f"handplan/scenarios/{name}" in names
+    drop_prone = sorted(p.name for p in (REPO / "handplan" / "scenarios" / "drop_prone").glob("*.yaml"))
+    assert len(drop_prone) >= 8
+    for name in drop_prone:
+        assert f"handplan/scenarios/drop_prone/{name}" in names
     for name in ("blue.yaml", "red.yaml"):
         assert f"handplan/presets/{name}" in names
 
