@@ -70,7 +70,10 @@ ROWS = (
 )
 
 #: the robust planner's bounds: at most 5 % P(touch) per state, 90 % P(goal), the belief restarting
-#: from its mean every 20 steps (the tracker sees the object), at most 30 % P(drop) over the plan
+#: from its mean every 20 steps (the tracker sees the object). No bound on P(drop): the gate's P(fail)
+#: is a classifier's trained on balanced data (as many failing rows as others), not a per-step
+#: probability, and multiplied along a plan it sank P(no drop) to 0.70 within the first 71 steps from
+#: the grasp (cyl35_open_high; no plan found in 30 s with `drop: 0.3`)
 DEFAULT_ROBUST = RobustSpec(collision=0.05, goal=0.9, drop=None, feedback=20)
 
 
