@@ -10,17 +10,18 @@ elongated object, concave objects, regions the sim data rarely visits. For each 
   position regions hold over `calibration_bucket` steps (the horizon the tracker's feedback leaves
   the planner's belief, `feedback`) on `calibration_paths` sim validation paths;
 - a failure classifier (the gate) trained on sim data: a long-hold collection (`gate_transitions`,
-  actions held 40-200 steps, where drops are common) pooled with the shoot data (when it has any drop), the best of
-  `gate_classifiers` by balanced accuracy on a held-out split.
+  actions held 40-200 steps, where drops are common) pooled with the shoot data (when it has any
+  drop), the best of `gate_classifiers` by balanced accuracy on a held-out split.
 
 Both are cached under a folder (the file names carry every setting), so a rerun only plans and runs.
 
 Rows (`ROWS`), each a plan kind and a `handplan compare` controller name: the mean plan (today's
 planner on the ensemble's mean) tracked by the carrot, with and without the gate; the robust plan
-(`planner.robust`: chance constraints on the belief, the gate's P(drop) along the path) tracked by
-the carrot, and by MPPI rolling each sample through one ensemble member (`members: sample`) with the
-gate. Every run is one of `handplan.bench.compare`'s (`run_compare` with the plans given): the sim
-hand's parameters perturbed by `hand_noise`, the grasp jittered, the same hands for every row.
+(`planner.robust`: chance constraints on the belief; with `plan_gate` the planner also refuses what
+the gate refuses and reports its P(drop) along the path) tracked by the carrot, and by MPPI rolling
+each sample through one ensemble member (`members: sample`) with the gate. Every run is one of
+`handplan.bench.compare`'s (`run_compare` with the plans given): the sim hand's parameters perturbed
+by `hand_noise`, the grasp jittered, the same hands for every row.
 Figures per row over every scenario: success (goal reached, no drop, no obstacle touched), drops,
 runs that touched an obstacle, planning time.
 """
@@ -48,8 +49,8 @@ from handplan.failure.labels import load_labelled
 from handplan.planners import plan
 from handplan.scenario import GateSpec, RobustSpec
 
-__all__ = ["Row", "ROWS", "DropProneConfig", "benchmark_scenario", "format_cells", "ensemble_for", "gate_for", "make_plans", "run_cell", "summarize",
-           "format_table", "DEFAULT_ROBUST", "plan_task"]
+__all__ = ["Row", "ROWS", "DropProneConfig", "DEFAULT_ROBUST", "benchmark_scenario", "ensemble_for", "gate_for",
+           "make_plans", "plan_task", "run_cell", "summarize", "format_table", "format_cells"]
 
 
 @dataclass(frozen=True)
@@ -201,10 +202,11 @@ def plan_task(setup: _PlanSetup, seed: int):
 
 def run_cell(sc, row: Row, plans: list, trials: int, hand_noise: float = 0.1, seed: int = 0, executor=None) -> dict:
     """One cell: the row's controller on each of `plans` (made for `sc`, see `make_plans`), `trials` runs of
-    each on perturbed hands (`run_compare`). Returns the cell's figures and its runs."""
+    each on perturbed hands (`run_compare`). Returns the cell's figures (and each run's stop)."""
     kind = row.controller.split("+")[0]
     if row.options:
-        sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, type=kind, options=dict(row.options)))
+        sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, type=kind,
+                                                                    options=dict(row.options)))
     res = run_compare([sc], [row.controller], trials=trials, paths=len(plans), model=sc.model,
                       gate_file=None if sc.gate is None else str(sc.gate.file), hand_noise=hand_noise, seed=seed,
                       executor=executor, plans={sc.name: list(plans)})
