@@ -74,7 +74,8 @@ from handplan.yamlfile import load_yaml
 
 __all__ = [
     "Scenario", "Goal", "Obstacle", "StartSpec", "Workspace", "GateSpec", "PlannerSpec", "ControllerSpec",
-    "load_scenario", "scenario_from_dict", "shipped_scenarios", "drop_prone_scenarios", "DROP_PRONE_DIR", "resolve_scenario_path", "SCENARIO_DIR",
+    "load_scenario", "scenario_from_dict", "shipped_scenarios", "drop_prone_scenarios", "DROP_PRONE_DIR",
+    "resolve_scenario_path", "SCENARIO_DIR",
     "PLANNER_NAMES", "CONTROLLER_TYPES", "RobustSpec",
 ]
 
