@@ -138,7 +138,7 @@ def track_rows(sc, p, model, settings: dict, trials: int, noise: float) -> None:
     """Track plan `p` with the MPC under each of `settings` (label -> options) on the nominal hand and
     `trials` perturbed ones (the same hands for every setting); one line of figures per setting."""
     from handplan.control import perturbed_hand, track_scenario
-    from handplan.dynamics.hand_params import load_hand
+    from handplan.sim.hand_params import load_hand
 
     hands = [None] + [perturbed_hand(load_hand(sc.hand), noise, np.random.default_rng(100 + t)) for t in range(trials)]
     for label, opts in settings.items():

@@ -28,7 +28,7 @@ CACHE = Path("/tmp/handplan_bench")
 
 
 def ensemble_for(obj: str, transitions: int, epochs: int) -> Path:
-    from handplan.data.collection import CollectionConfig, collect
+    from handplan.collection.sim import CollectionConfig, collect
     from handplan.data.dataset import Dataset
     from handplan.dynamics.training import train_model
 
@@ -60,7 +60,7 @@ def main() -> None:
 
     from handplan.control import perturbed_hand, track_scenario
     from handplan.dynamics import load_model
-    from handplan.dynamics.hand_params import load_hand
+    from handplan.sim.hand_params import load_hand
     from handplan.planners import plan
     from handplan.scenario import load_scenario
 

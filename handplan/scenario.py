@@ -68,19 +68,23 @@ from handplan.sim.hand_params import PRESETS, load_hand
 from handplan.errors import InputError, shown
 from handplan.files import read_text
 from handplan.geometry import CollisionChecker
-from handplan.layout import ACTION_LIMIT, STATE_DIM
+from handplan.layout import ACTION_LIMIT, T42_LAYOUT, StateLayout, hand_layout
 from handplan.objects import OBJECT_NAMES, convex_decomposition, get_object, is_simple, polygon_area
 from handplan.yamlfile import load_yaml
 
 __all__ = [
     "Scenario", "Goal", "Obstacle", "StartSpec", "Workspace", "GateSpec", "PlannerSpec", "ControllerSpec",
-    "load_scenario", "scenario_from_dict", "shipped_scenarios", "resolve_scenario_path", "SCENARIO_DIR",
+    "load_scenario", "scenario_from_dict", "shipped_scenarios", "drop_prone_scenarios", "DROP_PRONE_DIR",
+    "resolve_scenario_path", "SCENARIO_DIR",
     "PLANNER_NAMES", "CONTROLLER_TYPES", "RobustSpec",
 ]
 
 #: the folder of shipped scenarios: package data, so an installed wheel has them too
 #: (a source checkout links `scenarios/` at the top to it)
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+#: the drop-prone set (`benchmarks/bench_drop_prone.py`): tasks where a plan on the model's mean is risky;
+#: kept apart from the ready peg-in-hole scenarios, which `shipped_scenarios` lists
+DROP_PRONE_DIR = SCENARIO_DIR / "drop_prone"
 PLANNER_NAMES = ("rrt", "kpiece", "est", "sst")
 CONTROL_SETS = ("discrete", "continuous")
 CONTROLLER_TYPES = ("carrot", "mpc", "mppi", "open-loop")
@@ -406,13 +410,13 @@ def _hand(ctx: _Ctx, value) -> str:
         ctx.fail("hand", f"unknown hand {s!r}; expected a preset ({', '.join(PRESETS)}) or a hand YAML file")
     p = ctx.file(s, "hand", "hand")
     try:
-        load_hand(str(p))
+        hand = load_hand(str(p))
     except InputError as exc:
         ctx.fail("hand", f"bad hand file: {exc}")
     return str(p)
 
 
-def _start(ctx: _Ctx, value) -> StartSpec:
+def _start(ctx: _Ctx, value, layout: StateLayout = T42_LAYOUT) -> StartSpec:
     if value is None or value == "grasp":
         return StartSpec()
     if isinstance(value, str):
@@ -421,8 +425,10 @@ def _start(ctx: _Ctx, value) -> StartSpec:
     if "state" in d:
         if "grasp" in d or "moves" in d:
             ctx.fail("start", "expected either 'state' or 'grasp' (with 'moves'), not both")
-        row = ctx.numbers(d["state"], "start.state", STATE_DIM,
-                          "13 numbers (a RUM row: x y angle, 8 finger markers in m, load1 load2)")
+        what = ("13 numbers (a RUM row: x y angle, 8 finger markers in m, load1 load2)" if layout == T42_LAYOUT
+                else f"{layout.state_dim} numbers (a row of the {layout.fingers}-finger layout: "
+                     f"{' '.join(layout.columns)})")
+        row = ctx.numbers(d["state"], "start.state", layout.state_dim, what)
         return StartSpec(kind="state", state=np.array(row))
     seed = 0
     g = d.get("grasp", True)
@@ -631,7 +637,7 @@ def scenario_from_dict(data, source: str = "<scenario>", base: Path | str | None
         ctx.fail("description", f"expected a string, got {_show(description)}")
     obj_spec, profile = _object(ctx, d["object"])
     hand = _hand(ctx, d.get("hand"))
-    start = _start(ctx, d.get("start"))
+    start = _start(ctx, d.get("start"), hand_layout(load_hand(hand).n_fingers))
     goal = _goal(ctx, d["goal"], profile.circular)
     workspace = _workspace(ctx, d.get("workspace"))
     obstacles = _obstacles(ctx, d.get("obstacles"))
@@ -718,3 +724,10 @@ def shipped_scenarios() -> list[Path]:
     if not SCENARIO_DIR.is_dir():
         return []
     return sorted(SCENARIO_DIR.glob("*.yaml"))
+
+
+def drop_prone_scenarios() -> list[Path]:
+    """The drop-prone benchmark's scenarios (`scenarios/drop_prone/`), sorted by name."""
+    if not DROP_PRONE_DIR.is_dir():
+        return []
+    return sorted(DROP_PRONE_DIR.glob("*.yaml"))

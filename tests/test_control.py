@@ -250,7 +250,24 @@ def test_track_cli_json_and_exit_status(tmp_path, sim_plan):
     fig = json.loads(run.stdout)
     assert fig["controller"] == "carrot" and fig["stop"] == "goal"
     doc = json.load(open(tmp_path / "run.json"))
-    assert len(doc["rows"]) == fig["steps"] + 1
+    assert len(doc["rows"]) == fig["steps"] + 1 and doc["object"] == sc.profile().name
+    # a run is data: one episode of its steps, which `data info` (and train, classify, view) read
+    from handplan.data.dataset import load_any
+
+    data = load_any(tmp_path / "run.json")
+    assert len(data) == fig["steps"] and data.n_episodes == 1 and not data.failed.any()
+    np.testing.assert_allclose(data.states[0, :2], doc["rows"][0][:2])
+    np.testing.assert_allclose(data.next_states[-1, :2], doc["rows"][-1][:2])
+    np.testing.assert_allclose(data.actions, doc["actions"])
+    info = subprocess.run([sys.executable, "-m", "handplan.cli", "data", "info", str(tmp_path / "run.json"), "--json"],
+                          capture_output=True, text=True, timeout=120)
+    assert info.returncode == 0 and json.loads(info.stdout)["transitions"] == fig["steps"], info.stderr
+    doc["p_fail"] = doc["p_fail"][:-1]  # one step short
+    (tmp_path / "cut.json").write_text(json.dumps(doc))
+    cut = subprocess.run([sys.executable, "-m", "handplan.cli", "data", "info", str(tmp_path / "cut.json")],
+                         capture_output=True, text=True, timeout=120)
+    assert cut.returncode == 2 and "cut.json" in cut.stderr and "p_fail" in cut.stderr
+    assert f"expected {fig['steps']} entries" in cut.stderr and "Traceback" not in cut.stderr
     bad = subprocess.run([sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan",
                           str(tmp_path / "missing.json")], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "plan file not found" in bad.stderr and "Traceback" not in bad.stderr
@@ -388,7 +405,7 @@ def test_compare_checks_the_controllers_against_the_model_first(small_nn):
     sc = scenario()
     assert resolve_controllers(None, sc, "sim") == ["carrot", "mppi", "open-loop"]
     assert resolve_controllers(None, sc, str(small_nn)) == ["carrot", "mpc", "mppi", "open-loop"]
-    with pytest.raises(InputError, match=r"--controllers: mpc\+gate: mpc needs a differentiable model"):
+    with pytest.raises(InputError, match=r"controllers: mpc\+gate: mpc needs a differentiable model"):
         resolve_controllers(["carrot", "mpc+gate"], sc, "sim")
     # no plan is made: the check comes first, however long the planning budget
     slow = scenario(planner={"time": 3600})
@@ -433,7 +450,8 @@ def test_track_and_compare_show_progress_on_stderr(tmp_path, sim_plan, capsys, m
     assert track.returncode == 0, track.stderr
     steps = json.loads(track.stdout)["steps"]
     last = track.stderr.strip().splitlines()[-1]  # the bar ends where the run did, saying why
-    assert last.startswith("track carrot: 100%") and f"{steps}.0/{steps}.0" in last and "goal" in last
+    assert last.startswith("track carrot: 100%") and "goal" in last
+    assert re.search(rf"\b{steps}(\.0)?/{steps}(\.0)?\b", last), last  # at the step the run ended
     compare = run_cli(capsys, "compare", scen, "--controllers", "open-loop", "--trials", "2", "--paths", "1",
                       "--out", tmp_path / "cmp", "--json")
     assert compare.returncode == 0, compare.stderr
@@ -487,7 +505,7 @@ def test_hand_noise_that_could_make_a_parameter_negative_is_refused_before_any_r
     sc = scenario_from_dict(SMALL, "small.yaml")
     with pytest.raises(InputError, match=r"\[0, 0.3\]") as err:
         run_compare([sc], ["carrot"], trials=1, paths=1, hand_noise=0.5)
-    assert err.value.source == "--hand-noise"
+    assert err.value.source == "hand_noise"
     rng = np.random.default_rng(0)
     for _ in range(200):  # the largest noise allowed keeps every scaled parameter positive
         hand = perturbed_hand(load_hand("blue"), MAX_HAND_NOISE, rng)

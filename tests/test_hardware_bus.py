@@ -17,7 +17,7 @@ from handplan.errors import InputError
 from handplan.hardware import protocol
 from handplan.hardware.bus import CommunicationError, PortInUse, ServoBus, ServoFault, open_error
 from handplan.hardware.control_table import XM430, XM430_MODEL
-from handplan.hardware.emulator import ServoEmulator
+from handplan.emulator.server import ServoEmulator
 from hardware_fixtures import FAST, LATENCY, wait_for  # noqa: E402  (tests/ is on sys.path)
 
 
@@ -203,9 +203,9 @@ def test_port_problems_are_one_line_input_errors(tmp_path):
     plain.write_text("")
     with pytest.raises(InputError, match="not a serial port"):
         ServoBus(str(plain)).open()
-    with pytest.raises(InputError, match="--baud"):
+    with pytest.raises(InputError, match="^baud: "):
         ServoBus("/dev/ttyUSB0", 12345)
-    with pytest.raises(InputError, match="--port"):
+    with pytest.raises(InputError, match="^port: "):
         ServoBus("")
     denied = open_error("/dev/ttyUSB0", serial.SerialException(errno.EACCES, "could not open port: Permission denied"))
     assert "permission denied" in str(denied) and "dialout" in str(denied)

@@ -52,8 +52,9 @@ import sys
 from handplan import stopping
 from handplan.argtypes import MAX_BUDGET, MAX_POPSIZE, MAX_STARTS, count, number, seed
 from handplan.commands.train import parse_index_list
+from handplan.sim.hand_params import two_finger_hand
 from handplan.errors import InputError
-from handplan.executor import add_executor_arguments
+from handplan.commands._flags import add_executor_arguments
 from handplan.jsonable import finite
 from handplan.outputs import check_output, save_or_keep
 
@@ -120,7 +121,12 @@ def run(args) -> int:
     horizons = parse_index_list(args.horizons, "--horizons") or []
     if not horizons or min(horizons) < 1:
         raise InputError("--horizons", None, "expected positive step counts, e.g. 100,400")
+    two_finger_hand(args.hand, "--hand", "calibration")
     data = read_paths(args.paths)
+    if data.layout.fingers != 2:
+        raise InputError(str(args.paths[0]) if isinstance(args.paths, list) else str(args.paths), "layout",
+                         f"paths of a hand of {data.layout.fingers} fingers: calibration works with the two-finger "
+                         "T42 so far")
     obj = data.metadata["object"]
     fitted_on = calibrated_object(args.hand)
     if fitted_on and fitted_on != obj:

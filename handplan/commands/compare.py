@@ -50,10 +50,10 @@ from pathlib import Path
 from handplan import stopping
 
 from handplan.argtypes import MAX_TRIALS, count, number, seed
-from handplan.control.adaptation import adapt_options, add_adapt_arguments
-from handplan.control.drift import add_drift_argument, parse_drift
+from handplan.commands._flags import (adapt_options, add_adapt_arguments, add_drift_argument, add_executor_arguments,
+                                      executor_from_args)
+from handplan.control.drift import parse_drift
 from handplan.errors import InputError
-from handplan.executor import add_executor_arguments, executor_from_args
 from handplan.jsonable import finite
 from handplan.outputs import check_output, check_output_folder, save_or_keep
 from handplan.scenario import load_scenario

@@ -44,7 +44,8 @@ from handplan.argtypes import MAX_RUNS, count, number, seed
 from handplan.dynamics import load_model
 from handplan.dynamics.coverage import coverage_warnings
 from handplan.errors import InputError
-from handplan.executor import add_executor_arguments, checked_spec, executor_from_args
+from handplan.commands._flags import add_executor_arguments, executor_from_args
+from handplan.executor import checked_spec
 from handplan.jsonable import summary_default
 from handplan.outputs import check_output, save_or_keep
 from handplan.scenario import load_scenario

@@ -30,10 +30,11 @@ the next position, mm; a model with no one-step uncertainty adds nothing),
 so that of two actions landing about as close, the one whose outcome the
 members agree on wins.
 
-`paced` (not in the reference) keeps the carrot from running ahead of the
-plan's schedule: the carrot's base is the lesser of the object's progress and
-the step count, so an object ahead of time is held back to the plan's pace
-(which is what the time-indexed tracking error scores).
+`paced` (the default; not in the reference, whose carrot is `paced: false`)
+keeps the carrot from running ahead of the plan's schedule: the carrot's base
+is the lesser of the object's progress and the step count, so an object ahead
+of time is held back to the plan's pace (which is what the time-indexed
+tracking error scores), as the MPC and MPPI are held by default.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ import numpy as np
 from handplan.control.base import Decision
 from handplan.control.predictor import StepPredictor
 from handplan.control.reference import Progress, Reference
-from handplan.layout import DISCRETE_ACTIONS
+from handplan.layout import discrete_actions
 
 
 #: promised-but-undelivered steps in a row after which an action is set aside until the object advances
@@ -54,7 +55,7 @@ class CarrotController:
     name = "carrot"
 
     def __init__(self, predictor: StepPredictor, reference: Reference, lookahead: int = 10, gate=None,
-                 goal=None, actions: np.ndarray = DISCRETE_ACTIONS, paced: bool = False, spread: float = 0.0):
+                 goal=None, actions: np.ndarray | None = None, paced: bool = True, spread: float = 0.0):
         self.paced = bool(paced)
         self.spread = float(spread)
         self.predictor = predictor
@@ -62,7 +63,9 @@ class CarrotController:
         self.lookahead = int(lookahead)
         self.gate = gate
         self.goal_centre = None if goal is None else np.asarray(goal.position, dtype=float)
-        self.actions = np.asarray(actions, dtype=float)
+        # the discrete set of the model's hand by default: the RUM's eight on the T42
+        self.actions = np.asarray(discrete_actions(predictor.layout.fingers) if actions is None else actions,
+                                  dtype=float)
         self.progress = Progress(reference)
         self.lookaheads = 0  # steps chosen by the held rollouts (no single step came closer)
         self.misses = np.zeros(len(self.actions), dtype=int)  # per action: promised progress not delivered

@@ -38,7 +38,7 @@ class Drift:
         return f"{self.step}:{self.fraction:g}:{','.join(self.params)}"
 
 
-def parse_drift(text, source: str = "--drift") -> Drift:
+def parse_drift(text, source: str = "drift") -> Drift:
     """`STEP:FRACTION[:PARAM,...]`, e.g. `40:-0.3` (both tendon gains 30 % lower from step 40),
     `40:-0.3:tendon,friction` or `40:-0.5:tendon1` (actuator 1's tendon only)."""
     if isinstance(text, Drift):
@@ -114,14 +114,6 @@ class DriftingSimHand(SimHand):
             self.drifted = True
         self.applied += 1
         return super().apply(action)
-
-
-def add_drift_argument(p, whose: str = "the simulated hand's") -> None:
-    """--drift STEP:FRACTION[:PARAM,...] (track, compare)."""
-    p.add_argument("--drift", metavar="STEP:FRACTION[:PARAM,...]",
-                   help=f"{whose} parameters change at applied step STEP by 1 + FRACTION, e.g. 60:-0.5 (tendon "
-                        "gains halved) or 60:1:stiffness,damping; PARAM in tendon, stiffness, damping, friction, "
-                        "optionally ending in 1 or 2 (that actuator's finger only); default tendon")
 
 
 def drifting_hand(planar_hand, drift: Drift):

@@ -9,7 +9,8 @@
 online adaptation and stall recovery as options); `check_plan` refuses a
 plan made for another object or hand, and (unless forced) another
 scenario; `controller_unavailable` says why a controller cannot run with a
-model, `step_time` whether it keeps the control period. The simulated hand
+model, `step_time` whether it keeps the control period; `start_from_grasp` starts a
+scenario where a real hand's grasp left the object. The simulated hand
 can stand in for other prints (`perturbed_hand`) and for a hand that
 changes mid-run (`handplan.control.drift`).
 """
@@ -40,8 +41,8 @@ from handplan.dynamics.model import SimModel
 from handplan.dynamics.uncertainty import Capability, model_kind
 from handplan.errors import HandplanError, InputError
 from handplan.hardware.sim_hand import SimHand
-from handplan.layout import CONTROL_PERIOD
-from handplan.scenario import MAX_TRACK_STEPS
+from handplan.layout import CONTROL_PERIOD, STATE_DIM
+from handplan.scenario import MAX_TRACK_STEPS, StartSpec
 from handplan.scenario_start import scenario_start
 
 CONTROLLERS = ("carrot", "mpc", "mppi", "open-loop")
@@ -171,7 +172,7 @@ def _make(kind: str, model, reference: Reference, scenario, gate, opts: dict):
         if isinstance(spread, bool) or not isinstance(spread, (int, float)) or not 0.0 <= spread <= 1e3:
             raise InputError("controller.options", "spread", f"expected a weight in [0, 1000], got {spread!r}")
         return CarrotController(StepPredictor(model), reference, lookahead=cs.lookahead, gate=gate, goal=scenario.goal,
-                                paced=bool(opts.get("paced", False)), spread=float(spread))
+                                paced=bool(opts.get("paced", True)), spread=float(spread))
     if kind == "mpc":
         return MPCController(model, reference, horizon=cs.horizon, gate=gate, goal=scenario.goal,
                              lookahead=cs.lookahead, **opts)
@@ -179,7 +180,22 @@ def _make(kind: str, model, reference: Reference, scenario, gate, opts: dict):
         return MPPIController(model, reference, horizon=cs.horizon, gate=gate, goal=scenario.goal, **opts)
     if kind == "open-loop":
         return OpenLoopController(reference)
-    raise InputError("--controller", None, f"unknown controller {kind!r}; expected one of {', '.join(CONTROLLERS)}")
+    raise InputError("controller", None, f"unknown controller {kind!r}; expected one of {', '.join(CONTROLLERS)}")
+
+
+def start_from_grasp(hand, scenario):
+    """Reset and grasp with `hand` (a real one, where the sim's grasp is not where the object is),
+    and the scenario started from the state the grasp left: (that scenario, the observed row).
+    A grasp that fails, or an object the camera does not see after it, is an error: nothing to
+    plan from."""
+    hand.reset()
+    if not hand.grasp():
+        raise HandplanError(f"the grasp failed: {hand.stop_reason or 'object not held'}")
+    row = np.asarray(hand.observe(), dtype=float)
+    if not np.isfinite(row[:2]).all():
+        raise HandplanError("the camera does not see the object after the grasp: nothing to plan from")
+    start = np.where(np.isfinite(row[:STATE_DIM]), row[:STATE_DIM], 0.0)
+    return dataclasses.replace(scenario, start=StartSpec(kind="state", state=start)), row
 
 
 def max_steps_for(plan, scenario) -> int:
@@ -199,14 +215,14 @@ def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=
     for another scenario of the same object and hand. Returns the run and its figures
     (`metrics.summarize`)."""
     if max_steps is not None and not 1 <= max_steps <= MAX_TRACK_STEPS:
-        raise InputError("--max-steps", None, f"expected a count in [1, {MAX_TRACK_STEPS}], got {max_steps}")
+        raise InputError("max_steps", None, f"expected a count in [1, {MAX_TRACK_STEPS}], got {max_steps}")
     check_plan(plan, scenario, force=force)
     reference = Reference.from_plan(plan)
     ctrl = make_controller(controller, controller_model(model, scenario), reference, scenario, gate, options)
     grasp_first = hand is not None and grasp
     first = episode_start
     if drift is not None and hand is not None:
-        raise InputError("--drift", None, "only the simulated hand drifts on demand (not with --real)")
+        raise InputError("drift", None, "only the simulated hand drifts on demand (not with --real)")
     if hand is None:
         planar, first, _ = scenario_start(scenario, hand_params=hand_params, seed=seed)
         hand = SimHand.holding(planar) if drift is None else drifting_hand(planar, drift)

@@ -33,9 +33,10 @@ from handplan.outputs import atomic_write
 from handplan.data.transitions import fail_labels, initial_state_context
 from handplan.sim.planar_hand import PlanarHand
 from handplan.dynamics.regressor import get_regressor_class
-from handplan.dynamics.uncertainty import Capability, RolloutDistribution, require
+from handplan.dynamics.uncertainty import Capability, CapabilityError, RolloutDistribution, model_kind, require
 from handplan.errors import InputError, short_repr
-from handplan.layout import ACTION_DIM, COLUMN_INDEX, STATE_COLUMNS, STATE_DIM, wrap_angle
+from handplan.layout import (ACTION_DIM, COLUMN_INDEX, MAX_FINGERS, STATE_COLUMNS, STATE_DIM, T42_LAYOUT,
+                             StateLayout, hand_layout, wrap_angle)
 from handplan.objects import OBJECT_NAMES, PROFILE_DESCRIPTOR, get_object, profile_descriptor
 
 MODEL_FORMAT = "handplan-model"
@@ -50,6 +51,8 @@ _ANGLE = COLUMN_INDEX["angle"]
 class TransitionModel(Protocol):
     kind: str
     features: list[str]
+    #: the hand's state layout: its rows' columns and its action size (the T42's RUM one, d = 2)
+    layout: StateLayout
     #: what the model can do beyond the mean (`Capability`); each comes with its method:
     #: FEATURE_STEP `predict_features`, STEP_UNCERTAINTY `predict_dist`, ROLLOUT_UNCERTAINTY
     #: `rollout_dist`, CASADI `to_casadi`
@@ -70,21 +73,22 @@ class TransitionModel(Protocol):
     def save(self, path: str | Path) -> None: ...
 
 
-def _rows(states, source="states") -> np.ndarray:
+def _rows(states, source="states", width: int = STATE_DIM) -> np.ndarray:
     s = np.asarray(states, dtype=float)
     if s.ndim == 1:
         s = s[None]
-    if s.ndim != 2 or s.shape[1] < STATE_DIM:
-        raise InputError(source, None, f"expected rows of at least {STATE_DIM} RUM columns, got shape {s.shape}")
+    if s.ndim != 2 or s.shape[1] < width:
+        what = "RUM columns" if width == STATE_DIM else "state columns"
+        raise InputError(source, None, f"expected rows of at least {width} {what}, got shape {s.shape}")
     return s
 
 
-def _actions(actions, n: int | None = None) -> np.ndarray:
+def _actions(actions, n: int | None = None, dim: int = ACTION_DIM) -> np.ndarray:
     a = np.asarray(actions, dtype=float)
     if a.ndim == 1:
         a = a[None]
-    if a.ndim != 2 or a.shape[1] != ACTION_DIM or (n is not None and len(a) != n):
-        raise InputError("actions", None, f"expected shape ({n if n is not None else 'B'}, 2), got {a.shape}")
+    if a.ndim != 2 or a.shape[1] != dim or (n is not None and len(a) != n):
+        raise InputError("actions", None, f"expected shape ({n if n is not None else 'B'}, {dim}), got {a.shape}")
     return a
 
 
@@ -103,21 +107,27 @@ class LearnedModel:
               and predicts for the object whose descriptor `object_profile`
               holds: its training object by default, any other profile
               through `with_object`.
+    layout:   the hand's state layout (`handplan.layout.hand_layout`): rows
+              and actions of a hand of d fingers; the T42's by default
     """
 
     kind = "learned"
 
     def __init__(self, regressor, features: Sequence[str], context: Sequence[str] = (),
                  norm: dict[str, np.ndarray] | None = None, info: dict | None = None,
-                 object_features: Sequence[str] = (), object_profile: np.ndarray | None = None):
+                 object_features: Sequence[str] = (), object_profile: np.ndarray | None = None,
+                 layout: StateLayout = T42_LAYOUT):
         self.regressor = regressor
+        self.layout = layout
+        self._width, self._action_dim = layout.state_dim, layout.action_dim
+        index = COLUMN_INDEX if layout == T42_LAYOUT else {c: i for i, c in enumerate(layout.columns)}
         self.features = list(features)
         self.context = list(context)
         self.object_features = list(object_features)
         self.object_profile = (None if object_profile is None
                                else np.asarray(object_profile, dtype=float).reshape(1, -1))
-        self._fidx = np.array([COLUMN_INDEX[f] for f in self.features])
-        self._cidx = np.array([COLUMN_INDEX[f] for f in self.context], dtype=int)
+        self._fidx = np.array([index[f] for f in self.features])
+        self._cidx = np.array([index[f] for f in self.context], dtype=int)
         self._angle_out = [i for i, f in enumerate(self.features) if f == "angle"]
         self.norm = norm or {}
         self.info = dict(info or {})
@@ -139,6 +149,11 @@ class LearnedModel:
         return frozenset({Capability.FEATURE_STEP}) | self.regressor.capabilities
 
     @property
+    def feature_columns(self) -> np.ndarray:
+        """The features' column indices in the rows of the model's layout."""
+        return self._fidx
+
+    @property
     def variance_scale(self) -> float:
         """The factor `rollout_dist` multiplies its covariances by (a calibration fitted on real
         data and stored in the model file's info; 1 when none was)."""
@@ -149,7 +164,7 @@ class LearnedModel:
 
         Only for a model trained with object features; the weights are shared, not copied."""
         if not self.object_features:
-            raise InputError("--object", None, "this model was trained on one object (no object features): "
+            raise InputError("object", None, "this model was trained on one object (no object features): "
                                                "train with --object-features to predict for another profile")
 
         profile = get_object(obj)
@@ -183,7 +198,7 @@ class LearnedModel:
         With `object_features`, `row_objects` names each row's object (N,); the model keeps the
         descriptor of the dataset's object (or of the first row's when the rows mix objects).
         `should_stop`: for a regressor trained in epochs, ends its training early when true."""
-        model = cls(regressor, features, context, object_features=object_features)
+        model = cls(regressor, features, context, object_features=object_features, layout=dataset.layout)
         if model.object_features and (row_objects is None or len(row_objects) != len(dataset)):
             raise InputError(source, "object", "object features need each training row's object")
         X, Y = model.training_arrays(dataset, row_objects, source)
@@ -271,7 +286,7 @@ class LearnedModel:
         n = self.norm
         M, B = particles.shape[:2]
         ctx_rows = None if ctx is None else np.broadcast_to(ctx, (B, ctx.shape[-1]))
-        x = self._step_inputs(particles, np.broadcast_to(np.asarray(actions, dtype=float), (M, B, ACTION_DIM)),
+        x = self._step_inputs(particles, np.broadcast_to(np.asarray(actions, dtype=float), (M, B, self._action_dim)),
                               ctx_rows)
         return np.clip(particles + self.regressor.predict_each(x) * n["y_std"] + n["y_mean"], n["f_low"], n["f_high"])
 
@@ -291,27 +306,27 @@ class LearnedModel:
             raise InputError("episode_start", None,
                              f"this model uses the episode's first state as context ({', '.join(self.context)}); "
                              "pass episode_start")
-        es = _rows(episode_start, "episode_start")
+        es = _rows(episode_start, "episode_start", self._width)
         return es[:, self._cidx]
 
     def _to_rows(self, feats, like_rows: np.ndarray) -> np.ndarray:
-        out = np.full((len(feats), max(STATE_DIM, like_rows.shape[1])), np.nan)
+        out = np.full((len(feats), max(self._width, like_rows.shape[1])), np.nan)
         out[:, self._fidx] = feats
         for j in self._angle_out:
             out[:, self._fidx[j]] = wrap_angle(out[:, self._fidx[j]])
         return out
 
     def predict(self, states, actions, episode_start=None) -> np.ndarray:
-        s = _rows(states)
-        a = _actions(actions, len(s))
+        s = _rows(states, width=self._width)
+        a = _actions(actions, len(s), self._action_dim)
         nxt = self.predict_features(s[:, self._fidx], a, self._context_features(episode_start, len(s)))
         return self._to_rows(nxt, s)
 
     def predict_dist(self, states, actions, episode_start=None) -> tuple[np.ndarray, np.ndarray]:
         """Mean rows and std rows (NaN where unmodelled); needs a regressor with uncertainty."""
         require(self, Capability.STEP_UNCERTAINTY)
-        s = _rows(states)
-        a = _actions(actions, len(s))
+        s = _rows(states, width=self._width)
+        a = _actions(actions, len(s), self._action_dim)
         mu, sd = self.predict_features(s[:, self._fidx], a, self._context_features(episode_start, len(s)),
                                        with_std=True)
         std_rows = np.full_like(self._to_rows(mu, s), np.nan)
@@ -320,10 +335,10 @@ class LearnedModel:
 
     def _batch_inputs(self, starts, actions, episode_start):
         """Checked rollout inputs: rows (B, 13+), actions (B, H, 2), context (B or 1, c) or None."""
-        s = _rows(starts)
+        s = _rows(starts, width=self._width)
         a = np.asarray(actions, dtype=float)
-        if a.ndim != 3 or a.shape[0] != len(s) or a.shape[2] != ACTION_DIM:
-            raise InputError("actions", None, f"expected shape ({len(s)}, H, 2), got {a.shape}")
+        if a.ndim != 3 or a.shape[0] != len(s) or a.shape[2] != self._action_dim:
+            raise InputError("actions", None, f"expected shape ({len(s)}, H, {self._action_dim}), got {a.shape}")
         return s, a, self._context_features(episode_start, len(s))
 
     def _feature_rollout(self, s, a, ctx) -> np.ndarray:
@@ -337,8 +352,9 @@ class LearnedModel:
         return path
 
     def _path_rows(self, s, path) -> np.ndarray:
-        out = np.full((len(s), path.shape[1], STATE_DIM), np.nan)
-        out[:, 0, :STATE_DIM] = s[:, :STATE_DIM]
+        width = self._width
+        out = np.full((len(s), path.shape[1], width), np.nan)
+        out[:, 0, :width] = s[:, :width]
         out[:, 1:, self._fidx] = path[:, 1:]
         for j in self._angle_out:
             out[:, 1:, self._fidx[j]] = wrap_angle(out[:, 1:, self._fidx[j]])
@@ -402,7 +418,7 @@ class LearnedModel:
             if particles is None:  # member m steps path m
                 f = self.step_members(f, a[:, t], ctx_rows)
             else:  # every particle through every member, then each keeps the one it drew
-                x = self._step_inputs(f, np.broadcast_to(a[:, t], (P, B, ACTION_DIM)), ctx_rows)
+                x = self._step_inputs(f, np.broadcast_to(a[:, t], (P, B, self._action_dim)), ctx_rows)
                 every = reg.predict_each(np.broadcast_to(x.reshape(1, P * B, -1), (M, P * B, x.shape[-1])))
                 pick = rng.integers(0, M, size=P * B)
                 dy = every[pick, np.arange(P * B)].reshape(P, B, -1)
@@ -412,24 +428,33 @@ class LearnedModel:
 
     def _moment_covariances(self, path, a, ctx) -> np.ndarray:
         """(B, H + 1, k, k) covariances along the mean feature path (B, H + 1, k) by moment matching."""
-        n, reg = self.norm, self.regressor
         (B, H), k = a.shape[:2], len(self.features)
-        xs, ys = n["x_std"], n["y_std"]
-        in_scale = np.outer(xs[:k], xs[:k])
         cov = np.zeros((B, H + 1, k, k))
-        S_in = np.zeros((B, reg.d_in, reg.d_in))
         for t in range(H):
-            S_in[:, :k, :k] = cov[:, t] / in_scale
-            _, cov_y, cross_y = reg.predict_moments(self._step_inputs(path[:, t], a[:, t], ctx), S_in)
-            cov_delta = cov_y * np.outer(ys, ys)
-            cross = cross_y[:, :k, :] * xs[:k][None, :, None] * ys[None, None, :]  # Cov[f, delta]
-            cov[:, t + 1] = cov[:, t] + cov_delta + cross + cross.transpose(0, 2, 1)
+            cov[:, t + 1] = self.step_covariance(path[:, t], a[:, t], cov[:, t], ctx)
         return cov
 
+    def step_covariance(self, feats, actions, cov, ctx=None) -> np.ndarray:
+        """One step of moment matching (a GP kind, `propagation == "moments"`): the covariance
+        (B, k, k) of the next features given features ~ N(feats (B, k), cov (B, k, k)) and actions
+        (B, 2), the step's own variance and its cross-covariance with the input included."""
+        n, reg = self.norm, self.regressor
+        if reg.propagation != "moments":
+            raise CapabilityError("model", None, f"a {model_kind(self)} model does not propagate its uncertainty "
+                                                 "by moments")
+        k = len(self.features)
+        xs, ys = n["x_std"], n["y_std"]
+        S_in = np.zeros((len(feats), reg.d_in, reg.d_in))
+        S_in[:, :k, :k] = cov / np.outer(xs[:k], xs[:k])
+        _, cov_y, cross_y = reg.predict_moments(self._step_inputs(feats, actions, ctx), S_in)
+        cov_delta = cov_y * np.outer(ys, ys)
+        cross = cross_y[:, :k, :] * xs[:k][None, :, None] * ys[None, None, :]  # Cov[f, delta]
+        return cov + cov_delta + cross + cross.transpose(0, 2, 1)
+
     def rollout(self, start_state, actions, episode_start=None) -> np.ndarray:
-        a = _actions(actions)
-        es = None if episode_start is None else _rows(episode_start, "episode_start")
-        return self.rollout_batch(_rows(start_state)[:1], a[None], es)[0]
+        a = _actions(actions, dim=self._action_dim)
+        es = None if episode_start is None else _rows(episode_start, "episode_start", self._width)
+        return self.rollout_batch(_rows(start_state, width=self._width)[:1], a[None], es)[0]
 
     def to_casadi(self, kind: str = "SX"):
         """A CasADi Function of one step in feature space: (features, action[, context]) -> next features.
@@ -443,7 +468,7 @@ class LearnedModel:
         net = self.regressor.to_casadi(kind)
         sym = {"SX": ca.SX, "MX": ca.MX}[kind]
         f = sym.sym("features", k)
-        u = sym.sym("action", ACTION_DIM)
+        u = sym.sym("action", self._action_dim)
         ctx = sym.sym("context", c)
         n = self.norm
         x = ca.vertcat(f, u, ctx) if c else ca.vertcat(f, u)
@@ -465,7 +490,7 @@ class LearnedModel:
         n, k, reg = self.norm, len(self.features), self.regressor
         f = np.asarray(feats, dtype=float).reshape(-1, k)
         rows = len(f)
-        parts = [f, np.broadcast_to(np.asarray(action, dtype=float), (rows, ACTION_DIM))]
+        parts = [f, np.broadcast_to(np.asarray(action, dtype=float), (rows, self._action_dim))]
         if len(self.context):
             parts.append(np.broadcast_to(np.asarray(ctx, dtype=float).ravel(), (rows, len(self.context))))
         if self.object_features:  # the object is a constant of the step
@@ -478,7 +503,7 @@ class LearnedModel:
         nxt = f + y * n["y_std"] + n["y_mean"]
         d = J * (n["y_std"][:, None] / n["x_std"][None, :])  # d (next - features) / d raw inputs
         A = d[:, :, :k] + np.eye(k)
-        B = d[:, :, k:k + ACTION_DIM]
+        B = d[:, :, k:k + self._action_dim]
         return (nxt, A, B) if members else (nxt[0], A[0], B[0])
 
     # ---- persistence
@@ -489,6 +514,7 @@ class LearnedModel:
             "context": self.context, "regressor_config": self.regressor.config(), "info": self.info,
             **({"object_features": self.object_features, "object_profile": self.object_profile[0].tolist()}
                if self.object_features else {}),
+            **({"layout": self.layout.to_dict()} if self.layout != T42_LAYOUT else {}),  # a T42 file as before
         }
 
     def save(self, path) -> None:
@@ -499,9 +525,27 @@ class LearnedModel:
     @classmethod
     def from_saved(cls, header: dict, arrays: dict, source: str) -> "LearnedModel":
         names, profile = _saved_object_inputs(header, source)
-        reg, features, context, norm = saved_learned_parts(header, arrays, source, object_inputs=len(names))
+        layout = saved_layout(header, source)
+        reg, features, context, norm = saved_learned_parts(header, arrays, source, object_inputs=len(names),
+                                                           layout=layout)
         return cls(reg, features, context, norm, saved_info(header, source), object_features=names,
-                   object_profile=profile)
+                   object_profile=profile, layout=layout)
+
+
+def saved_layout(header: dict, source: str) -> StateLayout:
+    """The state layout a model header names (none: the T42's)."""
+    raw = header.get("layout")
+    if raw is None:
+        return T42_LAYOUT
+    fingers = raw.get("fingers") if isinstance(raw, dict) else None
+    if isinstance(fingers, bool) or not isinstance(fingers, int) or not 2 <= fingers <= MAX_FINGERS:
+        raise InputError(source, "layout.fingers", f"expected a finger count in [2, {MAX_FINGERS}], "
+                                                   f"got {short_repr(fingers)}")
+    layout = hand_layout(fingers)
+    if raw.get("columns") != list(layout.columns):
+        raise InputError(source, "layout.columns", f"expected the {fingers}-finger layout's columns, got "
+                                                   f"{short_repr(raw.get('columns'))}")
+    return layout
 
 
 def saved_info(header: dict, source: str) -> dict:
@@ -594,8 +638,11 @@ class SimModel:
     def __init__(self, obj="cyl35", hand="blue", walls=()):
         # `walls`: solid obstacles the object meets (a scenario's `walls: solid`), as in its sim
         self.hand = PlanarHand(obj, hand, seed=0, walls=walls)
+        self.layout = self.hand.layout
+        #: rows (the RUM 13 columns on the T42) and actions (2 on the T42) of the hand's layout
+        self._width, self._action_dim = self.layout.state_dim, self.layout.action_dim
         self.object_name = self.hand.object.name
-        self.features = list(STATE_COLUMNS)
+        self.features = list(self.layout.columns)
         self._hand_spec = hand if isinstance(hand, str) else None
         self._settled: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         self.last_failures: list[str | None] = []
@@ -604,10 +651,10 @@ class SimModel:
         """Put the hand in the settled state rebuilt from `row`, its actuators `moving` as the signs
         say (+1 pulling in, -1 releasing: where tendon friction leaves the finger forces); returns
         the offset (13,) that anchors the sim's rows on the row (0 where the row has NaN)."""
-        row = np.asarray(row[:STATE_DIM], dtype=float)
-        moving = np.sign(np.asarray(moving, dtype=float).reshape(ACTION_DIM))
+        row = np.asarray(row[:self._width], dtype=float)
+        moving = np.sign(np.asarray(moving, dtype=float).reshape(self._action_dim))
         if not any(f.tendon_friction > 0.0 for f in self.hand.params.fingers):
-            moving = np.zeros(ACTION_DIM)  # it makes no difference: one settled state per row
+            moving = np.zeros(self._action_dim)  # it makes no difference: one settled state per row
         key = row.tobytes() + moving.tobytes()
         if key not in self._settled:
             settled = self.hand.set_from_observation(row, moving=moving)
@@ -627,9 +674,9 @@ class SimModel:
         return out
 
     def predict(self, states, actions, episode_start=None) -> np.ndarray:
-        s = _rows(states)
-        a = _actions(actions, len(s))
-        out = np.empty((len(s), STATE_DIM))
+        s = _rows(states, width=self._width)
+        a = _actions(actions, len(s), self._action_dim)
+        out = np.empty((len(s), self._width))
         self.last_failures = []
         for i in range(len(s)):
             offset = self._start(s[i], a[i])  # the hand moving as the action moves it
@@ -653,9 +700,9 @@ class SimModel:
         if previous_action is not None:
             moving = previous_action
         else:
-            moving = actions[0] if len(actions) else np.zeros(ACTION_DIM)
-        offset = self._start(_rows(start_state)[0], moving)
-        out = np.empty((len(actions) + 1, STATE_DIM))
+            moving = actions[0] if len(actions) else np.zeros(self._action_dim)
+        offset = self._start(_rows(start_state, width=self._width)[0], moving)
+        out = np.empty((len(actions) + 1, self._width))
         out[0] = self.hand.observe()
         lag = self.hand.params.drop_no_contact_steps
         for t in range(len(actions)):
@@ -675,22 +722,22 @@ class SimModel:
     def rollout(self, start_state, actions, episode_start=None, previous_action=None) -> np.ndarray:
         """Rows (H + 1, 13) from `start_state` under `actions`; `previous_action`, the action that led
         to the start, says how the actuators were moving (tendon friction); default the first action."""
-        out = self._rollout(start_state, _actions(actions), previous_action)
+        out = self._rollout(start_state, _actions(actions, dim=self._action_dim), previous_action)
         self.last_failures = [self.hand.failure]
         return out
 
     def rollout_batch(self, starts, actions, episode_start=None) -> np.ndarray:
         """(B, 13) starts, (B, H, 2) actions -> (B, H + 1, 13)."""
-        s = _rows(starts)
+        s = _rows(starts, width=self._width)
         a = np.asarray(actions, dtype=float)
-        if a.ndim != 3 or a.shape[0] != len(s) or a.shape[2] != ACTION_DIM:
-            raise InputError("actions", None, f"expected shape ({len(s)}, H, 2), got {a.shape}")
+        if a.ndim != 3 or a.shape[0] != len(s) or a.shape[2] != self._action_dim:
+            raise InputError("actions", None, f"expected shape ({len(s)}, H, {self._action_dim}), got {a.shape}")
         out, failures = [], []
         for i in range(len(s)):
             out.append(self._rollout(s[i], a[i]))
             failures.append(self.hand.failure)
         self.last_failures = failures
-        return np.stack(out) if out else np.zeros((0, a.shape[1] + 1, STATE_DIM))
+        return np.stack(out) if out else np.zeros((0, a.shape[1] + 1, self._width))
 
     def header(self) -> dict:
         """What rebuilds this model (`from_saved(header, {}, source)`): object, hand, walls, as the
@@ -725,11 +772,12 @@ class SimModel:
 _NORM_ARRAYS = {"x_mean": "in", "x_std": "in", "y_mean": "out", "y_std": "out", "f_low": "out", "f_high": "out"}
 
 
-def _saved_columns(header: dict, key: str, source: str, *, empty_ok: bool) -> list[str]:
+def _saved_columns(header: dict, key: str, source: str, *, empty_ok: bool,
+                   columns: Sequence[str] = STATE_COLUMNS) -> list[str]:
     value = header.get(key)
-    if (not isinstance(value, list) or not all(isinstance(c, str) and c in COLUMN_INDEX for c in value)
+    if (not isinstance(value, list) or not all(isinstance(c, str) and c in columns for c in value)
             or len(set(value)) != len(value) or (not value and not empty_ok)):
-        raise InputError(source, key, f"expected a list of distinct state columns ({', '.join(STATE_COLUMNS)}), "
+        raise InputError(source, key, f"expected a list of distinct state columns ({', '.join(columns)}), "
                                       f"got {short_repr(value)}")
     return value
 
@@ -773,15 +821,16 @@ def saved_vectors(arrays: dict[str, np.ndarray], source: str, sizes: dict[str, i
 
 
 def saved_learned_parts(header: dict, arrays: dict[str, np.ndarray], source: str, prefix: str = "",
-                        object_inputs: int = 0):
+                        object_inputs: int = 0, layout: StateLayout = T42_LAYOUT):
     """(regressor, features, context, norm) of a saved learned model, checked
     against each other: the columns named, every normalisation array of the
     size the features and context need (standard deviations positive), and a
     regressor mapping exactly those inputs to those outputs."""
-    features = _saved_columns(header, "features", source, empty_ok=False)
-    context = _saved_columns(header, "context", source, empty_ok=True)
-    sizes = {"in": len(features) + ACTION_DIM + len(context) + object_inputs, "out": len(features)}
-    why = f"{len(features)} features, {ACTION_DIM} action columns and {len(context)} context columns"
+    features = _saved_columns(header, "features", source, empty_ok=False, columns=layout.columns)
+    context = _saved_columns(header, "context", source, empty_ok=True, columns=layout.columns)
+    actions = layout.action_dim
+    sizes = {"in": len(features) + actions + len(context) + object_inputs, "out": len(features)}
+    why = f"{len(features)} features, {actions} action columns and {len(context)} context columns"
     if object_inputs:
         why += f" and {object_inputs} object inputs"
     vectors = saved_vectors(arrays, source, {f"{prefix}norm/{key}": sizes[size] for key, size in _NORM_ARRAYS.items()},

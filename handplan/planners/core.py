@@ -23,7 +23,7 @@ from handplan.errors import InputError
 from handplan.failure import FailureGate
 from handplan.geometry import CollisionChecker
 from handplan.layout import CONTROL_PERIOD
-from handplan.planners.belief import BeliefAdapter
+from handplan.planners.belief import belief_adapter
 from handplan.planners.models import resolve_model
 from handplan.planners.plan_file import Plan, PlanTree
 from handplan.planners.problem import OmplSetup, PlanningProblem, seed_ompl
@@ -73,7 +73,7 @@ def build_problem(scenario, model=None, *, planner_spec=None, gate="scenario", t
     adapter, label = resolve_model(model, sc)
     if (planner_spec or sc.planner).robust is not None and adapter.kind == "learned":
         # the sim, deterministic, keeps its own
-        adapter = BeliefAdapter(adapter.model, feedback=(planner_spec or sc.planner).robust.feedback)
+        adapter = belief_adapter(adapter.model, feedback=(planner_spec or sc.planner).robust.feedback)
     if gate == "scenario":
         gate_obj = FailureGate.resolve(sc.gate)
         if threshold is None and sc.gate is not None:
@@ -109,15 +109,15 @@ def plan(scenario, model=None, planner: str | None = None, time: float | None = 
     changes = {}
     if planner is not None:
         if planner not in PLANNERS:
-            raise InputError("--planner", None, f"unknown planner {planner!r}; expected one of {', '.join(PLANNERS)}")
+            raise InputError("planner", None, f"unknown planner {planner!r}; expected one of {', '.join(PLANNERS)}")
         changes["name"] = planner
     if time is not None:
         if not 0 < time <= MAX_PLAN_TIME:
-            raise InputError("--time", None, f"expected a number of seconds in (0, {MAX_PLAN_TIME:g}], got {time}")
+            raise InputError("time", None, f"expected a number of seconds in (0, {MAX_PLAN_TIME:g}], got {time}")
         changes["time"] = float(time)
     if seed is not None:
         if not 0 <= seed <= MAX_SEED:
-            raise InputError("--seed", None, f"expected an integer in [0, {MAX_SEED}], got {seed}")
+            raise InputError("seed", None, f"expected an integer in [0, {MAX_SEED}], got {seed}")
         changes["seed"] = int(seed)
     if controls is not None:
         changes["controls"] = controls
@@ -189,7 +189,7 @@ def _make_plan(problem, sc, label, spec, end_key, exact, solve_time, stats) -> P
     keys = tab.chain(end_key)
     ms = tab.mstate[keys]
     states = problem.adapter.rows(ms)
-    actions = tab.aux[keys[1:], 5:7].copy()
+    actions = tab.aux[keys[1:], 5:].copy()
     restored = [i for i, k in enumerate(keys[1:]) if tab.restored[k]] if problem.adapter.kind == "sim" else []
     aux = tab.aux[keys]
     seg = []

@@ -40,7 +40,7 @@ an actuator closes past the open angle.
         emu.servos[1].torque_enabled, emu.state_row()
 
 The sim's RUM row is also published for other processes
-(`handplan.hardware.emulator_state.emulator_state_provider(emu.path)`).
+(`handplan.emulator.state.emulator_state_provider(emu.path)`).
 """
 
 from __future__ import annotations
@@ -61,9 +61,9 @@ from handplan.errors import InputError
 from handplan.hardware import protocol
 from handplan.hardware.bus import check_baud
 from handplan.hardware.calibration import HandCalibration, load_calibration
-from handplan.hardware.emulated_servo import EmulatedServo
-from handplan.hardware.emulator_faults import OVERHEAT_RATE, FaultPlan, parse_faults
-from handplan.hardware.emulator_state import (
+from handplan.emulator.servo import EmulatedServo
+from handplan.emulator.faults import OVERHEAT_RATE, FaultPlan, parse_faults
+from handplan.emulator.state import (
     StatePublisher, read_reset_request, reset_answer_path, reset_request_path, write_reset_answer,
 )
 from handplan.layout import STATE_DIM
@@ -95,7 +95,7 @@ class ServoEmulator:
                  publish_state: bool = True, link: str | None = None, reoffer: str = "auto",
                  reoffer_open_s: float = REOFFER_OPEN_S):
         if reoffer not in REOFFER_MODES:
-            raise InputError("--reoffer", None, f"expected one of {', '.join(REOFFER_MODES)}, got {reoffer!r}")
+            raise InputError("reoffer", None, f"expected one of {', '.join(REOFFER_MODES)}, got {reoffer!r}")
         if not 0.0 < reoffer_open_s <= 10.0:
             raise InputError("reoffer_open_s", None, f"expected seconds in (0, 10], got {reoffer_open_s}")
         self.reoffer = reoffer
@@ -110,7 +110,7 @@ class ServoEmulator:
         self.calibration = calibration if isinstance(calibration, HandCalibration) else load_calibration(calibration)
         ids = tuple(int(i) for i in (ids or self.calibration.ids))
         if len(set(ids)) != len(ids) or not all(0 <= i <= protocol.MAX_ID for i in ids):
-            raise InputError("--ids", None, f"expected distinct servo ids 0..252, got {ids}")
+            raise InputError("ids", None, f"expected distinct servo ids 0..252, got {ids}")
         self.baud = check_baud(baud)
         self.faults = faults if isinstance(faults, FaultPlan) else parse_faults(faults)
         self.heating, self.cooling = float(heating), float(cooling)
@@ -198,7 +198,7 @@ class ServoEmulator:
         if os.path.islink(link):
             os.unlink(link)
         elif os.path.exists(link):
-            raise InputError("--link", None, f"{link} exists and is not a symlink")
+            raise InputError("link", None, f"{link} exists and is not a symlink")
         os.symlink(self.path, link)
         self._link = link
 
