@@ -24,7 +24,9 @@ from handplan.scenario import scenario_from_dict
 from hardware_fixtures import QUICK_GRASP, child_pids, wait_for  # noqa: E402  (tests/ is on sys.path)
 from scenario_fixtures import SMALL  # noqa: E402
 
-QUICK_RATE = "20"  # Hz: the runs where the rate is not under test
+# Hz: the user's 10 Hz. track --real refuses a controller slower than its period (the pace check), and the
+# carrot on the sim model takes up to ~50 ms a step on a loaded 2-core machine: 20 Hz made these runs flaky
+QUICK_RATE = "10"
 
 
 @pytest.fixture
@@ -121,8 +123,9 @@ def test_sigkill_of_track_real_leaves_the_hand_released(tmp_path, emulator):
     servos = list(emulator.servos.values())
     try:
         # driving: torque on, the servos' watchdogs armed (1 s), the object grasped
-        assert wait_for(lambda: emulator.phase == "held" and all(
-            s.torque_enabled and s.get("bus_watchdog") == 50 for s in servos), timeout=120.0), proc.poll()
+        driving = wait_for(lambda: proc.poll() is not None or emulator.phase == "held" and all(
+            s.torque_enabled and s.get("bus_watchdog") == 50 for s in servos), timeout=120.0)
+        assert driving and proc.poll() is None, f"track exited {proc.poll()}: {proc.stderr.read() if proc.poll() else ''}"
         assert child_pids(proc.pid)  # the guardian
         proc.send_signal(signal.SIGKILL)
         killed = time.monotonic()
