@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from handplan.errors import InputError, short_repr
+
 STATE_COLUMNS: tuple[str, ...] = (
     "x", "y", "angle",
     "f1x", "f1y", "f2x", "f2y", "f3x", "f3y", "f4x", "f4y",
@@ -90,6 +92,22 @@ def hand_layout(fingers: int) -> StateLayout:
 
 
 T42_LAYOUT = StateLayout(2, STATE_COLUMNS)
+
+
+def layout_from_dict(raw, source: str, field: str = "layout") -> StateLayout:
+    """The layout a file's `StateLayout.to_dict()` entry names (None: the T42's RUM layout), checked:
+    InputError(source, field.fingers | field.columns) for anything else."""
+    if raw is None:
+        return T42_LAYOUT
+    fingers = raw.get("fingers") if isinstance(raw, dict) else None
+    if isinstance(fingers, bool) or not isinstance(fingers, int) or not 2 <= fingers <= MAX_FINGERS:
+        raise InputError(source, f"{field}.fingers", f"expected a finger count in [2, {MAX_FINGERS}], "
+                                                     f"got {short_repr(fingers)}")
+    layout = hand_layout(fingers)
+    if raw.get("columns") != list(layout.columns):
+        raise InputError(source, f"{field}.columns", f"expected the {fingers}-finger layout "
+                                                     f"{', '.join(layout.columns)}; got {short_repr(raw.get('columns'))}")
+    return layout
 
 
 def discrete_actions(fingers: int) -> np.ndarray:

@@ -43,7 +43,7 @@ from handplan.data.transitions import Episode, STEP_FLAGS, episode_to_transition
 from handplan.errors import InputError, short_repr
 from handplan.files import open_regular
 from handplan.jsonable import json_default
-from handplan.layout import CONTROL_PERIOD, DISCRETE_ACTIONS, MAX_FINGERS, T42_LAYOUT, StateLayout, hand_layout
+from handplan.layout import CONTROL_PERIOD, DISCRETE_ACTIONS, T42_LAYOUT, StateLayout, layout_from_dict
 from handplan.outputs import atomic_write
 
 __all__ = ["Dataset", "load_any", "check_one_hand", "hand_label", "layout_of", "FORMAT_VERSION", "ACTION_MODES",
@@ -150,19 +150,7 @@ def layout_of(source: str, metadata: dict | None) -> StateLayout:
     """The state layout a dataset's metadata names (`layout`; none: the T42's RUM layout), checked
     against its hand's fingers."""
     meta = metadata or {}
-    raw = meta.get("layout")
-    if raw is None:
-        layout = T42_LAYOUT
-    else:
-        fingers = raw.get("fingers") if isinstance(raw, dict) else None
-        if isinstance(fingers, bool) or not isinstance(fingers, int) or not 2 <= fingers <= MAX_FINGERS:
-            raise InputError(source, "metadata.layout.fingers", f"expected a finger count in [2, {MAX_FINGERS}], "
-                                                                f"got {short_repr(fingers)}")
-        layout = hand_layout(fingers)
-        if raw.get("columns") != list(layout.columns):
-            raise InputError(source, "metadata.layout.columns",
-                             f"expected the {fingers}-finger layout {', '.join(layout.columns)}; got "
-                             f"{short_repr(raw.get('columns'))}")
+    layout = layout_from_dict(meta.get("layout"), source, "metadata.layout")
     hand = meta.get("hand")
     named = hand.get("fingers") if isinstance(hand, dict) else None
     if isinstance(named, list) and len(named) != layout.fingers:

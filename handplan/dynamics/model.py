@@ -35,8 +35,8 @@ from handplan.sim.planar_hand import PlanarHand
 from handplan.dynamics.regressor import get_regressor_class
 from handplan.dynamics.uncertainty import Capability, CapabilityError, RolloutDistribution, model_kind, require
 from handplan.errors import InputError, short_repr
-from handplan.layout import (ACTION_DIM, COLUMN_INDEX, MAX_FINGERS, STATE_COLUMNS, STATE_DIM, T42_LAYOUT,
-                             StateLayout, hand_layout, wrap_angle)
+from handplan.layout import (ACTION_DIM, COLUMN_INDEX, STATE_COLUMNS, STATE_DIM, T42_LAYOUT,
+                             StateLayout, layout_from_dict, wrap_angle)
 from handplan.objects import OBJECT_NAMES, PROFILE_DESCRIPTOR, get_object, profile_descriptor
 
 MODEL_FORMAT = "handplan-model"
@@ -525,27 +525,11 @@ class LearnedModel:
     @classmethod
     def from_saved(cls, header: dict, arrays: dict, source: str) -> "LearnedModel":
         names, profile = _saved_object_inputs(header, source)
-        layout = saved_layout(header, source)
+        layout = layout_from_dict(header.get("layout"), source)
         reg, features, context, norm = saved_learned_parts(header, arrays, source, object_inputs=len(names),
                                                            layout=layout)
         return cls(reg, features, context, norm, saved_info(header, source), object_features=names,
                    object_profile=profile, layout=layout)
-
-
-def saved_layout(header: dict, source: str) -> StateLayout:
-    """The state layout a model header names (none: the T42's)."""
-    raw = header.get("layout")
-    if raw is None:
-        return T42_LAYOUT
-    fingers = raw.get("fingers") if isinstance(raw, dict) else None
-    if isinstance(fingers, bool) or not isinstance(fingers, int) or not 2 <= fingers <= MAX_FINGERS:
-        raise InputError(source, "layout.fingers", f"expected a finger count in [2, {MAX_FINGERS}], "
-                                                   f"got {short_repr(fingers)}")
-    layout = hand_layout(fingers)
-    if raw.get("columns") != list(layout.columns):
-        raise InputError(source, "layout.columns", f"expected the {fingers}-finger layout's columns, got "
-                                                   f"{short_repr(raw.get('columns'))}")
-    return layout
 
 
 def saved_info(header: dict, source: str) -> dict:
