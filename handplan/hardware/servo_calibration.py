@@ -30,7 +30,7 @@ def read_ends_by_hand(bus: ServoBus, ids: Sequence[int], ask: Callable[[str], No
             bus.ping(i)
         except CommunicationError:
             raise no_servo_error(bus, ids) if i == ids[0] else InputError(
-                "servo ids", None, f"servo {i} does not answer on {bus.port_name}") from None
+                "ids", None, f"servo {i} does not answer on {bus.port_name}") from None
     bus.torque_off(ids)  # so the fingers can be moved by hand
     opened, closed = [0] * len(ids), [0] * len(ids)
     for k, i in enumerate(ids):

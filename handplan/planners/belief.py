@@ -115,7 +115,7 @@ class BeliefAdapter(_Belief):
         return self.particles(ms).mean(axis=0)
 
     def initial(self, hand, episode_row, start_row) -> np.ndarray:
-        return np.append(np.tile(LearnedAdapter.initial(self, hand, episode_row, start_row), self.members), 0.0)
+        return np.append(np.tile(super().initial(hand, episode_row, start_row), self.members), 0.0)
 
     def step(self, ms: np.ndarray, action: np.ndarray, key: int | None = None) -> tuple[np.ndarray, bool]:
         self.calls += self.members
@@ -149,14 +149,14 @@ class MomentBeliefAdapter(_Belief):
         return ms[self.k:-1].reshape(self.k, self.k)
 
     def initial(self, hand, episode_row, start_row) -> np.ndarray:
-        f = LearnedAdapter.initial(self, hand, episode_row, start_row)
+        f = super().initial(hand, episode_row, start_row)
         return np.concatenate([f, np.zeros(self.k * self.k), [0.0]])  # the start is known
 
     def step(self, ms: np.ndarray, action: np.ndarray, key: int | None = None) -> tuple[np.ndarray, bool]:
         f, cov, age = self.mean(ms), self.covariance(ms), ms[-1]
         if self._collapse(age):
             cov, age = np.zeros_like(cov), 0.0
-        nxt, ok = LearnedAdapter.step(self, f, action)
+        nxt, ok = super().step(f, action)
         cov_next = self.model.step_covariance(f[None], action[None], cov[None], self.ctx)[0]
         return np.concatenate([nxt, cov_next.reshape(-1), [age + 1.0]]), ok
 
