@@ -37,6 +37,8 @@ import signal
 import sys
 import threading
 
+from handplan.errors import HandplanError
+
 __all__ = ["StopRequested", "handle_signals", "polled", "protected", "check", "check_hurry", "stop_requested",
            "STOP_SIGNALS", "signal_name", "last_signal",
            "stopped_status", "run_script"]
@@ -163,12 +165,16 @@ def stopped_status(label: str, exc: StopRequested) -> int:
 
 def run_script(main, label: str) -> int:
     """A script's `main()` (a benchmark's) under the stop handlers, as `handplan.cli.main` runs a
-    command: a stop signal ends it with one line and exit status 128 + the signal's number."""
+    command: a stop signal ends it with one line and exit status 128 + the signal's number, bad
+    input (a `HandplanError`) with one line and exit status 2."""
     with handle_signals(label, keep=True):
         try:
             return int(main() or 0)
         except StopRequested as exc:
             return stopped_status(label, exc)
+        except HandplanError as exc:
+            print(f"{label}: error: {exc}", file=sys.stderr)
+            return 2
 
 
 @contextlib.contextmanager

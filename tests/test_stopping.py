@@ -303,3 +303,13 @@ def test_repeated_signals_during_a_real_collection_stop_it_cleanly_with_torque_o
     assert "Traceback" not in err and "FATAL" not in err
     assert torque_off(emulator)
     assert any((tmp_path / "real.npz.partial").glob("chunk_*.npz"))
+
+
+def test_a_benchmark_script_refuses_bad_input_in_one_line(tmp_path):
+    """run_script turns a HandplanError into one line and exit status 2, as the CLI does."""
+    script = tmp_path / "bench_x.py"
+    script.write_text("import sys\nfrom handplan.errors import InputError\nfrom handplan.stopping import run_script\n"
+                      "def main():\n    raise InputError('--trials', None, 'expected a positive count, got 0')\n"
+                      "sys.exit(run_script(main, 'bench_x'))\n")
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip() == "bench_x: error: --trials: expected a positive count, got 0"
