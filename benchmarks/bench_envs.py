@@ -73,6 +73,7 @@ def evaluate(env, policy, episodes: int, seed0: int = 1000) -> tuple[float, floa
 
 def train(algo: str, env, steps: int, seed: int):
     import stable_baselines3 as sb3
+    from stable_baselines3.common.logger import Logger
 
     if algo == "ppo":
         agent = sb3.PPO("MlpPolicy", env, seed=seed, n_steps=1024, batch_size=128, device="cpu", verbose=0,
@@ -82,6 +83,7 @@ def train(algo: str, env, steps: int, seed: int):
                         exploration_fraction=0.3, target_update_interval=500, train_freq=4)
     else:
         raise SystemExit(f"unknown algorithm {algo!r}: expected ppo or dqn")
+    agent.set_logger(Logger(folder=None, output_formats=[]))  # not a /tmp/SB3-<time> folder per run
     agent.learn(steps)
     return agent
 

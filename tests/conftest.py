@@ -32,6 +32,34 @@ def pytest_terminal_summary(terminalreporter):
         terminalreporter.write_line(f"{n:4d}  {reason}")
 
 
+# Modules whose tests start a local Ray instance share one (`ray_executor`), so they run on one
+# pytest-xdist worker; every other module is a group of its own, so that its module-scoped fixtures
+# are built once (README's test command runs the suite on `-n auto` workers, `--dist loadgroup`).
+RAY_MODULES = {"test_executor", "test_plan_benchmark"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.module.__name__.rpartition(".")[2]
+        item.add_marker(pytest.mark.xdist_group("ray" if module in RAY_MODULES else module))
+
+
+@pytest.fixture(scope="session")
+def ray_executor():
+    """One local Ray instance with 2 CPUs for the session (its start costs seconds)."""
+    pytest.importorskip("ray", reason="Ray is not installed (pip install 'handplan[ray]')")
+    from handplan.executor import get_executor
+
+    saved = os.environ.pop("RAY_ADDRESS", None)
+    ex = get_executor("ray", workers=2)
+    try:
+        yield ex
+    finally:
+        ex.close()
+        if saved is not None:
+            os.environ["RAY_ADDRESS"] = saved
+
+
 @pytest.fixture(scope="session")
 def rum_dir() -> Path:
     """The folder of real RUM validation paths (`testpaths_*_d_v0.pkl`):

@@ -208,6 +208,7 @@ def test_ppo_improves_the_return_over_random():
     sb3 = pytest.importorskip("stable_baselines3", reason="stable-baselines3 is not installed (pip install "
                                                           "'handplan[rl]')")
     import torch
+    from stable_baselines3.common.logger import Logger
 
     torch.set_num_threads(1)
 
@@ -228,6 +229,8 @@ def test_ppo_improves_the_return_over_random():
 
     agent = sb3.PPO("MlpPolicy", make(), seed=0, n_steps=512, batch_size=128, device="cpu", verbose=0,
                     policy_kwargs={"net_arch": [64, 64]})
+    # SB3's default logger makes a /tmp/SB3-<time> folder per run: log nowhere instead
+    agent.set_logger(Logger(folder=None, output_formats=[]))
     agent.learn(5_120)
     rng = np.random.default_rng(0)
     random_return = mean_return(lambda obs: int(rng.integers(8)))

@@ -257,19 +257,6 @@ def test_a_port_that_answers_without_a_ray_cluster_is_one_line(tmp_path):
 
 # ---------------------------------------------------------------- Ray (a local instance with 2 CPUs)
 
-@pytest.fixture(scope="module")
-def ray_executor():
-    pytest.importorskip("ray", reason="Ray is not installed (pip install 'handplan[ray]')")
-    saved = os.environ.pop("RAY_ADDRESS", None)
-    ex = get_executor("ray", workers=2)
-    try:
-        yield ex
-    finally:
-        ex.close()
-        if saved is not None:
-            os.environ["RAY_ADDRESS"] = saved
-
-
 def test_ray_collection_equals_the_local_one(tmp_path, ray_executor):
     assert ray_executor.kind == "ray" and ray_executor.workers == 2
     local = collect(small_config(), tmp_path / "local.npz", workers=2)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 from pathlib import Path
 
@@ -276,11 +278,22 @@ def test_the_shipped_model_o_scenarios_load_as_three_finger_problems():
     assert tilt.goal.angle is not None and post.obstacles
 
 
-def test_a_model_o_scenario_plans_with_three_actuators_and_carrot_and_mppi_track_it(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def pocket_plan(tmp_path_factory) -> tuple[Path, dict]:
+    """One sim plan of the Model-O pocket scenario for the module's tracking tests: (plan file, summary).
+    The budget is generous for a loaded machine: the planner stops at its first exact solution."""
+    plan_file = tmp_path_factory.mktemp("pocket") / "plan.json"
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = cli_main(["plan", str(SCENARIOS / "model_o_cyl35_pocket.yaml"), "--time", "60", "--out",
+                         str(plan_file), "--json"])
+    assert code == 0
+    return plan_file, json.loads(out.getvalue())
+
+
+def test_a_model_o_scenario_plans_with_three_actuators_and_carrot_and_mppi_track_it(tmp_path, capsys, pocket_plan):
     scenario = str(SCENARIOS / "model_o_cyl35_pocket.yaml")
-    plan_file = tmp_path / "plan.json"
-    assert cli_main(["plan", scenario, "--time", "10", "--out", str(plan_file), "--json"]) == 0
-    summary = json.loads(capsys.readouterr().out)
+    plan_file, summary = pocket_plan
     assert summary["exact"] is True
     saved = json.loads(plan_file.read_text())
     assert saved["fingers"] == 3 and len(saved["states"][0]) == 21
@@ -334,7 +347,7 @@ def _model_o_failure_data(path):
     return data
 
 
-def test_model_o_failure_classifiers_and_the_gate_take_three_actions(tmp_path, capsys):
+def test_model_o_failure_classifiers_and_the_gate_take_three_actions(tmp_path, capsys, pocket_plan):
     from handplan.failure.classifier import FailureClassifier
 
     data = _model_o_failure_data(tmp_path / "fail.npz")
@@ -354,9 +367,7 @@ def test_model_o_failure_classifiers_and_the_gate_take_three_actions(tmp_path, c
         gate.p_fail(data.states[:2], data.actions[:2, :2])
     # the gate on a Model-O run: every applied action's P(fail) recorded
     scenario = str(SCENARIOS / "model_o_cyl35_pocket.yaml")
-    assert cli_main(["plan", scenario, "--time", "10", "--out", str(tmp_path / "p.json")]) == 0
-    capsys.readouterr()
-    assert cli_main(["track", scenario, "--plan", str(tmp_path / "p.json"), "--gate", str(out), "--json"]) == 0
+    assert cli_main(["track", scenario, "--plan", str(pocket_plan[0]), "--gate", str(out), "--json"]) == 0
     figures = json.loads(capsys.readouterr().out)
     assert figures["p_fail_max"] is not None and 0 <= figures["p_fail_max"] <= 1 and figures["success"], figures
 
@@ -412,7 +423,8 @@ def _strips_per_row(rrd, entity: str) -> set[int]:
     return counts
 
 
-def test_rerun_recordings_of_the_model_o_draw_its_three_fingers_and_log_its_third_actuator(tmp_path, capsys):
+def test_rerun_recordings_of_the_model_o_draw_its_three_fingers_and_log_its_third_actuator(tmp_path, capsys,
+                                                                                          pocket_plan):
     from handplan.viz import entities as E
     from handplan.viz.reading import read_summary
 
@@ -427,9 +439,8 @@ def test_rerun_recordings_of_the_model_o_draw_its_three_fingers_and_log_its_thir
     assert s.steps(E.command_series(2)) == len(data)
     assert _strips_per_row(rrd, E.FINGERS) == {3} and _strips_per_row(rrd, E.MARKERS) == {6}
 
-    plan_file = tmp_path / "plan.json"
+    plan_file = pocket_plan[0]
     scenario = str(SCENARIOS / "model_o_cyl35_pocket.yaml")
-    assert cli_main(["plan", scenario, "--time", "10", "--out", str(plan_file)]) == 0
     run = tmp_path / "track.rrd"
     assert cli_main(["track", scenario, "--plan", str(plan_file), "--rerun", str(run), "--json"]) == 0
     steps = json.loads(capsys.readouterr().out.splitlines()[-1])["steps"]
@@ -443,7 +454,7 @@ def test_rerun_recordings_of_the_model_o_draw_its_three_fingers_and_log_its_thir
 def test_every_planner_and_continuous_controls_plan_a_model_o_scenario(tmp_path, capsys, planner, controls):
     out = tmp_path / "plan.json"
     assert cli_main(["plan", str(SCENARIOS / "model_o_cyl35_pocket.yaml"), "--planner", planner, "--controls",
-                     controls, "--time", "15", "--out", str(out), "--json"]) == 0
+                     controls, "--time", "60", "--out", str(out), "--json"]) == 0  # stops at the first exact plan
     assert json.loads(capsys.readouterr().out)["exact"] is True
     actions = np.array(json.loads(out.read_text())["actions"])
     assert actions.shape[1] == 3 and np.abs(actions).max() <= 1.5
@@ -467,15 +478,15 @@ def test_compare_runs_a_model_o_scenario_and_transfer_refuses_it_in_one_line(mod
     assert len(lines) == 1 and "transfer works with the two-finger T42 so far" in lines[0]
 
 
-def test_the_casadi_mpc_steers_the_model_o_with_three_actions_from_a_model_o_net(model_o_data, tmp_path, capsys):
+def test_the_casadi_mpc_steers_the_model_o_with_three_actions_from_a_model_o_net(model_o_data, tmp_path, capsys,
+                                                                                   pocket_plan):
     net = tmp_path / "nn.npz"
     assert cli_main(["train", "nn", "--data", str(model_o_data / "train.npz"), "--epochs", "20", "--hidden", "32,32",
                      "--out", str(net)]) == 0
     scenario = str(SCENARIOS / "model_o_cyl35_pocket.yaml")
-    assert cli_main(["plan", scenario, "--time", "10", "--out", str(tmp_path / "plan.json")]) == 0
     capsys.readouterr()
     run = tmp_path / "run.json"
-    code = cli_main(["track", scenario, "--plan", str(tmp_path / "plan.json"), "--controller", "mpc", "--model",
+    code = cli_main(["track", scenario, "--plan", str(pocket_plan[0]), "--controller", "mpc", "--model",
                      str(net), "--max-steps", "20", "--out", str(run), "--json"])
     assert code in (0, 1)
     figures = json.loads(capsys.readouterr().out.splitlines()[-1])

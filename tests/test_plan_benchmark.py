@@ -140,19 +140,10 @@ def test_a_killed_worker_loses_and_duplicates_no_run(tmp_path, inline, caplog):
     assert_same_where_deterministic(runs, inline_runs)
 
 
-def test_ray_benchmark_matches_the_inline_runs(tmp_path, inline):
-    pytest.importorskip("ray", reason="Ray is not installed (pip install 'handplan[ray]')")
-    from handplan.executor import get_executor
-
+def test_ray_benchmark_matches_the_inline_runs(tmp_path, inline, ray_executor):
     _, (_, inline_runs) = inline
-    saved = os.environ.pop("RAY_ADDRESS", None)
-    try:
-        with get_executor("ray", workers=2) as ex:  # a new local instance with 2 CPUs
-            summary = run_benchmark(small(), model="sim", planners=PLANNERS, runs=RUNS, time=BUDGET,
-                                    log=tmp_path / "ray.log", executor=ex)
-    finally:
-        if saved is not None:
-            os.environ["RAY_ADDRESS"] = saved
+    summary = run_benchmark(small(), model="sim", planners=PLANNERS, runs=RUNS, time=BUDGET,
+                            log=tmp_path / "ray.log", executor=ray_executor)
     assert summary["executor"] == "ray" and summary["workers"] == 2
     exp, runs = read_log(tmp_path / "ray.log", tmp_path)
     assert exp["executor"] == "ray" and {n: [r["seed"] for r in rows] for n, rows in runs.items()} == \
