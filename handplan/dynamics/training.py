@@ -364,7 +364,7 @@ def applied_choices(model) -> dict:
     out.update({k: config[k] for k in ("hidden", "ensemble", "epochs", "k") if k in config})
     tuned = model.info.get("multistep") or {}
     out["multistep"] = 0 if "skipped" in tuned else int(tuned.get("horizon", 0))
-    if getattr(model, "object_features", None):
+    if model.object_features:
         out["object_features"] = list(model.object_features)
     if "prior" in model.info:
         out["prior"] = {"sim": model.info["prior"], "adapted": model.info.get("method")}

@@ -35,7 +35,7 @@ class ModelT42Env(HandEnv):
         self.model = _model(self.env_id, options.get("model"))
         super().__init__(**options)
         self.gate = _gate(self.env_id, self.options["gate"], self.options["gate_threshold"], self.task.scenario)
-        features = set(getattr(self.model, "features", ()))
+        features = set(self.model.features)
         if not {"x", "y"} <= features:
             raise EnvOptionError(self.env_id, "model", f"the goal is a position: the model must predict x and y "
                                                        f"(it predicts {', '.join(sorted(features))})")
