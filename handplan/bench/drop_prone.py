@@ -45,6 +45,7 @@ from handplan.data.paths import EvalPath
 from handplan.dynamics.training import train_model
 from handplan.errors import InputError
 from handplan.failure.compare import compare_classifiers, prepare_splits, select
+from handplan.failure.gate import FailureGate
 from handplan.failure.labels import load_labelled
 from handplan.planners import plan
 from handplan.scenario import GateSpec, RobustSpec
@@ -142,7 +143,7 @@ def gate_for(obj: str, cache: Path, config: DropProneConfig) -> Path:
     cache.mkdir(parents=True, exist_ok=True)
     names = "-".join(config.gate_classifiers)
     path = cache / f"{obj}_gate_{config.gate_transitions}_{config.transitions}_s{config.seed}_{names}.npz"
-    if path.exists():
+    if path.exists() and FailureGate.load(path).per_step:  # one cached before it knew its per-step P(drop): retrain
         return path
     holds = cache / f"{obj}_hold40-200_{config.gate_transitions}_s{config.seed}.npz"
     if not holds.exists():

@@ -174,8 +174,11 @@ def _print_summary(result, scenario, wrote, verification, rerun, args) -> None:
     elif s["p_fail_max"] is None:
         pf = "0 (no steps)"
     else:
-        pf = (f"per step max {s['p_fail_max']:.3f}, mean {s['p_fail_mean']:.4f}; "
-              f"over the whole plan {s['p_fail_total']:.3f} (steps taken as independent)")
+        pf = f"per step max {s['p_fail_max']:.3f}, mean {s['p_fail_mean']:.4f}; "
+        pf += (f"P(drop) over the whole plan {s['p_drop_total']:.3f} (per-step, steps taken as independent)"
+               if s["p_drop_total"] is not None else
+               f"over the whole plan {s['p_fail_total']:.3f} (the gate's balanced P(fail), steps taken as "
+               "independent: an overestimate; retrain it with this version for a per-step P(drop))")
     print(f"plan {scenario.name}: {kind}")
     print(f"  planner {result.planner}, model {result.model}, solve time {result.solve_time:.2f} s "
           f"(budget {result.time_budget:g} s)")

@@ -285,6 +285,33 @@ class FailureClassifier:
     def p_fail(self, states, actions) -> np.ndarray:
         return self.p_fail_inputs(self.inputs_from(states, actions))
 
+    @property
+    def per_step(self) -> bool:
+        """Whether `step_drop` is a calibrated per-step probability (the classifier knows the fail
+        fraction of its data before balancing and its label window); classifiers trained before
+        that was recorded, or on data whose fraction is unknown, give their P(fail) unchanged."""
+        return all(self.info.get(k) is not None for k in ("base_rate", "train_fail_rate", "k_before"))
+
+    def step_drop(self, p_fail) -> np.ndarray:
+        """P(the object drops on this one step) from the classifier's P(fail).
+
+        P(fail) answers "a drop within the label window" (the failing step and the `k_before`
+        before it) on balanced data, so multiplied along a plan it is far too large. It is first
+        moved to the fail fraction of the data before balancing (the odds scaled by the ratio of
+        the two fractions' odds: Bayes' rule with the prior changed), then spread evenly over the
+        window's k_before + 1 steps: 1 - (1 - q)^(1 / (k_before + 1)). The fraction is that of the
+        collection's rows, not of a plan's: a plan that keeps to safer states than random
+        exploration still gets a conservative figure."""
+        p = np.clip(np.asarray(p_fail, dtype=float), 0.0, 1.0)
+        if not self.per_step:
+            return p
+        base, rate = self.info["base_rate"], self.info["train_fail_rate"]
+        ratio = (base / (1.0 - base)) / (rate / (1.0 - rate))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            odds = np.where(p < 1.0, p / np.maximum(1.0 - p, 1e-300), np.inf) * ratio
+            q = np.where(np.isinf(odds), 1.0, odds / (1.0 + odds))
+        return 1.0 - (1.0 - q) ** (1.0 / (int(self.info["k_before"]) + 1))
+
     def describe(self) -> str:
         spec = CLASSIFIERS.get(self.name)
         return f"{spec.title if spec else self.name} on {','.join(self.inputs)}"
@@ -403,6 +430,10 @@ def train_classifier(name: str, train: FailureData, seed: int = 0, calibration: 
     X, y, groups = train.X, train.y.astype(int), train.groups
     info: dict[str, Any] = {"object": train.object, "k_before": train.k_before, "source": train.source,
                             "train_rows": int(len(y)), "train_failures": int(y.sum()), "seed": int(seed)}
+    if train.info.get("base_rate") is not None:
+        # what step_drop needs to undo the balancing: the fail fraction before it and in training
+        info["base_rate"] = float(train.info["base_rate"])
+        info["train_fail_rate"] = float(y.mean())
     if train.fingers != 2:
         info["fingers"] = int(train.fingers)  # a hand of d fingers: its rows and d actions (the T42's: none)
     rng = np.random.default_rng(seed)

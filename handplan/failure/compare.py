@@ -105,6 +105,9 @@ def prepare_splits(files: Sequence[LabelledFile], seed: int = 0, test_fraction: 
             tests.append(te)
         train = merge(trains, obj) if len(trains) > 1 else trains[0]
         test = merge(tests, obj) if len(tests) > 1 else tests[0]
+        unbalanced = ([pooled] if datasets else []) + [f.train for f in group if f.train is not None]
+        rows = sum(len(d) for d in unbalanced)
+        train.info["base_rate"] = sum(d.n_fail for d in unbalanced) / rows if rows else None
         train.object = test.object = None if obj == "unknown" else obj
         splits.append(Split(obj, train, test, [f.path for f in group]))
     return splits

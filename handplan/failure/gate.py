@@ -68,6 +68,14 @@ class FailureGate:
         one state or one action is broadcast against the other's batch."""
         return self.classifier.p_fail(states, actions)
 
+    def step_drop(self, p_fail) -> np.ndarray:
+        """Per-step P(drop) from P(fail) (`FailureClassifier.step_drop`): what multiplies along a plan."""
+        return self.classifier.step_drop(p_fail)
+
+    @property
+    def per_step(self) -> bool:
+        return self.classifier.per_step
+
     def allowed(self, states, actions) -> np.ndarray:
         """(B,) bool: P(fail) < threshold."""
         return self.p_fail(states, actions) < self.threshold

@@ -27,9 +27,11 @@ plans on the belief instead of the mean:
   wrong in L steps (the tracking error), not what it gets wrong over the
   whole plan open loop (the default, None: the plan's promise holds without
   feedback).
-- **Drops**: the failure gate's P(fail) of each step accumulates into
-  P(no drop over the plan) = prod(1 - p_t); with `drop` set, a step that
-  takes the whole plan's P(drop) above it is invalid.
+- **Drops**: the failure gate's per-step P(drop) (`FailureGate.step_drop`:
+  its balanced P(fail) moved to the fail fraction before balancing and
+  spread over its label window) accumulates into P(no drop over the plan) =
+  prod(1 - p_t); with `drop` set, a step that takes the whole plan's P(drop)
+  above it is invalid.
 
 Why these choices: a per-state chance constraint keeps every state's test a
 cheap, local one that OMPL's validity checker can make (a bound on the whole

@@ -205,9 +205,11 @@ def _make_plan(problem, sc, label, spec, end_key, exact, solve_time, stats) -> P
         ang_err = abs((a - sc.goal.angle + math.pi) % (2 * math.pi) - math.pi)
     if exact and not sc.goal.satisfied(x, y, a if problem.oriented else None):
         exact = False
-    pf = None
+    pf = pd = None
     if problem.gate is not None:
         pf = np.array([tab.pfail[k] for k in keys[1:]])
+        if isinstance(problem.gate, FailureGate) and problem.gate.per_step:
+            pd = problem.step_drop(pf)
     length = float(np.sum(np.hypot(np.diff(aux[:, 0]), np.diff(aux[:, 1])))) if len(aux) > 1 else 0.0
     stats = dict(stats, start=[float(v) for v in aux[0, :3]])
     if problem.risk is not None:
@@ -220,7 +222,7 @@ def _make_plan(problem, sc, label, spec, end_key, exact, solve_time, stats) -> P
         scenario=sc.name, object=problem.profile.name, hand=sc.hand, model=label, planner=spec.name,
         states=states, actions=actions, durations=np.full(len(actions), CONTROL_PERIOD), exact=exact,
         solve_time=float(solve_time), predicted_goal_error_mm=float(err), path_length_mm=length, p_fail=pf,
-        status=status, scenario_file=sc.source, model_kind=problem.adapter.kind, controls=spec.controls,
+        p_drop=pd, status=status, scenario_file=sc.source, model_kind=problem.adapter.kind, controls=spec.controls,
         seed=int(spec.seed), time_budget=float(spec.time), goal=sc.goal.to_dict(), segments=seg,
         predicted_goal_angle_error=ang_err, stats=stats, restored=restored,
         tree=PlanTree(tab.aux[: tab.n, :2].copy(), np.asarray(tab.parent, dtype=np.int64),

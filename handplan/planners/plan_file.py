@@ -17,6 +17,8 @@ A plan file is JSON::
      "predicted_goal_error_mm": e, "predicted_goal_angle_error": a | null,
      "p_fail": [p, ...] | null,            # N, the gate's failure probability of each step
      "p_fail_total": P | null,             # 1 - prod(1 - p)
+     "p_drop": [p, ...] | null,            # N, the gate's per-step P(drop) (FailureGate.step_drop)
+     "p_drop_total": P | null,             # 1 - prod(1 - p_drop): P(a drop along the plan)
      "path_length_mm": L,
      "stats": {...},                       # tree size, propagations, timings
      "restored": [i, ...]}                 # sim plans: steps propagated from a restored state
@@ -76,6 +78,8 @@ class Plan:
     predicted_goal_error_mm: float
     path_length_mm: float
     p_fail: np.ndarray | None = None  # (N,) or None without a gate
+    #: (N,) the gate's per-step P(drop) (`FailureGate.step_drop`), None without a gate calibrated for it
+    p_drop: np.ndarray | None = None
     status: str = "exact"
     scenario_file: str | None = None
     model_kind: str | None = None
@@ -116,6 +120,13 @@ class Plan:
             return None
         return float(1.0 - np.prod(1.0 - np.clip(self.p_fail, 0.0, 1.0)))
 
+    @property
+    def p_drop_total(self) -> float | None:
+        """P(the object drops somewhere along the plan): 1 - prod(1 - p_drop) over its steps."""
+        if self.p_drop is None:
+            return None
+        return float(1.0 - np.prod(1.0 - np.clip(self.p_drop, 0.0, 1.0)))
+
     def summary(self) -> dict:
         return {
             "scenario": self.scenario, "planner": self.planner, "model": self.model, "status": self.status,
@@ -126,6 +137,7 @@ class Plan:
             "p_fail_total": None if self.p_fail is None else round(self.p_fail_total, 6),
             "p_fail_max": None if self.p_fail is None or not len(self.p_fail) else float(np.max(self.p_fail)),
             "p_fail_mean": None if self.p_fail is None or not len(self.p_fail) else float(np.mean(self.p_fail)),
+            "p_drop_total": None if self.p_drop is None else round(self.p_drop_total, 6),
         }
 
     # ---- files
@@ -144,6 +156,8 @@ class Plan:
             "predicted_goal_angle_error": self.predicted_goal_angle_error,
             "p_fail": None if self.p_fail is None else [float(p) for p in self.p_fail],
             "p_fail_total": self.p_fail_total,
+            "p_drop": None if self.p_drop is None else [float(p) for p in self.p_drop],
+            "p_drop_total": self.p_drop_total,
             "path_length_mm": float(self.path_length_mm),
             "stats": self.stats,
             "restored": [int(i) for i in self.restored],
@@ -183,15 +197,17 @@ class Plan:
         durations = d.get("durations")
         durations = np.full(n, CONTROL_PERIOD) if durations is None else \
             _vector(durations, n, source, "durations", "positive seconds", above=0.0)
-        pf = d.get("p_fail")
+        pf, pd = d.get("p_fail"), d.get("p_drop")
         if pf is not None:
             pf = _vector(pf, n, source, "p_fail", "probabilities in 0..1", lo=0.0, hi=1.0)
+        if pd is not None:
+            pd = _vector(pd, n, source, "p_drop", "probabilities in 0..1", lo=0.0, hi=1.0)
         return cls(
             scenario=str(need("scenario")), object=str(need("object")), hand=d.get("hand", "blue"),
             model=str(need("model")), planner=str(need("planner")), states=states, actions=actions,
             durations=durations, exact=need("exact", bool), solve_time=_number(d, "solve_time", source, 0.0, lo=0.0),
             predicted_goal_error_mm=_number(d, "predicted_goal_error_mm", source, math.nan, lo=0.0),
-            path_length_mm=_number(d, "path_length_mm", source, math.nan, lo=0.0), p_fail=pf,
+            path_length_mm=_number(d, "path_length_mm", source, math.nan, lo=0.0), p_fail=pf, p_drop=pd,
             status=str(d.get("status", "exact" if d.get("exact") else "approximate")),
             scenario_file=d.get("scenario_file"), model_kind=d.get("model_kind"),
             controls=str(d.get("controls", "discrete")), seed=_seed(d.get("seed", 0), source),

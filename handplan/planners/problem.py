@@ -49,6 +49,7 @@ from ompl import control as oc
 from ompl import util as ou
 
 from handplan.errors import InputError
+from handplan.failure.gate import FailureGate
 from handplan.geometry import CollisionChecker
 from handplan.layout import ACTION_LIMIT, CONTROL_PERIOD, discrete_actions, hand_layout, wrap_angle
 from handplan.planners.belief import BeliefRisk
@@ -161,6 +162,9 @@ class PlanningProblem:
         self.checker = CollisionChecker(self.profile, scenario.obstacles, clearance=self.spec.clearance)
         self.goal = scenario.goal
         self.gate = gate
+        #: P(fail) -> P(drop on this step), what P(no drop) multiplies: the gate's calibrated
+        #: conversion, or P(fail) itself for a gate that has none (an overestimate)
+        self.step_drop = gate.step_drop if isinstance(gate, FailureGate) else (lambda p: np.asarray(p, dtype=float))
         self.threshold = (threshold if threshold is not None else getattr(gate, "threshold", 0.5)) if gate else 1.0
         self.oriented = (not self.profile.circular) and adapter.has_angle
         self.angle_scale = 0.5 * self.profile.bounding_radius if self.oriented else 0.0
@@ -340,7 +344,7 @@ class PlanningProblem:
         valid = ok and (self.gate is None or pf < self.threshold) and self.pose_valid(x, y, a)
         pc, nodrop = 0.0, 1.0
         if self.risk is not None:
-            nodrop = tab.nodrop[key] * (1.0 - pf)
+            nodrop = tab.nodrop[key] * (1.0 - float(self.step_drop(pf)))
             if valid:
                 pc = self.risk.collision(x, y, a, self.adapter.position_cov(nxt))
                 drop = self.robust.drop

@@ -2,13 +2,14 @@
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 from handplan.bench.drop_prone import (ROWS, DropProneConfig, benchmark_scenario, ensemble_for, format_cells,
                                        format_table, gate_for, make_plans, run_cell, summarize)
 from handplan.dynamics import load_model
 from handplan.failure import FailureGate
-from handplan.planners import plan
+from handplan.planners import load_plan, plan
 from handplan.scenario import DROP_PRONE_DIR, SCENARIO_DIR, drop_prone_scenarios, load_scenario, shipped_scenarios
 
 TINY = DropProneConfig(transitions=2000, epochs=3, hidden=(16, 16), calibration_paths=2, gate_transitions=6000,
@@ -74,3 +75,19 @@ def test_the_cell_runner_on_one_trial(tiny):
     assert [s["row"] for s in summary] == [ROWS[1].label, ROWS[3].label]
     assert all(s["runs"] == 1 for s in summary)
     assert ROWS[1].label in format_table(summary) and sc.name in format_cells(cells)
+
+
+def test_a_plan_through_the_gate_multiplies_its_per_step_drop_probability(tiny, tmp_path):
+    _, model, gate = tiny
+    sc = benchmark_scenario(load_scenario(DROP_PRONE_DIR / "cyl35_deep_pocket.yaml"), model, gate)
+    g = FailureGate.load(gate)
+    assert g.per_step  # the benchmark's gate was trained knowing the fail fraction before balancing
+    (p,) = make_plans(sc, "robust", 1, plan_time=2.0, plan_gate=True)
+    assert p.steps > 0 and p.p_fail is not None and p.p_drop is not None
+    np.testing.assert_allclose(p.p_drop, g.step_drop(p.p_fail))
+    assert p.p_drop_total < p.p_fail_total  # the balanced P(fail) multiplied along a plan overstates it
+    assert p.stats["belief"]["p_no_drop"] == pytest.approx(1 - p.p_drop_total)
+    p.save(tmp_path / "plan.json")
+    back = load_plan(tmp_path / "plan.json")
+    np.testing.assert_allclose(back.p_drop, p.p_drop)
+    assert back.summary()["p_drop_total"] == pytest.approx(p.p_drop_total, abs=1e-6)

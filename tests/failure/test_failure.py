@@ -390,3 +390,39 @@ def test_one_resolver_gives_every_caller_its_gate(trained, tmp_path):
     assert FailureGate.resolve(None, {"name": "no gate"}) is None and FailureGate.resolve() is None
     with pytest.raises(InputError, match="not found"):
         FailureGate.resolve(GateSpec(file=tmp_path / "missing.npz", threshold=None))
+
+
+# ----------------------------------------------------------------------------- a per-step P(drop)
+
+def test_a_trained_gate_knows_the_fail_fraction_its_balancing_hid_and_gives_a_per_step_drop(trained, split,
+                                                                                             sim_file, tmp_path):
+    data = load_labelled(sim_file).data
+    clf = trained["knn"]
+    assert clf.per_step and clf.info["base_rate"] == pytest.approx(data.n_fail / len(data))
+    assert clf.info["base_rate"] < 0.05 and clf.info["train_fail_rate"] == pytest.approx(0.5, abs=0.05)
+    back = FailureClassifier.load(clf.save(tmp_path / "knn.npz"))
+    assert back.per_step and back.info["base_rate"] == clf.info["base_rate"]
+    p = clf.p_fail_inputs(_inputs_around(split))
+    h = back.step_drop(p)
+    # far below the balanced P(fail) (a plan of 100 steps at P(fail) 0.3 is not a certain drop), same order
+    assert (h <= p + 1e-12).all() and np.all(np.diff(h[np.argsort(p)]) >= -1e-15)
+    assert FailureGate(back).per_step and FailureGate(back).step_drop(p[:5]) == pytest.approx(h[:5])
+
+
+def test_step_drop_undoes_the_balancing_and_spreads_over_the_label_window(trained):
+    clf = trained["knn"]
+    k = clf.info["k_before"]
+    saved = dict(clf.info)
+    try:
+        clf.info.update(base_rate=0.01, train_fail_rate=0.5)
+        # P(fail) 0.5 on balanced data is the base rate itself, over a window of k + 1 steps
+        assert clf.step_drop(0.5) == pytest.approx(1 - (1 - 0.01) ** (1 / (k + 1)))
+        assert clf.step_drop(0.0) == 0.0 and clf.step_drop(1.0) == 1.0  # a lost object stays certain
+        odds = 9.0 * (0.01 / 0.99)  # P(fail) 0.9: odds 9, scaled by the base rate's odds over training's (1)
+        q = odds / (1 + odds)
+        assert clf.step_drop(0.9) == pytest.approx(1 - (1 - q) ** (1 / (k + 1)))
+        del clf.info["base_rate"]  # a classifier trained before the fraction was kept: P(fail) as it is
+        assert not clf.per_step and clf.step_drop(0.3) == pytest.approx(0.3)
+    finally:
+        clf.info.clear()
+        clf.info.update(saved)
