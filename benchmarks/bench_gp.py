@@ -21,7 +21,9 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from handplan.dynamics.gp import KNNRegressor, LocalGPRegressor, ManifoldGPRegressor, diffusion_map
+from handplan.dynamics.diffusion import diffusion_map
+from handplan.dynamics.gp import LocalGPRegressor, ManifoldGPRegressor
+from handplan.dynamics.knn import KNNRegressor
 from handplan.layout import DISCRETE_ACTIONS
 from handplan.stopping import run_script
 

@@ -7,8 +7,10 @@ import pytest
 from scipy.optimize import check_grad
 from threadpoolctl import threadpool_limits
 
-from handplan.dynamics import gp as G
-from handplan.dynamics.gp import KNNRegressor, LocalGPRegressor, ManifoldGPRegressor
+from handplan.dynamics import ard_gp as G
+from handplan.dynamics.diffusion import diffusion_map
+from handplan.dynamics.gp import LocalGPRegressor, ManifoldGPRegressor
+from handplan.dynamics.knn import KNNRegressor
 from handplan.dynamics.regressor import Regressor, get_regressor_class
 from handplan.layout import DISCRETE_ACTIONS
 
@@ -135,8 +137,8 @@ def test_subspace_diffusion_map_matches_dense_eigh(actions_data):
     gp = actions_data["gp"]
     batch = actions_data["batches"][0]
     P = actions_data["X"][gp.neighbourhoods(batch).k1_sets[0]]
-    fast = G.diffusion_map(P, 3, solver="subspace")
-    dense = G.diffusion_map(P, 3, solver="eigh")
+    fast = diffusion_map(P, 3, solver="subspace")
+    dense = diffusion_map(P, 3, solver="eigh")
     assert fast.iterations <= 10
     np.testing.assert_allclose(fast.lam, dense.lam, rtol=1e-3)
     assert 0 < fast.lam[-1] <= fast.lam[0] < 1

@@ -68,6 +68,7 @@ def get_regressor_class(name: str) -> type:
         # registry) and the GP imports scipy (about 1 s), so they are imported on the first lookup, not by
         # everything that imports the protocol
         import handplan.dynamics.gp  # noqa: F401
+        import handplan.dynamics.knn  # noqa: F401
         import handplan.dynamics.nn  # noqa: F401
     if name not in REGRESSORS:
         raise KeyError(name)
