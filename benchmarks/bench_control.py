@@ -93,7 +93,7 @@ def carrot_sim_steps(scenario_name: str, steps: int, rounds: int) -> None:
     from handplan.control.carrot import CarrotController
     from handplan.control.predictor import StepPredictor
     from handplan.control.reference import Reference
-    from handplan.dynamics.model import SimModel
+    from handplan.dynamics import SimModel
     from handplan.hardware.sim_hand import SimHand
     from handplan.scenario import load_scenario
     from handplan.scenario_start import scenario_start

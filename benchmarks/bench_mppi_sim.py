@@ -23,7 +23,7 @@ from handplan.stopping import run_script
 def step_ms(scenario, samples: int, workers: int, steps: int) -> float:
     from handplan.control.mppi import MPPIController
     from handplan.control.reference import Reference
-    from handplan.dynamics.model import SimModel
+    from handplan.dynamics import SimModel
     from handplan.scenario_start import scenario_start
 
     import numpy as np

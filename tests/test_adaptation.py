@@ -149,7 +149,7 @@ def test_adapt_settings_are_checked():
 
 
 def test_the_sim_model_is_corrected_on_positions(small):
-    from handplan.dynamics.model import SimModel
+    from handplan.dynamics import SimModel
 
     sc, _ = small
     rows, first = held_rows(sc, [(1, 1)] * 12)

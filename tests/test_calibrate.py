@@ -15,7 +15,7 @@ from handplan.calibration.search import cmaes, nelder_mead
 from handplan.collection.sim import replay_paths
 from handplan.data.dataset import Dataset
 from handplan.sim.hand_params import load_hand
-from handplan.dynamics.model import SimModel
+from handplan.dynamics import SimModel
 from handplan.sim.planar_hand import PlanarHand
 from handplan.dynamics.transfer import episode_paths
 from handplan.errors import InputError

@@ -135,7 +135,7 @@ def _looo(rum_dir, *files, extra=()):
 
 @pytest.mark.parametrize("kind", ["folder", "device", "model", "text"])
 def test_leave_one_object_out_names_the_file_that_is_not_paths(rum_dir, tmp_path, capsys, kind):
-    from handplan.dynamics.model import SimModel
+    from handplan.dynamics import SimModel
 
     path = {"folder": tmp_path, "device": Path("/dev/zero"), "model": tmp_path / "sim.npz",
             "text": tmp_path / "notes.txt"}[kind]

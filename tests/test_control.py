@@ -99,7 +99,7 @@ def test_mpc_casadi_step_equals_numpy_and_torch(small_nn):
 
 def test_mpc_refuses_a_model_without_casadi(sim_plan):
     sc, p = sim_plan
-    from handplan.dynamics.model import SimModel
+    from handplan.dynamics import SimModel
 
     with pytest.raises(InputError, match="differentiable"):
         make_controller("mpc", SimModel("cyl35"), Reference.from_plan(p), sc)
@@ -460,7 +460,7 @@ def test_track_and_compare_show_progress_on_stderr(tmp_path, sim_plan, capsys, m
 
 def test_mppi_on_the_sim_spreads_its_rollouts_over_a_pool_with_the_same_result(sim_plan):
     from handplan.control.mppi import SIM_SAMPLES, MPPIController
-    from handplan.dynamics.model import SimModel
+    from handplan.dynamics import SimModel
 
     sc, p = sim_plan
     planar, first, row = scenario_start(sc)
@@ -517,7 +517,7 @@ def test_hand_noise_that_could_make_a_parameter_negative_is_refused_before_any_r
     ({"sigma": float("inf")}, "sigma"), ({"lam": 0}, "lam"), ({"paced": 3}, "paced"), ({"colour": 1}, "colour"),
 ])
 def test_absurd_mppi_options_are_one_line_errors(sim_plan, options, key):
-    from handplan.dynamics.model import SimModel
+    from handplan.dynamics import SimModel
 
     sc, p = sim_plan
     with pytest.raises(InputError) as err:
@@ -646,7 +646,7 @@ def test_the_mpc_spread_term_is_the_members_variance_and_steers_toward_agreement
 
 def test_mppi_member_draws_and_spread_leave_the_sim_mppi_unchanged(sim_plan):
     """With the deterministic sim the risk options are today's MPPI, action for action."""
-    from handplan.dynamics.model import SimModel
+    from handplan.dynamics import SimModel
 
     sc, p = sim_plan
     _, first, row = scenario_start(sc)

@@ -115,7 +115,7 @@ def _assert_one_line_refusal(proc, path: Path) -> None:
 
 @pytest.fixture(scope="module")
 def sim_model_file(tmp_path_factory) -> Path:
-    from handplan.dynamics.model import SimModel
+    from handplan.dynamics import SimModel
 
     path = tmp_path_factory.mktemp("model") / "sim.npz"
     SimModel().save(path)

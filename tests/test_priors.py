@@ -73,7 +73,7 @@ def test_one_model_across_objects_predicts_per_profile_and_round_trips(rum_dir, 
 
 def test_a_model_file_with_a_bad_object_profile_is_refused(rum_dir, tmp_path):
     from handplan.data.header_npz import read_header_npz
-    from handplan.dynamics.model import _write_model
+    from handplan.dynamics.model_files import write_model
 
     _, both = _two_objects(rum_dir)
     path = tmp_path / "m.npz"
@@ -84,7 +84,7 @@ def test_a_model_file_with_a_bad_object_profile_is_refused(rum_dir, tmp_path):
         bad = dict(header, **{field: value})
         for k in ("format", "version"):
             bad.pop(k)
-        _write_model(tmp_path / "bad.npz", bad, arrays)
+        write_model(tmp_path / "bad.npz", bad, arrays)
         with pytest.raises(InputError, match=field):
             load_model(tmp_path / "bad.npz")
 

@@ -26,7 +26,7 @@ from typing import Sequence
 import numpy as np
 
 from handplan.data.paths import smooth_positions
-from handplan.dynamics.model import SimModel
+from handplan.dynamics import SimModel
 from handplan.executor import get_executor
 from handplan.layout import COLUMN_INDEX
 

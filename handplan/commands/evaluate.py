@@ -60,7 +60,7 @@ from handplan.bench.anchors import parse_buckets
 from handplan.commands.train import add_on_off, load_training_data, object_feature_option, parse_index_list
 from handplan.commands.transfer import run_curve
 from handplan.dynamics.loading import load_model
-from handplan.dynamics.model import LearnedModel
+from handplan.dynamics import LearnedModel
 from handplan.dynamics.uncertainty import Capability, require
 from handplan.errors import InputError
 from handplan.commands._flags import add_executor_arguments, executor_from_args

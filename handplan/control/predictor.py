@@ -30,7 +30,7 @@ import json
 
 import numpy as np
 
-from handplan.dynamics.model import SimModel
+from handplan.dynamics import SimModel
 from handplan.dynamics.uncertainty import Capability
 from handplan.errors import InputError
 from handplan.layout import ACTION_DIM, COLUMN_INDEX, STATE_DIM

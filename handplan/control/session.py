@@ -37,7 +37,7 @@ from handplan.control.recovery import StallRecovery
 from handplan.control.reference import Reference
 from handplan.control.runner import TrackResult, run_closed_loop
 from handplan.dynamics.loading import load_model
-from handplan.dynamics.model import SimModel
+from handplan.dynamics import SimModel
 from handplan.dynamics.uncertainty import Capability, model_kind
 from handplan.errors import HandplanError, InputError
 from handplan.hardware.sim_hand import SimHand

@@ -9,7 +9,9 @@
 """
 
 from handplan.dynamics.loading import load_model
-from handplan.dynamics.model import LearnedModel, SimModel, TransitionModel
+from handplan.dynamics.learned import LearnedModel
+from handplan.dynamics.model import TransitionModel
+from handplan.dynamics.sim_model import SimModel
 from handplan.dynamics.uncertainty import Capability, CapabilityError, RolloutDistribution, require
 
 __all__ = ["Capability", "CapabilityError", "LearnedModel", "RolloutDistribution", "SimModel", "TransitionModel",

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from handplan.dynamics.model import LearnedModel
+from handplan.dynamics.learned import LearnedModel
 
 #: mm a position may lie beyond the training range before it counts as outside
 SLACK_MM = 0.5

@@ -9,7 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from handplan.data.header_npz import check_finite, read_header_npz
-from handplan.dynamics.model import MODEL_FORMAT, MODEL_VERSION, LearnedModel, SimModel, TransitionModel
+from handplan.dynamics.learned import LearnedModel
+from handplan.dynamics.model import TransitionModel
+from handplan.dynamics.model_files import MODEL_FORMAT, MODEL_VERSION
+from handplan.dynamics.sim_model import SimModel
 from handplan.dynamics.transfer import TransferredModel
 from handplan.errors import InputError
 

@@ -24,7 +24,7 @@ import time
 import numpy as np
 
 from handplan.data.transitions import new_episode_mask
-from handplan.dynamics.model import usable_rows
+from handplan.dynamics.learned import usable_rows
 
 #: rollout steps per training window
 MULTISTEP_HORIZON = 30

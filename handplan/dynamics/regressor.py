@@ -1,6 +1,6 @@
 """The regressor seam under every learned transition model.
 
-A `LearnedModel` (see `handplan.dynamics.model`) owns everything about
+A `LearnedModel` (see `handplan.dynamics.learned`) owns everything about
 states: feature selection, the initial-grasp context, normalisation and
 delta targets. What it delegates is a plain regression on normalised
 arrays, which is all a regressor implements:

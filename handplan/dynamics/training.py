@@ -52,7 +52,7 @@ from handplan.data.paths import episode_fingerprints
 from handplan.data.rum import split_hand
 from handplan.data.transitions import Episode, new_episode_mask
 from handplan.data.transitions import default_features as transition_default_features
-from handplan.dynamics.model import LearnedModel
+from handplan.dynamics.learned import LearnedModel
 from handplan.dynamics.multistep import multistep_finetune
 from handplan.dynamics.regressor import get_regressor_class
 from handplan.errors import InputError

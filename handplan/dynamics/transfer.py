@@ -62,8 +62,8 @@ import numpy as np
 from handplan.data.paths import EvalPath
 from handplan.data.rum import split_hand
 from handplan.data.transitions import episode_starts, fail_labels
-from handplan.dynamics.model import (DROP_MARGIN_STEPS, LearnedModel, _write_model, saved_learned_parts,
-                                     saved_regressor, saved_vectors)
+from handplan.dynamics.learned import DROP_MARGIN_STEPS, LearnedModel
+from handplan.dynamics.model_files import saved_learned_parts, saved_regressor, saved_vectors, write_model
 from handplan.dynamics.nn import NNRegressor
 from handplan.dynamics.uncertainty import Capability, require
 from handplan.dynamics.training import (REAL_SMOOTH_WINDOW, build_regressor, is_simulated, mirror_augment,
@@ -281,7 +281,7 @@ class TransferredModel(LearnedModel):
         if self.residual is not None:
             arrays.update({f"res/norm/{k}": v for k, v in self.residual.norm.items()})
             arrays.update({f"res/reg/{k}": v for k, v in self.residual.regressor.arrays().items()})
-        _write_model(path, self.header(), arrays)
+        write_model(path, self.header(), arrays)
 
     @classmethod
     def from_saved(cls, header: dict, arrays: dict, source: str) -> "TransferredModel":

@@ -16,8 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from handplan.dynamics import load_model
-from handplan.dynamics.model import TransitionModel
+from handplan.dynamics import TransitionModel, load_model
 from handplan.envs.base import HandEnv
 from handplan.envs.task import EnvOptionError
 from handplan.errors import InputError

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from handplan.dynamics.loading import load_model
-from handplan.dynamics.model import SimModel
+from handplan.dynamics import SimModel
 from handplan.sim.planar_hand import PlanarHand
 from handplan.dynamics.uncertainty import Capability
 from handplan.errors import InputError
