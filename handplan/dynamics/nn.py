@@ -17,26 +17,9 @@ member on its own inputs, so that each member rolls out under its own
 dynamics (``propagation = "members"``). The nets are trained on the mean
 squared error and predict no variance: their spread is epistemic only.
 
-Training (``fit``):
-  * float32 torch on CPU, Adam (decoupled weight decay, i.e. AdamW, when
-    ``weight_decay > 0``), mean-squared error on the normalised targets;
-  * a seeded hold-out split (``val_fraction``) for early stopping: each
-    member keeps its best-validation weights and training ends once no member
-    has improved for ``patience`` epochs (or at ``epochs``);
-  * ReduceLROnPlateau on the ensemble-mean validation loss;
-  * parallel over the cores by batch shards, not by torch's intra-op
-    threads: each minibatch is cut into 2 fixed shards whose gradients are
-    computed on separate Python threads (torch releases the GIL; one intra-op
-    thread during fit) and summed in a fixed order. Intra-op threading
-    synchronises its threads inside every op, and one descheduled thread
-    stalls them all: on the 2-core development machine, with another process
-    busy, 2-thread intra-op training ran 50-100x slower than 1 thread, while
-    the sharded fit slows down to about one core's speed; on idle cores
-    both take about 0.7 s per epoch of 270,000 samples;
-  * deterministic for a seed, whatever the number of threads: numpy
-    generators seeded from ``(seed, member)`` drive initialisation and
-    shuffling, the shards depend on the batch sizes only, torch runs with
-    deterministic algorithms.
+Training (``fit``) is `handplan.dynamics.nn_training.NNTrainer`: float32
+torch on CPU, Adam, early stopping on a seeded hold-out split, the batches
+cut into shards computed on parallel threads; deterministic for a seed.
 
 Inference (``predict``) never touches torch: the weights live as numpy
 arrays with the biases folded into the matrices (activations carry a
@@ -48,8 +31,8 @@ float64 torch forward to ~1e-15; larger batches in float32 (results still
 returned as float64), within 1e-5 * (1 + |y|) of it. On one core of the
 development machine (2x200 net, d_in 8) float32 halves the time from 32 rows
 on (1,000 rows: 0.80 against 1.56 ms) but saves only 1-6 us (7-18 %) below
-that, where float64 keeps its exactness. torch is imported only inside
-``fit`` and ``torch_forward``, casadi only inside ``to_casadi`` (which is
+that, where float64 keeps its exactness. torch is imported only by
+the trainer and ``torch_forward``, casadi only inside ``to_casadi`` (which is
 float64 always).
 """
 
@@ -58,21 +41,16 @@ from __future__ import annotations
 import math
 import os
 import threading
-import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable
 
 import numpy as np
 
+from handplan.dynamics.nn_training import NNTrainer
 from handplan.dynamics.regressor import ProgressFn, register_regressor
 from handplan.dynamics.uncertainty import Capability, CapabilityError
 
 _FORMAT = 1
-# Every training batch (and the validation set) is cut into this many shards
-# whose gradients are computed on separate threads and summed in a fixed
-# order; the number of threads actually used does not change the result.
-_SHARDS = 2
-_MIN_SHARD = 64  # rows: smaller batches are not split
 # Columns evaluated per chunk in `predict` for large batches: a chunk's two
 # 201-row activations (1.6 MB float32, 3.3 MB float64) stay near the 2.5 MB L2
 # of the development machine; on one core 10-15 % faster per row than 4096
@@ -160,15 +138,6 @@ def _predict_pool() -> ThreadPoolExecutor:
 
 
 _CORES = _n_cores()
-
-
-def _shards(start: int, stop: int) -> list[tuple[int, int]]:
-    """Row ranges [a, b) of the shards of rows start..stop (depends on the
-    sizes only, never on the threads available)."""
-    n = stop - start
-    k = max(1, min(_SHARDS, n // _MIN_SHARD))
-    edges = [start + (n * i) // k for i in range(k + 1)]
-    return list(zip(edges[:-1], edges[1:]))
 
 
 def _as_2d(X: np.ndarray, width: int, what: str) -> np.ndarray:
@@ -765,155 +734,12 @@ class NNRegressor:
 
     def fit(self, X: np.ndarray, Y: np.ndarray, *, seed: int | None = None,
             progress: ProgressFn | None = None, should_stop: Callable[[], bool] | None = None) -> "NNRegressor":
-        """Train on (N, d_in) -> (N, d_out) normalised arrays; returns self.
-        `progress(epoch, max_epochs)` is called after every epoch; training ends after the epoch
-        at which `should_stop()` is true (a stop signal: the best weights so far are kept)."""
-        import torch
-
-        X = np.asarray(X, dtype=np.float64)
-        Y = np.asarray(Y, dtype=np.float64)
-        if X.ndim != 2 or Y.ndim != 2 or X.shape[0] != Y.shape[0]:
-            raise ValueError(f"X (N, d_in) and Y (N, d_out) expected, got {X.shape}, {Y.shape}")
-        if not (np.isfinite(X).all() and np.isfinite(Y).all()):
-            raise ValueError("X and Y must be finite")
-        N, d_in = X.shape
-        d_out = Y.shape[1]
+        """Train on (N, d_in) -> (N, d_out) normalised arrays (`handplan.dynamics.nn_training.NNTrainer`);
+        returns self. `progress(epoch, max_epochs)` is called after every epoch; training ends after the
+        epoch at which `should_stop()` is true (a stop signal: the best weights so far are kept)."""
         seed = self.seed if seed is None else int(seed)
-        M = self.ensemble
-
-        tr_idx, va_idx = self.split(N, seed)
-        n_tr, n_val = tr_idx.size, va_idx.size
-        member_rngs = [np.random.default_rng([seed, 2, m]) for m in range(M)]
-        if self.bootstrap:
-            member_sets = [rng.integers(0, n_tr, n_tr) for rng in member_rngs]
-        else:
-            member_sets = [np.arange(n_tr) for _ in range(M)]
-
-        workers = min(self.threads or _n_cores(), _SHARDS)
-        prev_threads = torch.get_num_threads()
-        prev_det = torch.are_deterministic_algorithms_enabled()
-        prev_warn = torch.is_deterministic_algorithms_warn_only_enabled()
-        pool = ThreadPoolExecutor(workers - 1, thread_name_prefix="nn-fit") if workers > 1 else None
-
-        def run(fn, jobs):
-            """fn(*job) for every job, in order; shard 0 on this thread, the
-            rest on the pool (or all here with one worker)."""
-            if pool is None or len(jobs) == 1:
-                return [fn(*job) for job in jobs]
-            futures = [pool.submit(fn, *job) for job in jobs[1:]]
-            return [fn(*jobs[0])] + [f.result() for f in futures]
-
-        t0 = time.perf_counter()
-        try:
-            # one intra-op thread: cores are used by running batch shards in
-            # parallel instead (see the module doc)
-            torch.set_num_threads(1)
-            torch.use_deterministic_algorithms(True, warn_only=True)
-            f32 = torch.float32
-            Xtr = torch.from_numpy(X[tr_idx].astype(np.float32))
-            Ytr = torch.from_numpy(Y[tr_idx].astype(np.float32))
-            Xva = torch.from_numpy(X[va_idx].astype(np.float32))
-            Yva = torch.from_numpy(Y[va_idx].astype(np.float32))
-
-            weights, biases = self._init_weights(d_in, d_out, seed)
-            module = _torch_module_class()(weights, biases, f32)
-            params = list(module.parameters())
-            opt = (torch.optim.AdamW(params, lr=self.lr, weight_decay=self.weight_decay)
-                   if self.weight_decay > 0 else torch.optim.Adam(params, lr=self.lr))
-            sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
-                opt, mode="min", factor=self.lr_factor, patience=self.lr_patience,
-                min_lr=self.min_lr)
-
-            def shard_grad(xb, yb, scale):
-                sse = (module(xb) - yb).square().sum(dim=(1, 2))  # (M,)
-                grads = torch.autograd.grad(sse.sum() * scale, params)
-                return grads, sse.detach()
-
-            def shard_sse(xb, yb):
-                with torch.no_grad():  # grad mode is per thread
-                    return (module(xb) - yb).square().sum(dim=(1, 2)).double()
-
-            best = [p.detach().clone() for p in params]
-            best_val = np.full(M, np.inf)
-            best_epoch = np.zeros(M, dtype=int)
-            hist_train: list[float] = []
-            hist_val: list[float] = []
-            hist_lr: list[float] = []
-            stopped_early = False
-            timed_out = False
-            stopped = False
-            bs = self.batch_size
-            epoch = 0
-            for epoch in range(1, self.epochs + 1):
-                perms = np.stack([s[rng.permutation(n_tr)] for s, rng in zip(member_sets, member_rngs)])
-                pt = torch.from_numpy(perms)
-                Xe, Ye = Xtr[pt], Ytr[pt]  # (M, n_tr, ·), each member in its own order
-                run_sse = torch.zeros(M, dtype=torch.float64)
-                for s in range(0, n_tr, bs):
-                    e = min(s + bs, n_tr)
-                    scale = 1.0 / ((e - s) * d_out)  # shard losses sum to the batch mean
-                    res = run(shard_grad, [(Xe[:, a:b], Ye[:, a:b], scale)
-                                           for a, b in _shards(s, e)])
-                    for i, p in enumerate(params):
-                        g = res[0][0][i]
-                        for other in res[1:]:
-                            g = g + other[0][i]
-                        p.grad = g
-                    opt.step()
-                    for _, sse in res:
-                        run_sse += sse
-                hist_train.append(float(run_sse.sum()) / (n_tr * d_out * M))
-                hist_lr.append(float(opt.param_groups[0]["lr"]))
-
-                if n_val:
-                    sses = run(shard_sse, [(Xva[a:b], Yva[a:b]) for a, b in _shards(0, n_val)])
-                    val = (sum(sses[1:], sses[0]) / (n_val * d_out)).numpy()
-                    hist_val.append(float(val.mean()))
-                    improved = val < best_val * (1.0 - 1e-4)
-                    for m in np.flatnonzero(improved):
-                        for b, p in zip(best, params):
-                            b[m].copy_(p.detach()[m])
-                    best_val = np.where(improved, val, best_val)
-                    best_epoch = np.where(improved, epoch, best_epoch)
-                    sched.step(float(val.mean()))
-                if progress is not None:
-                    progress(epoch, self.epochs)
-                if n_val and (epoch - best_epoch).min() >= self.patience:
-                    stopped_early = epoch < self.epochs
-                    break
-                if self.max_seconds is not None and time.perf_counter() - t0 > self.max_seconds:
-                    timed_out = epoch < self.epochs
-                    break
-                if should_stop is not None and should_stop():
-                    stopped = epoch < self.epochs
-                    break
-
-            final = best if n_val else [p.detach() for p in params]
-            n_layers = len(self.hidden) + 1
-            W_np = [final[i].double().numpy().copy() for i in range(n_layers)]
-            b_np = [final[n_layers + i].double().numpy()[:, 0, :].copy() for i in range(n_layers)]
-        finally:
-            if pool is not None:
-                pool.shutdown()
-            torch.set_num_threads(prev_threads)
-            torch.use_deterministic_algorithms(prev_det, warn_only=prev_warn)
-
-        self._set_weights(W_np, b_np)
-        self.history = {
-            "epochs_run": epoch,
-            "stopped_early": bool(stopped_early),
-            "timed_out": bool(timed_out),
-            "stopped": bool(stopped),
-            "best_val_loss": float(best_val.mean()) if n_val else None,
-            "member_best_val_loss": [float(v) for v in best_val] if n_val else None,
-            "best_epoch": [int(e) for e in best_epoch] if n_val else None,
-            "final_train_loss": hist_train[-1] if hist_train else None,
-            "train_loss": hist_train,
-            "val_loss": hist_val,
-            "lr": hist_lr,
-            "n_train": int(n_tr),
-            "n_val": int(n_val),
-            "seed": seed,
-            "fit_seconds": time.perf_counter() - t0,
-        }
+        trainer = NNTrainer(self, _torch_module_class(), self.threads or _n_cores())
+        weights, biases, history = trainer.fit(X, Y, seed=seed, progress=progress, should_stop=should_stop)
+        self._set_weights(weights, biases)
+        self.history = history
         return self
