@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from handplan.control.adaptation import AdaptSettings, OnlineResidual, residual_for
+from handplan.control.adaptation import AdaptiveController, AdaptSettings, OnlineCorrectedModel, OnlineResidual
 from handplan.control.predictor import StepPredictor
 from handplan.control.drift import Drift, drifting_hand, parse_drift
-from handplan.dynamics import load_model
+from handplan.dynamics import Capability, TransitionModel, load_model
 from handplan.errors import InputError
 from handplan.hardware.sim_hand import SimHand
 from handplan.layout import COLUMN_INDEX, DISCRETE_ACTIONS
@@ -69,16 +69,17 @@ def test_the_residual_learns_a_known_error_of_the_model(small, nn, terms):
     gain = np.zeros((k, 2))
     if terms == "linear":
         gain[0] = (0.2, -0.2)  # x moves 0.2 mm more per unit of (-1, 1): a weaker finger, say
-    pred = StepPredictor(nn, first)
-    pred.adapt(residual_for(nn, AdaptSettings(terms=terms)))
+    model = OnlineCorrectedModel(nn, AdaptSettings(terms=terms))
+    model.start_episode(first)
+    pred = StepPredictor(model, first)
     before, after = [], []
     for t, (row, a) in enumerate(zip(rows[:-1], actions)):
         observed = biased_hand(nn, pred, row, a, bias, gain)
         got = pred.next_positions(row, a[None])[0]
         err = np.hypot(*(got - observed[:2]))
         (before if t < 10 else after).append(err)
-        pred.observe(row, a, observed)
-    stats = pred.adapter.stats()
+        model.observe(row, a, observed)
+    stats = model.residual.stats()
     true_err = np.hypot(bias[0] + gain[0] @ actions.T, bias[1] + gain[1] @ actions.T).mean()
     assert stats["pred_error_base_mm"] == pytest.approx(true_err, rel=1e-6)
     # the correction removes the error (but for the ridge's shrinkage over ~10 steps' memory)
@@ -97,9 +98,11 @@ def test_the_residual_learns_a_known_error_of_the_model(small, nn, terms):
 
 
 def test_the_mpc_casadi_step_adds_the_same_correction(nn):
-    pred = StepPredictor(nn, np.r_[30.0, 100.0, np.zeros(9), 120.0, -110.0])
-    res = residual_for(nn)
-    pred.adapt(res)
+    start = np.r_[30.0, 100.0, np.zeros(9), 120.0, -110.0]
+    model = OnlineCorrectedModel(nn)
+    model.start_episode(start)
+    pred = StepPredictor(model, start)
+    res = model.residual
     res.theta = np.random.default_rng(1).normal(0, 0.05, res.theta.shape)
     f = np.array([[31.0, 101.0, 100.0, -100.0]])[:, :len(nn.features)]
     u = np.array([[0.5, -1.0]])
@@ -107,6 +110,43 @@ def test_the_mpc_casadi_step_adds_the_same_correction(nn):
     step = pred.casadi_step("MX")
     args = [f[0], u[0]] + ([pred.ctx.ravel()] if pred.ctx is not None else []) + [pred.casadi_theta()]
     assert np.allclose(np.asarray(step(*args)).ravel(), want[0], atol=1e-9)
+    # the wrapper's own CasADi form (the coefficients as they are now) and its numpy step agree
+    own = model.to_casadi("MX")
+    assert np.allclose(np.asarray(own(*args[:-1])).ravel(), want[0], atol=1e-9)
+    assert np.allclose(model.predict_features(f, u, pred.ctx), want, atol=1e-12)
+    # a plain model's CasADi step takes theta too, all zeros
+    assert not StepPredictor(nn, start).casadi_theta().any()
+
+
+def test_the_corrected_model_is_a_model_and_the_controller_is_built_on_it(small, nn):
+    from handplan.control.reference import Reference
+    from handplan.control.session import make_controller
+
+    sc, p = small
+    rows, first = held_rows(sc, DISCRETE_ACTIONS[[0, 1, 0, 2]])
+    model = OnlineCorrectedModel(nn)
+    assert isinstance(model, TransitionModel) and model.features == nn.features
+    assert Capability.STEP_CORRECTION in model.capabilities and Capability.STEP_CORRECTION not in nn.capabilities
+    model.start_episode(first)
+    model.residual.theta[-1, :2] = (0.4, -0.2)  # a known constant: 0.4 mm right, 0.2 mm low each step
+    a = DISCRETE_ACTIONS[:3]
+    starts = np.repeat(rows[-1][None], 3, axis=0)
+    plain, corrected = nn.predict(starts, a, first), model.predict(starts, a, first)
+    assert np.allclose(corrected[:, :2] - plain[:, :2], (0.4, -0.2), atol=1e-12)
+    path = model.rollout(rows[-1], np.array([a[0]] * 3), first)
+    assert path.shape == (4, rows.shape[1]) and np.array_equal(path[0], rows[-1])
+    with pytest.raises(InputError, match="not saved"):
+        model.save("never.npz")
+    # make_controller builds the controller on a corrected model: its predictor is never rewired
+    reference = Reference.from_plan(p)
+    ctrl = make_controller("carrot", nn, reference, sc, options={"adapt": True})
+    assert isinstance(ctrl, AdaptiveController) and ctrl.inner.predictor.model is ctrl.model
+    assert isinstance(ctrl.model, OnlineCorrectedModel) and ctrl.model.base is nn
+    ctrl.reset(rows[0], first)
+    for prev, act, row in zip(rows[:-1], DISCRETE_ACTIONS[[0, 1, 0, 2]], rows[1:]):
+        ctrl.act(prev, 0)
+        ctrl.observe(prev, act, row)
+    assert ctrl.adaptation["updates"] == 4
 
 
 def constant_residual_run(settings, b1, b2, jump=60, n=120, noise=0.02, seed=0):
@@ -154,14 +194,15 @@ def test_the_sim_model_is_corrected_on_positions(small):
     sc, _ = small
     rows, first = held_rows(sc, [(1, 1)] * 12)
     sim = SimModel(sc.profile(), sc.hand)
-    pred = StepPredictor(sim, first)
-    pred.adapt(residual_for(sim))
+    model = OnlineCorrectedModel(sim)
+    model.start_episode(first)
+    pred = StepPredictor(model, first)
     a = np.array([1.0, 1.0])
     shift = np.zeros(rows.shape[1])
     shift[[COLUMN_INDEX["x"], COLUMN_INDEX["y"]]] = (0.5, -0.3)  # the hand lands 0.5 mm right, 0.3 mm low
     for row in rows[:-1]:
         observed = sim.predict(row[None], a[None])[0] + shift
-        pred.observe(row, a, observed)
+        model.observe(row, a, observed)
     got = pred.next_positions(rows[-1], a[None])[0]
     want = sim.predict(rows[-1][None], a[None])[0, :2] + shift[:2]
     assert np.hypot(*(got - want)) < 0.1

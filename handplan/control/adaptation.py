@@ -6,10 +6,11 @@ learnt before no longer predicts it. `OnlineResidual` keeps the last
 features minus the model's prediction) and fits r by weighted ridge
 regression, a step of age a weighing `forgetting`^a: with `terms: bias`
 (the default) a constant per feature, with `terms: linear` an affine map
-[f, u, 1] Θ. `StepPredictor` adds the fit to every step the controllers
-predict, so the carrot, the CasADi MPC (its step takes Θ as a parameter),
-MPPI and stall recovery all use the corrected model without code of their
-own; the runner hands every applied step to `AdaptiveController.observe`.
+[f, u, 1] Θ. `OnlineCorrectedModel` is the model plus the fit, a model of
+its own: the carrot, the CasADi MPC (its step takes Θ as a parameter),
+MPPI and stall recovery are built on it and use the corrected model without
+code of their own; the runner hands every applied step to
+`AdaptiveController.observe`, which teaches the model.
 
 Choices, as measured (benchmarks/bench_adapt.py, and the same fits replayed
 on recorded closed-loop runs of NNs on drifting sim hands):
@@ -56,15 +57,21 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
-from handplan.control.predictor import ROW_FEATURES, StepPredictor
+from handplan.control.predictor import StepPredictor
+from handplan.dynamics.model import checked_actions, checked_rows
+from handplan.dynamics.uncertainty import Capability, RolloutDistribution, require
 from handplan.errors import InputError
-from handplan.layout import ACTION_DIM
+from handplan.layout import ACTION_DIM, COLUMN_INDEX, STATE_DIM, wrap_angle
+
+_X, _Y = COLUMN_INDEX["x"], COLUMN_INDEX["y"]
 
 TERMS = ("bias", "linear")
+#: features an online residual of a model without a feature space is fitted on (RUM columns)
+ROW_FEATURES = ("x", "y", "load1", "load2")
 #: typical spreads of the ROW_FEATURES: (inputs over the sim's data, one-step changes), for the fit's scaling
 ROW_SCALES = {"x": (19.0, 0.08), "y": (5.0, 0.06), "load1": (36.0, 0.4), "load2": (42.0, 0.4)}
 
@@ -260,33 +267,235 @@ def residual_for(model, settings: AdaptSettings | None = None) -> OnlineResidual
     return OnlineResidual(in_scale, out_scale, pos=(feats.index("x"), feats.index("y")), settings=settings)
 
 
-class AdaptiveController:
-    """Any controller with a `StepPredictor`, its model corrected online.
+class OnlineCorrectedModel:
+    """`base` with an `OnlineResidual` added to every step it predicts: a `TransitionModel` whose
+    correction is learnt while it runs (`observe`), so that every controller built on it (the
+    carrot, the CasADi MPC, MPPI, stall recovery) predicts with the corrected model.
 
-    The runner calls `observe(prev_row, action, row)` after every applied step; the residual
-    learns from it and the wrapped controller's predictor applies it. `adaptation` gives the
-    figures (updates, re-identifications, mean one-step position error before and after the
-    correction).
+    A base with a feature space (a learned model, `Capability.FEATURE_STEP`): the residual is
+    fitted in its features, scaled by its normalisation, and added to `predict_features`,
+    `predict_member_features` and `step_jacobian`, to the rows of `predict`, `predict_dist` and
+    `rollout_batch` (one corrected step after another), to `to_casadi` (the coefficients as they
+    are now; `Capability.STEP_CORRECTION` gives `base` and `theta` to a caller that builds the step
+    once). `rollout_dist` is the base's spread about the corrected mean (the correction taken as
+    known). A base without one (the pymunk hand as a model): the residual is fitted on the rows'
+    ROW_FEATURES and corrects the predicted positions; over a rollout the corrections add up (they
+    do not feed back into the simulator's state).
+
+    `start_episode(row)` begins an episode (its first state: a model's context) with nothing
+    learnt; `observe(prev_row, action, row)` learns from one applied step. It lives for one run:
+    it is not saved. `kind`, `features`, `layout` and the learned model's `regressor`, `norm`
+    and `context` are the base's.
     """
 
-    def __init__(self, controller, settings: AdaptSettings | None = None):
-        predictor = getattr(controller, "predictor", None)
-        if predictor is None:
+    def __init__(self, base, settings: AdaptSettings | None = None):
+        layout = base.layout
+        if layout.action_dim != ACTION_DIM:
+            raise InputError("adapt", None, f"online adaptation corrects the two-finger T42 so far; this model is "
+                                            f"of a hand of {layout.fingers} fingers")
+        self.base = base
+        self.residual = residual_for(base, settings)
+        self.kind = base.kind
+        self.layout = layout
+        self.features = list(base.features)
+        self.fast = StepPredictor.is_fast(base)
+        self._width = layout.state_dim
+        index = {c: i for i, c in enumerate(layout.columns)}
+        if self.fast:
+            self.context = list(getattr(base, "context", None) or [])
+            self.regressor, self.norm = base.regressor, base.norm
+            self._cidx = [index[c] for c in self.context]
+            self.fidx = np.array([index[f] for f in self.features])
+            self._angles = [j for j, f in enumerate(self.features) if f == "angle"]
+        else:
+            self.context = []
+            self.aidx = np.array([COLUMN_INDEX[f] for f in ROW_FEATURES])
+        caps = base.capabilities
+        self.capabilities = caps | {Capability.STEP_CORRECTION} if Capability.FEATURE_STEP in caps else caps
+        self.start_episode(None)
+
+    @property
+    def theta(self) -> np.ndarray:
+        """The correction's coefficients now: (k + 3, k), next features += [f, u, 1] theta."""
+        return self.residual.theta
+
+    @property
+    def last_failures(self) -> list:
+        """The base's failures of its last call (the pymunk hand's)."""
+        return self.base.last_failures
+
+    # ---- learning
+
+    def start_episode(self, row) -> None:
+        """A new episode from `row`, its first state (the context of a model that uses one): the
+        residual forgets everything."""
+        self.residual.reset()
+        self.episode_start = None if row is None else np.asarray(row, dtype=float).reshape(1, -1)
+        self.ctx = None
+        if self.fast and self.context and row is not None:
+            self.ctx = self.episode_start[:, self._cidx]
+
+    def observe(self, prev_row, action, row) -> None:
+        """One applied step: `action` from `prev_row` led to `row`. Teaches the residual the base's
+        error on it; steps with unseen features (a lost camera frame) are skipped."""
+        prev = np.asarray(prev_row, dtype=float)
+        new = np.asarray(row, dtype=float)
+        a = np.asarray(action, dtype=float).reshape(1, ACTION_DIM)
+        if self.fast:
+            f = prev[self.fidx][None, :]
+            if not np.isfinite(f).all():
+                return
+            base = self.base.predict_features(f, a, self.ctx)[0]
+            self.residual.update(f[0], a[0], base, new[self.fidx])
+            return
+        if not np.isfinite(prev[self.aidx]).all():
+            return
+        base = self.base.predict(prev[None, :STATE_DIM], a, self.episode_start)[0]
+        self.residual.update(prev[self.aidx], a[0], base[self.aidx], new[self.aidx])
+
+    # ---- the feature-space step (a learned base)
+
+    def predict_features(self, feats: np.ndarray, actions: np.ndarray, ctx: np.ndarray | None = None,
+                         with_std: bool = False):
+        """The base's step in feature space plus the correction: (B, k) -> (B, k) (and its std)."""
+        if with_std:
+            mu, sd = self.base.predict_features(feats, actions, ctx, with_std=True)
+            return mu + self.residual.correction(feats, actions), sd
+        return self.base.predict_features(feats, actions, ctx) + self.residual.correction(feats, actions)
+
+    def predict_member_features(self, feats: np.ndarray, actions: np.ndarray,
+                                ctx: np.ndarray | None = None) -> np.ndarray:
+        """Every ensemble member's step (M, B, k), each corrected alike."""
+        return self.base.predict_member_features(feats, actions, ctx) + self.residual.correction(feats, actions)
+
+    def step_jacobian(self, feats: np.ndarray, action: np.ndarray, ctx: np.ndarray | None = None,
+                      members: bool = False):
+        """The base's `step_jacobian` with the correction: next features, d next / d features,
+        d next / d action (per member with `members`)."""
+        nxt, A, B = self.base.step_jacobian(feats, action, ctx, members=members)
+        t, k = self.residual.theta, len(self.features)
+        nxt = nxt + feats @ t[:k] + action @ t[k:k + ACTION_DIM] + t[-1]
+        return nxt, A + t[:k].T, B + t[k:k + ACTION_DIM].T
+
+    def to_casadi(self, kind: str = "SX"):
+        """The corrected step as a CasADi Function (features, action[, context]) -> next features,
+        with the coefficients as they are now."""
+        import casadi as ca
+
+        step = self.base.to_casadi(kind)
+        k, c = len(self.features), len(self.context)
+        sym = {"SX": ca.SX, "MX": ca.MX}[kind]
+        f, u = sym.sym("features", k), sym.sym("action", ACTION_DIM)
+        ctx = sym.sym("context", c) if c else None
+        base = step(f, u, ctx) if c else step(f, u)
+        nxt = base + ca.mtimes(ca.DM(self.residual.theta).T, ca.vertcat(f, u, 1))
+        return ca.Function("corrected_step", [f, u] + ([ctx] if c else []), [nxt])
+
+    # ---- rows
+
+    def _corrected_rows(self, out: np.ndarray, rows: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """`out`, the base's next rows from `rows` under `actions`, with the correction added."""
+        if self.fast:
+            out[:, self.fidx] += self.residual.correction(rows[:, self.fidx], actions)
+            for j in self._angles:
+                out[:, self.fidx[j]] = wrap_angle(out[:, self.fidx[j]])
+        else:
+            c = self.residual.correction(rows[:, self.aidx], actions)
+            ix, iy = self.residual.pos
+            out[:, [_X, _Y]] += c[:, [ix, iy]]
+        return out
+
+    def predict(self, states, actions, episode_start=None) -> np.ndarray:
+        s = checked_rows(states, width=self._width)
+        a = checked_actions(actions, len(s))
+        return self._corrected_rows(self.base.predict(s, a, episode_start), s, a)
+
+    def predict_dist(self, states, actions, episode_start=None) -> tuple[np.ndarray, np.ndarray]:
+        """The base's mean rows, corrected, and its std rows."""
+        require(self, Capability.STEP_UNCERTAINTY)
+        s = checked_rows(states, width=self._width)
+        a = checked_actions(actions, len(s))
+        mean, std = self.base.predict_dist(s, a, episode_start)
+        return self._corrected_rows(mean, s, a), std
+
+    def rollout_batch(self, starts, actions, episode_start=None) -> np.ndarray:
+        """(B, 13) starts, (B, H, 2) actions -> (B, H + 1, 13)."""
+        s = checked_rows(starts, width=self._width)
+        a = np.asarray(actions, dtype=float)
+        if a.ndim != 3 or a.shape[0] != len(s) or a.shape[2] != ACTION_DIM:
+            raise InputError("actions", None, f"expected shape ({len(s)}, H, {ACTION_DIM}), got {a.shape}")
+        if self.fast:  # one corrected step after another
+            out = np.empty((len(s), a.shape[1] + 1, s.shape[1]))
+            out[:, 0] = s
+            for t in range(a.shape[1]):
+                out[:, t + 1] = self.predict(out[:, t], a[:, t], episode_start)
+            return out
+        traj = self.base.rollout_batch(s, a, episode_start)
+        c = [self.residual.correction(traj[:, t, :STATE_DIM][:, self.aidx], a[:, t]) for t in range(a.shape[1])]
+        if c:
+            ix, iy = self.residual.pos
+            steps = np.stack(c, axis=1)[:, :, [ix, iy]]
+            traj[:, 1:, _X] += np.cumsum(steps[:, :, 0], axis=1)
+            traj[:, 1:, _Y] += np.cumsum(steps[:, :, 1], axis=1)
+        return traj
+
+    def rollout(self, start_state, actions, episode_start=None) -> np.ndarray:
+        """(13,) start, (H, 2) actions -> (H + 1, 13) rows, the start first."""
+        a = checked_actions(actions)
+        return self.rollout_batch(checked_rows(start_state, width=self._width)[:1], a[None], episode_start)[0]
+
+    def rollout_dist(self, starts, actions, episode_start=None, **options) -> RolloutDistribution:
+        """The base's distribution along the rollouts (`options` its own), about the corrected mean:
+        its mean rows are `rollout_batch`'s and its samples move with them; its covariance is the
+        base's (the correction is taken as known)."""
+        require(self, Capability.ROLLOUT_UNCERTAINTY)
+        dist = self.base.rollout_dist(starts, actions, episode_start, **options)
+        mean = self.rollout_batch(starts, actions, episode_start)
+        samples = dist.samples
+        if samples is not None:
+            cols = [self.layout.columns.index(f) for f in dist.features]
+            samples = samples + (mean[:, :, cols] - dist.mean[:, :, cols])[:, None]
+        return replace(dist, mean=mean, samples=samples)
+
+    def save(self, path) -> None:
+        raise InputError("model", None, "an online correction lives for one run and is not saved; save its base")
+
+
+class AdaptiveController:
+    """A controller built on an `OnlineCorrectedModel`, told every applied step.
+
+    The runner calls `observe(prev_row, action, row)` after every applied step; the corrected
+    model learns from it, and the controller, which predicts with that model, uses the
+    correction from its next step on. `adaptation` gives the figures (updates,
+    re-identifications, mean one-step position error before and after the correction).
+    """
+
+    def __init__(self, controller, model: OnlineCorrectedModel):
+        if getattr(controller, "predictor", None) is None:
             raise InputError("controller", "adapt", f"{controller.name} predicts nothing: there is no model to adapt")
         self.inner = controller
         self.name = controller.name
-        self.residual = residual_for(predictor.model, settings)
-        predictor.adapt(self.residual)
+        self.model = model
+
+    @classmethod
+    def build(cls, make, model, settings: AdaptSettings | None = None) -> "AdaptiveController":
+        """`make(model)` (a controller on the model it is given) on `model` corrected online."""
+        corrected = OnlineCorrectedModel(model, settings)
+        return cls(make(corrected), corrected)
+
+    @property
+    def residual(self) -> OnlineResidual:
+        return self.model.residual
 
     def reset(self, row, episode_start=None) -> None:
-        self.residual.reset()
+        self.model.start_episode(episode_start if episode_start is not None else row)
         self.inner.reset(row, episode_start)
 
     def act(self, row, step: int):
         return self.inner.act(row, step)
 
     def observe(self, prev_row, action, row) -> None:
-        self.inner.predictor.observe(prev_row, action, row)
+        self.model.observe(prev_row, action, row)
 
     @property
     def adaptation(self) -> dict:

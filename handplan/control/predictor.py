@@ -18,10 +18,10 @@ A simulator steps every sequence in turn; given an executor
 (`handplan.executor`) with several workers, `rollout_positions` splits the
 sequences over them, each worker rebuilding the model once from its header.
 
-With an online residual (`adapt`, `handplan.control.adaptation`) every one
-of them adds its correction to each step the model predicts, and
-`observe(prev_row, action, row)`, called after every applied step, teaches
-it the model's latest error. Without one, predictions are the model's own.
+A model corrected online (`handplan.control.adaptation.OnlineCorrectedModel`)
+is a model like any other: its predictions carry its correction. The CasADi
+step takes the correction's coefficients as a parameter (`casadi_theta()`,
+zeros for a model without one), so that the MPC builds it once.
 """
 
 from __future__ import annotations
@@ -33,11 +33,9 @@ import numpy as np
 from handplan.dynamics import SimModel
 from handplan.dynamics.uncertainty import Capability
 from handplan.errors import InputError
-from handplan.layout import ACTION_DIM, COLUMN_INDEX, STATE_DIM
+from handplan.layout import COLUMN_INDEX
 
 _X, _Y = COLUMN_INDEX["x"], COLUMN_INDEX["y"]
-#: features an online residual of a model without a feature space is fitted on (RUM columns)
-ROW_FEATURES = ("x", "y", "load1", "load2")
 
 
 #: models rebuilt in a pool worker, by header (a worker serves one run's model over and over)
@@ -64,7 +62,6 @@ class StepPredictor:
         self.fast = self.is_fast(model)
         self.has_std = self.fast and Capability.STEP_UNCERTAINTY in model.capabilities
         self.kind = getattr(model, "kind", type(model).__name__)
-        self.adapter = None
         #: the hand's rows and actions (`TransitionModel.layout`): the RUM 13 columns and 2 actions on the T42
         self.layout = model.layout
         self._width, self.action_dim = self.layout.state_dim, self.layout.action_dim
@@ -86,19 +83,6 @@ class StepPredictor:
         header; a learned model steps all sequences at once anyway)?"""
         return isinstance(model, SimModel)
 
-    def adapt(self, residual) -> None:
-        """Correct every prediction from now on with `residual` (an `OnlineResidual`), fitted in
-        the model's feature space, or on its ROW_FEATURES for a model without one."""
-        if self.action_dim != ACTION_DIM:
-            raise InputError("adapt", None, f"online adaptation corrects the two-finger T42 so far; this model is "
-                                            f"of a hand of {self.layout.fingers} fingers")
-        if not self.fast:
-            self.aidx = np.array([COLUMN_INDEX[f] for f in ROW_FEATURES])
-        k = len(self.fidx) if self.fast else len(self.aidx)
-        if residual.k != k:
-            raise InputError("adapt", None, f"the residual has {residual.k} features, the model {k}")
-        self.adapter = residual
-
     def set_episode_start(self, row: np.ndarray | None) -> None:
         """The first state of the episode (the grasp): the context some models need."""
         self.episode_start = None if row is None else np.asarray(row, dtype=float).reshape(1, -1)
@@ -114,20 +98,10 @@ class StepPredictor:
         return np.asarray(row, dtype=float)[self.fidx][None, :]
 
     def _step(self, f: np.ndarray, actions: np.ndarray, with_std: bool = False):
-        """One step in feature space, corrected when adapting."""
+        """One step in feature space."""
         if with_std:
-            mu, sd = self.model.predict_features(f, actions, self.ctx, with_std=True)
-        else:
-            mu, sd = self.model.predict_features(f, actions, self.ctx), None
-        if self.adapter is not None:
-            mu = mu + self.adapter.correction(f, actions)
-        return mu, sd
-
-    def _row_correction(self, rows: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """(B, 2) position correction of a model without a feature space, from RUM rows."""
-        c = self.adapter.correction(rows[:, self.aidx], actions)
-        ix, iy = self.adapter.pos
-        return c[:, [ix, iy]]
+            return self.model.predict_features(f, actions, self.ctx, with_std=True)
+        return self.model.predict_features(f, actions, self.ctx), None
 
     def next_positions(self, row: np.ndarray, actions: np.ndarray, with_std: bool = False):
         """(C, 2) predicted object positions after one step of each action from `row`
@@ -143,8 +117,6 @@ class StepPredictor:
             rows = np.repeat(np.asarray(row, dtype=float)[None, :self._width], len(actions), axis=0)
             es = None if self.episode_start is None else np.repeat(self.episode_start, len(actions), axis=0)
             pos = self.model.predict(rows, actions, es)[:, [_X, _Y]]
-            if self.adapter is not None:
-                pos = pos + self._row_correction(rows, actions)
         return (pos, None) if with_std else pos
 
     def rollout_positions(self, row: np.ndarray, sequences: np.ndarray) -> np.ndarray:
@@ -167,12 +139,7 @@ class StepPredictor:
             rows = np.repeat(np.asarray(row, dtype=float)[None, :self._width], K, axis=0)
             es = None if self.episode_start is None else np.repeat(self.episode_start, K, axis=0)
             traj = self.model.rollout_batch(rows, seq, es)  # (K, H + 1, 13)
-        pos = traj[:, 1:, :][:, :, [_X, _Y]]
-        if self.adapter is not None:
-            # the simulator's state cannot take the corrections: they add up along the rollout
-            steps = [self._row_correction(traj[:, t, :STATE_DIM], seq[:, t]) for t in range(H)]
-            pos = pos + np.cumsum(np.stack(steps, axis=1), axis=1)
-        return pos
+        return traj[:, 1:, :][:, :, [_X, _Y]]
 
     def rollout_spread(self, row: np.ndarray, sequences: np.ndarray,
                        draws: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -197,8 +164,6 @@ class StepPredictor:
                 var[:, t] = np.sum(sd[:, xy] ** 2, axis=1)
             else:
                 each = self.model.predict_member_features(f, seq[:, t], self.ctx)
-                if self.adapter is not None:
-                    each = each + self.adapter.correction(f, seq[:, t])
                 var[:, t] = np.sum(np.var(each[:, :, xy], axis=0), axis=1)
                 nxt = each[draws[:, t], picked]
             f = nxt
@@ -212,37 +177,17 @@ class StepPredictor:
             return int(self.model.regressor.ensemble)
         return 1
 
-    def observe(self, prev_row: np.ndarray, action, row: np.ndarray) -> None:
-        """One applied step: `action` from `prev_row` led to `row`. Teaches the residual (if any)
-        the model's error on it; steps with unseen features (a lost camera frame) are skipped."""
-        if self.adapter is None:
-            return
-        prev = np.asarray(prev_row, dtype=float)
-        new = np.asarray(row, dtype=float)
-        a = np.asarray(action, dtype=float).reshape(1, ACTION_DIM)
-        if self.fast:
-            f = self.features_of(prev)
-            if not np.isfinite(f).all():
-                return
-            base = self.model.predict_features(f, a, self.ctx)[0]
-            self.adapter.update(f[0], a[0], base, new[self.fidx])
-            return
-        if not np.isfinite(prev[self.aidx]).all():
-            return
-        es = self.episode_start
-        base = self.model.predict(prev[None, :STATE_DIM], a, es)[0]
-        self.adapter.update(prev[self.aidx], a[0], base[self.aidx], new[self.aidx])
-
     # ---- the CasADi MPC's step
 
     def casadi_step(self, kind: str = "MX"):
         """The model's step as a CasADi Function (features, action[, context], theta) -> next
-        features, plus the online correction [f, u, 1] theta (theta the (k + 3) x k residual
-        coefficients flattened column-major; `casadi_theta()` gives the current ones, zeros
-        without a residual)."""
+        features, plus the online correction [f, u, 1] theta (theta the (k + 3) x k coefficients
+        flattened column-major; `casadi_theta()` gives the current ones: a model corrected online
+        (`Capability.STEP_CORRECTION`) has its own, any other zeros)."""
         import casadi as ca
 
-        step = self.model.to_casadi(kind)
+        corrected = Capability.STEP_CORRECTION in self.model.capabilities
+        step = (self.model.base if corrected else self.model).to_casadi(kind)
         k, c = len(self.fidx), len(getattr(self.model, "context", []) or [])
         sym = {"SX": ca.SX, "MX": ca.MX}[kind]
         f, u = sym.sym("features", k), sym.sym("action", self.action_dim)
@@ -257,18 +202,13 @@ class StepPredictor:
     def step_jacobian(self, feats: np.ndarray, action: np.ndarray, members: bool = False):
         """`casadi_step` in numpy, with its Jacobian (models declaring `Capability.JACOBIAN`): (k,)
         features, (2,) action -> next features (k,), d next / d features (k, k), d next / d action
-        (k, 2), the online correction included; with `members`, every ensemble member on its own
-        (M, k) features -> (M, k), (M, k, k), (M, k, 2)."""
+        (k, 2), a model's online correction included; with `members`, every ensemble member on its
+        own (M, k) features -> (M, k), (M, k, k), (M, k, 2)."""
         ctx = None if self.ctx is None else self.ctx[0]
-        nxt, A, B = self.model.step_jacobian(feats, action, ctx, members=members)
-        if self.adapter is not None:
-            t, k = self.adapter.theta, len(self.fidx)
-            nxt = nxt + feats @ t[:k] + action @ t[k:k + ACTION_DIM] + t[-1]
-            A, B = A + t[:k].T, B + t[k:k + ACTION_DIM].T
-        return nxt, A, B
+        return self.model.step_jacobian(feats, action, ctx, members=members)
 
     def casadi_theta(self) -> np.ndarray:
+        if Capability.STEP_CORRECTION in self.model.capabilities:
+            return self.model.theta.ravel(order="F")
         k = len(self.fidx)
-        if self.adapter is None:
-            return np.zeros((k + self.action_dim + 1) * k)
-        return self.adapter.theta.ravel(order="F")
+        return np.zeros((k + self.action_dim + 1) * k)

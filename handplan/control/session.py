@@ -149,11 +149,14 @@ def make_controller(kind: str, model, reference: Reference, scenario, gate=None,
     opts = dict(cs.options if options is None else options)
     recover = bool(opts.pop("recover", False))
     adapt = opts.pop("adapt", False)
-    ctrl = _make(kind, model, reference, scenario, gate, opts)
     if adapt is not False and adapt is not None:
         if kind == "open-loop":
             raise InputError("controller.options", "adapt", "open loop predicts nothing: there is no model to adapt")
-        ctrl = AdaptiveController(ctrl, AdaptSettings.from_options(adapt))
+        # the controller is built on the model corrected online, and told every applied step
+        ctrl = AdaptiveController.build(lambda m: _make(kind, m, reference, scenario, gate, opts), model,
+                                        AdaptSettings.from_options(adapt))
+    else:
+        ctrl = _make(kind, model, reference, scenario, gate, opts)
     if recover:
         if kind == "open-loop":
             raise InputError("controller.options", "recover", "open loop has nothing to recover")

@@ -15,6 +15,10 @@ names its `features`. What it can do beyond the mean it declares in
 - `JACOBIAN`: `step_jacobian`, the same step (no box clip, as `to_casadi`) and its Jacobian in
   numpy, for the mean and for each ensemble member (a ReLU net is piecewise linear: its Jacobian
   is the product of its weight matrices masked by the active units; the MPC's fast path).
+- `STEP_CORRECTION`: a model that is its `base` plus a correction affine in
+  [features, action, 1] whose coefficients `theta` ((k + 3) x k) change while
+  it runs (the online residual, `handplan.control.adaptation`); a caller that
+  builds the step once (the CasADi MPC) takes `base` and passes `theta` anew.
 
 The simulator is deterministic and declares none of them; a planner that
 wants a distribution from any model takes `RolloutDistribution.point` of its
@@ -49,6 +53,7 @@ class Capability(enum.Enum):
     ROLLOUT_UNCERTAINTY = "predictive distribution through a rollout (rollout_dist)"
     CASADI = "differentiable CasADi form of its step (to_casadi)"
     JACOBIAN = "numpy Jacobian of its step, of the mean and of each member (step_jacobian)"
+    STEP_CORRECTION = "a correction [features, action, 1] theta of its base's step, learnt as it runs (base, theta)"
 
 
 NONE: frozenset = frozenset()
