@@ -19,6 +19,7 @@ RUM one, which has none). Actions are in R^d.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -129,5 +130,15 @@ def column_indices(names) -> list[int]:
 
 
 def wrap_angle(a):
-    """Angles (rad, scalar or array) wrapped into [-pi, pi)."""
+    """Angles (rad, scalar or array) wrapped into [-pi, pi): the one angle wrap of the package
+    (a Python float comes back a float, by the same IEEE operations)."""
+    if type(a) is float:
+        return (a + math.pi) % (2 * math.pi) - math.pi
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def body_angle(a: float) -> float:
+    """The angle (rad, in (-pi, pi]) of a body the simulator has turned by `a` in all: the angle
+    of its rotation, atan2(sin a, cos a), as the sim's rows report it (one float, for the sim's
+    step; `wrap_angle` wraps arrays, and may differ from this in the last bit)."""
+    return math.atan2(math.sin(a), math.cos(a))

@@ -68,7 +68,7 @@ from handplan.sim.hand_params import PRESETS, load_hand
 from handplan.errors import InputError, shown
 from handplan.files import read_text
 from handplan.geometry import CollisionChecker
-from handplan.layout import ACTION_LIMIT, T42_LAYOUT, StateLayout, hand_layout
+from handplan.layout import ACTION_LIMIT, T42_LAYOUT, StateLayout, hand_layout, wrap_angle
 from handplan.objects import OBJECT_NAMES, convex_decomposition, get_object, is_simple, polygon_area
 from handplan.yamlfile import load_yaml
 
@@ -124,8 +124,7 @@ class Goal:
         pos = math.hypot(x - self.position[0], y - self.position[1])
         if self.angle is None or angle is None:
             return pos, None
-        d = (angle - self.angle + math.pi) % (2 * math.pi) - math.pi
-        return pos, abs(d)
+        return pos, abs(wrap_angle(angle - self.angle))
 
     def satisfied(self, x: float, y: float, angle: float | None = None) -> bool:
         pos, ang = self.error(x, y, angle)

@@ -9,7 +9,7 @@ import pytest
 from handplan.bench import evaluate as ev
 from handplan.bench.anchors import reference_gp, reference_gp_bucket, reference_key
 from handplan.cli import main
-from handplan.data.paths import EvalPath, paths_from_file, smooth_positions
+from handplan.data.paths import EvalPath, paths_from_file, smooth_positions, smooth_series
 from handplan.dynamics import load_model
 from handplan.dynamics.uncertainty import fit_variance_scale, region_scores, window_coverage, window_nll
 
@@ -180,3 +180,27 @@ def test_train_stores_a_variance_scale_the_model_applies(rum_dir, tmp_path):
     raw = model.rollout_dist(starts, acts, raw=True).cov
     assert raw[:, -1].any()
     np.testing.assert_allclose(model.rollout_dist(starts, acts).cov, 2.5 * raw)
+
+
+def test_one_smoother_bridges_gaps_or_leaves_them_out():
+    rng = np.random.default_rng(0)
+    v = np.cumsum(rng.normal(0, 0.3, 80))
+    full = smooth_series(v, 21)
+    assert np.array_equal(full, smooth_series(v, 21, bridge=False))  # no gap: the same either way
+    assert np.array_equal(smooth_positions(np.column_stack([v, -v]), 21)[:, 1], smooth_series(-v, 21))
+    gap = v.copy()
+    gap[30:40] = np.nan
+    bridged, dropped = smooth_series(gap, 21), smooth_series(gap, 21, bridge=False)
+    assert np.isnan(bridged[30:40]).all() and np.isnan(dropped[30:40]).all()  # unseen steps stay unseen
+    # bridged, the steps after the gap keep their place in time; left out, they close up on the ones before
+    filled = gap.copy()
+    filled[30:40] = np.interp(np.arange(30, 40), [29, 40], [gap[29], gap[40]])
+    assert np.allclose(bridged[41:], smooth_series(filled, 21)[41:])
+    kept = np.r_[gap[:30], gap[40:]]
+    assert np.allclose(dropped[40:], smooth_series(kept, 21)[30:])
+    # an angle is smoothed unwrapped: a path turning through pi is not pulled back to zero
+    turn = np.linspace(2.8, 3.6, 50)
+    wrapped = (turn + np.pi) % (2 * np.pi) - np.pi
+    got = smooth_series(wrapped, 9, angle=True)
+    assert np.allclose(np.unwrap(got), np.unwrap(smooth_series(turn, 9)), atol=1e-12)
+    assert np.abs(got).max() <= np.pi

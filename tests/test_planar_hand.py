@@ -11,7 +11,7 @@ import pytest
 
 from handplan.sim.hand_params import load_hand
 from handplan.sim.planar_hand import PlanarHand
-from handplan.layout import STATE_DIM
+from handplan.layout import STATE_DIM, body_angle, wrap_angle
 from handplan.objects import OBJECT_NAMES
 
 
@@ -316,3 +316,16 @@ def test_steps_go_around_pymunks_python_code():
     hand.set_state(state)
     after_rebuild = pymunk_calls(steps)
     assert after_rebuild["step"] == 1 and set(after_rebuild) <= {"step", "add", "body_type", "mass", "moment"}
+
+
+def test_the_sims_angle_and_the_angle_wrap():
+    rng = np.random.default_rng(0)
+    turns = rng.uniform(-30.0, 30.0, 2000)
+    seen = np.array([body_angle(float(a)) for a in turns])
+    assert (np.abs(seen) <= np.pi).all()
+    assert np.allclose(np.cos(seen), np.cos(turns)) and np.allclose(np.sin(seen), np.sin(turns))
+    # the wrap of a float is the wrap of the array, bit for bit, and at most a last bit from the sim's angle
+    assert np.array_equal([wrap_angle(float(a)) for a in turns], wrap_angle(turns))
+    assert type(wrap_angle(1.0)) is float and wrap_angle(np.pi) == -np.pi
+    inside = np.abs(seen) < np.pi - 1e-9
+    assert np.allclose(wrap_angle(turns)[inside], seen[inside], rtol=0, atol=1e-13)

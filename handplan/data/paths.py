@@ -15,7 +15,7 @@ from scipy.ndimage import median_filter, uniform_filter1d
 
 from handplan.data.dataset import load_any
 from handplan.data.rum import parse_rum_name, read_validation_paths
-from handplan.layout import T42_LAYOUT, StateLayout
+from handplan.layout import T42_LAYOUT, StateLayout, wrap_angle
 
 #: the reference smooths real paths over about 2 s (21 steps at 10 Hz) before scoring against them
 SMOOTH_WINDOW = 21
@@ -81,22 +81,53 @@ def starts_trained_on(info: dict, starts) -> list[int]:
     return [i for i, row in enumerate(starts) if start_fingerprint(row) in seen] if seen else []
 
 
-def smooth_positions(xy: np.ndarray, window: int = SMOOTH_WINDOW) -> np.ndarray:
-    """(M, 2) positions smoothed by a centred moving median, then a moving mean.
+def smooth_series(v: np.ndarray, window: int, *, angle: bool = False, bridge: bool = True) -> np.ndarray:
+    """The one smoother: a series (M,) or (M, c) along its steps (axis 0), a centred moving median
+    over `window` steps, then a moving mean (at the ends the nearest value repeats).
 
-    Steps without a position (NaN: the tracker lost a marker) are bridged linearly for the filters, so
-    they do not spread over whole windows, and stay NaN in the result: they are not scored."""
-    if window <= 1 or len(xy) < 3:
-        return xy.copy()
-    lost = ~np.isfinite(xy)
-    filled = xy.copy()
-    for c in range(xy.shape[1]):
-        have = np.flatnonzero(~lost[:, c])
+    Steps without a value (NaN) stay NaN. For the filters they are bridged linearly (`bridge`: a gap
+    shifts no step in time and does not spread over whole windows; what the evaluation scores
+    against), or left out (`bridge=False`, 1-D only: the finite steps smoothed as one series; what
+    training's targets are). `angle`: the series is an angle (rad), unwrapped for the filters and
+    wrapped back. A series too short to smooth (bridged: under 3 steps; left out: under 3 finite
+    ones) comes back as it is; a bridged column with no value at all, as NaN throughout.
+    """
+    v = np.asarray(v, dtype=float)
+    if not bridge:
+        out = v.copy()
+        ok = np.isfinite(v)
+        if ok.sum() < 3:
+            return out
+        w = np.unwrap(v[ok]) if angle else v[ok]
+        w = _median_then_mean(w, window)
+        out[ok] = wrap_angle(w) if angle else w
+        return out
+    if window <= 1 or len(v) < 3:
+        return v.copy()
+    lost = ~np.isfinite(v)
+    filled = v.copy()
+    cols, lost_cols = filled.reshape(len(v), -1), lost.reshape(len(v), -1)
+    for c in range(cols.shape[1]):
+        have = np.flatnonzero(~lost_cols[:, c])
         if len(have) == 0:
-            return np.full_like(xy, np.nan)
-        if len(have) < len(xy):
-            filled[:, c] = np.interp(np.arange(len(xy)), have, xy[have, c])
-    med = median_filter(filled, size=(window, 1), mode="nearest")
-    out = uniform_filter1d(med, size=window, axis=0, mode="nearest")
+            return np.full_like(v, np.nan)
+        if len(have) < len(v):
+            cols[:, c] = np.interp(np.arange(len(v)), have, cols[have, c])
+    if angle:
+        filled = np.unwrap(filled, axis=0)
+    out = _median_then_mean(filled, window)
+    if angle:
+        out = wrap_angle(out)
     out[lost] = np.nan
     return out
+
+
+def _median_then_mean(v: np.ndarray, window: int) -> np.ndarray:
+    med = median_filter(v, size=(window,) + (1,) * (v.ndim - 1), mode="nearest")
+    return uniform_filter1d(med, size=window, axis=0, mode="nearest")
+
+
+def smooth_positions(xy: np.ndarray, window: int = SMOOTH_WINDOW) -> np.ndarray:
+    """(M, 2) positions (or any (M, c) columns) smoothed as the evaluation scores against them
+    (`smooth_series`, gaps bridged): a centred moving median, then a moving mean."""
+    return smooth_series(xy, window)

@@ -48,7 +48,7 @@ from typing import Sequence
 import numpy as np
 
 from handplan.data.dataset import Dataset
-from handplan.data.paths import episode_fingerprints
+from handplan.data.paths import episode_fingerprints, smooth_series
 from handplan.data.rum import split_hand
 from handplan.data.transitions import Episode, new_episode_mask
 from handplan.data.transitions import default_features as transition_default_features
@@ -56,7 +56,7 @@ from handplan.dynamics.learned import LearnedModel
 from handplan.dynamics.multistep import multistep_finetune
 from handplan.dynamics.regressor import get_regressor_class
 from handplan.errors import InputError
-from handplan.layout import COLUMN_INDEX, T42_LAYOUT, wrap_angle
+from handplan.layout import COLUMN_INDEX, T42_LAYOUT
 from handplan.objects import OBJECT_NAMES, PROFILE_DESCRIPTOR, get_object
 
 #: model kinds of `handplan train` and the regressor each one builds
@@ -97,22 +97,6 @@ def is_simulated(dataset) -> bool:
     return meta.get("strategy") in _SIM_STRATEGIES and not meta.get("collected_on")
 
 
-def _smooth_series(v: np.ndarray, window: int, angle: bool) -> np.ndarray:
-    """Moving median then moving mean of the finite entries of a 1-D series."""
-    from scipy.ndimage import median_filter, uniform_filter1d
-
-    out = v.copy()
-    ok = np.isfinite(v)
-    if ok.sum() < 3:
-        return out
-    w = v[ok]
-    if angle:
-        w = np.unwrap(w)
-    w = uniform_filter1d(median_filter(w, size=window, mode="nearest"), size=window, mode="nearest")
-    out[ok] = wrap_angle(w) if angle else w
-    return out
-
-
 def smooth_trajectories(dataset, window: int = REAL_SMOOTH_WINDOW, columns: Sequence[str] = SMOOTHED_COLUMNS):
     """A copy of `dataset` with `columns` of states and next states smoothed along each episode.
 
@@ -128,8 +112,8 @@ def smooth_trajectories(dataset, window: int = REAL_SMOOTH_WINDOW, columns: Sequ
         rows = np.arange(a, b)[~dataset.failed[a:b]]
         for c in columns:
             j = COLUMN_INDEX[c]
-            states[a:b, j] = _smooth_series(states[a:b, j], window, c == "angle")
-            nexts[rows, j] = _smooth_series(nexts[rows, j], window, c == "angle")
+            states[a:b, j] = smooth_series(states[a:b, j], window, angle=c == "angle", bridge=False)
+            nexts[rows, j] = smooth_series(nexts[rows, j], window, angle=c == "angle", bridge=False)
     return Dataset(states=states, actions=dataset.actions, next_states=nexts, failed=dataset.failed,
                    episode=dataset.episode, metadata=dict(dataset.metadata))
 

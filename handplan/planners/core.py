@@ -22,7 +22,7 @@ from handplan import stopping
 from handplan.errors import InputError
 from handplan.failure import FailureGate
 from handplan.geometry import CollisionChecker
-from handplan.layout import CONTROL_PERIOD
+from handplan.layout import CONTROL_PERIOD, wrap_angle
 from handplan.planners.belief import belief_adapter
 from handplan.planners.models import resolve_model
 from handplan.planners.plan_file import Plan, PlanTree
@@ -202,7 +202,7 @@ def _make_plan(problem, sc, label, spec, end_key, exact, solve_time, stats) -> P
     err = math.hypot(x - sc.goal.position[0], y - sc.goal.position[1])
     ang_err = None
     if sc.goal.angle is not None and problem.oriented:
-        ang_err = abs((a - sc.goal.angle + math.pi) % (2 * math.pi) - math.pi)
+        ang_err = abs(wrap_angle(a - sc.goal.angle))
     if exact and not sc.goal.satisfied(x, y, a if problem.oriented else None):
         exact = False
     pf = None

@@ -36,6 +36,7 @@ from handplan.dynamics import SimModel
 from handplan.sim.planar_hand import PlanarHand
 from handplan.dynamics.uncertainty import Capability
 from handplan.errors import InputError
+from handplan.layout import body_angle
 from handplan.planners.space import grip_pair, load_signs
 from handplan.sim.hand_params import load_hand
 
@@ -75,7 +76,7 @@ class SimAdapter:
     def pose(self, ms) -> tuple[float, float, float]:
         k = self._obj
         a = float(ms[k + 2])
-        return float(ms[k]), float(ms[k + 1]), math.atan2(math.sin(a), math.cos(a))
+        return float(ms[k]), float(ms[k + 1]), body_angle(a)
 
     def step(self, ms: np.ndarray, action: np.ndarray, key: int | None = None) -> tuple[np.ndarray, bool]:
         """One step of `ms` (the state stored under table key `key`); the caller sets `held` afterwards."""

@@ -246,7 +246,7 @@ class PlanningProblem:
         g = self.goal
         d = math.hypot(x - g.position[0], y - g.position[1])
         if g.angle is not None and self.oriented:
-            e = abs((a - g.angle + math.pi) % (2 * math.pi) - math.pi)
+            e = abs(wrap_angle(a - g.angle))
             d = max(d, e * g.tolerance / g.angle_tolerance)
         return d
 

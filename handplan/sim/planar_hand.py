@@ -40,7 +40,7 @@ from pymunk._chipmunk import lib as _cp
 
 from handplan.sim.hand_params import HandParams, load_hand
 from handplan.errors import InputError
-from handplan.layout import hand_layout
+from handplan.layout import body_angle, hand_layout
 from handplan.objects import get_object
 
 # collision categories
@@ -368,9 +368,9 @@ class PlanarHand:
         body = self.body._body
         pos, angle = _cp_position(body), _cp_angle(body)
         if not self._observes_actuators:
-            return np.array([pos.x, pos.y, math.atan2(math.sin(angle), math.cos(angle)),
+            return np.array([pos.x, pos.y, body_angle(angle),
                              *self._marker_values(), *self._load_values()])
-        return np.array([pos.x, pos.y, math.atan2(math.sin(angle), math.cos(angle)),
+        return np.array([pos.x, pos.y, body_angle(angle),
                          *self._marker_values(), *self._load_values(), *self.phi.tolist()])
 
     def contacts(self) -> np.ndarray:
