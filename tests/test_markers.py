@@ -16,7 +16,8 @@ from handplan.hardware.camera import (ImageFolder, Intrinsics, LiveCamera, Video
                                       open_camera, save_intrinsics)
 from handplan.hardware.marker_layout import (MarkerLayout, MarkerSpec, load_marker_layout,  # noqa: E402
                                             square_corners)
-from handplan.hardware.markers import MarkerTracker, edge_refined_corners, open_pose_source  # noqa: E402
+from handplan.hardware.marker_edges import edge_refined_corners  # noqa: E402
+from handplan.hardware.markers import MarkerTracker, open_pose_source  # noqa: E402
 from handplan.hardware.pose import PoseSource  # noqa: E402
 from handplan.emulator.camera import synthetic_pose_source, DEFAULT_INTRINSICS, SyntheticCamera  # noqa: E402
 

@@ -16,12 +16,12 @@ Per frame:
 
 1. detect the markers (OpenCV ArUco, sub-pixel corners);
 2. refine each marker's corners by fitting straight lines to its four edges
-   (`edge_refined_corners`: a few hundredths of a pixel, where corner-based
+   (`marker_edges.edge_refined_corners`: a few hundredths of a pixel, where corner-based
    refinement is off by tenths on turned markers), undistorted by the lens model;
 3. start from the base marker's pose (`solvePnP`, IPPE for squares) and cut the
    rays through every other marker's corners with that marker's plane;
 4. fit the camera pose and every marker's in-plane pose (x, y, angle) to all
-   corners at once (`fit_marker_plane`). A lone square fixes its own tilt
+   corners at once (`marker_plane.fit_marker_plane`). A lone square fixes its own tilt
    poorly when seen head-on, which would shift far markers by a millimetre;
    the spread of all markers fixes it well. A marker that does not fit the
    others (partly hidden, wrong size or height) is left out and reported.
@@ -52,8 +52,10 @@ import numpy as np
 from handplan.errors import HandplanError, InputError
 from handplan.hardware.camera import (FrameSource, Intrinsics, import_cv2, load_intrinsics, open_camera,
                                      to_gray, undistort_points)
-from handplan.hardware.marker_layout import (FINGER_NAMES, MarkerLayout, MarkerSpec, aruco_dictionary,
+from handplan.hardware.marker_edges import edge_refined_corners
+from handplan.hardware.marker_layout import (FINGER_NAMES, MarkerLayout, aruco_dictionary,
                                             load_marker_layout, square_corners, validate_layout)
+from handplan.hardware.marker_plane import fit_marker_plane, pose_on_plane
 from handplan.hardware.pose import PoseReading
 from handplan.layout import wrap_angle
 
@@ -319,235 +321,6 @@ class MarkerTracker:
         """(4, 2) corners as undistorted normalized image coordinates (rays z = 1)."""
         refined = edge_refined_corners(image, quad, self._cells, self.intrinsics)
         return refined if refined is not None else undistort_points(quad, self.intrinsics)
-
-
-_MIN_EDGE_CONTRAST = 10.0  # grey levels between the black border and the white margin
-_PROFILE_STEP = 0.25  # px between samples across an edge  # grey levels between the black border and the white margin
-
-
-def edge_refined_corners(image: np.ndarray, quad: np.ndarray, cells: int, intrinsics: Intrinsics) -> np.ndarray | None:
-    """A marker's corners from straight lines fitted to its four edges.
-
-    Gradient-based corner refinement (cornerSubPix) is biased by a few tenths of
-    a pixel on sharp, rotated corners; an edge is located without bias by the
-    centroid of the intensity gradient across it, and a line through tens of
-    such points is far steadier than one corner. Edge points are undistorted
-    before the fit, so lines are straight even through a distorting lens.
-
-    image: (H, W) uint8; quad: (4, 2) corners from the detector (clockwise in the
-    image, starting top-left of the marker); cells: black-square side in cells.
-    Returns (4, 2) undistorted normalized coordinates, or None when an edge is
-    too short, too faint or partly outside the image (the caller falls back).
-    """
-    cv2 = import_cv2()
-    quad = np.asarray(quad, dtype=np.float64).reshape(4, 2)
-    side = np.roll(quad, -1, axis=0) - quad  # side i runs from corner i to corner i+1
-    length = np.linalg.norm(side, axis=1)
-    if length.min() < 3.0 * cells:
-        return None  # under 3 px per cell: too small to fit edges
-    d = side / length[:, None]
-    normal = np.column_stack([d[:, 1], -d[:, 0]])  # outward: the corners run clockwise in the image
-    # half-width of the profile across an edge: inside the black border and the white margin
-    half = float(np.clip(0.4 * length.mean() / cells, 1.5, 6.0))
-    offsets = np.arange(-half, half + 1e-9, _PROFILE_STEP)
-    mids = 0.5 * (offsets[:-1] + offsets[1:])
-    # a taper keeps the noise at the profile's far ends (long levers) from pulling the
-    # centroid; re-centring the profile on the edge keeps the taper from biasing it
-    taper = np.cos(0.5 * np.pi * mids / (half + _PROFILE_STEP)) ** 2
-    n_along = int(np.clip(length.min() / 2.0, 6, 40))
-    t = np.linspace(0.12, 0.88, n_along)  # keep clear of the corners, where two edges meet
-    on_edge = quad[:, None, :] + t[None, :, None] * side[:, None, :]  # (4, N, 2)
-
-    # a float crop around the marker, so interpolated intensities are not rounded
-    pad = 2.0 * half + 2.0  # the profile's reach once re-centred
-    x0, y0 = np.floor(quad.min(axis=0) - pad).astype(int)
-    x1, y1 = np.ceil(quad.max(axis=0) + pad).astype(int) + 1
-    h, w = image.shape[:2]
-    if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
-        return None
-    crop = image[y0:y1, x0:x1].astype(np.float32)
-
-    shift = np.zeros((4, n_along))
-    good = np.zeros((4, n_along), dtype=bool)
-    for _ in range(3):  # locate, re-centre the profile on the edge, locate again
-        centre = on_edge + shift[..., None] * normal[:, None, :]
-        pts = centre[:, :, None, :] + offsets[None, None, :, None] * normal[:, None, None, :]
-        mapx = (pts[..., 0] - x0).reshape(4 * n_along, -1).astype(np.float32)
-        mapy = (pts[..., 1] - y0).reshape(4 * n_along, -1).astype(np.float32)
-        prof = cv2.remap(crop, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        # dark inside -> bright outside; the centroid of the signed gradient is exact for a
-        # symmetric blur, and noise on the flat parts adds zero on average (a threshold would bias)
-        grad = np.diff(prof.reshape(4, n_along, -1).astype(np.float64), axis=2) * taper
-        total = grad.sum(axis=2)
-        good = total > _MIN_EDGE_CONTRAST
-        shift = shift + np.where(good, (grad * mids).sum(axis=2) / np.where(good, total, 1.0), 0.0)
-    good &= np.abs(shift) < half
-    if np.any(good.sum(axis=1) < 4):
-        return None
-
-    points = on_edge + shift[..., None] * normal[:, None, :]
-    flat = np.vstack([points[i][good[i]] for i in range(4)] + [quad])
-    rays = undistort_points(flat, intrinsics)
-    bounds = np.concatenate([[0], np.cumsum(good.sum(axis=1))])
-    lines = np.empty((4, 3))
-    for i in range(4):
-        ray = rays[bounds[i]:bounds[i + 1]]
-        mean = ray.mean(axis=0)
-        _, _, vt = np.linalg.svd(ray - mean, full_matrices=False)
-        nrm = vt[1]  # the line's normal: the direction of least spread
-        lines[i] = (nrm[0], nrm[1], -nrm @ mean)
-    # corner i joins side i-1 and side i: the cross product of the two lines
-    prev = np.roll(lines, 1, axis=0)
-    hom = np.column_stack([prev[:, 1] * lines[:, 2] - prev[:, 2] * lines[:, 1],
-                           prev[:, 2] * lines[:, 0] - prev[:, 0] * lines[:, 2],
-                           prev[:, 0] * lines[:, 1] - prev[:, 1] * lines[:, 0]])
-    if np.any(np.abs(hom[:, 2]) < 1e-12):
-        return None
-    corners = hom[:, :2] / hom[:, 2:3]
-    # sanity: the fitted corners must stay near the detector's
-    coarse = rays[-4:]
-    tolerance = 2.0 / intrinsics.fx * max(1.0, length.mean() / (4 * cells))
-    if np.max(np.linalg.norm(corners - coarse, axis=1)) > tolerance:
-        return None
-    return corners
-
-
-def pose_on_plane(corners: np.ndarray, spec: MarkerSpec, rot: np.ndarray, tvec: np.ndarray):
-    """(x mm, y mm, angle rad) of a marker in the base marker's frame, from its corner rays
-    (normalized coordinates) cut with the marker's plane z = height; None if degenerate."""
-    origin = -rot.T @ tvec  # the camera centre in the base marker's frame
-    dirs = (rot.T @ np.hstack([corners, np.ones((4, 1))]).T).T
-    if np.any(np.abs(dirs[:, 2]) < 1e-9):
-        return None  # rays parallel to the plane
-    s = (spec.height - origin[2]) / dirs[:, 2]
-    if np.any(s <= 0):
-        return None  # the plane is behind the camera
-    pts = origin[:2] + s[:, None] * dirs[:, :2]
-    centre = pts.mean(axis=0)
-    ideal = square_corners(spec.size)
-    rel = pts - centre
-    # least-squares rotation taking the ideal square onto the measured corners
-    angle = math.atan2(float(np.sum(ideal[:, 0] * rel[:, 1] - ideal[:, 1] * rel[:, 0])),
-                       float(np.sum(ideal[:, 0] * rel[:, 0] + ideal[:, 1] * rel[:, 1])))
-    return float(centre[0]), float(centre[1]), angle
-
-
-def _rotation(rvec: np.ndarray) -> np.ndarray:
-    """Rodrigues vector -> rotation matrix."""
-    theta = float(np.linalg.norm(rvec))
-    if theta < 1e-12:
-        return np.eye(3)
-    kx = _skew(np.asarray(rvec, dtype=float) / theta)
-    return np.eye(3) + math.sin(theta) * kx + (1.0 - math.cos(theta)) * (kx @ kx)
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def fit_marker_plane(rays: dict[str, np.ndarray], specs: dict[str, MarkerSpec], rvec: np.ndarray,
-                     tvec: np.ndarray, planar: dict[str, tuple[float, float, float]], focal_px: float,
-                     max_misfit_px: float = 1.5):
-    """Least-squares fit of the camera pose relative to the base marker and of every other
-    marker's in-plane pose, to all corner rays at once (Gauss-Newton, analytic Jacobian).
-
-    rays: (4, 2) normalized corners per marker name, "base" included; planar: starting
-    (x, y, angle) per other marker in the base frame; focal_px: the camera's focal length,
-    to judge misfits in pixels; max_misfit_px: the worst corner error a marker may have.
-    Returns (rvec, tvec, planar, misfits): markers whose corners do not fit (occluded,
-    misdetected, wrong size or height) are left out of the fit, worst first, and named.
-    """
-    planar = dict(planar)
-    misfits: list[str] = []
-    rot0, t0 = _rotation(np.asarray(rvec, dtype=float)), np.asarray(tvec, dtype=float)
-    while planar:
-        names = list(planar)
-        rot, t, poses, err = _gauss_newton(rays, specs, names, rot0, t0, np.array([planar[n] for n in names]))
-        worst = int(np.argmax(err[1:]))
-        if err[1 + worst] * focal_px > max_misfit_px:
-            misfits.append(names[worst])
-            del planar[names[worst]]
-            continue
-        rvec_out = _rotation_vector(rot)
-        return rvec_out, t, {n: tuple(poses[k]) for k, n in enumerate(names)}, misfits
-    return np.asarray(rvec, dtype=float), t0, planar, misfits
-
-
-def _rotation_vector(rot: np.ndarray) -> np.ndarray:
-    cv2 = import_cv2()
-    return cv2.Rodrigues(rot)[0].ravel()
-
-
-def _gauss_newton(rays, specs, names, rot, t, poses, iterations: int = 10):
-    """The joint fit's solver: weighted Gauss-Newton with step halving. Rotation updates are
-    multiplicative (rot·exp[δ]), so the Jacobian of a camera-frame point rot·X + t in δ is
-    -rot·[X]x.
-
-    Returns rot, t, poses (M, 3) and each marker's worst corner error (normalized units)."""
-    base_local = square_corners(specs["base"].size)
-    local = np.stack([square_corners(specs[n].size) for n in names])  # (M, 4, 2)
-    heights = np.repeat([specs[n].height for n in names], 4)
-    measured = np.vstack([rays["base"]] + [rays[n] for n in names])
-    # a pixel of corner error says less about the shared plane on a small marker (its scale
-    # and foreshortening are what fix the tilt), so corners count in proportion to marker size
-    weight = np.repeat([1.0] + [specs[n].size / specs["base"].size for n in names], 4)
-    m = len(names)
-    n_pts = 4 * (m + 1)
-    owner = np.repeat(np.arange(m), 4)  # marker index of each non-base point
-
-    def model(rot, t, poses):
-        c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
-        lx, ly = local[..., 0], local[..., 1]
-        x = (poses[:, 0:1] + c * lx - s * ly).ravel()
-        y = (poses[:, 1:2] + s * lx + c * ly).ravel()
-        pts = np.vstack([np.column_stack([base_local, np.zeros(4)]), np.column_stack([x, y, heights])])
-        d_angle = np.column_stack([(-s * lx - c * ly).ravel(), (c * lx - s * ly).ravel(), np.zeros(4 * m)])
-        cam = pts @ rot.T + t
-        return pts, cam, d_angle
-
-    def cost_of(cam):
-        r = cam[:, :2] / cam[:, 2:3] - measured
-        return r, float(np.sum((r * weight[:, None]) ** 2))
-
-    pts, cam, d_angle = model(rot, t, poses)
-    r, cost = cost_of(cam)
-    for _ in range(iterations):
-        z = cam[:, 2]
-        du = np.zeros((n_pts, 2, 3))  # d(projection)/d(camera point)
-        du[:, 0, 0] = du[:, 1, 1] = 1.0 / z
-        du[:, 0, 2] = -cam[:, 0] / z ** 2
-        du[:, 1, 2] = -cam[:, 1] / z ** 2
-        jac = np.zeros((n_pts, 2, 6 + 3 * m))
-        skew = np.zeros((n_pts, 3, 3))
-        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -pts[:, 2], pts[:, 1], -pts[:, 0]
-        skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = pts[:, 2], -pts[:, 1], pts[:, 0]
-        jac[:, :, 0:3] = du @ (-rot @ skew)
-        jac[:, :, 3:6] = du
-        marker_du = du[4:] @ rot  # (4m, 2, 3): d(projection)/d(base-frame point)
-        rows = np.arange(4, n_pts)
-        cols = 6 + 3 * owner
-        jac[rows, :, cols] = marker_du[:, :, 0]
-        jac[rows, :, cols + 1] = marker_du[:, :, 1]
-        jac[rows, :, cols + 2] = np.einsum("nij,nj->ni", marker_du, d_angle)
-        step = np.linalg.lstsq((jac * weight[:, None, None]).reshape(2 * n_pts, -1), -(r * weight[:, None]).ravel(),
-                               rcond=None)[0]
-        for _halving in range(8):  # shorten the step until the cost drops
-            new_rot = rot @ _rotation(step[:3])
-            new_t, new_poses = t + step[3:6], poses + step[6:].reshape(m, 3)
-            new_pts, new_cam, new_d = model(new_rot, new_t, new_poses)
-            if np.all(new_cam[:, 2] > 0):
-                new_r, new_cost = cost_of(new_cam)
-                if new_cost <= cost:
-                    break
-            step = step / 2.0
-        else:
-            break
-        converged = np.max(np.abs(step[3:])) < 1e-6 and np.max(np.abs(step[:3])) < 1e-9
-        rot, t, poses, pts, cam, d_angle, r, cost = new_rot, new_t, new_poses, new_pts, new_cam, new_d, new_r, new_cost
-        if converged:
-            break
-    err = np.linalg.norm(r.reshape(-1, 4, 2), axis=2).max(axis=1)
-    return rot, t, poses, err
 
 
 def _empty_reading(reason: str, stamp: float) -> PoseReading:
