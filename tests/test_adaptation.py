@@ -149,6 +149,25 @@ def test_the_corrected_model_is_a_model_and_the_controller_is_built_on_it(small,
     assert ctrl.adaptation["updates"] == 4
 
 
+def test_the_corrected_ensemble_keeps_its_spread_about_the_corrected_mean(small, small_ensemble):
+    sc, _ = small
+    ens = load_model(small_ensemble)
+    rows, first = held_rows(sc, DISCRETE_ACTIONS[[0, 1]])
+    model = OnlineCorrectedModel(ens)
+    assert Capability.ROLLOUT_UNCERTAINTY in model.capabilities
+    model.start_episode(first)
+    model.residual.theta[-1, :2] = (0.3, 0.1)
+    starts = np.repeat(rows[-1][None], 2, axis=0)
+    seq = DISCRETE_ACTIONS[[[0, 0, 1], [2, 3, 1]]]
+    base, dist = ens.rollout_dist(starts, seq, first), model.rollout_dist(starts, seq, first)
+    assert np.array_equal(dist.mean, model.rollout_batch(starts, seq, first), equal_nan=True)
+    assert np.array_equal(dist.cov, base.cov)  # the correction is taken as known
+    ix = list(dist.features).index("x")
+    assert np.allclose(dist.samples.mean(axis=1)[:, 1:, ix] - base.samples.mean(axis=1)[:, 1:, ix],
+                       dist.mean[:, 1:, 0] - base.mean[:, 1:, 0])
+    assert (dist.mean[:, 1:, 0] > base.mean[:, 1:, 0]).all()  # 0.3 mm right each step, carried along
+
+
 def constant_residual_run(settings, b1, b2, jump=60, n=120, noise=0.02, seed=0):
     """An OnlineResidual fed a model error b1 + noise that jumps to b2 at step `jump`; returns it and
     its a-priori errors (mm) per step."""
