@@ -52,6 +52,9 @@ def main(argv=None) -> int:
                     help=f"shoot transitions per object for the ensemble (default {DropProneConfig.transitions})")
     ap.add_argument("--collision", type=float, default=DEFAULT_ROBUST.collision, help="robust: P(collision) bound")
     ap.add_argument("--goal", type=float, default=DEFAULT_ROBUST.goal, help="robust: P(goal) required")
+    ap.add_argument("--drop", type=float, default=DEFAULT_ROBUST.drop,
+                    help="robust: P(drop over the plan) bound, from the gate's per-step P(drop) (needs --plan-gate; "
+                         "default none)")
     ap.add_argument("--feedback", type=int, default=DEFAULT_ROBUST.feedback,
                     help=f"robust: the belief restarts from its mean every this many steps (default "
                          f"{DEFAULT_ROBUST.feedback})")
@@ -68,7 +71,10 @@ def main(argv=None) -> int:
              if args.scenarios else drop_prone_scenarios())
     scenarios = [load_scenario(f) for f in files]
     config = DropProneConfig(transitions=args.transitions, workers=args.workers)
-    robust = RobustSpec(collision=args.collision, goal=args.goal, drop=None, feedback=args.feedback)
+    if args.drop is not None and not (0.0 < args.drop < 1.0 and args.plan_gate):
+        raise InputError("--drop", None, f"expected a probability in (0, 1) with --plan-gate (the planner must see "
+                                         f"the gate to add up its P(drop)), got {args.drop}")
+    robust = RobustSpec(collision=args.collision, goal=args.goal, drop=args.drop, feedback=args.feedback)
     t_all = time.perf_counter()
     cells, plan_seconds = [], 0.0
     with get_executor("local", args.workers) as ex:
@@ -89,7 +95,8 @@ def main(argv=None) -> int:
     print(f"drop-prone benchmark: {len(scenarios)} scenarios, {args.trials} runs per cell ({args.paths} plans x "
           f"{args.trials // args.paths} perturbed hands, hand noise {args.hand_noise:g}); ensembles of "
           f"{config.ensemble} x {config.hidden} on {config.transitions} sim transitions; robust: P(collision) <= "
-          f"{robust.collision:g}, P(goal) >= {robust.goal:g}, feedback {robust.feedback}; gate in the planners: "
+          f"{robust.collision:g}, P(goal) >= {robust.goal:g}, P(drop) <= {robust.drop}, feedback {robust.feedback}; "
+          f"gate in the planners: "
           f"{'yes' if args.plan_gate else 'no'}")
     print(format_table(summary), end="")
     print(format_cells(cells), end="")
