@@ -39,6 +39,8 @@ class TransferCurve:
     skipped: dict[str, dict[int, dict]] = field(default_factory=dict)  # method -> budget -> {folds, why}
     frames: dict[str, dict[int, dict[str, int]]] = field(default_factory=dict)  # method -> budget -> frame -> folds
     folds: int = 0
+    #: the sizes the reference (and scratch) models were trained with (the regressor's config)
+    reference_config: dict = field(default_factory=dict)
 
     def add(self, name: str, budget: int, errs) -> None:
         self.errors.setdefault(name, {}).setdefault(budget, RolloutErrors()).extend(errs)
@@ -69,7 +71,7 @@ class TransferCurve:
                 "median_rmse": {name: {str(n): {str(h): v for h, v in by_h.items()} for n, by_h in row.items()}
                                 for name, row in self.medians().items()},
                 "reference_loo": {str(h): v for h, v in self.reference_medians().items()},
-                "reference_transitions": self.reference_transitions,
+                "reference_transitions": self.reference_transitions, "reference_config": self.reference_config,
                 "frames": {k: {str(n): v for n, v in row.items()} for k, row in self.frames.items()},
                 "skipped": {k: {str(n): why for n, why in v.items()} for k, v in self.skipped.items()}}
 
@@ -164,6 +166,8 @@ def transfer_curve(base, paths, budgets: Sequence[int] = DEFAULT_BUDGETS, method
         if reference:
             ref = train_model(kind, others, base.features, smooth=smooth, mirror=mirror, seed=seed, **options)
             curve.reference_transitions.append(int(ref.info["transitions"] // (2 if mirror else 1)))
+            curve.reference_config = {k: v for k, v in ref.regressor.config().items()
+                                      if k in ("hidden", "ensemble", "epochs", "k")}
             errs = errors(ref)
             if curve.reference is None:
                 curve.reference = errs

@@ -111,7 +111,9 @@ def add_arguments(p) -> None:
     p.add_argument("--starts", type=count(1, MAX_STARTS), default=50, metavar="N",
                    help=f"random start points per path and horizon or bucket (default 50; at most {MAX_STARTS:,})")
     p.add_argument("--seed", type=seed, default=0, metavar="N", help="seed of the start draw and the training (default 0)")
-    p.add_argument("--epochs", type=count(1, MAX_EPOCHS), metavar="N", help="nn: maximum epochs when training (--cv, --datasize)")
+    p.add_argument("--epochs", type=count(1, MAX_EPOCHS), metavar="N",
+                   help="nn: maximum epochs when training (--cv, --datasize; --transfer-from: its scratch and "
+                        "reference nets)")
     p.add_argument("--ensemble", type=count(1, MAX_ENSEMBLE), metavar="M", help="nn: ensemble members when training")
     p.add_argument("--multistep", type=count(0, MAX_HORIZON), metavar="H",
                    help="nn, when training: fine-tune on H-step rollouts (default 0: none, as handplan train)")
@@ -172,8 +174,10 @@ def run(args) -> int:
     if args.transfer_from:
         if len(args.paths) != 1:
             raise InputError("--paths", None, "--transfer-from takes the new hand's validation paths: one file")
+        nets = {k: v for k, v in (("epochs", args.epochs), ("ensemble", args.ensemble)) if v is not None}
         return run_curve(args.transfer_from, args.paths[0], args.budgets, args.horizons, args.methods, args.data,
-                         starts=args.starts, seed=args.seed, as_json=args.json, buckets=args.buckets)
+                         starts=args.starts, seed=args.seed, as_json=args.json, buckets=args.buckets,
+                         train_options=nets)
     horizons = _horizons(args.horizons)
     buckets = parse_buckets(args.buckets)
     if (args.cv or args.datasize) and not args.kind:

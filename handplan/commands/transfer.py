@@ -144,8 +144,9 @@ def two_fingers_only(sources) -> None:
 
 def run_curve(base_file, paths_file, budgets: str, horizons: str, methods: str | None, data=None, *,
               scratch: bool = True, starts: int = 50, seed: int = 0, frame: str = "auto", residual: str = "nn",
-              as_json: bool = False, buckets: str = "100-199,200-399") -> int:
-    """Measure and print the transfer curve (`handplan transfer --curve`, `handplan evaluate --transfer-from`)."""
+              as_json: bool = False, buckets: str = "100-199,200-399", train_options: dict | None = None) -> int:
+    """Measure and print the transfer curve (`handplan transfer --curve`, `handplan evaluate --transfer-from`);
+    `train_options` go to the scratch and reference models (`transfer_curve`)."""
     from handplan.progress import progress_bar
 
     from handplan.bench.transfer import transfer_curve
@@ -169,7 +170,7 @@ def run_curve(base_file, paths_file, budgets: str, horizons: str, methods: str |
     with progress_bar(desc="transfer curve", unit="fit") as bar:
         curve = transfer_curve(base, paths, budget_list, method_list, adapt_data=adapt, horizons=horizon_list,
                                buckets=bucket_list, data_source=", ".join(data or []), scratch=scratch, starts_per_path=starts, seed=seed, frame=frame,
-                               residual_kind=residual, progress=bar.update_to)
+                               residual_kind=residual, train_options=train_options, progress=bar.update_to)
     summary = dict(curve.summary(), base=str(base_file), paths=str(paths_file), data=data)
     if as_json:
         json.dump(finite(summary), sys.stdout)

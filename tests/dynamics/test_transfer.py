@@ -192,9 +192,11 @@ def test_cli_transfers_and_the_model_evaluates(pair, tmp_path, capsys):
 def test_evaluate_reports_the_transfer_curve(pair, capsys):
     d = pair["dir"]
     r = run_cli(capsys, "evaluate", "--transfer-from", d / "base.npz", "--paths", d / "val.npz", "--data", d / "new.npz",
-             "--budgets", "0,300", "--horizons", "20", "--starts", "5", "--json")
+             "--budgets", "0,300", "--horizons", "20", "--starts", "5", "--epochs", "3", "--json")
     assert r.returncode == 0, r.stderr
-    med = json.loads(r.stdout)["median_rmse"]
+    out = json.loads(r.stdout)
+    med = out["median_rmse"]
     assert set(med["align"]) == {"0", "300"} and med["align"]["300"]["20"] > 0
+    assert out["reference_config"]["epochs"] == 3  # the scratch and reference nets train as asked
     bad = run_cli(capsys, "evaluate", "--transfer-from", d / "base.npz", "--model", d / "base.npz", "--paths", d / "val.npz")
     assert bad.returncode == 2 and "exactly one of" in bad.stderr
