@@ -99,6 +99,43 @@ def per_member_one_step(reg: NNRegressor):
     return step
 
 
+def todays_stacked_one_step(reg: NNRegressor):
+    """The baseline one-sample path of before the float32 option: the members stacked, float64, the
+    views into the buffers cut on every call (as `predict` evaluated one sample then)."""
+    xa = np.ones(reg.d_in + 1)
+    acts = [np.ones((reg.ensemble, h + 1)) for h in reg.hidden]
+
+    def step(x):
+        x = np.asarray(x, dtype=np.float64)[0]
+        xa[:-1] = x
+        first = acts[0]
+        np.matmul(reg._fold_stacked[0], xa, out=first[:, :-1])
+        np.maximum(first, 0.0, out=first)
+        h = first
+        for Wa, a in zip(reg._fold_stacked[1:], acts[1:]):
+            np.matmul(Wa, h[:, :, None], out=a[:, :-1, None])
+            np.maximum(a, 0.0, out=a)
+            h = a
+        return np.dot(reg._fold_out_stacked, h.reshape(-1))
+
+    return step
+
+
+def sgemm_gflops(rows: int, width: int, calls: int = 200) -> float:
+    """This core's float32 matrix-product rate (GFLOP/s, fastest call) on the batch's widest layer:
+    (width, width + 1) @ (width + 1, rows), what bounds a large batch from below."""
+    A = np.random.default_rng(0).standard_normal((width, width + 1)).astype(np.float32)
+    B = np.random.default_rng(1).standard_normal((width + 1, rows)).astype(np.float32)
+    C = np.empty((width, rows), np.float32)
+    _, fastest = call_times(lambda _: np.matmul(A, B, out=C), None, calls)
+    return 2.0 * width * (width + 1) * rows / fastest / 1e9
+
+
+def batch_gflop(reg: NNRegressor, rows: int) -> float:
+    sizes = [reg.d_in, *reg.hidden, reg.d_out]
+    return 2.0 * rows * reg.ensemble * sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:])) / 1e9
+
+
 def untrained(ensemble: int, hidden=(200, 200)) -> NNRegressor:
     """A regressor with initial weights (timings do not depend on the values)."""
     reg = NNRegressor(hidden=hidden, ensemble=ensemble)
@@ -170,18 +207,33 @@ def main() -> None:
     cores, threads = _n_cores(), blas_threads()
     print(f"-- one core (BLAS held to 1 thread; cores available {cores}, BLAS threads otherwise {threads}); "
           f"predict's default: float64 below {reg.float32_min_rows} rows, float32 from there")
+    one_f32 = with_float32_from(reg, 1)
     with threadpool_limits(limits=1, user_api="blas"):
-        one = interleaved_call_times({"stacked": reg.predict, "per member": per_member_one_step(reg)}, x1,
-                                     args.calls)
+        one = interleaved_call_times({"stacked": reg.predict, "float32 one": one_f32.predict,
+                                      "today": todays_stacked_one_step(reg),
+                                      "per member": per_member_one_step(reg)}, x1, args.calls)
         one64 = one["stacked"]
         one32 = call_times(one_step_float32(f32), x1, args.calls)
         b32 = call_times(f32.predict, xb, batch_calls)
         b64 = call_times(f64.predict, xb, batch_calls)
+        gflops = sgemm_gflops(1000, max(reg.hidden))
     default = {1: reg.inference_dtype(1).name, 1000: reg.inference_dtype(1000).name}
-    for label, (med, fastest) in (("float64", one64), ("float32", one32)):
-        path = "predict's path" if label == default[1] else "float32 column path, not predict's"
+    for label, (med, fastest), path in (
+            ("float64", one64, "predict's path (the default)"),
+            ("float32", one["float32 one"], "predict's path with float32_min_rows=1 (float32 stacked weights)"),
+            ("float32", one32, "float32 column path (the batches'), for comparison")):
+        ok = "meets" if med <= TARGET_ONE_MS * 1e-3 else "misses"
         row(f"predict 1 sample, 1 core, {label}{m} (us)", f"{med * 1e6:.1f}", ref_one, f"{TARGET_ONE_MS * 1e3:.0f}",
-            f"fastest call {fastest * 1e6:.1f}; {REFERENCE_MS / med / 1e3:.0f}x faster than reference; {path}")
+            f"fastest call {fastest * 1e6:.1f}; median {ok} the target; {path}")
+    today_med, today_fastest = one["today"]
+    row("  baseline: today's stacked float64 path (us)", f"{today_med * 1e6:.1f}", "", "",
+        f"fastest call {today_fastest * 1e6:.1f}; float64 now {today_med / one64[0]:.2f}x, float32 "
+        f"{today_med / one['float32 one'][0]:.2f}x faster (median); float64 now - today max |diff| "
+        f"{np.abs(reg.predict(x1) - todays_stacked_one_step(reg)(x1)).max():.1e}")
+    xs = np.random.default_rng(3).standard_normal((200, D_IN))
+    gap32 = max(np.abs(one_f32.predict(x) - reg.predict(x)).max() for x in xs)
+    row("  float32 - float64, 1 sample, max |diff|", f"{gap32:.1e}", "", "",
+        "over 200 samples of std 1 (normalised outputs)")
     base_med, base_fastest = one["per member"]
     gap = np.abs(reg.predict(x1) - per_member_one_step(reg)(x1)).max()
     ref_gap = np.abs(reg.predict(x1[0]) - reg.plain_forward(x1[0])).max()
@@ -194,6 +246,11 @@ def main() -> None:
         row(f"predict batch of 1,000, 1 core, {label}{m} (ms)", f"{med * 1e3:.3f}", ref_batch,
             f"{TARGET_BATCH_MS:.1f}", f"fastest call {fastest * 1e3:.3f}; median {ok} the target; "
                                       f"{med / 1000 * 1e6:.2f} us per sample; {path}")
+    floor = batch_gflop(reg, 1000) / gflops
+    arch = next((lib.get("architecture") for lib in threadpool_info() if lib["user_api"] == "blas"), None)
+    row("  floor: the batch's flops at this core's sgemm rate (ms)", f"{floor * 1e3:.3f}", "", "",
+        f"{batch_gflop(reg, 1000) * 1e3:.0f} MFLOP at {gflops:.0f} GFLOP/s (fastest {max(reg.hidden)}-wide "
+        f"product; OpenBLAS kernels: {arch})")
     yb32, yb64 = f32.predict(xb), f64.predict(xb)
     row("  float32 - float64 on the batch, max |diff|", f"{np.abs(yb32 - yb64).max():.1e}", "", "",
         f"relative to 1 + |y|: {np.max(np.abs(yb32 - yb64) / (1 + np.abs(yb64))):.1e} (normalised outputs)")

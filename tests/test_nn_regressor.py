@@ -107,7 +107,7 @@ def test_large_batches_use_float32(smooth_fit, ensemble_fit):
     np.testing.assert_allclose(low.predict(X[:8]), exact[:8], rtol=F32_RTOL, atol=F32_ATOL)
     np.testing.assert_array_equal(low.predict(X[:7]), exact[:7])
     with pytest.raises(ValueError, match="float32_min_rows"):
-        NNRegressor(float32_min_rows=1)
+        NNRegressor(float32_min_rows=0)
 
     # ensembles: mean, members and spread in float32 against the float64 members
     Xe = np.random.default_rng(9).standard_normal((500, 3))
@@ -134,6 +134,30 @@ def test_one_sample_with_the_members_stacked_is_the_plain_forward(hidden, ensemb
     exact = float64_copy(reg)
     np.testing.assert_allclose(np.array([reg.predict(x) for x in xs]), exact.predict(xs), rtol=1e-12, atol=1e-14)
     np.testing.assert_array_equal(reg.predict(xs[:1])[0], reg.predict(xs[0]))
+
+
+@pytest.mark.parametrize("hidden, ensemble", [((200, 200), 3), ((64, 64), 1), ((16, 8, 12), 2)])
+def test_float32_from_one_row_puts_single_samples_in_float32(hidden, ensemble):
+    reg = NNRegressor(hidden=hidden, ensemble=ensemble)
+    weights, biases = reg._init_weights(6, 3, seed=ensemble)
+    reg._set_weights(weights, biases)
+    f32 = NNRegressor.from_saved({**reg.config(), "float32_min_rows": 1}, reg.arrays())
+    assert f32.inference_dtype(1) == np.float32 and reg.inference_dtype(1) == np.float64
+    xs = np.random.default_rng(0).standard_normal((5, 6)) * 2
+    for x in xs:
+        got, exact = f32.predict(x), reg.predict(x)
+        assert got.dtype == np.float64 and got.shape == (3,)
+        # computed in float32 (off the float64 result), within float32 rounding of it
+        assert not np.array_equal(got, exact)
+        np.testing.assert_allclose(got, exact, rtol=F32_RTOL, atol=F32_ATOL)
+        np.testing.assert_array_equal(f32.predict(x[None])[0], got)
+        members = f32.predict_members(x)
+        assert members.shape == (ensemble, 3)
+        np.testing.assert_allclose(members, reg.predict_members(x), rtol=F32_RTOL, atol=F32_ATOL)
+    # the float32 copies follow new weights
+    f32._set_weights([w * 0.5 for w in weights], biases)
+    half = NNRegressor.from_saved({**f32.config(), "float32_min_rows": None}, f32.arrays())
+    np.testing.assert_allclose(f32.predict(xs[0]), half.predict(xs[0]), rtol=F32_RTOL, atol=F32_ATOL)
 
 
 def test_one_sample_predictions_from_threads_are_each_their_own(ensemble_fit):

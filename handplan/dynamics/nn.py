@@ -45,7 +45,9 @@ buffers; one BLAS thread per Python thread, large batches split over two
 threads (see `_OneBlasThread`). Single samples and batches of fewer than
 ``float32_min_rows`` (default 32) rows are computed in float64 and match the
 float64 torch forward to ~1e-15; larger batches in float32 (results still
-returned as float64), within 1e-5 * (1 + |y|) of it. On one core of the
+returned as float64), within 1e-5 * (1 + |y|) of it. ``float32_min_rows=1``
+takes single samples into float32 too (float32 copies of the stacked
+weights, half the bytes a call reads). On one core of the
 development machine (2x200 net, d_in 8) float32 halves the time from 32 rows
 on (1,000 rows: 0.80 against 1.56 ms) but saves only 1-6 us (7-18 %) below
 that, where float64 keeps its exactness. torch is imported only inside
@@ -247,9 +249,12 @@ class NNRegressor:
         because it makes the result depend on machine speed.
     threads : threads computing the batch shards during fit (at most 2);
         default all available cores. The result does not depend on it.
-    float32_min_rows : batches of at least this many rows (>= 2) are
+    float32_min_rows : batches of at least this many rows (>= 1) are
         evaluated in float32 (see `inference_dtype`); None keeps every
-        prediction in float64. A row's prediction can therefore differ at
+        prediction in float64. 1 puts single samples in float32 too (the
+        stacked one-sample path on float32 copies of the weights: on one core
+        of the development machine, ensemble of three 2 x 200, about 30 %
+        faster than float64, within float32 rounding of it). A row's prediction can therefore differ at
         the float32 level (~1e-6) between a small and a large batch.
     """
 
@@ -287,8 +292,8 @@ class NNRegressor:
         self.seed = int(seed)
         self.max_seconds = None if max_seconds is None else float(max_seconds)
         self.threads = None if threads is None else max(1, int(threads))
-        if float32_min_rows is not None and int(float32_min_rows) < 2:
-            raise ValueError(f"float32_min_rows must be >= 2 or None, got {float32_min_rows}")
+        if float32_min_rows is not None and int(float32_min_rows) < 1:
+            raise ValueError(f"float32_min_rows must be >= 1 or None, got {float32_min_rows}")
         self.float32_min_rows = None if float32_min_rows is None else int(float32_min_rows)
 
         self.d_in: int | None = None
@@ -426,6 +431,8 @@ class NNRegressor:
         # product, the output one (d_out, M (h + 1)) product that sums the members too
         self._fold_stacked = [np.ascontiguousarray(np.stack(layers)) for layers in zip(*fold)]
         self._fold_out_stacked = np.ascontiguousarray(np.concatenate(self._fold_out_t, axis=1))
+        self._fold_stacked32 = [W.astype(_F32) for W in self._fold_stacked]
+        self._fold_out_stacked32 = self._fold_out_stacked.astype(_F32)
         self._fold32 = [[W.astype(_F32) for W in layers] for layers in fold]
         self._fold_member32 = [W.astype(_F32) for W in fold_member]
         self._chunk = _CHUNK
@@ -435,8 +442,8 @@ class NNRegressor:
     def inference_dtype(self, rows: int) -> np.dtype:
         """The float type `predict` / `predict_members` compute a batch of
         `rows` rows in: float32 from `float32_min_rows` rows on, float64
-        below (and always for a single sample)."""
-        if self.float32_min_rows is not None and rows >= max(2, self.float32_min_rows):
+        below (a single sample in float32 only with `float32_min_rows=1`)."""
+        if self.float32_min_rows is not None and rows >= self.float32_min_rows:
             return _F32
         return _F64
 
@@ -473,31 +480,40 @@ class NNRegressor:
             h = a
         return h
 
-    def _hidden_stacked_one(self, x: np.ndarray) -> np.ndarray:
-        """Last hidden activations (M, h + 1), ones column included, of every
-        member for one sample, in this thread's buffers: per layer one stacked
-        product and one ReLU for all members, however many there are."""
-        bufs = getattr(self._tls, "stacked_one", None)
+    def _stacked_one_buffers(self, dtype: np.dtype):
+        """This thread's buffers of the one-sample path in `dtype`, with every view the path writes
+        through made once: (input with its ones entry, [(weights, input view, output view, activation)
+        per hidden layer], the last activation flat, the output matrix)."""
+        cache = getattr(self._tls, "stacked_one", None)
+        if cache is None:
+            cache = self._tls.stacked_one = {}
+        bufs = cache.get(dtype)
         if bufs is None:
-            bufs = self._tls.stacked_one = (np.ones(self.d_in + 1),
-                                            [np.ones((self.ensemble, h + 1)) for h in self.hidden])
-        xa, acts = bufs
-        xa[:-1] = x
-        first = acts[0]
-        np.matmul(self._fold_stacked[0], xa, out=first[:, :-1])
-        np.maximum(first, 0.0, out=first)  # the ones column stays one
-        h = first
-        for Wa, a in zip(self._fold_stacked[1:], acts[1:]):
-            np.matmul(Wa, h[:, :, None], out=a[:, :-1, None])
-            np.maximum(a, 0.0, out=a)
-            h = a
-        return h
+            f32 = dtype == _F32
+            xa = np.ones(self.d_in + 1, dtype)
+            acts = [np.ones((self.ensemble, h + 1), dtype) for h in self.hidden]
+            stacked = self._fold_stacked32 if f32 else self._fold_stacked
+            layers = [(stacked[0], xa, acts[0][:, :-1], acts[0])]
+            for Wa, prev, a in zip(stacked[1:], acts, acts[1:]):
+                layers.append((Wa, prev[:, :, None], a[:, :-1, None], a))
+            out_w = self._fold_out_stacked32 if f32 else self._fold_out_stacked
+            bufs = cache[dtype] = (xa, layers, acts[-1].reshape(-1), out_w, np.zeros((), dtype))
+        return bufs
 
     def _forward_one(self, x: np.ndarray) -> np.ndarray:
         """One sample x (d_in,) -> (d_out,) member mean: the folded evaluation
         with the members stacked (fewest numpy calls: 2 per layer, the output
-        product summing the members, whose matrices are divided by M)."""
-        return np.dot(self._fold_out_stacked, self._hidden_stacked_one(x).reshape(-1))
+        product summing the members, whose matrices are divided by M), in
+        `inference_dtype(1)`: float64 by default, float32 with `float32_min_rows=1` (its weights
+        held as contiguous float32 copies; half the bytes read per call)."""
+        dtype = _F32 if self.float32_min_rows == 1 else _F64
+        xa, layers, flat, out_w, zero = self._stacked_one_buffers(dtype)
+        xa[:-1] = x
+        for Wa, h, out, a in layers:
+            np.matmul(Wa, h, out=out)
+            np.maximum(a, zero, out=a)  # the ones column stays one
+        y = np.dot(out_w, flat)
+        return y if dtype == _F64 else y.astype(_F64)
 
     @staticmethod
     def _hidden_chunk(X: np.ndarray, layers: list[np.ndarray], first: bool, bufs) -> np.ndarray:
@@ -600,6 +616,8 @@ class NNRegressor:
         self._require_fitted()
         X = np.asarray(X, dtype=np.float64)
         if X.ndim == 1 and X.shape[0] == self.d_in:
+            if self.inference_dtype(1) == _F32:  # float32 for one sample too: the batch path's
+                return self.predict_members(X[None])[:, 0]
             return np.stack([np.dot(self._fold_member_t[m], self._hidden_one(X, m))
                              for m in range(self.ensemble)])
         X = _as_2d(X, self.d_in, "X")
