@@ -221,13 +221,23 @@ class WrapperHand(PlanarHand):
             self.failure = "dropped"
 
 
-def same_rows(obj: str, steps: int = 200, tendon_friction: float = 0.0) -> bool:
-    """Both hands, one grasp and one action sequence: the same rows, bit for bit."""
+class TodayHand(PlanarHand):
+    """The planar hand as it stepped before issue 26 (the second baseline): every substep through the
+    loop over the tendons of any kind (`_substeps_tendons`), not the two frictionless tendons'
+    written-out loop."""
+
+    def _substeps(self, count, dt):
+        self._substeps_tendons(count, dt, self._tendon_table())
+
+
+def same_rows(obj: str, steps: int = 200, tendon_friction: float = 0.0, baseline=None) -> bool:
+    """Both hands (the baseline `WrapperHand` unless given), one grasp and one action sequence: the
+    same rows, bit for bit."""
     blue = load_hand("blue")
     hand_params = dataclasses.replace(blue, fingers=tuple(
         dataclasses.replace(f, tendon_friction=tendon_friction) for f in blue.fingers))
     rows = []
-    for cls in (PlanarHand, WrapperHand):
+    for cls in (PlanarHand, baseline or WrapperHand):
         hand = cls(obj, hand_params, seed=0)
         hand.grasp()
         out = [hand.observe()]
@@ -362,14 +372,21 @@ def main() -> None:
         for label, run in ((f"stepping + observing, {obj}", lambda cls: _stepping(cls(obj, "blue", seed=0), 3000)),
                            (f"100-step episodes with their grasps, {obj}", lambda cls: _episodes(cls, obj, 1000)),
                            (f"collection's episodes (run_episode), {obj}", lambda cls: _collected(cls, obj, 3000))):
-            measured = rates(run, args.rounds)
-            (fast_wall, fast_cpu), (base_wall, base_cpu) = measured[PlanarHand], measured[WrapperHand]
-            print(f"{label:48s} {fast_wall:12.0f} {fast_cpu:12.0f}   target {TARGET_STEP_RATE:.0f}")
-            print(f"{'  baseline: through pymunk wrappers':48s} {base_wall:12.0f} {base_cpu:12.0f}"
-                  f"   {fast_wall / base_wall:.2f}x (wall), {fast_cpu / base_cpu:.2f}x (CPU) faster")
+            measured = rates(run, args.rounds, (PlanarHand, TodayHand, WrapperHand))
+            (fast_wall, fast_cpu) = measured[PlanarHand]
+            ok = "meets" if fast_wall >= TARGET_STEP_RATE else "misses"
+            print(f"{label:48s} {fast_wall:12.0f} {fast_cpu:12.0f}   target {TARGET_STEP_RATE:.0f} (wall: {ok})")
+            for cls, what in ((TodayHand, "before issue 26: the generic tendon loop"),
+                              (WrapperHand, "through pymunk wrappers")):
+                base_wall, base_cpu = measured[cls]
+                print(f"{'  baseline: ' + what:48s} {base_wall:12.0f} {base_cpu:12.0f}"
+                      f"   {fast_wall / base_wall:.2f}x (wall), {fast_cpu / base_cpu:.2f}x (CPU) faster")
     calls = {cls: python_calls_per_step(cls, args.object) for cls in (PlanarHand, WrapperHand)}
     print(f"{'Python calls per transition':48s} {calls[PlanarHand]:12.0f} {calls[WrapperHand]:12.0f} (baseline)")
-    print(f"same rows as the baseline: {same_rows(args.object) and same_rows(args.object, 200, 1500.0)}")
+    calls[TodayHand] = python_calls_per_step(TodayHand, args.object)
+    print(f"{'  before issue 26':48s} {calls[TodayHand]:12.0f}")
+    print(f"same rows as the baselines: {same_rows(args.object) and same_rows(args.object, 200, 1500.0)}, "
+          f"{same_rows(args.object, baseline=TodayHand) and same_rows('cre55', baseline=TodayHand)}")
     fingers_table(dict.fromkeys((args.object, "cre55")), args.rounds)
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -303,6 +303,13 @@ class PlanarHand:
         where the calls and pymunk's wrappers would cost most of a step; `test_planar_hand` checks
         the rows are the tendon model's stepped the plain way, bit for bit."""
         table = self._tendon_table()
+        if len(table) == 2 and not (table[0].sticky or table[1].sticky):
+            self._substeps_two_free(count, dt, table)
+        else:
+            self._substeps_tendons(count, dt, table)
+
+    def _substeps_tendons(self, count: int, dt: float, table) -> None:
+        """`_substeps` for any tendons, with or without friction."""
         tendons = [row + (pull,) for row, pull in zip(table, self._pulls(table))]
         guide = self._guide.tolist()
         space = self.space._space
@@ -333,6 +340,34 @@ class PlanarHand:
             else:
                 _cp_step(space, dt)
         self._guide[:] = guide
+
+    def _substeps_two_free(self, count: int, dt: float, table) -> None:
+        """`_substeps` for two tendons without friction in their guides (the T42's presets): the
+        same arithmetic in the same order, the loop over the tendons written out and their
+        constants held in locals (about a third of the substep's Python time)."""
+        (_, prox1, dist1, s1, rest_p1, rest_d1, r_p1, r_d1, gain1, *_), \
+            (_, prox2, dist2, s2, rest_p2, rest_d2, r_p2, r_d2, gain2, *_) = table
+        pull1, pull2 = self._pulls(table)
+        angle, set_torque = _cp_angle, _cp_set_torque
+        space = self.space._space
+        for _ in range(count):
+            a_prox = angle(prox1)
+            stretch = pull1 - (r_p1 * (s1 * a_prox - rest_p1) + r_d1 * (s1 * (angle(dist1) - a_prox) - rest_d1))
+            sf = s1 * (gain1 * (0.0 if stretch < 0.0 else stretch))
+            tau_d = sf * r_d1
+            set_torque(prox1, sf * r_p1 - tau_d)
+            set_torque(dist1, tau_d)
+            a_prox = angle(prox2)
+            stretch = pull2 - (r_p2 * (s2 * a_prox - rest_p2) + r_d2 * (s2 * (angle(dist2) - a_prox) - rest_d2))
+            sf = s2 * (gain2 * (0.0 if stretch < 0.0 else stretch))
+            tau_d = sf * r_d2
+            set_torque(prox2, sf * r_p2 - tau_d)
+            set_torque(dist2, tau_d)
+            if self._bodies_added:  # see `_substeps`
+                self.space.step(dt)
+                self._bodies_added = False
+            else:
+                _cp_step(space, dt)
 
     def _physics(self, duration: float) -> None:
         """`duration` s of physics with the actuators held where `phi` puts them."""
