@@ -1,7 +1,9 @@
 """MPC solve time: one control step of the CasADi MPC (horizon rollout + Jacobian, Gauss-Newton QP).
 
-Builds the MPC for the cyl35 NN of the control benchmark (trained on sim data and cached by
-benchmarks/bench_control.py, or --model), plans cyl35_slot_left with it, then times `act` along
+Builds the MPC for the cyl35 NN of the control benchmark (trained on 100,000 sim transitions and
+cached by benchmarks/bench_control.py; where that file is missing, a smaller one this bench collects
+and trains itself, seeded, and caches beside it: 20,000 transitions, 30 epochs, the same 2 x 200 net;
+or --model), plans cyl35_slot_left with it, then times `act` along
 the plan's states: median, 95th percentile and fastest call (the speed on uncontended cores when
 other processes share the machine), against the target of 10 ms per solve, for each horizon and
 iteration count asked, with the horizon's Jacobian from the CasADi graph (the baseline, as before)
@@ -32,11 +34,14 @@ from handplan.stopping import run_script
 
 TARGET_MS = 10.0
 ENSEMBLE = "/tmp/handplan_bench/ctl_cyl35_nn3_shoot100k_e60.npz"
+CACHED = "/tmp/handplan_bench/ctl_cyl35_nn_shoot100k_e60.npz"
+SMALL = (20_000, 30)  # transitions and epochs of the model built when CACHED is missing
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", default="/tmp/handplan_bench/ctl_cyl35_nn_shoot100k_e60.npz")
+    ap.add_argument("--model", help=f"an NN model file (default: {CACHED}, else the small one built and cached "
+                                    f"under {Path(CACHED).parent})")
     ap.add_argument("--scenario", default="cyl35_slot_left")
     ap.add_argument("--horizons", default="10,20")
     ap.add_argument("--iterations", default="1,2")
@@ -55,9 +60,13 @@ def main() -> None:
     from handplan.planners import plan
     from handplan.scenario import load_scenario
 
-    if not Path(args.model).exists():
-        raise SystemExit(f"{args.model} not found: run benchmarks/bench_control.py --scenarios {args.scenario} first")
     sc = load_scenario(args.scenario)
+    if args.model is None:
+        args.model = CACHED if Path(CACHED).exists() else str(small_model(sc.profile().name))
+    elif not Path(args.model).exists():
+        raise SystemExit(f"{args.model} not found: run benchmarks/bench_control.py --scenarios {args.scenario} "
+                         f"first, or leave out --model")
+    print(f"model {args.model}")
     model = load_model(args.model)
     p = plan(sc, model=args.model, seed=0, time=10)
     ref = Reference.from_plan(p)
@@ -148,6 +157,15 @@ def track_rows(sc, p, model, settings: dict, trials: int, noise: float) -> None:
         print(f"{label:<34}{f'{reached}/{len(figs)}':>8}{np.mean([f['rmse_time_mm'] for f in figs]):>16.3f}"
               f"{np.mean([f['rmse_nearest_mm'] for f in figs]):>19.3f}"
               f"{np.mean([f['compute_mean_ms'] for f in figs]):>10.2f}")
+
+
+def small_model(obj: str) -> Path:
+    """The control benchmark's NN for `obj` on fewer transitions (`SMALL`), collected (seed 0, shoot
+    strategy), trained (seed 0) and cached by bench_control's own functions on first use."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from bench_control import nn_for
+
+    return nn_for(obj, *SMALL)
 
 
 def train_ensemble() -> None:

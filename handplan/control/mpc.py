@@ -54,6 +54,7 @@ from handplan.control.base import Decision, checked_options
 from handplan.control.carrot import CarrotController
 from handplan.control.predictor import StepPredictor
 from handplan.control.reference import Progress, Reference
+from handplan.dynamics.nn import one_blas_thread
 from handplan.dynamics.uncertainty import Capability, model_kind
 from handplan.errors import InputError
 from handplan.layout import ACTION_LIMIT
@@ -164,11 +165,12 @@ class MPCController:
         T, J = np.empty((k, N)), np.empty((k * N, m * N))
         G = np.zeros((k, m * N))  # d features / d vec(U) after the steps so far
         f = f0
-        for t in range(N):
-            f, A, B = self.predictor.step_jacobian(f, U[t])
-            G = A @ G
-            G[:, m * t:m * t + m] += B
-            T[:, t], J[t * k:(t + 1) * k] = f, G
+        with one_blas_thread():  # set once for the N steps, not at each
+            for t in range(N):
+                f, A, B = self.predictor.step_jacobian(f, U[t])
+                G = A @ G
+                G[:, m * t:m * t + m] += B
+                T[:, t], J[t * k:(t + 1) * k] = f, G
         return T, J
 
     def member_positions(self, f0: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -179,11 +181,12 @@ class MPCController:
         G = np.zeros((M, k, m * N))
         pos, jac = np.empty((M, N, 2)), np.empty((M, N, 2, m * N))
         xy = [self.ix, self.iy]
-        for t in range(N):
-            f, A, B = self.predictor.step_jacobian(f, U[t], members=True)
-            G = A @ G
-            G[:, :, m * t:m * t + m] += B
-            pos[:, t], jac[:, t] = f[:, xy], G[:, xy]
+        with one_blas_thread():
+            for t in range(N):
+                f, A, B = self.predictor.step_jacobian(f, U[t], members=True)
+                G = A @ G
+                G[:, :, m * t:m * t + m] += B
+                pos[:, t], jac[:, t] = f[:, xy], G[:, xy]
         return pos, jac
 
     # ---- the risk surrogate

@@ -487,24 +487,39 @@ class LearnedModel:
         (k, k), d next / d action (k, 2). With `members`, each ensemble member on its own state:
         (M, k) features -> (M, k), (M, k, k), (M, k, 2)."""
         require(self, Capability.JACOBIAN, "use the CasADi form (to_casadi)")  # a subclass's map is not in it
-        n, k, reg = self.norm, len(self.features), self.regressor
+        n, k, reg, a = self.norm, len(self.features), self.regressor, self._action_dim
         f = np.asarray(feats, dtype=float).reshape(-1, k)
-        rows = len(f)
-        parts = [f, np.broadcast_to(np.asarray(action, dtype=float), (rows, self._action_dim))]
+        x = np.empty((len(f), len(n["x_mean"])))  # [features, action, context, object] as the net's inputs
+        x[:, :k] = f
+        x[:, k:k + a] = np.asarray(action, dtype=float).ravel()
+        j = k + a
         if len(self.context):
-            parts.append(np.broadcast_to(np.asarray(ctx, dtype=float).ravel(), (rows, len(self.context))))
+            x[:, j:j + len(self.context)] = np.asarray(ctx, dtype=float).ravel()
+            j += len(self.context)
         if self.object_features:  # the object is a constant of the step
-            parts.append(np.broadcast_to(self.object_profile, (rows, self.object_profile.shape[1])))
-        x = (np.concatenate(parts, axis=1) - n["x_mean"]) / n["x_std"]
+            x[:, j:] = self.object_profile
+        x -= n["x_mean"]
+        x /= n["x_std"]
         M = reg.ensemble
         y, J = reg.each_jacobian(x if members or M == 1 else np.repeat(x, M, axis=0))
         if not members and M > 1:
             y, J = y.mean(axis=0, keepdims=True), J.mean(axis=0, keepdims=True)
         nxt = f + y * n["y_std"] + n["y_mean"]
-        d = J * (n["y_std"][:, None] / n["x_std"][None, :])  # d (next - features) / d raw inputs
-        A = d[:, :, :k] + np.eye(k)
-        B = d[:, :, k:k + self._action_dim]
+        scale, eye = self._jacobian_constants()
+        d = J * scale  # d (next - features) / d raw inputs
+        A = d[:, :, :k] + eye
+        B = d[:, :, k:k + a]
         return (nxt, A, B) if members else (nxt[0], A[0], B[0])
+
+    def _jacobian_constants(self) -> tuple[np.ndarray, np.ndarray]:
+        """y_std / x_std (k, d_in), the chain rule through the normalisation, and the (k, k)
+        identity of `step_jacobian`: made once per normalisation (the arrays themselves, which are
+        replaced, never written in place)."""
+        y_std, x_std = self.norm["y_std"], self.norm["x_std"]
+        cached = getattr(self, "_jac_constants", None)
+        if cached is None or cached[0] is not y_std or cached[1] is not x_std:
+            cached = self._jac_constants = (y_std, x_std, y_std[:, None] / x_std[None, :], np.eye(len(self.features)))
+        return cached[2], cached[3]
 
     # ---- persistence
 

@@ -148,6 +148,13 @@ class _OneBlasThread:
 
 
 _ONE_BLAS = _OneBlasThread()
+
+
+def one_blas_thread() -> _OneBlasThread:
+    """The context `predict` runs in (numpy's BLAS held to one thread while inside, counted): a caller
+    making many small calls in a row (the MPC's horizon of Jacobians) holds it around all of them,
+    so that the thread setting is changed once, not at every call."""
+    return _ONE_BLAS
 _PREDICT_POOL: ThreadPoolExecutor | None = None
 _PREDICT_POOL_LOCK = threading.Lock()
 _PAR_MIN_ROWS = 512  # batches from this size are split over two threads
@@ -658,31 +665,26 @@ class NNRegressor:
         """(M, d_in) one input per member -> every member's output (M, d_out) on its own input and
         its Jacobian (M, d_out, d_in) there (float64). A ReLU net is linear where no unit changes
         sign: the Jacobian is the output layer's weights times, for each hidden layer from the
-        last, its weights restricted to its active units (reverse order: d_out rows throughout,
-        the narrowest side; only the active units' rows are multiplied, under half of them at a
-        typical state of the 2 x 200 nets)."""
+        last, its weights with the inactive units' rows zeroed (reverse order: d_out rows
+        throughout, the narrowest side). The members stacked: one product per layer for all of
+        them, forward and back (masking in place of gathering the active rows, whose copy of the
+        wide layer's matrix cost more than the products it saved)."""
         self._require_fitted()
         X = np.asarray(X, dtype=np.float64)
         if X.shape != (self.ensemble, self.d_in):
             raise ValueError(f"X must have shape ({self.ensemble}, {self.d_in}), got {X.shape}")
-        Y, J = np.empty((self.ensemble, self.d_out)), np.empty((self.ensemble, self.d_out, self.d_in))
+        h, masks = X[:, None, :], []
         with _ONE_BLAS:
-            for m in range(self.ensemble):
-                Y[m], J[m] = self._member_jacobian(X[m], m)
-        return Y, J
-
-    def _member_jacobian(self, x: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
-        h, active = x, []
-        for W, b in zip(self._W[:-1], self._b[:-1]):
-            z = h @ W[m] + b[m]
-            on = np.flatnonzero(z > 0.0)
-            h = np.zeros_like(z)
-            h[on] = z[on]
-            active.append(on)
-        y = h @ self._W[-1][m] + self._b[-1][m]
-        J = self._W_t[-1][m]
-        for Wt, on in zip(reversed(self._W_t[:-1]), reversed(active)):
-            J = J[:, on] @ Wt[m][on]
+            for W, b in zip(self._W[:-1], self._b[:-1]):
+                z = np.matmul(h, W)
+                z += b[:, None, :]
+                on = z > 0.0
+                h = z * on
+                masks.append(on)
+            y = np.matmul(h, self._W[-1])[:, 0] + self._b[-1]
+            J = self._W_t[-1]
+            for Wt, on in zip(reversed(self._W_t[:-1]), reversed(masks)):
+                J = np.matmul(J * on, Wt)
         return y, J
 
     def plain_forward(self, x: np.ndarray) -> np.ndarray:
