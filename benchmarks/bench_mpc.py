@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from handplan.dynamics.nn import one_blas_thread
 from handplan.stopping import run_script
 
 TARGET_MS = 10.0
@@ -98,20 +99,29 @@ def main() -> None:
     (carrot,) = timed(make_controller("carrot", model, ref, sc))
     print(f"{'controller':<40}{'median ms':>10}{'p95 ms':>9}{'fastest':>9}   target")
     line("carrot (floor)", carrot, target=False)
+    today = todays_step_jacobian(load_model(args.model))
     for N in (int(v) for v in args.horizons.split(",")):
         for it in (int(v) for v in args.iterations.split(",")):
             sc_n = with_horizon(N)
-            old, new = timed(*(make_controller("mpc", model, ref, sc_n, options={"iterations": it, "jacobian": j})
-                               for j in ("casadi", "numpy")))
-            line(f"mpc N={N}, {it} GN it., CasADi (before)", old)
-            line(f"mpc N={N}, {it} GN it., numpy (after)", new)
-            print(f"{'':<40}{np.median(old) / np.median(new):>9.1f}x faster (median)")
+            old, before, new = timed(*(make_controller("mpc", m, ref, sc_n, options={"iterations": it, "jacobian": j})
+                                       for m, j in ((model, "casadi"), (today, "numpy"), (model, "numpy"))))
+            line(f"mpc N={N}, {it} GN it., CasADi", old)
+            line(f"mpc N={N}, {it} GN it., numpy, before #26", before)
+            line(f"mpc N={N}, {it} GN it., numpy (now)", new)
+            print(f"{'':<40}{np.median(old) / np.median(new):>9.1f}x CasADi's, {np.median(before) / np.median(new):.2f}x "
+                  f"before #26's speed (median)")
+    f0 = rows[idx[10]][[list(today.layout.columns).index(c) for c in model.features]]
+    same = max(np.abs(np.asarray(a) - np.asarray(b)).max() for a, b in zip(model.step_jacobian(f0, [1.0, -1.0]),
+                                                                          today.step_jacobian(f0, [1.0, -1.0])))
+    print(f"step_jacobian now - before #26, max |diff|: {same:.1e}")
 
     print(f"\nclosed loop on the simulated hand, {args.scenario}, plan of {p.steps} steps, nominal hand and "
           f"{args.trials} perturbed ({args.hand_noise:g}):")
     print(f"{'':<34}{'reached':>8}{'RMSE mm (time)':>16}{'RMSE mm (nearest)':>19}{'solve ms':>10}")
     track_rows(sc, p, args.model, {"casadi (before)": {"jacobian": "casadi"}, "numpy (after)": {"jacobian": "numpy"}},
                args.trials, args.hand_noise)
+
+    float32_one(sc, p, model, args.model, rows, idx, args.trials, args.hand_noise)
 
     ensemble = ENSEMBLE if args.train_ensemble else args.ensemble
     if ensemble is None:
@@ -143,6 +153,51 @@ def main() -> None:
                args.hand_noise)
 
 
+def float32_one(sc, p, model, path, rows, idx, trials: int, noise: float) -> None:
+    """The NN's single samples and small batches in float32 (`float32_min_rows=1`) beside the default
+    (float64 below 32 rows): how far the mean rollout of the plan's actions from its start moves, the
+    carrot's and the MPC's step times (in alternation), and both controllers' closed-loop figures on
+    the same hands."""
+    from handplan.control import make_controller, perturbed_hand, track_scenario
+    from handplan.control.reference import Reference
+    from handplan.dynamics import load_model
+    from handplan.dynamics.nn import NNRegressor
+    from handplan.sim.hand_params import load_hand
+
+    f32 = load_model(path)
+    f32.regressor = NNRegressor.from_saved({**model.regressor.config(), "float32_min_rows": 1},
+                                           model.regressor.arrays())
+    start, actions = np.array(p.states[0]), np.array(p.actions)
+    a, b = model.rollout(start, actions, start), f32.rollout(start, actions, start)
+    gap = np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1])
+    travel = float(np.sum(np.hypot(*np.diff(a[:, :2], axis=0).T)))
+    print(f"\nthe NN in float32 from one row (float32_min_rows=1) beside float64 below 32 rows (the default):")
+    print(f"mean rollout of the plan's {len(actions)} actions from its start: max position gap {gap.max():.2e} mm "
+          f"(at step {int(gap.argmax())}; the path travels {travel:.0f} mm), mean {gap.mean():.2e} mm")
+    ref = Reference.from_plan(p)
+    for kind in ("carrot", "mpc"):
+        ctrls = [make_controller(kind, m, ref, sc) for m in (model, f32)]
+        for c in ctrls:
+            c.reset(rows[0], rows[0])
+        times = [[], []]
+        for k, i in enumerate(idx):
+            for c, t in zip(ctrls, times):
+                t0 = time.perf_counter()
+                c.act(rows[i], k)
+                t.append(time.perf_counter() - t0)
+        (t64, t32) = (np.array(t[5:]) * 1e3 for t in times)
+        print(f"{kind} step (ms), float64 / float32: median {np.median(t64):.2f} / {np.median(t32):.2f}, "
+              f"fastest {t64.min():.2f} / {t32.min():.2f}")
+    hands = [None] + [perturbed_hand(load_hand(sc.hand), noise, np.random.default_rng(100 + t)) for t in range(trials)]
+    print(f"{'':<34}{'reached':>8}{'RMSE mm (time)':>16}{'RMSE mm (nearest)':>19}{'steps':>7}")
+    for kind in ("carrot", "mpc"):
+        for label, m in (("float64", model), ("float32", f32)):
+            figs = [track_scenario(sc, p, kind, model=m, hand_params=h, seed=t)[1] for t, h in enumerate(hands)]
+            reached = f"{sum(f['reached'] for f in figs)}/{len(figs)}"
+            print(f"{kind + ', ' + label:<34}{reached:>8}{np.mean([f['rmse_time_mm'] for f in figs]):>16.4f}"
+                  f"{np.mean([f['rmse_nearest_mm'] for f in figs]):>19.4f}{np.mean([f['steps'] for f in figs]):>7.0f}")
+
+
 def track_rows(sc, p, model, settings: dict, trials: int, noise: float) -> None:
     """Track plan `p` with the MPC under each of `settings` (label -> options) on the nominal hand and
     `trials` perturbed ones (the same hands for every setting); one line of figures per setting."""
@@ -157,6 +212,57 @@ def track_rows(sc, p, model, settings: dict, trials: int, noise: float) -> None:
         print(f"{label:<34}{f'{reached}/{len(figs)}':>8}{np.mean([f['rmse_time_mm'] for f in figs]):>16.3f}"
               f"{np.mean([f['rmse_nearest_mm'] for f in figs]):>19.3f}"
               f"{np.mean([f['compute_mean_ms'] for f in figs]):>10.2f}")
+
+
+def todays_step_jacobian(model):
+    """`model` (a LearnedModel of an NN) with `step_jacobian` as it was before issue 26, the baseline:
+    each member's Jacobian in turn from the active units' rows gathered, the inputs concatenated and
+    the normalisation's chain rule made at every call."""
+    import types
+
+    reg = model.regressor
+
+    def member(x, m):
+        h, active = x, []
+        for W, b in zip(reg._W[:-1], reg._b[:-1]):
+            z = h @ W[m] + b[m]
+            on = np.flatnonzero(z > 0.0)
+            h = np.zeros_like(z)
+            h[on] = z[on]
+            active.append(on)
+        y = h @ reg._W[-1][m] + reg._b[-1][m]
+        J = reg._W_t[-1][m]
+        for Wt, on in zip(reversed(reg._W_t[:-1]), reversed(active)):
+            J = J[:, on] @ Wt[m][on]
+        return y, J
+
+    def each_jacobian(X):
+        Y, J = np.empty((reg.ensemble, reg.d_out)), np.empty((reg.ensemble, reg.d_out, reg.d_in))
+        with one_blas_thread():
+            for m in range(reg.ensemble):
+                Y[m], J[m] = member(X[m], m)
+        return Y, J
+
+    def step_jacobian(self, feats, action, ctx=None, members=False):
+        n, k = self.norm, len(self.features)
+        f = np.asarray(feats, dtype=float).reshape(-1, k)
+        rows = len(f)
+        parts = [f, np.broadcast_to(np.asarray(action, dtype=float), (rows, self._action_dim))]
+        if len(self.context):
+            parts.append(np.broadcast_to(np.asarray(ctx, dtype=float).ravel(), (rows, len(self.context))))
+        x = (np.concatenate(parts, axis=1) - n["x_mean"]) / n["x_std"]
+        M = reg.ensemble
+        y, J = each_jacobian(x if members or M == 1 else np.repeat(x, M, axis=0))
+        if not members and M > 1:
+            y, J = y.mean(axis=0, keepdims=True), J.mean(axis=0, keepdims=True)
+        nxt = f + y * n["y_std"] + n["y_mean"]
+        d = J * (n["y_std"][:, None] / n["x_std"][None, :])
+        A = d[:, :, :k] + np.eye(k)
+        B = d[:, :, k:k + self._action_dim]
+        return (nxt, A, B) if members else (nxt[0], A[0], B[0])
+
+    model.step_jacobian = types.MethodType(step_jacobian, model)
+    return model
 
 
 def small_model(obj: str) -> Path:
