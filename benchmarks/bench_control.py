@@ -89,7 +89,7 @@ def carrot_sim_steps(scenario_name: str, steps: int, rounds: int) -> None:
     the reference is the sim's own path under a push from the scenario's start."""
     import numpy as np
 
-    from bench_sim import WrapperHand
+    from bench_sim import TodayHand, WrapperHand
     from handplan.control.carrot import CarrotController
     from handplan.control.predictor import StepPredictor
     from handplan.control.reference import Reference
@@ -126,17 +126,19 @@ def carrot_sim_steps(scenario_name: str, steps: int, rounds: int) -> None:
             row = hand.observe()
         return cpu, wall, actions
 
-    times = {"handplan": ([], []), "baseline": ([], [])}
+    hands = (("handplan", None), ("before #26", TodayHand), ("baseline", WrapperHand))
+    times = {name: ([], []) for name, _ in hands}
     decided = {}
     for _ in range(rounds):
-        for name, cls in (("handplan", None), ("baseline", WrapperHand)):
+        for name, cls in hands:
             cpu, wall, decided[name] = track(cls)
             times[name][0].extend(cpu)
             times[name][1].extend(wall)
     print(f"load {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; carrot with the sim model on "
           f"{scenario_name}, {steps} steps x {rounds} alternating rounds")
     print(f"{'':36s} {'CPU median':>11s} {'CPU fastest':>12s} {'wall median':>12s}   target")
-    for name, label in (("handplan", "carrot step, sim model (ms)"), ("baseline", "  baseline: pymunk wrappers (ms)")):
+    for name, label in (("handplan", "carrot step, sim model (ms)"), ("before #26", "  baseline: before issue 26 (ms)"),
+                        ("baseline", "  baseline: pymunk wrappers (ms)")):
         cpu, wall = (np.array(t) * 1e3 for t in times[name])
         print(f"{label:36s} {np.median(cpu):11.2f} {cpu.min():12.2f} {np.median(wall):12.2f}   "
               f"<= {TARGET_CARROT_SIM_MS:.0f} ms")
@@ -148,8 +150,9 @@ def carrot_sim_steps(scenario_name: str, steps: int, rounds: int) -> None:
     print(f"{'Python calls per carrot step':36s} {calls['handplan']:11.0f} {calls['baseline']:12.0f} (baseline)"
           f"   a count the load does not move")
     ratio = np.median(times["baseline"][0]) / np.median(times["handplan"][0])
-    same = np.array_equal(np.array(decided["handplan"]), np.array(decided["baseline"]))
-    print(f"{ratio:.2f}x faster (CPU median); the same actions chosen: {same}")
+    today = np.median(times["before #26"][0]) / np.median(times["handplan"][0])
+    same = all(np.array_equal(np.array(decided["handplan"]), np.array(decided[n])) for n in ("baseline", "before #26"))
+    print(f"{ratio:.2f}x the wrappers' speed, {today:.2f}x before issue 26's (CPU median); the same actions chosen: {same}")
 
 
 def main() -> None:

@@ -54,7 +54,39 @@ TARGET_STEP_RATE = 5000.0  # transitions/s per core
 TARGET_COLLECTION_S = 300.0
 
 
-class WrapperHand(PlanarHand):
+class _RebuiltBefore:
+    """A rebuilt grasp (`set_from_observation`) as before issue 26: each tendon's constants looked
+    up at every substep of its hold; the object's height measured at every rebuild."""
+
+    def _pulling(self, forces, direction):
+        return forces, direction
+
+    def _pull_for(self, plan):
+        forces, direction = plan
+        p = self.params
+        for k, finger in enumerate(p.actuator_fingers):
+            fp = p.fingers[finger]
+            taken = self._taken_up(finger)
+            shift = -direction[k] * self._friction_band(fp)
+            pull = taken + forces[k] / fp.tendon_gain + 2.0 * shift
+            self.phi[k] = p.open_angle + pull / (p.actuator_travel * fp.spool)
+            self._guide[finger] = 0.5 * (pull + taken) + shift
+
+    def _offer_height(self):
+        half_height = 0.5 * float(np.ptp(self.object.outline[:, 1]))
+        return self.params.grasp_height - max(0.0, half_height - 22.0)
+
+
+class TodayHand(_RebuiltBefore, PlanarHand):
+    """The planar hand as it was before issue 26 (the second baseline): every substep through the
+    loop over the tendons of any kind (`_substeps_tendons`), not the two frictionless tendons'
+    written-out loop; its rebuilt grasps as `_RebuiltBefore` makes them."""
+
+    def _substeps(self, count, dt):
+        self._substeps_tendons(count, dt, self._tendon_table())
+
+
+class WrapperHand(_RebuiltBefore, PlanarHand):
     """The baseline: the planar hand as it stepped before it called Chipmunk straight (the same
     model, the same rows, the same code otherwise): every read and write through pymunk's Python
     wrappers (`Body.angle`, `Body.torque`, `Space.step`, `local_to_world`, `each_arbiter` and its
@@ -219,15 +251,6 @@ class WrapperHand(PlanarHand):
         far = math.hypot(self.body.position.x - cx, self.body.position.y - cy) > 250.0
         if far or np.any(self._no_contact >= p.drop_no_contact_steps):
             self.failure = "dropped"
-
-
-class TodayHand(PlanarHand):
-    """The planar hand as it stepped before issue 26 (the second baseline): every substep through the
-    loop over the tendons of any kind (`_substeps_tendons`), not the two frictionless tendons'
-    written-out loop."""
-
-    def _substeps(self, count, dt):
-        self._substeps_tendons(count, dt, self._tendon_table())
 
 
 def same_rows(obj: str, steps: int = 200, tendon_friction: float = 0.0, baseline=None) -> bool:

@@ -99,6 +99,7 @@ class PlanarHand:
     def __init__(self, obj="cyl35", hand: str | HandParams | dict | None = None, seed: int | None = None,
                  control_period: float = 0.1, walls=()):
         self.object = obj if hasattr(obj, "convex_parts") else get_object(str(obj))
+        self._half_height = 0.5 * float(np.ptp(self.object.outline[:, 1]))  # mm (every rebuild asks)
         self.params = load_hand(hand)
         self.layout = hand_layout(self.params.n_fingers)
         self._observes_actuators = self.layout.actuator_angles is not None  # not the T42's RUM rows
@@ -234,8 +235,7 @@ class PlanarHand:
         Tall objects are offered lower so that the fingertips close around their
         middle, not their lower end (from which they would squeeze out).
         """
-        half_height = 0.5 * float(np.ptp(self.object.outline[:, 1]))
-        return self.params.grasp_height - max(0.0, half_height - _TALL_HALF_HEIGHT)
+        return self.params.grasp_height - max(0.0, self._half_height - _TALL_HALF_HEIGHT)
 
     # --- tendon mechanics ---------------------------------------------------
 
@@ -624,25 +624,14 @@ class PlanarHand:
             raise InputError("state", "x, y", f"expected a state row of {layout.state_dim}+ columns with a finite "
                                               f"object position, got {np.array2string(row[:2], precision=3)}")
 
-        def pull_for(forces):
-            """The actuator angles at which the servos feel `forces` (mN), the fingers as they are;
-            each tendon at the edge of its friction band that `moving` says."""
-            for k, finger in enumerate(p.actuator_fingers):
-                fp = p.fingers[finger]
-                taken = self._taken_up(finger)
-                # pulling, the servo feels more than the finger gets; releasing, less
-                shift = -direction[k] * self._friction_band(fp)
-                pull = taken + forces[k] / fp.tendon_gain + 2.0 * shift
-                self.phi[k] = p.open_angle + pull / (p.actuator_travel * fp.spool)
-                self._guide[finger] = 0.5 * (pull + taken) + shift
-
         def close_and_release(forces):
             self.body.body_type = pymunk.Body.KINEMATIC
             dt = self.control_period / p.substeps
+            plan = self._pulling(forces, direction)
             for _ in range(_REBUILD_HOLD_STEPS * p.substeps):
-                pull_for(forces)
+                self._pull_for(plan)
                 self._substeps(1, dt)
-            pull_for(forces)
+            self._pull_for(plan)
             self.let_go()
             for _ in range(_REBUILD_SETTLE_STEPS):
                 self._physics(self.control_period)
@@ -664,7 +653,7 @@ class PlanarHand:
         self.body.angle = float(row[2]) if np.isfinite(row[2]) else 0.0
         self.body.position = (float(row[0]), float(row[1]))
         forces = np.array([abs(v) / p.load_scale if np.isfinite(v) else 0.0 for v in row[layout.loads]])
-        pull_for(forces)
+        self._pull_for(self._pulling(forces, direction))
         self.space.reindex_shapes_for_body(self.body)
         for prox, dist in self.links:
             self.space.reindex_shapes_for_body(prox)
@@ -679,6 +668,30 @@ class PlanarHand:
                 close_and_release(np.full(d, forces.mean()))
         self.steps = 0
         return self.observe()
+
+    def _pulling(self, forces: np.ndarray, direction: np.ndarray) -> list[tuple]:
+        """What `_pull_for` needs of tendon forces `forces` (mN, per actuator) for the bodies there
+        are, worked out once: per actuator (actuator, finger, its tendon's row, force / gain,
+        2 shift, shift, travel x spool), the shift the edge of the friction band that `direction`
+        (+1 pulling in, -1 releasing, 0 unknown, per actuator) says: pulling, the servo feels more
+        than the finger gets; releasing, less."""
+        p, table, plan = self.params, self._tendon_table(), []
+        for k, finger in enumerate(p.actuator_fingers):
+            fp = p.fingers[finger]
+            shift = -direction[k] * self._friction_band(fp)
+            plan.append((k, finger, table[p.actuator_fingers.index(finger)], forces[k] / fp.tendon_gain,
+                         2.0 * shift, shift, p.actuator_travel * fp.spool))
+        return plan
+
+    def _pull_for(self, plan: list[tuple]) -> None:
+        """The actuator angles at which the servos feel the forces of `plan` (`_pulling`), the
+        fingers as they are; each tendon at its edge of its friction band."""
+        phi, guide, open_angle = self.phi, self._guide, self.params.open_angle
+        for k, finger, tendon, per_gain, two_shift, shift, travel_spool in plan:
+            taken = _taken_up(tendon)
+            pull = taken + per_gain + two_shift
+            phi[k] = open_angle + pull / travel_spool
+            guide[finger] = 0.5 * (pull + taken) + shift
 
     @property
     def state_size(self) -> int:
