@@ -37,6 +37,7 @@ TARGET_MS = 10.0
 ENSEMBLE = "/tmp/handplan_bench/ctl_cyl35_nn3_shoot100k_e60.npz"
 CACHED = "/tmp/handplan_bench/ctl_cyl35_nn_shoot100k_e60.npz"
 SMALL = (20_000, 30)  # transitions and epochs of the model built when CACHED is missing
+SMALL_ENSEMBLE = "/tmp/handplan_bench/ctl_cyl35_nn3_shoot20k_e30.npz"
 
 
 def main() -> None:
@@ -51,7 +52,8 @@ def main() -> None:
     ap.add_argument("--hand-noise", type=float, default=0.05)
     ap.add_argument("--ensemble", help="an NN ensemble model file: time and track the spread term with it")
     ap.add_argument("--train-ensemble", action="store_true",
-                    help=f"train (or reuse) the 3-member ensemble of the control benchmark's data at {ENSEMBLE}")
+                    help=f"train (or reuse) the 3-member ensemble of the control benchmark's data at {ENSEMBLE} (with "
+                         f"the small model: on its data, at {SMALL_ENSEMBLE})")
     ap.add_argument("--spreads", default="100,1000", help="comma-separated spread weights (with an ensemble)")
     args = ap.parse_args()
 
@@ -123,16 +125,21 @@ def main() -> None:
 
     float32_one(sc, p, model, args.model, rows, idx, args.trials, args.hand_noise)
 
-    ensemble = ENSEMBLE if args.train_ensemble else args.ensemble
+    ensemble = args.ensemble
+    if args.train_ensemble:
+        ensemble = ENSEMBLE if Path(ENSEMBLE).exists() or args.model == CACHED else SMALL_ENSEMBLE
+        if not Path(ensemble).exists():
+            train_ensemble(ensemble)
     if ensemble is None:
         return
-    if args.train_ensemble and not Path(ENSEMBLE).exists():
-        train_ensemble()
     emodel = load_model(ensemble)
     spreads = [float(v) for v in args.spreads.split(",")]
     print(f"\nspread term, {ensemble} ({emodel.regressor.ensemble} members), N={sc.controller.horizon}:")
     print(f"{'controller':<40}{'median ms':>10}{'p95 ms':>9}{'fastest':>9}   target   members' variance mm^2")
-    ctrls = [make_controller("mpc", emodel, ref, sc, options={"spread": w}) for w in [0.0] + spreads]
+    etoday = todays_step_jacobian(load_model(ensemble))
+    settings = [(emodel, w, f"mpc spread={w:g}") for w in [0.0] + spreads] + [
+        (etoday, w, f"mpc spread={w:g}, before #26") for w in spreads]
+    ctrls = [make_controller("mpc", m, ref, sc, options={"spread": w}) for m, w, _ in settings]
     for c in ctrls:
         c.reset(rows[0], rows[0])
     times = [[] for _ in ctrls]
@@ -144,9 +151,9 @@ def main() -> None:
             t.append(time.perf_counter() - t0)
             d = emodel.rollout_dist(rows[i][None, :13], c.u_guess[None], rows[0][None], raw=True)
             v.append(float(np.trace(d.position_cov()[0, 1:], axis1=1, axis2=2).sum()))
-    for w, t, v in zip([0.0] + spreads, times, variance):
+    for (_, w, label), t, v in zip(settings, times, variance):
         t = np.array(t[5:]) * 1e3
-        print(f"{f'mpc spread={w:g}':<40}{np.median(t):>10.2f}{np.percentile(t, 95):>9.2f}{t.min():>9.2f}   "
+        print(f"{label:<40}{np.median(t):>10.2f}{np.percentile(t, 95):>9.2f}{t.min():>9.2f}   "
               f"<= {TARGET_MS:.0f} ms {'ok' if np.median(t) <= TARGET_MS else 'MISSES TARGET'}   {np.mean(v):.4f}")
     print(f"{'':<34}{'reached':>8}{'RMSE mm (time)':>16}{'RMSE mm (nearest)':>19}{'solve ms':>10}")
     track_rows(sc, p, ensemble, {f"spread={w:g}": {"spread": w} for w in [0.0] + spreads}, args.trials,
@@ -274,17 +281,19 @@ def small_model(obj: str) -> Path:
     return nn_for(obj, *SMALL)
 
 
-def train_ensemble() -> None:
-    """The 3-member 2 x 200 ensemble on the control benchmark's cyl35 data (cached)."""
+def train_ensemble(path: str) -> None:
+    """The 3-member 2 x 200 ensemble on the control benchmark's cyl35 data (cached at `path`): 100,000
+    transitions, 60 epochs for `ENSEMBLE`, else the small model's `SMALL`."""
     sys.path.insert(0, str(Path(__file__).parent))
     from bench_control import data_for
     from handplan.data.dataset import Dataset
     from handplan.dynamics.training import train_model
 
+    transitions, epochs = (100_000, 60) if path == ENSEMBLE else SMALL
     t0 = time.perf_counter()
-    model = train_model("nn", Dataset.load(data_for("cyl35", 100_000)), seed=0, epochs=60, hidden=(200, 200),
-                        ensemble=3)
-    model.save(ENSEMBLE)
+    model = train_model("nn", Dataset.load(data_for("cyl35", transitions)), seed=0, epochs=epochs,
+                        hidden=(200, 200), ensemble=3)
+    model.save(path)
     print(f"  trained the ensemble in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
 
 
