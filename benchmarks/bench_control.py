@@ -152,7 +152,8 @@ def carrot_sim_steps(scenario_name: str, steps: int, rounds: int) -> None:
     ratio = np.median(times["baseline"][0]) / np.median(times["handplan"][0])
     today = np.median(times["before #26"][0]) / np.median(times["handplan"][0])
     same = all(np.array_equal(np.array(decided["handplan"]), np.array(decided[n])) for n in ("baseline", "before #26"))
-    print(f"{ratio:.2f}x the wrappers' speed, {today:.2f}x before issue 26's (CPU median); the same actions chosen: {same}")
+    print(f"{ratio:.2f}x the wrappers' speed, {today:.2f}x before issue 26's (CPU median); "
+          f"the same actions chosen: {same}")
 
 
 def main() -> None:

@@ -110,8 +110,8 @@ def main() -> None:
             line(f"mpc N={N}, {it} GN it., CasADi", old)
             line(f"mpc N={N}, {it} GN it., numpy, before #26", before)
             line(f"mpc N={N}, {it} GN it., numpy (now)", new)
-            print(f"{'':<40}{np.median(old) / np.median(new):>9.1f}x CasADi's, {np.median(before) / np.median(new):.2f}x "
-                  f"before #26's speed (median)")
+            print(f"{'':<40}{np.median(old) / np.median(new):>9.1f}x CasADi's, "
+                  f"{np.median(before) / np.median(new):.2f}x before #26's speed (median)")
     f0 = rows[idx[10]][[list(today.layout.columns).index(c) for c in model.features]]
     same = max(np.abs(np.asarray(a) - np.asarray(b)).max() for a, b in zip(model.step_jacobian(f0, [1.0, -1.0]),
                                                                           today.step_jacobian(f0, [1.0, -1.0])))

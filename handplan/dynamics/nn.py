@@ -155,6 +155,8 @@ def one_blas_thread() -> _OneBlasThread:
     making many small calls in a row (the MPC's horizon of Jacobians) holds it around all of them,
     so that the thread setting is changed once, not at every call."""
     return _ONE_BLAS
+
+
 _PREDICT_POOL: ThreadPoolExecutor | None = None
 _PREDICT_POOL_LOCK = threading.Lock()
 _PAR_MIN_ROWS = 512  # batches from this size are split over two threads
@@ -260,9 +262,10 @@ class NNRegressor:
         evaluated in float32 (see `inference_dtype`); None keeps every
         prediction in float64. 1 puts single samples in float32 too (the
         stacked one-sample path on float32 copies of the weights: on one core
-        of the development machine, ensemble of three 2 x 200, about 30 %
-        faster than float64, within float32 rounding of it). A row's prediction can therefore differ at
-        the float32 level (~1e-6) between a small and a large batch.
+        of the development machine, ensemble of three 2 x 200, 14.7 against
+        18.4 us, median; within float32 rounding of float64). A row's
+        prediction can therefore differ at the float32 level (~1e-6) between
+        a small and a large batch.
     """
 
     name = "nn"  # set again by register_regressor
