@@ -54,7 +54,39 @@ TARGET_STEP_RATE = 5000.0  # transitions/s per core
 TARGET_COLLECTION_S = 300.0
 
 
-class WrapperHand(PlanarHand):
+class _RebuiltBefore:
+    """A rebuilt grasp (`set_from_observation`) as before issue 26: each tendon's constants looked
+    up at every substep of its hold; the object's height measured at every rebuild."""
+
+    def _pulling(self, forces, direction):
+        return forces, direction
+
+    def _pull_for(self, plan):
+        forces, direction = plan
+        p = self.params
+        for k, finger in enumerate(p.actuator_fingers):
+            fp = p.fingers[finger]
+            taken = self._taken_up(finger)
+            shift = -direction[k] * self._friction_band(fp)
+            pull = taken + forces[k] / fp.tendon_gain + 2.0 * shift
+            self.phi[k] = p.open_angle + pull / (p.actuator_travel * fp.spool)
+            self._guide[finger] = 0.5 * (pull + taken) + shift
+
+    def _offer_height(self):
+        half_height = 0.5 * float(np.ptp(self.object.outline[:, 1]))
+        return self.params.grasp_height - max(0.0, half_height - 22.0)
+
+
+class TodayHand(_RebuiltBefore, PlanarHand):
+    """The planar hand as it was before issue 26 (the second baseline): every substep through the
+    loop over the tendons of any kind (`_substeps_tendons`), not the two frictionless tendons'
+    written-out loop; its rebuilt grasps as `_RebuiltBefore` makes them."""
+
+    def _substeps(self, count, dt):
+        self._substeps_tendons(count, dt, self._tendon_table())
+
+
+class WrapperHand(_RebuiltBefore, PlanarHand):
     """The baseline: the planar hand as it stepped before it called Chipmunk straight (the same
     model, the same rows, the same code otherwise): every read and write through pymunk's Python
     wrappers (`Body.angle`, `Body.torque`, `Space.step`, `local_to_world`, `each_arbiter` and its
@@ -221,13 +253,14 @@ class WrapperHand(PlanarHand):
             self.failure = "dropped"
 
 
-def same_rows(obj: str, steps: int = 200, tendon_friction: float = 0.0) -> bool:
-    """Both hands, one grasp and one action sequence: the same rows, bit for bit."""
+def same_rows(obj: str, steps: int = 200, tendon_friction: float = 0.0, baseline=None) -> bool:
+    """Both hands (the baseline `WrapperHand` unless given), one grasp and one action sequence: the
+    same rows, bit for bit."""
     blue = load_hand("blue")
     hand_params = dataclasses.replace(blue, fingers=tuple(
         dataclasses.replace(f, tendon_friction=tendon_friction) for f in blue.fingers))
     rows = []
-    for cls in (PlanarHand, WrapperHand):
+    for cls in (PlanarHand, baseline or WrapperHand):
         hand = cls(obj, hand_params, seed=0)
         hand.grasp()
         out = [hand.observe()]
@@ -362,14 +395,21 @@ def main() -> None:
         for label, run in ((f"stepping + observing, {obj}", lambda cls: _stepping(cls(obj, "blue", seed=0), 3000)),
                            (f"100-step episodes with their grasps, {obj}", lambda cls: _episodes(cls, obj, 1000)),
                            (f"collection's episodes (run_episode), {obj}", lambda cls: _collected(cls, obj, 3000))):
-            measured = rates(run, args.rounds)
-            (fast_wall, fast_cpu), (base_wall, base_cpu) = measured[PlanarHand], measured[WrapperHand]
-            print(f"{label:48s} {fast_wall:12.0f} {fast_cpu:12.0f}   target {TARGET_STEP_RATE:.0f}")
-            print(f"{'  baseline: through pymunk wrappers':48s} {base_wall:12.0f} {base_cpu:12.0f}"
-                  f"   {fast_wall / base_wall:.2f}x (wall), {fast_cpu / base_cpu:.2f}x (CPU) faster")
+            measured = rates(run, args.rounds, (PlanarHand, TodayHand, WrapperHand))
+            (fast_wall, fast_cpu) = measured[PlanarHand]
+            ok = "meets" if fast_wall >= TARGET_STEP_RATE else "misses"
+            print(f"{label:48s} {fast_wall:12.0f} {fast_cpu:12.0f}   target {TARGET_STEP_RATE:.0f} (wall: {ok})")
+            for cls, what in ((TodayHand, "before issue 26: the generic tendon loop"),
+                              (WrapperHand, "through pymunk wrappers")):
+                base_wall, base_cpu = measured[cls]
+                print(f"{'  baseline: ' + what:48s} {base_wall:12.0f} {base_cpu:12.0f}"
+                      f"   {fast_wall / base_wall:.2f}x (wall), {fast_cpu / base_cpu:.2f}x (CPU) faster")
     calls = {cls: python_calls_per_step(cls, args.object) for cls in (PlanarHand, WrapperHand)}
     print(f"{'Python calls per transition':48s} {calls[PlanarHand]:12.0f} {calls[WrapperHand]:12.0f} (baseline)")
-    print(f"same rows as the baseline: {same_rows(args.object) and same_rows(args.object, 200, 1500.0)}")
+    calls[TodayHand] = python_calls_per_step(TodayHand, args.object)
+    print(f"{'  before issue 26':48s} {calls[TodayHand]:12.0f}")
+    print(f"same rows as the baselines: {same_rows(args.object) and same_rows(args.object, 200, 1500.0)}, "
+          f"{same_rows(args.object, baseline=TodayHand) and same_rows('cre55', baseline=TodayHand)}")
     fingers_table(dict.fromkeys((args.object, "cre55")), args.rounds)
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -99,6 +99,7 @@ class PlanarHand:
     def __init__(self, obj="cyl35", hand: str | HandParams | dict | None = None, seed: int | None = None,
                  control_period: float = 0.1, walls=()):
         self.object = obj if hasattr(obj, "convex_parts") else get_object(str(obj))
+        self._half_height = 0.5 * float(np.ptp(self.object.outline[:, 1]))  # mm (every rebuild asks)
         self.params = load_hand(hand)
         self.layout = hand_layout(self.params.n_fingers)
         self._observes_actuators = self.layout.actuator_angles is not None  # not the T42's RUM rows
@@ -234,8 +235,7 @@ class PlanarHand:
         Tall objects are offered lower so that the fingertips close around their
         middle, not their lower end (from which they would squeeze out).
         """
-        half_height = 0.5 * float(np.ptp(self.object.outline[:, 1]))
-        return self.params.grasp_height - max(0.0, half_height - _TALL_HALF_HEIGHT)
+        return self.params.grasp_height - max(0.0, self._half_height - _TALL_HALF_HEIGHT)
 
     # --- tendon mechanics ---------------------------------------------------
 
@@ -303,6 +303,13 @@ class PlanarHand:
         where the calls and pymunk's wrappers would cost most of a step; `test_planar_hand` checks
         the rows are the tendon model's stepped the plain way, bit for bit."""
         table = self._tendon_table()
+        if len(table) == 2 and not (table[0].sticky or table[1].sticky):
+            self._substeps_two_free(count, dt, table)
+        else:
+            self._substeps_tendons(count, dt, table)
+
+    def _substeps_tendons(self, count: int, dt: float, table) -> None:
+        """`_substeps` for any tendons, with or without friction."""
         tendons = [row + (pull,) for row, pull in zip(table, self._pulls(table))]
         guide = self._guide.tolist()
         space = self.space._space
@@ -333,6 +340,35 @@ class PlanarHand:
             else:
                 _cp_step(space, dt)
         self._guide[:] = guide
+
+    def _substeps_two_free(self, count: int, dt: float, table) -> None:
+        """`_substeps` for two tendons without friction in their guides (the T42's presets): the
+        same arithmetic in the same order, the loop over the tendons written out and their
+        constants held in locals (a cre55 substep: 5.3 against 5.6 us, of which Chipmunk's own
+        step is 3.8)."""
+        (_, prox1, dist1, s1, rest_p1, rest_d1, r_p1, r_d1, gain1, *_), \
+            (_, prox2, dist2, s2, rest_p2, rest_d2, r_p2, r_d2, gain2, *_) = table
+        pull1, pull2 = self._pulls(table)
+        angle, set_torque = _cp_angle, _cp_set_torque
+        space = self.space._space
+        for _ in range(count):
+            a_prox = angle(prox1)
+            stretch = pull1 - (r_p1 * (s1 * a_prox - rest_p1) + r_d1 * (s1 * (angle(dist1) - a_prox) - rest_d1))
+            sf = s1 * (gain1 * (0.0 if stretch < 0.0 else stretch))
+            tau_d = sf * r_d1
+            set_torque(prox1, sf * r_p1 - tau_d)
+            set_torque(dist1, tau_d)
+            a_prox = angle(prox2)
+            stretch = pull2 - (r_p2 * (s2 * a_prox - rest_p2) + r_d2 * (s2 * (angle(dist2) - a_prox) - rest_d2))
+            sf = s2 * (gain2 * (0.0 if stretch < 0.0 else stretch))
+            tau_d = sf * r_d2
+            set_torque(prox2, sf * r_p2 - tau_d)
+            set_torque(dist2, tau_d)
+            if self._bodies_added:  # see `_substeps`
+                self.space.step(dt)
+                self._bodies_added = False
+            else:
+                _cp_step(space, dt)
 
     def _physics(self, duration: float) -> None:
         """`duration` s of physics with the actuators held where `phi` puts them."""
@@ -589,25 +625,14 @@ class PlanarHand:
             raise InputError("state", "x, y", f"expected a state row of {layout.state_dim}+ columns with a finite "
                                               f"object position, got {np.array2string(row[:2], precision=3)}")
 
-        def pull_for(forces):
-            """The actuator angles at which the servos feel `forces` (mN), the fingers as they are;
-            each tendon at the edge of its friction band that `moving` says."""
-            for k, finger in enumerate(p.actuator_fingers):
-                fp = p.fingers[finger]
-                taken = self._taken_up(finger)
-                # pulling, the servo feels more than the finger gets; releasing, less
-                shift = -direction[k] * self._friction_band(fp)
-                pull = taken + forces[k] / fp.tendon_gain + 2.0 * shift
-                self.phi[k] = p.open_angle + pull / (p.actuator_travel * fp.spool)
-                self._guide[finger] = 0.5 * (pull + taken) + shift
-
         def close_and_release(forces):
             self.body.body_type = pymunk.Body.KINEMATIC
             dt = self.control_period / p.substeps
+            plan = self._pulling(forces, direction)
             for _ in range(_REBUILD_HOLD_STEPS * p.substeps):
-                pull_for(forces)
+                self._pull_for(plan)
                 self._substeps(1, dt)
-            pull_for(forces)
+            self._pull_for(plan)
             self.let_go()
             for _ in range(_REBUILD_SETTLE_STEPS):
                 self._physics(self.control_period)
@@ -629,7 +654,7 @@ class PlanarHand:
         self.body.angle = float(row[2]) if np.isfinite(row[2]) else 0.0
         self.body.position = (float(row[0]), float(row[1]))
         forces = np.array([abs(v) / p.load_scale if np.isfinite(v) else 0.0 for v in row[layout.loads]])
-        pull_for(forces)
+        self._pull_for(self._pulling(forces, direction))
         self.space.reindex_shapes_for_body(self.body)
         for prox, dist in self.links:
             self.space.reindex_shapes_for_body(prox)
@@ -644,6 +669,30 @@ class PlanarHand:
                 close_and_release(np.full(d, forces.mean()))
         self.steps = 0
         return self.observe()
+
+    def _pulling(self, forces: np.ndarray, direction: np.ndarray) -> list[tuple]:
+        """What `_pull_for` needs of tendon forces `forces` (mN, per actuator) for the bodies there
+        are, worked out once: per actuator (actuator, finger, its tendon's row, force / gain,
+        2 shift, shift, travel x spool), the shift the edge of the friction band that `direction`
+        (+1 pulling in, -1 releasing, 0 unknown, per actuator) says: pulling, the servo feels more
+        than the finger gets; releasing, less."""
+        p, table, plan = self.params, self._tendon_table(), []
+        for k, finger in enumerate(p.actuator_fingers):
+            fp = p.fingers[finger]
+            shift = -direction[k] * self._friction_band(fp)
+            plan.append((k, finger, table[p.actuator_fingers.index(finger)], forces[k] / fp.tendon_gain,
+                         2.0 * shift, shift, p.actuator_travel * fp.spool))
+        return plan
+
+    def _pull_for(self, plan: list[tuple]) -> None:
+        """The actuator angles at which the servos feel the forces of `plan` (`_pulling`), the
+        fingers as they are; each tendon at its edge of its friction band."""
+        phi, guide, open_angle = self.phi, self._guide, self.params.open_angle
+        for k, finger, tendon, per_gain, two_shift, shift, travel_spool in plan:
+            taken = _taken_up(tendon)
+            pull = taken + per_gain + two_shift
+            phi[k] = open_angle + pull / travel_spool
+            guide[finger] = 0.5 * (pull + taken) + shift
 
     @property
     def state_size(self) -> int:
