@@ -41,8 +41,8 @@ import time
 
 import numpy as np
 
-from handplan.hardware.bus import ServoBus
-from handplan.hardware.calibration import load_calibration
+from handplan.hardware.servos.bus import ServoBus
+from handplan.hardware.servos.ticks import load_calibration
 from handplan.hardware.real_hand import TICK_BLOCK, open_real_hand
 from handplan.stopping import run_script
 
@@ -71,7 +71,7 @@ def sdk_sync_read(bus: ServoBus, ids, first: str, last: str) -> bool:
     """The baseline: the SDK's sync read exchange, repeated whole up to `bus.retries` times."""
     import dynamixel_sdk as sdk
 
-    from handplan.hardware.control_table import block
+    from handplan.hardware.servos.control_table import block
 
     addr, length = block(first, last)
     for _ in range(1 + bus.retries):
@@ -86,7 +86,7 @@ def sdk_sync_read(bus: ServoBus, ids, first: str, last: str) -> bool:
 
 
 def bench_lost(baud: int, lost: float, transactions: int, load: int) -> dict:
-    from handplan.hardware.bus import CommunicationError
+    from handplan.hardware.servos.bus import CommunicationError
 
     cal = load_calibration()
     burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(load)]

@@ -25,9 +25,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from handplan.hardware.camera import Intrinsics  # noqa: E402
-from handplan.hardware.marker_layout import MARKER_NAMES, square_corners  # noqa: E402
-from handplan.hardware.markers import MarkerTracker  # noqa: E402
+from handplan.hardware.vision.camera import Intrinsics  # noqa: E402
+from handplan.hardware.vision.marker_layout import MARKER_NAMES, square_corners  # noqa: E402
+from handplan.hardware.vision.markers import MarkerTracker  # noqa: E402
 from handplan.layout import wrap_angle  # noqa: E402
 from handplan.emulator.camera import DEFAULT_INTRINSICS, SyntheticCamera  # noqa: E402
 from handplan.stopping import run_script

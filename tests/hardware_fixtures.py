@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import time
 
-from handplan.hardware.calibration import load_calibration
+from handplan.hardware.servos.ticks import load_calibration
 
 FAST = 1_000_000
 #: ms of reply wait beyond the wire time: room for a loaded machine (the in-process emulator shares the GIL)

@@ -76,6 +76,43 @@ def test_no_module_imports_from_a_layer_above_its_own():
     assert upward_imports() == []
 
 
+#: inside hardware, lowest first: the safety limits, then the servo side and the eyes (neither sees the
+#: other), then the hands, the episode loop and the procedures that drive them
+HARDWARE_LAYERS = [{"safety"}, {"servos", "vision"}]
+
+
+def hardware_unit(path: Path) -> str:
+    rel = path.relative_to(ROOT / "hardware").parts
+    return rel[0].removesuffix(".py")
+
+
+def hardware_imports(tree: ast.AST):
+    """(line, the hardware unit) of every import of a module inside handplan.hardware."""
+    for node in ast.walk(tree):
+        names = ([node.module] if isinstance(node, ast.ImportFrom) and node.module and node.level == 0
+                 else [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+        for name in names:
+            parts = name.split(".")
+            if parts[:2] == ["handplan", "hardware"] and len(parts) > 2:
+                yield node.lineno, parts[2]
+            elif isinstance(node, ast.ImportFrom) and parts == ["handplan", "hardware"]:
+                for alias in node.names:
+                    yield node.lineno, alias.name
+
+
+def test_inside_hardware_the_servos_and_the_vision_import_only_the_safety_layer_and_themselves():
+    def rank(unit):
+        return next((i for i, names in enumerate(HARDWARE_LAYERS) if unit in names), len(HARDWARE_LAYERS))
+
+    found = []
+    for path in sorted((ROOT / "hardware").rglob("*.py")):
+        unit = hardware_unit(path)
+        for line, target in hardware_imports(ast.parse(path.read_text(), str(path))):
+            if target != unit and rank(target) >= rank(unit) and rank(unit) < len(HARDWARE_LAYERS):
+                found.append(f"{path.relative_to(ROOT.parent)}:{line}: hardware.{unit} imports hardware.{target}")
+    assert found == []
+
+
 def test_every_package_and_module_has_a_layer():
     units = {unit_of_module(p) for p in ROOT.rglob("*.py")}
     for unit in units:

@@ -117,13 +117,13 @@ def _ids(text: str | None, flag: str = "--ids") -> tuple[int, ...] | None:
 
 
 def _calibration(path):
-    from handplan.hardware.calibration import load_calibration
+    from handplan.hardware.servos.ticks import load_calibration
 
     return load_calibration(path)
 
 
 def _open_bus(args):
-    from handplan.hardware.bus import ServoBus
+    from handplan.hardware.servos.bus import ServoBus
 
     if not args.port:
         raise InputError("--port", None, "required (e.g. /dev/ttyUSB0, or the path `handplan hand emulate` printed)")
@@ -193,8 +193,8 @@ def _emulate(args) -> int:
 
 
 def _ping(args) -> int:
-    from handplan.hardware.bus import CommunicationError
-    from handplan.hardware.control_table import MODEL_NAMES
+    from handplan.hardware.servos.bus import CommunicationError
+    from handplan.hardware.servos.control_table import MODEL_NAMES
     from handplan.hardware.real_hand import no_servo_error
 
     ids = _ids(args.ids) or _calibration(args.calibration).ids
@@ -223,8 +223,8 @@ def _ping(args) -> int:
 
 
 def _read_status(bus, cal, ids) -> list[dict]:
-    from handplan.hardware.bus import CommunicationError
-    from handplan.hardware.control_table import BUS_WATCHDOG_ERROR, BUS_WATCHDOG_UNIT_S, hardware_error_names
+    from handplan.hardware.servos.bus import CommunicationError
+    from handplan.hardware.servos.control_table import BUS_WATCHDOG_ERROR, BUS_WATCHDOG_UNIT_S, hardware_error_names
     from handplan.hardware.real_hand import LOAD_SIGN, TICK_BLOCK
 
     acts = {a.id: (k, a) for k, a in enumerate(cal.actuators)}
@@ -298,7 +298,7 @@ def _status(args) -> int:
 
 
 def _release(args) -> int:
-    from handplan.hardware.bus import CommunicationError
+    from handplan.hardware.servos.bus import CommunicationError
     from handplan.hardware.real_hand import no_servo_error
 
     ids = _ids(args.ids) or _calibration(args.calibration).ids
@@ -346,8 +346,8 @@ def _ask(prompt: str) -> None:
 
 
 def _calibrate(args) -> int:
-    from handplan.hardware.calibration import save_calibration
-    from handplan.hardware.servo_calibration import calibration_from_ends, read_ends_by_hand
+    from handplan.hardware.servos.ticks import save_calibration
+    from handplan.hardware.find_ticks import calibration_from_ends, read_ends_by_hand
 
     check_output(args.out)  # before the fingers are moved by hand, not after
     base = _calibration(args.base)

@@ -33,9 +33,9 @@ from typing import Callable
 import numpy as np
 
 from handplan.errors import InputError
-from handplan.hardware.camera import Frame, Intrinsics, import_cv2, undistort_points
-from handplan.hardware.markers import MarkerTracker, checked_layout
-from handplan.hardware.marker_layout import FINGER_NAMES, MARKER_NAMES, MarkerLayout, square_corners, validate_layout
+from handplan.hardware.vision.camera import Frame, Intrinsics, import_cv2, undistort_points
+from handplan.hardware.vision.markers import MarkerTracker, checked_layout
+from handplan.hardware.vision.marker_layout import FINGER_NAMES, MARKER_NAMES, MarkerLayout, square_corners, validate_layout
 from handplan.objects import get_object
 
 #: a 1280x960 camera with a 1400 px focal length, no distortion

@@ -58,9 +58,9 @@ import numpy as np
 from handplan.sim.hand_params import load_hand
 from handplan.sim.planar_hand import PlanarHand
 from handplan.errors import InputError
-from handplan.hardware import protocol
-from handplan.hardware.bus import check_baud
-from handplan.hardware.calibration import HandCalibration, load_calibration
+from handplan.hardware.servos import protocol
+from handplan.hardware.servos.bus import check_baud
+from handplan.hardware.servos.ticks import HandCalibration, load_calibration
 from handplan.emulator.servo import EmulatedServo
 from handplan.emulator.faults import OVERHEAT_RATE, FaultPlan, parse_faults
 from handplan.emulator.state import (

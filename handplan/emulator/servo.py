@@ -31,8 +31,8 @@ from __future__ import annotations
 
 import time
 
-from handplan.hardware import protocol
-from handplan.hardware.control_table import (
+from handplan.hardware.servos import protocol
+from handplan.hardware.servos.control_table import (
     BAUD_CODES, BUS_WATCHDOG_ERROR, BUS_WATCHDOG_MAX, BUS_WATCHDOG_UNIT_S, FIRMWARE, POSITION_MODES, TABLE_SIZE,
     TICKS_PER_TURN, VELOCITY_UNIT_RPM, XM430, Register,
 )

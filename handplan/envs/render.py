@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from handplan.viz.geometry import drawing_outline, finger_bases, finger_polylines, outlines_at, palm_strip
+from handplan.viz.drawing import drawing_outline, finger_bases, finger_polylines, outlines_at, palm_strip
 
 BACKGROUND = (245, 245, 240)
 OBSTACLE = (150, 150, 150)

@@ -1,7 +1,8 @@
 """Hands behind one protocol (`hand`): the simulated hand (`sim_hand`) and the real Dynamixel hand
-(`real_hand` over the servo bus `bus`, its safety layer, calibration and release guardian; the camera
-and marker tracking in `camera` and `markers`), and the one episode loop (`loop`). The emulator of
-the real hand is the package above, `handplan.emulator`."""
+(`real_hand`, with its safety layer `safety`, episode ends `episodes` and resets `resets`), and the
+one episode loop (`loop`). Below them: the servo side in `servos` (packets, bus, port lock, release
+guardian, the ticks map) and the camera and marker tracking in `vision`; `safety` is below both.
+The emulator of the real hand is the package above, `handplan.emulator`."""
 
 import importlib
 

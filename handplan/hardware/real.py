@@ -14,8 +14,8 @@ it back first), the camera still has to deliver frames.
 from __future__ import annotations
 
 from handplan.errors import InputError
-from handplan.hardware.markers import MarkerTracker, open_pose_source
-from handplan.hardware.pose_reader import BackgroundPoseSource
+from handplan.hardware.vision.markers import MarkerTracker, open_pose_source
+from handplan.hardware.vision.pose_reader import BackgroundPoseSource
 from handplan.hardware.real_hand import open_real_hand
 
 MARKER_TIMEOUT_S = 5.0

@@ -50,14 +50,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from handplan.errors import HandplanError, InputError
-from handplan.hardware.bus import CommunicationError, ServoBus, ServoFault
-from handplan.hardware.calibration import HandCalibration, load_calibration
+from handplan.hardware.servos.bus import CommunicationError, ServoBus, ServoFault
+from handplan.hardware.servos.ticks import HandCalibration, load_calibration
 from handplan.hardware.hand import Applied, HandStatus, StopReason, action_to_send
-from handplan.hardware.control_table import (
+from handplan.hardware.servos.control_table import (
     BUS_WATCHDOG_ERROR, BUS_WATCHDOG_MAX, BUS_WATCHDOG_UNIT_S, OPERATING_MODES, POSITION_MODES,
 )
-from handplan.hardware.pose import POSE_COLUMNS, PoseSource
-from handplan.hardware.release_guardian import ReleaseGuardian
+from handplan.hardware.vision.pose import POSE_COLUMNS, PoseSource
+from handplan.hardware.servos.release_guardian import ReleaseGuardian
 from handplan.hardware.safety import (
     ANGLE_LIMITS, DEFAULT_WATCHDOG_S, MAX_PAUSE_S, MAX_WATCHDOG_S, ExitGuard, TemperatureGuard, Watchdog,
     clip_angles, overload, uninterrupted,

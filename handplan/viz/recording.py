@@ -23,7 +23,7 @@ from handplan.errors import DependencyNotInstalled, HandplanError
 from handplan.layout import T42_LAYOUT, StateLayout, hand_layout
 from handplan.objects import get_object
 from handplan.viz import entities as E
-from handplan.viz import geometry as G
+from handplan.viz import drawing as G
 from handplan.viz.blueprint import KINDS, default_blueprint
 from handplan.viz.target import Target, parse_target
 

@@ -24,7 +24,7 @@ from handplan.layout import STATE_DIM, T42_LAYOUT, StateLayout
 from handplan.objects import get_object
 from handplan.sim.hand_params import load_hand
 from handplan.viz import entities as E
-from handplan.viz import geometry as G
+from handplan.viz import drawing as G
 from handplan.viz.recording import open_recording
 
 #: data recordings draw the hand and object on at most this many steps (scalars are kept for every step)

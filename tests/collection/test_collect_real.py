@@ -26,7 +26,7 @@ from handplan.sim.hand_params import load_hand
 from handplan.data.rum import read_raw_episodes, read_validation_paths, write_validation_paths
 from handplan.data.transitions import STEP_FLAGS, Episode
 from handplan.errors import InputError
-from handplan.hardware.calibration import save_calibration
+from handplan.hardware.servos.ticks import save_calibration
 from handplan.emulator.server import ServoEmulator
 from handplan.emulator.state import read_reset_request, reset_request_path
 from handplan.hardware.episodes import EndDetector, GraspRegion, observation_flags

@@ -17,7 +17,7 @@ import pytest
 import yaml
 
 from handplan.cli import main
-from handplan.hardware.calibration import save_calibration
+from handplan.hardware.servos.ticks import save_calibration
 from handplan.emulator.server import ServoEmulator
 from handplan.planners import plan
 from handplan.scenario import scenario_from_dict

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from handplan.errors import InputError
-from handplan.hardware.bus import ServoBus
-from handplan.hardware.calibration import load_calibration
-from handplan.hardware.control_table import XM430_MODEL
+from handplan.hardware.servos.bus import ServoBus
+from handplan.hardware.servos.ticks import load_calibration
+from handplan.hardware.servos.control_table import XM430_MODEL
 from handplan.emulator.server import ServoEmulator
 from handplan.emulator.faults import parse_faults
 from handplan.emulator.state import emulator_state_provider
@@ -179,9 +179,9 @@ def test_a_truncated_state_file_is_no_row_not_a_sigbus():
 
 
 def test_bus_watchdog_halts_a_servo_the_host_stops_talking_to():
-    from handplan.hardware import protocol
-    from handplan.hardware.bus import ServoFault
-    from handplan.hardware.control_table import BUS_WATCHDOG_ERROR
+    from handplan.hardware.servos import protocol
+    from handplan.hardware.servos.bus import ServoFault
+    from handplan.hardware.servos.control_table import BUS_WATCHDOG_ERROR
 
     with ServoEmulator(baud=FAST, sim=None, publish_state=False) as emu:
         s1, s2 = emu.servo(1), emu.servo(2)

@@ -14,9 +14,9 @@ import pytest
 import serial
 
 from handplan.errors import InputError
-from handplan.hardware import protocol
-from handplan.hardware.bus import CommunicationError, PortInUse, ServoBus, ServoFault, open_error
-from handplan.hardware.control_table import XM430, XM430_MODEL
+from handplan.hardware.servos import protocol
+from handplan.hardware.servos.bus import CommunicationError, PortInUse, ServoBus, ServoFault, open_error
+from handplan.hardware.servos.control_table import XM430, XM430_MODEL
 from handplan.emulator.server import ServoEmulator
 from hardware_fixtures import FAST, LATENCY, wait_for  # noqa: E402  (tests/ is on sys.path)
 

@@ -12,13 +12,13 @@ import pytest
 cv2 = pytest.importorskip("cv2")
 
 from handplan.errors import InputError  # noqa: E402
-from handplan.hardware.camera import (ImageFolder, Intrinsics, LiveCamera, VideoFile, load_intrinsics,  # noqa: E402
+from handplan.hardware.vision.camera import (ImageFolder, Intrinsics, LiveCamera, VideoFile, load_intrinsics,  # noqa: E402
                                       open_camera, save_intrinsics)
-from handplan.hardware.marker_layout import (MarkerLayout, MarkerSpec, load_marker_layout,  # noqa: E402
+from handplan.hardware.vision.marker_layout import (MarkerLayout, MarkerSpec, load_marker_layout,  # noqa: E402
                                             square_corners)
-from handplan.hardware.marker_edges import edge_refined_corners  # noqa: E402
-from handplan.hardware.markers import MarkerTracker, open_pose_source  # noqa: E402
-from handplan.hardware.pose import PoseSource  # noqa: E402
+from handplan.hardware.vision.marker_edges import edge_refined_corners  # noqa: E402
+from handplan.hardware.vision.markers import MarkerTracker, open_pose_source  # noqa: E402
+from handplan.hardware.vision.pose import PoseSource  # noqa: E402
 from handplan.emulator.camera import synthetic_pose_source, DEFAULT_INTRINSICS, SyntheticCamera  # noqa: E402
 
 cv2.setNumThreads(1)

@@ -20,12 +20,12 @@ import pytest
 
 from handplan.cli import main
 from handplan.errors import HandplanError, InputError
-from handplan.hardware.calibration import (
+from handplan.hardware.servos.ticks import (
     ActuatorCalibration, calibration_from_dict, load_calibration, save_calibration,
 )
 from handplan.emulator.server import ServoEmulator
 from handplan.hardware.hand import Hand
-from handplan.hardware.pose import PoseReading
+from handplan.hardware.vision.pose import PoseReading
 from handplan.hardware.real_hand import open_real_hand
 from handplan.hardware.safety import ANGLE_LIMITS, PAUSE_TEMPERATURE
 from hardware_fixtures import FAST, LATENCY, QUICK_GRASP, child_pids, wait_for  # noqa: E402  (tests/ is on sys.path)
@@ -253,7 +253,7 @@ def test_emulator_killed_mid_run_is_a_bus_stop_in_one_line():
 
 
 def test_servo_bus_watchdogs_are_armed_while_driving(free_emu):
-    from handplan.hardware.control_table import BUS_WATCHDOG_ERROR
+    from handplan.hardware.servos.control_table import BUS_WATCHDOG_ERROR
     from handplan.hardware.real_hand import bus_watchdog_units
 
     assert bus_watchdog_units(1.0) == 50 and bus_watchdog_units(0.3) == 15 and bus_watchdog_units(5.0) == 127
@@ -355,7 +355,7 @@ _CHILD = textwrap.dedent("""
     # Ctrl-C as a terminal delivers it: a parent started in the background (CI) hands its
     # children SIGINT ignored, and Python then never raises KeyboardInterrupt
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    from handplan.hardware.calibration import load_calibration
+    from handplan.hardware.servos.ticks import load_calibration
     from handplan.hardware.real_hand import open_real_hand
     port, use_with = sys.argv[1], sys.argv[2] == "with"
     hand = open_real_hand(port, 1000000, None, latency_ms=50)
@@ -394,8 +394,8 @@ _CLOSE_UNDER_CTRL_C = textwrap.dedent("""
     import os, signal, sys, threading, time
     import numpy as np
     signal.signal(signal.SIGINT, signal.default_int_handler)  # as a terminal delivers Ctrl-C (see _CHILD)
-    from handplan.hardware.pose import PoseReading
-    from handplan.hardware.pose_reader import BackgroundPoseSource
+    from handplan.hardware.vision.pose import PoseReading
+    from handplan.hardware.vision.pose_reader import BackgroundPoseSource
     from handplan.hardware.real_hand import open_real_hand
 
     class SlowCamera:  # a frame takes until `frame_done`: closing the hand waits for its reader thread
@@ -552,7 +552,7 @@ def test_status_watch_into_a_pipe_that_closes_exits_quietly(free_emu):
 
 _DRIVER = textwrap.dedent("""
     import os, sys
-    from handplan.hardware.release_guardian import ReleaseGuardian
+    from handplan.hardware.servos.release_guardian import ReleaseGuardian
     guardian = ReleaseGuardian(sys.argv[1], 1000000, (1, 2))
     if sys.argv[2] == "dismiss":
         guardian.dismiss()  # the driver released the hand itself
@@ -571,7 +571,7 @@ def _gone(pid: int) -> bool:
 
 @pytest.mark.parametrize("how", ["dismiss", "vanish"])
 def test_release_guardian_releases_only_when_its_driver_vanishes(free_emu, how):
-    from handplan.hardware.bus import ServoBus
+    from handplan.hardware.servos.bus import ServoBus
 
     with ServoBus(free_emu.path, FAST, latency_ms=LATENCY) as bus:
         for i in CAL.ids:
@@ -617,7 +617,7 @@ def test_release_guardian_ignores_a_release_guardian_in_the_working_folder(free_
 
 
 def test_release_guardian_not_the_drivers_own_is_refused_before_anything_moves(free_emu, monkeypatch):
-    from handplan.hardware import release_guardian
+    from handplan.hardware.servos import release_guardian
 
     monkeypatch.setattr(release_guardian, "module_file", lambda: "/elsewhere/release_guardian.py")
     with pytest.raises(HandplanError, match="not the driver's own /elsewhere/release_guardian.py"):
@@ -662,7 +662,7 @@ _STALE = textwrap.dedent("""
 
 
 def test_a_lock_whose_holder_died_does_not_block_the_release(free_emu):
-    from handplan.hardware.bus import ServoBus
+    from handplan.hardware.servos.bus import ServoBus
 
     with ServoBus(free_emu.path, FAST, latency_ms=LATENCY) as bus:
         for i in CAL.ids:
@@ -683,7 +683,7 @@ def test_a_lock_whose_holder_died_does_not_block_the_release(free_emu):
 
 _FORKS = textwrap.dedent("""
     import os, sys
-    from handplan.hardware.bus import ServoBus
+    from handplan.hardware.servos.bus import ServoBus
     bus = ServoBus(sys.argv[1], 1000000).open()
     if os.fork() == 0:  # a forked helper: it must not keep the port locked
         sys.stdin.read()
@@ -694,7 +694,7 @@ _FORKS = textwrap.dedent("""
 
 
 def test_a_forked_child_does_not_keep_the_port_locked(free_emu):
-    from handplan.hardware.port_lock import PortInUse, PortLock
+    from handplan.hardware.servos.port_lock import PortInUse, PortLock
 
     proc = subprocess.Popen([sys.executable, "-c", _FORKS, free_emu.path], stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, text=True)

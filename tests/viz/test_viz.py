@@ -10,7 +10,7 @@ import pytest
 
 from handplan.errors import InputError
 from handplan.viz import entities as E
-from handplan.viz import geometry as G
+from handplan.viz import drawing as G
 from handplan.viz import open_recording, parse_target, trial_target
 from handplan.viz.reading import read_summary
 from handplan.viz.target import connect_url

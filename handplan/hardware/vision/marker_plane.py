@@ -1,6 +1,6 @@
 """Marker poses on their planes: a marker's in-plane pose from its corner rays (`pose_on_plane`),
 and the camera pose and every marker's in-plane pose fitted to all corners at once
-(`fit_marker_plane`, Gauss-Newton). Used by `handplan.hardware.markers`.
+(`fit_marker_plane`, Gauss-Newton). Used by `handplan.hardware.vision.markers`.
 """
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ import math
 
 import numpy as np
 
-from handplan.hardware.camera import import_cv2
-from handplan.hardware.marker_layout import MarkerSpec, square_corners
+from handplan.hardware.vision.camera import import_cv2
+from handplan.hardware.vision.marker_layout import MarkerSpec, square_corners
 
 
 def pose_on_plane(corners: np.ndarray, spec: MarkerSpec, rot: np.ndarray, tvec: np.ndarray):

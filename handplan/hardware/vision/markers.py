@@ -37,7 +37,7 @@ object marker is lost or any marker jumped; a lost finger marker alone only
 clears its `fingers_seen` flag.
 
 The marker layout (ids, sizes, heights, where the hand frame sits) and its
-YAML file: `handplan.hardware.marker_layout`.
+YAML file: `handplan.hardware.vision.marker_layout`.
 """
 
 from __future__ import annotations
@@ -50,13 +50,13 @@ from pathlib import Path
 import numpy as np
 
 from handplan.errors import HandplanError, InputError
-from handplan.hardware.camera import (FrameSource, Intrinsics, import_cv2, load_intrinsics, open_camera,
+from handplan.hardware.vision.camera import (FrameSource, Intrinsics, import_cv2, load_intrinsics, open_camera,
                                      to_gray, undistort_points)
-from handplan.hardware.marker_edges import edge_refined_corners
-from handplan.hardware.marker_layout import (FINGER_NAMES, MarkerLayout, aruco_dictionary,
+from handplan.hardware.vision.marker_edges import edge_refined_corners
+from handplan.hardware.vision.marker_layout import (FINGER_NAMES, MarkerLayout, aruco_dictionary,
                                             load_marker_layout, square_corners, validate_layout)
-from handplan.hardware.marker_plane import fit_marker_plane, pose_on_plane
-from handplan.hardware.pose import PoseReading
+from handplan.hardware.vision.marker_plane import fit_marker_plane, pose_on_plane
+from handplan.hardware.vision.pose import PoseReading
 from handplan.layout import wrap_angle
 
 

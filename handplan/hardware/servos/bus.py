@@ -44,9 +44,9 @@ import threading
 import time
 
 from handplan.errors import DependencyNotInstalled, HandplanError, InputError
-from handplan.hardware import protocol
-from handplan.hardware.control_table import XM430, Register, block, hardware_error_names, unpack
-from handplan.hardware.port_lock import PortInUse, PortLock
+from handplan.hardware.servos import protocol
+from handplan.hardware.servos.control_table import XM430, Register, block, hardware_error_names, unpack
+from handplan.hardware.servos.port_lock import PortInUse, PortLock
 
 #: baud rates both the servos and the SDK's port handler support
 SUPPORTED_BAUDS = (9600, 57600, 115200, 1_000_000, 2_000_000, 3_000_000, 4_000_000)

@@ -1,5 +1,5 @@
 """A marker's corners to a few hundredths of a pixel: straight lines fitted to its four edges
-(`edge_refined_corners`), undistorted by the lens model. Used by `handplan.hardware.markers`.
+(`edge_refined_corners`), undistorted by the lens model. Used by `handplan.hardware.vision.markers`.
 """
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from handplan.hardware.camera import Intrinsics, import_cv2, undistort_points
+from handplan.hardware.vision.camera import Intrinsics, import_cv2, undistort_points
 
 
 _MIN_EDGE_CONTRAST = 10.0  # grey levels between the black border and the white margin

@@ -24,7 +24,7 @@ import numpy as np
 import yaml
 
 from handplan.errors import InputError
-from handplan.hardware.camera import import_cv2
+from handplan.hardware.vision.camera import import_cv2
 from handplan.yamlfile import read_yaml
 
 FINGER_NAMES = ("f1", "f2", "f3", "f4")

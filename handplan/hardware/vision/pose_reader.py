@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from handplan.hardware.pose import PoseReading, PoseSource
+from handplan.hardware.vision.pose import PoseReading, PoseSource
 from handplan.hardware.safety import uninterrupted
 
 

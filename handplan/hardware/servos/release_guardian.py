@@ -45,8 +45,8 @@ from pathlib import Path
 import handplan
 from handplan.errors import HandplanError
 # imported before the guardian waits: once the driver is dead, only the release should take time
-from handplan.hardware.bus import ServoBus
-from handplan.hardware.port_lock import PortInUse
+from handplan.hardware.servos.bus import ServoBus
+from handplan.hardware.servos.port_lock import PortInUse
 
 RELEASED = b"released\n"
 READY = b"ready "
@@ -55,7 +55,7 @@ READY_TIMEOUT_S = 30.0  # a loaded machine: the guardian's start costs about 0.2
 LOCK_WAIT_S = 5.0  # how long the dead driver's lock on the port may take to go
 #: run by `python -I`: the driver's import path replaces the isolated one, then the guardian runs
 _BOOTSTRAP = ("import os, sys; sys.path[:] = sys.argv.pop(1).split(os.pathsep); "
-              "from handplan.hardware.release_guardian import main; sys.exit(main())")
+              "from handplan.hardware.servos.release_guardian import main; sys.exit(main())")
 
 
 def module_file() -> str:

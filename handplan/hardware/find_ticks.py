@@ -13,8 +13,8 @@ from __future__ import annotations
 from typing import Callable, Sequence
 
 from handplan.errors import InputError
-from handplan.hardware.bus import CommunicationError, ServoBus
-from handplan.hardware.calibration import MIN_SPAN, HandCalibration, calibration_from_dict
+from handplan.hardware.servos.bus import CommunicationError, ServoBus
+from handplan.hardware.servos.ticks import MIN_SPAN, HandCalibration, calibration_from_dict
 from handplan.hardware.real_hand import no_servo_error
 
 #: the finger each actuator drives, in the RUM order
