@@ -1,4 +1,7 @@
-"""Transition models and the simulated hand.
+"""Transition models behind one protocol (`model`): learned ones (`learned`: an NN ensemble, the GP
+kinds, k-NN over a regressor), the simulated hand as a model (`sim_model`), transferred and
+sim-prior models (`transfer`, `priors`), their training and files. The simulator itself is
+`handplan.sim`.
 
     from handplan.dynamics import Capability, load_model
     m = load_model("models/cyl35_nn.npz")
