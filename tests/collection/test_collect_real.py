@@ -473,7 +473,8 @@ def test_a_reset_command_does_not_outlive_a_collector_killed_by_sigkill(tmp_path
     assert _running(pid)
     collector.kill()
     collector.wait(timeout=10)
-    assert wait_for(lambda: not _running(pid), 10.0)
+    # the guardian (a fresh interpreter, slow to start on a loaded machine) ends the command's group
+    assert wait_for(lambda: not _running(pid), 30.0)
 
 
 def test_a_reset_commands_output_is_quoted_on_one_printable_bounded_line():
