@@ -49,7 +49,7 @@ from handplan.hardware.episodes import (
 from handplan.hardware.hand import StopReason
 from handplan.hardware.resets import Reset, ResetFailed, wait_until
 from handplan.hardware.safety import PAUSE_TEMPERATURE, RESUME_TEMPERATURE, uninterrupted
-from handplan.layout import CONTROL_PERIOD
+from handplan.layout import CONTROL_PERIOD, T42_LAYOUT
 from handplan.outputs import save_or_keep
 
 #: the metadata a resumed real run must share with the interrupted one
@@ -111,7 +111,9 @@ class RealCollector:
         self.hand, self.reset, self.region, self.period = hand, reset, region, float(period)
         self.say, self.on_step = say, on_step
         self.cooldown_timeout_s = float(cooldown_timeout_s)
-        self.detector = EndDetector(region, hand.calibration.grasp_load)
+        #: the hand's row columns (a hand of d fingers: `hand_layout(d)`)
+        self.layout = getattr(hand, "layout", T42_LAYOUT)
+        self.detector = EndDetector(region, hand.calibration.grasp_load, layout=self.layout)
         self.stats = RunStats()
         self._record = EpisodeRecord()  # the episode under way
         self._flags: list[int] = []  # its steps' STEP_FLAGS
@@ -175,7 +177,8 @@ class RealCollector:
 
         def on_observe(row, late):
             late = late or self._pose_age(time.monotonic()) > self.period
-            seen["previous"], seen["flags"], seen["at"] = seen["flags"], observation_flags(row, late), time.time()
+            seen["previous"], seen["flags"], seen["at"] = seen["flags"], observation_flags(row, late, self.layout), \
+                time.time()
             if hand.last_status is not None:
                 self.stats.temperatures = tuple(hand.last_status.temperatures)
             # (the heat is not looked at here: a hand too hot holds still at its next apply, and the loop ends
@@ -225,7 +228,7 @@ class RealCollector:
         self.stats.episodes += 1
         return Episode(np.array(record.states[:n]), np.array(record.actions[:n], dtype=float),
                        np.array(record.next_states[:n]), np.array(record.stamps[:n]), episode_number=index,
-                       failed=failed, step_flags=np.array(flags, dtype=np.uint8))
+                       failed=failed, step_flags=np.array(flags, dtype=np.uint8), layout=self.layout)
 
     # --- between episodes ---------------------------------------------------------
 
@@ -440,8 +443,9 @@ def record_paths_real(action_seqs: list[np.ndarray], run: RealRun, out: str | Pa
     Returns the paths and the run's figures.
     """
     out = _prepared_out(out, 1)
-    config = CollectionConfig(object=(metadata or {}).get("object", "cyl35"), strategy="naive", seed=0)
     with run.hand() as hand:
+        config = CollectionConfig(object=(metadata or {}).get("object", "cyl35"), hand=hand.calibration.hand,
+                                  strategy="naive", seed=0)
         meta = real_metadata(config, hand, dict(metadata or {}, strategy="validation", paths=len(action_seqs)))
         ends: dict[str, str] = {}
         chunks = ChunkWriter(out, meta, 1, key=("object", "strategy", "paths", "replayed", "collected_on"),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import sys
@@ -29,8 +30,8 @@ from handplan.progress import progress_bar
 PAUSED_EXIT = 3  # the run stopped waiting for something; --resume continues it
 
 
-def _checked(args) -> str:
-    """The object name; one-line errors for what --real does not take."""
+def _checked(args) -> tuple[str, object]:
+    """The object name and the hand's calibration; one-line errors for what --real does not take."""
     if not args.port:
         raise InputError("--port", None, "--real needs the servos' serial port (e.g. /dev/ttyUSB0)")
     if not args.camera:
@@ -39,9 +40,9 @@ def _checked(args) -> str:
     objects = flag_values(args.object)
     if len(objects) != 1:
         raise InputError("--object", None, f"the real hand holds one object at a time, got {', '.join(objects)}")
-    if flag_values(args.hand) != ["blue"]:
-        raise InputError("--hand", None, "with --real the hand is the one on --port (its --calibration names "
-                                         "the sim preset it resembles)")
+    hands = flag_values(args.hand)
+    if len(hands) != 1:
+        raise InputError("--hand", None, f"the real hand is the one on --port: name one, got {', '.join(hands)}")
     if args.workers is not None or (args.executor or "local") != "local":
         raise InputError("--workers/--executor", None, "there is one real hand: --real runs in this process")
     if "{" in args.out:
@@ -51,11 +52,28 @@ def _checked(args) -> str:
     control_period(args.rate)
     checked_timeout(args.reset_timeout)
     check_output(args.out)  # before the hand moves, not after a night of collection
-    return get_object(objects[0], "--object").name
+    return get_object(objects[0], "--object").name, _calibration(args.calibration, hands[0])
+
+
+def _calibration(path, hand: str):
+    """The calibration of the hand on --port: --calibration's (whose `hand` names the sim preset it
+    resembles), else the packaged one of --hand's finger count (a Model-O's three servos), naming --hand.
+    --hand other than the default must agree with a --calibration's."""
+    from handplan.hardware.calibration import calibration_for
+    from handplan.sim.hand_params import load_hand
+
+    given = None if hand == "blue" else hand  # blue: the default, the calibration's own hand
+    cal = calibration_for(path, given)
+    if given is None or path is not None and load_hand(given).name == load_hand(cal.hand).name:
+        return cal
+    if path is not None:
+        raise InputError("--hand", None, f"{given}, but the calibration {cal.source} is of the hand {cal.hand}: "
+                                         "give one of them")
+    return dataclasses.replace(cal, hand=given)
 
 
 def run_real(args) -> int:
-    obj = _checked(args)
+    obj, cal = _checked(args)
     reset = real_reset(args.reset, args.port, args.reset_timeout)
     region = GraspRegion.parse(args.grasp_region) if args.grasp_region else None
     if args.rerun:
@@ -64,15 +82,15 @@ def run_real(args) -> int:
         parse_target(args.rerun)
 
     def open_hand():
-        return open_for_tracking(port=args.port, baud=args.baud, camera=real_camera(args.camera, args.port),
-                                 intrinsics=args.intrinsics,
-                                 calibration=args.calibration, object_name=obj,
+        return open_for_tracking(port=args.port, baud=args.baud,
+                                 camera=real_camera(args.camera, args.port, cal.fingers),
+                                 intrinsics=args.intrinsics, calibration=cal, object_name=obj,
                                  background_camera=True, require_object=False, latency_ms=args.latency_ms)
 
     run = RealRun(hand=open_hand, reset=reset, region=region, period=control_period(args.rate))
     if args.transitions is None:
-        return _paths(args, obj, run)
-    config = CollectionConfig(object=obj, hand="blue", transitions=args.transitions, strategy=args.strategy,
+        return _paths(args, obj, run, cal)
+    config = CollectionConfig(object=obj, hand=cal.hand, transitions=args.transitions, strategy=args.strategy,
                               actions=args.actions, seed=args.seed, max_episode_steps=args.max_episode_steps)
     config.validate()
     t0 = time.perf_counter()
@@ -124,14 +142,20 @@ def _summary(args, data, **figures) -> dict:
     return summary
 
 
-def _paths(args, obj: str, run) -> int:
-    """--validation-paths / --replay on the real hand."""
+def _paths(args, obj: str, run, cal) -> int:
+    """--validation-paths / --replay on the real hand (of `cal`'s servos)."""
+    if cal.fingers != 2 and args.out.endswith(".pkl"):
+        raise InputError("--out", None, f"a .pkl is the T42's RUM validation format; the paths of {cal.hand} "
+                                        f"({cal.fingers} fingers) go to a .npz")
     if args.replay:
+        if cal.fingers != 2:
+            raise InputError(args.replay, None, f"holds T42 actions (2 per step); {cal.hand} has {cal.fingers} "
+                                                "actuators")
         seqs, source = read_validation_paths(args.replay).action_seqs, args.replay
     else:
         if args.validation_paths < 1:
             raise InputError("--validation-paths", None, f"expected a positive count, got {args.validation_paths}")
-        seqs = validation_action_sequences(args.validation_paths, args.seed)
+        seqs = validation_action_sequences(args.validation_paths, args.seed, hand=cal.hand)
         source = f"{args.validation_paths} fixed sequences, seed {args.seed}"
     written = {}
 

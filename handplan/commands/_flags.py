@@ -66,16 +66,25 @@ def executor_from_args(args, retries: int = DEFAULT_RETRIES) -> Executor:
     return get_executor(getattr(args, "executor", "local") or "local", getattr(args, "workers", None), retries)
 
 
-def real_camera(camera, port: str):
+def real_camera(camera, port: str, fingers: int = 2):
     """What --camera names, for `hardware.real.open_for_tracking`: a device, video or image folder as
     given, or for `synthetic` the emulator's synthetic camera on `port`, opened now (each call a new
-    one)."""
+    one), rendering the markers of a hand of `fingers` fingers; an emulator simulating a hand of
+    another finger count is a one-line error."""
     if isinstance(camera, str) and camera.strip().lower() == "synthetic":
         # the hardware stack (OpenCV through the camera) only when a real hand is opened
         from handplan.emulator.camera import synthetic_pose_source
         from handplan.emulator.state import emulator_state_provider
+        from handplan.layout import hand_layout
 
-        return synthetic_pose_source(emulator_state_provider(port))
+        provider = emulator_state_provider(port)
+        expected = hand_layout(fingers).state_dim
+        if provider.width != expected:
+            other = 2 if provider.width == hand_layout(2).state_dim else (provider.width - 3) // 6
+            raise InputError("--port", None, f"the emulator on {port} simulates a hand of {other} fingers; this run "
+                                             f"drives one of {fingers} (start it with the same --hand, or give a "
+                                             "--calibration of its servos)")
+        return synthetic_pose_source(provider, fingers=fingers)
     return camera
 
 

@@ -87,7 +87,7 @@ from handplan.layout import hand_layout
 from handplan.objects import get_object
 from handplan.outputs import check_output, save_or_keep
 from handplan.rate import DEFAULT_RATE_HZ
-from handplan.sim.hand_params import PRESETS, cannot_hold, load_hand, two_finger_hand
+from handplan.sim.hand_params import PRESETS, cannot_hold, load_hand
 
 # handplan.viz (rerun logging: scipy, about 0.3 s) is imported by the functions that use it, with --rerun:
 # `handplan --help` builds every command's parser and pays for what command modules import at the top
@@ -192,8 +192,6 @@ def run(args) -> int:
     if not (args.out.endswith(".npz") or (validation and args.out.endswith(".pkl"))):
         raise InputError("--out", None, f"expected a .npz path (or .pkl for validation paths), got {args.out!r}")
     if args.real:
-        for hand in flag_values(args.hand):
-            two_finger_hand(hand, "--real", "the real hand (its driver, safety layer and servo emulator)")
         return run_real(args)
     if args.port or args.camera or args.intrinsics or args.calibration or args.grasp_region or \
             args.reset != "operator" or args.rate != DEFAULT_RATE_HZ:

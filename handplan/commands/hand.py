@@ -1,4 +1,5 @@
-"""Bench utilities for the real Model T42's servos, and a servo emulator to try them on.
+"""Bench utilities for a real hand's servos (the Model T42's two, the Model-O's three: --hand model_o),
+and a servo emulator to try them on.
 
 subcommands:
   emulate    serve emulated XM servos (Protocol 2.0) on a new pseudo-terminal; its path is
@@ -6,7 +7,7 @@ subcommands:
   ping       which servos answer (model, firmware); suggests the baud rate if none does
   status     positions (ticks, normalized angle), loads, temperatures, torque, errors, bus watchdog
   calibrate  record each finger's open and closed encoder ticks into a calibration file
-  release    torque off on both servos (--reboot also clears hardware errors)
+  release    torque off on every servo (--reboot also clears hardware errors)
 
 fault injection (emulate --faults, comma-separated):
   lost=P          drop each status packet with probability P
@@ -19,10 +20,13 @@ examples:
   handplan hand emulate --ids 1,2 --sim cyl35 &          # prints e.g. /dev/pts/4
   handplan hand emulate --baud 1000000 --faults lost=0.05,dead=2@30s --link /tmp/ttyT42
   handplan hand emulate --reoffer request &              # the object waits for `collect --real --reset emulator`
+  handplan hand emulate --hand model_o &                 # a Model-O: servos 1, 2, 3 (thumb, front, back finger)
   handplan hand ping --port /dev/ttyUSB0 --json
   handplan hand status --port /dev/pts/4 --watch 0.5
+  handplan hand status --port /dev/pts/4 --hand model_o
   handplan hand calibrate --port /dev/ttyUSB0 --out my_t42.yaml
   handplan hand calibrate --open-ticks 400,3700 --closed-ticks 3700,400 --out my_t42.yaml
+  handplan hand calibrate --hand model_o --port /dev/ttyUSB0 --out my_model_o.yaml
   handplan hand release --port /dev/ttyUSB0 --reboot
   handplan track scenarios/cyl35_pocket.yaml --real --port /dev/pts/4 --camera synthetic
 """
@@ -36,7 +40,6 @@ import sys
 import time
 
 from handplan.argtypes import MAX_BAUD, count, number, seed
-from handplan.sim.hand_params import two_finger_hand
 from handplan.errors import InputError
 from handplan.objects import get_object
 from handplan.outputs import check_link, check_output, quiet_stdout, save_or_keep
@@ -57,11 +60,13 @@ def add_arguments(p) -> None:
                        description="Serve emulated Dynamixel XM servos on a new pseudo-terminal until stopped "
                                    "(Ctrl-C, SIGTERM). The pty path is the first line on stdout.",
                        epilog=_FAULT_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    e.add_argument("--ids", help="servo ids (default: the calibration's, 1,2)")
+    e.add_argument("--ids", help="servo ids (default: the calibration's, 1,2; a Model-O's 1,2,3)")
     e.add_argument("--baud", type=count(1, MAX_BAUD), default=57600, metavar="N", help="the servos' baud rate (default 57600)")
     e.add_argument("--sim", default="cyl35", help="object the simulated hand holds, or 'none' for free servos")
-    e.add_argument("--hand", help="hand preset or YAML for the sim (default: the calibration's, blue)")
-    e.add_argument("--calibration", help="calibration file mapping ticks to the sim's angles (default preset)")
+    e.add_argument("--hand", help="hand preset or YAML for the sim (default: the calibration's, blue; model_o: "
+                                  "three servos, with the Model-O's calibration unless --calibration)")
+    e.add_argument("--calibration", help="calibration file mapping ticks to the sim's angles (default: the "
+                                         "preset of the hand's finger count)")
     e.add_argument("--faults", help="faults to inject, e.g. lost=0.1,crc=0.05,dead=2@5s,overheat=1")
     e.add_argument("--seed", type=seed, default=0, metavar="N", help="seed of the simulated hand (default 0)")
     e.add_argument("--link", help="also make this symlink to the pty (e.g. /tmp/ttyT42)")
@@ -81,13 +86,17 @@ def add_arguments(p) -> None:
         s.add_argument("--port", help="serial port, e.g. /dev/ttyUSB0 or the emulator's /dev/pts/N")
         s.add_argument("--baud", type=count(1, MAX_BAUD), default=57600, metavar="N", help="baud rate (default 57600)")
         s.add_argument("--ids", help="servo ids, comma-separated (default: the calibration's)")
+        s.add_argument("--hand", help="the hand (a preset or YAML): its packaged calibration, when no calibration "
+                                      "is given (model_o: three servos; default: the T42's two)")
         s.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
         if name == "calibrate":
             s.add_argument("--from", dest="base", metavar="FILE",
-                           help="calibration to start from (λ, grasp settings; default preset)")
+                           help="calibration to start from (λ, grasp settings, the servo count; default: the "
+                                "--hand's preset)")
             s.add_argument("--out", required=True, help="calibration file to write")
-            s.add_argument("--open-ticks", metavar="A1,A2", help="open positions (no prompts; with --closed-ticks)")
-            s.add_argument("--closed-ticks", metavar="A1,A2", help="closed positions (no prompts)")
+            s.add_argument("--open-ticks", metavar="A1,A2[,A3]",
+                           help="open positions, one per actuator (no prompts; with --closed-ticks)")
+            s.add_argument("--closed-ticks", metavar="A1,A2[,A3]", help="closed positions (no prompts)")
         else:
             s.add_argument("--calibration", help="calibration file (servo ids and tick mapping; default preset)")
         if name == "status":
@@ -116,10 +125,11 @@ def _ids(text: str | None, flag: str = "--ids") -> tuple[int, ...] | None:
     return ids
 
 
-def _calibration(path):
-    from handplan.hardware.calibration import load_calibration
+def _calibration(path, hand=None, flag: str = "--calibration"):
+    """The calibration file given, else the packaged one of `hand`'s finger count (the T42's without one)."""
+    from handplan.hardware.calibration import calibration_for
 
-    return load_calibration(path)
+    return calibration_for(path, hand, flag)
 
 
 def _open_bus(args):
@@ -149,9 +159,7 @@ def _emulate(args) -> int:
     sim = None if str(args.sim).lower() in ("none", "off", "") else args.sim
     if sim is not None:
         get_object(sim)  # an unknown object is a one-line error before the pty exists
-    if args.hand:
-        two_finger_hand(args.hand, "--hand", "the servo emulator")
-    calibration = _calibration(args.calibration)
+    calibration = _calibration(args.calibration, args.hand)
     ids = _ids(args.ids) or calibration.ids
     faults = parse_faults(args.faults)
     for kind in ("dead", "overheat"):
@@ -197,7 +205,7 @@ def _ping(args) -> int:
     from handplan.hardware.control_table import MODEL_NAMES
     from handplan.hardware.real_hand import no_servo_error
 
-    ids = _ids(args.ids) or _calibration(args.calibration).ids
+    ids = _ids(args.ids) or _calibration(args.calibration, args.hand).ids
     with _open_bus(args) as bus:
         found = []
         for i in ids:
@@ -225,7 +233,7 @@ def _ping(args) -> int:
 def _read_status(bus, cal, ids) -> list[dict]:
     from handplan.hardware.bus import CommunicationError
     from handplan.hardware.control_table import BUS_WATCHDOG_ERROR, BUS_WATCHDOG_UNIT_S, hardware_error_names
-    from handplan.hardware.real_hand import LOAD_SIGN, TICK_BLOCK
+    from handplan.hardware.real_hand import TICK_BLOCK
 
     acts = {a.id: (k, a) for k, a in enumerate(cal.actuators)}
     rows = []
@@ -247,7 +255,7 @@ def _read_status(bus, cal, ids) -> list[dict]:
             k, a = acts[i]
             row["actuator"] = k + 1
             row["angle"] = round(a.to_angle(reg["present_position"]), 4)
-            row["load"] = round(LOAD_SIGN[k] * a.direction * reg["present_current"] * cal.load_per_unit, 1)
+            row["load"] = round(cal.load_signs[k] * a.direction * reg["present_current"] * cal.load_per_unit, 1)
         rows.append(row)
     return rows
 
@@ -270,7 +278,7 @@ def _status_lines(rows) -> list[str]:
 def _status(args) -> int:
     from handplan.hardware.real_hand import no_servo_error
 
-    cal = _calibration(args.calibration)
+    cal = _calibration(args.calibration, args.hand)
     ids = _ids(args.ids) or cal.ids
     with _open_bus(args) as bus:
         try:
@@ -301,7 +309,7 @@ def _release(args) -> int:
     from handplan.hardware.bus import CommunicationError
     from handplan.hardware.real_hand import no_servo_error
 
-    ids = _ids(args.ids) or _calibration(args.calibration).ids
+    ids = _ids(args.ids) or _calibration(args.calibration, args.hand).ids
     with _open_bus(args) as bus:
         rebooted = []
         if args.reboot:
@@ -328,13 +336,16 @@ def _release(args) -> int:
 # --- calibrate ------------------------------------------------------------------------------------
 
 
-def _ticks_pair(text: str, flag: str) -> tuple[int, int]:
+def _ticks(text: str, flag: str, n: int = 2) -> tuple[int, ...]:
+    """n encoder positions, one per actuator."""
+    count = "two" if n == 2 else str(n)
+    example = ",".join(["400", "3700", "3700"][:n] + ["400"] * max(0, n - 3))
     try:
         vals = tuple(int(t) for t in text.split(","))
     except ValueError:
-        raise InputError(flag, None, f"expected two encoder positions like 400,3700, got {text!r}") from None
-    if len(vals) != 2 or not all(0 <= v <= 4095 for v in vals):
-        raise InputError(flag, None, f"expected two encoder positions 0..4095, got {text!r}")
+        raise InputError(flag, None, f"expected {count} encoder positions like {example}, got {text!r}") from None
+    if len(vals) != n or not all(0 <= v <= 4095 for v in vals):
+        raise InputError(flag, None, f"expected {count} encoder positions 0..4095, got {text!r}")
     return vals
 
 
@@ -350,19 +361,21 @@ def _calibrate(args) -> int:
     from handplan.hardware.servo_calibration import calibration_from_ends, read_ends_by_hand
 
     check_output(args.out)  # before the fingers are moved by hand, not after
-    base = _calibration(args.base)
+    base = _calibration(args.base, args.hand, "--from")
     ids = _ids(args.ids) or base.ids
-    if len(ids) != 2:
-        raise InputError("--ids", None, "the hand has two actuators: give two ids")
+    if len(ids) != base.fingers:
+        count = "two" if base.fingers == 2 else str(base.fingers)
+        raise InputError("--ids", None, f"the hand has {count} actuators: give {count} ids")
     if (args.open_ticks is None) != (args.closed_ticks is None):
         raise InputError("--open-ticks" if args.open_ticks is None else "--closed-ticks", None,
                          "give both --open-ticks and --closed-ticks, or neither (interactive)")
     if args.open_ticks is not None:
-        opened = _ticks_pair(args.open_ticks, "--open-ticks")
-        closed = _ticks_pair(args.closed_ticks, "--closed-ticks")
+        opened = _ticks(args.open_ticks, "--open-ticks", base.fingers)
+        closed = _ticks(args.closed_ticks, "--closed-ticks", base.fingers)
     else:
         with _open_bus(args) as bus:
-            opened, closed = read_ends_by_hand(bus, ids, _ask, lambda line: print(line, file=sys.stderr))
+            opened, closed = read_ends_by_hand(bus, ids, _ask, lambda line: print(line, file=sys.stderr),
+                                               hand=base.hand)
     cal = calibration_from_ends(base, ids, opened, closed)
     path = save_or_keep(args.out, lambda p: save_calibration(cal, p))
     actuators = [cal.to_dict()["actuators"][k] for k in range(len(ids))]

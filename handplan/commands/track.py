@@ -60,7 +60,6 @@ from handplan.jsonable import finite, summary_default
 from handplan.layout import CONTROL_PERIOD
 from handplan.outputs import check_output, save_or_keep
 from handplan.scenario import load_scenario
-from handplan.sim.hand_params import two_finger_hand
 from handplan.yamlfile import load_yaml
 
 # planning, the failure gate, rerun logging, the real hand and the progress bar are imported by the functions
@@ -125,7 +124,10 @@ def run(args) -> int:
     args.adapt_settings = adapt_options(args, args.adapt)
     scenario = load_scenario(args.scenario)
     if args.real:
-        two_finger_hand(scenario.hand, "--real", "the real hand (its driver, safety layer and servo emulator)")
+        # the calibration of the scenario's hand (a Model-O's three servos): checked before anything is planned
+        from handplan.hardware.calibration import calibration_for
+
+        args.hand_calibration = calibration_for(args.calibration, scenario.hand)
     args.open_recording = _recorder(args.rerun)
     controller = args.controller or scenario.controller.type
     gate = _gate(args, scenario)
@@ -354,10 +356,11 @@ def _real_hand(args, scenario):
 
     from handplan.hardware.real import open_for_tracking
 
+    cal = args.hand_calibration
     with progress_bar(desc="track: pre-flight checks (camera, markers, servos)", unit="s"):
-        return open_for_tracking(port=args.port, baud=args.baud, camera=real_camera(args.camera, args.port),
-                                 intrinsics=args.intrinsics, calibration=args.calibration,
-                                 object_name=scenario.profile().name)
+        return open_for_tracking(port=args.port, baud=args.baud,
+                                 camera=real_camera(args.camera, args.port, cal.fingers),
+                                 intrinsics=args.intrinsics, calibration=cal, object_name=scenario.profile().name)
 
 
 def _print(f, scenario) -> None:

@@ -41,9 +41,10 @@ from handplan.dynamics.model import SimModel
 from handplan.dynamics.uncertainty import Capability, model_kind
 from handplan.errors import HandplanError, InputError
 from handplan.hardware.sim_hand import SimHand
-from handplan.layout import CONTROL_PERIOD, STATE_DIM
+from handplan.layout import CONTROL_PERIOD, hand_layout
 from handplan.scenario import MAX_TRACK_STEPS, StartSpec
 from handplan.scenario_start import scenario_start
+from handplan.sim.hand_params import load_hand
 
 CONTROLLERS = ("carrot", "mpc", "mppi", "open-loop")
 
@@ -194,7 +195,8 @@ def start_from_grasp(hand, scenario):
     row = np.asarray(hand.observe(), dtype=float)
     if not np.isfinite(row[:2]).all():
         raise HandplanError("the camera does not see the object after the grasp: nothing to plan from")
-    start = np.where(np.isfinite(row[:STATE_DIM]), row[:STATE_DIM], 0.0)
+    width = hand_layout(load_hand(scenario.hand).n_fingers).state_dim  # the scenario's hand's row (13: the T42)
+    start = np.where(np.isfinite(row[:width]), row[:width], 0.0)
     return dataclasses.replace(scenario, start=StartSpec(kind="state", state=start)), row
 
 

@@ -3,7 +3,8 @@
 `SyntheticCamera(provider)` is a `FrameSource` whose frames show, through a
 pinhole camera above the manipulation plane, the base marker at its fixed
 place, the object marker at the object's pose and the four finger markers at
-f1..f4 of the RUM row `provider()` returns. Put a `MarkerTracker` on it and
+f1..f4 of the RUM row `provider()` returns (a hand of d fingers: its layout's
+2d markers f1..f(2d), those on tabs at their offsets from the link points). Put a `MarkerTracker` on it and
 the simulator runs through the real tracking pipeline (detection, sub-pixel
 corners, pose from pixels), so its errors and failure modes are exercised::
 
@@ -21,7 +22,10 @@ down, so edges are anti-aliased as a real sensor sees them; then lens
 distortion (when the intrinsics have some) and Gaussian pixel noise. A NaN
 in a marker's columns, or its name in `hidden`, leaves it out of the image
 (a lost marker). Finger markers are turned along their finger (from the
-proximal to the distal marker), as they would be on the links.
+proximal to the distal marker's point), as they would be on the links. Only
+markers are drawn (and the object's outline): not the links, so a finger
+hiding a marker of another one (the Model-O's pair, seen along their depth)
+is not rendered.
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ import numpy as np
 from handplan.errors import InputError
 from handplan.hardware.camera import Frame, Intrinsics, import_cv2, undistort_points
 from handplan.hardware.markers import MarkerTracker, checked_layout
-from handplan.hardware.marker_layout import FINGER_NAMES, MARKER_NAMES, MarkerLayout, square_corners, validate_layout
+from handplan.hardware.marker_layout import MarkerLayout, square_corners, validate_layout
 from handplan.objects import get_object
 
 #: a 1280x960 camera with a 1400 px focal length, no distortion
@@ -61,16 +65,18 @@ def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
 
 
 class SyntheticCamera:
-    """Renders the markers of `state_provider()` (a (13,) RUM row) as a grayscale image.
+    """Renders the markers of `state_provider()` (a (13,) RUM row, or a row of the layout's hand) as a
+    grayscale image.
 
     intrinsics: the virtual camera (default 1280x960, f = 1400 px); its image_size is required.
-    layout: marker ids, sizes, heights and the base marker's place (the tracker's layout).
+    layout: marker ids, sizes, heights, offsets and the base marker's place (the tracker's layout; its
+        finger count is the hand's).
     distance_mm, target_mm: where the camera looks and from how far (above the plane).
     tilt_deg: the camera tilted about the hand's x axis (0: looking straight down).
     yaw_deg: the camera turned about its viewing axis.
     noise: standard deviation of the pixel noise (grey levels); blur_sigma: optics blur (px).
     obj: an object name or profile to draw under the object marker (cosmetic).
-    hidden: marker names ("base", "object", "f1".."f4") never drawn.
+    hidden: marker names ("base", "object", "f1".."f4", or up to f(2d)) never drawn.
     occlusions: faults to inject, (first_frame, frames, names): those markers are left
         out of frames first_frame .. first_frame + frames - 1 (10 frames: 1 s at 10 Hz).
     """
@@ -88,9 +94,10 @@ class SyntheticCamera:
         if self.intrinsics.image_size is None:
             raise InputError(self.name, "intrinsics", "the synthetic camera needs an image_size")
         self.layout = validate_layout(layout or MarkerLayout())
-        unknown = sorted(set(hidden) - set(MARKER_NAMES))
+        names = self.layout.names
+        unknown = sorted(set(hidden) - set(names))
         if unknown:
-            raise InputError(self.name, "hidden", f"unknown marker {unknown[0]!r}; expected {', '.join(MARKER_NAMES)}")
+            raise InputError(self.name, "hidden", f"unknown marker {unknown[0]!r}; expected {', '.join(names)}")
         self.hidden = frozenset(hidden)
         self.occlusions = []
         for item in occlusions:
@@ -101,7 +108,7 @@ class SyntheticCamera:
             except (TypeError, ValueError):
                 raise InputError(self.name, "occlusions",
                                  f"expected (first_frame, frames, names), got {item!r}") from None
-            bad = sorted(set(names) - set(MARKER_NAMES))
+            bad = sorted(set(names) - set(self.layout.names))
             if bad:
                 raise InputError(self.name, "occlusions", f"unknown marker {bad[0]!r}")
             self.occlusions.append((first, count, frozenset(names)))
@@ -118,7 +125,7 @@ class SyntheticCamera:
 
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.layout.dictionary))
         self._cells = dictionary.markerSize + 2  # data bits plus the black border
-        self._textures = {name: self._texture(cv2, dictionary, self.layout.spec(name).id) for name in MARKER_NAMES}
+        self._textures = {name: self._texture(cv2, dictionary, self.layout.spec(name).id) for name in names}
         self._object_outline = None
         if obj is not None:
             profile = obj if hasattr(obj, "outline") else get_object(str(obj))
@@ -136,8 +143,10 @@ class SyntheticCamera:
 
     def read(self) -> Frame:
         row = np.asarray(self.state_provider(), dtype=float).ravel()
-        if row.size < 11:
-            raise InputError(self.name, "state", f"expected a RUM row of at least 11 columns, got {row.size}")
+        if row.size < self.layout.width:
+            raise InputError(self.name, "state", f"expected a row of at least {self.layout.width} columns "
+                                                 f"(x, y, angle and {len(self.layout.fingers)} finger markers), "
+                                                 f"got {row.size}")
         hide = set()
         for first, count, names in self.occlusions:
             if first <= self._count < first + count:
@@ -160,15 +169,19 @@ class SyntheticCamera:
             ox, oy, oa = lay.object_marker
             c, s = math.cos(a), math.sin(a)
             poses["object"] = (x + c * ox - s * oy, y + s * ox + c * oy, a + oa)
-        marks = row[3:11].reshape(4, 2) * 1000.0
-        for k, name in enumerate(FINGER_NAMES):
+        n = len(lay.fingers)
+        d_f = n // 2
+        marks = row[3:3 + 2 * n].reshape(n, 2) * 1000.0
+        for k, name in enumerate(lay.finger_names):
             if not np.all(np.isfinite(marks[k])):
                 continue
-            finger = k % 2
-            prox, dist = marks[finger], marks[2 + finger]
+            finger = k % d_f
+            prox, dist = marks[finger], marks[d_f + finger]
             d = dist - prox
             along = math.atan2(d[1], d[0]) - math.pi / 2 if np.all(np.isfinite(d)) and np.hypot(*d) > 1e-6 else 0.0
-            poses[name] = (marks[k, 0], marks[k, 1], along)
+            dx, dy = lay.fingers[k].offset  # a marker on a tab: its centre is off the link's point
+            c, s = math.cos(along), math.sin(along)
+            poses[name] = (marks[k, 0] + c * dx - s * dy, marks[k, 1] + s * dx + c * dy, along)
         return {n: p for n, p in poses.items() if n not in self.hidden and n not in hide}
 
     def project(self, points: np.ndarray) -> np.ndarray:
@@ -264,11 +277,11 @@ class SyntheticCamera:
 
 
 def synthetic_pose_source(state_provider: Callable[[], np.ndarray], intrinsics: Intrinsics | None = None,
-                          layout=None, **options) -> MarkerTracker:
+                          layout=None, fingers: int = 2, **options) -> MarkerTracker:
     """A marker tracker over a `SyntheticCamera` rendering `state_provider()` (the emulator's
     state: `handplan.emulator.state.emulator_state_provider(port)`, or a simulated hand's
-    `observe`): the sim run through the real tracking pipeline. `options` go to the camera
-    (noise, tilt_deg, obj...)."""
-    layout = checked_layout(layout)
+    `observe`): the sim run through the real tracking pipeline, for a hand of `fingers` fingers (the
+    default marker layout of that many). `options` go to the camera (noise, tilt_deg, obj...)."""
+    layout = checked_layout(layout, fingers)
     frames = SyntheticCamera(state_provider, intrinsics=intrinsics, layout=layout, **options)
     return MarkerTracker(frames, frames.intrinsics, layout)

@@ -25,9 +25,13 @@ What is emulated of the wire:
 The hand: actuator k's servo (ids from the calibration) turns encoder ticks
 into the sim's normalized actuator angle `phi[k]` through the calibration;
 the sim's tendon load comes back as Present Current (load / load_per_unit,
-signed by the servo's direction). The object is held in place (offered, as a
-person does at the bench) until both fingers press it with half the grasp
-load, then left to the physics; once dropped and the hand is open again it is
+signed by the servo's direction). A hand of d fingers has d servos (the
+calibration's actuators: the Model-O's three, `--hand model_o`); its sim is
+the calibration's hand, and both must have the same finger count. The object
+is held in place (offered, as a person does at the bench) until every side
+of the palm has a finger on it and every actuator pulls with half the grasp
+load, then left to the physics (dropped once a side has had no finger on it
+for 0.3 s); once dropped and the hand is open again it is
 offered anew (`reoffer="auto"`), or only when a collector asks for it
 (`reoffer="request"`, `emulator_state.request_reset`: the bench where the
 object stays on the table until someone puts it back). `drops` lists the
@@ -66,10 +70,10 @@ from handplan.emulator.faults import OVERHEAT_RATE, FaultPlan, parse_faults
 from handplan.emulator.state import (
     StatePublisher, read_reset_request, reset_answer_path, reset_request_path, write_reset_answer,
 )
-from handplan.layout import STATE_DIM
+from handplan.layout import hand_layout
 
 FREE_STIFFNESS = 500.0  # load units per normalized angle past the open angle (free servos)
-OFFER_RELEASE = 0.5  # the object is let go at this fraction of the hand's grasp load on both fingers
+OFFER_RELEASE = 0.5  # the object is let go at this fraction of the hand's grasp load on every actuator
 DROP_NO_CONTACT_S = 0.3
 REOFFER_OPEN_S = 0.5
 REOFFER_MODES = ("auto", "request")
@@ -126,12 +130,20 @@ class ServoEmulator:
         self.servos = {i: EmulatedServo(i, self.baud, open_ticks.get(i, 2048), ambient) for i in ids}
 
         self.sim_object = sim
-        self.params = None
+        self.params = load_hand(hand or self.calibration.hand)
+        if self.params.n_fingers != self.calibration.fingers:
+            raise InputError("hand", None, f"{self.params.name} has {self.params.n_fingers} fingers but the calibration "
+                                           f"{self.calibration.source} has {self.calibration.fingers} actuators")
+        #: the row's columns (the RUM layout on the T42)
+        self.layout = hand_layout(self.params.n_fingers)
+        # the fingers of each palm side: the object is held while each side has one on it
+        self._sides = [np.array([s == side for s in self.params.finger_sides]) for side in (-1.0, 1.0)]
         self._sim = None
         self.phase = "free"
         if sim:
-            self.params = load_hand(hand or self.calibration.hand)
             self._new_sim()
+        else:
+            self.params = None
 
         self.lock = threading.RLock()
         self._reader = protocol.PacketReader()
@@ -141,7 +153,7 @@ class ServoEmulator:
         self._last_publish = 0.0
         self._applied: set[tuple[str, int]] = set()
         self.stats = {"packets": 0, "replies": 0, "lost": 0, "corrupted": 0, "crc_errors": 0}
-        self._publisher = StatePublisher(self.path) if publish_state else None
+        self._publisher = StatePublisher(self.path, self.layout.state_dim) if publish_state else None
         self._reset_file = reset_request_path(self.path) if publish_state else None
         self._reset_answer = reset_answer_path(self.path) if publish_state else None
         for stale in (self._reset_file, self._reset_answer):  # from an earlier emulator on this pty
@@ -428,18 +440,22 @@ class ServoEmulator:
         self._no_contact = 0.0
         self._open_for = 0.0
 
+    def _held_on_every_side(self, touching: np.ndarray) -> bool:
+        """A finger of each palm side on the object (the T42's: both fingers)."""
+        return all(touching[side].any() for side in self._sides)
+
     def _object(self, dt: float, sim, loads: np.ndarray, acts) -> None:
         touching = sim.contacts()
         if self.phase == "offered":
             if self._reset_requested():
                 self._answer_resets()  # the object is already there
-            if touching.all() and np.all(np.abs(loads) >= OFFER_RELEASE * self.params.grasp_load):
+            if self._held_on_every_side(touching) and np.all(np.abs(loads) >= OFFER_RELEASE * self.params.grasp_load):
                 sim.let_go()
                 self.phase = "held"
                 self._no_contact = 0.0
             return
         if self.phase == "held":
-            self._no_contact = 0.0 if touching.all() else self._no_contact + dt
+            self._no_contact = 0.0 if self._held_on_every_side(touching) else self._no_contact + dt
             cx, cy = self.params.palm_center
             pos = sim.body.position
             far = np.hypot(pos.x - cx, pos.y - cy) > FAR_MM
@@ -467,16 +483,20 @@ class ServoEmulator:
     def _row(self) -> np.ndarray:
         if self._sim is not None:
             return self._sim.observe()
-        row = np.full(STATE_DIM, np.nan)
+        layout = self.layout
+        row = np.full(layout.state_dim, np.nan)
+        signs = self.calibration.load_signs
         for k, a, s in self._actuators():
             if s is not None:
-                row[11 + k] = (1.0, -1.0)[k] * a.direction * s.current * self.calibration.load_per_unit
+                row[layout.loads.start + k] = signs[k] * a.direction * s.current * self.calibration.load_per_unit
+                if layout.actuator_angles is not None:
+                    row[layout.actuator_angles.start + k] = a.to_angle(s.position)
         return row
 
     # --- inspection and test hooks -------------------------------------------------------
 
     def state_row(self) -> np.ndarray:
-        """The hand's (13,) RUM row now (sim mode; loads only for free servos)."""
+        """The hand's row now ((13,) RUM on the T42; sim mode; loads (and angles) only for free servos)."""
         with self.lock:
             return self._row()
 

@@ -16,8 +16,9 @@ The file is created anew (O_EXCL) without following links (O_NOFOLLOW), mode
 0600. (A random mkdtemp folder would do as well for the writer, but a
 tracker given only the port could not find it.) Layout, little endian:
 uint64 sequence (odd while a write is in progress), float64 stamp
-(time.monotonic, system-wide on Linux), float64 x 13 the RUM row. Readers
-retry until they see the same even sequence before and after copying.
+(time.monotonic, system-wide on Linux), uint64 the row's width W (13 for the
+T42's RUM row, 21 for the Model-O's), float64 x W the row. Readers retry
+until they see the same even sequence before and after copying.
 
 Both sides use pread/pwrite on the file, never a memory map: a map of a
 file that someone truncates kills its process with SIGBUS at the next
@@ -27,6 +28,7 @@ gives it its full size again.
 
     provider = emulator_state_provider("/dev/pts/4")
     row = provider()      # (13,) the sim's row now; NaN if the emulator stopped
+    provider.width        # 13 (a hand of d fingers: its layout's width)
 
 The other way, a collector asks the emulator to put the object back in the
 hand (what a person does at the bench between episodes): `request_reset(port)`
@@ -51,9 +53,8 @@ import numpy as np
 from handplan.errors import HandplanError, InputError
 from handplan.layout import STATE_DIM
 
-_HEADER = struct.Struct("<Qd")
-_ROW = struct.Struct(f"<{STATE_DIM}d")
-SIZE = _HEADER.size + _ROW.size
+_HEADER = struct.Struct("<QdQ")  # sequence, stamp, row width
+MAX_WIDTH = 64  # columns: a width beyond is not a row this module wrote
 STALE_AFTER_S = 1.0  # a row older than this means the emulator stopped
 
 
@@ -79,23 +80,25 @@ def state_path(port: str) -> Path:
 class StatePublisher:
     """Writes rows for `emulator_state_provider` readers (the emulator's side)."""
 
-    def __init__(self, port: str):
+    def __init__(self, port: str, width: int = STATE_DIM):
         self.path = state_path(port)
+        self.width = int(width)
+        self._row = struct.Struct(f"<{self.width}d")
         try:
             os.unlink(self.path)  # a stale file of an emulator that was killed (pty paths come back)
         except FileNotFoundError:
             pass
         self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
         self._seq = 0
-        self.publish(np.full(STATE_DIM, np.nan))
+        self.publish(np.full(self.width, np.nan))
 
     def publish(self, row: np.ndarray) -> None:
         """Write `row` (a file that cannot be written, a full disk: readers see the row go stale)."""
         self._seq += 2
         try:
-            os.pwrite(self._fd, _HEADER.pack(self._seq - 1, time.monotonic()), 0)  # odd: writing
-            os.pwrite(self._fd, _ROW.pack(*np.asarray(row, dtype=float)[:STATE_DIM]), _HEADER.size)
-            os.pwrite(self._fd, _HEADER.pack(self._seq, time.monotonic()), 0)
+            os.pwrite(self._fd, _HEADER.pack(self._seq - 1, time.monotonic(), self.width), 0)  # odd: writing
+            os.pwrite(self._fd, self._row.pack(*np.asarray(row, dtype=float)[:self.width]), _HEADER.size)
+            os.pwrite(self._fd, _HEADER.pack(self._seq, time.monotonic(), self.width), 0)
         except OSError:
             pass
 
@@ -150,31 +153,45 @@ def read_reset_request(path: Path) -> int:
 
 
 def emulator_state_provider(port: str) -> Callable[[], np.ndarray]:
-    """A callable returning the emulated hand's current (13,) RUM row (NaN once the emulator stops)."""
+    """A callable returning the emulated hand's current row (NaN once the emulator stops): (13,) the RUM
+    row of a T42, the layout's row of a hand of d fingers; its `width` attribute says how many columns."""
     path = state_path(port)
     try:
         file = open(os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC), "rb", buffering=0)
     except FileNotFoundError:
         raise InputError("port", None, f"{port}: no emulated hand state ({path} missing); is "
                                          "`handplan hand emulate` running with a simulated object?") from None
+    try:
+        head = os.pread(file.fileno(), _HEADER.size, 0)
+    except OSError:
+        head = b""
+    width = _HEADER.unpack(head)[2] if len(head) == _HEADER.size else STATE_DIM
+    if not 1 <= width <= MAX_WIDTH:
+        file.close()
+        raise InputError("port", None, f"{port}: the emulator state {path} holds no row (width {width})")
+    row = struct.Struct(f"<{width}d")
+    size = _HEADER.size + row.size
 
     def read() -> np.ndarray:
         for _ in range(1000):
             try:
-                data = os.pread(file.fileno(), SIZE, 0)
+                data = os.pread(file.fileno(), size, 0)
                 check = os.pread(file.fileno(), _HEADER.size, 0)
             except OSError:
-                return np.full(STATE_DIM, np.nan)
-            if len(data) < SIZE or len(check) < _HEADER.size:
-                return np.full(STATE_DIM, np.nan)  # truncated under us: no row until the emulator writes again
-            seq, stamp = _HEADER.unpack_from(data, 0)
+                return np.full(width, np.nan)
+            if len(data) < size or len(check) < _HEADER.size:
+                return np.full(width, np.nan)  # truncated under us: no row until the emulator writes again
+            seq, stamp, written = _HEADER.unpack_from(data, 0)
             if seq % 2 == 0 and _HEADER.unpack(check)[0] == seq:
-                values = _ROW.unpack_from(data, _HEADER.size)
+                if written != width:  # another emulator on this pty path since: not the hand asked for
+                    return np.full(width, np.nan)
+                values = row.unpack_from(data, _HEADER.size)
                 break
         else:
-            return np.full(STATE_DIM, np.nan)
+            return np.full(width, np.nan)
         if time.monotonic() - stamp > STALE_AFTER_S:
-            return np.full(STATE_DIM, np.nan)
+            return np.full(width, np.nan)
         return np.array(values)
 
+    read.width = width
     return read

@@ -1,4 +1,5 @@
-"""Per-hand calibration of the real Model T42's servo side (a YAML file).
+"""Per-hand calibration of a real hand's servo side (a YAML file): the Model T42's two servos, the
+Model-O's three.
 
 Each actuator maps its servo's encoder ticks to the normalized actuator angle
 the rest of the project speaks (0 fully open, 1 fully closed; the simulator's
@@ -7,18 +8,22 @@ the rest of the project speaks (0 fully open, 1 fully closed; the simulator's
     direction +1:  angle = (ticks - min_ticks) / (max_ticks - min_ticks)
     direction -1:  angle = (max_ticks - ticks) / (max_ticks - min_ticks)
 
-Actuator 1 drives the +x finger, actuator 2 the -x finger (the RUM order).
-The file also holds the hand's move offset λ (`unit_angle`: normalized move
+On the T42 actuator 1 drives the +x finger, actuator 2 the -x finger (the RUM
+order); on a hand of d fingers actuator k drives the finger its sim preset
+(`hand`) names (`HandParams.actuator_fingers`; the Model-O's: the thumb, then
+the front and back fingers of the pair), and the file has d actuators. The file also holds the hand's move offset λ (`unit_angle`: normalized move
 per unit action per 10 Hz step), the open angle the hand resets to, the grasp
 routine (close by `grasp_step` every `grasp_period` s until |load| reaches
 `grasp_load`) and `load_per_unit`, RUM servo load units per Present Current
 unit (2.69 mA) of an XM servo. `handplan hand calibrate` writes the ticks;
-`handplan/presets/t42_calibration.yaml` is the default (the emulator's hand).
+`handplan/presets/t42_calibration.yaml` is the default (the emulator's hand),
+`model_o_calibration.yaml` the Model-O's (`default_calibration_path("model_o")`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -28,9 +33,13 @@ import yaml
 from handplan.outputs import atomic_write
 from handplan.errors import InputError
 from handplan.hardware.safety import ANGLE_LIMITS, MAX_LOAD
+from handplan.layout import MAX_FINGERS
+from handplan.sim.hand_params import HandParams, load_hand
 from handplan.yamlfile import read_yaml
 
 DEFAULT_NAME = "t42_calibration.yaml"
+#: the packaged calibration of a hand of that many fingers (the emulator's hand of that kind)
+DEFAULT_BY_FINGERS = {2: DEFAULT_NAME, 3: "model_o_calibration.yaml"}
 _TICK_RANGE = (0, 4095)
 MIN_SPAN = 100  # ticks: a smaller open-to-closed span is a calibration mistake
 
@@ -59,7 +68,7 @@ class ActuatorCalibration:
 
 @dataclass(frozen=True)
 class HandCalibration:
-    actuators: tuple[ActuatorCalibration, ActuatorCalibration]
+    actuators: tuple[ActuatorCalibration, ...]  # one per actuator, in actuator order (d of a d-finger hand)
     name: str = "t42"
     hand: str = "blue"  # the simulator preset this hand resembles (the emulator simulates it)
     unit_angle: float = 0.00035  # λ
@@ -71,8 +80,19 @@ class HandCalibration:
     source: str = "<built-in>"
 
     @property
-    def ids(self) -> tuple[int, int]:
-        return self.actuators[0].id, self.actuators[1].id
+    def ids(self) -> tuple[int, ...]:
+        return tuple(a.id for a in self.actuators)
+
+    @property
+    def fingers(self) -> int:
+        """The hand's finger count: one actuator per finger."""
+        return len(self.actuators)
+
+    @property
+    def load_signs(self) -> tuple[float, ...]:
+        """Per actuator, the sign that makes its pull read as the RUM data and the sim report it: the palm
+        side of the finger it drives (+1 on a +x finger; the T42's (1, -1), the Model-O's (1, -1, -1))."""
+        return _load_signs(self.hand, self.fingers)
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -81,8 +101,30 @@ class HandCalibration:
         return d
 
 
-def default_calibration_path() -> Path:
-    return Path(str(resources.files("handplan") / "presets" / DEFAULT_NAME))
+def default_calibration_path(hand: str | HandParams | None = None) -> Path:
+    """The packaged calibration for `hand` (a preset name or file; None: the T42's): the one of its finger count."""
+    fingers = 2 if hand is None else load_hand(hand).n_fingers
+    name = DEFAULT_BY_FINGERS.get(fingers)
+    if name is None:
+        raise InputError("calibration", None, f"no packaged calibration for a hand of {fingers} fingers: write one "
+                                              "with `handplan hand calibrate` and pass it with --calibration")
+    return Path(str(resources.files("handplan") / "presets" / name))
+
+
+def calibration_for(calibration: str | Path | HandCalibration | None, hand=None,
+                    flag: str = "--calibration") -> HandCalibration:
+    """The calibration to drive `hand` with (a preset name or hand file; None: any): `calibration` when
+    given (a file or a loaded one), which must have one actuator per finger of `hand`, else the packaged
+    one of `hand`'s finger count. One-line InputError naming `flag` for a mismatch."""
+    if calibration is None:
+        return load_calibration(default_calibration_path(hand))
+    cal = calibration if isinstance(calibration, HandCalibration) else load_calibration(calibration)
+    if hand is not None:
+        params = load_hand(hand)
+        if params.n_fingers != cal.fingers:
+            raise InputError(flag, None, f"{cal.source} has {cal.fingers} actuators but the hand {params.name} has "
+                                         f"{params.n_fingers} fingers: give a calibration of that hand")
+    return cal
 
 
 def load_calibration(path: str | Path | None = None) -> HandCalibration:
@@ -110,17 +152,29 @@ def calibration_from_dict(data, source: str = "<dict>") -> HandCalibration:
         if key not in known:
             raise InputError(source, str(key), f"unknown field; expected one of {', '.join(sorted(known))}")
     if "actuators" not in data:
-        raise InputError(source, "actuators", "missing (two entries: id, direction, min_ticks, max_ticks)")
+        raise InputError(source, "actuators", "missing (one entry per actuator: id, direction, min_ticks, max_ticks)")
     acts = data["actuators"]
-    if not isinstance(acts, list) or len(acts) != 2:
-        raise InputError(source, "actuators", "expected a list of two actuators (actuator 1, actuator 2)")
+    if not isinstance(acts, list) or not 2 <= len(acts) <= MAX_FINGERS:
+        raise InputError(source, "actuators", f"expected a list of 2 to {MAX_FINGERS} actuators (actuator 1, "
+                                              "actuator 2, ...: one per finger)")
     actuators = tuple(_actuator(a, source, f"actuators[{k}]") for k, a in enumerate(acts))
-    if actuators[0].id == actuators[1].id:
-        raise InputError(source, "actuators[1].id", f"both actuators use servo id {actuators[0].id}")
+    for k, a in enumerate(actuators):
+        first = next(j for j, b in enumerate(actuators) if b.id == a.id)
+        if first != k:
+            both = "both actuators" if len(actuators) == 2 else f"actuators {first + 1} and {k + 1}"
+            raise InputError(source, f"actuators[{k}].id", f"{both} use servo id {a.id}")
+    hand = _text(data, "hand", source, "blue")
+    try:
+        fingers = load_hand(hand).n_fingers
+    except InputError as exc:
+        raise InputError(source, "hand", str(exc)) from None
+    if fingers != len(actuators):
+        raise InputError(source, "actuators", f"{len(actuators)} actuators, but the hand {hand} has {fingers} fingers "
+                                              "(one actuator per finger; `hand:` names the sim preset it resembles)")
     lo, hi = ANGLE_LIMITS
     kw = {
         "name": _text(data, "name", source, "t42"),
-        "hand": _text(data, "hand", source, "blue"),
+        "hand": hand,
         "unit_angle": _number(data, "unit_angle", source, 0.00035, (1e-6, 0.05)),
         "open_angle": _number(data, "open_angle", source, 0.3, (lo, hi)),
         "grasp_load": _number(data, "grasp_load", source, 100.0, (1.0, MAX_LOAD)),
@@ -133,13 +187,25 @@ def calibration_from_dict(data, source: str = "<dict>") -> HandCalibration:
 
 def save_calibration(cal: HandCalibration, path: str | Path) -> Path:
     p = Path(path)
-    text = ("# Model T42 servo calibration (handplan hand calibrate). Normalized actuator angle:\n"
+    kind = "Model T42" if cal.fingers == 2 else f"{cal.hand} ({cal.fingers} servos)"
+    which = ("# actuator 1 drives the +x finger, actuator 2 the -x finger.\n" if cal.fingers == 2 else
+             f"# actuator k drives the finger the hand {cal.hand} says (its actuator_fingers).\n")
+    text = (f"# {kind} servo calibration (handplan hand calibrate). Normalized actuator angle:\n"
             "#   direction +1: (ticks - min_ticks) / (max_ticks - min_ticks); -1: (max_ticks - ticks) / (...)\n"
-            "# actuator 1 drives the +x finger, actuator 2 the -x finger.\n")
+            + which)
     text += yaml.safe_dump(cal.to_dict(), sort_keys=False)
     # a new file moved into place: a symlink at `path` is replaced, its target never half-written
     atomic_write(p, lambda f: f.write(text.encode("utf-8")))
     return p
+
+
+@functools.lru_cache(maxsize=16)
+def _load_signs(hand: str, fingers: int) -> tuple[float, ...]:
+    params = load_hand(hand)
+    if params.n_fingers != fingers:
+        raise InputError("calibration", "actuators", f"{fingers} actuators, but the hand {hand} has "
+                                                     f"{params.n_fingers} fingers")
+    return tuple(float(params.finger_sides[f]) for f in params.actuator_fingers)
 
 
 def _actuator(a, source: str, where: str) -> ActuatorCalibration:

@@ -6,7 +6,7 @@ names the end within two control steps of it:
 
 - the object marker not seen for `lost_steps` (2) observations in a row
 - the object seen outside the grasp region (`GraspRegion`)
-- both loads collapsed below `LOAD_COLLAPSE` of the grasp load (nothing held)
+- every load collapsed below `LOAD_COLLAPSE` of the grasp load (nothing held)
 - the hand's own stops: an actuator limit, an overload, a bus or servo fault,
   the camera gone, the servos too hot (`RealHand.paused`)
 
@@ -29,8 +29,9 @@ import numpy as np
 from handplan.data.transitions import STEP_FLAGS
 from handplan.errors import InputError
 from handplan.hardware.hand import StopReason
+from handplan.layout import T42_LAYOUT, StateLayout
 
-#: both |loads| below this fraction of the grasp load: the fingers hold nothing
+#: every |load| below this fraction of the grasp load: the fingers hold nothing
 LOAD_COLLAPSE = 0.15
 #: observations in a row without the object marker that end an episode
 LOST_STEPS = 2
@@ -71,8 +72,10 @@ class GraspRegion:
 class EndDetector:
     """Names the end of an episode from the observations; `check` once per observed row."""
 
-    def __init__(self, region: GraspRegion, grasp_load: float, lost_steps: int = LOST_STEPS):
+    def __init__(self, region: GraspRegion, grasp_load: float, lost_steps: int = LOST_STEPS,
+                 layout: StateLayout = T42_LAYOUT):
         self.region = region
+        self.layout = layout  # the rows' columns (a hand of d fingers has d loads)
         self.collapse = LOAD_COLLAPSE * float(grasp_load)
         self.lost_steps = int(lost_steps)
         self._lost = 0
@@ -100,18 +103,19 @@ class EndDetector:
             self._lost = 0
             if not self.region.contains(x, y):
                 return StopReason("outside_region", f"the object at ({x:.0f}, {y:.0f}) mm left the grasp region ({self.region})")
-        loads = np.asarray(row[11:13], dtype=float)
+        loads = np.asarray(row[self.layout.loads], dtype=float)
         if np.all(np.isfinite(loads)) and np.all(np.abs(loads) < self.collapse):
-            return StopReason("loads_collapsed", f"|loads| {abs(loads[0]):.0f}, {abs(loads[1]):.0f} < {self.collapse:.0f}")
+            return StopReason("loads_collapsed", f"|loads| {', '.join(f'{abs(v):.0f}' for v in loads)} "
+                                                 f"< {self.collapse:.0f}")
         return None
 
 
-def observation_flags(row: np.ndarray, late: bool) -> int:
-    """`STEP_FLAGS` bits of one observed row."""
+def observation_flags(row: np.ndarray, late: bool, layout: StateLayout = T42_LAYOUT) -> int:
+    """`STEP_FLAGS` bits of one observed row (of `layout`'s columns)."""
     flags = STEP_FLAGS["late"] if late else 0
-    if not np.all(np.isfinite(row[11:13])):
+    if not np.all(np.isfinite(row[layout.loads])):
         flags |= STEP_FLAGS["missing"]
-    if not np.all(np.isfinite(row[:11])):
+    if not np.all(np.isfinite(row[:layout.markers.stop])):
         flags |= STEP_FLAGS["marker_lost"]
     return flags
 

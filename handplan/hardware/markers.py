@@ -8,6 +8,10 @@ The markers (dictionary DICT_4X4_50 unless the layout says otherwise):
 | object | 1          | 20 mm        | the object's top face, centred, unrotated  |
 | f1..f4 | 2, 3, 4, 5 | 12 mm        | -x proximal, +x proximal, -x distal, +x distal link |
 
+A hand of d fingers has f1..f(2d) (ids 2..2d+1), the proximal links' then the
+distal links'; the Model-O's back finger carries its markers on tabs, offset
+from the points its columns report (`handplan.hardware.marker_layout`).
+
 Sizes are the side of the black square (the printed white margin around it is
 not counted). Every marker lies in a plane parallel to the base marker's, at
 its own `height` above it (towards the camera; default 0 mm).
@@ -30,7 +34,8 @@ Per frame:
 hand = Rot(base_angle)·p + (base_x, base_y).
 
 Output, columns 0..10 of the RUM layout: object x, y (mm), angle (rad), then
-f1x..f4y (m). A marker not seen is NaN in its columns; so is a marker that
+f1x..f4y (m) (a hand of d fingers: columns 0..4d+2, f1x..f(2d)y; a marker on
+a tab reports its link's point, its offset taken off). A marker not seen is NaN in its columns; so is a marker that
 moved more than its jump threshold since the previous frame (it is trusted
 again when the next frame agrees). The reading is invalid when the base or the
 object marker is lost or any marker jumped; a lost finger marker alone only
@@ -52,7 +57,7 @@ import numpy as np
 from handplan.errors import HandplanError, InputError
 from handplan.hardware.camera import (FrameSource, Intrinsics, import_cv2, load_intrinsics, open_camera,
                                      to_gray, undistort_points)
-from handplan.hardware.marker_layout import (FINGER_NAMES, MarkerLayout, MarkerSpec, aruco_dictionary,
+from handplan.hardware.marker_layout import (MarkerLayout, MarkerSpec, aruco_dictionary,
                                             load_marker_layout, square_corners, validate_layout)
 from handplan.hardware.pose import PoseReading
 from handplan.layout import wrap_angle
@@ -79,7 +84,8 @@ class Detection:
 
 
 class MarkerTracker:
-    """A `PoseSource`: markers in camera frames -> columns 0..10 of the RUM row.
+    """A `PoseSource`: markers in camera frames -> columns 0..10 of the RUM row (0..`width`-1 for a layout of
+    more fingers).
 
     Typical use::
 
@@ -112,6 +118,11 @@ class MarkerTracker:
         #: capture time of the first of the current run of invalid readings; None while valid
         self.invalid_since: float | None = None
 
+    @property
+    def width(self) -> int:
+        """The row columns a reading fills (11 for the T42's markers)."""
+        return self.layout.width
+
     def reset(self) -> None:
         """Forget the jump history (a new episode, a re-grasp, after a long pause)."""
         self._last.clear()
@@ -126,7 +137,8 @@ class MarkerTracker:
             self.exhausted = bool(getattr(self.frames, "ended", True))
             self.last_seen = set()
             why = "no more frames" if self.exhausted else "no new frame (camera stalled?)"
-            return self._track_validity(_empty_reading(f"{self.frames.name}: {why}", time.monotonic()))
+            return self._track_validity(_empty_reading(f"{self.frames.name}: {why}", time.monotonic(),
+                                                       len(self.layout.fingers)))
         self.last_frame = frame
         return self.measure(frame.image, frame.stamp)
 
@@ -162,7 +174,7 @@ class MarkerTracker:
         Raises a one-line `InputError` naming the markers never seen when `timeout`
         seconds pass or a recording ends first. Call it before anything moves.
         """
-        required = ["base", "object"] + (list(FINGER_NAMES) if require_fingers else [])
+        required = ["base", "object"] + (list(self.layout.finger_names) if require_fingers else [])
         ever_seen: set[str] = set()
         deadline = time.monotonic() + timeout
         frames = 0
@@ -212,30 +224,35 @@ class MarkerTracker:
         def lost(name: str) -> str:
             return det.problems.get(name, f"{name} marker (id {ids[name]}) lost")
 
+        n_marks = len(self.layout.fingers)
         if "base" not in det.poses:
             self._last_base = None
-            return self._track_validity(_empty_reading(lost("base"), stamp))
+            return self._track_validity(_empty_reading(lost("base"), stamp, n_marks))
         last_base, self._last_base = self._last_base, det.base_in_camera
         if last_base is not None:
             moved = float(np.linalg.norm(det.base_in_camera - last_base))
             if moved > self.layout.max_base_jump_mm:
                 # a bumped camera or a misdetection: every pose of this frame is suspect
                 reason = f"base marker jumped {moved:.1f} mm (camera moved?)"
-                return self._track_validity(_empty_reading(reason, stamp))
+                return self._track_validity(_empty_reading(reason, stamp, n_marks))
 
-        values = np.full(11, np.nan)
-        seen = np.zeros(4, dtype=bool)
+        values = np.full(self.layout.width, np.nan)
+        seen = np.zeros(n_marks, dtype=bool)
         problems: list[str] = []  # what makes this reading invalid
         obj = self._object_pose(det.poses.get("object"))
         if obj is None:
             problems.append(lost("object"))
         elif not self._jumped("object", obj, problems):
             values[0:3] = obj
-        for k, name in enumerate(FINGER_NAMES):
+        for k, name in enumerate(self.layout.finger_names):
             pose = det.poses.get(name)
             if pose is None:
                 continue  # a lost finger marker: NaN, and fingers_seen says so
             xy = np.array([pose.x, pose.y])
+            dx, dy = self.layout.fingers[k].offset
+            if dx or dy:  # a marker on a tab: the link's point is the offset back from its centre
+                c, s = math.cos(pose.angle), math.sin(pose.angle)
+                xy = xy - (c * dx - s * dy, s * dx + c * dy)
             if not self._jumped(name, xy, problems):
                 values[3 + 2 * k: 5 + 2 * k] = xy / 1000.0
                 seen[k] = True
@@ -550,16 +567,17 @@ def _gauss_newton(rays, specs, names, rot, t, poses, iterations: int = 10):
     return rot, t, poses, err
 
 
-def _empty_reading(reason: str, stamp: float) -> PoseReading:
-    return PoseReading(np.full(11, np.nan), False, reason, stamp, np.zeros(4, dtype=bool))
+def _empty_reading(reason: str, stamp: float, markers: int = 4) -> PoseReading:
+    return PoseReading(np.full(3 + 2 * markers, np.nan), False, reason, stamp, np.zeros(markers, dtype=bool))
 
 
 def open_pose_source(camera: str | int, intrinsics: str | Path | Intrinsics | None = None,
-                     layout: str | Path | MarkerLayout | None = None) -> MarkerTracker:
+                     layout: str | Path | MarkerLayout | None = None, fingers: int = 2) -> MarkerTracker:
     """A marker tracker over the camera a `--camera` value names: a device index ("0"), a video
-    file or an image folder, with its `intrinsics` (a file or an `Intrinsics`). The emulator's
-    synthetic camera is `handplan.emulator.camera.synthetic_pose_source`."""
-    layout = checked_layout(layout)
+    file or an image folder, with its `intrinsics` (a file or an `Intrinsics`), for a hand of `fingers`
+    fingers (the default layout of that many). The emulator's synthetic camera is
+    `handplan.emulator.camera.synthetic_pose_source`."""
+    layout = checked_layout(layout, fingers)
     if isinstance(intrinsics, (str, Path)):
         intrinsics = load_intrinsics(intrinsics)
     if isinstance(camera, str) and camera.strip().lower() == "synthetic":
@@ -576,8 +594,14 @@ def open_pose_source(camera: str | int, intrinsics: str | Path | Intrinsics | No
         raise
 
 
-def checked_layout(layout: str | Path | MarkerLayout | None = None) -> MarkerLayout:
-    """A marker layout from a file, a `MarkerLayout` or the default, checked."""
+def checked_layout(layout: str | Path | MarkerLayout | None = None, fingers: int = 2) -> MarkerLayout:
+    """A marker layout from a file, a `MarkerLayout` or the default of a hand of `fingers` fingers, checked
+    (a layout of another finger count is a one-line error)."""
     if isinstance(layout, (str, Path)):
-        layout = load_marker_layout(layout)
-    return validate_layout(layout or MarkerLayout())
+        layout = load_marker_layout(layout, fingers)
+    layout = validate_layout(layout or MarkerLayout.for_fingers(fingers))
+    if layout.n_fingers != fingers:
+        raise InputError("marker layout", "fingers", f"{len(layout.fingers)} finger markers, for a hand of "
+                                                     f"{layout.n_fingers} fingers; this hand has {fingers} "
+                                                     f"({2 * fingers} markers)")
+    return layout

@@ -2,8 +2,9 @@
 
 A `PoseSource` gives, once per control tick, the part of the RUM row a camera
 sees: the object's pose in the hand frame (x, y in mm, angle in rad) and the
-four finger markers (m), columns 0..10 of the layout. The servos give the
-loads (columns 11, 12). A lost marker is NaN in its columns, never a stale
+four finger markers (m), columns 0..10 of the layout (a hand of d fingers:
+its 2d markers, columns 0..4d+2). The servos give the loads (columns 11, 12
+on the T42). A lost marker is NaN in its columns, never a stale
 value, and `PoseReading.valid` is False with the reason.
 """
 
@@ -20,7 +21,8 @@ POSE_COLUMNS = slice(0, 11)
 
 @dataclass
 class PoseReading:
-    #: (11,) x, y (mm), angle (rad), f1x f1y f2x f2y f3x f3y f4x f4y (m); NaN where not seen
+    #: (11,) x, y (mm), angle (rad), f1x f1y f2x f2y f3x f3y f4x f4y (m) (a hand of d fingers: (4d + 3,), up to
+    #: f(2d)y); NaN where not seen
     values: np.ndarray
     #: False when the object or the hand base was not seen, or a marker jumped
     valid: bool
@@ -28,7 +30,7 @@ class PoseReading:
     reason: str | None = None
     #: capture time (time.monotonic seconds) of the frame the reading came from
     stamp: float = 0.0
-    #: per-marker flags for the finger markers (4,), True where seen this frame
+    #: per-marker flags for the finger markers (4,) ((2d,)), True where seen this frame
     fingers_seen: np.ndarray = field(default_factory=lambda: np.zeros(4, dtype=bool))
 
 

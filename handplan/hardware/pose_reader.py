@@ -68,9 +68,15 @@ class BackgroundPoseSource:
             self._returned = self._count
             reading = self._newest
         if reading is None:
-            reading = PoseReading(np.full(11, np.nan), False, "no frame from the camera yet", time.monotonic())
+            width = getattr(self.source, "width", 11)  # x, y, angle and the finger markers
+            reading = PoseReading(np.full(width, np.nan), False, "no frame from the camera yet", time.monotonic(),
+                                  np.zeros((width - 3) // 2, dtype=bool))
         self.last = reading
         return reading
+
+    @property
+    def width(self) -> int:
+        return getattr(self.source, "width", 11)
 
     def age(self, now: float | None = None) -> float:
         """Seconds since the capture of the reading `read()` last returned (inf before any)."""

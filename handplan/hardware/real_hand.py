@@ -1,15 +1,18 @@
-"""`RealHand`: a physical Model T42 (two Dynamixel XM servos) behind the `Hand` protocol.
+"""`RealHand`: a physical hand of d Dynamixel XM servos (the Model T42's two, the Model-O's three)
+behind the `Hand` protocol.
 
     from handplan.hardware.real_hand import open_real_hand
     with open_real_hand("/dev/ttyUSB0", 57600, "my_t42.yaml", camera=pose_source) as hand:
         hand.reset()                 # torque on, fingers to the open angle
         if hand.grasp():             # close until each |load| reaches the grasp load
-            row = hand.observe()     # (13,) RUM row: pose from the camera, loads from the servos
+            row = hand.observe()     # (13,) RUM row (a hand of d fingers: `hand.layout`): pose from the
+                                     # camera, loads (and the actuator angles) from the servos
             sent = hand.apply((1, -1))  # each actuator moves by λ·γ; sent.ok False once it stopped
     # leaving the block (any way, Ctrl-C and SIGTERM included) releases torque
 
-Every control tick costs one sync read (present current .. present
-temperature of both servos) in `observe()` and one sync write (goal
+The number of servos is the calibration's (one actuator per finger; its
+`hand` names the sim preset the hand resembles). Every control tick costs one
+sync read (present current .. present temperature of every servo) in `observe()` and one sync write (goal
 positions) in `apply()`; `apply()` reuses the reading `observe()` just made.
 
 Safety (`handplan.hardware.safety`) cannot be turned off: commanded angles are
@@ -56,15 +59,16 @@ from handplan.hardware.hand import Applied, HandStatus, StopReason, action_to_se
 from handplan.hardware.control_table import (
     BUS_WATCHDOG_ERROR, BUS_WATCHDOG_MAX, BUS_WATCHDOG_UNIT_S, OPERATING_MODES, POSITION_MODES,
 )
-from handplan.hardware.pose import POSE_COLUMNS, PoseSource
+from handplan.hardware.pose import PoseSource
 from handplan.hardware.release_guardian import ReleaseGuardian
 from handplan.hardware.safety import (
     ANGLE_LIMITS, DEFAULT_WATCHDOG_S, MAX_PAUSE_S, MAX_WATCHDOG_S, ExitGuard, TemperatureGuard, Watchdog,
     clip_angles, overload, uninterrupted,
 )
-from handplan.layout import ACTION_LIMIT, STATE_DIM
+from handplan.layout import ACTION_LIMIT, hand_layout
 
-#: RUM load signs: load1 positive, load2 negative when pulling (as the sim reports them)
+#: the T42's RUM load signs: load1 positive, load2 negative when pulling (as the sim reports them); a hand's
+#: own are its calibration's `load_signs`
 LOAD_SIGN = (1.0, -1.0)
 #: the registers of a servo's state: present current through present temperature
 TICK_BLOCK = ("present_current", "present_temperature")
@@ -72,23 +76,24 @@ TICK_BLOCK = ("present_current", "present_temperature")
 #: watchdog to expire (an expired watchdog refuses the goals of a sync write silently)
 DRIVE_BLOCK = ("bus_watchdog", "present_temperature")
 _STATUS_MAX_AGE = 0.1  # s: apply() reuses a reading this fresh
-_OPEN_TOLERANCE = 0.01  # normalized: reset() waits until both actuators are this close to open
+_OPEN_TOLERANCE = 0.01  # normalized: reset() waits until every actuator is this close to open
 _RESET_TIMEOUT = 5.0
 _SETTLE_TICKS = 3
 
 
 @dataclass(frozen=True)
 class ServoStatus(HandStatus):
-    """One reading of both servos, in actuator order: the `HandStatus` (angles, loads signed like the
+    """One reading of every servo, in actuator order: the `HandStatus` (angles, loads signed like the
     RUM data, °C) and what only servos tell."""
 
-    ticks: np.ndarray = None  # (2,) present position, encoder ticks
+    ticks: np.ndarray = None  # (d,) present position, encoder ticks
     stamp: float = 0.0  # time.monotonic() of the reading
     watchdog_expired: tuple[int, ...] = ()  # ids of servos whose Bus Watchdog stopped them
 
 
 class RealHand:
-    """A Model T42 on a servo bus. Build it with `open_real_hand`, which checks the servos first."""
+    """A hand of d servos on a bus (d: the calibration's actuators). Build it with `open_real_hand`, which
+    checks the servos first."""
 
     def __init__(self, bus: ServoBus, calibration: HandCalibration, pose_source: PoseSource | None = None,
                  object_name: str = "cyl35", *, watchdog_s: float = DEFAULT_WATCHDOG_S, lost_frames: int = 3,
@@ -104,7 +109,11 @@ class RealHand:
         self.stop_reason: StopReason | None = None
         self.last_status: ServoStatus | None = None
         self._ids = calibration.ids
-        self._command = np.full(2, calibration.open_angle)
+        self.n_fingers = calibration.fingers
+        #: the columns of `observe()`'s row: the RUM layout on the T42, `hand_layout(d)` on a hand of d fingers
+        self.layout = hand_layout(self.n_fingers)
+        self._load_signs = np.array(calibration.load_signs)
+        self._command = np.full(self.n_fingers, calibration.open_angle)
         self._torque = False
         self._bus_dead = False
         self._camera_dead = False
@@ -134,14 +143,14 @@ class RealHand:
     # --- Hand protocol ----------------------------------------------------------
 
     def reset(self, seed: int | None = None) -> None:
-        """Torque on and open both fingers to the calibration's open angle (seed: unused)."""
+        """Torque on and open every finger to the calibration's open angle (seed: unused)."""
         self._require_open()
         self.stop_reason = None
         self._bus_dead = False
         self._grasped = False
         self._lost = 0
         try:
-            target = np.full(2, self.calibration.open_angle)
+            target = np.full(self.n_fingers, self.calibration.open_angle)
             for i in self._ids:  # clears an expired watchdog, which would refuse the goals
                 self.bus.write(i, "bus_watchdog", 0)
             # goal first: enabling torque drives a servo to whatever its goal register holds
@@ -210,9 +219,12 @@ class RealHand:
         return self._try_read() is not None
 
     def observe(self) -> np.ndarray:
-        """(13,) RUM row: columns 0..10 from the pose source (NaN without one), loads from the servos."""
+        """One row of `self.layout` ((13,) RUM on the T42): x, y, angle and the finger markers from the pose
+        source (NaN without one), the loads (and on a hand of d != 2 fingers the actuator angles) from the
+        servos."""
         self._watchdog.kick()
-        row = np.full(STATE_DIM, np.nan)
+        layout = self.layout
+        row = np.full(layout.state_dim, np.nan)
         reading = None
         if self.pose_source is not None and not self._camera_dead:
             try:
@@ -221,7 +233,8 @@ class RealHand:
                 self._camera_dead = True
                 self._stop("camera", str(exc), release=True)
         if reading is not None:
-            row[POSE_COLUMNS] = np.asarray(reading.values, dtype=float)[:11]
+            pose = layout.markers.stop
+            row[:pose] = np.asarray(reading.values, dtype=float)[:pose]
             if reading.valid:
                 self._lost = 0
             else:
@@ -232,7 +245,9 @@ class RealHand:
         if not self._bus_dead and not self._closed:
             status = self._try_read()
             if status is not None:
-                row[11:13] = status.loads
+                row[layout.loads] = status.loads
+                if layout.actuator_angles is not None:
+                    row[layout.actuator_angles] = status.angles
         return row
 
     def apply(self, action) -> Applied:
@@ -242,12 +257,14 @@ class RealHand:
         for the servos to cool (nothing moved).
         """
         self._watchdog.kick()
-        still = np.zeros(2)
+        d = self.n_fingers
+        still = np.zeros(d)
         if self.stop_reason is not None or self._closed:
             return Applied(still, False, False)
-        a = action_to_send(action, 2, ACTION_LIMIT)
+        a = action_to_send(action, d, ACTION_LIMIT)
         if a is None:
-            self.stop_reason = StopReason("invalid_action", f"{action!r}, expected two finite numbers")
+            self.stop_reason = StopReason("invalid_action", f"{action!r}, expected {'two' if d == 2 else d} "
+                                                            "finite numbers")
             return Applied(still, False, False)
         if not self._torque:
             self.stop_reason = StopReason("not_ready", "torque is off; reset() and grasp() before apply()")
@@ -283,7 +300,7 @@ class RealHand:
         return self.stop_reason is not None
 
     def release(self) -> None:
-        """Release torque on both servos (never raises; the fingers' springs open the hand).
+        """Release torque on every servo (never raises; the fingers' springs open the hand).
 
         Servos that did not confirm it are left in `unreleased`.
         """
@@ -350,7 +367,7 @@ class RealHand:
         return self._command.copy()
 
     def status(self) -> ServoStatus:
-        """A fresh reading of both servos (raises the bus's errors)."""
+        """A fresh reading of every servo (raises the bus's errors)."""
         return self._read()
 
     # --- internals --------------------------------------------------------------
@@ -372,8 +389,8 @@ class RealHand:
         temps = np.array([rows[i]["present_temperature"] for i in self._ids], dtype=float)
         angles = np.array([a.to_angle(t) for a, t in zip(cal.actuators, ticks)])
         # positive current turns a servo its positive way; `direction` makes pulling positive
-        loads = np.array([LOAD_SIGN[k] * cal.actuators[k].direction * current[k] * cal.load_per_unit
-                          for k in range(2)])
+        loads = np.array([self._load_signs[k] * cal.actuators[k].direction * current[k] * cal.load_per_unit
+                          for k in range(self.n_fingers)])
         expired = tuple(i for i in self._ids if rows[i].get("bus_watchdog") == BUS_WATCHDOG_ERROR)
         self.last_status = ServoStatus(angles, loads, temps, ticks=ticks, stamp=time.monotonic(),
                                        watchdog_expired=expired)
@@ -495,7 +512,7 @@ def open_real_hand(port: str, baud: int = 57600, calibration: str | HandCalibrat
                    camera: PoseSource | None = None, object_name: str = "cyl35", *,
                    watchdog_s: float = DEFAULT_WATCHDOG_S, retries: int = 2, latency_ms: float = 16.0,
                    guard_exit: bool = True) -> RealHand:
-    """Open the port, check both servos, and return a `RealHand` (torque as the servos had it).
+    """Open the port, check every servo, and return a `RealHand` (torque as the servos had it).
 
     `calibration`: a file path, a loaded `HandCalibration`, or None for the
     default. `camera`: a ready `PoseSource` (the hand closes it), or None for

@@ -16,15 +16,34 @@ from handplan.errors import InputError
 from handplan.hardware.bus import CommunicationError, ServoBus
 from handplan.hardware.calibration import MIN_SPAN, HandCalibration, calibration_from_dict
 from handplan.hardware.real_hand import no_servo_error
+from handplan.sim.hand_params import load_hand
 
-#: the finger each actuator drives, in the RUM order
+#: the finger each of the T42's actuators drives, in the RUM order
 FINGER_SIDES = ("+x", "-x")
 
 
+def finger_names(hand: str = "blue") -> list[str]:
+    """What each actuator's finger is called at the bench, in actuator order: its palm side (the T42's
+    "+x", "-x"), numbered where a side has more than one (the Model-O's "+x", "-x 1", "-x 2")."""
+    params = load_hand(hand)
+    sides = [params.finger_sides[f] for f in params.actuator_fingers]
+    names = []
+    for k, side in enumerate(sides):
+        label = "+x" if side > 0 else "-x"
+        same = [j for j, o in enumerate(sides) if o == side]
+        names.append(label if len(same) == 1 else f"{label} {same.index(k) + 1}")
+    return names
+
+
 def read_ends_by_hand(bus: ServoBus, ids: Sequence[int], ask: Callable[[str], None],
-                      say: Callable[[str], None] = lambda line: None) -> tuple[list[int], list[int]]:
+                      say: Callable[[str], None] = lambda line: None,
+                      hand: str = "blue") -> tuple[list[int], list[int]]:
     """The encoder ticks of each actuator fully open (tendon slack) and fully closed, read after
-    `ask` tells the person to move its finger there by hand (torque is released first)."""
+    `ask` tells the person to move its finger there by hand (torque is released first). `hand`: the
+    sim preset the hand resembles (names its fingers in the prompts)."""
+    names = finger_names(hand)
+    if len(names) != len(ids):
+        raise InputError("ids", None, f"the hand {hand} has {len(names)} actuators, got {len(ids)} ids")
     for i in ids:
         try:
             bus.ping(i)
@@ -35,7 +54,7 @@ def read_ends_by_hand(bus: ServoBus, ids: Sequence[int], ask: Callable[[str], No
     opened, closed = [0] * len(ids), [0] * len(ids)
     for k, i in enumerate(ids):
         for label, store in (("OPEN (tendon slack)", opened), ("CLOSED (fully flexed)", closed)):
-            ask(f"actuator {k + 1} (servo {i}, the {FINGER_SIDES[k]} finger): move it fully {label}, "
+            ask(f"actuator {k + 1} (servo {i}, the {names[k]} finger): move it fully {label}, "
                 "then press Enter ")
             store[k] = bus.read(i, "present_position", check_alert=False)
             say(f"  servo {i}: {store[k]} ticks")
