@@ -94,10 +94,10 @@ class SyntheticCamera:
         if self.intrinsics.image_size is None:
             raise InputError(self.name, "intrinsics", "the synthetic camera needs an image_size")
         self.layout = validate_layout(layout or MarkerLayout())
-        names = self.layout.names
-        unknown = sorted(set(hidden) - set(names))
+        marker_names = self.layout.names
+        unknown = sorted(set(hidden) - set(marker_names))
         if unknown:
-            raise InputError(self.name, "hidden", f"unknown marker {unknown[0]!r}; expected {', '.join(names)}")
+            raise InputError(self.name, "hidden", f"unknown marker {unknown[0]!r}; expected {', '.join(marker_names)}")
         self.hidden = frozenset(hidden)
         self.occlusions = []
         for item in occlusions:
@@ -125,7 +125,7 @@ class SyntheticCamera:
 
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.layout.dictionary))
         self._cells = dictionary.markerSize + 2  # data bits plus the black border
-        self._textures = {name: self._texture(cv2, dictionary, self.layout.spec(name).id) for name in names}
+        self._textures = {name: self._texture(cv2, dictionary, self.layout.spec(name).id) for name in marker_names}
         self._object_outline = None
         if obj is not None:
             profile = obj if hasattr(obj, "outline") else get_object(str(obj))
