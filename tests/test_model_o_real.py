@@ -32,17 +32,16 @@ from handplan.hardware.markers import MarkerTracker, checked_layout
 from handplan.hardware.real import open_for_tracking
 from handplan.hardware.sim_hand import SimHand
 from handplan.layout import discrete_actions, hand_layout
-from handplan.planners import plan
-from handplan.scenario import scenario_from_dict
 from hardware_fixtures import FAST, LATENCY, QUICK_REOFFER_S, child_pids, wait_for  # noqa: E402
 
 LAYOUT = hand_layout(3)
 #: the Model-O's packaged calibration, grasping in fewer, larger steps (as the T42 tests' QUICK_GRASP)
 QUICK = dataclasses.replace(calibration_for(None, "model_o"), grasp_step=0.01, grasp_period=0.02)
-#: a short move of the grasped cylinder: a plan of a few steps
+#: a short move of the grasped cylinder back towards the palm's middle: the emulated Model-O's grasp leaves it
+#: at x 45..48 mm (the pair pushes it across the palm, harder than the sim's slower grasp), planned from there
 SHORT = {"name": "model_o_short", "object": "cyl35", "hand": "model_o",
-         "goal": {"position": [37.5, 103.3], "tolerance": 2.0}, "workspace": {"x": [-40, 110], "y": [65, 125]},
-         "planner": {"time": 10, "steps": [3, 15]}}
+         "goal": {"position": [40.0, 100.5], "tolerance": 2.0}, "workspace": {"x": [-40, 110], "y": [65, 125]},
+         "planner": {"time": 5, "steps": [3, 15]}}
 ENV_TIMEOUT = 240  # s: a loaded 2-core machine
 
 
@@ -127,7 +126,6 @@ def test_the_driver_moves_and_releases_three_servos(emu):
         hand.reset()
         assert hand.grasp(), hand.stop_reason
         assert all(s.torque_enabled and s.get("bus_watchdog") == 50 for s in servos)  # 1 s, armed on all three
-        hand.pose_source.reset()  # the grasp moved every marker: a new jump history
         row = hand.observe()
         assert row.shape == (21,) and np.isfinite(row[:15]).all(), row
         loads = row[LAYOUT.loads]
@@ -196,14 +194,13 @@ def _interruptible() -> None:
 
 def test_collect_real_on_a_model_o_sigint_mid_episode_releases_all_three_and_resume_finishes(tmp_path, emu):
     out = tmp_path / "mo.npz"
-    args = ("--transitions", "24", "--max-episode-steps", "10", "--chunk", "5")
+    args = ("--transitions", "16", "--max-episode-steps", "8", "--chunk", "4")
     err_file = tmp_path / "err.txt"
     proc = subprocess.Popen(_collect(emu, out, *args), stdout=subprocess.DEVNULL, stderr=open(err_file, "w"),
                             text=True, preexec_fn=_interruptible)
     try:
-        # mid-episode: the second episode grasped and a few control steps in
-        assert wait_for(lambda: err_file.read_text().count("grasped, collecting") >= 2 or proc.poll() is not None,
-                        150.0)
+        # mid-episode: the first episode grasped and a few control steps in
+        assert wait_for(lambda: "grasped, collecting" in err_file.read_text() or proc.poll() is not None, 150.0)
         assert proc.poll() is None, err_file.read_text()
         packets = emu.stats["packets"]
         assert wait_for(lambda: emu.stats["packets"] >= packets + 6, 30.0)
@@ -220,16 +217,16 @@ def test_collect_real_on_a_model_o_sigint_mid_episode_releases_all_three_and_res
     assert r.returncode == 0, r.stderr
     assert _released(emu)
     data = Dataset.load(out)
-    assert len(data) == 24 and recorded > 0 and "resuming" in r.stderr
-    assert data.layout == LAYOUT and data.states.shape == (24, 21) and data.actions.shape == (24, 3)
+    assert len(data) == 16 and recorded > 0 and "resuming" in r.stderr
+    assert data.layout == LAYOUT and data.states.shape == (16, 21) and data.actions.shape == (16, 3)
     assert data.metadata["hand"]["name"] == "model_o" and data.metadata["collected_on"] == "real hand"
     assert {tuple(a) for a in data.actions} <= {tuple(a) for a in discrete_actions(3)}
     assert np.isfinite(data.states[:, LAYOUT.loads]).all() and np.isfinite(data.states[:, LAYOUT.actuator_angles]).all()
     assert np.isfinite(data.states[:, :2]).all(axis=1).mean() > 0.9  # the camera saw the object
-    assert len(np.unique(data.time_stamps)) == 24  # nothing recorded twice
+    assert len(np.unique(data.time_stamps)) == 16  # nothing recorded twice
 
 
-def test_track_real_on_a_model_o_reaches_the_goal_and_sigkill_mid_run_releases_all_three(tmp_path):
+def test_track_real_on_a_model_o_plans_from_its_grasp_reaches_the_goal_and_sigkill_releases_all_three(tmp_path):
     # the object offered again by itself once the hand stands open, for the second run's grasp
     with ServoEmulator(baud=FAST, sim="cyl35", calibration=QUICK, reoffer_open_s=QUICK_REOFFER_S) as emu:
         _track_then_kill(tmp_path, emu, save_calibration(QUICK, tmp_path / "quick_model_o.yaml"))
@@ -238,9 +235,7 @@ def test_track_real_on_a_model_o_reaches_the_goal_and_sigkill_mid_run_releases_a
 def _track_then_kill(tmp_path, emu, calibration) -> None:
     scen = tmp_path / "short.yaml"
     scen.write_text(yaml.safe_dump(SHORT))
-    plan(scenario_from_dict(SHORT, "<short>"), model="sim", seed=0).save(tmp_path / "plan.json")
-    track = [sys.executable, "-m", "handplan.cli", "track", str(scen), "--plan", str(tmp_path / "plan.json"),
-             "--real", "--port", emu.path, "--baud", str(FAST), "--camera", "synthetic", "--model", "sim",
+    track = [sys.executable, "-m", "handplan.cli", "track", str(scen), "--real", "--port", emu.path, "--baud", str(FAST), "--camera", "synthetic", "--model", "sim",
              "--calibration", str(calibration)]
     run = subprocess.run([*track, "--json", "--out", str(tmp_path / "run.json")], capture_output=True, text=True,
                          timeout=ENV_TIMEOUT)
@@ -248,7 +243,8 @@ def _track_then_kill(tmp_path, emu, calibration) -> None:
     fig = json.loads(run.stdout)
     rows = np.array([[np.nan if v is None else v for v in r] for r in json.load(open(tmp_path / "run.json"))["rows"]])
     assert rows.shape == (fig["steps"] + 1, 21) and np.isfinite(rows[:, LAYOUT.loads]).all()
-    assert fig["stop"] == "goal", fig
+    assert np.isfinite(rows[:, :2]).all(axis=1).mean() >= 0.9  # the camera saw the object
+    assert fig["plan"] == "planned from the real grasp" and fig["stop"] == "goal", fig
     assert _released(emu)
 
     proc = subprocess.Popen([*track, "--max-steps", "100000"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,

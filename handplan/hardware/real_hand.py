@@ -214,6 +214,11 @@ class RealHand:
         for _ in range(_SETTLE_TICKS):
             self._watchdog.kick()
             time.sleep(cal.grasp_period)
+        # the grasp moved the fingers and the object by the hand's own doing (a Model-O's pair pushes it
+        # across the palm): the camera's jump checks start again from what it sees now
+        reset = getattr(self.pose_source, "reset", None)
+        if reset is not None:
+            reset()
         self._grasped = True
         self._lost = 0
         return self._try_read() is not None
