@@ -50,7 +50,10 @@ exit. Steps whose observation was late, missing or lost a marker are flagged
 in the dataset (step_flags), never filled in; every step keeps its time stamp.
 Hot servos: the hand lets go, cools, and the run goes on by itself. A reset
 that fails, or a hand that stops answering, pauses the run: exit 3, finished
-episodes on disk, --resume continues.
+episodes on disk, --resume continues. With --real, --hand names the hand on
+--port: model_o drives three servos with the Model-O's packaged calibration
+(unless --calibration, whose actuators must be one per finger) and records
+rows of its layout; .pkl outputs and --replay stay with the T42.
 
   --reset operator        (default) ask on the terminal; Enter, or the camera seeing the
                           object still in the grasp region, goes on
@@ -68,6 +71,9 @@ real-hand examples:
       --object cyl35 --transitions 2000 --chunk 500 --out data/emulated.npz
   handplan collect --real --port /dev/pts/4 --baud 1000000 --camera synthetic --reset emulator \\
       --object cyl35 --validation-paths 5 --out data/testpaths_cyl35_emulated.pkl
+  handplan hand emulate --hand model_o --reoffer request --baud 1000000 &    # three servos
+  handplan collect --real --hand model_o --port /dev/pts/4 --baud 1000000 --camera synthetic \\
+      --reset emulator --object cyl35 --transitions 2000 --out data/cyl35_model_o_emulated.npz
 """
 
 from __future__ import annotations
@@ -130,7 +136,8 @@ def add_arguments(p) -> None:
     real.add_argument("--baud", type=count(1, MAX_BAUD), default=57600, metavar="N", help="baud rate (default 57600)")
     real.add_argument("--camera", help="camera index, video file, image folder, or synthetic (with the emulator)")
     real.add_argument("--intrinsics", metavar="FILE", help="camera intrinsics file")
-    real.add_argument("--calibration", metavar="FILE", help="hand calibration file (`handplan hand calibrate`)")
+    real.add_argument("--calibration", metavar="FILE", help="hand calibration file (`handplan hand calibrate`; "
+                                                            "default: the packaged one of --hand's finger count)")
     real.add_argument("--latency-ms", type=number(0, 1000), default=16.0, metavar="MS",
                       help="the serial adapter's latency allowed for in each reply wait (default 16, the USB "
                            "adapters' default timer; 1 with the timer set to 1 ms)")

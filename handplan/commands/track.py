@@ -29,6 +29,8 @@ examples:
   handplan track cyl35_slot_left --model models/cyl35_nn.npz --adapt --adapt-window 60 --adapt-forgetting 0.95
   handplan track scenarios/cyl35_pocket.yaml --real --port /dev/ttyUSB0 --camera 0 --intrinsics cam.yaml
   handplan track scenarios/cyl35_pocket.yaml --real --port /dev/pts/5 --camera synthetic   (against `handplan hand emulate`)
+  handplan track scenarios/model_o_cyl35_pocket.yaml --real --port /dev/pts/6 --camera synthetic
+      (a Model-O's three servos, against `handplan hand emulate --hand model_o`)
 
 Prints the tracking RMSE (time-indexed against the plan, and to the nearest
 point of the path), the goal error, success, drops, compute per step, the
@@ -100,7 +102,9 @@ def add_arguments(p) -> None:
     real.add_argument("--baud", type=count(1, MAX_BAUD), default=57600, metavar="N", help="baud rate (default 57600)")
     real.add_argument("--camera", help="camera index, video file, image folder, or synthetic (with the emulator)")
     real.add_argument("--intrinsics", metavar="FILE", help="camera intrinsics file")
-    real.add_argument("--calibration", metavar="FILE", help="hand calibration file (`handplan hand calibrate`)")
+    real.add_argument("--calibration", metavar="FILE",
+                      help="hand calibration file (`handplan hand calibrate`; default: the packaged one of the "
+                           "scenario's hand, a Model-O's three servos for hand: model_o)")
     add_rate_argument(real)
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
