@@ -37,10 +37,10 @@ from hardware_fixtures import FAST, LATENCY, QUICK_REOFFER_S, child_pids, wait_f
 LAYOUT = hand_layout(3)
 #: the Model-O's packaged calibration, grasping in fewer, larger steps (as the T42 tests' QUICK_GRASP)
 QUICK = dataclasses.replace(calibration_for(None, "model_o"), grasp_step=0.01, grasp_period=0.02)
-#: a short move of the grasped cylinder back towards the palm's middle: the emulated Model-O's grasp leaves it
-#: at x 45..48 mm (the pair pushes it across the palm, harder than the sim's slower grasp), planned from there
+#: a short move of the grasped cylinder towards the pair: the emulated grasp leaves it near the sim's
+#: (35.9, 103.3), within a millimetre or two; planned from where it is (about 20 steps)
 SHORT = {"name": "model_o_short", "object": "cyl35", "hand": "model_o",
-         "goal": {"position": [40.0, 100.5], "tolerance": 2.0}, "workspace": {"x": [-40, 110], "y": [65, 125]},
+         "goal": {"position": [31.5, 103.3], "tolerance": 2.0}, "workspace": {"x": [-40, 110], "y": [65, 125]},
          "planner": {"time": 5, "steps": [3, 15]}}
 ENV_TIMEOUT = 240  # s: a loaded 2-core machine
 
@@ -237,8 +237,10 @@ def _track_then_kill(tmp_path, emu, calibration) -> None:
     scen.write_text(yaml.safe_dump(SHORT))
     track = [sys.executable, "-m", "handplan.cli", "track", str(scen), "--real", "--port", emu.path, "--baud", str(FAST), "--camera", "synthetic", "--model", "sim",
              "--calibration", str(calibration)]
-    run = subprocess.run([*track, "--json", "--out", str(tmp_path / "run.json")], capture_output=True, text=True,
-                         timeout=ENV_TIMEOUT)
+    # 5 Hz: the carrot on the sim model of three fingers takes about 60 ms a step, over 100 ms on a loaded
+    # machine, where the pace check would refuse it at the 10 Hz of the T42's runs
+    run = subprocess.run([*track, "--rate", "5", "--json", "--out", str(tmp_path / "run.json")],
+                         capture_output=True, text=True, timeout=ENV_TIMEOUT)
     assert run.returncode in (0, 1), run.stderr
     fig = json.loads(run.stdout)
     rows = np.array([[np.nan if v is None else v for v in r] for r in json.load(open(tmp_path / "run.json"))["rows"]])
@@ -247,8 +249,9 @@ def _track_then_kill(tmp_path, emu, calibration) -> None:
     assert fig["plan"] == "planned from the real grasp" and fig["stop"] == "goal", fig
     assert _released(emu)
 
-    proc = subprocess.Popen([*track, "--max-steps", "100000"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)
+    # (open-loop: no model to time, the run is killed while it drives)
+    proc = subprocess.Popen([*track, "--controller", "open-loop", "--max-steps", "100000"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     servos = list(emu.servos.values())
     try:
         driving = wait_for(lambda: proc.poll() is not None or emu.phase == "held" and all(

@@ -30,7 +30,9 @@ calibration's actuators: the Model-O's three, `--hand model_o`); its sim is
 the calibration's hand, and both must have the same finger count. The object
 is held in place (offered, as a person does at the bench) until every side
 of the palm has a finger on it and every actuator pulls with half the grasp
-load, then left to the physics (dropped once a side has had no finger on it
+load (on a hand whose sides pull unevenly, the Model-O, and once the grasp
+has stopped closing: its pair would otherwise push the object across the
+palm), then left to the physics (dropped once a side has had no finger on it
 for 0.3 s); once dropped and the hand is open again it is
 offered anew (`reoffer="auto"`), or only when a collector asks for it
 (`reoffer="request"`, `emulator_state.request_reset`: the bench where the
@@ -74,6 +76,11 @@ from handplan.layout import hand_layout
 
 FREE_STIFFNESS = 500.0  # load units per normalized angle past the open angle (free servos)
 OFFER_RELEASE = 0.5  # the object is let go at this fraction of the hand's grasp load on every actuator
+#: on a hand whose palm sides pull unevenly (the Model-O's pair against its thumb), the object is let go only
+#: once the grasp has stopped closing too (no goal moved for this many grasp periods): let go while the grasp
+#: closes on, the pair would push it across the palm; held to the end, it settles where the sim's own grasp
+#: leaves it (which holds it until the grasp load is reached)
+OFFER_STILL_PERIODS = 1.5
 DROP_NO_CONTACT_S = 0.3
 REOFFER_OPEN_S = 0.5
 REOFFER_MODES = ("auto", "request")
@@ -138,6 +145,8 @@ class ServoEmulator:
         self.layout = hand_layout(self.params.n_fingers)
         # the fingers of each palm side: the object is held while each side has one on it
         self._sides = [np.array([s == side for s in self.params.finger_sides]) for side in (-1.0, 1.0)]
+        self._uneven = len({int(side.sum()) for side in self._sides}) > 1
+        self._goals, self._goals_moved = None, 0.0  # the servos' goals, and when one last changed
         self._sim = None
         self.phase = "free"
         if sim:
@@ -449,7 +458,8 @@ class ServoEmulator:
         if self.phase == "offered":
             if self._reset_requested():
                 self._answer_resets()  # the object is already there
-            if self._held_on_every_side(touching) and np.all(np.abs(loads) >= OFFER_RELEASE * self.params.grasp_load):
+            if self._held_on_every_side(touching) and np.all(np.abs(loads) >= OFFER_RELEASE * self.params.grasp_load) \
+                    and self._grasp_closed(acts):
                 sim.let_go()
                 self.phase = "held"
                 self._no_contact = 0.0
@@ -471,6 +481,18 @@ class ServoEmulator:
         if self._open_for >= self.reoffer_open_s and (self.reoffer == "auto" or self._reset_requested()):
             self._new_sim()
             self._answer_resets()
+
+    def _grasp_closed(self, acts) -> bool:
+        """True unless the hand's sides pull unevenly and a servo's goal moved within the last
+        `OFFER_STILL_PERIODS` grasp periods (the grasp still closing)."""
+        if not self._uneven:
+            return True
+        now = time.monotonic()
+        goals = tuple(s.get("goal_position") for _, _, s in acts if s is not None)
+        if goals != self._goals:
+            self._goals, self._goals_moved = goals, now
+            return False
+        return now - self._goals_moved >= OFFER_STILL_PERIODS * self.calibration.grasp_period
 
     def _answer_resets(self) -> None:
         self._reset_handled = self._reset_wanted
