@@ -35,6 +35,7 @@ class BackgroundPoseSource:
         self._error: BaseException | None = None
         self._stop = threading.Event()
         self._source_lock = threading.Lock()
+        self._reset_wanted = threading.Event()  # the tracker's history to forget before its next frame
         self.last: PoseReading | None = None
         self._thread = threading.Thread(target=self._run, name="handplan-pose-reader", daemon=True)
         self._thread.start()
@@ -43,6 +44,9 @@ class BackgroundPoseSource:
         while not self._stop.is_set():
             try:
                 with self._source_lock:
+                    if self._reset_wanted.is_set() and hasattr(self.source, "reset"):
+                        self._reset_wanted.clear()
+                        self.source.reset()
                     reading = self.source.read()
             except BaseException as exc:  # handed to the control loop's next read()
                 with self._cond:
@@ -85,10 +89,10 @@ class BackgroundPoseSource:
         return (time.monotonic() if now is None else now) - self.last.stamp
 
     def reset(self) -> None:
-        """Forget the tracker's jump history (between grasps), between two of its frames."""
+        """Forget the tracker's jump history (between grasps), before its next frame. Returns at once: the
+        reader thread does it, so a caller driving servos (their watchdogs armed) never waits for a frame."""
         if hasattr(self.source, "reset"):
-            with self._source_lock:
-                self.source.reset()
+            self._reset_wanted.set()
 
     def close(self) -> None:
         """Stop the reader thread (waiting for its frame) and close the source, whatever signals arrive

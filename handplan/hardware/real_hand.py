@@ -238,8 +238,8 @@ class RealHand:
                 self._camera_dead = True
                 self._stop("camera", str(exc), release=True)
         if reading is not None:
-            pose = layout.markers.stop
-            row[:pose] = np.asarray(reading.values, dtype=float)[:pose]
+            values = np.asarray(reading.values, dtype=float).ravel()[:layout.markers.stop]
+            row[:len(values)] = values  # a source seeing fewer markers leaves the rest NaN
             if reading.valid:
                 self._lost = 0
             else:
