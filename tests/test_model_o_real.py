@@ -38,9 +38,9 @@ LAYOUT = hand_layout(3)
 #: the Model-O's packaged calibration, grasping in fewer, larger steps (as the T42 tests' QUICK_GRASP)
 QUICK = dataclasses.replace(calibration_for(None, "model_o"), grasp_step=0.01, grasp_period=0.02)
 #: a short move of the grasped cylinder towards the pair: the emulated grasp leaves it near the sim's
-#: (35.9, 103.3), within a millimetre or two; planned from where it is (about 20 steps)
+#: (35.9, 103.3), within a few millimetres (33..38 here); planned from where it is
 SHORT = {"name": "model_o_short", "object": "cyl35", "hand": "model_o",
-         "goal": {"position": [31.5, 103.3], "tolerance": 2.0}, "workspace": {"x": [-40, 110], "y": [65, 125]},
+         "goal": {"position": [29.0, 103.3], "tolerance": 2.0}, "workspace": {"x": [-40, 110], "y": [65, 125]},
          "planner": {"time": 5, "steps": [3, 15]}}
 ENV_TIMEOUT = 240  # s: a loaded 2-core machine
 
