@@ -19,6 +19,7 @@ import pytest
 import yaml
 
 from cli_runs import run_cli  # noqa: E402  (tests/ is on sys.path)
+from handplan.commands._flags import real_camera
 from handplan.data.dataset import Dataset
 from handplan.emulator.camera import SyntheticCamera, synthetic_pose_source
 from handplan.emulator.server import ServoEmulator
@@ -81,6 +82,12 @@ def test_a_model_o_calibration_has_three_actuators_and_mismatches_are_one_line(t
                 "--calibration", save_calibration(load_calibration(), tmp_path / "t42.yaml"))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     assert "has 2 actuators but the hand model_o has 3 fingers" in r.stderr
+    r = run_cli(capsys, "hand", "emulate", "--hand", "model_o", "--calibration", tmp_path / "t42.yaml")
+    assert r.returncode == 2 and "has 2 actuators but the hand model_o has 3 fingers" in r.stderr
+    # a synthetic camera for three fingers on an emulator of two: one line, before anything moves
+    with ServoEmulator(baud=FAST, sim=None) as t42:
+        with pytest.raises(InputError, match="simulates a hand of 2 fingers; this run drives one of 3"):
+            real_camera("synthetic", t42.path, 3)
 
 
 def test_the_model_o_marker_layout_tracks_all_six_finger_points_through_the_tabs():

@@ -112,17 +112,18 @@ def default_calibration_path(hand: str | HandParams | None = None) -> Path:
 
 
 def calibration_for(calibration: str | Path | HandCalibration | None, hand=None,
-                    flag: str = "--calibration") -> HandCalibration:
+                    name: str = "calibration") -> HandCalibration:
     """The calibration to drive `hand` with (a preset name or hand file; None: any): `calibration` when
     given (a file or a loaded one), which must have one actuator per finger of `hand`, else the packaged
-    one of `hand`'s finger count. One-line InputError naming `flag` for a mismatch."""
+    one of `hand`'s finger count. One-line InputError naming the parameter `name` for a mismatch (the
+    CLI shows its flag)."""
     if calibration is None:
         return load_calibration(default_calibration_path(hand))
     cal = calibration if isinstance(calibration, HandCalibration) else load_calibration(calibration)
     if hand is not None:
         params = load_hand(hand)
         if params.n_fingers != cal.fingers:
-            raise InputError(flag, None, f"{cal.source} has {cal.fingers} actuators but the hand {params.name} has "
+            raise InputError(name, None, f"{cal.source} has {cal.fingers} actuators but the hand {params.name} has "
                                          f"{params.n_fingers} fingers: give a calibration of that hand")
     return cal
 
