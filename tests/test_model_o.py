@@ -244,15 +244,18 @@ def test_model_o_models_refuse_another_hands_paths_features_and_options(model_o_
           "--out", str(tmp_path / "x.npz")], "--prior works with the two-finger T42"),
         (["calibrate", "--paths", str(model_o_data / "val.npz"), "--out", str(tmp_path / "x.yaml")],
          "calibration works with the two-finger T42 so far"),
-        (["track", str(SCENARIOS / "model_o_cyl35_pocket.yaml"), "--real", "--port", "/dev/null"],
-         "the real hand (its driver, safety layer and servo emulator) works with the two-finger T42 so far"),
-        (["hand", "emulate", "--hand", "model_o"], "the servo emulator works with the two-finger T42 so far"),
+        # the real hand takes the Model-O's three servos (tests/test_model_o_real.py); what stays with the T42:
+        (["track", str(SCENARIOS / "model_o_cyl35_pocket.yaml"), "--real", "--port", "/dev/null", "--camera",
+          "synthetic", "--model", "sim", "--adapt"], "online adaptation corrects the two-finger T42 so far"),
+        (["collect", "--real", "--hand", "model_o", "--port", "/dev/null", "--camera", "synthetic", "--object",
+          "cyl35", "--validation-paths", "2", "--out", str(tmp_path / "x.pkl")],
+         "a .pkl is the T42's RUM validation format"),
     ]
     for argv, expected in cases:
         assert cli_main(argv) == 2, argv
         lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
         assert len(lines) == 1 and expected in lines[0], lines
-    assert not (tmp_path / "x.npz").exists() and not (tmp_path / "x.yaml").exists()
+    assert not any((tmp_path / name).exists() for name in ("x.npz", "x.yaml", "x.pkl"))
 
 
 def test_model_o_leave_one_path_out_trains_on_its_own_hands_paths(model_o_data, capsys):
