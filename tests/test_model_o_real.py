@@ -20,6 +20,7 @@ import yaml
 
 from cli_runs import run_cli  # noqa: E402  (tests/ is on sys.path)
 from handplan.commands._flags import real_camera
+from handplan.control import start_from_grasp
 from handplan.data.dataset import Dataset
 from handplan.emulator.camera import SyntheticCamera, synthetic_pose_source
 from handplan.emulator.server import ServoEmulator
@@ -132,8 +133,10 @@ def test_the_driver_moves_and_releases_three_servos(emu):
     servos = list(emu.servos.values())
     with open_for_tracking(emu.path, FAST, camera, calibration=QUICK, hand="model_o", latency_ms=LATENCY) as hand:
         assert hand.layout == LAYOUT
-        hand.reset()
-        assert hand.grasp(), hand.stop_reason
+        # reset, grasp and the scenario started where the object is (as `track --real` without a plan)
+        started, row = start_from_grasp(hand, scenario_from_dict(SHORT, "<short>"))
+        assert started.start.kind == "state" and len(started.start.state) == 21
+        assert np.allclose(started.start.state, row) and np.isfinite(row[:15]).all(), row
         assert all(s.torque_enabled and s.get("bus_watchdog") == 50 for s in servos)  # 1 s, armed on all three
         row = hand.observe()
         assert row.shape == (21,) and np.isfinite(row[:15]).all(), row
@@ -260,9 +263,9 @@ def _track_then_kill(tmp_path, emu, calibration) -> None:
     assert fig["stop"] == "goal", fig
     assert _released(emu)
 
-    # without a plan: it grasps, plans from where the object is (start_from_grasp: a row of 21 columns) and
-    # tracks; open-loop, no model to time; killed while it drives
-    proc = subprocess.Popen([*track, "--controller", "open-loop", "--max-steps", "100000"],
+    # open-loop: no model to time; killed while it drives
+    proc = subprocess.Popen([*track, "--plan", str(tmp_path / "plan.json"), "--controller", "open-loop",
+                             "--max-steps", "100000"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     servos = list(emu.servos.values())
     try:
