@@ -106,6 +106,8 @@ def test_the_model_o_marker_layout_tracks_all_six_finger_points_through_the_tabs
 
     hand = SimHand("cyl35", hand="model_o", seed=0)
     assert hand.grasp()
+    with pytest.raises(InputError, match=r"a row of a hand of 3 fingers \(21 columns\); the marker layout is of 2"):
+        SyntheticCamera(hand.observe).read()  # the T42's markers on a Model-O's rows
     camera = SyntheticCamera(hand.observe, layout=layout, obj="cyl35")
     tracker = MarkerTracker(camera, camera.intrinsics, layout)
     seen, errors = [], []

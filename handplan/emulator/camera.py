@@ -40,6 +40,7 @@ from handplan.errors import InputError
 from handplan.hardware.camera import Frame, Intrinsics, import_cv2, undistort_points
 from handplan.hardware.markers import MarkerTracker, checked_layout
 from handplan.hardware.marker_layout import MarkerLayout, square_corners, validate_layout
+from handplan.layout import MAX_FINGERS, hand_layout
 from handplan.objects import get_object
 
 #: a 1280x960 camera with a 1400 px focal length, no distortion
@@ -48,6 +49,9 @@ DEFAULT_INTRINSICS = Intrinsics(1400.0, 1400.0, 639.5, 479.5, (), (1280, 960))
 DEFAULT_TARGET = (30.0, 65.0)
 DEFAULT_DISTANCE = 380.0  # mm
 
+#: the row width of each hand of more than two fingers, and its finger count (a T42 row may carry trailing
+#: columns: 13 and up)
+_ROW_FINGERS = {hand_layout(d).state_dim: d for d in range(3, MAX_FINGERS + 1)}
 _SUPERSAMPLE = 2
 _BACKGROUND, _BLACK, _WHITE, _OBJECT_GRAY = 95, 25, 225, 160
 
@@ -147,6 +151,10 @@ class SyntheticCamera:
             raise InputError(self.name, "state", f"expected a row of at least {self.layout.width} columns "
                                                  f"(x, y, angle and {len(self.layout.fingers)} finger markers), "
                                                  f"got {row.size}")
+        other = _ROW_FINGERS.get(row.size)
+        if other is not None and other != self.layout.n_fingers:
+            raise InputError(self.name, "state", f"a row of a hand of {other} fingers ({row.size} columns); the "
+                                                 f"marker layout is of {self.layout.n_fingers}")
         hide = set()
         for first, count, names in self.occlusions:
             if first <= self._count < first + count:
