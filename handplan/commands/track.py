@@ -29,6 +29,8 @@ examples:
   handplan track cyl35_slot_left --model models/cyl35_nn.npz --adapt --adapt-window 60 --adapt-forgetting 0.95
   handplan track scenarios/cyl35_pocket.yaml --real --port /dev/ttyUSB0 --camera 0 --intrinsics cam.yaml
   handplan track scenarios/cyl35_pocket.yaml --real --port /dev/pts/5 --camera synthetic   (against `handplan hand emulate`)
+  handplan track scenarios/model_o_cyl35_pocket.yaml --real --port /dev/pts/6 --camera synthetic
+      (a Model-O's three servos, against `handplan hand emulate --hand model_o`)
 
 Prints the tracking RMSE (time-indexed against the plan, and to the nearest
 point of the path), the goal error, success, drops, compute per step, the
@@ -60,7 +62,6 @@ from handplan.jsonable import finite, summary_default
 from handplan.layout import CONTROL_PERIOD
 from handplan.outputs import check_output, save_or_keep
 from handplan.scenario import load_scenario
-from handplan.sim.hand_params import two_finger_hand
 from handplan.yamlfile import load_yaml
 
 # planning, the failure gate, rerun logging, the real hand and the progress bar are imported by the functions
@@ -101,7 +102,9 @@ def add_arguments(p) -> None:
     real.add_argument("--baud", type=count(1, MAX_BAUD), default=57600, metavar="N", help="baud rate (default 57600)")
     real.add_argument("--camera", help="camera index, video file, image folder, or synthetic (with the emulator)")
     real.add_argument("--intrinsics", metavar="FILE", help="camera intrinsics file")
-    real.add_argument("--calibration", metavar="FILE", help="hand calibration file (`handplan hand calibrate`)")
+    real.add_argument("--calibration", metavar="FILE",
+                      help="hand calibration file (`handplan hand calibrate`; default: the packaged one of the "
+                           "scenario's hand, a Model-O's three servos for hand: model_o)")
     add_rate_argument(real)
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
@@ -125,7 +128,10 @@ def run(args) -> int:
     args.adapt_settings = adapt_options(args, args.adapt)
     scenario = load_scenario(args.scenario)
     if args.real:
-        two_finger_hand(scenario.hand, "--real", "the real hand (its driver, safety layer and servo emulator)")
+        # the calibration of the scenario's hand (a Model-O's three servos): checked before anything is planned
+        from handplan.hardware.servos.ticks import calibration_for
+
+        args.hand_calibration = calibration_for(args.calibration, scenario.hand)
     args.open_recording = _recorder(args.rerun)
     controller = args.controller or scenario.controller.type
     gate = _gate(args, scenario)
@@ -354,10 +360,11 @@ def _real_hand(args, scenario):
 
     from handplan.hardware.real import open_for_tracking
 
+    cal = args.hand_calibration
     with progress_bar(desc="track: pre-flight checks (camera, markers, servos)", unit="s"):
-        return open_for_tracking(port=args.port, baud=args.baud, camera=real_camera(args.camera, args.port),
-                                 intrinsics=args.intrinsics, calibration=args.calibration,
-                                 object_name=scenario.profile().name)
+        return open_for_tracking(port=args.port, baud=args.baud,
+                                 camera=real_camera(args.camera, args.port, cal.fingers),
+                                 intrinsics=args.intrinsics, calibration=cal, object_name=scenario.profile().name)
 
 
 def _print(f, scenario) -> None:

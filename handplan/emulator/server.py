@@ -25,9 +25,15 @@ What is emulated of the wire:
 The hand: actuator k's servo (ids from the calibration) turns encoder ticks
 into the sim's normalized actuator angle `phi[k]` through the calibration;
 the sim's tendon load comes back as Present Current (load / load_per_unit,
-signed by the servo's direction). The object is held in place (offered, as a
-person does at the bench) until both fingers press it with half the grasp
-load, then left to the physics; once dropped and the hand is open again it is
+signed by the servo's direction). A hand of d fingers has d servos (the
+calibration's actuators: the Model-O's three, `--hand model_o`); its sim is
+the calibration's hand, and both must have the same finger count. The object
+is held in place (offered, as a person does at the bench) until every side
+of the palm has a finger on it and every actuator pulls with half the grasp
+load (on a hand whose sides pull unevenly, the Model-O, and once the grasp
+has stopped closing: its pair would otherwise push the object across the
+palm), then left to the physics (dropped once a side has had no finger on it
+for 0.3 s); once dropped and the hand is open again it is
 offered anew (`reoffer="auto"`), or only when a collector asks for it
 (`reoffer="request"`, `emulator_state.request_reset`: the bench where the
 object stays on the table until someone puts it back). `drops` lists the
@@ -66,10 +72,15 @@ from handplan.emulator.faults import OVERHEAT_RATE, FaultPlan, parse_faults
 from handplan.emulator.state import (
     StatePublisher, read_reset_request, reset_answer_path, reset_request_path, write_reset_answer,
 )
-from handplan.layout import STATE_DIM
+from handplan.layout import hand_layout
 
 FREE_STIFFNESS = 500.0  # load units per normalized angle past the open angle (free servos)
-OFFER_RELEASE = 0.5  # the object is let go at this fraction of the hand's grasp load on both fingers
+OFFER_RELEASE = 0.5  # the object is let go at this fraction of the hand's grasp load on every actuator
+#: on a hand whose palm sides pull unevenly (the Model-O's pair against its thumb), the object is let go only
+#: once the grasp has stopped closing too (no goal moved for this many grasp periods): let go while the grasp
+#: closes on, the pair would push it across the palm; held to the end, it settles where the sim's own grasp
+#: leaves it (which holds it until the grasp load is reached)
+OFFER_STILL_PERIODS = 1.5
 DROP_NO_CONTACT_S = 0.3
 REOFFER_OPEN_S = 0.5
 REOFFER_MODES = ("auto", "request")
@@ -126,12 +137,22 @@ class ServoEmulator:
         self.servos = {i: EmulatedServo(i, self.baud, open_ticks.get(i, 2048), ambient) for i in ids}
 
         self.sim_object = sim
-        self.params = None
+        self.params = load_hand(hand or self.calibration.hand)
+        if self.params.n_fingers != self.calibration.fingers:
+            raise InputError("hand", None, f"{self.params.name} has {self.params.n_fingers} fingers but the calibration "
+                                           f"{self.calibration.source} has {self.calibration.fingers} actuators")
+        #: the row's columns (the RUM layout on the T42)
+        self.layout = hand_layout(self.params.n_fingers)
+        # the fingers of each palm side: the object is held while each side has one on it
+        self._sides = [np.array([s == side for s in self.params.finger_sides]) for side in (-1.0, 1.0)]
+        self._uneven = len({int(side.sum()) for side in self._sides}) > 1
+        self._goals, self._goals_moved = None, 0.0  # the servos' goals, and when one last changed
         self._sim = None
         self.phase = "free"
         if sim:
-            self.params = load_hand(hand or self.calibration.hand)
             self._new_sim()
+        else:
+            self.params = None
 
         self.lock = threading.RLock()
         self._reader = protocol.PacketReader()
@@ -141,7 +162,7 @@ class ServoEmulator:
         self._last_publish = 0.0
         self._applied: set[tuple[str, int]] = set()
         self.stats = {"packets": 0, "replies": 0, "lost": 0, "corrupted": 0, "crc_errors": 0}
-        self._publisher = StatePublisher(self.path) if publish_state else None
+        self._publisher = StatePublisher(self.path, self.layout.state_dim) if publish_state else None
         self._reset_file = reset_request_path(self.path) if publish_state else None
         self._reset_answer = reset_answer_path(self.path) if publish_state else None
         for stale in (self._reset_file, self._reset_answer):  # from an earlier emulator on this pty
@@ -428,18 +449,23 @@ class ServoEmulator:
         self._no_contact = 0.0
         self._open_for = 0.0
 
+    def _held_on_every_side(self, touching: np.ndarray) -> bool:
+        """A finger of each palm side on the object (the T42's: both fingers)."""
+        return all(touching[side].any() for side in self._sides)
+
     def _object(self, dt: float, sim, loads: np.ndarray, acts) -> None:
         touching = sim.contacts()
         if self.phase == "offered":
             if self._reset_requested():
                 self._answer_resets()  # the object is already there
-            if touching.all() and np.all(np.abs(loads) >= OFFER_RELEASE * self.params.grasp_load):
+            if self._held_on_every_side(touching) and np.all(np.abs(loads) >= OFFER_RELEASE * self.params.grasp_load) \
+                    and self._grasp_closed(acts):
                 sim.let_go()
                 self.phase = "held"
                 self._no_contact = 0.0
             return
         if self.phase == "held":
-            self._no_contact = 0.0 if touching.all() else self._no_contact + dt
+            self._no_contact = 0.0 if self._held_on_every_side(touching) else self._no_contact + dt
             cx, cy = self.params.palm_center
             pos = sim.body.position
             far = np.hypot(pos.x - cx, pos.y - cy) > FAR_MM
@@ -456,6 +482,18 @@ class ServoEmulator:
             self._new_sim()
             self._answer_resets()
 
+    def _grasp_closed(self, acts) -> bool:
+        """True unless the hand's sides pull unevenly and a servo's goal moved within the last
+        `OFFER_STILL_PERIODS` grasp periods (the grasp still closing)."""
+        if not self._uneven:
+            return True
+        now = time.monotonic()
+        goals = tuple(s.get("goal_position") for _, _, s in acts if s is not None)
+        if goals != self._goals:
+            self._goals, self._goals_moved = goals, now
+            return False
+        return now - self._goals_moved >= OFFER_STILL_PERIODS * self.calibration.grasp_period
+
     def _answer_resets(self) -> None:
         self._reset_handled = self._reset_wanted
         if self._reset_answer is not None and self._reset_handled:
@@ -467,16 +505,20 @@ class ServoEmulator:
     def _row(self) -> np.ndarray:
         if self._sim is not None:
             return self._sim.observe()
-        row = np.full(STATE_DIM, np.nan)
+        layout = self.layout
+        row = np.full(layout.state_dim, np.nan)
+        signs = self.calibration.load_signs
         for k, a, s in self._actuators():
             if s is not None:
-                row[11 + k] = (1.0, -1.0)[k] * a.direction * s.current * self.calibration.load_per_unit
+                row[layout.loads.start + k] = signs[k] * a.direction * s.current * self.calibration.load_per_unit
+                if layout.actuator_angles is not None:
+                    row[layout.actuator_angles.start + k] = a.to_angle(s.position)
         return row
 
     # --- inspection and test hooks -------------------------------------------------------
 
     def state_row(self) -> np.ndarray:
-        """The hand's (13,) RUM row now (sim mode; loads only for free servos)."""
+        """The hand's row now ((13,) RUM on the T42; sim mode; loads (and angles) only for free servos)."""
         with self.lock:
             return self._row()
 
