@@ -281,6 +281,6 @@ def _track_then_kill(tmp_path, emu, calibration) -> None:
     finally:
         proc.kill()
     assert proc.returncode == -signal.SIGKILL
-    assert _released(emu)
+    assert _released(emu), err
     assert "torque released on servo 1, 2, 3" in err, err
     assert all(s.last_heard >= killed for s in servos)

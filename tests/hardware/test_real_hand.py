@@ -717,3 +717,42 @@ def test_a_forked_child_does_not_keep_the_port_locked(free_emu):
     finally:
         proc.stdin.close()
         proc.kill()
+
+
+_TOGGLES = textwrap.dedent("""
+    import fcntl, os, sys, time
+    fd = os.open(sys.argv[1], os.O_RDONLY | os.O_NOCTTY | os.O_NONBLOCK)
+    print("toggling", flush=True)
+    end = time.monotonic() + float(sys.argv[2])
+    while time.monotonic() < end:  # the lock taken and dropped as fast as a dying holder's files close
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+""")
+
+
+def test_a_lock_that_goes_while_its_holder_is_looked_up_is_taken_not_blamed_on_no_one():
+    """The race a release guardian meets as the driver it watches dies: the lock fails, and by the time
+    the lock table is read its holder is gone. That is a free port to take again, never "in use by
+    another process" (which made the guardian leave the hand torqued)."""
+    from handplan.hardware.servos.port_lock import PortInUse, PortLock
+
+    master, slave = os.openpty()
+    port = os.ttyname(slave)
+    proc = subprocess.Popen([sys.executable, "-c", _TOGGLES, port, "20"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "toggling"
+        blamed, taken, deadline = [], 0, time.monotonic() + 15.0
+        while len(blamed) + taken < 2000 and time.monotonic() < deadline:
+            try:
+                lock = PortLock(port).acquire()
+            except PortInUse as exc:
+                blamed.append(exc.pid)
+                continue
+            taken += lock.held
+            lock.release()
+        assert taken > 0 and set(blamed) <= {proc.pid}, (taken, blamed.count(None), len(blamed))
+    finally:
+        proc.kill()
+        proc.wait()
+        os.close(master)
+        os.close(slave)

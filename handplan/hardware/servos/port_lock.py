@@ -31,6 +31,8 @@ from handplan.errors import InputError, one_line
 
 _LOCKS_TABLE = "/proc/locks"
 _COMMAND_CHARS = 120
+#: tries at the lock while the holder it failed on is gone from the lock table by the time it is read
+_LOOKS = 50
 _held: set[int] = set()  # descriptors of the locks this process holds
 
 
@@ -73,18 +75,24 @@ class PortLock:
         if not os.isatty(fd):  # not a serial line (/dev/null, a file): opening it as a port fails next
             os.close(fd)
             return self
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            pid = lock_holder(fd)
-            os.close(fd)
-            if pid is not None and not _alive(pid):
-                self.stale = True
+        for look in range(_LOOKS):
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                pid = lock_holder(fd)
+                if pid is None and look < _LOOKS - 1:
+                    # no holder in the table: the lock went between the two looks (a dying process's
+                    # files closing, the moment a guardian takes over); look again
+                    continue
+                os.close(fd)
+                if pid is not None and not _alive(pid):
+                    self.stale = True
+                    return self
+                raise PortInUse(self.port, pid, command_of(pid) if pid is not None else None) from None
+            except OSError:
+                os.close(fd)  # a device that cannot be locked (no flock support): nothing to respect
                 return self
-            raise PortInUse(self.port, pid, command_of(pid) if pid is not None else None) from None
-        except OSError:
-            os.close(fd)  # a device that cannot be locked (no flock support): nothing to respect
-            return self
         self._fd = fd
         _held.add(fd)
         return self

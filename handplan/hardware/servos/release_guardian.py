@@ -133,7 +133,8 @@ def _open_after(port: str, baud: int, driver: int) -> ServoBus:
         try:
             return ServoBus(port, baud, latency_ms=50.0).open()
         except PortInUse as exc:
-            if exc.pid != driver or time.monotonic() > deadline:
+            # a holder that cannot be named is taken for the dead driver still closing its files
+            if exc.pid not in (driver, None) or time.monotonic() > deadline:
                 raise
             time.sleep(0.005)  # the kernel is still closing the driver's files
 
