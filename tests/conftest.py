@@ -10,8 +10,9 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
-# pytester runs the skip summary's own test on a small suite in this process
-pytest_plugins = ["pytester"]
+# pytester runs the skip summary's own test on a small suite in this process; the emulated hand of the
+# real-hand collection tests (`emulator`) serves the stop-signal tests too
+pytest_plugins = ["pytester", "collect_real_fixtures"]
 
 
 def skip_reason(report) -> str:

@@ -22,7 +22,7 @@ from handplan.progress import LogProgress, progress_bar
 
 from processes import session_members  # noqa: E402  (tests/ is on sys.path)
 from scenario_fixtures import SMALL  # noqa: E402
-from test_collect_real import collect as collect_real_cmd, emulator, torque_off, wait_mid_episode  # noqa: E402,F401
+from collect_real_fixtures import collect as collect_real_cmd, torque_off, wait_mid_episode  # noqa: E402
 
 CLI = [sys.executable, "-m", "handplan.cli"]
 

@@ -26,8 +26,6 @@ from handplan.sim.hand_params import load_hand
 from handplan.data.rum import read_raw_episodes, read_validation_paths, write_validation_paths
 from handplan.data.transitions import STEP_FLAGS, Episode
 from handplan.errors import InputError
-from handplan.hardware.servos.ticks import save_calibration
-from handplan.emulator.server import ServoEmulator
 from handplan.emulator.state import read_reset_request, reset_request_path
 from handplan.hardware.episodes import EndDetector, GraspRegion, observation_flags
 from handplan.hardware.hand import StopReason
@@ -36,26 +34,10 @@ from handplan.commands._flags import real_camera, real_reset
 from handplan.emulator.reset import EmulatorReset
 from handplan.hardware.resets import CommandReset, OperatorReset, ResetFailed, parse_reset
 from hardware_fixtures import LATENCY, QUICK_GRASP, QUICK_REOFFER_S, wait_for  # noqa: E402  (tests/ is on sys.path)
+from collect_real_fixtures import ENV, QUICK_RATE, _emulator, collect, torque_off, wait_mid_episode  # noqa: E402
 
-ENV = dict(os.environ, OMP_NUM_THREADS="1")
 RUN_TIMEOUT = 240  # s: a loaded 2-core machine
 FAST_PERIOD = 0.025  # s: the library-level runs' control period (the user's CLI run is at 0.1)
-QUICK_RATE = "40"
-
-
-def _emulator(calibration=None, **options):
-    # request: a dropped object stays dropped until the collector's reset asks for it
-    return ServoEmulator(baud=1_000_000, sim="cyl35", reoffer="request", faults="lost=0.02,seed=3",
-                         calibration=calibration, **options)
-
-
-@pytest.fixture
-def emulator(tmp_path):
-    """The emulated hand grasping quickly and offering the object back soon, and its calibration file for
-    the collector."""
-    with _emulator(QUICK_GRASP, reoffer_open_s=QUICK_REOFFER_S) as e:
-        e.calibration_file = save_calibration(QUICK_GRASP, tmp_path / "quick_grasp.yaml")
-        yield e
 
 
 @pytest.fixture
@@ -65,21 +47,8 @@ def default_emulator():
         yield e
 
 
-def collect(emu, out, *extra, rate: str = QUICK_RATE) -> list[str]:
-    """The collect command on `emu` at `rate` Hz, with the emulated hand's calibration file if it has one."""
-    calibration = getattr(emu, "calibration_file", None)
-    return [sys.executable, "-m", "handplan.cli", "collect", "--real", "--port", emu.path, "--baud", "1000000",
-            "--camera", "synthetic", "--reset", "emulator", "--object", "cyl35", "--out", str(out),
-            "--latency-ms", str(LATENCY), "--rate", rate,
-            *(() if calibration is None else ("--calibration", str(calibration))), *extra]
-
-
 def run(cmd) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, capture_output=True, text=True, timeout=RUN_TIMEOUT, env=ENV)
-
-
-def torque_off(emu) -> bool:
-    return wait_for(lambda: not any(s.torque_enabled for s in emu.servos.values() if not s.dead), 5.0)
 
 
 def chunk_rows(partial) -> Dataset | None:
@@ -96,18 +65,6 @@ def _interruptible() -> None:
 def started(cmd, err_file):
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(err_file, "w"), text=True, env=ENV,
                             preexec_fn=_interruptible)
-
-
-def wait_mid_episode(proc, err_file, emu, episode: int = 2) -> None:
-    """Until the run's `episode`-th episode (of this process) is a few control steps in."""
-    def grasped() -> int:
-        return err_file.read_text().count("grasped, collecting")
-
-    assert wait_for(lambda: grasped() >= episode or proc.poll() is not None, 150.0)
-    assert proc.poll() is None, err_file.read_text()
-    packets = emu.stats["packets"]
-    assert wait_for(lambda: emu.stats["packets"] >= packets + 6 or proc.poll() is not None, 30.0)
-    assert proc.poll() is None, err_file.read_text()
 
 
 def assert_resumed_whole(final: Dataset, kept: Dataset, total: int) -> None:
