@@ -128,6 +128,7 @@ class CollisionChecker:
         self.radius = float(profile.bounding_radius)
         self.circle = profile.radius is not None
         self.clearance = float(clearance)
+        self.names = [getattr(ob, "name", None) or f"obstacle {k + 1}" for k, ob in enumerate(obstacles)]
         # a clearance grows the obstacles: the object keeps that far from the real ones
         self._pieces = [_Piece(k, grow_convex(part, self.clearance), self.radius)
                         for k, ob in enumerate(obstacles) for part in ob.parts]

@@ -383,6 +383,41 @@ def test_carrot_sets_aside_an_action_the_object_does_not_follow(sim_plan):
     assert ctrl.misses.max() == 0
 
 
+def test_the_carrot_moves_on_along_the_schedule_when_the_object_stalls(sim_plan):
+    # a perturbed hand (poly10_hole_right, 5 % noise) held the object 0.9 mm above a stretch of the plan
+    # where the path stands still while the grasp changes: no action came nearer the carrot there, the
+    # carrot never left it, and the run stalled at the step cap 29 mm short
+    from handplan.control.carrot import STALL_STEPS
+
+    sc, p = sim_plan
+    ref = Reference.from_plan(p)
+    ctrl = make_controller("carrot", controller_model("sim", sc), ref, sc)
+    _, first, row = scenario_start(sc)
+    ctrl.reset(row, first)
+    i0 = ctrl.progress.update(row[:2])
+    targets = [ctrl.carrot(row, step) for step in range(i0 + 1, i0 + 1 + STALL_STEPS + 8)]  # it never moves
+    assert all(np.array_equal(t, ref.point(i0 + ctrl.lookahead)) for t in targets[:STALL_STEPS])
+    for k, t in enumerate(targets[STALL_STEPS:], start=1):  # then a point a step along the plan
+        assert np.array_equal(t, ref.point(i0 + k + ctrl.lookahead)), k
+    assert ctrl.moved_on == 8
+    # the object advancing hands the carrot back to its progress
+    ahead = np.concatenate([p.positions[i0 + 20], row[2:]])
+    assert np.array_equal(ctrl.carrot(ahead, i0 + 40), ref.point(ctrl.progress.index + ctrl.lookahead))
+
+
+def test_a_goal_reached_through_a_wall_says_which_wall_and_when(sim_plan):
+    from handplan.control.metrics import contact_reason
+
+    sc, p = sim_plan
+    checker = sc.collision_checker()
+    rows = np.zeros((6, 13))
+    rows[:, :2] = p.positions[0]
+    assert contact_reason(rows, checker) is None
+    rows[3:5, :2] = [74.0, 80.0]  # inside the wall
+    rows[5, :2] = np.nan  # a lost frame is no contact
+    assert contact_reason(rows, checker) == "touched wall for 2 steps (from step 3)"
+
+
 def test_compare_gives_the_same_runs_on_a_process_pool(sim_plan):
     from handplan.bench.compare import run_compare
     from handplan.executor import get_executor

@@ -49,6 +49,8 @@ from handplan.layout import discrete_actions
 
 #: promised-but-undelivered steps in a row after which an action is set aside until the object advances
 MISS_LIMIT = 5
+#: steps without progress along the path (behind the plan's schedule) after which the carrot moves on
+STALL_STEPS = 10
 
 
 class CarrotController:
@@ -70,16 +72,30 @@ class CarrotController:
         self.lookaheads = 0  # steps chosen by the held rollouts (no single step came closer)
         self.misses = np.zeros(len(self.actions), dtype=int)  # per action: promised progress not delivered
         self._last = None
+        self._best, self._stuck = 0, 0  # the furthest progress, and steps behind schedule without it
+        self.moved_on = 0  # steps the carrot moved on without the object (it had stalled)
 
     def reset(self, row, episode_start=None) -> None:
         self.progress = Progress(self.reference)
         self.lookaheads = 0
         self.misses[:] = 0
         self._last = None
+        self._best, self._stuck = 0, 0
+        self.moved_on = 0
         self.predictor.set_episode_start(episode_start if episode_start is not None else row)
 
     def carrot(self, row, step: int = 0) -> np.ndarray:
         i = self.progress.update(row[:2])
+        if i > self._best:
+            self._best, self._stuck = i, 0
+        elif i < step:
+            self._stuck += 1  # behind the schedule and not advancing (ahead of it, a paced carrot waits)
+        if self._stuck > STALL_STEPS:
+            # the object has stopped where its path barely moves (the plan changed the grasp there, which a
+            # perturbed hand does elsewhere): the carrot moves on along the plan's schedule, a point a step,
+            # to where the path leads away, until the object follows
+            i = min(i + self._stuck - STALL_STEPS, max(step, i))
+            self.moved_on += 1
         if self.paced:
             # never ahead of the plan's schedule: an object ahead of time waits for it
             i = min(i, step)

@@ -61,11 +61,35 @@ def collision_steps(tracked_rows: np.ndarray, checker) -> int:
     return int(np.sum(checker.collides_many(np.column_stack([rows[:, 0], rows[:, 1], ang]))))
 
 
+def contact_reason(tracked_rows: np.ndarray, checker) -> str | None:
+    """Which obstacles the object's profile touched along a run, for how many steps, and first at
+    which one ("touched hole lower wall for 15 steps (from step 366)"); None when it touched none."""
+    if checker is None or checker.empty:
+        return None
+    hits = {}
+    for t, row in enumerate(np.asarray(tracked_rows, dtype=float)):
+        if not (np.isfinite(row[0]) and np.isfinite(row[1])):
+            continue
+        k = checker.first_hit(float(row[0]), float(row[1]), float(row[2]) if np.isfinite(row[2]) else 0.0)
+        if k is not None:
+            hits.setdefault(k, []).append(t)
+    if not hits:
+        return None
+    return "; ".join(f"touched {checker.names[k]} for {len(ts)} step{'s' if len(ts) != 1 else ''} (from step {ts[0]})"
+                     for k, ts in sorted(hits.items(), key=lambda kv: kv[1][0]))
+
+
 def summarize(result, reference: np.ndarray, goal, checker=None) -> dict:
-    """The figures of one run (a `TrackResult`) against its reference positions (N + 1, 2)."""
+    """The figures of one run (a `TrackResult`) against its reference positions (N + 1, 2). A run
+    whose object touched an obstacle failed even at the goal: its `reason` says which, and when."""
     ct = result.compute_s * 1e3
+    contact = contact_reason(result.rows, checker)
+    reason = result.reason
+    if contact is not None:
+        reason = (f"reached the goal but {contact}" if result.reached else
+                  f"{reason}; {contact}" if reason else contact)
     return {
-        "controller": result.controller, "stop": result.stop, "reason": result.reason,
+        "controller": result.controller, "stop": result.stop, "reason": reason,
         "success": bool(result.reached and collision_steps(result.rows, checker) == 0),
         "reached": bool(result.reached), "dropped": bool(result.dropped), "steps": result.steps,
         "rmse_time_mm": time_indexed_rmse(result.rows, reference),

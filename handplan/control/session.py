@@ -239,7 +239,7 @@ def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=
                                  reference=reference)
     figures = summarize(result, plan.positions, scenario.goal, scenario.collision_checker())
     figures["scenario"] = scenario.name
-    for counter in ("solves", "recoveries", "lookaheads"):
+    for counter in ("solves", "recoveries", "lookaheads", "moved_on"):
         if hasattr(ctrl, counter):
             figures[counter] = getattr(ctrl, counter)
     figures.update(prediction_errors(result, None if drift is None else drift.step))
