@@ -387,7 +387,7 @@ def test_the_carrot_moves_on_along_the_schedule_when_the_object_stalls(sim_plan)
     # a perturbed hand (poly10_hole_right, 5 % noise) held the object 0.9 mm above a stretch of the plan
     # where the path stands still while the grasp changes: no action came nearer the carrot there, the
     # carrot never left it, and the run stalled at the step cap 29 mm short
-    from handplan.control.carrot import STALL_STEPS
+    from handplan.control.reference import STALL_STEPS
 
     sc, p = sim_plan
     ref = Reference.from_plan(p)
@@ -403,6 +403,23 @@ def test_the_carrot_moves_on_along_the_schedule_when_the_object_stalls(sim_plan)
     # the object advancing hands the carrot back to its progress
     ahead = np.concatenate([p.positions[i0 + 20], row[2:]])
     assert np.array_equal(ctrl.carrot(ahead, i0 + 40), ref.point(ctrl.progress.index + ctrl.lookahead))
+
+
+def test_mppi_references_move_on_along_the_schedule_when_the_object_stalls(sim_plan):
+    # a perturbed hand in tri50_hole_right could not raise the triangle to a stretch of the plan 1.2 mm
+    # above it: MPPI's references stayed there, and the run ended in an overload (actuator 2 at 280)
+    from handplan.control.reference import STALL_STEPS
+
+    sc, p = sim_plan
+    ref = Reference.from_plan(p)
+    ctrl = make_controller("mppi", controller_model("sim", sc), ref, sc, options={"samples": 2})
+    _, first, row = scenario_start(sc)
+    ctrl.reset(row, first)
+    i0 = ctrl.progress.update(row[:2])
+    targets = [ctrl.act(row, step).target for step in range(i0 + 1, i0 + 1 + STALL_STEPS + 4)]  # it never moves
+    assert all(np.array_equal(t, ref.point(i0 + 1)) for t in targets[:STALL_STEPS])
+    assert [np.array_equal(t, ref.point(i0 + 1 + k)) for k, t in enumerate(targets[STALL_STEPS:], 1)] == [True] * 4
+    assert ctrl.moved_on == 4
 
 
 def test_a_goal_reached_through_a_wall_says_which_wall_and_when(sim_plan):

@@ -23,6 +23,15 @@ times in a row, brought the object less than half as much closer to the
 carrot as predicted is set aside, and the next best tried, until the object
 advances along the path (`misses` per action).
 
+Where the plan's path stands still for a while (the plan changes the grasp
+there, the loads, before the object moves on) a perturbed hand may hold the
+object a little off that stretch, where no action comes nearer the carrot
+and the carrot, tied to the object's progress, never moves (not in the
+reference either): after `STALL_STEPS` steps behind the plan's schedule
+without progress along the path, the carrot moves on along the plan, a
+point a step (never past the schedule), until the object follows and its
+progress takes over again (`moved_on` counts those steps).
+
 `spread` (not in the reference; 0 by default) makes the carrot prefer actions
 the model is sure of: each candidate's distance to the carrot is increased by
 `spread` times its predicted position spread (the ensemble members' std of
@@ -43,14 +52,12 @@ import numpy as np
 
 from handplan.control.base import Decision
 from handplan.control.predictor import StepPredictor
-from handplan.control.reference import Progress, Reference
+from handplan.control.reference import STALL_STEPS, Pace, Reference
 from handplan.layout import discrete_actions
 
 
 #: promised-but-undelivered steps in a row after which an action is set aside until the object advances
 MISS_LIMIT = 5
-#: steps without progress along the path (behind the plan's schedule) after which the carrot moves on
-STALL_STEPS = 10
 
 
 class CarrotController:
@@ -68,37 +75,30 @@ class CarrotController:
         # the discrete set of the model's hand by default: the RUM's eight on the T42
         self.actions = np.asarray(discrete_actions(predictor.layout.fingers) if actions is None else actions,
                                   dtype=float)
-        self.progress = Progress(reference)
+        self.pace = Pace(reference, paced)
         self.lookaheads = 0  # steps chosen by the held rollouts (no single step came closer)
         self.misses = np.zeros(len(self.actions), dtype=int)  # per action: promised progress not delivered
         self._last = None
-        self._best, self._stuck = 0, 0  # the furthest progress, and steps behind schedule without it
-        self.moved_on = 0  # steps the carrot moved on without the object (it had stalled)
+
+    @property
+    def progress(self):
+        return self.pace.progress
+
+    @property
+    def moved_on(self) -> int:
+        """Steps the carrot moved on along the schedule without the object (it had stalled)."""
+        return self.pace.moved_on
 
     def reset(self, row, episode_start=None) -> None:
-        self.progress = Progress(self.reference)
+        self.pace = Pace(self.reference, self.paced)
         self.lookaheads = 0
         self.misses[:] = 0
         self._last = None
-        self._best, self._stuck = 0, 0
-        self.moved_on = 0
         self.predictor.set_episode_start(episode_start if episode_start is not None else row)
 
     def carrot(self, row, step: int = 0) -> np.ndarray:
-        i = self.progress.update(row[:2])
-        if i > self._best:
-            self._best, self._stuck = i, 0
-        elif i < step:
-            self._stuck += 1  # behind the schedule and not advancing (ahead of it, a paced carrot waits)
-        if self._stuck > STALL_STEPS:
-            # the object has stopped where its path barely moves (the plan changed the grasp there, which a
-            # perturbed hand does elsewhere): the carrot moves on along the plan's schedule, a point a step,
-            # to where the path leads away, until the object follows
-            i = min(i + self._stuck - STALL_STEPS, max(step, i))
-            self.moved_on += 1
-        if self.paced:
-            # never ahead of the plan's schedule: an object ahead of time waits for it
-            i = min(i, step)
+        # the object's progress, held to the plan's schedule when paced, moving on where it stalled
+        i = self.pace.update(row[:2], step)
         if i + self.lookahead > self.reference.last and self.goal_centre is not None:
             return self.goal_centre
         return self.reference.point(i + self.lookahead)

@@ -6,7 +6,8 @@ actions, or, for the discrete set, sequences that keep the previous plan's
 action or switch to a random one of the eight. The model rolls them all out
 in one batched call per step (`StepPredictor.rollout_positions`); each is
 scored like the CasADi MPC (distance to the next N reference points, held to
-the plan's schedule like the MPC's,
+the plan's schedule like the MPC's, and moving on along it where the object
+has stalled behind it, as the carrot's do: `reference.Pace`,
 terminal weighted, effort and smoothness) plus the gate's P(fail) of its
 first action (refused first actions cost infinity). Continuous actions take
 the exponentially weighted mean (temperature `lam`); discrete actions the
@@ -41,7 +42,7 @@ import numpy as np
 
 from handplan.control.base import Decision, checked_options
 from handplan.control.predictor import StepPredictor
-from handplan.control.reference import Progress, Reference
+from handplan.control.reference import Pace, Reference
 from handplan.dynamics.uncertainty import model_kind
 from handplan.errors import InputError
 from handplan.executor import get_executor
@@ -109,12 +110,21 @@ class MPPIController:
             self.predictor.executor = None
 
     def reset(self, row, episode_start=None) -> None:
-        self.progress = Progress(self.reference)
+        self.pace = Pace(self.reference, self.opts["paced"])
         self.predictor.set_episode_start(episode_start if episode_start is not None else row)
         self.plan = np.zeros((self.N, self.action_dim), dtype=float) if not self.discrete else np.repeat(
             self.actions[:1], self.N, axis=0)
         self._plan_idx = np.zeros(self.N, dtype=int)
         self.u_prev = np.zeros(self.action_dim)
+
+    @property
+    def progress(self):
+        return self.pace.progress
+
+    @property
+    def moved_on(self) -> int:
+        """Steps the references moved on along the schedule without the object (it had stalled)."""
+        return self.pace.moved_on
 
     def _refs(self, i: int) -> np.ndarray:
         return self.reference.window(i, self.N, beyond=self.goal_centre)
@@ -154,9 +164,9 @@ class MPPIController:
     def act(self, row, step: int) -> Decision:
         row = np.asarray(row, dtype=float)
         o = self.opts
-        i = self.progress.update(row[:2])
-        if self.opts["paced"]:
-            i = min(i, step)  # the references follow the plan's schedule, never run ahead of it
+        # the references follow the plan's schedule, never run ahead of it, and move on along it where
+        # the object stalled behind it (`Pace`)
+        i = self.pace.update(row[:2], step)
         refs = self._refs(i)
         seq, idx = self._samples()
         w = np.ones(self.N)

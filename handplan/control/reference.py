@@ -54,3 +54,33 @@ class Progress:
         d = np.hypot(p[self.index:hi, 0] - position[0], p[self.index:hi, 1] - position[1])
         self.index += int(np.argmin(d))
         return self.index
+
+
+#: steps without progress along the path (behind the plan's schedule) after which a paced reference moves on
+STALL_STEPS = 10
+
+
+class Pace:
+    """The path index a controller's reference starts from: the object's progress, held to the
+    plan's schedule when `paced` (never ahead of the step count), and moving on along the schedule,
+    a point a step, once the object has made no progress for `stall_steps` steps while behind it
+    (the plan changed the grasp where its path stands still, and a perturbed hand holds the object
+    off that stretch, where nothing comes nearer the reference): until the object advances again.
+    `moved_on` counts the steps it moved on without the object."""
+
+    def __init__(self, reference: Reference, paced: bool = True, stall_steps: int = STALL_STEPS):
+        self.progress = Progress(reference)
+        self.paced = bool(paced)
+        self.stall_steps = int(stall_steps)
+        self.best, self.stuck, self.moved_on = 0, 0, 0
+
+    def update(self, position, step: int) -> int:
+        i = self.progress.update(position)
+        if i > self.best:
+            self.best, self.stuck = i, 0
+        elif i < step:
+            self.stuck += 1  # behind the schedule and not advancing (ahead of it, a paced controller waits)
+        if self.stuck > self.stall_steps:
+            i = min(i + self.stuck - self.stall_steps, max(step, i))
+            self.moved_on += 1
+        return min(i, step) if self.paced else i
