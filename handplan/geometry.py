@@ -98,6 +98,22 @@ def _circle_poly_py(cx: float, cy: float, r: float, verts, normals, eps: float =
     return False
 
 
+def _circle_poly_many(cx: np.ndarray, cy: np.ndarray, r: float, pc, eps: float = 1e-9) -> np.ndarray:
+    """`_circle_poly_py` of S discs (cx, cy, r) against one piece, (S,) bool: the same arithmetic."""
+    n, d = pc.normals, pc.offsets
+    v = n[None, :, 0] * cx[:, None] + n[None, :, 1] * cy[:, None] - d[None, :]  # (S, M)
+    apart = np.any(v > r + eps, axis=1)
+    inside = v.max(axis=1) <= 0.0
+    a, e = pc.poly, pc.edges
+    t = ((cx[:, None] - a[None, :, 0]) * e[None, :, 0] + (cy[:, None] - a[None, :, 1]) * e[None, :, 1]) / (
+        e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1])[None, :]
+    t = np.clip(t, 0.0, 1.0)
+    dx = a[None, :, 0] + t * e[None, :, 0] - cx[:, None]
+    dy = a[None, :, 1] + t * e[None, :, 1] - cy[:, None]
+    close = np.any(dx * dx + dy * dy <= (r + eps) ** 2, axis=1)
+    return ~apart & (inside | close)
+
+
 class _Piece:
     """One convex obstacle piece with what the tests need precomputed."""
 
@@ -106,6 +122,8 @@ class _Piece:
         self.poly = np.asarray(poly, float)
         n, d = _edges_normals(self.poly)
         self.normals = n
+        self.offsets = d
+        self.edges = np.roll(self.poly, -1, axis=0) - self.poly
         self.verts_py = [tuple(map(float, v)) for v in self.poly]
         self.normals_py = [(float(a), float(b), float(c)) for (a, b), c in zip(n, d)]
         lo, hi = self.poly.min(axis=0), self.poly.max(axis=0)
@@ -186,6 +204,47 @@ class CollisionChecker:
             if x0 - margin <= x <= x1 + margin and y0 - margin <= y <= y1 + margin:
                 return True
         return False
+
+    def collides_at(self, xs, ys, angle: float = 0.0) -> np.ndarray:
+        """(S,) bool: `collides(xs[i], ys[i], angle)` for S positions at one angle (the draws of a
+        position belief), the same tests in one batch per obstacle piece: the grown boxes, the
+        bounding and inscribed circles, then separating axes of the profile's parts placed once at
+        `angle` and shifted to each position."""
+        xs = np.asarray(xs, dtype=float).reshape(-1)
+        ys = np.asarray(ys, dtype=float).reshape(-1)
+        hit = np.zeros(len(xs), dtype=bool)
+        placed = None
+        for pc in self._pieces:
+            x0, y0, x1, y1 = pc.box
+            idx = np.flatnonzero(~hit & (xs >= x0) & (xs <= x1) & (ys >= y0) & (ys <= y1))
+            if len(idx):
+                idx = idx[_circle_poly_many(xs[idx], ys[idx], self.radius, pc)]
+            if not len(idx):
+                continue
+            if self.circle:
+                hit[idx] = True
+                continue
+            if self.inner_radius > 0.0:
+                inner = _circle_poly_many(xs[idx], ys[idx], self.inner_radius, pc)
+                hit[idx[inner]] = True
+                idx = idx[~inner]
+                if not len(idx):
+                    continue
+            if placed is None:
+                c, s = math.cos(angle), math.sin(angle)
+                rot = np.array([[c, s], [-s, c]])  # row vectors: p @ rot == R p
+                placed = [(op @ rot, on @ rot) for op, on in self._object_parts]
+            shift = np.column_stack([xs[idx], ys[idx]])
+            over = np.zeros(len(idx), dtype=bool)
+            for pts, normals in placed:
+                axes = np.concatenate([normals, pc.normals])
+                pa = (pts[None, :, :] + shift[:, None, :]) @ axes.T  # (S, P, A)
+                pb = pc.poly @ axes.T
+                apart = (np.any(pa.min(axis=1) > pb.max(axis=0) + 1e-9, axis=1)
+                         | np.any(pb.min(axis=0) > pa.max(axis=1) + 1e-9, axis=1))
+                over |= ~apart
+            hit[idx[over]] = True
+        return hit
 
     def collides_many(self, poses) -> np.ndarray:
         """(B,) bool for (B, 2|3) poses (angle 0 when absent or NaN)."""

@@ -227,6 +227,24 @@ def test_convex_overlap_separating_axes():
     assert convex_overlap(a, diamond - 1.0)
 
 
+@pytest.mark.parametrize("obj", ["cyl35", "sqr30", "elp40", "tri50", "str40", "cre55"])
+def test_batched_collision_answers_the_single_pose_test_at_every_draw(obj):
+    # the belief planner's draws of a position Gaussian go through collides_at in one batch per piece
+    walls = [Obstacle("w", _rect(16, -50, 40, 50), (_rect(16, -50, 40, 50),)),
+             Obstacle("v", np.array([[-40, 20], [-10, 26], [-30, 50]], float),
+                      (np.array([[-40, 20], [-10, 26], [-30, 50]], float),))]
+    chk = CollisionChecker(get_object(obj), walls, clearance=0.5)
+    rng = np.random.default_rng(3)
+    hits = 0
+    for angle in (0.0, 0.4, -1.1, 2.5):
+        xs, ys = rng.uniform(-45, 30, 400), rng.uniform(-20, 55, 400)
+        got = chk.collides_at(xs, ys, angle)
+        assert got.tolist() == [chk.collides(x, y, angle) for x, y in zip(xs, ys)], angle
+        hits += int(got.sum())
+    assert 100 < hits < 1500  # near, touching and clear draws alike
+    assert chk.collides_at([], [], 0.0).shape == (0,)
+
+
 def test_checker_uses_profile_and_rotation():
     wall = Obstacle("w", _rect(16, -50, 40, 50), (_rect(16, -50, 40, 50),))
     sq = CollisionChecker(get_object("sqr30"), [wall])  # half-width 15

@@ -216,7 +216,8 @@ class BeliefRisk:
             return float(chk.collides(x, y, a))
         if not chk.near(x, y, FAR_STDS * sd):
             return 0.0
-        return float(np.mean([chk.collides(px, py, a) for px, py in self._points(x, y, root)]))
+        pts = self._points(x, y, root)
+        return float(np.mean(chk.collides_at(pts[:, 0], pts[:, 1], a)))
 
     def goal_probability(self, x: float, y: float, a: float | None, cov) -> float:
         """P(a position drawn from N((x, y), cov), angle a, satisfies the goal)."""
