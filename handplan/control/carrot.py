@@ -27,7 +27,7 @@ Where the plan's path stands still for a while (the plan changes the grasp
 there, the loads, before the object moves on) a perturbed hand may hold the
 object a little off that stretch, where no action comes nearer the carrot
 and the carrot, tied to the object's progress, never moves (not in the
-reference either): after `STALL_STEPS` steps behind the plan's schedule
+reference either): after `reference.STALL_STEPS` steps behind the plan's schedule
 without progress along the path, the carrot moves on along the plan, a
 point a step (never past the schedule), until the object follows and its
 progress takes over again (`moved_on` counts those steps).
@@ -52,7 +52,7 @@ import numpy as np
 
 from handplan.control.base import Decision
 from handplan.control.predictor import StepPredictor
-from handplan.control.reference import STALL_STEPS, Pace, Reference
+from handplan.control.reference import Pace, Reference
 from handplan.layout import discrete_actions
 
 
