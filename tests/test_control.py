@@ -383,6 +383,21 @@ def test_carrot_sets_aside_an_action_the_object_does_not_follow(sim_plan):
     assert ctrl.misses.max() == 0
 
 
+def test_a_paced_reference_moves_on_for_a_stuck_object_not_a_slow_one():
+    from handplan.control.reference import STALL_STEPS, Pace
+
+    ref = Reference(np.column_stack([np.arange(101.0), np.zeros(101)]))
+    stuck, slow = Pace(ref), Pace(ref)
+    for step in range(STALL_STEPS + 6):
+        i_stuck = stuck.update((5.0, 1.0), step + 5)  # still, 1 mm off the path, behind the schedule
+        i_slow = slow.update((5.0, 1.0 + 0.1 * step), step + 5)  # moving, but not along the path
+    assert i_stuck == 5 + 5 and stuck.moved_on == 5  # a point a step after the stall
+    assert i_slow == 5 and slow.moved_on == 0
+    # never past the schedule, and the object advancing ends it
+    assert stuck.update((5.0, 1.0), 9) == 9
+    assert stuck.update((30.0, 0.0), 40) == 30 and stuck.stuck == 0
+
+
 def test_the_carrot_moves_on_along_the_schedule_when_the_object_stalls(sim_plan):
     # a perturbed hand (poly10_hole_right, 5 % noise) held the object 0.9 mm above a stretch of the plan
     # where the path stands still while the grasp changes: no action came nearer the carrot there, the
