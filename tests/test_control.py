@@ -393,6 +393,12 @@ def test_a_paced_reference_moves_on_for_a_stuck_object_not_a_slow_one():
         i_slow = slow.update((5.0, 1.0 + 0.1 * step), step + 5)  # moving, but not along the path
     assert i_stuck == 5 + 5 and stuck.moved_on == 5  # a point a step after the stall
     assert i_slow == 5 and slow.moved_on == 0
+    # an object that slid off the path without progress and then stopped there is stuck too (a perturbed
+    # hand in tri50_hole_right: the triangle still at the step cap, 8.5 mm from the goal)
+    slid = Pace(ref)
+    for step in range(3 * STALL_STEPS):
+        slid.update((5.0, min(0.1 * step, 1.5)), step + 5)
+    assert slid.moved_on > 0
     # never past the schedule, and the object advancing ends it
     assert stuck.update((5.0, 1.0), 9) == 9
     assert stuck.update((30.0, 0.0), 40) == 30 and stuck.stuck == 0

@@ -28,8 +28,8 @@ there, the loads, before the object moves on) a perturbed hand may hold the
 object a little off that stretch, where no action comes nearer the carrot
 and the carrot, tied to the object's progress, never moves (not in the
 reference either): after `reference.STALL_STEPS` steps behind the plan's schedule
-without progress along the path, the object within `reference.STILL_MM` of
-where it last advanced (stuck, not slow), the carrot moves on along the
+without progress along the path, the object moving less than
+`reference.STILL_MM` over them (stuck, not slow), the carrot moves on along the
 plan, a point a step (never past the schedule), until the object advances
 and its progress takes over again (`moved_on` counts those steps).
 

@@ -58,15 +58,15 @@ class Progress:
 
 #: steps without progress along the path (behind the plan's schedule) after which a paced reference moves on
 STALL_STEPS = 10
-#: ... provided the object has stayed this close (mm) to where it last advanced: it is stuck, not slow
-STILL_MM = 0.5
+#: ... provided the object has moved less than this (mm) over those steps: it is stuck, not slow
+STILL_MM = 0.2
 
 
 class Pace:
     """The path index a controller's reference starts from: the object's progress, held to the
     plan's schedule when `paced` (never ahead of the step count), and moving on along the schedule,
     a point a step, once the object has made no progress for `stall_steps` steps while behind it and
-    stayed within STILL_MM of where it last advanced (the plan changed the grasp where its path
+    moved less than STILL_MM over the last `stall_steps` (the plan changed the grasp where its path
     stands still, and a perturbed hand holds the object off that stretch, where nothing comes nearer
     the reference): until the object advances again. `moved_on` counts the steps it moved on
     without the object."""
@@ -76,20 +76,19 @@ class Pace:
         self.paced = bool(paced)
         self.stall_steps = int(stall_steps)
         self.best, self.stuck, self.moved_on = 0, 0, 0
-        self._since = None  # where the object was when it last advanced
+        self._recent: list[np.ndarray] = []  # the object's last stall_steps + 1 positions
         self._moving_on = False
 
     def update(self, position, step: int) -> int:
         i = self.progress.update(position)
         here = np.asarray(position[:2], dtype=float)
-        if self._since is None:
-            self._since = here
+        self._recent = [*self._recent[-self.stall_steps:], here]
         if i > self.best:
-            self.best, self.stuck, self._since, self._moving_on = i, 0, here, False
+            self.best, self.stuck, self._moving_on = i, 0, False
         elif i < step:
             self.stuck += 1  # behind the schedule and not advancing (ahead of it, a paced controller waits)
         if (not self._moving_on and self.stuck > self.stall_steps
-                and np.hypot(*(here - self._since)) < STILL_MM):
+                and np.hypot(*(here - self._recent[0])) < STILL_MM):
             self._moving_on, self.stuck = True, self.stall_steps + 1  # from the next point on
         if self._moving_on:
             i = min(i + self.stuck - self.stall_steps, max(step, i))
