@@ -383,6 +383,79 @@ def test_carrot_sets_aside_an_action_the_object_does_not_follow(sim_plan):
     assert ctrl.misses.max() == 0
 
 
+def test_a_paced_reference_moves_on_for_a_stuck_object_not_a_slow_one():
+    from handplan.control.reference import STALL_STEPS, Pace
+
+    ref = Reference(np.column_stack([np.arange(101.0), np.zeros(101)]))
+    stuck, slow = Pace(ref), Pace(ref)
+    for step in range(STALL_STEPS + 6):
+        i_stuck = stuck.update((5.0, 1.0), step + 5)  # still, 1 mm off the path, behind the schedule
+        i_slow = slow.update((5.0, 1.0 + 0.1 * step), step + 5)  # moving, but not along the path
+    assert i_stuck == 5 + 5 and stuck.moved_on == 5  # a point a step after the stall
+    assert i_slow == 5 and slow.moved_on == 0
+    # an object that slid off the path without progress and then stopped there is stuck too (a perturbed
+    # hand in tri50_hole_right: the triangle still at the step cap, 8.5 mm from the goal)
+    slid = Pace(ref)
+    for step in range(3 * STALL_STEPS):
+        slid.update((5.0, min(0.1 * step, 1.5)), step + 5)
+    assert slid.moved_on > 0
+    # never past the schedule, and the object advancing ends it
+    assert stuck.update((5.0, 1.0), 9) == 9
+    assert stuck.update((30.0, 0.0), 40) == 30 and stuck.stuck == 0
+
+
+def test_the_carrot_moves_on_along_the_schedule_when_the_object_stalls(sim_plan):
+    # a perturbed hand (poly10_hole_right, 5 % noise) held the object 0.9 mm above a stretch of the plan
+    # where the path stands still while the grasp changes: no action came nearer the carrot there, the
+    # carrot never left it, and the run stalled at the step cap 29 mm short
+    from handplan.control.reference import STALL_STEPS
+
+    sc, p = sim_plan
+    ref = Reference.from_plan(p)
+    ctrl = make_controller("carrot", controller_model("sim", sc), ref, sc)
+    _, first, row = scenario_start(sc)
+    ctrl.reset(row, first)
+    i0 = ctrl.progress.update(row[:2])
+    targets = [ctrl.carrot(row, step) for step in range(i0 + 1, i0 + 1 + STALL_STEPS + 8)]  # it never moves
+    assert all(np.array_equal(t, ref.point(i0 + ctrl.lookahead)) for t in targets[:STALL_STEPS])
+    for k, t in enumerate(targets[STALL_STEPS:], start=1):  # then a point a step along the plan
+        assert np.array_equal(t, ref.point(i0 + k + ctrl.lookahead)), k
+    assert ctrl.moved_on == 8
+    # the object advancing hands the carrot back to its progress
+    ahead = np.concatenate([p.positions[i0 + 20], row[2:]])
+    assert np.array_equal(ctrl.carrot(ahead, i0 + 40), ref.point(ctrl.progress.index + ctrl.lookahead))
+
+
+def test_mppi_references_move_on_along_the_schedule_when_the_object_stalls(sim_plan):
+    # a perturbed hand in tri50_hole_right could not raise the triangle to a stretch of the plan 1.2 mm
+    # above it: MPPI's references stayed there, and the run ended in an overload (actuator 2 at 280)
+    from handplan.control.reference import STALL_STEPS
+
+    sc, p = sim_plan
+    ref = Reference.from_plan(p)
+    ctrl = make_controller("mppi", controller_model("sim", sc), ref, sc, options={"samples": 2})
+    _, first, row = scenario_start(sc)
+    ctrl.reset(row, first)
+    i0 = ctrl.progress.update(row[:2])
+    targets = [ctrl.act(row, step).target for step in range(i0 + 1, i0 + 1 + STALL_STEPS + 4)]  # it never moves
+    assert all(np.array_equal(t, ref.point(i0 + 1)) for t in targets[:STALL_STEPS])
+    assert [np.array_equal(t, ref.point(i0 + 1 + k)) for k, t in enumerate(targets[STALL_STEPS:], 1)] == [True] * 4
+    assert ctrl.moved_on == 4
+
+
+def test_a_goal_reached_through_a_wall_says_which_wall_and_when(sim_plan):
+    from handplan.control.metrics import contact_reason
+
+    sc, p = sim_plan
+    checker = sc.collision_checker()
+    rows = np.zeros((6, 13))
+    rows[:, :2] = p.positions[0]
+    assert contact_reason(rows, checker) is None
+    rows[3:5, :2] = [74.0, 80.0]  # inside the wall
+    rows[5, :2] = np.nan  # a lost frame is no contact
+    assert contact_reason(rows, checker) == "touched wall for 2 steps (from step 3)"
+
+
 def test_compare_gives_the_same_runs_on_a_process_pool(sim_plan):
     from handplan.bench.compare import run_compare
     from handplan.executor import get_executor
