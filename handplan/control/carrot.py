@@ -53,7 +53,7 @@ import numpy as np
 
 from handplan.control.base import Decision
 from handplan.control.predictor import StepPredictor
-from handplan.control.reference import Pace, Reference
+from handplan.control.reference import Pace, PacedController, Reference
 from handplan.layout import discrete_actions
 
 
@@ -61,7 +61,7 @@ from handplan.layout import discrete_actions
 MISS_LIMIT = 5
 
 
-class CarrotController:
+class CarrotController(PacedController):
     name = "carrot"
 
     def __init__(self, predictor: StepPredictor, reference: Reference, lookahead: int = 10, gate=None,
@@ -80,15 +80,6 @@ class CarrotController:
         self.lookaheads = 0  # steps chosen by the held rollouts (no single step came closer)
         self.misses = np.zeros(len(self.actions), dtype=int)  # per action: promised progress not delivered
         self._last = None
-
-    @property
-    def progress(self):
-        return self.pace.progress
-
-    @property
-    def moved_on(self) -> int:
-        """Steps the carrot moved on along the schedule without the object (it had stalled)."""
-        return self.pace.moved_on
 
     def reset(self, row, episode_start=None) -> None:
         self.pace = Pace(self.reference, self.paced)

@@ -42,7 +42,7 @@ import numpy as np
 
 from handplan.control.base import Decision, checked_options
 from handplan.control.predictor import StepPredictor
-from handplan.control.reference import Pace, Reference
+from handplan.control.reference import Pace, PacedController, Reference
 from handplan.dynamics.uncertainty import model_kind
 from handplan.errors import InputError
 from handplan.executor import get_executor
@@ -62,7 +62,7 @@ RANGES = {"samples": (1, 10_000), "sigma": (0.0, 10.0), "lam": (1e-9, 1e6), "eff
           "seed": (0, MAX_SEED), "workers": (1, 64), "spread": (0.0, 1e6)}
 
 
-class MPPIController:
+class MPPIController(PacedController):
     name = "mppi"
 
     def __init__(self, model, reference: Reference, horizon: int = 10, gate=None, goal=None, **options):
@@ -116,15 +116,6 @@ class MPPIController:
             self.actions[:1], self.N, axis=0)
         self._plan_idx = np.zeros(self.N, dtype=int)
         self.u_prev = np.zeros(self.action_dim)
-
-    @property
-    def progress(self):
-        return self.pace.progress
-
-    @property
-    def moved_on(self) -> int:
-        """Steps the references moved on along the schedule without the object (it had stalled)."""
-        return self.pace.moved_on
 
     def _refs(self, i: int) -> np.ndarray:
         return self.reference.window(i, self.N, beyond=self.goal_centre)

@@ -94,3 +94,19 @@ class Pace:
             i = min(i + self.stuck - self.stall_steps, max(step, i))
             self.moved_on += 1
         return min(i, step) if self.paced else i
+
+
+class PacedController:
+    """What a controller whose references follow a `Pace` (its `pace`) reports of it: the carrot and
+    MPPI alike."""
+
+    pace: Pace
+
+    @property
+    def progress(self) -> Progress:
+        return self.pace.progress
+
+    @property
+    def moved_on(self) -> int:
+        """Steps the reference moved on along the schedule without the object (it had stalled)."""
+        return self.pace.moved_on
