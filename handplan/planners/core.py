@@ -208,7 +208,7 @@ def _make_plan(problem, sc, label, spec, end_key, exact, solve_time, stats) -> P
     pf = pd = None
     if problem.gate is not None:
         pf = np.array([tab.pfail[k] for k in keys[1:]])
-        if isinstance(problem.gate, FailureGate) and problem.gate.per_step:
+        if problem.drop_per_step:
             pd = problem.step_drop(pf)
     length = float(np.sum(np.hypot(np.diff(aux[:, 0]), np.diff(aux[:, 1])))) if len(aux) > 1 else 0.0
     stats = dict(stats, start=[float(v) for v in aux[0, :3]])

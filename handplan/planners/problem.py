@@ -165,6 +165,8 @@ class PlanningProblem:
         #: P(fail) -> P(drop on this step), what P(no drop) multiplies: the gate's calibrated
         #: conversion, or P(fail) itself for a gate that has none (an overestimate)
         self.step_drop = gate.step_drop if isinstance(gate, FailureGate) else (lambda p: np.asarray(p, dtype=float))
+        #: whether `step_drop` is the gate's calibrated per-step P(drop) (what a plan file records as p_drop)
+        self.drop_per_step = isinstance(gate, FailureGate) and gate.per_step
         self.threshold = (threshold if threshold is not None else getattr(gate, "threshold", 0.5)) if gate else 1.0
         self.oriented = (not self.profile.circular) and adapter.has_angle
         self.angle_scale = 0.5 * self.profile.bounding_radius if self.oriented else 0.0
