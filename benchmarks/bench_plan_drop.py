@@ -14,7 +14,7 @@ from handplan.bench.drop_prone import DropProneConfig, benchmark_scenario, ensem
 from handplan.errors import InputError
 from handplan.failure import FailureGate
 from handplan.scenario import DROP_PRONE_DIR, load_scenario
-from handplan.stopping import run_script
+from handplan.stopping import check, run_script
 
 CACHE = Path("/tmp/handplan_bench/drop_prone")  # bench_drop_prone.py's
 
@@ -44,6 +44,7 @@ def run(scenarios, obj: str) -> None:
         sc = benchmark_scenario(sc, model, gate_path)
         for kind in ("mean", "robust"):
             (p,) = make_plans(sc, kind, 1, plan_gate=True)
+            check()  # a stop signal ends the search with its best plan so far: not a row to print
             s = p.summary()
             drop = "n/a" if s["p_drop_total"] is None else f"{s['p_drop_total']:.4f}"
             print(f"{sc.name:20} {kind:6} exact {p.exact!s:5} steps {p.steps:4}  P(fail) max {s['p_fail_max']:.3f} "
