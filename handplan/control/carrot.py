@@ -40,6 +40,14 @@ the next position, mm; a model with no one-step uncertainty adds nothing),
 so that of two actions landing about as close, the one whose outcome the
 members agree on wins.
 
+`clearance` (not in the reference; 0, off, by default) keeps the carrot off the
+scenario's obstacles: an action whose predicted next pose brings the object's
+profile within `clearance` mm of an obstacle is set aside (as the gate sets
+aside risky ones), so a tracker thrown off the path toward a wall does not
+follow the carrot into it. Once the object is already that near, only the
+actions predicted to touch are set aside; when every action is, the rule
+gives way (`kept_clear` counts the steps it changed the choice).
+
 `paced` (the default; not in the reference, whose carrot is `paced: false`)
 keeps the carrot from running ahead of the plan's schedule: the carrot's base
 is the lesser of the object's progress and the step count, so an object ahead
@@ -54,6 +62,7 @@ import numpy as np
 from handplan.control.base import Decision
 from handplan.control.predictor import StepPredictor
 from handplan.control.reference import Pace, PacedController, Reference
+from handplan.geometry import CollisionChecker
 from handplan.layout import discrete_actions
 
 
@@ -65,9 +74,16 @@ class CarrotController(PacedController):
     name = "carrot"
 
     def __init__(self, predictor: StepPredictor, reference: Reference, lookahead: int = 10, gate=None,
-                 goal=None, actions: np.ndarray | None = None, paced: bool = True, spread: float = 0.0):
+                 goal=None, actions: np.ndarray | None = None, paced: bool = True, spread: float = 0.0,
+                 clearance: float = 0.0, profile=None, obstacles=()):
         self.paced = bool(paced)
         self.spread = float(spread)
+        # the obstacles grown by the clearance, and as they are (for an object already within it)
+        self.keep_clear = None
+        if clearance > 0 and profile is not None and obstacles:
+            self.keep_clear = (CollisionChecker(profile, obstacles, clearance=float(clearance)),
+                               CollisionChecker(profile, obstacles))
+        self.kept_clear = 0  # steps where the clearance rule changed the action chosen
         self.predictor = predictor
         self.reference = reference
         self.lookahead = int(lookahead)
@@ -84,6 +100,7 @@ class CarrotController(PacedController):
     def reset(self, row, episode_start=None) -> None:
         self.pace = Pace(self.reference, self.paced)
         self.lookaheads = 0
+        self.kept_clear = 0
         self.misses[:] = 0
         self._last = None
         self.predictor.set_episode_start(episode_start if episode_start is not None else row)
@@ -142,6 +159,8 @@ class CarrotController(PacedController):
         if self.spread and std is not None:
             # after the look-ahead test, which asks whether any action comes closer at all
             d = d + self.spread * np.nan_to_num(np.hypot(std[:, 0], std[:, 1]), nan=0.0)
+        if self.keep_clear is not None:
+            d = self._keep_clear(row, pos, d)
         pf = None
         refused = 0
         if self.gate is not None:
@@ -157,3 +176,19 @@ class CarrotController(PacedController):
         return Decision(self.actions[k].copy(), target=np.asarray(target, dtype=float), predicted=pos[k],
                         predicted_std=None if std is None else std[k],
                         p_fail=None if pf is None else float(pf[k]), refused=refused)
+
+    def _keep_clear(self, row, pos, d):
+        """`d` with the actions that bring the object within the clearance of an obstacle set aside
+        (only those predicted to touch once it is that near already); unchanged when that is all."""
+        if not np.all(np.isfinite(row[:2])):
+            return d
+        grown, bare = self.keep_clear
+        angle = float(row[2]) if np.isfinite(row[2]) else 0.0
+        checker = bare if grown.collides(float(row[0]), float(row[1]), angle) else grown
+        near = checker.collides_at(pos[:, 0], pos[:, 1], angle)
+        if near.all() or not near.any():
+            return d
+        kept = np.where(near, np.inf, d)
+        if int(np.argmin(kept)) != int(np.argmin(d)):
+            self.kept_clear += 1
+        return kept

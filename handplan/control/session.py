@@ -168,15 +168,20 @@ def make_controller(kind: str, model, reference: Reference, scenario, gate=None,
 def _make(kind: str, model, reference: Reference, scenario, gate, opts: dict):
     cs = scenario.controller
     if kind == "carrot":
-        unknown = set(opts) - {"paced", "spread"}
+        unknown = set(opts) - {"paced", "spread", "clearance"}
         if unknown:
             raise InputError("controller.options", ", ".join(sorted(unknown)),
-                             "unknown carrot option; expected paced or spread")
+                             "unknown carrot option; expected paced, spread or clearance")
         spread = opts.get("spread", 0.0)
         if isinstance(spread, bool) or not isinstance(spread, (int, float)) or not 0.0 <= spread <= 1e3:
             raise InputError("controller.options", "spread", f"expected a weight in [0, 1000], got {spread!r}")
+        clearance = opts.get("clearance", 0.0)
+        if isinstance(clearance, bool) or not isinstance(clearance, (int, float)) or not 0.0 <= clearance <= 50:
+            raise InputError("controller.options", "clearance", f"expected a distance in [0, 50] mm, got "
+                                                                f"{clearance!r}")
         return CarrotController(StepPredictor(model), reference, lookahead=cs.lookahead, gate=gate, goal=scenario.goal,
-                                paced=bool(opts.get("paced", True)), spread=float(spread))
+                                paced=bool(opts.get("paced", True)), spread=float(spread),
+                                clearance=float(clearance), profile=scenario.profile(), obstacles=scenario.obstacles)
     if kind == "mpc":
         return MPCController(model, reference, horizon=cs.horizon, gate=gate, goal=scenario.goal,
                              lookahead=cs.lookahead, **opts)
@@ -244,7 +249,7 @@ def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=
                                  reference=reference)
     figures = summarize(result, plan.positions, scenario.goal, scenario.collision_checker())
     figures["scenario"] = scenario.name
-    for counter in ("solves", "recoveries", "lookaheads", "moved_on"):
+    for counter in ("solves", "recoveries", "lookaheads", "moved_on", "kept_clear"):
         if hasattr(ctrl, counter):
             figures[counter] = getattr(ctrl, counter)
     figures.update(prediction_errors(result, None if drift is None else drift.step))

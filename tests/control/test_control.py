@@ -622,6 +622,41 @@ def test_a_spread_weight_makes_the_carrot_prefer_actions_the_members_agree_on(sm
         make_controller("carrot", model, reference, sc, options={"spread": -1})
 
 
+def test_a_clearance_keeps_the_carrot_from_steering_the_object_near_an_obstacle():
+    """`controller.options.clearance`: an action whose predicted next pose brings the profile within
+    the clearance of an obstacle is set aside; without it the carrot takes the action closest to the
+    carrot even into the margin; once the object is inside the margin only touching is refused."""
+    from handplan.dynamics import SimModel
+    from handplan.geometry import CollisionChecker
+
+    base = scenario_from_dict(SMALL, "<small>")
+    _, first, row = scenario_start(base)
+    radius = base.profile().bounding_radius
+    wall_x = row[0] - radius - 0.6  # 0.6 mm left of the object's edge (a step moves it 0.1-0.2 mm)
+    sc = scenario_from_dict({**SMALL, "obstacles": [{"name": "wall", "rect": [wall_x - 20, 0, wall_x, 200]}]},
+                            "<small>")
+    model = SimModel("cyl35")
+    target = row[:2] - np.array([20.0, 0.0])  # the carrot behind the wall
+    reference = Reference(np.vstack([row[:2], target]))
+    picks = {}
+    for clearance in (0.0, 0.5, 1.0):
+        ctrl = make_controller("carrot", model, reference, sc, options={"clearance": clearance})
+        ctrl.reset(row, first)
+        pos, _ = ctrl.predictor.next_positions(row, DISCRETE_ACTIONS, with_std=True)
+        picks[clearance] = (ctrl.choose(row, target), pos, ctrl.kept_clear)
+    margin = CollisionChecker(sc.profile(), sc.obstacles, clearance=0.5)
+    plain, pos, kept = picks[0.0]
+    assert kept == 0 and np.array_equal(plain.action, DISCRETE_ACTIONS[np.argmin(np.hypot(*(pos - target).T))])
+    assert margin.collides(*plain.predicted, row[2]), "the plain carrot's choice should enter the margin here"
+    clear, pos, kept = picks[0.5]
+    assert kept == 1 and not margin.collides(*clear.predicted, row[2])
+    assert not margin.collides_at(pos[:, 0], pos[:, 1], row[2]).all()
+    inside, _, kept = picks[1.0]  # already within 1 mm: no action touches, so none is set aside
+    assert kept == 0 and np.array_equal(inside.action, plain.action)
+    with pytest.raises(InputError, match="clearance"):
+        make_controller("carrot", model, reference, sc, options={"clearance": -1})
+
+
 def _mpc_states(sim_plan, model, n=6):
     """A few rows along the sim plan with the model's episode start, and a plan's reference."""
     sc, p = sim_plan
