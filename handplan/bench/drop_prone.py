@@ -40,8 +40,10 @@ import numpy as np
 from handplan.bench.compare import run_compare
 from handplan.bench.evaluate import rollout_errors
 from handplan.collection.sim import CollectionConfig, collect, replay_paths, validation_action_sequences
+from handplan.control.session import perturbed_hand
 from handplan.data.dataset import Dataset
 from handplan.data.paths import EvalPath
+from handplan.dynamics.loading import load_model
 from handplan.dynamics.training import train_model
 from handplan.errors import InputError
 from handplan.failure.compare import compare_classifiers, prepare_splits, select
@@ -49,6 +51,7 @@ from handplan.failure.gate import FailureGate
 from handplan.failure.labels import load_labelled
 from handplan.planners import plan
 from handplan.scenario import GateSpec, RobustSpec
+from handplan.sim.hand_params import load_hand
 
 __all__ = ["Row", "ROWS", "DropProneConfig", "DEFAULT_ROBUST", "benchmark_scenario", "ensemble_for", "gate_for",
            "make_plans", "plan_task", "run_cell", "summarize", "format_table", "format_cells"]
@@ -88,15 +91,23 @@ class DropProneConfig:
     epochs: int = 60
     hidden: tuple[int, ...] = (200, 200)
     ensemble: int = 3
-    calibration_paths: int = 10  # sim validation paths the variance scale is fitted on
+    calibration_paths: int = 30  # sim validation paths the variance scale is fitted on
     calibration_bucket: tuple[int, int] = (10, 30)  # rollout horizons (steps) it is fitted over
+    #: the validation paths are run on hands perturbed this much (as the runs' hands are): the belief
+    #: must cover the hand a plan meets, not only the hand the data came from
+    calibration_noise: float = 0.1
     gate_transitions: int = 40_000  # long-hold transitions per object, for the gate
     gate_classifiers: tuple[str, ...] = ("random-forest", "knn", "adaboost")
     workers: int = 2  # collection processes
 
     def tag(self) -> str:
-        return (f"s{self.seed}_nn{self.ensemble}x{'-'.join(map(str, self.hidden))}_e{self.epochs}"
-                f"_cal{self.calibration_paths}-{self.calibration_bucket[0]}-{self.calibration_bucket[1]}")
+        """What the trained nets depend on."""
+        return f"s{self.seed}_nn{self.ensemble}x{'-'.join(map(str, self.hidden))}_e{self.epochs}"
+
+    def calibration_tag(self) -> str:
+        """What the variance scale depends on besides the nets."""
+        return (f"cal{self.calibration_paths}-{self.calibration_bucket[0]}-{self.calibration_bucket[1]}"
+                f"_n{self.calibration_noise:g}")
 
 
 def _log(message: str) -> None:
@@ -114,28 +125,45 @@ def shoot_data(obj: str, cache: Path, config: DropProneConfig) -> Path:
 
 
 def ensemble_for(obj: str, cache: Path, config: DropProneConfig) -> Path:
-    """The object's NN ensemble, trained on its shoot data and calibrated on sim validation paths (cached)."""
+    """The object's NN ensemble, trained on its shoot data, its variance scale fitted on sim validation
+    paths run on perturbed hands (both cached: the nets, then the calibrated copy)."""
     cache.mkdir(parents=True, exist_ok=True)
-    path = cache / f"{obj}_ensemble_{config.transitions}_{config.tag()}.npz"
+    trained = cache / f"{obj}_ensemble_{config.transitions}_{config.tag()}.npz"
+    path = cache / f"{obj}_ensemble_{config.transitions}_{config.tag()}_{config.calibration_tag()}.npz"
     if path.exists():
         return path
-    data = Dataset.load(shoot_data(obj, cache, config))
-    t0 = time.perf_counter()
-    model = train_model("nn", data, seed=config.seed, epochs=config.epochs, hidden=tuple(config.hidden),
-                        ensemble=config.ensemble)
-    episodes = replay_paths(obj, "blue", validation_action_sequences(config.calibration_paths, seed=123 + config.seed),
-                            seed=123 + config.seed)
-    paths = [EvalPath(np.vstack([e.states, e.next_states[-1:]]), e.actions, f"val{i}") for i, e in enumerate(episodes)]
-    errors = rollout_errors(model, paths, horizons=(config.calibration_bucket[1],), starts_per_path=50,
-                            seed=config.seed, buckets=[tuple(config.calibration_bucket)], uncertainty=True)
-    scale = errors.fit_variance_scale()
+    if not trained.exists():
+        data = Dataset.load(shoot_data(obj, cache, config))
+        t0 = time.perf_counter()
+        model = train_model("nn", data, seed=config.seed, epochs=config.epochs, hidden=tuple(config.hidden),
+                            ensemble=config.ensemble)
+        model.save(trained)
+        _log(f"  trained {trained.name} in {time.perf_counter() - t0:.0f} s")
+    model = load_model(trained)
+    model.info["variance_scale"] = 1.0
+    scale = calibration_errors(model, obj, config).fit_variance_scale()
     if not (math.isfinite(scale) and scale > 0):
         raise InputError(str(path), "variance_scale", f"the fitted variance scale is {scale!r}; expected a positive "
                                                       "number (too few calibration windows?)")
     model.info["variance_scale"] = float(scale)
     model.save(path)
-    _log(f"  trained {path.name} in {time.perf_counter() - t0:.0f} s (variance scale {scale:.3g})")
+    _log(f"  calibrated {path.name}: variance scale {scale:.3g}")
     return path
+
+
+def calibration_errors(model, obj: str, config: DropProneConfig):
+    """`model`'s rollouts (with their predicted regions) over the calibration bucket on
+    `calibration_paths` sim validation paths, each replayed on its own hand perturbed by
+    `calibration_noise` (seeded: the same hands for every model of the object)."""
+    rng = np.random.default_rng([123, config.seed])
+    base = load_hand("blue")
+    paths = []
+    for i, actions in enumerate(validation_action_sequences(config.calibration_paths, seed=123 + config.seed)):
+        hand = perturbed_hand(base, config.calibration_noise, rng) if config.calibration_noise > 0 else base
+        for e in replay_paths(obj, hand, [actions], seed=1000 * (123 + config.seed) + i):
+            paths.append(EvalPath(np.vstack([e.states, e.next_states[-1:]]), e.actions, f"val{i}"))
+    return rollout_errors(model, paths, horizons=(config.calibration_bucket[1],), starts_per_path=50,
+                          seed=config.seed, buckets=[tuple(config.calibration_bucket)], uncertainty=True)
 
 
 def gate_for(obj: str, cache: Path, config: DropProneConfig) -> Path:
