@@ -34,7 +34,7 @@ from handplan.bench.drop_prone import (DEFAULT_ROBUST, ROWS, DropProneConfig, be
 from handplan.errors import InputError
 from handplan.executor import get_executor
 from handplan.scenario import DROP_PRONE_DIR, RobustSpec, drop_prone_scenarios, load_scenario
-from handplan.stopping import run_script
+from handplan.stopping import StopRequested, run_script
 
 CACHE = Path("/tmp/handplan_bench/drop_prone")
 
@@ -76,21 +76,26 @@ def main(argv=None) -> int:
                                          f"the gate to add up its P(drop)), got {args.drop}")
     robust = RobustSpec(collision=args.collision, goal=args.goal, drop=args.drop, feedback=args.feedback)
     t_all = time.perf_counter()
-    cells, plan_seconds = [], 0.0
-    with get_executor("local", args.workers) as ex:
-        for sc in scenarios:
-            obj = sc.profile().name
-            sc = benchmark_scenario(sc, ensemble_for(obj, args.cache, config), gate_for(obj, args.cache, config))
-            t0 = time.perf_counter()
-            plans = {kind: make_plans(sc, kind, args.paths, robust, args.plan_time, plan_gate=args.plan_gate,
-                                      executor=ex) for kind in ("mean", "robust")}
-            plan_seconds += time.perf_counter() - t0
-            for row in ROWS:
-                cell = run_cell(sc, row, plans[row.plan], args.trials // args.paths, args.hand_noise, args.seed, ex)
-                cells.append(cell)
-                print(f"  {sc.name:<18} {row.label:<42} success {cell['success']}/{cell['runs']}, drops "
-                      f"{cell['drops']}, contacts {cell['contacts']}, plans {cell['plans_exact']}/{cell['plans']} "
-                      f"exact, {cell['plan_time_s']:.1f} s", file=sys.stderr, flush=True)
+    cells, plan_seconds, stop = [], 0.0, None
+    try:
+        with get_executor("local", args.workers) as ex:
+            for sc in scenarios:
+                obj = sc.profile().name
+                sc = benchmark_scenario(sc, ensemble_for(obj, args.cache, config), gate_for(obj, args.cache, config))
+                t0 = time.perf_counter()
+                plans = {kind: make_plans(sc, kind, args.paths, robust, args.plan_time, plan_gate=args.plan_gate,
+                                          executor=ex) for kind in ("mean", "robust")}
+                plan_seconds += time.perf_counter() - t0
+                for row in ROWS:
+                    cell = run_cell(sc, row, plans[row.plan], args.trials // args.paths, args.hand_noise, args.seed,
+                                    ex)
+                    cells.append(cell)
+                    print(f"  {sc.name:<18} {row.label:<42} success {cell['success']}/{cell['runs']}, drops "
+                          f"{cell['drops']}, contacts {cell['contacts']}, plans {cell['plans_exact']}/{cell['plans']} "
+                          f"exact, {cell['plan_time_s']:.1f} s", file=sys.stderr, flush=True)
+    except StopRequested as exc:  # the table of the cells that finished, then the stop's exit status
+        stop = exc
+        stop.kept = f"the table holds the {len(cells)} cells that finished"
     summary = summarize(cells)
     print(f"drop-prone benchmark: {len(scenarios)} scenarios, {args.trials} runs per cell ({args.paths} plans x "
           f"{args.trials // args.paths} perturbed hands, hand noise {args.hand_noise:g}); ensembles of "
@@ -102,8 +107,11 @@ def main(argv=None) -> int:
     print(format_cells(cells), end="")
     print(f"({time.perf_counter() - t_all:.0f} s in all, {plan_seconds:.0f} s of it planning)")
     if args.json:
-        Path(args.json).write_text(json.dumps({"summary": summary, "cells": cells, "args": {
-            k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}}, indent=1))
+        Path(args.json).write_text(json.dumps({"summary": summary, "cells": cells, "stopped": stop is not None,
+                                               "args": {k: str(v) if isinstance(v, Path) else v
+                                                        for k, v in vars(args).items()}}, indent=1))
+    if stop is not None:
+        raise stop
     return 0
 
 

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from handplan import stopping
 from handplan.bench.compare import run_compare
 from handplan.bench.evaluate import rollout_errors
 from handplan.collection.sim import CollectionConfig, collect, replay_paths, validation_action_sequences
@@ -239,6 +240,8 @@ def run_cell(sc, row: Row, plans: list, trials: int, hand_noise: float = 0.1, se
     res = run_compare([sc], [row.controller], trials=trials, paths=len(plans), model=sc.model,
                       gate_file=None if sc.gate is None else str(sc.gate.file), hand_noise=hand_noise, seed=seed,
                       executor=executor, plans={sc.name: list(plans)})
+    if res.stopped:  # a cell cut short is no cell: the caller keeps the ones that finished
+        stopping.check()
     runs = res.runs
     return {"scenario": sc.name, "row": row.label, "runs": len(runs),
             "success": int(sum(bool(r["success"]) for r in runs)),
