@@ -25,15 +25,16 @@ Inference (``predict``) never touches torch: the weights live as numpy
 arrays with the biases folded into the matrices (activations carry a
 constant-one row), evaluated column-wise with preallocated per-thread
 buffers; one BLAS thread per Python thread, large batches split over two
-threads (see `_OneBlasThread`). Single samples and batches of fewer than
-``float32_min_rows`` (default 32) rows are computed in float64 and match the
-float64 torch forward to ~1e-15; larger batches in float32 (results still
-returned as float64), within 1e-5 * (1 + |y|) of it. ``float32_min_rows=1``
-takes single samples into float32 too (float32 copies of the stacked
-weights, half the bytes a call reads). On one core of the
-development machine (2x200 net, d_in 8) float32 halves the time from 32 rows
-on (1,000 rows: 0.80 against 1.56 ms) but saves only 1-6 us (7-18 %) below
-that, where float64 keeps its exactness. torch is imported only by
+threads (see `_OneBlasThread`). Batches of at least ``float32_min_rows``
+rows (default 1: every batch, single samples included) are computed in
+float32 (results returned as float64), within 1e-5 * (1 + |y|) of the
+float64 torch forward; smaller ones in float64, matching it to ~1e-15.
+A single sample reads float32 copies of the stacked weights, half the bytes:
+on one core of the development machine (ensemble of three 2x200) 12.4
+against 22.9 us, the mean of a 374-step rollout within 7e-7 mm of float64's;
+a batch of 1,000 rows 0.80 against 1.56 ms for one 2x200 net. A model file
+saved before the setting existed keeps float64 below 32 rows
+(``float32_min_rows=None`` keeps every prediction in float64). torch is imported only by
 the trainer and ``torch_forward``, casadi only inside ``to_casadi`` (which is
 float64 always).
 """
@@ -62,8 +63,11 @@ _CHUNK = 1024
 _MAX_BUFFER_SETS = 4
 _F64 = np.dtype(np.float64)
 _F32 = np.dtype(np.float32)
-# Default `float32_min_rows`: batches from this size are evaluated in float32.
-_F32_MIN_ROWS = 32
+# Default `float32_min_rows`: batches from this size are evaluated in float32 (every batch, single
+# samples included: a sample reads half the bytes, 12 against 23 us for the default ensemble).
+_F32_MIN_ROWS = 1
+# What a model file saved before the setting existed gets: its float64 single samples and small batches.
+_F32_MIN_ROWS_BEFORE = 32
 
 
 def _n_cores() -> int:
@@ -229,12 +233,10 @@ class NNRegressor:
         default all available cores. The result does not depend on it.
     float32_min_rows : batches of at least this many rows (>= 1) are
         evaluated in float32 (see `inference_dtype`); None keeps every
-        prediction in float64. 1 puts single samples in float32 too (the
-        stacked one-sample path on float32 copies of the weights: on one core
-        of the development machine, ensemble of three 2 x 200, 14.7 against
-        18.4 us, median; within float32 rounding of float64). A row's
-        prediction can therefore differ at the float32 level (~1e-6) between
-        a small and a large batch.
+        prediction in float64. The default 1 puts single samples in float32
+        too (the stacked one-sample path on float32 copies of the weights);
+        above 1, a row's prediction can differ at the float32 level (~1e-6)
+        between a small and a large batch.
     """
 
     name = "nn"  # set again by register_regressor
@@ -339,6 +341,7 @@ class NNRegressor:
             "patience", "lr_patience", "lr_factor", "min_lr", "bootstrap", "seed", "max_seconds",
             "threads", "float32_min_rows")
             if k in config}
+        settings.setdefault("float32_min_rows", _F32_MIN_ROWS_BEFORE)
         reg = cls(**settings)
         n_layers = len(reg.hidden) + 1
         weights = [np.asarray(arrays[f"W{i}"], dtype=np.float64) for i in range(1, n_layers + 1)]
@@ -421,7 +424,7 @@ class NNRegressor:
     def inference_dtype(self, rows: int) -> np.dtype:
         """The float type `predict` / `predict_members` compute a batch of
         `rows` rows in: float32 from `float32_min_rows` rows on, float64
-        below (a single sample in float32 only with `float32_min_rows=1`)."""
+        below (a single sample in float32 with the default `float32_min_rows=1`)."""
         if self.float32_min_rows is not None and rows >= self.float32_min_rows:
             return _F32
         return _F64
@@ -483,7 +486,7 @@ class NNRegressor:
         """One sample x (d_in,) -> (d_out,) member mean: the folded evaluation
         with the members stacked (fewest numpy calls: 2 per layer, the output
         product summing the members, whose matrices are divided by M), in
-        `inference_dtype(1)`: float64 by default, float32 with `float32_min_rows=1` (its weights
+        `inference_dtype(1)`: float32 by default (`float32_min_rows=1`; its weights
         held as contiguous float32 copies; half the bytes read per call)."""
         dtype = _F32 if self.float32_min_rows == 1 else _F64
         xa, layers, flat, out_w, zero = self._stacked_one_buffers(dtype)

@@ -516,6 +516,10 @@ def test_ensemble_rollout_distribution_is_its_members_spread_about_the_rollout(s
     model = small_models["nn"]
     assert model.regressor.ensemble == 3
     assert {Capability.FEATURE_STEP, Capability.ROLLOUT_UNCERTAINTY, Capability.CASADI} <= model.capabilities
+    # float64 throughout (a copy: the fixture is shared), so the members are checked to 1e-9
+    model = LearnedModel(NNRegressor.from_saved({**model.regressor.config(), "float32_min_rows": None},
+                                                model.regressor.arrays()),
+                         model.features, model.context, model.norm, model.info)
     starts, acts, es = _starts(sim_paths)
     dist = model.rollout_dist(starts, acts, es)
     # the mean path is the model's rollout, bit for bit

@@ -27,7 +27,8 @@ def smooth_data(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 @pytest.fixture(scope="module")
 def smooth_fit() -> NNRegressor:
     X, Y = smooth_data(4000)
-    return NNRegressor(epochs=30, batch_size=256, lr=3e-3).fit(X, Y, seed=0)
+    # float32 from 32 rows: these nets test both paths (a single sample and small batches in float64)
+    return NNRegressor(epochs=30, batch_size=256, lr=3e-3, float32_min_rows=32).fit(X, Y, seed=0)
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +38,7 @@ def ensemble_fit() -> NNRegressor:
     X = rng.uniform(-1.0, 1.0, size=(1500, 3))
     Y = np.c_[np.sin(2 * X[:, 0]), X[:, 1] * X[:, 2]]
     return NNRegressor(hidden=(64, 64), ensemble=4, epochs=25, batch_size=128,
-                       lr=3e-3).fit(X, Y, seed=1)
+                       lr=3e-3, float32_min_rows=32).fit(X, Y, seed=1)
 
 
 def test_registered_and_protocol():
@@ -88,6 +89,19 @@ def test_numpy_path_equals_torch(smooth_fit, B):
         np.testing.assert_allclose(smooth_fit.predict(X), ref, rtol=F32_RTOL, atol=F32_ATOL)
 
 
+def test_a_new_net_computes_every_batch_in_float32_single_samples_included():
+    """The default: a single sample in float32 too (half the bytes read, the speed target of one step)."""
+    reg = NNRegressor(hidden=(32, 32), ensemble=3)
+    assert reg.float32_min_rows == 1 and reg.inference_dtype(1) == np.float32
+    weights, biases = reg._init_weights(6, 3, seed=0)
+    reg._set_weights(weights, biases)
+    x = np.random.default_rng(0).standard_normal(6)
+    exact = float64_copy(reg).predict(x)
+    assert not np.array_equal(reg.predict(x), exact)
+    np.testing.assert_allclose(reg.predict(x), exact, rtol=F32_RTOL, atol=F32_ATOL)
+    assert NNRegressor.from_saved(reg.config(), reg.arrays()).float32_min_rows == 1
+
+
 def test_large_batches_use_float32(smooth_fit, ensemble_fit):
     assert smooth_fit.float32_min_rows == 32
     assert smooth_fit.inference_dtype(1) == np.float64
@@ -124,7 +138,7 @@ def test_large_batches_use_float32(smooth_fit, ensemble_fit):
 
 @pytest.mark.parametrize("hidden, ensemble", [((64, 64), 3), ((200, 200), 1), ((16, 8, 12), 2), ((5,), 4)])
 def test_one_sample_with_the_members_stacked_is_the_plain_forward(hidden, ensemble):
-    reg = NNRegressor(hidden=hidden, ensemble=ensemble)
+    reg = NNRegressor(hidden=hidden, ensemble=ensemble, float32_min_rows=32)
     weights, biases = reg._init_weights(6, 3, seed=ensemble)
     reg._set_weights(weights, biases)
     xs = np.random.default_rng(0).standard_normal((5, 6)) * 2
@@ -138,7 +152,7 @@ def test_one_sample_with_the_members_stacked_is_the_plain_forward(hidden, ensemb
 
 @pytest.mark.parametrize("hidden, ensemble", [((200, 200), 3), ((64, 64), 1), ((16, 8, 12), 2)])
 def test_float32_from_one_row_puts_single_samples_in_float32(hidden, ensemble):
-    reg = NNRegressor(hidden=hidden, ensemble=ensemble)
+    reg = NNRegressor(hidden=hidden, ensemble=ensemble, float32_min_rows=32)
     weights, biases = reg._init_weights(6, 3, seed=ensemble)
     reg._set_weights(weights, biases)
     f32 = NNRegressor.from_saved({**reg.config(), "float32_min_rows": 1}, reg.arrays())
@@ -261,7 +275,7 @@ def test_arrays_from_saved_round_trip(tmp_path, ensemble_fit):
     np.testing.assert_array_equal(back.predict_dist(X)[1], ensemble_fit.predict_dist(X)[1])
     assert back.history == cfg["history"]
     assert back.float32_min_rows == cfg["float32_min_rows"] == 32
-    # files saved before the setting existed load with the default
+    # files saved before the setting existed keep what they had then: float64 below 32 rows
     older = {k: v for k, v in cfg.items() if k != "float32_min_rows"}
     assert NNRegressor.from_saved(older, arrs).float32_min_rows == 32
 

@@ -58,6 +58,7 @@ def test_the_belief_particles_are_the_members_rolled_out(small_ensemble):
     from handplan.dynamics import load_model
 
     model = load_model(small_ensemble)
+    model.regressor.float32_min_rows = None  # float64 throughout: the particles checked to 1e-9
     adapter = BeliefAdapter(model)
     assert adapter.members == 3 and adapter.size == 3 * len(model.features) + 1  # the particles, their age
     sc = scenario_from_dict(SMALL, "<small>")
