@@ -206,10 +206,11 @@ def main() -> None:
     ref_one, ref_batch = f"{REFERENCE_MS * 1e3:.0f}", f"{REFERENCE_MS * 1e3:.0f}"
     cores, threads = _n_cores(), blas_threads()
     print(f"-- one core (BLAS held to 1 thread; cores available {cores}, BLAS threads otherwise {threads}); "
-          f"predict's default: float64 below {reg.float32_min_rows} rows, float32 from there")
+          f"predict's default: float32 from {reg.float32_min_rows} row(s)")
     one_f32 = with_float32_from(reg, 1)
+    one_f64 = with_float32_from(reg, 32)  # the default before: float64 below 32 rows
     with threadpool_limits(limits=1, user_api="blas"):
-        one = interleaved_call_times({"stacked": reg.predict, "float32 one": one_f32.predict,
+        one = interleaved_call_times({"stacked": one_f64.predict, "float32 one": one_f32.predict,
                                       "today": todays_stacked_one_step(reg),
                                       "per member": per_member_one_step(reg)}, x1, args.calls)
         one64 = one["stacked"]
@@ -219,8 +220,9 @@ def main() -> None:
         gflops = sgemm_gflops(1000, max(reg.hidden))
     default = {1: reg.inference_dtype(1).name, 1000: reg.inference_dtype(1000).name}
     for label, (med, fastest), path in (
-            ("float64", one64, "predict's path (the default)"),
-            ("float32", one["float32 one"], "predict's path with float32_min_rows=1 (float32 stacked weights)"),
+            ("float64", one64, "predict's path with float32_min_rows=32 (the default before; old model files)"),
+            ("float32", one["float32 one"], "predict's path by default (float32_min_rows=1: float32 stacked "
+                                            "weights)"),
             ("float32", one32, "float32 column path (the batches'), for comparison")):
         ok = "meets" if med <= TARGET_ONE_MS * 1e-3 else "misses"
         row(f"predict 1 sample, 1 core, {label}{m} (us)", f"{med * 1e6:.1f}", ref_one, f"{TARGET_ONE_MS * 1e3:.0f}",
@@ -229,14 +231,14 @@ def main() -> None:
     row("  baseline: today's stacked float64 path (us)", f"{today_med * 1e6:.1f}", "", "",
         f"fastest call {today_fastest * 1e6:.1f}; float64 now {today_med / one64[0]:.2f}x, float32 "
         f"{today_med / one['float32 one'][0]:.2f}x faster (median); float64 now - today max |diff| "
-        f"{np.abs(reg.predict(x1) - todays_stacked_one_step(reg)(x1)).max():.1e}")
+        f"{np.abs(one_f64.predict(x1) - todays_stacked_one_step(reg)(x1)).max():.1e}")
     xs = np.random.default_rng(3).standard_normal((200, D_IN))
-    gap32 = max(np.abs(one_f32.predict(x) - reg.predict(x)).max() for x in xs)
+    gap32 = max(np.abs(one_f32.predict(x) - one_f64.predict(x)).max() for x in xs)
     row("  float32 - float64, 1 sample, max |diff|", f"{gap32:.1e}", "", "",
         "over 200 samples of std 1 (normalised outputs)")
     base_med, base_fastest = one["per member"]
-    gap = np.abs(reg.predict(x1) - per_member_one_step(reg)(x1)).max()
-    ref_gap = np.abs(reg.predict(x1[0]) - reg.plain_forward(x1[0])).max()
+    gap = np.abs(one_f64.predict(x1) - per_member_one_step(reg)(x1)).max()
+    ref_gap = np.abs(one_f64.predict(x1[0]) - reg.plain_forward(x1[0])).max()
     row("  baseline: members one by one, float64 (us)", f"{base_med * 1e6:.1f}", "", "",
         f"fastest call {base_fastest * 1e6:.1f}; stacked {base_med / one64[0]:.2f}x faster (median); "
         f"max |diff| {gap:.1e}, to the plain reference {ref_gap:.1e}")
