@@ -8,7 +8,8 @@ elongated object, concave objects, regions the sim data rarely visits. For each 
 - a learned NN ensemble (`ensemble` members of `hidden` units) trained on a fixed, modest sim
   dataset (`transitions` shoot transitions, `seed`), its variance scale fitted so that the 90 %
   position regions hold over `calibration_bucket` steps (the horizon the tracker's feedback leaves
-  the planner's belief, `feedback`) on `calibration_paths` sim validation paths;
+  the planner's belief, `feedback`) on `calibration_paths` sim validation paths, each run on a
+  hand perturbed by `calibration_noise` (the runs' hands are perturbed too);
 - a failure classifier (the gate) trained on sim data: a long-hold collection (`gate_transitions`,
   actions held 40-200 steps, where drops are common) pooled with the shoot data (when it has any
   drop), the best of `gate_classifiers` by balanced accuracy on a held-out split.
