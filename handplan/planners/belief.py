@@ -71,8 +71,8 @@ class _Belief(LearnedAdapter):
 
     kind = "belief"
 
-    def __init__(self, model, feedback: int | None = None):
-        super().__init__(model)
+    def __init__(self, model, feedback: int | None = None, max_load: float | None = None):
+        super().__init__(model, max_load=max_load)
         self.k = self.size
         self.variance_scale = model.variance_scale
         self.feedback = None if feedback is None else int(feedback)
@@ -105,8 +105,8 @@ class BeliefAdapter(_Belief):
     """An NN ensemble's belief: the model state is the M members' particles, (M * k,) flat, then the
     steps since the last collapse."""
 
-    def __init__(self, model, feedback: int | None = None):
-        super().__init__(model, feedback)
+    def __init__(self, model, feedback: int | None = None, max_load: float | None = None):
+        super().__init__(model, feedback, max_load)
         self.members = int(model.regressor.ensemble)
         self.size = self.members * self.k + 1
 
@@ -125,7 +125,8 @@ class BeliefAdapter(_Belief):
         if self._collapse(age):
             parts, age = np.repeat(parts.mean(axis=0)[None], self.members, axis=0), 0.0
         nxt = self.model.step_members(parts[:, None, :], action[None, :], self.ctx)[:, 0]
-        return np.append(nxt.reshape(-1), age + 1.0), True
+        # valid only while no member predicts an overload
+        return np.append(nxt.reshape(-1), age + 1.0), self.within_load(nxt)
 
     def position_cov(self, ms: np.ndarray) -> np.ndarray:
         """(2, 2) covariance of the object position (mm^2): the particles' spread (population), scaled."""
@@ -140,8 +141,8 @@ class MomentBeliefAdapter(_Belief):
     mean does (the mean plan is today's); the covariance by exact moment matching through the GP
     (`LearnedModel.step_covariance`), as the GP kinds' rollouts propagate it."""
 
-    def __init__(self, model, feedback: int | None = None):
-        super().__init__(model, feedback)
+    def __init__(self, model, feedback: int | None = None, max_load: float | None = None):
+        super().__init__(model, feedback, max_load)
         self.size = self.k + self.k * self.k + 1
 
     def mean(self, ms: np.ndarray) -> np.ndarray:
@@ -172,8 +173,9 @@ class MomentBeliefAdapter(_Belief):
 BELIEFS = {"members": BeliefAdapter, "moments": MomentBeliefAdapter}
 
 
-def belief_adapter(model, feedback: int | None = None) -> _Belief:
-    """The belief of `model`: an NN ensemble's members, or a GP kind's moments."""
+def belief_adapter(model, feedback: int | None = None, max_load: float | None = None) -> _Belief:
+    """The belief of `model`: an NN ensemble's members, or a GP kind's moments (`max_load`: the
+    hand's, above which a predicted load is an invalid step)."""
     require(model, Capability.ROLLOUT_UNCERTAINTY, "belief-space planning needs a model that knows its "
                                                    "uncertainty: an NN ensemble (train with --ensemble 3) or a GP kind")
     kind = BELIEFS.get(model.regressor.propagation)
@@ -181,7 +183,7 @@ def belief_adapter(model, feedback: int | None = None) -> _Belief:
         raise CapabilityError("model", None, f"a {model_kind(model)} model propagates its uncertainty by "
                                              f"{model.regressor.propagation}: belief-space planning steps an "
                                              "NN ensemble's members or a GP's moments")
-    return kind(model, feedback)
+    return kind(model, feedback, max_load)
 
 
 class BeliefRisk:

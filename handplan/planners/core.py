@@ -73,7 +73,8 @@ def build_problem(scenario, model=None, *, planner_spec=None, gate="scenario", t
     adapter, label = resolve_model(model, sc)
     if (planner_spec or sc.planner).robust is not None and adapter.kind == "learned":
         # the sim, deterministic, keeps its own
-        adapter = belief_adapter(adapter.model, feedback=(planner_spec or sc.planner).robust.feedback)
+        adapter = belief_adapter(adapter.model, feedback=(planner_spec or sc.planner).robust.feedback,
+                                 max_load=adapter.max_load)
     if gate == "scenario":
         gate_obj = FailureGate.resolve(sc.gate)
         if threshold is None and sc.gate is not None:

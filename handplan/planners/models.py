@@ -173,8 +173,10 @@ class LearnedAdapter:
 
     restored_last = False  # no simulator state to restore
 
-    def __init__(self, model, signs: tuple[float, ...] = (1.0, -1.0)):
+    def __init__(self, model, signs: tuple[float, ...] = (1.0, -1.0), max_load: float | None = None):
         self.model = model
+        #: a predicted actuator load above this is an invalid step, as the hand's overload is the sim's
+        self.max_load = None if max_load is None else float(max_load)
         feats = list(model.features)
         for need in ("x", "y"):
             if need not in feats:
@@ -228,8 +230,15 @@ class LearnedAdapter:
 
     def step(self, ms: np.ndarray, action: np.ndarray, key: int | None = None) -> tuple[np.ndarray, bool]:
         self.calls += 1
-        # no finiteness check here: a NaN position fails the workspace test of the planner
-        return self._predict(ms[None, :], action[None, :], self.ctx)[0], True
+        nxt = self._predict(ms[None, :], action[None, :], self.ctx)[0]
+        return nxt, self.within_load(nxt)
+
+    def within_load(self, features: np.ndarray) -> bool:
+        """Whether every actuator load of `features` (one state's, or (M, k) members') is within the
+        hand's `max_load` (a NaN load is not; nothing to test without loads or a limit)."""
+        if self.max_load is None or self.il is None:
+            return True
+        return bool(np.all(np.abs(np.asarray(features)[..., self.il]) <= self.max_load))
 
     def lookahead(self, ms: np.ndarray, actions: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
         f = np.repeat(ms[None, :], len(actions), axis=0)
@@ -283,5 +292,5 @@ def resolve_model(spec, scenario):
         raise InputError(label, None, f"this model is of a hand of {model.layout.fingers} fingers, but the "
                                       f"scenario's hand {scenario.hand} has {hand.n_fingers}")
     if Capability.FEATURE_STEP in model.capabilities:
-        return LearnedAdapter(model, load_signs(hand)), label
+        return LearnedAdapter(model, load_signs(hand), max_load=hand.max_load), label
     raise InputError(label, None, "the planner needs a SimModel or a learned model (with predict_features)")

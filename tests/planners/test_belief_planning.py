@@ -17,6 +17,7 @@ from handplan.geometry import CollisionChecker
 from handplan.objects import get_object
 from handplan.planners import plan
 from handplan.planners.belief import BeliefAdapter, BeliefRisk, MomentBeliefAdapter, belief_adapter
+from handplan.planners.models import LearnedAdapter, resolve_model
 from handplan.scenario import Goal, RobustSpec, scenario_from_dict
 
 from scenario_fixtures import SMALL  # noqa: E402  (tests/ is on sys.path)
@@ -51,6 +52,37 @@ def test_goal_probability_of_an_isotropic_gaussian_is_the_rayleigh_cdf():
         exact = 1.0 - math.exp(-4.0 / (2 * s * s))
         assert risk.goal_probability(10.0, 90.0, None, np.eye(2) * s * s) == pytest.approx(exact, abs=0.03)
     assert risk.goal_probability(10.0, 91.9, None, None) == 1.0 and risk.goal_probability(10.0, 92.1, None, None) == 0.0
+
+
+def test_a_step_whose_predicted_load_passes_the_hands_limit_is_invalid(small_ensemble):
+    """A learned model knows no overload: the planner refuses a step whose predicted load is above the
+    hand's max_load (the mean's for a mean plan, any member's for a belief), as the sim fails there."""
+    from handplan.dynamics import load_model
+    from handplan.scenario_start import scenario_start
+
+    model = load_model(small_ensemble)
+    sc = scenario_from_dict(SMALL, "<small>")
+    adapter, _ = resolve_model(str(small_ensemble), sc)
+    assert adapter.max_load == 280.0  # the blue hand's
+    hand, first, start_row = scenario_start(sc)
+    action = np.array([1.0, 1.0])  # closing: the loads rise
+    mean = LearnedAdapter(model)
+    ms = mean.initial(hand, first, start_row)
+    nxt, ok = mean.step(ms, action)
+    assert ok  # no limit, no test
+    top = float(np.abs(nxt[mean.il]).max())
+    for limit, valid in ((top + 1.0, True), (top - 1.0, False)):
+        limited = LearnedAdapter(model, max_load=limit)
+        assert limited.step(limited.initial(hand, first, start_row), action)[1] is valid
+    belief = BeliefAdapter(model)
+    parts = belief.particles(belief.step(belief.initial(hand, first, start_row), action)[0])
+    loads = np.abs(parts[:, belief.il]).max(axis=1)  # each member's largest
+    between = float(loads.min() + loads.max()) / 2
+    assert loads.min() < between < loads.max()
+    limited = BeliefAdapter(model, max_load=between)  # one member over it is enough
+    assert limited.step(limited.initial(hand, first, start_row), action)[1] is False
+    assert BeliefAdapter(model, max_load=float(loads.max()) + 1.0).step(
+        limited.initial(hand, first, start_row), action)[1] is True
 
 
 def test_the_belief_particles_are_the_members_rolled_out(small_ensemble):
