@@ -78,9 +78,11 @@ def add_arguments(p) -> None:
                         "(default 0: none; measured in the README)")
     p.add_argument("--holdout-paths", metavar="I,J", help="validation-path indices to keep out of training")
     p.add_argument("--own", nargs="+", metavar="FILE",
-                   help="a new object's own recorded paths, with --data the other objects': they are pooled in "
-                        "only when, held out on their last 30 %%, the pooled model rolls out better than the model "
-                        "of --data alone, which is kept otherwise (so they never make it worse; README)")
+                   help="a new object's own recorded paths, with --data the other objects': nn: the model of --data "
+                        "alone joined with members of the one pooled with --own (a quarter of the members for 1-2 "
+                        "own paths, the pooled model whole from 5), kept only when, held out on the own paths' last "
+                        "30 %%, it rolls out at least 3 %% better than the model of --data alone, which is kept "
+                        "otherwise (so they do not make it worse; README)")
     p.add_argument("--seed", type=seed, default=0, metavar="N",
                    help="seed of the initialisation, the batches and the validation split (default 0)")
     p.add_argument("--epochs", type=count(1, MAX_EPOCHS), metavar="N", help=f"nn: maximum epochs (at most {MAX_EPOCHS:,})")
@@ -228,20 +230,23 @@ def _check_own_options(args) -> None:
 
 
 def _train_with_own(args, features, bar):
-    """--own: the guarded choice between the model of --data alone and the one pooled with --own."""
-    from handplan.bench.own_paths import guarded_model
+    """--own: the model of --data alone, or it combined with the one pooled with --own (`own_paths_model`)."""
+    from handplan.bench.own_paths import own_paths_model
     from handplan.dynamics.training import dataset_from_paths
 
     others = [p for f in args.data for p in paths_from_file(f)]
     own = [p for f in args.own for p in paths_from_file(f)]
-    model, choice = guarded_model(args.kind, others, own, {"object": None}, seed=args.seed, features=features,
-                                  context=args.context, smooth=args.smooth, mirror=args.mirror,
-                                  progress=bar.update_to, source=", ".join(args.data), multistep=args.multistep,
-                                  **model_options(args))
-    model.info["own_paths"] = choice.to_dict()
+    model, choice = own_paths_model(args.kind, others, own, {"object": None}, seed=args.seed, features=features,
+                                    context=args.context, smooth=args.smooth, mirror=args.mirror,
+                                    progress=bar.update_to, source=", ".join(args.data), multistep=args.multistep,
+                                    **model_options(args))
+    model.info = dict(model.info, own_paths=choice.to_dict())
+    candidate = (f"the pooled model's {choice.members[1]} members with the zero-shot model's {choice.members[0]}"
+                 if choice.members and choice.members[0] else "the pooled model")
     print(f"handplan train: --own: {choice.chosen} kept (median RMSE on the own paths' held-out tails: zero-shot "
-          f"{choice.zero_shot_mm:.2f} mm, pooled {choice.pooled_mm:.2f} mm)", file=sys.stderr)
-    trained = others + own if choice.chosen == "pooled" else others
+          f"{choice.zero_shot_mm:.2f} mm, {candidate} {choice.pooled_mm:.2f} mm; kept if at least "
+          f"{100 * choice.margin:.0f} % lower)", file=sys.stderr)
+    trained = others + own if choice.chosen != "zero-shot" else others
     return model, dataset_from_paths(trained, {"object": None})
 
 
@@ -298,8 +303,8 @@ def run(args) -> int:
         elif bar.total:
             bar.finish()
     seconds = time.perf_counter() - t0
-    record_training_data(model, list(args.data) + (list(args.own) if model.info.get("own_paths", {}).get("chosen")
-                                                   == "pooled" else []), data)
+    own_used = model.info.get("own_paths", {}).get("chosen") in ("pooled", "combined")
+    record_training_data(model, list(args.data) + (list(args.own) if own_used else []), data)
     if args.variance_scale is not None:
         require(model, Capability.ROLLOUT_UNCERTAINTY, "--variance-scale needs an nn ensemble (--ensemble 3) or a GP")
         model.info["variance_scale"] = float(args.variance_scale)

@@ -441,7 +441,7 @@ def test_own_paths_are_pooled_only_when_their_held_out_tails_say_so(rum_dir, tmp
     import json
 
     from handplan import cli
-    from handplan.bench.own_paths import guarded_model, split_path
+    from handplan.bench.own_paths import guarded_model, own_paths_model, split_path
 
     own = paths_from_file(rum_dir / "testpaths_cyl35_d_v0.pkl")[:1]
     head, tail = split_path(own[0])
@@ -459,9 +459,13 @@ def test_own_paths_are_pooled_only_when_their_held_out_tails_say_so(rum_dir, tmp
         files[name] = str(tmp_path / f"{name}.npz")
         dataset_from_paths(paths, {"object": None}).save(files[name])
     out = str(tmp_path / "m.npz")
+    # `train --own` (own_paths_model): a kind without ensemble members is taken whole, past the margin
+    kept, own_choice = own_paths_model("knn", others, own, {"object": None}, zero_shot=zero)
+    assert own_choice.chosen in ("pooled", "zero-shot") and own_choice.members == ()
+    assert (own_choice.chosen == "pooled") == (own_choice.pooled_mm < (1 - own_choice.margin) * own_choice.zero_shot_mm)
     assert cli.main(["train", "knn", "--data", files["others"], "--own", files["own"], "--out", out, "--json"]) == 0
     captured = capsys.readouterr()
-    assert json.loads(captured.out)["own_paths"] == choice.to_dict() and "--own:" in captured.err
+    assert json.loads(captured.out)["own_paths"] == own_choice.to_dict() and "--own:" in captured.err
     assert cli.main(["train", "knn", "--data", files["others"], "--own", files["own"], "--prior", "sim",
                      "--out", out]) == 2
 
