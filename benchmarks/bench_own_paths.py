@@ -122,11 +122,11 @@ def main(argv=None) -> int:
                   + "; ".join(f"K={r['k']} zero-shot {r['zero_shot'][0]:.2f}/{r['zero_shot'][1]:.2f}, pooled "
                               f"{r['pooled'][0]:.2f}/{r['pooled'][1]:.2f}, guarded {r['choice']['chosen']}, "
                               f"combined {r['own_choice']['chosen']}" for r in part), file=sys.stderr, flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
     print_table(rows)
     if shares:
         print_settings(rows, shares, [float(m) for m in args.margins.split(",")], ks)
-    if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=1))
     return 0
 
 
