@@ -10,8 +10,13 @@ smoothed over 21 steps, as the evaluation smooths its reference (`--smooth`),
 plus their left-right mirror image when the data hold fewer than 20 episodes
 (`--mirror`, `--no-mirror`), without the angle, and an nn is an ensemble of
 three 2 x 64 nets (`--hidden`, `--ensemble`). For a new object, train on
-every other object's real paths of the hand plus whatever paths of the new
-object there are (see the README, "Which route for a new object").
+every other object's real paths of the hand (`--data`) and give whatever
+paths of the new object there are with `--own`: the model of the others is
+then joined with members of the pooled one (a quarter of the members for one
+or two own paths, the pooled model whole from five) when the own paths'
+held-out tails say that helps, and kept as it is otherwise; the model file
+records the choice and the tail errors behind it (README, "A new object's
+few own paths").
 
 kinds: nn (ReLU nets: one 2 x 200 net on simulated data, an ensemble of three
 2 x 64 on real data; `--hidden`, `--ensemble M`), gp (local GP on a
@@ -27,6 +32,8 @@ examples:
   handplan train nn --object-features --object cyl45 --data V/testpaths_cyl30_d_v0.pkl \\
       V/testpaths_cyl35_d_v0.pkl V/testpaths_poly10_d_v0.pkl --out models/cyl45_zero_shot.npz
   handplan train nn --prior sim --object cyl45 --data real_cyl45_two_paths.npz --out models/cyl45_sim_prior.npz
+  handplan train nn --data V/testpaths_cyl30_d_v0.pkl V/testpaths_poly6_d_v0.pkl --own my_cyl35_paths.npz \\
+      --out models/cyl35_own.npz
 
 --object-features: one model over several objects, each file's rows with their
 object's profile descriptor (objects.profile_descriptor); it predicts for
