@@ -2,9 +2,9 @@
 
 Leave-one-object-out over the eight blue-hand validation files: for each
 object and K, the same K of its paths (the draw of `evaluate --cv
-leave-one-object-out`) join the other seven objects' paths, and three models
+leave-one-object-out`) join the other seven objects' paths, and four models
 are scored on the object's remaining paths with the same start draws: the
-zero-shot model (the other objects only), the pooled one (plus the K paths)
+zero-shot model (the other objects only), the pooled one (plus the K paths),
 the guarded one (`handplan.bench.own_paths.guarded_model`: the pooled
 model only when, held out on the K paths' tails, it beats the zero-shot
 one) and the combined one (`own_paths_model`, what `handplan train nn
@@ -21,6 +21,11 @@ leave-one-object-out: a share of 0 is the zero-shot model.
     python benchmarks/bench_own_paths.py
     python benchmarks/bench_own_paths.py --k 1,2,5 --starts 30 --workers 2 --json own_paths.json
     python benchmarks/bench_own_paths.py --objects cyl45,str40 --k 1
+    python benchmarks/bench_own_paths.py --k 1,2,5 --starts 30 --workers 2 --shares 0,0.25,0.4,0.5,0.6,0.75,1
+
+Measured (the last command, 26 min on the shared 2-core machine; README): the combined model is never
+worse than zero-shot on the 24 (object, K) cells, mean ratio 0.665 / 0.646 / 0.776 at K = 1 / 2 / 5
+against zero-shot's 0.668 / 0.657 / 0.879 (guarded 0.658 / 0.649 / 0.769, worse on 6 cells).
 """
 
 from __future__ import annotations
