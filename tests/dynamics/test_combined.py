@@ -41,16 +41,17 @@ def test_the_joined_members_are_the_models_own_and_the_mean_weighs_each_member_a
     feats = states[:, b.feature_columns]
     members = joined.predict_member_features(feats, actions)
     own = np.concatenate([a.predict_member_features(feats, actions), b.predict_member_features(feats, actions)])
-    np.testing.assert_allclose(members, own, atol=1e-6)
+    # nets run in float32: the rewritten weights round differently, at ~1e-7 of the targets' scale
+    np.testing.assert_allclose(members, own, atol=1e-5)
     mean = (2 * a.predict(states, actions) + 3 * b.predict(states, actions)) / 5
     np.testing.assert_allclose(joined.predict(states, actions)[:, b.feature_columns],
-                               mean[:, b.feature_columns], atol=1e-6)
+                               mean[:, b.feature_columns], atol=1e-5)
     # a file like any NN model's
     joined.save(tmp_path / "joined.npz")
     loaded = load_model(tmp_path / "joined.npz")
     np.testing.assert_allclose(loaded.predict(states, actions), joined.predict(states, actions), atol=1e-12)
     _, sd = loaded.predict_dist(states, actions)
-    np.testing.assert_allclose(sd[:, b.feature_columns], own.std(axis=0), atol=1e-6)
+    np.testing.assert_allclose(sd[:, b.feature_columns], own.std(axis=0), atol=1e-5)
 
 
 def test_a_member_subset_weighs_less_and_bad_joins_are_refused(two_models, shoot_data):
