@@ -48,9 +48,9 @@ VALIDATION_STARTS = 30
 #: the pooled model's share of `own_paths_model`'s ensemble by the number of own paths (more paths: the
 #: last entry), as its members' share of all the members. Chosen leave-one-object-out over the eight blue
 #: objects among 0, 1/4, 2/5, 1/2, 3/5, 3/4 and 1 (benchmarks/bench_own_paths.py; README): 1/4 for K = 1
-#: and 2 (larger shares lost up to 3-18 % on an object whose tails they had won), the pooled model whole
-#: for K = 5; the same shares whichever object was left out of the choice. 3 and 4 paths were not
-#: measured: they take the half-way 1/2
+#: and 2 (larger shares, kept by the tails, lost on the remaining paths: up to 2.9 % with 1/2, 17 % with
+#: the pooled model whole), the pooled model whole for K = 5; the same shares whichever object was left
+#: out of the choice. 3 and 4 paths were not measured: they take the half-way 1/2
 POOLED_SHARE = {1: 0.25, 2: 0.25, 3: 0.5, 4: 0.5, 5: 1.0}
 #: the combination must beat the zero-shot model on the tails by this fraction of its error. Every margin
 #: from 0.01 to 0.05 left no (object, K) cell worse than zero-shot over the eight objects (0: cyl35 K = 2,
