@@ -90,10 +90,10 @@ class RolloutErrors:
                 out.bucket_logdet[b] = [d for d, k in zip(self.bucket_logdet[b], keep) if k]
         return out
 
-    def calibration(self, scale: float = 1.0) -> dict[tuple, dict]:
+    def calibration(self, scale=1.0) -> dict[tuple, dict]:
         """Per bucket with calibration scores: the mean share of real positions inside the predicted
         50 % and 90 % regions, and the median and mean negative log-likelihood per step (nats),
-        the covariances scaled by `scale`."""
+        the covariances scaled by `scale` (a number or a `VarianceCalibration`)."""
         out = {}
         for b, d2s in sorted(self.bucket_d2.items()):
             if not d2s:
@@ -108,6 +108,10 @@ class RolloutErrors:
     def fit_variance_scale(self) -> float:
         """The variance scale under which the 90 % position regions hold on these windows (all buckets)."""
         return fit_variance_scale([d for d2s in self.bucket_d2.values() for d in d2s])
+
+    def calibration_windows(self) -> dict[tuple, list]:
+        """Per bucket, its windows' (d2, log det) pairs: one group of `fit_variance_calibration`."""
+        return {b: list(zip(d2s, self.bucket_logdet[b])) for b, d2s in sorted(self.bucket_d2.items()) if d2s}
 
     def extend(self, other: "RolloutErrors") -> None:
         for h in other.rmse:

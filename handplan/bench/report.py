@@ -28,6 +28,7 @@ from handplan.data.dataset import Dataset, load_any
 from handplan.data.paths import paths_from_file, starts_trained_on
 from handplan.data.rum import parse_rum_name, resolve_rum_path
 from handplan.dynamics.training import applied_choices, train_model
+from handplan.dynamics.uncertainty import fit_variance_calibration
 from handplan.errors import InputError
 from handplan.outputs import atomic_write
 
@@ -275,12 +276,12 @@ def object_cv_report(executor, files: Sequence[str], kind: str, train_options: d
         out.doc["files"][f] = {"object": key, "by_target_paths": by_k}
     out.doc.update(training_facts(all_facts))
     if uncertainty:
-        # the calibration a model of all these objects would store (train --variance-scale)
-        pooled_errs = ev.RolloutErrors()
-        for (i, k), r in results.items():
-            if k == target_paths[0]:
-                pooled_errs.extend(r.errors)
-        out.doc["variance_scale"] = {"target_paths": target_paths[0], "fitted": pooled_errs.fit_variance_scale()}
+        # the calibration a model of all these objects would store (train --variance-scale --variance-exponent),
+        # its form chosen leave-one-object-out over the held-out objects' folds
+        choice = fit_variance_calibration({files[i]: r.errors.calibration_windows()
+                                           for (i, k), r in results.items() if k == target_paths[0]})
+        out.doc["variance_scale"] = {"target_paths": target_paths[0], "fitted": choice.calibration.scale,
+                                     **choice.summary()}
     if stopped is not None:
         stopped.partial = out  # the caller reports what finished, then stops
         raise stopped

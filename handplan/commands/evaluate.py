@@ -291,8 +291,13 @@ def _print_report(report: dict) -> None:
     if report.get("pooling", {}).get("paths"):
         print(f"pooled: {report['pooling']['paths']} paths of {', '.join(report['pooling']['files'])}")
     if "variance_scale" in report:
-        print(f"variance scale fitted on every held-out object (K = {report['variance_scale']['target_paths']}): "
-              f"{report['variance_scale']['fitted']:.4g} (train --variance-scale)")
+        v = report["variance_scale"]
+        exponent = v.get("variance_exponent", 0.0)
+        form = f"{v['fitted']:.4g}" + (f" x t^{exponent:g}" if exponent else "")
+        print(f"variance calibration fitted on every held-out object (K = {v['target_paths']}): covariance of step t "
+              f"times {form} ({v.get('estimator', 'pooled')} scale; chosen leave-one-object-out: the 90 % region "
+              f"within 85-95 % on {v.get('in_band', '?')} of {v.get('cells', '?')} object buckets; "
+              f"train --variance-scale {v['fitted']:.4g}" + (f" --variance-exponent {exponent:g})" if exponent else ")"))
     for f, rep in report["files"].items():
         if "by_target_paths" in rep:
             for k, sub in rep["by_target_paths"].items():

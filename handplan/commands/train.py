@@ -23,6 +23,8 @@ examples:
       --holdout-paths 2 --ensemble 5 --out models/cyl35_real_nn.npz
   handplan train gp --data data/cyl35.npz --out models/cyl35_gp.npz --json
   handplan train nn --data V/testpaths_*_d_v0.pkl --variance-scale 2.5 --out models/blue_nn.npz
+  handplan train nn --data V/testpaths_*_d_v0.pkl --variance-scale 2757 --variance-exponent -0.25 \
+      --out models/blue_nn.npz
   handplan train knn --data data/sqr30.npz --features x,y,angle,load1,load2 --out models/sqr30_knn.npz
   handplan train nn --object-features --object cyl45 --data V/testpaths_cyl30_d_v0.pkl \\
       V/testpaths_cyl35_d_v0.pkl V/testpaths_poly10_d_v0.pkl --out models/cyl45_zero_shot.npz
@@ -112,6 +114,9 @@ def add_arguments(p) -> None:
     p.add_argument("--variance-scale", type=number(above=0.0, what="a variance scale"), metavar="S",
                    help="store S as the model's calibration: its rollout covariances are multiplied by S "
                         "(fit it with evaluate --cv leave-one-object-out --uncertainty)")
+    p.add_argument("--variance-exponent", type=number(-4.0, 4.0, what="a variance exponent"), metavar="B",
+                   help="with --variance-scale: the covariance of step t of a rollout is multiplied by S * t^B "
+                        "instead (default 0: S at every step)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 
@@ -249,7 +254,7 @@ def run(args) -> int:
     from handplan.progress import progress_bar
 
     from handplan.dynamics.training import record_training_data, train_model
-    from handplan.dynamics.uncertainty import Capability, require
+    from handplan.dynamics.uncertainty import Capability, VarianceCalibration, require
 
     out = check_output(args.out)  # before the training, not after it
     _check_prior_options(args)
@@ -259,6 +264,9 @@ def run(args) -> int:
     if args.variance_scale is not None and (args.kind == "knn" or args.ensemble == 1 or args.prior):
         raise InputError("--variance-scale", None, "scales a rollout uncertainty: an nn ensemble (--ensemble >= 2, "
                                                    "no --prior) or a GP kind has one")
+    if args.variance_exponent is not None and args.variance_scale is None:
+        raise InputError("--variance-exponent", None, "goes with --variance-scale S (the covariance of step t "
+                                                      "times S * t^B)")
     holdout = parse_index_list(args.holdout_paths, "--holdout-paths")
     data = load_training_data(args.data, holdout)
     features = [f.strip() for f in args.features.split(",")] if args.features else None
@@ -302,7 +310,7 @@ def run(args) -> int:
                                                    == "pooled" else []), data)
     if args.variance_scale is not None:
         require(model, Capability.ROLLOUT_UNCERTAINTY, "--variance-scale needs an nn ensemble (--ensemble 3) or a GP")
-        model.info["variance_scale"] = float(args.variance_scale)
+        model.info.update(VarianceCalibration(args.variance_scale, args.variance_exponent or 0.0).info())
     with stopping.protected():
         save_or_keep(out, model.save)
     if stopping.stop_requested():

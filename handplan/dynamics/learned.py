@@ -19,7 +19,14 @@ from handplan.data.rum import split_hand
 from handplan.data.transitions import fail_labels, initial_state_context
 from handplan.dynamics.model import checked_actions, checked_rows
 from handplan.dynamics.model_files import saved_learned_parts, write_model
-from handplan.dynamics.uncertainty import Capability, CapabilityError, RolloutDistribution, model_kind, require
+from handplan.dynamics.uncertainty import (
+    Capability,
+    CapabilityError,
+    RolloutDistribution,
+    VarianceCalibration,
+    model_kind,
+    require,
+)
 from handplan.errors import InputError, short_repr
 from handplan.layout import COLUMN_INDEX, T42_LAYOUT, StateLayout, layout_from_dict, wrap_angle
 from handplan.objects import PROFILE_DESCRIPTOR, get_object, profile_descriptor
@@ -92,9 +99,15 @@ class LearnedModel:
 
     @property
     def variance_scale(self) -> float:
-        """The factor `rollout_dist` multiplies its covariances by (a calibration fitted on real
-        data and stored in the model file's info; 1 when none was)."""
+        """The scale a of the calibration `rollout_dist` applies (`variance_calibration`)."""
         return float(self.info.get("variance_scale", 1.0))
+
+    @property
+    def variance_calibration(self) -> VarianceCalibration:
+        """What `rollout_dist` multiplies the covariance of step t by: a * t^b, fitted on real data
+        and stored in the model file's info (`variance_scale` a, `variance_exponent` b; a file
+        with neither: 1, no calibration; with a scale only: the same scale at every step)."""
+        return VarianceCalibration(self.variance_scale, float(self.info.get("variance_exponent", 0.0)))
 
     def with_object(self, obj) -> "LearnedModel":
         """This model predicting for another object profile (a name, a YAML path or an ObjectProfile).
@@ -316,7 +329,8 @@ class LearnedModel:
           the Gaussian input N(mean path, covariance so far); the next covariance is
           S + Cov[delta] + Cov[f, delta] + Cov[f, delta]^T. With the GP's noise variance
           (aleatoric) when it includes noise.
-        The covariances are multiplied by the stored `variance_scale` unless `raw`."""
+        The covariance of step t is multiplied by the stored calibration (`variance_calibration`,
+        a * t^b) unless `raw`."""
         require(self, Capability.ROLLOUT_UNCERTAINTY, "train an NN ensemble (--ensemble 3) or a GP kind")
         s, a, ctx = self._batch_inputs(starts, actions, episode_start)
         path = self._feature_rollout(s, a, ctx)
@@ -329,7 +343,8 @@ class LearnedModel:
             samples, cov = None, self._moment_covariances(path, a, ctx)
         dist = RolloutDistribution(self._path_rows(s, path), tuple(self.features), cov, samples,
                                    aleatoric=bool(self.regressor.aleatoric))
-        return dist if raw or self.variance_scale == 1.0 else dist.scaled(self.variance_scale)
+        cal = self.variance_calibration
+        return dist if raw or cal.identity else dist.scaled(cal.factors(a.shape[1]))
 
     def _step_inputs(self, feats, actions, ctx) -> np.ndarray:
         """Normalised regressor inputs (..., d_in) of features (..., k) and actions (..., 2)."""
@@ -493,6 +508,10 @@ def saved_info(header: dict, source: str) -> dict:
         v = info["variance_scale"]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
             raise InputError(source, "info.variance_scale", f"expected a positive number, got {short_repr(v)}")
+    if "variance_exponent" in info:
+        v = info["variance_exponent"]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise InputError(source, "info.variance_exponent", f"expected a finite number, got {short_repr(v)}")
     return info
 
 

@@ -30,12 +30,19 @@ d2 = (z - mu)^T C^-1 (z - mu) is at most `chi2_2(p) = -2 ln(1 - p)`;
 `region_scores` gives d2 and log det C of each scored step, from which
 coverage and the negative log-likelihood follow for any variance scale s
 (C -> s C: d2 / s, log det + 2 ln s).
+
+A calibration (`VarianceCalibration`) multiplies the covariance of step t of
+a rollout (t = 1..H steps after its start) by a * t^b: the model's
+covariance and the real errors need not grow alike with the horizon (b = 0
+is one scale for every step). `fit_variance_calibration` picks b and how a
+is fitted leave-one-object-out (never from the object scored) and fits a.
 """
 
 from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, replace
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -109,12 +116,19 @@ class RolloutDistribution:
         k = len(features)
         return cls(rows, tuple(features), np.zeros(rows.shape[:2] + (k, k)))
 
-    def scaled(self, scale: float) -> "RolloutDistribution":
-        """The same distribution with its covariance multiplied by `scale` (samples spread about the
-        mean path by sqrt(scale))."""
+    def scaled(self, scale) -> "RolloutDistribution":
+        """The same distribution with its covariance multiplied by `scale`, one number or one per step
+        ((H + 1,), as `VarianceCalibration.factors` gives), samples spread about the mean path by
+        its square root."""
+        f = np.asarray(scale, dtype=float)
+        if f.ndim not in (0, 1) or (f.ndim == 1 and len(f) != self.cov.shape[1]):
+            raise InputError("calibration", None, f"expected one scale or {self.cov.shape[1]} (one per step), "
+                                                  f"got shape {f.shape}")
+        per_step = f.reshape(-1, 1, 1) if f.ndim else f
         samples = None if self.samples is None else (
-            self._feature_means()[:, None] + np.sqrt(scale) * (self.samples - self._feature_means()[:, None]))
-        return replace(self, cov=self.cov * scale, samples=samples)
+            self._feature_means()[:, None]
+            + np.sqrt(f).reshape(-1, 1) * (self.samples - self._feature_means()[:, None]))
+        return replace(self, cov=self.cov * per_step, samples=samples)
 
     def _feature_means(self) -> np.ndarray:
         return self.mean[..., [COLUMN_INDEX[f] for f in self.features]]
@@ -146,20 +160,31 @@ def region_scores(pred: np.ndarray, cov: np.ndarray, real: np.ndarray) -> tuple[
     return np.where(missing, np.nan, d2), np.where(missing, np.nan, logdet)
 
 
-def window_coverage(d2: np.ndarray, p: float, scale: float = 1.0) -> float:
-    """The share of a window's scored steps (d2 (n,), NaN not scored) inside the p-region of the
-    covariance scaled by `scale`; NaN when no step is scored."""
-    d2 = d2[~np.isnan(d2)]
-    return float(np.mean(d2 / scale <= chi2_2(p))) if len(d2) else float("nan")
+def _window_scale(d2: np.ndarray, scale) -> np.ndarray:
+    """`scale` as one factor per step of a window's d2: a number, a `VarianceCalibration` (step t of
+    the window is d2[t - 1]) or an array like d2."""
+    if isinstance(scale, VarianceCalibration):
+        return scale.factors(len(d2))[1:]
+    return np.broadcast_to(np.asarray(scale, dtype=float), d2.shape)
 
 
-def window_nll(d2: np.ndarray, logdet: np.ndarray, scale: float = 1.0) -> float:
+def window_coverage(d2: np.ndarray, p: float, scale=1.0) -> float:
+    """The share of a window's scored steps (d2 (n,) of steps 1..n, NaN not scored) inside the
+    p-region of the covariance scaled by `scale` (a number, a `VarianceCalibration` or one factor
+    per step); NaN when no step is scored."""
+    keep = ~np.isnan(d2)
+    return float(np.mean(d2[keep] / _window_scale(d2, scale)[keep] <= chi2_2(p))) if keep.any() else float("nan")
+
+
+def window_nll(d2: np.ndarray, logdet: np.ndarray, scale=1.0) -> float:
     """A window's mean negative log-likelihood (nats per step) of the real positions under the
-    position Gaussians (units mm), the covariance scaled by `scale`; NaN when no step is scored."""
+    position Gaussians (units mm), the covariance scaled by `scale` (as `window_coverage`); NaN
+    when no step is scored."""
     keep = ~np.isnan(d2)
     if not keep.any():
         return float("nan")
-    return float(np.mean(_LOG_2PI + 0.5 * (logdet[keep] + 2.0 * np.log(scale)) + 0.5 * d2[keep] / scale))
+    s = _window_scale(d2, scale)[keep]
+    return float(np.mean(_LOG_2PI + 0.5 * (logdet[keep] + 2.0 * np.log(s)) + 0.5 * d2[keep] / s))
 
 
 def fit_variance_scale(windows_d2, level: float = 0.9) -> float:
@@ -180,3 +205,169 @@ def fit_variance_scale(windows_d2, level: float = 0.9) -> float:
         raise InputError("calibration", None, f"no finite variance scale: over {100 * (1 - level):.0f} % of the "
                                               "scored positions were predicted with no spread or were lost")
     return s
+
+
+#: the exponents b of a * t^b a calibration chooses among, and how it may fit a
+CALIBRATION_EXPONENTS = (-1.0, -0.5, -0.25, 0.0, 0.25, 0.5, 1.0)
+CALIBRATION_ESTIMATORS = ("pooled", "median")
+#: the coverage of the 90 % region a calibration aims to keep on every object
+COVERAGE_BAND = (0.85, 0.95)
+
+
+@dataclass(frozen=True)
+class VarianceCalibration:
+    """The covariance of step t of a rollout (t = 1..H after its start) multiplied by
+    `scale` * t^`exponent`; the start (t = 0) has no covariance to scale. Stored in a model file's
+    info as `variance_scale` and `variance_exponent` (absent: 1 and 0, no calibration)."""
+
+    scale: float = 1.0
+    exponent: float = 0.0
+
+    def __post_init__(self):
+        if not (np.isfinite(self.scale) and self.scale > 0):
+            raise InputError("calibration", "variance_scale", f"expected a positive number, got {self.scale!r}")
+        if not np.isfinite(self.exponent):
+            raise InputError("calibration", "variance_exponent", f"expected a finite number, got {self.exponent!r}")
+
+    @property
+    def identity(self) -> bool:
+        return self.scale == 1.0 and self.exponent == 0.0
+
+    def factor(self, t: float) -> float:
+        """The factor of step t (t < 1 counts as 1)."""
+        return float(self.scale * max(float(t), 1.0) ** self.exponent)
+
+    def factors(self, steps: int) -> np.ndarray:
+        """(steps + 1,) the factors of steps 0..steps (step 0 as step 1)."""
+        return self.scale * np.maximum(np.arange(steps + 1, dtype=float), 1.0) ** self.exponent
+
+    def info(self) -> dict:
+        """The model-file info entries that store it."""
+        return {"variance_scale": float(self.scale), "variance_exponent": float(self.exponent)}
+
+    def __str__(self) -> str:
+        return f"{self.scale:.4g}" + (f" x t^{self.exponent:g}" if self.exponent else "")
+
+
+@dataclass(frozen=True)
+class CalibrationChoice:
+    """What `fit_variance_calibration` chose: the calibration, how its scale was fitted, and how
+    each candidate (exponent, estimator) scored leave-one-group-out: (object, bucket) cells whose
+    90 % region held within `COVERAGE_BAND`, of `cells`, and the mean over groups of the median
+    window NLL (nats per step)."""
+
+    calibration: VarianceCalibration
+    estimator: str
+    in_band: int
+    cells: int
+    nll: float
+    candidates: tuple = ()  # ((exponent, estimator, in_band, nll), ...)
+
+    def summary(self) -> dict:
+        return {**self.calibration.info(), "estimator": self.estimator, "in_band": self.in_band,
+                "cells": self.cells, "nll": self.nll}
+
+
+@dataclass
+class _Group:
+    """One object's scored steps, flattened over its windows."""
+
+    d2: np.ndarray
+    logdet: np.ndarray
+    t: np.ndarray
+    window: np.ndarray  # the step's window (0..W-1)
+    cell: np.ndarray  # per window, its bucket's index among the group's buckets
+    cells: int
+
+    @classmethod
+    def of(cls, buckets: Mapping) -> "_Group":
+        d2, ld, t, win, cell = [], [], [], [], []
+        for c, windows in enumerate(buckets.values()):
+            for w_d2, w_ld in windows:
+                w_d2, w_ld = np.asarray(w_d2, dtype=float), np.asarray(w_ld, dtype=float)
+                keep = ~np.isnan(w_d2)
+                if not keep.any():
+                    continue
+                d2.append(w_d2[keep])
+                ld.append(w_ld[keep])
+                t.append(np.arange(1, len(w_d2) + 1, dtype=float)[keep])
+                win.append(np.full(keep.sum(), len(cell)))
+                cell.append(c)
+        if not d2:
+            return cls(*(np.empty(0) for _ in range(4)), np.empty(0, int), 0)
+        return cls(np.concatenate(d2), np.concatenate(ld), np.concatenate(t), np.concatenate(win),
+                   np.array(cell), len(buckets))
+
+    def normalised(self, exponent: float) -> np.ndarray:
+        """d2 / t^exponent: what a scale of the form a * t^exponent divides."""
+        return self.d2 / self.t ** exponent
+
+    def scores(self, cal: VarianceCalibration, level: float, band) -> tuple[int, float]:
+        """(bucket cells whose mean window coverage of the `level` region lies in `band`, the median
+        window NLL)."""
+        f = cal.scale * self.t ** cal.exponent
+        n = np.bincount(self.window, minlength=len(self.cell))
+        inside = np.bincount(self.window, weights=self.d2 / f <= chi2_2(level), minlength=len(self.cell)) / n
+        nll = np.bincount(self.window, weights=_LOG_2PI + 0.5 * (self.logdet + 2.0 * np.log(f)) + 0.5 * self.d2 / f,
+                          minlength=len(self.cell)) / n
+        held = sum(band[0] <= np.mean(inside[self.cell == c]) <= band[1]
+                   for c in range(self.cells) if (self.cell == c).any())
+        return int(held), float(np.median(nll))
+
+
+def _fit_scale(groups: Sequence[_Group], exponent: float, estimator: str, level: float) -> float:
+    """a of a * t^exponent under which the `level` region holds: on the pooled steps of `groups`, or
+    the median over the groups of each one's own (their geometric median)."""
+    q = chi2_2(level)
+    if estimator == "pooled":
+        s = float(np.quantile(np.concatenate([g.normalised(exponent) for g in groups]), level,
+                              method="inverted_cdf")) / q
+    elif estimator == "median":
+        own = [float(np.quantile(g.normalised(exponent), level, method="inverted_cdf")) / q for g in groups]
+        s = float(np.exp(np.median(np.log(own)))) if all(np.isfinite(own)) and min(own) > 0 else float("nan")
+    else:
+        raise InputError("calibration", "estimator", f"expected one of {', '.join(CALIBRATION_ESTIMATORS)}, "
+                                                     f"got {estimator!r}")
+    if not (np.isfinite(s) and s > 0):
+        raise InputError("calibration", None, f"no finite variance scale: over {100 * (1 - level):.0f} % of the "
+                                              "scored positions were predicted with no spread or were lost")
+    return s
+
+
+def fit_variance_calibration(groups: Mapping[str, Mapping], level: float = 0.9,
+                             exponents: Sequence[float] = CALIBRATION_EXPONENTS,
+                             estimators: Sequence[str] = CALIBRATION_ESTIMATORS,
+                             band: tuple = COVERAGE_BAND) -> CalibrationChoice:
+    """The calibration a * t^b of the windows of `groups` ({object: {bucket: [(d2, logdet), ...]}},
+    each window's arrays over its steps 1..n, NaN not scored), chosen leave-one-group-out.
+
+    Every candidate (b of `exponents`, and a fitted by an estimator of `estimators`: "pooled", the
+    `level` share of all the groups' steps inside the region, or "median", the median over the
+    groups of each group's own scale, which one group unlike the rest does not pull) is fitted on
+    all groups but one and scored on that one, each group in turn: the candidate keeping the most
+    (group, bucket) cells' `level` coverage within `band` wins, then the lowest NLL. Its a is then
+    fitted on every group. The scored group never picks its own calibration: to calibrate object X
+    zero-shot, call this without X. With a single group there is nothing to leave out: one scale,
+    pooled (b = 0)."""
+    gs = {name: _Group.of(buckets) for name, buckets in groups.items()}
+    gs = {name: g for name, g in gs.items() if len(g.d2)}
+    if not gs:
+        raise InputError("calibration", None, "no scored rollout to fit a variance calibration on")
+    if len(gs) == 1:
+        g = next(iter(gs.values()))
+        cal = VarianceCalibration(_fit_scale([g], 0.0, "pooled", level))
+        held, nll = g.scores(cal, level, band)
+        return CalibrationChoice(cal, "pooled", held, g.cells, nll)
+    rows = []
+    for b in exponents:
+        for est in estimators:
+            held, nlls = 0, []
+            for name, g in gs.items():
+                rest = [o for n, o in gs.items() if n != name]
+                h, nll = g.scores(VarianceCalibration(_fit_scale(rest, b, est, level), b), level, band)
+                held += h
+                nlls.append(nll)
+            rows.append((float(b), est, held, float(np.mean(nlls))))
+    b, est, held, nll = min(rows, key=lambda r: (-r[2], r[3]))
+    cal = VarianceCalibration(_fit_scale(list(gs.values()), b, est, level), b)
+    return CalibrationChoice(cal, est, held, sum(g.cells for g in gs.values()), nll, tuple(rows))

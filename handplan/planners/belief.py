@@ -66,15 +66,17 @@ SAMPLE_SEED = 20201
 class _Belief(LearnedAdapter):
     """A belief as the planner's model state: what OMPL sees (pose, loads, rows, the steering
     look-ahead) is its mean; `position_cov` its position covariance (mm^2), scaled by the model's
-    calibrated variance scale. The last entry of the state counts the steps since the belief was
-    last collapsed to its mean (`feedback`)."""
+    calibration at the steps since the belief was last collapsed to its mean (`feedback`; with
+    none, since the start: `rollout_dist`'s covariance of that step). Those steps are the last
+    entry of the state."""
 
     kind = "belief"
 
     def __init__(self, model, feedback: int | None = None):
         super().__init__(model)
         self.k = self.size
-        self.variance_scale = model.variance_scale
+        self.calibration = model.variance_calibration
+        self.variance_scale = self.calibration.scale
         self.feedback = None if feedback is None else int(feedback)
 
     def mean(self, ms: np.ndarray) -> np.ndarray:
@@ -131,7 +133,7 @@ class BeliefAdapter(_Belief):
         """(2, 2) covariance of the object position (mm^2): the particles' spread (population), scaled."""
         p = self.particles(ms)[:, [self.ix, self.iy]]
         dev = p - p.mean(axis=0)
-        return self.variance_scale * (dev.T @ dev) / self.members
+        return self.calibration.factor(ms[-1]) * (dev.T @ dev) / self.members
 
 
 class MomentBeliefAdapter(_Belief):
@@ -165,7 +167,7 @@ class MomentBeliefAdapter(_Belief):
     def position_cov(self, ms: np.ndarray) -> np.ndarray:
         """(2, 2) covariance of the object position (mm^2), scaled."""
         xy = [self.ix, self.iy]
-        return self.variance_scale * self.covariance(ms)[np.ix_(xy, xy)]
+        return self.calibration.factor(ms[-1]) * self.covariance(ms)[np.ix_(xy, xy)]
 
 
 #: the belief each way a model propagates its uncertainty

@@ -11,7 +11,15 @@ from handplan.bench.anchors import reference_gp, reference_gp_bucket, reference_
 from handplan.cli import main
 from handplan.data.paths import EvalPath, paths_from_file, smooth_positions, smooth_series
 from handplan.dynamics import load_model
-from handplan.dynamics.uncertainty import fit_variance_scale, region_scores, window_coverage, window_nll
+from handplan.errors import InputError
+from handplan.dynamics.uncertainty import (
+    VarianceCalibration,
+    fit_variance_calibration,
+    fit_variance_scale,
+    region_scores,
+    window_coverage,
+    window_nll,
+)
 
 
 def _line_path(n: int = 400) -> EvalPath:
@@ -125,7 +133,9 @@ def test_bad_protocol_arguments_are_one_line(rum_dir, tmp_path, capsys):
     for extra, words in ((["--epochs", "0"], "--epochs"), (["--ensemble", "-1"], "--ensemble"),
                          (["--hidden", "64,0"], "--hidden"), (["--variance-scale", "0"], "--variance-scale"),
                          (["--variance-scale", "nan"], "--variance-scale"),
-                         (["--ensemble", "1", "--variance-scale", "2"], "--variance-scale: scales a rollout")):
+                         (["--ensemble", "1", "--variance-scale", "2"], "--variance-scale: scales a rollout"),
+                         (["--variance-exponent", "0.5"], "--variance-exponent: goes with --variance-scale"),
+                         (["--variance-scale", "2", "--variance-exponent", "inf"], "--variance-exponent")):
         assert main(["train", "nn", "--data", f, *extra, "--out", out]) == 2
         err = capsys.readouterr().err.strip()
         assert words in err and len(err.splitlines()) == 1
@@ -168,6 +178,65 @@ def test_region_coverage_and_nll_on_a_synthetic_gaussian():
     assert window_coverage(d2[0, :20], 0.9) == 0.0 and window_nll(d2[0, :20], logdet[0, :20]) == np.inf
 
 
+def _horizon_law_windows(rng, scale: float, exponent: float, windows: int = 12) -> dict:
+    """Windows of one object whose real errors at step t are drawn from N(0, scale * t^exponent * C_t),
+    C_t = t^2 S the model's covariance: {bucket: [(d2, logdet), ...]}."""
+    S = np.array([[1.0, 0.3], [0.3, 0.5]])
+    out = {}
+    for lo, hi in ((100, 199), (200, 399)):
+        out[(lo, hi)] = []
+        for _ in range(windows):
+            h = int(rng.integers(lo, hi + 1))
+            t = np.arange(1, h + 1, dtype=float)
+            cov = t[:, None, None] ** 2 * S
+            real = np.einsum("tij,tj->ti", np.linalg.cholesky(scale * t[:, None, None] ** exponent * cov),
+                             rng.standard_normal((h, 2)))
+            real[:3] = np.nan  # a few steps with no real position
+            d2, logdet = region_scores(np.zeros((1, h, 2)), cov[None], real[None])
+            out[(lo, hi)].append((d2[0], logdet[0]))
+    return out
+
+
+def test_the_variance_calibration_recovers_a_known_horizon_law():
+    """Covariance growing as t^2 and real errors as 40 t^1.5: the calibration chosen object-out is
+    40 x t^-0.5, each object's 90 % region then holds, and the coverage and NLL apply it per step."""
+    rng = np.random.default_rng(3)
+    groups = {f"obj{i}": _horizon_law_windows(rng, 40.0, -0.5) for i in range(4)}
+    choice = fit_variance_calibration(groups)
+    assert choice.calibration.exponent == -0.5 and choice.calibration.scale == pytest.approx(40.0, rel=0.05)
+    assert choice.in_band == choice.cells == 8
+    # the same figures whether the calibration is given or its factors per step are
+    d2, logdet = groups["obj0"][(200, 399)][0]
+    factors = choice.calibration.factors(len(d2))[1:]
+    assert window_coverage(d2, 0.9, choice.calibration) == window_coverage(d2, 0.9, factors)
+    assert window_nll(d2, logdet, choice.calibration) == pytest.approx(window_nll(d2, logdet, factors))
+    # calibrated, the 90 % region holds; one scale for every step leaves the early steps far too wide
+    cal = np.mean([window_coverage(d, 0.9, choice.calibration) for b in groups["obj1"].values() for d, _ in b])
+    assert cal == pytest.approx(0.9, abs=0.02)
+    one = fit_variance_scale([d for g in groups.values() for b in g.values() for d, _ in b])
+    nll = {name: np.median([window_nll(d, ld, c) for b in groups["obj1"].values() for d, ld in b])
+           for name, c in (("calibrated", choice.calibration), ("one scale", one))}
+    assert nll["calibrated"] < nll["one scale"] - 0.1
+    # one object alone leaves nothing out: one scale, the pooled 90 % region
+    alone = fit_variance_calibration({"obj0": groups["obj0"]})
+    assert alone.calibration == VarianceCalibration(fit_variance_scale([d for b in groups["obj0"].values()
+                                                                         for d, _ in b]), 0.0)
+
+
+def test_the_median_scale_is_not_pulled_by_one_object_unlike_the_rest():
+    """Four objects whose errors need a scale of 10 and one needing 400: fitted on all five, the
+    median of the objects' own scales stays near 10 where the pooled steps' would not."""
+    rng = np.random.default_rng(4)
+    groups = {f"obj{i}": _horizon_law_windows(rng, 10.0, 0.0, windows=6) for i in range(4)}
+    groups["odd"] = _horizon_law_windows(rng, 400.0, 0.0, windows=6)
+    choice = fit_variance_calibration(groups, exponents=(0.0,))
+    assert choice.estimator == "median" and choice.calibration.scale == pytest.approx(10.0, rel=0.15)
+    pooled = [c for c in choice.candidates if c[1] == "pooled"][0]
+    assert pooled[2] < choice.in_band  # the pooled scale keeps fewer objects' regions within the band
+    with pytest.raises(InputError, match="no scored rollout"):
+        fit_variance_calibration({"none": {(100, 199): [(np.full(5, np.nan), np.full(5, np.nan))]}})
+
+
 def test_train_stores_a_variance_scale_the_model_applies(rum_dir, tmp_path):
     f = str(rum_dir / "testpaths_cyl35_d_v0.pkl")
     out = tmp_path / "m.npz"
@@ -180,6 +249,14 @@ def test_train_stores_a_variance_scale_the_model_applies(rum_dir, tmp_path):
     raw = model.rollout_dist(starts, acts, raw=True).cov
     assert raw[:, -1].any()
     np.testing.assert_allclose(model.rollout_dist(starts, acts).cov, 2.5 * raw)
+    # with an exponent the covariance of step t is 2.5 * t^-0.5 times the raw one
+    assert main(["train", "nn", "--data", f, "--holdout-paths", "1,2,3,4,5", "--epochs", "1", "--ensemble", "2",
+                 "--hidden", "8", "--variance-scale", "2.5", "--variance-exponent", "-0.5", "--out", str(out)]) == 0
+    model = load_model(out)
+    assert model.variance_calibration == VarianceCalibration(2.5, -0.5)
+    raw = model.rollout_dist(starts, acts, raw=True).cov
+    t = np.maximum(np.arange(21), 1.0)
+    np.testing.assert_allclose(model.rollout_dist(starts, acts).cov, 2.5 * t[None, :, None, None] ** -0.5 * raw)
 
 
 def test_one_smoother_bridges_gaps_or_leaves_them_out():

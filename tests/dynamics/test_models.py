@@ -12,7 +12,7 @@ from handplan.data.paths import EvalPath, paths_from_file, smooth_positions
 from handplan.dynamics import LearnedModel, SimModel, TransitionModel, load_model
 from handplan.dynamics.nn import NNRegressor
 from handplan.dynamics.training import dataset_from_paths, train_model
-from handplan.dynamics.uncertainty import Capability, CapabilityError, RolloutDistribution, require
+from handplan.dynamics.uncertainty import Capability, CapabilityError, RolloutDistribution, VarianceCalibration, require
 from handplan.errors import InputError
 from handplan.layout import COLUMN_INDEX
 from model_files import damaged_copy  # noqa: E402  (tests/ is on sys.path)
@@ -546,6 +546,26 @@ def test_ensemble_rollout_distribution_is_its_members_spread_about_the_rollout(s
     assert loaded.variance_scale == 4.0
     np.testing.assert_allclose(loaded.rollout_dist(starts, acts, es).cov, 4.0 * dist.cov, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(loaded.rollout_dist(starts, acts, es, raw=True).cov, dist.cov, rtol=1e-9, atol=1e-12)
+    assert loaded.variance_calibration == VarianceCalibration(4.0, 0.0)  # a file with a scale only: every step alike
+    # a calibration a * t^b: the covariance of step t grows by t^b more than the raw one, the samples' spread by
+    # its square root about the same mean path, and the file keeps both
+    model.info.update(VarianceCalibration(4.0, 0.5).info())
+    try:
+        model.save(tmp_path / "horizon.npz")
+    finally:
+        del model.info["variance_scale"], model.info["variance_exponent"]
+    loaded = load_model(tmp_path / "horizon.npz")
+    assert loaded.variance_calibration == VarianceCalibration(4.0, 0.5)
+    cal = loaded.rollout_dist(starts, acts, es)
+    t = np.maximum(np.arange(31), 1.0)[None, :, None, None]
+    np.testing.assert_allclose(cal.cov, 4.0 * np.sqrt(t) * dist.cov, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(cal.mean, dist.mean)
+    means = dist.mean[..., k][:, None]
+    np.testing.assert_allclose(cal.samples - means, 2.0 * t[..., 0] ** 0.25 * (dist.samples - means),
+                               rtol=1e-9, atol=1e-9)
+    ratio = np.trace(cal.position_cov()[:, 1:], axis1=2, axis2=3) / np.trace(dist.position_cov()[:, 1:],
+                                                                            axis1=2, axis2=3)
+    np.testing.assert_allclose(ratio, np.broadcast_to(4.0 * np.sqrt(np.arange(1, 31)), ratio.shape), rtol=1e-9)
 
 
 def test_gp_rollout_distribution_moment_matches_from_the_one_step_variance(small_models, sim_paths):
@@ -657,6 +677,10 @@ def test_a_bad_stored_variance_scale_is_a_one_line_error(small_models, tmp_path)
     for bad in (0, -1.0, "wide", True):
         broken = _damaged(small_models["nn"], tmp_path, lambda h, a, v=bad: _set(h["info"], "variance_scale", v))
         with pytest.raises(InputError, match="info.variance_scale: expected a positive number"):
+            load_model(broken)
+    for bad in ("steep", True, None):
+        broken = _damaged(small_models["nn"], tmp_path, lambda h, a, v=bad: _set(h["info"], "variance_exponent", v))
+        with pytest.raises(InputError, match="info.variance_exponent: expected a finite number"):
             load_model(broken)
 
 

@@ -85,6 +85,38 @@ def test_the_belief_particles_are_the_members_rolled_out(small_ensemble):
     assert np.all(np.linalg.eigvalsh(cov) >= -1e-12) and np.trace(cov) > 0
 
 
+def test_the_belief_is_calibrated_as_the_models_rollout_distribution(small_ensemble):
+    """A calibration a * t^b in the model file: the belief's position covariance after t steps is
+    the model's `rollout_dist` one of step t, the calibration applied at that step; a collapse to the
+    mean (feedback) restarts the count."""
+    from handplan.dynamics import load_model
+    from handplan.dynamics.uncertainty import VarianceCalibration
+    from handplan.scenario_start import scenario_start
+
+    model = load_model(small_ensemble)
+    model.info.update(VarianceCalibration(30.0, -0.5).info())
+    sc = scenario_from_dict(SMALL, "<small>")
+    hand, first, start_row = scenario_start(sc)
+    actions = np.array([[1.0, -1.0]] * 6 + [[1.5, 0.0]] * 6)
+    dist = model.rollout_dist(start_row[None], actions[None], first[None])
+    adapter = BeliefAdapter(model)
+    ms = adapter.initial(hand, first, start_row)
+    for t, a in enumerate(actions, start=1):
+        ms, _ = adapter.step(ms, a)
+        np.testing.assert_allclose(adapter.position_cov(ms), dist.position_cov()[0, t], rtol=1e-7, atol=1e-12)
+    raw = model.rollout_dist(start_row[None], actions[None], first[None], raw=True).position_cov()[0, -1]
+    np.testing.assert_allclose(adapter.position_cov(ms), 30.0 * 12 ** -0.5 * raw, rtol=1e-7, atol=1e-12)
+    # collapsed after 4 steps: 2 steps later the spread is that of 2 steps from the mean, scaled as step 2
+    adapter = BeliefAdapter(model, feedback=4)
+    ms = adapter.initial(hand, first, start_row)
+    for a in actions[:6]:
+        ms, _ = adapter.step(ms, a)
+    assert ms[-1] == 2.0
+    p = adapter.particles(ms)[:, [adapter.ix, adapter.iy]]
+    dev = p - p.mean(axis=0)
+    np.testing.assert_allclose(adapter.position_cov(ms), 30.0 * 2 ** -0.5 * dev.T @ dev / 3)
+
+
 def test_a_robust_plan_keeps_its_bounds_and_is_the_belief_of_its_actions(small_ensemble):
     sc = scenario_from_dict({**SMALL, "planner": {**SMALL["planner"], "robust": {"collision": 0.05, "goal": 0.4}}},
                             "<small robust>")
