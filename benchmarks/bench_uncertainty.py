@@ -7,13 +7,19 @@ reference's buckets (100-199, 200-399; `--starts` rollouts per path and bucket).
 the share of real positions inside the predicted 50 % and 90 % position regions and the negative
 log-likelihood per step (`handplan.bench.evaluate`, `uncertainty=True`).
 
-Raw: the model's own covariance. Calibrated: one variance scale, fitted (the 90 % region holds,
-`fit_variance_scale`) on the other seven objects' folds only, applied to the held-out object's,
-so the calibrated figure is zero-shot too. The scale fitted on all eight folds is what a model
-trained on all eight objects stores (`info.variance_scale`).
+Per held-out object and bucket, three ways (the 50 % and 90 % coverage and the NLL median):
+- raw: the model's own covariance;
+- one scale: one variance scale fitted on the other seven objects' folds (the 90 % region holds on
+  their pooled steps, `fit_variance_scale`), as calibration was first done;
+- calibrated: `fit_variance_calibration` on the other seven objects' folds only: the covariance of
+  step t times a * t^b, b and the way a is fitted (pooled steps, or the median of the objects'
+  own scales) chosen by leaving one of those seven out in turn, so the held-out object never picks
+  anything and the figure stays zero-shot.
+Then every object's windows pooled, and the calibration fitted on all eight folds: what a model
+trained on all eight objects stores (`train --variance-scale A --variance-exponent B`).
 
     python benchmarks/bench_uncertainty.py --kind nn --starts 10
-    python benchmarks/bench_uncertainty.py --kind local-gp --starts 3
+    python benchmarks/bench_uncertainty.py --kind local-gp --starts 5
 """
 
 from __future__ import annotations
@@ -28,24 +34,37 @@ import numpy as np
 from handplan.bench import evaluate as ev
 from handplan.bench.anchors import REFERENCE_BUCKETS, bucket_label
 from handplan.data.paths import paths_from_file
-from handplan.dynamics.uncertainty import fit_variance_scale, window_coverage, window_nll
+from handplan.dynamics.uncertainty import (
+    COVERAGE_BAND,
+    fit_variance_calibration,
+    fit_variance_scale,
+    window_coverage,
+    window_nll,
+)
 from handplan.executor import get_executor
 
 BLUE = ("cyl30", "cyl35", "cyl45", "sqr30", "poly6", "poly10", "str40", "tri50")
 
 
-def window_scores(errors: ev.RolloutErrors, bucket, scale: float) -> np.ndarray:
-    """(W, 3) coverage 50 %, coverage 90 %, NLL of every window of `bucket`, covariances scaled."""
+def window_scores(errors: ev.RolloutErrors, bucket, scale) -> np.ndarray:
+    """(W, 3) coverage 50 %, coverage 90 %, NLL of every window of `bucket`, covariances scaled (a
+    number or a `VarianceCalibration`)."""
     return np.array([[window_coverage(d, 0.5, scale), window_coverage(d, 0.9, scale), window_nll(d, ld, scale)]
-                     for d, ld in zip(errors.bucket_d2.get(bucket, []), errors.bucket_logdet.get(bucket, []))])
+                     for d, ld in zip(errors.bucket_d2.get(bucket, []), errors.bucket_logdet.get(bucket, []))]
+                    ).reshape(-1, 3)
 
 
-def table(title: str, rows_by_bucket: dict) -> None:
-    print(f"  {title}")
-    for b, rows in rows_by_bucket.items():
-        rows = np.vstack(rows)
-        print(f"    {bucket_label(b):>8}: coverage 50 % {np.nanmean(rows[:, 0]):.2f}, 90 % {np.nanmean(rows[:, 1]):.2f}, "
-              f"NLL median {np.nanmedian(rows[:, 2]):.2f} nats/step ({len(rows)} windows)")
+def cell(rows: np.ndarray) -> str:
+    """'c50 c90 NLL' of a bucket's windows, the 90 % figure starred outside the band."""
+    if not len(rows):
+        return f"{'-':>4} {'-':>5} {'-':>8}"
+    c90 = np.nanmean(rows[:, 1])
+    flag = " " if COVERAGE_BAND[0] <= c90 <= COVERAGE_BAND[1] else "*"
+    return f"{np.nanmean(rows[:, 0]):.2f} {c90:.3f}{flag}{np.nanmedian(rows[:, 2]):8.2f}"
+
+
+def in_band(rows: np.ndarray) -> bool:
+    return bool(len(rows)) and COVERAGE_BAND[0] <= np.nanmean(rows[:, 1]) <= COVERAGE_BAND[1]
 
 
 def main() -> None:
@@ -56,7 +75,7 @@ def main() -> None:
     ap.add_argument("--starts", type=int, default=10, help="rollouts per path and bucket")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--json", metavar="FILE", help="also write the scales and every window's d2 and log det here")
+    ap.add_argument("--json", metavar="FILE", help="also write the calibrations and the per-object scores here")
     args = ap.parse_args()
 
     objects = args.objects.split(",")
@@ -73,22 +92,48 @@ def main() -> None:
           f"and bucket; wall {time.perf_counter() - t0:.0f} s; training {results[tasks[0]].choices}")
     print("  RMSE median (mm): " + "; ".join(
         f"{o} " + "/".join(f"{v:.2f}" for v in e.bucket_median().values()) for o, e in errs.items()))
-    windows = {o: [d for b in REFERENCE_BUCKETS for d in e.bucket_d2.get(tuple(b), [])] for o, e in errs.items()}
-    scales = {o: fit_variance_scale([d for other, ws in windows.items() if other != o for d in ws]) for o in objects}
-    everything = fit_variance_scale([d for ws in windows.values() for d in ws])
-    raw = {tuple(b): [window_scores(errs[o], tuple(b), 1.0) for o in objects] for b in REFERENCE_BUCKETS}
-    cal = {tuple(b): [window_scores(errs[o], tuple(b), scales[o]) for o in objects] for b in REFERENCE_BUCKETS}
-    table("raw (the model's own covariance)", raw)
-    table("calibrated (one variance scale per fold, fitted on the other seven objects)", cal)
-    print("  scales fitted leave-one-object-out: " + ", ".join(f"{o} {s:.3g}" for o, s in scales.items()))
-    print(f"  scale fitted on all eight objects' folds: {everything:.4g}")
+    buckets = [tuple(b) for b in REFERENCE_BUCKETS]
+    windows = {o: e.calibration_windows() for o, e in errs.items()}
+    one = {o: fit_variance_scale([d for other, e in errs.items() if other != o for b in buckets
+                                  for d in e.bucket_d2.get(b, [])]) for o in objects}
+    chosen = {o: fit_variance_calibration({other: w for other, w in windows.items() if other != o}) for o in objects}
+    ways = {"raw": {o: 1.0 for o in objects}, "one scale": one,
+            "calibrated": {o: c.calibration for o, c in chosen.items()}}
+    scores = {way: {o: {b: window_scores(errs[o], b, sc[o]) for b in buckets} for o in objects}
+              for way, sc in ways.items()}
+    labels = [bucket_label(b) for b in buckets]
+    print(f"\n  per held-out object: coverage of the 50 % and 90 % regions, NLL median (nats/step); "
+          f"* 90 % outside {COVERAGE_BAND[0]:.0%}-{COVERAGE_BAND[1]:.0%}")
+    print(f"  {'object':7} {'bucket':>8} | {'raw':^20} | {'one scale':^20} | {'calibrated':^20} | "
+          "calibration (a x t^b; how a was fitted)")
+    for o in objects:
+        for n, b in enumerate(buckets):
+            form = f"{chosen[o].calibration} ({chosen[o].estimator})" if n == 0 else ""
+            print(f"  {o if n == 0 else '':7} {labels[n]:>8} | " + " | ".join(cell(scores[w][o][b]) for w in ways)
+                  + f" | {form}")
+    for n, b in enumerate(buckets):
+        print(f"  {'pooled' if n == 0 else '':7} {labels[n]:>8} | "
+              + " | ".join(cell(np.vstack([scores[w][o][b] for o in objects])) for w in ways))
+    for w in ways:
+        held = [o for o in objects if all(in_band(scores[w][o][b]) for b in buckets)]
+        print(f"  {w}: the 90 % region within {COVERAGE_BAND[0]:.0%}-{COVERAGE_BAND[1]:.0%} in both buckets on "
+              f"{len(held)} of {len(objects)} objects ({', '.join(held) or 'none'})")
+    print("  one scale fitted leave-one-object-out: " + ", ".join(f"{o} {s:.4g}" for o, s in one.items()))
+    everything = fit_variance_calibration(windows)
+    one_all = fit_variance_scale([d for e in errs.values() for b in buckets for d in e.bucket_d2.get(b, [])])
+    print(f"  fitted on all {len(objects)} objects' folds: one scale {one_all:.4g}; calibration "
+          f"{everything.calibration} ({everything.estimator}; leave-one-object-out within 85-95 % "
+          f"on {everything.in_band} of {everything.cells} object buckets, NLL {everything.nll:.2f})")
+    print("  candidates (b, estimator: object buckets within the band left out in turn, mean NLL): "
+          + "; ".join(f"{b:g} {est} {held} {nll:.2f}" for b, est, held, nll in everything.candidates))
     if args.json:
         Path(args.json).write_text(json.dumps({
-            "kind": args.kind, "starts": args.starts, "scales": scales, "scale_all": everything,
-            "d2": {o: [d.tolist() for d in ws] for o, ws in windows.items()},
-            "logdet": {o: [ld.tolist() for b in REFERENCE_BUCKETS for ld in e.bucket_logdet.get(tuple(b), [])]
-                       for o, e in errs.items()}}))
-
+            "kind": args.kind, "starts": args.starts,
+            "one_scale": one, "calibrated": {o: c.summary() for o, c in chosen.items()},
+            "all_objects": everything.summary(),
+            "scores": {w: {o: {bucket_label(b): np.nanmean(v, axis=0).tolist() if len(v) else None
+                               for b, v in per.items()} for o, per in ws.items()} for w, ws in scores.items()}},
+            indent=1))
 
 if __name__ == "__main__":
     main()

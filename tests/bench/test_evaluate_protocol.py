@@ -112,6 +112,23 @@ def test_leave_one_object_out_never_tests_on_what_it_trained_on(rum_dir, tmp_pat
     assert all(float(r["ratio_200-399"]) > 0 for r in rows)
 
 
+def test_leave_one_object_out_with_uncertainty_prints_the_calibration_it_fits(rum_dir, capsys):
+    """The calibration a model of these objects would store, chosen object-out over their folds: the
+    text names the form and the train flags, the JSON holds what `fit_variance_calibration` chose."""
+    files = [str(rum_dir / f"testpaths_{o}_d_v0.pkl") for o in ("cyl30", "cyl35", "poly10")]
+    args = ["evaluate", "--cv", "leave-one-object-out", "--kind", "nn", "--ensemble", "2", "--epochs", "2",
+            "--paths", *files, "--horizons", "10", "--buckets", "100-150", "--starts", "3",
+            "--uncertainty"]
+    assert main([*args, "--json"]) == 0
+    fitted = json.loads(capsys.readouterr().out)["variance_scale"]
+    assert fitted["estimator"] in ("pooled", "median") and fitted["cells"] == 3 and 0 <= fitted["in_band"] <= 3
+    assert fitted["fitted"] == fitted["variance_scale"] > 0 and np.isfinite(fitted["variance_exponent"])
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "variance calibration fitted on every held-out object" in text
+    assert f"train --variance-scale {fitted['fitted']:.4g}" in text
+
+
 def test_bad_protocol_arguments_are_one_line(rum_dir, tmp_path, capsys):
     f = str(rum_dir / "testpaths_cyl35_d_v0.pkl")
     red = str(rum_dir / "testpaths_cyl35_red_d_v0.pkl")
