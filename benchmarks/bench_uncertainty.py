@@ -35,7 +35,9 @@ from handplan.bench import evaluate as ev
 from handplan.bench.anchors import REFERENCE_BUCKETS, bucket_label
 from handplan.data.paths import paths_from_file
 from handplan.dynamics.uncertainty import (
+    CALIBRATION_EXPONENTS,
     COVERAGE_BAND,
+    chi2_2,
     fit_variance_calibration,
     fit_variance_scale,
     window_coverage,
@@ -65,6 +67,48 @@ def cell(rows: np.ndarray) -> str:
 
 def in_band(rows: np.ndarray) -> bool:
     return bool(len(rows)) and COVERAGE_BAND[0] <= np.nanmean(rows[:, 1]) <= COVERAGE_BAND[1]
+
+
+def feasible_scales(errs: dict, exponent: float, buckets, grid: np.ndarray) -> dict:
+    """Per object, the scales a of `grid` under which a * t^`exponent` puts its 90 % coverage within
+    the band in every bucket: what the object's own data would allow (an oracle, not a calibration)."""
+    out = {}
+    for o, e in errs.items():
+        ok = np.ones(len(grid), bool)
+        for b in buckets:
+            d2s = [np.asarray(d, float) for d in e.bucket_d2.get(b, [])]
+            if not d2s:
+                continue
+            norm = [d[~np.isnan(d)] / np.arange(1, len(d) + 1)[~np.isnan(d)] ** exponent for d in d2s]
+            norm = [x for x in norm if len(x)]
+            cover = np.array([np.mean([np.mean(x / a <= chi2_2(0.9)) for x in norm]) for a in grid])
+            ok &= (COVERAGE_BAND[0] <= cover) & (cover <= COVERAGE_BAND[1])
+        out[o] = grid[ok]
+    return out
+
+
+def print_feasibility(errs: dict, buckets, exponents=CALIBRATION_EXPONENTS) -> None:
+    """Whether any a * t^b (b of `exponents`, a on a fine log grid) could hold every object's 90 %
+    region within the band, even chosen with the objects' own data."""
+    print(f"  oracle check: the scales a under which a * t^b holds the 90 % region within "
+          f"{COVERAGE_BAND[0]:.0%}-{COVERAGE_BAND[1]:.0%} in both buckets, per object (its own data choosing)")
+    for b in exponents:
+        lo, hi = np.inf, 0.0
+        for e in errs.values():
+            for d2s in e.bucket_d2.values():
+                for d in d2s:
+                    x = np.asarray(d, float)
+                    x = x[np.isfinite(x)] / np.arange(1, len(d) + 1)[np.isfinite(x)] ** b
+                    if len(x):
+                        lo, hi = min(lo, np.quantile(x, 0.5)), max(hi, np.quantile(x, 0.99))
+        grid = np.geomspace(lo / chi2_2(0.9), hi / chi2_2(0.9), 120)
+        per = feasible_scales(errs, b, buckets, grid)
+        ranges = {o: (f"{a.min():.3g}-{a.max():.3g}" if len(a) else "none") for o, a in per.items()}
+        some = [a for a in per.values() if len(a)]
+        common = bool(some) and bool(set.intersection(*(set(a.tolist()) for a in some)))
+        print(f"    b = {b:g}: " + ", ".join(f"{o} {r}" for o, r in ranges.items())
+              + f"; one a for every object: {'yes' if common and len(some) == len(per) else 'no'}"
+              + ("" if len(some) == len(per) else f", for the {len(some)} with a range: {'yes' if common else 'no'}"))
 
 
 def main() -> None:
@@ -126,6 +170,7 @@ def main() -> None:
           f"on {everything.in_band} of {everything.cells} object buckets, NLL {everything.nll:.2f})")
     print("  candidates (b, estimator: object buckets within the band left out in turn, mean NLL): "
           + "; ".join(f"{b:g} {est} {held} {nll:.2f}" for b, est, held, nll in everything.candidates))
+    print_feasibility(errs, buckets)
     if args.json:
         Path(args.json).write_text(json.dumps({
             "kind": args.kind, "starts": args.starts,
