@@ -337,16 +337,17 @@ def _fit_scale(groups: Sequence[_Group], exponent: float, estimator: str, level:
 def fit_variance_calibration(groups: Mapping[str, Mapping], level: float = 0.9,
                              exponents: Sequence[float] = CALIBRATION_EXPONENTS,
                              estimators: Sequence[str] = CALIBRATION_ESTIMATORS,
-                             band: tuple = COVERAGE_BAND) -> CalibrationChoice:
+                             band: tuple = COVERAGE_BAND, tolerance: int = 1) -> CalibrationChoice:
     """The calibration a * t^b of the windows of `groups` ({object: {bucket: [(d2, logdet), ...]}},
     each window's arrays over its steps 1..n, NaN not scored), chosen leave-one-group-out.
 
     Every candidate (b of `exponents`, and a fitted by an estimator of `estimators`: "pooled", the
     `level` share of all the groups' steps inside the region, or "median", the median over the
     groups of each group's own scale, which one group unlike the rest does not pull) is fitted on
-    all groups but one and scored on that one, each group in turn: the candidate keeping the most
-    (group, bucket) cells' `level` coverage within `band` wins, then the lowest NLL. Its a is then
-    fitted on every group. The scored group never picks its own calibration: to calibrate object X
+    all groups but one and scored on that one, each group in turn. Among the candidates keeping
+    within `tolerance` of the most (group, bucket) cells' `level` coverage within `band`, the one
+    of the lowest NLL wins (one cell more or less is within the noise of a few objects; the NLL
+    then tells apart forms the coverage cannot). Its a is then fitted on every group. The scored group never picks its own calibration: to calibrate object X
     zero-shot, call this without X. With a single group there is nothing to leave out: one scale,
     pooled (b = 0)."""
     gs = {name: _Group.of(buckets) for name, buckets in groups.items()}
@@ -368,6 +369,7 @@ def fit_variance_calibration(groups: Mapping[str, Mapping], level: float = 0.9,
                 held += h
                 nlls.append(nll)
             rows.append((float(b), est, held, float(np.mean(nlls))))
-    b, est, held, nll = min(rows, key=lambda r: (-r[2], r[3]))
+    most = max(r[2] for r in rows)
+    b, est, held, nll = min((r for r in rows if r[2] >= most - tolerance), key=lambda r: (r[3], -r[2]))
     cal = VarianceCalibration(_fit_scale(list(gs.values()), b, est, level), b)
     return CalibrationChoice(cal, est, held, sum(g.cells for g in gs.values()), nll, tuple(rows))
