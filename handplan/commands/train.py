@@ -23,7 +23,7 @@ examples:
       --holdout-paths 2 --ensemble 5 --out models/cyl35_real_nn.npz
   handplan train gp --data data/cyl35.npz --out models/cyl35_gp.npz --json
   handplan train nn --data V/testpaths_*_d_v0.pkl --variance-scale 2.5 --out models/blue_nn.npz
-  handplan train nn --data V/testpaths_*_d_v0.pkl --variance-scale 2849 --variance-exponent -0.25 \
+  handplan train nn --data V/testpaths_*_d_v0.pkl --variance-scale 8529 --variance-exponent -0.5 \
       --out models/blue_nn.npz
   handplan train knn --data data/sqr30.npz --features x,y,angle,load1,load2 --out models/sqr30_knn.npz
   handplan train nn --object-features --object cyl45 --data V/testpaths_cyl30_d_v0.pkl \\
