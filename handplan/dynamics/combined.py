@@ -34,8 +34,7 @@ def member_subset(model: LearnedModel, members: Sequence[int]) -> LearnedModel:
     idx = [int(m) for m in members]
     if not idx or min(idx) < 0 or max(idx) >= reg.ensemble or len(set(idx)) != len(idx):
         raise InputError("members", None, f"expected distinct member indices in 0..{reg.ensemble - 1}, got {idx}")
-    arrays = {f"W{i}": W[idx] for i, W in enumerate(reg._W, start=1)}
-    arrays.update({f"b{i}": b[idx] for i, b in enumerate(reg._b, start=1)})
+    arrays = {name: a[idx] for name, a in reg.arrays().items()}
     config = dict(reg.config(), ensemble=len(idx))
     return LearnedModel(NNRegressor.from_saved(config, arrays), model.features, model.context, dict(model.norm),
                         dict(model.info), layout=model.layout)
@@ -55,8 +54,9 @@ def joined_ensemble(models: Sequence[LearnedModel], info: dict | None = None) ->
         if not same or m.object_features:
             raise InputError(f"models[{i}]", None, "joined models must share features, context, hand and hidden "
                                                    "sizes, with no object inputs")
-    weights: list[list[np.ndarray]] = [[] for _ in regs[-1]._W]
-    biases: list[list[np.ndarray]] = [[] for _ in regs[-1]._b]
+    layers = len(regs[-1].hidden) + 1
+    weights: list[list[np.ndarray]] = [[] for _ in range(layers)]
+    biases: list[list[np.ndarray]] = [[] for _ in range(layers)]
     for m, reg in zip(models, regs):
         W, b = _in_normalisation(m, reg, base.norm)
         for layer in range(len(W)):
@@ -85,8 +85,10 @@ def _in_normalisation(model: LearnedModel, reg: NNRegressor, norm: dict) -> tupl
     normalisation instead of `model`'s: x_own = x * (s / s_own) + (m - m_own) / s_own on the way in,
     y = y_own * (t_own / t) + (n_own - n) / t on the way out."""
     own = model.norm
-    W = [w.copy() for w in reg._W]
-    b = [v.copy() for v in reg._b]
+    arrays = reg.arrays()  # copies
+    layers = len(reg.hidden) + 1
+    W = [arrays[f"W{i}"] for i in range(1, layers + 1)]
+    b = [arrays[f"b{i}"] for i in range(1, layers + 1)]
     shift = (norm["x_mean"] - own["x_mean"]) / own["x_std"]
     b[0] = b[0] + np.einsum("i,mio->mo", shift, W[0])
     W[0] = W[0] * (norm["x_std"] / own["x_std"])[None, :, None]
