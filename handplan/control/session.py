@@ -172,16 +172,11 @@ def _make(kind: str, model, reference: Reference, scenario, gate, opts: dict):
         if unknown:
             raise InputError("controller.options", ", ".join(sorted(unknown)),
                              "unknown carrot option; expected paced, spread or clearance")
-        spread = opts.get("spread", 0.0)
-        if isinstance(spread, bool) or not isinstance(spread, (int, float)) or not 0.0 <= spread <= 1e3:
-            raise InputError("controller.options", "spread", f"expected a weight in [0, 1000], got {spread!r}")
-        clearance = opts.get("clearance", 0.0)
-        if isinstance(clearance, bool) or not isinstance(clearance, (int, float)) or not 0.0 <= clearance <= 50:
-            raise InputError("controller.options", "clearance", f"expected a distance in [0, 50] mm, got "
-                                                                f"{clearance!r}")
         return CarrotController(StepPredictor(model), reference, lookahead=cs.lookahead, gate=gate, goal=scenario.goal,
-                                paced=bool(opts.get("paced", True)), spread=float(spread),
-                                clearance=float(clearance), profile=scenario.profile(), obstacles=scenario.obstacles)
+                                paced=bool(opts.get("paced", True)),
+                                spread=_carrot_number(opts, "spread", 1e3, "a weight"),
+                                clearance=_carrot_number(opts, "clearance", 50.0, "a distance (mm)"),
+                                profile=scenario.profile(), obstacles=scenario.obstacles)
     if kind == "mpc":
         return MPCController(model, reference, horizon=cs.horizon, gate=gate, goal=scenario.goal,
                              lookahead=cs.lookahead, **opts)
@@ -190,6 +185,14 @@ def _make(kind: str, model, reference: Reference, scenario, gate, opts: dict):
     if kind == "open-loop":
         return OpenLoopController(reference)
     raise InputError("controller", None, f"unknown controller {kind!r}; expected one of {', '.join(CONTROLLERS)}")
+
+
+def _carrot_number(opts: dict, key: str, most: float, what: str) -> float:
+    """The carrot's option `key`: a number in [0, most], 0 when not given."""
+    value = opts.get(key, 0.0)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= most:
+        raise InputError("controller.options", key, f"expected {what} in [0, {most:g}], got {value!r}")
+    return float(value)
 
 
 def start_from_grasp(hand, scenario):
