@@ -488,7 +488,7 @@ class NNRegressor:
         product summing the members, whose matrices are divided by M), in
         `inference_dtype(1)`: float32 by default (`float32_min_rows=1`; its weights
         held as contiguous float32 copies; half the bytes read per call)."""
-        dtype = _F32 if self.float32_min_rows == 1 else _F64
+        dtype = self.inference_dtype(1)
         xa, layers, flat, out_w, zero = self._stacked_one_buffers(dtype)
         xa[:-1] = x
         for Wa, h, out, a in layers:
