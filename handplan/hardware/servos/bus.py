@@ -325,16 +325,22 @@ class ServoBus:
 
     def ping(self, servo_id: int) -> int:
         """The servo's model number (CommunicationError when it does not answer)."""
+        data = self._bare("ping", protocol.PING, servo_id, reply_length=3, timeout=14)
+        return data[0] | data[1] << 8
+
+    def _bare(self, operation: str, instruction: int, servo_id: int, reply_length: int, timeout: int):
+        """Send `instruction` with no parameters to one servo; its reply's data, its status checked
+        (a hardware error alert is not a refusal here)."""
         def send(_):
             packet = [0] * 10
-            packet[protocol.ID_INDEX], packet[5], packet[6], packet[7] = servo_id, 3, 0, protocol.PING
+            packet[protocol.ID_INDEX], packet[5], packet[6], packet[7] = servo_id, 3, 0, instruction
             result = self._ph.txPacket(self._port, packet)
-            self._port.setPacketTimeout(14)
+            self._port.setPacketTimeout(timeout)
             return result
 
-        error, data = self._transact("ping", servo_id, {servo_id: 3}, send)[servo_id]
-        self._check(servo_id, "ping", error, check_alert=False)
-        return data[0] | data[1] << 8
+        error, data = self._transact(operation, servo_id, {servo_id: reply_length}, send)[servo_id]
+        self._check(servo_id, operation, error, check_alert=False)
+        return data
 
     def read(self, servo_id: int, name: str, *, check_alert: bool = True) -> int:
         return self.read_block(servo_id, name, name, check_alert=check_alert)[name]
@@ -408,15 +414,7 @@ class ServoBus:
 
     def reboot(self, servo_id: int) -> None:
         """Reboot a servo (clears a hardware error; torque comes back off)."""
-        def send(_):
-            packet = [0] * 10
-            packet[protocol.ID_INDEX], packet[5], packet[6], packet[7] = servo_id, 3, 0, protocol.REBOOT
-            result = self._ph.txPacket(self._port, packet)
-            self._port.setPacketTimeout(11)
-            return result
-
-        error, _ = self._transact("reboot", servo_id, {servo_id: 0}, send)[servo_id]
-        self._check(servo_id, "reboot", error, check_alert=False)
+        self._bare("reboot", protocol.REBOOT, servo_id, reply_length=0, timeout=11)
 
     def torque_off(self, ids) -> list[int]:
         """Release torque on `ids` whatever state the bus is in; never raises.
