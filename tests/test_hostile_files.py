@@ -18,7 +18,7 @@ from numpy._core import multiarray
 from handplan.data.safe_pickle import PickleLimits, load_pickle
 from handplan.errors import InputError, UnsafePickleError
 from cli_runs import run_cli  # noqa: E402  (tests/ is on sys.path)
-from model_files import damaged_copy  # noqa: E402
+from model_files import damaged_copies, damaged_copy  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -223,11 +223,8 @@ def test_truncated_and_bit_flipped_real_file(rum_dir, tmp_path):
     path = tmp_path / "testpaths_cyl35_d_v0.pkl"
     from handplan.data.rum import read_validation_paths
 
-    for trial in range(60):
-        damaged = bytearray(data[: int(rng.integers(1, len(data)))] if trial % 2 else data)
-        for pos in rng.integers(0, len(damaged), size=3):
-            damaged[pos] ^= 1 << int(rng.integers(0, 8))
-        path.write_bytes(bytes(damaged))
+    for damaged in damaged_copies(data, rng, 60, truncated=lambda trial: trial % 2 == 1, flips=3):
+        path.write_bytes(damaged)
         try:
             read_validation_paths(path)
         except InputError as exc:
@@ -415,11 +412,8 @@ def test_dataset_files_truncated_or_bit_flipped(tmp_path):
     good.save(tmp_path / "good.npz")
     data = (tmp_path / "good.npz").read_bytes()
     path = tmp_path / "fuzzed.npz"
-    for trial in range(80):
-        damaged = bytearray(data[: int(rng.integers(1, len(data)))] if trial % 4 == 0 else data)
-        for pos in rng.integers(0, len(damaged), size=2):
-            damaged[pos] ^= 1 << int(rng.integers(0, 8))
-        path.write_bytes(bytes(damaged))
+    for damaged in damaged_copies(data, rng, 80, truncated=lambda trial: trial % 4 == 0, flips=2):
+        path.write_bytes(damaged)
         try:
             load_any(path)
         except InputError as exc:

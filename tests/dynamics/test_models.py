@@ -15,7 +15,7 @@ from handplan.dynamics.training import dataset_from_paths, train_model
 from handplan.dynamics.uncertainty import Capability, CapabilityError, RolloutDistribution, VarianceCalibration, require
 from handplan.errors import InputError
 from handplan.layout import COLUMN_INDEX
-from model_files import damaged_copy  # noqa: E402  (tests/ is on sys.path)
+from model_files import damaged_copies, damaged_copy  # noqa: E402  (tests/ is on sys.path)
 
 # small models (the NN 2 x 64, not the reference's 2 x 200; the GPs with fewer neighbours and hyperparameter
 # neighbourhoods): the same code, fitted in a second instead of 30. `models`' tests check shapes, files and NaN
@@ -351,11 +351,8 @@ def test_model_files_truncated_or_bit_flipped(models, tmp_path):
     rng = np.random.default_rng(5)
     path = tmp_path / "fuzzed.npz"
     loaded = 0
-    for trial in range(80):
-        damaged = bytearray(data[: int(rng.integers(1, len(data)))] if trial % 4 == 0 else data)
-        for pos in rng.integers(0, len(damaged), size=2):
-            damaged[pos] ^= 1 << int(rng.integers(0, 8))
-        path.write_bytes(bytes(damaged))
+    for damaged in damaged_copies(data, rng, 80, truncated=lambda trial: trial % 4 == 0, flips=2):
+        path.write_bytes(damaged)
         try:
             model = load_model(path)
         except InputError as exc:
