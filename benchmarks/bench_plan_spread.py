@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from handplan.bench.drop_prone import DropProneConfig, benchmark_scenario, ensemble_for, gate_for, make_plans
+from handplan.bench.drop_prone import DEFAULT_ROBUST, DropProneConfig, benchmark_scenario, ensemble_for, gate_for, make_plans
 from handplan.dynamics.loading import load_model
 from handplan.errors import InputError
 from handplan.geometry import CollisionChecker
@@ -45,8 +45,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     ap.add_argument("scenario", help="a drop-prone scenario's name, e.g. cyl35_over_post")
-    ap.add_argument("--window", type=int, default=20, help="steps per spread (default 20, the robust rows' "
-                                                           "feedback)")
+    ap.add_argument("--window", type=int, default=DEFAULT_ROBUST.feedback,
+                    help=f"steps per spread (default {DEFAULT_ROBUST.feedback}, the robust rows' "
+                         "feedback)")
     ap.add_argument("--seed", type=int, default=0, help="the mean plan's seed (default 0)")
     ap.add_argument("--cache", type=Path, default=CACHE, help=f"models and gates (default {CACHE})")
     args = ap.parse_args(argv)

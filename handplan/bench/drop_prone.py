@@ -42,6 +42,7 @@ from handplan import stopping
 from handplan.bench.compare import run_compare
 from handplan.bench.evaluate import rollout_errors
 from handplan.collection.sim import CollectionConfig, collect, replay_paths, validation_action_sequences
+from handplan.control.metrics import distance_to_polyline
 from handplan.control.session import perturbed_hand
 from handplan.data.dataset import Dataset
 from handplan.data.paths import EvalPath
@@ -56,7 +57,8 @@ from handplan.scenario import GateSpec, RobustSpec
 from handplan.sim.hand_params import load_hand
 
 __all__ = ["Row", "ROWS", "DropProneConfig", "DEFAULT_ROBUST", "benchmark_scenario", "ensemble_for", "gate_for",
-           "make_plans", "plan_task", "run_cell", "summarize", "format_table", "format_cells"]
+           "make_plans", "plan_task", "run_cell", "summarize", "format_table", "format_cells", "tracking_deviation",
+           "plan_spread", "fit_feedback"]
 
 
 @dataclass(frozen=True)
@@ -77,11 +79,13 @@ ROWS = (
 )
 
 #: the robust planner's bounds: at most 5 % P(touch) per state, 90 % P(goal), the belief restarting
-#: from its mean every 20 steps (the tracker sees the object). No bound on P(drop): the gate's P(fail)
+#: from its mean every 9 steps (the tracker sees the object: `fit_feedback` over the carrot's closed-loop
+#: deviations from mean plans of 17 scenarios on perturbed hands, `benchmarks/bench_feedback.py`; 8-15
+#: with each object's scenarios left out; 20 before, which was 2-4 times too wide). No bound on P(drop): the gate's P(fail)
 #: is a classifier's trained on balanced data (as many failing rows as others), not a per-step
 #: probability, and multiplied along a plan it sank P(no drop) to 0.70 within the first 71 steps from
 #: the grasp (cyl35_open_high; no plan found in 30 s with `drop: 0.3`)
-DEFAULT_ROBUST = RobustSpec(collision=0.05, goal=0.9, drop=None, feedback=20)
+DEFAULT_ROBUST = RobustSpec(collision=0.05, goal=0.9, drop=None, feedback=9)
 
 
 @dataclass(frozen=True)
@@ -293,3 +297,39 @@ def format_cells(cells: list[dict], rows=ROWS) -> str:
                 if r.label in cs else "-" for r in rows]
         lines.append(f"| {n} | " + " | ".join(vals) + " |")
     return "\n".join(lines) + "\n"
+
+
+#: the share of the tracked positions the belief's region should hold (the chance constraint's scale)
+FEEDBACK_QUANTILE = 0.9
+#: the 1-D normal quantile of that two-sided region (1.645 standard deviations)
+FEEDBACK_Z = 1.6449
+
+
+def tracking_deviation(tracks, plan, quantile: float = FEEDBACK_QUANTILE) -> float:
+    """The `quantile` of the distance (mm) from every tracked position of `tracks` (runs' (n, 2)
+    positions) to the plan's path: how far off the plan the tracker lets the object go."""
+    d = np.concatenate([distance_to_polyline(np.asarray(t, dtype=float)[:, :2], plan.positions) for t in tracks])
+    return float(np.quantile(d[np.isfinite(d)], quantile))
+
+
+def plan_spread(model, plan, horizon: int = 30, every: int = 5) -> np.ndarray:
+    """(horizon + 1,) the model's calibrated position spread after L = 0..horizon steps along the plan:
+    FEEDBACK_Z times the per-axis RMS standard deviation of `rollout_dist` from the plan's state at
+    every `every`-th step under the plan's actions, the median over those starts (mm). What the
+    robust planner's belief holds `L` steps after it last restarted from its mean."""
+    starts = np.arange(0, len(plan.actions) - horizon, every)
+    if not len(starts):
+        raise InputError("plan", None, f"expected a plan of more than {horizon} steps, got {len(plan.actions)}")
+    actions = np.stack([plan.actions[i:i + horizon] for i in starts])
+    cov = model.rollout_dist(plan.states[starts], actions).cov[:, :, :2, :2]
+    return FEEDBACK_Z * np.sqrt(np.median(np.trace(cov, axis1=2, axis2=3) / 2.0, axis=0))
+
+
+def fit_feedback(measured: list[tuple[float, np.ndarray]]) -> int:
+    """The restart interval L (steps, >= 1) whose spread matches the tracking deviations: of
+    (deviation, `plan_spread`) pairs, the L with the mean log ratio spread / deviation nearest 0 (one L
+    for every plan: the tracker's and the model's, not the task's)."""
+    if not measured:
+        raise InputError("feedback", None, "expected at least one measured plan")
+    logs = np.array([np.log(np.maximum(s[1:], 1e-9) / max(d, 1e-9)) for d, s in measured])
+    return int(np.argmin(np.abs(logs.mean(axis=0)))) + 1

@@ -5,8 +5,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from handplan.bench.drop_prone import (ROWS, DropProneConfig, benchmark_scenario, ensemble_for, format_cells,
-                                       format_table, gate_for, make_plans, run_cell, summarize)
+from handplan.bench.drop_prone import (DEFAULT_ROBUST, ROWS, DropProneConfig, benchmark_scenario, ensemble_for,
+                                       fit_feedback, format_cells, format_table, gate_for, make_plans, plan_spread,
+                                       run_cell, summarize, tracking_deviation)
+from handplan.errors import InputError
 from handplan.dynamics import load_model
 from handplan.failure import FailureGate
 from handplan.planners import load_plan, plan
@@ -63,7 +65,7 @@ def test_the_cell_runner_on_one_trial(tiny):
         plans = make_plans(sc, row.plan, 1, plan_time=2.0)
         assert len(plans) == 1 and plans[0].steps > 0
         if row.plan == "robust":
-            assert plans[0].stats["belief"]["bounds"]["feedback"] == 20
+            assert plans[0].stats["belief"]["bounds"]["feedback"] == DEFAULT_ROBUST.feedback
         cell = run_cell(sc, row, plans, trials=1, hand_noise=0.05)
         assert cell["runs"] == 1 and cell["row"] == row.label and cell["scenario"] == sc.name
         assert 0 <= cell["success"] <= cell["reached"] <= 1
@@ -91,3 +93,33 @@ def test_a_plan_through_the_gate_multiplies_its_per_step_drop_probability(tiny, 
     back = load_plan(tmp_path / "plan.json")
     np.testing.assert_allclose(back.p_drop, p.p_drop)
     assert back.summary()["p_drop_total"] == pytest.approx(p.p_drop_total, abs=1e-6)
+
+
+def test_the_feedback_fit_matches_spread_to_tracking_deviation(tiny):
+    _, model, gate = tiny
+    sc = benchmark_scenario(load_scenario(DROP_PRONE_DIR / "cyl35_deep_pocket.yaml"), model, gate)
+    (p,) = make_plans(sc, "mean", 1, plan_time=2.0)
+    # the tracking deviation: a straight plan and runs 0.3 and 0.6 mm beside it
+    line = p.states[:11].copy()
+    line[:, 0], line[:, 1] = np.linspace(0.0, 10.0, 11), 90.0
+    straight = dataclasses.replace(p, states=line, actions=p.actions[:10], durations=p.durations[:10])
+    x = np.linspace(1.0, 9.0, 50)
+    beside = [np.column_stack([x, np.full(50, 90.3)]), np.column_stack([x, np.full(50, 89.4)])]
+    assert tracking_deviation(beside, straight) == pytest.approx(0.6)
+    assert tracking_deviation(beside[:1], straight) == pytest.approx(0.3)
+    # the spread along the plan: none at L = 0, and the square root of the variance scale
+    if p.steps <= 10:
+        pytest.skip(f"the tiny model's plan is {p.steps} steps, too short for a 10-step spread")
+    m = load_model(model)
+    spread = plan_spread(m, p, horizon=10, every=3)
+    assert spread.shape == (11,) and spread[0] == 0 and np.isfinite(spread).all() and spread[10] > 0
+    m.info["variance_scale"] = 4.0 * m.variance_scale
+    np.testing.assert_allclose(plan_spread(m, p, horizon=10, every=3), 2.0 * spread, rtol=1e-9)
+    with pytest.raises(InputError, match="more than"):
+        plan_spread(m, straight, horizon=10)
+    # the fit: the L whose spread meets the deviations' geometric mean
+    linear = 0.1 * np.arange(31)
+    assert fit_feedback([(0.7, linear)]) == 7
+    assert fit_feedback([(0.4, linear), (1.6, linear)]) == 8
+    with pytest.raises(InputError):
+        fit_feedback([])
