@@ -28,6 +28,35 @@ class Decision:
     done: bool = False  # the controller has nothing more to do (open loop: the plan ran out)
 
 
+#: the share of the hand's max_load at which a controller stops closing an actuator: the hand stops
+#: at max_load, and a learned model, with little data that near it, does not see it coming
+LOAD_GUARD = 0.95
+
+
+class LoadGuard:
+    """Keeps a controller from closing an actuator whose observed load has reached `share` of the
+    hand's `max_load` (closing, a positive action, winds the tendon and raises the load; opening or
+    holding it is always allowed). `share` 0 or no `max_load`: no guard. `guarded` counts the steps
+    it changed a controller's choice."""
+
+    def __init__(self, layout, max_load: float | None, share: float = LOAD_GUARD):
+        self.columns = layout.loads
+        self.limit = None if max_load is None or not share else float(share) * float(max_load)
+        self.guarded = 0
+
+    def over(self, row) -> np.ndarray | None:
+        """(d,) the actuators at the limit in the observed `row`, or None when none is."""
+        if self.limit is None:
+            return None
+        over = np.abs(np.asarray(row, dtype=float)[self.columns]) >= self.limit  # a NaN load is not over
+        return over if over.any() else None
+
+    @staticmethod
+    def closes(actions: np.ndarray, over: np.ndarray) -> np.ndarray:
+        """(C,) which of the (C, d) `actions` close an actuator of `over`."""
+        return np.any((np.asarray(actions, dtype=float) > 0) & over, axis=-1)
+
+
 @runtime_checkable
 class Controller(Protocol):
     name: str

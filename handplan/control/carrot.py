@@ -48,6 +48,12 @@ follow the carrot into it. Once the object is already that near, only the
 actions predicted to touch are set aside; when every action is, the rule
 gives way (`kept_clear` counts the steps it changed the choice).
 
+`load` (a share of the hand's `max_load`, `LOAD_GUARD` = 0.95 by default; 0
+turns it off): once an actuator's observed load reaches it, the actions that
+close that actuator further are set aside (`LoadGuard`; `guarded` counts the
+steps it changed the choice), so the carrot backs off before the hand's own
+overload stop. The learned models see the limit too late to plan around it.
+
 `paced` (the default; not in the reference, whose carrot is `paced: false`)
 keeps the carrot from running ahead of the plan's schedule: the carrot's base
 is the lesser of the object's progress and the step count, so an object ahead
@@ -59,7 +65,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from handplan.control.base import Decision
+from handplan.control.base import LOAD_GUARD, Decision, LoadGuard
 from handplan.control.predictor import StepPredictor
 from handplan.control.reference import Pace, PacedController, Reference
 from handplan.geometry import CollisionChecker
@@ -75,8 +81,10 @@ class CarrotController(PacedController):
 
     def __init__(self, predictor: StepPredictor, reference: Reference, lookahead: int = 10, gate=None,
                  goal=None, actions: np.ndarray | None = None, paced: bool = True, spread: float = 0.0,
-                 clearance: float = 0.0, profile=None, obstacles=()):
+                 clearance: float = 0.0, profile=None, obstacles=(), max_load: float | None = None,
+                 load: float = LOAD_GUARD):
         self.paced = bool(paced)
+        self.load_guard = LoadGuard(predictor.layout, max_load, load)
         self.spread = float(spread)
         # the obstacles grown by the clearance, and as they are (for an object already within it)
         self.keep_clear = None
@@ -101,9 +109,14 @@ class CarrotController(PacedController):
         self.pace = Pace(self.reference, self.paced)
         self.lookaheads = 0
         self.kept_clear = 0
+        self.load_guard.guarded = 0
         self.misses[:] = 0
         self._last = None
         self.predictor.set_episode_start(episode_start if episode_start is not None else row)
+
+    @property
+    def guarded(self) -> int:
+        return self.load_guard.guarded
 
     def carrot(self, row, step: int = 0) -> np.ndarray:
         # the object's progress, held to the plan's schedule when paced, moving on where it stalled
@@ -172,6 +185,13 @@ class CarrotController(PacedController):
                 d = pf  # nothing allowed: the least risky action
             else:
                 d = np.where(bad, np.inf, d)
+        over = self.load_guard.over(row)
+        if over is not None:
+            closing = LoadGuard.closes(self.actions, over)
+            if not closing.all():
+                guarded = np.where(closing, np.inf, d)
+                self.load_guard.guarded += int(np.argmin(guarded) != np.argmin(d))
+                d = guarded
         k = int(np.argmin(d))
         return Decision(self.actions[k].copy(), target=np.asarray(target, dtype=float), predicted=pos[k],
                         predicted_std=None if std is None else std[k],

@@ -29,6 +29,13 @@ no uncertainty declared) both change nothing: the actions are today's. With
 `actions: discrete` the best single sequence is taken, and member draws
 make its cost one member's: prefer `spread` there.
 
+`load` (a share of the hand's `max_load`, 0.95 by default; 0 turns it off):
+once an actuator's observed load reaches it, no sample's first action closes
+that actuator further (continuous samples are clipped there, discrete ones
+that do are refused; `LoadGuard`), so MPPI backs off before the hand's own
+overload stop, which the learned models, with little data near it, do not
+predict.
+
 A model without a fast feature step (the pymunk hand as `SimModel`) costs a
 full simulator step per sample and horizon step, so there the default is
 `SIM_SAMPLES` samples instead of 128; `workers: K` spreads its rollouts
@@ -40,7 +47,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from handplan.control.base import Decision, checked_options
+from handplan.control.base import LOAD_GUARD, Decision, LoadGuard, checked_options
 from handplan.control.predictor import StepPredictor
 from handplan.control.reference import Pace, PacedController, Reference
 from handplan.dynamics.uncertainty import model_kind
@@ -51,7 +58,7 @@ from handplan.scenario import MAX_SEED
 
 DEFAULTS = {"paced": True, "samples": 128, "sigma": 0.6, "lam": 0.05, "effort": 1e-3, "smooth": 1e-2,
             "terminal": 3.0, "risk": 5.0, "switch": 0.15, "actions": "continuous", "seed": 0, "workers": 1,
-            "spread": 0.0, "members": "mean"}
+            "spread": 0.0, "members": "mean", "load": LOAD_GUARD}
 #: what steps each sample: the members' mean, a member drawn per sample, or one drawn per step
 MEMBER_DRAWS = ("mean", "sample", "step")
 #: default samples with a model that steps a simulator (StepPredictor.is_fast false)
@@ -59,13 +66,14 @@ SIM_SAMPLES = 8
 #: the numbers' ranges: wide, but every step's sampling stays small and finite
 RANGES = {"samples": (1, 10_000), "sigma": (0.0, 10.0), "lam": (1e-9, 1e6), "effort": (0.0, 1e6),
           "smooth": (0.0, 1e6), "terminal": (0.0, 1e6), "risk": (0.0, 1e6), "switch": (0.0, 1.0),
-          "seed": (0, MAX_SEED), "workers": (1, 64), "spread": (0.0, 1e6)}
+          "seed": (0, MAX_SEED), "workers": (1, 64), "spread": (0.0, 1e6), "load": (0.0, 1.0)}
 
 
 class MPPIController(PacedController):
     name = "mppi"
 
-    def __init__(self, model, reference: Reference, horizon: int = 10, gate=None, goal=None, **options):
+    def __init__(self, model, reference: Reference, horizon: int = 10, gate=None, goal=None,
+                 max_load: float | None = None, **options):
         self.opts = checked_options("MPPI", options, DEFAULTS, RANGES)
         if "samples" not in options and not StepPredictor.is_fast(model):
             self.opts["samples"] = SIM_SAMPLES
@@ -86,6 +94,7 @@ class MPPIController(PacedController):
         #: the hand's actions: d per step, the discrete set of d actuators (the RUM's eight on the T42)
         self.action_dim = self.predictor.action_dim
         self.actions = discrete_actions(self.predictor.layout.fingers)
+        self.load_guard = LoadGuard(self.predictor.layout, max_load, self.opts["load"])
         self.n_members = self.predictor.members()
         if self.opts["members"] != "mean" and self.predictor.has_std and self.n_members < 2:
             raise InputError("controller.options", "members", f"member draws need an NN ensemble; this is a "
@@ -116,6 +125,11 @@ class MPPIController(PacedController):
             self.actions[:1], self.N, axis=0)
         self._plan_idx = np.zeros(self.N, dtype=int)
         self.u_prev = np.zeros(self.action_dim)
+        self.load_guard.guarded = 0
+
+    @property
+    def guarded(self) -> int:
+        return self.load_guard.guarded
 
     def _refs(self, i: int) -> np.ndarray:
         return self.reference.window(i, self.N, beyond=self.goal_centre)
@@ -160,6 +174,14 @@ class MPPIController(PacedController):
         i = self.pace.update(row[:2], step)
         refs = self._refs(i)
         seq, idx = self._samples()
+        over = self.load_guard.over(row)
+        closing = None
+        if over is not None:
+            closing = LoadGuard.closes(seq[:, 0], over)
+            if not self.discrete:  # clipped: the sample opens or holds that actuator instead
+                self.load_guard.guarded += int(closing[0])
+                seq[:, 0] = np.where(over, np.minimum(seq[:, 0], 0.0), seq[:, 0])
+                closing = None
         w = np.ones(self.N)
         w[-1] = o["terminal"]
         if self.uncertain:
@@ -174,6 +196,9 @@ class MPPIController(PacedController):
         du = np.diff(np.concatenate([np.repeat(self.u_prev[None, None], len(seq), axis=0), seq], axis=1), axis=1)
         cost += o["smooth"] * np.sum(du ** 2, axis=(1, 2))
         cost = np.where(np.isfinite(cost), cost, np.inf)
+        if closing is not None and not closing.all():
+            self.load_guard.guarded += int(closing[int(np.argmin(cost))])
+            cost = np.where(closing, np.inf, cost)
         pf_first = None
         if self.gate is not None:
             pf_first = np.asarray(self.gate.p_fail(np.repeat(row[None, :], len(seq), axis=0), seq[:, 0]),

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from handplan.control.adaptation import AdaptiveController, AdaptSettings
+from handplan.control.base import LOAD_GUARD
 from handplan.control.carrot import CarrotController
 from handplan.control.drift import Drift, drifting_hand
 from handplan.control.metrics import summarize
@@ -168,20 +169,24 @@ def make_controller(kind: str, model, reference: Reference, scenario, gate=None,
 def _make(kind: str, model, reference: Reference, scenario, gate, opts: dict):
     cs = scenario.controller
     if kind == "carrot":
-        unknown = set(opts) - {"paced", "spread", "clearance"}
+        unknown = set(opts) - {"paced", "spread", "clearance", "load"}
         if unknown:
             raise InputError("controller.options", ", ".join(sorted(unknown)),
-                             "unknown carrot option; expected paced, spread or clearance")
+                             "unknown carrot option; expected paced, spread, clearance or load")
         return CarrotController(StepPredictor(model), reference, lookahead=cs.lookahead, gate=gate, goal=scenario.goal,
                                 paced=bool(opts.get("paced", True)),
                                 spread=_carrot_number(opts, "spread", 1e3, "a weight"),
                                 clearance=_carrot_number(opts, "clearance", 50.0, "a distance (mm)"),
-                                profile=scenario.profile(), obstacles=scenario.obstacles)
+                                profile=scenario.profile(), obstacles=scenario.obstacles,
+                                max_load=load_hand(scenario.hand).max_load,
+                                load=_carrot_number(opts, "load", 1.0, "a share of max_load")
+                                if "load" in opts else LOAD_GUARD)
     if kind == "mpc":
         return MPCController(model, reference, horizon=cs.horizon, gate=gate, goal=scenario.goal,
                              lookahead=cs.lookahead, **opts)
     if kind == "mppi":
-        return MPPIController(model, reference, horizon=cs.horizon, gate=gate, goal=scenario.goal, **opts)
+        return MPPIController(model, reference, horizon=cs.horizon, gate=gate, goal=scenario.goal,
+                              max_load=load_hand(scenario.hand).max_load, **opts)
     if kind == "open-loop":
         return OpenLoopController(reference)
     raise InputError("controller", None, f"unknown controller {kind!r}; expected one of {', '.join(CONTROLLERS)}")
@@ -252,7 +257,7 @@ def track_scenario(scenario, plan, controller: str = "carrot", model=None, gate=
                                  reference=reference)
     figures = summarize(result, plan.positions, scenario.goal, scenario.collision_checker())
     figures["scenario"] = scenario.name
-    for counter in ("solves", "recoveries", "lookaheads", "moved_on", "kept_clear"):
+    for counter in ("solves", "recoveries", "lookaheads", "moved_on", "kept_clear", "guarded"):
         if hasattr(ctrl, counter):
             figures[counter] = getattr(ctrl, counter)
     figures.update(prediction_errors(result, None if drift is None else drift.step))

@@ -835,3 +835,49 @@ def test_an_mppi_spread_weight_picks_plans_the_members_agree_on(sim_plan, small_
         _, var = ctrl.predictor.rollout_spread(row, ctrl.plan[None])
         spread[weight] = float(var.sum())
     assert spread[1e4] < 0.8 * spread[0.0]
+
+
+def test_the_load_guard_stops_the_carrot_and_mppi_closing_an_actuator_at_its_limit(small_ensemble):
+    """`controller.options.load`: once an actuator's observed load reaches that share of the hand's
+    max_load (0.95 by default), neither the carrot nor MPPI closes it further (the learned models do
+    not see the hand's overload stop coming); off (0), both take what the model says is best."""
+    from handplan.control.base import LOAD_GUARD, LoadGuard
+    from handplan.dynamics import load_model
+    from handplan.sim.hand_params import load_hand
+
+    model = load_model(small_ensemble)
+    sc = scenario_from_dict(SMALL, "<small>")
+    _, first, row = scenario_start(sc)
+    limit = LOAD_GUARD * load_hand(sc.hand).max_load
+    cols = model.layout.loads
+    at_limit = row.copy()
+    at_limit[cols.start + 1] = -(limit + 1.0)  # actuator 2 at its limit (the loads are signed)
+    guard = LoadGuard(model.layout, load_hand(sc.hand).max_load)
+    assert guard.over(row) is None and guard.over(at_limit).tolist() == [False, True]
+    assert LoadGuard(model.layout, load_hand(sc.hand).max_load, 0.0).over(at_limit) is None
+    assert LoadGuard.closes(DISCRETE_ACTIONS, np.array([False, True])).tolist() == (DISCRETE_ACTIONS[:, 1] > 0).tolist()
+    reference = Reference(np.vstack([row[:2], row[:2] + [3.0, 0.0]]))
+    pos = model.predict(np.repeat(at_limit[None], len(DISCRETE_ACTIONS), axis=0), DISCRETE_ACTIONS)[:, :2]
+    closing = np.flatnonzero(DISCRETE_ACTIONS[:, 1] > 0)
+    target = pos[closing[0]]  # the carrot exactly where an action closing actuator 2 takes the object
+    picks = {}
+    for share in (0.0, LOAD_GUARD):
+        ctrl = make_controller("carrot", model, reference, sc, options={"load": share})
+        ctrl.reset(row, first)
+        picks[share] = (ctrl.choose(at_limit, target).action, ctrl.guarded)
+    assert picks[0.0][1] == 0 and picks[0.0][0][1] > 0  # off: the closing action, as the model says
+    assert picks[LOAD_GUARD][1] == 1 and picks[LOAD_GUARD][0][1] <= 0
+    # MPPI along a reference the way that closing action goes: off, it closes actuator 2; guarded, never
+    toward = Reference(np.vstack([at_limit[:2] + k * (target - at_limit[:2]) for k in range(0, 40)]))
+    for actions in ("continuous", "discrete"):
+        closes = {}
+        for share in (0.0, LOAD_GUARD):
+            mppi = make_controller("mppi", model, toward, sc, options={"actions": actions, "samples": 64,
+                                                                       "load": share})
+            mppi.reset(at_limit, first)
+            closes[share] = [mppi.act(at_limit, step).action[1] > 0 for step in range(3)]
+        assert any(closes[0.0]) and not any(closes[LOAD_GUARD]), (actions, closes)
+    with pytest.raises(InputError, match="load"):
+        make_controller("carrot", model, reference, sc, options={"load": 1.5})
+    with pytest.raises(InputError, match="load"):
+        make_controller("mppi", model, reference, sc, options={"load": -0.1})
