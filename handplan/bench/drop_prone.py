@@ -20,11 +20,13 @@ Rows (`ROWS`), each a plan kind and a `handplan compare` controller name: the me
 planner on the ensemble's mean) tracked by the carrot, with and without the gate; the robust plan
 (`planner.robust`: chance constraints on the belief; with `plan_gate` the planner also refuses what
 the gate refuses and reports its P(drop) along the path) tracked by the carrot, and by MPPI rolling
-each sample through one ensemble member (`members: sample`) with the gate. Every run is one of
-`handplan.bench.compare`'s (`run_compare` with the plans given): the sim hand's parameters perturbed
-by `hand_noise`, the grasp jittered, the same hands for every row.
+each sample through one ensemble member (`members: sample`) with the gate. A robust plan that is not
+exact did not meet its bounds within the budget and is not run (its runs fail as "not run"): a plan
+that only gets near the goal is tracked on to it straight, through whatever lies between. Every run
+is one of `handplan.bench.compare`'s (`run_compare` with the plans given): the sim hand's parameters
+perturbed by `hand_noise`, the grasp jittered, the same hands for every row.
 Figures per row over every scenario: success (goal reached, no drop, no obstacle touched), drops,
-runs that touched an obstacle, planning time.
+runs that touched an obstacle, hand stops, runs not made, planning time.
 """
 
 from __future__ import annotations
@@ -235,25 +237,38 @@ def plan_task(setup: _PlanSetup, seed: int):
                 handle_interrupt=False)
 
 
+#: the stop of a run not made: its robust plan did not meet the bounds
+NOT_RUN = "not_run"
+
+
 def run_cell(sc, row: Row, plans: list, trials: int, hand_noise: float = 0.1, seed: int = 0, executor=None) -> dict:
     """One cell: the row's controller on each of `plans` (made for `sc`, see `make_plans`), `trials` runs of
-    each on perturbed hands (`run_compare`). Returns the cell's figures (and each run's stop)."""
+    each on perturbed hands (`run_compare`; plan k's hands drawn from seed 1000 * `seed` + k, the same
+    in every row). A robust plan that is not exact did not meet its bounds, so it is not run: its
+    trials count as failures, "not run" (neither drops nor contacts). Returns the cell's figures (and
+    each run's stop)."""
     kind = row.controller.split("+")[0]
     if row.options:
         sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, type=kind,
                                                                     options=dict(row.options)))
-    res = run_compare([sc], [row.controller], trials=trials, paths=len(plans), model=sc.model,
-                      gate_file=None if sc.gate is None else str(sc.gate.file), hand_noise=hand_noise, seed=seed,
-                      executor=executor, plans={sc.name: list(plans)})
-    if res.stopped:  # a cell cut short is no cell: the caller keeps the ones that finished
-        stopping.check()
-    runs = res.runs
+    runs = []
+    for k, p in enumerate(plans):
+        if row.plan == "robust" and not p.exact:
+            runs += [{"success": False, "reached": False, "dropped": False, "stop": NOT_RUN}] * trials
+            continue
+        res = run_compare([sc], [row.controller], trials=trials, paths=1, model=sc.model,
+                          gate_file=None if sc.gate is None else str(sc.gate.file), hand_noise=hand_noise,
+                          seed=1000 * seed + k, executor=executor, plans={sc.name: [p]})
+        if res.stopped:  # a cell cut short is no cell: the caller keeps the ones that finished
+            stopping.check()
+        runs += res.runs
     return {"scenario": sc.name, "row": row.label, "runs": len(runs),
             "success": int(sum(bool(r["success"]) for r in runs)),
             "reached": int(sum(bool(r["reached"]) for r in runs)),
             "drops": int(sum(bool(r["dropped"]) for r in runs)),
             "contacts": int(sum(int(r.get("collision_steps", 0)) > 0 for r in runs)),
             "hand_stops": int(sum(r["stop"] == "hand_stopped" for r in runs)),
+            "not_run": int(sum(r["stop"] == NOT_RUN for r in runs)),
             "plans_exact": int(sum(bool(p.exact) for p in plans)), "plans": len(plans),
             "plan_time_s": float(np.mean([p.solve_time for p in plans])),
             "stops": [str(r["stop"]) for r in runs]}
@@ -271,17 +286,19 @@ def summarize(cells: list[dict], rows=ROWS) -> list[dict]:
                     "success_pct": 100.0 * sum(c["success"] for c in cs) / runs,
                     "drops": sum(c["drops"] for c in cs), "contacts": sum(c["contacts"] for c in cs),
                     "hand_stops": sum(c["hand_stops"] for c in cs),
+                    "not_run": sum(c.get("not_run", 0) for c in cs),
                     "plans_exact": f"{sum(c['plans_exact'] for c in cs)}/{sum(c['plans'] for c in cs)}",
                     "plan_time_s": float(np.mean([c["plan_time_s"] for c in cs]))})
     return out
 
 
 def format_table(summary: list[dict]) -> str:
-    head = "| configuration | runs | success % | drops | obstacle contacts | hand stops | exact plans | plan time (s) |"
-    lines = [head, "|---|---|---|---|---|---|---|---|"]
+    head = ("| configuration | runs | success % | drops | obstacle contacts | hand stops | not run (no exact plan) "
+            "| exact plans | plan time (s) |")
+    lines = [head, "|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         lines.append(f"| {s['row']} | {s['runs']} | {s['success_pct']:.0f} | {s['drops']} | {s['contacts']} | "
-                     f"{s['hand_stops']} | {s['plans_exact']} | {s['plan_time_s']:.1f} |")
+                     f"{s['hand_stops']} | {s['not_run']} | {s['plans_exact']} | {s['plan_time_s']:.1f} |")
     return "\n".join(lines) + "\n"
 
 

@@ -123,3 +123,19 @@ def test_the_feedback_fit_matches_spread_to_tracking_deviation(tiny):
     assert fit_feedback([(0.4, linear), (1.6, linear)]) == 8
     with pytest.raises(InputError):
         fit_feedback([])
+
+
+def test_a_robust_plan_that_missed_its_bounds_is_not_run(tiny):
+    _, model, gate = tiny
+    sc = benchmark_scenario(load_scenario(DROP_PRONE_DIR / "cyl35_deep_pocket.yaml"), model, gate)
+    p = plan(sc, model="sim", time=20, handle_interrupt=False)  # exact (the sim test above)
+    assert p.exact
+    approximate = dataclasses.replace(p, exact=False, status="approximate")
+    robust = run_cell(sc, ROWS[2], [approximate, p], trials=1, hand_noise=0.05)
+    assert robust["runs"] == 2 and robust["not_run"] == 1 and robust["plans_exact"] == 1
+    assert robust["stops"][0] == "not_run" and robust["stops"][1] != "not_run"
+    mean = run_cell(sc, ROWS[0], [approximate], trials=1, hand_noise=0.05)  # a mean row runs what it has
+    assert mean["not_run"] == 0 and mean["stops"] != ["not_run"]
+    summary = summarize([robust, mean])
+    assert [s["not_run"] for s in summary] == [0, 1]  # rows in ROWS order: the mean row first
+    assert "not run" in format_table(summary)
