@@ -246,7 +246,7 @@ def run_cell(sc, row: Row, plans: list, trials: int, hand_noise: float = 0.1, se
     each on perturbed hands (`run_compare`; plan k's hands drawn from seed 1000 * `seed` + k, the same
     in every row). A robust plan that is not exact did not meet its bounds, so it is not run: its
     trials count as failures, "not run" (neither drops nor contacts). Returns the cell's figures (and
-    each run's stop)."""
+    each run's stop and reason)."""
     kind = row.controller.split("+")[0]
     if row.options:
         sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, type=kind,
@@ -254,7 +254,8 @@ def run_cell(sc, row: Row, plans: list, trials: int, hand_noise: float = 0.1, se
     runs = []
     for k, p in enumerate(plans):
         if row.plan == "robust" and not p.exact:
-            runs += [{"success": False, "reached": False, "dropped": False, "stop": NOT_RUN}] * trials
+            runs += [{"success": False, "reached": False, "dropped": False, "stop": NOT_RUN,
+                      "reason": f"the robust plan is {p.status}: it did not meet its bounds"}] * trials
             continue
         res = run_compare([sc], [row.controller], trials=trials, paths=1, model=sc.model,
                           gate_file=None if sc.gate is None else str(sc.gate.file), hand_noise=hand_noise,
@@ -271,7 +272,8 @@ def run_cell(sc, row: Row, plans: list, trials: int, hand_noise: float = 0.1, se
             "not_run": int(sum(r["stop"] == NOT_RUN for r in runs)),
             "plans_exact": int(sum(bool(p.exact) for p in plans)), "plans": len(plans),
             "plan_time_s": float(np.mean([p.solve_time for p in plans])),
-            "stops": [str(r["stop"]) for r in runs]}
+            "stops": [str(r["stop"]) for r in runs],
+            "reasons": [r.get("reason") for r in runs]}
 
 
 def summarize(cells: list[dict], rows=ROWS) -> list[dict]:
