@@ -81,9 +81,10 @@ ROWS = (
 )
 
 #: the robust planner's bounds: at most 5 % P(touch) per state, 90 % P(goal), the belief restarting
-#: from its mean every 9 steps (the tracker sees the object: `fit_feedback` over the carrot's closed-loop
-#: deviations from mean plans of 17 scenarios on perturbed hands, `benchmarks/bench_feedback.py`; 8-15
-#: with each object's scenarios left out; 20 before, which was 2-4 times too wide). No bound on P(drop): the gate's P(fail)
+#: from its mean every 9 steps (the tracker sees the object: `fit_feedback` over the carrot's
+#: closed-loop deviations from mean plans of 17 scenarios on perturbed hands,
+#: `benchmarks/bench_feedback.py`; 8-15 with each object's scenarios left out; 20 before, which was
+#: 2-4 times too wide). No bound on P(drop): the gate's P(fail)
 #: is a classifier's trained on balanced data (as many failing rows as others), not a per-step
 #: probability, and multiplied along a plan it sank P(no drop) to 0.70 within the first 71 steps from
 #: the grasp (cyl35_open_high; no plan found in 30 s with `drop: 0.3`)

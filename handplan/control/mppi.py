@@ -207,8 +207,11 @@ class MPPIController(PacedController):
             cost = np.where(pf_first < self.gate.threshold, cost, np.inf)
         refused = 0 if pf_first is None else int(np.sum(~(pf_first < self.gate.threshold)))
         if not np.isfinite(cost).any():
-            # every sample refused or diverged: the least risky first action, held
-            k = int(np.argmin(pf_first)) if pf_first is not None else 0
+            # every sample refused or diverged: the least risky first action that closes nothing guarded, held
+            risk = np.zeros(len(seq)) if pf_first is None else pf_first
+            if closing is not None and not closing.all():
+                risk = np.where(closing, np.inf, risk)
+            k = int(np.argmin(risk))
             action = seq[k, 0].copy()
             self.plan = np.repeat(action[None], self.N, axis=0)
         elif self.discrete:
