@@ -276,7 +276,8 @@ def run_trial(setup: _TrialSetup, task) -> tuple[dict, np.ndarray]:
     finally:
         if rec is not None:
             rec.close()
-    fig.update(controller=name, path=k, trial=j, plan_exact=bool(p.exact), plan_steps=p.steps)
+    fig.update(controller=name, path=k, trial=j, plan_exact=bool(p.exact), plan_steps=p.steps,
+               plan_robust="belief" in (p.stats or {}))
     return fig, result.positions
 
 

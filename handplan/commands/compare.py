@@ -19,6 +19,11 @@ re-identifications of +adapt controllers), compute per step; written to
 --out as compare.md, compare.csv, compare.json (with every run) and
 compare.png (a panel per scenario x controller: obstacles, start, goal, the
 plans and every trial, the success rate, RMSE and drops in its legend).
+--robust plans in belief space, as `plan --robust` does (the scenario's
+planner.robust bounds, else P(collision) <= 0.05 per state and P(goal) >=
+0.9); a robust plan that misses its bounds within the budget is run as the
+closest plan found, and compare says how many did (every run records
+plan_exact and plan_robust in compare.json).
 Before it starts it says what it will cost (runs, plans, about how long).
 Ctrl-C (or SIGTERM, SIGHUP) stops it after the run under way (again: at
 once) and writes the table of the finished runs, with compare_resume.json
@@ -30,6 +35,7 @@ examples:
   handplan compare scenarios/poly10_hole_right.yaml --controllers carrot,carrot+gate --gate models/gate.npz
   handplan compare cyl35_slot_left --controllers carrot,mppi --trials 10 --paths 10 --out results/ --json
   handplan compare cyl35_pocket --controllers carrot,carrot-paced --trials 2 --paths 1 --rerun runs.rrd
+  handplan compare cyl35_slot_left --model models/cyl35_ensemble.npz --controllers carrot,mppi --robust
   handplan compare scenarios/*.yaml --model models/nn_{object}.npz --executor ray --workers 8
   handplan compare cyl35_slot_left --model models/cyl35_nn.npz --controllers carrot,carrot+adapt,mppi,mppi+adapt \\
       --drift 60:-0.5:tendon
@@ -42,6 +48,7 @@ made with it too (--plan-model to plan with another).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import sys
@@ -56,7 +63,7 @@ from handplan.control.drift import parse_drift
 from handplan.errors import InputError
 from handplan.jsonable import finite
 from handplan.outputs import check_output, check_output_folder, save_or_keep
-from handplan.scenario import load_scenario
+from handplan.scenario import RobustSpec, load_scenario
 
 # handplan.bench.compare (planning and the failure gate: OMPL, scipy, about 0.45 s) and handplan.viz are
 # imported by `run`: `handplan --help` builds every command's parser and pays for what command modules import
@@ -86,6 +93,9 @@ def add_arguments(p) -> None:
     p.add_argument("--plan-model", metavar="sim|MODEL", help="model to plan with (default: --model)")
     p.add_argument("--plan-time", type=number(above=0), metavar="S", help="planning budget per path (default: the scenario's)")
     p.add_argument("--gate", metavar="FILE", help="failure classifier for +gate controllers (default: the scenario's)")
+    p.add_argument("--robust", action="store_true",
+                   help="plan in belief space (the scenario's planner.robust bounds, else P(collision) <= 0.05, "
+                        "P(goal) >= 0.9; needs a model with a predictive distribution), as plan --robust")
     p.add_argument("--hand-noise", type=number(0, 1), default=0.05, metavar="F", help="relative noise on the sim's hand parameters "
                                                                   "(default 0.05; 0 for none)")
     p.add_argument("--seed", type=seed, default=0, metavar="N", help="seed of the trials' noise (default 0)")
@@ -118,6 +128,9 @@ def run(args) -> int:
     for ext in ("md", "csv", "json", "png"):
         check_output(out / f"compare.{ext}")
     scenarios = [load_scenario(s) for s in args.scenarios]
+    if args.robust:  # every plan in belief space: the scenario's bounds, else the defaults
+        scenarios = [dataclasses.replace(sc, planner=dataclasses.replace(sc.planner, robust=sc.planner.robust
+                                                                         or RobustSpec())) for sc in scenarios]
     if args.rerun:
         from handplan.viz.target import parse_target
 
@@ -145,6 +158,10 @@ def run(args) -> int:
                                   finished=finished, progress=lambda d, t, base=done: _ran(bar, base + d),
                                   plan_progress=lambda name, k, n, t, b: _planning(bar, name, k, n, t, b))
                 done += len(res.runs)
+                missed = sum(not p.exact for p in res.plans.get(sc.name, ()))
+                if args.robust and missed:
+                    print(f"compare: {sc.name}: {missed} of {args.paths} robust plans missed their bounds within "
+                          f"the budget; their runs track the closest plan found", file=sys.stderr)
                 results = res if results is None else _merge(results, res)
                 if res.stopped:
                     bar.finish(f"stopped after {done} of {total} runs")
@@ -183,7 +200,7 @@ def _resume_key(args, scenarios, chosen, drift, adapt) -> dict:
     return {"scenarios": [[sc.name, _file_digest(sc.source)] for sc in scenarios], "controllers": chosen,
             "trials": args.trials, "paths": args.paths, "model": args.model, "plan_model": args.plan_model,
             "plan_time": args.plan_time, "gate": args.gate, "hand_noise": args.hand_noise, "seed": args.seed,
-            "drift": args.drift, "adapt": adapt, "rerun": args.rerun}
+            "drift": args.drift, "adapt": adapt, "rerun": args.rerun, "robust": args.robust}
 
 
 def _file_digest(path: str) -> str | None:

@@ -881,3 +881,26 @@ def test_the_load_guard_stops_the_carrot_and_mppi_closing_an_actuator_at_its_lim
         make_controller("carrot", model, reference, sc, options={"load": 1.5})
     with pytest.raises(InputError, match="load"):
         make_controller("mppi", model, reference, sc, options={"load": -0.1})
+
+
+def test_compare_robust_plans_in_belief_space_and_says_which_missed_their_bounds(tmp_path, small_ensemble, capsys):
+    """`compare --robust` plans as `plan --robust` does; every run records whether its plan was robust
+    and exact, and a plan that missed its bounds is named on stderr."""
+    import yaml
+
+    scenario_file = tmp_path / "small.yaml"
+    scenario_file.write_text(yaml.safe_dump(SMALL))
+    kinds = {}
+    for robust in (False, True):
+        out = tmp_path / ("robust" if robust else "mean")
+        r = run_cli(capsys, "compare", scenario_file, "--model", small_ensemble, "--controllers", "carrot",
+                    "--trials", 1, "--paths", 2, "--plan-time", 2, "--out", out, *(["--robust"] if robust else []))
+        assert r.returncode == 0, r.stderr
+        runs = json.load(open(out / "compare.json"))["runs"]
+        assert len(runs) == 2
+        kinds[robust] = runs
+        missed = sum(not run["plan_exact"] for run in runs)
+        said = "robust plans missed their bounds" in r.stderr
+        assert said == (robust and missed > 0)
+    assert not any(run["plan_robust"] for run in kinds[False])
+    assert all(run["plan_robust"] for run in kinds[True])
