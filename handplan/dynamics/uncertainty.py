@@ -233,13 +233,17 @@ class VarianceCalibration:
     def identity(self) -> bool:
         return self.scale == 1.0 and self.exponent == 0.0
 
+    def at(self, t) -> np.ndarray:
+        """The factors of steps `t` (an array; t < 1 counts as 1)."""
+        return self.scale * np.maximum(np.asarray(t, dtype=float), 1.0) ** self.exponent
+
     def factor(self, t: float) -> float:
         """The factor of step t (t < 1 counts as 1)."""
-        return float(self.scale * max(float(t), 1.0) ** self.exponent)
+        return float(self.at(t))
 
     def factors(self, steps: int) -> np.ndarray:
         """(steps + 1,) the factors of steps 0..steps (step 0 as step 1)."""
-        return self.scale * np.maximum(np.arange(steps + 1, dtype=float), 1.0) ** self.exponent
+        return self.at(np.arange(steps + 1))
 
     def info(self) -> dict:
         """The model-file info entries that store it."""
@@ -305,7 +309,7 @@ class _Group:
     def scores(self, cal: VarianceCalibration, level: float, band) -> tuple[int, float]:
         """(bucket cells whose mean window coverage of the `level` region lies in `band`, the median
         window NLL)."""
-        f = cal.scale * self.t ** cal.exponent
+        f = cal.at(self.t)
         n = np.bincount(self.window, minlength=len(self.cell))
         inside = np.bincount(self.window, weights=self.d2 / f <= chi2_2(level), minlength=len(self.cell)) / n
         nll = np.bincount(self.window, weights=_LOG_2PI + 0.5 * (self.logdet + 2.0 * np.log(f)) + 0.5 * self.d2 / f,

@@ -76,7 +76,6 @@ class _Belief(LearnedAdapter):
         super().__init__(model, max_load=max_load)
         self.k = self.size
         self.calibration = model.variance_calibration
-        self.variance_scale = self.calibration.scale
         self.feedback = None if feedback is None else int(feedback)
 
     def mean(self, ms: np.ndarray) -> np.ndarray:

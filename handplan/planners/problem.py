@@ -282,12 +282,13 @@ class PlanningProblem:
         """What the belief says of a plan (the table entries `keys`, root first)."""
         end = keys[-1]
         cov = self.adapter.position_cov(self.table.mstate[end])
+        cal = getattr(self.adapter, "calibration", None)  # a learned belief's; the sim has none
         return {"p_goal": self.goal_probability(end),
                 "p_collision_max": float(max(self.table.pcollide[k] for k in keys)),
                 "p_no_drop": float(self.table.nodrop[end]) if self.gate is not None else None,
                 "final_position_std_mm": self.risk.max_std(cov), "bounds": self.robust.to_dict(),
-                "model": self.adapter.kind, "variance_scale": getattr(self.adapter, "variance_scale", None),
-                "variance_exponent": getattr(getattr(self.adapter, "calibration", None), "exponent", None)}
+                "model": self.adapter.kind, "variance_scale": None if cal is None else cal.scale,
+                "variance_exponent": None if cal is None else cal.exponent}
 
     def pose_valid(self, x: float, y: float, a: float) -> bool:
         return (self.wx[0] <= x <= self.wx[1] and self.wy[0] <= y <= self.wy[1]
