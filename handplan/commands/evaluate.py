@@ -61,7 +61,7 @@ from handplan.commands.train import add_on_off, load_training_data, object_featu
 from handplan.commands.transfer import run_curve
 from handplan.dynamics.loading import load_model
 from handplan.dynamics import LearnedModel
-from handplan.dynamics.uncertainty import Capability, require
+from handplan.dynamics.uncertainty import Capability, VarianceCalibration, require
 from handplan.errors import InputError
 from handplan.commands._flags import add_executor_arguments, executor_from_args
 from handplan.outputs import check_output, save_or_keep
@@ -293,7 +293,7 @@ def _print_report(report: dict) -> None:
     if "variance_scale" in report:
         v = report["variance_scale"]
         exponent = v.get("variance_exponent", 0.0)
-        form = f"{v['fitted']:.4g}" + (f" x t^{exponent:g}" if exponent else "")
+        form = str(VarianceCalibration(v["fitted"], exponent))
         print(f"variance calibration fitted on every held-out object (K = {v['target_paths']}): covariance of step t "
               f"times {form} ({v.get('estimator', 'pooled')} scale; chosen leave-one-object-out: the 90 % region "
               f"within 85-95 % on {v.get('in_band', '?')} of {v.get('cells', '?')} object buckets; "
