@@ -34,13 +34,13 @@ from pathlib import Path
 
 import numpy as np
 
-from handplan.bench.drop_prone import DEFAULT_ROBUST, DropProneConfig, benchmark_scenario, ensemble_for, gate_for
+from handplan.bench.drop_prone import (DEFAULT_CACHE, DEFAULT_ROBUST, DropProneConfig, benchmark_scenario, ensemble_for,
+                                       gate_for)
 from handplan.geometry import CollisionChecker
 from handplan.planners import plan
 from handplan.scenario import DROP_PRONE_DIR, drop_prone_scenarios, load_scenario
 from handplan.stopping import run_script
 
-CACHE = Path("/tmp/handplan_bench/drop_prone")
 KINDS = ("mean", "before", "after")
 
 
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     ap.add_argument("--scenarios", help="comma-separated drop-prone scenario names (default: all)")
     ap.add_argument("--plan-time", type=float, help="planning budget per plan, s (default: the scenario's)")
-    ap.add_argument("--cache", type=Path, default=CACHE, help=f"models and gates (default {CACHE})")
+    ap.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help=f"models and gates (default {DEFAULT_CACHE})")
     ap.add_argument("--json", metavar="FILE", help="write every plan's figures here")
     args = ap.parse_args(argv)
     files = ([DROP_PRONE_DIR / f"{n.strip()}.yaml" for n in args.scenarios.split(",") if n.strip()]

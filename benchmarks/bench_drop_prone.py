@@ -29,14 +29,14 @@ import sys
 import time
 from pathlib import Path
 
-from handplan.bench.drop_prone import (DEFAULT_ROBUST, ROWS, DropProneConfig, benchmark_scenario, ensemble_for,
-                                       format_cells, format_table, gate_for, make_plans, run_cell, summarize)
+from handplan.bench.drop_prone import (DEFAULT_CACHE, DEFAULT_ROBUST, ROWS, DropProneConfig, benchmark_scenario,
+                                       ensemble_for, format_cells, format_table, gate_for, make_plans, run_cell,
+                                       summarize)
 from handplan.errors import InputError
 from handplan.executor import get_executor
 from handplan.scenario import DROP_PRONE_DIR, RobustSpec, drop_prone_scenarios, load_scenario
 from handplan.stopping import StopRequested, run_script
 
-CACHE = Path("/tmp/handplan_bench/drop_prone")
 
 
 def main(argv=None) -> int:
@@ -60,7 +60,8 @@ def main(argv=None) -> int:
                          f"{DEFAULT_ROBUST.feedback})")
     ap.add_argument("--plan-gate", action="store_true", help="the planners refuse what the gate refuses too")
     ap.add_argument("--seed", type=int, default=0, help="seed of the hands' noise (default 0)")
-    ap.add_argument("--cache", type=Path, default=CACHE, help=f"models, gates and data (default {CACHE})")
+    ap.add_argument("--cache", type=Path, default=DEFAULT_CACHE,
+                    help=f"models, gates and data (default {DEFAULT_CACHE})")
     ap.add_argument("--workers", type=int, default=2, help="processes for the plans and the runs (default 2)")
     ap.add_argument("--json", metavar="FILE", help="write the table and every cell here")
     args = ap.parse_args(argv)

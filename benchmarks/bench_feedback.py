@@ -28,6 +28,7 @@ import numpy as np
 
 from handplan.bench.compare import run_compare
 from handplan.bench.drop_prone import (
+    DEFAULT_CACHE,
     DropProneConfig,
     benchmark_scenario,
     ensemble_for,
@@ -40,22 +41,18 @@ from handplan.bench.drop_prone import (
 from handplan.dynamics.loading import load_model
 from handplan.errors import InputError
 from handplan.executor import get_executor
-from handplan.scenario import DROP_PRONE_DIR, SCENARIO_DIR, drop_prone_scenarios, load_scenario
+from handplan.scenario import DROP_PRONE_DIR, SCENARIO_DIR, drop_prone_scenarios, load_scenario, resolve_scenario_path
 from handplan.stopping import run_script
 
-CACHE = Path("/tmp/handplan_bench/drop_prone")  # bench_drop_prone.py's
 #: shipped scenarios whose objects the drop-prone benchmark has models of (press fit is meant to touch)
 SHIPPED = ("cyl35_pocket", "cyl35_slot_left", "str40_slot_left")
 SHOWN = (3, 5, 10, 20)  # the L whose spreads the table shows
 
 
 def scenario_file(name: str) -> Path:
-    if name.endswith(".yaml"):
-        return Path(name)
-    for folder in (DROP_PRONE_DIR, SCENARIO_DIR):
-        if (folder / f"{name}.yaml").exists():
-            return folder / f"{name}.yaml"
-    raise InputError("--scenarios", None, f"expected a drop-prone or shipped scenario name or a file, got {name!r}")
+    """A drop-prone scenario's name, else what `load_scenario` takes (a file or a shipped name)."""
+    drop_prone = DROP_PRONE_DIR / f"{name}.yaml"
+    return drop_prone if drop_prone.is_file() else resolve_scenario_path(name)
 
 
 def main(argv=None) -> int:
@@ -65,7 +62,7 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=6, help="carrot runs per plan (default 6)")
     ap.add_argument("--hand-noise", type=float, default=0.1, help="relative hand perturbation (default 0.1)")
     ap.add_argument("--horizon", type=int, default=30, help="longest L considered (default 30)")
-    ap.add_argument("--cache", type=Path, default=CACHE, help=f"models and gates (default {CACHE})")
+    ap.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help=f"models and gates (default {DEFAULT_CACHE})")
     ap.add_argument("--workers", type=int, default=2, help="processes for the runs (default 2)")
     args = ap.parse_args(argv)
     if args.trials < 1 or args.horizon < 1:

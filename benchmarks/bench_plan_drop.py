@@ -8,15 +8,14 @@ folder (built on first use: a few minutes).
 """
 import sys
 import time
-from pathlib import Path
 
-from handplan.bench.drop_prone import DropProneConfig, benchmark_scenario, ensemble_for, gate_for, make_plans
+from handplan.bench.drop_prone import (DEFAULT_CACHE, DropProneConfig, benchmark_scenario, ensemble_for, gate_for,
+                                       make_plans)
 from handplan.errors import InputError
 from handplan.failure import FailureGate
 from handplan.scenario import DROP_PRONE_DIR, load_scenario
 from handplan.stopping import check, run_script
 
-CACHE = Path("/tmp/handplan_bench/drop_prone")  # bench_drop_prone.py's
 
 
 def main(argv=None) -> int:
@@ -33,8 +32,8 @@ def main(argv=None) -> int:
 def run(scenarios, obj: str) -> None:
     config = DropProneConfig(workers=1)
     t0 = time.time()
-    gate_path = gate_for(obj, CACHE, config)
-    model = ensemble_for(obj, CACHE, config)
+    gate_path = gate_for(obj, DEFAULT_CACHE, config)
+    model = ensemble_for(obj, DEFAULT_CACHE, config)
     g = FailureGate.load(gate_path)
     base = g.classifier.info.get("base_rate")
     print(f"gate {g.classifier.name}: per-step {g.per_step}, fail fraction before balancing "

@@ -22,14 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
-from handplan.bench.drop_prone import DEFAULT_ROBUST, DropProneConfig, benchmark_scenario, ensemble_for, gate_for, make_plans
+from handplan.bench.drop_prone import (DEFAULT_CACHE, DEFAULT_ROBUST, DropProneConfig, benchmark_scenario, ensemble_for,
+                                       gate_for, make_plans)
 from handplan.dynamics.loading import load_model
 from handplan.errors import InputError
 from handplan.geometry import CollisionChecker
 from handplan.scenario import DROP_PRONE_DIR, load_scenario
 from handplan.stopping import check, run_script
 
-CACHE = Path("/tmp/handplan_bench/drop_prone")  # bench_drop_prone.py's
 CLEARANCES = (0.5, 1.0, 2.0, 3.0, 4.0)  # mm: the distances the plan's nearness to obstacles is told in
 
 
@@ -49,7 +49,7 @@ def main(argv=None) -> int:
                     help=f"steps per spread (default {DEFAULT_ROBUST.feedback}, the robust rows' "
                          "feedback)")
     ap.add_argument("--seed", type=int, default=0, help="the mean plan's seed (default 0)")
-    ap.add_argument("--cache", type=Path, default=CACHE, help=f"models and gates (default {CACHE})")
+    ap.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help=f"models and gates (default {DEFAULT_CACHE})")
     args = ap.parse_args(argv)
     path = DROP_PRONE_DIR / f"{args.scenario}.yaml"
     if not path.exists() or args.window < 1:

@@ -58,7 +58,7 @@ from handplan.planners import plan
 from handplan.scenario import GateSpec, RobustSpec
 from handplan.sim.hand_params import load_hand
 
-__all__ = ["Row", "ROWS", "DropProneConfig", "DEFAULT_ROBUST", "benchmark_scenario", "ensemble_for", "gate_for",
+__all__ = ["Row", "ROWS", "DropProneConfig", "DEFAULT_ROBUST", "DEFAULT_CACHE", "benchmark_scenario", "ensemble_for", "gate_for",
            "make_plans", "plan_task", "run_cell", "summarize", "format_table", "format_cells", "tracking_deviation",
            "plan_spread", "fit_feedback"]
 
@@ -89,6 +89,10 @@ ROWS = (
 #: probability, and multiplied along a plan it sank P(no drop) to 0.70 within the first 71 steps from
 #: the grasp (cyl35_open_high; no plan found in 30 s with `drop: 0.3`)
 DEFAULT_ROBUST = RobustSpec(collision=0.05, goal=0.9, drop=None, feedback=9)
+
+
+#: where the benchmark's models, gates and data are cached (every drop-prone benchmark's `--cache` default)
+DEFAULT_CACHE = Path("/tmp/handplan_bench/drop_prone")
 
 
 @dataclass(frozen=True)
@@ -341,7 +345,7 @@ def plan_spread(model, plan, horizon: int = 30, every: int = 5) -> np.ndarray:
     if not len(starts):
         raise InputError("plan", None, f"expected a plan of more than {horizon} steps, got {len(plan.actions)}")
     actions = np.stack([plan.actions[i:i + horizon] for i in starts])
-    cov = model.rollout_dist(plan.states[starts], actions).cov[:, :, :2, :2]
+    cov = model.rollout_dist(plan.states[starts], actions).position_cov()
     return FEEDBACK_Z * np.sqrt(np.median(np.trace(cov, axis1=2, axis2=3) / 2.0, axis=0))
 
 
