@@ -99,19 +99,15 @@ def guarded_model(kind: str, others: Sequence[EvalPath], own: Sequence[EvalPath]
     `zero_shot`, `pooled` and `trial` (`trial_model`), when given, are those models already trained
     (the same data and seed). The rule before `own_paths_model`, kept for comparison."""
     if zero_shot is None:
-        zero_shot = train_model(kind, dataset_from_paths(list(others), metadata), seed=seed, **options)
+        zero_shot = _trained(kind, others, metadata, seed, options)
     if not own:
         return zero_shot, OwnPathsChoice("zero-shot", float("nan"), float("nan"), 0)
-    _check_stop()
-    tails = [split_path(p)[1] for p in own]
-    if trial is None:
-        trial = trial_model(kind, others, own, metadata, seed=seed, **options)
-    _check_stop()
+    tails, trial = _tails_and_trial(kind, others, own, metadata, seed, trial, options)
     z, p = tail_error(zero_shot, tails, seed), tail_error(trial, tails, seed)
     if not p < z:
         return zero_shot, OwnPathsChoice("zero-shot", z, p, len(tails))
     if pooled is None:
-        pooled = train_model(kind, dataset_from_paths(list(others) + list(own), metadata), seed=seed, **options)
+        pooled = _trained(kind, list(others) + list(own), metadata, seed, options)
     return pooled, OwnPathsChoice("pooled", z, p, len(tails))
 
 
@@ -148,14 +144,10 @@ def own_paths_model(kind: str, others: Sequence[EvalPath], own: Sequence[EvalPat
     model by at least `margin` of its error; else the zero-shot model. `zero_shot`, `pooled` and `trial`
     (`trial_model`), when given, are those models already trained (the same data and seed)."""
     if zero_shot is None:
-        zero_shot = train_model(kind, dataset_from_paths(list(others), metadata), seed=seed, **options)
+        zero_shot = _trained(kind, others, metadata, seed, options)
     if not own:
         return zero_shot, OwnPathsChoice("zero-shot", float("nan"), float("nan"), 0, margin=margin)
-    _check_stop()
-    tails = [split_path(p)[1] for p in own]
-    if trial is None:
-        trial = trial_model(kind, others, own, metadata, seed=seed, **options)
-    _check_stop()
+    tails, trial = _tails_and_trial(kind, others, own, metadata, seed, trial, options)
     with_members = kind == "nn"  # an ensemble of members (one net is an ensemble of one)
     counts = (member_counts(pooled_share(len(own)), min(zero_shot.regressor.ensemble, trial.regressor.ensemble))
               if with_members else (0, 0))
@@ -167,7 +159,7 @@ def own_paths_model(kind: str, others: Sequence[EvalPath], own: Sequence[EvalPat
     if chosen == "zero-shot":
         return zero_shot, choice
     if pooled is None:
-        pooled = train_model(kind, dataset_from_paths(list(others) + list(own), metadata), seed=seed, **options)
+        pooled = _trained(kind, list(others) + list(own), metadata, seed, options)
     model = combined(zero_shot, pooled, counts) if with_members else pooled
     return model, choice
 
@@ -177,7 +169,23 @@ def trial_model(kind: str, others: Sequence[EvalPath], own: Sequence[EvalPath], 
     """The pooled model trained with only the heads of the own paths (`split_path`): what the choice
     scores on their tails."""
     heads = [split_path(p)[0] for p in own]
-    return train_model(kind, dataset_from_paths(list(others) + heads, metadata), seed=seed, **options)
+    return _trained(kind, list(others) + heads, metadata, seed, options)
+
+
+def _trained(kind: str, paths: Sequence[EvalPath], metadata: dict, seed: int, options: dict):
+    """A model of `kind` trained on `paths`."""
+    return train_model(kind, dataset_from_paths(list(paths), metadata), seed=seed, **options)
+
+
+def _tails_and_trial(kind: str, others, own, metadata: dict, seed: int, trial, options: dict):
+    """(the own paths' tails, the pooled model of their heads: `trial`, or trained now), between stop
+    checks."""
+    _check_stop()
+    tails = [split_path(p)[1] for p in own]
+    if trial is None:
+        trial = trial_model(kind, others, own, metadata, seed=seed, **options)
+    _check_stop()
+    return tails, trial
 
 
 def _check_stop() -> None:
