@@ -42,7 +42,7 @@ from handplan.dynamics.loading import load_model
 from handplan.errors import InputError
 from handplan.executor import get_executor
 from handplan.scenario import DROP_PRONE_DIR, SCENARIO_DIR, drop_prone_scenarios, load_scenario, resolve_scenario_path
-from handplan.stopping import run_script
+from handplan.stopping import StopRequested, check, run_script
 
 #: shipped scenarios whose objects the drop-prone benchmark has models of (press fit is meant to touch)
 SHIPPED = ("cyl35_pocket", "cyl35_slot_left", "str40_slot_left")
@@ -75,21 +75,35 @@ def main(argv=None) -> int:
     print("| scenario | object | plan steps | tracking deviation p90 (mm) | "
           + " | ".join(f"spread L={L} (mm)" for L in SHOWN) + " | L matching |")
     print("|---|---|---|---|" + "---|" * len(SHOWN) + "---|")
-    with get_executor("local", args.workers) as ex:
-        for f in files:
-            sc = load_scenario(f)
-            obj = sc.profile().name
-            model_file = ensemble_for(obj, args.cache, config)
-            sc = benchmark_scenario(sc, model_file, gate_for(obj, args.cache, config))
-            plans = make_plans(sc, "mean", 1)
-            res = run_compare([sc], ["carrot"], trials=args.trials, paths=1, model=sc.model,
-                              hand_noise=args.hand_noise, executor=ex, plans={sc.name: plans})
-            deviation = tracking_deviation(res.tracks.values(), plans[0])
-            spread = plan_spread(load_model(model_file), plans[0], horizon=args.horizon)
-            measured.append((obj, sc.name, deviation, spread))
-            print(f"| {sc.name} | {obj} | {len(plans[0].actions)} | {deviation:.2f} | "
-                  + " | ".join(f"{spread[L]:.2f}" for L in SHOWN if L <= args.horizon)
-                  + f" | {fit_feedback([(deviation, spread)])} |", flush=True)
+    try:
+        with get_executor("local", args.workers) as ex:
+            for f in files:
+                sc = load_scenario(f)
+                obj = sc.profile().name
+                model_file = ensemble_for(obj, args.cache, config)
+                sc = benchmark_scenario(sc, model_file, gate_for(obj, args.cache, config))
+                plans = make_plans(sc, "mean", 1)
+                res = run_compare([sc], ["carrot"], trials=args.trials, paths=1, model=sc.model,
+                                  hand_noise=args.hand_noise, executor=ex, plans={sc.name: plans})
+                if res.stopped:  # a plan tracked on fewer hands than asked is not measured
+                    check()
+                deviation = tracking_deviation(res.tracks.values(), plans[0])
+                spread = plan_spread(load_model(model_file), plans[0], horizon=args.horizon)
+                measured.append((obj, sc.name, deviation, spread))
+                print(f"| {sc.name} | {obj} | {len(plans[0].actions)} | {deviation:.2f} | "
+                      + " | ".join(f"{spread[L]:.2f}" for L in SHOWN if L <= args.horizon)
+                      + f" | {fit_feedback([(deviation, spread)])} |", flush=True)
+    except StopRequested as stop:  # the fit over the plans that finished, then the stop's exit status
+        if measured:
+            print_fit(measured)
+        stop.kept = f"the table and the fit hold the {len(measured)} plans measured"
+        raise
+    print_fit(measured)
+    return 0
+
+
+def print_fit(measured) -> None:
+    """The pooled fit of (object, scenario, deviation, spread) rows, and each object's left out."""
     pooled = fit_feedback([(d, s) for _, _, d, s in measured])
     print(f"\npooled over {len(measured)} plans: feedback {pooled}")
     for obj in sorted({m[0] for m in measured}):
@@ -101,7 +115,6 @@ def main(argv=None) -> int:
         ratio = np.exp(np.mean([np.log(s[L] / d) for d, s in held]))
         print(f"  {obj} left out: feedback {L} from the others; on {obj}'s {len(held)} plans its spread is "
               f"{ratio:.2f} x the deviation (geometric mean)")
-    return 0
 
 
 if __name__ == "__main__":
