@@ -96,6 +96,8 @@ RAY_DEFAULT_PORT = 6379
 RAY_CONNECT_TIMEOUT_S = 30.0
 #: seconds between looks at a stop request while a worker's result is awaited
 STOP_POLL_S = 0.2
+#: seconds a terminated worker gets to end before it is killed
+WORKER_END_S = 5.0
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -320,11 +322,27 @@ class _PoolBackend:
     def close(self) -> None:
         if self._pool is not None:
             if stopping.stop_requested():
-                # the tasks still running are dropped: end them rather than wait for them
-                for process in list(getattr(self._pool, "_processes", {}).values()):
-                    process.terminate()
+                _end_workers(self._pool)
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+
+
+def _end_workers(pool) -> None:
+    """End a pool's workers at once: the tasks still running are dropped, not waited for."""
+    processes = list(getattr(pool, "_processes", {}).values())
+    for process in processes:
+        process.terminate()
+    for process in processes:
+        process.join(WORKER_END_S)
+        if process.is_alive():
+            process.kill()
+            process.join()
+    # a worker ended while it sent a result leaves half a message in the result pipe, on which the
+    # pool's manager thread would wait forever (and `shutdown` with it): with this process's write
+    # end closed too, no writer is left and the read ends in end-of-file, which the pool takes as broken
+    writer = getattr(getattr(pool, "_result_queue", None), "_writer", None)
+    if writer is not None:
+        writer.close()
 
 
 def _import_ray():

@@ -340,6 +340,39 @@ def test_a_stopped_collect_with_workers_leaves_no_process_and_the_run_resumes(tm
     assert len(np.load(out)["states"]) == 400 and not partial.exists()
 
 
+_HALF_A_RESULT = """
+import os, signal, struct, threading, time
+from handplan import stopping
+from handplan.executor import get_executor
+
+def half_a_result_then_two_ctrl_c(pool):
+    # what a worker ended while it sends its result leaves in the result pipe: a length, part of the bytes
+    os.write(pool._result_queue._writer.fileno(), struct.pack("!i", 1 << 20) + bytes(10))
+    time.sleep(0.5)  # the pool's manager thread is now reading the rest, which never comes
+    for _ in range(2):  # the second one hurries: the map gives up waiting for the first task
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.5)  # each is handled on its own (two at once are one to Python)
+
+with stopping.handle_signals("t"), stopping.polled():
+    with get_executor("local", 2) as ex:
+        results = ex.map(time.sleep, [600, 600])
+        threading.Thread(target=lambda: (time.sleep(1.0), half_a_result_then_two_ctrl_c(ex._backend._pool))).start()
+        try:
+            next(results)
+        except stopping.StopRequested:
+            pass
+print("closed")
+"""
+
+
+def test_a_stopped_pool_closes_though_a_worker_was_ended_half_way_through_sending_its_result():
+    """The pool's manager thread waits for the rest of a half-sent result: closing after a stop must
+    not wait with it (one stop in thirty hung `collect --workers 2` this way on a busy machine)."""
+    run = subprocess.run([sys.executable, "-c", _HALF_A_RESULT], capture_output=True, text=True, timeout=60,
+                         start_new_session=True)
+    assert run.returncode == 0 and run.stdout.strip() == "closed", run.stderr
+
+
 def test_a_local_pool_of_absurd_size_is_refused_before_any_process_starts():
     from handplan.executor import max_local_workers
 
