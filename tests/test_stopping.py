@@ -33,6 +33,17 @@ def _with_ctrl_c():
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
+@pytest.fixture
+def hang_ups_reach():
+    """SIGHUP at its default here and in the commands started, for the test: under nohup (a CI run
+    started so) it is ignored, inherited by every child, and a command then rightly never sees it."""
+    previous = signal.signal(signal.SIGHUP, signal.SIG_DFL)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGHUP, previous)
+
+
 # ---------------------------------------------------------------- the mechanism, in this process
 
 def test_a_first_signal_in_a_polled_loop_is_recorded_and_a_second_raises():
@@ -51,7 +62,7 @@ def test_a_first_signal_in_a_polled_loop_is_recorded_and_a_second_raises():
                 stopping.check_hurry()
 
 
-def test_outside_a_polled_loop_the_first_signal_raises_and_protected_work_is_never_cut():
+def test_outside_a_polled_loop_the_first_signal_raises_and_protected_work_is_never_cut(hang_ups_reach):
     with stopping.handle_signals("test"):
         with pytest.raises(stopping.StopRequested) as raised:
             os.kill(os.getpid(), signal.SIGHUP)
@@ -206,7 +217,7 @@ def test_repeated_signals_to_compare_on_a_pool_end_it_cleanly_with_no_process_le
 # ---------------------------------------------------------------- collect
 
 @pytest.mark.skipif(not hasattr(signal, "SIGHUP"), reason="POSIX hang-up")
-def test_a_hang_up_stops_a_sim_collection_keeping_every_finished_episode(tmp_path):
+def test_a_hang_up_stops_a_sim_collection_keeping_every_finished_episode(tmp_path, hang_ups_reach):
     out = tmp_path / "x.npz"
     partial = tmp_path / "x.npz.partial"
     cmd = CLI + ["collect", "--object", "cyl35", "--transitions", "10000000", "--max-episode-steps", "100",
