@@ -12,6 +12,8 @@ the simulated hand with perturbed parameters (--hand-noise, as `handplan compare
   R3 robust plan + carrot
   R4 robust plan + MPPI (each sample through one ensemble member) + gate
 
+and with --ablation R5, R6: R1 and R3 with the trackers' clearance (1 mm by default) off.
+
 Prints, per row over every scenario: success % (goal reached, no drop, no obstacle touched), drops,
 runs touching an obstacle, hand stops (actuator or load limit), exact plans and the mean planning
 time; then per scenario. See `handplan/bench/drop_prone.py` for the details.
@@ -19,6 +21,7 @@ time; then per scenario. See `handplan/bench/drop_prone.py` for the details.
     python benchmarks/bench_drop_prone.py                                   # 20 trials per cell
     python benchmarks/bench_drop_prone.py --trials 4 --json drop_prone.json
     python benchmarks/bench_drop_prone.py --scenarios cyl35_open_high,elp40_tilt_right --trials 2 --paths 1
+    python benchmarks/bench_drop_prone.py --trials 20 --paths 4 --ablation  # with R5, R6
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ import sys
 import time
 from pathlib import Path
 
-from handplan.bench.drop_prone import (DEFAULT_CACHE, DEFAULT_ROBUST, ROWS, DropProneConfig, benchmark_scenario,
+from handplan.bench.drop_prone import (ABLATION_ROWS, DEFAULT_CACHE, DEFAULT_ROBUST, ROWS, DropProneConfig, benchmark_scenario,
                                        ensemble_for, format_cells, format_table, gate_for, make_plans, run_cell,
                                        summarize)
 from handplan.errors import InputError
@@ -64,6 +67,8 @@ def main(argv=None) -> int:
                     help=f"models, gates and data (default {DEFAULT_CACHE})")
     ap.add_argument("--workers", type=int, default=2, help="processes for the plans and the runs (default 2)")
     ap.add_argument("--json", metavar="FILE", help="write the table and every cell here")
+    ap.add_argument("--ablation", action="store_true",
+                    help="also the carrot rows with the trackers' clearance off (what the clearance adds)")
     args = ap.parse_args(argv)
     if args.trials < 1 or args.paths < 1 or args.trials % args.paths:
         raise InputError("--trials/--paths", None, f"expected positive counts with --trials a multiple of --paths, "
@@ -75,6 +80,7 @@ def main(argv=None) -> int:
     if args.drop is not None and not (0.0 < args.drop < 1.0 and args.plan_gate):
         raise InputError("--drop", None, f"expected a probability in (0, 1) with --plan-gate (the planner must see "
                                          f"the gate to add up its P(drop)), got {args.drop}")
+    rows = ROWS + (ABLATION_ROWS if args.ablation else ())
     robust = RobustSpec(collision=args.collision, goal=args.goal, drop=args.drop, feedback=args.feedback)
     t_all = time.perf_counter()
     cells, plan_seconds, stop = [], 0.0, None
@@ -87,7 +93,7 @@ def main(argv=None) -> int:
                 plans = {kind: make_plans(sc, kind, args.paths, robust, args.plan_time, plan_gate=args.plan_gate,
                                           executor=ex) for kind in ("mean", "robust")}
                 plan_seconds += time.perf_counter() - t0
-                for row in ROWS:
+                for row in rows:
                     cell = run_cell(sc, row, plans[row.plan], args.trials // args.paths, args.hand_noise, args.seed,
                                     ex)
                     cells.append(cell)
@@ -97,7 +103,7 @@ def main(argv=None) -> int:
     except StopRequested as exc:  # the table of the cells that finished, then the stop's exit status
         stop = exc
         stop.kept = f"the table holds the {len(cells)} cells that finished"
-    summary = summarize(cells)
+    summary = summarize(cells, rows)
     print(f"drop-prone benchmark: {len(scenarios)} scenarios, {args.trials} runs per cell ({args.paths} plans x "
           f"{args.trials // args.paths} perturbed hands, hand noise {args.hand_noise:g}); ensembles of "
           f"{config.ensemble} x {config.hidden} on {config.transitions} sim transitions; robust: P(collision) <= "
@@ -105,7 +111,7 @@ def main(argv=None) -> int:
           f"gate in the planners: "
           f"{'yes' if args.plan_gate else 'no'}")
     print(format_table(summary), end="")
-    print(format_cells(cells), end="")
+    print(format_cells(cells, rows), end="")
     print(f"({time.perf_counter() - t_all:.0f} s in all, {plan_seconds:.0f} s of it planning)")
     if args.json:
         Path(args.json).write_text(json.dumps({"summary": summary, "cells": cells, "stopped": stop is not None,

@@ -58,7 +58,7 @@ from handplan.planners import plan
 from handplan.scenario import GateSpec, RobustSpec
 from handplan.sim.hand_params import load_hand
 
-__all__ = ["Row", "ROWS", "DropProneConfig", "DEFAULT_ROBUST", "DEFAULT_CACHE", "benchmark_scenario", "ensemble_for", "gate_for",
+__all__ = ["Row", "ROWS", "ABLATION_ROWS", "DropProneConfig", "DEFAULT_ROBUST", "DEFAULT_CACHE", "benchmark_scenario", "ensemble_for", "gate_for",
            "make_plans", "plan_task", "run_cell", "summarize", "format_table", "format_cells", "tracking_deviation",
            "plan_spread", "fit_feedback"]
 
@@ -78,6 +78,11 @@ ROWS = (
     Row("mean plan + carrot + gate", "mean", "carrot+gate"),
     Row("robust plan + carrot", "robust", "carrot"),
     Row("robust plan + MPPI members=sample + gate", "robust", "mppi+gate", {"members": "sample"}),
+)
+#: the carrot rows without the trackers' default clearance (`control.base.CLEARANCE`): what it adds
+ABLATION_ROWS = (
+    Row("mean plan + carrot, clearance 0", "mean", "carrot", {"clearance": 0.0}),
+    Row("robust plan + carrot, clearance 0", "robust", "carrot", {"clearance": 0.0}),
 )
 
 #: the robust planner's bounds: at most 5 % P(touch) per state, 90 % P(goal), the belief restarting

@@ -14,6 +14,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from handplan.errors import InputError, shown
+from handplan.geometry import CollisionChecker
 
 
 @dataclass
@@ -55,6 +56,45 @@ class LoadGuard:
     def closes(actions: np.ndarray, over: np.ndarray) -> np.ndarray:
         """(C,) which of the (C, d) `actions` close an actuator of `over`."""
         return np.any((np.asarray(actions, dtype=float) > 0) & over, axis=-1)
+
+
+#: mm a controller keeps the object's profile from the scenario's obstacles by default: the plans keep
+#: `planner.clearance` (0.5 mm) on the model they were made with, and a perturbed hand tracking one
+#: that skims a post strays onto it (0 of 6 runs over the drop-prone low post without, 6 of 6 with)
+CLEARANCE = 1.0
+
+
+class ClearanceRule:
+    """Sets aside a controller's candidates (actions, or sampled sequences) whose predicted positions
+    bring the object's profile, at the observed angle, within `clearance` mm of an obstacle; once the
+    object is that near already, only those predicted to touch. It gives way when it would set aside
+    every candidate (or none), so a tracker thrown off the path toward a wall does not follow its
+    target into it, and one squeezed through a gap is not stopped. `clearance` 0, or no obstacles: no
+    rule. `kept_clear` counts the steps it changed the controller's choice."""
+
+    def __init__(self, profile, obstacles, clearance: float = CLEARANCE):
+        self.checkers = None
+        if clearance > 0 and profile is not None and obstacles:
+            self.checkers = (CollisionChecker(profile, obstacles, clearance=float(clearance)),
+                             CollisionChecker(profile, obstacles))
+        self.kept_clear = 0
+
+    def apply(self, row, positions, cost: np.ndarray) -> np.ndarray:
+        """`cost` (C,) with the candidates whose `positions` ((C, 2), or (C, N, 2) along a rollout, any
+        step counting) come that near set to infinity; unchanged where the rule gives way."""
+        if self.checkers is None or not np.all(np.isfinite(row[:2])):
+            return cost
+        grown, bare = self.checkers
+        angle = float(row[2]) if np.isfinite(row[2]) else 0.0
+        checker = bare if grown.collides(float(row[0]), float(row[1]), angle) else grown
+        pos = np.asarray(positions, dtype=float).reshape(len(cost), -1, 2)
+        near = checker.collides_at(pos[..., 0], pos[..., 1], angle).reshape(pos.shape[:2]).any(axis=1)
+        if near.all() or not near.any():
+            return cost
+        kept = np.where(near, np.inf, cost)
+        if int(np.argmin(kept)) != int(np.argmin(cost)):
+            self.kept_clear += 1
+        return kept
 
 
 @runtime_checkable

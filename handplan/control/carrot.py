@@ -40,13 +40,14 @@ the next position, mm; a model with no one-step uncertainty adds nothing),
 so that of two actions landing about as close, the one whose outcome the
 members agree on wins.
 
-`clearance` (not in the reference; 0, off, by default) keeps the carrot off the
-scenario's obstacles: an action whose predicted next pose brings the object's
-profile within `clearance` mm of an obstacle is set aside (as the gate sets
-aside risky ones), so a tracker thrown off the path toward a wall does not
-follow the carrot into it. Once the object is already that near, only the
-actions predicted to touch are set aside; when every action is, the rule
-gives way (`kept_clear` counts the steps it changed the choice).
+`clearance` (not in the reference; `base.CLEARANCE`, 1 mm, by default; 0 turns
+it off) keeps the carrot off the scenario's obstacles: an action whose
+predicted next pose brings the object's profile within `clearance` mm of an
+obstacle is set aside (as the gate sets aside risky ones), so a tracker
+thrown off the path toward a wall does not follow the carrot into it. Once
+the object is already that near, only the actions predicted to touch are set
+aside; when every action is, the rule gives way (`ClearanceRule`;
+`kept_clear` counts the steps it changed the choice).
 
 `load` (a share of the hand's `max_load`, `LOAD_GUARD` = 0.95 by default; 0
 turns it off): once an actuator's observed load reaches it, the actions that
@@ -65,10 +66,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from handplan.control.base import LOAD_GUARD, Decision, LoadGuard
+from handplan.control.base import CLEARANCE, LOAD_GUARD, ClearanceRule, Decision, LoadGuard
 from handplan.control.predictor import StepPredictor
 from handplan.control.reference import Pace, PacedController, Reference
-from handplan.geometry import CollisionChecker
 from handplan.layout import discrete_actions
 
 
@@ -81,17 +81,12 @@ class CarrotController(PacedController):
 
     def __init__(self, predictor: StepPredictor, reference: Reference, lookahead: int = 10, gate=None,
                  goal=None, actions: np.ndarray | None = None, paced: bool = True, spread: float = 0.0,
-                 clearance: float = 0.0, profile=None, obstacles=(), max_load: float | None = None,
+                 clearance: float = CLEARANCE, profile=None, obstacles=(), max_load: float | None = None,
                  load: float = LOAD_GUARD):
         self.paced = bool(paced)
         self.load_guard = LoadGuard(predictor.layout, max_load, load)
         self.spread = float(spread)
-        # the obstacles grown by the clearance, and as they are (for an object already within it)
-        self.keep_clear = None
-        if clearance > 0 and profile is not None and obstacles:
-            self.keep_clear = (CollisionChecker(profile, obstacles, clearance=float(clearance)),
-                               CollisionChecker(profile, obstacles))
-        self.kept_clear = 0  # steps where the clearance rule changed the action chosen
+        self.clearance_rule = ClearanceRule(profile, obstacles, clearance)
         self.predictor = predictor
         self.reference = reference
         self.lookahead = int(lookahead)
@@ -108,7 +103,7 @@ class CarrotController(PacedController):
     def reset(self, row, episode_start=None) -> None:
         self.pace = Pace(self.reference, self.paced)
         self.lookaheads = 0
-        self.kept_clear = 0
+        self.clearance_rule.kept_clear = 0
         self.load_guard.guarded = 0
         self.misses[:] = 0
         self._last = None
@@ -117,6 +112,10 @@ class CarrotController(PacedController):
     @property
     def guarded(self) -> int:
         return self.load_guard.guarded
+
+    @property
+    def kept_clear(self) -> int:
+        return self.clearance_rule.kept_clear
 
     def carrot(self, row, step: int = 0) -> np.ndarray:
         # the object's progress, held to the plan's schedule when paced, moving on where it stalled
@@ -172,8 +171,7 @@ class CarrotController(PacedController):
         if self.spread and std is not None:
             # after the look-ahead test, which asks whether any action comes closer at all
             d = d + self.spread * np.nan_to_num(np.hypot(std[:, 0], std[:, 1]), nan=0.0)
-        if self.keep_clear is not None:
-            d = self._keep_clear(row, pos, d)
+        d = self.clearance_rule.apply(row, pos, d)
         pf = None
         refused = 0
         if self.gate is not None:
@@ -196,19 +194,3 @@ class CarrotController(PacedController):
         return Decision(self.actions[k].copy(), target=np.asarray(target, dtype=float), predicted=pos[k],
                         predicted_std=None if std is None else std[k],
                         p_fail=None if pf is None else float(pf[k]), refused=refused)
-
-    def _keep_clear(self, row, pos, d):
-        """`d` with the actions that bring the object within the clearance of an obstacle set aside
-        (only those predicted to touch once it is that near already); unchanged when that is all."""
-        if not np.all(np.isfinite(row[:2])):
-            return d
-        grown, bare = self.keep_clear
-        angle = float(row[2]) if np.isfinite(row[2]) else 0.0
-        checker = bare if grown.collides(float(row[0]), float(row[1]), angle) else grown
-        near = checker.collides_at(pos[:, 0], pos[:, 1], angle)
-        if near.all() or not near.any():
-            return d
-        kept = np.where(near, np.inf, d)
-        if int(np.argmin(kept)) != int(np.argmin(d)):
-            self.kept_clear += 1
-        return kept

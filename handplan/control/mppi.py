@@ -29,6 +29,14 @@ no uncertainty declared) both change nothing: the actions are today's. With
 `actions: discrete` the best single sequence is taken, and member draws
 make its cost one member's: prefer `spread` there.
 
+`clearance` (mm, `base.CLEARANCE` = 1 by default; 0 turns it off): a sample
+whose rollout brings the object's profile (at the observed angle) within it
+of an obstacle is set aside, only those predicted to touch once the object
+is that near already, none when that would set aside every sample
+(`ClearanceRule`, as the carrot's; `kept_clear` counts the steps it changed
+the best sample): the plan's path may skim an obstacle, and the tracking
+error of a perturbed hand takes it onto it.
+
 `load` (a share of the hand's `max_load`, 0.95 by default; 0 turns it off):
 once an actuator's observed load reaches it, no sample's first action closes
 that actuator further (continuous samples are clipped there, discrete ones
@@ -47,7 +55,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from handplan.control.base import LOAD_GUARD, Decision, LoadGuard, checked_options
+from handplan.control.base import CLEARANCE, LOAD_GUARD, ClearanceRule, Decision, LoadGuard, checked_options
 from handplan.control.predictor import StepPredictor
 from handplan.control.reference import Pace, PacedController, Reference
 from handplan.dynamics.uncertainty import model_kind
@@ -58,7 +66,7 @@ from handplan.scenario import MAX_SEED
 
 DEFAULTS = {"paced": True, "samples": 128, "sigma": 0.6, "lam": 0.05, "effort": 1e-3, "smooth": 1e-2,
             "terminal": 3.0, "risk": 5.0, "switch": 0.15, "actions": "continuous", "seed": 0, "workers": 1,
-            "spread": 0.0, "members": "mean", "load": LOAD_GUARD}
+            "spread": 0.0, "members": "mean", "load": LOAD_GUARD, "clearance": CLEARANCE}
 #: what steps each sample: the members' mean, a member drawn per sample, or one drawn per step
 MEMBER_DRAWS = ("mean", "sample", "step")
 #: default samples with a model that steps a simulator (StepPredictor.is_fast false)
@@ -66,14 +74,15 @@ SIM_SAMPLES = 8
 #: the numbers' ranges: wide, but every step's sampling stays small and finite
 RANGES = {"samples": (1, 10_000), "sigma": (0.0, 10.0), "lam": (1e-9, 1e6), "effort": (0.0, 1e6),
           "smooth": (0.0, 1e6), "terminal": (0.0, 1e6), "risk": (0.0, 1e6), "switch": (0.0, 1.0),
-          "seed": (0, MAX_SEED), "workers": (1, 64), "spread": (0.0, 1e6), "load": (0.0, 1.0)}
+          "seed": (0, MAX_SEED), "workers": (1, 64), "spread": (0.0, 1e6), "load": (0.0, 1.0),
+          "clearance": (0.0, 50.0)}
 
 
 class MPPIController(PacedController):
     name = "mppi"
 
     def __init__(self, model, reference: Reference, horizon: int = 10, gate=None, goal=None,
-                 max_load: float | None = None, **options):
+                 max_load: float | None = None, profile=None, obstacles=(), **options):
         self.opts = checked_options("MPPI", options, DEFAULTS, RANGES)
         if "samples" not in options and not StepPredictor.is_fast(model):
             self.opts["samples"] = SIM_SAMPLES
@@ -95,6 +104,7 @@ class MPPIController(PacedController):
         self.action_dim = self.predictor.action_dim
         self.actions = discrete_actions(self.predictor.layout.fingers)
         self.load_guard = LoadGuard(self.predictor.layout, max_load, self.opts["load"])
+        self.clearance_rule = ClearanceRule(profile, obstacles, self.opts["clearance"])
         self.n_members = self.predictor.members()
         if self.opts["members"] != "mean" and self.predictor.has_std and self.n_members < 2:
             raise InputError("controller.options", "members", f"member draws need an NN ensemble; this is a "
@@ -126,10 +136,15 @@ class MPPIController(PacedController):
         self._plan_idx = np.zeros(self.N, dtype=int)
         self.u_prev = np.zeros(self.action_dim)
         self.load_guard.guarded = 0
+        self.clearance_rule.kept_clear = 0
 
     @property
     def guarded(self) -> int:
         return self.load_guard.guarded
+
+    @property
+    def kept_clear(self) -> int:
+        return self.clearance_rule.kept_clear
 
     def _refs(self, i: int) -> np.ndarray:
         return self.reference.window(i, self.N, beyond=self.goal_centre)
@@ -196,6 +211,7 @@ class MPPIController(PacedController):
         du = np.diff(np.concatenate([np.repeat(self.u_prev[None, None], len(seq), axis=0), seq], axis=1), axis=1)
         cost += o["smooth"] * np.sum(du ** 2, axis=(1, 2))
         cost = np.where(np.isfinite(cost), cost, np.inf)
+        cost = self.clearance_rule.apply(row, pos, cost)
         if closing is not None and not closing.all():
             self.load_guard.guarded += int(closing[int(np.argmin(cost))])
             cost = np.where(closing, np.inf, cost)

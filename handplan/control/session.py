@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from handplan.control.adaptation import AdaptiveController, AdaptSettings
-from handplan.control.base import LOAD_GUARD
+from handplan.control.base import CLEARANCE, LOAD_GUARD
 from handplan.control.carrot import CarrotController
 from handplan.control.drift import Drift, drifting_hand
 from handplan.control.metrics import summarize
@@ -176,25 +176,25 @@ def _make(kind: str, model, reference: Reference, scenario, gate, opts: dict):
         return CarrotController(StepPredictor(model), reference, lookahead=cs.lookahead, gate=gate, goal=scenario.goal,
                                 paced=bool(opts.get("paced", True)),
                                 spread=_carrot_number(opts, "spread", 1e3, "a weight"),
-                                clearance=_carrot_number(opts, "clearance", 50.0, "a distance (mm)"),
+                                clearance=_carrot_number(opts, "clearance", 50.0, "a distance (mm)", CLEARANCE),
                                 profile=scenario.profile(), obstacles=scenario.obstacles,
                                 max_load=load_hand(scenario.hand).max_load,
-                                load=_carrot_number(opts, "load", 1.0, "a share of max_load")
-                                if "load" in opts else LOAD_GUARD)
+                                load=_carrot_number(opts, "load", 1.0, "a share of max_load", LOAD_GUARD))
     if kind == "mpc":
         return MPCController(model, reference, horizon=cs.horizon, gate=gate, goal=scenario.goal,
                              lookahead=cs.lookahead, **opts)
     if kind == "mppi":
         return MPPIController(model, reference, horizon=cs.horizon, gate=gate, goal=scenario.goal,
-                              max_load=load_hand(scenario.hand).max_load, **opts)
+                              max_load=load_hand(scenario.hand).max_load, profile=scenario.profile(),
+                              obstacles=scenario.obstacles, **opts)
     if kind == "open-loop":
         return OpenLoopController(reference)
     raise InputError("controller", None, f"unknown controller {kind!r}; expected one of {', '.join(CONTROLLERS)}")
 
 
-def _carrot_number(opts: dict, key: str, most: float, what: str) -> float:
-    """The carrot's option `key`: a number in [0, most], 0 when not given."""
-    value = opts.get(key, 0.0)
+def _carrot_number(opts: dict, key: str, most: float, what: str, default: float = 0.0) -> float:
+    """The carrot's option `key`: a number in [0, most], `default` when not given."""
+    value = opts.get(key, default)
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= most:
         raise InputError("controller.options", key, f"expected {what} in [0, {most:g}], got {value!r}")
     return float(value)

@@ -657,6 +657,39 @@ def test_a_clearance_keeps_the_carrot_from_steering_the_object_near_an_obstacle(
         make_controller("carrot", model, reference, sc, options={"clearance": -1})
 
 
+def test_a_clearance_keeps_mppi_samples_from_taking_the_object_near_an_obstacle():
+    """MPPI's `clearance`: a sample whose rollout brings the profile within it of an obstacle is set
+    aside, so the sequence chosen keeps out of the margin where the plain MPPI's enters it; both
+    trackers keep `base.CLEARANCE` by default."""
+    from handplan.control.base import CLEARANCE
+    from handplan.dynamics import SimModel
+    from handplan.geometry import CollisionChecker
+
+    base = scenario_from_dict(SMALL, "<small>")
+    _, first, row = scenario_start(base)
+    wall_x = row[0] - base.profile().bounding_radius - 0.6
+    sc = scenario_from_dict({**SMALL, "obstacles": [{"name": "wall", "rect": [wall_x - 20, 0, wall_x, 200]}]},
+                            "<small>")
+    # into the wall, 0.5 mm a step (past the horizon: the goal lies the other way)
+    reference = Reference(row[:2] - np.outer(np.arange(40) * 0.5, [1.0, 0.0]))
+    margin = CollisionChecker(sc.profile(), sc.obstacles, clearance=0.5)
+    chosen = {}
+    for clearance in (0.0, 0.5):
+        ctrl = make_controller("mppi", SimModel("cyl35"), reference, sc,
+                               options={"clearance": clearance, "actions": "discrete", "samples": 12})
+        ctrl.reset(row, first)
+        ctrl.act(row, 0)
+        path = ctrl.predictor.rollout_positions(row, ctrl.plan[None])[0]
+        chosen[clearance] = (margin.collides_at(path[:, 0], path[:, 1], row[2]).any(), ctrl.kept_clear)
+    assert chosen[0.0] == (True, 0), "the plain MPPI's sequence should enter the margin here"
+    assert chosen[0.5] == (False, 1)
+    for kind in ("carrot", "mppi"):
+        assert make_controller(kind, SimModel("cyl35"), reference, sc).clearance_rule.checkers is not None
+    assert CLEARANCE == make_controller("mppi", SimModel("cyl35"), reference, sc).opts["clearance"]
+    with pytest.raises(InputError, match="clearance"):
+        make_controller("mppi", SimModel("cyl35"), reference, sc, options={"clearance": -1})
+
+
 def _mpc_states(sim_plan, model, n=6):
     """A few rows along the sim plan with the model's episode start, and a plan's reference."""
     sc, p = sim_plan
