@@ -41,18 +41,12 @@ from handplan.bench.drop_prone import (
 from handplan.dynamics.loading import load_model
 from handplan.errors import InputError
 from handplan.executor import get_executor
-from handplan.scenario import DROP_PRONE_DIR, SCENARIO_DIR, drop_prone_scenarios, load_scenario, resolve_scenario_path
+from handplan.scenario import SCENARIO_DIR, drop_prone_scenarios, load_scenario, resolve_scenario_path
 from handplan.stopping import StopRequested, check, run_script
 
 #: shipped scenarios whose objects the drop-prone benchmark has models of (press fit is meant to touch)
 SHIPPED = ("cyl35_pocket", "cyl35_slot_left", "str40_slot_left")
 SHOWN = (3, 5, 10, 20)  # the L whose spreads the table shows
-
-
-def scenario_file(name: str) -> Path:
-    """A drop-prone scenario's name, else what `load_scenario` takes (a file or a shipped name)."""
-    drop_prone = DROP_PRONE_DIR / f"{name}.yaml"
-    return drop_prone if drop_prone.is_file() else resolve_scenario_path(name)
 
 
 def main(argv=None) -> int:
@@ -68,7 +62,7 @@ def main(argv=None) -> int:
     if args.trials < 1 or args.horizon < 1:
         raise InputError("--trials/--horizon", None, f"expected positive counts, got {args.trials} and "
                                                      f"{args.horizon}")
-    files = ([scenario_file(n.strip()) for n in args.scenarios.split(",") if n.strip()] if args.scenarios
+    files = ([resolve_scenario_path(n.strip()) for n in args.scenarios.split(",") if n.strip()] if args.scenarios
              else list(drop_prone_scenarios()) + [SCENARIO_DIR / f"{n}.yaml" for n in SHIPPED])
     config = DropProneConfig(workers=args.workers)
     measured = []  # (object, scenario, deviation, spread)

@@ -703,18 +703,20 @@ def load_scenario(path) -> Scenario:
 
 
 def resolve_scenario_path(path) -> Path:
-    """A scenario file path; a bare name (`cyl35_slot_left`) is looked up among the shipped scenarios."""
+    """A scenario file path; a bare name (`cyl35_slot_left`) is looked up among the shipped scenarios,
+    then the drop-prone benchmark's (`cyl35_over_post`)."""
     p = Path(path).expanduser()
     if p.exists() and not p.is_dir():  # a device or FIFO is refused by the reader, not "not found"
         return p
     if p.suffix == "" and len(p.parts) == 1:
-        q = SCENARIO_DIR / f"{p.name}.yaml"
-        if q.is_file():
-            return q
+        for folder in (SCENARIO_DIR, DROP_PRONE_DIR):
+            q = folder / f"{p.name}.yaml"
+            if q.is_file():
+                return q
     if p.is_dir():
         raise InputError(str(path), None, "is a folder; expected a scenario .yaml file")
     names = ", ".join(s.stem for s in shipped_scenarios())
-    hint = f" (shipped scenarios: {names})" if names else ""
+    hint = f" (bare names: the drop-prone ones in scenarios/drop_prone/ and the shipped {names})" if names else ""
     raise InputError(str(path), None, f"scenario file not found{hint}")
 
 

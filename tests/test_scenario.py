@@ -63,6 +63,9 @@ def test_shipped_scenarios_block_the_straight_line_somewhere():
 
 def test_bare_name_resolves_to_shipped_scenario():
     assert resolve_scenario_path("cyl35_pocket") == SCENARIO_DIR / "cyl35_pocket.yaml"
+    assert resolve_scenario_path("cyl35_over_post") == SCENARIO_DIR / "drop_prone" / "cyl35_over_post.yaml"
+    with pytest.raises(InputError, match="scenario file not found .*drop-prone"):
+        resolve_scenario_path("cyl35_nowhere")
 
 
 def test_defaults_and_round_trip(tmp_path):

@@ -60,17 +60,19 @@ class LoadGuard:
 
 #: mm a controller keeps the object's profile from the scenario's obstacles by default: the plans keep
 #: `planner.clearance` (0.5 mm) on the model they were made with, and a perturbed hand tracking one
-#: that skims a post strays onto it (0 of 6 runs over the drop-prone low post without, 6 of 6 with)
+#: that skims a post strays onto it (the carrot with the sim as model, over the drop-prone posts and
+#: through the narrow gap: 12 of 44 runs reached the goal untouched without, 25 with; 2 mm did no
+#: better than 1 in the runs that tried both, and the shipped scenarios were 100 % either way)
 CLEARANCE = 1.0
 
 
 class ClearanceRule:
     """Sets aside a controller's candidates (actions, or sampled sequences) whose predicted positions
     bring the object's profile, at the observed angle, within `clearance` mm of an obstacle; once the
-    object is that near already, only those predicted to touch. It gives way when it would set aside
-    every candidate (or none), so a tracker thrown off the path toward a wall does not follow its
-    target into it, and one squeezed through a gap is not stopped. `clearance` 0, or no obstacles: no
-    rule. `kept_clear` counts the steps it changed the controller's choice."""
+    object is that near already, only those predicted to touch. So a tracker thrown off the path
+    toward a wall does not follow its target into it; and it gives way when it would set aside every
+    candidate, so one squeezed through a gap is not stopped. `clearance` 0, or no obstacles: no rule.
+    `kept_clear` counts the steps it changed the controller's choice."""
 
     def __init__(self, profile, obstacles, clearance: float = CLEARANCE):
         self.checkers = None
