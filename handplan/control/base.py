@@ -91,9 +91,11 @@ class ClearanceRule:
         checker = bare if grown.collides(float(row[0]), float(row[1]), angle) else grown
         pos = np.asarray(positions, dtype=float).reshape(len(cost), -1, 2)
         near = checker.collides_at(pos[..., 0], pos[..., 1], angle).reshape(pos.shape[:2]).any(axis=1)
-        if near.all() or not near.any():
+        if not near.any():
             return cost
         kept = np.where(near, np.inf, cost)
+        if not np.isfinite(kept).any():  # it would set aside every candidate still open: it gives way
+            return cost
         if int(np.argmin(kept)) != int(np.argmin(cost)):
             self.kept_clear += 1
         return kept

@@ -661,7 +661,7 @@ def test_a_clearance_keeps_mppi_samples_from_taking_the_object_near_an_obstacle(
     """MPPI's `clearance`: a sample whose rollout brings the profile within it of an obstacle is set
     aside, so the sequence chosen keeps out of the margin where the plain MPPI's enters it; both
     trackers keep `base.CLEARANCE` by default."""
-    from handplan.control.base import CLEARANCE
+    from handplan.control.base import CLEARANCE, ClearanceRule
     from handplan.dynamics import SimModel
     from handplan.geometry import CollisionChecker
 
@@ -683,6 +683,11 @@ def test_a_clearance_keeps_mppi_samples_from_taking_the_object_near_an_obstacle(
         chosen[clearance] = (margin.collides_at(path[:, 0], path[:, 1], row[2]).any(), ctrl.kept_clear)
     assert chosen[0.0] == (True, 0), "the plain MPPI's sequence should enter the margin here"
     assert chosen[0.5] == (False, 1)
+    # the rule gives way where it would leave no candidate open (the far one is already set aside)
+    rule = ClearanceRule(sc.profile(), sc.obstacles, 0.5)
+    candidates = np.array([row[:2] - [0.3, 0.0], row[:2] - [0.4, 0.0], row[:2] + [1.0, 0.0]])
+    np.testing.assert_array_equal(rule.apply(row, candidates, np.array([2.0, 1.0, 0.5])), [np.inf, np.inf, 0.5])
+    np.testing.assert_array_equal(rule.apply(row, candidates, np.array([2.0, 1.0, np.inf])), [2.0, 1.0, np.inf])
     for kind in ("carrot", "mppi"):
         assert make_controller(kind, SimModel("cyl35"), reference, sc).clearance_rule.checkers is not None
     assert CLEARANCE == make_controller("mppi", SimModel("cyl35"), reference, sc).opts["clearance"]
