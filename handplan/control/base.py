@@ -60,9 +60,10 @@ class LoadGuard:
 
 #: mm a controller keeps the object's profile from the scenario's obstacles by default: the plans keep
 #: `planner.clearance` (0.5 mm) on the model they were made with, and a perturbed hand tracking one
-#: that skims a post strays onto it (the carrot with the sim as model, over the drop-prone posts and
-#: through the narrow gap: 12 of 44 runs reached the goal untouched without, 25 with; 2 mm did no
-#: better than 1 in the runs that tried both, and the shipped scenarios were 100 % either way)
+#: that skims a post strays onto it (the carrot with the sim as model on the 15 drop-prone tasks, 20
+#: perturbed hands each: 271 of 300 runs reached the goal untouched with it, 263 without, 17 runs
+#: touching against 26; 2 mm did no better than 1 where both were tried; the shipped scenarios held
+#: 100 % either way; benchmarks/bench_clearance.py)
 CLEARANCE = 1.0
 
 
