@@ -63,7 +63,7 @@ def main(argv=None) -> int:
         with get_executor("local", args.workers) as ex:
             for f in files:
                 sc = load_scenario(f)
-                plans, cells = None, []
+                plans, cells, figures = None, [], {}
                 for c in clearances:
                     res = run_compare([with_clearance(sc, c)], ["carrot"], trials=args.trials, paths=1, model="sim",
                                       hand_noise=args.hand_noise, seed=args.seed, executor=ex, plans=plans)
@@ -73,8 +73,9 @@ def main(argv=None) -> int:
                     ok = sum(bool(r["success"]) for r in res.runs)
                     touched = sum(int(r.get("collision_steps", 0)) > 0 for r in res.runs)
                     cells.append(f"{ok} / {touched} of {len(res.runs)}")
-                    for i, v in enumerate((ok, touched, len(res.runs))):
-                        totals[c][i] += v
+                    figures[c] = (ok, touched, len(res.runs))
+                for c, values in figures.items():  # a scenario counts once measured at every clearance
+                    totals[c] = [t + v for t, v in zip(totals[c], values)]
                 print(f"| {sc.name} | " + " | ".join(cells) + " |", flush=True)
     except StopRequested as stop:
         stop.kept = "the table holds the scenarios measured at every clearance"
