@@ -7,7 +7,7 @@ tracked object touches it (a run that touches fails). The carrot's `clearance` (
 by default) sets aside actions predicted to bring the object nearer an obstacle than that. Per
 scenario: one plan with the sim (the scenario's planner), then `--trials` carrot runs of it on hands
 perturbed by `--hand-noise` at each of `--clearances` (the same hands for each); success (goal reached,
-no drop, no obstacle touched) and runs touching an obstacle.
+no drop, no obstacle touched), runs touching an obstacle and runs that dropped the object.
 
     python benchmarks/bench_clearance.py                                  # 0 and 1 mm, 4 runs each
     python benchmarks/bench_clearance.py --clearances 0,1,2 --trials 8 \\
@@ -55,8 +55,8 @@ def main(argv=None) -> int:
                                                         f"{args.clearances!r} and {args.trials}")
     files = ([resolve_scenario_path(n.strip()) for n in args.scenarios.split(",") if n.strip()] if args.scenarios
              else list(shipped_scenarios()) + list(drop_prone_scenarios()))
-    totals = {c: [0, 0, 0] for c in clearances}  # success, contacts, runs
-    print("| scenario | " + " | ".join(f"clearance {c:g} mm: ok / touched" for c in clearances) + " |")
+    totals = {c: [0, 0, 0, 0] for c in clearances}  # success, contacts, drops, runs
+    print("| scenario | " + " | ".join(f"clearance {c:g} mm: ok / touched / dropped" for c in clearances) + " |")
     print("|---|" + "---|" * len(clearances))
     t0 = time.perf_counter()
     try:
@@ -72,8 +72,9 @@ def main(argv=None) -> int:
                     plans = res.plans  # the next clearance tracks the same plan
                     ok = sum(bool(r["success"]) for r in res.runs)
                     touched = sum(int(r.get("collision_steps", 0)) > 0 for r in res.runs)
-                    cells.append(f"{ok} / {touched} of {len(res.runs)}")
-                    figures[c] = (ok, touched, len(res.runs))
+                    dropped = sum(bool(r["dropped"]) for r in res.runs)
+                    cells.append(f"{ok} / {touched} / {dropped} of {len(res.runs)}")
+                    figures[c] = (ok, touched, dropped, len(res.runs))
                 for c, values in figures.items():  # a scenario counts once measured at every clearance
                     totals[c] = [t + v for t, v in zip(totals[c], values)]
                 print(f"| {sc.name} | " + " | ".join(cells) + " |", flush=True)
@@ -81,8 +82,8 @@ def main(argv=None) -> int:
         stop.kept = "the table holds the scenarios measured at every clearance"
         raise
     finally:
-        if any(t[2] for t in totals.values()):
-            print("| all | " + " | ".join(f"{t[0]} / {t[1]} of {t[2]}" for t in totals.values()) + " |")
+        if any(t[3] for t in totals.values()):
+            print("| all | " + " | ".join(f"{t[0]} / {t[1]} / {t[2]} of {t[3]}" for t in totals.values()) + " |")
     print(f"({time.perf_counter() - t0:.0f} s; hand noise {args.hand_noise:g}, the sim as the carrot's model)")
     return 0
 
