@@ -23,17 +23,23 @@ import dataclasses
 import sys
 import time
 
-from handplan.bench.compare import run_compare
+from handplan.bench.drop_prone import Row, make_plans, run_cell
 from handplan.errors import InputError
 from handplan.executor import get_executor
 from handplan.scenario import drop_prone_scenarios, load_scenario, resolve_scenario_path, shipped_scenarios
-from handplan.stopping import StopRequested, check, run_script
+from handplan.stopping import StopRequested, run_script
+
+
+#: the cell `run_cell` makes at each clearance: the sim's plan tracked by the scenario's carrot
+TRACKED = Row("carrot", "mean", "carrot")
 
 
 def with_clearance(sc, clearance: float):
-    """`sc` with its carrot keeping `clearance` mm (its other controller options kept)."""
+    """`sc` with the sim as its model and its carrot keeping `clearance` mm (its other controller
+    options kept)."""
     options = {**sc.controller.options, "clearance": float(clearance)}
-    return dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, type="carrot", options=options))
+    return dataclasses.replace(sc, model="sim",
+                               controller=dataclasses.replace(sc.controller, type="carrot", options=options))
 
 
 def main(argv=None) -> int:
@@ -63,18 +69,13 @@ def main(argv=None) -> int:
         with get_executor("local", args.workers) as ex:
             for f in files:
                 sc = load_scenario(f)
-                plans, cells, figures = None, [], {}
+                plans = make_plans(with_clearance(sc, 0.0), "mean", 1, executor=ex)  # every clearance tracks it
+                cells, figures = [], {}
                 for c in clearances:
-                    res = run_compare([with_clearance(sc, c)], ["carrot"], trials=args.trials, paths=1, model="sim",
-                                      hand_noise=args.hand_noise, seed=args.seed, executor=ex, plans=plans)
-                    if res.stopped:  # a scenario measured at fewer clearances than asked is not measured
-                        check()
-                    plans = res.plans  # the next clearance tracks the same plan
-                    ok = sum(bool(r["success"]) for r in res.runs)
-                    touched = sum(int(r.get("collision_steps", 0)) > 0 for r in res.runs)
-                    dropped = sum(bool(r["dropped"]) for r in res.runs)
-                    cells.append(f"{ok} / {touched} / {dropped} of {len(res.runs)}")
-                    figures[c] = (ok, touched, dropped, len(res.runs))
+                    # a stop ends it between cells: a scenario measured at fewer clearances is not measured
+                    cell = run_cell(with_clearance(sc, c), TRACKED, plans, args.trials, args.hand_noise, args.seed, ex)
+                    figures[c] = tuple(cell[k] for k in ("success", "contacts", "drops", "runs"))
+                    cells.append("{} / {} / {} of {}".format(*figures[c]))
                 for c, values in figures.items():  # a scenario counts once measured at every clearance
                     totals[c] = [t + v for t, v in zip(totals[c], values)]
                 print(f"| {sc.name} | " + " | ".join(cells) + " |", flush=True)
