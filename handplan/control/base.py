@@ -102,6 +102,26 @@ class ClearanceRule:
         return kept
 
 
+class KeepsRules:
+    """What a tracker with a `load_guard` (LoadGuard) and a `clearance_rule` (ClearanceRule) shows of
+    them: the steps each changed its choice, counted from the last `reset_rules`."""
+
+    load_guard: LoadGuard
+    clearance_rule: ClearanceRule
+
+    @property
+    def guarded(self) -> int:
+        return self.load_guard.guarded
+
+    @property
+    def kept_clear(self) -> int:
+        return self.clearance_rule.kept_clear
+
+    def reset_rules(self) -> None:
+        self.load_guard.guarded = 0
+        self.clearance_rule.kept_clear = 0
+
+
 @runtime_checkable
 class Controller(Protocol):
     name: str

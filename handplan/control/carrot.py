@@ -66,7 +66,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from handplan.control.base import CLEARANCE, LOAD_GUARD, ClearanceRule, Decision, LoadGuard
+from handplan.control.base import CLEARANCE, LOAD_GUARD, ClearanceRule, Decision, KeepsRules, LoadGuard
 from handplan.control.predictor import StepPredictor
 from handplan.control.reference import Pace, PacedController, Reference
 from handplan.layout import discrete_actions
@@ -76,7 +76,7 @@ from handplan.layout import discrete_actions
 MISS_LIMIT = 5
 
 
-class CarrotController(PacedController):
+class CarrotController(PacedController, KeepsRules):
     name = "carrot"
 
     def __init__(self, predictor: StepPredictor, reference: Reference, lookahead: int = 10, gate=None,
@@ -103,19 +103,10 @@ class CarrotController(PacedController):
     def reset(self, row, episode_start=None) -> None:
         self.pace = Pace(self.reference, self.paced)
         self.lookaheads = 0
-        self.clearance_rule.kept_clear = 0
-        self.load_guard.guarded = 0
+        self.reset_rules()
         self.misses[:] = 0
         self._last = None
         self.predictor.set_episode_start(episode_start if episode_start is not None else row)
-
-    @property
-    def guarded(self) -> int:
-        return self.load_guard.guarded
-
-    @property
-    def kept_clear(self) -> int:
-        return self.clearance_rule.kept_clear
 
     def carrot(self, row, step: int = 0) -> np.ndarray:
         # the object's progress, held to the plan's schedule when paced, moving on where it stalled

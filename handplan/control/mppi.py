@@ -55,7 +55,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from handplan.control.base import CLEARANCE, LOAD_GUARD, ClearanceRule, Decision, LoadGuard, checked_options
+from handplan.control.base import CLEARANCE, LOAD_GUARD, ClearanceRule, Decision, KeepsRules, LoadGuard, checked_options
 from handplan.control.predictor import StepPredictor
 from handplan.control.reference import Pace, PacedController, Reference
 from handplan.dynamics.uncertainty import model_kind
@@ -78,7 +78,7 @@ RANGES = {"samples": (1, 10_000), "sigma": (0.0, 10.0), "lam": (1e-9, 1e6), "eff
           "clearance": (0.0, 50.0)}
 
 
-class MPPIController(PacedController):
+class MPPIController(PacedController, KeepsRules):
     name = "mppi"
 
     def __init__(self, model, reference: Reference, horizon: int = 10, gate=None, goal=None,
@@ -135,16 +135,7 @@ class MPPIController(PacedController):
             self.actions[:1], self.N, axis=0)
         self._plan_idx = np.zeros(self.N, dtype=int)
         self.u_prev = np.zeros(self.action_dim)
-        self.load_guard.guarded = 0
-        self.clearance_rule.kept_clear = 0
-
-    @property
-    def guarded(self) -> int:
-        return self.load_guard.guarded
-
-    @property
-    def kept_clear(self) -> int:
-        return self.clearance_rule.kept_clear
+        self.reset_rules()
 
     def _refs(self, i: int) -> np.ndarray:
         return self.reference.window(i, self.N, beyond=self.goal_centre)
